@@ -1,0 +1,1 @@
+"""The only code that touches zarr, files and metadata."""

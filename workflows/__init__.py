@@ -1,0 +1,1 @@
+"""Dask graphs built from tasks and storage; scheduler choice; the command line."""
