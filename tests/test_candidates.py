@@ -1,0 +1,247 @@
+"""Candidates: sphericity index and the paper's §3.1 filter on hand-built meshes."""
+import numpy as np
+import pytest
+
+from ctc_cad.tasks.candidates import (
+    candidates_to_rows,
+    find_candidates,
+    select_min_vertices,
+    sphericity_index,
+)
+
+
+def grid_strip(n_rows, n_cols, spacing=1.0):
+    """Vertices on a flat grid (z = 0, y = row, x = col) and two triangles per cell."""
+    r, c = np.meshgrid(np.arange(n_rows), np.arange(n_cols), indexing="ij")
+    verts = np.stack([np.zeros(r.size), r.ravel() * spacing, c.ravel() * spacing], axis=1)
+    faces = []
+    for i in range(n_rows - 1):
+        for j in range(n_cols - 1):
+            a, b = i * n_cols + j, i * n_cols + j + 1
+            d, e = (i + 1) * n_cols + j, (i + 1) * n_cols + j + 1
+            faces += [(a, b, d), (b, e, d)]
+    return verts, np.array(faces, dtype=np.int64)
+
+
+# --- sphericity index ------------------------------------------------------------------------
+
+
+def test_si_sphere_zero_cylinder_two():
+    assert sphericity_index(-0.2, -0.2) == 0.0
+    assert sphericity_index(0.0, -0.5) == 2.0
+    # k1 = -0.1, k2 = -0.3: 2 * (-0.2) / (-0.4) = 1
+    assert sphericity_index(-0.1, -0.3) == pytest.approx(1.0, abs=1e-15)
+
+
+def test_si_equals_ratio_form_on_elliptic_caps():
+    rng = np.random.default_rng(0)
+    k2 = -rng.uniform(0.05, 1.0, 200)
+    k1 = k2 * rng.uniform(0.0, 1.0, 200)  # k2 <= k1 <= 0
+    H = (k1 + k2) / 2
+    np.testing.assert_allclose(sphericity_index(k1, k2), (k1 - k2) / np.abs(H), rtol=1e-12)
+    si = sphericity_index(k1, k2)
+    assert np.all((si >= 0) & (si <= 2))
+
+
+def test_si_undefined_outside_domain():
+    k1 = np.array([0.1, 0.0, 0.2, np.nan, -0.1])
+    k2 = np.array([-0.5, 0.0, 0.1, -0.2, np.nan])
+    assert np.all(np.isnan(sphericity_index(k1, k2)))
+
+
+def test_si_argument_order_irrelevant_and_shape_checked():
+    assert sphericity_index(-0.3, -0.1) == sphericity_index(-0.1, -0.3)
+    with pytest.raises(ValueError, match="same shape"):
+        sphericity_index(np.zeros(3), np.zeros(2))
+
+
+# --- find_candidates on a hand-built strip ------------------------------------------------
+
+
+def strip_case():
+    """2 x 8 strip; columns: 0-1 sphere cap, 2 out of window, 3-5 elliptic, 6 NaN,
+    7 on the window's two boundaries."""
+    verts, faces = grid_strip(2, 8)
+    n_cols = 8
+    H = np.full(16, -0.05)
+    k1 = np.full(16, -0.05)
+    k2 = np.full(16, -0.05)
+
+    def setv(col, h, a, b):
+        for row in (0, 1):
+            v = row * n_cols + col
+            H[v], k1[v], k2[v] = h, a, b
+
+    for col in (0, 1):
+        setv(col, -0.3, -0.3, -0.3)  # SI 0
+    for col in (3, 4, 5):
+        setv(col, -0.2, -0.1, -0.3)  # SI 1
+    setv(6, np.nan, np.nan, np.nan)
+    H[7], k1[7], k2[7] = -0.1, -0.1, -0.1  # upper boundary, -1 cm^-1
+    H[15], k1[15], k2[15] = -0.8, -0.8, -0.8  # lower boundary, -8 cm^-1
+    return verts, faces, H, k1, k2
+
+
+def test_strip_clusters_exact():
+    verts, faces, H, k1, k2 = strip_case()
+    t = find_candidates(verts, faces, H, k1, k2)
+    # sorted by (z, y, x): all z = 0, centroids y = 0.5; x = 0.5, 4, 7
+    np.testing.assert_array_equal(t["n_vertices"], [4, 6, 2])
+    np.testing.assert_allclose(t["x"], [0.5, 4.0, 7.0])
+    np.testing.assert_allclose(t["y"], [0.5, 0.5, 0.5])
+    np.testing.assert_allclose(t["z"], [0.0, 0.0, 0.0])
+    np.testing.assert_allclose(t["mean_H"], [-0.3, -0.2, -0.45])
+    np.testing.assert_allclose(t["mean_SI"], [0.0, 1.0, 0.0], atol=1e-15)
+    np.testing.assert_array_equal(t["n_si_defined"], [4, 6, 2])
+    expected = np.full(16, -1)
+    for row, cols in ((0, (0, 1)), (1, (3, 4, 5)), (2, (7,))):
+        for c in cols:
+            expected[[c, 8 + c]] = row
+    np.testing.assert_array_equal(t["labels"], expected)
+
+
+def test_window_boundaries_inclusive_and_exclusive():
+    verts, faces, H, k1, k2 = strip_case()
+    H2, k12, k22 = H.copy(), k1.copy(), k2.copy()
+    H2[7] = k12[7] = k22[7] = -0.0999
+    H2[15] = k12[15] = k22[15] = -0.8001
+    t = find_candidates(verts, faces, H2, k12, k22)
+    np.testing.assert_array_equal(t["n_vertices"], [4, 6])
+    assert np.all(t["labels"][[7, 15]] == -1)
+
+
+def test_window_order_and_custom_window():
+    verts, faces, H, k1, k2 = strip_case()
+    a = find_candidates(verts, faces, H, k1, k2, h_window_cm=(-1.0, -8.0))
+    b = find_candidates(verts, faces, H, k1, k2)
+    for key in b:
+        np.testing.assert_array_equal(a[key], b[key])
+    # a window of -2.5..-1.5 cm^-1 keeps only the SI-1 block (H = -0.2 mm^-1)
+    c = find_candidates(verts, faces, H, k1, k2, h_window_cm=(-2.5, -1.5))
+    np.testing.assert_array_equal(c["n_vertices"], [6])
+
+
+def test_nan_curvature_never_passes():
+    verts, faces, H, k1, k2 = strip_case()
+    # finite H but a NaN principal curvature: still excluded
+    H[0] = -0.3
+    k1[0] = np.nan
+    t = find_candidates(verts, faces, H, k1, k2)
+    assert t["labels"][0] == -1
+    # cluster 0..1 lost vertex 0: centroid moves to y = x = 2/3 and so sorts last
+    np.testing.assert_array_equal(t["n_vertices"], [6, 2, 3])
+    np.testing.assert_allclose(t["y"][2], 2 / 3)
+
+
+def test_si_threshold_drops_cylinders():
+    verts, faces, H, k1, k2 = strip_case()
+    for v in (3, 4, 5, 11, 12, 13):
+        k1[v], k2[v] = 0.0, -0.4  # cylinder, H = -0.2, SI = 2
+    t = find_candidates(verts, faces, H, k1, k2)
+    np.testing.assert_array_equal(t["n_vertices"], [4, 2])
+    t = find_candidates(verts, faces, H, k1, k2, si_max=2.0)
+    np.testing.assert_array_equal(t["n_vertices"], [4, 6, 2])
+
+
+def test_undefined_si_rules():
+    verts, faces = grid_strip(2, 2)  # 4 vertices, 2 triangles
+    H = np.full(4, -0.2)
+    k1 = np.array([-0.2, -0.2, -0.2, 0.1])  # vertex 3 is a saddle: SI undefined
+    k2 = np.array([-0.2, -0.2, -0.2, -0.5])
+    cyl = find_candidates(verts, faces, H, k1, k2, si_max=10)
+    assert cyl["mean_SI"][0] == pytest.approx(0.5)  # (0 + 0 + 0 + 2) / 4
+    assert cyl["n_si_defined"][0] == 3
+    exc = find_candidates(verts, faces, H, k1, k2, si_max=10, nan_si="exclude")
+    assert exc["mean_SI"][0] == 0.0
+    assert find_candidates(verts, faces, H, k1, k2, si_max=0.4)["n_vertices"].size == 0
+    assert find_candidates(verts, faces, H, k1, k2, si_max=0.4, nan_si="exclude")[
+        "n_vertices"
+    ].tolist() == [4]
+    # all-undefined cluster under "exclude": mean SI NaN, dropped
+    k1[:] = 0.1
+    assert find_candidates(verts, faces, H, k1, k2, nan_si="exclude")["n_vertices"].size == 0
+
+
+def test_min_vertices_sweep_equals_recomputation():
+    verts, faces, H, k1, k2 = strip_case()
+    full = find_candidates(verts, faces, H, k1, k2)
+    for n in range(1, 8):
+        direct = find_candidates(verts, faces, H, k1, k2, min_vertices=n)
+        swept = select_min_vertices(full, n)
+        assert set(direct) == set(swept)
+        for key in direct:
+            np.testing.assert_array_equal(direct[key], swept[key])
+    np.testing.assert_array_equal(select_min_vertices(full, 5)["n_vertices"], [6])
+    np.testing.assert_array_equal(select_min_vertices(full, 4)["n_vertices"], [4, 6])
+    assert select_min_vertices(full, 7)["n_vertices"].size == 0
+
+
+def union_find_clusters(n, faces, passing):
+    parent = list(range(n))
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for f in faces:
+        for a, b in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0])):
+            if passing[a] and passing[b]:
+                parent[find(a)] = find(b)
+    groups = {}
+    for v in range(n):
+        if passing[v]:
+            groups.setdefault(find(v), []).append(v)
+    return sorted(tuple(sorted(g)) for g in groups.values())
+
+
+def test_clusters_match_union_find_reference_on_random_field():
+    rng = np.random.default_rng(3)
+    verts, faces = grid_strip(12, 15)
+    verts = verts + rng.normal(0, 0.1, verts.shape)
+    n = len(verts)
+    k2 = -rng.uniform(0.0, 0.9, n)
+    k1 = k2 * rng.uniform(0, 1, n)
+    H = (k1 + k2) / 2
+    t = find_candidates(verts, faces, H, k1, k2, si_max=2.0)
+    passing = (H >= -0.8) & (H <= -0.1)
+    ref = union_find_clusters(n, faces, passing)
+    got = sorted(tuple(np.flatnonzero(t["labels"] == r)) for r in range(len(t["z"])))
+    assert got == ref
+    si = sphericity_index(k1, k2)
+    for r in range(len(t["z"])):
+        members = t["labels"] == r
+        np.testing.assert_allclose(t["mean_SI"][r], si[members].mean(), rtol=1e-12)
+        np.testing.assert_allclose([t["z"][r], t["y"][r], t["x"][r]], verts[members].mean(0))
+    # deterministic (z, y, x) order
+    keys = list(zip(t["z"], t["y"], t["x"]))
+    assert keys == sorted(keys)
+
+
+def test_empty_results_and_rows():
+    verts, faces = grid_strip(2, 3)
+    zero = np.zeros(6)
+    t = find_candidates(verts, faces, zero, zero, zero)
+    assert t["n_vertices"].shape == (0,) and np.all(t["labels"] == -1)
+    verts, faces, H, k1, k2 = strip_case()
+    rows = candidates_to_rows(find_candidates(verts, faces, H, k1, k2), method="kernel")
+    assert len(rows) == 3
+    assert rows[1]["method"] == "kernel" and rows[1]["n_vertices"] == 6
+    assert isinstance(rows[1]["n_vertices"], int) and "labels" not in rows[1]
+
+
+def test_bad_input():
+    verts, faces, H, k1, k2 = strip_case()
+    with pytest.raises(ValueError, match="verts"):
+        find_candidates(verts[:, :2], faces, H, k1, k2)
+    with pytest.raises(ValueError, match="H must have shape"):
+        find_candidates(verts, faces, H[:-1], k1, k2)
+    with pytest.raises(ValueError, match="faces"):
+        find_candidates(verts, faces + 100, H, k1, k2)
+    with pytest.raises(ValueError, match="min_vertices"):
+        find_candidates(verts, faces, H, k1, k2, min_vertices=0)
+    with pytest.raises(ValueError, match="nan_si"):
+        find_candidates(verts, faces, H, k1, k2, nan_si="drop")
+    with pytest.raises(ValueError, match="h_window_cm"):
+        find_candidates(verts, faces, H, k1, k2, h_window_cm=(-8.0,))
