@@ -1,0 +1,634 @@
+"""Mesh edge graph and per-vertex sampling neighbourhoods (METHODS.md §d).
+
+The patch methods fit a surface to the vertices near each seed vertex. This
+module finds those vertices over the mesh's edge graph:
+
+- :func:`pseudo_geodesic_neighbourhood`: the seed paper's pseudo-geodesic
+  distance (PGD) breadth-first search, exactly as its pseudo-code (§2.2.2);
+- :func:`geodesic_neighbourhood`: exact edge-graph (Dijkstra) distance;
+- :func:`euclidean_ball_neighbourhood`: a BFS kept inside the Euclidean ball.
+
+All three are compiled with numba, run over many seeds in one call, and
+release the GIL, so a thread pool (``n_jobs``) or Dask threads run them in
+parallel. Results are a pure function of the global vertex order: neighbours
+are visited in ascending index order, so an order-preserving relabelling of a
+submesh (with a halo wide enough for the radius) gives the same
+neighbourhoods.
+
+References
+----------
+.. [1] A. Huang, R. M. Summers, A. K. Hara, "Surface curvature estimation for
+   automatic colonic polyp detection", Proc. SPIE 5746, Medical Imaging 2005.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+__all__ = [
+    "Neighbourhoods",
+    "mesh_adjacency",
+    "pseudo_geodesic_neighbourhood",
+    "geodesic_neighbourhood",
+    "euclidean_ball_neighbourhood",
+    "neighbourhood_sizes",
+    "truncate_neighbourhoods",
+    "seed_batches",
+    "iter_neighbourhoods",
+]
+
+
+@dataclass(frozen=True)
+class Neighbourhoods:
+    """Neighbourhoods of S seed vertices in CSR form.
+
+    Attributes
+    ----------
+    indptr : (S + 1,) int64
+        Seed ``k``'s neighbours are ``indices[indptr[k]:indptr[k + 1]]``.
+    indices : (nnz,) int64
+        Vertex indices; each seed's list starts with the seed itself.
+    distance : (nnz,) float64
+        Distance from the seed in mm (PGD, geodesic or Euclidean, depending on
+        the function that made it); 0 for the seed itself.
+    seeds : (S,) int64
+        The seed vertices.
+    """
+
+    indptr: np.ndarray
+    indices: np.ndarray
+    distance: np.ndarray
+    seeds: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.seeds.shape[0])
+
+    @property
+    def sizes(self) -> np.ndarray:
+        """(S,) int64: number of vertices in each neighbourhood (seed included)."""
+        return np.diff(self.indptr)
+
+    def neighbours(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Vertex indices and distances of the ``k``-th seed's neighbourhood."""
+        a, b = self.indptr[k], self.indptr[k + 1]
+        return self.indices[a:b], self.distance[a:b]
+
+    def truncate(self, m: int) -> "Neighbourhoods":
+        """The first ``m`` vertices of each neighbourhood (see :func:`truncate_neighbourhoods`)."""
+        return truncate_neighbourhoods(self, m)
+
+
+# ----------------------------------------------------------------------------
+# adjacency
+
+
+@numba.njit(cache=True, nogil=True)
+def _adjacency_kernel(faces, n_vertices):
+    f = faces.shape[0]
+    deg = np.zeros(n_vertices + 1, np.int64)
+    for t in range(f):
+        for c in range(3):
+            a = faces[t, c]
+            b = faces[t, (c + 1) % 3]
+            if a != b:
+                deg[a + 1] += 1
+                deg[b + 1] += 1
+    start = np.cumsum(deg)  # upper-bound rows, duplicates included
+    fill = start[:-1].copy()
+    raw = np.empty(start[-1], np.int64)
+    for t in range(f):
+        for c in range(3):
+            a = faces[t, c]
+            b = faces[t, (c + 1) % 3]
+            if a != b:
+                raw[fill[a]] = b
+                fill[a] += 1
+                raw[fill[b]] = a
+                fill[b] += 1
+    indptr = np.zeros(n_vertices + 1, np.int64)
+    out = 0
+    for v in range(n_vertices):
+        lo = start[v]
+        hi = start[v + 1]
+        # rows are short (about 12 entries with duplicates): insertion sort
+        for i in range(lo + 1, hi):
+            x = raw[i]
+            j = i - 1
+            while j >= lo and raw[j] > x:
+                raw[j + 1] = raw[j]
+                j -= 1
+            raw[j + 1] = x
+        prev = -1
+        for i in range(lo, hi):
+            x = raw[i]
+            if x != prev:
+                raw[out] = x  # out <= i, so compaction in place is safe
+                out += 1
+                prev = x
+        indptr[v + 1] = out
+    return indptr, raw[:out].copy()
+
+
+def mesh_adjacency(faces, n_vertices):
+    """Undirected edge graph of a triangle mesh, in CSR form.
+
+    Parameters
+    ----------
+    faces : (F, 3) int array
+        Triangles as vertex indices.
+    n_vertices : int
+        Number of vertices V (vertices in no face get an empty row).
+
+    Returns
+    -------
+    indptr : (V + 1,) int64
+    indices : (E2,) int64
+        Vertex ``v``'s neighbours are ``indices[indptr[v]:indptr[v + 1]]``,
+        sorted ascending, without duplicates or self-loops; every edge appears
+        in both directions.
+
+    Examples
+    --------
+    >>> indptr, indices = mesh_adjacency([[0, 1, 2], [2, 1, 3]], 4)
+    >>> indices[indptr[1]:indptr[2]].tolist()
+    [0, 2, 3]
+    """
+    n_vertices = _check_count(n_vertices, "n_vertices")
+    faces = np.asarray(faces)
+    if faces.size == 0:
+        faces = faces.reshape(0, 3)
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"faces must have shape (F, 3), got {faces.shape}")
+    if faces.size and not np.issubdtype(faces.dtype, np.integer):
+        raise ValueError(f"faces must be integer vertex indices, got dtype {faces.dtype}")
+    faces = np.ascontiguousarray(faces, dtype=np.int64)
+    if faces.size and (faces.min() < 0 or faces.max() >= n_vertices):
+        raise ValueError(
+            f"faces hold vertex indices outside [0, {n_vertices}): "
+            f"min {faces.min()}, max {faces.max()}"
+        )
+    return _adjacency_kernel(faces, n_vertices)
+
+
+# ----------------------------------------------------------------------------
+# compiled searches: each returns (indptr, indices, distance) for a seed range
+
+
+@numba.njit(cache=True, inline="always")
+def _grow(a, n):
+    b = np.empty(max(2 * a.shape[0], n), a.dtype)
+    b[: a.shape[0]] = a
+    return b
+
+
+@numba.njit(cache=True, nogil=True)
+def _pgd_kernel(verts, indptr, indices, seeds, radius, max_size):
+    """The paper's PGD pseudo-code; Σ doubles as the FIFO queue."""
+    n_seeds = seeds.shape[0]
+    in_sigma = np.zeros(verts.shape[0], np.int64)  # stamp: seed number + 1
+    cap = max(1024, 32 * n_seeds)
+    out_idx = np.empty(cap, np.int64)
+    out_dist = np.empty(cap, np.float64)
+    out_ptr = np.empty(n_seeds + 1, np.int64)
+    out_ptr[0] = 0
+    pos = 0
+    for s in range(n_seeds):
+        mark = s + 1
+        p0 = seeds[s]
+        if pos + 1 > out_idx.shape[0]:
+            out_idx = _grow(out_idx, pos + 1)
+            out_dist = _grow(out_dist, pos + 1)
+        out_idx[pos] = p0
+        out_dist[pos] = 0.0
+        in_sigma[p0] = mark
+        head = pos  # queue = Σ's entries after head
+        pos += 1
+        full = pos - out_ptr[s] >= max_size
+        while head < pos and not full:
+            pi = out_idx[head]
+            di = out_dist[head]
+            head += 1
+            zi = verts[pi, 0]
+            yi = verts[pi, 1]
+            xi = verts[pi, 2]
+            for e in range(indptr[pi], indptr[pi + 1]):
+                pj = indices[e]
+                if in_sigma[pj] == mark:
+                    continue
+                dz = zi - verts[pj, 0]
+                dy = yi - verts[pj, 1]
+                dx = xi - verts[pj, 2]
+                # d_j is computed afresh at each discovery; a rejected p_j
+                # stays out of Σ and may be accepted later via another p_i
+                dj = di + math.sqrt(dz * dz + dy * dy + dx * dx)
+                if dj < radius:
+                    if pos + 1 > out_idx.shape[0]:
+                        out_idx = _grow(out_idx, pos + 1)
+                        out_dist = _grow(out_dist, pos + 1)
+                    out_idx[pos] = pj
+                    out_dist[pos] = dj
+                    in_sigma[pj] = mark
+                    pos += 1
+                    if pos - out_ptr[s] >= max_size:
+                        full = True
+                        break
+        out_ptr[s + 1] = pos
+    return out_ptr, out_idx[:pos].copy(), out_dist[:pos].copy()
+
+
+@numba.njit(cache=True, nogil=True)
+def _ball_kernel(verts, indptr, indices, seeds, radius, max_size):
+    """BFS that accepts a vertex iff ‖q − p0‖ ≤ r (path-independent, so each
+    vertex is decided once)."""
+    n_seeds = seeds.shape[0]
+    seen = np.zeros(verts.shape[0], np.int64)
+    cap = max(1024, 32 * n_seeds)
+    out_idx = np.empty(cap, np.int64)
+    out_dist = np.empty(cap, np.float64)
+    out_ptr = np.empty(n_seeds + 1, np.int64)
+    out_ptr[0] = 0
+    pos = 0
+    for s in range(n_seeds):
+        mark = s + 1
+        p0 = seeds[s]
+        z0 = verts[p0, 0]
+        y0 = verts[p0, 1]
+        x0 = verts[p0, 2]
+        if pos + 1 > out_idx.shape[0]:
+            out_idx = _grow(out_idx, pos + 1)
+            out_dist = _grow(out_dist, pos + 1)
+        out_idx[pos] = p0
+        out_dist[pos] = 0.0
+        seen[p0] = mark
+        head = pos
+        pos += 1
+        full = pos - out_ptr[s] >= max_size
+        while head < pos and not full:
+            pi = out_idx[head]
+            head += 1
+            for e in range(indptr[pi], indptr[pi + 1]):
+                pj = indices[e]
+                if seen[pj] == mark:
+                    continue
+                seen[pj] = mark
+                dz = verts[pj, 0] - z0
+                dy = verts[pj, 1] - y0
+                dx = verts[pj, 2] - x0
+                dj = math.sqrt(dz * dz + dy * dy + dx * dx)
+                if dj <= radius:
+                    if pos + 1 > out_idx.shape[0]:
+                        out_idx = _grow(out_idx, pos + 1)
+                        out_dist = _grow(out_dist, pos + 1)
+                    out_idx[pos] = pj
+                    out_dist[pos] = dj
+                    pos += 1
+                    if pos - out_ptr[s] >= max_size:
+                        full = True
+                        break
+        out_ptr[s + 1] = pos
+    return out_ptr, out_idx[:pos].copy(), out_dist[:pos].copy()
+
+
+@numba.njit(cache=True, inline="always")
+def _less(hd, hv, a, b):
+    # (distance, vertex) order makes ties deterministic
+    return hd[a] < hd[b] or (hd[a] == hd[b] and hv[a] < hv[b])
+
+
+@numba.njit(cache=True, nogil=True)
+def _dijkstra_kernel(verts, indptr, indices, seeds, radius, max_size):
+    """Dijkstra bounded by r with a binary heap and lazy deletion."""
+    n_seeds = seeds.shape[0]
+    n_v = verts.shape[0]
+    touched = np.zeros(n_v, np.int64)  # stamp: best[] valid for this seed
+    settled = np.zeros(n_v, np.int64)
+    best = np.empty(n_v, np.float64)
+    hd = np.empty(256, np.float64)
+    hv = np.empty(256, np.int64)
+    cap = max(1024, 32 * n_seeds)
+    out_idx = np.empty(cap, np.int64)
+    out_dist = np.empty(cap, np.float64)
+    out_ptr = np.empty(n_seeds + 1, np.int64)
+    out_ptr[0] = 0
+    pos = 0
+    for s in range(n_seeds):
+        mark = s + 1
+        p0 = seeds[s]
+        touched[p0] = mark
+        best[p0] = 0.0
+        hd[0] = 0.0
+        hv[0] = p0
+        n_heap = 1
+        while n_heap > 0:
+            d = hd[0]
+            v = hv[0]
+            n_heap -= 1
+            if n_heap > 0:  # sift the last entry down from the root
+                hd[0] = hd[n_heap]
+                hv[0] = hv[n_heap]
+                i = 0
+                while True:
+                    c = 2 * i + 1
+                    if c >= n_heap:
+                        break
+                    if c + 1 < n_heap and _less(hd, hv, c + 1, c):
+                        c += 1
+                    if _less(hd, hv, c, i):
+                        hd[i], hd[c] = hd[c], hd[i]
+                        hv[i], hv[c] = hv[c], hv[i]
+                        i = c
+                    else:
+                        break
+            if settled[v] == mark:
+                continue  # stale entry
+            settled[v] = mark
+            if pos + 1 > out_idx.shape[0]:
+                out_idx = _grow(out_idx, pos + 1)
+                out_dist = _grow(out_dist, pos + 1)
+            out_idx[pos] = v
+            out_dist[pos] = d
+            pos += 1
+            if pos - out_ptr[s] >= max_size:
+                break
+            zi = verts[v, 0]
+            yi = verts[v, 1]
+            xi = verts[v, 2]
+            for e in range(indptr[v], indptr[v + 1]):
+                w = indices[e]
+                if settled[w] == mark:
+                    continue
+                dz = zi - verts[w, 0]
+                dy = yi - verts[w, 1]
+                dx = xi - verts[w, 2]
+                nd = d + math.sqrt(dz * dz + dy * dy + dx * dx)
+                if nd >= radius:
+                    continue
+                if touched[w] == mark and best[w] <= nd:
+                    continue
+                touched[w] = mark
+                best[w] = nd
+                if n_heap + 1 > hd.shape[0]:
+                    hd = _grow(hd, n_heap + 1)
+                    hv = _grow(hv, n_heap + 1)
+                i = n_heap
+                hd[i] = nd
+                hv[i] = w
+                n_heap += 1
+                while i > 0:  # sift up
+                    p = (i - 1) // 2
+                    if _less(hd, hv, i, p):
+                        hd[i], hd[p] = hd[p], hd[i]
+                        hv[i], hv[p] = hv[p], hv[i]
+                        i = p
+                    else:
+                        break
+        out_ptr[s + 1] = pos
+    return out_ptr, out_idx[:pos].copy(), out_dist[:pos].copy()
+
+
+# ----------------------------------------------------------------------------
+# input checks and the public searches
+
+
+def _check_count(n, name):
+    if isinstance(n, (bool, np.bool_)) or not isinstance(n, (int, np.integer)) or n < 0:
+        raise ValueError(f"{name} must be a non-negative integer, got {n!r}")
+    return int(n)
+
+
+def _check_graph(verts, indptr, indices):
+    verts = np.asarray(verts)
+    if verts.ndim != 2 or verts.shape[1] != 3:
+        raise ValueError(f"verts must have shape (V, 3), got {verts.shape}")
+    verts = np.ascontiguousarray(verts, dtype=np.float64)
+    n_v = verts.shape[0]
+    indptr = np.ascontiguousarray(indptr, dtype=np.int64)
+    indices = np.ascontiguousarray(indices, dtype=np.int64)
+    if indptr.ndim != 1 or indptr.shape[0] != n_v + 1:
+        raise ValueError(f"indptr must have shape (V + 1,) = ({n_v + 1},), got {indptr.shape}")
+    if indptr[0] != 0 or indptr[-1] != indices.shape[0] or np.any(np.diff(indptr) < 0):
+        raise ValueError("indptr must start at 0, be non-decreasing and end at len(indices)")
+    if indices.ndim != 1 or (indices.size and (indices.min() < 0 or indices.max() >= n_v)):
+        raise ValueError(f"indices must be a 1-D array of vertex indices in [0, {n_v})")
+    return verts, indptr, indices
+
+
+def _check_seeds(seeds, n_v):
+    if seeds is None:
+        return np.arange(n_v, dtype=np.int64)
+    seeds = np.asarray(seeds)
+    if seeds.ndim != 1:
+        raise ValueError(f"seeds must be a 1-D array of vertex indices, got shape {seeds.shape}")
+    if seeds.size and not np.issubdtype(seeds.dtype, np.integer):
+        raise ValueError(f"seeds must be integer vertex indices, got dtype {seeds.dtype}")
+    seeds = np.ascontiguousarray(seeds, dtype=np.int64)
+    if seeds.size and (seeds.min() < 0 or seeds.max() >= n_v):
+        raise ValueError(f"seeds must be vertex indices in [0, {n_v})")
+    return seeds
+
+
+def _run(kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs):
+    verts, indptr, indices = _check_graph(verts, indptr, indices)
+    seeds = _check_seeds(seeds, verts.shape[0])
+    radius = float(radius_mm)
+    if not (math.isfinite(radius) and radius > 0):
+        raise ValueError(f"radius_mm must be a positive finite number, got {radius_mm!r}")
+    if max_size is None:
+        cap = np.iinfo(np.int64).max
+    else:
+        cap = _check_count(max_size, "max_size")
+        if cap < 1:
+            raise ValueError(f"max_size must be at least 1 (the seed), got {max_size!r}")
+    n_jobs = _check_count(n_jobs, "n_jobs")
+    if n_jobs < 1:
+        raise ValueError(f"n_jobs must be at least 1, got {n_jobs}")
+    n_jobs = min(n_jobs, max(1, seeds.shape[0] // 256))
+    if n_jobs == 1:
+        ptr, idx, dist = kernel(verts, indptr, indices, seeds, radius, cap)
+    else:
+        # contiguous seed blocks, joined in order: same result for any n_jobs
+        blocks = np.array_split(seeds, n_jobs)
+        with ThreadPoolExecutor(n_jobs) as pool:
+            parts = list(pool.map(lambda b: kernel(verts, indptr, indices, b, radius, cap), blocks))
+        offsets = np.cumsum([0] + [p[1].shape[0] for p in parts])
+        ptr = np.concatenate([parts[0][0][:1]] + [p[0][1:] + o for p, o in zip(parts, offsets)])
+        idx = np.concatenate([p[1] for p in parts])
+        dist = np.concatenate([p[2] for p in parts])
+    return Neighbourhoods(indptr=ptr, indices=idx, distance=dist, seeds=seeds)
+
+
+def pseudo_geodesic_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=None,
+                                  max_size=None, n_jobs=1):
+    """Pseudo-geodesic distance (PGD) neighbourhoods, the seed paper's BFS.
+
+    For each seed p0, exactly the paper's pseudo-code (§2.2.2): d0 = 0, put p0
+    in Σ and in a FIFO queue; while the queue is not empty, pop p_i and, for
+    every neighbour p_j of p_i (ascending index) that is not in Σ, compute
+    d_j = d_i + ‖p_i − p_j‖; if d_j < r, put p_j in Σ and push it. A vertex
+    discovered but rejected (d_j ≥ r) is not in Σ, so it can be discovered
+    again, and accepted, via another vertex. A vertex's distance is fixed
+    when it joins Σ; it is an upper bound of the edge-graph geodesic distance.
+
+    Parameters
+    ----------
+    verts : (V, 3) float array
+        Vertex positions in mm, (z, y, x).
+    indptr, indices : (V + 1,) and (E2,) int arrays
+        Edge graph from :func:`mesh_adjacency` (rows sorted ascending).
+    radius_mm : float
+        Neighbourhood radius r in mm (> 0).
+    seeds : (S,) int array, optional
+        Seed vertices; default all vertices in index order.
+    max_size : int, optional
+        Stop each search once Σ holds this many vertices. The result is the
+        first ``max_size`` of the full neighbourhood (same as
+        :func:`truncate_neighbourhoods`), only faster.
+    n_jobs : int, default 1
+        Threads; seeds are split into contiguous blocks, so the result does
+        not depend on ``n_jobs``.
+
+    Returns
+    -------
+    Neighbourhoods
+        Per seed, the vertices of Σ in BFS order (seed first) and their PGD.
+
+    Examples
+    --------
+    A strip of unit-spaced vertices 0-1-2-3 (a path):
+
+    >>> import numpy as np
+    >>> verts = np.array([[0., 0, 0], [0, 0, 1], [0, 0, 2], [0, 0, 3]])
+    >>> indptr, indices = np.array([0, 1, 3, 5, 6]), np.array([1, 0, 2, 1, 3, 2])
+    >>> nb = pseudo_geodesic_neighbourhood(verts, indptr, indices, 2.5, seeds=[0])
+    >>> nb.indices.tolist(), nb.distance.tolist()
+    ([0, 1, 2], [0.0, 1.0, 2.0])
+    """
+    return _run(_pgd_kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs)
+
+
+def geodesic_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=None, max_size=None,
+                           n_jobs=1):
+    """Exact edge-graph geodesic neighbourhoods (Dijkstra bounded by r).
+
+    The shortest path length over mesh edges d(p0, q); q is kept when
+    d < r. Same parameters as :func:`pseudo_geodesic_neighbourhood`.
+
+    Returns
+    -------
+    Neighbourhoods
+        Per seed, vertices sorted by distance (ties by vertex index), seed
+        first; ``max_size`` keeps the nearest ones.
+    """
+    return _run(_dijkstra_kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs)
+
+
+def euclidean_ball_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=None,
+                                 max_size=None, n_jobs=1):
+    """BFS over mesh edges kept inside the Euclidean ball ‖q − p0‖ ≤ r.
+
+    The part of the mesh inside the ball that is edge-connected to the seed
+    through the ball: it never jumps across a thin fold, unlike a plain
+    radius query. Same parameters as :func:`pseudo_geodesic_neighbourhood`.
+
+    Returns
+    -------
+    Neighbourhoods
+        Per seed, vertices in BFS order (seed first); ``distance`` is the
+        Euclidean distance to the seed.
+    """
+    return _run(_ball_kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs)
+
+
+# ----------------------------------------------------------------------------
+# helpers for the patch fits
+
+
+def neighbourhood_sizes(nbhd: Neighbourhoods) -> np.ndarray:
+    """(S,) int64: number of vertices in each neighbourhood, seed included."""
+    return np.diff(nbhd.indptr)
+
+
+def truncate_neighbourhoods(nbhd: Neighbourhoods, m: int) -> Neighbourhoods:
+    """Keep the first ``m`` vertices of each neighbourhood.
+
+    For the PGD this is the paper's sample-size experiment (its Fig. 4): the
+    first m vertices in BFS order. Shorter neighbourhoods are kept whole.
+    """
+    m = _check_count(m, "m")
+    sizes = np.diff(nbhd.indptr)
+    rank = np.arange(nbhd.indices.shape[0]) - np.repeat(nbhd.indptr[:-1], sizes)
+    keep = rank < m
+    indptr = np.zeros_like(nbhd.indptr)
+    np.cumsum(np.minimum(sizes, m), out=indptr[1:])
+    return Neighbourhoods(indptr=indptr, indices=nbhd.indices[keep],
+                          distance=nbhd.distance[keep], seeds=nbhd.seeds)
+
+
+def seed_batches(seeds, batch_size: int) -> Iterator[np.ndarray]:
+    """Split seeds into consecutive batches of at most ``batch_size``.
+
+    Parameters
+    ----------
+    seeds : int or (S,) int array
+        An int n means ``arange(n)``.
+    batch_size : int
+        Positive batch length.
+
+    Yields
+    ------
+    (s,) int64 array
+        Consecutive slices of the seeds, in order.
+    """
+    if isinstance(seeds, (int, np.integer)) and not isinstance(seeds, (bool, np.bool_)):
+        seeds = np.arange(_check_count(seeds, "seeds"), dtype=np.int64)
+    else:
+        seeds = np.asarray(seeds, dtype=np.int64)
+        if seeds.ndim != 1:
+            raise ValueError(f"seeds must be an int or a 1-D array, got shape {seeds.shape}")
+    batch_size = _check_count(batch_size, "batch_size")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be at least 1, got {batch_size}")
+    for a in range(0, seeds.shape[0], batch_size):
+        yield seeds[a:a + batch_size]
+
+
+_METHODS = {
+    "pgd": pseudo_geodesic_neighbourhood,
+    "geodesic": geodesic_neighbourhood,
+    "ball": euclidean_ball_neighbourhood,
+}
+
+
+def iter_neighbourhoods(verts, indptr, indices, radius_mm, *, seeds=None, batch_size=20000,
+                        method="pgd", max_size=None, n_jobs=1
+                        ) -> Iterator[Neighbourhoods]:
+    """Neighbourhoods of consecutive seed batches, so memory stays bounded.
+
+    Parameters
+    ----------
+    verts, indptr, indices, radius_mm, seeds, max_size, n_jobs
+        As :func:`pseudo_geodesic_neighbourhood`.
+    batch_size : int, default 20000
+        Seeds per batch (at r = 5 mm about 100-200 vertices each, 16 bytes per
+        vertex: 20000 seeds ≈ 50 MB).
+    method : {"pgd", "geodesic", "ball"}
+        Which neighbourhood.
+
+    Yields
+    ------
+    Neighbourhoods
+        One per batch, its ``seeds`` the batch.
+    """
+    if method not in _METHODS:
+        raise ValueError(f"method must be one of {sorted(_METHODS)}, got {method!r}")
+    fn = _METHODS[method]
+    verts, indptr, indices = _check_graph(verts, indptr, indices)
+    for batch in seed_batches(_check_seeds(seeds, verts.shape[0]), batch_size):
+        yield fn(verts, indptr, indices, radius_mm, seeds=batch, max_size=max_size,
+                 n_jobs=n_jobs)
