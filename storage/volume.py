@@ -1,0 +1,689 @@
+"""CT volume stores: one zarr v3 group per dataset, OME-Zarr 0.5 metadata.
+
+Layout of ``NAME.zarr``::
+
+    zarr.json        group; attributes {"ome": {...OME-Zarr 0.5...}, "ctc_cad": {...}}
+    0/               int16 CT in HU, dimension_names ("z", "y", "x")
+    labels/          optional uint8 structure labels (synthetic data), same shape/chunks
+
+``attributes["ome"]`` holds one ``multiscales`` entry with axes z, y, x (type
+``space``, unit ``millimeter``) and one dataset ``"0"`` whose
+coordinateTransformations are ``scale = spacing`` then ``translation = origin``,
+so NGFF viewers place voxel ``i`` at ``origin + i * spacing`` mm, the same rule
+as ``docs/internal-api.md``.
+
+``attributes["ctc_cad"]`` holds ``dataset_id``, ``patient_id`` (pseudonymous),
+``position`` (supine/prone/unknown), ``source_format``, ``ingest_version``,
+``spacing``, ``origin``, ``ground_truth`` (JSON dict or null), any extra
+JSON-able keys the writer was given, and ``complete: true``.
+
+Completion: a store is written under a hidden temporary sibling name (see
+:mod:`.atomic`) and renamed when every slice has been written; ``complete`` is
+set just before the rename.  :func:`open_volume` refuses a temporary name and a
+store whose ``complete`` flag is missing, so neither a crashed writer's leftover
+nor a copy interrupted half-way is taken for a dataset.
+
+Default chunks (:func:`default_chunks`): ``y`` and ``x`` are ``min(n, 256)``;
+``z`` is the number of such slices that makes about 4 MiB of int16, kept
+within 32..64 slices, then clipped to the shape.  A 512 x 512 slice series
+gets (32, 256, 256) = 4 MiB chunks; small test volumes get one or a few chunks.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from importlib import metadata as _metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .atomic import atomic_directory, is_temporary_name
+
+__all__ = [
+    "POSITIONS",
+    "HU_FILL",
+    "default_chunks",
+    "to_int16_hu",
+    "ome_metadata",
+    "validate_ome",
+    "write_volume",
+    "VolumeWriter",
+    "open_volume",
+    "open_labels",
+    "read_attrs",
+]
+
+POSITIONS = ("supine", "prone", "unknown")
+HU_FILL = -1024  # zarr fill value: all-air chunks beyond the body are not stored
+_CHUNK_TARGET_BYTES = 4 * 2**20
+_CHUNK_Z_RANGE = (32, 64)
+_CHUNK_YX = 256
+_HU_ARRAY = "0"
+_LABELS_ARRAY = "labels"
+_AXES = ("z", "y", "x")
+
+_SPACE_UNITS = frozenset(
+    "angstrom attometer centimeter decimeter exameter femtometer foot gigameter "
+    "hectometer inch kilometer megameter meter micrometer mile millimeter nanometer "
+    "parsec petameter picometer terameter yard yoctometer yottameter zeptometer "
+    "zettameter".split()
+)
+_TIME_UNITS = frozenset(
+    "attosecond centisecond day decisecond exasecond femtosecond gigasecond "
+    "hectosecond hour kilosecond megasecond microsecond millisecond minute "
+    "nanosecond petasecond picosecond second terasecond yoctosecond yottasecond "
+    "zeptosecond zettasecond".split()
+)
+
+
+def _package_version() -> str:
+    try:
+        return _metadata.version("ctc-cad")
+    except _metadata.PackageNotFoundError:  # running from a bare checkout
+        return "unknown"
+
+
+# ---------------------------------------------------------------- helpers
+
+
+def default_chunks(shape: tuple[int, int, int], *, itemsize: int = 2) -> tuple[int, int, int]:
+    """Chunk shape for a (z, y, x) volume: ~4 MiB, 32..64 slices of <= 256 x 256.
+
+    Parameters
+    ----------
+    shape : (3,) tuple of int
+        Volume shape (nz, ny, nx).
+    itemsize : int, keyword-only
+        Bytes per voxel (2 for int16 HU).
+
+    Returns
+    -------
+    chunks : (3,) tuple of int
+        Each entry >= 1 and <= the matching shape entry.
+    """
+    nz, ny, nx = (int(s) for s in shape)
+    cy, cx = min(ny, _CHUNK_YX), min(nx, _CHUNK_YX)
+    per_slice = max(1, cy * cx * itemsize)
+    cz = int(np.clip(_CHUNK_TARGET_BYTES // per_slice, *_CHUNK_Z_RANGE))
+    return (max(1, min(nz, cz)), max(1, cy), max(1, cx))
+
+
+def _check_vector(name: str, value: Any, *, positive: bool) -> tuple[float, float, float]:
+    try:
+        vec = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be 3 numbers (dz, dy, dx) in mm, got {value!r}") from None
+    if len(vec) != 3:
+        raise ValueError(f"{name} must have 3 entries (z, y, x), got {len(vec)}")
+    if not all(math.isfinite(v) for v in vec):
+        raise ValueError(f"{name} must be finite, got {vec}")
+    if positive and not all(v > 0 for v in vec):
+        raise ValueError(f"non-positive spacing {vec}: every spacing must be > 0 mm")
+    return vec
+
+
+def _check_shape(shape: Any) -> tuple[int, int, int]:
+    try:
+        shp = tuple(int(s) for s in shape)
+    except (TypeError, ValueError):
+        raise ValueError(f"shape must be 3 integers (nz, ny, nx), got {shape!r}") from None
+    if len(shp) != 3 or any(s < 1 for s in shp):
+        raise ValueError(f"shape must be 3 positive integers (nz, ny, nx), got {shp}")
+    return shp
+
+
+def _check_chunks(chunks: Any, shape: tuple[int, int, int]) -> tuple[int, int, int]:
+    if chunks is None:
+        return default_chunks(shape)
+    try:
+        ch = tuple(int(c) for c in chunks)
+    except (TypeError, ValueError):
+        raise ValueError(f"chunks must be 3 integers, got {chunks!r}") from None
+    if len(ch) != 3 or any(c < 1 for c in ch):
+        raise ValueError(f"chunks must be 3 positive integers, got {ch}")
+    return tuple(min(c, s) for c, s in zip(ch, shape))
+
+
+def to_int16_hu(values: Any, *, what: str = "HU values") -> np.ndarray:
+    """Convert CT values to int16 HU, refusing anything lossy or non-numeric.
+
+    Floats are rounded to the nearest integer (rescaled DICOM/NIfTI values can
+    carry fractions of a HU).
+
+    Parameters
+    ----------
+    values : array_like
+        Integer or floating-point values of any shape.
+    what : str, keyword-only
+        Name used in error messages.
+
+    Returns
+    -------
+    hu : ndarray of int16
+        Same shape as ``values``.
+
+    Raises
+    ------
+    ValueError
+        Non-numeric dtype (bool, complex, object, string, ...), NaN/inf, or
+        values outside the int16 range [-32768, 32767].
+    """
+    arr = np.asarray(values)
+    kind = arr.dtype.kind
+    if kind not in "iuf":
+        raise ValueError(f"{what} have non-numeric dtype {arr.dtype} (need integer or float)")
+    if arr.dtype == np.int16:
+        return arr
+    if kind == "f":
+        if not np.isfinite(arr).all():
+            raise ValueError(f"{what} contain NaN or inf")
+        arr = np.rint(arr)
+    if arr.size:
+        lo, hi = arr.min(), arr.max()
+        info = np.iinfo(np.int16)
+        if lo < info.min or hi > info.max:
+            raise ValueError(
+                f"{what} out of int16 range: min {lo:g}, max {hi:g} (allowed {info.min}..{info.max})"
+            )
+    return arr.astype(np.int16)
+
+
+def _to_uint8_labels(values: Any) -> np.ndarray:
+    arr = np.asarray(values)
+    if arr.dtype == np.uint8:
+        return arr
+    if arr.dtype.kind not in "iu":
+        raise ValueError(f"labels must have an integer dtype, got {arr.dtype}")
+    if arr.size and (arr.min() < 0 or arr.max() > 255):
+        raise ValueError("labels out of uint8 range 0..255")
+    return arr.astype(np.uint8)
+
+
+def _jsonable(obj: Any, what: str) -> Any:
+    try:
+        return json.loads(json.dumps(obj, allow_nan=False))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} is not JSON-serialisable: {exc}") from None
+
+
+# ---------------------------------------------------------------- OME-Zarr
+
+
+def ome_metadata(name: str, spacing, origin) -> dict:
+    """OME-Zarr 0.5 ``attributes["ome"]`` for one (z, y, x) level in millimetres.
+
+    Parameters
+    ----------
+    name : str
+        Multiscale image name (the dataset id).
+    spacing : (3,) float
+        (dz, dy, dx) in mm.
+    origin : (3,) float
+        (oz, oy, ox) in mm: position of voxel (0, 0, 0).
+
+    Returns
+    -------
+    ome : dict
+        ``{"version": "0.5", "multiscales": [...]}``.
+    """
+    spacing = _check_vector("spacing", spacing, positive=True)
+    origin = _check_vector("origin", origin, positive=False)
+    return {
+        "version": "0.5",
+        "multiscales": [
+            {
+                "name": str(name),
+                "axes": [{"name": a, "type": "space", "unit": "millimeter"} for a in _AXES],
+                "datasets": [
+                    {
+                        "path": _HU_ARRAY,
+                        "coordinateTransformations": [
+                            {"type": "scale", "scale": list(spacing)},
+                            {"type": "translation", "translation": list(origin)},
+                        ],
+                    }
+                ],
+            }
+        ],
+    }
+
+
+def _check_transforms(trafos: Any, n_axes: int, where: str) -> None:
+    if not isinstance(trafos, list) or not trafos:
+        raise ValueError(f"{where}: coordinateTransformations must be a non-empty list")
+    if len(trafos) > 2:
+        raise ValueError(f"{where}: at most a scale and a translation are allowed, got {len(trafos)}")
+    expected = ("scale", "translation")
+    for i, t in enumerate(trafos):
+        if not isinstance(t, Mapping) or t.get("type") != expected[i]:
+            got = t.get("type") if isinstance(t, Mapping) else t
+            raise ValueError(f"{where}: transformation {i} must be {expected[i]!r}, got {got!r}")
+        vec = t.get(expected[i])
+        if not isinstance(vec, list) or len(vec) != n_axes:
+            raise ValueError(f"{where}: {expected[i]} must be a list of {n_axes} numbers, got {vec!r}")
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in vec):
+            raise ValueError(f"{where}: {expected[i]} entries must be finite numbers, got {vec!r}")
+        if expected[i] == "scale" and not all(v > 0 for v in vec):
+            raise ValueError(f"{where}: scale entries must be > 0, got {vec!r}")
+
+
+def validate_ome(attrs: Mapping, *, ndim: int | None = None) -> None:
+    """Check OME-Zarr 0.5 image metadata; raise ValueError naming the first problem.
+
+    Checks: ``attrs["ome"]["version"] == "0.5"``; a non-empty ``multiscales``
+    list; per image 2..5 axes with unique names, types in space/time/channel
+    (2 or 3 space axes, at most one time and one channel axis, ordered time,
+    channel, space), units valid for the axis type; a non-empty ``datasets``
+    list with unique string paths, each with exactly one ``scale`` (positive)
+    optionally followed by one ``translation``, each as long as ``axes``; the
+    same rule for an optional image-level ``coordinateTransformations``.
+
+    Parameters
+    ----------
+    attrs : mapping
+        Group attributes (the dict holding the ``"ome"`` key).
+    ndim : int, optional, keyword-only
+        If given, the number of axes must equal it (the arrays' ndim).
+
+    Raises
+    ------
+    ValueError
+        The layout does not conform.
+    """
+    if not isinstance(attrs, Mapping) or not isinstance(attrs.get("ome"), Mapping):
+        raise ValueError("OME-Zarr metadata missing: attributes have no 'ome' object")
+    ome = attrs["ome"]
+    if ome.get("version") != "0.5":
+        raise ValueError(f"OME-Zarr version must be '0.5', got {ome.get('version')!r}")
+    ms = ome.get("multiscales")
+    if not isinstance(ms, list) or not ms:
+        raise ValueError("OME-Zarr 'multiscales' must be a non-empty list")
+    order = {"time": 0, "channel": 1, "space": 2}
+    for m, image in enumerate(ms):
+        where = f"multiscales[{m}]"
+        if not isinstance(image, Mapping):
+            raise ValueError(f"{where} must be an object")
+        axes = image.get("axes")
+        if not isinstance(axes, list) or not 2 <= len(axes) <= 5:
+            raise ValueError(f"{where}: 'axes' must be a list of 2 to 5 axes")
+        if ndim is not None and len(axes) != ndim:
+            raise ValueError(f"{where}: {len(axes)} axes but the array has {ndim} dimensions")
+        names, types = [], []
+        for a in axes:
+            if not isinstance(a, Mapping) or not isinstance(a.get("name"), str) or not a["name"]:
+                raise ValueError(f"{where}: every axis needs a non-empty string 'name'")
+            typ = a.get("type")
+            if typ not in order:
+                raise ValueError(f"{where}: axis {a['name']!r} has type {typ!r} (need space, time or channel)")
+            unit = a.get("unit")
+            if unit is not None:
+                valid = {"space": _SPACE_UNITS, "time": _TIME_UNITS}.get(typ, frozenset())
+                if unit not in valid:
+                    raise ValueError(f"{where}: axis {a['name']!r} has invalid {typ} unit {unit!r}")
+            names.append(a["name"])
+            types.append(typ)
+        if len(set(names)) != len(names):
+            raise ValueError(f"{where}: axis names must be unique, got {names}")
+        n_space = types.count("space")
+        if n_space not in (2, 3) or types.count("time") > 1 or types.count("channel") > 1:
+            raise ValueError(f"{where}: need 2 or 3 space axes and at most one time/channel axis, got {types}")
+        if [order[t] for t in types] != sorted(order[t] for t in types):
+            raise ValueError(f"{where}: axes must be ordered time, channel, space; got {types}")
+        datasets = image.get("datasets")
+        if not isinstance(datasets, list) or not datasets:
+            raise ValueError(f"{where}: 'datasets' must be a non-empty list")
+        paths = []
+        for d, ds in enumerate(datasets):
+            dwhere = f"{where}.datasets[{d}]"
+            if not isinstance(ds, Mapping) or not isinstance(ds.get("path"), str) or not ds["path"]:
+                raise ValueError(f"{dwhere}: needs a non-empty string 'path'")
+            paths.append(ds["path"])
+            _check_transforms(ds.get("coordinateTransformations"), len(axes), dwhere)
+        if len(set(paths)) != len(paths):
+            raise ValueError(f"{where}: dataset paths must be unique, got {paths}")
+        if "coordinateTransformations" in image:
+            _check_transforms(image["coordinateTransformations"], len(axes), where)
+
+
+# ---------------------------------------------------------------- writing
+
+
+def _dataset_attrs(path: Path, spacing, origin, attrs: Mapping | None) -> dict:
+    given = dict(attrs or {})
+    out = {
+        "dataset_id": given.pop("dataset_id", None) or path.name.removesuffix(".zarr"),
+        "patient_id": given.pop("patient_id", None),
+        "position": given.pop("position", "unknown") or "unknown",
+        "source_format": given.pop("source_format", "array"),
+        "ingest_version": given.pop("ingest_version", _package_version()),
+        "ground_truth": given.pop("ground_truth", None),
+    }
+    if out["position"] not in POSITIONS:
+        raise ValueError(f"position must be one of {', '.join(POSITIONS)}; got {out['position']!r}")
+    if not isinstance(out["dataset_id"], str) or not out["dataset_id"]:
+        raise ValueError(f"dataset_id must be a non-empty string, got {out['dataset_id']!r}")
+    if out["patient_id"] is not None and not isinstance(out["patient_id"], str):
+        raise ValueError(f"patient_id must be a string, got {type(out['patient_id']).__name__}")
+    if out["ground_truth"] is not None and not isinstance(out["ground_truth"], Mapping):
+        raise ValueError("ground_truth must be a dict (JSON object) or None")
+    for reserved in ("spacing", "origin", "complete"):
+        given.pop(reserved, None)  # ours, derived from the arguments
+    out.update(given)
+    out["spacing"] = list(spacing)
+    out["origin"] = list(origin)
+    out["complete"] = False
+    return _jsonable(out, "attrs")
+
+
+class VolumeWriter:
+    """Write a volume store slab by slab; commit atomically on a clean exit.
+
+    Parameters
+    ----------
+    path : str or path-like
+        Store to create (conventionally ``NAME.zarr``).
+    shape : (3,) tuple of int
+        (nz, ny, nx) of the whole volume.
+    spacing : (3,) float, keyword-only
+        (dz, dy, dx) in mm, all > 0.
+    origin : (3,) float, keyword-only
+        (oz, oy, ox) in mm.
+    attrs : dict, optional, keyword-only
+        Dataset attributes (``dataset_id``, ``patient_id``, ``position``,
+        ``source_format``, ``ingest_version``, ``ground_truth``, extra
+        JSON-able keys). ``dataset_id`` defaults to the store name without
+        ``.zarr``.
+    with_labels : bool, keyword-only
+        Also create the uint8 ``labels`` array; every ``write`` must then pass
+        ``labels_slab``.
+    chunks : (3,) int, optional, keyword-only
+        Chunk shape; default :func:`default_chunks`. Slabs aligned to
+        ``self.chunks[0]`` avoid read-modify-write of chunks.
+    overwrite : bool, keyword-only
+        Replace an existing store (only once the new one is complete).
+
+    Notes
+    -----
+    Use as a context manager. On leaving the block without an exception every
+    slice must have been written, else ValueError and nothing is kept. On an
+    exception the temporary store is removed and the exception propagates.
+
+    Examples
+    --------
+    >>> with VolumeWriter(p, (nz, ny, nx), spacing=sp, origin=org) as w:  # doctest: +SKIP
+    ...     for z0 in range(0, nz, w.chunks[0]):
+    ...         w.write(z0, render(z0, min(nz, z0 + w.chunks[0])))
+    """
+
+    def __init__(self, path, shape, *, spacing, origin=(0.0, 0.0, 0.0), attrs=None,
+                 with_labels=False, chunks=None, overwrite=False):
+        self.path = Path(path)
+        self.shape = _check_shape(shape)
+        self.spacing = _check_vector("spacing", spacing, positive=True)
+        self.origin = _check_vector("origin", origin, positive=False)
+        self.chunks = _check_chunks(chunks, self.shape)
+        self.with_labels = bool(with_labels)
+        self.overwrite = bool(overwrite)
+        self._attrs = _dataset_attrs(self.path, self.spacing, self.origin, attrs)
+        self._cm = None
+        self._group = None
+        self._written = np.zeros(self.shape[0], dtype=bool)
+
+    def __enter__(self) -> "VolumeWriter":
+        import zarr
+        from zarr.codecs import BloscCodec
+
+        self._cm = atomic_directory(self.path, overwrite=self.overwrite)
+        tmp = self._cm.__enter__()
+        try:
+            group = zarr.open_group(store=str(tmp), mode="w", zarr_format=3)
+            group.attrs.update({
+                "ome": ome_metadata(self._attrs["dataset_id"], self.spacing, self.origin),
+                "ctc_cad": self._attrs,
+            })
+            codec = BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")
+            self._hu = group.create_array(
+                _HU_ARRAY, shape=self.shape, dtype="int16", chunks=self.chunks,
+                compressors=codec, fill_value=HU_FILL, dimension_names=_AXES,
+            )
+            self._labels = None
+            if self.with_labels:
+                self._labels = group.create_array(
+                    _LABELS_ARRAY, shape=self.shape, dtype="uint8", chunks=self.chunks,
+                    compressors=codec, fill_value=0, dimension_names=_AXES,
+                )
+            self._group = group
+        except BaseException as exc:
+            self._cm.__exit__(type(exc), exc, exc.__traceback__)
+            raise
+        return self
+
+    def write(self, z0: int, hu_slab, labels_slab=None) -> None:
+        """Write slices ``z0 .. z0 + len(hu_slab) - 1``.
+
+        Parameters
+        ----------
+        z0 : int
+            First slice index.
+        hu_slab : (k, ny, nx) array_like
+            CT values in HU (integer, or float rounded to int16).
+        labels_slab : (k, ny, nx) array_like of uint8, optional
+            Required if and only if the writer was created ``with_labels``.
+        """
+        if self._group is None:
+            raise ValueError("VolumeWriter.write called outside its 'with' block")
+        z0 = int(z0)
+        hu = to_int16_hu(hu_slab)
+        if hu.ndim != 3 or hu.shape[1:] != self.shape[1:]:
+            raise ValueError(f"hu_slab must have shape (k, {self.shape[1]}, {self.shape[2]}), got {hu.shape}")
+        z1 = z0 + hu.shape[0]
+        if z0 < 0 or z1 > self.shape[0]:
+            raise ValueError(f"slab z range {z0}..{z1} outside 0..{self.shape[0]}")
+        if self.with_labels:
+            if labels_slab is None:
+                raise ValueError("labels_slab is required: the writer was created with_labels")
+            lab = _to_uint8_labels(labels_slab)
+            if lab.shape != hu.shape:
+                raise ValueError(f"labels_slab shape {lab.shape} differs from hu_slab shape {hu.shape}")
+            self._labels[z0:z1] = lab
+        elif labels_slab is not None:
+            raise ValueError("labels_slab given but the writer was created without labels")
+        self._hu[z0:z1] = hu
+        self._written[z0:z1] = True
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        cm, self._cm = self._cm, None
+        self._group, group = None, self._group
+        if exc_type is not None:
+            cm.__exit__(exc_type, exc, tb)
+            return False
+        try:
+            missing = np.flatnonzero(~self._written)
+            if missing.size:
+                raise ValueError(
+                    f"volume incomplete: {missing.size} of {self.shape[0]} slices never written "
+                    f"(first missing z={missing[0]})"
+                )
+            attrs = dict(group.attrs["ctc_cad"])
+            attrs["complete"] = True
+            group.attrs["ctc_cad"] = attrs  # last write before the rename
+        except BaseException as err:
+            cm.__exit__(type(err), err, err.__traceback__)
+            raise
+        cm.__exit__(None, None, None)
+        return False
+
+
+def write_volume(path, hu, *, spacing, origin=(0.0, 0.0, 0.0), attrs=None, labels=None,
+                 chunks=None, overwrite=False) -> Path:
+    """Write a whole in-memory volume as a store (atomically).
+
+    Parameters
+    ----------
+    path : str or path-like
+        Store to create.
+    hu : (nz, ny, nx) array_like
+        CT in HU; integer, or float (rounded). Must fit int16.
+    spacing : (3,) float, keyword-only
+        (dz, dy, dx) in mm.
+    origin : (3,) float, keyword-only
+        (oz, oy, ox) in mm.
+    attrs : dict, optional, keyword-only
+        See :class:`VolumeWriter`.
+    labels : (nz, ny, nx) array_like of uint8, optional, keyword-only
+        Structure labels (synthetic data).
+    chunks : (3,) int, optional, keyword-only
+        Default :func:`default_chunks`.
+    overwrite : bool, keyword-only
+        Replace an existing store.
+
+    Returns
+    -------
+    path : pathlib.Path
+        The committed store.
+    """
+    hu = to_int16_hu(hu)
+    if hu.ndim != 3:
+        raise ValueError(f"hu must be a 3-D (z, y, x) array, got shape {hu.shape}")
+    if labels is not None:
+        labels = _to_uint8_labels(labels)
+        if labels.shape != hu.shape:
+            raise ValueError(f"labels shape {labels.shape} differs from hu shape {hu.shape}")
+    with VolumeWriter(path, hu.shape, spacing=spacing, origin=origin, attrs=attrs,
+                      with_labels=labels is not None, chunks=chunks, overwrite=overwrite) as w:
+        step = w.chunks[0]
+        for z0 in range(0, hu.shape[0], step):
+            w.write(z0, hu[z0:z0 + step], None if labels is None else labels[z0:z0 + step])
+    return Path(path)
+
+
+# ---------------------------------------------------------------- reading
+
+
+def _open_group(path):
+    """Open a committed store read-only, or raise a one-line error."""
+    import zarr
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"volume store {path} does not exist")
+    if is_temporary_name(path):
+        raise ValueError(f"{path} is an unfinished temporary store, not a dataset")
+    if not path.is_dir() or not (path / "zarr.json").is_file():
+        raise ValueError(f"{path} is not a zarr v3 volume store (no zarr.json)")
+    try:
+        group = zarr.open_group(store=str(path), mode="r", zarr_format=3)
+    except Exception as exc:  # zarr raises several types for a broken store
+        raise ValueError(f"{path} is not a readable zarr v3 group: {type(exc).__name__}") from None
+    attrs = group.attrs.asdict()
+    ctc = attrs.get("ctc_cad")
+    if not isinstance(ctc, Mapping):
+        raise ValueError(f"{path} is not a ctc-cad volume store (no 'ctc_cad' attributes)")
+    if ctc.get("complete") is not True:
+        raise ValueError(f"{path} is incomplete (its writer never finished)")
+    validate_ome(attrs, ndim=3)
+    axes = attrs["ome"]["multiscales"][0]["axes"]
+    if [(a["name"], a.get("unit")) for a in axes] != [(a, "millimeter") for a in _AXES]:
+        raise ValueError(f"{path}: expected axes z, y, x in millimeter")
+    try:
+        arr = group[_HU_ARRAY]
+    except KeyError:
+        raise ValueError(f"{path} has no HU array '{_HU_ARRAY}'") from None
+    if arr.ndim != 3 or arr.dtype != np.int16:
+        raise ValueError(f"{path}: HU array must be 3-D int16, got {arr.ndim}-D {arr.dtype}")
+    return group, ctc
+
+
+def _as_dataarray(arr, ctc: Mapping, name: str, chunks):
+    import dask.array as da
+    import xarray as xr
+
+    spacing = tuple(float(v) for v in ctc["spacing"])
+    origin = tuple(float(v) for v in ctc["origin"])
+    data = da.from_zarr(arr, chunks=chunks if chunks is not None else arr.chunks)
+    coords = {
+        ax: xr.Variable(ax, origin[i] + np.arange(arr.shape[i]) * spacing[i], attrs={"units": "mm"})
+        for i, ax in enumerate(_AXES)
+    }
+    attrs = {k: v for k, v in ctc.items() if k not in ("spacing", "origin")}
+    attrs["spacing"] = spacing
+    attrs["origin"] = origin
+    attrs.setdefault("ground_truth", None)
+    return xr.DataArray(data, dims=_AXES, coords=coords, name=name, attrs=attrs)
+
+
+def open_volume(path, *, chunks=None):
+    """Open a store's CT as a lazy xarray.DataArray.
+
+    Parameters
+    ----------
+    path : str or path-like
+        A committed volume store.
+    chunks : (3,) int, optional, keyword-only
+        Dask chunks; default the stored zarr chunks.
+
+    Returns
+    -------
+    hu : xarray.DataArray, (z, y, x) int16, dask-backed
+        Coordinates ``z``, ``y``, ``x`` in mm (``origin + index * spacing``);
+        ``attrs`` holds ``spacing`` and ``origin`` (tuples, mm),
+        ``dataset_id``, ``patient_id``, ``position``, ``source_format``,
+        ``ingest_version``, ``ground_truth`` and any extra keys.
+
+    Raises
+    ------
+    FileNotFoundError
+        ``path`` does not exist.
+    ValueError
+        ``path`` is not a store, a temporary or incomplete store, or its
+        metadata is invalid.
+    """
+    group, ctc = _open_group(path)
+    hu = _as_dataarray(group[_HU_ARRAY], ctc, "hu", chunks)
+    hu.attrs["units"] = "HU"
+    return hu
+
+
+def open_labels(path, *, chunks=None):
+    """Open a store's uint8 structure labels, or None if it has none.
+
+    Parameters
+    ----------
+    path : str or path-like
+        A committed volume store.
+    chunks : (3,) int, optional, keyword-only
+        Dask chunks; default the stored zarr chunks.
+
+    Returns
+    -------
+    labels : xarray.DataArray, (z, y, x) uint8, dask-backed, or None
+        Same coordinates and attrs as :func:`open_volume`.
+    """
+    group, ctc = _open_group(path)
+    try:
+        arr = group[_LABELS_ARRAY]
+    except KeyError:
+        return None
+    return _as_dataarray(arr, ctc, "labels", chunks)
+
+
+def read_attrs(path) -> dict:
+    """The dataset attributes (``attributes["ctc_cad"]``) of a committed store.
+
+    Parameters
+    ----------
+    path : str or path-like
+
+    Returns
+    -------
+    attrs : dict
+        JSON values: ``spacing`` and ``origin`` are lists of 3 floats; plus
+        ``shape`` (list of 3 ints) of the HU array.
+    """
+    group, ctc = _open_group(path)
+    out = dict(ctc)
+    out["shape"] = list(group[_HU_ARRAY].shape)
+    return out
