@@ -1,0 +1,107 @@
+"""Volume in, per-vertex curvature out: the whole per-dataset computation on numpy arrays.
+
+This is the unchunked reference. The Dask workflow (``ctc_cad.workflows.dataset``) computes the
+same thing on mesh chunks with halos and must agree with it to float rounding.
+
+Example
+-------
+>>> from ctc_cad.tasks.pipeline import surface_curvature      # doctest: +SKIP
+>>> out = surface_curvature(hu, spacing=(1.5, 0.7, 0.7), methods="kernel,two-stage")
+>>> out["two-stage"]["H"]        # (V,) mean curvature, mm^-1, lumen convention
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .methods import Estimator, parse_estimator, parse_methods
+
+CURVATURE_FIELDS = ("k1", "k2", "H", "K")
+
+
+def prepare_surface(hu, *, spacing, origin=(0.0, 0.0, 0.0), level=None, block_shape=None):
+    """Cleansed CT, lumen mask, colon-wall mesh and vertex normals into the lumen.
+
+    Parameters
+    ----------
+    hu : (Z, Y, X) array
+        CT in Hounsfield units.
+    spacing, origin : 3 floats
+        Voxel spacing and position of voxel (0, 0, 0), mm, (z, y, x).
+
+    Returns
+    -------
+    dict with ``verts`` (V, 3) mm, ``faces`` (F, 3), ``normals`` (V, 3) and ``clean`` (the
+    cleansed volume the mesh and the kernel derivatives are taken from).
+    """
+    from . import surface
+
+    hu = np.asarray(hu)
+    if hu.ndim != 3:
+        raise ValueError(f"hu must be a 3-D volume, got shape {hu.shape}")
+    clean = surface.cleanse_tagged(hu)
+    lumen = surface.lumen_mask(clean, spacing=spacing)
+    kwargs = {} if level is None else {"level": level}
+    verts, faces = surface.wall_mesh(clean, spacing=spacing, origin=origin, lumen=lumen,
+                                     block_shape=block_shape, **kwargs)
+    normals = surface.surface_normals(clean, verts, faces, spacing=spacing, origin=origin)
+    return {"verts": verts, "faces": faces, "normals": normals, "clean": clean}
+
+
+def estimate(verts, normals, faces, estimator, *, seeds=None, volume=None, spacing=None,
+             origin=(0.0, 0.0, 0.0), tau=None):
+    """Curvature at ``seeds`` (default: every vertex) by one estimator.
+
+    Parameters
+    ----------
+    verts, normals : (V, 3) float
+        Mesh vertices (mm) and unit normals into the lumen.
+    faces : (F, 3) int
+    estimator : Estimator or str
+        For example ``"kernel"``, ``"spline@3"``, ``"two-stage@5/3"``.
+    volume : (Z, Y, X) array, optional
+        The (cleansed) CT for the kernel method; ``origin`` is the position of its voxel 0.
+
+    Returns
+    -------
+    dict of (S,) arrays: k1, k2, H, K (mm^-1, lumen convention) and estimator extras.
+    """
+    if isinstance(estimator, str):
+        estimator = parse_estimator(estimator)
+    verts = np.asarray(verts, dtype=np.float64)
+    seeds = np.arange(len(verts)) if seeds is None else np.asarray(seeds, dtype=np.int64)
+    if estimator.kind == "kernel":
+        from .isosurface import kernel_curvature
+
+        if volume is None or spacing is None:
+            raise ValueError("the kernel method needs the volume and its spacing")
+        out = kernel_curvature(volume, verts[seeds], spacing=spacing, origin=origin)
+    else:
+        from .neighbourhood import mesh_adjacency, pseudo_geodesic_neighbourhood
+        from . import patch
+
+        indptr, indices = mesh_adjacency(faces, len(verts))
+        if estimator.kind == "patch":
+            nb = pseudo_geodesic_neighbourhood(verts, indptr, indices, estimator.r1, seeds=seeds)
+            out = patch.fit_patches(verts, normals, nb, model=estimator.model, seeds=seeds)
+        else:
+            kw = {} if tau is None else {"tau": tau}
+            out = patch.two_stage_curvature(verts, normals, indptr, indices, r1=estimator.r1,
+                                            r2=estimator.r2, second=estimator.model, seeds=seeds, **kw)
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def surface_curvature(hu, *, spacing, origin=(0.0, 0.0, 0.0), methods="kernel,two-stage"):
+    """Colon-wall mesh of a CT volume and per-vertex curvature by each estimator.
+
+    Returns
+    -------
+    dict with ``verts``, ``faces``, ``normals`` and one dict of (V,) arrays per estimator name
+    (``k1``, ``k2``, ``H``, ``K`` in mm^-1, lumen convention, plus extras).
+    """
+    estimators = parse_methods(methods) if isinstance(methods, str) else list(methods)
+    surf = prepare_surface(hu, spacing=spacing, origin=origin)
+    out = {k: surf[k] for k in ("verts", "faces", "normals")}
+    for est in estimators:
+        out[est.name] = estimate(surf["verts"], surf["normals"], surf["faces"], est,
+                                 volume=surf["clean"], spacing=spacing, origin=origin)
+    return out
