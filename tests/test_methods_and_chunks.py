@@ -1,0 +1,87 @@
+"""Estimator names, and mesh chunks with halos: chunked curvature equals the whole mesh's."""
+import numpy as np
+import pytest
+from skimage.measure import marching_cubes
+
+from ctc_cad.tasks import meshchunks
+from ctc_cad.tasks.methods import parse_estimator, parse_methods
+from ctc_cad.tasks.pipeline import estimate
+
+
+def test_parse_estimators():
+    e = parse_estimator("two-stage@6/3")
+    assert (e.kind, e.model, e.r1, e.r2) == ("two-stage", "quadratic", 6.0, 3.0)
+    e = parse_estimator("two-stage-spline")
+    assert (e.model, e.r1, e.r2) == ("spline", 5.0, 3.0)
+    e = parse_estimator("spline@3")
+    assert (e.kind, e.model, e.r1) == ("patch", "spline", 3.0)
+    assert parse_estimator("kernel").radius_mm == 0.0
+    assert [m.name for m in parse_methods("kernel, two-stage")] == ["kernel", "two-stage"]
+
+
+@pytest.mark.parametrize("bad", ["foo", "kernel@3", "two-stage@3/5", "spline@x", "two-stage@5", "",
+                                 "kernel,kernel"])
+def test_parse_rejects(bad):
+    with pytest.raises(ValueError):
+        parse_methods(bad)
+
+
+def _ellipsoid_mesh():
+    # an ellipsoidal air cavity-ish surface: curvature varies, so equality is a real check
+    zz, yy, xx = np.mgrid[-14:15, -20:21, -17:18].astype(float)
+    f = (zz / 11.0) ** 2 + (yy / 17.0) ** 2 + (xx / 14.0) ** 2
+    verts, faces, _, _ = marching_cubes(f, level=1.0, spacing=(1.0, 1.0, 1.0))
+    n = verts - verts.mean(axis=0)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    return verts.astype(np.float64), faces.astype(np.int64), n
+
+
+def test_chunk_grid_tiles_and_split_owns_each_vertex_once():
+    verts, faces, _ = _ellipsoid_mesh()
+    boxes = meshchunks.chunk_grid(verts.min(0), verts.max(0), chunk_mm=9.0)
+    parts = meshchunks.split_mesh(verts, faces, boxes, halo_mm=6.0)
+    owned = np.concatenate([p["own_ids"] for p in parts])
+    assert np.array_equal(np.sort(owned), np.arange(len(verts)))
+    for p in parts:
+        # relabelling keeps global order, and own vertices are in the submesh
+        assert np.all(np.diff(p["vertex_ids"]) > 0)
+        assert np.array_equal(p["vertex_ids"][p["own"]], p["own_ids"])
+
+
+@pytest.mark.parametrize("method", ["spline", "two-stage", "quadratic@3"])
+@pytest.mark.parametrize("chunk_mm", [7.0, 13.0, 40.0])
+def test_chunked_patch_curvature_equals_whole_mesh(method, chunk_mm):
+    verts, faces, normals = _ellipsoid_mesh()
+    est = parse_estimator(method)
+    whole = estimate(verts, normals, faces, est)
+    boxes = meshchunks.chunk_grid(verts.min(0), verts.max(0), chunk_mm=chunk_mm)
+    parts = meshchunks.split_mesh(verts, faces, boxes, halo_mm=est.radius_mm + 1.0)
+    ids, vals = [], []
+    for p in parts:
+        if len(p["own"]) == 0:
+            continue
+        v = estimate(verts[p["vertex_ids"]], normals[p["vertex_ids"]], p["faces"], est, seeds=p["own"])
+        ids.append(p["own_ids"])
+        vals.append(v)
+    merged = meshchunks.merge_chunk_values(len(verts), ids, vals)
+    for key in ("k1", "k2", "H", "K"):
+        np.testing.assert_allclose(merged[key], whole[key], rtol=1e-10, atol=1e-12, equal_nan=True)
+    # the halo matters: without it the chunk borders differ (so this test can fail)
+    if chunk_mm == 7.0:
+        parts0 = meshchunks.split_mesh(verts, faces, boxes, halo_mm=0.0)
+        ids0, vals0 = [], []
+        for p in parts0:
+            if len(p["own"]):
+                ids0.append(p["own_ids"])
+                vals0.append(estimate(verts[p["vertex_ids"]], normals[p["vertex_ids"]], p["faces"],
+                                      est, seeds=p["own"]))
+        bad = meshchunks.merge_chunk_values(len(verts), ids0, vals0)
+        assert not np.allclose(bad["H"], whole["H"], equal_nan=True)
+
+
+def test_merge_rejects_missing_or_double_vertices():
+    with pytest.raises(ValueError):
+        meshchunks.merge_chunk_values(3, [np.array([0, 1])], [{"H": np.zeros(2)}])
+    with pytest.raises(ValueError):
+        meshchunks.merge_chunk_values(2, [np.array([0, 1]), np.array([1])],
+                                      [{"H": np.zeros(2)}, {"H": np.zeros(1)}])
