@@ -1,0 +1,468 @@
+"""Candidates against ground truth: matching, cohort sensitivity and false positives (paper §3.2).
+
+Conventions (``/work/shared/PHANTOM.md``, "Conventions for reporting"):
+
+- a polyp counts once per patient and is *found* if at least one true-positive candidate hits it
+  in either of the patient's datasets (supine or prone);
+- false positives are counted per dataset (one series: the paper's Fig. 8) and per patient (the
+  sum over the patient's series);
+- size classes by diameter: small 1–5 mm, medium 6–9, large 10–19, mass ≥ 20 (half-open
+  intervals on the real diameter: [0, 6), [6, 10), [10, 20), [20, ∞)).
+
+A candidate table is a dict of equal-length 1-D arrays with at least ``n_vertices`` and either
+``polyp_id`` ('' for a false positive) or the centroid ``z``, ``y``, ``x`` in mm (then it is
+matched here). No pandas: everything is plain dicts of numpy arrays and lists; ``*_to_rows``
+give rows for a CSV writer and :func:`jsonable` gives what ``json.dump`` takes.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import numpy as np
+
+__all__ = [
+    "SIZE_CLASSES",
+    "FP_CATEGORIES",
+    "size_class",
+    "match_candidates",
+    "cohort_metrics",
+    "operating_point",
+    "fp_at_matched_sensitivity",
+    "fp_sources",
+    "count_fp_sources",
+    "metrics_to_rows",
+    "jsonable",
+]
+
+# name, lower bound (inclusive), upper bound (exclusive), in mm of diameter
+SIZE_CLASSES = (
+    ("small", 0.0, 6.0),
+    ("medium", 6.0, 10.0),
+    ("large", 10.0, 20.0),
+    ("mass", 20.0, math.inf),
+)
+
+FP_CATEGORIES = ("polyp-adjacent", "stool", "fluid", "fold", "wall", "other")
+
+# Structure labels of the synthetic volumes (docs/internal-api.md) grouped by FP category.
+_LABEL_GROUPS = {
+    "polyp-adjacent": (5,),
+    "stool": (6,),
+    "fluid": (7, 8),
+    "fold": (4,),
+    "wall": (1, 2, 3),
+}
+_AIR_LABELS = (0, 9, 10)
+
+DEFAULT_MARGIN_MM = 3.0
+
+
+def size_class(diameter_mm):
+    """Size class name of a polyp diameter in mm ('small', 'medium', 'large' or 'mass')."""
+    d = float(diameter_mm)
+    if not (np.isfinite(d) and d > 0):
+        raise ValueError(f"polyp diameter must be a positive number of mm, got {diameter_mm!r}")
+    for name, lo, hi in SIZE_CLASSES:
+        if lo <= d < hi:
+            return name
+    raise AssertionError("unreachable")  # the classes cover (0, inf)
+
+
+def _polyp_arrays(polyps):
+    ids, centres, diameters = [], [], []
+    for k, p in enumerate(polyps):
+        try:
+            ids.append(str(p["polyp_id"]))
+            centres.append(np.asarray(p["centre_mm"], dtype=np.float64))
+            diameters.append(float(p["diameter_mm"]))
+        except KeyError as e:
+            raise ValueError(f"polyp {k} has no {e.args[0]!r} key") from None
+        if centres[-1].shape != (3,):
+            raise ValueError(f"polyp {ids[-1]!r}: centre_mm must be (z, y, x), got {centres[-1]}")
+        if not diameters[-1] > 0:
+            raise ValueError(f"polyp {ids[-1]!r}: diameter_mm must be positive")
+        if ids[-1] == "":
+            raise ValueError(f"polyp {k}: polyp_id must not be empty ('' marks a false positive)")
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"polyp ids are not unique: {ids}")
+    return ids, np.reshape(centres, (-1, 3)), np.asarray(diameters, dtype=np.float64)
+
+
+def _as_zyx(cand_zyx):
+    c = np.asarray(cand_zyx, dtype=np.float64)
+    if c.ndim == 1 and c.size == 0:
+        c = c.reshape(0, 3)
+    if c.ndim != 2 or c.shape[1] != 3:
+        raise ValueError(f"candidate centroids must have shape (C, 3), got {c.shape}")
+    return c
+
+
+def match_candidates(cand_zyx, polyps, *, margin_mm=DEFAULT_MARGIN_MM):
+    """Ground-truth polyp hit by each candidate, '' for a false positive.
+
+    Rule: candidate c is a true positive for polyp p when
+    ``‖c − centre_p‖ ≤ diameter_p / 2 + margin_mm``; when several polyps qualify, the one with
+    the nearest centre wins. A candidate's centroid lies on the polyp's surface, about a radius
+    from its centre (a little less for a cap cluster, more for a pedunculated head seen from
+    the side), hence the radius plus a margin.
+
+    Parameters
+    ----------
+    cand_zyx : (C, 3) array_like of float
+        Candidate centroids in mm, (z, y, x).
+    polyps : sequence of dict
+        Ground truth of the dataset; each with ``polyp_id`` (non-empty str), ``centre_mm``
+        (z, y, x) and ``diameter_mm``.
+    margin_mm : float, keyword-only
+        Tolerance added to the radius (default 3 mm).
+
+    Returns
+    -------
+    polyp_id : (C,) ndarray of str
+        The matched polyp's id, '' where no polyp qualifies.
+
+    Examples
+    --------
+    >>> gt = [{"polyp_id": "p1", "centre_mm": (10, 10, 10), "diameter_mm": 8}]
+    >>> match_candidates([[10, 10, 15], [10, 10, 18]], gt).tolist()
+    ['p1', '']
+    """
+    c = _as_zyx(cand_zyx)
+    if not (np.isfinite(margin_mm) and margin_mm >= 0):
+        raise ValueError(f"margin_mm must be a non-negative number, got {margin_mm}")
+    ids, centres, diameters = _polyp_arrays(polyps)
+    width = max([len(i) for i in ids], default=1)
+    out = np.full(len(c), "", dtype=f"<U{width}")
+    if not ids or not len(c):
+        return out
+    d = np.linalg.norm(c[:, None, :] - centres[None, :, :], axis=2)  # (C, P)
+    d = np.where(d <= diameters[None, :] / 2 + margin_mm, d, np.inf)
+    best = np.argmin(d, axis=1)
+    hit = np.isfinite(d[np.arange(len(c)), best])
+    out[hit] = np.asarray(ids)[best[hit]]
+    return out
+
+
+def _polyp_ids_of(table, gt, *, margin_mm, dataset_id):
+    if "n_vertices" not in table:
+        raise ValueError(f"candidate table of {dataset_id!r} has no 'n_vertices' column")
+    n = np.asarray(table["n_vertices"]).astype(np.int64).reshape(-1)
+    if "polyp_id" in table:
+        pid = np.asarray(table["polyp_id"]).astype(str).reshape(-1)
+    elif all(k in table for k in ("z", "y", "x")):
+        zyx = np.stack([np.asarray(table[k], dtype=np.float64).reshape(-1) for k in "zyx"], 1)
+        pid = match_candidates(zyx, gt.get("polyps", []), margin_mm=margin_mm)
+    else:
+        raise ValueError(f"candidate table of {dataset_id!r} has neither 'polyp_id' nor z, y, x")
+    if pid.shape != n.shape:
+        raise ValueError(f"candidate table of {dataset_id!r}: columns have different lengths")
+    return n, pid
+
+
+def cohort_metrics(
+    candidate_tables,
+    ground_truths,
+    *,
+    n_range=range(9, 17),
+    margin_mm=DEFAULT_MARGIN_MM,
+):
+    """Per-polyp sensitivity and false positives of one method against the N threshold.
+
+    Parameters
+    ----------
+    candidate_tables : mapping of dataset_id -> dict of (C,) arrays
+        One table per dataset with ``n_vertices`` and ``polyp_id`` ('' = false positive), or
+        with centroids ``z``, ``y``, ``x`` (then matched with :func:`match_candidates`).
+        Candidates must have been found with ``min_vertices`` ≤ min(n_range).
+    ground_truths : mapping of dataset_id -> dict
+        ``{"patient_id": str, "position": str, "polyps": [dict(polyp_id, centre_mm,
+        diameter_mm), ...]}``. A polyp is identified across a patient's datasets by its
+        ``polyp_id``. Both mappings must have the same keys.
+    n_range : iterable of int, keyword-only
+        Thresholds N: a candidate is kept when it has at least N vertices (paper: 9..16).
+    margin_mm : float, keyword-only
+        Passed to :func:`match_candidates` for tables without ``polyp_id``.
+
+    Returns
+    -------
+    metrics : dict
+        With L = len(n_range):
+
+        - ``n`` : (L,) int, the thresholds;
+        - ``n_datasets``, ``n_patients``, ``total`` (polyps, once per patient) : int;
+        - ``found`` : (L,) int and ``sensitivity`` : (L,) float (NaN if there are no polyps);
+        - ``by_size`` : {class: {"total": int, "found": (L,) int, "sensitivity": (L,) float}}
+          for every class in :data:`SIZE_CLASSES`;
+        - ``fp_total`` : (L,) int, false positives over all datasets;
+        - ``fp_per_dataset`` : (L,) float, mean over datasets;
+        - ``fp_per_patient`` : (L,) float, a patient's datasets summed, mean over patients;
+        - ``tp_candidates`` : (L,) int, kept candidates that hit a polyp (several may hit the
+          same polyp; they are neither extra finds nor false positives);
+        - ``missed`` : list of L lists of "patient_id/polyp_id" strings.
+    """
+    if set(candidate_tables) != set(ground_truths):
+        only_c = sorted(set(candidate_tables) - set(ground_truths))
+        only_g = sorted(set(ground_truths) - set(candidate_tables))
+        raise ValueError(f"datasets without ground truth {only_c}, without candidates {only_g}")
+    ns = np.array(sorted({int(n) for n in n_range}), dtype=np.int64)
+    if ns.size == 0 or ns.min() < 1:
+        raise ValueError(f"n_range must hold positive integers, got {list(n_range)}")
+    L = ns.size
+
+    polyp_size = {}  # (patient, polyp_id) -> class
+    found = {}  # (patient, polyp_id) -> (L,) bool
+    fp_by_dataset = {}
+    patient_of = {}
+    tp_candidates = np.zeros(L, dtype=np.int64)
+    for ds in sorted(ground_truths):
+        gt = ground_truths[ds]
+        if not isinstance(gt, Mapping) or "patient_id" not in gt:
+            raise ValueError(f"ground truth of {ds!r} has no 'patient_id'")
+        patient = str(gt["patient_id"])
+        patient_of[ds] = patient
+        ids, _, diam = _polyp_arrays(gt.get("polyps", []))
+        for pid, d in zip(ids, diam):
+            key = (patient, pid)
+            polyp_size.setdefault(key, size_class(d))
+            found.setdefault(key, np.zeros(L, dtype=bool))
+        n, pid = _polyp_ids_of(candidate_tables[ds], gt, margin_mm=margin_mm, dataset_id=ds)
+        unknown = set(pid[pid != ""]) - set(ids)
+        if unknown:
+            raise ValueError(f"candidates of {ds!r} name polyps not in its ground truth: {sorted(unknown)}")
+        kept = n[None, :] >= ns[:, None]  # (L, C)
+        is_fp = pid == ""
+        fp_by_dataset[ds] = (kept & is_fp[None, :]).sum(axis=1)
+        tp_candidates += (kept & ~is_fp[None, :]).sum(axis=1)
+        for p in set(pid[~is_fp]):
+            found[(patient, p)] |= (kept & (pid == p)[None, :]).any(axis=1)
+
+    datasets = sorted(ground_truths)
+    patients = sorted(set(patient_of.values()))
+    fp = np.array([fp_by_dataset[d] for d in datasets]).reshape(len(datasets), L)
+    fp_patient = np.array(
+        [fp[[i for i, d in enumerate(datasets) if patient_of[d] == p]].sum(axis=0) for p in patients]
+    ).reshape(len(patients), L)
+
+    keys = sorted(found)
+    hits = np.array([found[k] for k in keys], dtype=bool).reshape(len(keys), L)
+
+    def _sens(f, t):
+        return f / t if t else np.full(L, np.nan)
+
+    by_size = {}
+    for name, _, _ in SIZE_CLASSES:
+        rows = [i for i, k in enumerate(keys) if polyp_size[k] == name]
+        f = hits[rows].sum(axis=0).astype(np.int64)
+        by_size[name] = {"total": len(rows), "found": f, "sensitivity": _sens(f, len(rows))}
+    f_all = hits.sum(axis=0).astype(np.int64)
+    return {
+        "n": ns,
+        "n_datasets": len(datasets),
+        "n_patients": len(patients),
+        "total": len(keys),
+        "found": f_all,
+        "sensitivity": _sens(f_all, len(keys)),
+        "by_size": by_size,
+        "fp_total": fp.sum(axis=0).astype(np.int64),
+        "fp_per_dataset": fp.mean(axis=0) if len(datasets) else np.full(L, np.nan),
+        "fp_per_patient": fp_patient.mean(axis=0) if len(patients) else np.full(L, np.nan),
+        "tp_candidates": tp_candidates,
+        "missed": [[f"{k[0]}/{k[1]}" for i, k in enumerate(keys) if not hits[i, j]] for j in range(L)],
+    }
+
+
+def operating_point(metrics, *, target_sensitivity):
+    """The largest N whose sensitivity is at least ``target_sensitivity``, and its figures.
+
+    Sensitivity does not increase with N, so this is the threshold with the fewest false
+    positives at that sensitivity (the paper's choice: N = 13 for the kernel method and
+    N = 16 for the two-stage method, both at 47/53).
+
+    Parameters
+    ----------
+    metrics : dict
+        From :func:`cohort_metrics`.
+    target_sensitivity : float, keyword-only
+        Fraction in [0, 1].
+
+    Returns
+    -------
+    point : dict or None
+        ``n``, ``sensitivity``, ``found``, ``total``, ``fp_per_dataset``, ``fp_per_patient``
+        (plain Python numbers), or None if no N reaches the target.
+    """
+    t = float(target_sensitivity)
+    if not 0.0 <= t <= 1.0:
+        raise ValueError(f"target_sensitivity must be in [0, 1], got {target_sensitivity}")
+    total = int(metrics["total"])
+    found = np.asarray(metrics["found"])
+    # compare counts, not rounded fractions: 47/53 must reach a target of 47/53
+    ok = found >= t * total - 1e-9 if total else np.zeros(found.shape, dtype=bool)
+    if not ok.any():
+        return None
+    j = int(np.flatnonzero(ok)[np.argmax(np.asarray(metrics["n"])[ok])])
+    return {
+        "n": int(metrics["n"][j]),
+        "sensitivity": float(metrics["sensitivity"][j]),
+        "found": int(found[j]),
+        "total": total,
+        "fp_per_dataset": float(metrics["fp_per_dataset"][j]),
+        "fp_per_patient": float(metrics["fp_per_patient"][j]),
+    }
+
+
+def fp_at_matched_sensitivity(metrics_a, metrics_b, *, target_sensitivity=None):
+    """False positives of two methods at the same sensitivity (the paper's 33.5 vs 18.6).
+
+    Parameters
+    ----------
+    metrics_a, metrics_b : dict
+        From :func:`cohort_metrics` on the same cohort (``a`` is the baseline, e.g. kernel).
+    target_sensitivity : float, optional, keyword-only
+        Default: the highest sensitivity both methods reach (the smaller of their maxima).
+
+    Returns
+    -------
+    comparison : dict
+        ``target_sensitivity``, ``a`` and ``b`` (:func:`operating_point` results, None if a
+        method misses the target), ``fp_reduction`` = 1 − FP_b / FP_a per dataset (NaN if
+        undefined; the paper's 44.5 %).
+    """
+    if metrics_a["total"] != metrics_b["total"]:
+        raise ValueError("the two metrics count different numbers of polyps: not the same cohort")
+    if target_sensitivity is None:
+        maxima = [np.nanmax(np.asarray(m["found"])) for m in (metrics_a, metrics_b)]
+        total = metrics_a["total"]
+        target_sensitivity = min(maxima) / total if total else 0.0
+    a = operating_point(metrics_a, target_sensitivity=target_sensitivity)
+    b = operating_point(metrics_b, target_sensitivity=target_sensitivity)
+    red = math.nan
+    if a is not None and b is not None and a["fp_per_dataset"] > 0:
+        red = 1.0 - b["fp_per_dataset"] / a["fp_per_dataset"]
+    return {"target_sensitivity": float(target_sensitivity), "a": a, "b": b, "fp_reduction": red}
+
+
+def fp_sources(
+    cand_zyx,
+    labels_lookup,
+    *,
+    polyps=(),
+    adjacent_mm=5.0,
+    min_fraction=0.2,
+):
+    """Anatomical source of each (false-positive) candidate from structure labels near it.
+
+    Parameters
+    ----------
+    cand_zyx : (C, 3) array_like of float
+        Candidate centroids in mm (pass the false positives).
+    labels_lookup : callable or sequence of C array_like of int
+        Either ``f(zyx) -> labels`` returning the label values sampled near one centroid, or
+        the samples themselves, one array per candidate (the workflow reads them from the
+        labels volume, e.g. a 5 mm cube around each centroid). Label values as in
+        ``docs/internal-api.md`` (0/9/10 air, 1 body, 2 fat, 3 wall, 4 fold, 5 polyp,
+        6 stool, 7/8 fluid).
+    polyps : sequence of dict, keyword-only
+        Ground truth (``centre_mm``, ``diameter_mm``, ``polyp_id``); a candidate within
+        ``diameter/2 + adjacent_mm`` of a polyp centre is "polyp-adjacent".
+    adjacent_mm : float, keyword-only
+        Distance beyond a polyp's radius that still counts as adjacent (default 5 mm).
+    min_fraction : float, keyword-only
+        Share of the non-air samples a structure needs to name the source (default 0.2).
+
+    Returns
+    -------
+    category : (C,) ndarray of str
+        One of :data:`FP_CATEGORIES`. The first category, in the order polyp-adjacent, stool,
+        fluid, fold, wall, whose labels make up at least ``min_fraction`` of the non-air
+        samples; "other" when there is no non-air sample or no category reaches the share.
+        Wall (with body and fat) comes last because every surface point touches some wall.
+    """
+    c = _as_zyx(cand_zyx)
+    if not 0.0 < min_fraction <= 1.0:
+        raise ValueError(f"min_fraction must be in (0, 1], got {min_fraction}")
+    if not (np.isfinite(adjacent_mm) and adjacent_mm >= 0):
+        raise ValueError(f"adjacent_mm must be a non-negative number, got {adjacent_mm}")
+    if callable(labels_lookup):
+        samples = [labels_lookup(p) for p in c]
+    else:
+        samples = list(labels_lookup)
+        if len(samples) != len(c):
+            raise ValueError(f"labels_lookup has {len(samples)} samples for {len(c)} candidates")
+    _, centres, diameters = _polyp_arrays(polyps)
+    near = np.zeros(len(c), dtype=bool)
+    if len(centres) and len(c):
+        d = np.linalg.norm(c[:, None, :] - centres[None, :, :], axis=2)
+        near = (d <= diameters[None, :] / 2 + adjacent_mm).any(axis=1)
+
+    out = np.empty(len(c), dtype="<U14")
+    for k, s in enumerate(samples):
+        s = np.asarray(s).reshape(-1)
+        if s.size and not np.issubdtype(s.dtype, np.integer):
+            raise ValueError(f"label sample {k} must be integers, got dtype {s.dtype}")
+        if near[k]:
+            out[k] = "polyp-adjacent"
+            continue
+        tissue = s[~np.isin(s, _AIR_LABELS)]
+        out[k] = "other"
+        if tissue.size:
+            for name, values in _LABEL_GROUPS.items():
+                if np.isin(tissue, values).mean() >= min_fraction:
+                    out[k] = name
+                    break
+    return out
+
+
+def count_fp_sources(categories):
+    """Counts per category, every name of :data:`FP_CATEGORIES` present (zeros included)."""
+    cats = np.asarray(categories).astype(str).reshape(-1)
+    unknown = set(cats) - set(FP_CATEGORIES)
+    if unknown:
+        raise ValueError(f"unknown false-positive categories: {sorted(unknown)}")
+    return {name: int((cats == name).sum()) for name in FP_CATEGORIES}
+
+
+def metrics_to_rows(metrics, **constant):
+    """One row dict per threshold N (for a CSV writer), plain Python values.
+
+    Columns: the ``constant`` ones first (e.g. ``method="kernel"``), then ``n``,
+    ``sensitivity``, ``found``, ``total``, ``fp_per_dataset``, ``fp_per_patient``,
+    ``fp_total``, and ``found_<class>`` / ``total_<class>`` for every size class.
+    """
+    rows = []
+    for j, n in enumerate(np.asarray(metrics["n"]).tolist()):
+        row = dict(constant)
+        row.update(
+            n=int(n),
+            sensitivity=float(metrics["sensitivity"][j]),
+            found=int(metrics["found"][j]),
+            total=int(metrics["total"]),
+            fp_per_dataset=float(metrics["fp_per_dataset"][j]),
+            fp_per_patient=float(metrics["fp_per_patient"][j]),
+            fp_total=int(metrics["fp_total"][j]),
+        )
+        for name, _, _ in SIZE_CLASSES:
+            cls = metrics["by_size"][name]
+            row[f"found_{name}"] = int(cls["found"][j])
+            row[f"total_{name}"] = int(cls["total"])
+        rows.append(row)
+    return rows
+
+
+def jsonable(obj):
+    """A copy of ``obj`` with numpy arrays and scalars as lists and Python numbers.
+
+    NaN becomes None (JSON has no NaN); tuples become lists; dict keys become str.
+    """
+    if isinstance(obj, Mapping):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
