@@ -77,7 +77,7 @@ def sphericity_index(k1, k2):
     ok = (hi <= 0.0) & (lo < 0.0) & np.isfinite(hi) & np.isfinite(lo)
     with np.errstate(invalid="ignore", divide="ignore"):
         si = np.where(ok, 2.0 * (lo - hi) / (lo + hi), np.nan)
-    return si
+    return si + 0.0  # a sphere gives -0.0; report +0.0
 
 
 def _edges(faces, n_vertices):
