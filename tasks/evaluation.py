@@ -345,7 +345,7 @@ def fp_at_matched_sensitivity(metrics_a, metrics_b, *, target_sensitivity=None):
 
 def fp_sources(
     cand_zyx,
-    labels_lookup,
+    labels_lookup=None,
     *,
     polyps=(),
     adjacent_mm=5.0,
@@ -356,8 +356,10 @@ def fp_sources(
     Parameters
     ----------
     cand_zyx : (C, 3) array_like of float
-        Candidate centroids in mm (pass the false positives).
-    labels_lookup : callable or sequence of C array_like of int
+        Candidate centroids in mm (pass the false positives). Called with this argument
+        only, ``fp_sources(samples)``, it is taken as the label samples themselves (no
+        centroids: then ``polyps`` cannot be used).
+    labels_lookup : callable or sequence of C array_like of int, optional
         Either ``f(zyx) -> labels`` returning the label values sampled near one centroid, or
         the samples themselves, one array per candidate (the workflow reads them from the
         labels volume, e.g. a 5 mm cube around each centroid). Label values as in
@@ -379,7 +381,13 @@ def fp_sources(
         samples; "other" when there is no non-air sample or no category reaches the share.
         Wall (with body and fat) comes last because every surface point touches some wall.
     """
-    c = _as_zyx(cand_zyx)
+    if labels_lookup is None:
+        labels_lookup = list(cand_zyx)
+        if len(polyps):
+            raise ValueError("fp_sources: polyps need the candidate centroids as well as samples")
+        c = np.zeros((len(labels_lookup), 3))
+    else:
+        c = _as_zyx(cand_zyx)
     if not 0.0 < min_fraction <= 1.0:
         raise ValueError(f"min_fraction must be in (0, 1], got {min_fraction}")
     if not (np.isfinite(adjacent_mm) and adjacent_mm >= 0):

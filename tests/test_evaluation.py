@@ -212,6 +212,7 @@ def test_fp_sources_by_label_share_and_priority():
     ]
     cands = np.zeros((len(samples), 3))
     cats = fp_sources(cands, samples).tolist()
+    assert fp_sources(samples).tolist() == cats  # samples-only call
     assert cats == ["fold", "stool", "fluid", "wall", "other", "wall", "polyp-adjacent"]
     counts = count_fp_sources(cats)
     assert list(counts) == list(FP_CATEGORIES)
@@ -227,6 +228,8 @@ def test_fp_sources_geometric_adjacency_and_callable_lookup():
 
     assert fp_sources(cands, lookup, polyps=gt).tolist() == ["polyp-adjacent", "fold"]
     assert fp_sources(cands, lookup).tolist() == ["fold", "fold"]
+    with pytest.raises(ValueError, match="centroids"):
+        fp_sources([[9, 4]], polyps=gt)
     with pytest.raises(ValueError, match="samples for"):
         fp_sources(cands, [[9]])
     with pytest.raises(ValueError, match="unknown"):
