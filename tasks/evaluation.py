@@ -199,7 +199,10 @@ def cohort_metrics(
         - ``fp_per_patient`` : (L,) float, a patient's datasets summed, mean over patients;
         - ``tp_candidates`` : (L,) int, kept candidates that hit a polyp (several may hit the
           same polyp; they are neither extra finds nor false positives);
-        - ``missed`` : list of L lists of "patient_id/polyp_id" strings.
+        - ``missed`` : list of L lists of "patient_id/polyp_id" strings;
+        - ``fp_sources`` (only if some table has an ``fp_source`` column, see
+          :func:`fp_sources`) : {category: (L,) int} over :data:`FP_CATEGORIES` and
+          "unlabelled" (empty or missing source), counting the kept false positives.
     """
     if set(candidate_tables) != set(ground_truths):
         only_c = sorted(set(candidate_tables) - set(ground_truths))
@@ -215,6 +218,9 @@ def cohort_metrics(
     fp_by_dataset = {}
     patient_of = {}
     tp_candidates = np.zeros(L, dtype=np.int64)
+    src_names = FP_CATEGORIES + ("unlabelled",)
+    src_counts = {name: np.zeros(L, dtype=np.int64) for name in src_names}
+    any_sources = any("fp_source" in t for t in candidate_tables.values())
     for ds in sorted(ground_truths):
         gt = ground_truths[ds]
         if not isinstance(gt, Mapping) or "patient_id" not in gt:
@@ -234,6 +240,17 @@ def cohort_metrics(
         is_fp = pid == ""
         fp_by_dataset[ds] = (kept & is_fp[None, :]).sum(axis=1)
         tp_candidates += (kept & ~is_fp[None, :]).sum(axis=1)
+        if any_sources:
+            src = candidate_tables[ds].get("fp_source")
+            src = np.full(n.shape, "", dtype="<U1") if src is None else np.asarray(src).astype(str)
+            if src.shape != n.shape:
+                raise ValueError(f"candidate table of {ds!r}: fp_source has the wrong length")
+            src = np.where(src == "", "unlabelled", src)
+            bad = set(src[is_fp]) - set(src_names)
+            if bad:
+                raise ValueError(f"candidates of {ds!r} have unknown fp_source {sorted(bad)}")
+            for name in src_names:
+                src_counts[name] += (kept & (is_fp & (src == name))[None, :]).sum(axis=1)
         for p in set(pid[~is_fp]):
             found[(patient, p)] |= (kept & (pid == p)[None, :]).any(axis=1)
 
@@ -256,7 +273,9 @@ def cohort_metrics(
         f = hits[rows].sum(axis=0).astype(np.int64)
         by_size[name] = {"total": len(rows), "found": f, "sensitivity": _sens(f, len(rows))}
     f_all = hits.sum(axis=0).astype(np.int64)
+    extra = {"fp_sources": src_counts} if any_sources else {}
     return {
+        **extra,
         "n": ns,
         "n_datasets": len(datasets),
         "n_patients": len(patients),

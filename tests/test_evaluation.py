@@ -124,6 +124,19 @@ def test_cohort_false_positives_per_dataset_and_patient():
     np.testing.assert_array_equal(m["tp_candidates"][:2], [4, 4])
 
 
+def test_cohort_counts_fp_sources_of_kept_false_positives():
+    tables, gts = hand_cohort()
+    assert "fp_sources" not in cohort_metrics(tables, gts)
+    tables["A"]["fp_source"] = ["", "fold", "stool"]  # TP, FP n=20, FP n=9
+    tables["B"]["fp_source"] = ["", "", ""]  # its FP (n=30) has no source
+    m = cohort_metrics(tables, gts, n_range=[9, 10])
+    src = m["fp_sources"]
+    np.testing.assert_array_equal(src["fold"], [1, 1])
+    np.testing.assert_array_equal(src["stool"], [1, 0])
+    np.testing.assert_array_equal(src["unlabelled"], [2, 2])  # B's and C's (no column)
+    assert sum(v[0] for v in src.values()) == m["fp_total"][0]
+
+
 def test_polyp_found_only_in_prone_counts():
     tables, gts = hand_cohort()
     tables["A"] = table([])  # nothing in supine at all
