@@ -76,11 +76,10 @@ def isosurface_curvature(g, hess, *, eps=DEFAULT_EPS):
         gauss = (gx * gx * adj_xx + gy * gy * adj_yy + gz * gz * adj_zz
                  + 2.0 * (gx * gy * adj_xy + gx * gz * adj_xz + gy * gz * adj_yz)) / (g2 * g2)
     root = np.sqrt(np.maximum(mean * mean - gauss, 0.0))
-    k1 = mean + root
-    k2 = mean - root
-    for a in (k1, k2, mean, gauss):
-        a[bad] = np.nan
-    return {"k1": k1, "k2": k2, "H": mean, "K": gauss, "grad_norm": gn}
+    out = {"k1": mean + root, "k2": mean - root, "H": mean, "K": gauss}
+    out = {k: np.where(bad, np.nan, v) for k, v in out.items()}
+    out["grad_norm"] = gn
+    return out
 
 
 def kernel_curvature(volume, verts_mm, *, spacing, origin=(0.0, 0.0, 0.0), reading="E",
