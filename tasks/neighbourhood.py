@@ -177,122 +177,123 @@ def mesh_adjacency(faces, n_vertices):
 
 
 # ----------------------------------------------------------------------------
-# compiled searches: each returns (indptr, indices, distance) for a seed range
-
-
-@numba.njit(cache=True, inline="always")
-def _grow(a, n):
-    b = np.empty(max(2 * a.shape[0], n), a.dtype)
-    b[: a.shape[0]] = a
-    return b
+# compiled searches
+#
+# Each kernel runs seeds[s0:] into preallocated buffers and returns
+# (s, pos, need): s seeds done, pos output entries used, need = 0 when all
+# seeds are done, or 1 / 2 when the output / heap buffer is too small for
+# seed s. The driver then grows that buffer and restarts seed s, so the inner
+# loops never reallocate (a growing buffer inside the loop was 4x slower).
+# Stamps hold a number unique to each seed attempt (counter[0]), so they are
+# never cleared. elen[e] is the length of CSR edge e (_edge_lengths).
 
 
 @numba.njit(cache=True, nogil=True)
-def _pgd_kernel(verts, indptr, indices, seeds, radius, max_size):
+def _edge_lengths(verts, indptr, indices):
+    # once per call: computing them lazily inside the search halved its speed
+    elen = np.empty(indices.shape[0], np.float64)
+    for pi in range(verts.shape[0]):
+        zi = verts[pi, 0]
+        yi = verts[pi, 1]
+        xi = verts[pi, 2]
+        for e in range(indptr[pi], indptr[pi + 1]):
+            pj = indices[e]
+            dz = zi - verts[pj, 0]
+            dy = yi - verts[pj, 1]
+            dx = xi - verts[pj, 2]
+            elen[e] = math.sqrt(dz * dz + dy * dy + dx * dx)
+    return elen
+
+
+@numba.njit(cache=True, nogil=True)
+def _pgd_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counter,
+                elen, stamp, settled, best, heap_d, heap_v,
+                out_ptr, out_idx, out_dist, pos):
     """The paper's PGD pseudo-code; Σ doubles as the FIFO queue."""
-    n_seeds = seeds.shape[0]
-    in_sigma = np.zeros(verts.shape[0], np.int64)  # stamp: seed number + 1
-    cap = max(1024, 32 * n_seeds)
-    out_idx = np.empty(cap, np.int64)
-    out_dist = np.empty(cap, np.float64)
-    out_ptr = np.empty(n_seeds + 1, np.int64)
-    out_ptr[0] = 0
-    pos = 0
-    for s in range(n_seeds):
-        mark = s + 1
+    cap = out_idx.shape[0]
+    for s in range(s0, seeds.shape[0]):
+        counter[0] += 1
+        mark = counter[0]
+        start = pos
+        if pos + 1 >= cap:
+            return s, start, 1
         p0 = seeds[s]
-        if pos + 1 > out_idx.shape[0]:
-            out_idx = _grow(out_idx, pos + 1)
-            out_dist = _grow(out_dist, pos + 1)
         out_idx[pos] = p0
         out_dist[pos] = 0.0
-        in_sigma[p0] = mark
-        head = pos  # queue = Σ's entries after head
+        stamp[p0] = mark
+        head = pos
         pos += 1
-        full = pos - out_ptr[s] >= max_size
-        while head < pos and not full:
+        while head < pos and pos - start < max_size:
             pi = out_idx[head]
             di = out_dist[head]
             head += 1
-            zi = verts[pi, 0]
-            yi = verts[pi, 1]
-            xi = verts[pi, 2]
-            for e in range(indptr[pi], indptr[pi + 1]):
+            lo = indptr[pi]
+            hi = indptr[pi + 1]
+            if pos + (hi - lo) >= cap:
+                return s, start, 1
+            for e in range(lo, hi):
                 pj = indices[e]
-                if in_sigma[pj] == mark:
-                    continue
-                dz = zi - verts[pj, 0]
-                dy = yi - verts[pj, 1]
-                dx = xi - verts[pj, 2]
+                old = stamp[pj]
                 # d_j is computed afresh at each discovery; a rejected p_j
                 # stays out of Σ and may be accepted later via another p_i
-                dj = di + math.sqrt(dz * dz + dy * dy + dx * dx)
-                if dj < radius:
-                    if pos + 1 > out_idx.shape[0]:
-                        out_idx = _grow(out_idx, pos + 1)
-                        out_dist = _grow(out_dist, pos + 1)
-                    out_idx[pos] = pj
-                    out_dist[pos] = dj
-                    in_sigma[pj] = mark
-                    pos += 1
-                    if pos - out_ptr[s] >= max_size:
-                        full = True
-                        break
+                dj = di + elen[e]
+                acc = (old != mark) & (dj < radius)
+                # branch-free append: write always, advance only on accept
+                out_idx[pos] = pj
+                out_dist[pos] = dj
+                stamp[pj] = mark if acc else old
+                pos += 1 if acc else 0
+        if pos - start > max_size:
+            pos = start + max_size  # Σ is in BFS order: cut the last expansion
         out_ptr[s + 1] = pos
-    return out_ptr, out_idx[:pos].copy(), out_dist[:pos].copy()
+    return seeds.shape[0], pos, 0
 
 
 @numba.njit(cache=True, nogil=True)
-def _ball_kernel(verts, indptr, indices, seeds, radius, max_size):
-    """BFS that accepts a vertex iff ‖q − p0‖ ≤ r (path-independent, so each
-    vertex is decided once)."""
-    n_seeds = seeds.shape[0]
-    seen = np.zeros(verts.shape[0], np.int64)
-    cap = max(1024, 32 * n_seeds)
-    out_idx = np.empty(cap, np.int64)
-    out_dist = np.empty(cap, np.float64)
-    out_ptr = np.empty(n_seeds + 1, np.int64)
-    out_ptr[0] = 0
-    pos = 0
-    for s in range(n_seeds):
-        mark = s + 1
+def _ball_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counter,
+                 elen, stamp, settled, best, heap_d, heap_v,
+                 out_ptr, out_idx, out_dist, pos):
+    """BFS accepting a vertex iff ‖q − p0‖ ≤ r: path-independent, so each
+    vertex is decided once."""
+    cap = out_idx.shape[0]
+    for s in range(s0, seeds.shape[0]):
+        counter[0] += 1
+        mark = counter[0]
+        start = pos
+        if pos + 1 >= cap:
+            return s, start, 1
         p0 = seeds[s]
         z0 = verts[p0, 0]
         y0 = verts[p0, 1]
         x0 = verts[p0, 2]
-        if pos + 1 > out_idx.shape[0]:
-            out_idx = _grow(out_idx, pos + 1)
-            out_dist = _grow(out_dist, pos + 1)
         out_idx[pos] = p0
         out_dist[pos] = 0.0
-        seen[p0] = mark
+        stamp[p0] = mark
         head = pos
         pos += 1
-        full = pos - out_ptr[s] >= max_size
-        while head < pos and not full:
+        while head < pos and pos - start < max_size:
             pi = out_idx[head]
             head += 1
-            for e in range(indptr[pi], indptr[pi + 1]):
+            lo = indptr[pi]
+            hi = indptr[pi + 1]
+            if pos + (hi - lo) >= cap:
+                return s, start, 1
+            for e in range(lo, hi):
                 pj = indices[e]
-                if seen[pj] == mark:
-                    continue
-                seen[pj] = mark
+                old = stamp[pj]
                 dz = verts[pj, 0] - z0
                 dy = verts[pj, 1] - y0
                 dx = verts[pj, 2] - x0
                 dj = math.sqrt(dz * dz + dy * dy + dx * dx)
-                if dj <= radius:
-                    if pos + 1 > out_idx.shape[0]:
-                        out_idx = _grow(out_idx, pos + 1)
-                        out_dist = _grow(out_dist, pos + 1)
-                    out_idx[pos] = pj
-                    out_dist[pos] = dj
-                    pos += 1
-                    if pos - out_ptr[s] >= max_size:
-                        full = True
-                        break
+                acc = (old != mark) & (dj <= radius)
+                out_idx[pos] = pj
+                out_dist[pos] = dj
+                stamp[pj] = mark
+                pos += 1 if acc else 0
+        if pos - start > max_size:
+            pos = start + max_size
         out_ptr[s + 1] = pos
-    return out_ptr, out_idx[:pos].copy(), out_dist[:pos].copy()
+    return seeds.shape[0], pos, 0
 
 
 @numba.njit(cache=True, inline="always")
@@ -302,94 +303,125 @@ def _less(hd, hv, a, b):
 
 
 @numba.njit(cache=True, nogil=True)
-def _dijkstra_kernel(verts, indptr, indices, seeds, radius, max_size):
-    """Dijkstra bounded by r with a binary heap and lazy deletion."""
-    n_seeds = seeds.shape[0]
-    n_v = verts.shape[0]
-    touched = np.zeros(n_v, np.int64)  # stamp: best[] valid for this seed
-    settled = np.zeros(n_v, np.int64)
-    best = np.empty(n_v, np.float64)
-    hd = np.empty(256, np.float64)
-    hv = np.empty(256, np.int64)
-    cap = max(1024, 32 * n_seeds)
-    out_idx = np.empty(cap, np.int64)
-    out_dist = np.empty(cap, np.float64)
-    out_ptr = np.empty(n_seeds + 1, np.int64)
-    out_ptr[0] = 0
-    pos = 0
-    for s in range(n_seeds):
-        mark = s + 1
+def _dijkstra_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counter,
+                     elen, stamp, settled, best, heap_d, heap_v,
+                     out_ptr, out_idx, out_dist, pos):
+    """Dijkstra bounded by r: binary heap of (distance, vertex), lazy deletion.
+    best[w] is valid where stamp[w] is this seed's mark."""
+    cap = out_idx.shape[0]
+    hcap = heap_d.shape[0]
+    for s in range(s0, seeds.shape[0]):
+        counter[0] += 1
+        mark = counter[0]
+        start = pos
         p0 = seeds[s]
-        touched[p0] = mark
+        stamp[p0] = mark
         best[p0] = 0.0
-        hd[0] = 0.0
-        hv[0] = p0
+        heap_d[0] = 0.0
+        heap_v[0] = p0
         n_heap = 1
         while n_heap > 0:
-            d = hd[0]
-            v = hv[0]
+            d = heap_d[0]
+            v = heap_v[0]
             n_heap -= 1
-            if n_heap > 0:  # sift the last entry down from the root
-                hd[0] = hd[n_heap]
-                hv[0] = hv[n_heap]
+            if n_heap > 0:  # move the last entry to the root and sift down
+                heap_d[0] = heap_d[n_heap]
+                heap_v[0] = heap_v[n_heap]
                 i = 0
                 while True:
                     c = 2 * i + 1
                     if c >= n_heap:
                         break
-                    if c + 1 < n_heap and _less(hd, hv, c + 1, c):
+                    if c + 1 < n_heap and _less(heap_d, heap_v, c + 1, c):
                         c += 1
-                    if _less(hd, hv, c, i):
-                        hd[i], hd[c] = hd[c], hd[i]
-                        hv[i], hv[c] = hv[c], hv[i]
+                    if _less(heap_d, heap_v, c, i):
+                        heap_d[i], heap_d[c] = heap_d[c], heap_d[i]
+                        heap_v[i], heap_v[c] = heap_v[c], heap_v[i]
                         i = c
                     else:
                         break
             if settled[v] == mark:
                 continue  # stale entry
             settled[v] = mark
-            if pos + 1 > out_idx.shape[0]:
-                out_idx = _grow(out_idx, pos + 1)
-                out_dist = _grow(out_dist, pos + 1)
+            if pos + 1 >= cap:
+                return s, start, 1
             out_idx[pos] = v
             out_dist[pos] = d
             pos += 1
-            if pos - out_ptr[s] >= max_size:
+            if pos - start >= max_size:
                 break
-            zi = verts[v, 0]
-            yi = verts[v, 1]
-            xi = verts[v, 2]
-            for e in range(indptr[v], indptr[v + 1]):
+            lo = indptr[v]
+            hi = indptr[v + 1]
+            if n_heap + (hi - lo) >= hcap:
+                return s, start, 2
+            for e in range(lo, hi):
                 w = indices[e]
                 if settled[w] == mark:
                     continue
-                dz = zi - verts[w, 0]
-                dy = yi - verts[w, 1]
-                dx = xi - verts[w, 2]
-                nd = d + math.sqrt(dz * dz + dy * dy + dx * dx)
-                if nd >= radius:
+                nd = d + elen[e]
+                if nd >= radius or (stamp[w] == mark and best[w] <= nd):
                     continue
-                if touched[w] == mark and best[w] <= nd:
-                    continue
-                touched[w] = mark
+                stamp[w] = mark
                 best[w] = nd
-                if n_heap + 1 > hd.shape[0]:
-                    hd = _grow(hd, n_heap + 1)
-                    hv = _grow(hv, n_heap + 1)
                 i = n_heap
-                hd[i] = nd
-                hv[i] = w
+                heap_d[i] = nd
+                heap_v[i] = w
                 n_heap += 1
                 while i > 0:  # sift up
                     p = (i - 1) // 2
-                    if _less(hd, hv, i, p):
-                        hd[i], hd[p] = hd[p], hd[i]
-                        hv[i], hv[p] = hv[p], hv[i]
+                    if _less(heap_d, heap_v, i, p):
+                        heap_d[i], heap_d[p] = heap_d[p], heap_d[i]
+                        heap_v[i], heap_v[p] = heap_v[p], heap_v[i]
                         i = p
                     else:
                         break
         out_ptr[s + 1] = pos
-    return out_ptr, out_idx[:pos].copy(), out_dist[:pos].copy()
+    return seeds.shape[0], pos, 0
+
+
+def _search(kernel, verts, indptr, indices, elen, seeds, radius, max_size, guess):
+    """Run a kernel over all seeds, growing its buffers as needed."""
+    n_v = verts.shape[0]
+    n_s = seeds.shape[0]
+    counter = np.zeros(1, np.int64)
+    stamp = np.zeros(n_v, np.int64)
+    dijkstra = kernel is _dijkstra_kernel
+    settled = np.zeros(n_v if dijkstra else 0, np.int64)
+    best = np.empty(n_v if dijkstra else 0, np.float64)
+    heap_d = np.empty(1024 if dijkstra else 0, np.float64)
+    heap_v = np.empty(1024 if dijkstra else 0, np.int64)
+    cap = int(min(max(1024, guess * n_s), 1 << 28)) if n_s else 1
+    out_ptr = np.zeros(n_s + 1, np.int64)
+    out_idx = np.empty(cap, np.int64)
+    out_dist = np.empty(cap, np.float64)
+    s, pos = 0, 0
+    while True:
+        s, pos, need = kernel(verts, indptr, indices, seeds, s, radius, max_size, counter,
+                              elen, stamp, settled, best, heap_d, heap_v,
+                              out_ptr, out_idx, out_dist, pos)
+        if need == 0:
+            break
+        if need == 1:
+            # the rest of the seeds will look like the ones done so far
+            per_seed = pos / max(s, 1)
+            new = max(2 * out_idx.shape[0], int(pos + 1.25 * per_seed * (n_s - s)) + 1024)
+            out_idx = _grown(out_idx, new, pos)
+            out_dist = _grown(out_dist, new, pos)
+        else:
+            new = 2 * heap_d.shape[0]
+            heap_d = np.empty(new, np.float64)
+            heap_v = np.empty(new, np.int64)
+    if out_idx.shape[0] > pos + pos // 4 + 1024:
+        out_idx, out_dist = out_idx[:pos].copy(), out_dist[:pos].copy()
+    else:
+        out_idx, out_dist = out_idx[:pos], out_dist[:pos]
+    return out_ptr, out_idx, out_dist
+
+
+def _grown(a, n, used):
+    b = np.empty(n, a.dtype)
+    b[:used] = a[:used]
+    return b
 
 
 # ----------------------------------------------------------------------------
@@ -433,8 +465,10 @@ def _check_seeds(seeds, n_v):
     return seeds
 
 
-def _run(kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs):
-    verts, indptr, indices = _check_graph(verts, indptr, indices)
+def _run(kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs, elen=None):
+    if elen is None:  # iter_neighbourhoods passes checked arrays and elen
+        verts, indptr, indices = _check_graph(verts, indptr, indices)
+        elen = _edge_lengths(verts, indptr, indices)
     seeds = _check_seeds(seeds, verts.shape[0])
     radius = float(radius_mm)
     if not (math.isfinite(radius) and radius > 0):
@@ -449,13 +483,18 @@ def _run(kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs):
     if n_jobs < 1:
         raise ValueError(f"n_jobs must be at least 1, got {n_jobs}")
     n_jobs = min(n_jobs, max(1, seeds.shape[0] // 256))
+    # first buffer guess: the ball's expected vertex count from the mean edge length
+    mean_edge = float(elen.mean()) if elen.size else 1.0
+    guess = int(min(4096, 1.5 * radius * radius / (mean_edge * mean_edge)) + 16)
+    guess = min(guess, cap)
     if n_jobs == 1:
-        ptr, idx, dist = kernel(verts, indptr, indices, seeds, radius, cap)
+        ptr, idx, dist = _search(kernel, verts, indptr, indices, elen, seeds, radius, cap, guess)
     else:
         # contiguous seed blocks, joined in order: same result for any n_jobs
         blocks = np.array_split(seeds, n_jobs)
         with ThreadPoolExecutor(n_jobs) as pool:
-            parts = list(pool.map(lambda b: kernel(verts, indptr, indices, b, radius, cap), blocks))
+            parts = list(pool.map(
+                lambda b: _search(kernel, verts, indptr, indices, elen, b, radius, cap, guess), blocks))
         offsets = np.cumsum([0] + [p[1].shape[0] for p in parts])
         ptr = np.concatenate([parts[0][0][:1]] + [p[0][1:] + o for p, o in zip(parts, offsets)])
         idx = np.concatenate([p[1] for p in parts])
@@ -599,9 +638,9 @@ def seed_batches(seeds, batch_size: int) -> Iterator[np.ndarray]:
 
 
 _METHODS = {
-    "pgd": pseudo_geodesic_neighbourhood,
-    "geodesic": geodesic_neighbourhood,
-    "ball": euclidean_ball_neighbourhood,
+    "pgd": _pgd_kernel,
+    "geodesic": _dijkstra_kernel,
+    "ball": _ball_kernel,
 }
 
 
@@ -627,8 +666,9 @@ def iter_neighbourhoods(verts, indptr, indices, radius_mm, *, seeds=None, batch_
     """
     if method not in _METHODS:
         raise ValueError(f"method must be one of {sorted(_METHODS)}, got {method!r}")
-    fn = _METHODS[method]
+    kernel = _METHODS[method]
     verts, indptr, indices = _check_graph(verts, indptr, indices)
-    for batch in seed_batches(_check_seeds(seeds, verts.shape[0]), batch_size):
-        yield fn(verts, indptr, indices, radius_mm, seeds=batch, max_size=max_size,
-                 n_jobs=n_jobs)
+    seeds = _check_seeds(seeds, verts.shape[0])
+    elen = _edge_lengths(verts, indptr, indices)  # once for all batches
+    for batch in seed_batches(seeds, batch_size):
+        yield _run(kernel, verts, indptr, indices, radius_mm, batch, max_size, n_jobs, elen)
