@@ -1,0 +1,177 @@
+"""Report: Fig. 8 PNG + CSV, tables next to the paper's, candidate snapshots, report.html."""
+import csv
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from skimage.measure import marching_cubes
+
+from ctc_cad.tasks.evaluation import cohort_metrics, jsonable
+from ctc_cad.workflows.report import (
+    PAPER,
+    fig8_fp_vs_n,
+    render_candidate,
+    render_candidates_from_results,
+    sensitivity_table,
+    timing_table,
+    write_report,
+)
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def polyp(pid, centre, diameter):
+    return {"polyp_id": pid, "centre_mm": centre, "diameter_mm": diameter}
+
+
+def table(rows):
+    return {"n_vertices": np.array([r[0] for r in rows], dtype=np.int64),
+            "polyp_id": np.array([r[1] for r in rows], dtype="<U8")}
+
+
+def two_methods():
+    p1 = [polyp("p1", (0, 0, 0), 4.0), polyp("p2", (50, 0, 0), 8.0)]
+    p2 = [polyp("q1", (0, 0, 0), 25.0), polyp("p1", (80, 0, 0), 12.0)]
+    gts = {"A": {"patient_id": "P1", "position": "supine", "polyps": p1},
+           "B": {"patient_id": "P1", "position": "prone", "polyps": p1},
+           "C": {"patient_id": "P2", "position": "supine", "polyps": p2},
+           "D": {"patient_id": "P2", "position": "prone", "polyps": p2}}
+    kernel = {"A": table([(10, "p1"), (20, ""), (9, "")]), "B": table([(15, "p2"), (12, "p1"), (30, "")]),
+              "C": table([(11, "q1"), (16, "")]), "D": table([(14, ""), (13, "")])}
+    patch = {"A": table([(12, "p1")]), "B": table([(15, "p2"), (30, "")]),
+             "C": table([(11, "q1")]), "D": table([])}
+    return {"kernel": cohort_metrics(kernel, gts), "two-stage": cohort_metrics(patch, gts)}
+
+
+def sphere_mesh(radius=6.0, spacing=1.0):
+    g = np.arange(-10, 11) * spacing
+    z, y, x = np.meshgrid(g, g, g, indexing="ij")
+    verts, faces, _, _ = marching_cubes(np.sqrt(z**2 + y**2 + x**2), radius, spacing=(spacing,) * 3)
+    verts += g[0]
+    return verts, faces.astype(np.int64)
+
+
+def png_size(path):
+    data = Path(path).read_bytes()
+    assert data[:8] == PNG_MAGIC
+    return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+
+
+def test_fig8_png_and_csv(tmp_path):
+    ms = two_methods()
+    png = fig8_fp_vs_n(ms, tmp_path / "fig8.png")
+    w, h = png_size(png)
+    assert w > 300 and h > 200
+    with open(tmp_path / "fig8.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 16  # 2 methods x N = 9..16
+    k9 = next(r for r in rows if r["method"] == "kernel" and r["n"] == "9")
+    # kernel FPs at N=9: A 2, B 1, C 1, D 2 -> 6 / 4 datasets
+    assert float(k9["fp_per_dataset"]) == 1.5 and float(k9["fp_per_patient"]) == 3.0
+    with pytest.raises(ValueError, match="no methods"):
+        fig8_fp_vs_n({}, tmp_path / "x.png")
+
+
+def test_sensitivity_table_matched_and_paper_rows():
+    rows = sensitivity_table(two_methods())
+    by = {r["method"]: r for r in rows}
+    # two-stage reaches 3/4 (up to N=11), kernel too (up to N=11): both at N=11
+    assert by["kernel"]["n"] == 11 and by["two-stage"]["n"] == 11
+    assert by["kernel"]["all"] == "3/4" and by["kernel"]["mass"] == "1/1"
+    assert by["kernel"]["large"] == "0/1" and by["two-stage"]["small"] == "1/1"
+    # FP/dataset at N=11: kernel A 1, B 1, C 1, D 2 -> 1.25; two-stage B 1 -> 0.25
+    assert by["kernel"]["fp_per_dataset"] == 1.25 and by["two-stage"]["fp_per_dataset"] == 0.25
+    paper_rows = [r for r in rows if r["method"].startswith("paper")]
+    assert [r["fp_per_dataset"] for r in paper_rows] == [33.5, 18.6]
+    assert all(r["all"] == "47/53" and r["sensitivity_pct"] == 88.7 for r in paper_rows)
+    assert [paper_rows[0][c] for c in ("small", "medium", "large", "mass")] == ["3/5", "10/12", "14/15", "20/21"]
+    # an unreachable target leaves the method's cells empty
+    assert sensitivity_table(two_methods(), target_sensitivity=1.0, paper=False)[0]["n"] == ""
+    assert sum(PAPER["found"].values()) == PAPER["all"][0]
+
+
+def test_timing_table_shares():
+    rows = timing_table({"mesh": 3.0, "curvature:kernel": 1.0},
+                        datasets={"A": {"timing": {"mesh": 1.0, "curvature:kernel": 0.5}},
+                                  "B": {"timing": {"mesh": 2.0, "curvature:kernel": 0.5}}})
+    assert rows[0] == {"stage": "mesh", "total_s": 3.0, "n_datasets": 2, "mean_s": 1.5, "share_pct": 75.0}
+    assert rows[-1]["stage"] == "total" and rows[-1]["total_s"] == 4.0
+
+
+def test_render_candidate_sphere(tmp_path):
+    verts, faces = sphere_mesh()
+    H = np.full(len(verts), -1 / 6.0)
+    png = render_candidate(verts, faces, H, verts[0], tmp_path / "snap.png", radius_mm=5,
+                           normal=verts[0] / np.linalg.norm(verts[0]), title="sphere")
+    assert png_size(png)[0] > 200
+    with pytest.raises(ValueError, match="no mesh faces"):
+        render_candidate(verts, faces, H, (100.0, 0, 0), tmp_path / "none.png")
+    with pytest.raises(ValueError, match="H must have shape"):
+        render_candidate(verts, faces, H[:-1], verts[0], tmp_path / "bad.png")
+
+
+def img_sources(page):
+    return re.findall(r"<img src='([^']+)'", page)
+
+
+def test_write_report_references_existing_pngs(tmp_path):
+    ms = two_methods()
+    extra = render_candidate(*sphere_mesh(), np.full(len(sphere_mesh()[0]), -0.1), (0.0, 0.0, 6.0),
+                             tmp_path / "extra" / "cap.png", radius_mm=5)
+    summary = {"methods": ms, "timing_seconds": {"mesh": 2.0, "candidates": 0.5},
+               "datasets": {d: {"status": "complete", "n_vertices": 100} for d in "ABCD"},
+               "n_datasets": 4, "n_failed": 0, "wall_seconds": 3.2, "scheduler": "threads"}
+    # also from a JSON round trip (NaN -> null, arrays -> lists)
+    summary = json.loads(json.dumps(jsonable(summary)))
+    out = write_report(tmp_path, summary, {"a sphere cap": extra})
+    assert out == tmp_path / "report.html"
+    page = out.read_text()
+    srcs = img_sources(page)
+    assert "fig8_fp_vs_n.png" in srcs and "extra/cap.png" in srcs
+    for s in srcs:
+        assert not Path(s).is_absolute()
+        assert (tmp_path / s).is_file() and (tmp_path / s).read_bytes()[:8] == PNG_MAGIC
+    assert "47/53" in page and "33.50" in page and "two-stage" in page
+    assert (tmp_path / "sensitivity_by_size.csv").is_file() and (tmp_path / "timing.csv").is_file()
+    assert "http" not in page  # self-contained: no external resources
+    with pytest.raises(ValueError, match="does not exist"):
+        write_report(tmp_path, summary, [tmp_path / "missing.png"])
+
+
+def test_write_report_without_metrics(tmp_path):
+    page = write_report(tmp_path, {"datasets": {"A": {"status": "failed", "stage": "mesh",
+                                                      "error": "ValueError: <bad>"}}}).read_text()
+    assert "No cohort metrics" in page and "&lt;bad&gt;" in page and img_sources(page) == []
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_snapshots_from_results_folder(tmp_path):
+    import xarray as xr
+
+    from ctc_cad.storage import results as rs
+
+    verts, faces = sphere_mesh()
+    normals = verts / np.linalg.norm(verts, axis=1, keepdims=True)
+    ddir = tmp_path / "A"
+    ddir.mkdir()
+    np.savez(ddir / "mesh.npz", verts=verts, faces=faces, normals=normals)
+    H = np.stack([np.full(len(verts), -1 / 6.0), np.full(len(verts), -0.2)])
+    xr.Dataset({"H": (("estimator", "vertex"), H)},
+               coords={"estimator": ["kernel", "two-stage"], "vertex": np.arange(len(verts))}
+               ).to_zarr(ddir / "curvature.zarr")
+    cols = ["method", "z", "y", "x", "n_vertices", "mean_H", "mean_SI", "polyp_id", "fp_source"]
+    rows = [{"method": "two-stage", "z": 0.0, "y": 0.0, "x": 6.0, "n_vertices": 40, "mean_H": -0.2,
+             "mean_SI": 0.1, "polyp_id": "p1", "fp_source": ""},
+            {"method": "two-stage", "z": 6.0, "y": 0.0, "x": 0.0, "n_vertices": 12, "mean_H": -0.2,
+             "mean_SI": 0.3, "polyp_id": "", "fp_source": "fold"},
+            {"method": "kernel", "z": 0.0, "y": 6.0, "x": 0.0, "n_vertices": 50, "mean_H": -0.17,
+             "mean_SI": 0.0, "polyp_id": "p1", "fp_source": ""}]
+    rs.write_csv(ddir / rs.CANDIDATES, cols, rows)
+    summary = {"methods": {"kernel": {}, "two-stage": {}}, "datasets": {"A": {"status": "complete"}}}
+    figs = render_candidates_from_results(tmp_path, summary, max_images=2)
+    assert len(figs) == 2
+    assert "polyp p1" in figs[0][0] and "two-stage" in figs[0][0] and "fold" in figs[1][0]
+    for _, p in figs:
+        assert p.parent == tmp_path / "snapshots" and png_size(p)[0] > 200
