@@ -243,7 +243,7 @@ def write_timing_table(timing_seconds, path, *, datasets=None):
 
 
 def render_candidate(verts, faces, H, centre, path, radius_mm=15, *, normal=None, title=None,
-                     h_range_cm=8.0):
+                     h_range_cm=4.0):
     """Picture of the mesh patch around a candidate, faces coloured by mean curvature.
 
     Parameters
@@ -260,11 +260,11 @@ def render_candidate(verts, faces, H, centre, path, radius_mm=15, *, normal=None
     radius_mm : float
         Faces whose three vertices lie within this distance of ``centre`` are drawn.
     normal : (3,) array_like of float, optional, keyword-only
-        Direction into the lumen at the candidate (z, y, x); the view looks along −normal,
-        i.e. from the lumen onto the wall, as a colonoscopist would.
+        Direction into the lumen at the candidate (z, y, x); the camera sits on the lumen
+        side, 35° off the normal, looking onto the wall as a colonoscopist would.
     title : str, optional, keyword-only
     h_range_cm : float, keyword-only
-        Colour scale ±h_range_cm in cm⁻¹ (default 8, the edge of the paper's H window).
+        Colour scale ±h_range_cm in cm⁻¹ (default 4: a 5 mm-radius cap reads −2 cm⁻¹).
 
     Returns
     -------
@@ -302,27 +302,32 @@ def render_candidate(verts, faces, H, centre, path, radius_mm=15, *, normal=None
 
     fig = Figure(figsize=(5.0, 4.4))
     ax = fig.add_subplot(projection="3d")
-    coll = Poly3DCollection(xyz[sel], facecolors=colours, edgecolors=(0, 0, 0, 0.15), linewidths=0.2)
+    # shading makes the bump readable; the colour carries H
+    coll = Poly3DCollection(xyz[sel], facecolors=colours, edgecolors=(0, 0, 0, 0.1), linewidths=0.2,
+                            shade=True)
     ax.add_collection3d(coll)
     c = centre[::-1]
     for setter, k in ((ax.set_xlim, 0), (ax.set_ylim, 1), (ax.set_zlim, 2)):
         setter(c[k] - radius_mm, c[k] + radius_mm)
     ax.set_box_aspect((1, 1, 1))
-    ax.set_xlabel("x (mm)")
-    ax.set_ylabel("y (mm)")
-    ax.set_zlabel("z (mm)")
+    ax.set_axis_off()  # ticks are unreadable in a view along the normal; the title gives the scale
     if normal is not None:
         n = np.asarray(normal, dtype=np.float64)[::-1]  # x, y, z
         if n.shape != (3,) or not np.linalg.norm(n) > 0:
             raise ValueError(f"normal must be a non-zero (z, y, x) vector, got {normal}")
         n = n / np.linalg.norm(n)
+        # an oblique view (35° off the normal) shows a bump as a bump, not as a disc
+        a = np.eye(3)[np.argmin(np.abs(n))]
+        t = np.cross(n, a)
+        n = n + np.tan(np.radians(35)) * t / np.linalg.norm(t)
+        n /= np.linalg.norm(n)
         # matplotlib's camera sits along (elev, azim); put it on the lumen side
         ax.view_init(elev=float(np.degrees(np.arcsin(np.clip(n[2], -1, 1)))),
                      azim=float(np.degrees(np.arctan2(n[1], n[0]))))
     sm = _scalar_mappable(cmap, norm)
     fig.colorbar(sm, ax=ax, shrink=0.7, label="H (cm⁻¹)")
-    if title:
-        ax.set_title(title, fontsize=9)
+    ax.set_title(f"{title + ': ' if title else ''}box ±{radius_mm:g} mm around "
+                 f"(z, y, x) = ({centre[0]:.1f}, {centre[1]:.1f}, {centre[2]:.1f}) mm", fontsize=8)
     return _save(fig, path)
 
 
