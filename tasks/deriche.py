@@ -568,9 +568,8 @@ def _derivs_at(volume, points_idx, spacing, names, interpolation, batch, kw):
     if n == 0:
         return out
     # visiting points in memory order keeps the gathered blocks in cache
-    cell = np.floor(pts).astype(np.int64)
-    order = np.argsort((cell[:, 0] * vol.shape[1] + cell[:, 1]) * vol.shape[2] + cell[:, 2],
-                       kind="stable")
+    cell = pts.astype(np.int64)  # pts >= 0 after clipping, so truncation is floor
+    order = np.argsort((cell[:, 0] * vol.shape[1] + cell[:, 1]) * vol.shape[2] + cell[:, 2])
     nearest = interpolation == "nearest"
     buf = np.empty((min(batch, n), len(names)))
     for s in range(0, n, batch):
