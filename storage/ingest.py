@@ -200,11 +200,15 @@ def scan_dicom_series(folder, *, spacing=None) -> DicomSeries:
     headers = []
     for f in files:
         try:
-            ds = pydicom.dcmread(f, stop_before_pixels=True)
+            # defer_size: parse past the pixel data without loading it, so a file cut
+            # short before its pixels shows up here as a missing PixelData element
+            ds = pydicom.dcmread(f, defer_size=4096)
         except InvalidDicomError:
             raise ValueError(f"{f.name} is not a DICOM file") from None
         except Exception as exc:
             raise ValueError(f"unreadable or truncated DICOM file {f.name}: {type(exc).__name__}") from None
+        if "PixelData" not in ds:
+            raise ValueError(f"{f.name} has no pixel data (truncated, or not an image)")
         headers.append(ds)
 
     for f, ds in zip(files, headers):

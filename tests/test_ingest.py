@@ -247,10 +247,11 @@ def test_dicom_truncated_pixel_data(tmp_path):
     _refused(tmp_path, tmp_path / "s", f"truncated pixel data in {paths[5].name}")
 
 
-def test_dicom_truncated_header(tmp_path):
+@pytest.mark.parametrize("keep", [140, 300, 600])
+def test_dicom_truncated_header(tmp_path, keep):
     paths = write_series(tmp_path / "s", _hu_volume())
-    paths[2].write_bytes(paths[2].read_bytes()[:300])
-    _refused(tmp_path, tmp_path / "s", paths[2].name)
+    paths[2].write_bytes(paths[2].read_bytes()[:keep])
+    _refused(tmp_path, tmp_path / "s", f"(truncated DICOM file|{paths[2].name} has no pixel data \\(truncated)")
 
 
 def test_dicom_multiframe(tmp_path):
@@ -279,9 +280,7 @@ def test_dicom_empty_folder(tmp_path):
 
 
 def test_dicom_out_of_int16_range(tmp_path):
-    hu = _hu_volume((3, 4, 5))
-    write_series(tmp_path / "s", hu, slope=20.0, intercept=0.0)
-    # stored values are hu/20; rescaled back they are fine, so make one too large
+    # raw 30000 x slope 2 = 60000 HU does not fit int16
     folder = tmp_path / "t"
     folder.mkdir()
     uid = generate_uid()
