@@ -379,8 +379,9 @@ def _dijkstra_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counte
     return seeds.shape[0], pos, 0
 
 
-def _search(kernel, verts, indptr, indices, elen, seeds, radius, max_size, guess):
-    """Run a kernel over all seeds, growing its buffers as needed."""
+def _search(kernel, verts, indptr, indices, elen, seeds, radius, max_size, guess, heap=1024):
+    """Run a kernel over all seeds; guess (entries per seed) and heap are the
+    first buffer sizes, grown as needed."""
     n_v = verts.shape[0]
     n_s = seeds.shape[0]
     counter = np.zeros(1, np.int64)
@@ -388,9 +389,9 @@ def _search(kernel, verts, indptr, indices, elen, seeds, radius, max_size, guess
     dijkstra = kernel is _dijkstra_kernel
     settled = np.zeros(n_v if dijkstra else 0, np.int64)
     best = np.empty(n_v if dijkstra else 0, np.float64)
-    heap_d = np.empty(1024 if dijkstra else 0, np.float64)
-    heap_v = np.empty(1024 if dijkstra else 0, np.int64)
-    cap = int(min(max(1024, guess * n_s), 1 << 28)) if n_s else 1
+    heap_d = np.empty(heap if dijkstra else 0, np.float64)
+    heap_v = np.empty(heap if dijkstra else 0, np.int64)
+    cap = int(min(max(1, guess * n_s), 1 << 28))
     out_ptr = np.zeros(n_s + 1, np.int64)
     out_idx = np.empty(cap, np.int64)
     out_dist = np.empty(cap, np.float64)
