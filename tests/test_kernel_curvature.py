@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy import special
 
-from ctc_cad.tasks.deriche import filter_halo, volume_derivatives
+from ctc_cad.tasks.deriche import derivatives_at, filter_halo, volume_derivatives
 from ctc_cad.tasks.isosurface import DEFAULT_EPS, isosurface_curvature, kernel_curvature
 
 SPACING = np.array([1.5, 0.7, 0.7])
@@ -211,3 +211,23 @@ def test_bad_input():
         kernel_curvature(np.zeros((5, 5, 5)), np.zeros((3, 3)), spacing=(1, 1, 1), origin=(0, 0))
     with pytest.raises(ValueError, match="outside"):
         kernel_curvature(np.zeros((5, 5, 5)), [[0, 0, 9.0]], spacing=(1, 1, 1))
+
+
+def test_marching_cubes_vertices_of_ct_ball():
+    # sub-voxel mesh vertices (trilinear path) on the -500 HU isosurface of the ball
+    from skimage.measure import marching_cubes
+
+    vol, r = erfc_ball(5.0, SPACING)
+    verts, _, _, _ = marching_cubes(vol, level=-500.0, spacing=tuple(SPACING))
+    out = kernel_curvature(vol, verts, spacing=SPACING)
+    centre = (np.array(vol.shape) - 1) / 2 * SPACING + np.array([0.31, 0.17, -0.12])
+    rv = np.linalg.norm(verts - centre, axis=1)
+    assert len(verts) > 300 and np.abs(rv - 5.0).max() < 0.2
+    assert np.all(out["H"] < 0) and not np.isnan(out["H"]).any()
+    ratio = out["H"] * -rv
+    assert 0.92 < ratio.mean() < 1.0
+    # lumen normal -g/|g| points out of the ball, toward the air
+    g, _ = derivatives_at(vol, verts / SPACING, spacing=SPACING)
+    n_lumen = -g / np.linalg.norm(g, axis=1, keepdims=True)
+    radial = (verts - centre) / rv[:, None]
+    assert np.all(np.einsum("ij,ij->i", n_lumen, radial) > 0.95)
