@@ -181,15 +181,20 @@ def _fit_kernel(verts, normals, frame_n, frame_e1, frame_e2, seed_ids, indptr, i
         c = min(indptr[i + 1] - indptr[i], max_m)
         if c > mmax:
             mmax = c
-    pu = np.empty((mmax, 4))
-    pv = np.empty((mmax, 4))
+    us = np.empty(mmax)
+    vs = np.empty(mmax)
     zs = np.empty(mmax)
+    pu = np.empty(7)
+    pv = np.empty(7)
+    # every normal-matrix entry is a moment sum(u^p v^q), p, q <= 6: 49 sums per sample
+    # instead of 136 products, shared by all fallback levels
+    M = np.empty((7, 7))
+    Bz = np.empty((4, 4))
     G = np.empty((16, 16))
     G0 = np.empty((16, 16))
     Linv = np.empty((16, 16))
     b = np.empty(16)
     coef = np.empty(16)
-    row = np.empty(16)
     n_levels = ncoefs.shape[0]
     for i in range(n_seeds):
         s = seed_ids[i]
@@ -218,8 +223,8 @@ def _fit_kernel(verts, normals, frame_n, frame_e1, frame_e2, seed_ids, indptr, i
             x = d0 * frame_e1[i, 0] + d1 * frame_e1[i, 1] + d2 * frame_e1[i, 2]
             y = d0 * frame_e2[i, 0] + d1 * frame_e2[i, 1] + d2 * frame_e2[i, 2]
             zs[k] = d0 * n0 + d1 * n1 + d2 * n2
-            pu[k, 1] = x
-            pv[k, 1] = y
+            us[k] = x
+            vs[k] = y
             ax = abs(x)
             ay = abs(y)
             if ax > h:
@@ -230,41 +235,44 @@ def _fit_kernel(verts, normals, frame_n, frame_e1, frame_e2, seed_ids, indptr, i
                 rmax = distance[start + k]
         r = radius[i] if np.isfinite(radius[i]) else rmax
         hinv = 1.0 / h if h > 0.0 else 1.0
+        for p in range(7):
+            for q in range(7):
+                M[p, q] = 0.0
+        for p in range(4):
+            for q in range(4):
+                Bz[p, q] = 0.0
         for k in range(cnt):
-            u = pu[k, 1] * hinv
-            v = pv[k, 1] * hinv
-            pu[k, 0] = 1.0
-            pu[k, 1] = u
-            pu[k, 2] = u * u
-            pu[k, 3] = u * u * u
-            pv[k, 0] = 1.0
-            pv[k, 1] = v
-            pv[k, 2] = v * v
-            pv[k, 3] = v * v * v
+            u = us[k] * hinv
+            v = vs[k] * hinv
+            us[k] = u
+            vs[k] = v
+            pu[0] = 1.0
+            pv[0] = 1.0
+            for p in range(1, 7):
+                pu[p] = pu[p - 1] * u
+                pv[p] = pv[p - 1] * v
+            for p in range(7):
+                for q in range(7):
+                    M[p, q] += pu[p] * pv[q]
+            zk = zs[k]
+            for p in range(4):
+                zp = zk * pu[p]
+                for q in range(4):
+                    Bz[p, q] += zp * pv[q]
         for lev in range(n_levels):
             nc = ncoefs[lev]
             if cnt < nc:
                 flag |= 1
                 continue
-            for a in range(nc):
-                b[a] = 0.0
-                for c in range(nc):
-                    G[a, c] = 0.0
-            for k in range(cnt):
-                for a in range(nc):
-                    row[a] = pu[k, exps[lev, a, 0]] * pv[k, exps[lev, a, 1]]
-                zk = zs[k]
-                for a in range(nc):
-                    ra = row[a]
-                    b[a] += ra * zk
-                    for c in range(a + 1):
-                        G[a, c] += ra * row[c]
             tr = 0.0
             for a in range(nc):
-                tr += G[a, a]
-                for c in range(a + 1):
+                ia = exps[lev, a, 0]
+                ja = exps[lev, a, 1]
+                b[a] = Bz[ia, ja]
+                for c in range(nc):
+                    G[a, c] = M[ia + exps[lev, c, 0], ja + exps[lev, c, 1]]
                     G0[a, c] = G[a, c]
-                    G0[c, a] = G[a, c]
+                tr += G[a, a]
             if not (tr > 0.0) or not _cholesky_inplace(G, nc):
                 flag |= 2
                 continue
@@ -300,11 +308,20 @@ def _fit_kernel(verts, normals, frame_n, frame_e1, frame_e2, seed_ids, indptr, i
                 for k in range(a + 1, nc):
                     t -= G[k, a] * coef[k]
                 coef[a] = t / G[a, a]
+            # residual from the samples, not from z'z - 2c'b + c'Gc, which cancels badly
             ss = 0.0
             for k in range(cnt):
+                u = us[k]
+                v = vs[k]
+                pu[1] = u
+                pu[2] = u * u
+                pu[3] = pu[2] * u
+                pv[1] = v
+                pv[2] = v * v
+                pv[3] = pv[2] * v
                 f = 0.0
                 for a in range(nc):
-                    f += coef[a] * pu[k, exps[lev, a, 0]] * pv[k, exps[lev, a, 1]]
+                    f += coef[a] * pu[exps[lev, a, 0]] * pv[exps[lev, a, 1]]
                 e = zs[k] - f
                 ss += e * e
             err_out[i] = np.sqrt(ss / cnt) / r if r > 0.0 else np.nan
@@ -545,13 +562,13 @@ def fit_patches(verts, normals, nbhd, *, model="spline", seeds=None, max_samples
 
 
 def two_stage_curvature(verts, normals, indptr, indices, *, r1=5.0, r2=3.0, second="quadratic",
-                        tau=TAU, seeds=None, constant_term=False):
+                        tau=TAU, seeds=None, constant_term=False, block_size=16384):
     """The paper's two-stage patch method (Sec. 2.2.3, Fig. 7).
 
     Stage 1 fits the bicubic on the pseudo-geodesic neighbourhood of radius ``r1``. Where its
     fit error ``e_rms / r1`` exceeds ``tau``, the graph test fails or no fit was possible, stage
     2 refits on radius ``r2`` with ``second``. Where stage 2 fails the same tests, the
-    curvatures are NaN and ``flag`` has ``FLAG_NAN`` (plus ``FLAG_FIT_ERROR`` if ε > τ).
+    curvatures are NaN and ``flag`` has ``FLAG_NAN`` (plus ``FLAG_FIT_ERROR`` if eps > tau).
 
     Parameters
     ----------
@@ -560,7 +577,7 @@ def two_stage_curvature(verts, normals, indptr, indices, *, r1=5.0, r2=3.0, seco
     indptr, indices : 1-D int arrays
         Vertex adjacency in CSR form (``tasks.neighbourhood.mesh_adjacency``).
     r1, r2 : float
-        Stage radii in mm, ``r2 < r1`` is the paper's use but not required.
+        Stage radii in mm (the paper uses r2 < r1, but it is not required).
     second : {"quadratic", "spline"}
         Stage-2 model.
     tau : float
@@ -569,6 +586,9 @@ def two_stage_curvature(verts, normals, indptr, indices, *, r1=5.0, r2=3.0, seco
         Vertices to compute; default all.
     constant_term : bool
         Passed to the quadratic fits (see ``fit_patches``).
+    block_size : int
+        Seeds per block: neighbourhoods are built and fitted block by block, which bounds
+        memory (about 1.5 kB per seed at r1 = 5 mm) without changing any result.
 
     Returns
     -------
@@ -577,30 +597,38 @@ def two_stage_curvature(verts, normals, indptr, indices, *, r1=5.0, r2=3.0, seco
         ``fit_error`` (of the stage used), ``fit_error_stage1``, ``n_samples`` (of the stage
         used), ``flag`` (uint8, flags of the stage used plus ``FLAG_FIT_ERROR``), ``seeds``.
     """
-    from .neighbourhood import pseudo_geodesic_neighbourhood
-
     if second not in ("quadratic", "spline"):
         raise ValueError(f"second must be 'quadratic' or 'spline', got {second!r}")
     if not (tau > 0):
         raise ValueError(f"tau must be > 0, got {tau}")
     if not (r1 > 0 and r2 > 0):
         raise ValueError(f"radii must be > 0, got r1={r1}, r2={r2}")
+    if int(block_size) < 1:
+        raise ValueError(f"block_size must be >= 1, got {block_size}")
     verts = _as_points(verts, "verts")
-    if seeds is not None:
-        seeds = np.asarray(seeds, dtype=np.int64).ravel()
+    seeds = (np.arange(len(verts)) if seeds is None
+             else np.asarray(seeds, dtype=np.int64).ravel())
+    parts = [_two_stage_block(verts, normals, indptr, indices, seeds[k:k + int(block_size)],
+                              r1, r2, second, tau, constant_term)
+             for k in range(0, max(len(seeds), 1), int(block_size))]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def _two_stage_block(verts, normals, indptr, indices, seeds, r1, r2, second, tau, constant_term):
+    from .neighbourhood import pseudo_geodesic_neighbourhood
+
     nb1 = pseudo_geodesic_neighbourhood(verts, indptr, indices, r1, seeds=seeds)
-    s1 = fit_patches(verts, normals, nb1, model="spline", seeds=seeds, radius_mm=r1,
+    s1 = fit_patches(verts, normals, nb1, model="spline", radius_mm=r1,
                      constant_term=constant_term)
     out = {k: s1[k].copy() for k in ("k1", "k2", "H", "K", "fit_error", "n_samples", "flag")}
     out["fit_error_stage1"] = s1["fit_error"]
     out["seeds"] = s1["seeds"]
     redo = ~(s1["fit_error"] <= tau) | ((s1["flag"] & (FLAG_GRAPH | FLAG_NAN)) != 0)
-    stage = np.where(redo, 2, 1).astype(np.uint8)
+    out["stage"] = np.where(redo, 2, 1).astype(np.uint8)
     idx = np.flatnonzero(redo)
     if len(idx):
-        seeds2 = s1["seeds"][idx]
-        nb2 = pseudo_geodesic_neighbourhood(verts, indptr, indices, r2, seeds=seeds2)
-        s2 = fit_patches(verts, normals, nb2, model=second, seeds=seeds2, radius_mm=r2,
+        nb2 = pseudo_geodesic_neighbourhood(verts, indptr, indices, r2, seeds=s1["seeds"][idx])
+        s2 = fit_patches(verts, normals, nb2, model=second, radius_mm=r2,
                          constant_term=constant_term)
         for k in ("k1", "k2", "H", "K", "fit_error", "n_samples", "flag"):
             out[k][idx] = s2[k]
@@ -611,5 +639,4 @@ def two_stage_curvature(verts, normals, indptr, indices, *, r1=5.0, r2=3.0, seco
         f[idx[fail]] |= FLAG_NAN
         for k in ("k1", "k2", "H", "K"):
             out[k][idx[fail]] = np.nan
-    out["stage"] = stage
     return out
