@@ -245,3 +245,28 @@ def test_bad_input():
         find_candidates(verts, faces, H, k1, k2, nan_si="drop")
     with pytest.raises(ValueError, match="h_window_cm"):
         find_candidates(verts, faces, H, k1, k2, h_window_cm=(-8.0,))
+
+
+def test_hemisphere_on_plane_one_cluster_matched_to_its_polyp():
+    # marching-cubes mesh of a 4 mm hemispherical polyp on a flat wall, analytic curvature
+    from skimage.measure import marching_cubes
+
+    from ctc_cad.tasks.evaluation import match_candidates
+
+    sp = (1.0, 0.7, 0.7)
+    z, y, x = np.meshgrid(np.arange(20) * sp[0], np.arange(30) * sp[1], np.arange(30) * sp[2],
+                          indexing="ij")
+    c, R = np.array([6.0, 10.0, 10.0]), 4.0
+    f = np.minimum(z - c[0], np.sqrt((z - c[0]) ** 2 + (y - c[1]) ** 2 + (x - c[2]) ** 2) - R)
+    verts, faces, _, _ = marching_cubes(f, 0.0, spacing=sp)
+    r = np.linalg.norm(verts - c, axis=1)
+    on_cap = (np.abs(r - R) < 0.05) & (verts[:, 0] > c[0] + 0.05)
+    k = np.where(on_cap, -1 / R, 0.0)
+    t = find_candidates(verts, faces, k, k, k)
+    assert t["n_vertices"].tolist() == [int(on_cap.sum())]
+    assert t["mean_SI"][0] == 0.0 and t["mean_H"][0] == pytest.approx(-0.25)
+    centroid = np.array([t["z"][0], t["y"][0], t["x"][0]])
+    np.testing.assert_allclose(centroid, verts[on_cap].mean(0))
+    assert 0.3 * R < np.linalg.norm(centroid - c) < R  # between centre and apex
+    gt = [{"polyp_id": "p", "centre_mm": c, "diameter_mm": 2 * R}]
+    assert match_candidates(centroid[None], gt, margin_mm=0.0).tolist() == ["p"]

@@ -146,7 +146,7 @@ def test_write_report_without_metrics(tmp_path):
     assert "No cohort metrics" in page and "&lt;bad&gt;" in page and img_sources(page) == []
 
 
-@pytest.mark.filterwarnings("ignore::UserWarning")
+@pytest.mark.filterwarnings("ignore:The data type", "ignore:Consolidated metadata")
 def test_snapshots_from_results_folder(tmp_path):
     import xarray as xr
 
