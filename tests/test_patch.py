@@ -384,3 +384,73 @@ def test_two_stage_switches_exactly_where_error_exceeds_tau(sphere):
     assert not np.any(out["flag"][two][ok2] & FLAG_NAN)
     with pytest.raises(ValueError, match="second"):
         two_stage_curvature(noisy, normals, indptr, indices, second="paraboloid")
+
+
+# ------------------------------------------------------------------ paper Figs. 4 and 5 findings
+
+
+def _mesh_normals(verts, faces, reference):
+    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    n = np.zeros_like(verts)
+    for k in range(3):
+        np.add.at(n, faces[:, k], fn)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    return np.where(np.sum(n * reference, axis=1, keepdims=True) < 0, -n, n)
+
+
+def _sphere_error(res, R=10.0):
+    """Mean over vertices of the relative error of |k| (both principal curvatures)."""
+    return float(np.mean(np.abs(np.abs(np.stack([res["k1"], res["k2"]])) * R - 1)))
+
+
+@pytest.fixture(scope="module")
+def sphere_nbhd(sphere):
+    verts, faces, normals, indptr, indices = sphere
+    seeds = np.arange(0, len(verts), 3)
+    nb = pseudo_geodesic_neighbourhood(verts, indptr, indices, 5.0, seeds=seeds)
+    return nb, _mesh_normals(verts, faces, normals)
+
+
+def test_fig4_sample_size_findings(sphere, sphere_nbhd):
+    verts, _, normals, _, _ = sphere
+    nb, mesh_n = sphere_nbhd
+    err = {(model, m): _sphere_error(fit_patches(verts, mesh_n, nb, model=model, max_samples=m))
+           for model in MODELS for m in (16, 18, 30, 60)}
+    # the paraboloid performs worst (with estimated normals, ~2 degrees off here)
+    for m in (16, 30, 60):
+        assert err["paraboloid", m] > 2 * err["quadratic", m]
+    for m in (30, 60):
+        assert err["paraboloid", m] > 2 * err["spline", m]
+    # the spline is as accurate as the quadratic except at small samples
+    for m in (16, 18):
+        assert err["spline", m] > 3 * err["quadratic", m]
+    for m in (30, 60):
+        assert abs(err["spline", m] - err["quadratic", m]) < 0.01
+
+
+def test_fig5_normal_error_findings(sphere, sphere_nbhd):
+    verts, _, normals, _, _ = sphere
+    nb, _ = sphere_nbhd
+    rng = np.random.default_rng(0)
+    t = rng.normal(size=(len(nb), 3))
+    n0 = normals[nb.seeds]
+    t -= np.sum(t * n0, axis=1, keepdims=True) * n0
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    err = {}
+    for ang in (0, 10, 20, 30, 40, 50):
+        a = np.deg2rad(ang)
+        sn = np.cos(a) * n0 + np.sin(a) * t
+        for model in MODELS:
+            err[model, ang] = _sphere_error(fit_patches(verts, normals, nb, model=model,
+                                                        seed_normals=sn))
+    # the paraboloid performs worst: it has no linear terms to absorb the tilt
+    for ang in (10, 20, 30, 40, 50):
+        assert err["paraboloid", ang] > 3 * max(err["quadratic", ang], err["spline", ang])
+    # the quadratic's error grows past 20 degrees, and faster and faster
+    q = [err["quadratic", a] for a in (20, 30, 40, 50)]
+    assert np.all(np.diff(q) > 0) and np.all(np.diff(np.diff(q)) > 0) and q[-1] > 3 * q[0]
+    # NOT confirmed: the paper's spline stays accurate to 50 degrees; here its error grows too
+    # and is larger than the quadratic's at every tilt (docs/curvature.md, Figures 4 and 5)
+    for ang in (20, 30, 40, 50):
+        assert err["spline", ang] > err["quadratic", ang]
+    assert err["spline", 50] > 0.15
