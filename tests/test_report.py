@@ -170,8 +170,11 @@ def test_snapshots_from_results_folder(tmp_path):
              "mean_SI": 0.0, "polyp_id": "p1", "fp_source": ""}]
     rs.write_csv(ddir / rs.CANDIDATES, cols, rows)
     summary = {"methods": {"kernel": {}, "two-stage": {}}, "datasets": {"A": {"status": "complete"}}}
-    figs = render_candidates_from_results(tmp_path, summary, max_images=2)
+    figs = render_candidates_from_results(tmp_path, summary, max_images=2, method="two-stage")
     assert len(figs) == 2
     assert "polyp p1" in figs[0][0] and "two-stage" in figs[0][0] and "fold" in figs[1][0]
+    # any method: the largest true positive is the kernel's 50-vertex one
+    figs = render_candidates_from_results(tmp_path, summary, max_images=2)
+    assert "kernel" in figs[0][0] and "50 vertices" in figs[0][0] and "fold" in figs[1][0]
     for _, p in figs:
         assert p.parent == tmp_path / "snapshots" and png_size(p)[0] > 200

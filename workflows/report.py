@@ -344,8 +344,8 @@ def render_candidates_from_results(results_dir, summary, *, method=None, max_ima
     """Snapshots of a few candidates from a results folder (true positives first).
 
     Reads ``<dataset>/mesh.npz``, ``candidates.csv`` and ``curvature.zarr`` of the completed
-    datasets, picks up to ``max_images`` candidates of ``method`` (default: the last method of
-    the summary, usually the patch method) — the largest true positives, then the largest false
+    datasets, picks up to ``max_images`` candidates of ``method`` (default: of any method in the
+    summary) — the largest true positives (half the images), then the largest false
     positives — and renders each with :func:`render_candidate` into ``results_dir/snapshots``.
 
     Returns
@@ -355,9 +355,8 @@ def render_candidates_from_results(results_dir, summary, *, method=None, max_ima
     import xarray as xr
 
     results_dir = Path(results_dir)
-    methods = list(summary.get("methods", {}))
-    method = method or (methods[-1] if methods else None)
-    if method is None:
+    methods = [method] if method else list(summary.get("methods", {}))
+    if not methods:
         return []
     picks = []
     for dataset_id, entry in sorted(summary.get("datasets", {}).items()):
@@ -367,7 +366,7 @@ def render_candidates_from_results(results_dir, summary, *, method=None, max_ima
         if not csv_path.exists():
             continue
         for r in rs.read_csv(csv_path):
-            if r.get("method") == method:
+            if r.get("method") in methods:
                 picks.append((dataset_id, r))
     tps = sorted((p for p in picks if p[1].get("polyp_id")), key=lambda p: -int(p[1]["n_vertices"]))
     fps = sorted((p for p in picks if not p[1].get("polyp_id")), key=lambda p: -int(p[1]["n_vertices"]))
@@ -376,12 +375,13 @@ def render_candidates_from_results(results_dir, summary, *, method=None, max_ima
     figures = []
     cache = {}
     for dataset_id, r in chosen:
-        if dataset_id not in cache:
+        method = r["method"]
+        if (dataset_id, method) not in cache:
             mesh = rs.load_mesh(results_dir / dataset_id)
             with xr.open_zarr(results_dir / dataset_id / "curvature.zarr") as ds:
                 H = np.asarray(ds["H"].sel(estimator=method).values, dtype=np.float64)
-            cache[dataset_id] = (mesh, H)
-        mesh, H = cache[dataset_id]
+            cache[dataset_id, method] = (mesh, H)
+        mesh, H = cache[dataset_id, method]
         centre = np.array([float(r["z"]), float(r["y"]), float(r["x"])])
         normal = None
         if "normals" in mesh:
