@@ -61,10 +61,11 @@ MODEL_CODES = {"paraboloid": 1, "quadratic": 2, "spline": 3}
 # lambda_min / lambda_max threshold of the scaled normal matrix (METHODS.md c4, inferred)
 RCOND = 1e-10
 
-# Provisional two-stage threshold on eps = e_rms / r. On the 1 mm marching-cubes sphere
-# (R = 10 mm, r = 5 mm) the bicubic gives eps ~ 1e-3 and a fold wrapping over gives eps ~ 0.1,
-# so 0.01 separates them with margin. To be calibrated on the phantom cohort (folds vs polyps).
-TAU = 0.01
+# Provisional two-stage threshold on eps = e_rms / r, to be calibrated on the phantom cohort
+# (folds vs polyps, with CT noise). Noise-free marching-cubes phantoms at 0.7 mm voxels, bicubic
+# at r = 5 mm: sphere R = 10 mm eps <= 0.009, sphere R = 4 mm eps <= 0.02, thin fold crest
+# eps ~ 0.11 (median; its graph test fails too). 0.03 sits between polyps and folds.
+TAU = 0.03
 
 _MODELS = ("spline", "quadratic", "paraboloid")
 
