@@ -556,7 +556,9 @@ def _derivs_at(volume, points_idx, spacing, names, interpolation, batch, kw):
     pts = _check_points(points_idx, volume.shape)
     table = kernel_table(spacing, **kw)
     kz, ky, kx, pairs, derivs = _plan(table, names)
-    if volume.dtype.kind in "iu" and volume.dtype.itemsize <= 2:
+    if not volume.dtype.isnative:  # numba reads native byte order only
+        vol = np.ascontiguousarray(volume, dtype=np.float64)
+    elif volume.dtype.kind in "iu" and volume.dtype.itemsize <= 2:
         vol = np.ascontiguousarray(volume, dtype=np.int16) if volume.dtype == np.uint8 else \
             np.ascontiguousarray(volume)
     elif volume.dtype == np.float32:
