@@ -477,3 +477,23 @@ def test_is_temporary_name():
     assert is_temporary_name("/x/.v.zarr.old-" + "0" * 32)
     assert not is_temporary_name("v.zarr")
     assert not is_temporary_name(".v.zarr.tmp-xyz")
+
+
+def test_volume_writer_threaded_chunk_aligned_writes(tmp_path, volume):
+    from concurrent.futures import ThreadPoolExecutor
+
+    hu, labels = volume
+    with VolumeWriter(tmp_path / "t.zarr", hu.shape, spacing=SPACING, with_labels=True,
+                      chunks=(4, 18, 23)) as w:
+        with ThreadPoolExecutor(4) as pool:
+            list(pool.map(lambda z0: w.write(z0, hu[z0:z0 + 4], labels[z0:z0 + 4]), range(0, 37, 4)))
+    np.testing.assert_array_equal(open_volume(tmp_path / "t.zarr").values, hu)
+    np.testing.assert_array_equal(open_labels(tmp_path / "t.zarr").values, labels)
+
+
+def test_volume_writer_write_outside_block(tmp_path, volume):
+    hu, _ = volume
+    w = VolumeWriter(tmp_path / "t.zarr", hu.shape, spacing=SPACING)
+    with pytest.raises(ValueError, match="outside its 'with' block"):
+        w.write(0, hu)
+    assert os.listdir(tmp_path) == []
