@@ -22,11 +22,17 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from ctc_cad.storage import results as rs
-from ctc_cad.tasks.evaluation import FP_CATEGORIES, SIZE_CLASSES, operating_point
+from ctc_cad.tasks.evaluation import (
+    FP_CATEGORIES,
+    SIZE_CLASSES,
+    fp_at_matched_sensitivity,
+    operating_point,
+)
 
 __all__ = [
     "PAPER",
     "fig8_fp_vs_n",
+    "common_target",
     "sensitivity_table",
     "write_sensitivity_table",
     "timing_table",
@@ -137,6 +143,15 @@ def fig8_fp_vs_n(metrics_by_method, path, *, paper=True):
 # ---- tables -------------------------------------------------------------------------------
 
 
+def common_target(metrics_by_method):
+    """The highest sensitivity every method reaches at some N (0 if one finds nothing)."""
+    reach = []
+    for m in metrics_by_method.values():
+        m = _metrics(m)
+        reach.append(m["found"].max() / m["total"] if m["total"] and m["found"].size else 0.0)
+    return min(reach) if reach else 0.0
+
+
 def sensitivity_table(metrics_by_method, *, target_sensitivity=None, paper=True):
     """Per-polyp sensitivity by size class at each method's operating point, next to the paper's.
 
@@ -159,8 +174,7 @@ def sensitivity_table(metrics_by_method, *, target_sensitivity=None, paper=True)
     """
     ms = {k: _metrics(v) for k, v in metrics_by_method.items()}
     if target_sensitivity is None and ms:
-        reach = [m["found"].max() / m["total"] if m["total"] else 0.0 for m in ms.values()]
-        target_sensitivity = min(reach)
+        target_sensitivity = common_target(ms)
     rows = []
     for name, m in ms.items():
         op = operating_point(m, target_sensitivity=target_sensitivity)
@@ -487,6 +501,21 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4):
                      "all methods reach; a polyp counts once per patient, found in either position. "
                      "Paper rows: Huang, Summers &amp; Hara 2005 (29 patients, 58 datasets).</p>")
         parts.append(_html_table(rows, row_class=lambda r: "paper" if str(r["method"]).startswith("paper") else None))
+        target = common_target(methods)
+        parts.append(f"<p class='note'>Matched sensitivity: {100 * target:.1f} %.</p>")
+        base = "kernel" if "kernel" in methods else next(iter(methods))
+        for name in methods:
+            if name == base:
+                continue
+            c = fp_at_matched_sensitivity(_metrics(methods[base]), _metrics(methods[name]),
+                                          target_sensitivity=target)
+            if c["a"] and c["b"]:
+                parts.append(
+                    f"<p>{html.escape(name)} vs {html.escape(base)} at {100 * target:.1f} %: "
+                    f"{c['b']['fp_per_dataset']:.2f} (N = {c['b']['n']}) vs "
+                    f"{c['a']['fp_per_dataset']:.2f} (N = {c['a']['n']}) FP/dataset, reduction "
+                    f"{_fmt(100 * c['fp_reduction'], 1) or 'undefined'} % "
+                    "(paper: 18.6 vs 33.5, 44.5 %).</p>")
         parts.append("<h2>Against the threshold N</h2>")
         for name, m in methods.items():
             m = _metrics(m)
