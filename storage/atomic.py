@@ -88,7 +88,7 @@ def atomic_directory(path: str | os.PathLike, *, overwrite: bool = False) -> Ite
     if not parent.is_dir():
         raise FileNotFoundError(f"parent directory of {path} does not exist")
     if (path.exists() or path.is_symlink()) and not overwrite:
-        raise FileExistsError(f"{path} already exists (use overwrite to replace it)")
+        raise FileExistsError(f"{path} already exists (pass --overwrite / overwrite=True to replace it)")
 
     tmp = parent / f".{path.name}.tmp-{uuid.uuid4().hex}"
     tmp.mkdir()
@@ -106,7 +106,7 @@ def _commit(tmp: Path, path: Path, *, overwrite: bool) -> None:
         os.rename(tmp, path)
         return
     if not overwrite:
-        raise FileExistsError(f"{path} already exists (use overwrite to replace it)")
+        raise FileExistsError(f"{path} already exists (pass --overwrite / overwrite=True to replace it)")
     old = path.parent / f".{path.name}.old-{uuid.uuid4().hex}"
     os.rename(path, old)
     try:

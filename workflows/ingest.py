@@ -91,7 +91,7 @@ def ingest(input_path, store_path, *, spacing=None, dataset_id=None, patient_id=
         spacing = _check_vector("spacing", spacing, positive=True)
     fmt = detect_format(input_path)
     if (store_path.exists() or store_path.is_symlink()) and not overwrite:
-        raise FileExistsError(f"{store_path} already exists (use overwrite to replace it)")
+        raise FileExistsError(f"{store_path} already exists (pass --overwrite / overwrite=True to replace it)")
     if not store_path.parent.is_dir():
         raise FileNotFoundError(f"parent directory of {store_path} does not exist")
 
