@@ -130,7 +130,7 @@ def cleanse_halo(spacing=None, *, rim_mm=1.5):
     block cleansed with at least this halo equals the same block of the cleansed whole volume.
     """
     r = _rim_voxels(spacing, rim_mm)
-    return tuple(int(v) + 2 for v in r)  # rim dilation + the opening's radius 1 (+1 smoothing)
+    return tuple(int(v) + 2 for v in r)  # rim dilation after the opening (radius 1 + 1)
 
 
 def _rim_voxels(spacing, rim_mm):
@@ -157,8 +157,8 @@ def cleanse_tagged(hu, *, spacing=None, tagged_hu=200.0, air_hu=-700.0, tissue_h
        otherwise look like a tissue surface.
     4. Other zone voxels brighter than ``tissue_hu`` (the tissue/fluid interface under the
        fluid): two-material unmixing, ``air + (T - v) / (T - tissue) * (tissue - air)``
-       clipped to [air, tissue], with T the local tagged level (maximum of the 3x3x3-smoothed
-       tagged values within the rim). Soft tissue keeps its value, pure fluid becomes air and
+       clipped to [air, tissue], with T the local tagged level (brightest tagged voxel within
+       the rim). Soft tissue keeps its value, pure fluid becomes air and
        the tissue/fluid midpoint becomes the air/tissue midpoint, so the wall surface under the
        fluid stays where it was.
 
@@ -205,9 +205,10 @@ def cleanse_tagged(hu, *, spacing=None, tagged_hu=200.0, air_hu=-700.0, tissue_h
     foot = _ellipsoid(r)
     zone = ndimage.binary_dilation(tagged, structure=foot)
     near_air = ndimage.binary_dilation(out < air_hu, structure=foot)
-    # local tagged level: smoothed first, so the maximum does not ride on noise
-    smooth = ndimage.uniform_filter(out, size=3, mode="nearest")
-    t_level = ndimage.maximum_filter(np.where(tagged, smooth, -np.inf).astype(np.float32),
+    # local tagged level: the brightest tagged voxel within the rim. It reads low in thin or
+    # small pools (the edge blur reaches their middle) and high with noise; either way the
+    # wall under the fluid moves by about 0.75 mm x the relative error of (T - tissue)
+    t_level = ndimage.maximum_filter(np.where(tagged, out, -np.inf).astype(np.float32),
                                      footprint=foot, mode="nearest")
     t_level = np.maximum(t_level, tagged_hu)
     unmix = zone & ~near_air & (out > tissue_hu)
