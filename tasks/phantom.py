@@ -1,0 +1,1275 @@
+"""Seeded synthetic CT colonography (CTC) cohort: anatomy, lesions, acquisition, rendering.
+
+A patient is a tortuous insufflated colon (a tube around a smooth 3-D centreline, lumen radius
+varying along it) inside an elliptic body with subcutaneous fat, muscle, pericolic fat and
+textured soft tissue, with haustral folds, polyps of the seed paper's size classes and shapes,
+diverticula and (at paper scale) lung bases, a vertebral column and a rectal tube. Each patient
+is scanned supine and prone: the prone dataset is the same colon turned ~180 degrees about the
+body's long axis, shifted, tilted and smoothly deformed by a few mm; in each dataset fluid pools
+lie on the dependent side (+y, towards the table) with flat air-fluid levels, and stool balls
+lie on the dependent wall, so stool moves between positions while polyps do not.
+
+The lumen is a signed-distance-like field: distance to the centreline polyline (a KD-tree over
+0.5 mm samples gives distance, arclength and angle in a rotation-minimising frame) minus the
+local radius, with folds, polyps, stool and diverticula combined as min/max of their own
+distance fields. Partial volume is analytic (each field's occupancy ramps linearly over one
+voxel), then a Gaussian point-spread function is applied with ``scipy.ndimage.gaussian_filter``
+(sigma in voxels per axis) and correlated Gaussian noise whose standard deviation grows from air
+to tissue. Rendering is per z-slab and exact: a slab equals the same slices of the whole volume.
+
+Frames: the *anatomy frame* is the supine dataset's physical frame (mm, (z, y, x), y towards the
+patient's back, z towards the head). Each dataset's physical frame is ``origin + index *
+spacing``; :func:`to_dataset_frame` / :func:`to_anatomy_frame` map between them.
+
+Typical use (one dataset rendered alone)::
+
+    plan = cohort_plan(29, seed=0)
+    pat = patient_spec(plan[2], scale="paper")
+    ds = dataset_spec(pat, "prone")
+    hu, labels = render_block(ds, 0, 32)        # slices 0..31
+    truth = ground_truth(ds)
+
+References
+----------
+Huang A, Summers RM, Hara AK. Surface curvature estimation for automatic colonic polyp
+detection. Proc. SPIE 5746, Medical Imaging 2005. The published facts behind the numbers here
+(HU, noise, PSF, sizes, shape mix) are collected in ``docs/phantom.md``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import ndimage
+from scipy.interpolate import CubicSpline
+from scipy.spatial import cKDTree
+
+__all__ = [
+    "LABELS",
+    "SIZE_CLASSES",
+    "PAPER_COUNTS",
+    "cohort_plan",
+    "patient_spec",
+    "dataset_spec",
+    "render_block",
+    "render_slabs",
+    "render",
+    "ground_truth",
+    "to_dataset_frame",
+    "to_anatomy_frame",
+    "halo_slices",
+]
+
+LABELS = {
+    "outside": 0, "body": 1, "fat": 2, "wall": 3, "fold": 4, "polyp": 5, "stool": 6,
+    "fluid": 7, "tagged_fluid": 8, "lumen": 9, "other_air": 10,
+}
+# diameter ranges (mm) drawn per class; the evaluation's class edges are 6, 10, 20 mm
+SIZE_CLASSES = {"small": (3.0, 5.5), "medium": (6.0, 9.5), "large": (10.0, 19.5), "mass": (20.0, 32.0)}
+PAPER_COUNTS = {"small": 5, "medium": 12, "large": 15, "mass": 21}  # seed paper, 29 patients
+_PAPER_PATIENTS = 29
+_SCALES = ("test", "paper")
+_POSITIONS = ("supine", "prone")
+_DS = 0.5  # centreline sample step, mm
+_AIR_HU = -1000.0
+
+_L = LABELS
+
+
+# ---------------------------------------------------------------------------------------------
+# small geometry helpers
+
+def _rng(seed, *key):
+    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=tuple(int(k) for k in key)))
+
+
+def _ramp(sdf, width):
+    """Occupancy of the region sdf < 0 over a voxel of size ``width`` (linear partial volume)."""
+    return np.clip(0.5 - sdf / width, 0.0, 1.0)
+
+
+def _lerp(a, b, t):
+    return a + (b - a) * t
+
+
+def _unit(v):
+    v = np.asarray(v, dtype=np.float64)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _perp_basis(n):
+    """Two unit vectors completing ``n`` to an orthonormal frame."""
+    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    t1 = _unit(np.cross(n, a))
+    return t1, np.cross(n, t1)
+
+
+def _rotation(angle_z, tilt_y, tilt_x):
+    """Rotation matrix in (z, y, x) components: about the long axis z, then two small tilts."""
+    c, s = math.cos(angle_z), math.sin(angle_z)
+    rz = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    c, s = math.cos(tilt_y), math.sin(tilt_y)
+    ry = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])  # mixes z and x
+    c, s = math.cos(tilt_x), math.sin(tilt_x)
+    rx = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])  # mixes z and y
+    return rz @ ry @ rx
+
+
+def _ellipsoid_sdf(u, v, w, a, b, c):
+    """Distance-like field of an axis-aligned ellipsoid (exact on the surface, ~Lipschitz 1)."""
+    k0 = np.sqrt((u / a) ** 2 + (v / b) ** 2 + (w / c) ** 2)
+    k1 = np.sqrt((u / a**2) ** 2 + (v / b**2) ** 2 + (w / c**2) ** 2)
+    return k0 * (k0 - 1.0) / np.maximum(k1, 1e-12)
+
+
+def _capsule_sdf(pz, py, px, a, b, radius):
+    """Distance to the segment a-b minus ``radius``; p components are arrays."""
+    ab = b - a
+    l2 = float(ab @ ab)
+    t = ((pz - a[0]) * ab[0] + (py - a[1]) * ab[1] + (px - a[2]) * ab[2]) / l2
+    t = np.clip(t, 0.0, 1.0)
+    dz = pz - (a[0] + t * ab[0])
+    dy = py - (a[1] + t * ab[1])
+    dx = px - (a[2] + t * ab[2])
+    return np.sqrt(dz * dz + dy * dy + dx * dx) - radius
+
+
+# ---------------------------------------------------------------------------------------------
+# cohort plan
+
+def _check_scale(scale):
+    if scale not in _SCALES:
+        raise ValueError(f"scale must be one of {', '.join(_SCALES)}; got {scale!r}")
+
+
+def _class_counts(n_patients):
+    if n_patients == _PAPER_PATIENTS:
+        return dict(PAPER_COUNTS)
+    f = n_patients / _PAPER_PATIENTS
+    counts = {k: int(round(v * f)) for k, v in PAPER_COUNTS.items()}
+    if n_patients >= 4:
+        counts = {k: max(1, v) for k, v in counts.items()}
+    return counts
+
+
+def cohort_plan(n_patients=29, *, seed=0):
+    """Which polyps (size class, diameter, shape) each patient of a cohort has.
+
+    For the default 29 patients the plan holds exactly the seed paper's 5 small (1-5 mm),
+    12 medium (6-9 mm), 15 large (10-19 mm) and 21 mass (>= 20 mm) polyps; other cohort sizes
+    scale these counts proportionally (at least one per class when ``n_patients >= 4``).
+    Shapes follow the clinical mix (sessile ~50 %, pedunculated ~44 %, flat ~6 %; masses mostly
+    sessile). Polyps are spread unevenly (some patients have none, at most 5 each).
+
+    Parameters
+    ----------
+    n_patients : int
+        Number of patients, >= 1.
+    seed : int, keyword-only
+        Cohort seed; every patient's and dataset's random stream derives from it.
+
+    Returns
+    -------
+    plan : list of dict
+        One entry per patient: ``patient_id`` ("P001"...), ``index`` (1-based), ``seed``,
+        ``polyps`` (list of dicts ``polyp_id`` ("P001-01"), ``size_class``, ``diameter_mm``,
+        ``shape`` in {"sessile", "pedunculated", "flat"}).
+
+    Examples
+    --------
+    >>> plan = cohort_plan(29, seed=0)
+    >>> sum(len(p["polyps"]) for p in plan)
+    53
+    """
+    if isinstance(n_patients, bool) or not isinstance(n_patients, (int, np.integer)) or n_patients < 1:
+        raise ValueError(f"n_patients must be a positive integer, got {n_patients!r}")
+    n_patients = int(n_patients)
+    rng = _rng(seed, 0)
+    counts = _class_counts(n_patients)
+    classes = [c for c in ("small", "medium", "large", "mass") for _ in range(counts[c])]
+    n = len(classes)
+    # shapes: masses mostly sessile; flat lesions among the non-masses
+    shapes = ["sessile"] * n
+    idx_mass = [i for i, c in enumerate(classes) if c == "mass"]
+    idx_other = [i for i, c in enumerate(classes) if c != "mass"]
+    n_flat = min(len(idx_other), int(round(0.06 * n)))
+    n_ped = int(round(0.44 * n))
+    n_ped_mass = min(len(idx_mass), int(round(0.15 * len(idx_mass))))
+    n_ped_other = min(len(idx_other) - n_flat, n_ped - n_ped_mass)
+    other = list(rng.permutation(idx_other))
+    for i in other[:n_flat]:
+        shapes[i] = "flat"
+    for i in other[n_flat:n_flat + n_ped_other]:
+        shapes[i] = "pedunculated"
+    for i in list(rng.permutation(idx_mass))[:n_ped_mass]:
+        shapes[i] = "pedunculated"
+    diam = [float(rng.uniform(*SIZE_CLASSES[c])) for c in classes]
+    for i, s in enumerate(shapes):
+        if s == "flat":  # flat lesions are rarely large
+            diam[i] = min(diam[i], 15.0)
+    # overdispersed allocation: some patients none, a few several
+    cap = 5
+    if n > cap * n_patients:
+        raise ValueError(f"{n} polyps do not fit {n_patients} patients at {cap} each")
+    w = rng.gamma(1.2, size=n_patients)
+    owner = np.empty(n, dtype=np.int64)
+    load = np.zeros(n_patients, dtype=np.int64)
+    for j in rng.permutation(n):
+        p = w * (load < cap)
+        k = int(rng.choice(n_patients, p=p / p.sum()))
+        owner[j] = k
+        load[k] += 1
+    if n_patients >= 3 and (load > 0).all():
+        # keep at least one polyp-free patient: move the lightest patient's polyps away
+        k = int(np.argmin(load))
+        for j in np.flatnonzero(owner == k):
+            p = (w * (load < cap)).copy()
+            p[k] = 0
+            t = int(rng.choice(n_patients, p=p / p.sum()))
+            owner[j] = t
+            load[t] += 1
+        load[k] = 0
+    plan = []
+    for k in range(n_patients):
+        pid = f"P{k + 1:03d}"
+        mine = sorted(np.flatnonzero(owner == k), key=lambda j: -diam[j])
+        polyps = [{"polyp_id": f"{pid}-{m + 1:02d}", "size_class": classes[j],
+                   "diameter_mm": round(diam[j], 2), "shape": shapes[j]} for m, j in enumerate(mine)]
+        plan.append({"patient_id": pid, "index": k + 1, "seed": int(seed), "polyps": polyps})
+    return plan
+
+
+# ---------------------------------------------------------------------------------------------
+# patient anatomy
+
+# Colon course in body-normalised coordinates (x / a_x, y / a_y, z / 430 mm) with base radii (mm):
+# rectum, sigmoid loop, descending, splenic flexure, transverse (sagging), hepatic flexure,
+# ascending, caecum. +x is the patient's left, +y posterior, +z cranial.
+_PAPER_COURSE = np.array([
+    # x,    y,     z,    r
+    [0.00, 0.50, 0.06, 21],
+    [0.02, 0.42, 0.17, 22],
+    [0.10, 0.10, 0.25, 16],
+    [-0.12, -0.15, 0.30, 15],
+    [0.05, -0.35, 0.34, 15],
+    [0.30, -0.15, 0.30, 15],
+    [0.52, 0.05, 0.36, 16],
+    [0.60, 0.22, 0.50, 18],
+    [0.60, 0.22, 0.66, 18],
+    [0.55, 0.05, 0.82, 20],
+    [0.38, -0.35, 0.78, 22],
+    [0.12, -0.45, 0.62, 24],
+    [-0.18, -0.42, 0.64, 24],
+    [-0.45, -0.25, 0.78, 24],
+    [-0.58, 0.05, 0.74, 25],
+    [-0.62, 0.18, 0.58, 26],
+    [-0.60, 0.12, 0.42, 27],
+    [-0.50, -0.05, 0.30, 29],
+])
+# test scale: a short inverted-U segment (z in mm)
+_TEST_COURSE = np.array([
+    [-0.45, 0.20, 20, 15],
+    [-0.50, 0.00, 42, 15],
+    [-0.32, -0.20, 60, 16],
+    [0.00, -0.28, 67, 16],
+    [0.34, -0.12, 60, 15],
+    [0.46, 0.12, 42, 15],
+    [0.32, 0.25, 20, 14],
+])
+
+
+def _resample_curve(ctrl):
+    """Arclength-uniform samples (step _DS) of a C2 spline through control points."""
+    chord = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(ctrl, axis=0), axis=1))]
+    spl = CubicSpline(chord, ctrl, bc_type="natural")
+    t = np.linspace(0.0, chord[-1], int(chord[-1] / 0.1) + 2)
+    pts = spl(t)
+    arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
+    s = np.arange(0.0, arc[-1], _DS)
+    c = np.stack([np.interp(s, arc, pts[:, i]) for i in range(3)], axis=1)
+    t_at_s = np.interp(s, arc, t)
+    return s, c, t_at_s, chord
+
+
+def _frames(c):
+    """Unit tangents and a rotation-minimising (parallel-transport) normal frame."""
+    tan = _unit(np.gradient(c, axis=0))
+    n1 = np.empty_like(tan)
+    n1[0] = _perp_basis(tan[0])[0]
+    for i in range(1, len(tan)):
+        v = n1[i - 1] - (n1[i - 1] @ tan[i]) * tan[i]
+        n1[i] = v / np.linalg.norm(v)
+    n2 = np.cross(tan, n1)
+    return tan, n1, n2
+
+
+def _limit_radius_by_clearance(s, c, r, gap):
+    """Shrink radii where non-adjacent parts of the colon come close (no touching loops)."""
+    step = max(1, int(4.0 / _DS))
+    sub = np.arange(0, len(s), step)
+    cs, rs, ss = c[sub], r[sub], s[sub]
+    dist = np.linalg.norm(cs[:, None] - cs[None], axis=2)
+    far = np.abs(ss[:, None] - ss[None]) > 2.0 * (rs[:, None] + rs[None] + gap)
+    dist = np.where(far, dist, np.inf)
+    limit = (dist.min(axis=1) - gap) / 2.0
+    lim_full = np.interp(s, ss, np.minimum(limit, 1e9))
+    lim_full = ndimage.minimum_filter1d(lim_full, int(30 / _DS) | 1)
+    return np.minimum(r, lim_full), float(limit.min())
+
+
+def _fold_height(fold_h, phi, phi0, arc):
+    x = np.mod(phi - phi0, 2 * np.pi) / arc
+    inside = (x > 0) & (x < 1)
+    return np.where(inside, fold_h * np.sqrt(np.clip(np.sin(np.pi * np.clip(x, 0, 1)), 0, 1)), 0.0)
+
+
+def patient_spec(patient, *, scale="test"):
+    """A patient's anatomy: colon centreline and radius, folds, polyps, diverticula, body.
+
+    Parameters
+    ----------
+    patient : dict
+        One entry of :func:`cohort_plan` (``patient_id``, ``index``, ``seed``, ``polyps``).
+    scale : {"test", "paper"}, keyword-only
+        "paper": a whole colon (~1.2-1.6 m) in a real abdomen (512 x 512 x 300-450 voxels);
+        "test": a short (~0.2 m) segment in a small volume that renders in a fraction of a second.
+
+    Returns
+    -------
+    spec : dict
+        Anatomy in the anatomy frame (mm, (z, y, x)); pass it to :func:`dataset_spec`.
+    """
+    _check_scale(scale)
+    if not isinstance(patient, dict) or not {"patient_id", "index", "seed", "polyps"} <= set(patient):
+        raise ValueError("patient must be an entry of cohort_plan() (patient_id, index, seed, polyps)")
+    seed, index = int(patient["seed"]), int(patient["index"])
+    rng = _rng(seed, 1, index)
+    paper = scale == "paper"
+
+    # body: elliptic cross-section varying slowly along z
+    if paper:
+        ax = float(rng.uniform(140.0, 168.0))
+        ay = ax * float(rng.uniform(0.68, 0.80))
+        subq = float(rng.uniform(10.0, 25.0))
+        muscle = float(rng.uniform(6.0, 10.0))
+    else:
+        ax = float(rng.uniform(54.0, 62.0))
+        ay = ax * float(rng.uniform(0.78, 0.86))
+        subq = float(rng.uniform(4.0, 7.0))
+        muscle = float(rng.uniform(2.5, 4.0))
+    body = {"ax": ax, "ay": ay, "subq_mm": subq, "muscle_mm": muscle,
+            "wobble": float(rng.uniform(0.02, 0.05)), "wobble_len": float(rng.uniform(150, 300)),
+            "wobble_phase": float(rng.uniform(0, 2 * np.pi))}
+
+    # colon centreline with clearance between loops; retry the perturbation if it fails
+    course = _PAPER_COURSE if paper else _TEST_COURSE
+    flip = 1.0 if (paper or rng.random() < 0.5) else -1.0
+    wall_gap = 10.0 if paper else 7.0
+    r_lo, r_hi = (12.0, 30.0) if paper else (12.0, 19.0)
+    best = None
+    for attempt in range(25):
+        jitter = rng.normal(0.0, 1.0, size=(len(course), 3))
+        xs = flip * course[:, 0] * ax + jitter[:, 0] * (7.0 if paper else 2.5)
+        ys = course[:, 1] * ay + jitter[:, 1] * (6.0 if paper else 2.0)
+        zs = (course[:, 2] * 430.0 + 20.0 if paper else course[:, 2]) + jitter[:, 2] * (8.0 if paper else 2.0)
+        ctrl = np.stack([zs, ys, xs], axis=1)
+        s, c, t_at_s, chord = _resample_curve(ctrl)
+        r_ctrl = course[:, 3] * float(rng.uniform(0.9, 1.1)) + rng.normal(0, 1.5, len(course))
+        r = np.interp(t_at_s, chord, r_ctrl)
+        # slow random variation of the calibre
+        for _ in range(3):
+            lam = float(rng.uniform(60, 200))
+            r = r + float(rng.uniform(0.8, 2.0)) * np.sin(2 * np.pi * s / lam + rng.uniform(0, 2 * np.pi))
+        r = ndimage.gaussian_filter1d(np.clip(r, r_lo, r_hi), 10.0 / _DS, mode="nearest")
+        r, clearance = _limit_radius_by_clearance(s, c, r, wall_gap)
+        # keep the colon inside the body, clear of the abdominal wall
+        ell = np.sqrt((c[:, 2] / ax) ** 2 + (c[:, 1] / ay) ** 2)
+        room = (1.0 - ell) * min(ax, ay) - subq - muscle - 4.0
+        r = np.minimum(r, room)
+        ok = r.min() >= r_lo - 0.5
+        if best is None or r.min() > best[3].min():
+            best = (s, c, t_at_s, r)
+        if ok:
+            break
+    s, c, t_at_s, r = best
+    r = np.maximum(r, 8.0)
+    tan, n1, n2 = _frames(c)
+    length = float(s[-1])
+    wall_mm = float(rng.uniform(1.5, 2.5))
+    fat_band = float(rng.uniform(4.0, 9.0) if paper else rng.uniform(2.0, 4.0))
+
+    # haustral folds: thin ridges every 20-40 mm over part of the circumference
+    folds = []
+    pos = float(rng.uniform(12.0, 30.0))
+    k = 0
+    while pos < length - 12.0:
+        i = int(round(pos / _DS))
+        tall = rng.random() < 0.25
+        h = float(rng.uniform(8.0, 12.0) if tall else rng.uniform(3.0, 8.0))
+        h = min(h, 0.45 * float(r[i]))
+        t = float(rng.uniform(1.5, 2.5) if tall else rng.uniform(2.0, 4.0))
+        k += 1
+        folds.append({"fold_id": f"F{k:02d}", "s_mm": pos, "phi0": float(rng.uniform(0, 2 * np.pi)),
+                      "arc": float(np.deg2rad(rng.uniform(120.0, 270.0))), "height_mm": h,
+                      "thickness_mm": t})
+        pos += float(rng.uniform(20.0, 40.0))
+    fold_s = np.array([f["s_mm"] for f in folds])
+
+    def radial(i, phi):
+        return math.cos(phi) * n1[i] + math.sin(phi) * n2[i]
+
+    # polyps
+    polyps = []
+    margin = 25.0 if paper else 14.0
+    for plan_p in patient["polyps"]:
+        D, shape = float(plan_p["diameter_mm"]), plan_p["shape"]
+        placed = None
+        for attempt in range(400):
+            relax = 1.0 + attempt / 100.0  # let a crowded colon take the polyp after all
+            on_fold = bool(folds) and D <= 15.0 and rng.random() < 0.25
+            if on_fold:
+                j = int(rng.integers(len(folds)))
+                f = folds[j]
+                phi = f["phi0"] + f["arc"] * float(rng.uniform(0.35, 0.65))
+                s_p = f["s_mm"]
+                i = int(round(s_p / _DS))
+                base_depth = float(_fold_height(f["height_mm"], phi, f["phi0"], f["arc"]))
+            else:
+                s_p = float(rng.uniform(margin, length - margin))
+                i = int(round(s_p / _DS))
+                phi = float(rng.uniform(0, 2 * np.pi))
+                base_depth = 0.0
+                if folds and D < 15.0:  # big lesions may swallow a fold
+                    jn = int(np.argmin(np.abs(fold_s - s_p)))
+                    if abs(fold_s[jn] - s_p) < folds[jn]["thickness_mm"] / 2 + D / 2 + 1.5:
+                        continue
+            if s_p < margin * 0.6 or s_p > length - margin * 0.6:
+                continue
+            room = float(r[i]) - base_depth
+            if shape == "flat":
+                h = float(rng.uniform(1.0, 2.5))
+                stalk = 0.0
+            elif shape == "sessile":
+                ratio = float(np.clip(rng.normal(0.42, 0.12), 0.3, 0.8))
+                if plan_p["size_class"] == "mass":
+                    ratio = float(rng.uniform(0.3, 0.45))
+                h = ratio * D
+                stalk = 0.0
+            else:
+                stalk = float(rng.uniform(3.0, 10.0))
+                h = stalk + 0.9 * D
+            limit = 0.6 * room * relax
+            if h > limit:
+                if shape == "pedunculated" and limit - 0.9 * D >= 1.5:
+                    stalk = limit - 0.9 * D
+                    h = stalk + 0.9 * D
+                elif shape == "sessile" and limit / D >= 0.25:
+                    h = limit
+                else:
+                    continue
+            u = radial(i, phi)
+            base = c[i] + u * (float(r[i]) - base_depth)
+            clash = any(np.linalg.norm(base - np.array(q["base"])) < (D + q["diameter_mm"]) / 2 + 4.0
+                        for q in polyps)
+            if clash:
+                continue
+            placed = dict(s=s_p, phi=phi, base=base, normal=-u, h=h, stalk=stalk, on_fold=on_fold)
+            break
+        if placed is None:
+            raise ValueError(f"cannot place polyp {plan_p['polyp_id']} of {D:.1f} mm in this colon")
+        n = placed["normal"]
+        t1, t2 = _perp_basis(n)
+        h, stalk = placed["h"], placed["stalk"]
+        if shape == "pedunculated":
+            centre = placed["base"] + n * (stalk + 0.45 * D)
+            apex = placed["base"] + n * h
+        else:
+            centre = placed["base"] + n * (h / 2.0)
+            apex = placed["base"] + n * h
+        polyps.append({
+            **plan_p, "s_mm": placed["s"], "phi": placed["phi"], "on_fold": placed["on_fold"],
+            "base": placed["base"].tolist(), "normal": n.tolist(), "t1": t1.tolist(), "t2": t2.tolist(),
+            "height_mm": float(h), "stalk_mm": float(stalk),
+            "stalk_radius_mm": float(np.clip(0.22 * D, 1.2, 3.5)),
+            "centre": centre.tolist(), "apex": apex.tolist(),
+            "hu": float(np.clip(rng.normal(53.0, 24.0), 5.0, 110.0)),
+            "bound_mm": float(h + D / 2 + 3.0),
+        })
+
+    # diverticula: small air pockets through the wall, mostly in the sigmoid
+    diverticula = []
+    n_div = int(rng.integers(3, 11)) if paper else int(rng.integers(0, 3))
+    for k in range(n_div):
+        for _ in range(50):
+            s_d = float(rng.uniform(0.15, 0.4) * length) if paper else float(rng.uniform(margin, length - margin))
+            i = int(round(s_d / _DS))
+            phi = float(rng.uniform(0, 2 * np.pi))
+            rd = float(rng.uniform(1.5, 4.0))
+            u = radial(i, phi)
+            centre = c[i] + u * (float(r[i]) + 0.5 * rd)
+            if all(np.linalg.norm(centre - np.array(p["base"])) > rd + p["diameter_mm"] / 2 + 4 for p in polyps):
+                diverticula.append({"centre": centre.tolist(), "radius_mm": rd, "s_mm": s_d})
+                break
+
+    # other air the lumen segmentation must not take: small-bowel gas, lung bases (paper)
+    tree = cKDTree(c)
+    other_air = []
+    n_sb = int(rng.integers(0, 3))
+    for _ in range(n_sb):
+        for _ in range(100):
+            rad = np.array([rng.uniform(5, 10), rng.uniform(5, 12), rng.uniform(5, 12)]) * (1.6 if paper else 1.0)
+            zc = float(rng.uniform(c[:, 0].min(), c[:, 0].max()))
+            yc = float(rng.uniform(-0.6, 0.4) * ay)
+            xc = float(rng.uniform(-0.6, 0.6) * ax)
+            p = np.array([zc, yc, xc])
+            dist, j = tree.query(p)
+            ell = math.hypot(xc / ax, yc / ay)
+            if dist - r[j] - wall_mm - rad.max() > 6.0 and (1 - ell) * min(ax, ay) > subq + muscle + rad.max() + 3:
+                other_air.append({"kind": "small_bowel", "centre": p.tolist(), "radii_mm": rad.tolist()})
+                break
+    top = float((c[:, 0] + r).max())
+    if paper:
+        for side in (-1.0, 1.0):
+            rad = np.array([110.0, 0.55 * ay, 0.33 * ax])
+            near = np.abs(c[:, 2] - side * 0.5 * ax) < 0.45 * ax
+            floor = float((c[near, 0] + r[near]).max()) + 15.0 if near.any() else top
+            centre = np.array([floor + rad[0], 0.15 * ay, side * 0.5 * ax])
+            other_air.append({"kind": "lung", "centre": centre.tolist(), "radii_mm": rad.tolist()})
+
+    # rectal tube at the rectal end (paper scale)
+    tube = None
+    if paper:
+        tip = c[int(25 / _DS)]
+        out = c[0] - tan[0] * 120.0
+        tube = {"tip": tip.tolist(), "out": out.tolist(), "r_out_mm": 3.5, "r_in_mm": 2.0,
+                "bulb_mm": 6.0, "hu": float(rng.uniform(80, 200))}
+
+    tissue = {"soft_hu": float(rng.uniform(35, 55)), "fat_hu": float(rng.uniform(-115, -85)),
+              "wall_hu": float(rng.uniform(30, 50)), "muscle_hu": float(rng.uniform(45, 60)),
+              "lung_hu": float(rng.uniform(-880, -820)), "fat_fraction": float(rng.uniform(0.3, 0.5)),
+              "waves": [([float(v) for v in _unit(rng.normal(size=3)) * 2 * np.pi / rng.uniform(25, 70)],
+                         float(rng.uniform(0, 2 * np.pi))) for _ in range(6)]}
+    return {
+        "patient_id": patient["patient_id"], "index": index, "seed": seed, "scale": scale,
+        "body": body, "tissue": tissue,
+        "centreline": {"s": s, "c": c, "tan": tan, "n1": n1, "n2": n2, "r": r},
+        "length_mm": length, "wall_mm": wall_mm, "fat_band_mm": fat_band,
+        "z_range_mm": [float((c[:, 0] - r).min()), top],
+        "folds": folds, "polyps": polyps, "diverticula": diverticula, "other_air": other_air,
+        "rectal_tube": tube,
+        "spine": ({"y": 0.62 * ay, "ry": 16.0, "rx": 20.0} if paper else None),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# datasets: acquisition, position, fluid, stool
+
+def to_dataset_frame(spec, q):
+    """Anatomy-frame points (N, 3) mm -> the dataset's physical frame (N, 3) mm."""
+    q = np.atleast_2d(np.asarray(q, dtype=np.float64))
+    t = spec["transform"]
+    R, piv, piv_ds = np.asarray(t["R"]), np.asarray(t["pivot"]), np.asarray(t["pivot_ds"])
+    p0 = (q - piv) @ R.T + piv_ds
+    p = p0.copy()
+    for _ in range(30 if t["deform"] else 0):  # p = p0 + D(p): a contraction, the displacement is smooth and small
+        p = p0 + _displacement(t["deform"], p[:, 0], p[:, 1], p[:, 2]).T
+    return p
+
+
+def to_anatomy_frame(spec, p):
+    """Dataset-frame points (N, 3) mm -> anatomy frame (N, 3) mm."""
+    p = np.atleast_2d(np.asarray(p, dtype=np.float64))
+    z, y, x = _anatomy_coords(spec, p[:, 0], p[:, 1], p[:, 2])
+    return np.stack([z, y, x], axis=1)
+
+
+def _displacement(deform, pz, py, px):
+    out = []
+    for comp in deform:
+        v = 0.0
+        for amp, w, ph in comp:
+            v = v + amp * np.sin(w[0] * pz + w[1] * py + w[2] * px + ph)
+        out.append(v + 0.0 * pz)
+    return np.stack(out)
+
+
+def _anatomy_coords(spec, pz, py, px):
+    t = spec["transform"]
+    if t["deform"]:
+        d = _displacement(t["deform"], pz, py, px)
+        pz, py, px = pz - d[0], py - d[1], px - d[2]
+    R = [[float(v) for v in row] for row in t["R"]]  # python floats keep float32 grids float32
+    a = [float(v) for v in t["pivot_ds"]]
+    b = [float(v) for v in t["pivot"]]
+    vz, vy, vx = pz - a[0], py - a[1], px - a[2]
+    # q = R^T v + pivot, written out per element (no BLAS: slab-independent rounding)
+    qz = R[0][0] * vz + R[1][0] * vy + R[2][0] * vx + b[0]
+    qy = R[0][1] * vz + R[1][1] * vy + R[2][1] * vx + b[1]
+    qx = R[0][2] * vz + R[1][2] * vy + R[2][2] * vx + b[2]
+    return qz, qy, qx
+
+
+def _acquisition(pat, rng):
+    b = pat["body"]
+    if pat["scale"] == "paper":
+        lo = max(0.6, (2 * b["ax"] + 40.0) / 512.0)
+        dyx = float(np.round(rng.uniform(lo, max(lo, 0.9)), 3))
+        dz = float(np.round(rng.uniform(1.0, 1.5), 2))
+        ny = nx = 512
+        zlen = max(float(rng.uniform(440.0, 490.0)), pat["z_range_mm"][1] + 30.0)
+        nz = int(np.clip(round(zlen / dz), 300, 450))
+    else:
+        dyx = float(np.round(rng.uniform(1.0, 1.3), 3))
+        nx = int(np.clip(math.ceil((2 * b["ax"] + 24.0) / dyx), 96, 128))
+        dyx = max(dyx, (2 * b["ax"] + 16.0) / nx)
+        ny = nx
+        dz = float(np.round(rng.uniform(1.0, 1.5), 2))
+        zlen = max(float(rng.uniform(84.0, 95.0)), pat["z_range_mm"][1] + 10.0)
+        nz = int(np.clip(math.ceil(zlen / dz), 64, 96))
+    return {
+        "shape": [nz, ny, nx], "spacing": [dz, dyx, dyx],
+        "psf_mm": float(np.round(rng.uniform(0.6, 1.0), 3)),
+        "noise_hu": {"air": float(np.round(rng.uniform(15.0, 25.0), 1)),
+                     "tissue": float(np.round(rng.uniform(28.0, 40.0), 1))},
+        "noise_corr_vox": float(rng.uniform(0.4, 0.7)),
+    }
+
+
+def _pos_index(position):
+    if position not in _POSITIONS:
+        raise ValueError(f"position must be 'supine' or 'prone', got {position!r}")
+    return _POSITIONS.index(position)
+
+
+def _dataset_core(pat, position):
+    pi = _pos_index(position)
+    rng = _rng(pat["seed"], 2, pat["index"], pi)
+    acq = _acquisition(pat, rng)
+    nz, ny, nx = acq["shape"]
+    dz, dy, dx = acq["spacing"]
+    paper = pat["scale"] == "paper"
+    zmid = 0.5 * (pat["z_range_mm"][0] + pat["z_range_mm"][1])
+    if position == "supine":
+        R = np.eye(3)
+        shift = np.zeros(3)
+        deform = []
+    else:
+        # prone: turned ~180 deg about the long axis, tilted, slid on the table, deformed
+        R = _rotation(np.pi + rng.uniform(-0.12, 0.12), rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05))
+        shift = np.array([rng.uniform(-6, 6), rng.uniform(-5, 5), rng.uniform(-5, 5)])
+        lam = (120.0, 250.0) if paper else (60.0, 120.0)
+        deform = [[(float(rng.uniform(0.8, 1.6)), [float(v) for v in _unit(rng.normal(size=3)) * 2 * np.pi / rng.uniform(*lam)],
+                    float(rng.uniform(0, 2 * np.pi))) for _ in range(2)] for _ in range(3)]
+    pivot = np.array([zmid, 0.0, 0.0])
+    pivot_ds = pivot + shift
+    # z range of the scan: the colon fits, the body is centred in the field of view
+    origin = [float(np.round(pivot_ds[0] - zmid, 3)),
+              float(np.round(-(ny - 1) / 2 * dy + rng.uniform(-3, 3), 3)),
+              float(np.round(-(nx - 1) / 2 * dx + rng.uniform(-3, 3), 3))]
+    spec = {
+        "dataset_id": f"{pat['patient_id']}_{position}", "patient_id": pat["patient_id"],
+        "position": position, "scale": pat["scale"], "patient": pat,
+        "shape": [int(nz), int(ny), int(nx)], "spacing": [float(dz), float(dy), float(dx)],
+        "origin": origin, "acquisition": acq,
+        "transform": {"R": R.tolist(), "pivot": pivot.tolist(), "pivot_ds": pivot_ds.tolist(),
+                      "deform": deform},
+        "noise_key": [int(pat["seed"]), 3, int(pat["index"]), pi],
+        "tagged": bool(rng.random() < 0.5),
+    }
+    spec["air_hu"] = float(rng.uniform(-1005.0, -990.0))
+    spec["fluid_hu"] = float(rng.uniform(350.0, 900.0)) if spec["tagged"] else float(rng.uniform(2.0, 18.0))
+
+    # gravity (+y in the scanner) seen in the anatomy frame
+    g_anat = R.T @ np.array([0.0, 1.0, 0.0])
+    cl = pat["centreline"]
+    c_ds = to_dataset_frame(spec, cl["c"])
+    tan_ds = cl["tan"] @ R.T
+    bottom = c_ds[:, 1] + cl["r"] * np.sqrt(np.clip(1 - tan_ds[:, 1] ** 2, 0, 1))
+    # fluid pools at the colon's low points (largest y), flat level, extent where the lumen dips below it
+    pools = []
+    n_pools = int(rng.integers(2, 6)) if paper else int(rng.choice([0, 1, 1, 2]))
+    max_len = 250.0 if paper else 70.0
+    taken = np.zeros(len(bottom), dtype=bool)
+    for _ in range(n_pools):
+        i = int(rng.integers(len(bottom)))
+        for _ in range(len(bottom)):  # walk downhill to the local low point
+            nb = [j for j in (i - 1, i + 1) if 0 <= j < len(bottom)]
+            j = max(nb, key=lambda j: bottom[j])
+            if bottom[j] <= bottom[i]:
+                break
+            i = j
+        if taken[i]:
+            continue
+        depth = float(rng.uniform(0.15, 0.45)) * 2 * float(cl["r"][i])
+        for _ in range(20):
+            level = float(bottom[i] - depth)
+            wet = bottom > level
+            lo = i
+            while lo > 0 and wet[lo - 1]:
+                lo -= 1
+            hi = i
+            while hi < len(wet) - 1 and wet[hi + 1]:
+                hi += 1
+            if (hi - lo) * _DS <= max_len:
+                break
+            depth *= 0.7
+        if taken[lo:hi + 1].any():
+            continue
+        taken[lo:hi + 1] = True
+        pools.append({"level_y_mm": level, "s_range_mm": [float(cl["s"][lo]), float(cl["s"][hi])],
+                      "depth_mm": depth})
+    spec["pools"] = pools
+
+    # stool balls on the dependent wall
+    stool = []
+    n_stool = int(rng.integers(6, 16)) if paper else int(rng.integers(1, 4))
+    margin = 20.0 if paper else 12.0
+    for k in range(n_stool):
+        for _ in range(60):
+            s_st = float(rng.uniform(margin, pat["length_mm"] - margin))
+            i = int(round(s_st / _DS))
+            gx, gy = g_anat @ cl["n1"][i], g_anat @ cl["n2"][i]
+            phi = math.atan2(gy, gx) + float(rng.normal(0.0, 0.4))
+            u = math.cos(phi) * cl["n1"][i] + math.sin(phi) * cl["n2"][i]
+            D = float(rng.uniform(4.0, 15.0))
+            D = min(D, 0.9 * float(cl["r"][i]))
+            R_s = D / 2
+            centre = cl["c"][i] + u * (float(cl["r"][i]) - 0.6 * R_s)
+            if any(np.linalg.norm(centre - np.array(p["base"])) < R_s + p["bound_mm"] + 2 for p in pat["polyps"]):
+                continue
+            if any(np.linalg.norm(centre - np.array(o["centre"])) < R_s + o["radius_mm"] + 2 for o in stool):
+                continue
+            lobes = [(list(_unit(rng.normal(size=3))), float(rng.uniform(-0.25, 0.3))) for _ in range(4)]
+            pockets = []
+            for _ in range(int(rng.integers(1, 4))):
+                off = _unit(rng.normal(size=3)) * R_s * float(rng.uniform(0.0, 0.45))
+                pockets.append((list(centre + off), float(rng.uniform(0.8, 0.3 * R_s + 0.8))))
+            tagged = spec["tagged"] and rng.random() < 0.5
+            stool.append({"stool_id": f"{pat['patient_id']}-S{k + 1:02d}", "centre": centre.tolist(),
+                          "radius_mm": R_s, "diameter_mm": D, "lobes": lobes, "pockets": pockets,
+                          "tagged": bool(tagged), "s_mm": s_st,
+                          "hu": float(rng.uniform(400, 900) if tagged else rng.uniform(-60, 30))})
+            break
+    spec["stool"] = stool
+    return spec
+
+
+def _submerged(spec, point_anat, s_mm):
+    p = to_dataset_frame(spec, point_anat)[0]
+    for pool in spec["pools"]:
+        a, b = pool["s_range_mm"]
+        if a <= s_mm <= b and p[1] > pool["level_y_mm"] - 1.0:
+            return True
+    return False
+
+
+def dataset_spec(patient, position, *, seed=None):
+    """One scan of a patient: acquisition, rigid+deformable pose, fluid pools, stool.
+
+    Parameters
+    ----------
+    patient : dict
+        From :func:`patient_spec`.
+    position : {"supine", "prone"}
+    seed : ignored, keyword-only
+        Kept for symmetry with the other constructors; the dataset's random stream derives from
+        the patient's seed, index and position so a dataset can be rebuilt alone.
+
+    Returns
+    -------
+    spec : dict
+        ``shape`` (nz, ny, nx), ``spacing`` (dz, dy, dx) mm, ``origin`` mm, ``acquisition``
+        (PSF, noise), ``transform``, ``pools``, ``stool``, ... ; pass it to :func:`render_block`
+        and :func:`ground_truth`.
+
+    Notes
+    -----
+    Gravity is +y (towards the table) in every dataset's frame: fluid fills lumen voxels with
+    y above a pool's flat level, so it lies posterior (patient frame) supine and anterior
+    prone. A polyp whose apex is submerged in the supine dataset is kept dry in the prone one
+    (any prone pool that would submerge it is dropped).
+    """
+    if not isinstance(patient, dict) or "centreline" not in patient:
+        raise ValueError("patient must come from patient_spec()")
+    spec = _dataset_core(patient, position)
+    if position == "prone" and spec["pools"] and patient["polyps"]:
+        sup = _dataset_core(patient, "supine")
+        wet_sup = [_submerged(sup, p["apex"], p["s_mm"]) for p in patient["polyps"]]
+        keep = []
+        for pool in spec["pools"]:
+            trial = dict(spec, pools=[pool])
+            if not any(w and _submerged(trial, p["apex"], p["s_mm"])
+                       for w, p in zip(wet_sup, patient["polyps"])):
+                keep.append(pool)
+        spec["pools"] = keep
+    return spec
+
+
+# ---------------------------------------------------------------------------------------------
+# rendering
+
+def halo_slices(spec):
+    """Slices of context each side a slab needs for the point-spread function."""
+    sig = spec["acquisition"]["psf_mm"] / spec["spacing"][0]
+    return int(math.ceil(4.0 * sig)) + 1
+
+
+def _stool_sdf(st, qz, qy, qx):
+    c = st["centre"]
+    vz, vy, vx = qz - c[0], qy - c[1], qx - c[2]
+    rho = np.sqrt(vz * vz + vy * vy + vx * vx)
+    inv = 1.0 / np.maximum(rho, 1e-6)
+    scale = 1.0
+    for e, a in st["lobes"]:
+        cosang = (vz * e[0] + vy * e[1] + vx * e[2]) * inv
+        scale = scale + a * np.exp((cosang - 1.0) / 0.3)
+    return (rho - st["radius_mm"] * scale) / 1.3  # /1.3: keep it roughly Lipschitz-1
+
+
+def _polyp_sdf(p, qz, qy, qx):
+    b = np.asarray(p["base"])
+    n, t1, t2 = (np.asarray(p[k]) for k in ("normal", "t1", "t2"))
+    D = p["diameter_mm"]
+    vz, vy, vx = qz - b[0], qy - b[1], qx - b[2]
+    w = vz * n[0] + vy * n[1] + vx * n[2]
+    u = vz * t1[0] + vy * t1[1] + vx * t1[2]
+    v = vz * t2[0] + vy * t2[1] + vx * t2[2]
+    if p["shape"] == "pedunculated":
+        hc = p["stalk_mm"] + 0.45 * D
+        head = _ellipsoid_sdf(u, v, w - hc, D / 2, D / 2, 0.45 * D)
+        stalk = _capsule_sdf(w, u, v, np.array([-2.0, 0, 0]), np.array([hc, 0, 0]), p["stalk_radius_mm"])
+        return np.minimum(head, stalk)
+    # cap of an ellipsoid: height h above the wall plane, footprint diameter D on it
+    h = p["height_mm"]
+    e = 0.5 * h
+    cc = h + e
+    a = (D / 2) / math.sqrt(1 - (e / cc) ** 2)
+    return _ellipsoid_sdf(u, v, w + e, a, a, cc)
+
+
+def _box(spec, centre_anat, radius, k0, k1):
+    """Index box (slab-relative z, y, x slices) around an anatomy-frame sphere, or None."""
+    p = to_dataset_frame(spec, centre_anat)[0]
+    sp = np.asarray(spec["spacing"])
+    org = np.asarray(spec["origin"])
+    rad = radius + 1.0
+    lo = np.floor((p - rad - org) / sp).astype(int)
+    hi = np.ceil((p + rad - org) / sp).astype(int) + 1
+    lo[0] -= k0
+    hi[0] -= k0
+    lim = np.array([k1 - k0, spec["shape"][1], spec["shape"][2]])
+    lo = np.clip(lo, 0, lim)
+    hi = np.clip(hi, 0, lim)
+    if (hi <= lo).any():
+        return None
+    return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+
+
+def _near_candidates(spec, tree, bound, k0, k1):
+    """Flat indices of slab voxels that may lie within ``bound`` of the centreline.
+
+    A coarse global grid (~4 mm) is queried first; a voxel is a candidate when its nearest
+    coarse node is within bound + half the coarse cell diagonal (a superset, so the exact query
+    on the candidates gives the same answer as querying every voxel).
+    """
+    nz, ny, nx = spec["shape"]
+    sp = spec["spacing"]
+    org = spec["origin"]
+    st = [max(1, int(round(4.0 / s))) for s in sp]
+    half = 0.5 * math.sqrt(sum((a * s) ** 2 for a, s in zip(st, sp)))
+    maps, nodes = [], []
+    for ax, (lo, hi) in enumerate(((k0, k1), (0, ny), (0, nx))):
+        node = np.rint(np.arange(lo, hi) / st[ax]).astype(np.int64)
+        u, inv = np.unique(node, return_inverse=True)
+        maps.append(inv)
+        nodes.append(org[ax] + sp[ax] * (u * st[ax]).astype(np.float64))
+    cz, cy, cx = np.meshgrid(*nodes, indexing="ij")
+    qz, qy, qx = _anatomy_coords(spec, cz.ravel(), cy.ravel(), cx.ravel())
+    d, _ = tree.query(np.stack([qz, qy, qx], axis=1), distance_upper_bound=bound + half)
+    coarse = np.isfinite(d).reshape(cz.shape)
+    fine = coarse[np.ix_(*maps)]
+    return np.flatnonzero(fine)
+
+
+def _raw(spec, k0, k1):
+    """Pre-PSF HU (float32) and labels (uint8) of global slices k0..k1-1 (may exceed the volume)."""
+    pat = spec["patient"]
+    nz, ny, nx = spec["shape"]
+    dz, dy, dx = spec["spacing"]
+    oz, oy, ox = spec["origin"]
+    w = float(np.cbrt(dz * dy * dx))  # partial-volume ramp width
+    shp = (k1 - k0, ny, nx)
+    f32 = np.float32
+    z1d = (oz + dz * np.arange(k0, k1, dtype=np.float64))
+    y1d = (oy + dy * np.arange(ny, dtype=np.float64))
+    x1d = (ox + dx * np.arange(nx, dtype=np.float64))
+    pz = np.broadcast_to(z1d.astype(f32)[:, None, None], shp)
+    py = np.broadcast_to(y1d.astype(f32)[None, :, None], shp)
+    px = np.broadcast_to(x1d.astype(f32)[None, None, :], shp)
+    qz, qy, qx = _anatomy_coords(spec, pz, py, px)
+    qz, qy, qx = (np.ascontiguousarray(a) for a in (qz, qy, qx))
+    tis = pat["tissue"]
+    b = pat["body"]
+
+    # body outline (ellipse, slow wobble along z), subcutaneous fat, muscle, textured interior
+    wob = 1.0 + b["wobble"] * np.sin(2 * np.pi * qz / b["wobble_len"] + b["wobble_phase"])
+    body_sdf = _ellipsoid_sdf(qx, qy, np.zeros_like(qx), b["ax"] * wob, b["ay"] * wob, 1.0)
+    tex = 0.0
+    for wv, ph in tis["waves"]:
+        tex = tex + np.sin(wv[0] * qz + wv[1] * qy + wv[2] * qx + ph)
+    tex = tex / math.sqrt(3.0)  # ~unit variance
+    fat_thr = -0.5 + 1.0 * (0.5 - tis["fat_fraction"]) * 2
+    fat_occ = np.clip((tex - fat_thr) * 2.0, 0.0, 1.0)  # soft fat/organ boundaries
+    hu = _lerp(tis["soft_hu"] + 8.0 * np.sin(3.1 * tex), tis["fat_hu"], fat_occ)
+    lab = np.where(fat_occ > 0.5, _L["fat"], _L["body"]).astype(np.uint8)
+    band_m = -(body_sdf + b["subq_mm"] + b["muscle_mm"])
+    hu = _lerp(hu, tis["muscle_hu"], _ramp(band_m, w))
+    lab[band_m < 0] = _L["body"]
+    band_f = -(body_sdf + b["subq_mm"])
+    hu = _lerp(hu, tis["fat_hu"], _ramp(band_f, w))
+    lab[band_f < 0] = _L["fat"]
+    sp = pat["spine"]
+    if sp is not None:
+        vsdf = _ellipsoid_sdf(qx, qy - sp["y"], np.zeros_like(qx), sp["rx"], sp["ry"], 1.0)
+        hu = _lerp(hu, 650.0, _ramp(vsdf, w))
+        hu = _lerp(hu, 230.0, _ramp(vsdf + 2.0, w))
+        lab[vsdf < 0] = _L["body"]
+
+    # colon: distance, arclength and angle from the centreline KD-tree
+    cl = pat["centreline"]
+    r_max = float(cl["r"].max())
+    bound = r_max + pat["wall_mm"] + pat["fat_band_mm"] + 1.5
+    tree = cKDTree(cl["c"])
+    cand = _near_candidates(spec, tree, bound, k0, k1)
+    pts = np.stack([qz.ravel()[cand], qy.ravel()[cand], qx.ravel()[cand]], axis=1).astype(np.float64)
+    dist, idx = tree.query(pts, distance_upper_bound=bound)
+    hit = np.isfinite(dist)
+    near = cand[hit]
+    i = idx[hit]
+    vq = pts[hit] - cl["c"][i]
+    del pts
+    along = np.einsum("ij,ij->i", vq, cl["tan"][i])
+    s = cl["s"][i] + along
+    perp = vq - along[:, None] * cl["tan"][i]
+    d = np.linalg.norm(perp, axis=1)
+    ends = (s < 0) | (s > cl["s"][-1])  # rounded caps at blind ends
+    d[ends] = np.linalg.norm(vq[ends], axis=1)
+    s = np.clip(s, 0.0, cl["s"][-1])
+    phi = np.arctan2(np.einsum("ij,ij->i", perp, cl["n2"][i]), np.einsum("ij,ij->i", perp, cl["n1"][i]))
+    r = np.interp(s, cl["s"], cl["r"])
+    nominal = d - r
+    lumen_n = nominal.copy()
+    fold_n = np.full(len(near), np.inf)
+    if pat["folds"]:
+        fs = np.array([f["s_mm"] for f in pat["folds"]])
+        j = np.clip(np.searchsorted(fs, s), 1, len(fs) - 1) if len(fs) > 1 else np.zeros(len(s), int)
+        if len(fs) > 1:
+            j = np.where(np.abs(s - fs[j - 1]) < np.abs(s - fs[j]), j - 1, j)
+        fh = np.array([f["height_mm"] for f in pat["folds"]])[j]
+        ft = np.array([f["thickness_mm"] for f in pat["folds"]])[j]
+        fphi = np.array([f["phi0"] for f in pat["folds"]])[j]
+        farc = np.array([f["arc"] for f in pat["folds"]])[j]
+        hgt = _fold_height(fh, phi, fphi, farc)
+        ds_ = s - fs[j]
+        rho = r - d  # depth into the lumen from the nominal wall
+        hc = hgt - ft / 2
+        fold_n = np.where(rho <= hc, np.abs(ds_), np.sqrt(ds_ ** 2 + (rho - hc) ** 2)) - ft / 2
+        lumen_n = np.maximum(lumen_n, -fold_n)
+
+    def full(vals, fill):
+        a = np.full(qz.size, fill, dtype=f32)
+        a[near] = vals
+        return a.reshape(shp)
+
+    nominal_f = full(nominal, np.inf)
+    lumen_fold = full(lumen_n, np.inf)  # lumen with folds, before polyps/stool
+    lumen = lumen_fold.copy()
+    s_f = full(s, np.nan)
+    fold_f = full(fold_n, np.inf)
+    del nominal, lumen_n, fold_n, vq, perp, d, s, phi, r, i, idx, dist
+    wall_sdf = nominal_f - pat["wall_mm"]
+    tissue_hu = np.full(shp, tis["wall_hu"], dtype=f32)
+
+    # objects, each on its own index box
+    polyp_lab = np.zeros(shp, dtype=bool)
+    for p in pat["polyps"]:
+        bx = _box(spec, p["centre"], p["bound_mm"], k0, k1)
+        if bx is None:
+            continue
+        f = _polyp_sdf(p, qz[bx], qy[bx], qx[bx])
+        lumen[bx] = np.maximum(lumen[bx], -f)
+        tissue_hu[bx] = _lerp(tissue_hu[bx], p["hu"], _ramp(f + 1.0, w))
+        polyp_lab[bx] |= (f < 0) & (lumen_fold[bx] < 0)
+    stool_lab = np.zeros(shp, dtype=bool)
+    for st in spec["stool"]:
+        bx = _box(spec, st["centre"], st["radius_mm"] * 1.4 + 2.0, k0, k1)
+        if bx is None:
+            continue
+        f = _stool_sdf(st, qz[bx], qy[bx], qx[bx])
+        lumen[bx] = np.maximum(lumen[bx], -f)
+        shu = np.full(f.shape, st["hu"], dtype=f32)
+        for (cp, rp) in st["pockets"]:
+            pk = np.sqrt((qz[bx] - cp[0]) ** 2 + (qy[bx] - cp[1]) ** 2 + (qx[bx] - cp[2]) ** 2) - rp
+            shu = _lerp(shu, -900.0, _ramp(pk, w))
+        tissue_hu[bx] = _lerp(tissue_hu[bx], shu, _ramp(f, w))
+        stool_lab[bx] |= (f < 0) & (lumen_fold[bx] < 0)
+    for dv in pat["diverticula"]:
+        bx = _box(spec, dv["centre"], dv["radius_mm"] + pat["wall_mm"] + 2, k0, k1)
+        if bx is None:
+            continue
+        c = dv["centre"]
+        f = np.sqrt((qz[bx] - c[0]) ** 2 + (qy[bx] - c[1]) ** 2 + (qx[bx] - c[2]) ** 2) - dv["radius_mm"]
+        lumen[bx] = np.minimum(lumen[bx], f)
+        wall_sdf[bx] = np.minimum(wall_sdf[bx], f - 0.7 * pat["wall_mm"])
+    tube = pat["rectal_tube"]
+    tube_solid = tube_air = None
+    if tube is not None:
+        tip, out = np.asarray(tube["tip"]), np.asarray(tube["out"])
+        mid = (tip + out) / 2
+        bx = _box(spec, mid, np.linalg.norm(tip - out) / 2 + tube["bulb_mm"] + 2, k0, k1)
+        if bx is not None:
+            shaft = _capsule_sdf(qz[bx], qy[bx], qx[bx], tip, out, tube["r_out_mm"])
+            bulb = np.sqrt((qz[bx] - tip[0]) ** 2 + (qy[bx] - tip[1]) ** 2 + (qx[bx] - tip[2]) ** 2) - tube["bulb_mm"]
+            solid = np.minimum(shaft, bulb)
+            d_in = _unit(out - tip)
+            air = _capsule_sdf(qz[bx], qy[bx], qx[bx], tip + d_in * (tube["bulb_mm"] + 2), out, tube["r_in_mm"])
+            lumen[bx] = np.maximum(lumen[bx], -solid)
+            tube_solid, tube_air = (bx, solid), (bx, air)
+
+    # fluid: flat level in the dataset frame (+y is down), within the pool's stretch of colon
+    fluid_occ = np.zeros(shp, dtype=f32)
+    fluid_hard = np.zeros(shp, dtype=bool)
+    for pool in spec["pools"]:
+        a, bb = pool["s_range_mm"]
+        ins = (s_f >= a) & (s_f <= bb)
+        lev = pool["level_y_mm"] - py
+        fluid_occ = np.maximum(fluid_occ, np.where(ins, _ramp(lev, dy), f32(0.0)))
+        fluid_hard |= ins & (lev < 0)
+    content = _lerp(spec["air_hu"], spec["fluid_hu"], fluid_occ)
+
+    hu = _lerp(hu, tis["fat_hu"], _ramp(nominal_f - pat["wall_mm"] - pat["fat_band_mm"], w))
+    lab[nominal_f - pat["wall_mm"] - pat["fat_band_mm"] < 0] = _L["fat"]
+    hu = _lerp(hu, tissue_hu, _ramp(wall_sdf, w))
+    lab[wall_sdf < 0] = _L["wall"]
+    lab[(fold_f < 0) & (nominal_f < 0)] = _L["fold"]
+    lab[polyp_lab] = _L["polyp"]
+    lab[stool_lab] = _L["stool"]
+    hu = _lerp(hu, content, _ramp(lumen, w))
+    in_lumen = lumen < 0
+    lab[in_lumen] = _L["lumen"]
+    lab[in_lumen & fluid_hard] = _L["tagged_fluid"] if spec["tagged"] else _L["fluid"]
+    if tube_solid is not None:
+        bx, solid = tube_solid
+        hu[bx] = _lerp(hu[bx], tube["hu"], _ramp(solid, w))
+        sub = lab[bx]
+        sub[solid < 0] = _L["body"]
+        bx, air = tube_air
+        hu[bx] = _lerp(hu[bx], _AIR_HU, _ramp(air, w))
+        sub[air < 0] = _L["other_air"]
+    for o in pat["other_air"]:
+        bx = _box(spec, o["centre"], max(o["radii_mm"]) + 4, k0, k1)
+        if bx is None:
+            continue
+        c, rr = o["centre"], o["radii_mm"]
+        f = _ellipsoid_sdf(qz[bx] - c[0], qy[bx] - c[1], qx[bx] - c[2], *rr)
+        sub = lab[bx]
+        if o["kind"] == "lung":
+            lung_hu = tis["lung_hu"] + 25.0 * np.sin(0.7 * qx[bx]) * np.sin(0.6 * qy[bx] + 0.5 * qz[bx])
+            hu[bx] = _lerp(hu[bx], lung_hu, _ramp(f, w))
+        else:
+            hu[bx] = _lerp(hu[bx], tis["wall_hu"], _ramp(f - 1.5, w))
+            hu[bx] = _lerp(hu[bx], spec["air_hu"], _ramp(f, w))
+            sub[f - 1.5 < 0] = _L["body"]
+        sub[f < 0] = _L["other_air"]
+    hu = _lerp(_AIR_HU, hu, _ramp(body_sdf, w))
+    lab[body_sdf >= 0] = _L["outside"]
+    return hu.astype(np.float32), lab
+
+
+def _noise_slice(spec, k, shape2d):
+    rng = np.random.default_rng(np.random.SeedSequence(spec["noise_key"][0],
+                                                       spawn_key=tuple(spec["noise_key"][1:]) + (int(k),)))
+    n = rng.standard_normal(shape2d, dtype=np.float32)
+    sig = spec["acquisition"]["noise_corr_vox"]
+    # correlated in-plane like reconstructed CT noise, rescaled back to unit variance
+    n = ndimage.gaussian_filter(n, sig, mode="wrap")
+    return n * np.float32(2.0 * sig * math.sqrt(math.pi))
+
+
+def _finish(spec, raw, k0, z0, z1, *, noise):
+    """PSF-blur raw slices k0.. and return int16 HU of output slices z0..z1-1."""
+    sp = np.asarray(spec["spacing"])
+    sigma = spec["acquisition"]["psf_mm"] / sp
+    blurred = ndimage.gaussian_filter(raw, sigma, mode="nearest", truncate=4.0)
+    out = blurred[z0 - k0:z1 - k0]
+    if noise:
+        nh = spec["acquisition"]["noise_hu"]
+        tissue_frac = np.clip((out + 1000.0) / 1000.0, 0.0, 1.2)
+        std = nh["air"] + (nh["tissue"] - nh["air"]) * tissue_frac
+        out = out + std * np.stack([_noise_slice(spec, k, out.shape[1:]) for k in range(z0, z1)])
+    return np.clip(np.rint(out), -1024, 3071).astype(np.int16)
+
+
+def _check_range(spec, z0, z1):
+    if not isinstance(spec, dict) or "transform" not in spec:
+        raise ValueError("spec must come from dataset_spec()")
+    nz = spec["shape"][0]
+    if not (0 <= int(z0) < int(z1) <= nz):
+        raise ValueError(f"slab z0={z0}, z1={z1} must satisfy 0 <= z0 < z1 <= {nz}")
+    return int(z0), int(z1)
+
+
+def render_block(spec, z0, z1, *, noise=True):
+    """Render slices z0..z1-1 of a dataset: CT in HU and structure labels.
+
+    Slab-exact: the result equals the same slices of :func:`render` (the PSF halo is rendered
+    around the slab, the noise of each slice comes from its own seeded stream).
+
+    Parameters
+    ----------
+    spec : dict
+        From :func:`dataset_spec`.
+    z0, z1 : int
+        Slice range, ``0 <= z0 < z1 <= nz``.
+    noise : bool, keyword-only
+        Add CT noise (default). Without it the image is the noise-free PSF-blurred phantom.
+
+    Returns
+    -------
+    hu : (z1 - z0, ny, nx) int16
+        CT values in HU.
+    labels : (z1 - z0, ny, nx) uint8
+        Structure label of each voxel centre (:data:`LABELS`, docs/internal-api.md).
+    """
+    z0, z1 = _check_range(spec, z0, z1)
+    h = halo_slices(spec)
+    raw, lab = _raw(spec, z0 - h, z1 + h)
+    return _finish(spec, raw, z0 - h, z0, z1, noise=noise), lab[h:h + z1 - z0].copy()
+
+
+def render_slabs(spec, *, slab=32, noise=True):
+    """Yield ``(z0, hu, labels)`` slabs covering the whole volume, each raw slice rendered once.
+
+    For paper-scale volumes written slab by slab; results equal :func:`render_block` exactly.
+
+    Parameters
+    ----------
+    spec : dict
+        From :func:`dataset_spec`.
+    slab : int, keyword-only
+        Slices per yielded slab (the last may be shorter).
+    noise : bool, keyword-only
+        As in :func:`render_block`.
+    """
+    if not isinstance(slab, (int, np.integer)) or slab < 1:
+        raise ValueError(f"slab must be a positive integer, got {slab!r}")
+    nz = spec["shape"][0]
+    h = halo_slices(spec)
+    buf, blab = _raw(spec, -h, min(nz, slab) + h)
+    k_buf = -h  # global index of buf[0]
+    z0 = 0
+    while z0 < nz:
+        z1 = min(nz, z0 + slab)
+        need = z1 + h
+        have = k_buf + len(buf)
+        if need > have:
+            more, mlab = _raw(spec, have, need)
+            buf = np.concatenate([buf, more])
+            blab = np.concatenate([blab, mlab])
+        yield z0, _finish(spec, buf, k_buf, z0, z1, noise=noise), blab[z0 - k_buf:z1 - k_buf].copy()
+        drop = (z1 - h) - k_buf  # keep the halo for the next slab
+        buf, blab = buf[drop:], blab[drop:]
+        k_buf += drop
+        z0 = z1
+
+
+def render(spec, *, noise=True):
+    """The whole dataset: ``(hu (nz, ny, nx) int16, labels (nz, ny, nx) uint8)``."""
+    return render_block(spec, 0, spec["shape"][0], noise=noise)
+
+
+# ---------------------------------------------------------------------------------------------
+# ground truth
+
+def _r3(v):
+    return [round(float(x), 3) for x in np.asarray(v, dtype=np.float64).ravel()]
+
+
+def ground_truth(spec):
+    """Ground truth of a dataset, JSON-able, positions in the dataset's own frame (mm).
+
+    Parameters
+    ----------
+    spec : dict
+        From :func:`dataset_spec`.
+
+    Returns
+    -------
+    truth : dict
+        ``patient_id``, ``dataset_id``, ``position``;
+        ``polyps``: list of ``polyp_id`` (same in both positions), ``centre_mm`` [z, y, x],
+        ``apex_mm``, ``base_mm``, ``normal`` (unit, into the lumen), ``diameter_mm``,
+        ``height_mm``, ``size_class``, ``shape``, ``on_fold``, ``submerged`` (apex under
+        fluid), ``patient_id``, ``position``;
+        ``folds``: ``fold_id``, ``centre_mm`` (crest middle), ``height_mm``, ``thickness_mm``,
+        ``arc_deg``; ``stool``: ``stool_id``, ``centre_mm``, ``diameter_mm``, ``tagged``;
+        ``fluid``: ``level_y_mm`` (flat level, fluid at larger y), ``s_range_mm``, ``tagged``,
+        ``hu``; ``diverticula``, ``other_air``, ``rectal_tube``;
+        ``acquisition``: ``shape``, ``spacing``, ``origin``, ``psf_mm``, ``noise_hu``
+        {air, tissue}, ``tagged``, ``scale``; ``transform``: the rigid part (R, pivots) and
+        the deformation amplitude.
+    """
+    if not isinstance(spec, dict) or "transform" not in spec:
+        raise ValueError("spec must come from dataset_spec()")
+    pat = spec["patient"]
+    R = np.asarray(spec["transform"]["R"])
+    cl = pat["centreline"]
+    polyps = []
+    for p in pat["polyps"]:
+        pts = to_dataset_frame(spec, [p["centre"], p["apex"], p["base"]])
+        polyps.append({
+            "polyp_id": p["polyp_id"], "patient_id": spec["patient_id"], "position": spec["position"],
+            "centre_mm": _r3(pts[0]), "apex_mm": _r3(pts[1]), "base_mm": _r3(pts[2]),
+            "normal": _r3(R @ np.asarray(p["normal"])),
+            "diameter_mm": round(float(p["diameter_mm"]), 2), "height_mm": round(p["height_mm"], 2),
+            "size_class": p["size_class"], "shape": p["shape"], "on_fold": bool(p["on_fold"]),
+            "submerged": bool(_submerged(spec, p["apex"], p["s_mm"])),
+        })
+    folds = []
+    for f in pat["folds"]:
+        i = int(round(f["s_mm"] / _DS))
+        phi = f["phi0"] + f["arc"] / 2
+        u = math.cos(phi) * cl["n1"][i] + math.sin(phi) * cl["n2"][i]
+        crest = cl["c"][i] + u * (cl["r"][i] - f["height_mm"])
+        folds.append({"fold_id": f["fold_id"], "centre_mm": _r3(to_dataset_frame(spec, crest)[0]),
+                      "height_mm": round(f["height_mm"], 2), "thickness_mm": round(f["thickness_mm"], 2),
+                      "arc_deg": round(float(np.rad2deg(f["arc"])), 1)})
+    stool = [{"stool_id": st["stool_id"], "centre_mm": _r3(to_dataset_frame(spec, st["centre"])[0]),
+              "diameter_mm": round(st["diameter_mm"], 2), "tagged": st["tagged"]} for st in spec["stool"]]
+    fluid = [{"level_y_mm": round(pl["level_y_mm"], 3), "s_range_mm": _r3(pl["s_range_mm"]),
+              "tagged": spec["tagged"], "hu": round(spec["fluid_hu"], 1)} for pl in spec["pools"]]
+    div = [{"centre_mm": _r3(to_dataset_frame(spec, d["centre"])[0]), "diameter_mm": round(2 * d["radius_mm"], 2)}
+           for d in pat["diverticula"]]
+    other = [{"kind": o["kind"], "centre_mm": _r3(to_dataset_frame(spec, o["centre"])[0]),
+              "radii_mm": _r3(o["radii_mm"])} for o in pat["other_air"]]
+    tube = None
+    if pat["rectal_tube"] is not None:
+        tube = {"tip_mm": _r3(to_dataset_frame(spec, pat["rectal_tube"]["tip"])[0]),
+                "bulb_diameter_mm": 2 * pat["rectal_tube"]["bulb_mm"]}
+    acq = spec["acquisition"]
+    deform_amp = float(sum(sum(a for a, _, _ in comp) for comp in spec["transform"]["deform"]) / 3.0) \
+        if spec["transform"]["deform"] else 0.0
+    return {
+        "patient_id": spec["patient_id"], "dataset_id": spec["dataset_id"], "position": spec["position"],
+        "polyps": polyps, "folds": folds, "stool": stool, "fluid": fluid, "diverticula": div,
+        "other_air": other, "rectal_tube": tube,
+        "acquisition": {"shape": list(spec["shape"]), "spacing": _r3(spec["spacing"]),
+                        "origin": _r3(spec["origin"]), "psf_mm": acq["psf_mm"],
+                        "noise_hu": dict(acq["noise_hu"]), "tagged": spec["tagged"],
+                        "scale": spec["scale"], "colon_length_mm": round(pat["length_mm"], 1)},
+        "transform": {"R": [_r3(row) for row in R], "pivot": _r3(spec["transform"]["pivot"]),
+                      "pivot_ds": _r3(spec["transform"]["pivot_ds"]),
+                      "deform_amplitude_mm": round(deform_amp, 2)},
+        "generator": "ctc_cad.tasks.phantom",
+    }
