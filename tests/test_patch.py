@@ -382,6 +382,10 @@ def test_two_stage_switches_exactly_where_error_exceeds_tau(sphere):
     f = out["flag"][two][~ok2]
     assert np.all(f & FLAG_NAN) and np.all(f & FLAG_FIT_ERROR)
     assert not np.any(out["flag"][two][ok2] & FLAG_NAN)
+    blocked = two_stage_curvature(noisy, normals, indptr, indices, r1=5.0, r2=3.0, tau=tau,
+                                  seeds=seeds, block_size=37)
+    for k in out:
+        np.testing.assert_array_equal(blocked[k], out[k])
     with pytest.raises(ValueError, match="second"):
         two_stage_curvature(noisy, normals, indptr, indices, second="paraboloid")
 
