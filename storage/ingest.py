@@ -183,7 +183,8 @@ def scan_dicom_series(folder, *, spacing=None) -> DicomSeries:
     ValueError
         Empty folder, a non-DICOM or unreadable file, Modality not CT, several
         SeriesInstanceUIDs, missing geometry attributes, multi-frame or colour
-        (non-2-D) pixel data, differing orientation/size/pixel spacing,
+        (non-2-D) pixel data, differing orientation/size/pixel spacing, slices
+        shifted within their plane (gantry tilt),
         duplicate slice positions, missing slices (a gap) or non-uniform slice
         spacing.
     """
@@ -255,6 +256,14 @@ def scan_dicom_series(folder, *, spacing=None) -> DicomSeries:
     if ipp.shape != (len(files), 3) or not np.isfinite(ipp).all():
         raise ValueError("malformed ImagePositionPatient")
     along = ipp @ normal
+    # a gantry tilt shifts slices within their plane: a (z, y, x) grid would misplace them
+    offset = ipp - ipp[:1]
+    sideways = np.linalg.norm(offset - np.outer(offset @ normal, normal), axis=1)
+    if sideways.max() > max(0.02, 0.05 * float(ps0.min())):
+        raise ValueError(
+            f"slices are not stacked along the slice normal (in-plane shift up to {sideways.max():.2f} mm; "
+            "gantry tilt or sheared series)"
+        )
     order = np.argsort(along, kind="stable")
     along = along[order]
 

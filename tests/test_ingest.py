@@ -222,6 +222,31 @@ def test_dicom_small_position_jitter_accepted(tmp_path):
     assert v.attrs["spacing"][0] == pytest.approx((pos[-1] - pos[0]) / 8)
 
 
+def test_dicom_gantry_tilt(tmp_path):
+    folder = tmp_path / "s"
+    folder.mkdir()
+    uid = generate_uid()
+    for k in range(4):
+        # each slice 1 mm higher and 0.3 mm further posterior: a tilted stack
+        write_slice(folder / f"{k}.dcm", np.zeros((6, 5)), ipp=(0, 0.3 * k, 1.0 * k), series_uid=uid)
+    _refused(tmp_path, folder, "not stacked along the slice normal")
+
+
+def test_dicom_per_slice_rescale(tmp_path):
+    # scanners may change RescaleIntercept/Slope from slice to slice
+    folder = tmp_path / "s"
+    folder.mkdir()
+    uid = generate_uid()
+    raw = np.arange(4 * 6 * 5).reshape(4, 6, 5) * 3
+    params = [(1.0, -1024.0), (2.0, -1000.0), (0.25, 0.0), (1.0, -2048.0)]
+    for k, (slope, intercept) in enumerate(params):
+        write_slice(folder / f"{k}.dcm", raw[k], ipp=(0, 0, 2.0 * k), series_uid=uid,
+                    slope=slope, intercept=intercept)
+    v = open_volume(ingest(folder, tmp_path / "o.zarr"))
+    expected = np.stack([np.rint(raw[k] * s + i) for k, (s, i) in enumerate(params)])
+    np.testing.assert_array_equal(v.values, expected)
+
+
 def test_dicom_several_series(tmp_path):
     write_series(tmp_path / "s", _hu_volume())
     write_slice(tmp_path / "s" / "other.dcm", np.zeros((14, 11)), ipp=(0, 0, 500.0),
