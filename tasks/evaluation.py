@@ -200,6 +200,11 @@ def cohort_metrics(
         - ``tp_candidates`` : (L,) int, kept candidates that hit a polyp (several may hit the
           same polyp; they are neither extra finds nor false positives);
         - ``missed`` : list of L lists of "patient_id/polyp_id" strings;
+        - ``best_n`` : {"patient_id/polyp_id": {position: int}}, the largest cluster that
+          hits the polyp in each of the patient's datasets (0: not hit), keyed by the
+          dataset's ``position`` (its id if the position is missing or repeated). The polyp is
+          found for N ≤ the largest of these, which is how the paper explains its operating
+          points ("one polyp would be lost in the supine position at 14 vertices");
         - ``fp_sources`` (only if some table has an ``fp_source`` column, see
           :func:`fp_sources`) : {category: (L,) int} over :data:`FP_CATEGORIES` and
           "unlabelled" (empty or missing source), counting the kept false positives.
@@ -218,6 +223,7 @@ def cohort_metrics(
     fp_by_dataset = {}
     patient_of = {}
     tp_candidates = np.zeros(L, dtype=np.int64)
+    best_n = {}  # (patient, polyp_id) -> {position: largest hitting cluster}
     src_names = FP_CATEGORIES + ("unlabelled",)
     src_counts = {name: np.zeros(L, dtype=np.int64) for name in src_names}
     any_sources = any("fp_source" in t for t in candidate_tables.values())
@@ -253,6 +259,11 @@ def cohort_metrics(
                 src_counts[name] += (kept & (is_fp & (src == name))[None, :]).sum(axis=1)
         for p in set(pid[~is_fp]):
             found[(patient, p)] |= (kept & (pid == p)[None, :]).any(axis=1)
+        pos = str(gt.get("position") or ds)
+        for p in ids:
+            slot = best_n.setdefault((patient, p), {})
+            key = ds if pos in slot else pos
+            slot[key] = int(n[pid == p].max()) if (pid == p).any() else 0
 
     datasets = sorted(ground_truths)
     patients = sorted(set(patient_of.values()))
@@ -287,6 +298,7 @@ def cohort_metrics(
         "fp_per_dataset": fp.mean(axis=0) if len(datasets) else np.full(L, np.nan),
         "fp_per_patient": fp_patient.mean(axis=0) if len(patients) else np.full(L, np.nan),
         "tp_candidates": tp_candidates,
+        "best_n": {f"{k[0]}/{k[1]}": best_n.get(k, {}) for k in keys},
         "missed": [[f"{k[0]}/{k[1]}" for i, k in enumerate(keys) if not hits[i, j]] for j in range(L)],
     }
 

@@ -108,6 +108,8 @@ def test_cohort_sensitivity_either_position_and_per_patient_identity():
     np.testing.assert_array_equal(bs["medium"]["found"], [1, 1, 1, 1, 1, 1, 1, 0])
     np.testing.assert_array_equal(bs["large"]["found"], [0] * 8)  # P2's own 'p1'
     np.testing.assert_array_equal(bs["mass"]["found"], [1, 1, 1, 0, 0, 0, 0, 0])
+    assert m["best_n"] == {"P1/p1": {"supine": 10, "prone": 12}, "P1/p2": {"supine": 0, "prone": 15},
+                           "P2/p1": {"supine": 0, "prone": 0}, "P2/q1": {"supine": 11, "prone": 0}}
     assert m["missed"][0] == ["P2/p1"]
     assert m["missed"][-1] == ["P1/p1", "P1/p2", "P2/p1", "P2/q1"]
 

@@ -135,6 +135,7 @@ def test_write_report_references_existing_pngs(tmp_path):
         assert (tmp_path / s).is_file() and (tmp_path / s).read_bytes()[:8] == PNG_MAGIC
     assert "47/53" in page and "33.50" in page and "two-stage" in page
     # two-stage vs kernel at 3/4: 0.25 vs 1.25 FP/dataset, both at N = 11 -> 80 % fewer
+    assert "<td>P1/p1</td><td>12 (prone 12, supine 10)</td><td>12 (prone 0, supine 12)</td>" in page
     assert "Matched sensitivity: 75.0 %" in page
     assert "0.25 (N = 11) vs 1.25 (N = 11) FP/dataset, reduction 80.0 %" in page
     assert (tmp_path / "sensitivity_by_size.csv").is_file() and (tmp_path / "timing.csv").is_file()

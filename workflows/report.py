@@ -444,6 +444,22 @@ def _html_table(rows, *, row_class=None):
     return "\n".join(out)
 
 
+def _polyp_rows(methods):
+    names = sorted({k for m in methods.values() for k in (m.get("best_n") or {})})
+    rows = []
+    for key in names:
+        row = {"polyp": key}
+        for method, m in methods.items():
+            per = (m.get("best_n") or {}).get(key)
+            if per is None:
+                row[method] = ""
+                continue
+            detail = ", ".join(f"{pos} {n}" for pos, n in sorted(per.items()))
+            row[method] = f"{max(per.values(), default=0)} ({detail})"
+        rows.append(row)
+    return rows
+
+
 def _figure_list(figures):
     if figures is None:
         return []
@@ -516,6 +532,11 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4):
                     f"{c['a']['fp_per_dataset']:.2f} (N = {c['a']['n']}) FP/dataset, reduction "
                     f"{_fmt(100 * c['fp_reduction'], 1) or 'undefined'} % "
                     "(paper: 18.6 vs 33.5, 44.5 %).</p>")
+        polyp_rows = _polyp_rows(methods)
+        if polyp_rows:
+            parts.append("<h2>Per polyp: largest cluster hitting it</h2><p class='note'>A polyp is "
+                         "found for every N up to this size; per position in brackets.</p>")
+            parts.append(_html_table(polyp_rows))
         parts.append("<h2>Against the threshold N</h2>")
         for name, m in methods.items():
             m = _metrics(m)
