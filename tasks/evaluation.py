@@ -178,7 +178,9 @@ def cohort_metrics(
     ground_truths : mapping of dataset_id -> dict
         ``{"patient_id": str, "position": str, "polyps": [dict(polyp_id, centre_mm,
         diameter_mm), ...]}``. A polyp is identified across a patient's datasets by its
-        ``polyp_id``. Both mappings must have the same keys.
+        ``polyp_id``; its size class is its ``size_class`` if that names a class of
+        :data:`SIZE_CLASSES`, else :func:`size_class` of its diameter. Both mappings must
+        have the same keys.
     n_range : iterable of int, keyword-only
         Thresholds N: a candidate is kept when it has at least N vertices (paper: 9..16).
     margin_mm : float, keyword-only
@@ -233,10 +235,13 @@ def cohort_metrics(
             raise ValueError(f"ground truth of {ds!r} has no 'patient_id'")
         patient = str(gt["patient_id"])
         patient_of[ds] = patient
-        ids, _, diam = _polyp_arrays(gt.get("polyps", []))
-        for pid, d in zip(ids, diam):
+        polyps = list(gt.get("polyps", []))
+        ids, _, diam = _polyp_arrays(polyps)
+        names = {c for c, _, _ in SIZE_CLASSES}
+        for p, pid, d in zip(polyps, ids, diam):
             key = (patient, pid)
-            polyp_size.setdefault(key, size_class(d))
+            given = p.get("size_class")  # the phantom's own class wins over the diameter
+            polyp_size.setdefault(key, given if given in names else size_class(d))
             found.setdefault(key, np.zeros(L, dtype=bool))
         n, pid = _polyp_ids_of(candidate_tables[ds], gt, margin_mm=margin_mm, dataset_id=ds)
         unknown = set(pid[pid != ""]) - set(ids)

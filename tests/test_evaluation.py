@@ -139,6 +139,15 @@ def test_cohort_counts_fp_sources_of_kept_false_positives():
     assert sum(v[0] for v in src.values()) == m["fp_total"][0]
 
 
+def test_given_size_class_wins_over_diameter():
+    tables, gts = hand_cohort()
+    for ds in ("C", "D"):
+        gts[ds] = dict(gts[ds], polyps=[dict(p, size_class="medium") if p["polyp_id"] == "q1" else p
+                                        for p in gts[ds]["polyps"]])
+    bs = cohort_metrics(tables, gts, n_range=[9])["by_size"]
+    assert (bs["mass"]["total"], bs["medium"]["total"], bs["medium"]["found"][0]) == (0, 2, 2)
+
+
 def test_polyp_found_only_in_prone_counts():
     tables, gts = hand_cohort()
     tables["A"] = table([])  # nothing in supine at all
