@@ -430,11 +430,12 @@ def _points_kernel(vol, pts, kz, ky, kx, pairs, derivs, nearest, out):  # pragma
     nkx = kx.shape[0]
     npair = pairs.shape[0]
     nder = derivs.shape[0]
-    block = np.empty((bz, by, bx))
+    nrow = bz * by
+    block = np.empty((bx, nrow))  # x-major, so the x contraction is a vectorisable axpy
     ez = np.empty((nkz, bz))
     ey = np.empty((nky, by))
     ex = np.empty((nkx, bx))
-    sx = np.empty((nkx, bz, by))
+    sx = np.empty((nkx, nrow))
     sxy = np.empty((npair, bz))
     iz = np.empty(bz, np.int64)
     iy = np.empty(by, np.int64)
@@ -465,8 +466,9 @@ def _points_kernel(vol, pts, kz, ky, kx, pairs, derivs, nearest, out):  # pragma
             ix[m] = min(max(x0 - rx + m, 0), nxv - 1)
         for a in range(bz):
             for b in range(by):
+                r = a * by + b
                 for c in range(bx):
-                    block[a, b, c] = vol[iz[a], iy[b], ix[c]]
+                    block[c, r] = vol[iz[a], iy[b], ix[c]]
         for k in range(nkz):
             ez[k, 0] = (1.0 - fz) * kz[k, 0]
             for m in range(1, tz):
@@ -483,19 +485,20 @@ def _points_kernel(vol, pts, kz, ky, kx, pairs, derivs, nearest, out):  # pragma
                 ex[k, m] = (1.0 - fx) * kx[k, m] + fx * kx[k, m - 1]
             ex[k, tx] = fx * kx[k, tx - 1]
         for k in range(nkx):
-            for a in range(bz):
-                for b in range(by):
-                    s = 0.0
-                    for c in range(bx):
-                        s += block[a, b, c] * ex[k, c]
-                    sx[k, a, b] = s
+            w = ex[k, 0]
+            for r in range(nrow):
+                sx[k, r] = block[0, r] * w
+            for c in range(1, bx):
+                w = ex[k, c]
+                for r in range(nrow):
+                    sx[k, r] += block[c, r] * w
         for q in range(npair):
             kxi = pairs[q, 0]
             kyi = pairs[q, 1]
             for a in range(bz):
                 s = 0.0
                 for b in range(by):
-                    s += sx[kxi, a, b] * ey[kyi, b]
+                    s += sx[kxi, a * by + b] * ey[kyi, b]
                 sxy[q, a] = s
         for d in range(nder):
             q = derivs[d, 0]
