@@ -152,27 +152,35 @@ def _plot(path, xname, xlabel, title, rows, ylim):
 
 
 def speed(n_target=500_000):
-    """Two-stage vertices per second on one core, neighbourhoods included."""
+    """Two-stage vertices per second on one core, neighbourhoods included.
+
+    Reports wall and process CPU time (the CPU figure is the per-core rate when the machine is
+    shared). ``tau=1e-9`` sends every vertex to stage 2: the worst case.
+    """
     R = np.sqrt(n_target / 1.45 / (4 * np.pi))  # ~1.45 MC vertices per mm^2 at 1 mm voxels
     verts, faces, normals = sphere_mesh(R=R)
     indptr, indices = mesh_adjacency(faces, len(verts))
-    warm = np.arange(200)
-    two_stage_curvature(verts, normals, indptr, indices, seeds=warm)  # JIT warm-up
-    t0 = time.perf_counter()
-    nb = pseudo_geodesic_neighbourhood(verts, indptr, indices, 5.0)
-    t_nb = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    fit_patches(verts, normals, nb, model="spline", radius_mm=5.0)
-    t_fit = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    out = two_stage_curvature(verts, normals, indptr, indices)
-    t_all = time.perf_counter() - t0
     V = len(verts)
+    two_stage_curvature(verts, normals, indptr, indices, seeds=np.arange(200))  # JIT warm-up
+    blk = np.arange(min(V, 16384))
+
+    def timed(fn):
+        w, c = time.perf_counter(), time.process_time()
+        out = fn()
+        return out, time.perf_counter() - w, time.process_time() - c
+
+    nb, w, c = timed(lambda: pseudo_geodesic_neighbourhood(verts, indptr, indices, 5.0,
+                                                            seeds=blk))
     print(f"sphere R={R:.1f} mm: {V} vertices, mean PGD size {nb.sizes.mean():.1f} at 5 mm")
-    print(f"  PGD 5 mm: {t_nb:.2f} s ({V / t_nb:,.0f} v/s); bicubic fit: {t_fit:.2f} s "
-          f"({V / t_fit:,.0f} v/s)")
-    print(f"  two-stage end to end: {t_all:.2f} s = {V / t_all:,.0f} vertices/s; "
-          f"stage 2 at {np.mean(out['stage'] == 2):.2%} of vertices")
+    print(f"  PGD 5 mm ({len(blk)} seeds): {c / len(blk) * 1e6:.2f} us/vertex CPU")
+    for model in ("spline", "quadratic", "paraboloid"):
+        _, w, c = timed(lambda: fit_patches(verts, normals, nb, model=model, radius_mm=5.0))
+        print(f"  {model} fit at 5 mm: {c / len(blk) * 1e6:.2f} us/vertex CPU")
+    for tau, what in ((None, "tau=TAU"), (1e-9, "all to stage 2")):
+        kw = {} if tau is None else {"tau": tau}
+        out, w, c = timed(lambda: two_stage_curvature(verts, normals, indptr, indices, **kw))
+        print(f"  two-stage end to end ({what}, stage 2 at {np.mean(out['stage'] == 2):.0%}): "
+              f"wall {w:.2f} s = {V / w:,.0f} v/s; CPU {c:.2f} s = {V / c:,.0f} v/s")
 
 
 def main(argv=None):
