@@ -223,7 +223,7 @@ def cleanse_tagged(hu, *, spacing=None, tagged_hu=200.0, air_hu=-700.0, tissue_h
 # ---- lumen -----------------------------------------------------------------------------------
 
 def lumen_mask(hu, *, spacing, air_hu=-700.0, body_hu=-300.0, min_volume_mm3=100.0,
-               lung_hu=-920.0):
+               min_fraction=0.1, lung_hu=-920.0):
     """Insufflated colonic air: air inside the body that is neither lung nor a noise pocket.
 
     Rules (pass the *cleansed* CT, see :func:`cleanse_tagged`):
@@ -237,8 +237,13 @@ def lumen_mask(hu, *, spacing, air_hu=-700.0, body_hu=-300.0, min_volume_mm3=100
     4. Components whose median HU is above ``lung_hu`` are dropped as lung: aerated lung
        parenchyma reads about -900 to -800 HU (alveolar walls and vessels), insufflated
        colonic gas about -1000 HU.
+    5. Of the rest, components smaller than ``min_fraction`` of the largest are dropped:
+       the insufflated colon is by far the largest gas space, small-bowel gas pockets are a
+       few percent of it (a distended colon holds 1-3 litres).
 
-    Not handled: gas in the stomach and small bowel (it is kept), collapsed colon segments.
+    Lost: colon segments cut off by a collapse and smaller than ``min_fraction`` of the main
+    lumen; segments completely filled with fluid that no air touches (not cleansed). Kept by
+    mistake: a gas space as large as ``min_fraction`` of the colon (a distended stomach).
 
     Parameters
     ----------
@@ -250,6 +255,8 @@ def lumen_mask(hu, *, spacing, air_hu=-700.0, body_hu=-300.0, min_volume_mm3=100
         Air threshold and body-outline threshold, HU.
     min_volume_mm3 : float
         Smallest component kept, mm³.
+    min_fraction : float
+        Smallest component kept relative to the largest non-lung component (0 keeps all).
     lung_hu : float or None
         Median-HU limit for lung; ``None`` keeps every component.
 
@@ -274,6 +281,8 @@ def lumen_mask(hu, *, spacing, air_hu=-700.0, body_hu=-300.0, min_volume_mm3=100
     if lung_hu is not None and keep.any():
         med = np.asarray(ndimage.median(hu, labels, ids[keep]), dtype=np.float64).reshape(-1)
         keep[np.flatnonzero(keep)[med > lung_hu]] = False
+    if min_fraction > 0 and keep.any():
+        keep &= counts >= min_fraction * counts[keep].max()
     lut = np.zeros(n + 1, dtype=bool)
     lut[1:] = keep
     return lut[labels]

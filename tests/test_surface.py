@@ -156,8 +156,9 @@ def test_merge_is_canonical_by_hand():
     assert np.array_equal(face_normals(v, f), orig)
 
 
-def _torso(shape, spacing=SPACING, noise=20.0, seed=0):
-    """Body (ellipse in y, x) in outside air; colon tube along z; a lung; a tiny pocket."""
+def _torso(shape=(20, 60, 64), spacing=SPACING, noise=20.0, seed=0):
+    """Body (ellipse in y, x) in outside air; colon tube along z; lung; small-bowel gas; a
+    noise pocket."""
     rng = np.random.default_rng(seed)
     z, y, x = _coords(shape, spacing)
     cy, cx = (shape[1] - 1) * spacing[1] / 2, (shape[2] - 1) * spacing[2] / 2
@@ -165,29 +166,39 @@ def _torso(shape, spacing=SPACING, noise=20.0, seed=0):
     body = ((y - cy) / (0.42 * shape[1] * spacing[1])) ** 2 \
         + ((x - cx) / (0.42 * shape[2] * spacing[2])) ** 2 < 1
     hu[body] = TISSUE
-    colon = (y - (cy - 5.0)) ** 2 + (x - (cx - 6.0)) ** 2 < 4.0 ** 2  # touches both z borders
+    colon = (y - (cy - 5.0)) ** 2 + (x - (cx - 6.0)) ** 2 < 5.0 ** 2  # touches both z borders
     hu[colon] = AIR
-    lung = ((z - 10.0) ** 2 + (y - (cy + 4.0)) ** 2 + (x - (cx + 6.0)) ** 2) < 4.5 ** 2
+    lung = ((z - 10.0) ** 2 + (y - (cy + 5.0)) ** 2 + (x - (cx + 7.0)) ** 2) < 4.5 ** 2
     hu[lung] = -850.0
-    pocket = (np.abs(z - 18.0) < 1) & (np.abs(y - (cy + 5)) < 0.5) & (np.abs(x - (cx - 8)) < 0.5)
+    bowel = ((z - 15.0) ** 2 + (y - (cy + 8.0)) ** 2 + (x - (cx - 7.0)) ** 2) < 3.5 ** 2
+    hu[bowel] = AIR
+    pocket = (np.abs(z - 4.5) < 1.6) & (np.abs(y - (cy - 12)) < 1.1) & (np.abs(x - (cx + 2)) < 1.1)
     hu[pocket] = AIR
     hu = ndimage.gaussian_filter(hu, PSF / spacing, mode="nearest")
     hu += rng.normal(0.0, noise, shape)
-    return hu.astype(np.float32), dict(body=body, colon=colon, lung=lung, pocket=pocket)
+    return hu.astype(np.float32), dict(body=body, colon=colon, lung=lung, bowel=bowel,
+                                       pocket=pocket)
 
 
-def test_lumen_mask_keeps_colon_drops_outside_air_lung_and_pockets():
-    hu, parts = _torso((20, 48, 52))
+def test_lumen_mask_keeps_colon_drops_outside_air_lung_bowel_and_pockets():
+    hu, parts = _torso()
     assert parts["pocket"].sum() >= 1
     lumen = S.lumen_mask(hu, spacing=SPACING)
     colon_core = ndimage.binary_erosion(parts["colon"])
     assert lumen[colon_core].all()
     assert not lumen[~parts["body"]].any()        # outside-body air
-    assert not lumen[parts["lung"]].any()
-    assert not lumen[parts["pocket"]].any()
+    for name in ("lung", "bowel", "pocket"):
+        assert not lumen[parts[name]].any(), name
     assert not lumen[~ndimage.binary_dilation(parts["colon"], iterations=2)].any()
-    # the lung rule is what removes the lung
-    assert lumen.sum() < S.lumen_mask(hu, spacing=SPACING, lung_hu=None).sum() - 100
+    # each rule is what removes its structure
+    no_lung = S.lumen_mask(hu, spacing=SPACING, lung_hu=None)
+    assert no_lung[ndimage.binary_erosion(parts["lung"])].all()
+    no_frac = S.lumen_mask(hu, spacing=SPACING, min_fraction=0.0)
+    assert no_frac[ndimage.binary_erosion(parts["bowel"])].all()
+    assert not no_frac[parts["pocket"]].any()
+    no_min = S.lumen_mask(hu, spacing=SPACING, min_fraction=0.0, min_volume_mm3=0.0,
+                          lung_hu=None)
+    assert no_min[parts["pocket"] & (hu < -700)].any()
 
 
 def _fluid_tube(shape=(12, 44, 44), radius=6.0, level_mm=1.5, tagged=600.0, noise=10.0):
