@@ -290,6 +290,23 @@ def test_degenerate_neighbourhoods_are_flagged(backend):
     assert np.isnan(r["k1"][0]) and r["model_used"][0] == 0
 
 
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_gate_threshold_is_lambda_ratio_of_scaled_normal_matrix(backend):
+    rng = np.random.default_rng(14)
+    x, y = disc_sample(rng, 25)
+    X, Y = np.concatenate([[0.0], x]), np.concatenate([[0.0], y])
+    h = np.max(np.abs(np.concatenate([X, Y])))
+    A = np.stack([(X / h) ** i * (Y / h) ** j for i in range(4) for j in range(4)], axis=1)
+    ev = np.linalg.eigvalsh(A.T @ A)
+    ratio = ev[0] / ev[-1]
+    patch = single_patch(x, y, 0.1 * x**2 + 0.2 * y**2, [0, 1, 1])
+    above = fit_patches(*patch, model="spline", rcond=ratio * 1.001, backend=backend)
+    below = fit_patches(*patch, model="spline", rcond=ratio * 0.999, backend=backend)
+    assert above["flag"][0] == FLAG_ILL_CONDITIONED
+    assert above["model_used"][0] == MODEL_CODES["quadratic"]
+    assert below["flag"][0] == 0 and below["model_used"][0] == MODEL_CODES["spline"]
+
+
 def test_graph_test_flag():
     rng = np.random.default_rng(10)
     x, y = disc_sample(rng, 30)
