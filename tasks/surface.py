@@ -313,11 +313,17 @@ def _mask_shift():
 
 
 def _conditioned(block, level):
-    """Block values relative to ``level``: clipped, and pushed >= _PUSH_HU away from 0."""
-    d = np.asarray(block, dtype=np.float32).astype(np.float64) - float(level)
+    """Block values relative to ``level`` (float32): clipped, and pushed >= _PUSH_HU from 0.
+
+    Pointwise, so a voxel gets the same value in every block. float32 subtraction is correctly
+    rounded, so the sign of ``v - level`` (which decides inside/outside) is exact.
+    """
+    d = np.array(block, dtype=np.float32)
+    d -= np.float32(level)
     np.clip(d, -_CLIP_HU, _CLIP_HU, out=d)
-    d = np.where(d > 0.0, np.maximum(d, _PUSH_HU), np.minimum(d, -_PUSH_HU))
-    return d.astype(np.float32)
+    d[(d > 0) & (d < _PUSH_HU)] = _PUSH_HU
+    d[(d <= 0) & (d > -_PUSH_HU)] = -_PUSH_HU
+    return d
 
 
 def _cube_keep(keep_mask):
@@ -413,7 +419,7 @@ def _exact_positions(loc, d, off):
     if not np.all(edge | centre):  # excluded by the conditioning; guard against a new skimage
         raise RuntimeError("marching cubes vertex is neither on a voxel edge nor inside a cube")
     out = np.empty_like(loc)
-    dd = d.astype(np.float64)
+    dd = d  # float32 values, gathered and widened to float64 below
 
     # edge vertices: linear interpolation along the one fractional axis
     b = base[edge].astype(np.int64)
@@ -421,8 +427,8 @@ def _exact_positions(loc, d, off):
     step = np.zeros_like(b)
     step[np.arange(len(b)), axis] = 1
     hi = b + step
-    va = dd[b[:, 0], b[:, 1], b[:, 2]]
-    vb = dd[hi[:, 0], hi[:, 1], hi[:, 2]]
+    va = dd[b[:, 0], b[:, 1], b[:, 2]].astype(np.float64)
+    vb = dd[hi[:, 0], hi[:, 1], hi[:, 2]].astype(np.float64)
     t = va / (va - vb)
     pe = (b + off).astype(np.float64)
     pe[np.arange(len(b)), axis] += t
@@ -435,7 +441,7 @@ def _exact_positions(loc, d, off):
     den = np.zeros(len(c))
     for corner in _CORNERS:
         q = c + corner
-        w = 1.0 / (_DBL_EPS + np.abs(dd[q[:, 0], q[:, 1], q[:, 2]]))
+        w = 1.0 / (_DBL_EPS + np.abs(dd[q[:, 0], q[:, 1], q[:, 2]].astype(np.float64)))
         num += w[:, None] * corner
         den += w
     out[centre] = (c + off).astype(np.float64) + num / den[:, None]
