@@ -82,7 +82,8 @@ def estimate(verts, normals, faces, estimator, *, seeds=None, volume=None, spaci
         indptr, indices = mesh_adjacency(faces, len(verts))
         if estimator.kind == "patch":
             nb = pseudo_geodesic_neighbourhood(verts, indptr, indices, estimator.r1, seeds=seeds)
-            out = patch.fit_patches(verts, normals, nb, model=estimator.model, seeds=seeds)
+            out = patch.fit_patches(verts, normals, nb, model=estimator.model, seeds=seeds,
+                                    radius_mm=estimator.r1)
         else:
             kw = {} if tau is None else {"tau": tau}
             out = patch.two_stage_curvature(verts, normals, indptr, indices, r1=estimator.r1,
