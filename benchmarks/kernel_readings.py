@@ -62,18 +62,21 @@ def table():
 
 
 def speed(n=500_000, shape=(400, 512, 512)):
+    """Time the point path on random points (numbers depend on the machine's load)."""
     rng = np.random.default_rng(0)
     vol = rng.integers(-1024, 1000, size=shape, dtype=np.int16)
     pts = rng.uniform(0, np.array(shape) - 1, size=(n, 3))
     derivatives_at(vol, pts[:10], spacing=SPACING)  # numba compile / cache load
-    best = np.inf
+    wall = cpu = np.inf
     for _ in range(3):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         g, hess = derivatives_at(vol, pts, spacing=SPACING)
         isosurface_curvature(g, hess)
-        best = min(best, time.perf_counter() - t0)
+        wall = min(wall, time.perf_counter() - t0)
+        cpu = min(cpu, time.process_time() - c0)  # robust to a shared machine
     print(f"derivatives_at + isosurface_curvature, {n} random points in a {shape} int16 volume, "
-          f"9×9×3, trilinear: best of 3 {best:.2f} s = {n / best:,.0f} vertices/s")
+          f"9×9×3, trilinear, best of 3: wall {wall:.2f} s = {n / wall:,.0f} vertices/s; "
+          f"CPU {cpu:.2f} s = {n / cpu:,.0f} vertices/s")
 
 
 if __name__ == "__main__":

@@ -378,6 +378,11 @@ def volume_derivatives(volume, *, spacing, reading="E", alpha1=0.7, alpha2=0.1, 
         ``"g"``: (3, Z, Y, X) float64 gradient (dI/dz, dI/dy, dI/dx) in HU/mm (only when all of
         "z", "y", "x" are computed); ``"zz", "yy", "xx", "zy", "zx", "yx"``: (Z, Y, X) float64
         Hessian entries in HU/mm². Borders use ``mode="nearest"``.
+
+    Notes
+    -----
+    Holds up to ~20 float64 copies of the volume (shared intermediate passes): meant for chunks,
+    phantoms and tests. At mesh vertices use :func:`derivatives_at`, which builds none.
     """
     volume = _check_volume(volume)
     spacing = _check_spacing(spacing)

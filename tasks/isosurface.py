@@ -45,6 +45,14 @@ def isosurface_curvature(g, hess, *, eps=DEFAULT_EPS):
     out : dict of (...) float64 arrays
         ``k1``, ``k2`` (k1 >= k2) and ``H`` in mm⁻¹, ``K`` in mm⁻², ``grad_norm`` in HU/mm.
         Lumen convention: a sphere of tissue of radius R in air gives k1 = k2 = H = -1/R.
+
+    Examples
+    --------
+    I = 25 - r² (a ball of radius 5 mm, high inside) at the point (0, 0, 4) mm:
+
+    >>> out = isosurface_curvature(np.array([-8.0, 0, 0]), -2 * np.eye(3))
+    >>> float(out["H"]), float(out["K"]), float(out["k1"]), float(out["grad_norm"])
+    (-0.25, 0.0625, -0.25, 8.0)
     """
     g = np.asarray(g, dtype=np.float64)
     hess = np.asarray(hess, dtype=np.float64)
