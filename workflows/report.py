@@ -339,7 +339,7 @@ def render_candidate(verts, faces, H, centre, path, radius_mm=15, *, normal=None
         ax.view_init(elev=float(np.degrees(np.arcsin(np.clip(n[2], -1, 1)))),
                      azim=float(np.degrees(np.arctan2(n[1], n[0]))))
     sm = _scalar_mappable(cmap, norm)
-    fig.colorbar(sm, ax=ax, shrink=0.7, label="H (cm⁻¹)")
+    fig.colorbar(sm, ax=ax, shrink=0.7, label="H (cm⁻¹); grey: no estimate (NaN)")
     ax.set_title(f"{title + ': ' if title else ''}box ±{radius_mm:g} mm around "
                  f"(z, y, x) = ({centre[0]:.1f}, {centre[1]:.1f}, {centre[2]:.1f}) mm", fontsize=8)
     return _save(fig, path)
