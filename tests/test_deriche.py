@@ -234,14 +234,16 @@ def noisy():
     return vol
 
 
-@pytest.mark.parametrize("reading", ("E", "A", "B"))
-def test_points_equal_volume_at_voxel_centres(noisy, reading):
-    sp = (1.2, 0.8, 0.75)
-    d = volume_derivatives(noisy, spacing=sp, reading=reading, taps_z=5)
+@pytest.mark.parametrize("reading, sp, taps_z", [("E", (1.2, 0.8, 0.75), 5),
+                                                 ("A", (1.2, 0.8, 0.75), 5),
+                                                 ("B", (1.2, 0.8, 0.75), 5),
+                                                 ("E", (1.0, 1.0, 1.0), None)])  # 9x9x9
+def test_points_equal_volume_at_voxel_centres(noisy, reading, sp, taps_z):
+    d = volume_derivatives(noisy, spacing=sp, reading=reading, taps_z=taps_z)
     idx = np.argwhere(np.ones(noisy.shape, bool))  # every voxel, borders included
     for interp in ("trilinear", "nearest"):
-        g, h = derivatives_at(noisy, idx.astype(float), spacing=sp, reading=reading, taps_z=5,
-                              interpolation=interp, batch=97)
+        g, h = derivatives_at(noisy, idx.astype(float), spacing=sp, reading=reading,
+                              taps_z=taps_z, interpolation=interp, batch=97)
         np.testing.assert_allclose(g, d["g"].reshape(3, -1).T, rtol=0, atol=1e-9)
         np.testing.assert_allclose(h[:, 0, 0], d["zz"].ravel(), rtol=0, atol=1e-9)
         np.testing.assert_allclose(h[:, 1, 2], d["yx"].ravel(), rtol=0, atol=1e-9)
