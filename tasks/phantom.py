@@ -726,7 +726,7 @@ def _dataset_core(pat, position):
     n_stool = int(rng.integers(6, 16)) if paper else int(rng.integers(1, 4))
     margin = 20.0 if paper else 12.0
     for k in range(n_stool):
-        for _ in range(60):
+        for _ in range(300):
             s_st = float(rng.uniform(margin, pat["length_mm"] - margin))
             i = int(round(s_st / _DS))
             gx, gy = g_anat @ cl["n1"][i], g_anat @ cl["n2"][i]
@@ -1094,7 +1094,10 @@ def _noise_slice(spec, k, shape2d):
     sig = spec["acquisition"]["noise_corr_vox"]
     # correlated in-plane like reconstructed CT noise, rescaled back to unit variance
     n = ndimage.gaussian_filter(n, sig, mode="wrap")
-    return n * np.float32(2.0 * sig * math.sqrt(math.pi))
+    delta = np.zeros((33, 33))
+    delta[16, 16] = 1.0
+    gain = math.sqrt(float((ndimage.gaussian_filter(delta, sig, mode="wrap") ** 2).sum()))
+    return n * np.float32(1.0 / gain)
 
 
 def _finish(spec, raw, k0, z0, z1, *, noise):
@@ -1105,7 +1108,7 @@ def _finish(spec, raw, k0, z0, z1, *, noise):
     out = blurred[z0 - k0:z1 - k0]
     if noise:
         nh = spec["acquisition"]["noise_hu"]
-        tissue_frac = np.clip((out + 1000.0) / 1000.0, 0.0, 1.2)
+        tissue_frac = np.clip((out + 1000.0) / 1000.0, 0.0, 1.0)  # sigma: air at -1000, tissue from 0 HU
         std = nh["air"] + (nh["tissue"] - nh["air"]) * tissue_frac
         out = out + std * np.stack([_noise_slice(spec, k, out.shape[1:]) for k in range(z0, z1)])
     return np.clip(np.rint(out), -1024, 3071).astype(np.int16)

@@ -1,0 +1,101 @@
+"""Write a seeded synthetic CTC cohort: one volume store per patient and position.
+
+``synth_cohort(out_dir)`` writes ``<out_dir>/P{i:03d}_{supine|prone}.zarr`` (dataset_id
+``P{i:03d}_{position}``, patient_id ``P{i:03d}``) with HU, uint8 structure labels and the
+ground truth in ``attrs["ground_truth"]``. Datasets are rendered slab by slab
+(:func:`ctc_cad.tasks.phantom.render_slabs`) into a :class:`~ctc_cad.storage.volume.VolumeWriter`,
+so a paper-scale dataset (512 x 512 x 300-450) never sits whole in memory. Datasets are
+independent and may run on a few threads.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from ctc_cad.storage.volume import VolumeWriter
+from ctc_cad.tasks import phantom
+
+__all__ = ["synth_cohort", "synth_dataset"]
+
+_SLAB = {"test": 96, "paper": 16}
+
+
+def synth_dataset(out_dir, patient, position, *, scale="test", overwrite=False) -> Path:
+    """Render and write one dataset of a patient of :func:`~ctc_cad.tasks.phantom.cohort_plan`.
+
+    Parameters
+    ----------
+    out_dir : str or path-like
+        Folder of the cohort.
+    patient : dict
+        An entry of ``cohort_plan(...)``.
+    position : {"supine", "prone"}
+    scale : {"test", "paper"}, keyword-only
+    overwrite : bool, keyword-only
+        Replace an existing store.
+
+    Returns
+    -------
+    path : pathlib.Path
+        The committed store.
+    """
+    pat = phantom.patient_spec(patient, scale=scale)
+    spec = phantom.dataset_spec(pat, position)
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    path = Path(out_dir) / f"{spec['dataset_id']}.zarr"
+    attrs = {"dataset_id": spec["dataset_id"], "patient_id": spec["patient_id"],
+             "position": position, "source_format": "synthetic",
+             "ground_truth": phantom.ground_truth(spec), "scale": scale}
+    nz, ny, nx = spec["shape"]
+    slab = _SLAB[scale]
+    chunks = (min(nz, 32), min(ny, 256), min(nx, 256)) if scale == "paper" else None
+    with VolumeWriter(path, spec["shape"], spacing=spec["spacing"], origin=spec["origin"], attrs=attrs,
+                      with_labels=True, chunks=chunks, overwrite=overwrite) as w:
+        for z0, hu, labels in phantom.render_slabs(spec, slab=slab):
+            w.write(z0, hu, labels)
+    return path
+
+
+def synth_cohort(out_dir, *, patients=29, seed=0, scale="test", overwrite=False, threads=None) -> list[Path]:
+    """Write a synthetic cohort of ``patients`` patients (two datasets each).
+
+    Parameters
+    ----------
+    out_dir : str or path-like
+        Folder to write into (created if absent).
+    patients : int, keyword-only
+        Number of patients; the default 29 carries the seed paper's 53 polyps.
+    seed : int, keyword-only
+        Cohort seed: the same seed gives the same cohort, dataset by dataset.
+    scale : {"test", "paper"}, keyword-only
+        "test": small volumes (~90 x 120 x 120) that render in well under a second;
+        "paper": real abdomen scans (512 x 512 x 300-450 voxels).
+    overwrite : bool, keyword-only
+        Replace existing stores; otherwise an existing store raises FileExistsError.
+    threads : int, optional, keyword-only
+        Datasets rendered at once; default 2 at test scale, 1 at paper scale (memory).
+
+    Returns
+    -------
+    paths : list of pathlib.Path
+        The stores, in patient then position order.
+    """
+    if scale not in ("test", "paper"):
+        raise ValueError(f"scale must be 'test' or 'paper', got {scale!r}")
+    plan = phantom.cohort_plan(patients, seed=seed)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if not overwrite:
+        for p in plan:
+            for pos in ("supine", "prone"):
+                path = out / f"{p['patient_id']}_{pos}.zarr"
+                if path.exists():
+                    raise FileExistsError(f"{path} exists (use overwrite)")
+    jobs = [(p, pos) for p in plan for pos in ("supine", "prone")]
+    n = threads or (2 if scale == "test" else 1)
+    if n <= 1:
+        return [synth_dataset(out, p, pos, scale=scale, overwrite=overwrite) for p, pos in jobs]
+    with ThreadPoolExecutor(max_workers=n) as ex:
+        futures = [ex.submit(synth_dataset, out, p, pos, scale=scale, overwrite=overwrite) for p, pos in jobs]
+        return [f.result() for f in futures]
