@@ -268,19 +268,29 @@ def lumen_mask(hu, *, spacing, air_hu=-700.0, body_hu=-300.0, min_volume_mm3=100
     sp = _check_triple(spacing, "spacing", positive=True)
     if not air_hu < body_hu:
         raise ValueError(f"air_hu ({air_hu}) must be below body_hu ({body_hu})")
-    body = hu > body_hu
-    for k in range(body.shape[0]):
-        body[k] = ndimage.binary_fill_holes(body[k])
-    air = (hu < air_hu) & body
+    # slice-wise hole filling in one pass: label the non-body voxels with in-slice (y, x)
+    # connectivity; the pieces that touch the slice border are outside, the rest are holes
+    in_slice = np.zeros((3, 3, 3), dtype=bool)
+    in_slice[1] = ndimage.generate_binary_structure(2, 1)
+    outside_lab, n_out = ndimage.label(hu <= body_hu, structure=in_slice)
+    border = np.zeros(n_out + 1, dtype=bool)
+    for face in (outside_lab[:, 0, :], outside_lab[:, -1, :], outside_lab[:, :, 0],
+                 outside_lab[:, :, -1]):
+        border[np.unique(face)] = True
+    border[0] = False
+    air = (hu < air_hu) & ~border[outside_lab]
+    del outside_lab
     labels, n = ndimage.label(air)
     if n == 0:
         return air
-    ids = np.arange(1, n + 1)
     counts = np.bincount(labels.ravel(), minlength=n + 1)[1:]
     keep = counts * float(np.prod(sp)) >= min_volume_mm3
     if lung_hu is not None and keep.any():
-        med = np.asarray(ndimage.median(hu, labels, ids[keep]), dtype=np.float64).reshape(-1)
-        keep[np.flatnonzero(keep)[med > lung_hu]] = False
+        boxes = ndimage.find_objects(labels)
+        for i in np.flatnonzero(keep):
+            box = boxes[i]
+            if np.median(hu[box][labels[box] == i + 1]) > lung_hu:
+                keep[i] = False
     if min_fraction > 0 and keep.any():
         keep &= counts >= min_fraction * counts[keep].max()
     lut = np.zeros(n + 1, dtype=bool)
