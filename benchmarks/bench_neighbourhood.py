@@ -59,7 +59,7 @@ def make_mesh(path: Path) -> None:
     t = time.perf_counter()
     mesh_adjacency(faces, verts.shape[0])
     t_adj2 = time.perf_counter() - t
-    np.savez(path, verts=verts, faces=faces)
+    np.savez(path, verts=verts, faces=faces, indptr=indptr, indices=indices)
     print(f"mesh: {verts.shape[0]} vertices, {faces.shape[0]} faces, marching cubes {t_mc:.1f} s, "
           f"mesh_adjacency {t_adj:.2f} s (first call, incl. numba cache load) / {t_adj2:.2f} s; "
           f"mean edge {edge_mean(verts, indptr, indices):.3f} mm", flush=True)
@@ -71,16 +71,17 @@ def edge_mean(verts, indptr, indices):
 
 
 def measure(mesh: Path, method: str, radius: float, batch: int, n_seeds: int | None) -> dict:
-    from ctc_cad.tasks.neighbourhood import iter_neighbourhoods, mesh_adjacency
+    from ctc_cad.tasks.neighbourhood import iter_neighbourhoods
 
     data = np.load(mesh)
-    verts, faces = data["verts"], data["faces"]
-    indptr, indices = mesh_adjacency(faces, verts.shape[0])
+    # the CSR is stored with the mesh, so the peak below is the searches' own
+    verts, indptr, indices = data["verts"], data["indptr"], data["indices"]
     seeds = np.arange(verts.shape[0] if n_seeds is None else min(n_seeds, verts.shape[0]))
     # compile / load the numba cache outside the timing
     next(iter_neighbourhoods(verts, indptr, indices, radius, seeds=seeds[:10], method=method))
     base_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t = time.perf_counter()
+    c = time.process_time()
     total = 0
     max_size = 0
     for nb in iter_neighbourhoods(verts, indptr, indices, radius, seeds=seeds, method=method,
@@ -89,11 +90,13 @@ def measure(mesh: Path, method: str, radius: float, batch: int, n_seeds: int | N
         total += int(sizes.sum())
         max_size = max(max_size, int(sizes.max()))
     dt = time.perf_counter() - t
+    dc = time.process_time() - c
     peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return {
         "method": method, "radius_mm": radius, "n_vertices": int(verts.shape[0]),
-        "n_seeds": int(seeds.size), "batch": batch, "seconds": dt,
-        "vertices_per_s": seeds.size / dt, "mean_size": total / seeds.size,
+        "n_seeds": int(seeds.size), "batch": batch, "seconds": dt, "cpu_seconds": dc,
+        # CPU time: the 2-core machine is shared, so wall time includes waiting
+        "vertices_per_s": seeds.size / dc, "vertices_per_wall_s": seeds.size / dt, "mean_size": total / seeds.size,
         "max_size": max_size, "peak_rss_mb": peak_kb / 1024,
         "peak_above_mesh_mb": (peak_kb - base_kb) / 1024,
     }
@@ -107,15 +110,21 @@ def main(argv=None):
     p.add_argument("--methods", default="pgd,ball,geodesic")
     p.add_argument("--geodesic-seeds", type=int, default=50000)
     p.add_argument("--one", nargs=3, metavar=("METHOD", "RADIUS", "NSEEDS"), help=argparse.SUPPRESS)
+    p.add_argument("--make-mesh", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
+    if a.make_mesh:
+        make_mesh(a.mesh)
+        return
     if a.one:
         method, radius, n = a.one
         print(json.dumps(measure(a.mesh, method, float(radius), a.batch,
                                  None if n == "all" else int(n))))
         return
-    if not a.mesh.exists():
-        make_mesh(a.mesh)
     env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    # children inherit ru_maxrss across exec, so this parent process stays small
+    if not a.mesh.exists():
+        subprocess.run([sys.executable, __file__, "--mesh", str(a.mesh), "--make-mesh"],
+                       env=env, check=True)
     rows = []
     for method in a.methods.split(","):
         for r in a.radii:
@@ -126,13 +135,14 @@ def main(argv=None):
             row = json.loads(out.stdout.strip().splitlines()[-1])
             rows.append(row)
             print(json.dumps(row), flush=True)
-    print("\n| method | r (mm) | seeds | mean size | max size | vertices/s | seconds "
-          "| peak RSS (MB) | peak above mesh (MB) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("\n| method | r (mm) | seeds | mean size | max size | vertices/CPU-s | CPU s "
+          "| vertices/wall-s | peak RSS (MB) | peak above mesh (MB) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for w in rows:
         print(f"| {w['method']} | {w['radius_mm']:g} | {w['n_seeds']} | {w['mean_size']:.1f} "
-              f"| {w['max_size']} | {w['vertices_per_s']:,.0f} | {w['seconds']:.2f} "
-              f"| {w['peak_rss_mb']:.0f} | {w['peak_above_mesh_mb']:.0f} |")
+              f"| {w['max_size']} | {w['vertices_per_s']:,.0f} | {w['cpu_seconds']:.2f} "
+              f"| {w['vertices_per_wall_s']:,.0f} | {w['peak_rss_mb']:.0f} "
+              f"| {w['peak_above_mesh_mb']:.0f} |")
 
 
 if __name__ == "__main__":
