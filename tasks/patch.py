@@ -568,8 +568,9 @@ def two_stage_curvature(verts, normals, indptr, indices, *, r1=5.0, r2=3.0, seco
 
     Stage 1 fits the bicubic on the pseudo-geodesic neighbourhood of radius ``r1``. Where its
     fit error ``e_rms / r1`` exceeds ``tau``, the graph test fails or no fit was possible, stage
-    2 refits on radius ``r2`` with ``second``. Where stage 2 fails the same tests, the
-    curvatures are NaN and ``flag`` has ``FLAG_NAN`` (plus ``FLAG_FIT_ERROR`` if eps > tau).
+    2 refits on radius ``r2`` with ``second``. Where stage 2 still has eps > tau, its result is
+    kept and ``flag`` has ``FLAG_FIT_ERROR``; where stage 2 fails the graph test or cannot be
+    fitted, the curvatures are NaN and ``flag`` has ``FLAG_NAN``.
 
     Parameters
     ----------
@@ -634,7 +635,9 @@ def _two_stage_block(verts, normals, indptr, indices, seeds, r1, r2, second, tau
         for k in ("k1", "k2", "H", "K", "fit_error", "n_samples", "flag"):
             out[k][idx] = s2[k]
         high = ~(s2["fit_error"] <= tau)
-        fail = high | ((s2["flag"] & (FLAG_GRAPH | FLAG_NAN)) != 0)
+        # a large stage-2 fit error is flagged but kept (the paper uses the stage-2 fit as
+        # is); only a patch that is not a graph over the tangent plane is unreliable
+        fail = (s2["flag"] & (FLAG_GRAPH | FLAG_NAN)) != 0
         f = out["flag"]
         f[idx[high]] |= FLAG_FIT_ERROR
         f[idx[fail]] |= FLAG_NAN

@@ -393,12 +393,14 @@ def test_two_stage_switches_exactly_where_error_exceeds_tau(sphere):
     s2 = fit_patches(noisy, normals, nb2, model="quadratic", radius_mm=3.0)
     ok2 = s2["fit_error"] <= tau
     assert 0 < ok2.sum() < len(ok2)
-    np.testing.assert_array_equal(out["H"][two][ok2], s2["H"][ok2])
+    # stage 2 is used as fitted: a large stage-2 error is flagged, not discarded
+    good2 = (s2["flag"] & (FLAG_GRAPH | FLAG_NAN)) == 0
+    np.testing.assert_array_equal(out["H"][two][good2], s2["H"][good2])
     np.testing.assert_array_equal(out["fit_error"][two], s2["fit_error"])
-    assert np.all(np.isnan(out["H"][two][~ok2]))
-    f = out["flag"][two][~ok2]
-    assert np.all(f & FLAG_NAN) and np.all(f & FLAG_FIT_ERROR)
-    assert not np.any(out["flag"][two][ok2] & FLAG_NAN)
+    assert np.all(np.isnan(out["H"][two][~good2]))
+    f = out["flag"][two]
+    assert np.all((f[~ok2] & FLAG_FIT_ERROR) != 0) and not np.any(f[ok2] & FLAG_FIT_ERROR)
+    assert np.all((f[~good2] & FLAG_NAN) != 0) and not np.any(f[good2] & FLAG_NAN)
     blocked = two_stage_curvature(noisy, normals, indptr, indices, r1=5.0, r2=3.0, tau=tau,
                                   seeds=seeds, block_size=37)
     for k in out:
