@@ -248,24 +248,26 @@ def cohort_plan(n_patients=29, *, seed=0):
 # ascending, caecum. +x is the patient's left, +y posterior, +z cranial.
 _PAPER_COURSE = np.array([
     # x,    y,     z,    r
-    [0.00, 0.50, 0.06, 21],
-    [0.02, 0.42, 0.17, 22],
-    [0.10, 0.10, 0.25, 16],
-    [-0.12, -0.15, 0.30, 15],
-    [0.05, -0.35, 0.34, 15],
-    [0.30, -0.15, 0.30, 15],
-    [0.52, 0.05, 0.36, 16],
-    [0.60, 0.22, 0.50, 18],
-    [0.60, 0.22, 0.66, 18],
-    [0.55, 0.05, 0.82, 20],
-    [0.38, -0.35, 0.78, 22],
-    [0.12, -0.45, 0.62, 24],
-    [-0.18, -0.42, 0.64, 24],
-    [-0.45, -0.25, 0.78, 24],
-    [-0.58, 0.05, 0.74, 25],
-    [-0.62, 0.18, 0.58, 26],
-    [-0.60, 0.12, 0.42, 27],
-    [-0.50, -0.05, 0.30, 29],
+    [0.00, 0.50, 0.05, 21],
+    [0.02, 0.42, 0.15, 22],
+    [0.12, 0.15, 0.22, 16],
+    [-0.05, -0.10, 0.20, 15],
+    [-0.25, -0.25, 0.28, 15],
+    [-0.05, -0.42, 0.36, 15],
+    [0.25, -0.30, 0.30, 15],
+    [0.48, -0.05, 0.30, 16],
+    [0.66, 0.20, 0.42, 18],
+    [0.66, 0.25, 0.62, 18],
+    [0.58, 0.05, 0.83, 20],
+    [0.42, -0.35, 0.80, 22],
+    [0.25, -0.50, 0.58, 24],
+    [0.00, -0.45, 0.48, 24],
+    [-0.25, -0.50, 0.58, 24],
+    [-0.45, -0.30, 0.80, 24],
+    [-0.62, 0.05, 0.77, 25],
+    [-0.68, 0.20, 0.60, 26],
+    [-0.64, 0.15, 0.42, 27],
+    [-0.52, -0.08, 0.28, 29],
 ])
 # test scale: a short inverted-U segment (z in mm)
 _TEST_COURSE = np.array([
@@ -365,14 +367,14 @@ def patient_spec(patient, *, scale="test"):
     # colon centreline with clearance between loops; retry the perturbation if it fails
     course = _PAPER_COURSE if paper else _TEST_COURSE
     flip = 1.0 if (paper or rng.random() < 0.5) else -1.0
-    wall_gap = 10.0 if paper else 7.0
+    wall_gap = 8.0 if paper else 7.0
     r_lo, r_hi = (12.0, 30.0) if paper else (12.0, 19.0)
     best = None
     for attempt in range(25):
         jitter = rng.normal(0.0, 1.0, size=(len(course), 3))
         xs = flip * course[:, 0] * ax + jitter[:, 0] * (7.0 if paper else 2.5)
         ys = course[:, 1] * ay + jitter[:, 1] * (6.0 if paper else 2.0)
-        zs = (course[:, 2] * 430.0 + 20.0 if paper else course[:, 2]) + jitter[:, 2] * (8.0 if paper else 2.0)
+        zs = (course[:, 2] * 450.0 + 20.0 if paper else course[:, 2]) + jitter[:, 2] * (8.0 if paper else 2.0)
         ctrl = np.stack([zs, ys, xs], axis=1)
         s, c, t_at_s, chord = _resample_curve(ctrl)
         r_ctrl = course[:, 3] * float(rng.uniform(0.9, 1.1)) + rng.normal(0, 1.5, len(course))
@@ -393,7 +395,7 @@ def patient_spec(patient, *, scale="test"):
         if ok:
             break
     s, c, t_at_s, r = best
-    r = np.maximum(r, 8.0)
+    r = np.maximum(r, r_lo)  # rarely, two loops then touch (as they do in real colons)
     tan, n1, n2 = _frames(c)
     length = float(s[-1])
     wall_mm = float(rng.uniform(1.5, 2.5))
