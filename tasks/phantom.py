@@ -742,11 +742,12 @@ def _dataset_core(pat, position):
                 continue
             if any(np.linalg.norm(centre - np.array(o["centre"])) < R_s + o["radius_mm"] + 2 for o in stool):
                 continue
-            lobes = [(list(_unit(rng.normal(size=3))), float(rng.uniform(-0.25, 0.3))) for _ in range(4)]
+            lobes = [([float(v) for v in _unit(rng.normal(size=3))], float(rng.uniform(-0.25, 0.3)))
+                     for _ in range(4)]
             pockets = []
             for _ in range(int(rng.integers(1, 4))):
                 off = _unit(rng.normal(size=3)) * R_s * float(rng.uniform(0.0, 0.45))
-                pockets.append((list(centre + off), float(rng.uniform(0.8, 0.3 * R_s + 0.8))))
+                pockets.append(([float(v) for v in centre + off], float(rng.uniform(0.8, 0.3 * R_s + 0.8))))
             tagged = spec["tagged"] and rng.random() < 0.5
             stool.append({"stool_id": f"{pat['patient_id']}-S{k + 1:02d}", "centre": centre.tolist(),
                           "radius_mm": R_s, "diameter_mm": D, "lobes": lobes, "pockets": pockets,
