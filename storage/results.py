@@ -110,7 +110,7 @@ def write_dataset_results(dataset_dir: str | os.PathLike, *, curvature, mesh: di
     tmp = dataset_dir.with_name(f".{dataset_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
     try:
         tmp.mkdir()
-        curvature.to_zarr(tmp / CURVATURE, mode="w", consolidated=False)
+        curvature.to_zarr(tmp / CURVATURE, mode="w", consolidated=True)
         np.savez_compressed(tmp / MESH, **mesh)
         write_csv(tmp / CANDIDATES, candidate_columns, candidates)
         write_json(tmp / COMPLETE, record)

@@ -1,0 +1,223 @@
+"""The cohort workflow on small synthetic data: chunk/scheduler invariance, equality with the
+unchunked computation, failure isolation, reruns, and a real distributed cluster."""
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from ctc_cad.storage import results as rs
+from ctc_cad.storage.volume import open_volume, write_volume, read_attrs
+from ctc_cad.tasks.pipeline import surface_curvature
+from ctc_cad.workflows.cli import main as cli_main
+from ctc_cad.workflows.cohort import run_cohort
+
+METHODS = "kernel,two-stage"
+
+
+@pytest.fixture(scope="module")
+def cohort(tmp_path_factory):
+    from ctc_cad.workflows.synth import synth_cohort
+
+    root = tmp_path_factory.mktemp("cohort")
+    paths = synth_cohort(root / "data", patients=2, seed=11, scale="test")
+    return root, sorted(Path(p) for p in paths)
+
+
+@pytest.fixture(scope="module")
+def reference_run(cohort):
+    root, stores = cohort
+    out = root / "ref"
+    summary = run_cohort([root / "data"], out, methods=METHODS, scheduler="synchronous",
+                         chunk_mm=1e4, progress=False)
+    return out, summary
+
+
+def _same_candidates(a, b):
+    assert len(a) == len(b)
+    for ra, rb in zip(a, b):
+        for k in ("method", "n_vertices", "polyp_id", "fp_source"):
+            assert ra[k] == rb[k]
+        for k in ("z", "y", "x", "mean_H", "mean_SI"):
+            assert float(ra[k]) == pytest.approx(float(rb[k]), rel=1e-9, abs=1e-12)
+
+
+def _curv(out, dataset_id):
+    with xr.open_zarr(out / dataset_id / "curvature.zarr") as ds:
+        return ds.load()
+
+
+def test_results_layout_and_schema(cohort, reference_run):
+    root, stores = cohort
+    out, summary = reference_run
+    assert summary["n_failed"] == 0
+    assert len(summary["datasets"]) == len(stores) == 4
+    did = read_attrs(stores[0])["dataset_id"]
+    ds = _curv(out, did)
+    assert set(ds.sizes) == {"estimator", "vertex"}
+    assert list(ds["estimator"].values) == ["kernel", "two-stage"]
+    for v in ("z", "y", "x", "nz", "ny", "nx", "k1", "k2", "H", "K"):
+        assert v in ds, v
+    ok = np.isfinite(ds["k1"]) & np.isfinite(ds["k2"])
+    assert bool((ds["k1"].where(ok) >= ds["k2"].where(ok) - 1e-12).all())
+    n = np.stack([ds["nz"], ds["ny"], ds["nx"]], axis=1)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
+    rows = rs.read_csv(out / did / "candidates.csv")
+    assert rows and {"method", "z", "y", "x", "n_vertices", "mean_H", "mean_SI", "polyp_id"} <= set(rows[0])
+    summary_file = json.loads((out / "summary.json").read_text())
+    assert set(summary_file["methods"]) == {"kernel", "two-stage"}
+    assert (out / "report.html").exists()
+
+
+def test_equals_unchunked_computation(cohort, reference_run):
+    root, stores = cohort
+    out, _ = reference_run
+    vol = open_volume(stores[0])
+    ref = surface_curvature(vol.values, spacing=vol.attrs["spacing"], origin=vol.attrs["origin"],
+                            methods=METHODS)
+    ds = _curv(out, vol.attrs["dataset_id"])
+    np.testing.assert_allclose(np.stack([ds["z"], ds["y"], ds["x"]], axis=1), ref["verts"], atol=1e-12)
+    for est in ("kernel", "two-stage"):
+        for key in ("k1", "k2", "H", "K"):
+            np.testing.assert_allclose(ds[key].sel(estimator=est).values, ref[est][key],
+                                       rtol=1e-9, atol=1e-12, equal_nan=True)
+
+
+@pytest.mark.parametrize("scheduler,workers,chunk_mm", [("threads", 2, 25.0), ("threads", 1, 40.0),
+                                                        ("synchronous", None, 17.0)])
+def test_independent_of_chunks_workers_scheduler(cohort, reference_run, tmp_path, scheduler, workers,
+                                                 chunk_mm):
+    root, stores = cohort
+    ref_out, _ = reference_run
+    out = tmp_path / "run"
+    summary = run_cohort(stores[:2], out, methods=METHODS, scheduler=scheduler, workers=workers,
+                         chunk_mm=chunk_mm, progress=False)
+    assert summary["n_failed"] == 0
+    for store in stores[:2]:
+        did = read_attrs(store)["dataset_id"]
+        a, b = _curv(ref_out, did), _curv(out, did)
+        for key in ("k1", "k2", "H", "K"):
+            np.testing.assert_allclose(a[key].values, b[key].values, rtol=1e-9, atol=1e-12, equal_nan=True)
+        _same_candidates(rs.read_csv(ref_out / did / "candidates.csv"), rs.read_csv(out / did / "candidates.csv"))
+
+
+def test_failed_dataset_is_isolated_and_rerun_skips_and_redoes(cohort, tmp_path, capsys):
+    root, stores = cohort
+    data = tmp_path / "data"
+    data.mkdir()
+    for s in stores[:2]:
+        shutil.copytree(s, data / s.name)
+    # a store whose voxel chunks are gone: opening works, reading fails inside the graph
+    broken = data / "PBAD_supine.zarr"
+    shutil.copytree(stores[2], broken)
+    attrs_file = broken / "zarr.json"
+    meta = json.loads(attrs_file.read_text())
+    meta["attributes"]["ctc_cad"]["dataset_id"] = "PBAD_supine"
+    attrs_file.write_text(json.dumps(meta))
+    chunks = [c for c in (broken / "0").rglob("*") if c.is_file() and c.name != "zarr.json"]
+    assert chunks
+    for chunk in chunks:
+        chunk.write_bytes(b"garbage")
+    out = tmp_path / "out"
+    rc = cli_main(["run", str(data), "--out", str(out), "--methods", METHODS, "--scheduler", "threads"])
+    assert rc == 1
+    summary = json.loads((out / "summary.json").read_text())
+    st = {k: v["status"] for k, v in summary["datasets"].items()}
+    assert st["PBAD_supine"] == "failed" and summary["datasets"]["PBAD_supine"]["error"]
+    good = [k for k in st if k != "PBAD_supine"]
+    assert len(good) == 2 and all(st[k] == "complete" for k in good)
+    assert not (out / "PBAD_supine").exists()
+    assert (out / good[0] / "complete.json").exists()
+
+    # rerun: completed datasets are skipped, the failed one is tried again
+    mtime = (out / good[0] / "complete.json").stat().st_mtime_ns
+    summary2 = run_cohort([data], out, methods=METHODS, progress=False)
+    st2 = {k: v["status"] for k, v in summary2["datasets"].items()}
+    assert st2[good[0]] == "skipped" and st2[good[1]] == "skipped" and st2["PBAD_supine"] == "failed"
+    assert (out / good[0] / "complete.json").stat().st_mtime_ns == mtime
+
+    # a changed input is redone, the unchanged one still skipped
+    changed = data / stores[0].name
+    vol = open_volume(changed)
+    hu = vol.values.copy()
+    hu[hu.shape[0] // 2] += 7
+    attrs = read_attrs(changed)
+    keep = {k: v for k, v in attrs.items() if k not in ("spacing", "origin", "shape")}
+    write_volume(changed, hu, spacing=attrs["spacing"], origin=attrs["origin"], attrs=keep, overwrite=True)
+    summary3 = run_cohort([data], out, methods=METHODS, progress=False)
+    st3 = {k: v["status"] for k, v in summary3["datasets"].items()}
+    assert st3[attrs["dataset_id"]] == "complete"
+    other = [k for k in good if k != attrs["dataset_id"]][0]
+    assert st3[other] == "skipped"
+    # and changed parameters redo everything
+    summary4 = run_cohort([data], out, methods="kernel", progress=False)
+    assert all(v["status"] in ("complete", "failed") for v in summary4["datasets"].values())
+
+
+def test_cli_bad_input_one_line_error(tmp_path, capsys):
+    rc = cli_main(["run", str(tmp_path / "missing.zarr"), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "does not exist" in err[0]
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_real_distributed_cluster(cohort, reference_run, tmp_path):
+    """A `dask scheduler` and two `dask worker` processes on loopback, `ctc-cad run` against it."""
+    root, stores = cohort
+    ref_out, _ = reference_run
+    port = _free_port()
+    bindir = Path(sys.executable).parent
+    dask_cmd = [str(bindir / "dask")] if (bindir / "dask").exists() else [sys.executable, "-m", "dask"]
+    env = dict(os.environ, DASK_DISTRIBUTED__WORKER__DAEMON="False")
+    procs = [subprocess.Popen(dask_cmd + ["scheduler", "--host", "127.0.0.1", "--port", str(port),
+                                          "--dashboard-address", ":0"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)]
+    try:
+        for _ in range(2):
+            procs.append(subprocess.Popen(dask_cmd + ["worker", f"tcp://127.0.0.1:{port}", "--nthreads", "1",
+                                                      "--nworkers", "1", "--no-dashboard"],
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+        from distributed import Client
+
+        deadline = time.time() + 60
+        while True:
+            try:
+                with Client(f"tcp://127.0.0.1:{port}", timeout="5s") as c:
+                    c.wait_for_workers(2, timeout=30)
+                break
+            except Exception:
+                if time.time() > deadline:
+                    raise
+                time.sleep(1)
+        out = tmp_path / "dist"
+        exe = bindir / "ctc-cad"
+        cmd = ([str(exe)] if exe.exists() else [sys.executable, "-m", "ctc_cad.workflows.cli"]) + [
+            "run", str(stores[0]), str(stores[1]), "--out", str(out), "--methods", METHODS,
+            "--scheduler", f"tcp://127.0.0.1:{port}", "--chunk-mm", "30"]
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        assert res.returncode == 0, res.stderr[-2000:]
+        for store in stores[:2]:
+            did = read_attrs(store)["dataset_id"]
+            a, b = _curv(ref_out, did), _curv(out, did)
+            for key in ("k1", "k2", "H", "K"):
+                np.testing.assert_allclose(a[key].values, b[key].values, rtol=1e-9, atol=1e-12, equal_nan=True)
+    finally:
+        for p in procs[::-1]:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
