@@ -43,12 +43,14 @@ def bench_test(out: Path, patients: int, seed: int) -> list[dict]:
             t0 = time.perf_counter()
             spec = phantom.dataset_spec(phantom.patient_spec(entry, scale="test"), pos)
             t1 = time.perf_counter()
+            c1 = time.process_time()
             phantom.render(spec)
             t2 = time.perf_counter()
+            cpu = time.process_time() - c1  # robust to other jobs on a shared machine
             path = synth_dataset(out, entry, pos, scale="test", overwrite=True)
             t3 = time.perf_counter()
             rows.append({"dataset": spec["dataset_id"], "shape": spec["shape"], "spec_s": round(t1 - t0, 3),
-                         "render_s": round(t2 - t1, 3), "render_and_write_s": round(t3 - t2, 3),
+                         "render_s": round(t2 - t1, 3), "render_cpu_s": round(cpu, 3), "render_and_write_s": round(t3 - t2, 3),
                          "store_mib": round(_mib(path), 2)})
     return rows
 
@@ -58,11 +60,13 @@ def bench_paper(out: Path, patient: int, position: str, seed: int) -> list[dict]
     t0 = time.perf_counter()
     spec = phantom.dataset_spec(phantom.patient_spec(entry, scale="paper"), position)
     t1 = time.perf_counter()
+    c1 = time.process_time()
     path = synth_dataset(out, entry, position, scale="paper", overwrite=True)
     t2 = time.perf_counter()
+    cpu = time.process_time() - c1
     return [{"dataset": spec["dataset_id"], "shape": spec["shape"], "spacing": spec["spacing"],
              "voxels_M": round(float(np.prod(spec["shape"])) / 1e6, 1), "spec_s": round(t1 - t0, 3),
-             "render_and_write_s": round(t2 - t1, 2), "store_mib": round(_mib(path), 1),
+             "render_and_write_s": round(t2 - t1, 2), "render_and_write_cpu_s": round(cpu, 2), "store_mib": round(_mib(path), 1),
              "colon_length_mm": round(spec["patient"]["length_mm"])}]
 
 
@@ -201,10 +205,11 @@ def main(argv=None) -> int:
             print(json.dumps(r))
         summary = {"scale": args.scale, "datasets": len(rows), "peak_rss_mib": round(_peak_mib(), 1)}
         if args.scale == "test":
-            for k in ("render_s", "render_and_write_s", "store_mib"):
+            for k in ("render_s", "render_cpu_s", "render_and_write_s", "store_mib"):
                 v = np.array([r[k] for r in rows])
                 summary[k + "_median"] = round(float(np.median(v)), 3)
                 summary[k + "_max"] = round(float(v.max()), 3)
+        summary["load_average"] = [round(x, 2) for x in __import__("os").getloadavg()]
         summary["machine"] = {"nproc": subprocess.run(["nproc"], capture_output=True, text=True).stdout.strip(),
                               "python": sys.version.split()[0], "numpy": np.__version__}
         print(json.dumps(summary))
