@@ -9,7 +9,7 @@ Each phantom is an analytic tissue (40 HU) / air (-1000 HU) object blurred by a 
   axis along y, closed by flat caps; erfc of the signed distance (R >> sigma);
 - ``torus``: an air torus (tube radius 15 mm, ring radius 40 mm, ring in the y-x plane);
   erfc of the signed distance;
-- ``fold`` (``fold2``): a 2.5 mm (2 mm) thick tissue slab with a semicircular crest (rho = 1.25 mm) standing
+- ``fold`` (``fold2``, ``fold1.5``): a 2.5 mm (2, 1.5 mm) thick tissue slab with a semicircular crest (rho = 1.25 mm) standing
   8 mm out of a flat wall into air, extruded along x, thickness along z (so the 1.5 mm slices
   cut across it); supersampled indicator blurred by ``gaussian_filter``;
 - ``ellipsoid``: a tissue ellipsoid with semi-axes 6, 4, 3 mm, rotated off the grid axes;
@@ -58,7 +58,7 @@ CREST_DEG = 60.0
 GRIDS = {"aniso": (1.5, 0.7, 0.7), "iso": (0.7, 0.7, 0.7)}
 METHODS = ("kernel", "paraboloid", "quadratic", "quadratic@3", "spline", "spline@3",
            "two-stage", "two-stage-spline")
-PHANTOMS = ("sphere2.5", "sphere5", "tube", "torus", "fold", "fold2", "ellipsoid")
+PHANTOMS = ("sphere2.5", "sphere5", "tube", "torus", "fold", "fold2", "fold1.5", "ellipsoid")
 # Centre of every phantom off the voxel grid (mm), so no symmetry of the grid helps.
 OFFSET = np.array([0.31, 0.17, -0.12])
 
@@ -385,6 +385,9 @@ def score(est, truth, *, iso_H=np.nan):
         out[f"p95_d{k}"] = float(np.percentile(e, 95)) if e.size else np.nan
     rel = (np.abs(est["H"] - truth["H"]) / np.abs(truth["H"]))[finite]
     out["med_rel_H"] = float(np.median(rel)) if rel.size else np.nan
+    # signed, relative to the true H: > 0 means the surface reads more curved than it is
+    bias = ((est["H"] - truth["H"]) / truth["H"])[finite]
+    out["bias_rel_H"] = float(np.median(bias)) if bias.size else np.nan
     # NaN counts as a wrong sign: the vertex is lost to detection
     out["sign_ok"] = float(np.mean(np.sign(np.nan_to_num(est["H"])) == np.sign(truth["H"])))
     out["med_rel_H_iso"] = (float(np.median(np.abs(est["H"][finite] - iso_H) / abs(iso_H)))
@@ -394,6 +397,9 @@ def score(est, truth, *, iso_H=np.nan):
     # ridge-like: SI > 1.2, or SI undefined because k1 >= 0 > k2 (not elliptic: never a polyp)
     ridge = (si > 1.2) | (np.nan_to_num(est["k1"], nan=-1) >= 0) & (np.nan_to_num(est["k2"]) < 0)
     out["ridge_like"] = float(np.mean(ridge))
+    # what the candidate filter would keep: H in the -8..-1 cm^-1 window and SI <= 1.2
+    Hc = 10.0 * est["H"]
+    out["polyp_like"] = float(np.mean((Hc >= -8.0) & (Hc <= -1.0) & (si <= 1.2)))
     return out
 
 
@@ -416,7 +422,8 @@ def run_case(name, grid, noise, methods=METHODS, seed=0):
 
 COLUMNS = ("phantom", "grid", "noise_hu", "method", "n", "n_verts_mesh", "vert_dist_med",
            "nan_frac", "med_dH", "p95_dH", "med_dk1", "p95_dk1", "med_dk2", "p95_dk2",
-           "med_rel_H", "med_rel_H_iso", "sign_ok", "si_gt_1.2", "ridge_like", "seconds")
+           "med_rel_H", "bias_rel_H", "med_rel_H_iso", "sign_ok", "si_gt_1.2", "ridge_like",
+           "polyp_like", "seconds")
 
 
 def write_csv(rows, path):
@@ -436,19 +443,30 @@ def read_csv(path):
     return rows
 
 
-def markdown(rows, *, noise=NOISE_HU, grid="aniso"):
-    """Main table: one line per phantom and method at one grid / noise level."""
-    sel = [r for r in rows if float(r["noise_hu"]) == noise and r["grid"] == grid]
+def markdown(rows, *, noise=NOISE_HU, grid="aniso", folds=False):
+    """One line per phantom and method at one grid / noise level (folds: crest SI table)."""
+    sel = [r for r in rows if float(r["noise_hu"]) == noise and r["grid"] == grid
+           and r["phantom"].startswith("fold") == folds]
+    if folds:
+        lines = ["| phantom | method | n | med / p95 \\|ΔH\\| | med / p95 \\|Δk2\\| | NaN "
+                 "| SI > 1.2 | ridge-like | polyp-like |",
+                 "|---|---|---|---|---|---|---|---|---|"]
+        for r in sel:
+            lines.append(
+                f"| {r['phantom']} | {r['method']} | {int(r['n'])} "
+                f"| {r['med_dH']:.3f} / {r['p95_dH']:.3f} | {r['med_dk2']:.3f} / {r['p95_dk2']:.3f} "
+                f"| {100 * r['nan_frac']:.0f} % | {100 * r['si_gt_1.2']:.0f} % "
+                f"| {100 * r['ridge_like']:.0f} % | {100 * r['polyp_like']:.0f} % |")
+        return "\n".join(lines)
     lines = ["| phantom | method | n | med / p95 \\|ΔH\\| | med / p95 \\|Δk1\\| | med / p95 \\|Δk2\\| "
-             "| med rel. H | sign ok | SI > 1.2 |",
+             "| med rel. H | bias H | sign ok |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in sel:
-        si = f"{100 * r['si_gt_1.2']:.1f} %" if r["phantom"].startswith("fold") else ""
         lines.append(
             f"| {r['phantom']} | {r['method']} | {int(r['n'])} "
             f"| {r['med_dH']:.4f} / {r['p95_dH']:.4f} | {r['med_dk1']:.4f} / {r['p95_dk1']:.4f} "
             f"| {r['med_dk2']:.4f} / {r['p95_dk2']:.4f} | {100 * r['med_rel_H']:.1f} % "
-            f"| {100 * r['sign_ok']:.1f} % | {si} |")
+            f"| {100 * r['bias_rel_H']:+.1f} % | {100 * r['sign_ok']:.1f} % |")
     return "\n".join(lines)
 
 
@@ -528,11 +546,13 @@ def main(argv=None):
         write_csv(rows, csv_path)
     plot(rows, out / "accuracy_phantoms.png")
     for grid in ("aniso", "iso"):
-        print(f"\n### {grid}, noise {NOISE_HU:g} HU\n")
-        print(markdown(rows, grid=grid))
+        for folds in (False, True):
+            print(f"\n### {grid}, noise {NOISE_HU:g} HU{', fold crests' if folds else ''}\n")
+            print(markdown(rows, grid=grid, folds=folds))
     for metric, title in (("med_rel_H", "median relative error of H (%)"),
                           ("sign_ok", "sign of H correct (%)"),
-                          ("si_gt_1.2", "SI > 1.2 (%)")):
+                          ("si_gt_1.2", "SI > 1.2 (%)"),
+                          ("polyp_like", "polyp-like: H in -8..-1 cm^-1 and SI <= 1.2 (%)")):
         print(f"\n### {title}\n")
         print(summary_table(rows, metric))
 

@@ -1,0 +1,289 @@
+"""The phantom meshes of ``phantom_accuracy.py`` through the peer libraries (issue 3, item 9).
+
+Peers (the ``peers`` extra: ``pip install trimesh vtk libigl``, plus ``rtree``, which
+trimesh's mean-curvature measure imports):
+
+- libigl ``igl.principal_curvature(V, F, radius=k)`` (quadric fit on a k-ring; ``radius`` in
+  units of the mean edge length), radii 2, 5 (its default) and 8;
+- trimesh ``discrete_mean_curvature_measure`` / ``discrete_gaussian_curvature_measure``
+  (Cohen-Steiner & Morvan normal-cycle measures in a ball), ball radius 1.5 and 3 mm, divided
+  by the mesh area inside the ball (faces whose centroid is inside) to give H and K;
+  k1, k2 = H +- sqrt(max(H^2 - K, 0));
+- VTK ``vtkCurvatures`` mean and Gaussian (1-ring, no scale parameter); k1, k2 as for trimesh.
+
+Every peer gets exactly the project's mesh (``prepare_surface``: the same ``verts`` and
+``faces`` arrays, in (z, y, x) rows; axis order does not matter to them) and is scored on the
+same vertices against the same truth as ``phantom_accuracy.py``.
+
+Orientation: all three report H > 0 on a sphere whose face winding points outward (checked by
+:func:`check_conventions` on an analytic sphere at start-up), i.e. they measure bending *away*
+from the winding normal. The lumen convention measures bending *toward* the normal into the
+lumen, so per vertex ``H_L = -s * H_peer`` with ``s = sign(n_wind . n_ours)``, ``n_wind`` the
+area-weighted face normal of the winding and ``n_ours`` the project's normal; K is unchanged;
+principal values are negated the same way and re-sorted (k1 >= k2).
+
+The project's ``two-stage`` and ``kernel`` are run in the same process on the same meshes.
+Speed is points per second of wall time for the curvature call alone (libigl and VTK always
+compute every mesh vertex; trimesh and ours only the scored ones; on the torus all vertices
+are scored, so its line compares like with like).
+
+    /work/venv/bin/python benchmarks/peers.py [--out docs/figures] [--quick]
+
+Writes ``accuracy_peers.csv`` and prints the tables of docs/curvature.md.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import phantom_accuracy as pa  # noqa: E402
+
+from ctc_cad.tasks.pipeline import estimate  # noqa: E402
+from ctc_cad.tasks.surface import mesh_vertex_normals  # noqa: E402
+
+IGL_RADII = (2, 5, 8)
+TRIMESH_RADII = (1.5, 3.0)
+OURS = ("two-stage", "kernel")
+
+
+def _k_from_hk(H, K):
+    d = np.sqrt(np.maximum(H * H - K, 0.0))
+    return H + d, H - d
+
+
+def igl_curvature(verts, faces, *, radius):
+    """libigl quadric-fit principal curvatures, as reported (sign: winding-outward convex > 0)."""
+    import igl
+
+    V = np.ascontiguousarray(verts, dtype=np.float64)
+    F = np.ascontiguousarray(faces, dtype=np.int64)
+    _, _, pv1, pv2, _ = igl.principal_curvature(V, F, radius=int(radius))
+    return {"H": 0.5 * (pv1 + pv2), "K": pv1 * pv2, "ka": pv1, "kb": pv2}
+
+
+def trimesh_curvature(verts, faces, points_idx, *, radius):
+    """trimesh ball measures at ``verts[points_idx]`` divided by the mesh area in the ball."""
+    import trimesh
+    from trimesh.curvature import (discrete_gaussian_curvature_measure,
+                                   discrete_mean_curvature_measure)
+
+    mesh = trimesh.Trimesh(vertices=verts, faces=faces, process=False, validate=False)
+    pts = np.asarray(verts)[points_idx]
+    hm = discrete_mean_curvature_measure(mesh, pts, radius)
+    km = discrete_gaussian_curvature_measure(mesh, pts, radius)
+    tri = np.asarray(verts)[np.asarray(faces)]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    hits = cKDTree(tri.mean(axis=1)).query_ball_point(pts, radius)
+    ball_area = np.array([area[h].sum() for h in hits])
+    H, K = hm / ball_area, km / ball_area
+    ka, kb = _k_from_hk(H, K)
+    return {"H": H, "K": K, "ka": ka, "kb": kb}
+
+
+def vtk_curvature(verts, faces):
+    """VTK vtkCurvatures mean and Gaussian curvature at every vertex."""
+    import vtk
+    from vtk.util import numpy_support as ns
+
+    pts = vtk.vtkPoints()
+    pts.SetData(ns.numpy_to_vtk(np.ascontiguousarray(verts, dtype=np.float64), deep=1))
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    cells = vtk.vtkCellArray()
+    cells.SetData(ns.numpy_to_vtkIdTypeArray(np.arange(0, 3 * len(f) + 1, 3, dtype=np.int64),
+                                             deep=1),
+                  ns.numpy_to_vtkIdTypeArray(f.ravel(), deep=1))
+    poly = vtk.vtkPolyData()
+    poly.SetPoints(pts)
+    poly.SetPolys(cells)
+    out = {}
+    for kind, arr in (("Mean", "Mean_Curvature"), ("Gaussian", "Gauss_Curvature")):
+        cv = vtk.vtkCurvatures()
+        cv.SetInputData(poly)
+        getattr(cv, f"SetCurvatureTypeTo{kind}")()
+        cv.Update()
+        out[kind] = ns.vtk_to_numpy(cv.GetOutput().GetPointData().GetArray(arr)).astype(float)
+    ka, kb = _k_from_hk(out["Mean"], out["Gaussian"])
+    return {"H": out["Mean"], "K": out["Gaussian"], "ka": ka, "kb": kb}
+
+
+def to_lumen(res, sign):
+    """Peer output (convex w.r.t. the winding normal > 0) -> lumen convention, k1 >= k2."""
+    ka, kb = -sign * res["ka"], -sign * res["kb"]
+    return {"H": -sign * res["H"], "K": res["K"], "k1": np.maximum(ka, kb),
+            "k2": np.minimum(ka, kb)}
+
+
+def check_conventions(R=5.03):
+    """All peers must give H ~ +1/R on a sphere wound outward; returns the measured values."""
+    from skimage.measure import marching_cubes
+
+    h = 0.5
+    g = np.arange(-8, 8.01, h)
+    Z, Y, X = np.meshgrid(g, g, g, indexing="ij")
+    v, f, _, _ = marching_cubes(np.sqrt(X**2 + Y**2 + Z**2) - R, 0.0, spacing=(h, h, h))
+    v = np.ascontiguousarray(v + g[0], dtype=np.float64)
+    f = np.ascontiguousarray(f, dtype=np.int64)
+    n = mesh_vertex_normals(v, f)
+    if np.mean(np.sum(n * v, axis=1) > 0) < 0.5:
+        f = np.ascontiguousarray(f[:, ::-1])
+    idx = np.arange(0, len(v), 7)
+    got = {"igl": np.median(igl_curvature(v, f, radius=5)["H"][idx]),
+           "trimesh": np.median(trimesh_curvature(v, f, idx, radius=2.0)["H"]),
+           "vtk": np.median(vtk_curvature(v, f)["H"][idx])}
+    for name, H in got.items():
+        if not 0.5 < H * R < 1.5:  # a sign check: VTK's 1-ring H reads ~17 % high here
+            raise RuntimeError(f"{name}: H = {H:.4f} on an outward sphere of R = {R}, "
+                               "expected about +1/R: its sign convention changed")
+    return got
+
+
+def run_case(name, grid, noise, seed=0):
+    ph = pa.make_phantom(name, grid, noise, seed)
+    surf, seeds, truth = pa.surface_and_targets(ph)
+    verts, faces, normals = surf["verts"], surf["faces"], surf["normals"]
+    sign = np.sign(np.sum(mesh_vertex_normals(verts, faces) * normals, axis=1))
+    base = {"phantom": name, "grid": grid, "noise_hu": noise, "n_verts_mesh": len(verts)}
+    rows = []
+
+    def add(library, param, res_seeds, seconds, n_points):
+        rows.append({**base, "library": library, "param": param,
+                     **pa.score(res_seeds, truth, iso_H=ph.iso_H),
+                     "seconds": seconds, "points_per_s": n_points / seconds,
+                     "wrong_orientation": float(np.mean(sign[seeds] <= 0))})
+
+    for m in OURS:
+        t0 = time.perf_counter()
+        est = estimate(verts, normals, faces, m, seeds=seeds, volume=surf["clean"],
+                       spacing=ph.spacing, origin=ph.origin)
+        add("ctc-cad", m, est, time.perf_counter() - t0, len(seeds))
+    for r in IGL_RADII:
+        t0 = time.perf_counter()
+        res = igl_curvature(verts, faces, radius=r)
+        dt = time.perf_counter() - t0
+        add("libigl", f"radius={r}", to_lumen({k: v[seeds] for k, v in res.items()},
+                                              sign[seeds]), dt, len(verts))
+    for r in TRIMESH_RADII:
+        t0 = time.perf_counter()
+        res = trimesh_curvature(verts, faces, seeds, radius=r)
+        add("trimesh", f"ball={r:g}mm", to_lumen(res, sign[seeds]), time.perf_counter() - t0,
+            len(seeds))
+    t0 = time.perf_counter()
+    res = vtk_curvature(verts, faces)
+    dt = time.perf_counter() - t0
+    add("vtk", "1-ring", to_lumen({k: v[seeds] for k, v in res.items()}, sign[seeds]), dt,
+        len(verts))
+    return rows
+
+
+COLUMNS = ("phantom", "grid", "noise_hu", "library", "param", "n", "n_verts_mesh", "nan_frac",
+           "med_dH", "p95_dH", "med_dk1", "p95_dk1", "med_dk2", "p95_dk2", "med_rel_H",
+           "med_rel_H_iso", "sign_ok", "si_gt_1.2", "ridge_like", "seconds", "points_per_s",
+           "wrong_orientation")
+
+
+def write_csv(rows, path):
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{v:.5g}" if isinstance(v, float) else v) for k, v in r.items()})
+
+
+def read_csv(path):
+    with open(path) as fh:
+        rows = list(csv.DictReader(fh))
+    for r in rows:
+        for k in COLUMNS[5:]:
+            r[k] = float(r[k])
+        r["noise_hu"] = float(r["noise_hu"])
+    return rows
+
+
+def best_peer_table(rows):
+    """Per phantom/grid/noise: our two-stage and kernel, each peer at its best parameter."""
+    keys = []
+    for r in rows:
+        k = (r["phantom"], r["grid"], float(r["noise_hu"]))
+        if k not in keys:
+            keys.append(k)
+    lines = ["| phantom | grid | noise | two-stage | kernel | libigl (best k) | trimesh (best ball) "
+             "| VTK | best peer | two-stage ≤ best peer? |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    verdicts = []
+    for k in keys:
+        sel = [r for r in rows if (r["phantom"], r["grid"], float(r["noise_hu"])) == k]
+        ours = {r["param"]: r for r in sel if r["library"] == "ctc-cad"}
+        best = {}
+        for lib in ("libigl", "trimesh", "vtk"):
+            cand = [r for r in sel if r["library"] == lib and np.isfinite(r["med_dH"])]
+            if cand:
+                best[lib] = min(cand, key=lambda r: r["med_dH"])
+        top = min(best.values(), key=lambda r: r["med_dH"])
+        ok = ours["two-stage"]["med_dH"] <= top["med_dH"]
+        verdicts.append(ok)
+
+        def cell(r, param=False):
+            s = f"{r['med_dH']:.4f}"
+            return s + (f" ({r['param'].split('=')[-1]})" if param else "")
+
+        lines.append(f"| {k[0]} | {k[1]} | {k[2]:g} | {cell(ours['two-stage'])} "
+                     f"| {cell(ours['kernel'])} | {cell(best['libigl'], True)} "
+                     f"| {cell(best['trimesh'], True)} | {cell(best['vtk'])} "
+                     f"| {top['library']} | {'yes' if ok else '**no**'} |")
+    return "\n".join(lines), verdicts
+
+
+def speed_table(rows, phantom="torus"):
+    lines = ["| grid | noise | library | parameter | points | s | points/s |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["phantom"] != phantom:
+            continue
+        n = r["points_per_s"] * r["seconds"]
+        lines.append(f"| {r['grid']} | {r['noise_hu']:g} | {r['library']} | {r['param']} "
+                     f"| {n:.0f} | {r['seconds']:.2f} | {r['points_per_s']:.3g} |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default="docs/figures")
+    ap.add_argument("--quick", action="store_true", help="aniso grid with noise only")
+    ap.add_argument("--phantoms", default=",".join(pa.PHANTOMS))
+    ap.add_argument("--from-csv", action="store_true")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "accuracy_peers.csv"
+    if args.from_csv:
+        rows = read_csv(path)
+    else:
+        print("conventions (H on an outward sphere, R = 5.03 mm):", check_conventions())
+        rows = []
+        grids = ("aniso",) if args.quick else ("aniso", "iso")
+        noises = (pa.NOISE_HU,) if args.quick else (pa.NOISE_HU, 0.0)
+        for name in args.phantoms.split(","):
+            for grid in grids:
+                for noise in noises:
+                    t0 = time.perf_counter()
+                    rows += run_case(name, grid, noise)
+                    print(f"{name} {grid} noise={noise:g}: {time.perf_counter() - t0:.1f} s",
+                          flush=True)
+        write_csv(rows, path)
+    table, verdicts = best_peer_table(rows)
+    print("\n### median |ΔH| (mm^-1)\n")
+    print(table)
+    print(f"\ntwo-stage no worse than the best peer in {sum(verdicts)} of {len(verdicts)} cases")
+    print("\n### speed on the torus\n")
+    print(speed_table(rows))
+
+
+if __name__ == "__main__":
+    main()
