@@ -14,6 +14,7 @@ import math
 import os
 import shutil
 import uuid
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -110,7 +111,11 @@ def write_dataset_results(dataset_dir: str | os.PathLike, *, curvature, mesh: di
     tmp = dataset_dir.with_name(f".{dataset_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
     try:
         tmp.mkdir()
-        curvature.to_zarr(tmp / CURVATURE, mode="w", consolidated=True)
+        with warnings.catch_warnings():
+            # zarr warns that consolidated metadata and fixed-width strings (the estimator
+            # names) are not in the v3 spec yet; xarray reads both
+            warnings.simplefilter("ignore")
+            curvature.to_zarr(tmp / CURVATURE, mode="w", consolidated=True)
         np.savez_compressed(tmp / MESH, **mesh)
         write_csv(tmp / CANDIDATES, candidate_columns, candidates)
         write_json(tmp / COMPLETE, record)

@@ -38,7 +38,7 @@ def prepare_surface(hu, *, spacing, origin=(0.0, 0.0, 0.0), level=None, block_sh
     hu = np.asarray(hu)
     if hu.ndim != 3:
         raise ValueError(f"hu must be a 3-D volume, got shape {hu.shape}")
-    clean = surface.cleanse_tagged(hu)
+    clean = surface.cleanse_tagged(hu, spacing=spacing)
     lumen = surface.lumen_mask(clean, spacing=spacing)
     kwargs = {} if level is None else {"level": level}
     verts, faces = surface.wall_mesh(clean, spacing=spacing, origin=origin, lumen=lumen,

@@ -24,7 +24,6 @@ from ctc_cad.tasks.methods import Estimator
 CODE_VERSION = "0.1.0"
 DEFAULT_CHUNK_MM = 60.0
 HALO_MARGIN_MM = 1.0
-CLEANSE_HALO_VOX = 4  # cleansing is local (a small dilation); its halo keeps chunks exact
 CANDIDATE_COLUMNS = ["method", "z", "y", "x", "n_vertices", "mean_H", "mean_SI", "polyp_id",
                      "fp_source"]
 
@@ -122,20 +121,23 @@ def curvature_chunk(part: dict, estimator: Estimator, store: str) -> dict:
 def _volume_region(store, pts_mm):
     """The cleansed volume around some vertices, with the kernel filter's and cleansing's halo."""
     from ctc_cad.tasks.deriche import filter_halo
-    from ctc_cad.tasks.surface import cleanse_tagged
+    from ctc_cad.tasks.surface import cleanse_halo, cleanse_tagged
 
     vol = open_volume(store)
     spacing = np.array(vol.attrs["spacing"], dtype=np.float64)
     origin = np.array(vol.attrs["origin"], dtype=np.float64)
     shape = np.array(vol.shape)
-    halo = np.asarray(filter_halo(tuple(spacing)), dtype=int) + 1 + CLEANSE_HALO_VOX
+    # cleansing is local (a small opening and dilation): with its halo the region's cleansed
+    # voxels equal the whole volume's where the filter reads them
+    halo = (np.asarray(filter_halo(tuple(spacing)), dtype=int) + 1
+            + np.asarray(cleanse_halo(tuple(spacing)), dtype=int))
     idx = (pts_mm - origin) / spacing
     lo = np.maximum(np.floor(idx.min(axis=0)).astype(int) - halo, 0)
     hi = np.minimum(np.ceil(idx.max(axis=0)).astype(int) + halo + 1, shape)
     region = vol[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]].values
     # cleansing near the region's faces may differ from the whole volume's; those voxels lie
     # in the halo, beyond what the filter reads for the owned vertices
-    return cleanse_tagged(region), tuple(spacing), tuple(origin + lo * spacing)
+    return cleanse_tagged(region, spacing=tuple(spacing)), tuple(spacing), tuple(origin + lo * spacing)
 
 
 @guarded("merge")

@@ -55,6 +55,9 @@ def _compute_distributed(delayeds, *, scheduler, workers, performance_report, da
                          progress):
     from distributed import Client, LocalCluster, performance_report as perf_report, wait
 
+    if not log.isEnabledFor(logging.INFO):
+        # the scheduler's and nannies' INFO chatter hides the progress bar
+        logging.getLogger("distributed").setLevel(logging.WARNING)
     cluster = None
     if scheduler.startswith("tcp://") or scheduler.startswith("tls://"):
         client = Client(scheduler, timeout="20s")
