@@ -9,7 +9,8 @@ Each phantom is an analytic tissue (40 HU) / air (-1000 HU) object blurred by a 
   axis along y, closed by flat caps; erfc of the signed distance (R >> sigma);
 - ``torus``: an air torus (tube radius 15 mm, ring radius 40 mm, ring in the y-x plane);
   erfc of the signed distance;
-- ``fold`` (``fold2``, ``fold1.5``): a 2.5 mm (2, 1.5 mm) thick tissue slab with a semicircular crest (rho = 1.25 mm) standing
+- ``fold`` (``fold2``): a 2.5 mm (2 mm) thick tissue slab with a semicircular crest (rho = 1.25 mm;
+  1 mm) standing
   8 mm out of a flat wall into air, extruded along x, thickness along z (so the 1.5 mm slices
   cut across it); supersampled indicator blurred by ``gaussian_filter``;
 - ``ellipsoid``: a tissue ellipsoid with semi-axes 6, 4, 3 mm, rotated off the grid axes;
@@ -58,7 +59,7 @@ CREST_DEG = 60.0
 GRIDS = {"aniso": (1.5, 0.7, 0.7), "iso": (0.7, 0.7, 0.7)}
 METHODS = ("kernel", "paraboloid", "quadratic", "quadratic@3", "spline", "spline@3",
            "two-stage", "two-stage-spline")
-PHANTOMS = ("sphere2.5", "sphere5", "tube", "torus", "fold", "fold2", "fold1.5", "ellipsoid")
+PHANTOMS = ("sphere2.5", "sphere5", "tube", "torus", "fold", "fold2", "ellipsoid")
 # Centre of every phantom off the voxel grid (mm), so no symmetry of the grid helps.
 OFFSET = np.array([0.31, 0.17, -0.12])
 
@@ -407,6 +408,8 @@ def run_case(name, grid, noise, methods=METHODS, seed=0):
     """Rows (one per method) for one phantom/grid/noise combination."""
     ph = make_phantom(name, grid, noise, seed)
     surf, seeds, truth = surface_and_targets(ph)
+    if len(seeds) < 20:
+        raise ValueError(f"{name} on {grid}: only {len(seeds)} vertices near the target surface")
     rows = []
     for m in methods:
         t0 = time.perf_counter()
