@@ -320,10 +320,13 @@ def _limit_radius_by_clearance(s, c, r, gap):
     return np.minimum(r, lim_full), float(limit.min())
 
 
-def _fold_height(fold_h, phi, phi0, arc):
+def _fold_height(fold_h, phi, phi0, arc, wamp=0.0, wfreq=0.0, wph=0.0):
+    """Fold height over its arc: tapered ends, a crest that rises and falls (knobs)."""
     x = np.mod(phi - phi0, 2 * np.pi) / arc
     inside = (x > 0) & (x < 1)
-    return np.where(inside, fold_h * np.sqrt(np.clip(np.sin(np.pi * np.clip(x, 0, 1)), 0, 1)), 0.0)
+    xc = np.clip(x, 0, 1)
+    prof = np.sqrt(np.clip(np.sin(np.pi * xc), 0, 1)) * (1.0 + wamp * np.sin(wfreq * np.pi * xc + wph))
+    return np.where(inside, fold_h * prof, 0.0)
 
 
 def patient_spec(patient, *, scale="test"):
@@ -409,12 +412,14 @@ def patient_spec(patient, *, scale="test"):
         i = int(round(pos / _DS))
         tall = rng.random() < 0.25
         h = float(rng.uniform(8.0, 12.0) if tall else rng.uniform(3.0, 8.0))
-        h = min(h, 0.45 * float(r[i]))
+        wamp = float(rng.uniform(0.0, 0.25))
+        h = min(h, 0.45 * float(r[i])) / (1.0 + wamp)
         t = float(rng.uniform(1.5, 2.5) if tall else rng.uniform(2.0, 4.0))
         k += 1
         folds.append({"fold_id": f"F{k:02d}", "s_mm": pos, "phi0": float(rng.uniform(0, 2 * np.pi)),
                       "arc": float(np.deg2rad(rng.uniform(120.0, 270.0))), "height_mm": h,
-                      "thickness_mm": t})
+                      "thickness_mm": t, "wiggle": [wamp, float(rng.uniform(2.0, 5.0)),
+                                                    float(rng.uniform(0, 2 * np.pi))]})
         pos += float(rng.uniform(20.0, 40.0))
     fold_s = np.array([f["s_mm"] for f in folds])
 
@@ -436,7 +441,7 @@ def patient_spec(patient, *, scale="test"):
                 phi = f["phi0"] + f["arc"] * float(rng.uniform(0.35, 0.65))
                 s_p = f["s_mm"]
                 i = int(round(s_p / _DS))
-                base_depth = float(_fold_height(f["height_mm"], phi, f["phi0"], f["arc"]))
+                base_depth = float(_fold_height(f["height_mm"], phi, f["phi0"], f["arc"], *f["wiggle"]))
             else:
                 s_p = float(rng.uniform(margin, length - margin))
                 i = int(round(s_p / _DS))
@@ -514,6 +519,30 @@ def patient_spec(patient, *, scale="test"):
                 diverticula.append({"centre": centre.tolist(), "radius_mm": rd, "s_mm": s_d})
                 break
 
+    # fatty wall bumps the detector should not call polyps: ileocecal valve (paper), lipomas
+    bumps = []
+    wanted = ([("ileocecal_valve", length - 45.0)] if paper else [])
+    wanted += [("lipoma", None)] * (int(rng.integers(0, 3)) if paper else int(rng.random() < 0.3))
+    for kind, s_b in wanted:
+        for _ in range(100):
+            s_try = s_b if s_b is not None else float(rng.uniform(margin, length - margin))
+            i = int(round(s_try / _DS))
+            phi = float(rng.uniform(0, 2 * np.pi))
+            D = float(rng.uniform(20, 28) if kind == "ileocecal_valve" else rng.uniform(6, 16))
+            h = min(float(rng.uniform(0.3, 0.45)) * D, 0.5 * float(r[i]))
+            u = radial(i, phi)
+            base = c[i] + u * float(r[i])
+            if any(np.linalg.norm(base - np.array(q["base"])) < (D + q["diameter_mm"]) / 2 + 3 for q in polyps):
+                continue
+            n = -u
+            t1, t2 = _perp_basis(n)
+            bumps.append({"kind": kind, "shape": "sessile", "diameter_mm": D, "height_mm": h,
+                          "base": base.tolist(), "normal": n.tolist(), "t1": t1.tolist(), "t2": t2.tolist(),
+                          "centre": (base + n * h / 2).tolist(), "bound_mm": h + D / 2 + 3.0, "s_mm": s_try,
+                          "hu": float(rng.uniform(-110, -70) if kind == "lipoma" else rng.uniform(-60, -20)),
+                          "label": _L["fold"] if kind == "ileocecal_valve" else _L["fat"]})
+            break
+
     # other air the lumen segmentation must not take: small-bowel gas, lung bases (paper)
     tree = cKDTree(c)
     other_air = []
@@ -559,6 +588,7 @@ def patient_spec(patient, *, scale="test"):
         "length_mm": length, "wall_mm": wall_mm, "fat_band_mm": fat_band,
         "z_range_mm": [float((c[:, 0] - r).min()), top],
         "folds": folds, "polyps": polyps, "diverticula": diverticula, "other_air": other_air,
+        "bumps": bumps,
         "rectal_tube": tube,
         "spine": ({"y": 0.62 * ay, "ry": 16.0, "rx": 20.0} if paper else None),
     }
@@ -684,6 +714,23 @@ def _dataset_core(pat, position):
 
     # gravity (+y in the scanner) seen in the anatomy frame
     g_anat = R.T @ np.array([0.0, 1.0, 0.0])
+    # pedunculated heads swing on their stalks towards gravity (up to ~30 deg)
+    pose = {}
+    for p in pat["polyps"]:
+        n = np.asarray(p["normal"])
+        axis = n
+        if p["shape"] == "pedunculated":
+            g_perp = g_anat - (g_anat @ n) * n
+            axis = _unit(n + 0.6 * g_perp)
+        t1, t2 = _perp_basis(axis)
+        base = np.asarray(p["base"])
+        if p["shape"] == "pedunculated":
+            centre = base + axis * (p["stalk_mm"] + 0.45 * p["diameter_mm"])
+        else:
+            centre = np.asarray(p["centre"])
+        pose[p["polyp_id"]] = {"axis": axis.tolist(), "t1": t1.tolist(), "t2": t2.tolist(),
+                               "centre": centre.tolist(), "apex": (base + axis * p["height_mm"]).tolist()}
+    spec["polyp_pose"] = pose
     cl = pat["centreline"]
     c_ds = to_dataset_frame(spec, cl["c"])
     tan_ds = cl["tan"] @ R.T
@@ -758,8 +805,9 @@ def _dataset_core(pat, position):
     return spec
 
 
-def _submerged(spec, point_anat, s_mm):
-    p = to_dataset_frame(spec, point_anat)[0]
+def _submerged(spec, polyp):
+    s_mm = polyp["s_mm"]
+    p = to_dataset_frame(spec, spec["polyp_pose"][polyp["polyp_id"]]["apex"])[0]
     for pool in spec["pools"]:
         a, b = pool["s_range_mm"]
         if a <= s_mm <= b and p[1] > pool["level_y_mm"] - 1.0:
@@ -798,11 +846,11 @@ def dataset_spec(patient, position, *, seed=None):
     spec = _dataset_core(patient, position)
     if position == "prone" and spec["pools"] and patient["polyps"]:
         sup = _dataset_core(patient, "supine")
-        wet_sup = [_submerged(sup, p["apex"], p["s_mm"]) for p in patient["polyps"]]
+        wet_sup = [_submerged(sup, p) for p in patient["polyps"]]
         keep = []
         for pool in spec["pools"]:
             trial = dict(spec, pools=[pool])
-            if not any(w and _submerged(trial, p["apex"], p["s_mm"])
+            if not any(w and _submerged(trial, p)
                        for w, p in zip(wet_sup, patient["polyps"])):
                 keep.append(pool)
         spec["pools"] = keep
@@ -830,9 +878,12 @@ def _stool_sdf(st, qz, qy, qx):
     return (rho - st["radius_mm"] * scale) / 1.3  # /1.3: keep it roughly Lipschitz-1
 
 
-def _polyp_sdf(p, qz, qy, qx):
-    b = np.asarray(p["base"])
-    n, t1, t2 = (np.asarray(p[k]) for k in ("normal", "t1", "t2"))
+def _polyp_sdf(p, qz, qy, qx, pose=None):
+    b = [float(v) for v in p["base"]]
+    if pose is not None:
+        n, t1, t2 = ([float(v) for v in pose[k]] for k in ("axis", "t1", "t2"))
+    else:
+        n, t1, t2 = ([float(v) for v in p[k]] for k in ("normal", "t1", "t2"))
     D = p["diameter_mm"]
     vz, vy, vx = qz - b[0], qy - b[1], qx - b[2]
     w = vz * n[0] + vy * n[1] + vx * n[2]
@@ -973,7 +1024,8 @@ def _raw(spec, k0, k1):
         ft = np.array([f["thickness_mm"] for f in pat["folds"]])[j]
         fphi = np.array([f["phi0"] for f in pat["folds"]])[j]
         farc = np.array([f["arc"] for f in pat["folds"]])[j]
-        hgt = _fold_height(fh, phi, fphi, farc)
+        wig = np.array([f["wiggle"] for f in pat["folds"]])[j]
+        hgt = _fold_height(fh, phi, fphi, farc, wig[:, 0], wig[:, 1], wig[:, 2])
         ds_ = s - fs[j]
         rho = r - d  # depth into the lumen from the nominal wall
         hc = hgt - ft / 2
@@ -997,13 +1049,23 @@ def _raw(spec, k0, k1):
     # objects, each on its own index box
     polyp_lab = np.zeros(shp, dtype=bool)
     for p in pat["polyps"]:
-        bx = _box(spec, p["centre"], p["bound_mm"], k0, k1)
+        pose = spec["polyp_pose"][p["polyp_id"]]
+        bx = _box(spec, pose["centre"], p["bound_mm"], k0, k1)
         if bx is None:
             continue
-        f = _polyp_sdf(p, qz[bx], qy[bx], qx[bx])
+        f = _polyp_sdf(p, qz[bx], qy[bx], qx[bx], pose)
         lumen[bx] = np.maximum(lumen[bx], -f)
         tissue_hu[bx] = _lerp(tissue_hu[bx], p["hu"], _ramp(f + 1.0, w))
         polyp_lab[bx] |= (f < 0) & (lumen_fold[bx] < 0)
+    bump_lab = []
+    for bp in pat.get("bumps", []):
+        bx = _box(spec, bp["centre"], bp["bound_mm"], k0, k1)
+        if bx is None:
+            continue
+        f = _polyp_sdf(bp, qz[bx], qy[bx], qx[bx])
+        lumen[bx] = np.maximum(lumen[bx], -f)
+        tissue_hu[bx] = _lerp(tissue_hu[bx], bp["hu"], _ramp(f + 1.0, w))
+        bump_lab.append((bx, (f < 0) & (lumen_fold[bx] < 0), bp["label"]))
     stool_lab = np.zeros(shp, dtype=bool)
     for st in spec["stool"]:
         bx = _box(spec, st["centre"], st["radius_mm"] * 1.4 + 2.0, k0, k1)
@@ -1056,6 +1118,9 @@ def _raw(spec, k0, k1):
     hu = _lerp(hu, tissue_hu, _ramp(wall_sdf, w))
     lab[wall_sdf < 0] = _L["wall"]
     lab[(fold_f < 0) & (nominal_f < 0)] = _L["fold"]
+    for bx, m, value in bump_lab:
+        sub = lab[bx]
+        sub[m] = value
     lab[polyp_lab] = _L["polyp"]
     lab[stool_lab] = _L["stool"]
     hu = _lerp(hu, content, _ramp(lumen, w))
@@ -1215,7 +1280,8 @@ def ground_truth(spec):
     truth : dict
         ``patient_id``, ``dataset_id``, ``position``;
         ``polyps``: list of ``polyp_id`` (same in both positions), ``centre_mm`` [z, y, x],
-        ``apex_mm``, ``base_mm``, ``normal`` (unit, into the lumen), ``diameter_mm``,
+        ``apex_mm``, ``base_mm``, ``normal`` (unit, base to apex: a pedunculated head swings
+        towards gravity), ``wall_normal`` (unit, the wall's, into the lumen), ``diameter_mm``,
         ``height_mm``, ``size_class``, ``shape``, ``on_fold``, ``submerged`` (apex under
         fluid), ``patient_id``, ``position``;
         ``folds``: ``fold_id``, ``centre_mm`` (crest middle), ``height_mm``, ``thickness_mm``,
@@ -1233,14 +1299,15 @@ def ground_truth(spec):
     cl = pat["centreline"]
     polyps = []
     for p in pat["polyps"]:
-        pts = to_dataset_frame(spec, [p["centre"], p["apex"], p["base"]])
+        pose = spec["polyp_pose"][p["polyp_id"]]
+        pts = to_dataset_frame(spec, [pose["centre"], pose["apex"], p["base"]])
         polyps.append({
             "polyp_id": p["polyp_id"], "patient_id": spec["patient_id"], "position": spec["position"],
             "centre_mm": _r3(pts[0]), "apex_mm": _r3(pts[1]), "base_mm": _r3(pts[2]),
-            "normal": _r3(R @ np.asarray(p["normal"])),
+            "normal": _r3(R @ np.asarray(pose["axis"])), "wall_normal": _r3(R @ np.asarray(p["normal"])),
             "diameter_mm": round(float(p["diameter_mm"]), 2), "height_mm": round(p["height_mm"], 2),
             "size_class": p["size_class"], "shape": p["shape"], "on_fold": bool(p["on_fold"]),
-            "submerged": bool(_submerged(spec, p["apex"], p["s_mm"])),
+            "submerged": bool(_submerged(spec, p)),
         })
     folds = []
     for f in pat["folds"]:
@@ -1269,6 +1336,9 @@ def ground_truth(spec):
     return {
         "patient_id": spec["patient_id"], "dataset_id": spec["dataset_id"], "position": spec["position"],
         "polyps": polyps, "folds": folds, "stool": stool, "fluid": fluid, "diverticula": div,
+        "distractors": [{"kind": bp["kind"], "centre_mm": _r3(to_dataset_frame(spec, bp["centre"])[0]),
+                         "diameter_mm": round(bp["diameter_mm"], 2), "label": bp["label"]}
+                        for bp in pat.get("bumps", [])],
         "other_air": other, "rectal_tube": tube,
         "acquisition": {"shape": list(spec["shape"]), "spacing": _r3(spec["spacing"]),
                         "origin": _r3(spec["origin"]), "psf_mm": acq["psf_mm"],

@@ -204,8 +204,10 @@ def test_supine_and_prone_share_polyps_and_differ_by_a_turn(cohort):
         assert np.allclose(R @ R.T, np.eye(3), atol=1e-3)
         assert pro["transform"]["deform_amplitude_mm"] > 1.0
         for a, b in zip(sup["polyps"], pro["polyps"]):
-            # same lesion, moved: its normal turns with the body
-            assert np.dot(R @ np.array(a["normal"]), b["normal"]) > 0.99
+            # same lesion, moved: its axis turns with the body (a pedunculated head also swings
+            # towards gravity on its stalk, by up to ~31 deg each way)
+            cos = np.dot(R @ np.array(a["normal"]), b["normal"])
+            assert cos > (0.99 if a["shape"] != "pedunculated" else 0.5), (a["polyp_id"], cos)
             assert a["diameter_mm"] == b["diameter_mm"] and a["shape"] == b["shape"]
 
 
@@ -265,6 +267,37 @@ def test_ground_truth_is_json_with_the_contract_keys(cohort):
     assert {"spacing", "psf_mm", "noise_hu"} <= set(gt["acquisition"])
 
 
+def test_pedunculated_heads_hang_towards_gravity():
+    plan = ph.cohort_plan(29, seed=0)
+    n = 0
+    for entry in plan[:10]:
+        pat = ph.patient_spec(entry, scale="test")
+        for pos in ("supine", "prone"):
+            gt = ph.ground_truth(ph.dataset_spec(pat, pos))
+            for p in gt["polyps"]:
+                axis = np.array(p["normal"])
+                base = np.array(p["base_mm"])
+                centre = np.array(p["centre_mm"])
+                wall = np.array(p["wall_normal"])
+                if p["shape"] != "pedunculated":
+                    assert np.allclose(axis, wall, atol=1e-3)
+                    continue
+                # head centre on the stalk axis (prone: up to the smooth deformation's shear)
+                tol = 1e-3 if pos == "supine" else 0.1
+                assert np.allclose(_unit(centre - base), axis, atol=tol)
+                # the stalk leans towards +y (gravity) unless the wall normal already is vertical
+                assert axis[1] >= wall[1] - 1e-3
+                if abs(wall[1]) < 0.8:
+                    assert axis[1] > wall[1] + 0.05
+                assert np.dot(axis, wall) > 0.8
+                n += 1
+    assert n >= 5
+
+
+def _unit(v):
+    return v / np.linalg.norm(v)
+
+
 def test_paper_scale_geometry_and_a_slab():
     entry = ph.cohort_plan(29, seed=0)[3]
     pat = ph.patient_spec(entry, scale="paper")
@@ -277,6 +310,11 @@ def test_paper_scale_geometry_and_a_slab():
     assert 0.6 <= spec["spacing"][1] <= 0.9 and 1.0 <= spec["spacing"][0] <= 1.5
     gt = ph.ground_truth(spec)
     assert gt["rectal_tube"] is not None and any(o["kind"] == "lung" for o in gt["other_air"])
+    # the ileocecal valve: a fatty bump on the wall, labelled like a fold
+    icv = next(d for d in gt["distractors"] if d["kind"] == "ileocecal_valve")
+    k = _index(spec, icv["centre_mm"])
+    hu, lab = ph.render_block(spec, k[0] - 1, k[0] + 2, noise=False)
+    assert lab[1, k[1], k[2]] == ph.LABELS["fold"] and -80 < hu[1, k[1], k[2]] < -5
     # a slab through the middle of the colon renders with lumen air and wall in it
     z = int(nz * 0.45)
     hu, lab = ph.render_block(spec, z, z + 2)
