@@ -183,6 +183,7 @@ def run_case(name, grid, noise, seed=0):
 
 
 COLUMNS = ("phantom", "grid", "noise_hu", "library", "param", "n", "n_verts_mesh", "nan_frac",
+           "stage2_frac",
            "med_dH", "p95_dH", "med_dk1", "p95_dk1", "med_dk2", "p95_dk2", "med_rel_H",
            "med_rel_H_iso", "sign_ok", "si_gt_1.2", "ridge_like", "seconds", "points_per_s",
            "wrong_orientation")

@@ -9,10 +9,11 @@ Each phantom is an analytic tissue (40 HU) / air (-1000 HU) object blurred by a 
   axis along y, closed by flat caps; erfc of the signed distance (R >> sigma);
 - ``torus``: an air torus (tube radius 15 mm, ring radius 40 mm, ring in the y-x plane);
   erfc of the signed distance;
-- ``fold`` (``fold2``): a 2.5 mm (2 mm) thick tissue slab with a semicircular crest (rho = 1.25 mm;
-  1 mm) standing
-  8 mm out of a flat wall into air, extruded along x, thickness along z (so the 1.5 mm slices
-  cut across it); supersampled indicator blurred by ``gaussian_filter``;
+- ``fold`` (``fold2``): a 2.5 mm (2 mm) thick tissue slab with a semicircular crest
+  (rho = 1.25 mm; 1 mm) standing 8 mm out of a flat wall into air, extruded along x, thickness
+  along z (so the 1.5 mm slices cut across it); supersampled indicator blurred by
+  ``gaussian_filter``. (A 1.5 mm fold was tried: at PSF 0.7 mm its -480 HU isosurface crest
+  recedes so far that too few vertices lie within 1 mm of the true crest to score it.)
 - ``ellipsoid``: a tissue ellipsoid with semi-axes 6, 4, 3 mm, rotated off the grid axes;
   supersampled.
 
@@ -380,6 +381,7 @@ def score(est, truth, *, iso_H=np.nan):
     out = {"n": len(truth["H"])}
     finite = np.isfinite(est["H"]) & np.isfinite(est["k1"]) & np.isfinite(est["k2"])
     out["nan_frac"] = 1.0 - finite.mean()
+    out["stage2_frac"] = float(np.mean(est["stage"] == 2)) if "stage" in est else np.nan
     for k in ("H", "k1", "k2"):
         e = np.abs(est[k] - truth[k])[finite]
         out[f"med_d{k}"] = float(np.median(e)) if e.size else np.nan
@@ -424,7 +426,7 @@ def run_case(name, grid, noise, methods=METHODS, seed=0):
 
 
 COLUMNS = ("phantom", "grid", "noise_hu", "method", "n", "n_verts_mesh", "vert_dist_med",
-           "nan_frac", "med_dH", "p95_dH", "med_dk1", "p95_dk1", "med_dk2", "p95_dk2",
+           "nan_frac", "stage2_frac", "med_dH", "p95_dH", "med_dk1", "p95_dk1", "med_dk2", "p95_dk2",
            "med_rel_H", "bias_rel_H", "med_rel_H_iso", "sign_ok", "si_gt_1.2", "ridge_like",
            "polyp_like", "seconds")
 
