@@ -330,7 +330,8 @@ def _fold_height(fold_h, phi, phi0, arc, wamp=0.0, wfreq=0.0, wph=0.0):
 
 
 def patient_spec(patient, *, scale="test"):
-    """A patient's anatomy: colon centreline and radius, folds, polyps, diverticula, body.
+    """A patient's anatomy: colon centreline and radius, folds, polyps, diverticula, fatty
+    bumps (ileocecal valve, lipomas), other air (small bowel, lungs), body.
 
     Parameters
     ----------
@@ -431,9 +432,10 @@ def patient_spec(patient, *, scale="test"):
     margin = 25.0 if paper else 14.0
     for plan_p in patient["polyps"]:
         D, shape = float(plan_p["diameter_mm"]), plan_p["shape"]
-        placed = None
+        head_c = 0.45 * D  # pedunculated head: semi-axis along the stalk
+        placed = spare = None
         for attempt in range(400):
-            relax = 1.0 + attempt / 100.0  # let a crowded colon take the polyp after all
+            relax = min(1.7, 1.0 + attempt / 200.0)  # let a narrow colon take a big polyp after all
             on_fold = bool(folds) and D <= 15.0 and rng.random() < 0.25
             if on_fold:
                 j = int(rng.integers(len(folds)))
@@ -465,31 +467,39 @@ def patient_spec(patient, *, scale="test"):
                 stalk = 0.0
             else:
                 stalk = float(rng.uniform(3.0, 10.0))
-                h = stalk + 0.9 * D
+                h = stalk + 2 * head_c
             limit = 0.6 * room * relax
             if h > limit:
-                if shape == "pedunculated" and limit - 0.9 * D >= 1.5:
-                    stalk = limit - 0.9 * D
-                    h = stalk + 0.9 * D
-                elif shape == "sessile" and limit / D >= 0.25:
+                if shape == "pedunculated" and attempt >= 200:
+                    # a big head squashed in a narrow colon
+                    head_c = max((0.25 if attempt < 300 else 0.15) * D, (limit - 1.5) / 2)
+                if shape == "pedunculated" and limit - 2 * head_c >= 1.5:
+                    stalk = limit - 2 * head_c
+                    h = stalk + 2 * head_c
+                elif shape == "sessile" and limit / D >= (0.25 if attempt < 200 else 0.1):
                     h = limit
                 else:
                     continue
             u = radial(i, phi)
             base = c[i] + u * (float(r[i]) - base_depth)
-            clash = any(np.linalg.norm(base - np.array(q["base"])) < (D + q["diameter_mm"]) / 2 + 4.0
+            gap = 4.0 if attempt < 300 else -0.2 * D  # crowded: synchronous lesions side by side
+            clash = any(np.linalg.norm(base - np.array(q["base"])) < (D + q["diameter_mm"]) / 2 + gap
                         for q in polyps)
+            here = dict(s=s_p, phi=phi, base=base, normal=-u, h=h, stalk=stalk, on_fold=on_fold,
+                        head_c=head_c)
             if clash:
+                spare = spare or here
                 continue
-            placed = dict(s=s_p, phi=phi, base=base, normal=-u, h=h, stalk=stalk, on_fold=on_fold)
+            placed = here
             break
+        placed = placed or spare  # a short test segment crowded with masses: let lesions touch
         if placed is None:
             raise ValueError(f"cannot place polyp {plan_p['polyp_id']} of {D:.1f} mm in this colon")
         n = placed["normal"]
         t1, t2 = _perp_basis(n)
         h, stalk = placed["h"], placed["stalk"]
         if shape == "pedunculated":
-            centre = placed["base"] + n * (stalk + 0.45 * D)
+            centre = placed["base"] + n * (stalk + placed["head_c"])
             apex = placed["base"] + n * h
         else:
             centre = placed["base"] + n * (h / 2.0)
@@ -497,7 +507,7 @@ def patient_spec(patient, *, scale="test"):
         polyps.append({
             **plan_p, "s_mm": placed["s"], "phi": placed["phi"], "on_fold": placed["on_fold"],
             "base": placed["base"].tolist(), "normal": n.tolist(), "t1": t1.tolist(), "t2": t2.tolist(),
-            "height_mm": float(h), "stalk_mm": float(stalk),
+            "height_mm": float(h), "stalk_mm": float(stalk), "head_c_mm": float(placed["head_c"]),
             "stalk_radius_mm": float(np.clip(0.22 * D, 1.2, 3.5)),
             "centre": centre.tolist(), "apex": apex.tolist(),
             "hu": float(np.clip(rng.normal(53.0, 24.0), 5.0, 110.0)),
@@ -725,7 +735,7 @@ def _dataset_core(pat, position):
         t1, t2 = _perp_basis(axis)
         base = np.asarray(p["base"])
         if p["shape"] == "pedunculated":
-            centre = base + axis * (p["stalk_mm"] + 0.45 * p["diameter_mm"])
+            centre = base + axis * (p["stalk_mm"] + p["head_c_mm"])
         else:
             centre = np.asarray(p["centre"])
         pose[p["polyp_id"]] = {"axis": axis.tolist(), "t1": t1.tolist(), "t2": t2.tolist(),
@@ -815,7 +825,7 @@ def _submerged(spec, polyp):
     return False
 
 
-def dataset_spec(patient, position, *, seed=None):
+def dataset_spec(patient, position):
     """One scan of a patient: acquisition, rigid+deformable pose, fluid pools, stool.
 
     Parameters
@@ -823,9 +833,8 @@ def dataset_spec(patient, position, *, seed=None):
     patient : dict
         From :func:`patient_spec`.
     position : {"supine", "prone"}
-    seed : ignored, keyword-only
-        Kept for symmetry with the other constructors; the dataset's random stream derives from
-        the patient's seed, index and position so a dataset can be rebuilt alone.
+        The dataset's random stream derives from the patient's seed, index and position, so a
+        dataset can be rebuilt alone.
 
     Returns
     -------
@@ -890,8 +899,8 @@ def _polyp_sdf(p, qz, qy, qx, pose=None):
     u = vz * t1[0] + vy * t1[1] + vx * t1[2]
     v = vz * t2[0] + vy * t2[1] + vx * t2[2]
     if p["shape"] == "pedunculated":
-        hc = p["stalk_mm"] + 0.45 * D
-        head = _ellipsoid_sdf(u, v, w - hc, D / 2, D / 2, 0.45 * D)
+        hc = p["stalk_mm"] + p["head_c_mm"]
+        head = _ellipsoid_sdf(u, v, w - hc, D / 2, D / 2, p["head_c_mm"])
         stalk = _capsule_sdf(w, u, v, np.array([-2.0, 0, 0]), np.array([hc, 0, 0]), p["stalk_radius_mm"])
         return np.minimum(head, stalk)
     # cap of an ellipsoid: height h above the wall plane, footprint diameter D on it

@@ -241,7 +241,8 @@ def test_fluid_on_the_dependent_side_with_a_flat_level(cohort):
 
 
 def test_no_polyp_submerged_in_both_positions():
-    plan = ph.cohort_plan(12, seed=3)
+    # the whole default cohort at test scale: every polyp also finds room in a short segment
+    plan = ph.cohort_plan(29, seed=0)
     wet_any = 0
     for entry in plan:
         pat = ph.patient_spec(entry, scale="test")
