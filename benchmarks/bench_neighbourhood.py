@@ -96,7 +96,8 @@ def measure(mesh: Path, method: str, radius: float, batch: int, n_seeds: int | N
         "method": method, "radius_mm": radius, "n_vertices": int(verts.shape[0]),
         "n_seeds": int(seeds.size), "batch": batch, "seconds": dt, "cpu_seconds": dc,
         # CPU time: the 2-core machine is shared, so wall time includes waiting
-        "vertices_per_s": seeds.size / dc, "vertices_per_wall_s": seeds.size / dt, "mean_size": total / seeds.size,
+        "vertices_per_s": seeds.size / dc, "vertices_per_wall_s": seeds.size / dt,
+        "mean_size": total / seeds.size,
         "max_size": max_size, "peak_rss_mb": peak_kb / 1024,
         "peak_above_mesh_mb": (peak_kb - base_kb) / 1024,
     }

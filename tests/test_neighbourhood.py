@@ -224,8 +224,10 @@ def test_buffer_growth_gives_same_result(sphere, fn):
               geodesic_neighbourhood: nbm._dijkstra_kernel,
               euclidean_ball_neighbourhood: nbm._ball_kernel}[fn]
     elen = nbm._edge_lengths(verts, indptr, indices)
+    heap = 1 if kernel is nbm._dijkstra_kernel else 0
+    # one entry per seed and a one-slot heap: every buffer grows, seeds restart
     ptr, idx, dist = nbm._search(kernel, verts, indptr, indices, elen, seeds, 5.0,
-                                 np.iinfo(np.int64).max, 1, heap=1)
+                                 np.iinfo(np.int64).max, 1, heap)
     nb = fn(verts, indptr, indices, 5.0, seeds=seeds)
     np.testing.assert_array_equal(ptr, nb.indptr)
     np.testing.assert_array_equal(idx, nb.indices)
