@@ -214,8 +214,8 @@ def best_peer_table(rows):
         k = (r["phantom"], r["grid"], float(r["noise_hu"]))
         if k not in keys:
             keys.append(k)
-    lines = ["| phantom | grid | noise | two-stage | kernel | libigl (best k) | trimesh (best ball) "
-             "| VTK | best peer | two-stage ≤ best peer? |",
+    lines = ["| phantom | grid | noise | two-stage | kernel | libigl (best k) "
+             "| trimesh (best ball) | VTK | best peer | two-stage ≤ best peer? |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     verdicts = []
     for k in keys:

@@ -29,6 +29,7 @@ are excluded; for the fold only the crest (closest point on the arc within 60 de
 apex) is scored.
 
     /work/venv/bin/python benchmarks/phantom_accuracy.py [--out docs/figures] [--quick]
+        [--phantoms sphere5,tube] [--methods two-stage,two-stage@3/2] [--tag radii]
 
 Writes ``accuracy_phantoms.csv`` and ``accuracy_phantoms.png`` to ``--out`` and prints the
 markdown tables of docs/curvature.md.
@@ -426,9 +427,9 @@ def run_case(name, grid, noise, methods=METHODS, seed=0):
 
 
 COLUMNS = ("phantom", "grid", "noise_hu", "method", "n", "n_verts_mesh", "vert_dist_med",
-           "nan_frac", "stage2_frac", "med_dH", "p95_dH", "med_dk1", "p95_dk1", "med_dk2", "p95_dk2",
-           "med_rel_H", "bias_rel_H", "med_rel_H_iso", "sign_ok", "si_gt_1.2", "ridge_like",
-           "polyp_like", "seconds")
+           "nan_frac", "stage2_frac", "med_dH", "p95_dH", "med_dk1", "p95_dk1", "med_dk2",
+           "p95_dk2", "med_rel_H", "bias_rel_H", "med_rel_H_iso", "sign_ok", "si_gt_1.2",
+           "ridge_like", "polyp_like", "seconds")
 
 
 def write_csv(rows, path):
@@ -459,12 +460,13 @@ def markdown(rows, *, noise=NOISE_HU, grid="aniso", folds=False):
         for r in sel:
             lines.append(
                 f"| {r['phantom']} | {r['method']} | {int(r['n'])} "
-                f"| {r['med_dH']:.3f} / {r['p95_dH']:.3f} | {r['med_dk2']:.3f} / {r['p95_dk2']:.3f} "
+                f"| {r['med_dH']:.3f} / {r['p95_dH']:.3f} "
+                f"| {r['med_dk2']:.3f} / {r['p95_dk2']:.3f} "
                 f"| {100 * r['nan_frac']:.0f} % | {100 * r['si_gt_1.2']:.0f} % "
                 f"| {100 * r['ridge_like']:.0f} % | {100 * r['polyp_like']:.0f} % |")
         return "\n".join(lines)
-    lines = ["| phantom | method | n | med / p95 \\|ΔH\\| | med / p95 \\|Δk1\\| | med / p95 \\|Δk2\\| "
-             "| med rel. H | bias H | sign ok |",
+    lines = ["| phantom | method | n | med / p95 \\|ΔH\\| | med / p95 \\|Δk1\\| "
+             "| med / p95 \\|Δk2\\| | med rel. H | bias H | sign ok |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in sel:
         lines.append(
@@ -499,7 +501,7 @@ def plot(rows, path):
     import matplotlib.pyplot as plt
 
     phantoms = [p for p in PHANTOMS if any(r["phantom"] == p for r in rows)]
-    methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
+    methods = list(dict.fromkeys(r["method"] for r in rows))
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.5), sharey=True)
     for ax, grid in zip(axes, ("aniso", "iso")):
         w = 0.8 / len(methods)
@@ -527,11 +529,13 @@ def main(argv=None):
     ap.add_argument("--out", default="docs/figures")
     ap.add_argument("--quick", action="store_true", help="aniso grid with noise only")
     ap.add_argument("--phantoms", default=",".join(PHANTOMS))
+    ap.add_argument("--methods", default=",".join(METHODS), help="estimator names")
+    ap.add_argument("--tag", default="phantoms", help="output names accuracy_<tag>.{csv,png}")
     ap.add_argument("--from-csv", action="store_true", help="only print tables / replot")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    csv_path = out / "accuracy_phantoms.csv"
+    csv_path = out / f"accuracy_{args.tag}.csv"
     if args.from_csv:
         rows = read_csv(csv_path)
     else:
@@ -543,23 +547,24 @@ def main(argv=None):
             for grid in grids:
                 for noise in noises:
                     t0 = time.perf_counter()
-                    rr = run_case(name, grid, noise)
+                    rr = run_case(name, grid, noise, methods=args.methods.split(","))
                     rows += rr
                     print(f"{name} {grid} noise={noise:g}: {rr[0]['n']} scored vertices, "
                           f"{time.perf_counter() - t0:.1f} s", flush=True)
         print(f"total {time.perf_counter() - t_all:.0f} s")
         write_csv(rows, csv_path)
-    plot(rows, out / "accuracy_phantoms.png")
+    plot(rows, out / f"accuracy_{args.tag}.png")
     for grid in ("aniso", "iso"):
         for folds in (False, True):
             print(f"\n### {grid}, noise {NOISE_HU:g} HU{', fold crests' if folds else ''}\n")
             print(markdown(rows, grid=grid, folds=folds))
+    methods = list(dict.fromkeys(r["method"] for r in rows))
     for metric, title in (("med_rel_H", "median relative error of H (%)"),
                           ("sign_ok", "sign of H correct (%)"),
                           ("si_gt_1.2", "SI > 1.2 (%)"),
                           ("polyp_like", "polyp-like: H in -8..-1 cm^-1 and SI <= 1.2 (%)")):
         print(f"\n### {title}\n")
-        print(summary_table(rows, metric))
+        print(summary_table(rows, metric, methods=methods))
 
 
 if __name__ == "__main__":
