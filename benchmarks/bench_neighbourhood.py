@@ -8,7 +8,8 @@ fresh subprocess, one thread, so ru_maxrss is that measurement's peak.
 Usage::
 
     /work/venv/bin/python benchmarks/bench_neighbourhood.py [--mesh /tmp/ctc_torus_mesh.npz]
-        [--radii 5 3] [--batch 20000] [--geodesic-seeds 50000]
+        [--radii 5 3] [--batch 20000] [--methods pgd,ball,geodesic] [--geodesic-seeds 100000]
+        [--repeat 3] [--jobs 1]
 
 Prints one line per measurement and a Markdown table at the end.
 """
@@ -70,7 +71,8 @@ def edge_mean(verts, indptr, indices):
     return float(np.linalg.norm(verts[rows] - verts[indices], axis=1).mean())
 
 
-def measure(mesh: Path, method: str, radius: float, batch: int, n_seeds: int | None) -> dict:
+def measure(mesh: Path, method: str, radius: float, batch: int, n_seeds: int | None,
+            repeat: int, n_jobs: int) -> dict:
     from ctc_cad.tasks.neighbourhood import iter_neighbourhoods
 
     data = np.load(mesh)
@@ -80,26 +82,31 @@ def measure(mesh: Path, method: str, radius: float, batch: int, n_seeds: int | N
     # compile / load the numba cache outside the timing
     next(iter_neighbourhoods(verts, indptr, indices, radius, seeds=seeds[:10], method=method))
     base_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    t = time.perf_counter()
-    c = time.process_time()
-    total = 0
-    max_size = 0
-    for nb in iter_neighbourhoods(verts, indptr, indices, radius, seeds=seeds, method=method,
-                                  batch_size=batch):
-        sizes = nb.sizes
-        total += int(sizes.sum())
-        max_size = max(max_size, int(sizes.max()))
-    dt = time.perf_counter() - t
-    dc = time.process_time() - c
+    walls, cpus = [], []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        c = time.process_time()
+        total = 0
+        max_size = 0
+        for nb in iter_neighbourhoods(verts, indptr, indices, radius, seeds=seeds,
+                                      method=method, batch_size=batch, n_jobs=n_jobs):
+            sizes = nb.sizes
+            total += int(sizes.sum())
+            max_size = max(max_size, int(sizes.max()))
+            del nb
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
     peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    dc, dt = min(cpus), min(walls)
     return {
         "method": method, "radius_mm": radius, "n_vertices": int(verts.shape[0]),
-        "n_seeds": int(seeds.size), "batch": batch, "seconds": dt, "cpu_seconds": dc,
-        # CPU time: the 2-core machine is shared, so wall time includes waiting
+        "n_seeds": int(seeds.size), "batch": batch, "n_jobs": n_jobs, "repeat": repeat,
+        "seconds": dt, "cpu_seconds": dc,
+        # best of `repeat` passes; CPU time because the 2-core machine is shared,
+        # so wall time includes waiting for the CPU
         "vertices_per_s": seeds.size / dc, "vertices_per_wall_s": seeds.size / dt,
-        "mean_size": total / seeds.size,
-        "max_size": max_size, "peak_rss_mb": peak_kb / 1024,
-        "peak_above_mesh_mb": (peak_kb - base_kb) / 1024,
+        "mean_size": total / seeds.size, "max_size": max_size,
+        "peak_rss_mb": peak_kb / 1024, "peak_above_mesh_mb": (peak_kb - base_kb) / 1024,
     }
 
 
@@ -109,7 +116,9 @@ def main(argv=None):
     p.add_argument("--radii", type=float, nargs="+", default=[5.0, 3.0])
     p.add_argument("--batch", type=int, default=20000)
     p.add_argument("--methods", default="pgd,ball,geodesic")
-    p.add_argument("--geodesic-seeds", type=int, default=50000)
+    p.add_argument("--geodesic-seeds", type=int, default=100000)
+    p.add_argument("--repeat", type=int, default=3, help="passes; the best one is reported")
+    p.add_argument("--jobs", type=int, default=1, help="n_jobs threads (vertices/s is per thread)")
     p.add_argument("--one", nargs=3, metavar=("METHOD", "RADIUS", "NSEEDS"), help=argparse.SUPPRESS)
     p.add_argument("--make-mesh", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
@@ -119,7 +128,7 @@ def main(argv=None):
     if a.one:
         method, radius, n = a.one
         print(json.dumps(measure(a.mesh, method, float(radius), a.batch,
-                                 None if n == "all" else int(n))))
+                                 None if n == "all" else int(n), a.repeat, a.jobs)))
         return
     env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
     # children inherit ru_maxrss across exec, so this parent process stays small
@@ -131,13 +140,14 @@ def main(argv=None):
         for r in a.radii:
             n = str(a.geodesic_seeds) if method == "geodesic" else "all"
             out = subprocess.run([sys.executable, __file__, "--mesh", str(a.mesh),
-                                  "--batch", str(a.batch), "--one", method, str(r), n],
+                                  "--batch", str(a.batch), "--repeat", str(a.repeat),
+                                  "--jobs", str(a.jobs), "--one", method, str(r), n],
                                  env=env, check=True, capture_output=True, text=True)
             row = json.loads(out.stdout.strip().splitlines()[-1])
             rows.append(row)
             print(json.dumps(row), flush=True)
-    print("\n| method | r (mm) | seeds | mean size | max size | vertices/CPU-s | CPU s "
-          "| vertices/wall-s | peak RSS (MB) | peak above mesh (MB) |")
+    print("\n| method | r (mm) | seeds | mean size | max size | vertices/CPU-s (per core) "
+          "| CPU s | vertices/wall-s | peak RSS (MB) | peak above mesh (MB) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for w in rows:
         print(f"| {w['method']} | {w['radius_mm']:g} | {w['n_seeds']} | {w['mean_size']:.1f} "

@@ -485,16 +485,18 @@ def _check_seeds(seeds, n_v):
 
 
 def _prepare(verts, indptr, indices):
+    """Checked arrays, edge lengths, int32 indices when they fit, mean edge length."""
     verts, indptr, indices = _check_graph(verts, indptr, indices)
     elen = _edge_lengths(verts, indptr, indices)
     if verts.shape[0] < 2**31 - 1:
         indices = indices.astype(np.int32)
-    return verts, indptr, indices, elen
+    mean_edge = float(elen.mean()) if elen.size else 1.0
+    return verts, indptr, indices, elen, mean_edge
 
 
-def _run(kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs, elen=None):
-    if elen is None:  # iter_neighbourhoods passes _prepare's output
-        verts, indptr, indices, elen = _prepare(verts, indptr, indices)
+def _run(kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs, prepared=None):
+    # iter_neighbourhoods passes _prepare's output once for all batches
+    verts, indptr, indices, elen, mean_edge = prepared or _prepare(verts, indptr, indices)
     seeds = _check_seeds(seeds, verts.shape[0])
     radius = float(radius_mm)
     if not (math.isfinite(radius) and radius > 0):
@@ -510,7 +512,6 @@ def _run(kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs, ele
         raise ValueError(f"n_jobs must be at least 1, got {n_jobs}")
     n_jobs = min(n_jobs, max(1, seeds.shape[0] // 256))
     # first buffer guess: about the ball's vertex count, from the mean edge length
-    mean_edge = float(elen.mean()) if elen.size else 1.0
     guess = min(int(min(4096, 4.5 * radius * radius / mean_edge**2)) + 16, limit)
     heap = 1024 if kernel is _dijkstra_kernel else 0
 
@@ -695,7 +696,7 @@ def iter_neighbourhoods(verts, indptr, indices, radius_mm, *, seeds=None, batch_
     if method not in _METHODS:
         raise ValueError(f"method must be one of {sorted(_METHODS)}, got {method!r}")
     kernel = _METHODS[method]
-    verts, indptr, indices, elen = _prepare(verts, indptr, indices)  # once for all batches
-    seeds = _check_seeds(seeds, verts.shape[0])
+    prepared = _prepare(verts, indptr, indices)
+    seeds = _check_seeds(seeds, prepared[0].shape[0])
     for batch in seed_batches(seeds, batch_size):
-        yield _run(kernel, verts, indptr, indices, radius_mm, batch, max_size, n_jobs, elen)
+        yield _run(kernel, verts, indptr, indices, radius_mm, batch, max_size, n_jobs, prepared)
