@@ -185,8 +185,8 @@ def run_case(name, grid, noise, seed=0):
 COLUMNS = ("phantom", "grid", "noise_hu", "library", "param", "n", "n_verts_mesh", "nan_frac",
            "stage2_frac",
            "med_dH", "p95_dH", "med_dk1", "p95_dk1", "med_dk2", "p95_dk2", "med_rel_H",
-           "med_rel_H_iso", "sign_ok", "si_gt_1.2", "ridge_like", "seconds", "points_per_s",
-           "wrong_orientation")
+           "bias_rel_H", "med_rel_H_iso", "sign_ok", "si_gt_1.2", "ridge_like", "polyp_like",
+           "seconds", "points_per_s", "wrong_orientation")
 
 
 def write_csv(rows, path):
@@ -241,6 +241,24 @@ def best_peer_table(rows):
     return "\n".join(lines), verdicts
 
 
+def detail_table(rows, *, grid="aniso", noise=20.0):
+    """Every library and parameter at one grid / noise level."""
+    lines = ["| phantom | library | parameter | med / p95 \\|ΔH\\| | med / p95 \\|Δk2\\| "
+             "| med rel. H | sign ok | SI > 1.2 | polyp-like |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["grid"] != grid or float(r["noise_hu"]) != noise:
+            continue
+        si = f"{100 * r['si_gt_1.2']:.0f} %" if r["phantom"].startswith("fold") else ""
+        lines.append(
+            f"| {r['phantom']} | {r['library']} | {r['param']} "
+            f"| {r['med_dH']:.4f} / {r['p95_dH']:.4f} | {r['med_dk2']:.4f} / {r['p95_dk2']:.4f} "
+            f"| {100 * r['med_rel_H']:.1f} % | {100 * r['sign_ok']:.1f} % "
+            f"| {si} "
+            f"| {100 * r['polyp_like']:.0f} % |")
+    return "\n".join(lines)
+
+
 def speed_table(rows, phantom="torus"):
     lines = ["| grid | noise | library | parameter | points | s | points/s |",
              "|---|---|---|---|---|---|---|"]
@@ -282,6 +300,9 @@ def main(argv=None):
     print("\n### median |ΔH| (mm^-1)\n")
     print(table)
     print(f"\ntwo-stage no worse than the best peer in {sum(verdicts)} of {len(verdicts)} cases")
+    for grid in ("aniso", "iso"):
+        print(f"\n### all peers, {grid}, noise {pa.NOISE_HU:g} HU\n")
+        print(detail_table(rows, grid=grid, noise=pa.NOISE_HU))
     print("\n### speed on the torus\n")
     print(speed_table(rows))
 
