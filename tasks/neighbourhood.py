@@ -208,31 +208,37 @@ def _edge_lengths(verts, indptr, indices):
 @numba.njit(cache=True, nogil=True)
 def _pgd_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counter,
                 elen, stamp, where, best, heap_d, heap_v,
-                out_ptr, out_idx, out_dist, pos):
+                out_ptr, out_idx, out_dist, pos0):
     """The paper's PGD pseudo-code; Σ doubles as the FIFO queue."""
-    cap = out_idx.shape[0]
+    # unsigned indices: numba then skips negative-index wraparound, ~1.8x faster
+    one = np.uint64(1)
+    zero = np.uint64(0)
+    cap = np.uint64(out_idx.shape[0])
+    limit = np.uint64(max_size)
+    pos = np.uint64(pos0)
     for s in range(s0, seeds.shape[0]):
         counter[0] += 1
         mark = counter[0]
         start = pos
-        if pos + 1 >= cap:
+        if pos + one >= cap:
             return s, start, 1
-        p0 = seeds[s]
+        p0 = np.uint64(seeds[s])
         out_idx[pos] = p0
         out_dist[pos] = 0.0
         stamp[p0] = mark
         head = pos
-        pos += 1
-        while head < pos and pos - start < max_size:
-            pi = out_idx[head]
+        pos += one
+        while head < pos and pos - start < limit:
+            pi = np.uint64(out_idx[head])
             di = out_dist[head]
-            head += 1
-            lo = indptr[pi]
-            hi = indptr[pi + 1]
+            head += one
+            lo = np.uint64(indptr[pi])
+            hi = np.uint64(indptr[pi + one])
             if pos + (hi - lo) >= cap:
                 return s, start, 1
-            for e in range(lo, hi):
-                pj = indices[e]
+            e = lo
+            while e < hi:
+                pj = np.uint64(indices[e])
                 old = stamp[pj]
                 # d_j is computed afresh at each discovery; a rejected p_j
                 # stays out of Σ and may be accepted later via another p_i
@@ -242,9 +248,10 @@ def _pgd_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counter,
                 out_idx[pos] = pj
                 out_dist[pos] = dj
                 stamp[pj] = mark if acc else old
-                pos += 1 if acc else 0
-        if pos - start > max_size:
-            pos = start + max_size  # Σ is in BFS order: cut the last expansion
+                pos += one if acc else zero
+                e += one
+        if pos - start > limit:
+            pos = start + limit  # Σ is in BFS order: cut the last expansion
         out_ptr[s + 1] = pos
     return seeds.shape[0], pos, 0
 
@@ -252,17 +259,21 @@ def _pgd_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counter,
 @numba.njit(cache=True, nogil=True)
 def _ball_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counter,
                  elen, stamp, where, best, heap_d, heap_v,
-                 out_ptr, out_idx, out_dist, pos):
+                 out_ptr, out_idx, out_dist, pos0):
     """BFS accepting a vertex iff ‖q − p0‖ ≤ r: path-independent, so each
     vertex is decided once."""
-    cap = out_idx.shape[0]
+    one = np.uint64(1)
+    zero = np.uint64(0)
+    cap = np.uint64(out_idx.shape[0])
+    limit = np.uint64(max_size)
+    pos = np.uint64(pos0)
     for s in range(s0, seeds.shape[0]):
         counter[0] += 1
         mark = counter[0]
         start = pos
-        if pos + 1 >= cap:
+        if pos + one >= cap:
             return s, start, 1
-        p0 = seeds[s]
+        p0 = np.uint64(seeds[s])
         z0 = verts[p0, 0]
         y0 = verts[p0, 1]
         x0 = verts[p0, 2]
@@ -270,16 +281,17 @@ def _ball_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counter,
         out_dist[pos] = 0.0
         stamp[p0] = mark
         head = pos
-        pos += 1
-        while head < pos and pos - start < max_size:
-            pi = out_idx[head]
-            head += 1
-            lo = indptr[pi]
-            hi = indptr[pi + 1]
+        pos += one
+        while head < pos and pos - start < limit:
+            pi = np.uint64(out_idx[head])
+            head += one
+            lo = np.uint64(indptr[pi])
+            hi = np.uint64(indptr[pi + one])
             if pos + (hi - lo) >= cap:
                 return s, start, 1
-            for e in range(lo, hi):
-                pj = indices[e]
+            e = lo
+            while e < hi:
+                pj = np.uint64(indices[e])
                 old = stamp[pj]
                 dz = verts[pj, 0] - z0
                 dy = verts[pj, 1] - y0
@@ -289,9 +301,10 @@ def _ball_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counter,
                 out_idx[pos] = pj
                 out_dist[pos] = dj
                 stamp[pj] = mark
-                pos += 1 if acc else 0
-        if pos - start > max_size:
-            pos = start + max_size
+                pos += one if acc else zero
+                e += one
+        if pos - start > limit:
+            pos = start + limit
         out_ptr[s + 1] = pos
     return seeds.shape[0], pos, 0
 
@@ -299,7 +312,7 @@ def _ball_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counter,
 @numba.njit(cache=True, nogil=True)
 def _dijkstra_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counter,
                      elen, stamp, where, best, heap_d, heap_v,
-                     out_ptr, out_idx, out_dist, pos):
+                     out_ptr, out_idx, out_dist, pos0):
     """Dijkstra bounded by r with an indexed binary heap of (distance, vertex).
 
     Where stamp[v] is this seed's mark, best[v] is v's tentative distance and
@@ -307,39 +320,43 @@ def _dijkstra_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counte
     deletion: 2x faster, the heap holds each vertex once. Ties pop by vertex
     index, so the order is deterministic.
     """
-    cap = out_idx.shape[0]
-    hcap = heap_d.shape[0]
+    one = np.uint64(1)
+    zero = np.uint64(0)
+    cap = np.uint64(out_idx.shape[0])
+    hcap = np.uint64(heap_d.shape[0])
+    limit = np.uint64(max_size)
+    pos = np.uint64(pos0)
     for s in range(s0, seeds.shape[0]):
         counter[0] += 1
         mark = counter[0]
         start = pos
-        p0 = seeds[s]
+        p0 = np.uint64(seeds[s])
         stamp[p0] = mark
         best[p0] = 0.0
         heap_d[0] = 0.0
         heap_v[0] = p0
         where[p0] = 0
-        n = 1
-        while n > 0:
+        n = one
+        while n > zero:
             d = heap_d[0]
-            v = heap_v[0]
+            v = np.uint64(heap_v[0])
             where[v] = -1
-            n -= 1
-            if n > 0:  # sift the last entry down from the root ("hole" moves)
+            n -= one
+            if n > zero:  # sift the last entry down from the root ("hole" moves)
                 xd = heap_d[n]
-                xv = heap_v[n]
-                i = 0
+                xv = np.uint64(heap_v[n])
+                i = zero
                 while True:
-                    c = 2 * i + 1
+                    c = i + i + one
                     if c >= n:
                         break
                     cd = heap_d[c]
-                    cv = heap_v[c]
-                    if c + 1 < n:
-                        c2d = heap_d[c + 1]
-                        c2v = heap_v[c + 1]
+                    cv = np.uint64(heap_v[c])
+                    if c + one < n:
+                        c2d = heap_d[c + one]
+                        c2v = np.uint64(heap_v[c + one])
                         if c2d < cd or (c2d == cd and c2v < cv):
-                            c += 1
+                            c += one
                             cd = c2d
                             cv = c2v
                     if cd < xd or (cd == xd and cv < xv):
@@ -352,35 +369,38 @@ def _dijkstra_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counte
                 heap_d[i] = xd
                 heap_v[i] = xv
                 where[xv] = i
-            if pos + 1 >= cap:
+            if pos + one >= cap:
                 return s, start, 1
             out_idx[pos] = v
             out_dist[pos] = d
-            pos += 1
-            if pos - start >= max_size:
+            pos += one
+            if pos - start >= limit:
                 break
-            lo = indptr[v]
-            hi = indptr[v + 1]
+            lo = np.uint64(indptr[v])
+            hi = np.uint64(indptr[v + one])
             if n + (hi - lo) >= hcap:
                 return s, start, 2
-            for e in range(lo, hi):
-                w = indices[e]
+            e = lo
+            while e < hi:
+                w = np.uint64(indices[e])
                 nd = d + elen[e]
+                e += one
                 if nd >= radius:
                     continue
                 if stamp[w] == mark:
-                    i = where[w]
-                    if i < 0 or best[w] <= nd:
+                    slot = where[w]
+                    if slot < 0 or best[w] <= nd:
                         continue  # settled, or no shorter
+                    i = np.uint64(slot)
                 else:
                     stamp[w] = mark
                     i = n
-                    n += 1
+                    n += one
                 best[w] = nd
-                while i > 0:  # sift up (insert or decrease-key)
-                    p = (i - 1) >> 1
+                while i > zero:  # sift up (insert or decrease-key)
+                    p = (i - one) >> one
                     pd = heap_d[p]
-                    pv = heap_v[p]
+                    pv = np.uint64(heap_v[p])
                     if nd < pd or (nd == pd and w < pv):
                         heap_d[i] = pd
                         heap_v[i] = pv
