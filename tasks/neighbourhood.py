@@ -483,11 +483,35 @@ def _check_graph(verts, indptr, indices):
     indices = np.ascontiguousarray(indices, dtype=np.int64)
     if indptr.ndim != 1 or indptr.shape[0] != n_v + 1:
         raise ValueError(f"indptr must have shape (V + 1,) = ({n_v + 1},), got {indptr.shape}")
-    if indptr[0] != 0 or indptr[-1] != indices.shape[0] or np.any(np.diff(indptr) < 0):
-        raise ValueError("indptr must start at 0, be non-decreasing and end at len(indices)")
-    if indices.ndim != 1 or (indices.size and (indices.min() < 0 or indices.max() >= n_v)):
-        raise ValueError(f"indices must be a 1-D array of vertex indices in [0, {n_v})")
+    if indices.ndim != 1 or indptr[0] != 0 or indptr[-1] != indices.shape[0]:
+        raise ValueError("indptr must start at 0 and end at len(indices), indices be 1-D")
+    problem = _graph_problem(indptr, indices, n_v)
+    if problem == 1:
+        raise ValueError("indptr must be non-decreasing")
+    if problem == 2:
+        raise ValueError(f"indices must be vertex indices in [0, {n_v})")
+    if problem == 3:
+        # the BFS order, hence the PGD result, depends on the row order
+        raise ValueError("each row of indices must be sorted ascending without duplicates "
+                         "(use mesh_adjacency)")
     return verts, indptr, indices
+
+
+@numba.njit(cache=True, nogil=True)
+def _graph_problem(indptr, indices, n_v):
+    for v in range(n_v):
+        if indptr[v + 1] < indptr[v]:
+            return 1
+    for v in range(n_v):
+        prev = -1
+        for e in range(indptr[v], indptr[v + 1]):
+            j = indices[e]
+            if j < 0 or j >= n_v:
+                return 2
+            if j <= prev:
+                return 3
+            prev = j
+    return 0
 
 
 def _check_seeds(seeds, n_v):

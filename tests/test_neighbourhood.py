@@ -415,6 +415,12 @@ def test_bad_graph_input():
         geodesic_neighbourhood(verts, indptr[:-1], indices, 3.0)
     with pytest.raises(ValueError, match="indices"):
         euclidean_ball_neighbourhood(verts, indptr, indices + 9, 3.0)
+    with pytest.raises(ValueError, match="sorted"):
+        pseudo_geodesic_neighbourhood(verts, indptr, indices[::-1].copy(), 3.0)
+    bad = indptr.copy()
+    bad[3] = bad[5]
+    with pytest.raises(ValueError, match="non-decreasing"):
+        pseudo_geodesic_neighbourhood(verts, bad, indices, 3.0)
     with pytest.raises(ValueError, match="method"):
         next(iter_neighbourhoods(verts, indptr, indices, 3.0, method="bfs"))
     with pytest.raises(ValueError, match="batch_size"):
