@@ -185,24 +185,7 @@ def mesh_adjacency(faces, n_vertices):
 # seed s. The driver then grows that buffer and restarts seed s, so the inner
 # loops never reallocate (a growing buffer inside the loop was 4x slower).
 # Stamps hold a number unique to each seed attempt (counter[0]), so they are
-# never cleared. elen[e] is the length of CSR edge e (_edge_lengths).
-
-
-@numba.njit(cache=True, nogil=True)
-def _edge_lengths(verts, indptr, indices):
-    # once per call: computing them lazily inside the search halved its speed
-    elen = np.empty(indices.shape[0], np.float64)
-    for pi in range(verts.shape[0]):
-        zi = verts[pi, 0]
-        yi = verts[pi, 1]
-        xi = verts[pi, 2]
-        for e in range(indptr[pi], indptr[pi + 1]):
-            pj = indices[e]
-            dz = zi - verts[pj, 0]
-            dy = yi - verts[pj, 1]
-            dx = xi - verts[pj, 2]
-            elen[e] = math.sqrt(dz * dz + dy * dy + dx * dx)
-    return elen
+# never cleared. elen[e] is the length of CSR edge e (_scan_graph).
 
 
 @numba.njit(cache=True, nogil=True)
@@ -473,47 +456,6 @@ def _check_count(n, name):
     return int(n)
 
 
-def _check_graph(verts, indptr, indices):
-    verts = np.asarray(verts)
-    if verts.ndim != 2 or verts.shape[1] != 3:
-        raise ValueError(f"verts must have shape (V, 3), got {verts.shape}")
-    verts = np.ascontiguousarray(verts, dtype=np.float64)
-    n_v = verts.shape[0]
-    indptr = np.ascontiguousarray(indptr, dtype=np.int64)
-    indices = np.ascontiguousarray(indices, dtype=np.int64)
-    if indptr.ndim != 1 or indptr.shape[0] != n_v + 1:
-        raise ValueError(f"indptr must have shape (V + 1,) = ({n_v + 1},), got {indptr.shape}")
-    if indices.ndim != 1 or indptr[0] != 0 or indptr[-1] != indices.shape[0]:
-        raise ValueError("indptr must start at 0 and end at len(indices), indices be 1-D")
-    problem = _graph_problem(indptr, indices, n_v)
-    if problem == 1:
-        raise ValueError("indptr must be non-decreasing")
-    if problem == 2:
-        raise ValueError(f"indices must be vertex indices in [0, {n_v})")
-    if problem == 3:
-        # the BFS order, hence the PGD result, depends on the row order
-        raise ValueError("each row of indices must be sorted ascending without duplicates "
-                         "(use mesh_adjacency)")
-    return verts, indptr, indices
-
-
-@numba.njit(cache=True, nogil=True)
-def _graph_problem(indptr, indices, n_v):
-    for v in range(n_v):
-        if indptr[v + 1] < indptr[v]:
-            return 1
-    for v in range(n_v):
-        prev = -1
-        for e in range(indptr[v], indptr[v + 1]):
-            j = indices[e]
-            if j < 0 or j >= n_v:
-                return 2
-            if j <= prev:
-                return 3
-            prev = j
-    return 0
-
-
 def _check_seeds(seeds, n_v):
     if seeds is None:
         return np.arange(n_v, dtype=np.int64)
@@ -529,13 +471,67 @@ def _check_seeds(seeds, n_v):
 
 
 def _prepare(verts, indptr, indices):
-    """Checked arrays, edge lengths, int32 indices when they fit, mean edge length."""
-    verts, indptr, indices = _check_graph(verts, indptr, indices)
-    elen = _edge_lengths(verts, indptr, indices)
-    if verts.shape[0] < 2**31 - 1:
-        indices = indices.astype(np.int32)
-    mean_edge = float(elen.mean()) if elen.size else 1.0
-    return verts, indptr, indices, elen, mean_edge
+    """Checked arrays, edge lengths, int32 indices when they fit, mean edge length.
+
+    One compiled pass over the graph does the checks and the rest: this runs on
+    every call, so it is kept cheap (about 20 ms for 0.6 M vertices, 3.7 M edges).
+    """
+    verts = np.asarray(verts)
+    if verts.ndim != 2 or verts.shape[1] != 3:
+        raise ValueError(f"verts must have shape (V, 3), got {verts.shape}")
+    verts = np.ascontiguousarray(verts, dtype=np.float64)
+    n_v = verts.shape[0]
+    indptr = np.ascontiguousarray(indptr, dtype=np.int64)
+    indices = np.ascontiguousarray(indices, dtype=np.int64)
+    if indptr.ndim != 1 or indptr.shape[0] != n_v + 1:
+        raise ValueError(f"indptr must have shape (V + 1,) = ({n_v + 1},), got {indptr.shape}")
+    if indices.ndim != 1 or indptr[0] != 0 or indptr[-1] != indices.shape[0]:
+        raise ValueError("indptr must start at 0 and end at len(indices), indices be 1-D")
+    elen = np.empty(indices.shape[0], np.float64)
+    # int32 copy when it fits: the searches run ~10 % faster on it
+    small = n_v < 2**31 - 1
+    idx32 = np.empty(indices.shape[0] if small else 0, np.int32)
+    problem, total = _scan_graph(verts, indptr, indices, elen, idx32)
+    if problem == 1:
+        raise ValueError("indptr must be non-decreasing")
+    if problem == 2:
+        raise ValueError(f"indices must be vertex indices in [0, {n_v})")
+    if problem == 3:
+        # the BFS order, hence the PGD result, depends on the row order
+        raise ValueError("each row of indices must be sorted ascending without duplicates "
+                         "(use mesh_adjacency)")
+    mean_edge = total / elen.size if elen.size else 1.0
+    return verts, indptr, idx32 if small else indices, elen, mean_edge
+
+
+@numba.njit(cache=True, nogil=True)
+def _scan_graph(verts, indptr, indices, elen, idx32):
+    n_v = verts.shape[0]
+    for v in range(n_v):
+        if indptr[v + 1] < indptr[v]:
+            return 1, 0.0
+    copy32 = idx32.shape[0] == indices.shape[0]
+    total = 0.0
+    for v in range(n_v):
+        zi = verts[v, 0]
+        yi = verts[v, 1]
+        xi = verts[v, 2]
+        prev = -1
+        for e in range(indptr[v], indptr[v + 1]):
+            j = indices[e]
+            if j < 0 or j >= n_v:
+                return 2, 0.0
+            if j <= prev:
+                return 3, 0.0
+            prev = j
+            dz = zi - verts[j, 0]
+            dy = yi - verts[j, 1]
+            dx = xi - verts[j, 2]
+            elen[e] = math.sqrt(dz * dz + dy * dy + dx * dx)
+            total += elen[e]
+            if copy32:
+                idx32[e] = j
+    return 0, total
 
 
 def _run(kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs, prepared=None):
@@ -740,7 +736,7 @@ def iter_neighbourhoods(verts, indptr, indices, radius_mm, *, seeds=None, batch_
     if method not in _METHODS:
         raise ValueError(f"method must be one of {sorted(_METHODS)}, got {method!r}")
     kernel = _METHODS[method]
-    prepared = _prepare(verts, indptr, indices)
+    prepared = _prepare(verts, indptr, indices)  # once for all batches
     seeds = _check_seeds(seeds, prepared[0].shape[0])
     for batch in seed_batches(seeds, batch_size):
         yield _run(kernel, verts, indptr, indices, radius_mm, batch, max_size, n_jobs, prepared)

@@ -223,7 +223,7 @@ def test_buffer_growth_gives_same_result(sphere, fn):
     kernel = {pseudo_geodesic_neighbourhood: nbm._pgd_kernel,
               geodesic_neighbourhood: nbm._dijkstra_kernel,
               euclidean_ball_neighbourhood: nbm._ball_kernel}[fn]
-    elen = nbm._edge_lengths(verts, indptr, indices)
+    verts, indptr, indices, elen, _ = nbm._prepare(verts, indptr, indices)
     heap = 1 if kernel is nbm._dijkstra_kernel else 0
     # one entry per seed and a one-slot heap: every buffer grows, seeds restart
     ptr, idx, dist = nbm._search(kernel, verts, indptr, indices, elen, seeds, 5.0,
@@ -281,6 +281,14 @@ def test_relabelled_submesh_gives_same_neighbourhoods(sphere):
         np.testing.assert_array_equal(part.indptr, whole.indptr)
         np.testing.assert_array_equal(glob[part.indices], whole.indices)
         np.testing.assert_array_equal(part.distance, whole.distance)
+    # the order is what matters: reversed labels change some PGD neighbourhoods
+    rev = glob[::-1]
+    rev_ptr, rev_idx = mesh_adjacency(glob.size - 1 - sub_faces, glob.size)
+    part = pseudo_geodesic_neighbourhood(verts[rev], rev_ptr, rev_idx, r,
+                                         seeds=glob.size - 1 - sub_seeds)
+    whole = pseudo_geodesic_neighbourhood(verts, indptr, indices, r, seeds=core)
+    assert not (np.array_equal(part.indptr, whole.indptr)
+                and np.array_equal(rev[part.indices], whole.indices))
 
 
 # ----------------------------------------------------------------------------
