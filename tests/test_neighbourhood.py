@@ -325,6 +325,15 @@ def test_pgd_bounds(sphere):
         euclid = np.linalg.norm(verts[idx] - verts[p0], axis=1)
         assert np.all(euclid <= dist + 1e-12) and np.all(euclid < r)
     assert n_longer > 0  # the "pseudo": some first-found paths are not shortest
+    # as sets: PGD ⊆ geodesic ⊆ ball
+    geo = geodesic_neighbourhood(verts, indptr, indices, r, seeds=seeds)
+    ball = euclidean_ball_neighbourhood(verts, indptr, indices, r, seeds=seeds)
+    n_strict = 0
+    for k in range(seeds.size):
+        p, g, b = (set(nb.neighbours(k)[0].tolist()) for nb in (pgd, geo, ball))
+        assert p <= g <= b
+        n_strict += len(g) > len(p)
+    assert n_strict > 0
 
 
 def test_ball_is_connected_part_of_ball(sphere):
