@@ -29,7 +29,7 @@ are scored, so its line compares like with like).
 
     /work/venv/bin/python benchmarks/peers.py [--out docs/figures] [--quick]
 
-Writes ``accuracy_peers.csv`` and prints the tables of docs/curvature.md.
+Writes ``accuracy_peers.{csv,png}`` and prints the tables of docs/curvature.md.
 """
 from __future__ import annotations
 
@@ -271,6 +271,40 @@ def speed_table(rows, phantom="torus"):
     return "\n".join(lines)
 
 
+def plot(rows, path):
+    """Median |dH| per phantom: ours and each peer at its best parameter, 20 HU noise."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    series = (("ctc-cad", "two-stage"), ("ctc-cad", "kernel"), ("libigl", None),
+              ("trimesh", None), ("vtk", None))
+    phantoms = list(dict.fromkeys(r["phantom"] for r in rows))
+    fig, axes = plt.subplots(1, 2, figsize=(15, 4.5), sharey=True)
+    for ax, grid in zip(axes, ("aniso", "iso")):
+        w = 0.8 / len(series)
+        for j, (lib, param) in enumerate(series):
+            vals = []
+            for p in phantoms:
+                c = [r["med_dH"] for r in rows if r["phantom"] == p and r["grid"] == grid
+                     and float(r["noise_hu"]) == pa.NOISE_HU and r["library"] == lib
+                     and (param is None or r["param"] == param)]
+                vals.append(min(c) if c else np.nan)
+            label = {"ctc-cad": param, "vtk": "vtk (1-ring)"}.get(lib, f"{lib} (best parameter)")
+            ax.bar(np.arange(len(phantoms)) + (j - len(series) / 2 + 0.5) * w, vals, w,
+                   label=label)
+        ax.set_xticks(np.arange(len(phantoms)), phantoms)
+        ax.set_yscale("log")
+        ax.set_title(f"median |ΔH| (mm$^{{-1}}$), {grid} grid, noise {pa.NOISE_HU:g} HU",
+                     fontsize=9)
+    axes[0].set_ylabel("median |ΔH| (mm$^{-1}$)")
+    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="docs/figures")
@@ -296,6 +330,7 @@ def main(argv=None):
                     print(f"{name} {grid} noise={noise:g}: {time.perf_counter() - t0:.1f} s",
                           flush=True)
         write_csv(rows, path)
+    plot(rows, out / "accuracy_peers.png")
     table, verdicts = best_peer_table(rows)
     print("\n### median |ΔH| (mm^-1)\n")
     print(table)

@@ -502,7 +502,7 @@ def plot(rows, path):
 
     phantoms = [p for p in PHANTOMS if any(r["phantom"] == p for r in rows)]
     methods = list(dict.fromkeys(r["method"] for r in rows))
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.5), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(15, 4.5), sharey=True)
     for ax, grid in zip(axes, ("aniso", "iso")):
         w = 0.8 / len(methods)
         for j, m in enumerate(methods):
@@ -518,7 +518,7 @@ def plot(rows, path):
         ax.set_title(f"median relative error of H, {grid} grid {GRIDS[grid]} mm, "
                      f"noise {NOISE_HU:g} HU", fontsize=9)
     axes[0].set_ylabel("median |ΔH| / |H| (%)")
-    axes[1].legend(fontsize=7, ncol=2)
+    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
