@@ -69,6 +69,8 @@ def estimate(verts, normals, faces, estimator, *, seeds=None, volume=None, spaci
         estimator = parse_estimator(estimator)
     verts = np.asarray(verts, dtype=np.float64)
     seeds = np.arange(len(verts)) if seeds is None else np.asarray(seeds, dtype=np.int64)
+    if len(seeds) == 0:
+        return {k: np.zeros(0) for k in CURVATURE_FIELDS}
     if estimator.kind == "kernel":
         from .isosurface import kernel_curvature
 
