@@ -221,3 +221,37 @@ def test_real_distributed_cluster(cohort, reference_run, tmp_path):
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+def test_killed_run_loses_nothing_completed(cohort, tmp_path):
+    """A run killed mid-way keeps every completed dataset; the rerun skips them."""
+    import signal
+
+    root, stores = cohort
+    out = tmp_path / "killed"
+    bindir = Path(sys.executable).parent
+    exe = bindir / "ctc-cad"
+    cmd = ([str(exe)] if exe.exists() else [sys.executable, "-m", "ctc_cad.workflows.cli"]) + [
+        "run", str(root / "data"), "--out", str(out), "--methods", METHODS, "--scheduler", "threads",
+        "--workers", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if list(out.glob("*/complete.json")):
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    done = {p.parent.name: p.read_bytes() for p in out.glob("*/complete.json")}
+    assert done, "the run was killed before any dataset completed"
+    # nothing that looks complete is half-written: every dataset folder has its record
+    for d in out.iterdir():
+        if d.is_dir() and not d.name.startswith("."):
+            assert (d / "complete.json").exists() and (d / "curvature.zarr").exists()
+    summary = run_cohort([root / "data"], out, methods=METHODS, progress=False)
+    st = {k: v["status"] for k, v in summary["datasets"].items()}
+    for did, record in done.items():
+        assert st[did] == "skipped"
+        assert (out / did / "complete.json").read_bytes() == record
+    assert all(s in ("skipped", "complete") for s in st.values()) and len(st) == 4
+    assert not list(out.glob(".*tmp-*"))
