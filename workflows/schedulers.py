@@ -31,7 +31,9 @@ def compute_all(delayeds: list, *, scheduler: str = "threads", workers: int | No
     if scheduler in ("threads", "synchronous") and performance_report is None:
         from dask.diagnostics import ProgressBar
 
-        bar = ProgressBar(out=sys.stderr) if progress else contextlib.nullcontext()
+        # redirected to a log: a line every 10 s instead of a redraw every 0.1 s
+        bar = (ProgressBar(out=sys.stderr, dt=0.1 if sys.stderr.isatty() else 10.0)
+               if progress else contextlib.nullcontext())
         kw = {"num_workers": workers} if scheduler == "threads" else {}
         with bar, dask.config.set(scheduler=scheduler, **kw):
             try:
@@ -85,7 +87,7 @@ def _compute_distributed(delayeds, *, scheduler, workers, performance_report, da
             if progress:
                 from distributed import progress as dprogress
 
-                dprogress(futures)
+                dprogress(futures, interval="100ms" if sys.stderr.isatty() else "10s")
                 print(file=sys.stderr)
             wait(futures)
             out = []
