@@ -512,6 +512,7 @@ def patient_spec(patient, *, scale="test"):
             "centre": centre.tolist(), "apex": apex.tolist(),
             "hu": float(np.clip(rng.normal(53.0, 24.0), 5.0, 110.0)),
             "bound_mm": float(h + D / 2 + 3.0),
+            "lobules": _lobules(rng, shape, D, h),
         })
 
     # diverticula: small air pockets through the wall, mostly in the sigmoid
@@ -908,7 +909,38 @@ def _polyp_sdf(p, qz, qy, qx, pose=None):
     e = 0.5 * h
     cc = h + e
     a = (D / 2) / math.sqrt(1 - (e / cc) ** 2)
-    return _ellipsoid_sdf(u, v, w + e, a, a, cc)
+    f = _ellipsoid_sdf(u, v, w + e, a, a, cc)
+    for lu, lv, lr in p.get("lobules", ()):
+        # a lobule: a ball centred half its radius under the cap's surface
+        lw = _cap_height(lu, lv, a, cc, e) - 0.5 * lr
+        f = np.minimum(f, np.sqrt((u - lu) ** 2 + (v - lv) ** 2 + (w - lw) ** 2) - lr)
+    return f
+
+
+def _cap_height(u, v, a, cc, e):
+    """Height above the wall plane of the ellipsoid cap at footprint point (u, v)."""
+    t = max(0.0, 1.0 - (u * u + v * v) / (a * a))
+    return cc * math.sqrt(t) - e
+
+
+def _lobules(rng, shape, D, h):
+    """Surface lobulation of large sessile polyps and masses, as (u, v, radius) in mm.
+
+    Real polyps of 10 mm and more, and masses above all, are lobulated rather than smooth domes
+    (a smooth 20 mm dome of height 6 mm curves at H = -0.09 mm^-1, outside the paper's window,
+    while the paper's kernel and patch methods found 20 of 21 masses). Each lobule protrudes by
+    half its radius (at most 3 mm, inside the polyp's render bound).
+    """
+    if shape != "sessile" or D < 10.0:
+        return []
+    n = int(rng.integers(4, 9)) if D >= 20.0 else int(rng.integers(1, 4))
+    out = []
+    for _ in range(n):
+        r = float(np.clip(rng.uniform(0.12, 0.22) * D, 2.5, 6.0))
+        rho = float(rng.uniform(0.0, 0.32)) * D
+        ang = float(rng.uniform(0.0, 2 * math.pi))
+        out.append([rho * math.cos(ang), rho * math.sin(ang), r])
+    return out
 
 
 def _box(spec, centre_anat, radius, k0, k1):
