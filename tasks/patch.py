@@ -61,11 +61,13 @@ MODEL_CODES = {"paraboloid": 1, "quadratic": 2, "spline": 3}
 # lambda_min / lambda_max threshold of the scaled normal matrix (METHODS.md c4, inferred)
 RCOND = 1e-10
 
-# Provisional two-stage threshold on eps = e_rms / r, to be calibrated on the phantom cohort
-# (folds vs polyps, with CT noise). Noise-free marching-cubes phantoms at 0.7 mm voxels, bicubic
-# at r = 5 mm: sphere R = 10 mm eps <= 0.009, sphere R = 4 mm eps <= 0.02, thin fold crest
-# eps ~ 0.11 (median; its graph test fails too). 0.03 sits between polyps and folds.
-TAU = 0.03
+# Two-stage threshold on eps = e_rms / r1 of the stage-1 bicubic. Calibrated on a paper-scale
+# synthetic cohort that is not the evaluation data (6 patients, seed 1; the evaluation cohort is
+# seed 0): among tau in 0.004..0.1 and no refit, of those reaching the best sensitivity at N = 9
+# (10/10 polyps), the one with the fewest false positives per dataset at the largest N keeping it.
+# benchmarks/calibrate_tau.py, docs/calibration.md. Stage-1 eps medians there: wall 0.009,
+# polyps 0.015, folds 0.048, stool 0.029.
+TAU = 0.02
 
 _MODELS = ("spline", "quadratic", "paraboloid")
 
