@@ -693,3 +693,35 @@ def read_attrs(path) -> dict:
     out = dict(ctc)
     out["shape"] = list(group[_HU_ARRAY].shape)
     return out
+
+
+def read_region(path, lo=None, hi=None, *, labels=False):
+    """A box of a store's HU (or labels) as a numpy array, read with zarr directly.
+
+    Parameters
+    ----------
+    path : str or path-like
+        A committed volume store.
+    lo, hi : (3,) int, optional
+        Index box [lo, hi) in (z, y, x); default the whole volume.
+    labels : bool, keyword-only
+        Read the uint8 labels instead of the HU (None if the store has none).
+
+    Notes
+    -----
+    Tasks running on a Dask worker use this rather than ``open_volume(...).values``: a dask
+    compute inside a task would be scheduled on the same, busy cluster and wait for it.
+    """
+    group, _ = _open_group(path)
+    name = _LABELS_ARRAY if labels else _HU_ARRAY
+    try:
+        arr = group[name]
+    except KeyError:
+        if labels:
+            return None
+        raise ValueError(f"{path} has no array {name!r}") from None
+    if lo is None and hi is None:
+        return arr[...]
+    lo = [0, 0, 0] if lo is None else [int(v) for v in lo]
+    hi = list(arr.shape) if hi is None else [int(v) for v in hi]
+    return arr[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]

@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "kernel, paraboloid, quadratic, spline[@R], two-stage[@R1/R2], two-stage-spline[@R1/R2]")
     _add_scheduler_options(p)
     p.add_argument("--chunk-mm", type=float, default=None,
-                   help="edge of the spatial mesh chunks sent to workers, mm (default 60)")
+                   help="edge of the spatial mesh chunks sent to workers, mm (default 100)")
     p.add_argument("--performance-report", type=Path, default=None,
                    help="write Dask's HTML performance report here (distributed schedulers)")
     p.add_argument("--force", action="store_true", help="recompute datasets that are already complete")

@@ -17,12 +17,12 @@ import numpy as np
 from dask import delayed
 
 from ctc_cad.storage import results as rs
-from ctc_cad.storage.volume import open_labels, open_volume, read_attrs
+from ctc_cad.storage.volume import read_attrs, read_region
 from ctc_cad.tasks import meshchunks
 from ctc_cad.tasks.methods import Estimator
 
 CODE_VERSION = "0.1.0"
-DEFAULT_CHUNK_MM = 60.0
+DEFAULT_CHUNK_MM = 100.0  # ~30-40k vertices a chunk at paper scale; fewer, fuller tasks
 HALO_MARGIN_MM = 1.0
 CANDIDATE_COLUMNS = ["method", "z", "y", "x", "n_vertices", "mean_H", "mean_SI", "polyp_id",
                      "fp_source"]
@@ -77,10 +77,10 @@ def mesh_surface(store: str) -> dict:
     from ctc_cad.tasks.pipeline import prepare_surface
 
     t0 = time.perf_counter()
-    vol = open_volume(store)
-    spacing = tuple(float(s) for s in vol.attrs["spacing"])
-    origin = tuple(float(o) for o in vol.attrs["origin"])
-    surf = prepare_surface(vol.values, spacing=spacing, origin=origin)
+    attrs = read_attrs(store)
+    spacing = tuple(float(s) for s in attrs["spacing"])
+    origin = tuple(float(o) for o in attrs["origin"])
+    surf = prepare_surface(read_region(store), spacing=spacing, origin=origin)
     if len(surf["verts"]) == 0:
         raise ValueError("no colon wall found (empty lumen mesh)")
     return {"verts": surf["verts"], "faces": surf["faces"], "normals": surf["normals"],
@@ -123,10 +123,10 @@ def _volume_region(store, pts_mm):
     from ctc_cad.tasks.deriche import filter_halo
     from ctc_cad.tasks.surface import cleanse_halo, cleanse_tagged
 
-    vol = open_volume(store)
-    spacing = np.array(vol.attrs["spacing"], dtype=np.float64)
-    origin = np.array(vol.attrs["origin"], dtype=np.float64)
-    shape = np.array(vol.shape)
+    attrs = read_attrs(store)
+    spacing = np.array(attrs["spacing"], dtype=np.float64)
+    origin = np.array(attrs["origin"], dtype=np.float64)
+    shape = np.array(attrs["shape"])
     # cleansing is local (a small opening and dilation): with its halo the region's cleansed
     # voxels equal the whole volume's where the filter reads them
     halo = (np.asarray(filter_halo(tuple(spacing)), dtype=int) + 1
@@ -134,7 +134,7 @@ def _volume_region(store, pts_mm):
     idx = (pts_mm - origin) / spacing
     lo = np.maximum(np.floor(idx.min(axis=0)).astype(int) - halo, 0)
     hi = np.minimum(np.ceil(idx.max(axis=0)).astype(int) + halo + 1, shape)
-    region = vol[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]].values
+    region = read_region(store, lo, hi)
     # cleansing near the region's faces may differ from the whole volume's; those voxels lie
     # in the halo, beyond what the filter reads for the owned vertices
     return cleanse_tagged(region, spacing=tuple(spacing)), tuple(spacing), tuple(origin + lo * spacing)
@@ -159,7 +159,6 @@ def finish_dataset(store: str, out_dir: str, surf: dict, merged: dict, estimator
     attrs = read_attrs(store)
     gt = attrs.get("ground_truth") or {}
     polyps = gt.get("polyps", []) if isinstance(gt, dict) else []
-    labels = open_labels(store)
     verts, faces = surf["verts"], surf["faces"]
     names = [e.name for e in estimators]
     per_vertex = {}
@@ -192,7 +191,7 @@ def finish_dataset(store: str, out_dir: str, surf: dict, merged: dict, estimator
         cand = find_candidates(verts, faces, v["H"], v["k1"], v["k2"], min_vertices=1)
         zyx = np.stack([cand["z"], cand["y"], cand["x"]], axis=1) if len(cand["z"]) else np.zeros((0, 3))
         pid = match_candidates(zyx, polyps) if polyps else [""] * len(zyx)
-        src = _fp_source_of(zyx, pid, labels, attrs)
+        src = _fp_source_of(zyx, pid, store, attrs)
         for i in range(len(zyx)):
             rows.append({"method": n, "z": float(zyx[i, 0]), "y": float(zyx[i, 1]), "x": float(zyx[i, 2]),
                          "n_vertices": int(cand["n_vertices"][i]), "mean_H": float(cand["mean_H"][i]),
@@ -212,16 +211,19 @@ def finish_dataset(store: str, out_dir: str, surf: dict, merged: dict, estimator
     return record
 
 
-def _fp_source_of(zyx, polyp_ids, labels, attrs):
+def _fp_source_of(zyx, polyp_ids, store, attrs):
     """Where each false positive lands, from the synthetic labels around its centroid."""
     from ctc_cad.tasks.evaluation import fp_sources
 
     out = [""] * len(zyx)
     fp = [i for i in range(len(zyx)) if not polyp_ids[i]]
-    if labels is None or not fp:
+    if not fp:
         return out
-    spacing = np.array(labels.attrs.get("spacing", attrs["spacing"]), dtype=np.float64)
-    origin = np.array(labels.attrs.get("origin", attrs["origin"]), dtype=np.float64)
+    labels = read_region(store, labels=True)
+    if labels is None:
+        return out
+    spacing = np.array(attrs["spacing"], dtype=np.float64)
+    origin = np.array(attrs["origin"], dtype=np.float64)
     shape = np.array(labels.shape)
     rad = np.maximum(np.round(3.0 / spacing).astype(int), 1)  # look 3 mm around the centroid
     samples = []
@@ -229,7 +231,7 @@ def _fp_source_of(zyx, polyp_ids, labels, attrs):
         c = np.round((zyx[i] - origin) / spacing).astype(int)
         lo = np.clip(c - rad, 0, shape)
         hi = np.clip(c + rad + 1, 0, shape)
-        samples.append(np.asarray(labels[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]].values).ravel())
+        samples.append(np.asarray(labels[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]).ravel())
     cats = fp_sources(samples)
     for i, c in zip(fp, cats):
         out[i] = c
