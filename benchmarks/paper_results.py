@@ -8,7 +8,7 @@ import argparse
 import json
 from pathlib import Path
 
-from ctc_cad.tasks.evaluation import fp_at_matched_sensitivity, operating_point
+from ctc_cad.tasks.evaluation import fp_at_matched_sensitivity
 
 CLASSES = ("small", "medium", "large", "mass")
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .methods import Estimator, parse_estimator, parse_methods
+from .methods import parse_estimator, parse_methods
 
 CURVATURE_FIELDS = ("k1", "k2", "H", "K")
 

@@ -153,7 +153,7 @@ def finish_dataset(store: str, out_dir: str, surf: dict, merged: dict, estimator
     import xarray as xr
 
     from ctc_cad.tasks.candidates import find_candidates
-    from ctc_cad.tasks.evaluation import fp_sources, match_candidates
+    from ctc_cad.tasks.evaluation import match_candidates
 
     t0 = time.perf_counter()
     attrs = read_attrs(store)
