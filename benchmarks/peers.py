@@ -34,7 +34,6 @@ Writes ``accuracy_peers.{csv,png}`` and prints the tables of docs/curvature.md.
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 import time
 from pathlib import Path
@@ -190,19 +189,12 @@ COLUMNS = ("phantom", "grid", "noise_hu", "library", "param", "n", "n_verts_mesh
 
 
 def write_csv(rows, path):
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=COLUMNS, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: (f"{v:.5g}" if isinstance(v, float) else v) for k, v in r.items()})
+    pa.write_csv(rows, path, COLUMNS)
 
 
 def read_csv(path):
-    with open(path) as fh:
-        rows = list(csv.DictReader(fh))
+    rows = pa.read_csv(path, COLUMNS, first_numeric=5)
     for r in rows:
-        for k in COLUMNS[5:]:
-            r[k] = float(r[k])
         r["noise_hu"] = float(r["noise_hu"])
     return rows
 

@@ -432,19 +432,20 @@ COLUMNS = ("phantom", "grid", "noise_hu", "method", "n", "n_verts_mesh", "vert_d
            "ridge_like", "polyp_like", "seconds")
 
 
-def write_csv(rows, path):
+def write_csv(rows, path, columns=COLUMNS):
     with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=COLUMNS, extrasaction="ignore")
+        w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
         w.writeheader()
         for r in rows:
             w.writerow({k: (f"{v:.5g}" if isinstance(v, float) else v) for k, v in r.items()})
 
 
-def read_csv(path):
+def read_csv(path, columns=COLUMNS, first_numeric=4):
+    """Rows of a CSV written by :func:`write_csv`; columns from ``first_numeric`` on are floats."""
     with open(path) as fh:
         rows = list(csv.DictReader(fh))
     for r in rows:
-        for k in COLUMNS[4:]:
+        for k in columns[first_numeric:]:
             r[k] = float(r[k])
     return rows
 

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_directory, is_temporary_name
+
 COMPLETE = "complete.json"
 CURVATURE = "curvature.zarr"
 CANDIDATES = "candidates.csv"
@@ -76,7 +78,7 @@ def _clean(value):
 def write_json(path: str | os.PathLike, obj) -> None:
     """Write JSON atomically (temporary file, then rename)."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
     with open(tmp, "w") as f:
         json.dump(_clean(obj), f, indent=2, sort_keys=True)
     os.replace(tmp, path)
@@ -108,9 +110,7 @@ def write_dataset_results(dataset_dir: str | os.PathLike, *, curvature, mesh: di
     """
     dataset_dir = Path(dataset_dir)
     dataset_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dataset_dir.with_name(f".{dataset_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
-    try:
-        tmp.mkdir()
+    with atomic_directory(dataset_dir, overwrite=True) as tmp:
         with warnings.catch_warnings():
             # zarr warns that consolidated metadata and fixed-width strings (the estimator
             # names) are not in the v3 spec yet; xarray reads both
@@ -119,16 +119,6 @@ def write_dataset_results(dataset_dir: str | os.PathLike, *, curvature, mesh: di
         np.savez_compressed(tmp / MESH, **mesh)
         write_csv(tmp / CANDIDATES, candidate_columns, candidates)
         write_json(tmp / COMPLETE, record)
-        if dataset_dir.exists():
-            old = dataset_dir.with_name(f".{dataset_dir.name}.old-{uuid.uuid4().hex[:8]}")
-            os.replace(dataset_dir, old)
-            os.replace(tmp, dataset_dir)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, dataset_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return dataset_dir
 
 
@@ -143,10 +133,9 @@ def clean_temporaries(results_dir: str | os.PathLike) -> None:
     """Remove temporary folders left by an interrupted run."""
     results_dir = Path(results_dir)
     if results_dir.exists():
-        for p in results_dir.glob(".*.tmp-*"):
-            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
-        for p in results_dir.glob(".*.old-*"):
-            shutil.rmtree(p, ignore_errors=True)
+        for p in results_dir.iterdir():
+            if is_temporary_name(p):
+                shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
 
 
 def load_mesh(dataset_dir: str | os.PathLike) -> dict:
