@@ -8,6 +8,7 @@ Prints one markdown table row per stage: wall and CPU seconds, vertices/s (CPU),
 process's peak RSS. Numba functions are compiled (and cached) by a warm-up on a small slice
 first, so compile time is not counted.
 """
+
 from __future__ import annotations
 
 import resource
@@ -46,12 +47,19 @@ def main(store):
         ip, ix = mesh_adjacency(w["faces"], len(w["verts"]))
         patch.two_stage_curvature(w["verts"], w["normals"], ip, ix)
         for m in ("paraboloid", "quadratic", "spline"):
-            patch.fit_patches(w["verts"], w["normals"], pseudo_geodesic_neighbourhood(w["verts"], ip, ix, 5.0), model=m)
+            patch.fit_patches(
+                w["verts"], w["normals"], pseudo_geodesic_neighbourhood(w["verts"], ip, ix, 5.0), model=m
+            )
         kernel_curvature(w["clean"], w["verts"], spacing=spacing, origin=origin)
     rows = []
     print(f"volume {hu.shape}, spacing {tuple(round(s, 3) for s in spacing)} mm")
     print("| stage | wall s | CPU s | vertices/s (CPU) | peak RSS MB |\n|---|---|---|---|---|")
-    surf = timed("surface: cleanse + lumen + mesh + normals", lambda: prepare_surface(hu, spacing=spacing, origin=origin), 0, rows)
+    surf = timed(
+        "surface: cleanse + lumen + mesh + normals",
+        lambda: prepare_surface(hu, spacing=spacing, origin=origin),
+        0,
+        rows,
+    )
     v, f, n = surf["verts"], surf["faces"], surf["normals"]
     V = len(v)
     print(f"mesh: {V:,} vertices, {len(f):,} faces")
@@ -59,12 +67,26 @@ def main(store):
     nb5 = timed("PGD neighbourhoods r = 5 mm", lambda: pseudo_geodesic_neighbourhood(v, ip, ix, 5.0), V, rows)
     timed("PGD neighbourhoods r = 3 mm", lambda: pseudo_geodesic_neighbourhood(v, ip, ix, 3.0), V, rows)
     for m in ("paraboloid", "quadratic", "spline"):
-        timed(f"fit {m} (r = 5 mm, neighbourhoods given)", lambda m=m: patch.fit_patches(v, n, nb5, model=m, radius_mm=5.0), V, rows)
+        timed(
+            f"fit {m} (r = 5 mm, neighbourhoods given)",
+            lambda m=m, nb=nb5: patch.fit_patches(v, n, nb, model=m, radius_mm=5.0),
+            V,
+            rows,
+        )
     del nb5
-    ts = timed("two-stage 5/3 end to end (neighbourhoods + fits)", lambda: patch.two_stage_curvature(v, n, ip, ix), V, rows)
+    ts = timed(
+        "two-stage 5/3 end to end (neighbourhoods + fits)",
+        lambda: patch.two_stage_curvature(v, n, ip, ix),
+        V,
+        rows,
+    )
     print(f"two-stage: {np.mean(ts['stage'] == 2):.1%} of vertices refitted at stage 2 (tau = {patch.TAU})")
-    timed("kernel method (derivatives at vertices + curvature)",
-          lambda: kernel_curvature(surf["clean"], v, spacing=spacing, origin=origin), V, rows)
+    timed(
+        "kernel method (derivatives at vertices + curvature)",
+        lambda: kernel_curvature(surf["clean"], v, spacing=spacing, origin=origin),
+        V,
+        rows,
+    )
     two = [r for r in rows if r[0].startswith("two-stage")][0]
     ker = [r for r in rows if r[0].startswith("kernel")][0]
     print(f"two-stage / kernel CPU time: {two[2] / ker[2]:.2f}")

@@ -7,7 +7,7 @@ fresh subprocess, one thread, so ru_maxrss is that measurement's peak.
 
 Usage::
 
-    /work/venv/bin/python benchmarks/bench_neighbourhood.py [--mesh /tmp/ctc_torus_mesh.npz]
+    python benchmarks/bench_neighbourhood.py [--mesh /tmp/ctc_torus_mesh.npz]
         [--radii 5 3] [--batch 20000] [--methods pgd,ball,geodesic] [--geodesic-seeds 100000]
         [--repeat 3] [--jobs 1]
 
@@ -61,9 +61,12 @@ def make_mesh(path: Path) -> None:
     mesh_adjacency(faces, verts.shape[0])
     t_adj2 = time.perf_counter() - t
     np.savez(path, verts=verts, faces=faces, indptr=indptr, indices=indices)
-    print(f"mesh: {verts.shape[0]} vertices, {faces.shape[0]} faces, marching cubes {t_mc:.1f} s, "
-          f"mesh_adjacency {t_adj:.2f} s (first call, incl. numba cache load) / {t_adj2:.2f} s; "
-          f"mean edge {edge_mean(verts, indptr, indices):.3f} mm", flush=True)
+    print(
+        f"mesh: {verts.shape[0]} vertices, {faces.shape[0]} faces, marching cubes {t_mc:.1f} s, "
+        f"mesh_adjacency {t_adj:.2f} s (first call, incl. numba cache load) / {t_adj2:.2f} s; "
+        f"mean edge {edge_mean(verts, indptr, indices):.3f} mm",
+        flush=True,
+    )
 
 
 def edge_mean(verts, indptr, indices):
@@ -71,8 +74,9 @@ def edge_mean(verts, indptr, indices):
     return float(np.linalg.norm(verts[rows] - verts[indices], axis=1).mean())
 
 
-def measure(mesh: Path, method: str, radius: float, batch: int, n_seeds: int | None,
-            repeat: int, n_jobs: int) -> dict:
+def measure(
+    mesh: Path, method: str, radius: float, batch: int, n_seeds: int | None, repeat: int, n_jobs: int
+) -> dict:
     from ctc_cad.tasks.neighbourhood import iter_neighbourhoods
 
     data = np.load(mesh)
@@ -88,8 +92,9 @@ def measure(mesh: Path, method: str, radius: float, batch: int, n_seeds: int | N
         c = time.process_time()
         total = 0
         max_size = 0
-        for nb in iter_neighbourhoods(verts, indptr, indices, radius, seeds=seeds,
-                                      method=method, batch_size=batch, n_jobs=n_jobs):
+        for nb in iter_neighbourhoods(
+            verts, indptr, indices, radius, seeds=seeds, method=method, batch_size=batch, n_jobs=n_jobs
+        ):
             sizes = nb.sizes
             total += int(sizes.sum())
             max_size = max(max_size, int(sizes.max()))
@@ -99,14 +104,23 @@ def measure(mesh: Path, method: str, radius: float, batch: int, n_seeds: int | N
     peak_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     dc, dt = min(cpus), min(walls)
     return {
-        "method": method, "radius_mm": radius, "n_vertices": int(verts.shape[0]),
-        "n_seeds": int(seeds.size), "batch": batch, "n_jobs": n_jobs, "repeat": repeat,
-        "seconds": dt, "cpu_seconds": dc,
+        "method": method,
+        "radius_mm": radius,
+        "n_vertices": int(verts.shape[0]),
+        "n_seeds": int(seeds.size),
+        "batch": batch,
+        "n_jobs": n_jobs,
+        "repeat": repeat,
+        "seconds": dt,
+        "cpu_seconds": dc,
         # best of `repeat` passes; CPU time because the 2-core machine is shared,
         # so wall time includes waiting for the CPU
-        "vertices_per_s": seeds.size / dc, "vertices_per_wall_s": seeds.size / dt,
-        "mean_size": total / seeds.size, "max_size": max_size,
-        "peak_rss_mb": peak_kb / 1024, "peak_above_mesh_mb": (peak_kb - base_kb) / 1024,
+        "vertices_per_s": seeds.size / dc,
+        "vertices_per_wall_s": seeds.size / dt,
+        "mean_size": total / seeds.size,
+        "max_size": max_size,
+        "peak_rss_mb": peak_kb / 1024,
+        "peak_above_mesh_mb": (peak_kb - base_kb) / 1024,
     }
 
 
@@ -127,33 +141,59 @@ def main(argv=None):
         return
     if a.one:
         method, radius, n = a.one
-        print(json.dumps(measure(a.mesh, method, float(radius), a.batch,
-                                 None if n == "all" else int(n), a.repeat, a.jobs)))
+        print(
+            json.dumps(
+                measure(
+                    a.mesh, method, float(radius), a.batch, None if n == "all" else int(n), a.repeat, a.jobs
+                )
+            )
+        )
         return
     env = dict(os.environ, NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
     # children inherit ru_maxrss across exec, so this parent process stays small
     if not a.mesh.exists():
-        subprocess.run([sys.executable, __file__, "--mesh", str(a.mesh), "--make-mesh"],
-                       env=env, check=True)
+        subprocess.run([sys.executable, __file__, "--mesh", str(a.mesh), "--make-mesh"], env=env, check=True)
     rows = []
     for method in a.methods.split(","):
         for r in a.radii:
             n = str(a.geodesic_seeds) if method == "geodesic" else "all"
-            out = subprocess.run([sys.executable, __file__, "--mesh", str(a.mesh),
-                                  "--batch", str(a.batch), "--repeat", str(a.repeat),
-                                  "--jobs", str(a.jobs), "--one", method, str(r), n],
-                                 env=env, check=True, capture_output=True, text=True)
+            out = subprocess.run(
+                [
+                    sys.executable,
+                    __file__,
+                    "--mesh",
+                    str(a.mesh),
+                    "--batch",
+                    str(a.batch),
+                    "--repeat",
+                    str(a.repeat),
+                    "--jobs",
+                    str(a.jobs),
+                    "--one",
+                    method,
+                    str(r),
+                    n,
+                ],
+                env=env,
+                check=True,
+                capture_output=True,
+                text=True,
+            )
             row = json.loads(out.stdout.strip().splitlines()[-1])
             rows.append(row)
             print(json.dumps(row), flush=True)
-    print("\n| method | r (mm) | seeds | mean size | max size | vertices/CPU-s (per core) "
-          "| CPU s | vertices/wall-s | peak RSS (MB) | peak above mesh (MB) |")
+    print(
+        "\n| method | r (mm) | seeds | mean size | max size | vertices/CPU-s (per core) "
+        "| CPU s | vertices/wall-s | peak RSS (MB) | peak above mesh (MB) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for w in rows:
-        print(f"| {w['method']} | {w['radius_mm']:g} | {w['n_seeds']} | {w['mean_size']:.1f} "
-              f"| {w['max_size']} | {w['vertices_per_s']:,.0f} | {w['cpu_seconds']:.2f} "
-              f"| {w['vertices_per_wall_s']:,.0f} | {w['peak_rss_mb']:.0f} "
-              f"| {w['peak_above_mesh_mb']:.0f} |")
+        print(
+            f"| {w['method']} | {w['radius_mm']:g} | {w['n_seeds']} | {w['mean_size']:.1f} "
+            f"| {w['max_size']} | {w['vertices_per_s']:,.0f} | {w['cpu_seconds']:.2f} "
+            f"| {w['vertices_per_wall_s']:,.0f} | {w['peak_rss_mb']:.0f} "
+            f"| {w['peak_above_mesh_mb']:.0f} |"
+        )
 
 
 if __name__ == "__main__":

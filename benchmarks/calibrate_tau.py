@@ -13,6 +13,7 @@ sensitivity (ties: the larger tau, i.e. fewer refits).
 
 writes tau_calibration.csv / .png and tau_fit_error_by_structure.csv, and prints the choice.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,10 +42,12 @@ def dataset_fits(store, r1=5.0, r2=3.0):
     surf = prepare_surface(vol.values, spacing=spacing, origin=origin)
     v, f, n = surf["verts"], surf["faces"], surf["normals"]
     indptr, indices = mesh_adjacency(f, len(v))
-    s1 = patch.fit_patches(v, n, pseudo_geodesic_neighbourhood(v, indptr, indices, r1), model="spline",
-                           radius_mm=r1)
-    s2 = patch.fit_patches(v, n, pseudo_geodesic_neighbourhood(v, indptr, indices, r2), model="quadratic",
-                           radius_mm=r2)
+    s1 = patch.fit_patches(
+        v, n, pseudo_geodesic_neighbourhood(v, indptr, indices, r1), model="spline", radius_mm=r1
+    )
+    s2 = patch.fit_patches(
+        v, n, pseudo_geodesic_neighbourhood(v, indptr, indices, r2), model="quadratic", radius_mm=r2
+    )
     labels = open_labels(store)
     struct = np.full(len(v), -1, dtype=np.int16)
     if labels is not None:
@@ -84,8 +87,11 @@ def main(argv=None):
         a = read_attrs(s)
         fits[a["dataset_id"]] = dataset_fits(s)
         gt = a.get("ground_truth") or {}
-        truths[a["dataset_id"]] = {"patient_id": a["patient_id"], "position": a["position"],
-                                   "polyps": gt.get("polyps", [])}
+        truths[a["dataset_id"]] = {
+            "patient_id": a["patient_id"],
+            "position": a["position"],
+            "polyps": gt.get("polyps", []),
+        }
         print(f"fitted {a['dataset_id']}: {len(fits[a['dataset_id']]['verts'])} vertices", file=sys.stderr)
 
     # fit error of stage 1 by structure: what tau separates
@@ -95,7 +101,9 @@ def main(argv=None):
         e = e[np.isfinite(e)]
         if len(e):
             q = np.percentile(e, [50, 90, 95, 99])
-            eps_rows.append({"structure": name, "n": len(e), "p50": q[0], "p90": q[1], "p95": q[2], "p99": q[3]})
+            eps_rows.append(
+                {"structure": name, "n": len(e), "p50": q[0], "p90": q[1], "p95": q[2], "p99": q[3]}
+            )
 
     rows = []
     for tau in TAUS:
@@ -108,10 +116,16 @@ def main(argv=None):
             pid = match_candidates(zyx, truths[did]["polyps"]) if truths[did]["polyps"] else [""] * len(zyx)
             tables[did] = {"n_vertices": np.asarray(cand["n_vertices"]), "polyp_id": list(pid)}
         m = cohort_metrics(tables, truths)
-        for n, per in zip(m["n"], range(len(m["n"]))):
-            rows.append({"tau": tau, "N": int(n), "sensitivity": float(m["sensitivity"][per]),
-                         "fp_per_dataset": float(m["fp_per_dataset"][per]),
-                         "refit_fraction": float(np.mean(refit))})
+        for n, per in zip(m["n"], range(len(m["n"])), strict=True):
+            rows.append(
+                {
+                    "tau": tau,
+                    "N": int(n),
+                    "sensitivity": float(m["sensitivity"][per]),
+                    "fp_per_dataset": float(m["fp_per_dataset"][per]),
+                    "refit_fraction": float(np.mean(refit)),
+                }
+            )
     best_sens = max(r["sensitivity"] for r in rows if r["N"] == 9)
     choice = None
     for tau in TAUS:
@@ -120,15 +134,29 @@ def main(argv=None):
             continue
         keep = [r for r in rs if r["sensitivity"] >= best_sens - 1e-12]
         op = max(keep, key=lambda r: r["N"])
-        if choice is None or op["fp_per_dataset"] < choice["fp_per_dataset"] - 1e-12 or (
-                abs(op["fp_per_dataset"] - choice["fp_per_dataset"]) <= 1e-12 and tau > choice["tau"]):
+        if (
+            choice is None
+            or op["fp_per_dataset"] < choice["fp_per_dataset"] - 1e-12
+            or (abs(op["fp_per_dataset"] - choice["fp_per_dataset"]) <= 1e-12 and tau > choice["tau"])
+        ):
             choice = op
     args.out.mkdir(parents=True, exist_ok=True)
     _write_csv(args.out / "tau_calibration.csv", rows)
     _write_csv(args.out / "tau_fit_error_by_structure.csv", eps_rows)
     _plot(rows, choice, args.out / "tau_calibration.png")
-    print(json.dumps({"choice": choice, "best_sensitivity_at_N9": best_sens, "fit_error": eps_rows,
-                      "datasets": len(fits), "seed": args.seed}, indent=1, default=float))
+    print(
+        json.dumps(
+            {
+                "choice": choice,
+                "best_sensitivity_at_N9": best_sens,
+                "fit_error": eps_rows,
+                "datasets": len(fits),
+                "seed": args.seed,
+            },
+            indent=1,
+            default=float,
+        )
+    )
 
 
 def _write_csv(path, rows):

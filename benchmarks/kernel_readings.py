@@ -1,12 +1,12 @@
-"""Calibration of the kernel method's mean curvature on a CT-like ball (METHODS.md §a5).
+"""Calibration of the kernel method's mean curvature on a CT-like ball (docs/methods.md §a5).
 
 Prints the ratio H_L / (-1/r) at shell voxels (|r - R| < 0.35 mm) of an analytic erfc ball
 (1000 HU step, Gaussian PSF), grid 1.5/0.7/0.7 mm (z, y, x), for the readings A, B, E of
 "alpha1 = 0.7, alpha2 = 0.1" and the kernel sizes 9x9x3 and 9x9x5.
 
-    /work/venv/bin/python benchmarks/kernel_readings.py            # ratio table
+    python benchmarks/kernel_readings.py            # ratio table
     NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 \\
-        /work/venv/bin/python benchmarks/kernel_readings.py --speed  # + vertices/s
+        python benchmarks/kernel_readings.py --speed  # + vertices/s
 """
 
 import argparse
@@ -42,8 +42,10 @@ def ratio(radius, reading, taps_z, psf=0.6, noise=0.0):
 
 
 def table():
-    print(f"erfc ball, PSF 0.6 mm, spacing {tuple(float(s) for s in SPACING)} mm (z, y, x); "
-          "mean (SD) of H_L / (-1/r) at voxels with |r - R| < 0.35 mm")
+    print(
+        f"erfc ball, PSF 0.6 mm, spacing {tuple(float(s) for s in SPACING)} mm (z, y, x); "
+        "mean (SD) of H_L / (-1/r) at voxels with |r - R| < 0.35 mm"
+    )
     print()
     print("| kernel | R | A | B | E |")
     print("|---|---|---|---|---|")
@@ -74,9 +76,11 @@ def speed(n=500_000, shape=(400, 512, 512)):
         isosurface_curvature(g, hess)
         wall = min(wall, time.perf_counter() - t0)
         cpu = min(cpu, time.process_time() - c0)  # robust to a shared machine
-    print(f"derivatives_at + isosurface_curvature, {n} random points in a {shape} int16 volume, "
-          f"9×9×3, trilinear, best of 3: wall {wall:.2f} s = {n / wall:,.0f} vertices/s; "
-          f"CPU {cpu:.2f} s = {n / cpu:,.0f} vertices/s")
+    print(
+        f"derivatives_at + isosurface_curvature, {n} random points in a {shape} int16 volume, "
+        f"9×9×3, trilinear, best of 3: wall {wall:.2f} s = {n / wall:,.0f} vertices/s; "
+        f"CPU {cpu:.2f} s = {n / cpu:,.0f} vertices/s"
+    )
 
 
 if __name__ == "__main__":

@@ -17,11 +17,12 @@ tilted by the angle in a random tangent direction per vertex), 0-50 degrees.
 Writes docs/figures/fig4_sample_size{,_exact_normals}.{csv,png} and
 docs/figures/fig5_normal_error.{csv,png}.
 
-    /work/venv/bin/python benchmarks/paper_fig4_fig5.py [--out docs/figures] [--speed]
+    python benchmarks/paper_fig4_fig5.py [--out docs/figures] [--speed]
 
 ``--speed`` also times ``two_stage_curvature`` end to end (neighbourhoods included) on a
 marching-cubes sphere of >= 500k vertices, on one core.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -81,8 +82,13 @@ def magnitudes_cm(res):
 
 def stats(x):
     x = x[np.isfinite(x)]
-    return (float(np.mean(x)), float(np.std(x)), float(np.percentile(x, 10)),
-            float(np.percentile(x, 90)), len(x))
+    return (
+        float(np.mean(x)),
+        float(np.std(x)),
+        float(np.percentile(x, 10)),
+        float(np.percentile(x, 90)),
+        len(x),
+    )
 
 
 def fig4_rows(verts, normals, nbhd, m_values=None):
@@ -98,7 +104,7 @@ def fig4_rows(verts, normals, nbhd, m_values=None):
             if len(seeds) < 20:
                 continue
             res = fit_patches(verts, normals, nbhd, model=model, seeds=seeds, max_samples=m)
-            for which, val in zip(("min", "max"), magnitudes_cm(res)):
+            for which, val in zip(("min", "max"), magnitudes_cm(res), strict=True):
                 rows.append((model, m, which, *stats(val)))
     return rows
 
@@ -111,7 +117,7 @@ def fig5_rows(verts, normals, nbhd, angles=ANGLES, seed=0):
         sn = tilt(normals[nbhd.seeds], ang, rng)
         for model in MODELS:
             res = fit_patches(verts, normals, nbhd, model=model, seed_normals=sn)
-            for which, val in zip(("min", "max"), magnitudes_cm(res)):
+            for which, val in zip(("min", "max"), magnitudes_cm(res), strict=True):
                 rows.append((model, float(ang), which, *stats(val)))
     return rows
 
@@ -138,8 +144,7 @@ def _plot(path, xname, xlabel, title, rows, ylim):
             x = np.array([r[1] for r in sel])
             mean = np.array([r[3] for r in sel])
             ax.plot(x, mean, ls, color=colours[model], label=f"{which} curvature ({model})")
-            ax.fill_between(x, [r[5] for r in sel], [r[6] for r in sel], color=colours[model],
-                            alpha=0.08)
+            ax.fill_between(x, [r[5] for r in sel], [r[6] for r in sel], color=colours[model], alpha=0.08)
     ax.axhline(1.0, color="k", lw=0.6)
     ax.set_ylim(*ylim)
     ax.set_xlabel(xlabel)
@@ -169,18 +174,19 @@ def speed(n_target=500_000):
         out = fn()
         return out, time.perf_counter() - w, time.process_time() - c
 
-    nb, w, c = timed(lambda: pseudo_geodesic_neighbourhood(verts, indptr, indices, 5.0,
-                                                            seeds=blk))
+    nb, w, c = timed(lambda: pseudo_geodesic_neighbourhood(verts, indptr, indices, 5.0, seeds=blk))
     print(f"sphere R={R:.1f} mm: {V} vertices, mean PGD size {nb.sizes.mean():.1f} at 5 mm")
     print(f"  PGD 5 mm ({len(blk)} seeds): {c / len(blk) * 1e6:.2f} us/vertex CPU")
     for model in ("spline", "quadratic", "paraboloid"):
-        _, w, c = timed(lambda: fit_patches(verts, normals, nb, model=model, radius_mm=5.0))
+        _, w, c = timed(lambda model=model: fit_patches(verts, normals, nb, model=model, radius_mm=5.0))
         print(f"  {model} fit at 5 mm: {c / len(blk) * 1e6:.2f} us/vertex CPU")
     for tau, what in ((None, "tau=TAU"), (1e-9, "all to stage 2")):
         kw = {} if tau is None else {"tau": tau}
-        out, w, c = timed(lambda: two_stage_curvature(verts, normals, indptr, indices, **kw))
-        print(f"  two-stage end to end ({what}, stage 2 at {np.mean(out['stage'] == 2):.0%}): "
-              f"wall {w:.2f} s = {V / w:,.0f} v/s; CPU {c:.2f} s = {V / c:,.0f} v/s")
+        out, w, c = timed(lambda kw=kw: two_stage_curvature(verts, normals, indptr, indices, **kw))
+        print(
+            f"  two-stage end to end ({what}, stage 2 at {np.mean(out['stage'] == 2):.0%}): "
+            f"wall {w:.2f} s = {V / w:,.0f} v/s; CPU {c:.2f} s = {V / c:,.0f} v/s"
+        )
 
 
 def main(argv=None):
@@ -194,9 +200,11 @@ def main(argv=None):
     indptr, indices = mesh_adjacency(faces, len(verts))
     nb = pseudo_geodesic_neighbourhood(verts, indptr, indices, RADIUS_MM)
     sizes = nb.sizes
-    print(f"sphere R={R_MM} mm, 1 mm voxels: {len(verts)} vertices; PGD sample at "
-          f"{RADIUS_MM} mm: min {sizes.min()}, median {np.median(sizes):.0f}, max {sizes.max()}; "
-          f"{np.mean(sizes >= M_MAX):.0%} of vertices have >= {M_MAX}")
+    print(
+        f"sphere R={R_MM} mm, 1 mm voxels: {len(verts)} vertices; PGD sample at "
+        f"{RADIUS_MM} mm: min {sizes.min()}, median {np.median(sizes):.0f}, max {sizes.max()}; "
+        f"{np.mean(sizes >= M_MAX):.0%} of vertices have >= {M_MAX}"
+    )
     t0 = time.perf_counter()
     mn = mesh_normals(verts, faces, normals)
     err = np.degrees(np.arccos(np.clip(np.sum(mn * normals, axis=1), -1, 1)))
@@ -204,15 +212,26 @@ def main(argv=None):
     for tag, nrm, what in (("", mn, "mesh normals"), ("_exact_normals", normals, "exact normals")):
         rows = fig4_rows(verts, nrm, nb)
         _write_csv(out / f"fig4_sample_size{tag}.csv", "m", rows)
-        _plot(out / f"fig4_sample_size{tag}.png", "m",
-              "sample size m (first m PGD vertices, r = 5 mm)",
-              f"Fig. 4: sphere R = 10 mm, accuracy vs sample size ({what})", rows, (0.4, 1.4))
+        _plot(
+            out / f"fig4_sample_size{tag}.png",
+            "m",
+            "sample size m (first m PGD vertices, r = 5 mm)",
+            f"Fig. 4: sphere R = 10 mm, accuracy vs sample size ({what})",
+            rows,
+            (0.4, 1.4),
+        )
         if not tag:
             rows4 = rows
     rows5 = fig5_rows(verts, normals, nb)
     _write_csv(out / "fig5_normal_error.csv", "angle_deg", rows5)
-    _plot(out / "fig5_normal_error.png", "angle", "normal angular error (degrees)",
-          "Fig. 5: sphere R = 10 mm, accuracy vs normal error (r = 5 mm)", rows5, (0.0, 3.0))
+    _plot(
+        out / "fig5_normal_error.png",
+        "angle",
+        "normal angular error (degrees)",
+        "Fig. 5: sphere R = 10 mm, accuracy vs normal error (r = 5 mm)",
+        rows5,
+        (0.0, 3.0),
+    )
     print(f"figures written to {out} in {time.perf_counter() - t0:.1f} s")
     for rows, x in ((rows4, (9, 16, 30, 60, 93)), (rows5, (0.0, 10.0, 20.0, 30.0, 40.0, 50.0))):
         for model in MODELS:

@@ -1,7 +1,8 @@
 """Markdown tables for docs/results.md from a cohort run's summary.json.
 
-    python benchmarks/paper_results.py RESULTS_DIR [--kernel kernel --two-stage two-stage@5/3]
+python benchmarks/paper_results.py RESULTS_DIR [--kernel kernel --two-stage two-stage@5/3]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,8 +30,10 @@ def main(argv=None):
     a = ap.parse_args(argv)
     s = json.loads((a.results / "summary.json").read_text())
     methods = s["methods"]
-    print(f"datasets: {s['n_datasets']} ({s['n_failed']} failed), wall time {s['wall_seconds'] / 60:.1f} min, "
-          f"scheduler {s['scheduler']}\n")
+    print(
+        f"datasets: {s['n_datasets']} ({s['n_failed']} failed), wall time {s['wall_seconds'] / 60:.1f} min, "
+        f"scheduler {s['scheduler']}\n"
+    )
     print("False positives per dataset against the vertex-count threshold N (paper Fig. 8):\n")
     ns = next(iter(methods.values()))["n"]
     print("| method | " + " | ".join(f"N={n}" for n in ns) + " |")
@@ -47,9 +50,12 @@ def main(argv=None):
     print("|---|---|" + "---|" * (len(CLASSES) + 4))
     for name, m in methods.items():
         for i in (0, len(ns) - 1):
-            print(f"| {name} | {ns[i]} | " + " | ".join(_row_at(m, i)) +
-                  f" | {m['found'][i]}/{m['total']} | {100 * m['sensitivity'][i]:.1f} | "
-                  f"{m['fp_per_dataset'][i]:.1f} | {m['fp_per_patient'][i]:.1f} |")
+            print(
+                f"| {name} | {ns[i]} | "
+                + " | ".join(_row_at(m, i))
+                + f" | {m['found'][i]}/{m['total']} | {100 * m['sensitivity'][i]:.1f} | "
+                f"{m['fp_per_dataset'][i]:.1f} | {m['fp_per_patient'][i]:.1f} |"
+            )
     print("| paper, kernel | 13 | 3/5 | 10/12 | 14/15 | 20/21 | 47/53 | 88.7 | 33.5 | |")
     print("| paper, two-stage 5/3 | 16 | 3/5 | 10/12 | 14/15 | 20/21 | 47/53 | 88.7 | 18.6 | |")
     if a.kernel in methods and a.two in methods:
@@ -64,7 +70,9 @@ def main(argv=None):
     print("|---|" + "---|" * len(cats))
     for name, m in methods.items():
         src = m.get("fp_sources", {})
-        print(f"| {name} | " + " | ".join(f"{src.get(c, [0])[0]} / {src.get(c, [0])[-1]}" for c in cats) + " |")
+        print(
+            f"| {name} | " + " | ".join(f"{src.get(c, [0])[0]} / {src.get(c, [0])[-1]}" for c in cats) + " |"
+        )
     print("\nCompute time per stage, summed over datasets (s):\n")
     for k, v in sorted(s["timing_seconds"].items()):
         print(f"- {k}: {v:.0f}")

@@ -27,10 +27,11 @@ Speed is points per second of wall time for the curvature call alone (libigl and
 compute every mesh vertex; trimesh and ours only the scored ones; on the torus all vertices
 are scored, so its line compares like with like).
 
-    /work/venv/bin/python benchmarks/peers.py [--out docs/figures] [--quick]
+    python benchmarks/peers.py [--out docs/figures] [--quick]
 
 Writes ``accuracy_peers.{csv,png}`` and prints the tables of docs/curvature.md.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -70,8 +71,7 @@ def igl_curvature(verts, faces, *, radius):
 def trimesh_curvature(verts, faces, points_idx, *, radius):
     """trimesh ball measures at ``verts[points_idx]`` divided by the mesh area in the ball."""
     import trimesh
-    from trimesh.curvature import (discrete_gaussian_curvature_measure,
-                                   discrete_mean_curvature_measure)
+    from trimesh.curvature import discrete_gaussian_curvature_measure, discrete_mean_curvature_measure
 
     mesh = trimesh.Trimesh(vertices=verts, faces=faces, process=False, validate=False)
     pts = np.asarray(verts)[points_idx]
@@ -95,9 +95,10 @@ def vtk_curvature(verts, faces):
     pts.SetData(ns.numpy_to_vtk(np.ascontiguousarray(verts, dtype=np.float64), deep=1))
     f = np.ascontiguousarray(faces, dtype=np.int64)
     cells = vtk.vtkCellArray()
-    cells.SetData(ns.numpy_to_vtkIdTypeArray(np.arange(0, 3 * len(f) + 1, 3, dtype=np.int64),
-                                             deep=1),
-                  ns.numpy_to_vtkIdTypeArray(f.ravel(), deep=1))
+    cells.SetData(
+        ns.numpy_to_vtkIdTypeArray(np.arange(0, 3 * len(f) + 1, 3, dtype=np.int64), deep=1),
+        ns.numpy_to_vtkIdTypeArray(f.ravel(), deep=1),
+    )
     poly = vtk.vtkPolyData()
     poly.SetPoints(pts)
     poly.SetPolys(cells)
@@ -115,8 +116,7 @@ def vtk_curvature(verts, faces):
 def to_lumen(res, sign):
     """Peer output (convex w.r.t. the winding normal > 0) -> lumen convention, k1 >= k2."""
     ka, kb = -sign * res["ka"], -sign * res["kb"]
-    return {"H": -sign * res["H"], "K": res["K"], "k1": np.maximum(ka, kb),
-            "k2": np.minimum(ka, kb)}
+    return {"H": -sign * res["H"], "K": res["K"], "k1": np.maximum(ka, kb), "k2": np.minimum(ka, kb)}
 
 
 def check_conventions(R=5.03):
@@ -133,13 +133,17 @@ def check_conventions(R=5.03):
     if np.mean(np.sum(n * v, axis=1) > 0) < 0.5:
         f = np.ascontiguousarray(f[:, ::-1])
     idx = np.arange(0, len(v), 7)
-    got = {"igl": np.median(igl_curvature(v, f, radius=5)["H"][idx]),
-           "trimesh": np.median(trimesh_curvature(v, f, idx, radius=2.0)["H"]),
-           "vtk": np.median(vtk_curvature(v, f)["H"][idx])}
+    got = {
+        "igl": np.median(igl_curvature(v, f, radius=5)["H"][idx]),
+        "trimesh": np.median(trimesh_curvature(v, f, idx, radius=2.0)["H"]),
+        "vtk": np.median(vtk_curvature(v, f)["H"][idx]),
+    }
     for name, H in got.items():
         if not 0.5 < H * R < 1.5:  # a sign check: VTK's 1-ring H reads ~17 % high here
-            raise RuntimeError(f"{name}: H = {H:.4f} on an outward sphere of R = {R}, "
-                               "expected about +1/R: its sign convention changed")
+            raise RuntimeError(
+                f"{name}: H = {H:.4f} on an outward sphere of R = {R}, "
+                "expected about +1/R: its sign convention changed"
+            )
     return got
 
 
@@ -152,40 +156,73 @@ def run_case(name, grid, noise, seed=0):
     rows = []
 
     def add(library, param, res_seeds, seconds, n_points):
-        rows.append({**base, "library": library, "param": param,
-                     **pa.score(res_seeds, truth, iso_H=ph.iso_H),
-                     "seconds": seconds, "points_per_s": n_points / seconds,
-                     "wrong_orientation": float(np.mean(sign[seeds] <= 0))})
+        rows.append(
+            {
+                **base,
+                "library": library,
+                "param": param,
+                **pa.score(res_seeds, truth, iso_H=ph.iso_H),
+                "seconds": seconds,
+                "points_per_s": n_points / seconds,
+                "wrong_orientation": float(np.mean(sign[seeds] <= 0)),
+            }
+        )
 
     for m in OURS:
         t0 = time.perf_counter()
-        est = estimate(verts, normals, faces, m, seeds=seeds, volume=surf["clean"],
-                       spacing=ph.spacing, origin=ph.origin)
+        est = estimate(
+            verts, normals, faces, m, seeds=seeds, volume=surf["clean"], spacing=ph.spacing, origin=ph.origin
+        )
         add("ctc-cad", m, est, time.perf_counter() - t0, len(seeds))
     for r in IGL_RADII:
         t0 = time.perf_counter()
         res = igl_curvature(verts, faces, radius=r)
         dt = time.perf_counter() - t0
-        add("libigl", f"radius={r}", to_lumen({k: v[seeds] for k, v in res.items()},
-                                              sign[seeds]), dt, len(verts))
+        add(
+            "libigl",
+            f"radius={r}",
+            to_lumen({k: v[seeds] for k, v in res.items()}, sign[seeds]),
+            dt,
+            len(verts),
+        )
     for r in TRIMESH_RADII:
         t0 = time.perf_counter()
         res = trimesh_curvature(verts, faces, seeds, radius=r)
-        add("trimesh", f"ball={r:g}mm", to_lumen(res, sign[seeds]), time.perf_counter() - t0,
-            len(seeds))
+        add("trimesh", f"ball={r:g}mm", to_lumen(res, sign[seeds]), time.perf_counter() - t0, len(seeds))
     t0 = time.perf_counter()
     res = vtk_curvature(verts, faces)
     dt = time.perf_counter() - t0
-    add("vtk", "1-ring", to_lumen({k: v[seeds] for k, v in res.items()}, sign[seeds]), dt,
-        len(verts))
+    add("vtk", "1-ring", to_lumen({k: v[seeds] for k, v in res.items()}, sign[seeds]), dt, len(verts))
     return rows
 
 
-COLUMNS = ("phantom", "grid", "noise_hu", "library", "param", "n", "n_verts_mesh", "nan_frac",
-           "stage2_frac",
-           "med_dH", "p95_dH", "med_dk1", "p95_dk1", "med_dk2", "p95_dk2", "med_rel_H",
-           "bias_rel_H", "med_rel_H_iso", "sign_ok", "si_gt_1.2", "ridge_like", "polyp_like",
-           "seconds", "points_per_s", "wrong_orientation")
+COLUMNS = (
+    "phantom",
+    "grid",
+    "noise_hu",
+    "library",
+    "param",
+    "n",
+    "n_verts_mesh",
+    "nan_frac",
+    "stage2_frac",
+    "med_dH",
+    "p95_dH",
+    "med_dk1",
+    "p95_dk1",
+    "med_dk2",
+    "p95_dk2",
+    "med_rel_H",
+    "bias_rel_H",
+    "med_rel_H_iso",
+    "sign_ok",
+    "si_gt_1.2",
+    "ridge_like",
+    "polyp_like",
+    "seconds",
+    "points_per_s",
+    "wrong_orientation",
+)
 
 
 def write_csv(rows, path):
@@ -206,9 +243,11 @@ def best_peer_table(rows):
         k = (r["phantom"], r["grid"], float(r["noise_hu"]))
         if k not in keys:
             keys.append(k)
-    lines = ["| phantom | grid | noise | two-stage | kernel | libigl (best k) "
-             "| trimesh (best ball) | VTK | best peer | two-stage ≤ best peer? |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| phantom | grid | noise | two-stage | kernel | libigl (best k) "
+        "| trimesh (best ball) | VTK | best peer | two-stage ≤ best peer? |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     verdicts = []
     for k in keys:
         sel = [r for r in rows if (r["phantom"], r["grid"], float(r["noise_hu"])) == k]
@@ -226,18 +265,22 @@ def best_peer_table(rows):
             s = f"{r['med_dH']:.4f}"
             return s + (f" ({r['param'].split('=')[-1]})" if param else "")
 
-        lines.append(f"| {k[0]} | {k[1]} | {k[2]:g} | {cell(ours['two-stage'])} "
-                     f"| {cell(ours['kernel'])} | {cell(best['libigl'], True)} "
-                     f"| {cell(best['trimesh'], True)} | {cell(best['vtk'])} "
-                     f"| {top['library']} | {'yes' if ok else '**no**'} |")
+        lines.append(
+            f"| {k[0]} | {k[1]} | {k[2]:g} | {cell(ours['two-stage'])} "
+            f"| {cell(ours['kernel'])} | {cell(best['libigl'], True)} "
+            f"| {cell(best['trimesh'], True)} | {cell(best['vtk'])} "
+            f"| {top['library']} | {'yes' if ok else '**no**'} |"
+        )
     return "\n".join(lines), verdicts
 
 
 def detail_table(rows, *, grid="aniso", noise=20.0):
     """Every library and parameter at one grid / noise level."""
-    lines = ["| phantom | library | parameter | med / p95 \\|ΔH\\| | med / p95 \\|Δk2\\| "
-             "| med rel. H | sign ok | SI > 1.2 | polyp-like |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| phantom | library | parameter | med / p95 \\|ΔH\\| | med / p95 \\|Δk2\\| "
+        "| med rel. H | sign ok | SI > 1.2 | polyp-like |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         if r["grid"] != grid or float(r["noise_hu"]) != noise:
             continue
@@ -247,19 +290,24 @@ def detail_table(rows, *, grid="aniso", noise=20.0):
             f"| {r['med_dH']:.4f} / {r['p95_dH']:.4f} | {r['med_dk2']:.4f} / {r['p95_dk2']:.4f} "
             f"| {100 * r['med_rel_H']:.1f} % | {100 * r['sign_ok']:.1f} % "
             f"| {si} "
-            f"| {100 * r['polyp_like']:.0f} % |")
+            f"| {100 * r['polyp_like']:.0f} % |"
+        )
     return "\n".join(lines)
 
 
 def speed_table(rows, phantom="torus"):
-    lines = ["| grid | noise | library | parameter | points | s | points/s |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| grid | noise | library | parameter | points | s | points/s |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         if r["phantom"] != phantom:
             continue
         n = r["points_per_s"] * r["seconds"]
-        lines.append(f"| {r['grid']} | {r['noise_hu']:g} | {r['library']} | {r['param']} "
-                     f"| {n:.0f} | {r['seconds']:.2f} | {r['points_per_s']:.3g} |")
+        lines.append(
+            f"| {r['grid']} | {r['noise_hu']:g} | {r['library']} | {r['param']} "
+            f"| {n:.0f} | {r['seconds']:.2f} | {r['points_per_s']:.3g} |"
+        )
     return "\n".join(lines)
 
 
@@ -270,26 +318,35 @@ def plot(rows, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    series = (("ctc-cad", "two-stage"), ("ctc-cad", "kernel"), ("libigl", None),
-              ("trimesh", None), ("vtk", None))
+    series = (
+        ("ctc-cad", "two-stage"),
+        ("ctc-cad", "kernel"),
+        ("libigl", None),
+        ("trimesh", None),
+        ("vtk", None),
+    )
     phantoms = list(dict.fromkeys(r["phantom"] for r in rows))
     fig, axes = plt.subplots(1, 2, figsize=(15, 4.5), sharey=True)
-    for ax, grid in zip(axes, ("aniso", "iso")):
+    for ax, grid in zip(axes, ("aniso", "iso"), strict=True):
         w = 0.8 / len(series)
         for j, (lib, param) in enumerate(series):
             vals = []
             for p in phantoms:
-                c = [r["med_dH"] for r in rows if r["phantom"] == p and r["grid"] == grid
-                     and float(r["noise_hu"]) == pa.NOISE_HU and r["library"] == lib
-                     and (param is None or r["param"] == param)]
+                c = [
+                    r["med_dH"]
+                    for r in rows
+                    if r["phantom"] == p
+                    and r["grid"] == grid
+                    and float(r["noise_hu"]) == pa.NOISE_HU
+                    and r["library"] == lib
+                    and (param is None or r["param"] == param)
+                ]
                 vals.append(min(c) if c else np.nan)
             label = {"ctc-cad": param, "vtk": "vtk (1-ring)"}.get(lib, f"{lib} (best parameter)")
-            ax.bar(np.arange(len(phantoms)) + (j - len(series) / 2 + 0.5) * w, vals, w,
-                   label=label)
+            ax.bar(np.arange(len(phantoms)) + (j - len(series) / 2 + 0.5) * w, vals, w, label=label)
         ax.set_xticks(np.arange(len(phantoms)), phantoms)
         ax.set_yscale("log")
-        ax.set_title(f"median |ΔH| (mm$^{{-1}}$), {grid} grid, noise {pa.NOISE_HU:g} HU",
-                     fontsize=9)
+        ax.set_title(f"median |ΔH| (mm$^{{-1}}$), {grid} grid, noise {pa.NOISE_HU:g} HU", fontsize=9)
     axes[0].set_ylabel("median |ΔH| (mm$^{-1}$)")
     axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
@@ -319,8 +376,7 @@ def main(argv=None):
                 for noise in noises:
                     t0 = time.perf_counter()
                     rows += run_case(name, grid, noise)
-                    print(f"{name} {grid} noise={noise:g}: {time.perf_counter() - t0:.1f} s",
-                          flush=True)
+                    print(f"{name} {grid} noise={noise:g}: {time.perf_counter() - t0:.1f} s", flush=True)
         write_csv(rows, path)
     plot(rows, out / "accuracy_peers.png")
     table, verdicts = best_peer_table(rows)

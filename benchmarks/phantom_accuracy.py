@@ -28,20 +28,21 @@ the fold's wall) and vertices within 8 mm of a phantom end (tube caps, fold ends
 are excluded; for the fold only the crest (closest point on the arc within 60 degrees of the
 apex) is scored.
 
-    /work/venv/bin/python benchmarks/phantom_accuracy.py [--out docs/figures] [--quick]
+    python benchmarks/phantom_accuracy.py [--out docs/figures] [--quick]
         [--phantoms sphere5,tube] [--methods two-stage,two-stage@3/2] [--tag radii]
 
 Writes ``accuracy_phantoms.csv`` and ``accuracy_phantoms.png`` to ``--out`` and prints the
 markdown tables of docs/curvature.md.
 """
+
 from __future__ import annotations
 
 import argparse
 import csv
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 from scipy import ndimage, special
@@ -59,8 +60,16 @@ NEAR_MM = 1.0  # a vertex belongs to the target surface if it is this close to i
 CREST_DEG = 60.0
 
 GRIDS = {"aniso": (1.5, 0.7, 0.7), "iso": (0.7, 0.7, 0.7)}
-METHODS = ("kernel", "paraboloid", "quadratic", "quadratic@3", "spline", "spline@3",
-           "two-stage", "two-stage-spline")
+METHODS = (
+    "kernel",
+    "paraboloid",
+    "quadratic",
+    "quadratic@3",
+    "spline",
+    "spline@3",
+    "two-stage",
+    "two-stage-spline",
+)
 PHANTOMS = ("sphere2.5", "sphere5", "tube", "torus", "fold", "fold2", "ellipsoid")
 # Centre of every phantom off the voxel grid (mm), so no symmetry of the grid helps.
 OFFSET = np.array([0.31, 0.17, -0.12])
@@ -86,16 +95,17 @@ class Phantom:
 
 # ---- grids and blur ----------------------------------------------------------------------------
 
+
 def _grid(lo, hi, spacing):
     """Origin and shape of a grid covering [lo, hi] (mm, z/y/x)."""
     sp = np.asarray(spacing, float)
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    shape = tuple(int(np.ceil((h - l) / s)) + 1 for l, h, s in zip(lo, hi, sp))
+    shape = tuple(int(np.ceil((h - l) / s)) + 1 for l, h, s in zip(lo, hi, sp, strict=True))
     return lo, shape
 
 
 def _coords(origin, shape, spacing):
-    return [o + np.arange(n) * s for o, n, s in zip(origin, shape, spacing)]
+    return [o + np.arange(n) * s for o, n, s in zip(origin, shape, spacing, strict=True)]
 
 
 def _phi(sd, sigma=PSF_MM):
@@ -108,8 +118,11 @@ def _blurred_ball(r, R, sigma=PSF_MM):
     r = np.maximum(r, 1e-6)
     s2 = np.sqrt(2.0) * sigma
     a = 0.5 * (special.erf((R - r) / s2) + special.erf((R + r) / s2))
-    b = sigma / (r * np.sqrt(2 * np.pi)) * (np.exp(-((R - r) ** 2) / (2 * sigma**2))
-                                             - np.exp(-((R + r) ** 2) / (2 * sigma**2)))
+    b = (
+        sigma
+        / (r * np.sqrt(2 * np.pi))
+        * (np.exp(-((R - r) ** 2) / (2 * sigma**2)) - np.exp(-((R + r) ** 2) / (2 * sigma**2)))
+    )
     return a - b
 
 
@@ -121,7 +134,7 @@ def _supersampled(sd_fn, origin, shape, spacing, sigma=PSF_MM):
     fac = np.array([7 if s > 1.0 else 3 for s in sp])  # fine spacing 0.21-0.23 mm
     fine = sp / fac
     f_org = np.asarray(origin) - (fac - 1) // 2 * fine
-    f_shape = tuple(int(n * f) for n, f in zip(shape, fac))
+    f_shape = tuple(int(n * f) for n, f in zip(shape, fac, strict=True))
     zf, yf, xf = _coords(f_org, f_shape, fine)
     out = np.empty(shape, np.float64)
     # slabs along z keep the fine grid's memory bounded
@@ -135,15 +148,17 @@ def _supersampled(sd_fn, origin, shape, spacing, sigma=PSF_MM):
         ind = np.clip(0.5 + sd_fn(Z, Y, X) / fine.min(), 0.0, 1.0)
         blur = ndimage.gaussian_filter(ind, sigma / fine, mode="nearest")
         cz = np.arange(k0, k1) * zs + (zs - 1) // 2 - j0
-        out[k0:k1] = blur[cz][:, (fac[1] - 1) // 2::fac[1], (fac[2] - 1) // 2::fac[2]][
-            :, :shape[1], :shape[2]]
+        out[k0:k1] = blur[cz][:, (fac[1] - 1) // 2 :: fac[1], (fac[2] - 1) // 2 :: fac[2]][
+            :, : shape[1], : shape[2]
+        ]
     return out
 
 
 def _frame_sd(Y, X, lo, hi):
     """Signed distance (positive in tissue) of the 3 mm tissue frame on the y and x borders."""
-    return np.maximum.reduce([lo[1] + FRAME_MM - Y, Y - (hi[1] - FRAME_MM),
-                              lo[2] + FRAME_MM - X, X - (hi[2] - FRAME_MM)])
+    return np.maximum.reduce(
+        [lo[1] + FRAME_MM - Y, Y - (hi[1] - FRAME_MM), lo[2] + FRAME_MM - X, X - (hi[2] - FRAME_MM)]
+    )
 
 
 def _to_hu(tissue, noise, seed):
@@ -171,6 +186,7 @@ def _truth_dict(k1, k2, dist, use):
 
 # ---- phantoms ----------------------------------------------------------------------------------
 
+
 def sphere(R, spacing, *, noise=NOISE_HU, seed=0):
     """Tissue ball of radius R (mm) in air, inside a tissue frame."""
     half = R + 8.0 + FRAME_MM
@@ -190,8 +206,9 @@ def sphere(R, spacing, *, noise=NOISE_HU, seed=0):
     from scipy.optimize import brentq
 
     r_iso = brentq(lambda rr: _blurred_ball(rr, R) - 0.5, 0.3 * R, 1.5 * R)
-    return Phantom(f"sphere{R:g}", _to_hu(tissue, noise, seed), tuple(spacing), origin, truth,
-                   iso_H=-1.0 / r_iso)
+    return Phantom(
+        f"sphere{R:g}", _to_hu(tissue, noise, seed), tuple(spacing), origin, truth, iso_H=-1.0 / r_iso
+    )
 
 
 def tube(spacing, *, noise=NOISE_HU, seed=0, R=TUBE_R, length=TUBE_LEN):
@@ -256,8 +273,7 @@ def fold(spacing, *, noise=NOISE_HU, seed=0, rho=FOLD_RHO, height=FOLD_HEIGHT):
     hi = np.array([15.0, height + 8.0 + FRAME_MM, half_x])
     origin, shape = _grid(lo, hi, spacing)
     c = OFFSET
-    part = _supersampled(lambda Z, Y, X: _fold_sd(Z - c[0], Y - c[1], rho, height),
-                         origin, shape, spacing)
+    part = _supersampled(lambda Z, Y, X: _fold_sd(Z - c[0], Y - c[1], rho, height), origin, shape, spacing)
     z, y, x = _coords(origin, shape, spacing)
     Y, X = np.meshgrid(y, x, indexing="ij")
     tissue = _union(part, _phi(_frame_sd(Y, X, lo, hi))[None])
@@ -268,8 +284,7 @@ def fold(spacing, *, noise=NOISE_HU, seed=0, rho=FOLD_RHO, height=FOLD_HEIGHT):
         dz, dy = q[:, 0], q[:, 1] - yc
         ang = np.degrees(np.arctan2(np.abs(dz), dy))  # 0 at the apex
         dist = np.abs(np.sqrt(dz**2 + dy**2) - rho)
-        use = ((ang <= CREST_DEG) & (dist < NEAR_MM)
-               & (np.abs(q[:, 2]) < half_x - FRAME_MM - END_MARGIN_MM))
+        use = (ang <= CREST_DEG) & (dist < NEAR_MM) & (np.abs(q[:, 2]) < half_x - FRAME_MM - END_MARGIN_MM)
         return _truth_dict(np.zeros(len(v)), np.full(len(v), -1.0 / rho), dist, use)
 
     name = "fold" if rho == FOLD_RHO else f"fold{2 * rho:g}"
@@ -359,14 +374,16 @@ def make_phantom(name, grid, noise, seed=0):
     """Phantom ``name`` (see ``PHANTOMS``) on grid ``"aniso"`` or ``"iso"``."""
     sp = GRIDS[grid] if isinstance(grid, str) else tuple(grid)
     if name.startswith("sphere"):
-        return sphere(float(name[len("sphere"):]), sp, noise=noise, seed=seed)
+        return sphere(float(name[len("sphere") :]), sp, noise=noise, seed=seed)
     if name.startswith("fold") and name != "fold":  # "fold2": 2 mm thick
         return fold(sp, noise=noise, seed=seed, rho=float(name[4:]) / 2)
     return {"tube": tube, "torus": torus, "fold": fold, "ellipsoid": ellipsoid}[name](
-        sp, noise=noise, seed=seed)
+        sp, noise=noise, seed=seed
+    )
 
 
 # ---- scoring -----------------------------------------------------------------------------------
+
 
 def surface_and_targets(ph):
     """The project's mesh/normals of a phantom and the scored vertices with their truth."""
@@ -394,8 +411,11 @@ def score(est, truth, *, iso_H=np.nan):
     out["bias_rel_H"] = float(np.median(bias)) if bias.size else np.nan
     # NaN counts as a wrong sign: the vertex is lost to detection
     out["sign_ok"] = float(np.mean(np.sign(np.nan_to_num(est["H"])) == np.sign(truth["H"])))
-    out["med_rel_H_iso"] = (float(np.median(np.abs(est["H"][finite] - iso_H) / abs(iso_H)))
-                            if np.isfinite(iso_H) and finite.any() else np.nan)
+    out["med_rel_H_iso"] = (
+        float(np.median(np.abs(est["H"][finite] - iso_H) / abs(iso_H)))
+        if np.isfinite(iso_H) and finite.any()
+        else np.nan
+    )
     si = sphericity_index(est["k1"], est["k2"])
     out["si_gt_1.2"] = float(np.mean(si > 1.2))  # NaN SI is not > 1.2
     # ridge-like: SI > 1.2, or SI undefined because k1 >= 0 > k2 (not elliptic: never a polyp)
@@ -416,20 +436,56 @@ def run_case(name, grid, noise, methods=METHODS, seed=0):
     rows = []
     for m in methods:
         t0 = time.perf_counter()
-        est = estimate(surf["verts"], surf["normals"], surf["faces"], m, seeds=seeds,
-                       volume=surf["clean"], spacing=ph.spacing, origin=ph.origin)
+        est = estimate(
+            surf["verts"],
+            surf["normals"],
+            surf["faces"],
+            m,
+            seeds=seeds,
+            volume=surf["clean"],
+            spacing=ph.spacing,
+            origin=ph.origin,
+        )
         dt = time.perf_counter() - t0
-        row = {"phantom": name, "grid": grid, "noise_hu": noise, "method": m,
-               "n_verts_mesh": len(surf["verts"]), "vert_dist_med": float(np.median(truth["dist"])),
-               **score(est, truth, iso_H=ph.iso_H), "seconds": dt}
+        row = {
+            "phantom": name,
+            "grid": grid,
+            "noise_hu": noise,
+            "method": m,
+            "n_verts_mesh": len(surf["verts"]),
+            "vert_dist_med": float(np.median(truth["dist"])),
+            **score(est, truth, iso_H=ph.iso_H),
+            "seconds": dt,
+        }
         rows.append(row)
     return rows
 
 
-COLUMNS = ("phantom", "grid", "noise_hu", "method", "n", "n_verts_mesh", "vert_dist_med",
-           "nan_frac", "stage2_frac", "med_dH", "p95_dH", "med_dk1", "p95_dk1", "med_dk2",
-           "p95_dk2", "med_rel_H", "bias_rel_H", "med_rel_H_iso", "sign_ok", "si_gt_1.2",
-           "ridge_like", "polyp_like", "seconds")
+COLUMNS = (
+    "phantom",
+    "grid",
+    "noise_hu",
+    "method",
+    "n",
+    "n_verts_mesh",
+    "vert_dist_med",
+    "nan_frac",
+    "stage2_frac",
+    "med_dH",
+    "p95_dH",
+    "med_dk1",
+    "p95_dk1",
+    "med_dk2",
+    "p95_dk2",
+    "med_rel_H",
+    "bias_rel_H",
+    "med_rel_H_iso",
+    "sign_ok",
+    "si_gt_1.2",
+    "ridge_like",
+    "polyp_like",
+    "seconds",
+)
 
 
 def write_csv(rows, path, columns=COLUMNS):
@@ -452,29 +508,38 @@ def read_csv(path, columns=COLUMNS, first_numeric=4):
 
 def markdown(rows, *, noise=NOISE_HU, grid="aniso", folds=False):
     """One line per phantom and method at one grid / noise level (folds: crest SI table)."""
-    sel = [r for r in rows if float(r["noise_hu"]) == noise and r["grid"] == grid
-           and r["phantom"].startswith("fold") == folds]
+    sel = [
+        r
+        for r in rows
+        if float(r["noise_hu"]) == noise and r["grid"] == grid and r["phantom"].startswith("fold") == folds
+    ]
     if folds:
-        lines = ["| phantom | method | n | med / p95 \\|ΔH\\| | med / p95 \\|Δk2\\| | NaN "
-                 "| SI > 1.2 | ridge-like | polyp-like |",
-                 "|---|---|---|---|---|---|---|---|---|"]
+        lines = [
+            "| phantom | method | n | med / p95 \\|ΔH\\| | med / p95 \\|Δk2\\| | NaN "
+            "| SI > 1.2 | ridge-like | polyp-like |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
         for r in sel:
             lines.append(
                 f"| {r['phantom']} | {r['method']} | {int(r['n'])} "
                 f"| {r['med_dH']:.3f} / {r['p95_dH']:.3f} "
                 f"| {r['med_dk2']:.3f} / {r['p95_dk2']:.3f} "
                 f"| {100 * r['nan_frac']:.0f} % | {100 * r['si_gt_1.2']:.0f} % "
-                f"| {100 * r['ridge_like']:.0f} % | {100 * r['polyp_like']:.0f} % |")
+                f"| {100 * r['ridge_like']:.0f} % | {100 * r['polyp_like']:.0f} % |"
+            )
         return "\n".join(lines)
-    lines = ["| phantom | method | n | med / p95 \\|ΔH\\| | med / p95 \\|Δk1\\| "
-             "| med / p95 \\|Δk2\\| | med rel. H | bias H | sign ok |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| phantom | method | n | med / p95 \\|ΔH\\| | med / p95 \\|Δk1\\| "
+        "| med / p95 \\|Δk2\\| | med rel. H | bias H | sign ok |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in sel:
         lines.append(
             f"| {r['phantom']} | {r['method']} | {int(r['n'])} "
             f"| {r['med_dH']:.4f} / {r['p95_dH']:.4f} | {r['med_dk1']:.4f} / {r['p95_dk1']:.4f} "
             f"| {r['med_dk2']:.4f} / {r['p95_dk2']:.4f} | {100 * r['med_rel_H']:.1f} % "
-            f"| {100 * r['bias_rel_H']:+.1f} % | {100 * r['sign_ok']:.1f} % |")
+            f"| {100 * r['bias_rel_H']:+.1f} % | {100 * r['sign_ok']:.1f} % |"
+        )
     return "\n".join(lines)
 
 
@@ -485,11 +550,12 @@ def summary_table(rows, metric, methods=METHODS, fmt="{:.1f}", scale=100.0):
         k = (r["phantom"], r["grid"], float(r["noise_hu"]))
         if k not in keys:
             keys.append(k)
-    lines = ["| phantom | grid | noise | " + " | ".join(methods) + " |",
-             "|---|---|---|" + "---|" * len(methods)]
+    lines = [
+        "| phantom | grid | noise | " + " | ".join(methods) + " |",
+        "|---|---|---|" + "---|" * len(methods),
+    ]
     for k in keys:
-        vals = {r["method"]: r[metric] for r in rows
-                if (r["phantom"], r["grid"], float(r["noise_hu"])) == k}
+        vals = {r["method"]: r[metric] for r in rows if (r["phantom"], r["grid"], float(r["noise_hu"])) == k}
         cells = [fmt.format(scale * vals[m]) if m in vals else "" for m in methods]
         lines.append(f"| {k[0]} | {k[1]} | {k[2]:g} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -504,20 +570,27 @@ def plot(rows, path):
     phantoms = [p for p in PHANTOMS if any(r["phantom"] == p for r in rows)]
     methods = list(dict.fromkeys(r["method"] for r in rows))
     fig, axes = plt.subplots(1, 2, figsize=(15, 4.5), sharey=True)
-    for ax, grid in zip(axes, ("aniso", "iso")):
+    for ax, grid in zip(axes, ("aniso", "iso"), strict=True):
         w = 0.8 / len(methods)
         for j, m in enumerate(methods):
             vals = []
             for p in phantoms:
-                v = [r["med_rel_H"] for r in rows if r["phantom"] == p and r["method"] == m
-                     and r["grid"] == grid and float(r["noise_hu"]) == NOISE_HU]
+                v = [
+                    r["med_rel_H"]
+                    for r in rows
+                    if r["phantom"] == p
+                    and r["method"] == m
+                    and r["grid"] == grid
+                    and float(r["noise_hu"]) == NOISE_HU
+                ]
                 vals.append(100 * v[0] if v else np.nan)
             ax.bar(np.arange(len(phantoms)) + (j - len(methods) / 2 + 0.5) * w, vals, w, label=m)
         ax.axhline(5.0, color="k", lw=0.8, ls="--")
         ax.set_xticks(np.arange(len(phantoms)), phantoms)
         ax.set_yscale("log")
-        ax.set_title(f"median relative error of H, {grid} grid {GRIDS[grid]} mm, "
-                     f"noise {NOISE_HU:g} HU", fontsize=9)
+        ax.set_title(
+            f"median relative error of H, {grid} grid {GRIDS[grid]} mm, noise {NOISE_HU:g} HU", fontsize=9
+        )
     axes[0].set_ylabel("median |ΔH| / |H| (%)")
     axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
@@ -550,8 +623,11 @@ def main(argv=None):
                     t0 = time.perf_counter()
                     rr = run_case(name, grid, noise, methods=args.methods.split(","))
                     rows += rr
-                    print(f"{name} {grid} noise={noise:g}: {rr[0]['n']} scored vertices, "
-                          f"{time.perf_counter() - t0:.1f} s", flush=True)
+                    print(
+                        f"{name} {grid} noise={noise:g}: {rr[0]['n']} scored vertices, "
+                        f"{time.perf_counter() - t0:.1f} s",
+                        flush=True,
+                    )
         print(f"total {time.perf_counter() - t_all:.0f} s")
         write_csv(rows, csv_path)
     plot(rows, out / f"accuracy_{args.tag}.png")
@@ -560,10 +636,12 @@ def main(argv=None):
             print(f"\n### {grid}, noise {NOISE_HU:g} HU{', fold crests' if folds else ''}\n")
             print(markdown(rows, grid=grid, folds=folds))
     methods = list(dict.fromkeys(r["method"] for r in rows))
-    for metric, title in (("med_rel_H", "median relative error of H (%)"),
-                          ("sign_ok", "sign of H correct (%)"),
-                          ("si_gt_1.2", "SI > 1.2 (%)"),
-                          ("polyp_like", "polyp-like: H in -8..-1 cm^-1 and SI <= 1.2 (%)")):
+    for metric, title in (
+        ("med_rel_H", "median relative error of H (%)"),
+        ("sign_ok", "sign of H correct (%)"),
+        ("si_gt_1.2", "SI > 1.2 (%)"),
+        ("polyp_like", "polyp-like: H in -8..-1 cm^-1 and SI <= 1.2 (%)"),
+    ):
         print(f"\n### {title}\n")
         print(summary_table(rows, metric, methods=methods))
 

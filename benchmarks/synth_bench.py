@@ -49,9 +49,17 @@ def bench_test(out: Path, patients: int, seed: int) -> list[dict]:
             cpu = time.process_time() - c1  # robust to other jobs on a shared machine
             path = synth_dataset(out, entry, pos, scale="test", overwrite=True)
             t3 = time.perf_counter()
-            rows.append({"dataset": spec["dataset_id"], "shape": spec["shape"], "spec_s": round(t1 - t0, 3),
-                         "render_s": round(t2 - t1, 3), "render_cpu_s": round(cpu, 3), "render_and_write_s": round(t3 - t2, 3),
-                         "store_mib": round(_mib(path), 2)})
+            rows.append(
+                {
+                    "dataset": spec["dataset_id"],
+                    "shape": spec["shape"],
+                    "spec_s": round(t1 - t0, 3),
+                    "render_s": round(t2 - t1, 3),
+                    "render_cpu_s": round(cpu, 3),
+                    "render_and_write_s": round(t3 - t2, 3),
+                    "store_mib": round(_mib(path), 2),
+                }
+            )
     return rows
 
 
@@ -64,10 +72,19 @@ def bench_paper(out: Path, patient: int, position: str, seed: int) -> list[dict]
     path = synth_dataset(out, entry, position, scale="paper", overwrite=True)
     t2 = time.perf_counter()
     cpu = time.process_time() - c1
-    return [{"dataset": spec["dataset_id"], "shape": spec["shape"], "spacing": spec["spacing"],
-             "voxels_M": round(float(np.prod(spec["shape"])) / 1e6, 1), "spec_s": round(t1 - t0, 3),
-             "render_and_write_s": round(t2 - t1, 2), "render_and_write_cpu_s": round(cpu, 2), "store_mib": round(_mib(path), 1),
-             "colon_length_mm": round(spec["patient"]["length_mm"])}]
+    return [
+        {
+            "dataset": spec["dataset_id"],
+            "shape": spec["shape"],
+            "spacing": spec["spacing"],
+            "voxels_M": round(float(np.prod(spec["shape"])) / 1e6, 1),
+            "spec_s": round(t1 - t0, 3),
+            "render_and_write_s": round(t2 - t1, 2),
+            "render_and_write_cpu_s": round(cpu, 2),
+            "store_mib": round(_mib(path), 1),
+            "colon_length_mm": round(spec["patient"]["length_mm"]),
+        }
+    ]
 
 
 WINDOW = {"vmin": -300 - 750, "vmax": -300 + 750}  # W1500 / L-300
@@ -110,8 +127,15 @@ def make_figures(out_dir: Path, paper_store: str | None, seed: int = 0) -> list[
         gt = phantom.ground_truth(spec)
         p = gt["polyps"][0]
         c = np.rint((np.array(p["centre_mm"]) - spec["origin"]) / spec["spacing"]).astype(int)
-        _slice_pair(axs[row], hu, lab, spec["spacing"], c,
-                    f"{spec['dataset_id']} {p['polyp_id']} {p['shape']} {p['diameter_mm']:.0f} mm", np)
+        _slice_pair(
+            axs[row],
+            hu,
+            lab,
+            spec["spacing"],
+            c,
+            f"{spec['dataset_id']} {p['polyp_id']} {p['shape']} {p['diameter_mm']:.0f} mm",
+            np,
+        )
         keep[pos] = (spec, lab)
     fig.suptitle("test scale, W1500/L-300; red: polyp label, yellow: fold label", fontsize=9)
     fig.tight_layout()
@@ -133,8 +157,15 @@ def make_figures(out_dir: Path, paper_store: str | None, seed: int = 0) -> list[
             c = np.rint((np.array(p["centre_mm"]) - origin) / np.array(spacing)).astype(int)
             hu = np.asarray(vol.values)
             lab = np.asarray(labels.values)
-            _slice_pair(axs[row], hu, lab, spacing, c,
-                        f"{attrs['dataset_id']} {p['polyp_id']} {p['shape']} {p['diameter_mm']:.0f} mm", np)
+            _slice_pair(
+                axs[row],
+                hu,
+                lab,
+                spacing,
+                c,
+                f"{attrs['dataset_id']} {p['polyp_id']} {p['shape']} {p['diameter_mm']:.0f} mm",
+                np,
+            )
         fig.suptitle(f"paper scale {attrs['shape']} voxels, spacing {spacing} mm, W1500/L-300", fontsize=9)
         fig.tight_layout()
         path = out_dir / "phantom_paper_slices.png"
@@ -147,8 +178,9 @@ def make_figures(out_dir: Path, paper_store: str | None, seed: int = 0) -> list[
     clean, _ = phantom.render(spec, noise=False)
     colon = np.isin(lab, (phantom.LABELS["lumen"], phantom.LABELS["fluid"], phantom.LABELS["tagged_fluid"]))
     mask = ndimage.binary_dilation(colon, iterations=3)
-    verts, faces, _, _ = marching_cubes(clean.astype(np.float32), -500.0, spacing=tuple(spec["spacing"]),
-                                        mask=mask, step_size=1)
+    verts, faces, _, _ = marching_cubes(
+        clean.astype(np.float32), -500.0, spacing=tuple(spec["spacing"]), mask=mask, step_size=1
+    )
     # cut away the anterior half (small y) to look into the tube at folds and polyps
     cut = np.median(verts[:, 1])
     faces = faces[verts[faces][:, :, 1].mean(axis=1) > cut]
@@ -163,7 +195,7 @@ def make_figures(out_dir: Path, paper_store: str | None, seed: int = 0) -> list[
     mesh = Poly3DCollection(tri, linewidths=0.0)
     mesh.set_facecolor(colours)
     ax.add_collection3d(mesh)
-    for i, (lo, hi) in enumerate(zip(verts.min(0)[::-1], verts.max(0)[::-1])):
+    for i, (lo, hi) in enumerate(zip(verts.min(0)[::-1], verts.max(0)[::-1], strict=True)):
         getattr(ax, "set_" + "xyz"[i] + "lim")(lo, hi)
     gt = phantom.ground_truth(spec)
     for p in gt["polyps"]:
@@ -172,7 +204,10 @@ def make_figures(out_dir: Path, paper_store: str | None, seed: int = 0) -> list[
     ax.set_xlabel("x mm")
     ax.set_ylabel("y mm")
     ax.set_zlabel("z mm")
-    ax.set_title(f"{spec['dataset_id']}: lumen surface at -500 HU, anterior half cut away ({len(faces)} faces)", fontsize=9)
+    ax.set_title(
+        f"{spec['dataset_id']}: lumen surface at -500 HU, anterior half cut away ({len(faces)} faces)",
+        fontsize=9,
+    )
     path = out_dir / "phantom_3d.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -191,8 +226,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     if args.scale == "figures":
-        for p in make_figures(Path(__file__).resolve().parents[1] / "docs" / "figures", args.paper_store,
-                              seed=args.seed):
+        for p in make_figures(
+            Path(__file__).resolve().parents[1] / "docs" / "figures", args.paper_store, seed=args.seed
+        ):
             print(p)
         return 0
     tmp = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="synth_bench_"))
@@ -210,8 +246,11 @@ def main(argv=None) -> int:
                 summary[k + "_median"] = round(float(np.median(v)), 3)
                 summary[k + "_max"] = round(float(v.max()), 3)
         summary["load_average"] = [round(x, 2) for x in __import__("os").getloadavg()]
-        summary["machine"] = {"nproc": subprocess.run(["nproc"], capture_output=True, text=True).stdout.strip(),
-                              "python": sys.version.split()[0], "numpy": np.__version__}
+        summary["machine"] = {
+            "nproc": subprocess.run(["nproc"], capture_output=True, text=True).stdout.strip(),
+            "python": sys.version.split()[0],
+            "numpy": np.__version__,
+        }
         print(json.dumps(summary))
     finally:
         if not args.out:

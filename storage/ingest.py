@@ -59,8 +59,15 @@ INGEST_VERSION = "1"
 # the default keeps supine and prone of one patient linked within a cohort.
 DEFAULT_SALT = "ctc-cad-pseudonym-v1"
 _POSITION_MAP = {"HFS": "supine", "FFS": "supine", "HFP": "prone", "FFP": "prone"}
-_REQUIRED = ("Modality", "SeriesInstanceUID", "ImagePositionPatient",
-             "ImageOrientationPatient", "PixelSpacing", "Rows", "Columns")
+_REQUIRED = (
+    "Modality",
+    "SeriesInstanceUID",
+    "ImagePositionPatient",
+    "ImageOrientationPatient",
+    "PixelSpacing",
+    "Rows",
+    "Columns",
+)
 
 
 def pseudonym(value: str, *, salt: str | None = None) -> str:
@@ -76,7 +83,7 @@ def pseudonym(value: str, *, salt: str | None = None) -> str:
     """
     if salt is None:
         salt = os.environ.get("CTC_CAD_ID_SALT", DEFAULT_SALT)
-    return hashlib.sha256(f"{salt}\x00{value}".encode("utf-8")).hexdigest()[:16]
+    return hashlib.sha256(f"{salt}\x00{value}".encode()).hexdigest()[:16]
 
 
 def detect_format(path: str | os.PathLike) -> str:
@@ -148,11 +155,15 @@ class DicomSeries:
                 ds = pydicom.dcmread(f)
                 pix = ds.pixel_array
             except Exception as exc:  # truncated/corrupt pixel data raise many types
-                raise ValueError(f"unreadable or truncated pixel data in {f.name}: {type(exc).__name__}") from None
+                raise ValueError(
+                    f"unreadable or truncated pixel data in {f.name}: {type(exc).__name__}"
+                ) from None
             if pix.ndim != 2:
                 raise ValueError(f"{f.name}: pixel data is {pix.ndim}-D, expected a 2-D slice")
             if pix.shape != (ny, nx):
-                raise ValueError(f"{f.name}: pixel data shape {pix.shape} differs from Rows x Columns {(ny, nx)}")
+                raise ValueError(
+                    f"{f.name}: pixel data shape {pix.shape} differs from Rows x Columns {(ny, nx)}"
+                )
             slope, intercept = self._rescale[z0 + k]
             out[k] = to_int16_hu(pix.astype(np.float64) * slope + intercept, what=f"HU values of {f.name}")
         return out
@@ -160,8 +171,11 @@ class DicomSeries:
 
 def _series_files(folder: Path) -> list:
     # Hidden files (.DS_Store, editor swap files) and a DICOMDIR index are not slices.
-    return sorted(p for p in folder.iterdir()
-                  if p.is_file() and not p.name.startswith(".") and p.name.upper() != "DICOMDIR")
+    return sorted(
+        p
+        for p in folder.iterdir()
+        if p.is_file() and not p.name.startswith(".") and p.name.upper() != "DICOMDIR"
+    )
 
 
 def scan_dicom_series(folder, *, spacing=None) -> DicomSeries:
@@ -212,14 +226,16 @@ def scan_dicom_series(folder, *, spacing=None) -> DicomSeries:
             raise ValueError(f"{f.name} has no pixel data (truncated, or not an image)")
         headers.append(ds)
 
-    for f, ds in zip(files, headers):
+    for f, ds in zip(files, headers, strict=True):
         modality = str(ds.get("Modality", "") or "")
         if modality != "CT":
             raise ValueError(f"{f.name} has Modality {modality or 'missing'!r}, not CT")
     uids = {str(ds.get("SeriesInstanceUID", "")) for ds in headers}
     if len(uids) > 1:
-        raise ValueError(f"{len(uids)} series (SeriesInstanceUID) in {folder.name}; put one series per folder")
-    for f, ds in zip(files, headers):
+        raise ValueError(
+            f"{len(uids)} series (SeriesInstanceUID) in {folder.name}; put one series per folder"
+        )
+    for f, ds in zip(files, headers, strict=True):
         for key in _REQUIRED:
             if key not in ds or ds.get(key) in (None, ""):
                 raise ValueError(f"{f.name} lacks {key}")
@@ -236,7 +252,7 @@ def scan_dicom_series(folder, *, spacing=None) -> DicomSeries:
     size0 = (int(headers[0].Rows), int(headers[0].Columns))
     if iop0.shape != (6,) or ps0.shape != (2,):
         raise ValueError(f"{files[0].name}: malformed ImageOrientationPatient or PixelSpacing")
-    for f, ds in zip(files[1:], headers[1:]):
+    for f, ds in zip(files[1:], headers[1:], strict=True):
         if not np.allclose(np.asarray(ds.ImageOrientationPatient, dtype=float), iop0, atol=1e-4):
             raise ValueError(f"{f.name}: ImageOrientationPatient differs from the other slices")
         if not np.allclose(np.asarray(ds.PixelSpacing, dtype=float), ps0, rtol=1e-4):
@@ -245,8 +261,11 @@ def scan_dicom_series(folder, *, spacing=None) -> DicomSeries:
             raise ValueError(f"{f.name}: Rows x Columns differ from the other slices")
 
     row, col = iop0[:3], iop0[3:]
-    if not (np.isclose(np.linalg.norm(row), 1, atol=1e-3) and np.isclose(np.linalg.norm(col), 1, atol=1e-3)
-            and abs(row @ col) < 1e-3):
+    if not (
+        np.isclose(np.linalg.norm(row), 1, atol=1e-3)
+        and np.isclose(np.linalg.norm(col), 1, atol=1e-3)
+        and abs(row @ col) < 1e-3
+    ):
         raise ValueError("ImageOrientationPatient is not two orthogonal unit vectors")
     row, col = row / np.linalg.norm(row), col / np.linalg.norm(col)
     normal = np.cross(row, col)

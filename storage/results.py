@@ -1,10 +1,11 @@
-"""Results layout of a cohort run (DESIGN.md): per-dataset folders, completion records, summary.
+"""Results layout of a cohort run (README.md, "Results"): per-dataset folders, completion records, summary.
 
 RESULTS_DIR/<dataset_id>/curvature.zarr   xarray Dataset, dims (estimator, vertex)
 RESULTS_DIR/<dataset_id>/candidates.csv   one row per candidate
 RESULTS_DIR/<dataset_id>/complete.json    completion record: fingerprint of input and parameters
 RESULTS_DIR/summary.json                  cohort figures per method
 """
+
 from __future__ import annotations
 
 import csv
@@ -90,8 +91,12 @@ def write_csv(path: str | os.PathLike, columns: list[str], rows: list[dict]) -> 
         w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
         w.writeheader()
         for row in rows:
-            w.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else v)
-                        for k, v in _clean(row).items()})
+            w.writerow(
+                {
+                    k: ("" if isinstance(v, float) and not math.isfinite(v) else v)
+                    for k, v in _clean(row).items()
+                }
+            )
 
 
 def read_csv(path: str | os.PathLike) -> list[dict]:
@@ -99,9 +104,15 @@ def read_csv(path: str | os.PathLike) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def write_dataset_results(dataset_dir: str | os.PathLike, *, curvature, mesh: dict,
-                          candidates: list[dict], candidate_columns: list[str],
-                          record: dict) -> Path:
+def write_dataset_results(
+    dataset_dir: str | os.PathLike,
+    *,
+    curvature,
+    mesh: dict,
+    candidates: list[dict],
+    candidate_columns: list[str],
+    record: dict,
+) -> Path:
     """Write one dataset's results atomically; the completion record is written last.
 
     The folder is assembled under a temporary sibling name and renamed into place, so an
@@ -153,8 +164,11 @@ def find_stores(inputs) -> list[Path]:
         if (item / "zarr.json").exists():
             stores.append(item)
         elif item.is_dir():
-            found = sorted(p for p in item.iterdir()
-                           if p.is_dir() and not p.name.startswith(".") and (p / "zarr.json").exists())
+            found = sorted(
+                p
+                for p in item.iterdir()
+                if p.is_dir() and not p.name.startswith(".") and (p / "zarr.json").exists()
+            )
             if not found:
                 raise ValueError(f"input {item} is neither a zarr store nor a folder of stores")
             stores.extend(found)

@@ -39,7 +39,7 @@ import math
 from collections.abc import Mapping
 from importlib import metadata as _metadata
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -147,7 +147,7 @@ def _check_chunks(chunks: Any, shape: tuple[int, int, int]) -> tuple[int, int, i
         raise ValueError(f"chunks must be 3 integers, got {chunks!r}") from None
     if len(ch) != 3 or any(c < 1 for c in ch):
         raise ValueError(f"chunks must be 3 positive integers, got {ch}")
-    return tuple(min(c, s) for c, s in zip(ch, shape))
+    return (min(ch[0], shape[0]), min(ch[1], shape[1]), min(ch[2], shape[2]))
 
 
 def to_int16_hu(values: Any, *, what: str = "HU values") -> np.ndarray:
@@ -320,7 +320,9 @@ def validate_ome(attrs: Mapping, *, ndim: int | None = None) -> None:
                 raise ValueError(f"{where}: every axis needs a non-empty string 'name'")
             typ = a.get("type")
             if typ not in order:
-                raise ValueError(f"{where}: axis {a['name']!r} has type {typ!r} (need space, time or channel)")
+                raise ValueError(
+                    f"{where}: axis {a['name']!r} has type {typ!r} (need space, time or channel)"
+                )
             unit = a.get("unit")
             if unit is not None:
                 valid = {"space": _SPACE_UNITS, "time": _TIME_UNITS}.get(typ, frozenset())
@@ -332,7 +334,9 @@ def validate_ome(attrs: Mapping, *, ndim: int | None = None) -> None:
             raise ValueError(f"{where}: axis names must be unique, got {names}")
         n_space = types.count("space")
         if n_space not in (2, 3) or types.count("time") > 1 or types.count("channel") > 1:
-            raise ValueError(f"{where}: need 2 or 3 space axes and at most one time/channel axis, got {types}")
+            raise ValueError(
+                f"{where}: need 2 or 3 space axes and at most one time/channel axis, got {types}"
+            )
         if [order[t] for t in types] != sorted(order[t] for t in types):
             raise ValueError(f"{where}: axes must be ordered time, channel, space; got {types}")
         datasets = image.get("datasets")
@@ -418,13 +422,29 @@ class VolumeWriter:
 
     Examples
     --------
-    >>> with VolumeWriter(p, (nz, ny, nx), spacing=sp, origin=org) as w:  # doctest: +SKIP
+    >>> import pathlib, tempfile
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "ct.zarr"
+    >>> nz, ny, nx = 40, 16, 16
+    >>> with VolumeWriter(path, (nz, ny, nx), spacing=(1.5, 0.7, 0.7)) as w:
     ...     for z0 in range(0, nz, w.chunks[0]):
-    ...         w.write(z0, render(z0, min(nz, z0 + w.chunks[0])))
+    ...         k = min(nz, z0 + w.chunks[0]) - z0
+    ...         w.write(z0, np.full((k, ny, nx), 40, dtype=np.int16))
+    >>> open_volume(path).shape
+    (40, 16, 16)
     """
 
-    def __init__(self, path, shape, *, spacing, origin=(0.0, 0.0, 0.0), attrs=None,
-                 with_labels=False, chunks=None, overwrite=False):
+    def __init__(
+        self,
+        path,
+        shape,
+        *,
+        spacing,
+        origin=(0.0, 0.0, 0.0),
+        attrs=None,
+        with_labels=False,
+        chunks=None,
+        overwrite=False,
+    ):
         self.path = Path(path)
         self.shape = _check_shape(shape)
         self.spacing = _check_vector("spacing", spacing, positive=True)
@@ -437,7 +457,7 @@ class VolumeWriter:
         self._group = None
         self._written = np.zeros(self.shape[0], dtype=bool)
 
-    def __enter__(self) -> "VolumeWriter":
+    def __enter__(self) -> VolumeWriter:
         import zarr
         from zarr.codecs import BloscCodec
 
@@ -445,21 +465,33 @@ class VolumeWriter:
         tmp = self._cm.__enter__()
         try:
             group = zarr.open_group(store=str(tmp), mode="w", zarr_format=3)
-            group.attrs.update({
-                "ome": ome_metadata(self._attrs["dataset_id"], self.spacing, self.origin),
-                "ctc_cad": self._attrs,
-            })
+            group.attrs.update(
+                {
+                    "ome": ome_metadata(self._attrs["dataset_id"], self.spacing, self.origin),
+                    "ctc_cad": self._attrs,
+                }
+            )
             # zstd level 1: ~2x faster writes than level 5 on CT for ~4 % larger chunks
             codec = BloscCodec(cname="zstd", clevel=1, shuffle="shuffle")
             self._hu = group.create_array(
-                _HU_ARRAY, shape=self.shape, dtype="int16", chunks=self.chunks,
-                compressors=codec, fill_value=HU_FILL, dimension_names=_AXES,
+                _HU_ARRAY,
+                shape=self.shape,
+                dtype="int16",
+                chunks=self.chunks,
+                compressors=codec,
+                fill_value=HU_FILL,
+                dimension_names=_AXES,
             )
             self._labels = None
             if self.with_labels:
                 self._labels = group.create_array(
-                    _LABELS_ARRAY, shape=self.shape, dtype="uint8", chunks=self.chunks,
-                    compressors=codec, fill_value=0, dimension_names=_AXES,
+                    _LABELS_ARRAY,
+                    shape=self.shape,
+                    dtype="uint8",
+                    chunks=self.chunks,
+                    compressors=codec,
+                    fill_value=0,
+                    dimension_names=_AXES,
                 )
             self._group = group
         except BaseException as exc:
@@ -494,13 +526,14 @@ class VolumeWriter:
             lab = _to_uint8_labels(labels_slab)
             if lab.shape != hu.shape:
                 raise ValueError(f"labels_slab shape {lab.shape} differs from hu_slab shape {hu.shape}")
+            assert self._labels is not None  # created with_labels
             self._labels[z0:z1] = lab
         elif labels_slab is not None:
             raise ValueError("labels_slab given but the writer was created without labels")
         self._hu[z0:z1] = hu
         self._written[z0:z1] = True
 
-    def __exit__(self, exc_type, exc, tb) -> bool:
+    def __exit__(self, exc_type, exc, tb) -> Literal[False]:
         cm, self._cm = self._cm, None
         self._group, group = None, self._group
         if exc_type is not None:
@@ -523,8 +556,9 @@ class VolumeWriter:
         return False
 
 
-def write_volume(path, hu, *, spacing, origin=(0.0, 0.0, 0.0), attrs=None, labels=None,
-                 chunks=None, overwrite=False) -> Path:
+def write_volume(
+    path, hu, *, spacing, origin=(0.0, 0.0, 0.0), attrs=None, labels=None, chunks=None, overwrite=False
+) -> Path:
     """Write a whole in-memory volume as a store (atomically).
 
     Parameters
@@ -558,11 +592,19 @@ def write_volume(path, hu, *, spacing, origin=(0.0, 0.0, 0.0), attrs=None, label
         labels = _to_uint8_labels(labels)
         if labels.shape != hu.shape:
             raise ValueError(f"labels shape {labels.shape} differs from hu shape {hu.shape}")
-    with VolumeWriter(path, hu.shape, spacing=spacing, origin=origin, attrs=attrs,
-                      with_labels=labels is not None, chunks=chunks, overwrite=overwrite) as w:
+    with VolumeWriter(
+        path,
+        hu.shape,
+        spacing=spacing,
+        origin=origin,
+        attrs=attrs,
+        with_labels=labels is not None,
+        chunks=chunks,
+        overwrite=overwrite,
+    ) as w:
         step = w.chunks[0]
         for z0 in range(0, hu.shape[0], step):
-            w.write(z0, hu[z0:z0 + step], None if labels is None else labels[z0:z0 + step])
+            w.write(z0, hu[z0 : z0 + step], None if labels is None else labels[z0 : z0 + step])
     return Path(path)
 
 
@@ -724,4 +766,4 @@ def read_region(path, lo=None, hi=None, *, labels=False):
         return arr[...]
     lo = [0, 0, 0] if lo is None else [int(v) for v in lo]
     hi = list(arr.shape) if hi is None else [int(v) for v in hi]
-    return arr[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    return arr[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]

@@ -15,6 +15,7 @@ divided by 10 here.
 (``min_vertices=1`` by default), so the N sweep is a row filter (:func:`select_min_vertices`)
 and needs no recomputation.
 """
+
 from __future__ import annotations
 
 import numpy as np

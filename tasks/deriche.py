@@ -4,7 +4,7 @@ The paper (Huang, Summers & Hara 2005, §2.1) estimates the partial derivatives 
 with "Deriche filters with the smoothing parameters α1 = 0.7 and α2 = 0.1" and kernel sizes
 "9x9x3 or 9x9x5". We implement them as *truncated FIR* kernels of Deriche's exponential family,
 renormalised on the truncated support so that they are exact on low-order polynomials
-(METHODS.md §a4). The recursive (IIR) form is kept only as a reference for tests
+(docs/methods.md §a4). The recursive (IIR) form is kept only as a reference for tests
 (:func:`iir_deriche`).
 
 Conventions: axis order (z, y, x), spacing in mm, derivatives in HU/mm and HU/mm²,
@@ -41,7 +41,7 @@ __all__ = [
     "filter_halo",
 ]
 
-#: Readings of the paper's "α1 = 0.7, α2 = 0.1" (METHODS.md §a5):
+#: Readings of the paper's "α1 = 0.7, α2 = 0.1" (docs/methods.md §a5):
 #: "E" α1 for every factor of the gradient kernels, α2 for every factor of the Hessian kernels;
 #: "A" α1 for the y and x factors, α2 for the z factor; "B" α1 for smoothing factors, α2 for
 #: derivative factors.
@@ -82,7 +82,7 @@ def _check_order(order):
 
 
 def fir_kernel(alpha, taps, order):
-    """Truncated Deriche kernel, renormalised on its support (METHODS.md §a4).
+    """Truncated Deriche kernel, renormalised on its support (docs/methods.md §a4).
 
     Parameters
     ----------
@@ -155,7 +155,7 @@ def _lfilter_steady(b, a, x, axis):
 
 
 def iir_deriche(x, alpha, order, *, axis=-1):
-    """Recursive Deriche filter (causal + anti-causal, METHODS.md §a3); reference only.
+    """Recursive Deriche filter (causal + anti-causal, docs/methods.md §a3); reference only.
 
     Parameters
     ----------
@@ -197,7 +197,7 @@ def _check_spacing(spacing):
     try:
         s = np.asarray(spacing, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):
-        raise ValueError(f"spacing must be 3 positive numbers (dz, dy, dx) in mm, got {spacing!r}")
+        raise ValueError(f"spacing must be 3 positive numbers (dz, dy, dx) in mm, got {spacing!r}") from None
     if s.size != 3 or not np.all(np.isfinite(s)) or np.any(s <= 0):
         raise ValueError(f"spacing must be 3 positive numbers (dz, dy, dx) in mm, got {spacing!r}")
     return s
@@ -276,7 +276,7 @@ def kernel_table(spacing, *, reading="E", alpha1=0.7, alpha2=0.1, taps_xy=9, tap
         (dz, dy, dx) in mm; only used to choose ``taps_z`` when it is None
         (:func:`choose_taps_z`).
     reading : {"E", "A", "B"}
-        How α1/α2 are assigned (METHODS.md §a5, module constant :data:`READINGS`).
+        How α1/α2 are assigned (docs/methods.md §a5, module constant :data:`READINGS`).
     alpha1, alpha2 : float
         Deriche parameters per sample.
     taps_xy : int
@@ -302,7 +302,7 @@ def kernel_table(spacing, *, reading="E", alpha1=0.7, alpha2=0.1, taps_xy=9, tap
     for name, orders in DERIVATIVES.items():
         alphas = _factor_alphas(name, reading, alpha1, alpha2)
         factors = []
-        for t, a, o in zip(taps, alphas, orders):
+        for t, a, o in zip(taps, alphas, orders, strict=True):
             key = (t, a, o)
             if key not in cache:
                 cache[key] = fir_kernel(a, t, o)
@@ -357,8 +357,9 @@ def _check_volume(volume):
     return volume
 
 
-def volume_derivatives(volume, *, spacing, reading="E", alpha1=0.7, alpha2=0.1, taps_xy=9,
-                       taps_z=None, names=None):
+def volume_derivatives(
+    volume, *, spacing, reading="E", alpha1=0.7, alpha2=0.1, taps_xy=9, taps_z=None, names=None
+):
     """Gradient and Hessian of a whole volume by separable FIR correlation.
 
     Parameters
@@ -386,8 +387,9 @@ def volume_derivatives(volume, *, spacing, reading="E", alpha1=0.7, alpha2=0.1, 
     """
     volume = _check_volume(volume)
     spacing = _check_spacing(spacing)
-    table = kernel_table(spacing, reading=reading, alpha1=alpha1, alpha2=alpha2,
-                         taps_xy=taps_xy, taps_z=taps_z)
+    table = kernel_table(
+        spacing, reading=reading, alpha1=alpha1, alpha2=alpha2, taps_xy=taps_xy, taps_z=taps_z
+    )
     names = list(DERIVATIVES) if names is None else list(names)
     for n in names:
         if n not in DERIVATIVES:
@@ -542,7 +544,7 @@ def _check_points(points_idx, shape):
     try:
         pts = np.asarray(points_idx, dtype=np.float64)
     except (TypeError, ValueError):
-        raise ValueError("points_idx must be a (N, 3) array of float voxel indices")
+        raise ValueError("points_idx must be a (N, 3) array of float voxel indices") from None
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points_idx must have shape (N, 3), got {pts.shape}")
     if not np.all(np.isfinite(pts)):
@@ -567,8 +569,11 @@ def _derivs_at(volume, points_idx, spacing, names, interpolation, batch, kw):
     if not volume.dtype.isnative:  # numba reads native byte order only
         vol = np.ascontiguousarray(volume, dtype=np.float64)
     elif volume.dtype.kind in "iu" and volume.dtype.itemsize <= 2:
-        vol = np.ascontiguousarray(volume, dtype=np.int16) if volume.dtype == np.uint8 else \
-            np.ascontiguousarray(volume)
+        vol = (
+            np.ascontiguousarray(volume, dtype=np.int16)
+            if volume.dtype == np.uint8
+            else np.ascontiguousarray(volume)
+        )
     elif volume.dtype == np.float32:
         vol = np.ascontiguousarray(volume)
     else:
@@ -583,17 +588,28 @@ def _derivs_at(volume, points_idx, spacing, names, interpolation, batch, kw):
     nearest = interpolation == "nearest"
     buf = np.empty((min(batch, n), len(names)))
     for s in range(0, n, batch):
-        sel = order[s:s + batch]
-        res = buf[:sel.size]
+        sel = order[s : s + batch]
+        res = buf[: sel.size]
         _points_kernel(vol, pts[sel], kz, ky, kx, pairs, derivs, nearest, res)
         out[sel] = res
     out /= np.array([_scale(spacing, nm) for nm in names])
     return out
 
 
-def derivatives_at(volume, points_idx, *, spacing, reading="E", interpolation="trilinear",
-                   alpha1=0.7, alpha2=0.1, taps_xy=9, taps_z=None, batch=65536):
-    """Gradient and Hessian at given points, computed only where needed (METHODS.md §a6).
+def derivatives_at(
+    volume,
+    points_idx,
+    *,
+    spacing,
+    reading="E",
+    interpolation="trilinear",
+    alpha1=0.7,
+    alpha2=0.1,
+    taps_xy=9,
+    taps_z=None,
+    batch=65536,
+):
+    """Gradient and Hessian at given points, computed only where needed (docs/methods.md §a6).
 
     For each point the clamped voxel neighbourhood is gathered and contracted with the
     separable kernels; the derivatives of the 8 surrounding voxels are trilinearly
@@ -637,8 +653,19 @@ def derivatives_at(volume, points_idx, *, spacing, reading="E", interpolation="t
     return g, hess
 
 
-def gradient_at(volume, points_idx, *, spacing, reading="E", interpolation="trilinear",
-                alpha1=0.7, alpha2=0.1, taps_xy=9, taps_z=None, batch=65536):
+def gradient_at(
+    volume,
+    points_idx,
+    *,
+    spacing,
+    reading="E",
+    interpolation="trilinear",
+    alpha1=0.7,
+    alpha2=0.1,
+    taps_xy=9,
+    taps_z=None,
+    batch=65536,
+):
     """Gradient only, at given points (for vertex normals: the lumen normal is -g/|g|).
 
     Parameters and semantics as in :func:`derivatives_at`.

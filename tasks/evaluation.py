@@ -1,6 +1,6 @@
 """Candidates against ground truth: matching, cohort sensitivity and false positives (paper §3.2).
 
-Conventions (``/work/shared/PHANTOM.md``, "Conventions for reporting"):
+Conventions (docs/methods.md, "Reporting conventions"):
 
 - a polyp counts once per patient and is *found* if at least one true-positive candidate hits it
   in either of the patient's datasets (supine or prone);
@@ -14,6 +14,7 @@ A candidate table is a dict of equal-length 1-D arrays with at least ``n_vertice
 matched here). No pandas: everything is plain dicts of numpy arrays and lists; ``*_to_rows``
 give rows for a CSV writer and :func:`jsonable` gives what ``json.dump`` takes.
 """
+
 from __future__ import annotations
 
 import math
@@ -238,7 +239,7 @@ def cohort_metrics(
         polyps = list(gt.get("polyps", []))
         ids, _, diam = _polyp_arrays(polyps)
         names = {c for c, _, _ in SIZE_CLASSES}
-        for p, pid, d in zip(polyps, ids, diam):
+        for p, pid, d in zip(polyps, ids, diam, strict=True):
             key = (patient, pid)
             given = p.get("size_class")  # the phantom's own class wins over the diameter
             polyp_size.setdefault(key, given if given in names else size_class(d))

@@ -1,4 +1,4 @@
-"""Isosurface curvature from image derivatives (the paper's kernel method, METHODS.md §b).
+"""Isosurface curvature from image derivatives (the paper's kernel method, docs/methods.md §b).
 
 Curvature of the isosurface through a point follows from the gradient g and Hessian H of the
 image there (Thirion & Gourdon; Monga & Benayoun). We report it in the *lumen convention*
@@ -72,8 +72,12 @@ def isosurface_curvature(g, hess, *, eps=DEFAULT_EPS):
     gn = np.sqrt(g2)
     bad = ~(gn >= eps) | (gn == 0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        s = (gx * gx * (hyy + hzz) + gy * gy * (hxx + hzz) + gz * gz * (hxx + hyy)
-             - 2.0 * (gx * gy * hyx + gx * gz * hzx + gy * gz * hzy))
+        s = (
+            gx * gx * (hyy + hzz)
+            + gy * gy * (hxx + hzz)
+            + gz * gz * (hxx + hyy)
+            - 2.0 * (gx * gy * hyx + gx * gz * hzx + gy * gz * hzy)
+        )
         mean = s / (2.0 * g2 * gn)
         adj_xx = hyy * hzz - hzy * hzy
         adj_yy = hxx * hzz - hzx * hzx
@@ -81,8 +85,12 @@ def isosurface_curvature(g, hess, *, eps=DEFAULT_EPS):
         adj_xy = hzx * hzy - hyx * hzz
         adj_xz = hyx * hzy - hzx * hyy
         adj_yz = hyx * hzx - hxx * hzy
-        gauss = (gx * gx * adj_xx + gy * gy * adj_yy + gz * gz * adj_zz
-                 + 2.0 * (gx * gy * adj_xy + gx * gz * adj_xz + gy * gz * adj_yz)) / (g2 * g2)
+        gauss = (
+            gx * gx * adj_xx
+            + gy * gy * adj_yy
+            + gz * gz * adj_zz
+            + 2.0 * (gx * gy * adj_xy + gx * gz * adj_xz + gy * gz * adj_yz)
+        ) / (g2 * g2)
     root = np.sqrt(np.maximum(mean * mean - gauss, 0.0))
     out = {"k1": mean + root, "k2": mean - root, "H": mean, "K": gauss}
     out = {k: np.where(bad, np.nan, v) for k, v in out.items()}
@@ -90,9 +98,20 @@ def isosurface_curvature(g, hess, *, eps=DEFAULT_EPS):
     return out
 
 
-def kernel_curvature(volume, verts_mm, *, spacing, origin=(0.0, 0.0, 0.0), reading="E",
-                     eps=DEFAULT_EPS, interpolation="trilinear", alpha1=0.7, alpha2=0.1,
-                     taps_xy=9, taps_z=None):
+def kernel_curvature(
+    volume,
+    verts_mm,
+    *,
+    spacing,
+    origin=(0.0, 0.0, 0.0),
+    reading="E",
+    eps=DEFAULT_EPS,
+    interpolation="trilinear",
+    alpha1=0.7,
+    alpha2=0.1,
+    taps_xy=9,
+    taps_z=None,
+):
     """Kernel-method curvature of the CT isosurface at mesh vertices.
 
     Derivatives come from :func:`ctc_cad.tasks.deriche.derivatives_at` (Deriche FIR kernels,
@@ -124,13 +143,21 @@ def kernel_curvature(volume, verts_mm, *, spacing, origin=(0.0, 0.0, 0.0), readi
         origin = np.asarray(origin, dtype=np.float64).reshape(-1)
         verts = np.asarray(verts_mm, dtype=np.float64)
     except (TypeError, ValueError):
-        raise ValueError("origin must be 3 numbers and verts_mm a (V, 3) float array")
+        raise ValueError("origin must be 3 numbers and verts_mm a (V, 3) float array") from None
     if origin.size != 3 or not np.all(np.isfinite(origin)):
         raise ValueError(f"origin must be 3 finite numbers (oz, oy, ox) in mm, got {origin!r}")
     if verts.ndim != 2 or verts.shape[1] != 3:
         raise ValueError(f"verts_mm must have shape (V, 3), got {verts.shape}")
     pts = (verts - origin) / spacing
-    g, hess = derivatives_at(volume, pts, spacing=spacing, reading=reading,
-                             interpolation=interpolation, alpha1=alpha1, alpha2=alpha2,
-                             taps_xy=taps_xy, taps_z=taps_z)
+    g, hess = derivatives_at(
+        volume,
+        pts,
+        spacing=spacing,
+        reading=reading,
+        interpolation=interpolation,
+        alpha1=alpha1,
+        alpha2=alpha2,
+        taps_xy=taps_xy,
+        taps_z=taps_z,
+    )
     return isosurface_curvature(g, hess, eps=eps)

@@ -7,6 +7,7 @@ within its box grown by r (plus a margin), and every face touching one of them, 
 those vertices keeps its complete 1-ring. Vertices are relabelled in increasing global order, so
 the sorted adjacency, and with it the BFS order, is the same as on the whole mesh.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -80,8 +81,14 @@ def split_mesh(verts, faces, boxes, *, halo_mm):
         vertex_ids = np.unique(np.concatenate([np.flatnonzero(halo_mask), sub_faces_global.ravel()]))
         local = np.searchsorted(vertex_ids, sub_faces_global)
         own = np.searchsorted(vertex_ids, own_ids)
-        chunks.append({"vertex_ids": vertex_ids, "faces": local.astype(np.int64),
-                       "own": own.astype(np.int64), "own_ids": own_ids.astype(np.int64)})
+        chunks.append(
+            {
+                "vertex_ids": vertex_ids,
+                "faces": local.astype(np.int64),
+                "own": own.astype(np.int64),
+                "own_ids": own_ids.astype(np.int64),
+            }
+        )
     if owned_total != len(verts):
         raise ValueError(f"chunk boxes own {owned_total} of {len(verts)} vertices; boxes must tile space")
     return chunks
@@ -110,7 +117,7 @@ def merge_chunk_values(n_vertices, chunk_ids, chunk_values, *, fill=np.nan):
             arr = np.full(n_vertices, fill, dtype=np.float64)
         else:
             arr = np.zeros(n_vertices, dtype=dtype)
-        for ids, vals in zip(chunk_ids, chunk_values):
+        for ids, vals in zip(chunk_ids, chunk_values, strict=True):
             if len(ids):
                 arr[ids] = vals[k]
         out[k] = arr

@@ -5,6 +5,7 @@
 ``two-stage-spline`` (spline 5 mm, then spline 3 mm). A radius suffix selects the paper's
 variants: ``spline@3``, ``two-stage@4/3``, ``two-stage@6/3``, ``two-stage-spline@5/3``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

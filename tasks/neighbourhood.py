@@ -1,4 +1,4 @@
-"""Mesh edge graph and per-vertex sampling neighbourhoods (METHODS.md §d).
+"""Mesh edge graph and per-vertex sampling neighbourhoods (docs/methods.md §d).
 
 The patch methods fit a surface to the vertices near each seed vertex. This
 module finds those vertices over the mesh's edge graph:
@@ -79,7 +79,7 @@ class Neighbourhoods:
         a, b = self.indptr[k], self.indptr[k + 1]
         return self.indices[a:b], self.distance[a:b]
 
-    def truncate(self, m: int) -> "Neighbourhoods":
+    def truncate(self, m: int) -> Neighbourhoods:
         """The first ``m`` vertices of each neighbourhood (see :func:`truncate_neighbourhoods`)."""
         return truncate_neighbourhoods(self, m)
 
@@ -170,8 +170,7 @@ def mesh_adjacency(faces, n_vertices):
     faces = np.ascontiguousarray(faces, dtype=np.int64)
     if faces.size and (faces.min() < 0 or faces.max() >= n_vertices):
         raise ValueError(
-            f"faces hold vertex indices outside [0, {n_vertices}): "
-            f"min {faces.min()}, max {faces.max()}"
+            f"faces hold vertex indices outside [0, {n_vertices}): min {faces.min()}, max {faces.max()}"
         )
     return _adjacency_kernel(faces, n_vertices)
 
@@ -189,9 +188,26 @@ def mesh_adjacency(faces, n_vertices):
 
 
 @numba.njit(cache=True, nogil=True)
-def _pgd_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counter,
-                elen, stamp, where, best, heap_d, heap_v,
-                out_ptr, out_idx, out_dist, pos0):
+def _pgd_kernel(
+    verts,
+    indptr,
+    indices,
+    seeds,
+    s0,
+    radius,
+    max_size,
+    counter,
+    elen,
+    stamp,
+    where,
+    best,
+    heap_d,
+    heap_v,
+    out_ptr,
+    out_idx,
+    out_dist,
+    pos0,
+):
     """The paper's PGD pseudo-code; Σ doubles as the FIFO queue."""
     # unsigned indices: numba then skips negative-index wraparound, ~1.8x faster
     one = np.uint64(1)
@@ -240,9 +256,26 @@ def _pgd_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counter,
 
 
 @numba.njit(cache=True, nogil=True)
-def _ball_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counter,
-                 elen, stamp, where, best, heap_d, heap_v,
-                 out_ptr, out_idx, out_dist, pos0):
+def _ball_kernel(
+    verts,
+    indptr,
+    indices,
+    seeds,
+    s0,
+    radius,
+    max_size,
+    counter,
+    elen,
+    stamp,
+    where,
+    best,
+    heap_d,
+    heap_v,
+    out_ptr,
+    out_idx,
+    out_dist,
+    pos0,
+):
     """BFS accepting a vertex iff ‖q − p0‖ ≤ r: path-independent, so each
     vertex is decided once."""
     one = np.uint64(1)
@@ -293,9 +326,26 @@ def _ball_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counter,
 
 
 @numba.njit(cache=True, nogil=True)
-def _dijkstra_kernel(verts, indptr, indices, seeds, s0, radius, max_size, counter,
-                     elen, stamp, where, best, heap_d, heap_v,
-                     out_ptr, out_idx, out_dist, pos0):
+def _dijkstra_kernel(
+    verts,
+    indptr,
+    indices,
+    seeds,
+    s0,
+    radius,
+    max_size,
+    counter,
+    elen,
+    stamp,
+    where,
+    best,
+    heap_d,
+    heap_v,
+    out_ptr,
+    out_idx,
+    out_dist,
+    pos0,
+):
     """Dijkstra bounded by r with an indexed binary heap of (distance, vertex).
 
     Where stamp[v] is this seed's mark, best[v] is v's tentative distance and
@@ -419,15 +469,31 @@ def _search(kernel, verts, indptr, indices, elen, seeds, radius, max_size, guess
     out_dist = np.empty(cap, np.float64)
     s, pos = 0, 0
     while True:
-        s, pos, need = kernel(verts, indptr, indices, seeds, s, radius, max_size, counter,
-                              elen, stamp, where, best, heap_d, heap_v,
-                              out_ptr, out_idx, out_dist, pos)
+        s, pos, need = kernel(
+            verts,
+            indptr,
+            indices,
+            seeds,
+            s,
+            radius,
+            max_size,
+            counter,
+            elen,
+            stamp,
+            where,
+            best,
+            heap_d,
+            heap_v,
+            out_ptr,
+            out_idx,
+            out_dist,
+            pos,
+        )
         if need == 0:
             break
         if need == 1:
             per_seed = pos / s if s else 2.0 * guess
-            new = max(out_idx.shape[0] * 3 // 2,
-                      int(pos + 1.2 * per_seed * (n_s - s)) + 4 * guess + 1024)
+            new = max(out_idx.shape[0] * 3 // 2, int(pos + 1.2 * per_seed * (n_s - s)) + 4 * guess + 1024)
             out_idx = _grown(out_idx, new, pos)
             out_dist = _grown(out_dist, new, pos)
         else:
@@ -498,8 +564,9 @@ def _prepare(verts, indptr, indices):
         raise ValueError(f"indices must be vertex indices in [0, {n_v})")
     if problem == 3:
         # the BFS order, hence the PGD result, depends on the row order
-        raise ValueError("each row of indices must be sorted ascending without duplicates "
-                         "(use mesh_adjacency)")
+        raise ValueError(
+            "each row of indices must be sorted ascending without duplicates (use mesh_adjacency)"
+        )
     mean_edge = total / elen.size if elen.size else 1.0
     return verts, indptr, idx32 if small else indices, elen, mean_edge
 
@@ -565,14 +632,15 @@ def _run(kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs, pre
         with ThreadPoolExecutor(n_jobs) as pool:
             parts = list(pool.map(search, np.array_split(seeds, n_jobs)))
         offsets = np.cumsum([0] + [p[1].shape[0] for p in parts])
-        ptr = np.concatenate([parts[0][0][:1]] + [p[0][1:] + o for p, o in zip(parts, offsets)])
+        ptr = np.concatenate(
+            [parts[0][0][:1]] + [p[0][1:] + o for p, o in zip(parts, offsets[:-1], strict=True)]
+        )
         idx = np.concatenate([p[1] for p in parts])
         dist = np.concatenate([p[2] for p in parts])
     return Neighbourhoods(indptr=ptr, indices=idx, distance=dist, seeds=seeds)
 
 
-def pseudo_geodesic_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=None,
-                                  max_size=None, n_jobs=1):
+def pseudo_geodesic_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=None, max_size=None, n_jobs=1):
     """Pseudo-geodesic distance (PGD) neighbourhoods, the seed paper's BFS.
 
     For each seed p0, exactly the paper's pseudo-code (§2.2.2): d0 = 0, put p0
@@ -620,8 +688,7 @@ def pseudo_geodesic_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=No
     return _run(_pgd_kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs)
 
 
-def geodesic_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=None, max_size=None,
-                           n_jobs=1):
+def geodesic_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=None, max_size=None, n_jobs=1):
     """Exact edge-graph geodesic neighbourhoods (Dijkstra bounded by r).
 
     The shortest path length over mesh edges d(p0, q); q is kept when
@@ -636,8 +703,7 @@ def geodesic_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=None, max
     return _run(_dijkstra_kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs)
 
 
-def euclidean_ball_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=None,
-                                 max_size=None, n_jobs=1):
+def euclidean_ball_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=None, max_size=None, n_jobs=1):
     """BFS over mesh edges kept inside the Euclidean ball ‖q − p0‖ ≤ r.
 
     The part of the mesh inside the ball that is edge-connected to the seed
@@ -674,8 +740,9 @@ def truncate_neighbourhoods(nbhd: Neighbourhoods, m: int) -> Neighbourhoods:
     keep = rank < m
     indptr = np.zeros_like(nbhd.indptr)
     np.cumsum(np.minimum(sizes, m), out=indptr[1:])
-    return Neighbourhoods(indptr=indptr, indices=nbhd.indices[keep],
-                          distance=nbhd.distance[keep], seeds=nbhd.seeds)
+    return Neighbourhoods(
+        indptr=indptr, indices=nbhd.indices[keep], distance=nbhd.distance[keep], seeds=nbhd.seeds
+    )
 
 
 def seed_batches(seeds, batch_size: int) -> Iterator[np.ndarray]:
@@ -703,7 +770,7 @@ def seed_batches(seeds, batch_size: int) -> Iterator[np.ndarray]:
     if batch_size < 1:
         raise ValueError(f"batch_size must be at least 1, got {batch_size}")
     for a in range(0, seeds.shape[0], batch_size):
-        yield seeds[a:a + batch_size]
+        yield seeds[a : a + batch_size]
 
 
 _METHODS = {
@@ -713,9 +780,9 @@ _METHODS = {
 }
 
 
-def iter_neighbourhoods(verts, indptr, indices, radius_mm, *, seeds=None, batch_size=20000,
-                        method="pgd", max_size=None, n_jobs=1
-                        ) -> Iterator[Neighbourhoods]:
+def iter_neighbourhoods(
+    verts, indptr, indices, radius_mm, *, seeds=None, batch_size=20000, method="pgd", max_size=None, n_jobs=1
+) -> Iterator[Neighbourhoods]:
     """Neighbourhoods of consecutive seed batches, so memory stays bounded.
 
     Parameters

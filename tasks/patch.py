@@ -11,10 +11,10 @@ Models (scaled monomials ``u = x/h``, ``v = y/h``, ``h`` = max |x|, |y| of the s
 ``"spline"``
     the 16 tensor monomials ``u^i v^j``, ``0 <= i, j <= 3``. This is exactly the space of
     FITPACK's bicubic spline with no interior knots (``LSQBivariateSpline(..., tx=[], ty=[])``),
-    so the least-squares solution is the same function (METHODS.md section c3).
+    so the least-squares solution is the same function (docs/methods.md §c3).
 ``"quadratic"``
     the paper's Eq. 13, ``a x^2 + b xy + c y^2 + d x + e y`` (5 terms through the origin);
-    ``constant_term=True`` adds the constant of METHODS.md's 6-term variant.
+    ``constant_term=True`` adds the constant of the 6-term variant of docs/methods.md §c3.
 ``"paraboloid"``
     Eq. 12, ``a x^2 + b xy + c y^2`` (3 terms through the origin).
 
@@ -28,6 +28,7 @@ References
 A. Huang, R. M. Summers, A. K. Hara, "Surface curvature estimation for automatic colonic polyp
 detection", Proc. SPIE 5746, Medical Imaging 2005, doi:10.1117/12.594644.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -58,7 +59,7 @@ FLAG_FIT_ERROR = 16  # two-stage only: the last stage tried still had fit error 
 # model codes reported in ``model_used``; 0 = none
 MODEL_CODES = {"paraboloid": 1, "quadratic": 2, "spline": 3}
 
-# lambda_min / lambda_max threshold of the scaled normal matrix (METHODS.md c4, inferred)
+# lambda_min / lambda_max threshold of the scaled normal matrix (docs/methods.md §c4, inferred)
 RCOND = 1e-10
 
 # Two-stage threshold on eps = e_rms / r1 of the stage-1 bicubic. Calibrated on a paper-scale
@@ -82,7 +83,7 @@ def _exponents(model, constant_term):
 
 
 def _chain(model):
-    return _MODELS[_MODELS.index(model):]
+    return _MODELS[_MODELS.index(model) :]
 
 
 def principal_curvatures_from_derivatives(fx, fy, fxx, fxy, fyy):
@@ -122,7 +123,7 @@ def _cross(a, b):
 
 
 def local_frames(normals):
-    """Tangent frames ``(e1, e2)`` orthonormal to each normal (METHODS.md c1).
+    """Tangent frames ``(e1, e2)`` orthonormal to each normal (docs/methods.md §c1).
 
     ``e1 = normalise(a x n)`` with ``a`` the coordinate axis least aligned with ``n``, and
     ``e2 = n x e1``, so ``(e1, e2, n)`` is a right-handed orthonormal frame in physical space.
@@ -175,9 +176,28 @@ def _cholesky_inplace(G, nc):
 
 
 @njit(cache=True, nogil=True)
-def _fit_kernel(verts, normals, frame_n, frame_e1, frame_e2, seed_ids, indptr, indices,
-                distance, max_m, radius, exps, ncoefs, codes, rcond,
-                d_out, err_out, m_out, flag_out, model_out):
+def _fit_kernel(
+    verts,
+    normals,
+    frame_n,
+    frame_e1,
+    frame_e2,
+    seed_ids,
+    indptr,
+    indices,
+    distance,
+    max_m,
+    radius,
+    exps,
+    ncoefs,
+    codes,
+    rcond,
+    d_out,
+    err_out,
+    m_out,
+    flag_out,
+    model_out,
+):
     n_seeds = seed_ids.shape[0]
     mmax = 0
     for i in range(n_seeds):
@@ -360,8 +380,23 @@ def _fit_kernel(verts, normals, frame_n, frame_e1, frame_e2, seed_ids, indptr, i
 # numpy reference: the same algorithm batched over seeds (zero-weight padding)
 
 
-def _fit_numpy(verts, normals, frame_n, e1, e2, seed_ids, indptr, indices, distance, max_m,
-               radius, chain, constant_term, rcond, chunk=1024):
+def _fit_numpy(
+    verts,
+    normals,
+    frame_n,
+    e1,
+    e2,
+    seed_ids,
+    indptr,
+    indices,
+    distance,
+    max_m,
+    radius,
+    chain,
+    constant_term,
+    rcond,
+    chunk=1024,
+):
     S = len(seed_ids)
     d = np.full((S, 5), np.nan)
     err = np.full(S, np.nan)
@@ -413,8 +448,7 @@ def _fit_numpy(verts, normals, frame_n, e1, e2, seed_ids, indptr, indices, dista
             err[sl[act]] = np.sqrt(np.sum(res**2, axis=1) / cnt[act]) / r[act]
             hh = h[act]
             col = {e: k for k, e in enumerate(ex)}
-            scale = {(1, 0): 1 / hh, (0, 1): 1 / hh, (2, 0): 2 / hh**2, (1, 1): 1 / hh**2,
-                     (0, 2): 2 / hh**2}
+            scale = {(1, 0): 1 / hh, (0, 1): 1 / hh, (2, 0): 2 / hh**2, (1, 1): 1 / hh**2, (0, 2): 2 / hh**2}
             for k, e in enumerate([(1, 0), (0, 1), (2, 0), (1, 1), (0, 2)]):
                 d[sl[act], k] = coef[:, col[e]] * scale[e] if e in col else 0.0
             model_used[sl[act]] = MODEL_CODES[model]
@@ -429,9 +463,20 @@ def _as_points(a, name):
     return a
 
 
-def fit_patches(verts, normals, nbhd, *, model="spline", seeds=None, max_samples=None,
-                radius_mm=None, constant_term=False, seed_normals=None, rcond=RCOND,
-                backend="numba"):
+def fit_patches(
+    verts,
+    normals,
+    nbhd,
+    *,
+    model="spline",
+    seeds=None,
+    max_samples=None,
+    radius_mm=None,
+    constant_term=False,
+    seed_normals=None,
+    rcond=RCOND,
+    backend="numba",
+):
     """Fit one least-squares patch per seed vertex and return its curvatures.
 
     Parameters
@@ -453,7 +498,7 @@ def fit_patches(verts, normals, nbhd, *, model="spline", seeds=None, max_samples
     radius_mm : float, optional
         The ``r`` of ``fit_error = e_rms / r``; default the largest sample distance per seed.
     constant_term : bool
-        Add a constant term to the quadratic (METHODS.md's 6-term variant).
+        Add a constant term to the quadratic (the 6-term variant of docs/methods.md §c3).
     seed_normals : (S', 3) array, optional
         Frame normals replacing ``normals[seeds]`` (e.g. perturbed normals, paper Fig. 5).
     rcond : float
@@ -545,27 +590,82 @@ def fit_patches(verts, normals, nbhd, *, model="spline", seeds=None, max_samples
         n_samples = np.empty(S, np.int64)
         flag = np.empty(S, np.uint8)
         model_used = np.empty(S, np.uint8)
-        _fit_kernel(verts, normals, frame_n, e1, e2, seed_ids, sub_ptr, sub_idx, sub_dist,
-                    max_m, radius, exps, ncoefs, codes, float(rcond),
-                    d, err, n_samples, flag, model_used)
+        _fit_kernel(
+            verts,
+            normals,
+            frame_n,
+            e1,
+            e2,
+            seed_ids,
+            sub_ptr,
+            sub_idx,
+            sub_dist,
+            max_m,
+            radius,
+            exps,
+            ncoefs,
+            codes,
+            float(rcond),
+            d,
+            err,
+            n_samples,
+            flag,
+            model_used,
+        )
     else:
         d, err, n_samples, flag, model_used = _fit_numpy(
-            verts, normals, frame_n, e1, e2, seed_ids, sub_ptr, sub_idx, sub_dist, max_m,
-            radius, chain, constant_term, float(rcond))
+            verts,
+            normals,
+            frame_n,
+            e1,
+            e2,
+            seed_ids,
+            sub_ptr,
+            sub_idx,
+            sub_dist,
+            max_m,
+            radius,
+            chain,
+            constant_term,
+            float(rcond),
+        )
     k1, k2, H, K = principal_curvatures_from_derivatives(*d.T)
     bad = ~(np.isfinite(k1) & np.isfinite(k2))
     flag[bad] |= FLAG_NAN
     for a in (k1, k2, H, K):
         a[bad] = np.nan
     return {
-        "k1": k1, "k2": k2, "H": H, "K": K, "fit_error": err, "n_samples": n_samples,
-        "flag": flag, "model_used": model_used, "fx": d[:, 0], "fy": d[:, 1],
-        "fxx": d[:, 2], "fxy": d[:, 3], "fyy": d[:, 4], "seeds": seed_ids,
+        "k1": k1,
+        "k2": k2,
+        "H": H,
+        "K": K,
+        "fit_error": err,
+        "n_samples": n_samples,
+        "flag": flag,
+        "model_used": model_used,
+        "fx": d[:, 0],
+        "fy": d[:, 1],
+        "fxx": d[:, 2],
+        "fxy": d[:, 3],
+        "fyy": d[:, 4],
+        "seeds": seed_ids,
     }
 
 
-def two_stage_curvature(verts, normals, indptr, indices, *, r1=5.0, r2=3.0, second="quadratic",
-                        tau=TAU, seeds=None, constant_term=False, block_size=16384):
+def two_stage_curvature(
+    verts,
+    normals,
+    indptr,
+    indices,
+    *,
+    r1=5.0,
+    r2=3.0,
+    second="quadratic",
+    tau=TAU,
+    seeds=None,
+    constant_term=False,
+    block_size=16384,
+):
     """The paper's two-stage patch method (Sec. 2.2.3, Fig. 7).
 
     Stage 1 fits the bicubic on the pseudo-geodesic neighbourhood of radius ``r1``. Where its
@@ -610,11 +710,22 @@ def two_stage_curvature(verts, normals, indptr, indices, *, r1=5.0, r2=3.0, seco
     if int(block_size) < 1:
         raise ValueError(f"block_size must be >= 1, got {block_size}")
     verts = _as_points(verts, "verts")
-    seeds = (np.arange(len(verts)) if seeds is None
-             else np.asarray(seeds, dtype=np.int64).ravel())
-    parts = [_two_stage_block(verts, normals, indptr, indices, seeds[k:k + int(block_size)],
-                              r1, r2, second, tau, constant_term)
-             for k in range(0, max(len(seeds), 1), int(block_size))]
+    seeds = np.arange(len(verts)) if seeds is None else np.asarray(seeds, dtype=np.int64).ravel()
+    parts = [
+        _two_stage_block(
+            verts,
+            normals,
+            indptr,
+            indices,
+            seeds[k : k + int(block_size)],
+            r1,
+            r2,
+            second,
+            tau,
+            constant_term,
+        )
+        for k in range(0, max(len(seeds), 1), int(block_size))
+    ]
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
@@ -622,8 +733,7 @@ def _two_stage_block(verts, normals, indptr, indices, seeds, r1, r2, second, tau
     from .neighbourhood import pseudo_geodesic_neighbourhood
 
     nb1 = pseudo_geodesic_neighbourhood(verts, indptr, indices, r1, seeds=seeds)
-    s1 = fit_patches(verts, normals, nb1, model="spline", radius_mm=r1,
-                     constant_term=constant_term)
+    s1 = fit_patches(verts, normals, nb1, model="spline", radius_mm=r1, constant_term=constant_term)
     out = {k: s1[k].copy() for k in ("k1", "k2", "H", "K", "fit_error", "n_samples", "flag")}
     out["fit_error_stage1"] = s1["fit_error"]
     out["seeds"] = s1["seeds"]
@@ -632,8 +742,7 @@ def _two_stage_block(verts, normals, indptr, indices, seeds, r1, r2, second, tau
     idx = np.flatnonzero(redo)
     if len(idx):
         nb2 = pseudo_geodesic_neighbourhood(verts, indptr, indices, r2, seeds=s1["seeds"][idx])
-        s2 = fit_patches(verts, normals, nb2, model=second, radius_mm=r2,
-                         constant_term=constant_term)
+        s2 = fit_patches(verts, normals, nb2, model=second, radius_mm=r2, constant_term=constant_term)
         for k in ("k1", "k2", "H", "K", "fit_error", "n_samples", "flag"):
             out[k][idx] = s2[k]
         high = ~(s2["fit_error"] <= tau)

@@ -62,8 +62,17 @@ __all__ = [
 ]
 
 LABELS = {
-    "outside": 0, "body": 1, "fat": 2, "wall": 3, "fold": 4, "polyp": 5, "stool": 6,
-    "fluid": 7, "tagged_fluid": 8, "lumen": 9, "other_air": 10,
+    "outside": 0,
+    "body": 1,
+    "fat": 2,
+    "wall": 3,
+    "fold": 4,
+    "polyp": 5,
+    "stool": 6,
+    "fluid": 7,
+    "tagged_fluid": 8,
+    "lumen": 9,
+    "other_air": 10,
 }
 # diameter ranges (mm) drawn per class; the evaluation's class edges are 6, 10, 20 mm
 SIZE_CLASSES = {"small": (3.0, 5.5), "medium": (6.0, 9.5), "large": (10.0, 19.5), "mass": (20.0, 32.0)}
@@ -79,6 +88,7 @@ _L = LABELS
 
 # ---------------------------------------------------------------------------------------------
 # small geometry helpers
+
 
 def _rng(seed, *key):
     return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=tuple(int(k) for k in key)))
@@ -137,6 +147,7 @@ def _capsule_sdf(pz, py, px, a, b, radius):
 
 # ---------------------------------------------------------------------------------------------
 # cohort plan
+
 
 def _check_scale(scale):
     if scale not in _SCALES:
@@ -200,7 +211,7 @@ def cohort_plan(n_patients=29, *, seed=0):
     other = list(rng.permutation(idx_other))
     for i in other[:n_flat]:
         shapes[i] = "flat"
-    for i in other[n_flat:n_flat + n_ped_other]:
+    for i in other[n_flat : n_flat + n_ped_other]:
         shapes[i] = "pedunculated"
     for i in list(rng.permutation(idx_mass))[:n_ped_mass]:
         shapes[i] = "pedunculated"
@@ -234,8 +245,15 @@ def cohort_plan(n_patients=29, *, seed=0):
     for k in range(n_patients):
         pid = f"P{k + 1:03d}"
         mine = sorted(np.flatnonzero(owner == k), key=lambda j: -diam[j])
-        polyps = [{"polyp_id": f"{pid}-{m + 1:02d}", "size_class": classes[j],
-                   "diameter_mm": round(diam[j], 2), "shape": shapes[j]} for m, j in enumerate(mine)]
+        polyps = [
+            {
+                "polyp_id": f"{pid}-{m + 1:02d}",
+                "size_class": classes[j],
+                "diameter_mm": round(diam[j], 2),
+                "shape": shapes[j],
+            }
+            for m, j in enumerate(mine)
+        ]
         plan.append({"patient_id": pid, "index": k + 1, "seed": int(seed), "polyps": polyps})
     return plan
 
@@ -246,39 +264,43 @@ def cohort_plan(n_patients=29, *, seed=0):
 # Colon course in body-normalised coordinates (x / a_x, y / a_y, z / 430 mm) with base radii (mm):
 # rectum, sigmoid loop, descending, splenic flexure, transverse (sagging), hepatic flexure,
 # ascending, caecum. +x is the patient's left, +y posterior, +z cranial.
-_PAPER_COURSE = np.array([
-    # x,    y,     z,    r
-    [0.00, 0.50, 0.05, 21],
-    [0.02, 0.42, 0.15, 22],
-    [0.12, 0.15, 0.22, 16],
-    [-0.05, -0.10, 0.20, 15],
-    [-0.25, -0.25, 0.28, 15],
-    [-0.05, -0.42, 0.36, 15],
-    [0.25, -0.30, 0.30, 15],
-    [0.48, -0.05, 0.30, 16],
-    [0.66, 0.20, 0.42, 18],
-    [0.66, 0.25, 0.62, 18],
-    [0.58, 0.05, 0.83, 20],
-    [0.42, -0.35, 0.80, 22],
-    [0.25, -0.50, 0.58, 24],
-    [0.00, -0.45, 0.48, 24],
-    [-0.25, -0.50, 0.58, 24],
-    [-0.45, -0.30, 0.80, 24],
-    [-0.62, 0.05, 0.77, 25],
-    [-0.68, 0.20, 0.60, 26],
-    [-0.64, 0.15, 0.42, 27],
-    [-0.52, -0.08, 0.28, 29],
-])
+_PAPER_COURSE = np.array(
+    [
+        # x,    y,     z,    r
+        [0.00, 0.50, 0.05, 21],
+        [0.02, 0.42, 0.15, 22],
+        [0.12, 0.15, 0.22, 16],
+        [-0.05, -0.10, 0.20, 15],
+        [-0.25, -0.25, 0.28, 15],
+        [-0.05, -0.42, 0.36, 15],
+        [0.25, -0.30, 0.30, 15],
+        [0.48, -0.05, 0.30, 16],
+        [0.66, 0.20, 0.42, 18],
+        [0.66, 0.25, 0.62, 18],
+        [0.58, 0.05, 0.83, 20],
+        [0.42, -0.35, 0.80, 22],
+        [0.25, -0.50, 0.58, 24],
+        [0.00, -0.45, 0.48, 24],
+        [-0.25, -0.50, 0.58, 24],
+        [-0.45, -0.30, 0.80, 24],
+        [-0.62, 0.05, 0.77, 25],
+        [-0.68, 0.20, 0.60, 26],
+        [-0.64, 0.15, 0.42, 27],
+        [-0.52, -0.08, 0.28, 29],
+    ]
+)
 # test scale: a short inverted-U segment (z in mm)
-_TEST_COURSE = np.array([
-    [-0.45, 0.20, 20, 15],
-    [-0.50, 0.00, 42, 15],
-    [-0.32, -0.20, 60, 16],
-    [0.00, -0.28, 67, 16],
-    [0.34, -0.12, 60, 15],
-    [0.46, 0.12, 42, 15],
-    [0.32, 0.25, 20, 14],
-])
+_TEST_COURSE = np.array(
+    [
+        [-0.45, 0.20, 20, 15],
+        [-0.50, 0.00, 42, 15],
+        [-0.32, -0.20, 60, 16],
+        [0.00, -0.28, 67, 16],
+        [0.34, -0.12, 60, 15],
+        [0.46, 0.12, 42, 15],
+        [0.32, 0.25, 20, 14],
+    ]
+)
 
 
 def _resample_curve(ctrl):
@@ -364,9 +386,15 @@ def patient_spec(patient, *, scale="test"):
         ay = ax * float(rng.uniform(0.78, 0.86))
         subq = float(rng.uniform(4.0, 7.0))
         muscle = float(rng.uniform(2.5, 4.0))
-    body = {"ax": ax, "ay": ay, "subq_mm": subq, "muscle_mm": muscle,
-            "wobble": float(rng.uniform(0.02, 0.05)), "wobble_len": float(rng.uniform(150, 300)),
-            "wobble_phase": float(rng.uniform(0, 2 * np.pi))}
+    body = {
+        "ax": ax,
+        "ay": ay,
+        "subq_mm": subq,
+        "muscle_mm": muscle,
+        "wobble": float(rng.uniform(0.02, 0.05)),
+        "wobble_len": float(rng.uniform(150, 300)),
+        "wobble_phase": float(rng.uniform(0, 2 * np.pi)),
+    }
 
     # colon centreline with clearance between loops; retry the perturbation if it fails
     course = _PAPER_COURSE if paper else _TEST_COURSE
@@ -374,7 +402,7 @@ def patient_spec(patient, *, scale="test"):
     wall_gap = 8.0 if paper else 7.0
     r_lo, r_hi = (12.0, 30.0) if paper else (12.0, 19.0)
     best = None
-    for attempt in range(25):
+    for _attempt in range(25):
         jitter = rng.normal(0.0, 1.0, size=(len(course), 3))
         xs = flip * course[:, 0] * ax + jitter[:, 0] * (7.0 if paper else 2.5)
         ys = course[:, 1] * ay + jitter[:, 1] * (6.0 if paper else 2.0)
@@ -417,10 +445,17 @@ def patient_spec(patient, *, scale="test"):
         h = min(h, 0.45 * float(r[i])) / (1.0 + wamp)
         t = float(rng.uniform(1.5, 2.5) if tall else rng.uniform(2.0, 4.0))
         k += 1
-        folds.append({"fold_id": f"F{k:02d}", "s_mm": pos, "phi0": float(rng.uniform(0, 2 * np.pi)),
-                      "arc": float(np.deg2rad(rng.uniform(120.0, 270.0))), "height_mm": h,
-                      "thickness_mm": t, "wiggle": [wamp, float(rng.uniform(2.0, 5.0)),
-                                                    float(rng.uniform(0, 2 * np.pi))]})
+        folds.append(
+            {
+                "fold_id": f"F{k:02d}",
+                "s_mm": pos,
+                "phi0": float(rng.uniform(0, 2 * np.pi)),
+                "arc": float(np.deg2rad(rng.uniform(120.0, 270.0))),
+                "height_mm": h,
+                "thickness_mm": t,
+                "wiggle": [wamp, float(rng.uniform(2.0, 5.0)), float(rng.uniform(0, 2 * np.pi))],
+            }
+        )
         pos += float(rng.uniform(20.0, 40.0))
     fold_s = np.array([f["s_mm"] for f in folds])
 
@@ -483,10 +518,12 @@ def patient_spec(patient, *, scale="test"):
             u = radial(i, phi)
             base = c[i] + u * (float(r[i]) - base_depth)
             gap = 4.0 if attempt < 300 else -0.2 * D  # crowded: synchronous lesions side by side
-            clash = any(np.linalg.norm(base - np.array(q["base"])) < (D + q["diameter_mm"]) / 2 + gap
-                        for q in polyps)
-            here = dict(s=s_p, phi=phi, base=base, normal=-u, h=h, stalk=stalk, on_fold=on_fold,
-                        head_c=head_c)
+            clash = any(
+                np.linalg.norm(base - np.array(q["base"])) < (D + q["diameter_mm"]) / 2 + gap for q in polyps
+            )
+            here = dict(
+                s=s_p, phi=phi, base=base, normal=-u, h=h, stalk=stalk, on_fold=on_fold, head_c=head_c
+            )
             if clash:
                 spare = spare or here
                 continue
@@ -504,35 +541,52 @@ def patient_spec(patient, *, scale="test"):
         else:
             centre = placed["base"] + n * (h / 2.0)
             apex = placed["base"] + n * h
-        polyps.append({
-            **plan_p, "s_mm": placed["s"], "phi": placed["phi"], "on_fold": placed["on_fold"],
-            "base": placed["base"].tolist(), "normal": n.tolist(), "t1": t1.tolist(), "t2": t2.tolist(),
-            "height_mm": float(h), "stalk_mm": float(stalk), "head_c_mm": float(placed["head_c"]),
-            "stalk_radius_mm": float(np.clip(0.22 * D, 1.2, 3.5)),
-            "centre": centre.tolist(), "apex": apex.tolist(),
-            "hu": float(np.clip(rng.normal(53.0, 24.0), 5.0, 110.0)),
-            "bound_mm": float(h + D / 2 + 3.0),
-            "lobules": _lobules(rng, shape, D, h),
-        })
+        polyps.append(
+            {
+                **plan_p,
+                "s_mm": placed["s"],
+                "phi": placed["phi"],
+                "on_fold": placed["on_fold"],
+                "base": placed["base"].tolist(),
+                "normal": n.tolist(),
+                "t1": t1.tolist(),
+                "t2": t2.tolist(),
+                "height_mm": float(h),
+                "stalk_mm": float(stalk),
+                "head_c_mm": float(placed["head_c"]),
+                "stalk_radius_mm": float(np.clip(0.22 * D, 1.2, 3.5)),
+                "centre": centre.tolist(),
+                "apex": apex.tolist(),
+                "hu": float(np.clip(rng.normal(53.0, 24.0), 5.0, 110.0)),
+                "bound_mm": float(h + D / 2 + 3.0),
+                "lobules": _lobules(rng, shape, D, h),
+            }
+        )
 
     # diverticula: small air pockets through the wall, mostly in the sigmoid
     diverticula = []
     n_div = int(rng.integers(3, 11)) if paper else int(rng.integers(0, 3))
-    for k in range(n_div):
+    for _ in range(n_div):
         for _ in range(50):
-            s_d = float(rng.uniform(0.15, 0.4) * length) if paper else float(rng.uniform(margin, length - margin))
+            s_d = (
+                float(rng.uniform(0.15, 0.4) * length)
+                if paper
+                else float(rng.uniform(margin, length - margin))
+            )
             i = int(round(s_d / _DS))
             phi = float(rng.uniform(0, 2 * np.pi))
             rd = float(rng.uniform(1.5, 4.0))
             u = radial(i, phi)
             centre = c[i] + u * (float(r[i]) + 0.5 * rd)
-            if all(np.linalg.norm(centre - np.array(p["base"])) > rd + p["diameter_mm"] / 2 + 4 for p in polyps):
+            if all(
+                np.linalg.norm(centre - np.array(p["base"])) > rd + p["diameter_mm"] / 2 + 4 for p in polyps
+            ):
                 diverticula.append({"centre": centre.tolist(), "radius_mm": rd, "s_mm": s_d})
                 break
 
     # fatty wall bumps the detector should not call polyps: ileocecal valve (paper), lipomas
     bumps = []
-    wanted = ([("ileocecal_valve", length - 45.0)] if paper else [])
+    wanted = [("ileocecal_valve", length - 45.0)] if paper else []
     wanted += [("lipoma", None)] * (int(rng.integers(0, 3)) if paper else int(rng.random() < 0.3))
     for kind, s_b in wanted:
         for _ in range(100):
@@ -543,15 +597,29 @@ def patient_spec(patient, *, scale="test"):
             h = min(float(rng.uniform(0.3, 0.45)) * D, 0.5 * float(r[i]))
             u = radial(i, phi)
             base = c[i] + u * float(r[i])
-            if any(np.linalg.norm(base - np.array(q["base"])) < (D + q["diameter_mm"]) / 2 + 3 for q in polyps):
+            if any(
+                np.linalg.norm(base - np.array(q["base"])) < (D + q["diameter_mm"]) / 2 + 3 for q in polyps
+            ):
                 continue
             n = -u
             t1, t2 = _perp_basis(n)
-            bumps.append({"kind": kind, "shape": "sessile", "diameter_mm": D, "height_mm": h,
-                          "base": base.tolist(), "normal": n.tolist(), "t1": t1.tolist(), "t2": t2.tolist(),
-                          "centre": (base + n * h / 2).tolist(), "bound_mm": h + D / 2 + 3.0, "s_mm": s_try,
-                          "hu": float(rng.uniform(-110, -70) if kind == "lipoma" else rng.uniform(-60, -20)),
-                          "label": _L["fold"] if kind == "ileocecal_valve" else _L["fat"]})
+            bumps.append(
+                {
+                    "kind": kind,
+                    "shape": "sessile",
+                    "diameter_mm": D,
+                    "height_mm": h,
+                    "base": base.tolist(),
+                    "normal": n.tolist(),
+                    "t1": t1.tolist(),
+                    "t2": t2.tolist(),
+                    "centre": (base + n * h / 2).tolist(),
+                    "bound_mm": h + D / 2 + 3.0,
+                    "s_mm": s_try,
+                    "hu": float(rng.uniform(-110, -70) if kind == "lipoma" else rng.uniform(-60, -20)),
+                    "label": _L["fold"] if kind == "ileocecal_valve" else _L["fat"],
+                }
+            )
             break
 
     # other air the lumen segmentation must not take: small-bowel gas, lung bases (paper)
@@ -560,14 +628,19 @@ def patient_spec(patient, *, scale="test"):
     n_sb = int(rng.integers(0, 3))
     for _ in range(n_sb):
         for _ in range(100):
-            rad = np.array([rng.uniform(5, 10), rng.uniform(5, 12), rng.uniform(5, 12)]) * (1.6 if paper else 1.0)
+            rad = np.array([rng.uniform(5, 10), rng.uniform(5, 12), rng.uniform(5, 12)]) * (
+                1.6 if paper else 1.0
+            )
             zc = float(rng.uniform(c[:, 0].min(), c[:, 0].max()))
             yc = float(rng.uniform(-0.6, 0.4) * ay)
             xc = float(rng.uniform(-0.6, 0.6) * ax)
             p = np.array([zc, yc, xc])
             dist, j = tree.query(p)
             ell = math.hypot(xc / ax, yc / ay)
-            if dist - r[j] - wall_mm - rad.max() > 6.0 and (1 - ell) * min(ax, ay) > subq + muscle + rad.max() + 3:
+            if (
+                dist - r[j] - wall_mm - rad.max() > 6.0
+                and (1 - ell) * min(ax, ay) > subq + muscle + rad.max() + 3
+            ):
                 other_air.append({"kind": "small_bowel", "centre": p.tolist(), "radii_mm": rad.tolist()})
                 break
     top = float((c[:, 0] + r).max())
@@ -584,21 +657,46 @@ def patient_spec(patient, *, scale="test"):
     if paper:
         tip = c[int(25 / _DS)]
         out = c[0] - tan[0] * 120.0
-        tube = {"tip": tip.tolist(), "out": out.tolist(), "r_out_mm": 3.5, "r_in_mm": 2.0,
-                "bulb_mm": 6.0, "hu": float(rng.uniform(80, 200))}
+        tube = {
+            "tip": tip.tolist(),
+            "out": out.tolist(),
+            "r_out_mm": 3.5,
+            "r_in_mm": 2.0,
+            "bulb_mm": 6.0,
+            "hu": float(rng.uniform(80, 200)),
+        }
 
-    tissue = {"soft_hu": float(rng.uniform(35, 55)), "fat_hu": float(rng.uniform(-115, -85)),
-              "wall_hu": float(rng.uniform(30, 50)), "muscle_hu": float(rng.uniform(45, 60)),
-              "lung_hu": float(rng.uniform(-880, -820)), "fat_fraction": float(rng.uniform(0.3, 0.5)),
-              "waves": [([float(v) for v in _unit(rng.normal(size=3)) * 2 * np.pi / rng.uniform(25, 70)],
-                         float(rng.uniform(0, 2 * np.pi))) for _ in range(6)]}
+    tissue = {
+        "soft_hu": float(rng.uniform(35, 55)),
+        "fat_hu": float(rng.uniform(-115, -85)),
+        "wall_hu": float(rng.uniform(30, 50)),
+        "muscle_hu": float(rng.uniform(45, 60)),
+        "lung_hu": float(rng.uniform(-880, -820)),
+        "fat_fraction": float(rng.uniform(0.3, 0.5)),
+        "waves": [
+            (
+                [float(v) for v in _unit(rng.normal(size=3)) * 2 * np.pi / rng.uniform(25, 70)],
+                float(rng.uniform(0, 2 * np.pi)),
+            )
+            for _ in range(6)
+        ],
+    }
     return {
-        "patient_id": patient["patient_id"], "index": index, "seed": seed, "scale": scale,
-        "body": body, "tissue": tissue,
+        "patient_id": patient["patient_id"],
+        "index": index,
+        "seed": seed,
+        "scale": scale,
+        "body": body,
+        "tissue": tissue,
         "centreline": {"s": s, "c": c, "tan": tan, "n1": n1, "n2": n2, "r": r},
-        "length_mm": length, "wall_mm": wall_mm, "fat_band_mm": fat_band,
+        "length_mm": length,
+        "wall_mm": wall_mm,
+        "fat_band_mm": fat_band,
         "z_range_mm": [float((c[:, 0] - r).min()), top],
-        "folds": folds, "polyps": polyps, "diverticula": diverticula, "other_air": other_air,
+        "folds": folds,
+        "polyps": polyps,
+        "diverticula": diverticula,
+        "other_air": other_air,
         "bumps": bumps,
         "rectal_tube": tube,
         "spine": ({"y": 0.62 * ay, "ry": 16.0, "rx": 20.0} if paper else None),
@@ -608,6 +706,7 @@ def patient_spec(patient, *, scale="test"):
 # ---------------------------------------------------------------------------------------------
 # datasets: acquisition, position, fluid, stool
 
+
 def to_dataset_frame(spec, q):
     """Anatomy-frame points (N, 3) mm -> the dataset's physical frame (N, 3) mm."""
     q = np.atleast_2d(np.asarray(q, dtype=np.float64))
@@ -615,7 +714,9 @@ def to_dataset_frame(spec, q):
     R, piv, piv_ds = np.asarray(t["R"]), np.asarray(t["pivot"]), np.asarray(t["pivot_ds"])
     p0 = (q - piv) @ R.T + piv_ds
     p = p0.copy()
-    for _ in range(30 if t["deform"] else 0):  # p = p0 + D(p): a contraction, the displacement is smooth and small
+    for _ in range(
+        30 if t["deform"] else 0
+    ):  # p = p0 + D(p): a contraction, the displacement is smooth and small
         p = p0 + _displacement(t["deform"], p[:, 0], p[:, 1], p[:, 2]).T
     return p
 
@@ -671,10 +772,13 @@ def _acquisition(pat, rng):
         zlen = max(float(rng.uniform(84.0, 95.0)), pat["z_range_mm"][1] + 10.0)
         nz = int(np.clip(math.ceil(zlen / dz), 64, 96))
     return {
-        "shape": [nz, ny, nx], "spacing": [dz, dyx, dyx],
+        "shape": [nz, ny, nx],
+        "spacing": [dz, dyx, dyx],
         "psf_mm": float(np.round(rng.uniform(0.6, 1.0), 3)),
-        "noise_hu": {"air": float(np.round(rng.uniform(15.0, 25.0), 1)),
-                     "tissue": float(np.round(rng.uniform(28.0, 40.0), 1))},
+        "noise_hu": {
+            "air": float(np.round(rng.uniform(15.0, 25.0), 1)),
+            "tissue": float(np.round(rng.uniform(28.0, 40.0), 1)),
+        },
         "noise_corr_vox": float(rng.uniform(0.4, 0.7)),
     }
 
@@ -702,21 +806,41 @@ def _dataset_core(pat, position):
         R = _rotation(np.pi + rng.uniform(-0.12, 0.12), rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05))
         shift = np.array([rng.uniform(-6, 6), rng.uniform(-5, 5), rng.uniform(-5, 5)])
         lam = (120.0, 250.0) if paper else (60.0, 120.0)
-        deform = [[(float(rng.uniform(0.8, 1.6)), [float(v) for v in _unit(rng.normal(size=3)) * 2 * np.pi / rng.uniform(*lam)],
-                    float(rng.uniform(0, 2 * np.pi))) for _ in range(2)] for _ in range(3)]
+        deform = [
+            [
+                (
+                    float(rng.uniform(0.8, 1.6)),
+                    [float(v) for v in _unit(rng.normal(size=3)) * 2 * np.pi / rng.uniform(*lam)],
+                    float(rng.uniform(0, 2 * np.pi)),
+                )
+                for _ in range(2)
+            ]
+            for _ in range(3)
+        ]
     pivot = np.array([zmid, 0.0, 0.0])
     pivot_ds = pivot + shift
     # z range of the scan: the colon fits, the body is centred in the field of view
-    origin = [float(np.round(pivot_ds[0] - zmid, 3)),
-              float(np.round(-(ny - 1) / 2 * dy + rng.uniform(-3, 3), 3)),
-              float(np.round(-(nx - 1) / 2 * dx + rng.uniform(-3, 3), 3))]
+    origin = [
+        float(np.round(pivot_ds[0] - zmid, 3)),
+        float(np.round(-(ny - 1) / 2 * dy + rng.uniform(-3, 3), 3)),
+        float(np.round(-(nx - 1) / 2 * dx + rng.uniform(-3, 3), 3)),
+    ]
     spec = {
-        "dataset_id": f"{pat['patient_id']}_{position}", "patient_id": pat["patient_id"],
-        "position": position, "scale": pat["scale"], "patient": pat,
-        "shape": [int(nz), int(ny), int(nx)], "spacing": [float(dz), float(dy), float(dx)],
-        "origin": origin, "acquisition": acq,
-        "transform": {"R": R.tolist(), "pivot": pivot.tolist(), "pivot_ds": pivot_ds.tolist(),
-                      "deform": deform},
+        "dataset_id": f"{pat['patient_id']}_{position}",
+        "patient_id": pat["patient_id"],
+        "position": position,
+        "scale": pat["scale"],
+        "patient": pat,
+        "shape": [int(nz), int(ny), int(nx)],
+        "spacing": [float(dz), float(dy), float(dx)],
+        "origin": origin,
+        "acquisition": acq,
+        "transform": {
+            "R": R.tolist(),
+            "pivot": pivot.tolist(),
+            "pivot_ds": pivot_ds.tolist(),
+            "deform": deform,
+        },
         "noise_key": [int(pat["seed"]), 3, int(pat["index"]), pi],
         "tagged": bool(rng.random() < 0.5),
     }
@@ -739,8 +863,13 @@ def _dataset_core(pat, position):
             centre = base + axis * (p["stalk_mm"] + p["head_c_mm"])
         else:
             centre = np.asarray(p["centre"])
-        pose[p["polyp_id"]] = {"axis": axis.tolist(), "t1": t1.tolist(), "t2": t2.tolist(),
-                               "centre": centre.tolist(), "apex": (base + axis * p["height_mm"]).tolist()}
+        pose[p["polyp_id"]] = {
+            "axis": axis.tolist(),
+            "t1": t1.tolist(),
+            "t2": t2.tolist(),
+            "centre": centre.tolist(),
+            "apex": (base + axis * p["height_mm"]).tolist(),
+        }
     spec["polyp_pose"] = pose
     cl = pat["centreline"]
     c_ds = to_dataset_frame(spec, cl["c"])
@@ -774,11 +903,12 @@ def _dataset_core(pat, position):
             if (hi - lo) * _DS <= max_len:
                 break
             depth *= 0.7
-        if taken[lo:hi + 1].any():
+        if taken[lo : hi + 1].any():
             continue
-        taken[lo:hi + 1] = True
-        pools.append({"level_y_mm": level, "s_range_mm": [float(cl["s"][lo]), float(cl["s"][hi])],
-                      "depth_mm": depth})
+        taken[lo : hi + 1] = True
+        pools.append(
+            {"level_y_mm": level, "s_range_mm": [float(cl["s"][lo]), float(cl["s"][hi])], "depth_mm": depth}
+        )
     spec["pools"] = pools
 
     # stool balls on the dependent wall
@@ -796,21 +926,34 @@ def _dataset_core(pat, position):
             D = min(D, 0.9 * float(cl["r"][i]))
             R_s = D / 2
             centre = cl["c"][i] + u * (float(cl["r"][i]) - 0.6 * R_s)
-            if any(np.linalg.norm(centre - np.array(p["base"])) < R_s + p["bound_mm"] + 2 for p in pat["polyps"]):
+            if any(
+                np.linalg.norm(centre - np.array(p["base"])) < R_s + p["bound_mm"] + 2 for p in pat["polyps"]
+            ):
                 continue
             if any(np.linalg.norm(centre - np.array(o["centre"])) < R_s + o["radius_mm"] + 2 for o in stool):
                 continue
-            lobes = [([float(v) for v in _unit(rng.normal(size=3))], float(rng.uniform(-0.25, 0.3)))
-                     for _ in range(4)]
+            lobes = [
+                ([float(v) for v in _unit(rng.normal(size=3))], float(rng.uniform(-0.25, 0.3)))
+                for _ in range(4)
+            ]
             pockets = []
             for _ in range(int(rng.integers(1, 4))):
                 off = _unit(rng.normal(size=3)) * R_s * float(rng.uniform(0.0, 0.45))
                 pockets.append(([float(v) for v in centre + off], float(rng.uniform(0.8, 0.3 * R_s + 0.8))))
             tagged = spec["tagged"] and rng.random() < 0.5
-            stool.append({"stool_id": f"{pat['patient_id']}-S{k + 1:02d}", "centre": centre.tolist(),
-                          "radius_mm": R_s, "diameter_mm": D, "lobes": lobes, "pockets": pockets,
-                          "tagged": bool(tagged), "s_mm": s_st,
-                          "hu": float(rng.uniform(400, 900) if tagged else rng.uniform(-60, 30))})
+            stool.append(
+                {
+                    "stool_id": f"{pat['patient_id']}-S{k + 1:02d}",
+                    "centre": centre.tolist(),
+                    "radius_mm": R_s,
+                    "diameter_mm": D,
+                    "lobes": lobes,
+                    "pockets": pockets,
+                    "tagged": bool(tagged),
+                    "s_mm": s_st,
+                    "hu": float(rng.uniform(400, 900) if tagged else rng.uniform(-60, 30)),
+                }
+            )
             break
     spec["stool"] = stool
     return spec
@@ -860,8 +1003,7 @@ def dataset_spec(patient, position):
         keep = []
         for pool in spec["pools"]:
             trial = dict(spec, pools=[pool])
-            if not any(w and _submerged(trial, p)
-                       for w, p in zip(wet_sup, patient["polyps"])):
+            if not any(w and _submerged(trial, p) for w, p in zip(wet_sup, patient["polyps"], strict=True)):
                 keep.append(pool)
         spec["pools"] = keep
     return spec
@@ -869,6 +1011,7 @@ def dataset_spec(patient, position):
 
 # ---------------------------------------------------------------------------------------------
 # rendering
+
 
 def halo_slices(spec):
     """Slices of context each side a slab needs for the point-spread function."""
@@ -958,7 +1101,7 @@ def _box(spec, centre_anat, radius, k0, k1):
     hi = np.clip(hi, 0, lim)
     if (hi <= lo).any():
         return None
-    return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+    return tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
 
 
 def _near_candidates(spec, tree, bound, k0, k1):
@@ -972,7 +1115,7 @@ def _near_candidates(spec, tree, bound, k0, k1):
     sp = spec["spacing"]
     org = spec["origin"]
     st = [max(1, int(round(4.0 / s))) for s in sp]
-    half = 0.5 * math.sqrt(sum((a * s) ** 2 for a, s in zip(st, sp)))
+    half = 0.5 * math.sqrt(sum((a * s) ** 2 for a, s in zip(st, sp, strict=True)))
     maps, nodes = [], []
     for ax, (lo, hi) in enumerate(((k0, k1), (0, ny), (0, nx))):
         node = np.rint(np.arange(lo, hi) / st[ax]).astype(np.int64)
@@ -996,9 +1139,9 @@ def _raw(spec, k0, k1):
     w = float(np.cbrt(dz * dy * dx))  # partial-volume ramp width
     shp = (k1 - k0, ny, nx)
     f32 = np.float32
-    z1d = (oz + dz * np.arange(k0, k1, dtype=np.float64))
-    y1d = (oy + dy * np.arange(ny, dtype=np.float64))
-    x1d = (ox + dx * np.arange(nx, dtype=np.float64))
+    z1d = oz + dz * np.arange(k0, k1, dtype=np.float64)
+    y1d = oy + dy * np.arange(ny, dtype=np.float64)
+    x1d = ox + dx * np.arange(nx, dtype=np.float64)
     pz = np.broadcast_to(z1d.astype(f32)[:, None, None], shp)
     py = np.broadcast_to(y1d.astype(f32)[None, :, None], shp)
     px = np.broadcast_to(x1d.astype(f32)[None, None, :], shp)
@@ -1070,7 +1213,7 @@ def _raw(spec, k0, k1):
         ds_ = s - fs[j]
         rho = r - d  # depth into the lumen from the nominal wall
         hc = hgt - ft / 2
-        fold_n = np.where(rho <= hc, np.abs(ds_), np.sqrt(ds_ ** 2 + (rho - hc) ** 2)) - ft / 2
+        fold_n = np.where(rho <= hc, np.abs(ds_), np.sqrt(ds_**2 + (rho - hc) ** 2)) - ft / 2
         lumen_n = np.maximum(lumen_n, -fold_n)
 
     def full(vals, fill):
@@ -1115,7 +1258,7 @@ def _raw(spec, k0, k1):
         f = _stool_sdf(st, qz[bx], qy[bx], qx[bx])
         lumen[bx] = np.maximum(lumen[bx], -f)
         shu = np.full(f.shape, st["hu"], dtype=f32)
-        for (cp, rp) in st["pockets"]:
+        for cp, rp in st["pockets"]:
             pk = np.sqrt((qz[bx] - cp[0]) ** 2 + (qy[bx] - cp[1]) ** 2 + (qx[bx] - cp[2]) ** 2) - rp
             shu = _lerp(shu, -900.0, _ramp(pk, w))
         tissue_hu[bx] = _lerp(tissue_hu[bx], shu, _ramp(f, w))
@@ -1136,10 +1279,15 @@ def _raw(spec, k0, k1):
         bx = _box(spec, mid, np.linalg.norm(tip - out) / 2 + tube["bulb_mm"] + 2, k0, k1)
         if bx is not None:
             shaft = _capsule_sdf(qz[bx], qy[bx], qx[bx], tip, out, tube["r_out_mm"])
-            bulb = np.sqrt((qz[bx] - tip[0]) ** 2 + (qy[bx] - tip[1]) ** 2 + (qx[bx] - tip[2]) ** 2) - tube["bulb_mm"]
+            bulb = (
+                np.sqrt((qz[bx] - tip[0]) ** 2 + (qy[bx] - tip[1]) ** 2 + (qx[bx] - tip[2]) ** 2)
+                - tube["bulb_mm"]
+            )
             solid = np.minimum(shaft, bulb)
             d_in = _unit(out - tip)
-            air = _capsule_sdf(qz[bx], qy[bx], qx[bx], tip + d_in * (tube["bulb_mm"] + 2), out, tube["r_in_mm"])
+            air = _capsule_sdf(
+                qz[bx], qy[bx], qx[bx], tip + d_in * (tube["bulb_mm"] + 2), out, tube["r_in_mm"]
+            )
             lumen[bx] = np.maximum(lumen[bx], -solid)
             tube_solid, tube_air = (bx, solid), (bx, air)
 
@@ -1197,8 +1345,9 @@ def _raw(spec, k0, k1):
 
 
 def _noise_slice(spec, k, shape2d):
-    rng = np.random.default_rng(np.random.SeedSequence(spec["noise_key"][0],
-                                                       spawn_key=tuple(spec["noise_key"][1:]) + (int(k),)))
+    rng = np.random.default_rng(
+        np.random.SeedSequence(spec["noise_key"][0], spawn_key=tuple(spec["noise_key"][1:]) + (int(k),))
+    )
     n = rng.standard_normal(shape2d, dtype=np.float32)
     sig = spec["acquisition"]["noise_corr_vox"]
     # correlated in-plane like reconstructed CT noise, rescaled back to unit variance
@@ -1214,7 +1363,7 @@ def _finish(spec, raw, k0, z0, z1, *, noise):
     sp = np.asarray(spec["spacing"])
     sigma = spec["acquisition"]["psf_mm"] / sp
     blurred = ndimage.gaussian_filter(raw, sigma, mode="nearest", truncate=4.0)
-    out = blurred[z0 - k0:z1 - k0]
+    out = blurred[z0 - k0 : z1 - k0]
     if noise:
         nh = spec["acquisition"]["noise_hu"]
         tissue_frac = np.clip((out + 1000.0) / 1000.0, 0.0, 1.0)  # sigma: air at -1000, tissue from 0 HU
@@ -1257,7 +1406,7 @@ def render_block(spec, z0, z1, *, noise=True):
     z0, z1 = _check_range(spec, z0, z1)
     h = halo_slices(spec)
     raw, lab = _raw(spec, z0 - h, z1 + h)
-    return _finish(spec, raw, z0 - h, z0, z1, noise=noise), lab[h:h + z1 - z0].copy()
+    return _finish(spec, raw, z0 - h, z0, z1, noise=noise), lab[h : h + z1 - z0].copy()
 
 
 def render_slabs(spec, *, slab=32, noise=True):
@@ -1289,7 +1438,7 @@ def render_slabs(spec, *, slab=32, noise=True):
             more, mlab = _raw(spec, have, need)
             buf = np.concatenate([buf, more])
             blab = np.concatenate([blab, mlab])
-        yield z0, _finish(spec, buf, k_buf, z0, z1, noise=noise), blab[z0 - k_buf:z1 - k_buf].copy()
+        yield z0, _finish(spec, buf, k_buf, z0, z1, noise=noise), blab[z0 - k_buf : z1 - k_buf].copy()
         drop = (z1 - h) - k_buf  # keep the halo for the next slab
         buf, blab = buf[drop:], blab[drop:]
         k_buf += drop
@@ -1303,6 +1452,7 @@ def render(spec, *, noise=True):
 
 # ---------------------------------------------------------------------------------------------
 # ground truth
+
 
 def _r3(v):
     return [round(float(x), 3) for x in np.asarray(v, dtype=np.float64).ravel()]
@@ -1342,51 +1492,119 @@ def ground_truth(spec):
     for p in pat["polyps"]:
         pose = spec["polyp_pose"][p["polyp_id"]]
         pts = to_dataset_frame(spec, [pose["centre"], pose["apex"], p["base"]])
-        polyps.append({
-            "polyp_id": p["polyp_id"], "patient_id": spec["patient_id"], "position": spec["position"],
-            "centre_mm": _r3(pts[0]), "apex_mm": _r3(pts[1]), "base_mm": _r3(pts[2]),
-            "normal": _r3(R @ np.asarray(pose["axis"])), "wall_normal": _r3(R @ np.asarray(p["normal"])),
-            "diameter_mm": round(float(p["diameter_mm"]), 2), "height_mm": round(p["height_mm"], 2),
-            "size_class": p["size_class"], "shape": p["shape"], "on_fold": bool(p["on_fold"]),
-            "submerged": bool(_submerged(spec, p)),
-        })
+        polyps.append(
+            {
+                "polyp_id": p["polyp_id"],
+                "patient_id": spec["patient_id"],
+                "position": spec["position"],
+                "centre_mm": _r3(pts[0]),
+                "apex_mm": _r3(pts[1]),
+                "base_mm": _r3(pts[2]),
+                "normal": _r3(R @ np.asarray(pose["axis"])),
+                "wall_normal": _r3(R @ np.asarray(p["normal"])),
+                "diameter_mm": round(float(p["diameter_mm"]), 2),
+                "height_mm": round(p["height_mm"], 2),
+                "size_class": p["size_class"],
+                "shape": p["shape"],
+                "on_fold": bool(p["on_fold"]),
+                "submerged": bool(_submerged(spec, p)),
+            }
+        )
     folds = []
     for f in pat["folds"]:
         i = int(round(f["s_mm"] / _DS))
         phi = f["phi0"] + f["arc"] / 2
         u = math.cos(phi) * cl["n1"][i] + math.sin(phi) * cl["n2"][i]
         crest = cl["c"][i] + u * (cl["r"][i] - f["height_mm"])
-        folds.append({"fold_id": f["fold_id"], "centre_mm": _r3(to_dataset_frame(spec, crest)[0]),
-                      "height_mm": round(f["height_mm"], 2), "thickness_mm": round(f["thickness_mm"], 2),
-                      "arc_deg": round(float(np.rad2deg(f["arc"])), 1)})
-    stool = [{"stool_id": st["stool_id"], "centre_mm": _r3(to_dataset_frame(spec, st["centre"])[0]),
-              "diameter_mm": round(st["diameter_mm"], 2), "tagged": st["tagged"]} for st in spec["stool"]]
-    fluid = [{"level_y_mm": round(pl["level_y_mm"], 3), "s_range_mm": _r3(pl["s_range_mm"]),
-              "tagged": spec["tagged"], "hu": round(spec["fluid_hu"], 1)} for pl in spec["pools"]]
-    div = [{"centre_mm": _r3(to_dataset_frame(spec, d["centre"])[0]), "diameter_mm": round(2 * d["radius_mm"], 2)}
-           for d in pat["diverticula"]]
-    other = [{"kind": o["kind"], "centre_mm": _r3(to_dataset_frame(spec, o["centre"])[0]),
-              "radii_mm": _r3(o["radii_mm"])} for o in pat["other_air"]]
+        folds.append(
+            {
+                "fold_id": f["fold_id"],
+                "centre_mm": _r3(to_dataset_frame(spec, crest)[0]),
+                "height_mm": round(f["height_mm"], 2),
+                "thickness_mm": round(f["thickness_mm"], 2),
+                "arc_deg": round(float(np.rad2deg(f["arc"])), 1),
+            }
+        )
+    stool = [
+        {
+            "stool_id": st["stool_id"],
+            "centre_mm": _r3(to_dataset_frame(spec, st["centre"])[0]),
+            "diameter_mm": round(st["diameter_mm"], 2),
+            "tagged": st["tagged"],
+        }
+        for st in spec["stool"]
+    ]
+    fluid = [
+        {
+            "level_y_mm": round(pl["level_y_mm"], 3),
+            "s_range_mm": _r3(pl["s_range_mm"]),
+            "tagged": spec["tagged"],
+            "hu": round(spec["fluid_hu"], 1),
+        }
+        for pl in spec["pools"]
+    ]
+    div = [
+        {
+            "centre_mm": _r3(to_dataset_frame(spec, d["centre"])[0]),
+            "diameter_mm": round(2 * d["radius_mm"], 2),
+        }
+        for d in pat["diverticula"]
+    ]
+    other = [
+        {
+            "kind": o["kind"],
+            "centre_mm": _r3(to_dataset_frame(spec, o["centre"])[0]),
+            "radii_mm": _r3(o["radii_mm"]),
+        }
+        for o in pat["other_air"]
+    ]
     tube = None
     if pat["rectal_tube"] is not None:
-        tube = {"tip_mm": _r3(to_dataset_frame(spec, pat["rectal_tube"]["tip"])[0]),
-                "bulb_diameter_mm": 2 * pat["rectal_tube"]["bulb_mm"]}
+        tube = {
+            "tip_mm": _r3(to_dataset_frame(spec, pat["rectal_tube"]["tip"])[0]),
+            "bulb_diameter_mm": 2 * pat["rectal_tube"]["bulb_mm"],
+        }
     acq = spec["acquisition"]
-    deform_amp = float(sum(sum(a for a, _, _ in comp) for comp in spec["transform"]["deform"]) / 3.0) \
-        if spec["transform"]["deform"] else 0.0
+    deform_amp = (
+        float(sum(sum(a for a, _, _ in comp) for comp in spec["transform"]["deform"]) / 3.0)
+        if spec["transform"]["deform"]
+        else 0.0
+    )
     return {
-        "patient_id": spec["patient_id"], "dataset_id": spec["dataset_id"], "position": spec["position"],
-        "polyps": polyps, "folds": folds, "stool": stool, "fluid": fluid, "diverticula": div,
-        "distractors": [{"kind": bp["kind"], "centre_mm": _r3(to_dataset_frame(spec, bp["centre"])[0]),
-                         "diameter_mm": round(bp["diameter_mm"], 2), "label": bp["label"]}
-                        for bp in pat.get("bumps", [])],
-        "other_air": other, "rectal_tube": tube,
-        "acquisition": {"shape": list(spec["shape"]), "spacing": _r3(spec["spacing"]),
-                        "origin": _r3(spec["origin"]), "psf_mm": acq["psf_mm"],
-                        "noise_hu": dict(acq["noise_hu"]), "tagged": spec["tagged"],
-                        "scale": spec["scale"], "colon_length_mm": round(pat["length_mm"], 1)},
-        "transform": {"R": [_r3(row) for row in R], "pivot": _r3(spec["transform"]["pivot"]),
-                      "pivot_ds": _r3(spec["transform"]["pivot_ds"]),
-                      "deform_amplitude_mm": round(deform_amp, 2)},
+        "patient_id": spec["patient_id"],
+        "dataset_id": spec["dataset_id"],
+        "position": spec["position"],
+        "polyps": polyps,
+        "folds": folds,
+        "stool": stool,
+        "fluid": fluid,
+        "diverticula": div,
+        "distractors": [
+            {
+                "kind": bp["kind"],
+                "centre_mm": _r3(to_dataset_frame(spec, bp["centre"])[0]),
+                "diameter_mm": round(bp["diameter_mm"], 2),
+                "label": bp["label"],
+            }
+            for bp in pat.get("bumps", [])
+        ],
+        "other_air": other,
+        "rectal_tube": tube,
+        "acquisition": {
+            "shape": list(spec["shape"]),
+            "spacing": _r3(spec["spacing"]),
+            "origin": _r3(spec["origin"]),
+            "psf_mm": acq["psf_mm"],
+            "noise_hu": dict(acq["noise_hu"]),
+            "tagged": spec["tagged"],
+            "scale": spec["scale"],
+            "colon_length_mm": round(pat["length_mm"], 1),
+        },
+        "transform": {
+            "R": [_r3(row) for row in R],
+            "pivot": _r3(spec["transform"]["pivot"]),
+            "pivot_ds": _r3(spec["transform"]["pivot_ds"]),
+            "deform_amplitude_mm": round(deform_amp, 2),
+        },
         "generator": "ctc_cad.tasks.phantom",
     }

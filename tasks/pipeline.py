@@ -5,10 +5,20 @@ same thing on mesh chunks with halos and must agree with it to float rounding.
 
 Example
 -------
->>> from ctc_cad.tasks.pipeline import surface_curvature      # doctest: +SKIP
->>> out = surface_curvature(hu, spacing=(1.5, 0.7, 0.7), methods="kernel,two-stage")
->>> out["two-stage"]["H"]        # (V,) mean curvature, mm^-1, lumen convention
+An air-filled ball of radius 10 mm in soft tissue, seen from inside, has H = 1/R = 0.1 mm^-1:
+
+>>> import numpy as np
+>>> from scipy import ndimage
+>>> from ctc_cad.tasks.pipeline import surface_curvature
+>>> z, y, x = np.mgrid[:40, :64, :64]
+>>> r = np.sqrt(((z - 20) * 1.0) ** 2 + ((y - 32) * 0.7) ** 2 + ((x - 32) * 0.7) ** 2)
+>>> hu = ndimage.gaussian_filter(np.where(r < 10.0, -1000.0, 40.0), 1.0)
+>>> out = surface_curvature(hu, spacing=(1.0, 0.7, 0.7), methods="kernel,two-stage")
+>>> H = out["two-stage"]["H"]  # (V,) mean curvature, mm^-1, lumen convention
+>>> round(float(np.nanmedian(H)), 1), round(float(np.nanmedian(out["kernel"]["H"])), 1)
+(0.1, 0.1)
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -41,14 +51,25 @@ def prepare_surface(hu, *, spacing, origin=(0.0, 0.0, 0.0), level=None, block_sh
     clean = surface.cleanse_tagged(hu, spacing=spacing)
     lumen = surface.lumen_mask(clean, spacing=spacing)
     kwargs = {} if level is None else {"level": level}
-    verts, faces = surface.wall_mesh(clean, spacing=spacing, origin=origin, lumen=lumen,
-                                     block_shape=block_shape, **kwargs)
+    verts, faces = surface.wall_mesh(
+        clean, spacing=spacing, origin=origin, lumen=lumen, block_shape=block_shape, **kwargs
+    )
     normals = surface.surface_normals(clean, verts, faces, spacing=spacing, origin=origin)
     return {"verts": verts, "faces": faces, "normals": normals, "clean": clean}
 
 
-def estimate(verts, normals, faces, estimator, *, seeds=None, volume=None, spacing=None,
-             origin=(0.0, 0.0, 0.0), tau=None):
+def estimate(
+    verts,
+    normals,
+    faces,
+    estimator,
+    *,
+    seeds=None,
+    volume=None,
+    spacing=None,
+    origin=(0.0, 0.0, 0.0),
+    tau=None,
+):
     """Curvature at ``seeds`` (default: every vertex) by one estimator.
 
     Parameters
@@ -78,18 +99,28 @@ def estimate(verts, normals, faces, estimator, *, seeds=None, volume=None, spaci
             raise ValueError("the kernel method needs the volume and its spacing")
         out = kernel_curvature(volume, verts[seeds], spacing=spacing, origin=origin)
     else:
-        from .neighbourhood import mesh_adjacency, pseudo_geodesic_neighbourhood
         from . import patch
+        from .neighbourhood import mesh_adjacency, pseudo_geodesic_neighbourhood
 
         indptr, indices = mesh_adjacency(faces, len(verts))
         if estimator.kind == "patch":
             nb = pseudo_geodesic_neighbourhood(verts, indptr, indices, estimator.r1, seeds=seeds)
-            out = patch.fit_patches(verts, normals, nb, model=estimator.model, seeds=seeds,
-                                    radius_mm=estimator.r1)
+            out = patch.fit_patches(
+                verts, normals, nb, model=estimator.model, seeds=seeds, radius_mm=estimator.r1
+            )
         else:
             kw = {} if tau is None else {"tau": tau}
-            out = patch.two_stage_curvature(verts, normals, indptr, indices, r1=estimator.r1,
-                                            r2=estimator.r2, second=estimator.model, seeds=seeds, **kw)
+            out = patch.two_stage_curvature(
+                verts,
+                normals,
+                indptr,
+                indices,
+                r1=estimator.r1,
+                r2=estimator.r2,
+                second=estimator.model,
+                seeds=seeds,
+                **kw,
+            )
     return {k: np.asarray(v) for k, v in out.items()}
 
 
@@ -105,6 +136,13 @@ def surface_curvature(hu, *, spacing, origin=(0.0, 0.0, 0.0), methods="kernel,tw
     surf = prepare_surface(hu, spacing=spacing, origin=origin)
     out = {k: surf[k] for k in ("verts", "faces", "normals")}
     for est in estimators:
-        out[est.name] = estimate(surf["verts"], surf["normals"], surf["faces"], est,
-                                 volume=surf["clean"], spacing=spacing, origin=origin)
+        out[est.name] = estimate(
+            surf["verts"],
+            surf["normals"],
+            surf["faces"],
+            est,
+            volume=surf["clean"],
+            spacing=spacing,
+            origin=origin,
+        )
     return out

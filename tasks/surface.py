@@ -70,11 +70,13 @@ _MAX_BLOCK = 2048  # float32 ulp at 2048 is 2.4e-4 < 1/2049: see above
 _DBL_EPS = float(np.spacing(1.0))  # the weight floor skimage's Lewiner code uses
 
 # Cube corner offsets (z, y, x) for the centre-vertex weights, in skimage's corner order.
-_CORNERS = np.array([[0, 0, 0], [0, 0, 1], [0, 1, 1], [0, 1, 0],
-                     [1, 0, 0], [1, 0, 1], [1, 1, 1], [1, 1, 0]], dtype=np.int64)
+_CORNERS = np.array(
+    [[0, 0, 0], [0, 0, 1], [0, 1, 1], [0, 1, 0], [1, 0, 0], [1, 0, 1], [1, 1, 1], [1, 1, 0]], dtype=np.int64
+)
 
 
 # ---- input checks ----------------------------------------------------------------------------
+
 
 def _check_volume(hu, name="hu"):
     arr = np.asarray(hu)
@@ -91,7 +93,7 @@ def _check_triple(value, name, positive=False):
     try:
         t = np.asarray(value, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be 3 numbers (z, y, x), got {value!r}")
+        raise ValueError(f"{name} must be 3 numbers (z, y, x), got {value!r}") from None
     if t.shape != (3,) or not np.all(np.isfinite(t)):
         raise ValueError(f"{name} must be 3 finite numbers (z, y, x), got {value!r}")
     if positive and np.any(t <= 0):
@@ -117,11 +119,12 @@ def _check_mesh(verts, faces):
 def _ellipsoid(radii):
     """Boolean ellipsoidal footprint with semi-axes ``radii`` voxels (z, y, x)."""
     rz, ry, rx = (int(r) for r in radii)
-    z, y, x = np.ogrid[-rz:rz + 1, -ry:ry + 1, -rx:rx + 1]
+    z, y, x = np.ogrid[-rz : rz + 1, -ry : ry + 1, -rx : rx + 1]
     return (z / max(rz, 0.5)) ** 2 + (y / max(ry, 0.5)) ** 2 + (x / max(rx, 0.5)) ** 2 <= 1.0
 
 
 # ---- tagged-fluid cleansing ------------------------------------------------------------------
+
 
 def cleanse_halo(spacing=None, *, rim_mm=1.5):
     """Voxel radius (hz, hy, hx) of the neighbourhood :func:`cleanse_tagged` reads.
@@ -142,8 +145,9 @@ def _rim_voxels(spacing, rim_mm):
     return np.clip(np.rint(rim_mm / sp), 1, 2).astype(int)
 
 
-def cleanse_tagged(hu, *, spacing=None, tagged_hu=200.0, air_hu=-700.0, tissue_hu=40.0,
-                   air_value=-1000.0, rim_mm=1.5):
+def cleanse_tagged(
+    hu, *, spacing=None, tagged_hu=200.0, air_hu=-700.0, tissue_hu=40.0, air_value=-1000.0, rim_mm=1.5
+):
     """Map tagged fluid/stool and its partial-volume rim to air (simple electronic cleansing).
 
     Rules, all local (the output at a voxel depends on the input within
@@ -199,7 +203,8 @@ def cleanse_tagged(hu, *, spacing=None, tagged_hu=200.0, air_hu=-700.0, tissue_h
     # outside the volume counts as tagged for the erosion only, so a pool cut by the border
     # is not eroded from that side
     tagged = ndimage.binary_dilation(
-        ndimage.binary_erosion(tagged, structure=cross, border_value=1), structure=cross)
+        ndimage.binary_erosion(tagged, structure=cross, border_value=1), structure=cross
+    )
     if not tagged.any():
         return out
     foot = _ellipsoid(r)
@@ -208,8 +213,9 @@ def cleanse_tagged(hu, *, spacing=None, tagged_hu=200.0, air_hu=-700.0, tissue_h
     # local tagged level: the brightest tagged voxel within the rim. It reads low in thin or
     # small pools (the edge blur reaches their middle) and high with noise; either way the
     # wall under the fluid moves by about 0.75 mm x the relative error of (T - tissue)
-    t_level = ndimage.maximum_filter(np.where(tagged, out, -np.inf).astype(np.float32),
-                                     footprint=foot, mode="nearest")
+    t_level = ndimage.maximum_filter(
+        np.where(tagged, out, -np.inf).astype(np.float32), footprint=foot, mode="nearest"
+    )
     t_level = np.maximum(t_level, tagged_hu)
     unmix = zone & ~near_air & (out > tissue_hu)
     v = out[unmix].astype(np.float64)
@@ -222,8 +228,10 @@ def cleanse_tagged(hu, *, spacing=None, tagged_hu=200.0, air_hu=-700.0, tissue_h
 
 # ---- lumen -----------------------------------------------------------------------------------
 
-def lumen_mask(hu, *, spacing, air_hu=-700.0, body_hu=-300.0, min_volume_mm3=100.0,
-               min_fraction=0.1, lung_hu=-920.0):
+
+def lumen_mask(
+    hu, *, spacing, air_hu=-700.0, body_hu=-300.0, min_volume_mm3=100.0, min_fraction=0.1, lung_hu=-920.0
+):
     """Insufflated colonic air: air inside the body that is neither lung nor a noise pocket.
 
     Rules (pass the *cleansed* CT, see :func:`cleanse_tagged`):
@@ -274,8 +282,7 @@ def lumen_mask(hu, *, spacing, air_hu=-700.0, body_hu=-300.0, min_volume_mm3=100
     in_slice[1] = ndimage.generate_binary_structure(2, 1)
     outside_lab, n_out = ndimage.label(hu <= body_hu, structure=in_slice)
     border = np.zeros(n_out + 1, dtype=bool)
-    for face in (outside_lab[:, 0, :], outside_lab[:, -1, :], outside_lab[:, :, 0],
-                 outside_lab[:, :, -1]):
+    for face in (outside_lab[:, 0, :], outside_lab[:, -1, :], outside_lab[:, :, 0], outside_lab[:, :, -1]):
         border[np.unique(face)] = True
     border[0] = False
     air = (hu < air_hu) & ~border[outside_lab]
@@ -299,6 +306,7 @@ def lumen_mask(hu, *, spacing, air_hu=-700.0, body_hu=-300.0, min_volume_mm3=100
 
 
 # ---- marching cubes --------------------------------------------------------------------------
+
 
 @functools.lru_cache(maxsize=1)
 def _mask_shift():
@@ -343,7 +351,7 @@ def _cube_keep(keep_mask):
     for dz in (0, 1):
         for dy in (0, 1):
             for dx in (0, 1):
-                c |= k[dz:k.shape[0] - 1 + dz, dy:k.shape[1] - 1 + dy, dx:k.shape[2] - 1 + dx]
+                c |= k[dz : k.shape[0] - 1 + dz, dy : k.shape[1] - 1 + dy, dx : k.shape[2] - 1 + dx]
     return c
 
 
@@ -383,8 +391,9 @@ def marching_cubes_block(hu_block, *, level=DEFAULT_LEVEL, offset_idx=(0, 0, 0),
         raise ValueError(f"offset_idx must be 3 integers, got {offset_idx!r}")
     off = off.astype(np.int64)
     if max(block.shape) > _MAX_BLOCK + 1:
-        raise ValueError(f"hu_block sides must be at most {_MAX_BLOCK + 1} voxels, "
-                         f"got {block.shape}; mesh in blocks")
+        raise ValueError(
+            f"hu_block sides must be at most {_MAX_BLOCK + 1} voxels, got {block.shape}; mesh in blocks"
+        )
     if not np.isfinite(level):
         raise ValueError(f"level must be a finite number, got {level!r}")
     empty = (np.zeros((0, 3), np.float64), np.zeros((0, 3), np.int64))
@@ -395,19 +404,22 @@ def marching_cubes_block(hu_block, *, level=DEFAULT_LEVEL, offset_idx=(0, 0, 0),
     if keep_mask is not None:
         keep_mask = np.asarray(keep_mask)
         if keep_mask.shape != block.shape or keep_mask.dtype != bool:
-            raise ValueError(f"keep_mask must be a bool array of shape {block.shape}, "
-                             f"got {keep_mask.dtype} {keep_mask.shape}")
+            raise ValueError(
+                f"keep_mask must be a bool array of shape {block.shape}, "
+                f"got {keep_mask.dtype} {keep_mask.shape}"
+            )
         cubes = _cube_keep(keep_mask)
         if not cubes.any():
             return empty
         s = _mask_shift()
         mask = np.zeros(block.shape, dtype=bool)
-        mask[s:s + cubes.shape[0], s:s + cubes.shape[1], s:s + cubes.shape[2]] = cubes
+        mask[s : s + cubes.shape[0], s : s + cubes.shape[1], s : s + cubes.shape[2]] = cubes
     if d.min() > 0 or d.max() < 0:
         return empty
     try:
-        loc32, faces, _, _ = marching_cubes(d, 0.0, gradient_direction="ascent",
-                                            allow_degenerate=True, method="lewiner", mask=mask)
+        loc32, faces, _, _ = marching_cubes(
+            d, 0.0, gradient_direction="ascent", allow_degenerate=True, method="lewiner", mask=mask
+        )
     except RuntimeError:  # no surface in the (masked) block
         return empty
     loc = np.asarray(loc32, dtype=np.float64)
@@ -484,7 +496,7 @@ def merge_mesh_blocks(blocks):
         try:
             v, f = item
         except (TypeError, ValueError):
-            raise ValueError("blocks must be (verts, faces) pairs")
+            raise ValueError("blocks must be (verts, faces) pairs") from None
         v, f = _check_mesh(v, f)
         vs.append(v)
         fs.append(f + n)
@@ -505,8 +517,7 @@ def merge_mesh_blocks(blocks):
 
 
 def _canonical_faces(faces):
-    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2])
-                  & (faces[:, 0] != faces[:, 2])]
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
     if len(faces) == 0:
         return faces.reshape(0, 3).astype(np.int64)
     k = np.argmin(faces, axis=1)
@@ -547,8 +558,16 @@ def _block_starts(n_cubes, size):
     return list(range(0, max(n_cubes, 1), size))
 
 
-def wall_mesh(hu, *, spacing, origin=(0.0, 0.0, 0.0), level=DEFAULT_LEVEL, lumen=None,
-              block_shape=None, min_component_vertices=100):
+def wall_mesh(
+    hu,
+    *,
+    spacing,
+    origin=(0.0, 0.0, 0.0),
+    level=DEFAULT_LEVEL,
+    lumen=None,
+    block_shape=None,
+    min_component_vertices=100,
+):
     """Colon-wall triangle mesh from the grayscale (cleansed) CT, vertices in mm.
 
     Marching cubes at ``level`` on the CT itself (sub-voxel edge positions, no binary-mask
@@ -585,37 +604,37 @@ def wall_mesh(hu, *, spacing, origin=(0.0, 0.0, 0.0), level=DEFAULT_LEVEL, lumen
         lumen = lumen_mask(hu, spacing=sp)
     lumen = np.asarray(lumen)
     if lumen.shape != hu.shape or lumen.dtype != bool:
-        raise ValueError(f"lumen must be a bool array of shape {hu.shape}, "
-                         f"got {lumen.dtype} {lumen.shape}")
+        raise ValueError(f"lumen must be a bool array of shape {hu.shape}, got {lumen.dtype} {lumen.shape}")
     if block_shape is None:
         bs = np.full(3, _MAX_BLOCK)
     else:
         bs = np.asarray(block_shape)
-        if bs.shape != (3,) or bs.dtype.kind not in "iu" or np.any(bs < 1) \
-                or np.any(bs > _MAX_BLOCK):
-            raise ValueError(f"block_shape must be 3 integers in 1..{_MAX_BLOCK}, "
-                             f"got {block_shape!r}")
+        if bs.shape != (3,) or bs.dtype.kind not in "iu" or np.any(bs < 1) or np.any(bs > _MAX_BLOCK):
+            raise ValueError(f"block_shape must be 3 integers in 1..{_MAX_BLOCK}, got {block_shape!r}")
     keep = ndimage.binary_dilation(lumen, structure=np.ones((3, 3, 3), bool))
     n_cubes = [s - 1 for s in hu.shape]
     blocks = []
     for z0 in _block_starts(n_cubes[0], int(bs[0])):
         for y0 in _block_starts(n_cubes[1], int(bs[1])):
             for x0 in _block_starts(n_cubes[2], int(bs[2])):
-                sl = tuple(slice(a, min(a + int(b), n) + 1)
-                           for a, b, n in zip((z0, y0, x0), bs, n_cubes))
+                sl = tuple(
+                    slice(a, min(a + int(b), n) + 1)
+                    for a, b, n in zip((z0, y0, x0), bs, n_cubes, strict=True)
+                )
                 sub = keep[sl]
                 if not sub.any():
                     continue
-                blocks.append(marching_cubes_block(hu[sl], level=level,
-                                                   offset_idx=(z0, y0, x0), keep_mask=sub))
+                blocks.append(
+                    marching_cubes_block(hu[sl], level=level, offset_idx=(z0, y0, x0), keep_mask=sub)
+                )
     verts_idx, faces = merge_mesh_blocks(blocks)
     if min_component_vertices > 0:
-        verts_idx, faces = remove_small_components(verts_idx, faces,
-                                                   min_vertices=min_component_vertices)
+        verts_idx, faces = remove_small_components(verts_idx, faces, min_vertices=min_component_vertices)
     return org + verts_idx * sp, faces
 
 
 # ---- normals ---------------------------------------------------------------------------------
+
 
 def mesh_vertex_normals(verts, faces):
     """Area-weighted average of the incident face normals, unit length.
@@ -684,8 +703,9 @@ def vertex_normals(verts, faces, *, gradient=None, eps=NORMAL_EPS):
     return out
 
 
-def surface_normals(hu, verts_mm, faces, *, spacing, origin=(0.0, 0.0, 0.0), eps=NORMAL_EPS,
-                    reading="E", gradient_fn=None):
+def surface_normals(
+    hu, verts_mm, faces, *, spacing, origin=(0.0, 0.0, 0.0), eps=NORMAL_EPS, reading="E", gradient_fn=None
+):
     """Vertex normals into the lumen from the Deriche gradient of the CT at the vertices.
 
     Parameters

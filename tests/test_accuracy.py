@@ -3,6 +3,7 @@
 Only claims the full run confirms are asserted, on its smallest cases: CT-like phantoms at
 0.7 x 0.7 x 1.5 mm with 20 HU noise, through the project's prepare_surface / estimate.
 """
+
 import importlib.util
 import sys
 from pathlib import Path
@@ -31,16 +32,23 @@ def _run(ph, methods):
     surf, seeds, truth = pa.surface_and_targets(ph)
     out = {}
     for m in methods:
-        est = estimate(surf["verts"], surf["normals"], surf["faces"], m, seeds=seeds,
-                       volume=surf["clean"], spacing=ph.spacing, origin=ph.origin)
+        est = estimate(
+            surf["verts"],
+            surf["normals"],
+            surf["faces"],
+            m,
+            seeds=seeds,
+            volume=surf["clean"],
+            spacing=ph.spacing,
+            origin=ph.origin,
+        )
         out[m] = (est, pa.score(est, truth, iso_H=ph.iso_H))
     return surf, seeds, truth, out
 
 
 @pytest.fixture(scope="module")
 def sphere5():
-    return _run(pa.make_phantom("sphere5", "aniso", pa.NOISE_HU),
-                ("kernel", "spline", "two-stage"))
+    return _run(pa.make_phantom("sphere5", "aniso", pa.NOISE_HU), ("kernel", "spline", "two-stage"))
 
 
 @pytest.fixture(scope="module")
@@ -49,6 +57,7 @@ def fold():
 
 
 # ---- the truth machinery ------------------------------------------------------------------------
+
 
 def test_blurred_ball_matches_numerical_blur():
     # closed form vs a finely sampled ball indicator through gaussian_filter
@@ -99,6 +108,7 @@ def test_torus_truth():
 
 # ---- accuracy claims ----------------------------------------------------------------------------
 
+
 def test_sphere5_sign_and_kernel_accuracy(sphere5):
     _, seeds, truth, out = sphere5
     assert len(seeds) > 400
@@ -141,6 +151,7 @@ def test_fold_crest_is_never_polyp_like(fold):
 
 
 # ---- peers ------------------------------------------------------------------------------------
+
 
 def test_peers_oriented_to_the_lumen_convention(sphere5):
     pytest.importorskip("igl")

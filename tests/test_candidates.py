@@ -1,4 +1,5 @@
 """Candidates: sphericity index and the paper's §3.1 filter on hand-built meshes."""
+
 import numpy as np
 import pytest
 
@@ -154,9 +155,9 @@ def test_undefined_si_rules():
     exc = find_candidates(verts, faces, H, k1, k2, si_max=10, nan_si="exclude")
     assert exc["mean_SI"][0] == 0.0
     assert find_candidates(verts, faces, H, k1, k2, si_max=0.4)["n_vertices"].size == 0
-    assert find_candidates(verts, faces, H, k1, k2, si_max=0.4, nan_si="exclude")[
-        "n_vertices"
-    ].tolist() == [4]
+    assert find_candidates(verts, faces, H, k1, k2, si_max=0.4, nan_si="exclude")["n_vertices"].tolist() == [
+        4
+    ]
     # all-undefined cluster under "exclude": mean SI NaN, dropped
     k1[:] = 0.1
     assert find_candidates(verts, faces, H, k1, k2, nan_si="exclude")["n_vertices"].size == 0
@@ -215,7 +216,7 @@ def test_clusters_match_union_find_reference_on_random_field():
         np.testing.assert_allclose(t["mean_SI"][r], si[members].mean(), rtol=1e-12)
         np.testing.assert_allclose([t["z"][r], t["y"][r], t["x"][r]], verts[members].mean(0))
     # deterministic (z, y, x) order
-    keys = list(zip(t["z"], t["y"], t["x"]))
+    keys = list(zip(t["z"], t["y"], t["x"], strict=True))
     assert keys == sorted(keys)
 
 
@@ -254,8 +255,7 @@ def test_hemisphere_on_plane_one_cluster_matched_to_its_polyp():
     from ctc_cad.tasks.evaluation import match_candidates
 
     sp = (1.0, 0.7, 0.7)
-    z, y, x = np.meshgrid(np.arange(20) * sp[0], np.arange(30) * sp[1], np.arange(30) * sp[2],
-                          indexing="ij")
+    z, y, x = np.meshgrid(np.arange(20) * sp[0], np.arange(30) * sp[1], np.arange(30) * sp[2], indexing="ij")
     c, R = np.array([6.0, 10.0, 10.0]), 4.0
     f = np.minimum(z - c[0], np.sqrt((z - c[0]) ** 2 + (y - c[1]) ** 2 + (x - c[2]) ** 2) - R)
     verts, faces, _, _ = marching_cubes(f, 0.0, spacing=sp)

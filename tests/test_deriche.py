@@ -1,4 +1,4 @@
-"""Deriche filters: moments, IIR reference, signs, exact derivatives, point path (METHODS.md §e1-e4)."""
+"""Deriche filters: moments, IIR reference, signs, exact derivatives, point path (docs/methods.md §e1-e4)."""
 
 import numpy as np
 import pytest
@@ -62,13 +62,13 @@ def test_fir_moments(alpha, taps):
 
 
 def test_fir_table_values_match_methods():
-    # METHODS.md §a4 table (centre tap first)
-    np.testing.assert_allclose(fir_kernel(0.7, 9, 0)[4:], [.1963, .1657, .1162, .0745, .0454],
-                               atol=6e-5)
-    np.testing.assert_allclose(fir_kernel(0.7, 9, 1)[5:], [.0698, .0693, .0516, .0342], atol=6e-5)
-    np.testing.assert_allclose(fir_kernel(0.1, 9, 2)[4:], [-.0783, -.0363, -.0015, .0269, .0500],
-                               atol=6e-5)
-    np.testing.assert_allclose(fir_kernel(0.7, 5, 2)[2:], [-.6178, .0785, .2304], atol=6e-5)
+    # docs/methods.md §a4 table (centre tap first)
+    np.testing.assert_allclose(fir_kernel(0.7, 9, 0)[4:], [0.1963, 0.1657, 0.1162, 0.0745, 0.0454], atol=6e-5)
+    np.testing.assert_allclose(fir_kernel(0.7, 9, 1)[5:], [0.0698, 0.0693, 0.0516, 0.0342], atol=6e-5)
+    np.testing.assert_allclose(
+        fir_kernel(0.1, 9, 2)[4:], [-0.0783, -0.0363, -0.0015, 0.0269, 0.0500], atol=6e-5
+    )
+    np.testing.assert_allclose(fir_kernel(0.7, 5, 2)[2:], [-0.6178, 0.0785, 0.2304], atol=6e-5)
     np.testing.assert_allclose(fir_kernel(0.3, 3, 1), [-0.5, 0, 0.5], atol=1e-15)
     np.testing.assert_allclose(fir_kernel(0.3, 3, 2), [1, -2, 1], atol=1e-14)
 
@@ -182,8 +182,9 @@ def test_exact_on_quadratic_anisotropic(reading, taps_z):
     scale = np.abs(g).max()
     for i in range(3):
         np.testing.assert_allclose(d["g"][i][inner], g[inner][..., i], rtol=0, atol=1e-11 * scale)
-    for name, (i, j) in zip(("zz", "yy", "xx", "zy", "zx", "yx"),
-                            ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))):
+    for name, (i, j) in zip(
+        ("zz", "yy", "xx", "zy", "zx", "yx"), ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)), strict=True
+    ):
         np.testing.assert_allclose(d[name][inner], hess[i, j], rtol=0, atol=1e-10)
     # the point path is exact at sub-voxel positions too
     rng = np.random.default_rng(4)
@@ -234,16 +235,28 @@ def noisy():
     return vol
 
 
-@pytest.mark.parametrize("reading, sp, taps_z", [("E", (1.2, 0.8, 0.75), 5),
-                                                 ("A", (1.2, 0.8, 0.75), 5),
-                                                 ("B", (1.2, 0.8, 0.75), 5),
-                                                 ("E", (1.0, 1.0, 1.0), None)])  # 9x9x9
+@pytest.mark.parametrize(
+    "reading, sp, taps_z",
+    [
+        ("E", (1.2, 0.8, 0.75), 5),
+        ("A", (1.2, 0.8, 0.75), 5),
+        ("B", (1.2, 0.8, 0.75), 5),
+        ("E", (1.0, 1.0, 1.0), None),
+    ],
+)  # 9x9x9
 def test_points_equal_volume_at_voxel_centres(noisy, reading, sp, taps_z):
     d = volume_derivatives(noisy, spacing=sp, reading=reading, taps_z=taps_z)
     idx = np.argwhere(np.ones(noisy.shape, bool))  # every voxel, borders included
     for interp in ("trilinear", "nearest"):
-        g, h = derivatives_at(noisy, idx.astype(float), spacing=sp, reading=reading,
-                              taps_z=taps_z, interpolation=interp, batch=97)
+        g, h = derivatives_at(
+            noisy,
+            idx.astype(float),
+            spacing=sp,
+            reading=reading,
+            taps_z=taps_z,
+            interpolation=interp,
+            batch=97,
+        )
         np.testing.assert_allclose(g, d["g"].reshape(3, -1).T, rtol=0, atol=1e-9)
         np.testing.assert_allclose(h[:, 0, 0], d["zz"].ravel(), rtol=0, atol=1e-9)
         np.testing.assert_allclose(h[:, 1, 2], d["yx"].ravel(), rtol=0, atol=1e-9)
@@ -261,12 +274,15 @@ def test_points_equal_trilinear_of_volume(noisy, dtype):
     g, h = derivatives_at(vol, pts, spacing=sp)
     ref = np.clip(pts, 0, np.array(vol.shape) - 1).T
     for i in range(3):
-        np.testing.assert_allclose(g[:, i], ndimage.map_coordinates(d["g"][i], ref, order=1,
-                                                                    mode="nearest"), atol=1e-9)
-    for name, (i, j) in zip(("zz", "yy", "xx", "zy", "zx", "yx"),
-                            ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))):
-        np.testing.assert_allclose(h[:, i, j], ndimage.map_coordinates(d[name], ref, order=1,
-                                                                       mode="nearest"), atol=1e-9)
+        np.testing.assert_allclose(
+            g[:, i], ndimage.map_coordinates(d["g"][i], ref, order=1, mode="nearest"), atol=1e-9
+        )
+    for name, (i, j) in zip(
+        ("zz", "yy", "xx", "zy", "zx", "yx"), ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)), strict=True
+    ):
+        np.testing.assert_allclose(
+            h[:, i, j], ndimage.map_coordinates(d[name], ref, order=1, mode="nearest"), atol=1e-9
+        )
     np.testing.assert_array_equal(gradient_at(vol, pts, spacing=sp), g)
     # nearest interpolation = derivative of the rounded voxel
     gn, _ = derivatives_at(vol, pts, spacing=sp, interpolation="nearest")
@@ -278,17 +294,18 @@ def test_chunk_with_halo_equals_whole_volume(noisy):
     sp = SPACING
     hz, hy, hx = filter_halo(sp)
     z0, z1, y0, y1 = 3, 7, 5, 9
-    chunk = noisy[z0 - hz:z1 + hz, y0 - hy:y1 + hy, :]
+    chunk = noisy[z0 - hz : z1 + hz, y0 - hy : y1 + hy, :]
     rng = np.random.default_rng(7)
-    pts = np.column_stack([rng.uniform(z0, z1, 500), rng.uniform(y0, y1, 500),
-                           rng.uniform(0, noisy.shape[2] - 1, 500)])
+    pts = np.column_stack(
+        [rng.uniform(z0, z1, 500), rng.uniform(y0, y1, 500), rng.uniform(0, noisy.shape[2] - 1, 500)]
+    )
     g_all, h_all = derivatives_at(noisy, pts, spacing=sp)
     local = pts - np.array([z0 - hz, y0 - hy, 0])
     g_c, h_c = derivatives_at(chunk, local, spacing=sp)
     np.testing.assert_allclose(g_c, g_all, atol=1e-10)
     np.testing.assert_allclose(h_c, h_all, atol=1e-10)
     # one voxel less of halo breaks it
-    short = noisy[z0 - hz + 1:z1 + hz - 1, y0 - hy:y1 + hy, :]
+    short = noisy[z0 - hz + 1 : z1 + hz - 1, y0 - hy : y1 + hy, :]
     g_s, _ = derivatives_at(short, np.clip(local - [1, 0, 0], 0, None), spacing=sp)
     assert np.abs(g_s - g_all).max() > 1e-3
 

@@ -1,4 +1,5 @@
 """Evaluation: matching, cohort sensitivity / FP counting and FP sources on hand examples."""
+
 import json
 import math
 
@@ -60,7 +61,16 @@ def test_match_bad_input():
 
 def test_size_classes_paper_bounds():
     assert [size_class(d) for d in (1, 5, 5.9, 6, 9, 9.9, 10, 19, 20, 45)] == [
-        "small", "small", "small", "medium", "medium", "medium", "large", "large", "mass", "mass",
+        "small",
+        "small",
+        "small",
+        "medium",
+        "medium",
+        "medium",
+        "large",
+        "large",
+        "mass",
+        "mass",
     ]
     with pytest.raises(ValueError, match="diameter"):
         size_class(0)
@@ -108,8 +118,12 @@ def test_cohort_sensitivity_either_position_and_per_patient_identity():
     np.testing.assert_array_equal(bs["medium"]["found"], [1, 1, 1, 1, 1, 1, 1, 0])
     np.testing.assert_array_equal(bs["large"]["found"], [0] * 8)  # P2's own 'p1'
     np.testing.assert_array_equal(bs["mass"]["found"], [1, 1, 1, 0, 0, 0, 0, 0])
-    assert m["best_n"] == {"P1/p1": {"supine": 10, "prone": 12}, "P1/p2": {"supine": 0, "prone": 15},
-                           "P2/p1": {"supine": 0, "prone": 0}, "P2/q1": {"supine": 11, "prone": 0}}
+    assert m["best_n"] == {
+        "P1/p1": {"supine": 10, "prone": 12},
+        "P1/p2": {"supine": 0, "prone": 15},
+        "P2/p1": {"supine": 0, "prone": 0},
+        "P2/q1": {"supine": 11, "prone": 0},
+    }
     assert m["missed"][0] == ["P2/p1"]
     assert m["missed"][-1] == ["P1/p1", "P1/p2", "P2/p1", "P2/q1"]
 
@@ -142,8 +156,10 @@ def test_cohort_counts_fp_sources_of_kept_false_positives():
 def test_given_size_class_wins_over_diameter():
     tables, gts = hand_cohort()
     for ds in ("C", "D"):
-        gts[ds] = dict(gts[ds], polyps=[dict(p, size_class="medium") if p["polyp_id"] == "q1" else p
-                                        for p in gts[ds]["polyps"]])
+        gts[ds] = dict(
+            gts[ds],
+            polyps=[dict(p, size_class="medium") if p["polyp_id"] == "q1" else p for p in gts[ds]["polyps"]],
+        )
     bs = cohort_metrics(tables, gts, n_range=[9])["by_size"]
     assert (bs["mass"]["total"], bs["medium"]["total"], bs["medium"]["found"][0]) == (0, 2, 2)
 
@@ -187,8 +203,14 @@ def test_cohort_bad_input():
 def test_operating_point_largest_n_reaching_target():
     m = cohort_metrics(*hand_cohort())
     op = operating_point(m, target_sensitivity=0.75)
-    assert op == {"n": 11, "sensitivity": 0.75, "found": 3, "total": 4,
-                  "fp_per_dataset": 0.75, "fp_per_patient": 1.5}
+    assert op == {
+        "n": 11,
+        "sensitivity": 0.75,
+        "found": 3,
+        "total": 4,
+        "fp_per_dataset": 0.75,
+        "fp_per_patient": 1.5,
+    }
     assert operating_point(m, target_sensitivity=0.5)["n"] == 12
     assert operating_point(m, target_sensitivity=1.0) is None
 
@@ -198,8 +220,14 @@ def test_paper_reduction_at_matched_sensitivity():
     def fake(n_at, fp):
         n = np.arange(9, 17)
         found = np.where(n <= n_at, 47, 46)
-        return {"n": n, "total": 53, "found": found, "sensitivity": found / 53,
-                "fp_per_dataset": np.where(n == n_at, fp, np.nan), "fp_per_patient": 2 * np.full(8, fp)}
+        return {
+            "n": n,
+            "total": 53,
+            "found": found,
+            "sensitivity": found / 53,
+            "fp_per_dataset": np.where(n == n_at, fp, np.nan),
+            "fp_per_patient": 2 * np.full(8, fp),
+        }
 
     c = fp_at_matched_sensitivity(fake(13, 33.5), fake(16, 18.6))
     assert c["target_sensitivity"] == pytest.approx(47 / 53)

@@ -11,7 +11,7 @@ from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
 
 from ctc_cad.storage.ingest import pseudonym
-from ctc_cad.storage.volume import open_volume, read_attrs, validate_ome
+from ctc_cad.storage.volume import open_volume, validate_ome
 from ctc_cad.workflows.ingest import ingest
 
 PATIENT_NAME = "Quixotefrobisher^Wilhelmina"
@@ -28,9 +28,22 @@ def _ds(value):
     return f"{value:.6g}"
 
 
-def write_slice(path, stored, *, ipp, iop=AXIAL, pixel_spacing=(0.7, 0.8), slope=1.0,
-                intercept=-1024.0, series_uid, modality="CT", position="HFS", instance=1,
-                frames=None, samples=1):
+def write_slice(
+    path,
+    stored,
+    *,
+    ipp,
+    iop=AXIAL,
+    pixel_spacing=(0.7, 0.8),
+    slope=1.0,
+    intercept=-1024.0,
+    series_uid,
+    modality="CT",
+    position="HFS",
+    instance=1,
+    frames=None,
+    samples=1,
+):
     """One CT Image Storage file; ``stored`` holds the raw (pre-rescale) pixel values."""
     meta = FileMetaDataset()
     meta.MediaStorageSOPClassUID = CTImageStorage
@@ -70,8 +83,20 @@ def write_slice(path, stored, *, ipp, iop=AXIAL, pixel_spacing=(0.7, 0.8), slope
     ds.save_as(path, enforce_file_format=True)
 
 
-def write_series(folder, hu, *, spacing=(1.25, 0.7, 0.8), origin_lps=(-20.0, 35.5, 100.0),
-                 iop=AXIAL, slope=1.0, intercept=-1024.0, skip=(), positions=None, seed=3, **kw):
+def write_series(
+    folder,
+    hu,
+    *,
+    spacing=(1.25, 0.7, 0.8),
+    origin_lps=(-20.0, 35.5, 100.0),
+    iop=AXIAL,
+    slope=1.0,
+    intercept=-1024.0,
+    skip=(),
+    positions=None,
+    seed=3,
+    **kw,
+):
     """Write ``hu`` (z, y, x) as a DICOM series, files in shuffled order.
 
     Slice k sits at origin_lps + k * dz * normal; pixel (i, j) of a slice at
@@ -93,8 +118,18 @@ def write_series(folder, hu, *, spacing=(1.25, 0.7, 0.8), origin_lps=(-20.0, 35.
         stored = np.round((hu[k].astype(np.float64) - intercept) / slope)
         # files named by shuffled order so the directory listing is not the slice order
         path = folder / f"IM{n:04d}.dcm"
-        write_slice(path, stored, ipp=ipp, iop=iop, pixel_spacing=(dy, dx), slope=slope,
-                    intercept=intercept, series_uid=series_uid, instance=k + 1, **kw)
+        write_slice(
+            path,
+            stored,
+            ipp=ipp,
+            iop=iop,
+            pixel_spacing=(dy, dx),
+            slope=slope,
+            intercept=intercept,
+            series_uid=series_uid,
+            instance=k + 1,
+            **kw,
+        )
         paths[k] = path
     return paths
 
@@ -149,9 +184,17 @@ def test_dicom_oblique_reversed_rescaled(tmp_path):
     folder.mkdir()
     uid = generate_uid()
     for k in range(7):
-        write_slice(folder / f"{(k * 5) % 7}.dcm", stored[k], ipp=p0 - 1.5 * k * normal, iop=iop,
-                    pixel_spacing=(0.9, 0.6), slope=0.5, intercept=-1000.0, series_uid=uid,
-                    position="FFP")
+        write_slice(
+            folder / f"{(k * 5) % 7}.dcm",
+            stored[k],
+            ipp=p0 - 1.5 * k * normal,
+            iop=iop,
+            pixel_spacing=(0.9, 0.6),
+            slope=0.5,
+            intercept=-1000.0,
+            series_uid=uid,
+            position="FFP",
+        )
     v = open_volume(ingest(folder, tmp_path / "c.zarr", dataset_id="cor-1"))
     np.testing.assert_array_equal(v.values, hu_true[::-1])
     assert v.attrs["spacing"] == pytest.approx((1.5, 0.9, 0.6))
@@ -201,8 +244,13 @@ def test_dicom_duplicate_slice(tmp_path):
     hu = _hu_volume()
     paths = write_series(tmp_path / "s", hu)
     uid = __import__("pydicom").dcmread(paths[0]).SeriesInstanceUID
-    write_slice(tmp_path / "s" / "dup.dcm", hu[3] + 1024, ipp=(-20.0, 35.5, 100.0 + 3 * 1.25),
-                series_uid=uid, instance=99)
+    write_slice(
+        tmp_path / "s" / "dup.dcm",
+        hu[3] + 1024,
+        ipp=(-20.0, 35.5, 100.0 + 3 * 1.25),
+        series_uid=uid,
+        instance=99,
+    )
     _refused(tmp_path, tmp_path / "s", "duplicate slices")
 
 
@@ -240,8 +288,9 @@ def test_dicom_per_slice_rescale(tmp_path):
     raw = np.arange(4 * 6 * 5).reshape(4, 6, 5) * 3
     params = [(1.0, -1024.0), (2.0, -1000.0), (0.25, 0.0), (1.0, -2048.0)]
     for k, (slope, intercept) in enumerate(params):
-        write_slice(folder / f"{k}.dcm", raw[k], ipp=(0, 0, 2.0 * k), series_uid=uid,
-                    slope=slope, intercept=intercept)
+        write_slice(
+            folder / f"{k}.dcm", raw[k], ipp=(0, 0, 2.0 * k), series_uid=uid, slope=slope, intercept=intercept
+        )
     v = open_volume(ingest(folder, tmp_path / "o.zarr"))
     expected = np.stack([np.rint(raw[k] * s + i) for k, (s, i) in enumerate(params)])
     np.testing.assert_array_equal(v.values, expected)
@@ -249,8 +298,9 @@ def test_dicom_per_slice_rescale(tmp_path):
 
 def test_dicom_several_series(tmp_path):
     write_series(tmp_path / "s", _hu_volume())
-    write_slice(tmp_path / "s" / "other.dcm", np.zeros((14, 11)), ipp=(0, 0, 500.0),
-                series_uid=generate_uid())
+    write_slice(
+        tmp_path / "s" / "other.dcm", np.zeros((14, 11)), ipp=(0, 0, 500.0), series_uid=generate_uid()
+    )
     _refused(tmp_path, tmp_path / "s", r"2 series \(SeriesInstanceUID\)")
 
 
@@ -276,7 +326,9 @@ def test_dicom_truncated_pixel_data(tmp_path):
 def test_dicom_truncated_header(tmp_path, keep):
     paths = write_series(tmp_path / "s", _hu_volume())
     paths[2].write_bytes(paths[2].read_bytes()[:keep])
-    _refused(tmp_path, tmp_path / "s", f"(truncated DICOM file|{paths[2].name} has no pixel data \\(truncated)")
+    _refused(
+        tmp_path, tmp_path / "s", f"(truncated DICOM file|{paths[2].name} has no pixel data \\(truncated)"
+    )
 
 
 def test_dicom_multiframe(tmp_path):
@@ -284,8 +336,7 @@ def test_dicom_multiframe(tmp_path):
     folder.mkdir()
     uid = generate_uid()
     for k in range(3):
-        write_slice(folder / f"{k}.dcm", np.zeros((2, 6, 5)), ipp=(0, 0, k * 1.0),
-                    series_uid=uid, frames=2)
+        write_slice(folder / f"{k}.dcm", np.zeros((2, 6, 5)), ipp=(0, 0, k * 1.0), series_uid=uid, frames=2)
     _refused(tmp_path, folder, "non-2-D pixel data")
 
 
@@ -294,8 +345,7 @@ def test_dicom_colour(tmp_path):
     folder.mkdir()
     uid = generate_uid()
     for k in range(3):
-        write_slice(folder / f"{k}.dcm", np.zeros((6, 5, 3)), ipp=(0, 0, k * 1.0),
-                    series_uid=uid, samples=3)
+        write_slice(folder / f"{k}.dcm", np.zeros((6, 5, 3)), ipp=(0, 0, k * 1.0), series_uid=uid, samples=3)
     _refused(tmp_path, folder, "non-2-D pixel data")
 
 
@@ -310,8 +360,14 @@ def test_dicom_out_of_int16_range(tmp_path):
     folder.mkdir()
     uid = generate_uid()
     for k in range(3):
-        write_slice(folder / f"{k}.dcm", np.full((4, 5), 30000), ipp=(0, 0, k * 1.0),
-                    series_uid=uid, slope=2.0, intercept=0.0)
+        write_slice(
+            folder / f"{k}.dcm",
+            np.full((4, 5), 30000),
+            ipp=(0, 0, k * 1.0),
+            series_uid=uid,
+            slope=2.0,
+            intercept=0.0,
+        )
     _refused(tmp_path, folder, "out of int16 range")
 
 
@@ -390,30 +446,40 @@ def test_nifti_refusals(tmp_path):
 def test_npy_round_trip(tmp_path):
     hu = _hu_volume((5, 7, 6))
     np.save(tmp_path / "v.npy", hu.astype(np.float64))
-    v = open_volume(ingest(tmp_path / "v.npy", tmp_path / "v.zarr", spacing=(1.0, 0.5, 0.6),
-                           dataset_id="case-3", position="prone"))
+    v = open_volume(
+        ingest(
+            tmp_path / "v.npy",
+            tmp_path / "v.zarr",
+            spacing=(1.0, 0.5, 0.6),
+            dataset_id="case-3",
+            position="prone",
+        )
+    )
     np.testing.assert_array_equal(v.values, hu)
     assert v.attrs["spacing"] == (1.0, 0.5, 0.6) and v.attrs["origin"] == (0.0, 0.0, 0.0)
     assert v.attrs["dataset_id"] == "case-3" and v.attrs["position"] == "prone"
     assert v.attrs["patient_id"] == "case-3" and v.attrs["source_format"] == "npy"
 
 
-@pytest.mark.parametrize("name, array, kw, match", [
-    ("2d", np.zeros((4, 5), np.int16), {}, r"3-D \(z, y, x\), got shape \(4, 5\)"),
-    ("4d", np.zeros((2, 3, 4, 5), np.int16), {}, "3-D"),
-    ("nan", np.array([[[0.0, np.nan]]]), {}, "NaN or inf"),
-    ("inf", np.array([[[0.0, -np.inf]]]), {}, "NaN or inf"),
-    ("big", np.array([[[0, 40000]]], np.int32), {}, "out of int16 range"),
-    ("small", np.array([[[-40000, 0]]], np.int64), {}, "out of int16 range"),
-    ("bool", np.zeros((2, 2, 2), bool), {}, "non-numeric dtype bool"),
-    ("complex", np.zeros((2, 2, 2), complex), {}, "non-numeric dtype complex"),
-    ("str", np.full((2, 2, 2), "a"), {}, "non-numeric dtype"),
-    ("object", np.empty((2, 2, 2), object), {}, "non-numeric"),
-    ("nospacing", np.zeros((2, 2, 2), np.int16), {"spacing": None}, "--spacing DZ DY DX is required"),
-    ("zerospacing", np.zeros((2, 2, 2), np.int16), {"spacing": (1, 0, 1)}, "non-positive spacing"),
-    ("negspacing", np.zeros((2, 2, 2), np.int16), {"spacing": (1, 1, -0.5)}, "non-positive spacing"),
-    ("nanspacing", np.zeros((2, 2, 2), np.int16), {"spacing": (1, np.nan, 1)}, "finite"),
-])
+@pytest.mark.parametrize(
+    "name, array, kw, match",
+    [
+        ("2d", np.zeros((4, 5), np.int16), {}, r"3-D \(z, y, x\), got shape \(4, 5\)"),
+        ("4d", np.zeros((2, 3, 4, 5), np.int16), {}, "3-D"),
+        ("nan", np.array([[[0.0, np.nan]]]), {}, "NaN or inf"),
+        ("inf", np.array([[[0.0, -np.inf]]]), {}, "NaN or inf"),
+        ("big", np.array([[[0, 40000]]], np.int32), {}, "out of int16 range"),
+        ("small", np.array([[[-40000, 0]]], np.int64), {}, "out of int16 range"),
+        ("bool", np.zeros((2, 2, 2), bool), {}, "non-numeric dtype bool"),
+        ("complex", np.zeros((2, 2, 2), complex), {}, "non-numeric dtype complex"),
+        ("str", np.full((2, 2, 2), "a"), {}, "non-numeric dtype"),
+        ("object", np.empty((2, 2, 2), object), {}, "non-numeric"),
+        ("nospacing", np.zeros((2, 2, 2), np.int16), {"spacing": None}, "--spacing DZ DY DX is required"),
+        ("zerospacing", np.zeros((2, 2, 2), np.int16), {"spacing": (1, 0, 1)}, "non-positive spacing"),
+        ("negspacing", np.zeros((2, 2, 2), np.int16), {"spacing": (1, 1, -0.5)}, "non-positive spacing"),
+        ("nanspacing", np.zeros((2, 2, 2), np.int16), {"spacing": (1, np.nan, 1)}, "finite"),
+    ],
+)
 def test_npy_refusals(tmp_path, name, array, kw, match):
     np.save(tmp_path / f"{name}.npy", array, allow_pickle=True)
     kw = {"spacing": (1.0, 1.0, 1.0), **kw}

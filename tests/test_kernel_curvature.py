@@ -1,4 +1,4 @@
-"""Kernel-method isosurface curvature: implicit quadratics, CT-like ball, units (METHODS.md §e5, e6, e9)."""
+"""Kernel-method isosurface curvature: implicit quadratics, CT-like ball, units (docs/methods.md §e5, e6, e9)."""
 
 import numpy as np
 import pytest
@@ -20,8 +20,9 @@ def interior_curvature(vol, spacing, reading="E"):
     sl = (slice(hz, -hz), slice(hy, -hy), slice(hx, -hx))
     g = np.moveaxis(d["g"], 0, -1)[sl]
     hess = np.empty(g.shape + (3,))
-    for name, (i, j) in zip(("zz", "yy", "xx", "zy", "zx", "yx"),
-                            ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))):
+    for name, (i, j) in zip(
+        ("zz", "yy", "xx", "zy", "zx", "yx"), ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)), strict=True
+    ):
         hess[..., i, j] = hess[..., j, i] = d[name][sl]
     return isosurface_curvature(g, hess, eps=1e-6), sl
 
@@ -130,8 +131,7 @@ def test_nan_below_eps():
     np.testing.assert_allclose(out["grad_norm"], [0, 2, 5])
     assert DEFAULT_EPS > 0
     # a flat volume has no surface
-    flat = kernel_curvature(np.full((8, 12, 12), -1000, np.int16), [[5.0, 4.0, 4.0]],
-                            spacing=SPACING)
+    flat = kernel_curvature(np.full((8, 12, 12), -1000, np.int16), [[5.0, 4.0, 4.0]], spacing=SPACING)
     assert np.isnan(flat["H"]).all() and flat["grad_norm"][0] < 1e-9
 
 
@@ -162,7 +162,7 @@ def test_ct_ball_sign_and_band(ball):
     assert np.all(out["H"] < 0)  # every shell voxel
     assert np.all(out["K"] > 0) and np.all(out["k1"] < 0)
     ratio = out["H"] * (-r)
-    # METHODS.md §a5: reading E, 9x9x3, R = 5 mm: 0.952 (centre offset dependent)
+    # docs/methods.md §a5: reading E, 9x9x3, R = 5 mm: 0.952 (centre offset dependent)
     assert 0.92 < ratio.mean() < 1.00
     assert ratio.std() < 0.15
     # readings A and B overshoot (§a5: 1.10-1.13)
@@ -177,8 +177,9 @@ def test_units_cm_is_ten_times_mm(ball):
     vol, r, verts = ball
     origin = np.array([-3.0, 2.0, 11.0])
     mm = kernel_curvature(vol, verts + origin, spacing=SPACING, origin=origin)
-    cm = kernel_curvature(vol, (verts + origin) / 10, spacing=SPACING / 10, origin=origin / 10,
-                          eps=DEFAULT_EPS * 10)
+    cm = kernel_curvature(
+        vol, (verts + origin) / 10, spacing=SPACING / 10, origin=origin / 10, eps=DEFAULT_EPS * 10
+    )
     np.testing.assert_allclose(cm["H"], 10 * mm["H"], rtol=1e-10)
     np.testing.assert_allclose(cm["K"], 100 * mm["K"], rtol=1e-10)
     np.testing.assert_allclose(cm["grad_norm"], 10 * mm["grad_norm"], rtol=1e-10)
@@ -190,8 +191,7 @@ def test_kernel_curvature_trilinear_matches_voxels(ball):
     vol, r, verts = ball
     # a shift of origin by whole voxels is the same as moving the vertices
     a = kernel_curvature(vol, verts, spacing=SPACING)
-    b = kernel_curvature(vol, verts + SPACING * [1, 2, 3], spacing=SPACING,
-                         origin=SPACING * [1, 2, 3])
+    b = kernel_curvature(vol, verts + SPACING * [1, 2, 3], spacing=SPACING, origin=SPACING * [1, 2, 3])
     np.testing.assert_allclose(a["H"], b["H"], rtol=1e-12)
     # sub-voxel vertices: between the voxel values
     half = kernel_curvature(vol, verts + SPACING * 0.5 * np.array([0, 0, 1]), spacing=SPACING)

@@ -1,4 +1,5 @@
 """Estimator names, and mesh chunks with halos: chunked curvature equals the whole mesh's."""
+
 import numpy as np
 import pytest
 from skimage.measure import marching_cubes
@@ -19,8 +20,9 @@ def test_parse_estimators():
     assert [m.name for m in parse_methods("kernel, two-stage")] == ["kernel", "two-stage"]
 
 
-@pytest.mark.parametrize("bad", ["foo", "kernel@3", "two-stage@3/5", "spline@x", "two-stage@5", "",
-                                 "kernel,kernel"])
+@pytest.mark.parametrize(
+    "bad", ["foo", "kernel@3", "two-stage@3/5", "spline@x", "two-stage@5", "", "kernel,kernel"]
+)
 def test_parse_rejects(bad):
     with pytest.raises(ValueError):
         parse_methods(bad)
@@ -73,8 +75,11 @@ def test_chunked_patch_curvature_equals_whole_mesh(method, chunk_mm):
         for p in parts0:
             if len(p["own"]):
                 ids0.append(p["own_ids"])
-                vals0.append(estimate(verts[p["vertex_ids"]], normals[p["vertex_ids"]], p["faces"],
-                                      est, seeds=p["own"]))
+                vals0.append(
+                    estimate(
+                        verts[p["vertex_ids"]], normals[p["vertex_ids"]], p["faces"], est, seeds=p["own"]
+                    )
+                )
         bad = meshchunks.merge_chunk_values(len(verts), ids0, vals0)
         assert not np.allclose(bad["H"], whole["H"], equal_nan=True)
 
@@ -83,5 +88,6 @@ def test_merge_rejects_missing_or_double_vertices():
     with pytest.raises(ValueError):
         meshchunks.merge_chunk_values(3, [np.array([0, 1])], [{"H": np.zeros(2)}])
     with pytest.raises(ValueError):
-        meshchunks.merge_chunk_values(2, [np.array([0, 1]), np.array([1])],
-                                      [{"H": np.zeros(2)}, {"H": np.zeros(1)}])
+        meshchunks.merge_chunk_values(
+            2, [np.array([0, 1]), np.array([1])], [{"H": np.zeros(2)}, {"H": np.zeros(1)}]
+        )

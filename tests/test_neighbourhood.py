@@ -30,7 +30,7 @@ from ctc_cad.tasks.neighbourhood import (
 def sphere():
     """Marching-cubes sphere, R = 11 mm at 0.7 mm voxels (~4700 vertices)."""
     g = np.mgrid[-14:14:0.7, -14:14:0.7, -14:14:0.7]
-    vol = np.sqrt((g ** 2).sum(0))
+    vol = np.sqrt((g**2).sum(0))
     verts, faces, _, _ = marching_cubes(vol, 11.0, spacing=(0.7, 0.7, 0.7))
     verts = verts.astype(np.float64)
     indptr, indices = mesh_adjacency(faces, verts.shape[0])
@@ -53,7 +53,7 @@ def reference_pgd(verts, indptr, indices, radius, p0):
     while q:
         pi = q.popleft()
         di = d[pi]
-        for pj in indices[indptr[pi]:indptr[pi + 1]]:
+        for pj in indices[indptr[pi] : indptr[pi + 1]]:
             pj = int(pj)
             if pj not in in_sigma:
                 dz, dy, dx = verts[pi] - verts[pj]
@@ -92,13 +92,13 @@ def grid_mesh(ny, nx):
 def test_adjacency_two_triangles_by_hand():
     indptr, indices = mesh_adjacency(np.array([[0, 1, 2], [2, 1, 3]]), 5)
     assert indptr.dtype == np.int64 and indices.dtype == np.int64
-    rows = [indices[indptr[v]:indptr[v + 1]].tolist() for v in range(5)]
+    rows = [indices[indptr[v] : indptr[v + 1]].tolist() for v in range(5)]
     assert rows == [[1, 2], [0, 2, 3], [0, 1, 3], [1, 2], []]  # vertex 4 is in no face
 
 
 def test_adjacency_drops_self_loops_and_duplicates():
     indptr, indices = mesh_adjacency([[0, 0, 1], [1, 0, 2], [0, 1, 2]], 3)
-    rows = [indices[indptr[v]:indptr[v + 1]].tolist() for v in range(3)]
+    rows = [indices[indptr[v] : indptr[v + 1]].tolist() for v in range(3)]
     assert rows == [[1, 2], [0, 2], [0, 1]]
 
 
@@ -112,13 +112,16 @@ def test_adjacency_matches_scipy_on_sphere(sphere):
     assert verts.shape[0] - indices.size // 2 + faces.shape[0] == 2
 
 
-@pytest.mark.parametrize("faces, n, match", [
-    (np.zeros((3, 4), int), 5, "shape"),
-    (np.array([[0, 1, 5]]), 5, "outside"),
-    (np.array([[0, -1, 2]]), 5, "outside"),
-    (np.array([[0.0, 1.0, 2.0]]), 5, "integer"),
-    (np.array([[0, 1, 2]]), -1, "n_vertices"),
-])
+@pytest.mark.parametrize(
+    "faces, n, match",
+    [
+        (np.zeros((3, 4), int), 5, "shape"),
+        (np.array([[0, 1, 5]]), 5, "outside"),
+        (np.array([[0, -1, 2]]), 5, "outside"),
+        (np.array([[0.0, 1.0, 2.0]]), 5, "integer"),
+        (np.array([[0, 1, 2]]), -1, "n_vertices"),
+    ],
+)
 def test_adjacency_bad_input(faces, n, match):
     with pytest.raises(ValueError, match=match):
         mesh_adjacency(faces, n)
@@ -143,7 +146,7 @@ def test_pgd_strip_by_hand():
 def test_pgd_grid_by_hand():
     verts, faces = grid_mesh(3, 3)  # index 3*y + x; vertex 4 is the centre
     indptr, indices = mesh_adjacency(faces, 9)
-    assert indices[indptr[4]:indptr[5]].tolist() == [0, 1, 3, 5, 7, 8]
+    assert indices[indptr[4] : indptr[5]].tolist() == [0, 1, 3, 5, 7, 8]
     s2 = math.sqrt(2.0)
     nb = pseudo_geodesic_neighbourhood(verts, indptr, indices, 1.2, seeds=[4])
     assert nb.indices.tolist() == [4, 1, 3, 5, 7]  # the √2 diagonals are out
@@ -215,27 +218,32 @@ def test_pgd_defaults_to_all_seeds_and_is_reproducible(sphere):
         assert np.unique(idx).size == idx.size
 
 
-@pytest.mark.parametrize("fn", [pseudo_geodesic_neighbourhood, geodesic_neighbourhood,
-                                euclidean_ball_neighbourhood])
+@pytest.mark.parametrize(
+    "fn", [pseudo_geodesic_neighbourhood, geodesic_neighbourhood, euclidean_ball_neighbourhood]
+)
 def test_buffer_growth_gives_same_result(sphere, fn):
     verts, _, indptr, indices = sphere
     seeds = np.arange(0, verts.shape[0], 7)
-    kernel = {pseudo_geodesic_neighbourhood: nbm._pgd_kernel,
-              geodesic_neighbourhood: nbm._dijkstra_kernel,
-              euclidean_ball_neighbourhood: nbm._ball_kernel}[fn]
+    kernel = {
+        pseudo_geodesic_neighbourhood: nbm._pgd_kernel,
+        geodesic_neighbourhood: nbm._dijkstra_kernel,
+        euclidean_ball_neighbourhood: nbm._ball_kernel,
+    }[fn]
     verts, indptr, indices, elen, _ = nbm._prepare(verts, indptr, indices)
     heap = 1 if kernel is nbm._dijkstra_kernel else 0
     # one entry per seed and a one-slot heap: every buffer grows, seeds restart
-    ptr, idx, dist = nbm._search(kernel, verts, indptr, indices, elen, seeds, 5.0,
-                                 np.iinfo(np.int64).max, 1, heap)
+    ptr, idx, dist = nbm._search(
+        kernel, verts, indptr, indices, elen, seeds, 5.0, np.iinfo(np.int64).max, 1, heap
+    )
     nb = fn(verts, indptr, indices, 5.0, seeds=seeds)
     np.testing.assert_array_equal(ptr, nb.indptr)
     np.testing.assert_array_equal(idx, nb.indices)
     np.testing.assert_array_equal(dist, nb.distance)
 
 
-@pytest.mark.parametrize("fn", [pseudo_geodesic_neighbourhood, geodesic_neighbourhood,
-                                euclidean_ball_neighbourhood])
+@pytest.mark.parametrize(
+    "fn", [pseudo_geodesic_neighbourhood, geodesic_neighbourhood, euclidean_ball_neighbourhood]
+)
 def test_max_size_is_truncation(sphere, fn):
     verts, _, indptr, indices = sphere
     seeds = np.arange(0, verts.shape[0], 5)
@@ -250,8 +258,12 @@ def test_max_size_is_truncation(sphere, fn):
 
 
 def test_truncate_by_hand():
-    nb = Neighbourhoods(indptr=np.array([0, 3, 4, 8]), indices=np.arange(8),
-                        distance=np.arange(8.0), seeds=np.array([0, 3, 4]))
+    nb = Neighbourhoods(
+        indptr=np.array([0, 3, 4, 8]),
+        indices=np.arange(8),
+        distance=np.arange(8.0),
+        seeds=np.array([0, 3, 4]),
+    )
     t = nb.truncate(2)
     np.testing.assert_array_equal(t.indptr, [0, 2, 3, 5])
     np.testing.assert_array_equal(t.indices, [0, 1, 3, 4, 5])
@@ -274,8 +286,7 @@ def test_relabelled_submesh_gives_same_neighbourhoods(sphere):
     sub_faces = np.searchsorted(glob, faces[sub_faces_mask])
     sub_ptr, sub_idx = mesh_adjacency(sub_faces, glob.size)
     sub_seeds = np.searchsorted(glob, core)
-    for fn in (pseudo_geodesic_neighbourhood, geodesic_neighbourhood,
-               euclidean_ball_neighbourhood):
+    for fn in (pseudo_geodesic_neighbourhood, geodesic_neighbourhood, euclidean_ball_neighbourhood):
         whole = fn(verts, indptr, indices, r, seeds=core)
         part = fn(verts[glob], sub_ptr, sub_idx, r, seeds=sub_seeds)
         np.testing.assert_array_equal(part.indptr, whole.indptr)
@@ -284,11 +295,11 @@ def test_relabelled_submesh_gives_same_neighbourhoods(sphere):
     # the order is what matters: reversed labels change some PGD neighbourhoods
     rev = glob[::-1]
     rev_ptr, rev_idx = mesh_adjacency(glob.size - 1 - sub_faces, glob.size)
-    part = pseudo_geodesic_neighbourhood(verts[rev], rev_ptr, rev_idx, r,
-                                         seeds=glob.size - 1 - sub_seeds)
+    part = pseudo_geodesic_neighbourhood(verts[rev], rev_ptr, rev_idx, r, seeds=glob.size - 1 - sub_seeds)
     whole = pseudo_geodesic_neighbourhood(verts, indptr, indices, r, seeds=core)
-    assert not (np.array_equal(part.indptr, whole.indptr)
-                and np.array_equal(rev[part.indices], whole.indices))
+    assert not (
+        np.array_equal(part.indptr, whole.indptr) and np.array_equal(rev[part.indices], whole.indices)
+    )
 
 
 # ----------------------------------------------------------------------------
@@ -366,8 +377,7 @@ def test_no_method_crosses_a_thin_fold():
     indptr, indices = mesh_adjacency(faces, 50)
     near = np.linalg.norm(verts[25:] - verts[10], axis=1) < 3.0
     assert near.sum() > 5  # plenty of the far sheet is inside a 3-D ball of radius 3
-    for fn in (pseudo_geodesic_neighbourhood, geodesic_neighbourhood,
-               euclidean_ball_neighbourhood):
+    for fn in (pseudo_geodesic_neighbourhood, geodesic_neighbourhood, euclidean_ball_neighbourhood):
         nb = fn(verts, indptr, indices, 3.0, seeds=[10])  # (y, x) = (2, 0) on sheet 0
         assert nb.indices.max() < 25 and nb.sizes[0] >= 9
         nb = fn(verts, indptr, indices, 7.0, seeds=[10])
@@ -407,15 +417,18 @@ def test_empty_and_repeated_seeds(sphere):
     np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(radius_mm=0.0), "radius_mm"),
-    (dict(radius_mm=float("nan")), "radius_mm"),
-    (dict(radius_mm=3.0, seeds=[0, 99]), "seeds"),
-    (dict(radius_mm=3.0, seeds=[[0]]), "seeds"),
-    (dict(radius_mm=3.0, seeds=[0.5]), "seeds"),
-    (dict(radius_mm=3.0, max_size=0), "max_size"),
-    (dict(radius_mm=3.0, n_jobs=0), "n_jobs"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(radius_mm=0.0), "radius_mm"),
+        (dict(radius_mm=float("nan")), "radius_mm"),
+        (dict(radius_mm=3.0, seeds=[0, 99]), "seeds"),
+        (dict(radius_mm=3.0, seeds=[[0]]), "seeds"),
+        (dict(radius_mm=3.0, seeds=[0.5]), "seeds"),
+        (dict(radius_mm=3.0, max_size=0), "max_size"),
+        (dict(radius_mm=3.0, n_jobs=0), "n_jobs"),
+    ],
+)
 def test_bad_search_input(kwargs, match):
     verts, faces = grid_mesh(3, 3)
     indptr, indices = mesh_adjacency(faces, 9)

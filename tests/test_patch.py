@@ -1,4 +1,5 @@
-"""Patch curvature (tasks/patch.py): METHODS.md sections c, d and checks e7-e9."""
+"""Patch curvature (tasks/patch.py): docs/methods.md sections c, d and checks e7-e9."""
+
 import warnings
 
 import numpy as np
@@ -86,8 +87,7 @@ def test_derivative_formulas_saddle_and_hemisphere():
     fx, fy = -x / z, -y / z
     fxx, fyy, fxy = -(R**2 - y**2) / z**3, -(R**2 - x**2) / z**3, -x * y / z**3
     k1, k2, H, K = principal_curvatures_from_derivatives(fx, fy, fxx, fxy, fyy)
-    np.testing.assert_allclose([k1, k2, H, K], [-1 / R, -1 / R, -1 / R, 1 / R**2], rtol=1e-10,
-                               atol=1e-7)
+    np.testing.assert_allclose([k1, k2, H, K], [-1 / R, -1 / R, -1 / R, 1 / R**2], rtol=1e-10, atol=1e-7)
 
 
 def test_local_frames_orthonormal_right_handed():
@@ -131,8 +131,7 @@ def test_exact_on_model_space_in_tilted_frame(model, backend):
     for _ in range(5):
         f, d = _poly(model, rng)
         x, y = disc_sample(rng, 40)
-        verts, normals, nb = single_patch(x, y, f(x, y), rng.normal(size=3),
-                                          origin=rng.normal(size=3) * 20)
+        verts, normals, nb = single_patch(x, y, f(x, y), rng.normal(size=3), origin=rng.normal(size=3) * 20)
         r = fit_patches(verts, normals, nb, model=model, backend=backend)
         got = [r[k][0] for k in ("fx", "fy", "fxx", "fxy", "fyy")]
         np.testing.assert_allclose(got, d, atol=1e-10)
@@ -151,7 +150,7 @@ def test_quadratic_5_and_6_terms_match_lstsq_reference():
     cols = [X, Y, X**2, X * Y, Y**2]
     for const in (False, True):
         A = np.stack(([np.ones_like(X)] if const else []) + cols, axis=1)
-        c = np.linalg.lstsq(A, Z, rcond=None)[0][int(const):]
+        c = np.linalg.lstsq(A, Z, rcond=None)[0][int(const) :]
         r = fit_patches(verts, normals, nb, model="quadratic", constant_term=const)
         got = [r[k][0] for k in ("fx", "fy", "fxx", "fxy", "fyy")]
         np.testing.assert_allclose(got, [c[0], c[1], 2 * c[2], c[3], 2 * c[4]], atol=1e-10)
@@ -209,15 +208,30 @@ def _fitpack_derivatives(x, y, z):
         lsq = interpolate.LSQBivariateSpline(x, y, z, [], [], bbox=bbox, kx=3, ky=3)
         smooth = interpolate.SmoothBivariateSpline(x, y, z, bbox=bbox, kx=3, ky=3, s=1e12)
         tx, ty = [bbox[0]] * 4 + [bbox[1]] * 4, [bbox[2]] * 4 + [bbox[3]] * 4
-        tck, fp, ier, msg = interpolate.bisplrep(x, y, z, task=-1, tx=tx, ty=ty, kx=3, ky=3,
-                                                 xb=bbox[0], xe=bbox[1], yb=bbox[2],
-                                                 ye=bbox[3], full_output=1)
+        tck, fp, ier, msg = interpolate.bisplrep(
+            x,
+            y,
+            z,
+            task=-1,
+            tx=tx,
+            ty=ty,
+            kx=3,
+            ky=3,
+            xb=bbox[0],
+            xe=bbox[1],
+            yb=bbox[2],
+            ye=bbox[3],
+            full_output=1,
+        )
     assert ier <= 0, msg
     assert len(smooth.get_knots()[0]) == 8 and len(smooth.get_knots()[1]) == 8
     orders = [(1, 0), (0, 1), (2, 0), (1, 1), (0, 2)]
     out = []
-    for ev in (lambda i, j: lsq.ev(0, 0, dx=i, dy=j), lambda i, j: smooth.ev(0, 0, dx=i, dy=j),
-               lambda i, j: interpolate.bisplev(0, 0, tck, dx=i, dy=j)):
+    for ev in (
+        lambda i, j: lsq.ev(0, 0, dx=i, dy=j),
+        lambda i, j: smooth.ev(0, 0, dx=i, dy=j),
+        lambda i, j: interpolate.bisplev(0, 0, tck, dx=i, dy=j),
+    ):
         out.append([float(ev(i, j)) for i, j in orders])
     return np.array(out), lsq.get_residual()
 
@@ -245,7 +259,7 @@ def test_fitpack_rejects_what_we_flag():
     # FITPACK needs >= 16 points; a point outside bbox is only a warning (promoted here)
     rng = np.random.default_rng(4)
     x, y = disc_sample(rng, 12)
-    with pytest.raises(Exception):
+    with pytest.raises(Exception):  # noqa: B017 - FITPACK's error type differs across scipy versions
         interpolate.LSQBivariateSpline(x, y, x * y, [], [], kx=3, ky=3)
     x, y = disc_sample(rng, 30)
     with warnings.catch_warnings():
@@ -261,8 +275,7 @@ def test_fitpack_rejects_what_we_flag():
 def test_too_few_samples_fall_back_and_flag(backend):
     rng = np.random.default_rng(8)
     x, y = disc_sample(rng, 9)  # 10 samples with the seed: < 16
-    r = fit_patches(*single_patch(x, y, 0.1 * x**2 + 0.2 * y**2, [0, 1, 0]), model="spline",
-                    backend=backend)
+    r = fit_patches(*single_patch(x, y, 0.1 * x**2 + 0.2 * y**2, [0, 1, 0]), model="spline", backend=backend)
     assert r["flag"][0] == FLAG_TOO_FEW and r["model_used"][0] == MODEL_CODES["quadratic"]
     np.testing.assert_allclose([r["k1"][0], r["k2"][0]], [0.4, 0.2], atol=1e-10)
     x, y = disc_sample(rng, 1)
@@ -277,15 +290,15 @@ def test_degenerate_neighbourhoods_are_flagged(backend):
     # three distinct y rows: no tensor cubic in y, but a quadratic is determined
     x = np.tile(np.linspace(-2, 2, 10), 3)
     y = np.repeat([-1.0, 0.5, 1.5], 10)
-    r = fit_patches(*single_patch(x, y, 0.1 * x**2 - 0.3 * y**2 + 0.2 * x * y, [1, 1, 1]),
-                    model="spline", backend=backend)
+    r = fit_patches(
+        *single_patch(x, y, 0.1 * x**2 - 0.3 * y**2 + 0.2 * x * y, [1, 1, 1]), model="spline", backend=backend
+    )
     assert r["flag"][0] == FLAG_ILL_CONDITIONED
     assert r["model_used"][0] == MODEL_CODES["quadratic"]
     np.testing.assert_allclose(r["K"][0], 4 * 0.1 * -0.3 - 0.2**2, atol=1e-10)
     # collinear: every model is singular -> NaN, flagged
     x = rng.uniform(-3, 3, 30)
-    r = fit_patches(*single_patch(x, 0 * x, 0.1 * x**2, [0, 0, 1]), model="spline",
-                    backend=backend)
+    r = fit_patches(*single_patch(x, 0 * x, 0.1 * x**2, [0, 0, 1]), model="spline", backend=backend)
     assert r["flag"][0] & FLAG_NAN and r["flag"][0] & FLAG_ILL_CONDITIONED
     assert np.isnan(r["k1"][0]) and r["model_used"][0] == 0
 
@@ -382,8 +395,7 @@ def test_two_stage_switches_exactly_where_error_exceeds_tau(sphere):
     nb1 = pseudo_geodesic_neighbourhood(noisy, indptr, indices, 5.0, seeds=seeds)
     s1 = fit_patches(noisy, normals, nb1, model="spline", radius_mm=5.0)
     tau = float(np.median(s1["fit_error"]))
-    out = two_stage_curvature(noisy, normals, indptr, indices, r1=5.0, r2=3.0, tau=tau,
-                              seeds=seeds)
+    out = two_stage_curvature(noisy, normals, indptr, indices, r1=5.0, r2=3.0, tau=tau, seeds=seeds)
     two = s1["fit_error"] > tau
     assert 0.3 < two.mean() < 0.7
     np.testing.assert_array_equal(out["stage"], np.where(two, 2, 1))
@@ -401,8 +413,9 @@ def test_two_stage_switches_exactly_where_error_exceeds_tau(sphere):
     f = out["flag"][two]
     assert np.all((f[~ok2] & FLAG_FIT_ERROR) != 0) and not np.any(f[ok2] & FLAG_FIT_ERROR)
     assert np.all((f[~good2] & FLAG_NAN) != 0) and not np.any(f[good2] & FLAG_NAN)
-    blocked = two_stage_curvature(noisy, normals, indptr, indices, r1=5.0, r2=3.0, tau=tau,
-                                  seeds=seeds, block_size=37)
+    blocked = two_stage_curvature(
+        noisy, normals, indptr, indices, r1=5.0, r2=3.0, tau=tau, seeds=seeds, block_size=37
+    )
     for k in out:
         np.testing.assert_array_equal(blocked[k], out[k])
     with pytest.raises(ValueError, match="second"):
@@ -437,8 +450,11 @@ def sphere_nbhd(sphere):
 def test_fig4_sample_size_findings(sphere, sphere_nbhd):
     verts, _, normals, _, _ = sphere
     nb, mesh_n = sphere_nbhd
-    err = {(model, m): _sphere_error(fit_patches(verts, mesh_n, nb, model=model, max_samples=m))
-           for model in MODELS for m in (16, 18, 30, 60)}
+    err = {
+        (model, m): _sphere_error(fit_patches(verts, mesh_n, nb, model=model, max_samples=m))
+        for model in MODELS
+        for m in (16, 18, 30, 60)
+    }
     # the paraboloid performs worst (with estimated normals, ~2 degrees off here)
     for m in (16, 30, 60):
         assert err["paraboloid", m] > 2 * err["quadratic", m]
@@ -464,8 +480,7 @@ def test_fig5_normal_error_findings(sphere, sphere_nbhd):
         a = np.deg2rad(ang)
         sn = np.cos(a) * n0 + np.sin(a) * t
         for model in MODELS:
-            err[model, ang] = _sphere_error(fit_patches(verts, normals, nb, model=model,
-                                                        seed_normals=sn))
+            err[model, ang] = _sphere_error(fit_patches(verts, normals, nb, model=model, seed_normals=sn))
     # the paraboloid performs worst: it has no linear terms to absorb the tilt
     for ang in (10, 20, 30, 40, 50):
         assert err["paraboloid", ang] > 3 * max(err["quadratic", ang], err["spline", ang])

@@ -24,8 +24,13 @@ def cohort():
             spec = ph.dataset_spec(pat, pos)
             clean, labels = ph.render(spec, noise=False)
             noisy, _ = ph.render(spec)
-            out[spec["dataset_id"]] = {"spec": spec, "gt": ph.ground_truth(spec), "clean": clean,
-                                       "hu": noisy, "labels": labels}
+            out[spec["dataset_id"]] = {
+                "spec": spec,
+                "gt": ph.ground_truth(spec),
+                "clean": clean,
+                "hu": noisy,
+                "labels": labels,
+            }
     return out
 
 
@@ -41,6 +46,7 @@ def _sample(vol, spec, mm):
 
 # ---- plan ------------------------------------------------------------------------------------
 
+
 def test_default_plan_has_the_papers_53_polyps():
     plan = ph.cohort_plan(29, seed=0)
     polyps = [p for e in plan for p in e["polyps"]]
@@ -53,8 +59,9 @@ def test_default_plan_has_the_papers_53_polyps():
     assert sum(p["shape"] == "sessile" for p in masses) >= 0.8 * len(masses)
     assert sum(len(e["polyps"]) == 0 for e in plan) >= 1
     ids = [p["polyp_id"] for p in polyps]
-    assert len(set(ids)) == 53 and all(i.startswith(e["patient_id"] + "-")
-                                       for e in plan for i in (p["polyp_id"] for p in e["polyps"]))
+    assert len(set(ids)) == 53 and all(
+        i.startswith(e["patient_id"] + "-") for e in plan for i in (p["polyp_id"] for p in e["polyps"])
+    )
 
 
 @pytest.mark.parametrize("n, expect", [(4, None), (58, {"small": 10, "medium": 24, "large": 30, "mass": 42})])
@@ -84,6 +91,7 @@ def test_bad_input_raises():
 
 # ---- determinism and slab exactness ----------------------------------------------------------
 
+
 def test_same_seed_same_dataset_rendered_alone(cohort):
     # rebuilt from scratch for one patient only: per-dataset seeds do not depend on the others
     entry = ph.cohort_plan(N_PAT, seed=SEED)[1]
@@ -101,7 +109,7 @@ def test_slabs_equal_whole_volume(cohort):
     spec = ref["spec"]
     nz = spec["shape"][0]
     cuts = [0, 1, 8, 31, nz - 2, nz]
-    parts = [ph.render_block(spec, a, b) for a, b in zip(cuts[:-1], cuts[1:])]
+    parts = [ph.render_block(spec, a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
     assert np.array_equal(np.concatenate([p[0] for p in parts]), ref["hu"])
     assert np.array_equal(np.concatenate([p[1] for p in parts]), ref["labels"])
     slabs = list(ph.render_slabs(spec, slab=13))
@@ -111,6 +119,7 @@ def test_slabs_equal_whole_volume(cohort):
 
 
 # ---- acquisition -----------------------------------------------------------------------------
+
 
 def test_spacing_psf_and_noise_vary_within_ranges(cohort):
     acq = [d["gt"]["acquisition"] for d in cohort.values()]
@@ -141,6 +150,7 @@ def test_noise_level_matches_the_acquisition(cohort):
 
 
 # ---- anatomy ---------------------------------------------------------------------------------
+
 
 def test_lumen_air_is_not_connected_to_outside_air(cohort):
     for d in cohort.values():
@@ -177,7 +187,7 @@ def test_polyps_are_tissue_protruding_into_air(cohort):
             r = max(3.0, 0.6 * p["diameter_mm"])
             lo = np.maximum(_index(spec, centre - r), 0)
             hi = _index(spec, centre + r) + 1
-            box = lab[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] == ph.LABELS["polyp"]
+            box = lab[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]] == ph.LABELS["polyp"]
             assert box.sum() > 0, p["polyp_id"]
             cen = (np.argwhere(box) + lo).mean(axis=0) * spec["spacing"] + spec["origin"]
             assert np.linalg.norm(cen - centre) < 0.3 * p["diameter_mm"] + 1.5, p["polyp_id"]
@@ -203,7 +213,7 @@ def test_supine_and_prone_share_polyps_and_differ_by_a_turn(cohort):
         assert R[1, 1] < -0.95 and R[2, 2] < -0.95  # turned ~180 deg about z
         assert np.allclose(R @ R.T, np.eye(3), atol=1e-3)
         assert pro["transform"]["deform_amplitude_mm"] > 1.0
-        for a, b in zip(sup["polyps"], pro["polyps"]):
+        for a, b in zip(sup["polyps"], pro["polyps"], strict=True):
             # same lesion, moved: its axis turns with the body (a pedunculated head also swings
             # towards gravity on its stalk, by up to ~31 deg each way)
             cos = np.dot(R @ np.array(a["normal"]), b["normal"])
@@ -218,7 +228,8 @@ def test_fluid_on_the_dependent_side_with_a_flat_level(cohort):
         fluid = np.isin(lab, (ph.LABELS["fluid"], ph.LABELS["tagged_fluid"]))
         if not fluid.any():
             assert not d["gt"]["fluid"] or all(
-                pl["s_range_mm"][1] - pl["s_range_mm"][0] < 5 for pl in d["gt"]["fluid"])
+                pl["s_range_mm"][1] - pl["s_range_mm"][0] < 5 for pl in d["gt"]["fluid"]
+            )
             continue
         kind = ph.LABELS["tagged_fluid"] if d["gt"]["acquisition"]["tagged"] else ph.LABELS["fluid"]
         assert set(np.unique(lab[fluid])) == {kind}
@@ -248,7 +259,7 @@ def test_no_polyp_submerged_in_both_positions():
         pat = ph.patient_spec(entry, scale="test")
         sup = ph.ground_truth(ph.dataset_spec(pat, "supine"))["polyps"]
         pro = ph.ground_truth(ph.dataset_spec(pat, "prone"))["polyps"]
-        for a, b in zip(sup, pro):
+        for a, b in zip(sup, pro, strict=True):
             assert not (a["submerged"] and b["submerged"]), a["polyp_id"]
             wet_any += a["submerged"] or b["submerged"]
     assert sum(len(e["polyps"]) for e in plan) > 10
@@ -260,8 +271,17 @@ def test_ground_truth_is_json_with_the_contract_keys(cohort):
     assert json.loads(text) == gt
     assert gt["patient_id"] == "P001" and gt["position"] == "supine"
     for p in gt["polyps"]:
-        for key in ("polyp_id", "centre_mm", "apex_mm", "diameter_mm", "size_class", "shape", "on_fold",
-                    "patient_id", "position"):
+        for key in (
+            "polyp_id",
+            "centre_mm",
+            "apex_mm",
+            "diameter_mm",
+            "size_class",
+            "shape",
+            "on_fold",
+            "patient_id",
+            "position",
+        ):
             assert key in p
     for key in ("folds", "stool", "fluid", "acquisition"):
         assert key in gt

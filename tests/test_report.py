@@ -1,4 +1,5 @@
 """Report: Fig. 8 PNG + CSV, tables next to the paper's, candidate snapshots, report.html."""
+
 import csv
 import json
 import re
@@ -27,21 +28,33 @@ def polyp(pid, centre, diameter):
 
 
 def table(rows):
-    return {"n_vertices": np.array([r[0] for r in rows], dtype=np.int64),
-            "polyp_id": np.array([r[1] for r in rows], dtype="<U8")}
+    return {
+        "n_vertices": np.array([r[0] for r in rows], dtype=np.int64),
+        "polyp_id": np.array([r[1] for r in rows], dtype="<U8"),
+    }
 
 
 def two_methods():
     p1 = [polyp("p1", (0, 0, 0), 4.0), polyp("p2", (50, 0, 0), 8.0)]
     p2 = [polyp("q1", (0, 0, 0), 25.0), polyp("p1", (80, 0, 0), 12.0)]
-    gts = {"A": {"patient_id": "P1", "position": "supine", "polyps": p1},
-           "B": {"patient_id": "P1", "position": "prone", "polyps": p1},
-           "C": {"patient_id": "P2", "position": "supine", "polyps": p2},
-           "D": {"patient_id": "P2", "position": "prone", "polyps": p2}}
-    kernel = {"A": table([(10, "p1"), (20, ""), (9, "")]), "B": table([(15, "p2"), (12, "p1"), (30, "")]),
-              "C": table([(11, "q1"), (16, "")]), "D": table([(14, ""), (13, "")])}
-    patch = {"A": table([(12, "p1")]), "B": table([(15, "p2"), (30, "")]),
-             "C": table([(11, "q1")]), "D": table([])}
+    gts = {
+        "A": {"patient_id": "P1", "position": "supine", "polyps": p1},
+        "B": {"patient_id": "P1", "position": "prone", "polyps": p1},
+        "C": {"patient_id": "P2", "position": "supine", "polyps": p2},
+        "D": {"patient_id": "P2", "position": "prone", "polyps": p2},
+    }
+    kernel = {
+        "A": table([(10, "p1"), (20, ""), (9, "")]),
+        "B": table([(15, "p2"), (12, "p1"), (30, "")]),
+        "C": table([(11, "q1"), (16, "")]),
+        "D": table([(14, ""), (13, "")]),
+    }
+    patch = {
+        "A": table([(12, "p1")]),
+        "B": table([(15, "p2"), (30, "")]),
+        "C": table([(11, "q1")]),
+        "D": table([]),
+    }
     return {"kernel": cohort_metrics(kernel, gts), "two-stage": cohort_metrics(patch, gts)}
 
 
@@ -86,16 +99,25 @@ def test_sensitivity_table_matched_and_paper_rows():
     paper_rows = [r for r in rows if r["method"].startswith("paper")]
     assert [r["fp_per_dataset"] for r in paper_rows] == [33.5, 18.6]
     assert all(r["all"] == "47/53" and r["sensitivity_pct"] == 88.7 for r in paper_rows)
-    assert [paper_rows[0][c] for c in ("small", "medium", "large", "mass")] == ["3/5", "10/12", "14/15", "20/21"]
+    assert [paper_rows[0][c] for c in ("small", "medium", "large", "mass")] == [
+        "3/5",
+        "10/12",
+        "14/15",
+        "20/21",
+    ]
     # an unreachable target leaves the method's cells empty
     assert sensitivity_table(two_methods(), target_sensitivity=1.0, paper=False)[0]["n"] == ""
     assert sum(PAPER["found"].values()) == PAPER["all"][0]
 
 
 def test_timing_table_shares():
-    rows = timing_table({"mesh": 3.0, "curvature:kernel": 1.0},
-                        datasets={"A": {"timing": {"mesh": 1.0, "curvature:kernel": 0.5}},
-                                  "B": {"timing": {"mesh": 2.0, "curvature:kernel": 0.5}}})
+    rows = timing_table(
+        {"mesh": 3.0, "curvature:kernel": 1.0},
+        datasets={
+            "A": {"timing": {"mesh": 1.0, "curvature:kernel": 0.5}},
+            "B": {"timing": {"mesh": 2.0, "curvature:kernel": 0.5}},
+        },
+    )
     assert rows[0] == {"stage": "mesh", "total_s": 3.0, "n_datasets": 2, "mean_s": 1.5, "share_pct": 75.0}
     assert rows[-1]["stage"] == "total" and rows[-1]["total_s"] == 4.0
 
@@ -103,8 +125,16 @@ def test_timing_table_shares():
 def test_render_candidate_sphere(tmp_path):
     verts, faces = sphere_mesh()
     H = np.full(len(verts), -1 / 6.0)
-    png = render_candidate(verts, faces, H, verts[0], tmp_path / "snap.png", radius_mm=5,
-                           normal=verts[0] / np.linalg.norm(verts[0]), title="sphere")
+    png = render_candidate(
+        verts,
+        faces,
+        H,
+        verts[0],
+        tmp_path / "snap.png",
+        radius_mm=5,
+        normal=verts[0] / np.linalg.norm(verts[0]),
+        title="sphere",
+    )
     assert png_size(png)[0] > 200
     with pytest.raises(ValueError, match="no mesh faces"):
         render_candidate(verts, faces, H, (100.0, 0, 0), tmp_path / "none.png")
@@ -118,11 +148,22 @@ def img_sources(page):
 
 def test_write_report_references_existing_pngs(tmp_path):
     ms = two_methods()
-    extra = render_candidate(*sphere_mesh(), np.full(len(sphere_mesh()[0]), -0.1), (0.0, 0.0, 6.0),
-                             tmp_path / "extra" / "cap.png", radius_mm=5)
-    summary = {"methods": ms, "timing_seconds": {"mesh": 2.0, "candidates": 0.5},
-               "datasets": {d: {"status": "complete", "n_vertices": 100} for d in "ABCD"},
-               "n_datasets": 4, "n_failed": 0, "wall_seconds": 3.2, "scheduler": "threads"}
+    extra = render_candidate(
+        *sphere_mesh(),
+        np.full(len(sphere_mesh()[0]), -0.1),
+        (0.0, 0.0, 6.0),
+        tmp_path / "extra" / "cap.png",
+        radius_mm=5,
+    )
+    summary = {
+        "methods": ms,
+        "timing_seconds": {"mesh": 2.0, "candidates": 0.5},
+        "datasets": {d: {"status": "complete", "n_vertices": 100} for d in "ABCD"},
+        "n_datasets": 4,
+        "n_failed": 0,
+        "wall_seconds": 3.2,
+        "scheduler": "threads",
+    }
     # also from a JSON round trip (NaN -> null, arrays -> lists)
     summary = json.loads(json.dumps(jsonable(summary)))
     out = write_report(tmp_path, summary, {"a sphere cap": extra})
@@ -145,8 +186,9 @@ def test_write_report_references_existing_pngs(tmp_path):
 
 
 def test_write_report_without_metrics(tmp_path):
-    page = write_report(tmp_path, {"datasets": {"A": {"status": "failed", "stage": "mesh",
-                                                      "error": "ValueError: <bad>"}}}).read_text()
+    page = write_report(
+        tmp_path, {"datasets": {"A": {"status": "failed", "stage": "mesh", "error": "ValueError: <bad>"}}}
+    ).read_text()
     assert "No cohort metrics" in page and "&lt;bad&gt;" in page and img_sources(page) == []
 
 
@@ -162,16 +204,46 @@ def test_snapshots_from_results_folder(tmp_path):
     ddir.mkdir()
     np.savez(ddir / "mesh.npz", verts=verts, faces=faces, normals=normals)
     H = np.stack([np.full(len(verts), -1 / 6.0), np.full(len(verts), -0.2)])
-    xr.Dataset({"H": (("estimator", "vertex"), H)},
-               coords={"estimator": ["kernel", "two-stage"], "vertex": np.arange(len(verts))}
-               ).to_zarr(ddir / "curvature.zarr")
+    xr.Dataset(
+        {"H": (("estimator", "vertex"), H)},
+        coords={"estimator": ["kernel", "two-stage"], "vertex": np.arange(len(verts))},
+    ).to_zarr(ddir / "curvature.zarr")
     cols = ["method", "z", "y", "x", "n_vertices", "mean_H", "mean_SI", "polyp_id", "fp_source"]
-    rows = [{"method": "two-stage", "z": 0.0, "y": 0.0, "x": 6.0, "n_vertices": 40, "mean_H": -0.2,
-             "mean_SI": 0.1, "polyp_id": "p1", "fp_source": ""},
-            {"method": "two-stage", "z": 6.0, "y": 0.0, "x": 0.0, "n_vertices": 12, "mean_H": -0.2,
-             "mean_SI": 0.3, "polyp_id": "", "fp_source": "fold"},
-            {"method": "kernel", "z": 0.0, "y": 6.0, "x": 0.0, "n_vertices": 50, "mean_H": -0.17,
-             "mean_SI": 0.0, "polyp_id": "p1", "fp_source": ""}]
+    rows = [
+        {
+            "method": "two-stage",
+            "z": 0.0,
+            "y": 0.0,
+            "x": 6.0,
+            "n_vertices": 40,
+            "mean_H": -0.2,
+            "mean_SI": 0.1,
+            "polyp_id": "p1",
+            "fp_source": "",
+        },
+        {
+            "method": "two-stage",
+            "z": 6.0,
+            "y": 0.0,
+            "x": 0.0,
+            "n_vertices": 12,
+            "mean_H": -0.2,
+            "mean_SI": 0.3,
+            "polyp_id": "",
+            "fp_source": "fold",
+        },
+        {
+            "method": "kernel",
+            "z": 0.0,
+            "y": 6.0,
+            "x": 0.0,
+            "n_vertices": 50,
+            "mean_H": -0.17,
+            "mean_SI": 0.0,
+            "polyp_id": "p1",
+            "fp_source": "",
+        },
+    ]
     rs.write_csv(ddir / rs.CANDIDATES, cols, rows)
     summary = {"methods": {"kernel": {}, "two-stage": {}}, "datasets": {"A": {"status": "complete"}}}
     figs = render_candidates_from_results(tmp_path, summary, max_images=2, method="two-stage")

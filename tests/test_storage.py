@@ -61,10 +61,23 @@ def test_default_chunks_rule():
 def test_write_open_round_trip(tmp_path, volume):
     hu, labels = volume
     gt = {"polyps": [{"id": 1, "centre_mm": [1.0, 2.0, 3.0], "size_mm": 7.5, "shape": "sessile"}]}
-    attrs = {"dataset_id": "p001-supine", "patient_id": "p001", "position": "supine",
-             "source_format": "synthetic", "ground_truth": gt, "seed": 7}
-    out = write_volume(tmp_path / "v.zarr", hu, spacing=SPACING, origin=ORIGIN, attrs=attrs,
-                       labels=labels, chunks=(8, 10, 23))
+    attrs = {
+        "dataset_id": "p001-supine",
+        "patient_id": "p001",
+        "position": "supine",
+        "source_format": "synthetic",
+        "ground_truth": gt,
+        "seed": 7,
+    }
+    out = write_volume(
+        tmp_path / "v.zarr",
+        hu,
+        spacing=SPACING,
+        origin=ORIGIN,
+        attrs=attrs,
+        labels=labels,
+        chunks=(8, 10, 23),
+    )
     assert out == tmp_path / "v.zarr"
     assert _leftovers(tmp_path) == []
 
@@ -134,27 +147,46 @@ def test_open_volume_rechunk(tmp_path, volume):
 
 def test_zarr_json_layout(tmp_path, volume):
     hu, labels = volume
-    p = write_volume(tmp_path / "v.zarr", hu, spacing=SPACING, origin=ORIGIN,
-                     attrs={"dataset_id": "d1"}, labels=labels)
+    p = write_volume(
+        tmp_path / "v.zarr", hu, spacing=SPACING, origin=ORIGIN, attrs={"dataset_id": "d1"}, labels=labels
+    )
     group = json.loads((p / "zarr.json").read_text())
     assert group["zarr_format"] == 3 and group["node_type"] == "group"
     ome = group["attributes"]["ome"]
     assert ome == {
         "version": "0.5",
-        "multiscales": [{
-            "name": "d1",
-            "axes": [{"name": "z", "type": "space", "unit": "millimeter"},
-                     {"name": "y", "type": "space", "unit": "millimeter"},
-                     {"name": "x", "type": "space", "unit": "millimeter"}],
-            "datasets": [{"path": "0", "coordinateTransformations": [
-                {"type": "scale", "scale": list(SPACING)},
-                {"type": "translation", "translation": list(ORIGIN)}]}],
-        }],
+        "multiscales": [
+            {
+                "name": "d1",
+                "axes": [
+                    {"name": "z", "type": "space", "unit": "millimeter"},
+                    {"name": "y", "type": "space", "unit": "millimeter"},
+                    {"name": "x", "type": "space", "unit": "millimeter"},
+                ],
+                "datasets": [
+                    {
+                        "path": "0",
+                        "coordinateTransformations": [
+                            {"type": "scale", "scale": list(SPACING)},
+                            {"type": "translation", "translation": list(ORIGIN)},
+                        ],
+                    }
+                ],
+            }
+        ],
     }
     ctc = group["attributes"]["ctc_cad"]
     assert ctc["complete"] is True
-    for key in ("dataset_id", "patient_id", "position", "source_format", "ingest_version",
-                "spacing", "origin", "ground_truth"):
+    for key in (
+        "dataset_id",
+        "patient_id",
+        "position",
+        "source_format",
+        "ingest_version",
+        "spacing",
+        "origin",
+        "ground_truth",
+    ):
         assert key in ctc
     arr = json.loads((p / "0" / "zarr.json").read_text())
     assert arr["node_type"] == "array" and arr["data_type"] == "int16"
@@ -192,8 +224,15 @@ def test_validate_ome_accepts_ours_and_variants():
     m["axes"].insert(0, {"name": "c", "type": "channel"})
     m["axes"].insert(0, {"name": "t", "type": "time", "unit": "second"})
     m["datasets"][0]["coordinateTransformations"] = [{"type": "scale", "scale": [1, 1, 1, 1, 1]}]
-    m["datasets"].append({"path": "1", "coordinateTransformations": [
-        {"type": "scale", "scale": [1, 1, 2, 2, 2]}, {"type": "translation", "translation": [0, 0, 0.5, 0.5, 0.5]}]})
+    m["datasets"].append(
+        {
+            "path": "1",
+            "coordinateTransformations": [
+                {"type": "scale", "scale": [1, 1, 2, 2, 2]},
+                {"type": "translation", "translation": [0, 0, 0.5, 0.5, 0.5]},
+            ],
+        }
+    )
     validate_ome(a, ndim=5)
 
 
@@ -213,27 +252,39 @@ def _cts(a):
 
 BROKEN = {
     "no ome": ("no 'ome'", lambda a: a.pop("ome")),
-    "version 0.4": ('version', lambda a: a["ome"].update(version="0.4")),
-    "no multiscales": ('multiscales', lambda a: a["ome"].pop("multiscales")),
-    "empty multiscales": ('multiscales', lambda a: a["ome"].update(multiscales=[])),
-    "one axis": ('2 to 5 axes', lambda a: _ms(a).update(axes=_ms(a)["axes"][:1])),
+    "version 0.4": ("version", lambda a: a["ome"].update(version="0.4")),
+    "no multiscales": ("multiscales", lambda a: a["ome"].pop("multiscales")),
+    "empty multiscales": ("multiscales", lambda a: a["ome"].update(multiscales=[])),
+    "one axis": ("2 to 5 axes", lambda a: _ms(a).update(axes=_ms(a)["axes"][:1])),
     "bad axis type": ("type 'depth'", lambda a: _ms(a)["axes"][0].update(type="depth")),
     "unit mm": ("unit 'mm'", lambda a: _ms(a)["axes"][1].update(unit="mm")),
     "time unit on space": ("space unit 'second'", lambda a: _ms(a)["axes"][1].update(unit="second")),
-    "duplicate names": ('unique', lambda a: _ms(a)["axes"][1].update(name="z")),
-    "channel after space": ('ordered', lambda a: _ms(a)["axes"].append({"name": "c", "type": "channel"})),
+    "duplicate names": ("unique", lambda a: _ms(a)["axes"][1].update(name="z")),
+    "channel after space": ("ordered", lambda a: _ms(a)["axes"].append({"name": "c", "type": "channel"})),
     "no datasets": ("'datasets'", lambda a: _ms(a).update(datasets=[])),
     "dataset without path": ("'path'", lambda a: _ms(a)["datasets"][0].pop("path")),
-    "no transforms": ('coordinateTransformations', lambda a: _ms(a)["datasets"][0].pop("coordinateTransformations")),
+    "no transforms": (
+        "coordinateTransformations",
+        lambda a: _ms(a)["datasets"][0].pop("coordinateTransformations"),
+    ),
     "translation first": ("must be 'scale'", lambda a: _cts(a).reverse()),
     "two scales": ("must be 'translation'", lambda a: _cts(a).__setitem__(1, copy.deepcopy(_cts(a)[0]))),
-    "scale too short": ('scale must be a list of 3', lambda a: _cts(a)[0].update(scale=[1.0, 1.0])),
-    "translation too long": ('translation must be a list of 3', lambda a: _cts(a)[1].update(translation=[0.0] * 4)),
-    "negative scale": ('> 0', lambda a: _cts(a)[0].update(scale=[1.0, -0.7, 0.8])),
-    "nan scale": ('finite', lambda a: _cts(a)[0].update(scale=[1.0, float("nan"), 0.8])),
-    "string scale": ('finite', lambda a: _cts(a)[0].update(scale=["1", 1.0, 1.0])),
-    "extra transform": ('at most', lambda a: _cts(a).append({"type": "translation", "translation": [0, 0, 0]})),
-    "duplicate paths": ('paths must be unique', lambda a: _ms(a)["datasets"].append(copy.deepcopy(_ms(a)["datasets"][0]))),
+    "scale too short": ("scale must be a list of 3", lambda a: _cts(a)[0].update(scale=[1.0, 1.0])),
+    "translation too long": (
+        "translation must be a list of 3",
+        lambda a: _cts(a)[1].update(translation=[0.0] * 4),
+    ),
+    "negative scale": ("> 0", lambda a: _cts(a)[0].update(scale=[1.0, -0.7, 0.8])),
+    "nan scale": ("finite", lambda a: _cts(a)[0].update(scale=[1.0, float("nan"), 0.8])),
+    "string scale": ("finite", lambda a: _cts(a)[0].update(scale=["1", 1.0, 1.0])),
+    "extra transform": (
+        "at most",
+        lambda a: _cts(a).append({"type": "translation", "translation": [0, 0, 0]}),
+    ),
+    "duplicate paths": (
+        "paths must be unique",
+        lambda a: _ms(a)["datasets"].append(copy.deepcopy(_ms(a)["datasets"][0])),
+    ),
 }
 
 
@@ -255,8 +306,9 @@ def test_validate_ome_ndim_mismatch():
 
 def test_volume_writer_unaligned_slabs(tmp_path, volume):
     hu, labels = volume
-    with VolumeWriter(tmp_path / "w.zarr", hu.shape, spacing=SPACING, origin=ORIGIN,
-                      with_labels=True, chunks=(8, 18, 23)) as w:
+    with VolumeWriter(
+        tmp_path / "w.zarr", hu.shape, spacing=SPACING, origin=ORIGIN, with_labels=True, chunks=(8, 18, 23)
+    ) as w:
         assert w.chunks == (8, 18, 23)
         # out of order and not chunk-aligned
         for z0, z1 in [(30, 37), (0, 5), (5, 19), (19, 30)]:
@@ -323,16 +375,19 @@ def test_existing_target_and_overwrite(tmp_path, volume):
     assert os.listdir(tmp_path) == ["v.zarr"]
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    ({"spacing": (1.0, 0.0, 1.0)}, "non-positive spacing"),
-    ({"spacing": (1.0, -1.0, 1.0)}, "non-positive spacing"),
-    ({"spacing": (1.0, 1.0)}, "3 entries"),
-    ({"spacing": (1.0, float("nan"), 1.0)}, "finite"),
-    ({"spacing": SPACING, "origin": (0, float("inf"), 0)}, "finite"),
-    ({"spacing": SPACING, "attrs": {"position": "sitting"}}, "position"),
-    ({"spacing": SPACING, "attrs": {"ground_truth": object()}}, "ground_truth"),
-    ({"spacing": SPACING, "attrs": {"extra": {1, 2}}}, "JSON"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"spacing": (1.0, 0.0, 1.0)}, "non-positive spacing"),
+        ({"spacing": (1.0, -1.0, 1.0)}, "non-positive spacing"),
+        ({"spacing": (1.0, 1.0)}, "3 entries"),
+        ({"spacing": (1.0, float("nan"), 1.0)}, "finite"),
+        ({"spacing": SPACING, "origin": (0, float("inf"), 0)}, "finite"),
+        ({"spacing": SPACING, "attrs": {"position": "sitting"}}, "position"),
+        ({"spacing": SPACING, "attrs": {"ground_truth": object()}}, "ground_truth"),
+        ({"spacing": SPACING, "attrs": {"extra": {1, 2}}}, "JSON"),
+    ],
+)
 def test_write_volume_bad_arguments(tmp_path, volume, kwargs, match):
     hu, _ = volume
     with pytest.raises(ValueError, match=match):
@@ -340,14 +395,17 @@ def test_write_volume_bad_arguments(tmp_path, volume, kwargs, match):
     assert os.listdir(tmp_path) == []
 
 
-@pytest.mark.parametrize("data, match", [
-    (np.zeros((4, 5)), "3-D"),
-    (np.full((2, 3, 4), np.nan), "NaN"),
-    (np.full((2, 3, 4), 40000, dtype=np.int32), "int16 range"),
-    (np.full((2, 3, 4), -40000.0), "int16 range"),
-    (np.zeros((2, 3, 4), dtype=bool), "non-numeric"),
-    (np.zeros((2, 3, 4), dtype=complex), "non-numeric"),
-])
+@pytest.mark.parametrize(
+    "data, match",
+    [
+        (np.zeros((4, 5)), "3-D"),
+        (np.full((2, 3, 4), np.nan), "NaN"),
+        (np.full((2, 3, 4), 40000, dtype=np.int32), "int16 range"),
+        (np.full((2, 3, 4), -40000.0), "int16 range"),
+        (np.zeros((2, 3, 4), dtype=bool), "non-numeric"),
+        (np.zeros((2, 3, 4), dtype=complex), "non-numeric"),
+    ],
+)
 def test_write_volume_bad_data(tmp_path, data, match):
     with pytest.raises(ValueError, match=match):
         write_volume(tmp_path / "v.zarr", data, spacing=SPACING)
@@ -483,10 +541,11 @@ def test_volume_writer_threaded_chunk_aligned_writes(tmp_path, volume):
     from concurrent.futures import ThreadPoolExecutor
 
     hu, labels = volume
-    with VolumeWriter(tmp_path / "t.zarr", hu.shape, spacing=SPACING, with_labels=True,
-                      chunks=(4, 18, 23)) as w:
+    with VolumeWriter(
+        tmp_path / "t.zarr", hu.shape, spacing=SPACING, with_labels=True, chunks=(4, 18, 23)
+    ) as w:
         with ThreadPoolExecutor(4) as pool:
-            list(pool.map(lambda z0: w.write(z0, hu[z0:z0 + 4], labels[z0:z0 + 4]), range(0, 37, 4)))
+            list(pool.map(lambda z0: w.write(z0, hu[z0 : z0 + 4], labels[z0 : z0 + 4]), range(0, 37, 4)))
     np.testing.assert_array_equal(open_volume(tmp_path / "t.zarr").values, hu)
     np.testing.assert_array_equal(open_labels(tmp_path / "t.zarr").values, labels)
 

@@ -14,11 +14,11 @@ PSF = 0.6
 try:
     from ctc_cad.tasks.deriche import gradient_at
 except ImportError:  # deriche not there yet: central differences, trilinear
+
     def gradient_at(volume, points_idx, *, spacing, reading="E"):
         g = np.gradient(np.asarray(volume, np.float64), *spacing)
         pts = np.asarray(points_idx, np.float64).T
-        return np.stack([ndimage.map_coordinates(c, pts, order=1, mode="nearest") for c in g],
-                        axis=1)
+        return np.stack([ndimage.map_coordinates(c, pts, order=1, mode="nearest") for c in g], axis=1)
 
 
 def _coords(shape, spacing=SPACING):
@@ -66,7 +66,7 @@ def test_ball_radius_on_true_edge_and_winding_into_air(ball):
 
 def test_binary_mask_mesh_is_biased_and_rough(ball):
     # meshing the air mask (hu < -700, the lumen threshold) instead of the grayscale CT grows
-    # the ball (PHANTOM.md: about 1 mm on diameters) and leaves voxel steps on the surface
+    # the ball (docs/phantom.md, "Sources": about 1 mm on diameters) and leaves voxel steps on the surface
     hu, c = ball
     mask = np.where(hu < -700, -1000.0, 1000.0)
     v, _ = S.wall_mesh(mask, spacing=SPACING, lumen=mask < 0, level=0.0)
@@ -114,8 +114,9 @@ def test_chunked_mesh_is_bitwise_the_unchunked_mesh(ball, block_shape):
     noisy = (hu + rng.normal(0.0, 60.0, hu.shape)).astype(np.float32)
     lumen = noisy < -700
     v0, f0 = S.wall_mesh(noisy, spacing=SPACING, lumen=lumen, min_component_vertices=0)
-    v1, f1 = S.wall_mesh(noisy, spacing=SPACING, lumen=lumen, block_shape=block_shape,
-                         min_component_vertices=0)
+    v1, f1 = S.wall_mesh(
+        noisy, spacing=SPACING, lumen=lumen, block_shape=block_shape, min_component_vertices=0
+    )
     assert len(v0) > 300
     assert np.array_equal(v0, v1) and np.array_equal(f0, f1)
 
@@ -137,6 +138,7 @@ def test_chunked_mesh_bitwise_on_pure_noise_every_lewiner_case():
         assert np.array_equal(v0, v1) and np.array_equal(f0, f1)
     # and the mesh is skimage's Lewiner mesh up to float32 rounding of its vertices
     from skimage.measure import marching_cubes
+
     vs, fs, _, _ = marching_cubes(hu, S.DEFAULT_LEVEL, spacing=tuple(SPACING))
     assert len(vs) == len(v0) and len(fs) == len(f0)
 
@@ -163,21 +165,21 @@ def _torso(shape=(20, 60, 64), spacing=SPACING, noise=20.0, seed=0):
     z, y, x = _coords(shape, spacing)
     cy, cx = (shape[1] - 1) * spacing[1] / 2, (shape[2] - 1) * spacing[2] / 2
     hu = np.full(shape, AIR)
-    body = ((y - cy) / (0.42 * shape[1] * spacing[1])) ** 2 \
-        + ((x - cx) / (0.42 * shape[2] * spacing[2])) ** 2 < 1
+    body = ((y - cy) / (0.42 * shape[1] * spacing[1])) ** 2 + (
+        (x - cx) / (0.42 * shape[2] * spacing[2])
+    ) ** 2 < 1
     hu[body] = TISSUE
-    colon = (y - (cy - 5.0)) ** 2 + (x - (cx - 6.0)) ** 2 < 5.0 ** 2  # touches both z borders
+    colon = (y - (cy - 5.0)) ** 2 + (x - (cx - 6.0)) ** 2 < 5.0**2  # touches both z borders
     hu[colon] = AIR
-    lung = ((z - 10.0) ** 2 + (y - (cy + 5.0)) ** 2 + (x - (cx + 7.0)) ** 2) < 4.5 ** 2
+    lung = ((z - 10.0) ** 2 + (y - (cy + 5.0)) ** 2 + (x - (cx + 7.0)) ** 2) < 4.5**2
     hu[lung] = -850.0
-    bowel = ((z - 15.0) ** 2 + (y - (cy + 8.0)) ** 2 + (x - (cx - 7.0)) ** 2) < 3.5 ** 2
+    bowel = ((z - 15.0) ** 2 + (y - (cy + 8.0)) ** 2 + (x - (cx - 7.0)) ** 2) < 3.5**2
     hu[bowel] = AIR
     pocket = (np.abs(z - 4.5) < 1.6) & (np.abs(y - (cy - 12)) < 1.1) & (np.abs(x - (cx + 2)) < 1.1)
     hu[pocket] = AIR
     hu = ndimage.gaussian_filter(hu, PSF / spacing, mode="nearest")
     hu += rng.normal(0.0, noise, shape)
-    return hu.astype(np.float32), dict(body=body, colon=colon, lung=lung, bowel=bowel,
-                                       pocket=pocket)
+    return hu.astype(np.float32), dict(body=body, colon=colon, lung=lung, bowel=bowel, pocket=pocket)
 
 
 def test_lumen_mask_keeps_colon_drops_outside_air_lung_bowel_and_pockets():
@@ -186,7 +188,7 @@ def test_lumen_mask_keeps_colon_drops_outside_air_lung_bowel_and_pockets():
     lumen = S.lumen_mask(hu, spacing=SPACING)
     colon_core = ndimage.binary_erosion(parts["colon"])
     assert lumen[colon_core].all()
-    assert not lumen[~parts["body"]].any()        # outside-body air
+    assert not lumen[~parts["body"]].any()  # outside-body air
     for name in ("lung", "bowel", "pocket"):
         assert not lumen[parts[name]].any(), name
     assert not lumen[~ndimage.binary_dilation(parts["colon"], iterations=2)].any()
@@ -196,8 +198,7 @@ def test_lumen_mask_keeps_colon_drops_outside_air_lung_bowel_and_pockets():
     no_frac = S.lumen_mask(hu, spacing=SPACING, min_fraction=0.0)
     assert no_frac[ndimage.binary_erosion(parts["bowel"])].all()
     assert not no_frac[parts["pocket"]].any()
-    no_min = S.lumen_mask(hu, spacing=SPACING, min_fraction=0.0, min_volume_mm3=0.0,
-                          lung_hu=None)
+    no_min = S.lumen_mask(hu, spacing=SPACING, min_fraction=0.0, min_volume_mm3=0.0, lung_hu=None)
     assert no_min[parts["pocket"] & (hu < -700)].any()
 
 
@@ -224,15 +225,15 @@ def test_cleansing_removes_the_air_fluid_level_and_keeps_the_wall():
         return np.sum((np.abs(v[:, 1] - y_level) < 1.0) & (rho < radius - 1.5))
 
     raw, _ = S.wall_mesh(hu, spacing=SPACING, lumen=S.lumen_mask(hu, spacing=SPACING))
-    assert interior_level_vertices(raw) > 50          # without cleansing the level is meshed
+    assert interior_level_vertices(raw) > 50  # without cleansing the level is meshed
     clean = S.cleanse_tagged(hu, spacing=SPACING)
     assert clean.dtype == np.float32 and clean.max() < 200
     lumen = S.lumen_mask(clean, spacing=SPACING)
     v, f = S.wall_mesh(clean, spacing=SPACING, lumen=lumen)
     assert interior_level_vertices(v) == 0
     rho = np.hypot(v[:, 1] - cy, v[:, 2] - cx)
-    under = v[:, 1] > y_level + 2.0                    # wall under the fluid
-    above = v[:, 1] < y_level - 2.0                    # wall above, in air
+    under = v[:, 1] > y_level + 2.0  # wall under the fluid
+    above = v[:, 1] < y_level - 2.0  # wall above, in air
     assert under.sum() > 100 and above.sum() > 100
     # under the fluid the wall is where it is in air (the voxelised phantom itself puts the
     # air side 0.05 mm inside R)
@@ -252,16 +253,16 @@ def test_cleansing_is_local_within_its_halo():
     h = np.array(S.cleanse_halo(SPACING))
     lo, hi = np.array([2, 20, 9]), np.array([9, 40, 30])
     a, b = np.maximum(lo - h, 0), np.minimum(hi + h, hu.shape)
-    part = S.cleanse_tagged(hu[a[0]:b[0], a[1]:b[1], a[2]:b[2]], spacing=SPACING)
-    inner = part[lo[0] - a[0]:hi[0] - a[0], lo[1] - a[1]:hi[1] - a[1], lo[2] - a[2]:hi[2] - a[2]]
-    assert np.array_equal(inner, full[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]])
+    part = S.cleanse_tagged(hu[a[0] : b[0], a[1] : b[1], a[2] : b[2]], spacing=SPACING)
+    inner = part[lo[0] - a[0] : hi[0] - a[0], lo[1] - a[1] : hi[1] - a[1], lo[2] - a[2] : hi[2] - a[2]]
+    assert np.array_equal(inner, full[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]])
     assert not np.array_equal(full, hu)
 
 
 def test_cleansing_ignores_isolated_bright_noise():
     hu = np.full((10, 12, 12), TISSUE, np.float32)
     hu[:, 6:, :] = AIR
-    hu[5, 5, 5] = 400.0   # one bright voxel in the wall next to the air
+    hu[5, 5, 5] = 400.0  # one bright voxel in the wall next to the air
     clean = S.cleanse_tagged(hu, spacing=SPACING)
     assert np.array_equal(clean, hu)
 
@@ -276,9 +277,9 @@ def test_vertex_normals_gradient_and_fallback():
     assert np.allclose(m, [[1, 0, 0]] * 4)
     g = np.array([[-50.0, 0, 0], [0, 0, 2.0], [0, 30, 40], [1e-3, 0, 0]])
     n = S.vertex_normals(v, f, gradient=g, eps=3.0)
-    assert np.allclose(n[0], [1, 0, 0])            # -g/|g|
+    assert np.allclose(n[0], [1, 0, 0])  # -g/|g|
     assert np.allclose(n[2], [0, -0.6, -0.8])
-    assert np.allclose(n[1], m[1]) and np.allclose(n[3], m[3])   # |g| <= eps: mesh normal
+    assert np.allclose(n[1], m[1]) and np.allclose(n[3], m[3])  # |g| <= eps: mesh normal
     assert np.allclose(S.vertex_normals(v, f), m)
 
 
@@ -286,7 +287,7 @@ def test_vertex_normals_fallback_on_a_ball_matches_gradient_side(ball):
     hu, c = ball
     v, f = S.wall_mesh(hu, spacing=SPACING, lumen=hu < -700)
     g = gradient_at(hu, v / SPACING, spacing=tuple(SPACING))
-    g[::3] *= 1e-4                                  # weak gradient on every third vertex
+    g[::3] *= 1e-4  # weak gradient on every third vertex
     n = S.vertex_normals(v, f, gradient=g, eps=S.NORMAL_EPS)
     weak = np.linalg.norm(g, axis=1) <= S.NORMAL_EPS
     assert weak.sum() >= len(v) // 3

@@ -1,5 +1,6 @@
 """The cohort workflow on small synthetic data: chunk/scheduler invariance, equality with the
 unchunked computation, failure isolation, reruns, and a real distributed cluster."""
+
 import json
 import os
 import shutil
@@ -14,7 +15,7 @@ import pytest
 import xarray as xr
 
 from ctc_cad.storage import results as rs
-from ctc_cad.storage.volume import open_volume, write_volume, read_attrs
+from ctc_cad.storage.volume import open_volume, read_attrs, write_volume
 from ctc_cad.tasks.pipeline import surface_curvature
 from ctc_cad.workflows.cli import main as cli_main
 from ctc_cad.workflows.cohort import run_cohort
@@ -35,14 +36,15 @@ def cohort(tmp_path_factory):
 def reference_run(cohort):
     root, stores = cohort
     out = root / "ref"
-    summary = run_cohort([root / "data"], out, methods=METHODS, scheduler="synchronous",
-                         chunk_mm=1e4, progress=False)
+    summary = run_cohort(
+        [root / "data"], out, methods=METHODS, scheduler="synchronous", chunk_mm=1e4, progress=False
+    )
     return out, summary
 
 
 def _same_candidates(a, b):
     assert len(a) == len(b)
-    for ra, rb in zip(a, b):
+    for ra, rb in zip(a, b, strict=True):
         for k in ("method", "n_vertices", "polyp_id", "fp_source"):
             assert ra[k] == rb[k]
         for k in ("z", "y", "x", "mean_H", "mean_SI"):
@@ -80,32 +82,45 @@ def test_equals_unchunked_computation(cohort, reference_run):
     root, stores = cohort
     out, _ = reference_run
     vol = open_volume(stores[0])
-    ref = surface_curvature(vol.values, spacing=vol.attrs["spacing"], origin=vol.attrs["origin"],
-                            methods=METHODS)
+    ref = surface_curvature(
+        vol.values, spacing=vol.attrs["spacing"], origin=vol.attrs["origin"], methods=METHODS
+    )
     ds = _curv(out, vol.attrs["dataset_id"])
     np.testing.assert_allclose(np.stack([ds["z"], ds["y"], ds["x"]], axis=1), ref["verts"], atol=1e-12)
     for est in ("kernel", "two-stage"):
         for key in ("k1", "k2", "H", "K"):
-            np.testing.assert_allclose(ds[key].sel(estimator=est).values, ref[est][key],
-                                       rtol=1e-9, atol=1e-12, equal_nan=True)
+            np.testing.assert_allclose(
+                ds[key].sel(estimator=est).values, ref[est][key], rtol=1e-9, atol=1e-12, equal_nan=True
+            )
 
 
-@pytest.mark.parametrize("scheduler,workers,chunk_mm", [("threads", 2, 25.0), ("threads", 1, 40.0),
-                                                        ("synchronous", None, 17.0)])
-def test_independent_of_chunks_workers_scheduler(cohort, reference_run, tmp_path, scheduler, workers,
-                                                 chunk_mm):
+@pytest.mark.parametrize(
+    "scheduler,workers,chunk_mm", [("threads", 2, 25.0), ("threads", 1, 40.0), ("synchronous", None, 17.0)]
+)
+def test_independent_of_chunks_workers_scheduler(
+    cohort, reference_run, tmp_path, scheduler, workers, chunk_mm
+):
     root, stores = cohort
     ref_out, _ = reference_run
     out = tmp_path / "run"
-    summary = run_cohort(stores[:2], out, methods=METHODS, scheduler=scheduler, workers=workers,
-                         chunk_mm=chunk_mm, progress=False)
+    summary = run_cohort(
+        stores[:2],
+        out,
+        methods=METHODS,
+        scheduler=scheduler,
+        workers=workers,
+        chunk_mm=chunk_mm,
+        progress=False,
+    )
     assert summary["n_failed"] == 0
     for store in stores[:2]:
         did = read_attrs(store)["dataset_id"]
         a, b = _curv(ref_out, did), _curv(out, did)
         for key in ("k1", "k2", "H", "K"):
             np.testing.assert_allclose(a[key].values, b[key].values, rtol=1e-9, atol=1e-12, equal_nan=True)
-        _same_candidates(rs.read_csv(ref_out / did / "candidates.csv"), rs.read_csv(out / did / "candidates.csv"))
+        _same_candidates(
+            rs.read_csv(ref_out / did / "candidates.csv"), rs.read_csv(out / did / "candidates.csv")
+        )
 
 
 def test_failed_dataset_is_isolated_and_rerun_skips_and_redoes(cohort, tmp_path, capsys):
@@ -173,6 +188,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_real_distributed_cluster(cohort, reference_run, tmp_path):
     """A `dask scheduler` and two `dask worker` processes on loopback, `ctc-cad run` against it."""
     root, stores = cohort
@@ -181,14 +197,33 @@ def test_real_distributed_cluster(cohort, reference_run, tmp_path):
     bindir = Path(sys.executable).parent
     dask_cmd = [str(bindir / "dask")] if (bindir / "dask").exists() else [sys.executable, "-m", "dask"]
     env = dict(os.environ, DASK_DISTRIBUTED__WORKER__DAEMON="False")
-    procs = [subprocess.Popen(dask_cmd + ["scheduler", "--host", "127.0.0.1", "--port", str(port),
-                                          "--dashboard-address", ":0"],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)]
+    procs = [
+        subprocess.Popen(
+            dask_cmd + ["scheduler", "--host", "127.0.0.1", "--port", str(port), "--dashboard-address", ":0"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            env=env,
+        )
+    ]
     try:
         for _ in range(2):
-            procs.append(subprocess.Popen(dask_cmd + ["worker", f"tcp://127.0.0.1:{port}", "--nthreads", "1",
-                                                      "--nworkers", "1", "--no-dashboard"],
-                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+            procs.append(
+                subprocess.Popen(
+                    dask_cmd
+                    + [
+                        "worker",
+                        f"tcp://127.0.0.1:{port}",
+                        "--nthreads",
+                        "1",
+                        "--nworkers",
+                        "1",
+                        "--no-dashboard",
+                    ],
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                    env=env,
+                )
+            )
         from distributed import Client
 
         deadline = time.time() + 60
@@ -204,15 +239,27 @@ def test_real_distributed_cluster(cohort, reference_run, tmp_path):
         out = tmp_path / "dist"
         exe = bindir / "ctc-cad"
         cmd = ([str(exe)] if exe.exists() else [sys.executable, "-m", "ctc_cad.workflows.cli"]) + [
-            "run", str(stores[0]), str(stores[1]), "--out", str(out), "--methods", METHODS,
-            "--scheduler", f"tcp://127.0.0.1:{port}", "--chunk-mm", "30"]
+            "run",
+            str(stores[0]),
+            str(stores[1]),
+            "--out",
+            str(out),
+            "--methods",
+            METHODS,
+            "--scheduler",
+            f"tcp://127.0.0.1:{port}",
+            "--chunk-mm",
+            "30",
+        ]
         res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
         assert res.returncode == 0, res.stderr[-2000:]
         for store in stores[:2]:
             did = read_attrs(store)["dataset_id"]
             a, b = _curv(ref_out, did), _curv(out, did)
             for key in ("k1", "k2", "H", "K"):
-                np.testing.assert_allclose(a[key].values, b[key].values, rtol=1e-9, atol=1e-12, equal_nan=True)
+                np.testing.assert_allclose(
+                    a[key].values, b[key].values, rtol=1e-9, atol=1e-12, equal_nan=True
+                )
     finally:
         for p in procs[::-1]:
             p.terminate()
@@ -223,6 +270,7 @@ def test_real_distributed_cluster(cohort, reference_run, tmp_path):
                 p.kill()
 
 
+@pytest.mark.slow
 def test_killed_run_loses_nothing_completed(cohort, tmp_path):
     """A run killed mid-way keeps every completed dataset; the rerun skips them."""
     import signal
@@ -232,8 +280,17 @@ def test_killed_run_loses_nothing_completed(cohort, tmp_path):
     bindir = Path(sys.executable).parent
     exe = bindir / "ctc-cad"
     cmd = ([str(exe)] if exe.exists() else [sys.executable, "-m", "ctc_cad.workflows.cli"]) + [
-        "run", str(root / "data"), "--out", str(out), "--methods", METHODS, "--scheduler", "threads",
-        "--workers", "1"]
+        "run",
+        str(root / "data"),
+        "--out",
+        str(out),
+        "--methods",
+        METHODS,
+        "--scheduler",
+        "threads",
+        "--workers",
+        "1",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None:

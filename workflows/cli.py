@@ -1,4 +1,5 @@
-"""The ``ctc-cad`` command line (DESIGN.md, public contract)."""
+"""The ``ctc-cad`` command line (public contract: README.md, "Command line")."""
+
 from __future__ import annotations
 
 import argparse
@@ -37,67 +38,126 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("ingest", help="DICOM series folder, NIfTI or .npy -> one zarr dataset store",
-                       description="Ingest one CT volume into a zarr v3 store (OME-Zarr 0.5 metadata).")
+    p = sub.add_parser(
+        "ingest",
+        help="DICOM series folder, NIfTI or .npy -> one zarr dataset store",
+        description="Ingest one CT volume into a zarr v3 store (OME-Zarr 0.5 metadata).",
+    )
     p.add_argument("input", type=Path, help="DICOM series folder, .nii/.nii.gz file or .npy array")
     p.add_argument("store", type=Path, help="output store, e.g. case01_supine.zarr")
-    p.add_argument("--spacing", type=float, nargs=3, metavar=("DZ", "DY", "DX"),
-                   help="voxel spacing in mm (required for .npy)")
+    p.add_argument(
+        "--spacing",
+        type=float,
+        nargs=3,
+        metavar=("DZ", "DY", "DX"),
+        help="voxel spacing in mm (required for .npy)",
+    )
     p.add_argument("--id", dest="dataset_id", help="dataset id (default: derived from a salted hash)")
     p.add_argument("--patient-id", help="pseudonymous patient id (default: salted hash of PatientID)")
-    p.add_argument("--position", choices=["supine", "prone", "unknown"], default=None,
-                   help="patient position (default: from DICOM PatientPosition, else unknown)")
+    p.add_argument(
+        "--position",
+        choices=["supine", "prone", "unknown"],
+        default=None,
+        help="patient position (default: from DICOM PatientPosition, else unknown)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing store")
 
-    p = sub.add_parser("synth", help="make a synthetic CTC cohort with ground truth",
-                       description="Make a seeded synthetic CTC cohort: supine and prone datasets per patient.")
+    p = sub.add_parser(
+        "synth",
+        help="make a synthetic CTC cohort with ground truth",
+        description="Make a seeded synthetic CTC cohort: supine and prone datasets per patient.",
+    )
     p.add_argument("out_dir", type=Path)
     p.add_argument("--patients", type=_positive_int, default=29, help="number of patients (default 29)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--scale", choices=["test", "paper"], default="test",
-                   help="test: small volumes made in well under a second; paper: 512x512x300-450")
+    p.add_argument(
+        "--scale",
+        choices=["test", "paper"],
+        default="test",
+        help="test: small volumes made in well under a second; paper: 512x512x300-450",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace existing stores")
 
-    p = sub.add_parser("run", help="run the cohort workflow on dataset stores",
-                       description="Curvature, candidates and evaluation for every dataset, in one Dask graph.")
-    p.add_argument("inputs", nargs="+", type=Path, metavar="INPUT",
-                   help="dataset stores (.zarr) or folders of them")
+    p = sub.add_parser(
+        "run",
+        help="run the cohort workflow on dataset stores",
+        description="Curvature, candidates and evaluation for every dataset, in one Dask graph.",
+    )
+    p.add_argument(
+        "inputs", nargs="+", type=Path, metavar="INPUT", help="dataset stores (.zarr) or folders of them"
+    )
     p.add_argument("--out", required=True, type=Path, help="results folder")
-    p.add_argument("--methods", type=_methods, default=parse_methods(DEFAULT_METHODS),
-                   help=f"comma-separated estimators (default {DEFAULT_METHODS}); "
-                   "kernel, paraboloid, quadratic, spline[@R], two-stage[@R1/R2], two-stage-spline[@R1/R2]")
+    p.add_argument(
+        "--methods",
+        type=_methods,
+        default=parse_methods(DEFAULT_METHODS),
+        help=f"comma-separated estimators (default {DEFAULT_METHODS}); "
+        "kernel, paraboloid, quadratic, spline[@R], two-stage[@R1/R2], two-stage-spline[@R1/R2]",
+    )
     _add_scheduler_options(p)
-    p.add_argument("--chunk-mm", type=float, default=None,
-                   help="edge of the spatial mesh chunks sent to workers, mm (default 100)")
-    p.add_argument("--performance-report", type=Path, default=None,
-                   help="write Dask's HTML performance report here (distributed schedulers)")
+    p.add_argument(
+        "--chunk-mm",
+        type=float,
+        default=None,
+        help="edge of the spatial mesh chunks sent to workers, mm (default 100)",
+    )
+    p.add_argument(
+        "--performance-report",
+        type=Path,
+        default=None,
+        help="write Dask's HTML performance report here (distributed schedulers)",
+    )
     p.add_argument("--force", action="store_true", help="recompute datasets that are already complete")
 
-    p = sub.add_parser("demo", help="synthetic cohort + full run on a local cluster with the dashboard",
-                       description="Make a small synthetic cohort (if absent), run every stage on a local "
-                       "Dask cluster with the dashboard, and print where the report is.")
-    p.add_argument("--out", type=Path, default=Path("ctc-cad-demo"), help="demo folder (default ./ctc-cad-demo)")
-    p.add_argument("--patients", type=_positive_int, default=4, help="patients in the demo cohort (default 4)")
-    p.add_argument("--methods", type=_methods, default=None,
-                   help="estimators (default: kernel and the paper's four two-stage variants)")
+    p = sub.add_parser(
+        "demo",
+        help="synthetic cohort + full run on a local cluster with the dashboard",
+        description="Make a small synthetic cohort (if absent), run every stage on a local "
+        "Dask cluster with the dashboard, and print where the report is.",
+    )
+    p.add_argument(
+        "--out", type=Path, default=Path("ctc-cad-demo"), help="demo folder (default ./ctc-cad-demo)"
+    )
+    p.add_argument(
+        "--patients", type=_positive_int, default=4, help="patients in the demo cohort (default 4)"
+    )
+    p.add_argument(
+        "--methods",
+        type=_methods,
+        default=None,
+        help="estimators (default: kernel and the paper's four two-stage variants)",
+    )
     _add_scheduler_options(p, default="processes")
     return parser
 
 
 def _add_scheduler_options(p: argparse.ArgumentParser, default: str = "threads") -> None:
-    p.add_argument("--scheduler", default=default,
-                   help=f"threads, synchronous, processes (a local cluster with the dashboard) "
-                   f"or tcp://HOST:PORT of an existing cluster (default {default})")
-    p.add_argument("--workers", type=_positive_int, default=None,
-                   help="workers (threads or processes; default: the machine's cores)")
+    p.add_argument(
+        "--scheduler",
+        default=default,
+        help=f"threads, synchronous, processes (a local cluster with the dashboard) "
+        f"or tcp://HOST:PORT of an existing cluster (default {default})",
+    )
+    p.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=None,
+        help="workers (threads or processes; default: the machine's cores)",
+    )
 
 
 def _cmd_ingest(args) -> int:
     from ctc_cad.workflows.ingest import ingest
 
-    out = ingest(args.input, args.store, spacing=args.spacing, dataset_id=args.dataset_id,
-                 patient_id=args.patient_id, position=args.position or "unknown",
-                 overwrite=args.overwrite)
+    out = ingest(
+        args.input,
+        args.store,
+        spacing=args.spacing,
+        dataset_id=args.dataset_id,
+        patient_id=args.patient_id,
+        position=args.position or "unknown",
+        overwrite=args.overwrite,
+    )
     print(out)
     return 0
 
@@ -105,8 +165,9 @@ def _cmd_ingest(args) -> int:
 def _cmd_synth(args) -> int:
     from ctc_cad.workflows.synth import synth_cohort
 
-    paths = synth_cohort(args.out_dir, patients=args.patients, seed=args.seed, scale=args.scale,
-                         overwrite=args.overwrite)
+    paths = synth_cohort(
+        args.out_dir, patients=args.patients, seed=args.seed, scale=args.scale, overwrite=args.overwrite
+    )
     print(f"{len(paths)} datasets in {args.out_dir}")
     return 0
 
@@ -114,14 +175,23 @@ def _cmd_synth(args) -> int:
 def _cmd_run(args) -> int:
     from ctc_cad.workflows.cohort import run_cohort
 
-    summary = run_cohort(args.inputs, args.out, methods=args.methods, scheduler=args.scheduler,
-                         workers=args.workers, chunk_mm=args.chunk_mm,
-                         performance_report=args.performance_report, force=args.force)
+    summary = run_cohort(
+        args.inputs,
+        args.out,
+        methods=args.methods,
+        scheduler=args.scheduler,
+        workers=args.workers,
+        chunk_mm=args.chunk_mm,
+        performance_report=args.performance_report,
+        force=args.force,
+    )
     failed = [d for d, s in summary["datasets"].items() if s["status"] == "failed"]
     print(f"report: {args.out / 'report.html'}")
     if failed:
-        print(f"ctc-cad: {len(failed)} dataset(s) failed: {', '.join(failed)} (see summary.json)",
-              file=sys.stderr)
+        print(
+            f"ctc-cad: {len(failed)} dataset(s) failed: {', '.join(failed)} (see summary.json)",
+            file=sys.stderr,
+        )
         return 1
     return 0
 
@@ -129,8 +199,9 @@ def _cmd_run(args) -> int:
 def _cmd_demo(args) -> int:
     from ctc_cad.workflows.cohort import run_demo
 
-    report = run_demo(args.out, patients=args.patients, methods=args.methods,
-                      scheduler=args.scheduler, workers=args.workers)
+    report = run_demo(
+        args.out, patients=args.patients, methods=args.methods, scheduler=args.scheduler, workers=args.workers
+    )
     print(f"report: {report}")
     return 0
 
@@ -138,8 +209,10 @@ def _cmd_demo(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
     handler = {"ingest": _cmd_ingest, "synth": _cmd_synth, "run": _cmd_run, "demo": _cmd_demo}[args.command]
     try:
         return handler(args)

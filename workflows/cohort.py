@@ -1,4 +1,5 @@
 """The cohort run (``ctc-cad run``) and the demo (``ctc-cad demo``)."""
+
 from __future__ import annotations
 
 import logging
@@ -22,12 +23,25 @@ def run_parameters(estimators, chunk_mm=None) -> dict:
     """Everything that changes a dataset's results (chunk size does not, by design)."""
     from ctc_cad.tasks import patch
 
-    return {"estimators": [e.__dict__ for e in estimators], "tau": getattr(patch, "TAU", None),
-            "code_version": ds_graph.CODE_VERSION}
+    return {
+        "estimators": [e.__dict__ for e in estimators],
+        "tau": getattr(patch, "TAU", None),
+        "code_version": ds_graph.CODE_VERSION,
+    }
 
 
-def run_cohort(inputs, out, *, methods, scheduler="threads", workers=None, chunk_mm=None,
-               performance_report=None, force=False, progress=True) -> dict:
+def run_cohort(
+    inputs,
+    out,
+    *,
+    methods,
+    scheduler="threads",
+    workers=None,
+    chunk_mm=None,
+    performance_report=None,
+    force=False,
+    progress=True,
+) -> dict:
     """Run every dataset in one graph; write results, summary.json and report.html.
 
     Datasets already complete with the same input fingerprint and parameters are skipped;
@@ -51,40 +65,77 @@ def run_cohort(inputs, out, *, methods, scheduler="threads", workers=None, chunk
             attrs = read_attrs(store)
             dataset_id = str(attrs.get("dataset_id") or key)
             if dataset_id in status:
-                raise ValueError(f"dataset id {dataset_id!r} appears twice (also {status[dataset_id]['store']})")
+                raise ValueError(
+                    f"dataset id {dataset_id!r} appears twice (also {status[dataset_id]['store']})"
+                )
             fingerprint = rs.store_fingerprint(store)
         except Exception as exc:  # noqa: BLE001 - a bad input is that dataset's failure only
             status[key] = {"status": "failed", "stage": "open", "error": _one_line(exc), "store": str(store)}
             continue
         ddir = out / dataset_id
         done = rs.read_completion(ddir)
-        if (not force and done and done.get("fingerprint") == fingerprint
-                and done.get("params_fingerprint") == pfp):
+        if (
+            not force
+            and done
+            and done.get("fingerprint") == fingerprint
+            and done.get("params_fingerprint") == pfp
+        ):
             status[dataset_id] = {"status": "skipped", "store": str(store), "record": done}
             continue
-        record = {"dataset_id": dataset_id, "store": str(store.resolve()), "fingerprint": fingerprint,
-                  "params_fingerprint": pfp, "params": params,
-                  "patient_id": attrs.get("patient_id"), "position": attrs.get("position")}
+        record = {
+            "dataset_id": dataset_id,
+            "store": str(store.resolve()),
+            "fingerprint": fingerprint,
+            "params_fingerprint": pfp,
+            "params": params,
+            "patient_id": attrs.get("patient_id"),
+            "position": attrs.get("position"),
+        }
         try:
             graphs.append(ds_graph.dataset_graph(store, ddir, estimators, chunk_mm=chunk_mm, record=record))
             todo.append((dataset_id, store))
         except Exception as exc:  # noqa: BLE001
-            status[dataset_id] = {"status": "failed", "stage": "graph", "error": _one_line(exc),
-                                  "store": str(store)}
+            status[dataset_id] = {
+                "status": "failed",
+                "stage": "graph",
+                "error": _one_line(exc),
+                "store": str(store),
+            }
 
-    log.info("%d datasets: %d to compute, %d already complete", len(stores), len(todo),
-             sum(s["status"] == "skipped" for s in status.values()))
-    results = compute_all(graphs, scheduler=scheduler, workers=workers,
-                          performance_report=performance_report, progress=progress) if graphs else []
-    for (dataset_id, store), res in zip(todo, results):
+    log.info(
+        "%d datasets: %d to compute, %d already complete",
+        len(stores),
+        len(todo),
+        sum(s["status"] == "skipped" for s in status.values()),
+    )
+    results = (
+        compute_all(
+            graphs,
+            scheduler=scheduler,
+            workers=workers,
+            performance_report=performance_report,
+            progress=progress,
+        )
+        if graphs
+        else []
+    )
+    for (dataset_id, store), res in zip(todo, results, strict=True):
         if isinstance(res, ds_graph.Failure):
             rs.remove_incomplete(out / dataset_id)
-            status[dataset_id] = {"status": "failed", "stage": res.stage, "error": res.error,
-                                  "store": str(store)}
+            status[dataset_id] = {
+                "status": "failed",
+                "stage": res.stage,
+                "error": res.error,
+                "store": str(store),
+            }
             print(f"ctc-cad: dataset {dataset_id} failed at {res.stage}: {res.error}", file=sys.stderr)
         elif isinstance(res, Exception):
-            status[dataset_id] = {"status": "failed", "stage": "scheduler", "error": _one_line(res),
-                                  "store": str(store)}
+            status[dataset_id] = {
+                "status": "failed",
+                "stage": "scheduler",
+                "error": _one_line(res),
+                "store": str(store),
+            }
         else:
             status[dataset_id] = {"status": "complete", "store": str(store), "record": res}
 
@@ -127,9 +178,11 @@ def evaluate_results(out, status, estimators) -> dict:
                 gt = read_attrs(st["store"]).get("ground_truth") or {}
             except Exception:  # noqa: BLE001 - store moved since the run: no truth, still counted
                 gt = {}
-            truths[dataset_id] = {"patient_id": rec.get("patient_id") or dataset_id,
-                                  "position": rec.get("position"),
-                                  "polyps": gt.get("polyps", []) if isinstance(gt, dict) else []}
+            truths[dataset_id] = {
+                "patient_id": rec.get("patient_id") or dataset_id,
+                "position": rec.get("position"),
+                "polyps": gt.get("polyps", []) if isinstance(gt, dict) else [],
+            }
             rows = rs.read_csv(out / dataset_id / rs.CANDIDATES)
             for e in estimators:
                 sel = [r for r in rows if r["method"] == e.name]
@@ -143,9 +196,13 @@ def evaluate_results(out, status, estimators) -> dict:
     if truths:
         for e in estimators:
             methods[e.name] = cohort_metrics(tables[e.name], truths)
-    return {"datasets": datasets, "methods": methods, "timing_seconds": timing,
-            "n_datasets": len(status),
-            "n_failed": sum(s["status"] == "failed" for s in status.values())}
+    return {
+        "datasets": datasets,
+        "methods": methods,
+        "timing_seconds": timing,
+        "n_datasets": len(status),
+        "n_failed": sum(s["status"] == "failed" for s in status.values()),
+    }
 
 
 def run_demo(out, *, patients=4, methods=None, scheduler="processes", workers=None) -> Path:

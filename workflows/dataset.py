@@ -5,6 +5,7 @@ Tasks receive zarr paths and small arrays: the mesh task and the kernel-method c
 the volume (or a region of it with the filter's halo) from the store themselves, so no volume
 travels through the scheduler.
 """
+
 from __future__ import annotations
 
 import functools
@@ -16,16 +17,17 @@ from pathlib import Path
 import numpy as np
 from dask import delayed
 
+from ctc_cad import __version__
 from ctc_cad.storage import results as rs
 from ctc_cad.storage.volume import read_attrs, read_region
 from ctc_cad.tasks import meshchunks
 from ctc_cad.tasks.methods import Estimator
 
-CODE_VERSION = "0.1.0"
+# the package version decides when cached results are reused (complete.json fingerprints)
+CODE_VERSION = __version__
 DEFAULT_CHUNK_MM = 100.0  # ~30-40k vertices a chunk at paper scale; fewer, fuller tasks
 HALO_MARGIN_MM = 1.0
-CANDIDATE_COLUMNS = ["method", "z", "y", "x", "n_vertices", "mean_H", "mean_SI", "polyp_id",
-                     "fp_source"]
+CANDIDATE_COLUMNS = ["method", "z", "y", "x", "n_vertices", "mean_H", "mean_SI", "polyp_id", "fp_source"]
 
 
 @dataclass
@@ -71,6 +73,7 @@ def _find_failure(obj):
 
 # ---- tasks run on the workers ------------------------------------------------------------
 
+
 @guarded("mesh")
 def mesh_surface(store: str) -> dict:
     """Read the volume, cleanse, segment the lumen, mesh the wall, compute normals."""
@@ -83,8 +86,12 @@ def mesh_surface(store: str) -> dict:
     surf = prepare_surface(read_region(store), spacing=spacing, origin=origin)
     if len(surf["verts"]) == 0:
         raise ValueError("no colon wall found (empty lumen mesh)")
-    return {"verts": surf["verts"], "faces": surf["faces"], "normals": surf["normals"],
-            "seconds": time.perf_counter() - t0}
+    return {
+        "verts": surf["verts"],
+        "faces": surf["faces"],
+        "normals": surf["normals"],
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 @guarded("split")
@@ -111,8 +118,16 @@ def curvature_chunk(part: dict, estimator: Estimator, store: str) -> dict:
         return {"own_ids": part["own_ids"], "values": {}, "seconds": 0.0}
     if estimator.kind == "kernel":
         volume, spacing, origin = _volume_region(store, part["verts"][part["own"]])
-        vals = estimate(part["verts"], part["normals"], part["faces"], estimator,
-                        seeds=part["own"], volume=volume, spacing=spacing, origin=origin)
+        vals = estimate(
+            part["verts"],
+            part["normals"],
+            part["faces"],
+            estimator,
+            seeds=part["own"],
+            volume=volume,
+            spacing=spacing,
+            origin=origin,
+        )
     else:
         vals = estimate(part["verts"], part["normals"], part["faces"], estimator, seeds=part["own"])
     return {"own_ids": part["own_ids"], "values": vals, "seconds": time.perf_counter() - t0}
@@ -129,8 +144,11 @@ def _volume_region(store, pts_mm):
     shape = np.array(attrs["shape"])
     # cleansing is local (a small opening and dilation): with its halo the region's cleansed
     # voxels equal the whole volume's where the filter reads them
-    halo = (np.asarray(filter_halo(tuple(spacing)), dtype=int) + 1
-            + np.asarray(cleanse_halo(tuple(spacing)), dtype=int))
+    halo = (
+        np.asarray(filter_halo(tuple(spacing)), dtype=int)
+        + 1
+        + np.asarray(cleanse_halo(tuple(spacing)), dtype=int)
+    )
     idx = (pts_mm - origin) / spacing
     lo = np.maximum(np.floor(idx.min(axis=0)).astype(int) - halo, 0)
     hi = np.minimum(np.ceil(idx.max(axis=0)).astype(int) + halo + 1, shape)
@@ -143,7 +161,8 @@ def _volume_region(store, pts_mm):
 @guarded("merge")
 def merge_curvature(surf: dict, chunk_results: list) -> dict:
     values = meshchunks.merge_chunk_values(
-        len(surf["verts"]), [c["own_ids"] for c in chunk_results], [c["values"] for c in chunk_results])
+        len(surf["verts"]), [c["own_ids"] for c in chunk_results], [c["values"] for c in chunk_results]
+    )
     return {"values": values, "seconds": float(sum(c["seconds"] for c in chunk_results))}
 
 
@@ -164,12 +183,12 @@ def finish_dataset(store: str, out_dir: str, surf: dict, merged: dict, estimator
     per_vertex = {}
     for key in ("k1", "k2", "H", "K"):
         per_vertex[key] = np.stack([merged[n]["values"][key] for n in names])
-    extras = {}
+    extras: dict[str, dict[str, np.ndarray]] = {}
     for n in names:
         for key, arr in merged[n]["values"].items():
             if key not in per_vertex:
                 extras.setdefault(key, {})[n] = arr
-    data_vars = {k: (("estimator", "vertex"), v) for k, v in per_vertex.items()}
+    data_vars: dict[str, tuple] = {k: (("estimator", "vertex"), v) for k, v in per_vertex.items()}
     for key, by_name in extras.items():
         stack = []
         for n in names:
@@ -181,9 +200,16 @@ def finish_dataset(store: str, out_dir: str, surf: dict, merged: dict, estimator
     for i, c in enumerate("zyx"):
         data_vars[c] = (("vertex",), verts[:, i])
         data_vars[f"n{c}"] = (("vertex",), surf["normals"][:, i])
-    ds = xr.Dataset(data_vars, coords={"estimator": names, "vertex": np.arange(len(verts))},
-                    attrs={"units": "mm^-1", "convention": "lumen: polyp H<0, K>0; colon tube H>0",
-                           "dataset_id": record["dataset_id"], "ctc_cad_version": CODE_VERSION})
+    ds = xr.Dataset(
+        data_vars,
+        coords={"estimator": names, "vertex": np.arange(len(verts))},
+        attrs={
+            "units": "mm^-1",
+            "convention": "lumen: polyp H<0, K>0; colon tube H>0",
+            "dataset_id": record["dataset_id"],
+            "ctc_cad_version": CODE_VERSION,
+        },
+    )
 
     rows = []
     for n in names:
@@ -193,21 +219,37 @@ def finish_dataset(store: str, out_dir: str, surf: dict, merged: dict, estimator
         pid = match_candidates(zyx, polyps) if polyps else [""] * len(zyx)
         src = _fp_source_of(zyx, pid, store, attrs)
         for i in range(len(zyx)):
-            rows.append({"method": n, "z": float(zyx[i, 0]), "y": float(zyx[i, 1]), "x": float(zyx[i, 2]),
-                         "n_vertices": int(cand["n_vertices"][i]), "mean_H": float(cand["mean_H"][i]),
-                         "mean_SI": float(cand["mean_SI"][i]), "polyp_id": pid[i] or "",
-                         "fp_source": src[i]})
+            rows.append(
+                {
+                    "method": n,
+                    "z": float(zyx[i, 0]),
+                    "y": float(zyx[i, 1]),
+                    "x": float(zyx[i, 2]),
+                    "n_vertices": int(cand["n_vertices"][i]),
+                    "mean_H": float(cand["mean_H"][i]),
+                    "mean_SI": float(cand["mean_SI"][i]),
+                    "polyp_id": pid[i] or "",
+                    "fp_source": src[i],
+                }
+            )
     record = dict(record)
-    record["timing"] = {"mesh": surf["seconds"],
-                        **{f"curvature:{n}": merged[n]["seconds"] for n in names},
-                        "candidates": time.perf_counter() - t0}
+    record["timing"] = {
+        "mesh": surf["seconds"],
+        **{f"curvature:{n}": merged[n]["seconds"] for n in names},
+        "candidates": time.perf_counter() - t0,
+    }
     record["n_vertices"] = int(len(verts))
     record["n_faces"] = int(len(faces))
     record["status"] = "complete"
     record["completed_at"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-    rs.write_dataset_results(Path(out_dir), curvature=ds,
-                             mesh={"verts": verts, "faces": faces, "normals": surf["normals"]},
-                             candidates=rows, candidate_columns=CANDIDATE_COLUMNS, record=record)
+    rs.write_dataset_results(
+        Path(out_dir),
+        curvature=ds,
+        mesh={"verts": verts, "faces": faces, "normals": surf["normals"]},
+        candidates=rows,
+        candidate_columns=CANDIDATE_COLUMNS,
+        record=record,
+    )
     return record
 
 
@@ -231,14 +273,15 @@ def _fp_source_of(zyx, polyp_ids, store, attrs):
         c = np.round((zyx[i] - origin) / spacing).astype(int)
         lo = np.clip(c - rad, 0, shape)
         hi = np.clip(c + rad + 1, 0, shape)
-        samples.append(np.asarray(labels[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]).ravel())
+        samples.append(np.asarray(labels[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]).ravel())
     cats = fp_sources(samples)
-    for i, c in zip(fp, cats):
+    for i, c in zip(fp, cats, strict=True):
         out[i] = c
     return out
 
 
 # ---- graph construction ------------------------------------------------------------------
+
 
 def dataset_graph(store, out_dir, estimators, *, chunk_mm=None, record=None):
     """Delayed object computing one dataset's results; it returns its completion record, or a
@@ -259,8 +302,12 @@ def dataset_graph(store, out_dir, estimators, *, chunk_mm=None, record=None):
         chunk_tasks = []
         for i in range(len(boxes)):
             part = delayed(_select, pure=True, name=f"part-{tag}-{i}")(parts, i)
-            chunk_tasks.append(delayed(curvature_chunk, pure=True,
-                                       name=f"curvature-{est.name}-{tag}-{i}")(part, est, store))
-        merged[est.name] = delayed(merge_curvature, pure=True, name=f"merge-{est.name}-{tag}")(surf, chunk_tasks)
+            chunk_tasks.append(
+                delayed(curvature_chunk, pure=True, name=f"curvature-{est.name}-{tag}-{i}")(part, est, store)
+            )
+        merged[est.name] = delayed(merge_curvature, pure=True, name=f"merge-{est.name}-{tag}")(
+            surf, chunk_tasks
+        )
     return delayed(finish_dataset, pure=True, name=f"finish-{tag}")(
-        store, str(out_dir), surf, merged, estimators, record or {})
+        store, str(out_dir), surf, merged, estimators, record or {}
+    )

@@ -45,8 +45,16 @@ def _check_id(name: str, value) -> str | None:
     return value
 
 
-def ingest(input_path, store_path, *, spacing=None, dataset_id=None, patient_id=None,
-           position="unknown", overwrite=False) -> Path:
+def ingest(
+    input_path,
+    store_path,
+    *,
+    spacing=None,
+    dataset_id=None,
+    patient_id=None,
+    position="unknown",
+    overwrite=False,
+) -> Path:
     """Ingest one CT dataset into a zarr v3 / OME-Zarr 0.5 volume store.
 
     Parameters
@@ -91,7 +99,9 @@ def ingest(input_path, store_path, *, spacing=None, dataset_id=None, patient_id=
         spacing = _check_vector("spacing", spacing, positive=True)
     fmt = detect_format(input_path)
     if (store_path.exists() or store_path.is_symlink()) and not overwrite:
-        raise FileExistsError(f"{store_path} already exists (pass --overwrite / overwrite=True to replace it)")
+        raise FileExistsError(
+            f"{store_path} already exists (pass --overwrite / overwrite=True to replace it)"
+        )
     if not store_path.parent.is_dir():
         raise FileNotFoundError(f"parent directory of {store_path} does not exist")
 
@@ -115,11 +125,20 @@ def ingest(input_path, store_path, *, spacing=None, dataset_id=None, patient_id=
         attrs.update(info)
         patient_id = patient_id or dataset_id or pseudonym(input_path.name)
 
-    attrs.update(dataset_id=dataset_id or store_path.name.removesuffix(".zarr"),
-                 patient_id=patient_id, position=position)
+    attrs.update(
+        dataset_id=dataset_id or store_path.name.removesuffix(".zarr"),
+        patient_id=patient_id,
+        position=position,
+    )
     if fmt == "dicom":
-        with VolumeWriter(store_path, series.shape, spacing=series.spacing, origin=series.origin,
-                          attrs=attrs, overwrite=overwrite) as w:
+        with VolumeWriter(
+            store_path,
+            series.shape,
+            spacing=series.spacing,
+            origin=series.origin,
+            attrs=attrs,
+            overwrite=overwrite,
+        ) as w:
             step = w.chunks[0]
             for z0 in range(0, series.shape[0], step):
                 z1 = min(series.shape[0], z0 + step)
@@ -128,6 +147,12 @@ def ingest(input_path, store_path, *, spacing=None, dataset_id=None, patient_id=
     else:
         write_volume(store_path, hu, spacing=sp, origin=origin, attrs=attrs, overwrite=overwrite)
         shape = hu.shape
-    log.info("ingested %s volume %s at spacing %s mm into %s (dataset %s)",
-             fmt, tuple(shape), tuple(sp), store_path.name, attrs["dataset_id"])
+    log.info(
+        "ingested %s volume %s at spacing %s mm into %s (dataset %s)",
+        fmt,
+        tuple(shape),
+        tuple(sp),
+        store_path.name,
+        attrs["dataset_id"],
+    )
     return store_path

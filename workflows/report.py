@@ -9,6 +9,7 @@ referenced by relative paths.
 Metrics dicts are those of :func:`ctc_cad.tasks.evaluation.cohort_metrics`, either in memory
 (numpy arrays) or read back from ``summary.json`` (lists, ``None`` for NaN).
 """
+
 from __future__ import annotations
 
 import html
@@ -119,16 +120,23 @@ def fig8_fp_vs_n(metrics_by_method, path, *, paper=True):
         m = _metrics(m)
         ax.plot(m["n"], m["fp_per_dataset"], marker="o", label=name)
         for j, n in enumerate(m["n"].tolist()):
-            rows.append({
-                "method": name, "n": n, "fp_per_dataset": float(m["fp_per_dataset"][j]),
-                "fp_per_patient": float(m["fp_per_patient"][j]), "found": int(m["found"][j]),
-                "total": int(m["total"]), "sensitivity": float(m["sensitivity"][j]),
-            })
+            rows.append(
+                {
+                    "method": name,
+                    "n": n,
+                    "fp_per_dataset": float(m["fp_per_dataset"][j]),
+                    "fp_per_patient": float(m["fp_per_patient"][j]),
+                    "found": int(m["found"][j]),
+                    "total": int(m["total"]),
+                    "sensitivity": float(m["sensitivity"][j]),
+                }
+            )
     if paper:
         for name, (n, fp) in PAPER["operating_points"].items():
             ax.plot([n], [fp], marker="*", markersize=12, linestyle="none", color="0.3")
-            ax.annotate(f"paper {name}", (n, fp), textcoords="offset points", xytext=(5, 4),
-                        fontsize=8, color="0.3")
+            ax.annotate(
+                f"paper {name}", (n, fp), textcoords="offset points", xytext=(5, 4), fontsize=8, color="0.3"
+            )
     ax.set_xlabel("threshold N (minimum vertices per cluster)")
     ax.set_ylabel("false positives per dataset")
     ax.set_title("False positives vs vertex-count threshold (cf. paper Fig. 8)")
@@ -178,16 +186,25 @@ def sensitivity_table(metrics_by_method, *, target_sensitivity=None, paper=True)
     rows = []
     for name, m in ms.items():
         op = operating_point(m, target_sensitivity=target_sensitivity)
-        row = {"method": name, "n": "", "all": "", "sensitivity_pct": "", "fp_per_dataset": "",
-               "fp_per_patient": ""}
+        row = {
+            "method": name,
+            "n": "",
+            "all": "",
+            "sensitivity_pct": "",
+            "fp_per_dataset": "",
+            "fp_per_patient": "",
+        }
         for cls, _, _ in SIZE_CLASSES:
             row[cls] = ""
         if op is not None:
             j = int(np.flatnonzero(m["n"] == op["n"])[0])
-            row.update(n=op["n"], all=f"{op['found']}/{op['total']}",
-                       sensitivity_pct=round(100 * op["sensitivity"], 1),
-                       fp_per_dataset=round(op["fp_per_dataset"], 2),
-                       fp_per_patient=round(op["fp_per_patient"], 2))
+            row.update(
+                n=op["n"],
+                all=f"{op['found']}/{op['total']}",
+                sensitivity_pct=round(100 * op["sensitivity"], 1),
+                fp_per_dataset=round(op["fp_per_dataset"], 2),
+                fp_per_patient=round(op["fp_per_patient"], 2),
+            )
             for cls, _, _ in SIZE_CLASSES:
                 c = m["by_size"][cls]
                 row[cls] = f"{int(c['found'][j])}/{c['total']}"
@@ -195,13 +212,22 @@ def sensitivity_table(metrics_by_method, *, target_sensitivity=None, paper=True)
     if paper:
         f, t = PAPER["all"]
         for name, (n, fp) in PAPER["operating_points"].items():
-            row = {"method": f"paper: {name}", "n": n, "all": f"{f}/{t}",
-                   "sensitivity_pct": round(100 * f / t, 1), "fp_per_dataset": fp, "fp_per_patient": ""}
+            row = {
+                "method": f"paper: {name}",
+                "n": n,
+                "all": f"{f}/{t}",
+                "sensitivity_pct": round(100 * f / t, 1),
+                "fp_per_dataset": fp,
+                "fp_per_patient": "",
+            }
             for cls, _, _ in SIZE_CLASSES:
                 row[cls] = f"{PAPER['found'][cls]}/{PAPER['total'][cls]}"
             rows.append(row)
-    order = ["method", "n"] + [c for c, _, _ in SIZE_CLASSES] + [
-        "all", "sensitivity_pct", "fp_per_dataset", "fp_per_patient"]
+    order = (
+        ["method", "n"]
+        + [c for c, _, _ in SIZE_CLASSES]
+        + ["all", "sensitivity_pct", "fp_per_dataset", "fp_per_patient"]
+    )
     return [{k: r[k] for k in order} for r in rows]
 
 
@@ -238,11 +264,24 @@ def timing_table(timing_seconds, *, datasets=None):
     for stage, secs in timing_seconds.items():
         secs = float(secs)
         n = counts.get(stage)
-        rows.append({"stage": stage, "total_s": round(secs, 3), "n_datasets": n or "",
-                     "mean_s": round(secs / n, 3) if n else "",
-                     "share_pct": round(100 * secs / total, 1) if total > 0 else ""})
-    rows.append({"stage": "total", "total_s": round(total, 3), "n_datasets": "", "mean_s": "",
-                 "share_pct": 100.0 if total > 0 else ""})
+        rows.append(
+            {
+                "stage": stage,
+                "total_s": round(secs, 3),
+                "n_datasets": n or "",
+                "mean_s": round(secs / n, 3) if n else "",
+                "share_pct": round(100 * secs / total, 1) if total > 0 else "",
+            }
+        )
+    rows.append(
+        {
+            "stage": "total",
+            "total_s": round(total, 3),
+            "n_datasets": "",
+            "mean_s": "",
+            "share_pct": 100.0 if total > 0 else "",
+        }
+    )
     return rows
 
 
@@ -256,8 +295,7 @@ def write_timing_table(timing_seconds, path, *, datasets=None):
 # ---- candidate snapshots ------------------------------------------------------------------
 
 
-def render_candidate(verts, faces, H, centre, path, radius_mm=15, *, normal=None, title=None,
-                     h_range_cm=4.0):
+def render_candidate(verts, faces, H, centre, path, radius_mm=15, *, normal=None, title=None, h_range_cm=4.0):
     """Picture of the mesh patch around a candidate, faces coloured by mean curvature.
 
     Parameters
@@ -317,8 +355,9 @@ def render_candidate(verts, faces, H, centre, path, radius_mm=15, *, normal=None
     fig = Figure(figsize=(5.0, 4.4))
     ax = fig.add_subplot(projection="3d")
     # shading makes the bump readable; the colour carries H
-    coll = Poly3DCollection(xyz[sel], facecolors=colours, edgecolors=(0, 0, 0, 0.1), linewidths=0.2,
-                            shade=True)
+    coll = Poly3DCollection(
+        xyz[sel], facecolors=colours, edgecolors=(0, 0, 0, 0.1), linewidths=0.2, shade=True
+    )
     ax.add_collection3d(coll)
     c = centre[::-1]
     for setter, k in ((ax.set_xlim, 0), (ax.set_ylim, 1), (ax.set_zlim, 2)):
@@ -336,12 +375,17 @@ def render_candidate(verts, faces, H, centre, path, radius_mm=15, *, normal=None
         n = n + np.tan(np.radians(35)) * t / np.linalg.norm(t)
         n /= np.linalg.norm(n)
         # matplotlib's camera sits along (elev, azim); put it on the lumen side
-        ax.view_init(elev=float(np.degrees(np.arcsin(np.clip(n[2], -1, 1)))),
-                     azim=float(np.degrees(np.arctan2(n[1], n[0]))))
+        ax.view_init(
+            elev=float(np.degrees(np.arcsin(np.clip(n[2], -1, 1)))),
+            azim=float(np.degrees(np.arctan2(n[1], n[0]))),
+        )
     sm = _scalar_mappable(cmap, norm)
     fig.colorbar(sm, ax=ax, shrink=0.7, label="H (cm⁻¹); grey: no estimate (NaN)")
-    ax.set_title(f"{title + ': ' if title else ''}box ±{radius_mm:g} mm around "
-                 f"(z, y, x) = ({centre[0]:.1f}, {centre[1]:.1f}, {centre[2]:.1f}) mm", fontsize=8)
+    ax.set_title(
+        f"{title + ': ' if title else ''}box ±{radius_mm:g} mm around "
+        f"(z, y, x) = ({centre[0]:.1f}, {centre[1]:.1f}, {centre[2]:.1f}) mm",
+        fontsize=8,
+    )
     return _save(fig, path)
 
 
@@ -353,8 +397,7 @@ def _scalar_mappable(cmap, norm):
     return sm
 
 
-def render_candidates_from_results(results_dir, summary, *, method=None, max_images=4,
-                                   radius_mm=15.0):
+def render_candidates_from_results(results_dir, summary, *, method=None, max_images=4, radius_mm=15.0):
     """Snapshots of a few candidates from a results folder (true positives first).
 
     Reads ``<dataset>/mesh.npz``, ``candidates.csv`` and ``curvature.zarr`` of the completed
@@ -405,12 +448,21 @@ def render_candidates_from_results(results_dir, summary, *, method=None, max_ima
                 if not np.linalg.norm(normal) > 0:
                     normal = None
         what = f"polyp {r['polyp_id']}" if r.get("polyp_id") else f"FP ({r.get('fp_source') or 'unlabelled'})"
-        caption = (f"{dataset_id}, {method}: {what}, {r['n_vertices']} vertices, "
-                   f"mean H {10 * float(r['mean_H']):.2f} cm⁻¹, mean SI {float(r['mean_SI']):.2f}")
+        caption = (
+            f"{dataset_id}, {method}: {what}, {r['n_vertices']} vertices, "
+            f"mean H {10 * float(r['mean_H']):.2f} cm⁻¹, mean SI {float(r['mean_SI']):.2f}"
+        )
         name = f"{dataset_id}_{method}_{len(figures)}".replace("/", "-").replace("@", "at")
-        png = render_candidate(mesh["verts"], mesh["faces"], H, centre,
-                               results_dir / "snapshots" / f"{name}.png", radius_mm=radius_mm,
-                               normal=normal, title=what)
+        png = render_candidate(
+            mesh["verts"],
+            mesh["faces"],
+            H,
+            centre,
+            results_dir / "snapshots" / f"{name}.png",
+            radius_mm=radius_mm,
+            normal=normal,
+            title=what,
+        )
         figures.append((caption, png))
     return figures
 
@@ -438,8 +490,9 @@ def _html_table(rows, *, row_class=None):
     for r in rows:
         cls = row_class(r) if row_class else None
         attr = f" class='{cls}'" if cls else ""
-        out.append(f"<tr{attr}>" + "".join(f"<td>{html.escape(_fmt(r.get(c), 2))}</td>" for c in cols)
-                   + "</tr>")
+        out.append(
+            f"<tr{attr}>" + "".join(f"<td>{html.escape(_fmt(r.get(c), 2))}</td>" for c in cols) + "</tr>"
+        )
     out.append("</table>")
     return "\n".join(out)
 
@@ -501,56 +554,79 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4):
     methods = summary.get("methods") or {}
     parts = [f"<h1>ctc-cad report</h1><p class='note'>written {time.strftime('%Y-%m-%d %H:%M:%S')}</p>"]
 
-    info = [("datasets", summary.get("n_datasets", len(summary.get("datasets", {})))),
-            ("failed", summary.get("n_failed", "")), ("scheduler", summary.get("scheduler", "")),
-            ("wall time (s)", _fmt(summary.get("wall_seconds"), 1))]
+    info = [
+        ("datasets", summary.get("n_datasets", len(summary.get("datasets", {})))),
+        ("failed", summary.get("n_failed", "")),
+        ("scheduler", summary.get("scheduler", "")),
+        ("wall time (s)", _fmt(summary.get("wall_seconds"), 1)),
+    ]
     parts.append(_html_table([{"item": k, "value": v} for k, v in info]))
 
     shown = []  # (caption, path) of generated figures
     if methods:
         png = fig8_fp_vs_n(methods, results_dir / "fig8_fp_vs_n.png")
-        shown.append(("False positives per dataset against the threshold N (paper Fig. 8); "
-                      "numbers in fig8_fp_vs_n.csv", png))
+        shown.append(
+            (
+                "False positives per dataset against the threshold N (paper Fig. 8); "
+                "numbers in fig8_fp_vs_n.csv",
+                png,
+            )
+        )
         rows = write_sensitivity_table(methods, results_dir / "sensitivity_by_size.csv")
         parts.append("<h2>Sensitivity by polyp size at matched sensitivity</h2>")
-        parts.append("<p class='note'>Each method at the largest N reaching the highest sensitivity "
-                     "all methods reach; a polyp counts once per patient, found in either position. "
-                     "Paper rows: Huang, Summers &amp; Hara 2005 (29 patients, 58 datasets).</p>")
-        parts.append(_html_table(rows, row_class=lambda r: "paper" if str(r["method"]).startswith("paper") else None))
+        parts.append(
+            "<p class='note'>Each method at the largest N reaching the highest sensitivity "
+            "all methods reach; a polyp counts once per patient, found in either position. "
+            "Paper rows: Huang, Summers &amp; Hara 2005 (29 patients, 58 datasets).</p>"
+        )
+        parts.append(
+            _html_table(rows, row_class=lambda r: "paper" if str(r["method"]).startswith("paper") else None)
+        )
         target = common_target(methods)
         parts.append(f"<p class='note'>Matched sensitivity: {100 * target:.1f} %.</p>")
         base = "kernel" if "kernel" in methods else next(iter(methods))
         for name in methods:
             if name == base:
                 continue
-            c = fp_at_matched_sensitivity(_metrics(methods[base]), _metrics(methods[name]),
-                                          target_sensitivity=target)
+            c = fp_at_matched_sensitivity(
+                _metrics(methods[base]), _metrics(methods[name]), target_sensitivity=target
+            )
             if c["a"] and c["b"]:
                 parts.append(
                     f"<p>{html.escape(name)} vs {html.escape(base)} at {100 * target:.1f} %: "
                     f"{c['b']['fp_per_dataset']:.2f} (N = {c['b']['n']}) vs "
                     f"{c['a']['fp_per_dataset']:.2f} (N = {c['a']['n']}) FP/dataset, reduction "
                     f"{_fmt(100 * c['fp_reduction'], 1) or 'undefined'} % "
-                    "(paper: 18.6 vs 33.5, 44.5 %).</p>")
+                    "(paper: 18.6 vs 33.5, 44.5 %).</p>"
+                )
         polyp_rows = _polyp_rows(methods)
         if polyp_rows:
-            parts.append("<h2>Per polyp: largest cluster hitting it</h2><p class='note'>A polyp is "
-                         "found for every N up to this size; per position in brackets.</p>")
+            parts.append(
+                "<h2>Per polyp: largest cluster hitting it</h2><p class='note'>A polyp is "
+                "found for every N up to this size; per position in brackets.</p>"
+            )
             parts.append(_html_table(polyp_rows))
         parts.append("<h2>Against the threshold N</h2>")
         for name, m in methods.items():
             m = _metrics(m)
-            per_n = [{"N": int(n), "found": f"{int(m['found'][j])}/{m['total']}",
-                      "sensitivity %": 100 * float(m["sensitivity"][j]),
-                      "FP/dataset": float(m["fp_per_dataset"][j]),
-                      "FP/patient": float(m["fp_per_patient"][j])}
-                     for j, n in enumerate(m["n"].tolist())]
+            per_n = [
+                {
+                    "N": int(n),
+                    "found": f"{int(m['found'][j])}/{m['total']}",
+                    "sensitivity %": 100 * float(m["sensitivity"][j]),
+                    "FP/dataset": float(m["fp_per_dataset"][j]),
+                    "FP/patient": float(m["fp_per_patient"][j]),
+                }
+                for j, n in enumerate(m["n"].tolist())
+            ]
             parts.append(f"<h3>{html.escape(name)}</h3>" + _html_table(per_n))
             src = m.get("fp_sources")
             if src:
                 names = [c for c in FP_CATEGORIES + ("unlabelled",) if c in src]
-                src_rows = [{"N": int(n), **{c: int(np.asarray(src[c])[j]) for c in names}}
-                            for j, n in enumerate(m["n"].tolist())]
+                src_rows = [
+                    {"N": int(n), **{c: int(np.asarray(src[c])[j]) for c in names}}
+                    for j, n in enumerate(m["n"].tolist())
+                ]
                 parts.append("<p class='note'>False positives by source</p>" + _html_table(src_rows))
     else:
         parts.append("<p class='note'>No cohort metrics (no completed dataset with ground truth).</p>")
@@ -560,9 +636,16 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4):
         rows = write_timing_table(timing, results_dir / "timing.csv", datasets=summary.get("datasets"))
         parts.append("<h2>Time per stage</h2>" + _html_table(rows))
 
-    ds_rows = [{"dataset": k, "status": v.get("status", ""), "stage": v.get("stage", ""),
-                "vertices": v.get("n_vertices", ""), "error": v.get("error", "")}
-               for k, v in sorted((summary.get("datasets") or {}).items())]
+    ds_rows = [
+        {
+            "dataset": k,
+            "status": v.get("status", ""),
+            "stage": v.get("stage", ""),
+            "vertices": v.get("n_vertices", ""),
+            "error": v.get("error", ""),
+        }
+        for k, v in sorted((summary.get("datasets") or {}).items())
+    ]
     parts.append("<h2>Datasets</h2>" + _html_table(ds_rows))
 
     snap_note = ""
@@ -575,13 +658,18 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4):
     parts.append("<h2>Figures</h2>")
     for caption, p in shown + extra:
         rel = Path(os.path.relpath(p.resolve(), results_dir.resolve())).as_posix()
-        parts.append(f"<figure><img src='{html.escape(rel)}' alt='{html.escape(caption)}'>"
-                     f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+        parts.append(
+            f"<figure><img src='{html.escape(rel)}' alt='{html.escape(caption)}'>"
+            f"<figcaption>{html.escape(caption)}</figcaption></figure>"
+        )
     parts.append(snap_note)
 
-    page = ("<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
-            f"<title>ctc-cad report</title><style>{_CSS}</style></head><body>\n"
-            + "\n".join(parts) + "\n</body></html>\n")
+    page = (
+        "<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
+        f"<title>ctc-cad report</title><style>{_CSS}</style></head><body>\n"
+        + "\n".join(parts)
+        + "\n</body></html>\n"
+    )
     out = results_dir / "report.html"
     tmp = results_dir / ".report.html.tmp"
     tmp.write_text(page, encoding="utf-8")

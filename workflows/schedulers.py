@@ -1,5 +1,6 @@
 """Scheduler choice: local threads / synchronous, a LocalCluster with the dashboard, or an
 existing cluster at tcp://HOST:PORT. Library code builds graphs; this is where they run."""
+
 from __future__ import annotations
 
 import contextlib
@@ -19,9 +20,15 @@ def _default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def compute_all(delayeds: list, *, scheduler: str = "threads", workers: int | None = None,
-                performance_report=None, dashboard_address: str = "127.0.0.1:8787",
-                progress: bool = True) -> list:
+def compute_all(
+    delayeds: list,
+    *,
+    scheduler: str = "threads",
+    workers: int | None = None,
+    performance_report=None,
+    dashboard_address: str = "127.0.0.1:8787",
+    progress: bool = True,
+) -> list:
     """Compute a list of delayed objects on the chosen scheduler, with a progress bar.
 
     Returns the results in order. A result that raised (a lost worker, say) comes back as the
@@ -32,10 +39,15 @@ def compute_all(delayeds: list, *, scheduler: str = "threads", workers: int | No
         from dask.diagnostics import ProgressBar
 
         # redirected to a log: a line every 10 s instead of a redraw every 0.1 s
-        bar = (ProgressBar(out=sys.stderr, dt=0.1 if sys.stderr.isatty() else 10.0)
-               if progress else contextlib.nullcontext())
-        kw = {"num_workers": workers} if scheduler == "threads" else {}
-        with bar, dask.config.set(scheduler=scheduler, **kw):
+        bar = (
+            ProgressBar(out=sys.stderr, dt=0.1 if sys.stderr.isatty() else 10.0)
+            if progress
+            else contextlib.nullcontext()
+        )
+        cfg: dict = {"scheduler": scheduler}
+        if scheduler == "threads":
+            cfg["num_workers"] = workers
+        with bar, dask.config.set(cfg):
             try:
                 return list(dask.compute(*delayeds))
             except Exception:
@@ -48,14 +60,19 @@ def compute_all(delayeds: list, *, scheduler: str = "threads", workers: int | No
                     except Exception as exc:  # noqa: BLE001
                         out.append(exc)
                 return out
-    return _compute_distributed(delayeds, scheduler=scheduler, workers=workers,
-                                performance_report=performance_report,
-                                dashboard_address=dashboard_address, progress=progress)
+    return _compute_distributed(
+        delayeds,
+        scheduler=scheduler,
+        workers=workers,
+        performance_report=performance_report,
+        dashboard_address=dashboard_address,
+        progress=progress,
+    )
 
 
-def _compute_distributed(delayeds, *, scheduler, workers, performance_report, dashboard_address,
-                         progress):
-    from distributed import Client, LocalCluster, performance_report as perf_report, wait
+def _compute_distributed(delayeds, *, scheduler, workers, performance_report, dashboard_address, progress):
+    from distributed import Client, LocalCluster, wait
+    from distributed import performance_report as perf_report
 
     if not log.isEnabledFor(logging.INFO):
         # the scheduler's and nannies' INFO chatter hides the progress bar
@@ -77,11 +94,14 @@ def _compute_distributed(delayeds, *, scheduler, workers, performance_report, da
         )
         client = Client(cluster)
     else:
-        raise ValueError(f"unknown scheduler {scheduler!r}; use threads, synchronous, processes "
-                         "or tcp://HOST:PORT")
+        raise ValueError(
+            f"unknown scheduler {scheduler!r}; use threads, synchronous, processes or tcp://HOST:PORT"
+        )
     try:
         print(f"Dask dashboard: {client.dashboard_link}", file=sys.stderr, flush=True)
-        ctx = perf_report(filename=str(performance_report)) if performance_report else contextlib.nullcontext()
+        ctx = (
+            perf_report(filename=str(performance_report)) if performance_report else contextlib.nullcontext()
+        )
         with ctx:
             futures = client.compute(delayeds)
             if progress:

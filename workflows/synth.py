@@ -44,14 +44,27 @@ def synth_dataset(out_dir, patient, position, *, scale="test", overwrite=False) 
     spec = phantom.dataset_spec(pat, position)
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     path = Path(out_dir) / f"{spec['dataset_id']}.zarr"
-    attrs = {"dataset_id": spec["dataset_id"], "patient_id": spec["patient_id"],
-             "position": position, "source_format": "synthetic",
-             "ground_truth": phantom.ground_truth(spec), "scale": scale}
+    attrs = {
+        "dataset_id": spec["dataset_id"],
+        "patient_id": spec["patient_id"],
+        "position": position,
+        "source_format": "synthetic",
+        "ground_truth": phantom.ground_truth(spec),
+        "scale": scale,
+    }
     nz, ny, nx = spec["shape"]
     slab = _SLAB[scale]
     chunks = (min(nz, 32), min(ny, 256), min(nx, 256)) if scale == "paper" else None
-    with VolumeWriter(path, spec["shape"], spacing=spec["spacing"], origin=spec["origin"], attrs=attrs,
-                      with_labels=True, chunks=chunks, overwrite=overwrite) as w:
+    with VolumeWriter(
+        path,
+        spec["shape"],
+        spacing=spec["spacing"],
+        origin=spec["origin"],
+        attrs=attrs,
+        with_labels=True,
+        chunks=chunks,
+        overwrite=overwrite,
+    ) as w:
         for z0, hu, labels in phantom.render_slabs(spec, slab=slab):
             w.write(z0, hu, labels)
     return path
