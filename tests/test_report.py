@@ -1,19 +1,22 @@
 """Report: Fig. 8 PNG + CSV, tables next to the paper's, candidate snapshots, report.html."""
 
+import base64
 import csv
+import io
 import json
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 from skimage.measure import marching_cubes
 
+from ctc_cad.storage import results as rs
 from ctc_cad.tasks.evaluation import cohort_metrics, jsonable
+from ctc_cad.workflows.figures import fig8_fp_vs_n, render_candidate
 from ctc_cad.workflows.report import (
     PAPER,
-    fig8_fp_vs_n,
-    render_candidate,
     render_candidates_from_results,
     sensitivity_table,
     timing_table,
@@ -143,20 +146,32 @@ def test_render_candidate_sphere(tmp_path):
 
 
 def img_sources(page):
-    return re.findall(r"<img src='([^']+)'", page)
+    return re.findall(r'<img src="([^"]+)"', page)
 
 
-def test_write_report_references_existing_pngs(tmp_path):
-    ms = two_methods()
-    extra = render_candidate(
-        *sphere_mesh(),
-        np.full(len(sphere_mesh()[0]), -0.1),
-        (0.0, 0.0, 6.0),
-        tmp_path / "extra" / "cap.png",
-        radius_mm=5,
-    )
+def hrefs(page):
+    return re.findall(r'<a href="([^"]+)"', page)
+
+
+def embedded_pngs(page):
+    """The page's images, decoded: every one must be an embedded PNG."""
+    out = []
+    for s in img_sources(page):
+        assert s.startswith("data:image/png;base64,"), s[:40]
+        out.append(base64.b64decode(s.split(",", 1)[1]))
+    return out
+
+
+def no_external_resources(page):
+    # nothing fetched or linked from elsewhere: no scheme, no absolute path, no protocol-relative URL
+    assert "http" not in page and "//" not in re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", page)
+    for attr in re.findall(r'(?:src|href)="([^"]+)"', page):
+        assert attr.startswith("data:") or not (attr.startswith("/") or ":" in attr), attr
+
+
+def report_summary():
     summary = {
-        "methods": ms,
+        "methods": two_methods(),
         "timing_seconds": {"mesh": 2.0, "candidates": 0.5},
         "datasets": {d: {"status": "complete", "n_vertices": 100} for d in "ABCD"},
         "n_datasets": 4,
@@ -164,32 +179,175 @@ def test_write_report_references_existing_pngs(tmp_path):
         "wall_seconds": 3.2,
         "scheduler": "threads",
     }
-    # also from a JSON round trip (NaN -> null, arrays -> lists)
-    summary = json.loads(json.dumps(jsonable(summary)))
+    # as read back from summary.json (NaN -> null, arrays -> lists)
+    return json.loads(json.dumps(jsonable(summary)))
+
+
+def test_write_report_embeds_every_figure(tmp_path):
+    verts, faces = sphere_mesh()
+    extra = render_candidate(
+        verts, faces, np.full(len(verts), -0.1), (0.0, 0.0, 6.0), tmp_path / "extra" / "cap.png", radius_mm=5
+    )
+    summary = report_summary()
     out = write_report(tmp_path, summary, {"a sphere cap": extra})
     assert out == tmp_path / "report.html"
     page = out.read_text()
-    srcs = img_sources(page)
-    assert "fig8_fp_vs_n.png" in srcs and "extra/cap.png" in srcs
-    for s in srcs:
-        assert not Path(s).is_absolute()
-        assert (tmp_path / s).is_file() and (tmp_path / s).read_bytes()[:8] == PNG_MAGIC
+    pngs = embedded_pngs(page)
+    assert len(pngs) == 3  # Fig. 8, FROC, the extra figure
+    assert all(p[:8] == PNG_MAGIC for p in pngs)
+    assert extra.read_bytes() in pngs and (tmp_path / "fig8_fp_vs_n.png").read_bytes() in pngs
+    assert 'alt="a sphere cap"' in page
     assert "47/53" in page and "33.50" in page and "two-stage" in page
     # two-stage vs kernel at 3/4: 0.25 vs 1.25 FP/dataset, both at N = 11 -> 80 % fewer
     assert "<td>P1/p1</td><td>12 (prone 12, supine 10)</td><td>12 (prone 0, supine 12)</td>" in page
     assert "Matched sensitivity: 75.0 %" in page
     assert "0.25 (N = 11) vs 1.25 (N = 11) FP/dataset, reduction 80.0 %" in page
     assert (tmp_path / "sensitivity_by_size.csv").is_file() and (tmp_path / "timing.csv").is_file()
-    assert "http" not in page  # self-contained: no external resources
+    no_external_resources(page)
     with pytest.raises(ValueError, match="does not exist"):
         write_report(tmp_path, summary, [tmp_path / "missing.png"])
 
 
-def test_write_report_without_metrics(tmp_path):
-    page = write_report(
+def test_pages_link_both_ways_and_survive_a_move(tmp_path):
+    out = write_report(tmp_path / "run", report_summary(), snapshots=0)
+    page = out.read_text()
+    links = [h for h in hrefs(page) if h.startswith("datasets/")]
+    assert sorted(links) == [f"datasets/{d}.html" for d in "ABCD"]
+    for h in links:
+        sub = (out.parent / h).read_text()
+        back = hrefs(sub)
+        assert back[0] == "../report.html" and (out.parent / h).parent.joinpath(back[0]).resolve() == out
+        no_external_resources(sub)
+    # moved elsewhere (as when zipped and mailed), every link and image still resolves
+    moved = tmp_path / "elsewhere" / "copy"
+    shutil.copytree(out.parent, moved)
+    shutil.rmtree(out.parent)
+    for html in [moved / "report.html", *(moved / "datasets").glob("*.html")]:
+        text = html.read_text()
+        embedded_pngs(text)
+        for h in hrefs(text):
+            assert (html.parent / h).is_file(), (html, h)
+
+
+def test_write_report_without_metrics_shows_the_failure(tmp_path):
+    out = write_report(
         tmp_path, {"datasets": {"A": {"status": "failed", "stage": "mesh", "error": "ValueError: <bad>"}}}
-    ).read_text()
+    )
+    page = out.read_text()
     assert "No cohort metrics" in page and "&lt;bad&gt;" in page and img_sources(page) == []
+    sub = (tmp_path / "datasets" / "A.html").read_text()
+    assert "Failed</strong> at stage <code>mesh</code>: ValueError: &lt;bad&gt;" in sub
+    assert "<h2>Candidates</h2>" not in sub
+
+
+def test_dataset_page_shows_lumen_summary_warnings_and_candidates(tmp_path):
+    ddir = tmp_path / "A"
+    ddir.mkdir()
+    record = {
+        "status": "complete",
+        "n_vertices": 500,
+        "timing": {"mesh": 1.5},
+        "lumen": {
+            "summary": [
+                {"piece": 1, "kept": True, "reason": "colon"},
+                {"piece": 2, "kept": False, "reason": "lung <air>"},
+            ]
+        },
+        "warnings": ["slice spacing varies by 0.2 mm"],
+    }
+    rs.write_json(ddir / rs.COMPLETE, record)
+    cols = ["method", "z", "y", "x", "n_vertices", "mean_H", "mean_SI", "polyp_id", "fp_source"]
+    rows = [
+        {
+            "method": "kernel",
+            "z": 1.0,
+            "y": 2.0,
+            "x": 3.0,
+            "n_vertices": 30,
+            "mean_H": -0.2,
+            "mean_SI": 0.1,
+            "polyp_id": "p1",
+            "fp_source": "",
+        },
+        {
+            "method": "kernel",
+            "z": 9.0,
+            "y": 9.0,
+            "x": 9.0,
+            "n_vertices": 10,
+            "mean_H": -0.15,
+            "mean_SI": 0.4,
+            "polyp_id": "",
+            "fp_source": "stool",
+        },
+        {
+            "method": "kernel",
+            "z": 5.0,
+            "y": 5.0,
+            "x": 5.0,
+            "n_vertices": 3,
+            "mean_H": -0.3,
+            "mean_SI": 0.2,
+            "polyp_id": "",
+            "fp_source": "wall",
+        },
+    ]
+    rs.write_csv(ddir / rs.CANDIDATES, cols, rows)
+    summary = {"datasets": {"A": {"status": "complete", "n_vertices": 500, "timing": {"mesh": 1.5}}}}
+    write_report(tmp_path, summary)
+    sub = (tmp_path / "datasets" / "A.html").read_text()
+    assert "<td>lung &lt;air&gt;</td>" in sub and "<th>reason</th>" in sub
+    assert "<li>slice spacing varies by 0.2 mm</li>" in sub
+    assert "<td>polyp p1</td>" in sub and "<td>FP: stool</td>" in sub
+    assert "FP: wall" not in sub and "1 smaller clusters not" in sub  # below N = 9
+    assert "<td>1.0, 2.0, 3.0</td>" in sub and "<td>-2.00</td>" in sub  # mm; cm^-1
+    # no metrics: the smallest N of the sweep decides what is detected
+    assert sub.count("yes (N ≥ 9)") == 2
+    assert "not readable" in sub  # no store known: no CT planes, and the page says so
+
+
+def test_dataset_page_gallery_of_ct_planes(tmp_path):
+    from ctc_cad.storage.volume import write_volume
+
+    # a 4 mm air bubble in tissue at a known place: the thumbnail's centre pixel is dark
+    z, y, x = np.meshgrid(np.arange(30), np.arange(40), np.arange(40), indexing="ij")
+    spacing, origin = (1.5, 0.75, 0.75), (10.0, -5.0, 0.0)
+    pos = np.stack([z * 1.5 + 10.0, y * 0.75 - 5.0, x * 0.75], -1)
+    centre = np.array([30.0, 10.0, 15.0])
+    hu = np.where(np.linalg.norm(pos - centre, axis=-1) < 4.0, -1000, 40).astype(np.int16)
+    store = write_volume(tmp_path / "A.zarr", hu, spacing=spacing, origin=origin, attrs={"dataset_id": "A"})
+    ddir = tmp_path / "out" / "A"
+    ddir.mkdir(parents=True)
+    rs.write_json(ddir / rs.COMPLETE, {"status": "complete"})
+    cols = ["method", "z", "y", "x", "n_vertices", "mean_H", "mean_SI", "polyp_id", "fp_source"]
+    row = {
+        "method": "kernel",
+        "z": centre[0],
+        "y": centre[1],
+        "x": centre[2],
+        "n_vertices": 40,
+        "mean_H": -0.25,
+        "mean_SI": 0.0,
+        "polyp_id": "",
+        "fp_source": "",
+    }
+    rs.write_csv(ddir / rs.CANDIDATES, cols, [row])
+    summary = {"datasets": {"A": {"status": "complete", "store": str(store)}}}
+    write_report(tmp_path / "out", summary)
+    sub = (tmp_path / "out" / "datasets" / "A.html").read_text()
+    (png,) = embedded_pngs(sub)
+    from matplotlib.image import imread
+
+    img = imread(io.BytesIO(png))
+    # three tiles at 0.75 mm pixels: axial 40 x 40 px (box clipped to the volume)...
+    assert img.shape[0] >= 40 and img.shape[1] > 3 * 40
+    ax = img[:40, :40, :3]
+    r, c = int((10.0 + 5.0) / 0.75), int(15.0 / 0.75)
+    assert ax[r, c].max() < 0.1  # air, window -200/1500: black
+    assert ax[2, 2].min() > 0.5  # tissue at 40 HU: light grey
+    red = (ax[..., 0] > 0.9) & (ax[..., 1] < 0.3)
+    rr, cc = np.nonzero(red)
+    assert red.any() and abs(np.hypot(rr - r, cc - c).mean() - 6.0 / 0.75) < 0.5
 
 
 @pytest.mark.filterwarnings("ignore:The data type", "ignore:Consolidated metadata")
@@ -254,3 +412,54 @@ def test_snapshots_from_results_folder(tmp_path):
     assert "kernel" in figs[0][0] and "50 vertices" in figs[0][0] and "fold" in figs[1][0]
     for _, p in figs:
         assert p.parent == tmp_path / "snapshots" and png_size(p)[0] > 200
+
+
+def _text_inside_figure(fig):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    box = fig.bbox
+    texts = [t for ax in fig.axes for t in ax.texts] + [
+        t for ax in fig.axes for t in (ax.title, ax.xaxis.label, ax.yaxis.label)
+    ]
+    for t in texts:
+        e = t.get_window_extent(renderer)
+        assert e.x0 >= box.x0 - 1 and e.x1 <= box.x1 + 1 and e.y0 >= box.y0 - 1 and e.y1 <= box.y1 + 1, (
+            t.get_text()
+        )
+    return [t.get_text() for t in texts]
+
+
+def test_fig8_scales_to_our_curves_and_keeps_labels_inside():
+    from ctc_cad.workflows.figures import fig8_figure
+
+    fig, rows = fig8_figure(two_methods())
+    ax = fig.axes[0]
+    top = ax.get_ylim()[1]
+    ours = max(r["fp_per_dataset"] for r in rows)
+    # the curves fill the axis instead of lying flat under the paper's 33.5
+    assert ours <= top < 1.5 * ours
+    texts = _text_inside_figure(fig)
+    assert "paper kernel: 33.5 ↑" in texts and "paper two-stage: 18.6 ↑" in texts
+    assert ax.get_xlim()[0] < 9 and ax.get_xlim()[1] > 16
+
+
+def test_fig8_shows_the_paper_points_when_they_are_on_our_scale():
+    from ctc_cad.workflows.figures import fig8_figure
+
+    n = list(range(9, 17))
+    m = {
+        "n": n,
+        "found": [40] * 8,
+        "total": 53,
+        "sensitivity": [40 / 53] * 8,
+        "fp_per_dataset": [30.0 - k for k in range(8)],
+        "fp_per_patient": [60.0 - 2 * k for k in range(8)],
+        "by_size": {},
+    }
+    fig, _ = fig8_figure({"kernel": m})
+    assert fig.axes[0].get_ylim()[1] > 33.5
+    texts = _text_inside_figure(fig)
+    assert "paper kernel: 33.5" in texts and "paper two-stage: 18.6" in texts  # stars, no arrows

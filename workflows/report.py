@@ -1,10 +1,21 @@
-"""Report figures, tables and the HTML report of a cohort run.
+"""The HTML report of a cohort run: a cohort page and one page per dataset.
 
-Figures are drawn with matplotlib's object API on the Agg canvas (no pyplot, no global backend
-switch, safe in worker threads). Every figure function writes a PNG and, where the figure shows
-numbers, a CSV with the same stem beside it. :func:`write_report` turns ``summary.json``'s
-content (``workflows/cohort.py``) into a self-contained ``report.html`` whose images are
-referenced by relative paths.
+:func:`write_report` turns ``summary.json``'s content (``workflows/cohort.py``) and the results
+folder (read through :mod:`ctc_cad.storage.results`) into
+
+- ``report.html``: run facts, Fig. 8, the FROC curve, sensitivity by size class at matched
+  sensitivity next to the paper's, per-polyp and per-N tables, false-positive sources, time per
+  stage, and the datasets with their status, linking to
+- ``datasets/<dataset_id>.html``: the dataset's completion facts (timing, lumen pieces kept and
+  dropped, acquisition warnings, or the failure's stage and error), its candidates table and a
+  gallery of CT planes through every detected candidate's centroid.
+
+The pages are jinja2 templates (``workflows/templates/``, installed as package data); tables are
+prepared here as lists of cells, figures by :mod:`ctc_cad.workflows.figures`. Every image is
+embedded as a base64 ``data:`` URI and the pages use no external resource, so the report can be
+moved, zipped and mailed and opens without a network. The numbers behind the figures and tables
+are written beside ``report.html`` as CSV (``fig8_fp_vs_n.csv``, ``sensitivity_by_size.csv``,
+``timing.csv``) with Fig. 8 as a PNG.
 
 Metrics dicts are those of :func:`ctc_cad.tasks.evaluation.cohort_metrics`, either in memory
 (numpy arrays) or read back from ``summary.json`` (lists, ``None`` for NaN).
@@ -12,17 +23,21 @@ Metrics dicts are those of :func:`ctc_cad.tasks.evaluation.cohort_metrics`, eith
 
 from __future__ import annotations
 
-import html
+import base64
+import json
 import math
 import os
+import re
 import time
 from pathlib import Path
+from urllib.parse import quote
 
+import jinja2
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
 from ctc_cad.storage import results as rs
+from ctc_cad.storage.volume import read_attrs, read_region
+from ctc_cad.tasks import views
 from ctc_cad.tasks.evaluation import (
     FP_CATEGORIES,
     SIZE_CLASSES,
@@ -30,16 +45,19 @@ from ctc_cad.tasks.evaluation import (
     operating_point,
 )
 
+from . import figures as fg
+from .figures import as_metrics
+
 __all__ = [
     "PAPER",
-    "fig8_fp_vs_n",
     "common_target",
     "sensitivity_table",
     "write_sensitivity_table",
     "timing_table",
     "write_timing_table",
-    "render_candidate",
     "render_candidates_from_results",
+    "dataset_page_name",
+    "detection_thresholds",
     "write_report",
 ]
 
@@ -48,38 +66,12 @@ PAPER = {
     "found": {"small": 3, "medium": 10, "large": 14, "mass": 20},
     "total": {"small": 5, "medium": 12, "large": 15, "mass": 21},
     "all": (47, 53),
-    "operating_points": {"kernel": (13, 33.5), "two-stage": (16, 18.6)},  # (N, FP per dataset)
+    "operating_points": fg.PAPER_OPERATING_POINTS,  # (N, FP per dataset)
     "n_datasets": 58,
     "n_patients": 29,
 }
 
-
-def _metrics(m):
-    """A metrics dict with numeric arrays (None from JSON -> NaN)."""
-    out = dict(m)
-    for key in ("n", "found", "fp_total", "tp_candidates"):
-        if key in out:
-            out[key] = np.asarray(out[key], dtype=np.int64)
-    for key in ("sensitivity", "fp_per_dataset", "fp_per_patient"):
-        if key in out:
-            out[key] = np.asarray(out[key], dtype=np.float64)
-    out["by_size"] = {
-        name: {
-            "total": int(c["total"]),
-            "found": np.asarray(c["found"], dtype=np.int64),
-            "sensitivity": np.asarray(c["sensitivity"], dtype=np.float64),
-        }
-        for name, c in m.get("by_size", {}).items()
-    }
-    return out
-
-
-def _save(fig, path):
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=110)
-    return path
+TEMPLATES = Path(__file__).with_name("templates")
 
 
 def _fmt(v, digits=1):
@@ -90,64 +82,6 @@ def _fmt(v, digits=1):
     return str(v)
 
 
-# ---- Fig. 8 -------------------------------------------------------------------------------
-
-
-def fig8_fp_vs_n(metrics_by_method, path, *, paper=True):
-    """The paper's Fig. 8: false positives per dataset against the vertex-count threshold N.
-
-    Parameters
-    ----------
-    metrics_by_method : dict of str -> metrics dict
-        One :func:`cohort_metrics` result per method (estimator name).
-    path : path-like
-        PNG to write; a CSV with the same stem (method, n, fp_per_dataset, fp_per_patient,
-        found, total, sensitivity) is written beside it.
-    paper : bool, keyword-only
-        Also mark the paper's two operating points (kernel 33.5 at N = 13, two-stage 18.6 at
-        N = 16).
-
-    Returns
-    -------
-    png : Path
-    """
-    if not metrics_by_method:
-        raise ValueError("fig8_fp_vs_n: no methods to plot")
-    fig = Figure(figsize=(6.4, 4.2))
-    ax = fig.add_subplot()
-    rows = []
-    for name, m in metrics_by_method.items():
-        m = _metrics(m)
-        ax.plot(m["n"], m["fp_per_dataset"], marker="o", label=name)
-        for j, n in enumerate(m["n"].tolist()):
-            rows.append(
-                {
-                    "method": name,
-                    "n": n,
-                    "fp_per_dataset": float(m["fp_per_dataset"][j]),
-                    "fp_per_patient": float(m["fp_per_patient"][j]),
-                    "found": int(m["found"][j]),
-                    "total": int(m["total"]),
-                    "sensitivity": float(m["sensitivity"][j]),
-                }
-            )
-    if paper:
-        for name, (n, fp) in PAPER["operating_points"].items():
-            ax.plot([n], [fp], marker="*", markersize=12, linestyle="none", color="0.3")
-            ax.annotate(
-                f"paper {name}", (n, fp), textcoords="offset points", xytext=(5, 4), fontsize=8, color="0.3"
-            )
-    ax.set_xlabel("threshold N (minimum vertices per cluster)")
-    ax.set_ylabel("false positives per dataset")
-    ax.set_title("False positives vs vertex-count threshold (cf. paper Fig. 8)")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    png = _save(fig, path)
-    rs.write_csv(png.with_suffix(".csv"), list(rows[0]) if rows else ["method"], rows)
-    return png
-
-
 # ---- tables -------------------------------------------------------------------------------
 
 
@@ -155,7 +89,7 @@ def common_target(metrics_by_method):
     """The highest sensitivity every method reaches at some N (0 if one finds nothing)."""
     reach = []
     for m in metrics_by_method.values():
-        m = _metrics(m)
+        m = as_metrics(m)
         reach.append(m["found"].max() / m["total"] if m["total"] and m["found"].size else 0.0)
     return min(reach) if reach else 0.0
 
@@ -180,7 +114,7 @@ def sensitivity_table(metrics_by_method, *, target_sensitivity=None, paper=True)
         Columns ``method``, ``n``, one "found/total" string per size class, ``all``,
         ``sensitivity_pct``, ``fp_per_dataset``, ``fp_per_patient``.
     """
-    ms = {k: _metrics(v) for k, v in metrics_by_method.items()}
+    ms = {k: as_metrics(v) for k, v in metrics_by_method.items()}
     if target_sensitivity is None and ms:
         target_sensitivity = common_target(ms)
     rows = []
@@ -292,129 +226,10 @@ def write_timing_table(timing_seconds, path, *, datasets=None):
     return rows
 
 
-# ---- candidate snapshots ------------------------------------------------------------------
+# ---- candidate snapshots (3-D patches) ----------------------------------------------------
 
 
-def render_candidate(verts, faces, H, centre, path, radius_mm=15, *, normal=None, title=None, h_range_cm=4.0):
-    """Picture of the mesh patch around a candidate, faces coloured by mean curvature.
-
-    Parameters
-    ----------
-    verts : (V, 3) array_like of float
-        Vertices in mm, (z, y, x).
-    faces : (F, 3) array_like of int
-    H : (V,) array_like of float
-        Mean curvature in mm⁻¹ (shown in cm⁻¹; NaN faces grey).
-    centre : (3,) array_like of float
-        Candidate centroid in mm, (z, y, x).
-    path : path-like
-        PNG to write.
-    radius_mm : float
-        Faces whose three vertices lie within this distance of ``centre`` are drawn.
-    normal : (3,) array_like of float, optional, keyword-only
-        Direction into the lumen at the candidate (z, y, x); the camera sits on the lumen
-        side, 35° off the normal, looking onto the wall as a colonoscopist would.
-    title : str, optional, keyword-only
-    h_range_cm : float, keyword-only
-        Colour scale ±h_range_cm in cm⁻¹ (default 4: a 5 mm-radius cap reads −2 cm⁻¹).
-
-    Returns
-    -------
-    png : Path
-    """
-    verts = np.asarray(verts, dtype=np.float64)
-    faces = np.asarray(faces, dtype=np.int64)
-    H = np.asarray(H, dtype=np.float64)
-    centre = np.asarray(centre, dtype=np.float64)
-    if verts.ndim != 2 or verts.shape[1] != 3:
-        raise ValueError(f"verts must have shape (V, 3), got {verts.shape}")
-    if faces.ndim != 2 or faces.shape[1] != 3:
-        raise ValueError(f"faces must have shape (F, 3), got {faces.shape}")
-    if H.shape != (len(verts),):
-        raise ValueError(f"H must have shape ({len(verts)},), got {H.shape}")
-    if centre.shape != (3,):
-        raise ValueError(f"centre must be (z, y, x), got {centre.shape}")
-    if not radius_mm > 0:
-        raise ValueError(f"radius_mm must be positive, got {radius_mm}")
-    inside = np.linalg.norm(verts - centre, axis=1) <= radius_mm
-    sel = faces[inside[faces].all(axis=1)]
-    if len(sel) == 0:
-        raise ValueError(f"no mesh faces within {radius_mm} mm of the candidate at {centre.tolist()}")
-
-    from matplotlib import colormaps
-    from matplotlib.colors import Normalize
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
-
-    xyz = verts[:, ::-1]  # plot axes are x, y, z
-    face_h = H[sel].mean(axis=1) * 10.0  # mm⁻¹ -> cm⁻¹
-    norm = Normalize(-h_range_cm, h_range_cm)
-    cmap = colormaps["coolwarm_r"]  # polyp-like (H < 0) red
-    colours = cmap(norm(np.nan_to_num(face_h, nan=0.0)))
-    colours[~np.isfinite(face_h)] = (0.6, 0.6, 0.6, 1.0)
-
-    fig = Figure(figsize=(5.0, 4.4))
-    ax = fig.add_subplot(projection="3d")
-    # shading makes the bump readable; the colour carries H
-    coll = Poly3DCollection(
-        xyz[sel], facecolors=colours, edgecolors=(0, 0, 0, 0.1), linewidths=0.2, shade=True
-    )
-    ax.add_collection3d(coll)
-    c = centre[::-1]
-    for setter, k in ((ax.set_xlim, 0), (ax.set_ylim, 1), (ax.set_zlim, 2)):
-        setter(c[k] - radius_mm, c[k] + radius_mm)
-    ax.set_box_aspect((1, 1, 1))
-    ax.set_axis_off()  # ticks are unreadable in a view along the normal; the title gives the scale
-    if normal is not None:
-        n = np.asarray(normal, dtype=np.float64)[::-1]  # x, y, z
-        if n.shape != (3,) or not np.linalg.norm(n) > 0:
-            raise ValueError(f"normal must be a non-zero (z, y, x) vector, got {normal}")
-        n = n / np.linalg.norm(n)
-        # an oblique view (35° off the normal) shows a bump as a bump, not as a disc
-        a = np.eye(3)[np.argmin(np.abs(n))]
-        t = np.cross(n, a)
-        n = n + np.tan(np.radians(35)) * t / np.linalg.norm(t)
-        n /= np.linalg.norm(n)
-        # matplotlib's camera sits along (elev, azim); put it on the lumen side
-        ax.view_init(
-            elev=float(np.degrees(np.arcsin(np.clip(n[2], -1, 1)))),
-            azim=float(np.degrees(np.arctan2(n[1], n[0]))),
-        )
-    sm = _scalar_mappable(cmap, norm)
-    fig.colorbar(sm, ax=ax, shrink=0.7, label="H (cm⁻¹); grey: no estimate (NaN)")
-    ax.set_title(
-        f"{title + ': ' if title else ''}box ±{radius_mm:g} mm around "
-        f"(z, y, x) = ({centre[0]:.1f}, {centre[1]:.1f}, {centre[2]:.1f}) mm",
-        fontsize=8,
-    )
-    return _save(fig, path)
-
-
-def _scalar_mappable(cmap, norm):
-    from matplotlib.cm import ScalarMappable
-
-    sm = ScalarMappable(norm=norm, cmap=cmap)
-    sm.set_array([])
-    return sm
-
-
-def render_candidates_from_results(results_dir, summary, *, method=None, max_images=4, radius_mm=15.0):
-    """Snapshots of a few candidates from a results folder (true positives first).
-
-    Reads ``<dataset>/mesh.npz``, ``candidates.csv`` and ``curvature.zarr`` of the completed
-    datasets, picks up to ``max_images`` candidates of ``method`` (default: of any method in the
-    summary) — the largest true positives (half the images), then the largest false
-    positives — and renders each with :func:`render_candidate` into ``results_dir/snapshots``.
-
-    Returns
-    -------
-    figures : list of (caption, Path)
-    """
-    import xarray as xr
-
-    results_dir = Path(results_dir)
-    methods = [method] if method else list(summary.get("methods", {}))
-    if not methods:
-        return []
+def _candidate_rows(results_dir: Path, summary: dict, methods) -> list[tuple[str, dict]]:
     picks = []
     for dataset_id, entry in sorted(summary.get("datasets", {}).items()):
         if entry.get("status") not in ("complete", "skipped"):
@@ -425,35 +240,76 @@ def render_candidates_from_results(results_dir, summary, *, method=None, max_ima
         for r in rs.read_csv(csv_path):
             if r.get("method") in methods:
                 picks.append((dataset_id, r))
-    tps = sorted((p for p in picks if p[1].get("polyp_id")), key=lambda p: -int(p[1]["n_vertices"]))
-    fps = sorted((p for p in picks if not p[1].get("polyp_id")), key=lambda p: -int(p[1]["n_vertices"]))
-    chosen = tps[: max(1, max_images // 2)]
-    chosen += fps[: max_images - len(chosen)]
-    figures = []
-    cache = {}
+    return picks
+
+
+def _centroid(r: dict) -> np.ndarray:
+    return np.array([float(r["z"]), float(r["y"]), float(r["x"])])
+
+
+def _distinct(picks, *, key, min_sep_mm=10.0, limit):
+    """Up to ``limit`` picks, no two of the same ``key`` or within ``min_sep_mm`` in one dataset."""
+    chosen: list[tuple[str, dict]] = []
+    for ds, r in picks:
+        if len(chosen) >= limit:
+            break
+        k = key(ds, r)
+        if k is not None and any(key(d2, r2) == k for d2, r2 in chosen):
+            continue
+        c = _centroid(r)
+        if any(d2 == ds and np.linalg.norm(_centroid(r2) - c) < min_sep_mm for d2, r2 in chosen):
+            continue
+        chosen.append((ds, r))
+    return chosen
+
+
+def render_candidates_from_results(results_dir, summary, *, method=None, max_images=4, radius_mm=15.0):
+    """Snapshots of a few distinct candidates from a results folder (true positives first).
+
+    Reads ``<dataset>/mesh.npz``, ``candidates.csv`` and ``curvature.zarr`` of the completed
+    datasets, picks up to ``max_images`` candidates of ``method`` (default: of any method in the
+    summary) — the largest true positives (half the images, one per polyp), then the largest
+    false positives (at least 10 mm apart within a dataset, so two methods' view of one stool
+    ball is shown once) — and renders each with
+    :func:`ctc_cad.workflows.figures.render_candidate` into ``results_dir/snapshots``.
+
+    Returns
+    -------
+    figures : list of (caption, Path)
+    """
+    results_dir = Path(results_dir)
+    methods = [method] if method else list(summary.get("methods", {}))
+    if not methods:
+        return []
+    picks = _candidate_rows(results_dir, summary, methods)
+    by_size = sorted(picks, key=lambda p: -int(p[1]["n_vertices"]))
+    tps = [p for p in by_size if p[1].get("polyp_id")]
+    fps = [p for p in by_size if not p[1].get("polyp_id")]
+    patient = {ds: (e.get("patient_id") or ds) for ds, e in summary.get("datasets", {}).items()}
+    chosen = _distinct(
+        tps, key=lambda ds, r: (patient.get(ds, ds), r["polyp_id"]), limit=max(1, max_images // 2)
+    )
+    chosen += _distinct(fps, key=lambda ds, r: None, limit=max_images - len(chosen))
+    shown = []
+    cache: dict = {}
     for dataset_id, r in chosen:
         method = r["method"]
         if (dataset_id, method) not in cache:
             mesh = rs.load_mesh(results_dir / dataset_id)
-            with xr.open_zarr(results_dir / dataset_id / "curvature.zarr") as ds:
-                H = np.asarray(ds["H"].sel(estimator=method).values, dtype=np.float64)
+            H = _read_H(results_dir / dataset_id, method)
             cache[dataset_id, method] = (mesh, H)
         mesh, H = cache[dataset_id, method]
-        centre = np.array([float(r["z"]), float(r["y"]), float(r["x"])])
+        centre = _centroid(r)
         normal = None
         if "normals" in mesh:
-            near = np.linalg.norm(mesh["verts"] - centre, axis=1) <= 3.0
-            if near.any():
-                normal = mesh["normals"][near].mean(axis=0)
-                if not np.linalg.norm(normal) > 0:
-                    normal = None
+            normal = views.mean_normal_near(mesh["verts"], mesh["normals"], centre, 3.0)
         what = f"polyp {r['polyp_id']}" if r.get("polyp_id") else f"FP ({r.get('fp_source') or 'unlabelled'})"
         caption = (
             f"{dataset_id}, {method}: {what}, {r['n_vertices']} vertices, "
             f"mean H {10 * float(r['mean_H']):.2f} cm⁻¹, mean SI {float(r['mean_SI']):.2f}"
         )
-        name = f"{dataset_id}_{method}_{len(figures)}".replace("/", "-").replace("@", "at")
-        png = render_candidate(
+        name = f"{dataset_id}_{method}_{len(shown)}".replace("/", "-").replace("@", "at")
+        png = fg.render_candidate(
             mesh["verts"],
             mesh["faces"],
             H,
@@ -463,38 +319,60 @@ def render_candidates_from_results(results_dir, summary, *, method=None, max_ima
             normal=normal,
             title=what,
         )
-        figures.append((caption, png))
-    return figures
+        shown.append((caption, png))
+    return shown
 
 
-# ---- HTML ---------------------------------------------------------------------------------
+def _read_H(dataset_dir: Path, method: str) -> np.ndarray:
+    import warnings
 
-_CSS = """
-body { font-family: sans-serif; margin: 2em auto; max-width: 62em; color: #222; }
-table { border-collapse: collapse; margin: 0.6em 0 1.4em; font-size: 0.9em; }
-th, td { border: 1px solid #bbb; padding: 0.25em 0.6em; text-align: right; }
-th { background: #eee; } td:first-child, th:first-child { text-align: left; }
-tr.paper td { color: #666; font-style: italic; }
-figure { display: inline-block; margin: 0.5em; vertical-align: top; max-width: 30em; }
-figure img { max-width: 100%; border: 1px solid #ddd; }
-figcaption { font-size: 0.85em; color: #444; }
-.note { color: #555; font-size: 0.9em; }
-"""
+    import xarray as xr
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # zarr v3 notes on consolidated metadata and strings
+        with xr.open_zarr(dataset_dir / rs.CURVATURE) as ds:
+            return np.asarray(ds["H"].sel(estimator=method).values, dtype=np.float64)
 
 
-def _html_table(rows, *, row_class=None):
+# ---- pages --------------------------------------------------------------------------------
+
+
+def _environment() -> jinja2.Environment:
+    env = jinja2.Environment(
+        loader=jinja2.FileSystemLoader(TEMPLATES),
+        autoescape=True,
+        undefined=jinja2.StrictUndefined,  # a missing variable is a bug, not an empty cell
+        trim_blocks=True,
+        lstrip_blocks=True,
+    )
+    env.filters["fmt"] = _fmt
+    return env
+
+
+def _data_uri(png: bytes) -> str:
+    return "data:image/png;base64," + base64.b64encode(png).decode("ascii")
+
+
+def dataset_page_name(dataset_id: str) -> str:
+    """File name of a dataset's page inside ``datasets/`` (characters outside [A-Za-z0-9._-] -> _)."""
+    safe = re.sub(r"[^A-Za-z0-9._-]", "_", str(dataset_id)).lstrip(".") or "_"
+    return f"{safe}.html"
+
+
+def _table(rows, *, classes=None, links=None):
+    """Rows of dicts -> {'columns', 'rows' (cells), 'classes'}; links: {column: fn(row) -> href}."""
     if not rows:
-        return "<p class='note'>(none)</p>"
+        return {"columns": [], "rows": [], "classes": []}
     cols = list(rows[0])
-    out = ["<table>", "<tr>" + "".join(f"<th>{html.escape(str(c))}</th>" for c in cols) + "</tr>"]
+    out = []
     for r in rows:
-        cls = row_class(r) if row_class else None
-        attr = f" class='{cls}'" if cls else ""
-        out.append(
-            f"<tr{attr}>" + "".join(f"<td>{html.escape(_fmt(r.get(c), 2))}</td>" for c in cols) + "</tr>"
-        )
-    out.append("</table>")
-    return "\n".join(out)
+        cells = []
+        for c in cols:
+            text = _fmt(r.get(c), 2)
+            href = links[c](r) if links and c in links else None
+            cells.append({"text": text, "href": href} if href else text)
+        out.append(cells)
+    return {"columns": cols, "rows": out, "classes": [classes(r) if classes else None for r in rows]}
 
 
 def _polyp_rows(methods):
@@ -523,27 +401,237 @@ def _figure_list(figures):
     return [(str(cap), Path(p)) for cap, p in items]
 
 
-def write_report(results_dir, summary, figures=None, *, snapshots=4):
-    """Write ``results_dir/report.html`` (+ its PNG and CSV files) from a run summary.
+def _structured(value):
+    """A JSON-like value as something the templates show: a table, a list or a text."""
+    if isinstance(value, dict):
+        return {
+            "kind": "table",
+            "table": _table([{"item": k, "value": _short(v)} for k, v in value.items()]),
+        }
+    if isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+        cols = list(dict.fromkeys(k for v in value for k in v))
+        rows = [{c: _short(v.get(c, "")) for c in cols} for v in value]
+        return {"kind": "table", "table": _table(rows)}
+    if isinstance(value, list):
+        return {"kind": "list", "items": [_short(v) for v in value]}
+    return {"kind": "text", "text": _short(value)}
+
+
+def _short(v) -> str:
+    if isinstance(v, (dict, list)):
+        return json.dumps(v, sort_keys=True, default=str)
+    return _fmt(v, 3) if isinstance(v, float) else str(v)
+
+
+def _cohort_sections(results_dir: Path, methods: dict) -> dict:
+    """Tables, comparisons and figures of the cohort page (empty when no metrics)."""
+    if not methods:
+        return {"sensitivity": None}
+    fig8_png = fg.fig8_fp_vs_n(methods, results_dir / "fig8_fp_vs_n.png")
+    rows = write_sensitivity_table(methods, results_dir / "sensitivity_by_size.csv")
+    target = common_target(methods)
+    base = "kernel" if "kernel" in methods else next(iter(methods))
+    comparisons = []
+    for name in methods:
+        if name == base:
+            continue
+        c = fp_at_matched_sensitivity(
+            as_metrics(methods[base]), as_metrics(methods[name]), target_sensitivity=target
+        )
+        if c["a"] and c["b"]:
+            comparisons.append(
+                f"{name} vs {base} at {100 * target:.1f} %: "
+                f"{c['b']['fp_per_dataset']:.2f} (N = {c['b']['n']}) vs "
+                f"{c['a']['fp_per_dataset']:.2f} (N = {c['a']['n']}) FP/dataset, reduction "
+                f"{_fmt(100 * c['fp_reduction'], 1) or 'undefined'} % (paper: 18.6 vs 33.5, 44.5 %)."
+            )
+    per_method = []
+    for name, m in methods.items():
+        m = as_metrics(m)
+        per_n = [
+            {
+                "N": int(n),
+                "found": f"{int(m['found'][j])}/{m['total']}",
+                "sensitivity %": 100 * float(m["sensitivity"][j]),
+                "FP/dataset": float(m["fp_per_dataset"][j]),
+                "FP/patient": float(m["fp_per_patient"][j]),
+            }
+            for j, n in enumerate(m["n"].tolist())
+        ]
+        src = m.get("fp_sources")
+        src_rows = []
+        if src:
+            names = [c for c in FP_CATEGORIES + ("unlabelled",) if c in src]
+            src_rows = [
+                {"N": int(n), **{c: int(np.asarray(src[c])[j]) for c in names}}
+                for j, n in enumerate(m["n"].tolist())
+            ]
+        per_method.append(
+            {"name": name, "per_n": _table(per_n), "sources": _table(src_rows) if src_rows else None}
+        )
+    return {
+        "sensitivity": _table(
+            rows, classes=lambda r: "paper" if str(r["method"]).startswith("paper") else None
+        ),
+        "target_pct": f"{100 * target:.1f}",
+        "comparisons": comparisons,
+        "polyps": _table(_polyp_rows(methods)),
+        "per_method": per_method,
+        "figures": [
+            (
+                "False positives per dataset against the threshold N (paper Fig. 8); "
+                "numbers in fig8_fp_vs_n.csv",
+                _data_uri(fig8_png.read_bytes()),
+            ),
+            (
+                "FROC: per-polyp sensitivity against false positives per dataset, one point per N",
+                _data_uri(fg.png_bytes(fg.froc_figure(methods))),
+            ),
+        ],
+    }
+
+
+def detection_thresholds(methods: dict) -> dict:
+    """Per method, the N at which its candidates count as detected in the pages.
+
+    The N of the method's row in :func:`sensitivity_table` (matched sensitivity), else the
+    smallest N of the sweep (9).
+    """
+    out = {}
+    if methods:
+        for row in sensitivity_table(methods, paper=False):
+            if row["n"] != "":
+                out[row["method"]] = int(row["n"])
+    for name, m in methods.items():
+        if name not in out:
+            ns = list(np.asarray(m.get("n", [9])).tolist())
+            out[name] = int(min(ns)) if ns else 9
+    return out
+
+
+def _dataset_context(results_dir, dataset_id, entry, detect_n, *, gallery, min_n):
+    """Everything the dataset page shows (reads the completion record and candidates)."""
+    ddir = results_dir / dataset_id
+    record = rs.read_completion(ddir) or {}
+    status = entry.get("status", record.get("status", ""))
+    facts = {
+        "status": status,
+        "patient": entry.get("patient_id") or record.get("patient_id") or "",
+        "position": entry.get("position") or record.get("position") or "",
+        "vertices": entry.get("n_vertices", record.get("n_vertices", "")),
+        "faces": record.get("n_faces", ""),
+        "completed at": record.get("completed_at", ""),
+    }
+    timing = entry.get("timing") or record.get("timing") or {}
+    lumen = record.get("lumen")
+    lumen = lumen.get("summary") if isinstance(lumen, dict) else None
+    warnings = list(record.get("warnings") or entry.get("warnings") or [])
+    failure = None
+    if status == "failed":
+        failure = {"stage": entry.get("stage", ""), "error": entry.get("error", "")}
+    rows, n_small = [], 0
+    if status in ("complete", "skipped") and (ddir / rs.CANDIDATES).exists():
+        for r in rs.read_csv(ddir / rs.CANDIDATES):
+            if int(r["n_vertices"]) < min_n:
+                n_small += 1
+            else:
+                rows.append(r)
+    store = entry.get("store") or record.get("store")
+    table, shots, note = _candidates_and_gallery(rows, detect_n, store, gallery=gallery, min_n=min_n)
+    return {
+        "dataset_id": dataset_id,
+        "facts": _table([{"item": k, "value": v} for k, v in facts.items() if v not in ("", None)]),
+        "timing": _table([{"stage": k, "seconds": round(float(v), 3)} for k, v in timing.items()]),
+        "lumen": _structured(lumen) if lumen is not None else None,
+        "warnings": [_short(w) for w in warnings],
+        "failure": failure,
+        "candidates": table,
+        "n_small": n_small,
+        "min_n": min_n,
+        "gallery": shots,
+        "gallery_note": note,
+    }
+
+
+def _candidates_and_gallery(rows, detect_n, store, *, gallery, min_n):
+    """The candidates table (by method, largest first) and CT thumbnails of the detected ones."""
+    rows = sorted(rows, key=lambda r: (r["method"], -int(r["n_vertices"])))
+    table_rows, shots = [], []
+    thumbs = _thumbnailer(store) if rows and gallery else None
+    for k, r in enumerate(rows, 1):
+        n = int(r["n_vertices"])
+        n_detect = detect_n.get(r["method"], min_n)
+        if r.get("polyp_id"):
+            truth = f"polyp {r['polyp_id']}"
+        else:
+            truth = f"FP: {r['fp_source']}" if r.get("fp_source") else "FP"
+        table_rows.append(
+            {
+                "#": k,
+                "method": r["method"],
+                "z, y, x (mm)": f"{float(r['z']):.1f}, {float(r['y']):.1f}, {float(r['x']):.1f}",
+                "vertices": n,
+                "mean H (cm⁻¹)": f"{10 * float(r['mean_H']):.2f}",
+                "mean SI": f"{float(r['mean_SI']):.2f}",
+                "truth": truth,
+                "detected": f"yes (N ≥ {n_detect})" if n >= n_detect else "",
+            }
+        )
+        if n >= n_detect and thumbs is not None and len(shots) < gallery:
+            img = thumbs(_centroid(r))
+            if img is not None:
+                shots.append({"caption": f"#{k} {r['method']}: {truth}, {n} vertices", "src": _data_uri(img)})
+    note = ""
+    if thumbs is None and rows and gallery:
+        note = "CT planes not shown: the input store is not readable from here."
+    elif thumbs is not None and sum(1 for t in table_rows if t["detected"]) > len(shots):
+        note = f"CT planes of the first {len(shots)} detected candidates shown."
+    return _table(table_rows), shots, note
+
+
+def _thumbnailer(store, *, half_mm=30.0):
+    """A function centroid (mm) -> PNG bytes of CT planes through it, or None if unreadable."""
+    if not store:
+        return None
+    try:
+        attrs = read_attrs(store)
+        spacing, origin, shape = attrs["spacing"], attrs["origin"], attrs["shape"]
+    except Exception:  # noqa: BLE001 - moved or deleted input: the page says so
+        return None
+
+    def thumb(centre):
+        lo, hi, idx = views.box_around(centre, half_mm, spacing=spacing, origin=origin, shape=shape)
+        if lo is None:
+            return None
+        block = read_region(store, lo, hi)
+        return fg.ct_thumbnail(block, idx, spacing=spacing)
+
+    return thumb
+
+
+def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60):
+    """Write ``results_dir/report.html`` and ``results_dir/datasets/*.html`` from a run summary.
 
     Parameters
     ----------
     results_dir : path-like
-        The results folder; the report and its figures go here.
+        The results folder; the pages, their CSV files and Fig. 8's PNG go here.
     summary : dict
         ``summary.json``'s content: ``methods`` ({name: cohort metrics}), ``datasets``,
         ``timing_seconds``, and optionally ``n_datasets``, ``n_failed``, ``wall_seconds``,
         ``scheduler``.
     figures : dict of caption -> path, or sequence of paths / (caption, path), optional
-        Extra figures to show (they must exist); images are referenced relative to
-        ``results_dir``.
+        Extra PNG figures for the cohort page (they must exist; they are embedded).
     snapshots : int, keyword-only
-        Also render up to this many candidate snapshots from the results folder (0: none).
-        A snapshot that cannot be rendered is reported in the page, not raised.
+        Also render up to this many candidate snapshots (3-D patches) from the results folder
+        (0: none). A snapshot that cannot be rendered is reported in the page, not raised.
+    gallery : int, keyword-only
+        At most this many CT thumbnails per dataset page (0: none).
 
     Returns
     -------
     report : Path
+        The cohort page.
     """
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
@@ -552,126 +640,87 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4):
         if not p.is_file():
             raise ValueError(f"figure {p} does not exist")
     methods = summary.get("methods") or {}
-    parts = [f"<h1>ctc-cad report</h1><p class='note'>written {time.strftime('%Y-%m-%d %H:%M:%S')}</p>"]
+    datasets = summary.get("datasets") or {}
+    env = _environment()
+    written = time.strftime("%Y-%m-%d %H:%M:%S")
 
+    cohort = _cohort_sections(results_dir, methods)
+    shown = list(cohort.pop("figures", []))
+    snap_note = ""
+    if snapshots and methods:
+        try:
+            for caption, png in render_candidates_from_results(results_dir, summary, max_images=snapshots):
+                shown.append((caption, _data_uri(png.read_bytes())))
+        except Exception as exc:  # noqa: BLE001 - pictures are optional, numbers are not
+            snap_note = f"candidate snapshots not rendered: {exc}"
+    shown += [(caption, _data_uri(p.read_bytes())) for caption, p in extra]
+
+    timing = summary.get("timing_seconds") or {}
+    timing_rows = write_timing_table(timing, results_dir / "timing.csv", datasets=datasets) if timing else []
+
+    detect_n = detection_thresholds(methods)
+    min_n = min([int(min(np.asarray(m.get("n", [9])).tolist() or [9])) for m in methods.values()] or [9])
+    ds_rows = _write_dataset_pages(
+        env, results_dir, datasets, detect_n, gallery=gallery, min_n=min_n, written=written
+    )
     info = [
-        ("datasets", summary.get("n_datasets", len(summary.get("datasets", {})))),
+        ("datasets", summary.get("n_datasets", len(datasets))),
         ("failed", summary.get("n_failed", "")),
         ("scheduler", summary.get("scheduler", "")),
         ("wall time (s)", _fmt(summary.get("wall_seconds"), 1)),
     ]
-    parts.append(_html_table([{"item": k, "value": v} for k, v in info]))
-
-    shown = []  # (caption, path) of generated figures
-    if methods:
-        png = fig8_fp_vs_n(methods, results_dir / "fig8_fp_vs_n.png")
-        shown.append(
-            (
-                "False positives per dataset against the threshold N (paper Fig. 8); "
-                "numbers in fig8_fp_vs_n.csv",
-                png,
-            )
-        )
-        rows = write_sensitivity_table(methods, results_dir / "sensitivity_by_size.csv")
-        parts.append("<h2>Sensitivity by polyp size at matched sensitivity</h2>")
-        parts.append(
-            "<p class='note'>Each method at the largest N reaching the highest sensitivity "
-            "all methods reach; a polyp counts once per patient, found in either position. "
-            "Paper rows: Huang, Summers &amp; Hara 2005 (29 patients, 58 datasets).</p>"
-        )
-        parts.append(
-            _html_table(rows, row_class=lambda r: "paper" if str(r["method"]).startswith("paper") else None)
-        )
-        target = common_target(methods)
-        parts.append(f"<p class='note'>Matched sensitivity: {100 * target:.1f} %.</p>")
-        base = "kernel" if "kernel" in methods else next(iter(methods))
-        for name in methods:
-            if name == base:
-                continue
-            c = fp_at_matched_sensitivity(
-                _metrics(methods[base]), _metrics(methods[name]), target_sensitivity=target
-            )
-            if c["a"] and c["b"]:
-                parts.append(
-                    f"<p>{html.escape(name)} vs {html.escape(base)} at {100 * target:.1f} %: "
-                    f"{c['b']['fp_per_dataset']:.2f} (N = {c['b']['n']}) vs "
-                    f"{c['a']['fp_per_dataset']:.2f} (N = {c['a']['n']}) FP/dataset, reduction "
-                    f"{_fmt(100 * c['fp_reduction'], 1) or 'undefined'} % "
-                    "(paper: 18.6 vs 33.5, 44.5 %).</p>"
-                )
-        polyp_rows = _polyp_rows(methods)
-        if polyp_rows:
-            parts.append(
-                "<h2>Per polyp: largest cluster hitting it</h2><p class='note'>A polyp is "
-                "found for every N up to this size; per position in brackets.</p>"
-            )
-            parts.append(_html_table(polyp_rows))
-        parts.append("<h2>Against the threshold N</h2>")
-        for name, m in methods.items():
-            m = _metrics(m)
-            per_n = [
-                {
-                    "N": int(n),
-                    "found": f"{int(m['found'][j])}/{m['total']}",
-                    "sensitivity %": 100 * float(m["sensitivity"][j]),
-                    "FP/dataset": float(m["fp_per_dataset"][j]),
-                    "FP/patient": float(m["fp_per_patient"][j]),
-                }
-                for j, n in enumerate(m["n"].tolist())
-            ]
-            parts.append(f"<h3>{html.escape(name)}</h3>" + _html_table(per_n))
-            src = m.get("fp_sources")
-            if src:
-                names = [c for c in FP_CATEGORIES + ("unlabelled",) if c in src]
-                src_rows = [
-                    {"N": int(n), **{c: int(np.asarray(src[c])[j]) for c in names}}
-                    for j, n in enumerate(m["n"].tolist())
-                ]
-                parts.append("<p class='note'>False positives by source</p>" + _html_table(src_rows))
-    else:
-        parts.append("<p class='note'>No cohort metrics (no completed dataset with ground truth).</p>")
-
-    timing = summary.get("timing_seconds") or {}
-    if timing:
-        rows = write_timing_table(timing, results_dir / "timing.csv", datasets=summary.get("datasets"))
-        parts.append("<h2>Time per stage</h2>" + _html_table(rows))
-
-    ds_rows = [
-        {
-            "dataset": k,
-            "status": v.get("status", ""),
-            "stage": v.get("stage", ""),
-            "vertices": v.get("n_vertices", ""),
-            "error": v.get("error", ""),
-        }
-        for k, v in sorted((summary.get("datasets") or {}).items())
-    ]
-    parts.append("<h2>Datasets</h2>" + _html_table(ds_rows))
-
-    snap_note = ""
-    if snapshots and methods:
-        try:
-            shown += render_candidates_from_results(results_dir, summary, max_images=snapshots)
-        except Exception as exc:  # noqa: BLE001 - pictures are optional, numbers are not
-            snap_note = f"<p class='note'>candidate snapshots not rendered: {html.escape(str(exc))}</p>"
-
-    parts.append("<h2>Figures</h2>")
-    for caption, p in shown + extra:
-        rel = Path(os.path.relpath(p.resolve(), results_dir.resolve())).as_posix()
-        parts.append(
-            f"<figure><img src='{html.escape(rel)}' alt='{html.escape(caption)}'>"
-            f"<figcaption>{html.escape(caption)}</figcaption></figure>"
-        )
-    parts.append(snap_note)
-
-    page = (
-        "<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
-        f"<title>ctc-cad report</title><style>{_CSS}</style></head><body>\n"
-        + "\n".join(parts)
-        + "\n</body></html>\n"
+    page = env.get_template("cohort.html").render(
+        title="ctc-cad report",
+        written=written,
+        info=_table([{"item": k, "value": v} for k, v in info]),
+        datasets=_table(
+            ds_rows, links={"dataset": lambda r: "datasets/" + quote(dataset_page_name(r["dataset"]))}
+        ),
+        timing=_table(timing_rows) if timing_rows else None,
+        figures=shown,
+        snapshot_note=snap_note,
+        min_n=min_n,
+        **cohort,
     )
     out = results_dir / "report.html"
-    tmp = results_dir / ".report.html.tmp"
-    tmp.write_text(page, encoding="utf-8")
-    os.replace(tmp, out)
+    _write_text(out, page)
     return out
+
+
+def _write_dataset_pages(env, results_dir, datasets, detect_n, *, gallery, min_n, written):
+    """Write ``datasets/<id>.html`` for every dataset (and drop pages of older runs' datasets).
+
+    Returns the cohort page's dataset rows.
+    """
+    pages = results_dir / "datasets"
+    pages.mkdir(exist_ok=True)
+    ds_rows, names = [], set()
+    for dataset_id, entry in sorted(datasets.items()):
+        entry = entry or {}
+        ctx = _dataset_context(results_dir, dataset_id, entry, detect_n, gallery=gallery, min_n=min_n)
+        page = env.get_template("dataset.html").render(
+            title=f"ctc-cad: {dataset_id}", written=written, cohort_href="../report.html", **ctx
+        )
+        names.add(dataset_page_name(dataset_id))
+        _write_text(pages / dataset_page_name(dataset_id), page)
+        ds_rows.append(
+            {
+                "dataset": dataset_id,
+                "status": entry.get("status", ""),
+                "stage": entry.get("stage", ""),
+                "vertices": entry.get("n_vertices", ""),
+                "candidates": len(ctx["candidates"]["rows"]) or "",
+                "warnings": len(ctx["warnings"]) or "",
+                "error": entry.get("error", ""),
+            }
+        )
+    for old in pages.glob("*.html"):
+        if old.name not in names:
+            old.unlink()
+    return ds_rows
+
+
+def _write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)

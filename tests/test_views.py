@@ -1,0 +1,72 @@
+"""View geometry of the review pictures (tasks/views.py): camera, patch, CT planes, window."""
+
+import numpy as np
+import pytest
+
+from ctc_cad.tasks import views
+
+
+def camera_direction(elev, azim):
+    """Unit vector from the view centre to matplotlib's camera, in (z, y, x)."""
+    e, a = np.radians(elev), np.radians(azim)
+    xyz = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+    return xyz[::-1]
+
+
+@pytest.mark.parametrize("tilt", [0.0, 20.0, 35.0, 60.0])
+def test_camera_sits_on_the_lumen_side_at_the_tilt(tilt):
+    rng = np.random.default_rng(1)
+    for n in rng.normal(size=(20, 3)):
+        d = camera_direction(*views.oblique_view_angles(n * 3.0, tilt_deg=tilt))
+        u = n / np.linalg.norm(n)
+        assert np.degrees(np.arccos(np.clip(d @ u, -1, 1))) == pytest.approx(tilt, abs=1e-5)
+
+
+def test_camera_bad_input():
+    with pytest.raises(ValueError, match="non-zero"):
+        views.oblique_view_angles((0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="tilt_deg"):
+        views.oblique_view_angles((1.0, 0, 0), tilt_deg=90)
+    with pytest.raises(ValueError, match="3 finite"):
+        views.oblique_view_angles((1.0, 0))
+
+
+def test_faces_within_and_mean_normal():
+    verts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [10, 0, 0]], float)
+    faces = np.array([[0, 1, 2], [1, 2, 3]])
+    assert views.faces_within(verts, faces, (0, 0, 0), 2.0).tolist() == [[0, 1, 2]]
+    assert len(views.faces_within(verts, faces, (50, 0, 0), 2.0)) == 0
+    normals = np.array([[0, 0, 1], [0, 0, 1], [0, 1, 0], [1, 0, 0]], float)
+    n = views.mean_normal_near(verts, normals, (0, 0, 0), 1.5)
+    np.testing.assert_allclose(n, np.array([0, 1, 2]) / np.sqrt(5))
+    assert views.mean_normal_near(verts, normals, (50, 0, 0), 1.0) is None
+    with pytest.raises(ValueError, match="outside verts"):
+        views.faces_within(verts, faces + 1, (0, 0, 0), 2.0)
+
+
+def test_box_around_clips_to_the_volume():
+    kw = {"spacing": (1.5, 0.7, 0.7), "origin": (-3.0, 0.0, 0.0), "shape": (20, 50, 50)}
+    lo, hi, idx = views.box_around((-3.0, 0.0, 34.3), 7.0, **kw)
+    assert lo == (0, 0, 39) and hi == (6, 11, 50) and idx == (0, 0, 10)
+    assert views.box_around((-6.0, 0.0, 0.0), 7.0, **kw) == (None, None, None)  # outside
+
+
+def test_planes_and_square_pixels():
+    block = np.arange(4 * 5 * 6).reshape(4, 5, 6)
+    p = views.orthogonal_planes(block, (1, 2, 3))
+    assert p["axial"].shape == (5, 6) and p["coronal"].shape == (4, 6) and p["sagittal"].shape == (4, 5)
+    assert p["coronal"][1, 3] == p["sagittal"][1, 2] == p["axial"][2, 3] == block[1, 2, 3]
+    # 1.5 mm rows, 0.5 mm columns -> 3x as many rows, each input row repeated 3 times
+    img, scale = views.square_pixels(p["coronal"], 1.5, 0.5)
+    assert img.shape == (12, 6) and scale == (3.0, 1.0)
+    assert (img[0:3] == p["coronal"][0]).all() and (img[9:12] == p["coronal"][3]).all()
+    with pytest.raises(ValueError, match="outside the block"):
+        views.orthogonal_planes(block, (4, 0, 0))
+
+
+def test_window_and_ring():
+    g = views.ct_window(np.array([-2000.0, -950.0, -200.0, 550.0, 3000.0]))
+    np.testing.assert_allclose(g, [0.0, 0.0, 0.5, 1.0, 1.0])
+    m = views.ring((41, 41), (20, 20), 10.0, width_px=1.0)
+    rr, cc = np.nonzero(m)
+    assert np.all(np.abs(np.hypot(rr - 20, cc - 20) - 10.0) <= 0.5) and m.sum() > 50
