@@ -339,15 +339,19 @@ def test_dataset_page_gallery_of_ct_planes(tmp_path):
     from matplotlib.image import imread
 
     img = imread(io.BytesIO(png))
-    # three tiles at 0.75 mm pixels: axial 40 x 40 px (box clipped to the volume)...
-    assert img.shape[0] >= 40 and img.shape[1] > 3 * 40
-    ax = img[:40, :40, :3]
-    r, c = int((10.0 + 5.0) / 0.75), int(15.0 / 0.75)
-    assert ax[r, c].max() < 0.1  # air, window -200/1500: black
+    # three tiles at 60/160 mm pixels: the axial one is the whole 30 mm x 30 mm slice (box
+    # clipped to the volume), 80 x 80 px, and the coronal/sagittal ones are 45 mm tall
+    p = 60.0 / 160
+    t = int(round(40 * 0.75 / p))
+    assert img.shape[0] == int(round(30 * 1.5 / p)) and img.shape[1] == 3 * t + 2 * 3
+    ax = img[:t, :t, :3]
+    # the voxel nearest the centroid (y index 20, x index 20) covers pixels [40, 42)
+    r, c = 20 * 0.75 / p + 0.5, 20 * 0.75 / p + 0.5
+    assert ax[int(r), int(c)].max() < 0.1  # air, window -200/1500: black
     assert ax[2, 2].min() > 0.5  # tissue at 40 HU: light grey
     red = (ax[..., 0] > 0.9) & (ax[..., 1] < 0.3)
     rr, cc = np.nonzero(red)
-    assert red.any() and abs(np.hypot(rr - r, cc - c).mean() - 6.0 / 0.75) < 0.5
+    assert red.any() and abs(np.hypot(rr - r, cc - c).mean() - 6.0 / p) < 0.5
 
 
 @pytest.mark.filterwarnings("ignore:The data type", "ignore:Consolidated metadata")
@@ -442,7 +446,7 @@ def test_fig8_scales_to_our_curves_and_keeps_labels_inside():
     # the curves fill the axis instead of lying flat under the paper's 33.5
     assert ours <= top < 1.5 * ours
     texts = _text_inside_figure(fig)
-    assert "paper kernel: 33.5 ↑" in texts and "paper two-stage: 18.6 ↑" in texts
+    assert "paper kernel: 33.5 (off scale) ↑" in texts and "paper two-stage: 18.6 (off scale) ↑" in texts
     assert ax.get_xlim()[0] < 9 and ax.get_xlim()[1] > 16
 
 

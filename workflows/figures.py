@@ -146,7 +146,7 @@ def fig8_figure(metrics_by_method: dict, *, paper: bool = True) -> tuple[Figure,
                 )
             else:
                 ax.annotate(
-                    f"paper {name}: {fp:g} ↑",
+                    f"paper {name}: {fp:g} (off scale) ↑",
                     (n, top),
                     xytext=(n, 0.9 * top),
                     arrowprops={"arrowstyle": "->", "color": "0.3"},
@@ -199,21 +199,28 @@ def froc_figure(metrics_by_method: dict) -> Figure:
         raise ValueError("froc_figure: no methods to plot")
     fig = Figure(figsize=(6.0, 4.2), layout="constrained")
     ax = fig.add_subplot()
-    for name, m in metrics_by_method.items():
+    xmax = 0.0
+    for k, (name, m) in enumerate(metrics_by_method.items()):
         m = as_metrics(m)
         x, y = m["fp_per_dataset"], 100 * m["sensitivity"]
         (line,) = ax.plot(x, y, marker="o", markersize=4, label=name)
-        for j in {0, len(x) - 1} if len(x) else set():
+        xmax = max([xmax] + [v for v in x.tolist() if np.isfinite(v)])
+        ends = [0, len(x) - 1] if len(x) else []
+        if len(ends) == 2 and x[0] == x[-1] and y[0] == y[-1]:
+            ends = [0]  # every N on one point: one label for the range
+        for j in ends:
             if np.isfinite(x[j]) and np.isfinite(y[j]):
+                label = f"N={int(m['n'][j])}" if len(ends) == 2 else f"N={int(m['n'][0])}–{int(m['n'][-1])}"
                 ax.annotate(
-                    f"N={int(m['n'][j])}",
+                    label,
                     (x[j], y[j]),
                     textcoords="offset points",
-                    xytext=(4, -10),
+                    xytext=(0, -12 - 9 * k),  # one row per method, so equal points stay readable
+                    ha="center",
                     fontsize=7,
                     color=line.get_color(),
                 )
-    ax.set_xlim(left=0)
+    ax.set_xlim(0, 1.15 * xmax if xmax > 0 else 1.0)
     ax.set_ylim(0, 105)
     ax.set_xlabel("false positives per dataset")
     ax.set_ylabel("per-polyp sensitivity (%)")

@@ -285,7 +285,13 @@ def render_candidates_from_results(results_dir, summary, *, method=None, max_ima
     by_size = sorted(picks, key=lambda p: -int(p[1]["n_vertices"]))
     tps = [p for p in by_size if p[1].get("polyp_id")]
     fps = [p for p in by_size if not p[1].get("polyp_id")]
-    patient = {ds: (e.get("patient_id") or ds) for ds, e in summary.get("datasets", {}).items()}
+    # a polyp is one polyp in both of its patient's series: show it once
+    patient = {}
+    for ds in {ds for ds, _ in tps}:
+        entry = summary.get("datasets", {}).get(ds) or {}
+        patient[ds] = (
+            entry.get("patient_id") or (rs.read_completion(results_dir / ds) or {}).get("patient_id") or ds
+        )
     chosen = _distinct(
         tps, key=lambda ds, r: (patient.get(ds, ds), r["polyp_id"]), limit=max(1, max_images // 2)
     )
@@ -604,7 +610,8 @@ def _thumbnailer(store, *, half_mm=30.0):
         if lo is None:
             return None
         block = read_region(store, lo, hi)
-        return fg.ct_thumbnail(block, idx, spacing=spacing)
+        # about 160 pixels across each plane, whatever the voxel size
+        return fg.ct_thumbnail(block, idx, spacing=spacing, pixel_mm=2 * half_mm / 160)
 
     return thumb
 
