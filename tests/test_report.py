@@ -162,6 +162,28 @@ def embedded_pngs(page):
     return out
 
 
+_VOID = {"meta", "img", "br", "hr", "link", "input"}
+
+
+def well_formed(page):
+    """Every element closed in order (what a browser needs to lay the page out as meant)."""
+    from html.parser import HTMLParser
+
+    stack = []
+
+    class P(HTMLParser):
+        def handle_starttag(self, tag, attrs):
+            if tag not in _VOID:
+                stack.append(tag)
+
+        def handle_endtag(self, tag):
+            assert stack and stack[-1] == tag, f"</{tag}> closes <{stack[-1] if stack else None}>"
+            stack.pop()
+
+    P().feed(page)
+    assert stack == [], stack
+
+
 def no_external_resources(page):
     # nothing fetched or linked from elsewhere: no scheme, no absolute path, no protocol-relative URL
     assert "http" not in page and "//" not in re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", page)
@@ -204,6 +226,7 @@ def test_write_report_embeds_every_figure(tmp_path):
     assert "0.25 (N = 11) vs 1.25 (N = 11) FP/dataset, reduction 80.0 %" in page
     assert (tmp_path / "sensitivity_by_size.csv").is_file() and (tmp_path / "timing.csv").is_file()
     no_external_resources(page)
+    well_formed(page)
     with pytest.raises(ValueError, match="does not exist"):
         write_report(tmp_path, summary, [tmp_path / "missing.png"])
 
@@ -218,6 +241,7 @@ def test_pages_link_both_ways_and_survive_a_move(tmp_path):
         back = hrefs(sub)
         assert back[0] == "../report.html" and (out.parent / h).parent.joinpath(back[0]).resolve() == out
         no_external_resources(sub)
+        well_formed(sub)
     # moved elsewhere (as when zipped and mailed), every link and image still resolves
     moved = tmp_path / "elsewhere" / "copy"
     shutil.copytree(out.parent, moved)
@@ -304,6 +328,7 @@ def test_dataset_page_shows_lumen_summary_warnings_and_candidates(tmp_path):
     # no metrics: the smallest N of the sweep decides what is detected
     assert sub.count("yes (N ≥ 9)") == 2
     assert "not readable" in sub  # no store known: no CT planes, and the page says so
+    well_formed(sub)
 
 
 def test_dataset_page_gallery_of_ct_planes(tmp_path):
