@@ -716,7 +716,7 @@ def _write_dataset_pages(env, results_dir, datasets, detect_n, *, gallery, min_n
                 "status": entry.get("status", ""),
                 "stage": entry.get("stage", ""),
                 "vertices": entry.get("n_vertices", ""),
-                "candidates": len(ctx["candidates"]["rows"]) or "",
+                f"clusters ≥ {min_n} vertices": len(ctx["candidates"]["rows"]) or "",
                 "warnings": len(ctx["warnings"]) or "",
                 "error": entry.get("error", ""),
             }
