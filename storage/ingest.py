@@ -1,9 +1,14 @@
 """Readers for CT input: a DICOM series folder, NIfTI, or a .npy array.
 
-Every reader returns int16 HU in (z, y, x) order with spacing and origin in mm
-and refuses bad input with a one-line ``ValueError`` (or ``FileNotFoundError``).
-Identifying DICOM fields are never returned: the reader hands back only a
-salted hash of PatientID (:func:`pseudonym`), never PatientName.
+Every reader checks the declared image size against the bytes present and a
+size cap (:func:`max_input_bytes`) before allocating anything, then hands back a
+*source* (:class:`DicomSeries`, :class:`ArrayVolume`) with ``shape``,
+``spacing``, ``origin``, ``info`` (attributes for the store) and
+``read_slab(z0, z1)`` giving int16 HU in (z, y, x) order. Bad input is refused
+with a one-line ``ValueError`` (or ``FileNotFoundError``). Identifying DICOM
+fields are never returned: only a keyed hash of PatientID (:func:`pseudonym`),
+never PatientName, dates, institutions or other ids (docs/ingest.md,
+"De-identification").
 
 Axis conventions
 ----------------
@@ -18,72 +23,255 @@ DICOM
     ``origin = (IPP_z, IPP_y, IPP_x)`` of the first (lowest) slice.
     Spacing: dy, dx = PixelSpacing[0], PixelSpacing[1]; dz from the positions.
 NIfTI
-    ``nibabel.as_closest_canonical`` makes the voxel axes (i, j, k) point to
-    RAS+ (right, anterior, superior); the array is transposed (i, j, k) ->
-    (k, j, i) = (z, y, x). Spacing = header zooms (k, j, i); origin = world
-    (RAS) position of voxel (0, 0, 0) projected on the voxel axes. Note the
-    frame: NIfTI y, x increase toward anterior and right, DICOM's toward
-    posterior and left. Both are right-handed, so curvature signs agree.
+    The voxel axes are reoriented as ``nibabel.as_closest_canonical`` does,
+    so (i, j, k) point to RAS+ (right, anterior, superior); the array is
+    transposed (i, j, k) -> (k, j, i) = (z, y, x). Spacing = the affine's
+    column lengths (k, j, i); origin = world (RAS) position of voxel
+    (0, 0, 0) projected on the voxel axes. Note the frame: NIfTI y, x
+    increase toward anterior and right, DICOM's toward posterior and left.
+    Both are right-handed, so curvature signs agree.
 .npy
     Taken as already (z, y, x); spacing must be given; origin (0, 0, 0).
 
-The 3 x 3 matrix ``axes_patient`` (rows: unit vectors of z, y, x in the
-patient frame named by ``patient_frame``) is returned with each reader's info
-and stored with the dataset, so the original geometry can be recovered.
+Patient frame
+-------------
+``info["axes_patient"]`` (rows: unit vectors of z, y, x in the frame named by
+``info["patient_frame"]``) and ``info["lps_affine"]``: a 4 x 4 row-major list
+mapping the homogeneous voxel index (k, j, i, 1) of the store's (z, y, x)
+array to DICOM patient coordinates (x, y, z, 1) in mm, LPS, for DICOM and
+NIfTI alike (NIfTI's RAS is turned into LPS by negating x and y). See
+:func:`index_to_lps` and :func:`zyx_mm_to_lps`.
 """
 
 from __future__ import annotations
 
+import gzip
 import hashlib
+import hmac
+import json
+import logging
+import math
 import os
+import re
+import secrets
+import uuid
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from .atomic import is_temporary_name
 from .volume import _check_vector, to_int16_hu
 
 __all__ = [
     "INGEST_VERSION",
-    "DEFAULT_SALT",
+    "KEY_ENV",
+    "KEY_FILE_ENV",
+    "MAX_GIB_ENV",
+    "DEFAULT_MAX_GIB",
+    "CTC_GUIDANCE",
     "pseudonym",
+    "pseudonym_key_path",
+    "site_key",
+    "remap_uid",
+    "validate_dataset_id",
+    "max_input_bytes",
+    "is_ctc_cad_store",
     "detect_format",
     "DicomSeries",
+    "ArrayVolume",
     "scan_dicom_series",
-    "read_nifti",
-    "read_npy",
+    "open_nifti",
+    "open_npy",
+    "index_to_lps",
+    "zyx_mm_to_lps",
+    "acquisition_warnings",
 ]
 
-INGEST_VERSION = "1"
-# Sites set CTC_CAD_ID_SALT so their pseudonyms cannot be recomputed elsewhere;
-# the default keeps supine and prone of one patient linked within a cohort.
-DEFAULT_SALT = "ctc-cad-pseudonym-v1"
+log = logging.getLogger(__name__)
+
+# "2": keyed pseudonyms (per-site key), patient-frame and acquisition attributes
+INGEST_VERSION = "2"
+KEY_ENV = "CTC_CAD_PSEUDONYM_KEY"
+KEY_FILE_ENV = "CTC_CAD_PSEUDONYM_KEY_FILE"
+_LEGACY_SALT_ENV = "CTC_CAD_ID_SALT"  # the name used before per-site keys; still honoured
+MAX_GIB_ENV = "CTC_CAD_MAX_GIB"
+# 2 GiB of decompressed pixels: 4x the largest usual CTC series (512 x 512 x 1000 int16)
+DEFAULT_MAX_GIB = 2.0
 _POSITION_MAP = {"HFS": "supine", "FFS": "supine", "HFP": "prone", "FFP": "prone"}
-_REQUIRED = (
-    "Modality",
-    "SeriesInstanceUID",
-    "ImagePositionPatient",
-    "ImageOrientationPatient",
-    "PixelSpacing",
-    "Rows",
-    "Columns",
-)
+_GEOMETRY = ("ImagePositionPatient", "ImageOrientationPatient", "PixelSpacing", "Rows", "Columns")
+_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+_UID_RE = re.compile(r"[0-9]+(\.[0-9]+)*")
+_UNDEFINED_LENGTH = 0xFFFFFFFF
+# acquisition guidance for CT colonography (docs/ingest.md, "Acquisition checks")
+CTC_GUIDANCE = {"slice_thickness_mm": 2.5, "pixel_size_mm": 1.0, "coverage_mm": 250.0}
 
 
-def pseudonym(value: str, *, salt: str | None = None) -> str:
-    """Salted SHA-256 of ``value``, first 16 hex characters.
+# ---------------------------------------------------------------- ids, keys, caps
+
+
+def validate_dataset_id(value: Any, *, what: str = "dataset id") -> str:
+    """Return ``value`` if it is a safe dataset id, else raise a one-line ValueError.
+
+    A dataset id names a folder under ``--out``: 1-128 characters of letters,
+    digits, ``.``, ``_``, ``-``, starting with a letter or digit. That rules out
+    ``.``, ``..``, path separators, newlines, hidden names and so our temporary
+    names (:func:`ctc_cad.storage.atomic.is_temporary_name`).
+
+    Parameters
+    ----------
+    value : str
+    what : str, keyword-only
+        Name used in the message (``"dataset id"``, ``"patient id"``).
+    """
+    if not isinstance(value, str) or not _ID_RE.fullmatch(value) or is_temporary_name(value):
+        raise ValueError(
+            f"{what} {value!r} must be 1-128 characters of letters, digits, '.', '_' or '-', "
+            "starting with a letter or digit"
+        )
+    return value
+
+
+def pseudonym_key_path() -> Path:
+    """Where the site's pseudonym key file lives.
+
+    ``$CTC_CAD_PSEUDONYM_KEY_FILE`` if set, else
+    ``$XDG_CONFIG_HOME/ctc-cad/pseudonym.key`` (``~/.config`` when
+    ``XDG_CONFIG_HOME`` is unset).
+    """
+    explicit = os.environ.get(KEY_FILE_ENV, "").strip()
+    if explicit:
+        return Path(explicit)
+    base = os.environ.get("XDG_CONFIG_HOME", "").strip() or str(Path.home() / ".config")
+    return Path(base) / "ctc-cad" / "pseudonym.key"
+
+
+def _read_key(path: Path) -> str:
+    key = path.read_text(encoding="ascii", errors="replace").strip()
+    if len(key) < 16:
+        raise ValueError(f"pseudonym key file {path} is empty or shorter than 16 characters")
+    if os.name == "posix" and path.stat().st_mode & 0o077:
+        log.warning("pseudonym key file %s is readable by other users; chmod 600 it", path)
+    return key
+
+
+def site_key() -> str:
+    """The site's secret pseudonym key.
+
+    ``$CTC_CAD_PSEUDONYM_KEY`` (or the older ``$CTC_CAD_ID_SALT``) if set,
+    else the key file at :func:`pseudonym_key_path`, created at first use with
+    256 random bits and mode 0600. The key is never written to any output.
+    """
+    for env in (KEY_ENV, _LEGACY_SALT_ENV):
+        value = os.environ.get(env, "").strip()
+        if value:
+            return value
+    path = pseudonym_key_path()
+    if path.exists():
+        return _read_key(path)
+    path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    try:
+        with os.fdopen(fd, "w", encoding="ascii") as fh:
+            fh.write(secrets.token_hex(32) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        try:
+            # a hard link never replaces a key that a concurrent first use made
+            os.link(tmp, path)
+            log.warning("created a new pseudonym key at %s; keep it to reproduce patient ids", path)
+        except FileExistsError:
+            pass
+    finally:
+        tmp.unlink(missing_ok=True)
+    return _read_key(path)
+
+
+def pseudonym(value: str, *, key: str | None = None) -> str:
+    """Keyed hash (HMAC-SHA256) of ``value``, first 16 hex characters.
 
     Parameters
     ----------
     value : str
         Identifier to hide (e.g. DICOM PatientID).
-    salt : str, optional, keyword-only
-        Default: environment variable ``CTC_CAD_ID_SALT``, else
-        :data:`DEFAULT_SALT`.
+    key : str, optional, keyword-only
+        Default :func:`site_key`.
     """
-    if salt is None:
-        salt = os.environ.get("CTC_CAD_ID_SALT", DEFAULT_SALT)
-    return hashlib.sha256(f"{salt}\x00{value}".encode()).hexdigest()[:16]
+    if key is None:
+        key = site_key()
+    return hmac.new(key.encode(), value.encode(), hashlib.sha256).hexdigest()[:16]
+
+
+def remap_uid(uid: str, *, key: str | None = None) -> str:
+    """A replacement DICOM UID for ``uid``: the same ``uid`` and key always give the same one.
+
+    ``2.25.`` followed by 128 bits of HMAC-SHA256(key, uid) as a decimal
+    integer (the UUID-derived root of PS3.5 B.2, as ``pydicom.uid.generate_uid``
+    makes it), so at most 44 characters.
+    """
+    if key is None:
+        key = site_key()
+    digest = hmac.new(key.encode(), f"uid\x00{uid}".encode(), hashlib.sha256).digest()
+    return f"2.25.{int.from_bytes(digest[:16], 'big')}"
+
+
+def max_input_bytes(max_gib: float | None = None) -> int:
+    """The cap on decompressed pixel bytes, from ``max_gib``, ``$CTC_CAD_MAX_GIB`` or the default.
+
+    Raises
+    ------
+    ValueError
+        The value is not a positive finite number.
+    """
+    source, value = "max_gib", max_gib  # type: Any
+    if value is None:
+        env = os.environ.get(MAX_GIB_ENV, "").strip()
+        source, value = (MAX_GIB_ENV, env) if env else ("default", DEFAULT_MAX_GIB)
+    try:
+        gib = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{source} must be a number of GiB, got {value!r}") from None
+    if not (math.isfinite(gib) and gib > 0):
+        raise ValueError(f"{source} must be a positive number of GiB, got {value!r}")
+    return int(gib * 2**30)
+
+
+def _gib(n: float) -> str:
+    return (
+        f"{n / 2**30:.3g} GiB" if n >= 2**30 else f"{n / 2**20:.3g} MiB" if n >= 2**20 else f"{int(n)} bytes"
+    )
+
+
+def _check_cap(what: str, n_bytes: int, max_bytes: int) -> None:
+    if n_bytes > max_bytes:
+        raise ValueError(
+            f"{what} declares {_gib(n_bytes)} of pixel data, above the {_gib(max_bytes)} cap "
+            f"(raise it with --max-gib or {MAX_GIB_ENV})"
+        )
+
+
+def is_ctc_cad_store(path: str | os.PathLike) -> bool:
+    """True if ``path`` is a directory holding a zarr group with our ``ctc_cad`` attributes.
+
+    Used before ``ingest --overwrite`` replaces anything: only a store that
+    ctc-cad wrote may be replaced, never a DICOM folder or any other folder.
+    """
+    path = Path(path)
+    meta = path / "zarr.json"
+    if path.is_symlink() or not path.is_dir() or not meta.is_file() or meta.stat().st_size > 2**26:
+        return False
+    try:
+        attrs = json.loads(meta.read_text(encoding="utf-8")).get("attributes", {})
+    except (OSError, ValueError, AttributeError):
+        return False
+    return (
+        isinstance(attrs, dict)
+        and isinstance(attrs.get("ctc_cad"), dict)
+        and "dataset_id" in attrs["ctc_cad"]
+    )
 
 
 def detect_format(path: str | os.PathLike) -> str:
@@ -109,6 +297,67 @@ def detect_format(path: str | os.PathLike) -> str:
     raise ValueError(f"unsupported input {path.name}: expected a DICOM folder, .nii, .nii.gz or .npy")
 
 
+# ---------------------------------------------------------------- patient frame
+
+
+def _lps_affine(axes_lps: np.ndarray, spacing, origin) -> list:
+    """4 x 4 (k, j, i, 1) -> LPS (x, y, z, 1); ``axes_lps`` rows: unit z, y, x axes in LPS."""
+    r = np.asarray(axes_lps, dtype=float).T  # columns: z, y, x axes
+    aff = np.eye(4)
+    aff[:3, :3] = r * np.asarray(spacing, dtype=float)
+    aff[:3, 3] = r @ np.asarray(origin, dtype=float)
+    return aff.tolist()
+
+
+def index_to_lps(attrs: Mapping, index) -> np.ndarray:
+    """LPS mm of voxel indices (k, j, i) of a store, through its ``lps_affine``.
+
+    Parameters
+    ----------
+    attrs : mapping
+        A store's attributes (``read_attrs``, ``open_volume(...).attrs``).
+    index : (N, 3) or (3,) array_like
+        Voxel indices in (z, y, x) order; fractional indices allowed.
+
+    Returns
+    -------
+    lps : (N, 3) or (3,) ndarray of float64
+        (x, y, z) in the DICOM patient frame.
+    """
+    aff = attrs.get("lps_affine")
+    if aff is None:
+        raise ValueError("the store has no lps_affine (ingested from .npy, or synthetic)")
+    aff = np.asarray(aff, dtype=float)
+    if aff.shape != (4, 4) or not np.isfinite(aff).all():
+        raise ValueError("lps_affine must be a finite 4 x 4 matrix")
+    idx = np.asarray(index, dtype=float)
+    if idx.shape[-1:] != (3,):
+        raise ValueError(f"index must have shape (N, 3) or (3,), got {idx.shape}")
+    return idx @ aff[:3, :3].T + aff[:3, 3]
+
+
+def zyx_mm_to_lps(attrs: Mapping, points) -> np.ndarray:
+    """LPS mm of points given in a store's internal (z, y, x) mm frame (mesh vertices, candidates).
+
+    The internal position of voxel ``idx`` is ``origin + idx * spacing``; this inverts that and
+    applies :func:`index_to_lps`.
+
+    Parameters
+    ----------
+    attrs : mapping
+        With ``spacing``, ``origin`` and ``lps_affine``.
+    points : (N, 3) or (3,) array_like
+        (z, y, x) mm.
+
+    Returns
+    -------
+    lps : (N, 3) or (3,) ndarray of float64
+    """
+    spacing = np.asarray(attrs["spacing"], dtype=float)
+    origin = np.asarray(attrs["origin"], dtype=float)
+    return index_to_lps(attrs, (np.asarray(points, dtype=float) - origin) / spacing)
+
+
 # ---------------------------------------------------------------- DICOM
 
 
@@ -124,25 +373,34 @@ class DicomSeries:
         (nz, ny, nx).
     spacing, origin : (3,) tuple of float
         mm, (z, y, x); see the module notes for the frame.
-    axes_patient : (3, 3) list
-        Rows: unit vectors of z, y, x in the DICOM patient frame (LPS).
     position : str
         supine / prone / unknown from PatientPosition.
     patient_hash : str or None
         :func:`pseudonym` of PatientID, None if absent.
     series_hash : str
-        :func:`pseudonym` of SeriesInstanceUID.
+        :func:`pseudonym` of SeriesInstanceUID (of the SOP Instance UIDs when it is blank).
+    info : dict
+        Attributes for the store: ``patient_frame`` ("LPS"), ``axes_patient``,
+        ``lps_affine``, ``frame_of_reference_uid``, ``study_instance_uid``,
+        ``series_instance_uid``, ``sop_instance_uids`` (z order), ``acquisition``.
+    notes : list of str
+        What was skipped or dropped (non-DICOM files, malformed UIDs), for the log.
     """
 
     files: list
     shape: tuple
     spacing: tuple
     origin: tuple
-    axes_patient: list
     position: str
     patient_hash: str | None
     series_hash: str
+    info: dict
+    notes: list = field(default_factory=list)
     _rescale: list = field(default_factory=list, repr=False)
+
+    @property
+    def axes_patient(self) -> list:
+        return self.info["axes_patient"]
 
     def read_slab(self, z0: int, z1: int) -> np.ndarray:
         """Slices ``z0 .. z1-1`` as int16 HU, shape ``(z1 - z0, ny, nx)``."""
@@ -178,15 +436,193 @@ def _series_files(folder: Path) -> list:
     )
 
 
-def scan_dicom_series(folder, *, spacing=None) -> DicomSeries:
-    """Read and validate the headers of the single CT series in ``folder``.
+def _has_dicom_magic(path: Path) -> bool:
+    with open(path, "rb") as fh:
+        fh.seek(128)
+        return fh.read(4) == b"DICM"
+
+
+def _is_non_image_object(ds) -> bool:
+    """A complete DICOM object that carries no image (report, dose summary, presentation state)."""
+    sop = ds.get("SOPClassUID") or getattr(ds.get("file_meta", None), "MediaStorageSOPClassUID", None)
+    name = getattr(sop, "name", "") or ""
+    # an unknown or image SOP class without pixels, or image attributes without them: cut short
+    known = bool(name) and name != str(sop)
+    return known and "Image Storage" not in name and "Rows" not in ds and "ImagePositionPatient" not in ds
+
+
+def _read_headers(folder: Path) -> tuple[list, list, list, int]:
+    """(files, headers, notes, n_skipped): DICOM image headers; other files skipped with a note."""
+    import pydicom
+    from pydicom.errors import InvalidDicomError
+
+    files = _series_files(folder)
+    if not files:
+        raise ValueError(f"empty DICOM folder {folder}: no files")
+    kept, headers, skipped = [], [], []
+    for f in files:
+        try:
+            # defer_size: parse past the pixel data without loading it, so a file cut
+            # short before its pixels shows up here as a missing PixelData element
+            ds = pydicom.dcmread(f, defer_size=4096)
+        except InvalidDicomError:
+            if _has_dicom_magic(f):
+                raise ValueError(f"unreadable or truncated DICOM file {f.name}: InvalidDicomError") from None
+            skipped.append(f.name)  # a stray README, checksum list, viewer file ...
+            continue
+        except Exception as exc:
+            raise ValueError(f"unreadable or truncated DICOM file {f.name}: {type(exc).__name__}") from None
+        if "PixelData" not in ds:
+            if not _is_non_image_object(ds):
+                raise ValueError(f"{f.name} has no pixel data (truncated, or not an image)")
+            skipped.append(f.name)
+            continue
+        kept.append(f)
+        headers.append(ds)
+    notes = []
+    if skipped:
+        listed = ", ".join(skipped[:5]) + (", ..." if len(skipped) > 5 else "")
+        notes.append(f"skipped {len(skipped)} file(s) that are not DICOM images: {listed}")
+    if not kept:
+        raise ValueError(f"no DICOM image files in {folder.name} ({len(skipped)} other file(s))")
+    return kept, headers, notes, len(skipped)
+
+
+def _series_uid(ds) -> str:
+    return str(ds.get("SeriesInstanceUID", "") or "").strip()
+
+
+def _select_series(files: list, headers: list, folder: Path, series: str | None) -> tuple[list, list]:
+    """The files of one series: the only one, or the one named by ``series``."""
+    groups: dict[str, list[int]] = {}
+    for n, ds in enumerate(headers):
+        groups.setdefault(_series_uid(ds), []).append(n)
+
+    def listing() -> str:
+        items = sorted(groups.items(), key=lambda kv: -len(kv[1]))
+        text = "; ".join(f"{uid or '<blank SeriesInstanceUID>'} ({len(ix)} files)" for uid, ix in items[:10])
+        return text + ("; ..." if len(items) > 10 else "")
+
+    if series is not None:
+        series = series.strip()
+        if series not in groups:
+            raise ValueError(f"series {series} is not in {folder.name}; it holds {listing()}")
+        pick = groups[series]
+    elif len(groups) > 1:
+        raise ValueError(f"{len(groups)} series in {folder.name}: {listing()}; choose one with --series UID")
+    else:
+        pick = next(iter(groups.values()))
+    return [files[n] for n in pick], [headers[n] for n in pick]
+
+
+def _codec_family(ts) -> str:
+    name = getattr(ts, "name", str(ts))
+    for key, family in (("2000", "JPEG 2000"), ("JPEG-LS", "JPEG-LS"), ("RLE", "RLE"), ("JPEG", "JPEG")):
+        if key in name:
+            return family
+    return name
+
+
+def _check_transfer_syntax(ts, fname: str) -> None:
+    """Refuse compressed pixel data that no installed decoder can read, naming what to install."""
+    if ts is None or not ts.is_compressed:
+        return
+    from pydicom.pixels import get_decoder
+
+    try:
+        decoder = get_decoder(ts)
+    except NotImplementedError:
+        raise ValueError(
+            f"{fname}: transfer syntax {ts.name or ts} is not supported for pixel data"
+        ) from None
+    if not decoder.is_available:
+        raise ValueError(
+            f"{_codec_family(ts)} pixel data needs a decoder: pip install 'ctc-cad[dicom-codecs]'"
+        )
+
+
+def _check_pixel_bytes(ds, f: Path, ts) -> int:
+    """Declared bytes of one slice; refuse if the file holds fewer (before any allocation)."""
+    rows, cols = int(ds.Rows), int(ds.Columns)
+    bits = int(ds.get("BitsAllocated", 16) or 16)
+    if rows < 1 or cols < 1 or bits not in (8, 16, 32):
+        raise ValueError(
+            f"{f.name}: Rows x Columns {rows} x {cols} at {bits} bits allocated is not a CT slice"
+        )
+    expected = rows * cols * bits // 8
+    if ts is not None and ts.is_encapsulated:
+        return expected  # compressed: only the cap bounds it; the decoder checks the stream
+    elem = ds.get_item("PixelData")
+    length = getattr(elem, "length", None)
+    if length is None:  # already read (small file): the value is in memory
+        length = len(ds.PixelData)
+    if length == _UNDEFINED_LENGTH:
+        raise ValueError(f"{f.name}: native pixel data with undefined length")
+    if length < expected:
+        raise ValueError(
+            f"{f.name}: Rows x Columns {rows} x {cols} at {bits} bits need {_gib(expected)} of pixel "
+            f"data, the file holds {_gib(length)}"
+        )
+    tell = getattr(elem, "value_tell", None)
+    if tell is not None and not (ts is not None and ts.is_deflated):
+        present = f.stat().st_size - int(tell)
+        if present < length:
+            raise ValueError(f"truncated pixel data in {f.name}: {max(present, 0)} of {length} bytes present")
+    return expected
+
+
+def _clean_uid(value, notes: list, what: str, *, key: str | None) -> str | None:
+    """A UID worth keeping (UI VR: digits and dots, <= 64 characters), optionally remapped."""
+    text = str(value or "").strip()
+    if not text:
+        return None
+    if len(text) > 64 or not _UID_RE.fullmatch(text):
+        # a malformed UID may be free text an anonymiser left behind: never store it
+        notes.append(f"dropped a malformed {what}")
+        return None
+    return remap_uid(text, key=key) if key is not None else text
+
+
+def _float_or_none(value) -> float | None:
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        return None
+    return out if math.isfinite(out) else None
+
+
+def _kernel(value) -> str | None:
+    if value is None or value == "":
+        return None
+    if isinstance(value, (list, tuple)) or type(value).__name__ == "MultiValue":
+        return "\\".join(str(v) for v in value)
+    return str(value)
+
+
+def scan_dicom_series(
+    folder,
+    *,
+    spacing=None,
+    series: str | None = None,
+    max_bytes: int | None = None,
+    remap_uids: bool = False,
+) -> DicomSeries:
+    """Read and validate the headers of one CT series in ``folder``.
 
     Parameters
     ----------
     folder : str or path-like
-        Folder holding exactly one DICOM CT series (one file per slice).
+        Folder holding a DICOM CT series (one file per slice). Files that are
+        not DICOM, and DICOM objects without an image (reports, dose
+        summaries), are skipped with a note.
     spacing : (3,) float, optional, keyword-only
         Override (dz, dy, dx) in mm; also allows a single-slice series.
+    series : str, optional, keyword-only
+        SeriesInstanceUID to take when the folder holds several series.
+    max_bytes : int, optional, keyword-only
+        Cap on the series' decompressed pixel bytes (default :func:`max_input_bytes`).
+    remap_uids : bool, keyword-only
+        Replace every UID kept by :func:`remap_uid` of it.
 
     Returns
     -------
@@ -195,48 +631,29 @@ def scan_dicom_series(folder, *, spacing=None) -> DicomSeries:
     Raises
     ------
     ValueError
-        Empty folder, a non-DICOM or unreadable file, Modality not CT, several
-        SeriesInstanceUIDs, missing geometry attributes, multi-frame or colour
-        (non-2-D) pixel data, differing orientation/size/pixel spacing, slices
-        shifted within their plane (gantry tilt),
-        duplicate slice positions, missing slices (a gap) or non-uniform slice
-        spacing.
+        Empty folder, an unreadable or truncated DICOM file, several series
+        and no ``series`` (the message lists them), Modality not CT, missing
+        geometry attributes, multi-frame or colour (non-2-D) pixel data,
+        Rows x Columns larger than the pixel data present or the cap, a
+        compressed transfer syntax without an installed decoder, differing
+        orientation/size/pixel spacing, slices shifted within their plane
+        (gantry tilt), duplicate slice positions, missing slices (a gap) or
+        non-uniform slice spacing.
     """
-    import pydicom
-    from pydicom.errors import InvalidDicomError
-
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"DICOM folder {folder} does not exist")
-    files = _series_files(folder)
-    if not files:
-        raise ValueError(f"empty DICOM folder {folder}: no files")
+    max_bytes = max_input_bytes() if max_bytes is None else int(max_bytes)
+    files, headers, notes, n_skipped = _read_headers(folder)
+    files, headers = _select_series(files, headers, folder, series)
 
-    headers = []
-    for f in files:
-        try:
-            # defer_size: parse past the pixel data without loading it, so a file cut
-            # short before its pixels shows up here as a missing PixelData element
-            ds = pydicom.dcmread(f, defer_size=4096)
-        except InvalidDicomError:
-            raise ValueError(f"{f.name} is not a DICOM file") from None
-        except Exception as exc:
-            raise ValueError(f"unreadable or truncated DICOM file {f.name}: {type(exc).__name__}") from None
-        if "PixelData" not in ds:
-            raise ValueError(f"{f.name} has no pixel data (truncated, or not an image)")
-        headers.append(ds)
-
+    per_slice = 0
+    checked_ts = set()
     for f, ds in zip(files, headers, strict=True):
         modality = str(ds.get("Modality", "") or "")
         if modality != "CT":
             raise ValueError(f"{f.name} has Modality {modality or 'missing'!r}, not CT")
-    uids = {str(ds.get("SeriesInstanceUID", "")) for ds in headers}
-    if len(uids) > 1:
-        raise ValueError(
-            f"{len(uids)} series (SeriesInstanceUID) in {folder.name}; put one series per folder"
-        )
-    for f, ds in zip(files, headers, strict=True):
-        for key in _REQUIRED:
+        for key in _GEOMETRY:
             if key not in ds or ds.get(key) in (None, ""):
                 raise ValueError(f"{f.name} lacks {key}")
         frames = int(ds.get("NumberOfFrames", 1) or 1)
@@ -246,7 +663,25 @@ def scan_dicom_series(folder, *, spacing=None) -> DicomSeries:
                 f"{f.name}: non-2-D pixel data ({frames} frames, {samples} samples per pixel); "
                 "expected one grey-level slice per file"
             )
+        ts = getattr(ds.get("file_meta", None), "TransferSyntaxUID", None)
+        if ts is not None and ts not in checked_ts:
+            _check_transfer_syntax(ts, f.name)
+            checked_ts.add(ts)
+        per_slice = max(per_slice, _check_pixel_bytes(ds, f, ts))
+        _check_cap(f"{f.name} (Rows x Columns {int(ds.Rows)} x {int(ds.Columns)})", per_slice, max_bytes)
+    n_vox = len(files) * int(headers[0].Rows) * int(headers[0].Columns)
+    _check_cap(f"series of {len(files)} slices", max(per_slice * len(files), 2 * n_vox), max_bytes)
+    series_ = _series_geometry(files, headers, notes, spacing=spacing, remap_uids=remap_uids)
+    series_.info["skipped_files"] = n_skipped  # a count only: file names may say anything
+    return series_
 
+
+def _series_geometry(files: list, headers: list, notes: list, *, spacing, remap_uids: bool) -> DicomSeries:
+    """Sort the slices and derive spacing, origin, patient frame, UIDs and acquisition record.
+
+    Long because it is one pass over the geometry that must be checked in this order: equal
+    orientation/size, orthogonal axes, no in-plane shift (tilt), then the slice spacing.
+    """
     iop0 = np.asarray(headers[0].ImageOrientationPatient, dtype=float)
     ps0 = np.asarray(headers[0].PixelSpacing, dtype=float)
     size0 = (int(headers[0].Rows), int(headers[0].Columns))
@@ -301,16 +736,51 @@ def scan_dicom_series(folder, *, spacing=None) -> DicomSeries:
         if not (np.isfinite(slope) and np.isfinite(intercept)):
             raise ValueError("RescaleSlope/RescaleIntercept is NaN or inf")
         rescale.append((slope, intercept))
+
+    key = site_key()
+    uid_key = key if remap_uids else None
+    series_uid = _clean_uid(first.get("SeriesInstanceUID"), notes, "SeriesInstanceUID", key=uid_key)
+    sops = [
+        _clean_uid(ds.get("SOPInstanceUID"), notes, "SOPInstanceUID", key=uid_key) for ds in sorted_headers
+    ]
+    origin = (float(ipp[order[0]] @ normal), float(ipp[order[0]] @ col), float(ipp[order[0]] @ row))
+    axes = np.stack([normal, col, row])
+    info = {
+        "patient_frame": "LPS",
+        "axes_patient": axes.tolist(),
+        "lps_affine": _lps_affine(axes, sp, origin),
+        "frame_of_reference_uid": _clean_uid(
+            first.get("FrameOfReferenceUID"), notes, "FrameOfReferenceUID", key=uid_key
+        ),
+        "study_instance_uid": _clean_uid(
+            first.get("StudyInstanceUID"), notes, "StudyInstanceUID", key=uid_key
+        ),
+        "series_instance_uid": series_uid,
+        "sop_instance_uids": sops,
+        "uids_remapped": bool(remap_uids),
+        "acquisition": {
+            "slice_thickness_mm": _float_or_none(first.get("SliceThickness")),
+            "reconstruction_interval_mm": float(sp[0]),
+            "pixel_size_mm": [float(sp[1]), float(sp[2])],
+            "convolution_kernel": _kernel(first.get("ConvolutionKernel")),
+            "kvp": _float_or_none(first.get("KVP")),
+            "coverage_mm": float((len(files) - 1) * sp[0]),
+            "n_slices": len(files),
+        },
+    }
+    notes = list(dict.fromkeys(notes))  # one note per kind of dropped UID
     patient_id = str(first.get("PatientID", "") or "").strip()
+    raw_series = _series_uid(first) or "\x00".join(str(ds.get("SOPInstanceUID", "")) for ds in sorted_headers)
     return DicomSeries(
         files=[files[i] for i in order],
         shape=(len(files), *size0),
         spacing=tuple(float(v) for v in sp),
-        origin=(float(ipp[order[0]] @ normal), float(ipp[order[0]] @ col), float(ipp[order[0]] @ row)),
-        axes_patient=[normal.tolist(), col.tolist(), row.tolist()],
+        origin=origin,
         position=_POSITION_MAP.get(str(first.get("PatientPosition", "") or "").strip().upper(), "unknown"),
-        patient_hash=pseudonym(patient_id) if patient_id else None,
-        series_hash=pseudonym(str(first.SeriesInstanceUID)),
+        patient_hash=pseudonym(patient_id, key=key) if patient_id else None,
+        series_hash=pseudonym(raw_series, key=key),
+        info=info,
+        notes=notes,
         _rescale=rescale,
     )
 
@@ -346,88 +816,213 @@ def _slice_spacing(along: np.ndarray, names: list) -> float:
 # ---------------------------------------------------------------- NIfTI, .npy
 
 
-def read_nifti(path, *, spacing=None):
-    """Read a 3-D NIfTI file reoriented to canonical RAS, as (z, y, x) int16 HU.
+@dataclass
+class ArrayVolume:
+    """A NIfTI or .npy volume as a (z, y, x) view of its stored values, converted slab by slab.
+
+    Attributes
+    ----------
+    raw : (nz, ny, nx) ndarray
+        Stored (unscaled) values, possibly a strided view or a memory map.
+    slope, inter : float
+        HU = raw * slope + inter.
+    shape, spacing, origin : (3,) tuple
+    info : dict
+        Attributes for the store (see :func:`open_nifti`, :func:`open_npy`).
+    content_hash : str
+        SHA-256 hex of the header and stored data: the basis of pseudonymous ids.
+    """
+
+    raw: np.ndarray
+    slope: float
+    inter: float
+    spacing: tuple
+    origin: tuple
+    info: dict
+    content_hash: str
+    name: str
+    notes: list = field(default_factory=list)
+
+    @property
+    def shape(self) -> tuple:
+        return tuple(int(s) for s in self.raw.shape)
+
+    def read_slab(self, z0: int, z1: int) -> np.ndarray:
+        """Slices ``z0 .. z1-1`` as int16 HU, shape ``(z1 - z0, ny, nx)``."""
+        block = np.asarray(self.raw[z0:z1])
+        if block.dtype.kind in "iuf" and (self.slope != 1.0 or self.inter != 0.0):
+            block = block.astype(np.float64) * self.slope + self.inter
+        return np.ascontiguousarray(to_int16_hu(block, what=f"values of {self.name}"))
+
+
+def _content_hash(header_bytes: bytes, raw: np.ndarray) -> str:
+    h = hashlib.sha256(header_bytes)
+    for z in range(raw.shape[0]):  # slab by slab: no second copy of the volume
+        h.update(np.ascontiguousarray(raw[z]).tobytes())
+    return h.hexdigest()
+
+
+def _gzip_holds(path: Path, needed: int) -> int:
+    """Bytes (up to ``needed``) that the gzip file really decompresses to, without keeping them."""
+    with open(path, "rb") as fh:
+        fh.seek(0, os.SEEK_END)
+        size = fh.tell()
+        if size >= 18:
+            fh.seek(-4, os.SEEK_END)
+            # ISIZE trailer (length mod 2**32): a matching one spares a full decompression pass
+            if int.from_bytes(fh.read(4), "little") == needed % 2**32:
+                return needed
+    got = 0
+    try:
+        with gzip.open(path, "rb") as gz:
+            while got < needed:
+                block = gz.read(min(2**24, needed - got))
+                if not block:
+                    break
+                got += len(block)
+    except (OSError, EOFError, gzip.BadGzipFile):
+        pass
+    return got
+
+
+def open_nifti(path, *, spacing=None, max_bytes: int | None = None) -> ArrayVolume:
+    """Open a 3-D NIfTI file, reoriented to canonical RAS, as a (z, y, x) source.
 
     Parameters
     ----------
     path : str or path-like
         ``.nii`` or ``.nii.gz``.
     spacing : (3,) float, optional, keyword-only
-        Override the header zooms, (dz, dy, dx) in mm.
+        Override the spacing, (dz, dy, dx) in mm.
+    max_bytes : int, optional, keyword-only
+        Cap on the decompressed data (default :func:`max_input_bytes`).
 
     Returns
     -------
-    hu : (nz, ny, nx) ndarray of int16
-    spacing : (3,) tuple of float
-    origin : (3,) tuple of float
-    info : dict
-        ``source_format``, ``patient_frame`` ("RAS"), ``axes_patient``.
+    volume : ArrayVolume
+        ``info``: ``patient_frame`` ("RAS"), ``axes_patient``, ``lps_affine``,
+        ``acquisition`` (interval, pixel size, coverage; thickness, kernel and
+        kVp are not in NIfTI headers).
 
     Raises
     ------
     ValueError
-        Unreadable file, data not 3-D, non-numeric dtype, NaN/inf, values
-        outside int16, non-positive spacing.
+        Unreadable file, data not 3-D, a declared size above the cap or above
+        the bytes present, a sheared or degenerate affine, non-numeric dtype,
+        NaN/inf or values outside int16 (found while converting), non-positive
+        spacing.
     """
     import nibabel as nib
+    from nibabel.orientations import apply_orientation, inv_ornt_aff, io_orientation
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"NIfTI file {path} does not exist")
+    max_bytes = max_input_bytes() if max_bytes is None else int(max_bytes)
     try:
-        img = nib.load(str(path))
+        img: Any = nib.load(str(path))  # header only; the data stay on disk
+        shape = tuple(int(s) for s in img.shape)
+        dtype = np.dtype(img.get_data_dtype())
     except Exception as exc:
         raise ValueError(f"cannot read NIfTI file {path.name}: {type(exc).__name__}") from None
-    if len(img.shape) != 3:
-        raise ValueError(f"NIfTI data must be 3-D, got shape {tuple(img.shape)}")
+    if len(shape) != 3:
+        raise ValueError(f"NIfTI data must be 3-D, got shape {shape}")
+    if dtype.kind not in "iuf":
+        raise ValueError(f"values of {path.name} have non-numeric dtype {dtype} (need integer or float)")
+    n_vox = math.prod(shape)
+    declared = n_vox * dtype.itemsize
+    _check_cap(
+        f"NIfTI file {path.name} ({shape[0]} x {shape[1]} x {shape[2]} {dtype})",
+        max(declared, 2 * n_vox),
+        max_bytes,
+    )
+    offset = int(getattr(img.dataobj, "offset", 0) or 0)
+    if path.name.lower().endswith(".gz"):
+        present = _gzip_holds(path, offset + declared) - offset
+    else:
+        present = path.stat().st_size - offset
+    if present < declared:
+        raise ValueError(
+            f"NIfTI file {path.name} is truncated: its header declares {_gib(declared)} of data, "
+            f"{_gib(max(present, 0))} are present"
+        )
+
+    aff = np.asarray(img.affine, dtype=np.float64)
+    lin = aff[:3, :3]
+    norms = np.linalg.norm(lin, axis=0)
+    if not np.isfinite(aff).all() or not np.all(norms > 0):
+        raise ValueError(f"NIfTI file {path.name} has a degenerate affine")
+    dirs_file = lin / norms
+    gram = dirs_file.T @ dirs_file
+    off = np.abs(gram - np.eye(3))
+    if off.max() > 1e-3:
+        a, b = np.unravel_index(np.argmax(off), off.shape)
+        angle = math.degrees(math.acos(float(np.clip(gram[a, b], -1, 1))))
+        raise ValueError(
+            f"NIfTI affine of {path.name} is sheared (voxel axes {'ijk'[a]} and {'ijk'[b]} at {angle:.2f} "
+            "degrees, not 90); resample it to an orthogonal grid first"
+        )
     try:
-        can = nib.as_closest_canonical(img)
-        data = np.asanyarray(can.dataobj)
+        raw = np.asanyarray(img.dataobj.get_unscaled())
+        slope = float(getattr(img.dataobj, "slope", 1.0))
+        inter = float(getattr(img.dataobj, "inter", 0.0))
     except Exception as exc:
         raise ValueError(f"cannot read NIfTI data of {path.name}: {type(exc).__name__}") from None
-    hu = np.ascontiguousarray(to_int16_hu(data, what=f"values of {path.name}").transpose(2, 1, 0))
-    zi, zj, zk = (float(v) for v in can.header.get_zooms()[:3])
+    if not (math.isfinite(slope) and math.isfinite(inter)):
+        raise ValueError(f"NIfTI file {path.name} has a NaN or inf scl_slope/scl_inter")
+    content = _content_hash(img.header.binaryblock, raw)
+
+    ornt = io_orientation(aff)  # as nibabel.as_closest_canonical: flips and a permutation, views only
+    can = apply_orientation(raw, ornt)
+    can_aff = aff @ inv_ornt_aff(ornt, shape)
+    lin = can_aff[:3, :3]
+    zi, zj, zk = (float(v) for v in np.linalg.norm(lin, axis=0))
     sp = _check_vector("spacing", spacing if spacing is not None else (zk, zj, zi), positive=True)
-    lin = np.asarray(can.affine[:3, :3], dtype=float)
-    norms = np.linalg.norm(lin, axis=0)
-    if not np.all(norms > 0) or not np.isfinite(can.affine).all():
-        raise ValueError(f"NIfTI file {path.name} has a degenerate affine")
-    dirs = lin / norms  # columns: unit vectors of i, j, k in RAS
-    world0 = np.asarray(can.affine[:3, 3], dtype=float)
+    dirs = lin / np.linalg.norm(lin, axis=0)  # columns: unit vectors of i, j, k in RAS
+    world0 = can_aff[:3, 3]
     origin = (float(world0 @ dirs[:, 2]), float(world0 @ dirs[:, 1]), float(world0 @ dirs[:, 0]))
+    axes_ras = np.stack([dirs[:, 2], dirs[:, 1], dirs[:, 0]])
+    axes_lps = axes_ras * np.array([-1.0, -1.0, 1.0])  # RAS -> LPS: negate x and y
+    zyx = can.transpose(2, 1, 0)
     info = {
-        "source_format": "nifti",
         "patient_frame": "RAS",
-        "axes_patient": [dirs[:, 2].tolist(), dirs[:, 1].tolist(), dirs[:, 0].tolist()],
+        "axes_patient": axes_ras.tolist(),
+        "lps_affine": _lps_affine(axes_lps, sp, origin),
+        "acquisition": {
+            "slice_thickness_mm": None,
+            "reconstruction_interval_mm": float(sp[0]),
+            "pixel_size_mm": [float(sp[1]), float(sp[2])],
+            "convolution_kernel": None,
+            "kvp": None,
+            "coverage_mm": float((zyx.shape[0] - 1) * sp[0]),
+            "n_slices": int(zyx.shape[0]),
+        },
     }
-    return hu, sp, origin, info
+    return ArrayVolume(zyx, slope, inter, sp, origin, info, content, path.name)
 
 
-def read_npy(path, *, spacing):
-    """Read a 3-D (z, y, x) ``.npy`` array as int16 HU.
+def open_npy(path, *, spacing, max_bytes: int | None = None) -> ArrayVolume:
+    """Open a 3-D (z, y, x) ``.npy`` array (memory-mapped) as a source.
 
     Parameters
     ----------
     path : str or path-like
     spacing : (3,) float, keyword-only
         Required: (dz, dy, dx) in mm.
+    max_bytes : int, optional, keyword-only
+        Cap on the array's size (default :func:`max_input_bytes`).
 
     Returns
     -------
-    hu : (nz, ny, nx) ndarray of int16
-    spacing : (3,) tuple of float
-    origin : (3,) tuple of float
-        Always (0, 0, 0).
-    info : dict
-        ``source_format`` ("npy"), ``patient_frame`` (None).
+    volume : ArrayVolume
+        Origin (0, 0, 0); ``info`` has ``patient_frame`` None and no ``lps_affine``.
 
     Raises
     ------
     ValueError
-        Missing or non-positive spacing, unreadable file, non-3-D array,
-        non-numeric dtype (including pickled objects), NaN/inf, values outside
-        int16.
+        Missing or non-positive spacing, unreadable or truncated file,
+        non-3-D array, non-numeric dtype (including pickled objects), a size
+        above the cap; NaN/inf or values outside int16 (found while converting).
     """
     path = Path(path)
     if spacing is None:
@@ -435,17 +1030,95 @@ def read_npy(path, *, spacing):
     sp = _check_vector("spacing", spacing, positive=True)
     if not path.is_file():
         raise FileNotFoundError(f".npy file {path} does not exist")
+    max_bytes = max_input_bytes() if max_bytes is None else int(max_bytes)
     try:
+        # the memory map checks that the file holds the declared bytes and reads nothing yet
         arr = np.load(path, allow_pickle=False, mmap_mode="r")
     except ValueError as exc:
         if "allow_pickle" in str(exc) or "Python objects" in str(exc):
             raise ValueError(f"{path.name} holds a non-numeric (object) array") from None
-        raise ValueError(f"cannot read .npy file {path.name}: {exc}") from None
+        raise ValueError(f"cannot read .npy file {path.name}: {str(exc).splitlines()[0]}") from None
     except Exception as exc:
         raise ValueError(f"cannot read .npy file {path.name}: {type(exc).__name__}") from None
     if not isinstance(arr, np.ndarray):
         raise ValueError(f"{path.name} is not a single .npy array")
     if arr.ndim != 3:
         raise ValueError(f".npy array must be 3-D (z, y, x), got shape {arr.shape}")
-    hu = np.ascontiguousarray(to_int16_hu(arr, what=f"values of {path.name}"))
-    return hu, sp, (0.0, 0.0, 0.0), {"source_format": "npy", "patient_frame": None}
+    _check_cap(f".npy file {path.name} {arr.shape}", max(arr.nbytes, 2 * arr.size), max_bytes)
+    if arr.dtype.kind not in "iuf":
+        raise ValueError(f"values of {path.name} have non-numeric dtype {arr.dtype} (need integer or float)")
+    header = f"npy {arr.dtype.str} {arr.shape}".encode()
+    info = {"patient_frame": None, "acquisition": _array_acquisition(arr.shape, sp)}
+    return ArrayVolume(arr, 1.0, 0.0, sp, (0.0, 0.0, 0.0), info, _content_hash(header, arr), path.name)
+
+
+def _array_acquisition(shape, sp) -> dict:
+    return {
+        "slice_thickness_mm": None,
+        "reconstruction_interval_mm": float(sp[0]),
+        "pixel_size_mm": [float(sp[1]), float(sp[2])],
+        "convolution_kernel": None,
+        "kvp": None,
+        "coverage_mm": float((shape[0] - 1) * sp[0]),
+        "n_slices": int(shape[0]),
+    }
+
+
+# ---------------------------------------------------------------- acquisition checks
+
+
+def acquisition_warnings(attrs: Mapping) -> list[str]:
+    """Ways a dataset falls outside CT colonography acquisition guidance, one sentence each.
+
+    Checks (thresholds in :data:`CTC_GUIDANCE`, reasons in docs/ingest.md): slice
+    thickness above 2.5 mm (the reconstruction interval stands in when the
+    thickness is not recorded, as for NIfTI), a reconstruction interval larger
+    than the slice thickness (gaps between slices), pixels above 1 mm, and
+    coverage along z below 250 mm (too short for a whole colon). Pure: no I/O.
+
+    Parameters
+    ----------
+    attrs : mapping
+        A store's attributes (``read_attrs``). Uses ``attrs["acquisition"]``
+        when present, else derives interval, pixel size and coverage from
+        ``spacing`` and ``shape``. Malformed values are ignored, never raised on.
+
+    Returns
+    -------
+    warnings : list of str
+        Empty when the dataset meets the guidance (or nothing is known).
+    """
+    acq = attrs.get("acquisition") if isinstance(attrs, Mapping) else None
+    if not isinstance(acq, Mapping):
+        acq = {}
+        sp, shape = attrs.get("spacing"), attrs.get("shape")
+        if isinstance(sp, (list, tuple)) and len(sp) == 3:
+            acq = {"reconstruction_interval_mm": sp[0], "pixel_size_mm": list(sp[1:])}
+            if isinstance(shape, (list, tuple)) and len(shape) == 3:
+                z = _float_or_none(sp[0])
+                n = _float_or_none(shape[0])
+                acq["coverage_mm"] = None if z is None or n is None else (n - 1) * z
+    thick = _float_or_none(acq.get("slice_thickness_mm"))
+    interval = _float_or_none(acq.get("reconstruction_interval_mm"))
+    limit = CTC_GUIDANCE["slice_thickness_mm"]
+    out = []
+    if thick is not None and thick > limit:
+        out.append(f"slice thickness {thick:g} mm > {limit:g} mm (CTC guidance: at most {limit:g} mm)")
+    elif thick is None and interval is not None and interval > limit:
+        out.append(f"slice spacing {interval:g} mm > {limit:g} mm (slice thickness not recorded)")
+    if thick is not None and interval is not None and interval > thick + 0.01:
+        out.append(
+            f"reconstruction interval {interval:g} mm > slice thickness {thick:g} mm: gaps between slices"
+        )
+    pix = acq.get("pixel_size_mm")
+    given = [_float_or_none(v) for v in pix] if isinstance(pix, (list, tuple)) else []
+    sizes = [v for v in given if v is not None]
+    if sizes and max(sizes) > CTC_GUIDANCE["pixel_size_mm"]:
+        shown = " x ".join(f"{v:g}" for v in sizes)
+        out.append(f"pixel size {shown} mm > {CTC_GUIDANCE['pixel_size_mm']:g} mm")
+    cov = _float_or_none(acq.get("coverage_mm"))
+    if cov is not None and cov < CTC_GUIDANCE["coverage_mm"]:
+        out.append(
+            f"coverage {cov:.0f} mm along z < {CTC_GUIDANCE['coverage_mm']:.0f} mm: too short for a whole colon"
+        )
+    return out

@@ -10,13 +10,24 @@ import pytest
 from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
 
-from ctc_cad.storage.ingest import pseudonym
+from ctc_cad.storage.ingest import pseudonym, pseudonym_key_path
 from ctc_cad.storage.volume import open_volume, validate_ome
 from ctc_cad.workflows.ingest import ingest
 
 PATIENT_NAME = "Quixotefrobisher^Wilhelmina"
 PATIENT_ID = "MRN-4711-SECRET"
 AXIAL = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+_ENV = ("CTC_CAD_PSEUDONYM_KEY", "CTC_CAD_PSEUDONYM_KEY_FILE", "CTC_CAD_ID_SALT", "CTC_CAD_MAX_GIB")
+
+
+@pytest.fixture(autouse=True)
+def site_key_dir(tmp_path_factory, monkeypatch):
+    """Every test gets its own config folder, so the site pseudonym key is a fresh temporary one."""
+    cfg = tmp_path_factory.mktemp("config")
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(cfg))
+    for env in _ENV:
+        monkeypatch.delenv(env, raising=False)
+    return cfg
 
 
 def _hu_volume(shape=(9, 14, 11), seed=0):
@@ -43,8 +54,14 @@ def write_slice(
     instance=1,
     frames=None,
     samples=1,
+    study_uid="1.2.826.0.1.3680043.8.498.1",
+    frame_uid="1.2.826.0.1.3680043.8.498.2",
+    extra=None,
 ):
-    """One CT Image Storage file; ``stored`` holds the raw (pre-rescale) pixel values."""
+    """One CT Image Storage file; ``stored`` holds the raw (pre-rescale) pixel values.
+
+    ``extra``: further attributes (keyword -> value) set on the dataset before saving.
+    """
     meta = FileMetaDataset()
     meta.MediaStorageSOPClassUID = CTImageStorage
     meta.MediaStorageSOPInstanceUID = generate_uid()
@@ -53,8 +70,10 @@ def write_slice(
     ds.file_meta = meta
     ds.SOPClassUID = CTImageStorage
     ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
-    ds.StudyInstanceUID = "1.2.826.0.1.3680043.8.498.1"
-    ds.SeriesInstanceUID = series_uid
+    ds.StudyInstanceUID = study_uid
+    ds.FrameOfReferenceUID = frame_uid
+    if series_uid is not None:
+        ds.SeriesInstanceUID = series_uid
     ds.Modality = modality
     ds.PatientName = PATIENT_NAME
     ds.PatientID = PATIENT_ID
@@ -80,7 +99,10 @@ def write_slice(
     if frames is not None:
         ds.NumberOfFrames = frames
     ds.PixelData = arr.tobytes()
+    for name, value in (extra or {}).items():
+        setattr(ds, name, value)
     ds.save_as(path, enforce_file_format=True)
+    return ds
 
 
 def write_series(
@@ -95,6 +117,7 @@ def write_series(
     skip=(),
     positions=None,
     seed=3,
+    series_uid="new",
     **kw,
 ):
     """Write ``hu`` (z, y, x) as a DICOM series, files in shuffled order.
@@ -106,7 +129,8 @@ def write_series(
     row, col = np.array(iop[:3]), np.array(iop[3:])
     normal = np.cross(row, col)
     dz, dy, dx = spacing
-    series_uid = generate_uid()
+    if series_uid == "new":
+        series_uid = generate_uid()
     order = list(range(hu.shape[0]))
     random.Random(seed).shuffle(order)
     paths = {}
@@ -164,7 +188,8 @@ def test_dicom_axial_round_trip(tmp_path, caplog):
     for f in out.rglob("*"):
         if f.is_file():
             data = f.read_bytes()
-            for secret in (b"Quixotefrobisher", b"Wilhelmina", PATIENT_ID.encode(), b"19510203"):
+            key = pseudonym_key_path().read_bytes().strip()
+            for secret in (b"Quixotefrobisher", b"Wilhelmina", PATIENT_ID.encode(), b"19510203", key):
                 assert secret not in data, (f, secret)
     assert "Quixotefrobisher" not in caplog.text and PATIENT_ID not in caplog.text
     assert "ingested dicom" in caplog.text
@@ -301,7 +326,11 @@ def test_dicom_several_series(tmp_path):
     write_slice(
         tmp_path / "s" / "other.dcm", np.zeros((14, 11)), ipp=(0, 0, 500.0), series_uid=generate_uid()
     )
-    _refused(tmp_path, tmp_path / "s", r"2 series \(SeriesInstanceUID\)")
+    _refused(
+        tmp_path,
+        tmp_path / "s",
+        r"2 series in s: .* \(9 files\); .* \(1 files\); choose one with --series UID",
+    )
 
 
 def test_dicom_not_ct(tmp_path):
@@ -309,10 +338,22 @@ def test_dicom_not_ct(tmp_path):
     _refused(tmp_path, tmp_path / "s", "Modality 'MR', not CT")
 
 
-def test_dicom_non_dicom_file(tmp_path):
-    write_series(tmp_path / "s", _hu_volume())
+def test_dicom_stray_file_skipped_with_a_note(tmp_path, caplog):
+    hu = _hu_volume()
+    write_series(tmp_path / "s", hu)
     (tmp_path / "s" / "notes.txt").write_text("scan notes\n" * 20)
-    _refused(tmp_path, tmp_path / "s", "notes.txt is not a DICOM file")
+    (tmp_path / "s" / "VERSION").write_bytes(b"\x00\x01")
+    caplog.set_level(logging.WARNING)
+    v = open_volume(ingest(tmp_path / "s", tmp_path / "o.zarr"))
+    np.testing.assert_array_equal(v.values, hu)
+    assert v.attrs["skipped_files"] == 2
+    assert "skipped 2 file(s) that are not DICOM images: VERSION, notes.txt" in caplog.text
+
+
+def test_dicom_only_stray_files(tmp_path):
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "notes.txt").write_text("scan notes\n" * 20)
+    _refused(tmp_path, tmp_path / "s", "no DICOM image files in s")
 
 
 def test_dicom_truncated_pixel_data(tmp_path):
@@ -400,6 +441,7 @@ def test_nifti_lps_reoriented(tmp_path):
     assert v.attrs["source_format"] == "nifti" and v.attrs["patient_frame"] == "RAS"
     assert v.attrs["position"] == "supine"
     assert v.attrs["dataset_id"] == "n"
+    assert len(v.attrs["patient_id"]) == 16  # keyed hash of the content (tests/test_ingest_frames.py)
     # world position of a voxel from the file's affine equals the store's coordinates
     i, j, k = 2, 1, 3
     world = aff @ np.array([i, j, k, 1.0])
@@ -518,12 +560,33 @@ def test_missing_input_and_bad_arguments(tmp_path):
         ingest(tmp_path / "v.npy", tmp_path / "no" / "o.zarr", spacing=(1, 1, 1))
 
 
-def test_pseudonym_salt(monkeypatch):
-    a = pseudonym("X123")
-    assert a == pseudonym("X123") and len(a) == 16 and int(a, 16) >= 0
-    assert a != pseudonym("X124")
-    monkeypatch.setenv("CTC_CAD_ID_SALT", "site-salt")
-    assert pseudonym("X123") != a
+def test_pseudonym_key(monkeypatch, site_key_dir):
     import hashlib
+    import hmac
+    import stat
 
-    assert pseudonym("X123") == hashlib.sha256(b"site-salt\x00X123").hexdigest()[:16]
+    assert not (site_key_dir / "ctc-cad" / "pseudonym.key").exists()
+    a = pseudonym("X123")  # first use creates the site key, readable by its owner only
+    key_file = site_key_dir / "ctc-cad" / "pseudonym.key"
+    assert pseudonym_key_path() == key_file and stat.S_IMODE(key_file.stat().st_mode) == 0o600
+    key = key_file.read_text().strip()
+    assert len(key) == 64 and int(key, 16) >= 0
+    assert a == hmac.new(key.encode(), b"X123", hashlib.sha256).hexdigest()[:16]
+    assert a == pseudonym("X123") and key_file.read_text().strip() == key  # reused, not replaced
+    assert a != pseudonym("X124") and len(a) == 16
+    # the environment variable wins; the older CTC_CAD_ID_SALT name is still honoured
+    monkeypatch.setenv("CTC_CAD_ID_SALT", "old-site-salt")
+    assert pseudonym("X123") == hmac.new(b"old-site-salt", b"X123", hashlib.sha256).hexdigest()[:16]
+    monkeypatch.setenv("CTC_CAD_PSEUDONYM_KEY", "site-secret-0123456789")
+    b = pseudonym("X123")
+    assert b != a and b == hmac.new(b"site-secret-0123456789", b"X123", hashlib.sha256).hexdigest()[:16]
+    # a key file shared between machines, named by CTC_CAD_PSEUDONYM_KEY_FILE
+    monkeypatch.delenv("CTC_CAD_PSEUDONYM_KEY")
+    monkeypatch.delenv("CTC_CAD_ID_SALT")
+    shared = site_key_dir / "shared.key"
+    shared.write_text("short\n")
+    monkeypatch.setenv("CTC_CAD_PSEUDONYM_KEY_FILE", str(shared))
+    with pytest.raises(ValueError, match="empty or shorter than 16"):
+        pseudonym("X123")
+    shared.write_text(key + "\n")
+    assert pseudonym("X123") == a

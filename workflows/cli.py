@@ -60,7 +60,19 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="patient position (default: from DICOM PatientPosition, else unknown)",
     )
-    p.add_argument("--overwrite", action="store_true", help="replace an existing store")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing ctc-cad store")
+    p.add_argument(
+        "--series", metavar="UID", help="SeriesInstanceUID to take from a folder with several series"
+    )
+    p.add_argument(
+        "--max-gib",
+        type=float,
+        default=None,
+        help="refuse inputs whose pixel data decompress to more than this (default $CTC_CAD_MAX_GIB, else 2)",
+    )
+    p.add_argument(
+        "--remap-uids", action="store_true", help="store keyed replacements of the DICOM UIDs, not the UIDs"
+    )
 
     p = sub.add_parser(
         "synth",
@@ -147,6 +159,8 @@ def _add_scheduler_options(p: argparse.ArgumentParser, default: str = "threads")
 
 
 def _cmd_ingest(args) -> int:
+    from ctc_cad.storage.ingest import acquisition_warnings
+    from ctc_cad.storage.volume import read_attrs
     from ctc_cad.workflows.ingest import ingest
 
     out = ingest(
@@ -157,7 +171,12 @@ def _cmd_ingest(args) -> int:
         patient_id=args.patient_id,
         position=args.position or "unknown",
         overwrite=args.overwrite,
+        series=args.series,
+        max_gib=args.max_gib,
+        remap_uids=args.remap_uids,
     )
+    for warning in acquisition_warnings(read_attrs(out)):
+        print(f"ctc-cad: warning: {warning}", file=sys.stderr)
     print(out)
     return 0
 

@@ -1,48 +1,61 @@
 """``ingest``: turn a DICOM series folder, NIfTI file or .npy array into a volume store.
 
 The CLI's ``ctc-cad ingest INPUT STORE.zarr [--spacing DZ DY DX] [--id ID]
-[--position supine|prone]`` calls :func:`ingest`. Geometry conventions are in
-:mod:`ctc_cad.storage.ingest`; the store layout in :mod:`ctc_cad.storage.volume`.
+[--position supine|prone] [--series UID] [--max-gib GIB] [--remap-uids]
+[--overwrite]`` calls :func:`ingest`. Geometry conventions are in
+:mod:`ctc_cad.storage.ingest`; the store layout in :mod:`ctc_cad.storage.volume`;
+the attributes kept, the caps and the pseudonym key in docs/ingest.md.
 
 Identifiers: the stored ``patient_id`` is the given ``patient_id``, else the
-salted hash of DICOM PatientID, else the given ``dataset_id``, else the salted
-hash of the input's file name. ``dataset_id`` is the given one, else (DICOM
-with PatientID) ``<patient hash>-<position>`` (plus a series hash when the
-position is unknown, so two unlabelled series of one patient do not collide),
-else the store name without ``.zarr``. No other DICOM field is stored or logged.
+keyed hash of DICOM PatientID, else the given ``dataset_id``, else the keyed
+hash of the input's content (NIfTI header and data, .npy data). ``dataset_id``
+is the given one, else (DICOM with PatientID) ``<patient hash>-<position>``
+(plus a series hash when the position is unknown, so two unlabelled series of
+one patient do not collide), else the store name without ``.zarr``; every id is
+checked by :func:`ctc_cad.storage.ingest.validate_dataset_id`. No other DICOM
+field that could identify a patient is stored or logged.
 """
 
 from __future__ import annotations
 
 import logging
-import re
 from pathlib import Path
 
 from ctc_cad.storage.ingest import (
     INGEST_VERSION,
+    ArrayVolume,
+    DicomSeries,
     detect_format,
+    is_ctc_cad_store,
+    max_input_bytes,
+    open_nifti,
+    open_npy,
     pseudonym,
-    read_nifti,
-    read_npy,
     scan_dicom_series,
+    validate_dataset_id,
 )
-from ctc_cad.storage.volume import POSITIONS, VolumeWriter, _check_vector, write_volume
+from ctc_cad.storage.volume import POSITIONS, VolumeWriter, _check_vector
 
 __all__ = ["ingest"]
 
 log = logging.getLogger(__name__)
-_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
 
-def _check_id(name: str, value) -> str | None:
-    if value is None:
-        return None
-    if not isinstance(value, str) or not _ID_RE.match(value):
-        raise ValueError(
-            f"{name} {value!r} must be 1-128 characters of letters, digits, '.', '_' or '-', "
-            "not starting with '.', '_' or '-'"
+def _check_target(input_path: Path, store_path: Path, overwrite: bool) -> None:
+    """Refuse a store path that is, holds or would replace anything but a ctc-cad store."""
+    src, dst = input_path.resolve(), store_path.resolve()
+    if src == dst or dst in src.parents:
+        raise ValueError(f"the store {store_path} would replace the input {input_path.name}")
+    if not (store_path.exists() or store_path.is_symlink()):
+        return
+    if not overwrite:
+        raise FileExistsError(
+            f"{store_path} already exists (pass --overwrite / overwrite=True to replace it)"
         )
-    return value
+    if not is_ctc_cad_store(store_path):
+        raise ValueError(
+            f"{store_path} is not a ctc-cad store; --overwrite only replaces a store that ctc-cad wrote"
+        )
 
 
 def ingest(
@@ -54,13 +67,16 @@ def ingest(
     patient_id=None,
     position="unknown",
     overwrite=False,
+    series=None,
+    max_gib=None,
+    remap_uids=False,
 ) -> Path:
     """Ingest one CT dataset into a zarr v3 / OME-Zarr 0.5 volume store.
 
     Parameters
     ----------
     input_path : str or path-like
-        A folder with one DICOM CT series, a ``.nii``/``.nii.gz`` file, or a
+        A folder with a DICOM CT series, a ``.nii``/``.nii.gz`` file, or a
         ``.npy`` (z, y, x) array.
     store_path : str or path-like
         Store to create, conventionally ``NAME.zarr``; its parent must exist.
@@ -75,7 +91,14 @@ def ingest(
         ``"unknown"`` (the default) takes DICOM PatientPosition when present
         (HFS/FFS -> supine, HFP/FFP -> prone).
     overwrite : bool, keyword-only
-        Replace an existing store once the new one is complete.
+        Replace an existing ctc-cad store once the new one is complete
+        (anything else at ``store_path`` is refused).
+    series : str, optional, keyword-only
+        SeriesInstanceUID to take from a DICOM folder holding several series.
+    max_gib : float, optional, keyword-only
+        Cap on the decompressed pixel data, GiB (default ``$CTC_CAD_MAX_GIB``, else 2).
+    remap_uids : bool, keyword-only
+        Store keyed replacements of the DICOM UIDs instead of the UIDs themselves.
 
     Returns
     -------
@@ -93,66 +116,76 @@ def ingest(
     input_path, store_path = Path(input_path), Path(store_path)
     if position not in POSITIONS:
         raise ValueError(f"position must be one of {', '.join(POSITIONS)}; got {position!r}")
-    dataset_id = _check_id("dataset id", dataset_id)
-    patient_id = _check_id("patient id", patient_id)
+    if dataset_id is not None:
+        validate_dataset_id(dataset_id)
+    if patient_id is not None:
+        validate_dataset_id(patient_id, what="patient id")
     if spacing is not None:
         spacing = _check_vector("spacing", spacing, positive=True)
+    max_bytes = max_input_bytes(max_gib)
     fmt = detect_format(input_path)
-    if (store_path.exists() or store_path.is_symlink()) and not overwrite:
-        raise FileExistsError(
-            f"{store_path} already exists (pass --overwrite / overwrite=True to replace it)"
-        )
+    if series is not None and fmt != "dicom":
+        raise ValueError("--series selects a series in a DICOM folder; the input is not one")
+    _check_target(input_path, store_path, overwrite)
     if not store_path.parent.is_dir():
         raise FileNotFoundError(f"parent directory of {store_path} does not exist")
+    given_id = dataset_id
+    if dataset_id is None and fmt != "dicom":
+        dataset_id = _id_from_store_name(store_path)  # before reading: a bad name fails fast
 
-    attrs = {"source_format": fmt, "ingest_version": INGEST_VERSION}
+    source: DicomSeries | ArrayVolume
     if fmt == "dicom":
-        series = scan_dicom_series(input_path, spacing=spacing)
+        source = scan_dicom_series(
+            input_path, spacing=spacing, series=series, max_bytes=max_bytes, remap_uids=remap_uids
+        )
         if position == "unknown":
-            position = series.position
-        if dataset_id is None and series.patient_hash is not None:
-            dataset_id = f"{series.patient_hash}-{position}"
+            position = source.position
+        if dataset_id is None and source.patient_hash is not None:
+            dataset_id = f"{source.patient_hash}-{position}"
             if position == "unknown":
-                dataset_id += f"-{series.series_hash[:8]}"
-        patient_id = patient_id or series.patient_hash or dataset_id
-        attrs.update(patient_frame="LPS", axes_patient=series.axes_patient)
+                dataset_id += f"-{source.series_hash[:8]}"
+        dataset_id = dataset_id or _id_from_store_name(store_path)
+        patient_id = patient_id or source.patient_hash or dataset_id
     else:
         if fmt == "nifti":
-            hu, sp, origin, info = read_nifti(input_path, spacing=spacing)
+            source = open_nifti(input_path, spacing=spacing, max_bytes=max_bytes)
         else:
-            hu, sp, origin, info = read_npy(input_path, spacing=spacing)
-        info.pop("source_format", None)
-        attrs.update(info)
-        patient_id = patient_id or dataset_id or pseudonym(input_path.name)
+            source = open_npy(input_path, spacing=spacing, max_bytes=max_bytes)
+        patient_id = patient_id or given_id or pseudonym(f"{fmt}-content\x00{source.content_hash}")
+    for note in source.notes:
+        log.warning("%s: %s", input_path.name, note)
 
-    attrs.update(
-        dataset_id=dataset_id or store_path.name.removesuffix(".zarr"),
-        patient_id=patient_id,
-        position=position,
-    )
-    if fmt == "dicom":
-        with VolumeWriter(
-            store_path,
-            series.shape,
-            spacing=series.spacing,
-            origin=series.origin,
-            attrs=attrs,
-            overwrite=overwrite,
-        ) as w:
-            step = w.chunks[0]
-            for z0 in range(0, series.shape[0], step):
-                z1 = min(series.shape[0], z0 + step)
-                w.write(z0, series.read_slab(z0, z1))
-        shape, sp = series.shape, series.spacing
-    else:
-        write_volume(store_path, hu, spacing=sp, origin=origin, attrs=attrs, overwrite=overwrite)
-        shape = hu.shape
+    attrs = {"source_format": fmt, "ingest_version": INGEST_VERSION, **source.info}
+    attrs.update(dataset_id=dataset_id, patient_id=patient_id, position=position)
+    with VolumeWriter(
+        store_path,
+        source.shape,
+        spacing=source.spacing,
+        origin=source.origin,
+        attrs=attrs,
+        overwrite=overwrite,
+    ) as w:
+        step = w.chunks[0]
+        for z0 in range(0, source.shape[0], step):
+            z1 = min(source.shape[0], z0 + step)
+            w.write(z0, source.read_slab(z0, z1))
     log.info(
         "ingested %s volume %s at spacing %s mm into %s (dataset %s)",
         fmt,
-        tuple(shape),
-        tuple(sp),
+        tuple(source.shape),
+        tuple(source.spacing),
         store_path.name,
-        attrs["dataset_id"],
+        dataset_id,
     )
     return store_path
+
+
+def _id_from_store_name(store_path: Path) -> str:
+    name = store_path.name.removesuffix(".zarr")
+    try:
+        return validate_dataset_id(name)
+    except ValueError:
+        raise ValueError(
+            f"store name {store_path.name!r} does not give a valid dataset id; "
+            "rename it or pass --id (letters, digits, '.', '_', '-', starting with a letter or digit)"
+        ) from None
