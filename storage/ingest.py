@@ -226,7 +226,8 @@ def max_input_bytes(max_gib: float | None = None) -> int:
     ValueError
         The value is not a positive finite number.
     """
-    source, value = "max_gib", max_gib  # type: Any
+    source: str = "max_gib"
+    value: Any = max_gib
     if value is None:
         env = os.environ.get(MAX_GIB_ENV, "").strip()
         source, value = (MAX_GIB_ENV, env) if env else ("default", DEFAULT_MAX_GIB)
