@@ -241,9 +241,10 @@ def max_input_bytes(max_gib: float | None = None) -> int:
 
 
 def _gib(n: float) -> str:
-    return (
-        f"{n / 2**30:.3g} GiB" if n >= 2**30 else f"{n / 2**20:.3g} MiB" if n >= 2**20 else f"{int(n)} bytes"
-    )
+    for unit, size in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{int(n)} bytes"
 
 
 def _check_cap(what: str, n_bytes: int, max_bytes: int) -> None:
