@@ -55,7 +55,9 @@ import os
 import re
 import secrets
 import uuid
-from collections.abc import Mapping
+import warnings
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -412,8 +414,9 @@ class DicomSeries:
         out = np.empty((z1 - z0, ny, nx), dtype=np.int16)
         for k, f in enumerate(self.files[z0:z1]):
             try:
-                ds = pydicom.dcmread(f)
-                pix = ds.pixel_array
+                with _quiet_pydicom():
+                    ds = pydicom.dcmread(f)
+                    pix = ds.pixel_array
             except Exception as exc:  # truncated/corrupt pixel data raise many types
                 raise ValueError(
                     f"unreadable or truncated pixel data in {f.name}: {type(exc).__name__}"
@@ -451,6 +454,21 @@ def _is_non_image_object(ds) -> bool:
     # an unknown or image SOP class without pixels, or image attributes without them: cut short
     known = bool(name) and name != str(sop)
     return known and "Image Storage" not in name and "Rows" not in ds and "ImagePositionPatient" not in ds
+
+
+@contextmanager
+def _quiet_pydicom() -> Iterator[None]:
+    """pydicom warns about invalid values by quoting them; a quoted value may be a name."""
+    from pydicom import config
+
+    mode = config.settings.reading_validation_mode
+    config.settings.reading_validation_mode = config.IGNORE
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        config.settings.reading_validation_mode = mode
 
 
 def _read_headers(folder: Path) -> tuple[list, list, list, int]:
@@ -646,6 +664,11 @@ def scan_dicom_series(
     if not folder.is_dir():
         raise FileNotFoundError(f"DICOM folder {folder} does not exist")
     max_bytes = max_input_bytes() if max_bytes is None else int(max_bytes)
+    with _quiet_pydicom():
+        return _scan(folder, spacing=spacing, series=series, max_bytes=max_bytes, remap_uids=remap_uids)
+
+
+def _scan(folder: Path, *, spacing, series, max_bytes: int, remap_uids: bool) -> DicomSeries:
     files, headers, notes, n_skipped = _read_headers(folder)
     files, headers = _select_series(files, headers, folder, series)
 

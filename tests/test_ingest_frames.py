@@ -2,6 +2,7 @@
 selection, compressed transfer syntaxes and content-based NIfTI ids."""
 
 import json
+import logging
 import shutil
 
 import nibabel as nib
@@ -158,8 +159,7 @@ def test_remapped_uids_are_consistent_and_replace_the_originals(tmp_path, monkey
     assert tc["study_instance_uid"] != ta["study_instance_uid"]
 
 
-@pytest.mark.filterwarnings("ignore:Invalid value for VR UI")
-def test_malformed_uid_is_dropped_not_stored(tmp_path):
+def test_malformed_uid_is_dropped_not_stored(tmp_path, caplog, recwarn):
     folder = tmp_path / "s"
     folder.mkdir()
     uid = generate_uid()
@@ -171,9 +171,14 @@ def test_malformed_uid_is_dropped_not_stored(tmp_path):
             series_uid=uid,
             study_uid="SMITH^JOHN 1",
         )
+    recwarn.clear()  # writing warned about the value; reading must not quote it anywhere
+    caplog.clear()
+    caplog.set_level(logging.DEBUG)
     attrs = read_attrs(ingest(folder, tmp_path / "o.zarr"))
     assert attrs["study_instance_uid"] is None
     assert b"SMITH" not in (tmp_path / "o.zarr" / "zarr.json").read_bytes()
+    assert "SMITH" not in caplog.text and not [w for w in recwarn if "SMITH" in str(w.message)]
+    assert "dropped a malformed StudyInstanceUID" in caplog.text
 
 
 # ---------------------------------------------------------------- acquisition record
