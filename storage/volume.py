@@ -15,7 +15,8 @@ as ``docs/internal-api.md``.
 ``attributes["ctc_cad"]`` holds ``dataset_id``, ``patient_id`` (pseudonymous),
 ``position`` (supine/prone/unknown), ``source_format``, ``ingest_version``,
 ``spacing``, ``origin``, ``ground_truth`` (JSON dict or null), any extra
-JSON-able keys the writer was given, and ``complete: true``.
+JSON-able keys the writer was given (ingest's are in docs/ingest.md: ``lps_affine``,
+``acquisition``, the DICOM UIDs, ...), and ``complete: true``.
 
 Completion: a store is written under a hidden temporary sibling name (see
 :mod:`.atomic`) and renamed when every slice has been written; ``complete`` is
