@@ -184,7 +184,7 @@ def test_malformed_uid_is_dropped_not_stored(tmp_path, caplog, recwarn):
 # ---------------------------------------------------------------- acquisition record
 
 
-def test_acquisition_record_and_warnings(tmp_path):
+def test_acquisition_record_and_warnings(tmp_path, capsys):
     hu = _unique_hu((5, 4, 3))
     extra = {"SliceThickness": "3.0", "KVP": "120", "ConvolutionKernel": ["FC18", "AIDR3D"]}
     write_series(tmp_path / "s", hu, spacing=(2.5, 1.2, 0.9), extra=extra)
@@ -199,11 +199,16 @@ def test_acquisition_record_and_warnings(tmp_path):
         "coverage_mm": pytest.approx(10.0),
         "n_slices": 5,
     }
-    assert acquisition_warnings(attrs) == [
+    expected = [
         "slice thickness 3 mm > 2.5 mm (CTC guidance: at most 2.5 mm)",
         "pixel size 1.2 x 0.9 mm > 1 mm",
         "coverage 10 mm along z < 250 mm: too short for a whole colon",
     ]
+    assert acquisition_warnings(attrs) == expected
+    # the command line prints them, and still succeeds
+    assert main(["ingest", str(tmp_path / "s"), str(tmp_path / "cli.zarr")]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert err == [f"ctc-cad: warning: {w}" for w in expected]
 
 
 def _acq(**kw):
@@ -275,6 +280,8 @@ def test_several_series_listed_and_one_picked(tmp_path, capsys):
         rf"^3 series in s: {uid1} \(5 files\); {uid2} \(3 files\); <blank SeriesInstanceUID> \(2 files\); "
         "choose one with --series UID$",
     )
+    blank = ingest(tmp_path / "s", tmp_path / "blank.zarr", series="")  # --series '' : the blank-UID files
+    np.testing.assert_array_equal(open_volume(blank).values, hu2[:2])
     store = ingest(tmp_path / "s", tmp_path / "two.zarr", series=uid2)
     np.testing.assert_array_equal(open_volume(store).values, hu2)
     assert read_attrs(store)["series_instance_uid"] == uid2
