@@ -954,39 +954,9 @@ def open_nifti(path, *, spacing=None, max_bytes: int | None = None) -> ArrayVolu
         raise ValueError(f"NIfTI data must be 3-D, got shape {shape}")
     if dtype.kind not in "iuf":
         raise ValueError(f"values of {path.name} have non-numeric dtype {dtype} (need integer or float)")
-    n_vox = math.prod(shape)
-    declared = n_vox * dtype.itemsize
-    _check_cap(
-        f"NIfTI file {path.name} ({shape[0]} x {shape[1]} x {shape[2]} {dtype})",
-        max(declared, 2 * n_vox),
-        max_bytes,
-    )
-    offset = int(getattr(img.dataobj, "offset", 0) or 0)
-    if path.name.lower().endswith(".gz"):
-        present = _gzip_holds(path, offset + declared) - offset
-    else:
-        present = path.stat().st_size - offset
-    if present < declared:
-        raise ValueError(
-            f"NIfTI file {path.name} is truncated: its header declares {_gib(declared)} of data, "
-            f"{_gib(max(present, 0))} are present"
-        )
-
+    _check_nifti_bytes(path, img, shape, dtype, max_bytes)
     aff = np.asarray(img.affine, dtype=np.float64)
-    lin = aff[:3, :3]
-    norms = np.linalg.norm(lin, axis=0)
-    if not np.isfinite(aff).all() or not np.all(norms > 0):
-        raise ValueError(f"NIfTI file {path.name} has a degenerate affine")
-    dirs_file = lin / norms
-    gram = dirs_file.T @ dirs_file
-    off = np.abs(gram - np.eye(3))
-    if off.max() > 1e-3:
-        a, b = np.unravel_index(np.argmax(off), off.shape)
-        angle = math.degrees(math.acos(float(np.clip(gram[a, b], -1, 1))))
-        raise ValueError(
-            f"NIfTI affine of {path.name} is sheared (voxel axes {'ijk'[a]} and {'ijk'[b]} at {angle:.2f} "
-            "degrees, not 90); resample it to an orthogonal grid first"
-        )
+    _check_orthogonal(aff, path.name)
     try:
         raw = np.asanyarray(img.dataobj.get_unscaled())
         slope = float(getattr(img.dataobj, "slope", 1.0))
@@ -1013,17 +983,48 @@ def open_nifti(path, *, spacing=None, max_bytes: int | None = None) -> ArrayVolu
         "patient_frame": "RAS",
         "axes_patient": axes_ras.tolist(),
         "lps_affine": _lps_affine(axes_lps, sp, origin),
-        "acquisition": {
-            "slice_thickness_mm": None,
-            "reconstruction_interval_mm": float(sp[0]),
-            "pixel_size_mm": [float(sp[1]), float(sp[2])],
-            "convolution_kernel": None,
-            "kvp": None,
-            "coverage_mm": float((zyx.shape[0] - 1) * sp[0]),
-            "n_slices": int(zyx.shape[0]),
-        },
+        "acquisition": _array_acquisition(zyx.shape, sp),
     }
     return ArrayVolume(zyx, slope, inter, sp, origin, info, content, path.name)
+
+
+def _check_nifti_bytes(path: Path, img: Any, shape: tuple, dtype: np.dtype, max_bytes: int) -> None:
+    """Declared size under the cap and present in the file, checked before reading any data."""
+    n_vox = math.prod(shape)
+    declared = n_vox * dtype.itemsize
+    _check_cap(
+        f"NIfTI file {path.name} ({shape[0]} x {shape[1]} x {shape[2]} {dtype})",
+        max(declared, 2 * n_vox),
+        max_bytes,
+    )
+    offset = int(getattr(img.dataobj, "offset", 0) or 0)
+    if path.name.lower().endswith(".gz"):
+        present = _gzip_holds(path, offset + declared) - offset
+    else:
+        present = path.stat().st_size - offset
+    if present < declared:
+        raise ValueError(
+            f"NIfTI file {path.name} is truncated: its header declares {_gib(declared)} of data, "
+            f"{_gib(max(present, 0))} are present"
+        )
+
+
+def _check_orthogonal(aff: np.ndarray, name: str) -> None:
+    """Refuse a degenerate or sheared affine: a (z, y, x) grid would misplace its voxels."""
+    lin = aff[:3, :3]
+    norms = np.linalg.norm(lin, axis=0)
+    if not np.isfinite(aff).all() or not np.all(norms > 0):
+        raise ValueError(f"NIfTI file {name} has a degenerate affine")
+    dirs = lin / norms
+    gram = dirs.T @ dirs
+    off = np.abs(gram - np.eye(3))
+    if off.max() > 1e-3:  # 0.06 degrees: far above float32 rounding of a stored affine
+        a, b = np.unravel_index(np.argmax(off), off.shape)
+        angle = math.degrees(math.acos(float(np.clip(gram[a, b], -1, 1))))
+        raise ValueError(
+            f"NIfTI affine of {name} is sheared (voxel axes {'ijk'[a]} and {'ijk'[b]} at {angle:.2f} "
+            "degrees, not 90); resample it to an orthogonal grid first"
+        )
 
 
 def open_npy(path, *, spacing, max_bytes: int | None = None) -> ArrayVolume:
