@@ -415,7 +415,9 @@ class DicomSeries:
         for k, f in enumerate(self.files[z0:z1]):
             try:
                 with _quiet_pydicom():
-                    ds = pydicom.dcmread(f)
+                    # force: validated at scan time; bare data sets without preamble are allowed
+                    ds = pydicom.dcmread(f, force=True)
+                    _default_transfer_syntax(ds)
                     pix = ds.pixel_array
             except Exception as exc:  # truncated/corrupt pixel data raise many types
                 raise ValueError(
@@ -445,6 +447,34 @@ def _has_dicom_magic(path: Path) -> bool:
     with open(path, "rb") as fh:
         fh.seek(128)
         return fh.read(4) == b"DICM"
+
+
+def _read_without_preamble(path: Path):
+    """A DICOM data set written without preamble and file meta (older scanners), else None."""
+    import pydicom
+
+    try:
+        ds = pydicom.dcmread(path, force=True, defer_size=4096)
+    except Exception:
+        return None
+    # forced parsing turns any file into some data set: accept only a recognisable CT slice
+    return ds if all(k in ds for k in ("PixelData", "ImagePositionPatient", "Rows", "Columns")) else None
+
+
+def _default_transfer_syntax(ds) -> None:
+    """A bare data set (no file meta) is implicit VR little endian, the DICOM default."""
+    from pydicom.dataset import FileMetaDataset
+    from pydicom.uid import ExplicitVRLittleEndian, ImplicitVRLittleEndian
+
+    meta = getattr(ds, "file_meta", None)
+    if meta is None or "TransferSyntaxUID" not in meta:
+        if meta is None:
+            ds.file_meta = meta = FileMetaDataset()
+        enc = getattr(ds, "original_encoding", None)  # pydicom 3; is_implicit_VR before
+        implicit = enc[0] if enc else getattr(ds, "is_implicit_VR", True)
+        meta.TransferSyntaxUID = (
+            ImplicitVRLittleEndian if implicit in (True, None) else ExplicitVRLittleEndian
+        )
 
 
 def _is_non_image_object(ds) -> bool:
@@ -488,8 +518,10 @@ def _read_headers(folder: Path) -> tuple[list, list, list, int]:
         except InvalidDicomError:
             if _has_dicom_magic(f):
                 raise ValueError(f"unreadable or truncated DICOM file {f.name}: InvalidDicomError") from None
-            skipped.append(f.name)  # a stray README, checksum list, viewer file ...
-            continue
+            ds = _read_without_preamble(f)
+            if ds is None:
+                skipped.append(f.name)  # a stray README, checksum list, viewer file ...
+                continue
         except Exception as exc:
             raise ValueError(f"unreadable or truncated DICOM file {f.name}: {type(exc).__name__}") from None
         if "PixelData" not in ds:

@@ -350,6 +350,24 @@ def test_dicom_stray_file_skipped_with_a_note(tmp_path, caplog):
     assert "skipped 2 file(s) that are not DICOM images: VERSION, notes.txt" in caplog.text
 
 
+def test_dicom_without_preamble_and_file_meta(tmp_path):
+    # older scanners write bare implicit-VR data sets: no 128-byte preamble, no 'DICM', no meta
+    import pydicom
+
+    hu = _hu_volume((4, 6, 5))
+    paths = write_series(tmp_path / "s", hu)
+    for p in paths.values():
+        ds = pydicom.dcmread(p)
+        ds.preamble = None
+        del ds.file_meta
+        pydicom.dcmwrite(p, ds, implicit_vr=True, little_endian=True, enforce_file_format=False)
+        assert p.read_bytes()[128:132] != b"DICM"
+    (tmp_path / "s" / "notes.txt").write_text("scan notes\n" * 20)
+    v = open_volume(ingest(tmp_path / "s", tmp_path / "o.zarr"))
+    np.testing.assert_array_equal(v.values, hu)
+    assert v.attrs["skipped_files"] == 1
+
+
 def test_dicom_only_stray_files(tmp_path):
     (tmp_path / "s").mkdir()
     (tmp_path / "s" / "notes.txt").write_text("scan notes\n" * 20)
