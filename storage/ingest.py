@@ -479,7 +479,10 @@ def _default_transfer_syntax(ds) -> None:
 
 def _is_non_image_object(ds) -> bool:
     """A complete DICOM object that carries no image (report, dose summary, presentation state)."""
-    sop = ds.get("SOPClassUID") or getattr(ds.get("file_meta", None), "MediaStorageSOPClassUID", None)
+    try:
+        sop = ds.get("SOPClassUID") or getattr(ds.get("file_meta", None), "MediaStorageSOPClassUID", None)
+    except Exception:  # a damaged element: treat the file as a damaged image, not as a report
+        return False
     name = getattr(sop, "name", "") or ""
     # an unknown or image SOP class without pixels, or image attributes without them: cut short
     known = bool(name) and name != str(sop)
@@ -540,25 +543,42 @@ def _read_headers(folder: Path) -> tuple[list, list, list, int]:
     return kept, headers, notes, len(skipped)
 
 
-def _series_uid(ds) -> str:
-    return str(ds.get("SeriesInstanceUID", "") or "").strip()
+def _series_uid(ds, f: Path | None = None) -> str:
+    if f is None:
+        return str(ds.get("SeriesInstanceUID", "") or "").strip()
+    return str(_get(ds, "SeriesInstanceUID", f, "") or "").strip()
+
+
+def _optional(ds, key: str):
+    """An element we can do without (UIDs, acquisition details): None when absent or damaged."""
+    try:
+        return ds.get(key)
+    except Exception:
+        return None
+
+
+def _shown_uid(uid: str) -> str:
+    # a malformed UID may be free text (even a name) or control characters: never echo it
+    if not uid:
+        return "<blank SeriesInstanceUID>"
+    return uid if len(uid) <= 64 and _UID_RE.fullmatch(uid) else "<malformed SeriesInstanceUID>"
 
 
 def _select_series(files: list, headers: list, folder: Path, series: str | None) -> tuple[list, list]:
     """The files of one series: the only one, or the one named by ``series``."""
     groups: dict[str, list[int]] = {}
-    for n, ds in enumerate(headers):
-        groups.setdefault(_series_uid(ds), []).append(n)
+    for n, (f, ds) in enumerate(zip(files, headers, strict=True)):
+        groups.setdefault(_series_uid(ds, f), []).append(n)
 
     def listing() -> str:
         items = sorted(groups.items(), key=lambda kv: -len(kv[1]))
-        text = "; ".join(f"{uid or '<blank SeriesInstanceUID>'} ({len(ix)} files)" for uid, ix in items[:10])
+        text = "; ".join(f"{_shown_uid(uid)} ({len(ix)} files)" for uid, ix in items[:10])
         return text + ("; ..." if len(items) > 10 else "")
 
     if series is not None:
         series = series.strip()
         if series not in groups:
-            raise ValueError(f"series {series} is not in {folder.name}; it holds {listing()}")
+            raise ValueError(f"series {_shown_uid(series)} is not in {folder.name}; it holds {listing()}")
         pick = groups[series]
     elif len(groups) > 1:
         raise ValueError(f"{len(groups)} series in {folder.name}: {listing()}; choose one with --series UID")
@@ -593,10 +613,71 @@ def _check_transfer_syntax(ts, fname: str) -> None:
         )
 
 
-def _check_pixel_bytes(ds, f: Path, ts) -> int:
+def _get(ds, key: str, f: Path, default=None):
+    """``ds.get(key)``; a damaged element (bad VR, bad length) becomes a one-line ValueError."""
+    try:
+        value = ds.get(key, default)
+    except Exception as exc:  # pydicom converts lazily and raises many types on damage
+        raise ValueError(f"{f.name}: malformed {key} element ({type(exc).__name__})") from None
+    return default if value is None or value == "" else value
+
+
+def _numbers(ds, key: str, f: Path, *, n: int = 1, default=None) -> np.ndarray:
+    """``n`` finite numbers from a header element, or a ValueError naming file and element."""
+    value = _get(ds, key, f, default)
+    if value is None:
+        raise ValueError(f"{f.name} lacks {key}")
+    items = (
+        list(value) if isinstance(value, (list, tuple)) or type(value).__name__ == "MultiValue" else [value]
+    )
+    try:
+        out = np.array([float(v) for v in items], dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError(f"{f.name}: malformed {key}") from None
+    if out.size != n:
+        raise ValueError(f"{f.name}: {key} has {out.size} values, expected {n}")
+    if not np.isfinite(out).all():
+        raise ValueError(f"{f.name}: {key} is NaN or inf")
+    return out
+
+
+def _integer(ds, key: str, f: Path, *, default=None) -> int:
+    value = float(_numbers(ds, key, f, default=default)[0])
+    if value != int(value) or abs(value) > 2**31:
+        raise ValueError(f"{f.name}: malformed {key}")
+    return int(value)
+
+
+def _parse_header(ds, f: Path) -> dict:
+    """The numbers we use from one slice's header, each checked (order: the messages' priority)."""
+    modality = str(_get(ds, "Modality", f, "") or "")
+    if modality != "CT":
+        raise ValueError(f"{f.name} has Modality {modality or 'missing'!r}, not CT")
+    for key in _GEOMETRY:
+        if _get(ds, key, f) is None:
+            raise ValueError(f"{f.name} lacks {key}")
+    frames = _integer(ds, "NumberOfFrames", f, default=1)
+    samples = _integer(ds, "SamplesPerPixel", f, default=1)
+    if frames != 1 or samples != 1:
+        raise ValueError(
+            f"{f.name}: non-2-D pixel data ({frames} frames, {samples} samples per pixel); "
+            "expected one grey-level slice per file"
+        )
+    slope = float(_numbers(ds, "RescaleSlope", f, default=1)[0]) or 1.0
+    return {
+        "rows": _integer(ds, "Rows", f),
+        "cols": _integer(ds, "Columns", f),
+        "bits": _integer(ds, "BitsAllocated", f, default=16),
+        "iop": _numbers(ds, "ImageOrientationPatient", f, n=6),
+        "ps": _numbers(ds, "PixelSpacing", f, n=2),
+        "ipp": _numbers(ds, "ImagePositionPatient", f, n=3),
+        "rescale": (slope, float(_numbers(ds, "RescaleIntercept", f, default=0)[0])),
+    }
+
+
+def _check_pixel_bytes(ds, h: dict, f: Path, ts) -> int:
     """Declared bytes of one slice; refuse if the file holds fewer (before any allocation)."""
-    rows, cols = int(ds.Rows), int(ds.Columns)
-    bits = int(ds.get("BitsAllocated", 16) or 16)
+    rows, cols, bits = h["rows"], h["cols"], h["bits"]
     if rows < 1 or cols < 1 or bits not in (8, 16, 32):
         raise ValueError(
             f"{f.name}: Rows x Columns {rows} x {cols} at {bits} bits allocated is not a CT slice"
@@ -696,8 +777,13 @@ def scan_dicom_series(
     if not folder.is_dir():
         raise FileNotFoundError(f"DICOM folder {folder} does not exist")
     max_bytes = max_input_bytes() if max_bytes is None else int(max_bytes)
-    with _quiet_pydicom():
-        return _scan(folder, spacing=spacing, series=series, max_bytes=max_bytes, remap_uids=remap_uids)
+    try:
+        with _quiet_pydicom():
+            return _scan(folder, spacing=spacing, series=series, max_bytes=max_bytes, remap_uids=remap_uids)
+    except (ValueError, FileNotFoundError):
+        raise
+    except Exception as exc:  # a damaged header we did not foresee: still one line, never a traceback
+        raise ValueError(f"malformed DICOM data in {folder.name}: {type(exc).__name__}") from None
 
 
 def _scan(folder: Path, *, spacing, series, max_bytes: int, remap_uids: bool) -> DicomSeries:
@@ -706,50 +792,39 @@ def _scan(folder: Path, *, spacing, series, max_bytes: int, remap_uids: bool) ->
 
     per_slice = 0
     checked_ts = set()
+    parsed = []
     for f, ds in zip(files, headers, strict=True):
-        modality = str(ds.get("Modality", "") or "")
-        if modality != "CT":
-            raise ValueError(f"{f.name} has Modality {modality or 'missing'!r}, not CT")
-        for key in _GEOMETRY:
-            if key not in ds or ds.get(key) in (None, ""):
-                raise ValueError(f"{f.name} lacks {key}")
-        frames = int(ds.get("NumberOfFrames", 1) or 1)
-        samples = int(ds.get("SamplesPerPixel", 1) or 1)
-        if frames != 1 or samples != 1:
-            raise ValueError(
-                f"{f.name}: non-2-D pixel data ({frames} frames, {samples} samples per pixel); "
-                "expected one grey-level slice per file"
-            )
+        h = _parse_header(ds, f)
+        parsed.append(h)
         ts = getattr(ds.get("file_meta", None), "TransferSyntaxUID", None)
         if ts is not None and ts not in checked_ts:
             _check_transfer_syntax(ts, f.name)
             checked_ts.add(ts)
-        per_slice = max(per_slice, _check_pixel_bytes(ds, f, ts))
-        _check_cap(f"{f.name} (Rows x Columns {int(ds.Rows)} x {int(ds.Columns)})", per_slice, max_bytes)
-    n_vox = len(files) * int(headers[0].Rows) * int(headers[0].Columns)
+        per_slice = max(per_slice, _check_pixel_bytes(ds, h, f, ts))
+        _check_cap(f"{f.name} (Rows x Columns {h['rows']} x {h['cols']})", per_slice, max_bytes)
+    n_vox = len(files) * parsed[0]["rows"] * parsed[0]["cols"]
     _check_cap(f"series of {len(files)} slices", max(per_slice * len(files), 2 * n_vox), max_bytes)
-    series_ = _series_geometry(files, headers, notes, spacing=spacing, remap_uids=remap_uids)
+    series_ = _series_geometry(files, headers, parsed, notes, spacing=spacing, remap_uids=remap_uids)
     series_.info["skipped_files"] = n_skipped  # a count only: file names may say anything
     return series_
 
 
-def _series_geometry(files: list, headers: list, notes: list, *, spacing, remap_uids: bool) -> DicomSeries:
+def _series_geometry(
+    files: list, headers: list, parsed: list, notes: list, *, spacing, remap_uids: bool
+) -> DicomSeries:
     """Sort the slices and derive spacing, origin, patient frame, UIDs and acquisition record.
 
     Long because it is one pass over the geometry that must be checked in this order: equal
     orientation/size, orthogonal axes, no in-plane shift (tilt), then the slice spacing.
     """
-    iop0 = np.asarray(headers[0].ImageOrientationPatient, dtype=float)
-    ps0 = np.asarray(headers[0].PixelSpacing, dtype=float)
-    size0 = (int(headers[0].Rows), int(headers[0].Columns))
-    if iop0.shape != (6,) or ps0.shape != (2,):
-        raise ValueError(f"{files[0].name}: malformed ImageOrientationPatient or PixelSpacing")
-    for f, ds in zip(files[1:], headers[1:], strict=True):
-        if not np.allclose(np.asarray(ds.ImageOrientationPatient, dtype=float), iop0, atol=1e-4):
+    iop0, ps0 = parsed[0]["iop"], parsed[0]["ps"]
+    size0 = (parsed[0]["rows"], parsed[0]["cols"])
+    for f, h in zip(files[1:], parsed[1:], strict=True):
+        if not np.allclose(h["iop"], iop0, atol=1e-4):
             raise ValueError(f"{f.name}: ImageOrientationPatient differs from the other slices")
-        if not np.allclose(np.asarray(ds.PixelSpacing, dtype=float), ps0, rtol=1e-4):
+        if not np.allclose(h["ps"], ps0, rtol=1e-4):
             raise ValueError(f"{f.name}: PixelSpacing differs from the other slices")
-        if (int(ds.Rows), int(ds.Columns)) != size0:
+        if (h["rows"], h["cols"]) != size0:
             raise ValueError(f"{f.name}: Rows x Columns differ from the other slices")
 
     row, col = iop0[:3], iop0[3:]
@@ -763,9 +838,7 @@ def _series_geometry(files: list, headers: list, notes: list, *, spacing, remap_
     normal = np.cross(row, col)
     normal /= np.linalg.norm(normal)
 
-    ipp = np.array([np.asarray(ds.ImagePositionPatient, dtype=float) for ds in headers])
-    if ipp.shape != (len(files), 3) or not np.isfinite(ipp).all():
-        raise ValueError("malformed ImagePositionPatient")
+    ipp = np.array([h["ipp"] for h in parsed])
     along = ipp @ normal
     # a gantry tilt shifts slices within their plane: a (z, y, x) grid would misplace them
     offset = ipp - ipp[:1]
@@ -786,19 +859,14 @@ def _series_geometry(files: list, headers: list, notes: list, *, spacing, remap_
 
     sorted_headers = [headers[i] for i in order]
     first = sorted_headers[0]
-    rescale = []
-    for ds in sorted_headers:
-        slope = float(ds.get("RescaleSlope", 1) or 1)
-        intercept = float(ds.get("RescaleIntercept", 0) or 0)
-        if not (np.isfinite(slope) and np.isfinite(intercept)):
-            raise ValueError("RescaleSlope/RescaleIntercept is NaN or inf")
-        rescale.append((slope, intercept))
+    rescale = [parsed[i]["rescale"] for i in order]
 
     key = site_key()
     uid_key = key if remap_uids else None
-    series_uid = _clean_uid(first.get("SeriesInstanceUID"), notes, "SeriesInstanceUID", key=uid_key)
+    series_uid = _clean_uid(_optional(first, "SeriesInstanceUID"), notes, "SeriesInstanceUID", key=uid_key)
     sops = [
-        _clean_uid(ds.get("SOPInstanceUID"), notes, "SOPInstanceUID", key=uid_key) for ds in sorted_headers
+        _clean_uid(_optional(ds, "SOPInstanceUID"), notes, "SOPInstanceUID", key=uid_key)
+        for ds in sorted_headers
     ]
     origin = (float(ipp[order[0]] @ normal), float(ipp[order[0]] @ col), float(ipp[order[0]] @ row))
     axes = np.stack([normal, col, row])
@@ -807,33 +875,35 @@ def _series_geometry(files: list, headers: list, notes: list, *, spacing, remap_
         "axes_patient": axes.tolist(),
         "lps_affine": _lps_affine(axes, sp, origin),
         "frame_of_reference_uid": _clean_uid(
-            first.get("FrameOfReferenceUID"), notes, "FrameOfReferenceUID", key=uid_key
+            _optional(first, "FrameOfReferenceUID"), notes, "FrameOfReferenceUID", key=uid_key
         ),
         "study_instance_uid": _clean_uid(
-            first.get("StudyInstanceUID"), notes, "StudyInstanceUID", key=uid_key
+            _optional(first, "StudyInstanceUID"), notes, "StudyInstanceUID", key=uid_key
         ),
         "series_instance_uid": series_uid,
         "sop_instance_uids": sops,
         "uids_remapped": bool(remap_uids),
         "acquisition": {
-            "slice_thickness_mm": _float_or_none(first.get("SliceThickness")),
+            "slice_thickness_mm": _float_or_none(_optional(first, "SliceThickness")),
             "reconstruction_interval_mm": float(sp[0]),
             "pixel_size_mm": [float(sp[1]), float(sp[2])],
-            "convolution_kernel": _kernel(first.get("ConvolutionKernel")),
-            "kvp": _float_or_none(first.get("KVP")),
+            "convolution_kernel": _kernel(_optional(first, "ConvolutionKernel")),
+            "kvp": _float_or_none(_optional(first, "KVP")),
             "coverage_mm": float((len(files) - 1) * sp[0]),
             "n_slices": len(files),
         },
     }
     notes = list(dict.fromkeys(notes))  # one note per kind of dropped UID
-    patient_id = str(first.get("PatientID", "") or "").strip()
-    raw_series = _series_uid(first) or "\x00".join(str(ds.get("SOPInstanceUID", "")) for ds in sorted_headers)
+    patient_id = str(_get(first, "PatientID", files[order[0]], "") or "").strip()
+    raw_series = _series_uid(first) or "\x00".join(
+        str(_optional(ds, "SOPInstanceUID")) for ds in sorted_headers
+    )
     return DicomSeries(
         files=[files[i] for i in order],
         shape=(len(files), *size0),
         spacing=tuple(float(v) for v in sp),
         origin=origin,
-        position=_POSITION_MAP.get(str(first.get("PatientPosition", "") or "").strip().upper(), "unknown"),
+        position=_POSITION_MAP.get(str(_optional(first, "PatientPosition") or "").strip().upper(), "unknown"),
         patient_hash=pseudonym(patient_id, key=key) if patient_id else None,
         series_hash=pseudonym(raw_series, key=key),
         info=info,

@@ -308,3 +308,121 @@ def test_bad_ids_on_the_command_line(tmp_path, capsys):
             "patient id",
         )
     assert sorted(os.listdir(tmp_path)) == ["v.npy"]
+
+
+# ---------------------------------------------------------------- fuzz: damaged DICOM headers
+
+_FUZZ_ATTRS = {
+    "Rows": [0, 1, 65535, -3, "abc", None],
+    "Columns": [0, 7, 65535, "x", None],
+    "BitsAllocated": [0, 1, 12, 64, "q", None],
+    "PixelSpacing": [["0", "0"], ["-1", "0.7"], ["nan", "1"], ["1"], "inf\\1", None, ["1e308", "1e308"]],
+    "ImageOrientationPatient": [
+        ["1", "0", "0"],
+        ["0"] * 6,
+        ["nan"] * 6,
+        ["1", "0", "0", "1", "0", "0"],
+        None,
+    ],
+    "ImagePositionPatient": [["0", "0"], ["nan", "0", "0"], ["1e308", "0", "0"], None, "abc"],
+    "RescaleSlope": ["0", "nan", "inf", "-1e30", "abc", None],
+    "RescaleIntercept": ["nan", "1e30", "abc", None],
+    "NumberOfFrames": ["0", "2", "-1", "abc"],
+    "SamplesPerPixel": [0, 3, None],
+    "SeriesInstanceUID": ["", "A" * 80, "1.2.3\n4", None],
+    "Modality": ["", "ct", None],
+    "PatientPosition": ["", "XYZ", None],
+    "SliceThickness": ["nan", "-2", "abc", None],
+}
+
+
+def _set_raw(ds, keyword, value):
+    from pydicom.datadict import dictionary_VR, tag_for_keyword
+
+    tag = tag_for_keyword(keyword)
+    if value is None:
+        if keyword in ds:
+            del ds[keyword]
+        return
+    from pydicom.dataelem import DataElement
+
+    if isinstance(value, list):
+        value = "\\".join(value)
+    # bypass pydicom's value validation: write exactly what a broken file would hold
+    raw = str(value).encode("latin-1")
+    if len(raw) % 2:
+        raw += b" "
+    vr = dictionary_VR(tag)
+    if vr in ("US", "SS", "UL"):
+        try:
+            ds[tag] = DataElement(tag, vr, int(value) & 0xFFFF if vr == "US" else int(value))
+        except (ValueError, OverflowError):
+            ds[tag] = DataElement(tag, "UN", raw)
+    else:
+        ds[tag] = DataElement(tag, vr, raw)
+
+
+def _fuzz_case(data):
+    import tempfile
+
+    import pydicom
+    from hypothesis import strategies as st
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = __import__("pathlib").Path(tmp)
+        paths = write_series(root / "s", _hu_volume((3, 6, 5)), seed=1)
+        k = data.draw(st.integers(0, 2), label="slice")
+        if data.draw(st.booleans(), label="semantic"):
+            ds = pydicom.dcmread(paths[k])
+            keyword = data.draw(st.sampled_from(sorted(_FUZZ_ATTRS)), label="attribute")
+            value = data.draw(st.sampled_from(_FUZZ_ATTRS[keyword]), label="value")
+            try:
+                _set_raw(ds, keyword, value)
+                ds.save_as(paths[k], enforce_file_format=False)
+            except Exception:
+                return  # pydicom cannot even write it: not a file a scanner could hand us
+        else:
+            blob = bytearray(paths[k].read_bytes())
+            # as a fraction: generated UIDs make the file length vary from run to run
+            at = int(data.draw(st.floats(0, 1, exclude_max=True), label="offset") * len(blob))
+            patch = data.draw(st.binary(min_size=1, max_size=8), label="bytes")
+            blob[at : at + len(patch)] = patch
+            paths[k].write_bytes(bytes(blob))
+        store = root / "o.zarr"
+        try:
+            ingest(root / "s", store)
+        except (ValueError, FileNotFoundError) as exc:
+            msg = str(exc)
+            assert msg.strip() and msg.isprintable(), repr(exc)
+            assert not msg.startswith(("invalid literal", "could not convert")), repr(
+                exc
+            )  # ours, not Python's
+            assert "AAAA" not in msg, msg  # a malformed value is never echoed
+            assert not store.exists()
+        else:
+            assert open_volume(store).shape[1:] == (6, 5)
+        assert not [p for p in os.listdir(root) if p.startswith(".")]
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")  # pydicom warns while the test writes bad values
+def test_fuzz_damaged_dicom_headers():
+    """Any single damaged header value or byte run: ingest succeeds, or fails with one line, never a crash."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    # CI: 60 fixed examples (about 10 s); by hand: CTC_CAD_FUZZ_EXAMPLES=2000 for a longer, random run
+    n = int(os.environ.get("CTC_CAD_FUZZ_EXAMPLES", "0"))
+    fixed = n == 0
+
+    @settings(
+        max_examples=60 if fixed else n,
+        derandomize=fixed,
+        deadline=None,
+        suppress_health_check=list(HealthCheck),
+        database=None,
+    )
+    @given(st.data())
+    def run(data):
+        _fuzz_case(data)
+
+    run()
