@@ -608,3 +608,16 @@ def test_pseudonym_key(monkeypatch, site_key_dir):
         pseudonym("X123")
     shared.write_text(key + "\n")
     assert pseudonym("X123") == a
+
+
+def test_pseudonym_key_first_use_is_race_free(site_key_dir):
+    # several workers creating the site key at once must all end up with the one key on disk
+    from concurrent.futures import ThreadPoolExecutor
+
+    from ctc_cad.storage.ingest import site_key
+
+    with ThreadPoolExecutor(8) as pool:
+        keys = list(pool.map(lambda _: site_key(), range(32)))
+    on_disk = (site_key_dir / "ctc-cad" / "pseudonym.key").read_text().strip()
+    assert set(keys) == {on_disk}
+    assert [p.name for p in (site_key_dir / "ctc-cad").iterdir()] == ["pseudonym.key"]

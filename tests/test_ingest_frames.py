@@ -344,32 +344,79 @@ def test_jpeg2000_lossless_series(tmp_path):
     np.testing.assert_array_equal(open_volume(ingest(tmp_path / "s", tmp_path / "s.zarr")).values, hu)
 
 
-def test_jpeg_ls_lossless_stream_from_another_encoder(tmp_path):
-    # a JPEG-LS stream written by another toolkit (pydicom's test files): must decode exactly
-    pytest.importorskip("libjpeg", reason="the dicom-codecs extra (pylibjpeg-libjpeg) is not installed")
+def _series_from_stream(folder, name):
+    """3 CT slices carrying the compressed pixel stream of one of pydicom's test files."""
     from pydicom.data import get_testdata_file
 
     try:
-        ref = pydicom.dcmread(get_testdata_file("MR_small.dcm"))
-        jls = pydicom.dcmread(get_testdata_file("MR_small_jpeg_ls_lossless.dcm"))
+        src = pydicom.dcmread(get_testdata_file(name))
     except Exception:  # pragma: no cover - pydicom without its bundled test files
         pytest.skip("pydicom's test files are not installed")
+    folder.mkdir()
+    uid = generate_uid()
+    for k in range(3):
+        ds = write_slice(
+            folder / f"{k}.dcm",
+            np.zeros((src.Rows, src.Columns)),
+            ipp=(0, 0, 2.0 * k),
+            series_uid=uid,
+            intercept=0.0,
+        )
+        ds.file_meta.TransferSyntaxUID = src.file_meta.TransferSyntaxUID
+        for key in ("BitsAllocated", "BitsStored", "HighBit", "PixelRepresentation", "Rows", "Columns"):
+            setattr(ds, key, getattr(src, key))
+        ds.PixelData = src.PixelData
+        ds["PixelData"].VR = "OB"
+        ds.save_as(folder / f"{k}.dcm", enforce_file_format=True)
+    return src
+
+
+@pytest.mark.parametrize(
+    "module, name", [("libjpeg", "MR_small_jpeg_ls_lossless.dcm"), ("openjpeg", "MR_small_jp2klossless.dcm")]
+)
+def test_lossless_streams_from_another_encoder(tmp_path, module, name):
+    # JPEG-LS and JPEG 2000 streams written by other toolkits (pydicom's test files) decode exactly
+    pytest.importorskip(module, reason="the dicom-codecs extra is not installed")
+    from pydicom.data import get_testdata_file
+
+    _series_from_stream(tmp_path / "s", name)
+    ref = pydicom.dcmread(get_testdata_file("MR_small.dcm")).pixel_array  # the same image, uncompressed
+    values = open_volume(ingest(tmp_path / "s", tmp_path / "s.zarr")).values
+    for k in range(3):
+        np.testing.assert_array_equal(values[k], ref)
+
+
+def test_jpeg_baseline_stream_matches_an_independent_decoder(tmp_path):
+    # JPEG baseline (8-bit, lossy): written by Pillow, decoded by ingest (pylibjpeg-libjpeg),
+    # compared with Pillow's own decoder (libjpeg-turbo): two implementations, at most 1 grey level apart
+    pytest.importorskip("libjpeg", reason="the dicom-codecs extra is not installed")
+    import io
+
+    from PIL import Image
+    from pydicom.encaps import encapsulate
+    from pydicom.uid import JPEGBaseline8Bit
+
+    rng = np.random.default_rng(3)
+    img = (np.add.outer(np.arange(48) * 4, np.arange(40) * 3) % 256).astype(np.uint8)
+    img = np.clip(img.astype(int) + rng.integers(-5, 6, img.shape), 0, 255).astype(np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(img, mode="L").save(buf, format="JPEG", quality=90)
+    reference = np.asarray(Image.open(io.BytesIO(buf.getvalue())))
     folder = tmp_path / "s"
     folder.mkdir()
     uid = generate_uid()
     for k in range(3):
         ds = write_slice(
-            folder / f"{k}.dcm", ref.pixel_array, ipp=(0, 0, 2.0 * k), series_uid=uid, intercept=0.0
+            folder / f"{k}.dcm", np.zeros(img.shape), ipp=(0, 0, 2.0 * k), series_uid=uid, intercept=-1024.0
         )
-        ds.file_meta.TransferSyntaxUID = jls.file_meta.TransferSyntaxUID
-        for key in ("BitsAllocated", "BitsStored", "HighBit", "PixelRepresentation", "Rows", "Columns"):
-            setattr(ds, key, getattr(jls, key))
-        ds.PixelData = jls.PixelData
+        ds.file_meta.TransferSyntaxUID = JPEGBaseline8Bit
+        ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 8, 8, 7, 0
+        ds.PixelData = encapsulate([buf.getvalue()])
         ds["PixelData"].VR = "OB"
         ds.save_as(folder / f"{k}.dcm", enforce_file_format=True)
     values = open_volume(ingest(folder, tmp_path / "s.zarr")).values
     for k in range(3):
-        np.testing.assert_array_equal(values[k], ref.pixel_array)
+        assert np.abs(values[k].astype(int) - (reference.astype(int) - 1024)).max() <= 1
 
 
 @pytest.mark.parametrize("codec", ["RLE", "JPEG 2000"])

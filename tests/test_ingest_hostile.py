@@ -426,3 +426,57 @@ def test_fuzz_damaged_dicom_headers():
         _fuzz_case(data)
 
     run()
+
+
+def _fuzz_nifti_case(data, *, gz: bool):
+    import tempfile
+
+    from hypothesis import strategies as st
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = __import__("pathlib").Path(tmp)
+        path = root / ("v.nii.gz" if gz else "v.nii")
+        img = nib.Nifti1Image(_hu_volume((5, 6, 4)), np.diag([0.7, 0.8, 1.5, 1.0]))
+        img.header.set_slope_inter(1.0, -10.0)
+        nib.save(img, root / "plain.nii")
+        blob = bytearray((root / "plain.nii").read_bytes())
+        (root / "plain.nii").unlink()
+        # the 348-byte header is where lies live: dims, datatype, pixdim, vox_offset, scaling, affines
+        at = int(data.draw(st.floats(0, 1, exclude_max=True), label="offset") * 352)
+        patch = data.draw(st.binary(min_size=1, max_size=8), label="bytes")
+        blob[at : at + len(patch)] = patch
+        path.write_bytes(gzip.compress(bytes(blob)) if gz else bytes(blob))
+        store = root / "o.zarr"
+        try:
+            ingest(path, store)
+        except (ValueError, FileNotFoundError) as exc:
+            msg = str(exc)
+            assert msg.strip() and msg.isprintable(), repr(exc)
+            assert not msg.startswith(("invalid literal", "could not convert")), repr(exc)
+            assert not store.exists()
+        else:
+            assert len(open_volume(store).shape) == 3
+        assert not [p for p in os.listdir(root) if p.startswith(".")]
+
+
+@pytest.mark.parametrize("gz", [False, True])
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_fuzz_damaged_nifti_headers(gz):
+    """Any overwritten byte run in a NIfTI header: ingest succeeds or fails with one line, bounded."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    n = int(os.environ.get("CTC_CAD_FUZZ_EXAMPLES", "0"))
+
+    @settings(
+        max_examples=40 if n == 0 else n,
+        derandomize=n == 0,
+        deadline=None,
+        suppress_health_check=list(HealthCheck),
+        database=None,
+    )
+    @given(st.data())
+    def run(data):
+        _fuzz_nifti_case(data, gz=gz)
+
+    run()
