@@ -1054,6 +1054,8 @@ def open_nifti(path, *, spacing=None, max_bytes: int | None = None) -> ArrayVolu
         raise ValueError(f"cannot read NIfTI file {path.name}: {type(exc).__name__}") from None
     if len(shape) != 3:
         raise ValueError(f"NIfTI data must be 3-D, got shape {shape}")
+    if min(shape) < 1:
+        raise ValueError(f"NIfTI file {path.name} declares an empty volume, shape {shape}")
     if dtype.kind not in "iuf":
         raise ValueError(f"values of {path.name} have non-numeric dtype {dtype} (need integer or float)")
     _check_nifti_bytes(path, img, shape, dtype, max_bytes)
@@ -1067,6 +1069,8 @@ def open_nifti(path, *, spacing=None, max_bytes: int | None = None) -> ArrayVolu
         raise ValueError(f"cannot read NIfTI data of {path.name}: {type(exc).__name__}") from None
     if not (math.isfinite(slope) and math.isfinite(inter)):
         raise ValueError(f"NIfTI file {path.name} has a NaN or inf scl_slope/scl_inter")
+    if raw.shape != shape:
+        raise ValueError(f"NIfTI data of {path.name} have shape {raw.shape}, the header declares {shape}")
     content = _content_hash(img.header.binaryblock, raw)
 
     ornt = io_orientation(aff)  # as nibabel.as_closest_canonical: flips and a permutation, views only
