@@ -107,7 +107,7 @@ _GEOMETRY = ("ImagePositionPatient", "ImageOrientationPatient", "PixelSpacing", 
 _ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 _UID_RE = re.compile(r"[0-9]+(\.[0-9]+)*")
 _UNDEFINED_LENGTH = 0xFFFFFFFF
-# acquisition guidance for CT colonography (docs/ingest.md, "Acquisition checks")
+# acquisition guidance for CT colonography (docs/ingest.md, "Acquisition record and checks")
 CTC_GUIDANCE = {"slice_thickness_mm": 2.5, "pixel_size_mm": 1.0, "coverage_mm": 250.0}
 
 
