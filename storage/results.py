@@ -1,7 +1,8 @@
 """Results layout of a cohort run (README.md, "Results"): per-dataset folders, completion records, summary.
 
-RESULTS_DIR/<dataset_id>/curvature.zarr   xarray Dataset, dims (estimator, vertex)
-RESULTS_DIR/<dataset_id>/candidates.csv   one row per candidate
+RESULTS_DIR/<dataset_id>/curvature.zarr   xarray Dataset, dims (estimator, vertex): write_curvature /
+                                          read_curvature own its schema (CURVATURE_VARIABLES)
+RESULTS_DIR/<dataset_id>/candidates.csv   one row per candidate, columns CANDIDATE_COLUMNS
 RESULTS_DIR/<dataset_id>/complete.json    completion record: fingerprint of input and parameters
 RESULTS_DIR/summary.json                  cohort figures per method
 """
@@ -26,6 +27,56 @@ COMPLETE = "complete.json"
 CURVATURE = "curvature.zarr"
 CANDIDATES = "candidates.csv"
 MESH = "mesh.npz"
+
+# candidates.csv, in column order (rows are made by tasks.candidates.candidate_rows; the
+# volume frame is (z, y, x) mm, lps_* the DICOM patient frame, voxel_* the centroid's voxel)
+CANDIDATE_COLUMNS = [
+    "candidate_id",
+    "method",
+    "z",
+    "y",
+    "x",
+    "n_vertices",
+    "mean_H",
+    "mean_SI",
+    "polyp_id",
+    "fp_source",
+    "area_mm2",
+    "equivalent_diameter_mm",
+    "voxel_z",
+    "voxel_y",
+    "voxel_x",
+    "lps_x",
+    "lps_y",
+    "lps_z",
+]
+
+# curvature.zarr variables: name -> (units, long_name). Per-estimator ones have dims
+# (estimator, vertex), the rest (vertex,). Estimator extras not listed here are stored with
+# their name as long_name and no units.
+CURVATURE_VARIABLES = {
+    "k1": ("mm^-1", "larger principal curvature (lumen convention)"),
+    "k2": ("mm^-1", "smaller principal curvature (lumen convention)"),
+    "H": ("mm^-1", "mean curvature (lumen convention: polyp H < 0)"),
+    "K": ("mm^-2", "Gaussian curvature"),
+    "grad_norm": ("HU mm^-1", "CT gradient magnitude at the vertex (kernel method)"),
+    "fit_error": ("mm", "RMS residual of the patch fit"),
+    "fit_error_stage1": ("mm", "RMS residual of the stage-1 patch fit (two-stage)"),
+    "n_samples": ("1", "vertices in the patch fit"),
+    "flag": ("1", "patch-fit flag bits (tasks.patch FLAG_*; 0 ok)"),
+    "stage": ("1", "two-stage: stage whose fit gave the curvature (1 or 2)"),
+    "model_used": ("1", "patch model code fitted (tasks.patch; 0 none)"),
+    "z": ("mm", "vertex position z (volume frame)"),
+    "y": ("mm", "vertex position y (volume frame)"),
+    "x": ("mm", "vertex position x (volume frame)"),
+    "nz": ("1", "unit normal into the lumen, z"),
+    "ny": ("1", "unit normal into the lumen, y"),
+    "nx": ("1", "unit normal into the lumen, x"),
+    "near_boundary": ("1", "1 if within the largest patch radius of an open mesh boundary"),
+}
+# estimator outputs that are chunk-local bookkeeping, never written
+_NOT_WRITTEN = ("seeds",)
+NOT_APPLICABLE = -1  # integer extras of an estimator that does not produce them
 
 
 def store_fingerprint(store: str | os.PathLike) -> str:
@@ -104,13 +155,141 @@ def read_csv(path: str | os.PathLike) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+def curvature_dataset(
+    *,
+    estimators: list[str],
+    verts: np.ndarray,
+    normals: np.ndarray,
+    values: dict[str, dict[str, np.ndarray]],
+    near_boundary: np.ndarray | None = None,
+    attrs: dict | None = None,
+):
+    """The curvature.zarr dataset of one mesh (see :data:`CURVATURE_VARIABLES`).
+
+    Parameters
+    ----------
+    estimators : list of str
+        Estimator names, the ``estimator`` coordinate (variable-length strings).
+    verts, normals : (V, 3) float
+        Vertex positions (mm) and unit normals, (z, y, x); stored as ``z, y, x, nz, ny, nx``.
+    values : dict
+        ``values[name][key]`` (V,) per estimator: ``k1, k2, H, K`` and extras. Float extras an
+        estimator lacks are NaN; integer ones are stored as int32 with
+        :data:`NOT_APPLICABLE` (-1) there.
+    near_boundary : (V,) bool, optional
+        Stored as int8 0/1.
+    attrs : dict, optional
+        Dataset attributes (e.g. ``dataset_id``, ``ctc_cad_version``).
+
+    Returns
+    -------
+    xarray.Dataset with dims (estimator, vertex).
+    """
+    import xarray as xr
+
+    verts = np.asarray(verts, dtype=np.float64)
+    normals = np.asarray(normals, dtype=np.float64)
+    nv = len(verts)
+    if verts.shape != (nv, 3) or normals.shape != (nv, 3):
+        raise ValueError(f"verts and normals must both be (V, 3), got {verts.shape}, {normals.shape}")
+    missing = [n for n in estimators if n not in values]
+    if missing:
+        raise ValueError(f"no curvature values for estimators {missing}")
+    keys: list[str] = []
+    for n in estimators:
+        keys += [k for k in values[n] if k not in keys and k not in _NOT_WRITTEN]
+    for k in ("k1", "k2", "H", "K"):
+        if k not in keys:
+            raise ValueError(f"curvature values lack {k!r}")
+    data_vars: dict[str, tuple] = {}
+    for key in keys:
+        present = [np.asarray(values[n][key]) for n in estimators if key in values[n]]
+        integer = all(np.issubdtype(a.dtype, np.integer) or a.dtype == bool for a in present)
+        stack = []
+        for n in estimators:
+            a = values[n].get(key)
+            if a is None:
+                a = np.full(nv, NOT_APPLICABLE if integer else np.nan)
+            a = np.asarray(a)
+            if a.shape != (nv,):
+                raise ValueError(f"{n} {key} has shape {a.shape}, expected ({nv},)")
+            stack.append(a.astype(np.int32 if integer else np.float64))
+        var_attrs = _var_attrs(key)
+        if integer and len(present) < len(estimators):
+            var_attrs["not_applicable"] = NOT_APPLICABLE
+        data_vars[key] = (("estimator", "vertex"), np.stack(stack), var_attrs)
+    for i, c in enumerate("zyx"):
+        data_vars[c] = (("vertex",), verts[:, i], _var_attrs(c))
+        data_vars[f"n{c}"] = (("vertex",), normals[:, i], _var_attrs(f"n{c}"))
+    if near_boundary is not None:
+        nb = np.asarray(near_boundary)
+        if nb.shape != (nv,):
+            raise ValueError(f"near_boundary has shape {nb.shape}, expected ({nv},)")
+        data_vars["near_boundary"] = (("vertex",), nb.astype(np.int8), _var_attrs("near_boundary"))
+    return xr.Dataset(
+        data_vars,
+        coords={
+            "estimator": ("estimator", np.array(list(estimators), dtype=object)),
+            "vertex": ("vertex", np.arange(nv, dtype=np.int64)),
+        },
+        attrs={
+            "units": "mm^-1",
+            "convention": "lumen: polyp H<0, K>0; colon tube H>0",
+            "frame": "volume frame (z, y, x) mm: origin + index * spacing",
+            **(attrs or {}),
+        },
+    )
+
+
+def _var_attrs(key: str) -> dict:
+    units, long_name = CURVATURE_VARIABLES.get(key, ("", key))
+    out = {"long_name": long_name}
+    if units:
+        out["units"] = units
+    return out
+
+
+def write_curvature(path: str | os.PathLike, curvature) -> None:
+    """Write a :func:`curvature_dataset` as a zarr v3 store (consolidated metadata)."""
+    with warnings.catch_warnings():
+        # zarr warns that consolidated metadata is not in the v3 spec yet; xarray reads it
+        warnings.filterwarnings("ignore", message=".*[Cc]onsolidated metadata.*")
+        curvature.to_zarr(Path(path), mode="w", consolidated=True)
+
+
+def read_curvature(dataset_dir: str | os.PathLike):
+    """The curvature table of a dataset's results (loaded into memory).
+
+    Parameters
+    ----------
+    dataset_dir : path
+        ``RESULTS_DIR/<dataset_id>`` (or the curvature.zarr store itself).
+
+    Returns
+    -------
+    xarray.Dataset as written by :func:`write_curvature`; ``ds["H"].sel(estimator=name)``.
+    """
+    import xarray as xr
+
+    path = Path(dataset_dir)
+    if path.name != CURVATURE:
+        path = path / CURVATURE
+    with xr.open_zarr(path) as ds:
+        return ds.load()
+
+
+def read_candidates(dataset_dir: str | os.PathLike) -> list[dict]:
+    """The rows of a dataset's candidates.csv (strings, as in the file)."""
+    return read_csv(Path(dataset_dir) / CANDIDATES)
+
+
 def write_dataset_results(
     dataset_dir: str | os.PathLike,
     *,
     curvature,
     mesh: dict,
     candidates: list[dict],
-    candidate_columns: list[str],
+    candidate_columns: list[str] | None = None,
     record: dict,
 ) -> Path:
     """Write one dataset's results atomically; the completion record is written last.
@@ -122,13 +301,9 @@ def write_dataset_results(
     dataset_dir = Path(dataset_dir)
     dataset_dir.parent.mkdir(parents=True, exist_ok=True)
     with atomic_directory(dataset_dir, overwrite=True) as tmp:
-        with warnings.catch_warnings():
-            # zarr warns that consolidated metadata and fixed-width strings (the estimator
-            # names) are not in the v3 spec yet; xarray reads both
-            warnings.simplefilter("ignore")
-            curvature.to_zarr(tmp / CURVATURE, mode="w", consolidated=True)
+        write_curvature(tmp / CURVATURE, curvature)
         np.savez_compressed(tmp / MESH, **mesh)
-        write_csv(tmp / CANDIDATES, candidate_columns, candidates)
+        write_csv(tmp / CANDIDATES, candidate_columns or CANDIDATE_COLUMNS, candidates)
         write_json(tmp / COMPLETE, record)
     return dataset_dir
 

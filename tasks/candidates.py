@@ -7,6 +7,15 @@ The paper's shape filter, in its order:
 3. keep clusters whose mean sphericity index (Eq. 15) is at most 1.2;
 4. drop clusters with fewer than N vertices (the paper sweeps N = 9..16, Fig. 8).
 
+Each cluster also carries its surface area in mm² (``area_mm2``: the sum of the vertex areas of
+its vertices, a vertex's area being one third of the area of every face around it, so the
+vertex areas of a mesh add up to its area) and the diameter of the hemisphere of that area
+(``equivalent_diameter_mm`` = sqrt(2 A / π): a sessile polyp of diameter D whose cap is one
+cluster gives D), so the size threshold can be set in mm² (:func:`select_min_area`) as well as in
+vertices, which mean a different size at each resolution. Vertices near an open mesh boundary
+(where the volume or the field of view cuts the colon, :func:`near_boundary`) can be excluded
+from clusters.
+
 Curvature is in mm⁻¹ and in the lumen convention (``docs/internal-api.md``): a polyp bulging
 into the air has H < 0 and k2 ≤ k1 < 0. The window is given in cm⁻¹, as in the paper, and
 divided by 10 here.
@@ -26,12 +35,51 @@ __all__ = [
     "sphericity_index",
     "find_candidates",
     "select_min_vertices",
+    "select_min_area",
+    "vertex_areas",
+    "boundary_vertices",
+    "near_boundary",
+    "equivalent_diameter",
     "candidates_to_rows",
+    "candidate_rows",
     "CANDIDATE_COLUMNS",
+    "ROW_COLUMNS",
 ]
 
 # Per-candidate columns of the table returned by find_candidates (``labels`` is per vertex).
-CANDIDATE_COLUMNS = ("z", "y", "x", "n_vertices", "mean_H", "mean_SI", "n_si_defined")
+CANDIDATE_COLUMNS = (
+    "z",
+    "y",
+    "x",
+    "n_vertices",
+    "mean_H",
+    "mean_SI",
+    "n_si_defined",
+    "area_mm2",
+    "equivalent_diameter_mm",
+)
+
+# Columns of the rows made by :func:`candidate_rows`, in the order of candidates.csv.
+ROW_COLUMNS = (
+    "candidate_id",
+    "method",
+    "z",
+    "y",
+    "x",
+    "n_vertices",
+    "mean_H",
+    "mean_SI",
+    "polyp_id",
+    "fp_source",
+    "area_mm2",
+    "equivalent_diameter_mm",
+    "voxel_z",
+    "voxel_y",
+    "voxel_x",
+    "lps_x",
+    "lps_y",
+    "lps_z",
+)
 
 _NAN_SI_RULES = ("cylinder", "exclude")
 
@@ -105,7 +153,9 @@ def find_candidates(
     h_window_cm=(-8.0, -1.0),
     si_max=1.2,
     min_vertices=1,
+    min_area_mm2=0.0,
     nan_si="cylinder",
+    exclude=None,
 ):
     """Polyp candidates: clusters of mesh vertices with polyp-like curvature (paper §3.1).
 
@@ -127,6 +177,9 @@ def find_candidates(
     min_vertices : int, keyword-only
         Keep clusters with at least this many vertices. The default 1 keeps them all so that
         the paper's N sweep can be done afterwards with :func:`select_min_vertices`.
+    min_area_mm2 : float, keyword-only
+        Keep clusters of at least this surface area (default 0: all); the area sweep is
+        :func:`select_min_area`.
     nan_si : {"cylinder", "exclude"}, keyword-only
         What a vertex in the H window whose SI is undefined (k1 > 0: a saddle, typical of a
         fold/wall junction) contributes to its cluster's mean SI. ``"cylinder"`` (default)
@@ -135,6 +188,8 @@ def find_candidates(
         saddle-rich fold clusters from passing on a few elliptic vertices. ``"exclude"``
         leaves it out of the mean (a cluster with no defined SI then has mean SI NaN and is
         dropped).
+    exclude : (V,) array_like of bool, optional, keyword-only
+        Vertices that never enter a cluster (e.g. :func:`near_boundary`).
 
     Returns
     -------
@@ -146,6 +201,8 @@ def find_candidates(
         - ``mean_H`` : (C,) float64, mean of H over the cluster in mm⁻¹;
         - ``mean_SI`` : (C,) float64, mean sphericity index (see ``nan_si``);
         - ``n_si_defined`` : (C,) int64, vertices of the cluster with a defined SI;
+        - ``area_mm2`` : (C,) float64, sum of the cluster's :func:`vertex_areas`;
+        - ``equivalent_diameter_mm`` : (C,) float64, :func:`equivalent_diameter` of the area;
         - ``labels`` : (V,) int64, row of the candidate each vertex belongs to, −1 if none.
 
     Notes
@@ -178,11 +235,20 @@ def find_candidates(
         raise ValueError(f"min_vertices must be a positive integer, got {min_vertices}")
     if nan_si not in _NAN_SI_RULES:
         raise ValueError(f"nan_si must be one of {_NAN_SI_RULES}, got {nan_si!r}")
+    if not (np.isfinite(min_area_mm2) and min_area_mm2 >= 0):
+        raise ValueError(f"min_area_mm2 must be a non-negative number, got {min_area_mm2}")
+    if exclude is not None:
+        exclude = np.asarray(exclude)
+        if exclude.shape != (nv,):
+            raise ValueError(f"exclude must have shape ({nv},) to match verts, got {exclude.shape}")
+        exclude = exclude.astype(bool)
     i, j = _edges(faces, nv)
 
     h_lo, h_hi = np.sort(h_window_cm) / 10.0  # cm⁻¹ -> mm⁻¹
     finite = np.isfinite(H) & np.isfinite(k1) & np.isfinite(k2)
     passing = finite & (H >= h_lo) & (H <= h_hi)
+    if exclude is not None:
+        passing &= ~exclude
 
     idx = np.flatnonzero(passing)
     labels = np.full(nv, -1, dtype=np.int64)
@@ -220,7 +286,9 @@ def find_candidates(
     with np.errstate(invalid="ignore", divide="ignore"):
         mean_si = np.bincount(comp, weights=si_used * w, minlength=n_comp) / w_sum
 
-    ok = (mean_si <= si_max) & (count >= min_vertices)  # NaN mean SI fails here
+    area = np.bincount(comp, weights=vertex_areas(verts, faces)[idx], minlength=n_comp)
+
+    ok = (mean_si <= si_max) & (count >= min_vertices) & (area >= min_area_mm2)  # NaN SI fails
     kept = np.flatnonzero(ok)
     if kept.size == 0:
         return empty
@@ -237,6 +305,8 @@ def find_candidates(
         "mean_H": mean_H[order],
         "mean_SI": mean_si[order],
         "n_si_defined": n_def[order],
+        "area_mm2": area[order],
+        "equivalent_diameter_mm": equivalent_diameter(area[order]),
         "labels": labels,
     }
 
@@ -268,24 +338,128 @@ def select_min_vertices(table, min_vertices):
     """
     if "n_vertices" not in table:
         raise ValueError("table has no 'n_vertices' column")
-    n = np.asarray(table["n_vertices"])
     if int(min_vertices) != min_vertices or min_vertices < 1:
         raise ValueError(f"min_vertices must be a positive integer, got {min_vertices}")
-    keep = n >= min_vertices
+    return _select_rows(table, np.asarray(table["n_vertices"]) >= min_vertices)
+
+
+def select_min_area(table, min_area_mm2):
+    """Rows of a candidate table whose cluster area is at least ``min_area_mm2`` (mm²).
+
+    As :func:`select_min_vertices`, on the ``area_mm2`` column: the size threshold in mm²,
+    which means the same polyp size at every resolution (``docs/workflow.md`` gives the area
+    that the paper's N = 9–16 corresponds to at the paper's resolution).
+    """
+    if "area_mm2" not in table:
+        raise ValueError("table has no 'area_mm2' column")
+    if not (np.isfinite(min_area_mm2) and min_area_mm2 >= 0):
+        raise ValueError(f"min_area_mm2 must be a non-negative number, got {min_area_mm2}")
+    return _select_rows(table, np.asarray(table["area_mm2"], dtype=np.float64) >= min_area_mm2)
+
+
+def _select_rows(table, keep):
+    n = keep.shape[0]
     out = {}
     for key, col in table.items():
         if key == "labels":
             continue
         col = np.asarray(col)
-        if col.shape[:1] != n.shape:
-            raise ValueError(f"column {key!r} has {col.shape[:1]} rows, expected {n.shape}")
+        if col.shape[:1] != (n,):
+            raise ValueError(f"column {key!r} has {col.shape[:1]} rows, expected {(n,)}")
         out[key] = col[keep]
     if "labels" in table:
         labels = np.asarray(table["labels"], dtype=np.int64)
-        new_row = np.full(n.size + 1, -1, dtype=np.int64)  # slot -1 maps "no candidate"
+        new_row = np.full(n + 1, -1, dtype=np.int64)  # slot -1 maps "no candidate"
         new_row[np.flatnonzero(keep)] = np.arange(int(keep.sum()))
         out["labels"] = np.where(labels >= 0, new_row[labels], -1)
     return out
+
+
+def vertex_areas(verts, faces) -> np.ndarray:
+    """Area of each vertex: one third of the area of every triangle around it (mm²).
+
+    Parameters
+    ----------
+    verts : (V, 3) array_like of float, mm
+    faces : (F, 3) array_like of int
+
+    Returns
+    -------
+    area : (V,) float64; ``area.sum()`` is the mesh's surface area.
+    """
+    verts = np.asarray(verts, dtype=np.float64)
+    _edges(faces, len(verts))  # validates faces
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    tri = 0.5 * np.linalg.norm(
+        np.cross(verts[f[:, 1]] - verts[f[:, 0]], verts[f[:, 2]] - verts[f[:, 0]]), axis=1
+    )
+    return np.bincount(f.ravel(), weights=np.repeat(tri / 3.0, 3), minlength=len(verts))
+
+
+def equivalent_diameter(area_mm2):
+    """Diameter (mm) of the hemisphere whose curved surface has the given area: sqrt(2 A / π).
+
+    A hemispherical polyp cap of diameter D has area π D² / 2, so a cluster covering it gives D
+    (a flat disc of the same area would have diameter sqrt(4 A / π), √2 times larger).
+    """
+    return np.sqrt(2.0 * np.asarray(area_mm2, dtype=np.float64) / np.pi)
+
+
+def boundary_vertices(faces, n_vertices: int) -> np.ndarray:
+    """Vertices on an open boundary of the mesh: ends of edges that belong to one face only.
+
+    Parameters
+    ----------
+    faces : (F, 3) array_like of int
+    n_vertices : int
+
+    Returns
+    -------
+    mask : (n_vertices,) bool
+    """
+    i, j = _edges(faces, n_vertices)
+    if i.size == 0:
+        return np.zeros(n_vertices, dtype=bool)
+    key = np.minimum(i, j) * np.int64(n_vertices) + np.maximum(i, j)
+    uniq, count = np.unique(key, return_counts=True)
+    once = uniq[count == 1]
+    mask = np.zeros(n_vertices, dtype=bool)
+    mask[once // n_vertices] = True
+    mask[once % n_vertices] = True
+    return mask
+
+
+def near_boundary(verts, faces, *, radius_mm: float) -> np.ndarray:
+    """Vertices within ``radius_mm`` (Euclidean) of an open mesh boundary.
+
+    Where the volume or the field of view ends, the colon wall mesh is cut open; patch fits and
+    the kernel filter there see only one side, and a cut tube end looks like a polyp. Euclidean
+    distance never exceeds the distance along the surface, so every vertex whose neighbourhood
+    of radius ``radius_mm`` reaches the boundary is marked.
+
+    Parameters
+    ----------
+    verts : (V, 3) array_like of float, mm
+    faces : (F, 3) array_like of int
+    radius_mm : float
+        Distance to mark (the largest patch radius).
+
+    Returns
+    -------
+    mask : (V,) bool; all False on a closed mesh.
+    """
+    from scipy.spatial import cKDTree
+
+    verts = np.asarray(verts, dtype=np.float64)
+    if verts.ndim != 2 or verts.shape[1] != 3:
+        raise ValueError(f"verts must have shape (V, 3), got {verts.shape}")
+    if not (np.isfinite(radius_mm) and radius_mm >= 0):
+        raise ValueError(f"radius_mm must be a non-negative number, got {radius_mm}")
+    edge = boundary_vertices(faces, len(verts))
+    if not edge.any():
+        return edge
+    d, _ = cKDTree(verts[edge]).query(verts, k=1, distance_upper_bound=radius_mm * (1 + 1e-9) + 1e-9)
+    return edge | (d <= radius_mm)
 
 
 def candidates_to_rows(table, **constant):
@@ -312,4 +486,87 @@ def candidates_to_rows(table, **constant):
             v = np.asarray(table[k])[r]
             row[k] = v.item() if isinstance(v, np.generic) else v
         rows.append(row)
+    return rows
+
+
+def candidate_rows(
+    table,
+    *,
+    dataset_id: str,
+    method: str,
+    spacing,
+    origin,
+    lps_affine=None,
+    polyp_id=None,
+    fp_source=None,
+) -> list[dict]:
+    """Rows of candidates.csv for one estimator of one dataset (columns :data:`ROW_COLUMNS`).
+
+    Parameters
+    ----------
+    table : dict of ndarray
+        From :func:`find_candidates` (rows in its deterministic (z, y, x) order).
+    dataset_id, method : str
+        ``candidate_id`` is ``f"{dataset_id}-{method}-{k:03d}"``, k the row of ``table``
+        (the value in its ``labels``).
+    spacing, origin : (3,) float
+        Of the volume, (z, y, x) mm: the centroid's voxel index (``voxel_z``, ``voxel_y``,
+        ``voxel_x``) is the nearest voxel, ``floor((p - origin) / spacing + 0.5)``.
+    lps_affine : (4, 4) array_like, optional
+        Maps the homogeneous voxel index (k, j, i, 1), in (z, y, x) order, to DICOM patient
+        coordinates (x, y, z, 1) in mm (LPS); applied to the centroid's fractional index. Without
+        it (synthetic or .npy stores) LPS is taken as the volume frame itself:
+        lps_x = x, lps_y = y, lps_z = z.
+    polyp_id, fp_source : sequence of str, optional
+        Per row ('' if not given).
+
+    Returns
+    -------
+    rows : list of dict with plain int/float/str values.
+    """
+    n = len(np.asarray(table["n_vertices"]))
+    zyx = np.stack([np.asarray(table[c], dtype=np.float64) for c in "zyx"], axis=1).reshape(n, 3)
+    spacing = np.asarray(spacing, dtype=np.float64)
+    origin = np.asarray(origin, dtype=np.float64)
+    if spacing.shape != (3,) or origin.shape != (3,) or np.any(spacing <= 0):
+        raise ValueError("spacing and origin must be three numbers, spacing positive")
+    frac = (zyx - origin) / spacing
+    voxel = np.floor(frac + 0.5).astype(np.int64)
+    if lps_affine is None:
+        lps = zyx[:, ::-1]
+    else:
+        A = np.asarray(lps_affine, dtype=np.float64)
+        if A.shape == (16,):
+            A = A.reshape(4, 4)
+        if A.shape != (4, 4) or not np.all(np.isfinite(A)):
+            raise ValueError(f"lps_affine must be a finite 4x4 matrix, got shape {A.shape}")
+        lps = (np.c_[frac, np.ones(n)] @ A.T)[:, :3]
+    polyp_id = [""] * n if polyp_id is None else list(polyp_id)
+    fp_source = [""] * n if fp_source is None else list(fp_source)
+    if len(polyp_id) != n or len(fp_source) != n:
+        raise ValueError(f"polyp_id and fp_source must have {n} entries")
+    rows = []
+    for k in range(n):
+        rows.append(
+            {
+                "candidate_id": f"{dataset_id}-{method}-{k:03d}",
+                "method": method,
+                "z": float(zyx[k, 0]),
+                "y": float(zyx[k, 1]),
+                "x": float(zyx[k, 2]),
+                "n_vertices": int(table["n_vertices"][k]),
+                "mean_H": float(table["mean_H"][k]),
+                "mean_SI": float(table["mean_SI"][k]),
+                "polyp_id": str(polyp_id[k] or ""),
+                "fp_source": str(fp_source[k] or ""),
+                "area_mm2": float(table["area_mm2"][k]),
+                "equivalent_diameter_mm": float(table["equivalent_diameter_mm"][k]),
+                "voxel_z": int(voxel[k, 0]),
+                "voxel_y": int(voxel[k, 1]),
+                "voxel_x": int(voxel[k, 2]),
+                "lps_x": float(lps[k, 0]),
+                "lps_y": float(lps[k, 1]),
+                "lps_z": float(lps[k, 2]),
+            }
+        )
     return rows

@@ -32,6 +32,7 @@ __all__ = [
     "fp_at_matched_sensitivity",
     "fp_sources",
     "count_fp_sources",
+    "fp_source_of",
     "metrics_to_rows",
     "jsonable",
 ]
@@ -511,3 +512,45 @@ def jsonable(obj):
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     return obj
+
+
+def fp_source_of(cand_zyx, polyp_ids, labels, *, spacing, origin, look_mm: float = 3.0) -> list[str]:
+    """Where each false positive lands, from the structure labels around its centroid.
+
+    Parameters
+    ----------
+    cand_zyx : (C, 3) array_like of float
+        Candidate centroids, mm, (z, y, x).
+    polyp_ids : sequence of C str
+        Matched polyp per candidate ('' for a false positive); true positives get ''.
+    labels : (Z, Y, X) array_like of int, or None
+        The synthetic label volume (None: no labels, every source is '').
+    spacing, origin : (3,) float
+        Of the label volume, mm.
+    look_mm : float
+        Half-edge of the cube of labels sampled around each centroid (default 3 mm).
+
+    Returns
+    -------
+    sources : list of C str, :func:`fp_sources` categories for false positives, '' otherwise.
+    """
+    zyx = np.asarray(cand_zyx, dtype=np.float64).reshape(-1, 3)
+    if len(polyp_ids) != len(zyx):
+        raise ValueError(f"polyp_ids has {len(polyp_ids)} entries for {len(zyx)} candidates")
+    out = [""] * len(zyx)
+    fp = [i for i in range(len(zyx)) if not polyp_ids[i]]
+    if not fp or labels is None:
+        return out
+    spacing = np.asarray(spacing, dtype=np.float64)
+    origin = np.asarray(origin, dtype=np.float64)
+    shape = np.array(np.shape(labels))
+    rad = np.maximum(np.round(look_mm / spacing).astype(int), 1)
+    samples = []
+    for i in fp:
+        c = np.round((zyx[i] - origin) / spacing).astype(int)
+        lo = np.clip(c - rad, 0, shape)
+        hi = np.clip(c + rad + 1, 0, shape)
+        samples.append(np.asarray(labels[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]).ravel())
+    for i, cat in zip(fp, fp_sources(samples), strict=True):
+        out[i] = str(cat)
+    return out

@@ -1,96 +1,207 @@
-"""Spatial chunks of a mesh with halos, so patch curvature on a chunk equals the whole mesh's.
+"""Mesh chunks with halos, so patch curvature on a chunk equals the whole mesh's.
 
-Why a halo of one neighbourhood radius is enough: every vertex of a pseudo-geodesic (or exact
-geodesic) neighbourhood of radius r around p lies on an edge path of length < r from p, so every
-vertex on that path is within Euclidean distance r of p. A chunk therefore carries all vertices
-within its box grown by r (plus a margin), and every face touching one of them, so that each of
-those vertices keeps its complete 1-ring. Vertices are relabelled in increasing global order, so
-the sorted adjacency, and with it the BFS order, is the same as on the whole mesh.
+Ownership. Every vertex gets one chunk index, an integer, before any chunk is cut
+(:func:`balanced_owner`: k-d median splits by vertex count; :func:`grid_owner`: a spatial grid
+whose cell index is found by one ``searchsorted`` per axis into one array of edges). The chunks
+are then the classes of that index, so each vertex is owned by exactly one chunk by
+construction, whatever the origin, spacing or chunk size: no box is ever compared twice with
+two differently rounded edges.
+
+Halo. Every vertex of a pseudo-geodesic (or exact geodesic) neighbourhood of radius r around p
+lies on an edge path of length < r from p, so every vertex on that path is within Euclidean
+distance r of p. A chunk therefore carries all vertices within the bounding box of its own
+vertices grown by r (plus a margin), and every face touching one of them, so that each of those
+vertices keeps its complete 1-ring. Vertices are relabelled in increasing global order, so the
+sorted adjacency, and with it the BFS order, is the same as on the whole mesh.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+__all__ = [
+    "MAX_CHUNKS",
+    "chunk_count",
+    "balanced_owner",
+    "grid_owner",
+    "split_mesh",
+    "merge_chunk_values",
+]
 
-def chunk_grid(lo_mm, hi_mm, *, chunk_mm):
-    """Boxes of edge ``chunk_mm`` covering [lo_mm, hi_mm] in (z, y, x).
+# Upper bound on the chunks of one mesh (tasks per estimator per dataset stay <= 20 with the
+# merge task); at paper scale (~250k vertices) 16 chunks are ~16k own vertices each.
+MAX_CHUNKS = 16
+
+
+def chunk_count(extent_mm, *, chunk_mm: float, max_chunks: int = MAX_CHUNKS) -> int:
+    """Number of mesh chunks for a volume of a given extent: the cells of a ``chunk_mm`` grid.
+
+    Parameters
+    ----------
+    extent_mm : (3,) float
+        Size of the volume in mm, (z, y, x).
+    chunk_mm : float
+        Edge of the cube one chunk would cover on a spatial grid.
+    max_chunks : int
+        Upper bound (default :data:`MAX_CHUNKS`).
 
     Returns
     -------
-    (C, 2, 3) float array of (lower, upper) corners; the last box on each axis is open-ended
-    so that every point inside [lo_mm, hi_mm] falls in exactly one box.
+    int in 1..max_chunks: ``prod(ceil(extent / chunk_mm))``, clipped. It is known before the
+    mesh exists, so the graph's task count is fixed when the graph is built.
     """
+    ext = np.asarray(extent_mm, dtype=np.float64)
+    if ext.shape != (3,) or not np.all(np.isfinite(ext)) or np.any(ext < 0):
+        raise ValueError(f"extent_mm must be three non-negative numbers, got {ext.tolist()}")
+    if not (math.isfinite(chunk_mm) and chunk_mm > 0):
+        raise ValueError(f"chunk_mm must be a positive number, got {chunk_mm}")
+    if int(max_chunks) != max_chunks or max_chunks < 1:
+        raise ValueError(f"max_chunks must be a positive integer, got {max_chunks}")
+    cells = np.prod(np.maximum(1, np.ceil(ext / chunk_mm)).astype(np.float64))
+    return int(min(max_chunks, max(1.0, cells)))
+
+
+def balanced_owner(verts, n_chunks: int) -> np.ndarray:
+    """Chunk index of each vertex from k-d median splits, balanced by vertex count.
+
+    The vertex set is cut recursively across the longest side of its bounding box, at the
+    position that gives each side its share of chunks times the mean chunk size. Vertices are
+    ordered along the cut axis by (coordinate, vertex id), so ties, e.g. a whole plane of
+    vertices on one voxel plane, are broken by id and never shared.
+
+    Parameters
+    ----------
+    verts : (V, 3) float
+        Vertex positions, mm.
+    n_chunks : int
+        Number of chunks, >= 1.
+
+    Returns
+    -------
+    owner : (V,) int64
+        Values in 0..n_chunks-1; chunk c holds ``V // n_chunks`` or one more vertex (chunks are
+        empty only when V < n_chunks).
+    """
+    verts = np.asarray(verts, dtype=np.float64)
+    if verts.ndim != 2 or verts.shape[1] != 3:
+        raise ValueError(f"verts must have shape (V, 3), got {verts.shape}")
+    if int(n_chunks) != n_chunks or n_chunks < 1:
+        raise ValueError(f"n_chunks must be a positive integer, got {n_chunks}")
+    n_chunks = int(n_chunks)
+    nv = len(verts)
+    # target sizes: the first V % n chunks get one vertex more
+    sizes = np.full(n_chunks, nv // n_chunks, dtype=np.int64)
+    sizes[: nv % n_chunks] += 1
+    owner = np.empty(nv, dtype=np.int64)
+    stack = [(np.arange(nv, dtype=np.int64), 0, n_chunks)]  # (vertex ids, first chunk, count)
+    while stack:
+        ids, first, count = stack.pop()
+        if count == 1:
+            owner[ids] = first
+            continue
+        left = count // 2
+        n_left = int(sizes[first : first + left].sum())
+        if len(ids):
+            pts = verts[ids]
+            axis = int(np.argmax(pts.max(axis=0) - pts.min(axis=0)))
+            order = np.lexsort((ids, pts[:, axis]))  # by coordinate, ties by vertex id
+            ids = ids[order]
+        stack.append((ids[:n_left], first, left))
+        stack.append((ids[n_left:], first + left, count - left))
+    return owner
+
+
+def grid_owner(verts, lo_mm, *, chunk_mm: float, counts) -> np.ndarray:
+    """Chunk index of each vertex on a spatial grid of half-open cells.
+
+    The cell edges of each axis are one array, ``lo + chunk_mm * (1..counts-1)``; a vertex's
+    cell on that axis is ``searchsorted(edges, v, side="right")``, i.e. cell i is
+    [edge[i-1], edge[i]). The outer cells are open-ended. Each vertex gets exactly one cell.
+
+    Parameters
+    ----------
+    verts : (V, 3) float, mm
+    lo_mm : (3,) float
+        Lower corner of the grid (e.g. the volume origin).
+    chunk_mm : float
+        Cell edge.
+    counts : (3,) int
+        Cells per axis.
+
+    Returns
+    -------
+    owner : (V,) int64, the flat (C-order) cell index in 0..prod(counts)-1.
+    """
+    verts = np.asarray(verts, dtype=np.float64)
+    if verts.ndim != 2 or verts.shape[1] != 3:
+        raise ValueError(f"verts must have shape (V, 3), got {verts.shape}")
+    if not (math.isfinite(chunk_mm) and chunk_mm > 0):
+        raise ValueError(f"chunk_mm must be a positive number, got {chunk_mm}")
+    counts = np.asarray(counts, dtype=np.int64)
+    if counts.shape != (3,) or np.any(counts < 1):
+        raise ValueError(f"counts must be three positive integers, got {counts.tolist()}")
     lo = np.asarray(lo_mm, dtype=np.float64)
-    hi = np.asarray(hi_mm, dtype=np.float64)
-    if chunk_mm <= 0:
-        raise ValueError(f"chunk_mm must be positive, got {chunk_mm}")
-    counts = np.maximum(1, np.ceil((hi - lo) / chunk_mm).astype(int))
-    boxes = []
-    for iz in range(counts[0]):
-        for iy in range(counts[1]):
-            for ix in range(counts[2]):
-                idx = np.array([iz, iy, ix])
-                lower = lo + idx * chunk_mm
-                upper = lower + chunk_mm
-                # open the outer faces so nothing falls off the grid
-                lower = np.where(idx == 0, -np.inf, lower)
-                upper = np.where(idx == counts - 1, np.inf, upper)
-                boxes.append((lower, upper))
-    return np.array(boxes, dtype=np.float64).reshape(-1, 2, 3)
+    cell = np.empty(verts.shape, dtype=np.int64)
+    for a in range(3):
+        edges = lo[a] + chunk_mm * np.arange(1, counts[a], dtype=np.float64)
+        cell[:, a] = np.searchsorted(edges, verts[:, a], side="right")
+    return np.ravel_multi_index(tuple(cell.T), tuple(counts)).astype(np.int64)
 
 
-def split_mesh(verts, faces, boxes, *, halo_mm):
+def split_mesh(verts, faces, owner, *, n_chunks: int, halo_mm: float) -> list[dict]:
     """Cut a mesh into chunks: each chunk's own vertices plus a halo submesh.
 
     Parameters
     ----------
     verts : (V, 3) float, mm
     faces : (F, 3) int
-    boxes : (C, 2, 3) float
-        From :func:`chunk_grid`; each vertex is owned by the box with lower ≤ v < upper.
+    owner : (V,) int
+        Chunk index of each vertex (:func:`balanced_owner` or :func:`grid_owner`).
+    n_chunks : int
+        Number of chunks; ``owner`` values must lie in 0..n_chunks-1.
     halo_mm : float
         At least the largest neighbourhood radius.
 
     Returns
     -------
-    list of dicts, one per box: ``vertex_ids`` (M,) global ids of the submesh (sorted),
+    list of ``n_chunks`` dicts: ``vertex_ids`` (M,) global ids of the submesh (sorted),
     ``faces`` (Fc, 3) local faces, ``own`` (N,) local indices of the owned vertices,
-    ``own_ids`` (N,) their global ids.
+    ``own_ids`` (N,) their global ids (sorted).
     """
     verts = np.asarray(verts, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
-    boxes = np.asarray(boxes, dtype=np.float64)
-    if halo_mm < 0:
+    owner = np.asarray(owner)
+    if owner.shape != (len(verts),) or (owner.size and not np.issubdtype(owner.dtype, np.integer)):
+        raise ValueError(f"owner must be ({len(verts)},) integers, got {owner.shape} {owner.dtype}")
+    if owner.size and (owner.min() < 0 or owner.max() >= n_chunks):
+        raise ValueError(f"owner values must lie in 0..{n_chunks - 1}")
+    if not halo_mm >= 0:
         raise ValueError(f"halo_mm must be non-negative, got {halo_mm}")
+    order = np.argsort(owner, kind="stable")  # ids ascending within each chunk
+    bounds = np.searchsorted(owner[order], np.arange(n_chunks + 1))
     chunks = []
-    owned_total = 0
-    for lower, upper in boxes:
-        own_mask = np.all((verts >= lower) & (verts < upper), axis=1)
-        own_ids = np.flatnonzero(own_mask)
-        owned_total += len(own_ids)
+    for c in range(n_chunks):
+        own_ids = order[bounds[c] : bounds[c + 1]].astype(np.int64)
         if len(own_ids) == 0:
             chunks.append(_empty_chunk())
             continue
-        # the halo box is taken around the owned vertices themselves (tighter than the box)
+        # the halo box is taken around the owned vertices themselves
         vlo = verts[own_ids].min(axis=0) - halo_mm
         vhi = verts[own_ids].max(axis=0) + halo_mm
         halo_mask = np.all((verts >= vlo) & (verts <= vhi), axis=1)
         face_keep = halo_mask[faces].any(axis=1)
         sub_faces_global = faces[face_keep]
         vertex_ids = np.unique(np.concatenate([np.flatnonzero(halo_mask), sub_faces_global.ravel()]))
-        local = np.searchsorted(vertex_ids, sub_faces_global)
-        own = np.searchsorted(vertex_ids, own_ids)
         chunks.append(
             {
                 "vertex_ids": vertex_ids,
-                "faces": local.astype(np.int64),
-                "own": own.astype(np.int64),
-                "own_ids": own_ids.astype(np.int64),
+                "faces": np.searchsorted(vertex_ids, sub_faces_global).astype(np.int64),
+                "own": np.searchsorted(vertex_ids, own_ids).astype(np.int64),
+                "own_ids": own_ids,
             }
         )
-    if owned_total != len(verts):
-        raise ValueError(f"chunk boxes own {owned_total} of {len(verts)} vertices; boxes must tile space")
     return chunks
 
 
@@ -104,9 +215,16 @@ def merge_chunk_values(n_vertices, chunk_ids, chunk_values, *, fill=np.nan):
 
     Parameters
     ----------
+    n_vertices : int
     chunk_ids : list of (N_c,) int
         Global ids each chunk reports.
     chunk_values : list of dict of (N_c,) arrays
+    fill : float
+        Value of float arrays where no chunk reported (never left, as every vertex is checked).
+
+    Returns
+    -------
+    dict of (n_vertices,) arrays, float keys as float64, integer keys in their own dtype.
     """
     keys = sorted({k for vals in chunk_values for k in vals})
     out = {}
@@ -125,5 +243,6 @@ def merge_chunk_values(n_vertices, chunk_ids, chunk_values, *, fill=np.nan):
     for ids in chunk_ids:
         np.add.at(seen, ids, 1)
     if not np.all(seen == 1):
-        raise ValueError("mesh chunks do not report every vertex exactly once")
+        n_bad = int(np.count_nonzero(seen != 1))
+        raise ValueError(f"mesh chunks do not report every vertex exactly once ({n_bad} of {n_vertices})")
     return out

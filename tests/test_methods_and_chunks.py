@@ -38,49 +38,59 @@ def _ellipsoid_mesh():
     return verts.astype(np.float64), faces.astype(np.int64), n
 
 
-def test_chunk_grid_tiles_and_split_owns_each_vertex_once():
+def _owners(verts, how, n):
+    """(owner, n_chunks) by the balanced k-d split into n chunks, or a spatial grid of edge n mm."""
+    if how == "balanced":
+        return meshchunks.balanced_owner(verts, n), n
+    lo, hi = verts.min(0), verts.max(0)
+    counts = np.maximum(1, np.ceil((hi - lo) / n)).astype(int)
+    return meshchunks.grid_owner(verts, lo, chunk_mm=float(n), counts=counts), int(np.prod(counts))
+
+
+@pytest.mark.parametrize("how,n", [("balanced", 5), ("balanced", 16), ("grid", 9.0)])
+def test_split_owns_each_vertex_once(how, n):
     verts, faces, _ = _ellipsoid_mesh()
-    boxes = meshchunks.chunk_grid(verts.min(0), verts.max(0), chunk_mm=9.0)
-    parts = meshchunks.split_mesh(verts, faces, boxes, halo_mm=6.0)
+    owner, n_chunks = _owners(verts, how, n)
+    parts = meshchunks.split_mesh(verts, faces, owner, n_chunks=n_chunks, halo_mm=6.0)
+    assert len(parts) == n_chunks
     owned = np.concatenate([p["own_ids"] for p in parts])
     assert np.array_equal(np.sort(owned), np.arange(len(verts)))
     for p in parts:
         # relabelling keeps global order, and own vertices are in the submesh
         assert np.all(np.diff(p["vertex_ids"]) > 0)
         assert np.array_equal(p["vertex_ids"][p["own"]], p["own_ids"])
+    if how == "balanced":
+        sizes = [len(p["own_ids"]) for p in parts]
+        assert max(sizes) - min(sizes) <= 1
 
 
 @pytest.mark.parametrize("method", ["spline", "two-stage", "quadratic@3"])
-@pytest.mark.parametrize("chunk_mm", [7.0, 13.0, 40.0])
-def test_chunked_patch_curvature_equals_whole_mesh(method, chunk_mm):
+@pytest.mark.parametrize("how,n", [("balanced", 2), ("balanced", 7), ("balanced", 16), ("grid", 13.0)])
+def test_chunked_patch_curvature_equals_whole_mesh(method, how, n):
     verts, faces, normals = _ellipsoid_mesh()
     est = parse_estimator(method)
     whole = estimate(verts, normals, faces, est)
-    boxes = meshchunks.chunk_grid(verts.min(0), verts.max(0), chunk_mm=chunk_mm)
-    parts = meshchunks.split_mesh(verts, faces, boxes, halo_mm=est.radius_mm + 1.0)
-    ids, vals = [], []
-    for p in parts:
-        if len(p["own"]) == 0:
-            continue
-        v = estimate(verts[p["vertex_ids"]], normals[p["vertex_ids"]], p["faces"], est, seeds=p["own"])
-        ids.append(p["own_ids"])
-        vals.append(v)
-    merged = meshchunks.merge_chunk_values(len(verts), ids, vals)
-    for key in ("k1", "k2", "H", "K"):
-        np.testing.assert_allclose(merged[key], whole[key], rtol=1e-10, atol=1e-12, equal_nan=True)
-    # the halo matters: without it the chunk borders differ (so this test can fail)
-    if chunk_mm == 7.0:
-        parts0 = meshchunks.split_mesh(verts, faces, boxes, halo_mm=0.0)
-        ids0, vals0 = [], []
-        for p in parts0:
+    owner, n_chunks = _owners(verts, how, n)
+
+    def chunked(halo_mm):
+        parts = meshchunks.split_mesh(verts, faces, owner, n_chunks=n_chunks, halo_mm=halo_mm)
+        ids, vals = [], []
+        for p in parts:
             if len(p["own"]):
-                ids0.append(p["own_ids"])
-                vals0.append(
+                ids.append(p["own_ids"])
+                vals.append(
                     estimate(
                         verts[p["vertex_ids"]], normals[p["vertex_ids"]], p["faces"], est, seeds=p["own"]
                     )
                 )
-        bad = meshchunks.merge_chunk_values(len(verts), ids0, vals0)
+        return meshchunks.merge_chunk_values(len(verts), ids, vals)
+
+    merged = chunked(est.radius_mm + 1.0)
+    for key in ("k1", "k2", "H", "K"):
+        np.testing.assert_allclose(merged[key], whole[key], rtol=1e-10, atol=1e-12, equal_nan=True)
+    # the halo matters: without it the chunk borders differ (so this test can fail)
+    if n == 7:
+        bad = chunked(0.0)
         assert not np.allclose(bad["H"], whole["H"], equal_nan=True)
 
 

@@ -95,7 +95,9 @@ def test_equals_unchunked_computation(cohort, reference_run):
 
 
 @pytest.mark.parametrize(
-    "scheduler,workers,chunk_mm", [("threads", 2, 25.0), ("threads", 1, 40.0), ("synchronous", None, 17.0)]
+    # about 96 x 137 x 137 mm volumes: 16 (the cap), 8 and 4 balanced chunks against 1
+    "scheduler,workers,chunk_mm",
+    [("threads", 2, 25.0), ("threads", 1, 80.0), ("synchronous", None, 110.0)],
 )
 def test_independent_of_chunks_workers_scheduler(
     cohort, reference_run, tmp_path, scheduler, workers, chunk_mm
@@ -113,8 +115,11 @@ def test_independent_of_chunks_workers_scheduler(
         progress=False,
     )
     assert summary["n_failed"] == 0
+    expect = {25.0: 16, 80.0: 8, 110.0: 4}[chunk_mm]
     for store in stores[:2]:
         did = read_attrs(store)["dataset_id"]
+        assert rs.read_completion(out / did)["n_chunks"] == expect
+        assert rs.read_completion(ref_out / did)["n_chunks"] == 1
         a, b = _curv(ref_out, did), _curv(out, did)
         for key in ("k1", "k2", "H", "K"):
             np.testing.assert_allclose(a[key].values, b[key].values, rtol=1e-9, atol=1e-12, equal_nan=True)

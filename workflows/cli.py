@@ -193,6 +193,9 @@ def _cmd_run(args) -> int:
             file=sys.stderr,
         )
         return 1
+    if summary.get("report", {}).get("status") == "failed":
+        print("ctc-cad: the results are complete but report.html was not written", file=sys.stderr)
+        return 1
     return 0
 
 

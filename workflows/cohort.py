@@ -125,10 +125,12 @@ def run_cohort(
             status[dataset_id] = {
                 "status": "failed",
                 "stage": res.stage,
+                "where": res.where,
                 "error": res.error,
+                "traceback": res.detail,
                 "store": str(store),
             }
-            print(f"ctc-cad: dataset {dataset_id} failed at {res.stage}: {res.error}", file=sys.stderr)
+            print(f"ctc-cad: dataset {dataset_id} failed at {res.label}: {res.error}", file=sys.stderr)
         elif isinstance(res, Exception):
             status[dataset_id] = {
                 "status": "failed",
@@ -150,6 +152,8 @@ def run_cohort(
         write_report(out, summary)
     except Exception as exc:  # noqa: BLE001 - the numbers are in summary.json either way
         print(f"ctc-cad: report not written: {_one_line(exc)}", file=sys.stderr)
+        summary["report"] = {"status": "failed", "stage": "report", "error": _one_line(exc)}
+        rs.write_json(out / "summary.json", summary)
     return summary
 
 

@@ -8,10 +8,7 @@ travels through the scheduler.
 
 from __future__ import annotations
 
-import functools
 import time
-import traceback
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,59 +20,28 @@ from ctc_cad.storage.volume import read_attrs, read_region
 from ctc_cad.tasks import meshchunks
 from ctc_cad.tasks.methods import Estimator
 
+from .guard import Failure, Guarded, find_failure, guarded
+
+__all__ = ["Failure", "guarded", "find_failure", "dataset_graph", "CODE_VERSION", "CANDIDATE_COLUMNS"]
+
 # the package version decides when cached results are reused (complete.json fingerprints)
 CODE_VERSION = __version__
-DEFAULT_CHUNK_MM = 100.0  # ~30-40k vertices a chunk at paper scale; fewer, fuller tasks
+# --chunk-mm: the number of mesh chunks is the number of cells of a grid of this edge over the
+# volume, at most meshchunks.MAX_CHUNKS; the chunks themselves are balanced by vertex count
+DEFAULT_CHUNK_MM = 100.0
 HALO_MARGIN_MM = 1.0
-CANDIDATE_COLUMNS = ["method", "z", "y", "x", "n_vertices", "mean_H", "mean_SI", "polyp_id", "fp_source"]
-
-
-@dataclass
-class Failure:
-    """A failed stage of one dataset; it flows through the rest of that dataset's graph."""
-
-    stage: str
-    error: str
-    detail: str = ""
-
-
-def guarded(stage):
-    """Run a task so that an exception becomes a Failure instead of stopping the cohort."""
-
-    def deco(fn):
-        @functools.wraps(fn)
-        def wrapper(*args, **kwargs):
-            for a in list(args) + list(kwargs.values()):
-                f = _find_failure(a)
-                if f is not None:
-                    return f
-            try:
-                return fn(*args, **kwargs)
-            except Exception as exc:  # noqa: BLE001 - isolate the dataset, record the error
-                msg = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-                return Failure(stage, f"{type(exc).__name__}: {msg}", traceback.format_exc(limit=8))
-
-        return wrapper
-
-    return deco
-
-
-def _find_failure(obj):
-    if isinstance(obj, Failure):
-        return obj
-    if isinstance(obj, (list, tuple)):
-        for o in obj:
-            f = _find_failure(o)
-            if f is not None:
-                return f
-    return None
+# vertices this close to an open mesh boundary never form candidates (at least the paper's
+# 5 mm patch radius, more if an estimator reads further)
+BOUNDARY_MIN_MM = 5.0
+CANDIDATE_COLUMNS = rs.CANDIDATE_COLUMNS
 
 
 # ---- tasks run on the workers ------------------------------------------------------------
+# Each task is a private function wrapped by Guarded under its public name, so a worker
+# unpickles it by reference and an exception becomes a Failure naming the stage.
 
 
-@guarded("mesh")
-def mesh_surface(store: str) -> dict:
+def _mesh_surface(store: str) -> dict:
     """Read the volume, cleanse, segment the lumen, mesh the wall, compute normals."""
     from ctc_cad.tasks.pipeline import prepare_surface
 
@@ -94,10 +60,11 @@ def mesh_surface(store: str) -> dict:
     }
 
 
-@guarded("split")
-def split_surface(surf: dict, boxes, halo_mm: float) -> list:
-    """Mesh chunks with halos, carrying their own slices of vertices and normals."""
-    parts = meshchunks.split_mesh(surf["verts"], surf["faces"], boxes, halo_mm=halo_mm)
+def _split_surface(surf: dict, n_chunks: int, halo_mm: float) -> list:
+    """``n_chunks`` mesh chunks balanced by vertex count, with halos, carrying their own
+    slices of vertices and normals. Ownership is one chunk index per vertex."""
+    owner = meshchunks.balanced_owner(surf["verts"], n_chunks)
+    parts = meshchunks.split_mesh(surf["verts"], surf["faces"], owner, n_chunks=n_chunks, halo_mm=halo_mm)
     for p in parts:
         p["verts"] = surf["verts"][p["vertex_ids"]]
         p["normals"] = surf["normals"][p["vertex_ids"]]
@@ -108,8 +75,7 @@ def _select(parts, i):
     return parts if isinstance(parts, Failure) else parts[i]
 
 
-@guarded("curvature")
-def curvature_chunk(part: dict, estimator: Estimator, store: str) -> dict:
+def _curvature_chunk(part: dict, estimator: Estimator, store: str) -> dict:
     """Curvature of one chunk's own vertices by one estimator."""
     from ctc_cad.tasks.pipeline import estimate
 
@@ -130,6 +96,7 @@ def curvature_chunk(part: dict, estimator: Estimator, store: str) -> dict:
         )
     else:
         vals = estimate(part["verts"], part["normals"], part["faces"], estimator, seeds=part["own"])
+    vals.pop("seeds", None)  # chunk-local vertex indices: meaningless once merged
     return {"own_ids": part["own_ids"], "values": vals, "seconds": time.perf_counter() - t0}
 
 
@@ -158,156 +125,140 @@ def _volume_region(store, pts_mm):
     return cleanse_tagged(region, spacing=tuple(spacing)), tuple(spacing), tuple(origin + lo * spacing)
 
 
-@guarded("merge")
-def merge_curvature(surf: dict, chunk_results: list) -> dict:
+def _merge_curvature(surf: dict, chunk_results: list) -> dict:
     values = meshchunks.merge_chunk_values(
         len(surf["verts"]), [c["own_ids"] for c in chunk_results], [c["values"] for c in chunk_results]
     )
     return {"values": values, "seconds": float(sum(c["seconds"] for c in chunk_results))}
 
 
-@guarded("candidates")
-def finish_dataset(store: str, out_dir: str, surf: dict, merged: dict, estimators, record: dict) -> dict:
-    """Candidates, ground-truth matching, and the atomic write of the dataset's results."""
-    import xarray as xr
-
-    from ctc_cad.tasks.candidates import find_candidates
-    from ctc_cad.tasks.evaluation import match_candidates
+def _dataset_candidates(
+    store: str, surf: dict, merged: dict, estimators, *, dataset_id: str, boundary_mm: float
+) -> dict:
+    """Candidates of every estimator, matched to the ground truth, as candidates.csv rows."""
+    from ctc_cad.tasks.candidates import candidate_rows, find_candidates, near_boundary
+    from ctc_cad.tasks.evaluation import fp_source_of, match_candidates
 
     t0 = time.perf_counter()
     attrs = read_attrs(store)
     gt = attrs.get("ground_truth") or {}
     polyps = gt.get("polyps", []) if isinstance(gt, dict) else []
     verts, faces = surf["verts"], surf["faces"]
-    names = [e.name for e in estimators]
-    per_vertex = {}
-    for key in ("k1", "k2", "H", "K"):
-        per_vertex[key] = np.stack([merged[n]["values"][key] for n in names])
-    extras: dict[str, dict[str, np.ndarray]] = {}
-    for n in names:
-        for key, arr in merged[n]["values"].items():
-            if key not in per_vertex:
-                extras.setdefault(key, {})[n] = arr
-    data_vars: dict[str, tuple] = {k: (("estimator", "vertex"), v) for k, v in per_vertex.items()}
-    for key, by_name in extras.items():
-        stack = []
-        for n in names:
-            arr = by_name.get(n)
-            if arr is None:
-                arr = np.full(len(verts), np.nan)
-            stack.append(np.asarray(arr, dtype=np.float64))
-        data_vars[key] = (("estimator", "vertex"), np.stack(stack))
-    for i, c in enumerate("zyx"):
-        data_vars[c] = (("vertex",), verts[:, i])
-        data_vars[f"n{c}"] = (("vertex",), surf["normals"][:, i])
-    ds = xr.Dataset(
-        data_vars,
-        coords={"estimator": names, "vertex": np.arange(len(verts))},
-        attrs={
-            "units": "mm^-1",
-            "convention": "lumen: polyp H<0, K>0; colon tube H>0",
-            "dataset_id": record["dataset_id"],
-            "ctc_cad_version": CODE_VERSION,
-        },
-    )
-
+    edge = near_boundary(verts, faces, radius_mm=boundary_mm)
+    labels = None
     rows = []
-    for n in names:
-        v = merged[n]["values"]
-        cand = find_candidates(verts, faces, v["H"], v["k1"], v["k2"], min_vertices=1)
-        zyx = np.stack([cand["z"], cand["y"], cand["x"]], axis=1) if len(cand["z"]) else np.zeros((0, 3))
+    for est in estimators:
+        v = merged[est.name]["values"]
+        cand = find_candidates(verts, faces, v["H"], v["k1"], v["k2"], min_vertices=1, exclude=edge)
+        zyx = np.stack([cand["z"], cand["y"], cand["x"]], axis=1)
         pid = match_candidates(zyx, polyps) if polyps else [""] * len(zyx)
-        src = _fp_source_of(zyx, pid, store, attrs)
-        for i in range(len(zyx)):
-            rows.append(
-                {
-                    "method": n,
-                    "z": float(zyx[i, 0]),
-                    "y": float(zyx[i, 1]),
-                    "x": float(zyx[i, 2]),
-                    "n_vertices": int(cand["n_vertices"][i]),
-                    "mean_H": float(cand["mean_H"][i]),
-                    "mean_SI": float(cand["mean_SI"][i]),
-                    "polyp_id": pid[i] or "",
-                    "fp_source": src[i],
-                }
-            )
+        if labels is None and not all(pid):
+            labels = read_region(store, labels=True)
+        src = fp_source_of(zyx, pid, labels, spacing=attrs["spacing"], origin=attrs["origin"])
+        rows += candidate_rows(
+            cand,
+            dataset_id=dataset_id,
+            method=est.name,
+            spacing=attrs["spacing"],
+            origin=attrs["origin"],
+            lps_affine=attrs.get("lps_affine"),
+            polyp_id=pid,
+            fp_source=src,
+        )
+    return {"rows": rows, "near_boundary": edge, "seconds": time.perf_counter() - t0}
+
+
+def _write_results(out_dir: str, surf: dict, merged: dict, cands: dict, estimators, record: dict) -> dict:
+    """The atomic write of the dataset's results folder; returns its completion record."""
+    names = [e.name for e in estimators]
+    verts, faces = surf["verts"], surf["faces"]
+    curvature = rs.curvature_dataset(
+        estimators=names,
+        verts=verts,
+        normals=surf["normals"],
+        values={n: merged[n]["values"] for n in names},
+        near_boundary=cands["near_boundary"],
+        attrs={"dataset_id": record.get("dataset_id", ""), "ctc_cad_version": CODE_VERSION},
+    )
     record = dict(record)
     record["timing"] = {
         "mesh": surf["seconds"],
         **{f"curvature:{n}": merged[n]["seconds"] for n in names},
-        "candidates": time.perf_counter() - t0,
+        "candidates": cands["seconds"],
     }
     record["n_vertices"] = int(len(verts))
     record["n_faces"] = int(len(faces))
+    record["n_near_boundary"] = int(np.count_nonzero(cands["near_boundary"]))
     record["status"] = "complete"
     record["completed_at"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     rs.write_dataset_results(
         Path(out_dir),
-        curvature=ds,
+        curvature=curvature,
         mesh={"verts": verts, "faces": faces, "normals": surf["normals"]},
-        candidates=rows,
+        candidates=cands["rows"],
         candidate_columns=CANDIDATE_COLUMNS,
         record=record,
     )
     return record
 
 
-def _fp_source_of(zyx, polyp_ids, store, attrs):
-    """Where each false positive lands, from the synthetic labels around its centroid."""
-    from ctc_cad.tasks.evaluation import fp_sources
-
-    out = [""] * len(zyx)
-    fp = [i for i in range(len(zyx)) if not polyp_ids[i]]
-    if not fp:
-        return out
-    labels = read_region(store, labels=True)
-    if labels is None:
-        return out
-    spacing = np.array(attrs["spacing"], dtype=np.float64)
-    origin = np.array(attrs["origin"], dtype=np.float64)
-    shape = np.array(labels.shape)
-    rad = np.maximum(np.round(3.0 / spacing).astype(int), 1)  # look 3 mm around the centroid
-    samples = []
-    for i in fp:
-        c = np.round((zyx[i] - origin) / spacing).astype(int)
-        lo = np.clip(c - rad, 0, shape)
-        hi = np.clip(c + rad + 1, 0, shape)
-        samples.append(np.asarray(labels[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]).ravel())
-    cats = fp_sources(samples)
-    for i, c in zip(fp, cats, strict=True):
-        out[i] = c
-    return out
+mesh_surface = Guarded(_mesh_surface, "mesh")
+split_surface = Guarded(_split_surface, "split")
+curvature_chunk = Guarded(_curvature_chunk, "curvature")
+merge_curvature = Guarded(_merge_curvature, "merge")
+dataset_candidates = Guarded(_dataset_candidates, "candidates")
+write_results = Guarded(_write_results, "write")
 
 
 # ---- graph construction ------------------------------------------------------------------
 
 
-def dataset_graph(store, out_dir, estimators, *, chunk_mm=None, record=None):
-    """Delayed object computing one dataset's results; it returns its completion record, or a
-    :class:`Failure` (it never raises, so one bad dataset cannot stop the cohort)."""
-    store = str(store)
+def chunks_for(store, *, chunk_mm: float | None = None) -> int:
+    """Mesh chunks of a dataset: the cells of a ``chunk_mm`` grid over the volume's extent
+    (default :data:`DEFAULT_CHUNK_MM`), at most ``meshchunks.MAX_CHUNKS``."""
     chunk_mm = DEFAULT_CHUNK_MM if chunk_mm is None else float(chunk_mm)
     attrs = read_attrs(store)
     shape = np.asarray(attrs["shape"], dtype=np.float64)
     spacing = np.asarray(attrs["spacing"], dtype=np.float64)
-    origin = np.asarray(attrs["origin"], dtype=np.float64)
-    boxes = meshchunks.chunk_grid(origin, origin + (shape - 1) * spacing, chunk_mm=chunk_mm)
-    halo = max([e.radius_mm for e in estimators] + [0.0]) + HALO_MARGIN_MM
+    return meshchunks.chunk_count(np.maximum(shape - 1, 0) * spacing, chunk_mm=chunk_mm)
+
+
+def dataset_graph(store, out_dir, estimators, *, chunk_mm=None, n_chunks=None, record=None):
+    """Delayed object computing one dataset's results; it returns its completion record, or a
+    :class:`Failure` (it never raises, so one bad dataset cannot stop the cohort).
+
+    The number of mesh chunks (``n_chunks``, default :func:`chunks_for` of ``chunk_mm``) is
+    fixed here, before the mesh exists; the split task then cuts the mesh into that many
+    chunks of equal vertex count. Results do not depend on it.
+    """
+    store = str(store)
+    record = dict(record or {})
+    n = chunks_for(store, chunk_mm=chunk_mm) if n_chunks is None else int(n_chunks)
+    if n < 1:
+        raise ValueError(f"n_chunks must be at least 1, got {n_chunks}")
+    radius = max([e.radius_mm for e in estimators] + [0.0])
+    halo = radius + HALO_MARGIN_MM
     tag = Path(out_dir).name
+    dataset_id = str(record.get("dataset_id") or tag)
+    record.setdefault("dataset_id", dataset_id)
+    record["n_chunks"] = n
     surf = delayed(mesh_surface, pure=True, name=f"mesh-{tag}")(store)
-    parts = delayed(split_surface, pure=True, name=f"split-{tag}")(surf, boxes, halo)
+    parts = delayed(split_surface, pure=True, name=f"split-{tag}")(surf, n, halo)
     merged = {}
     for est in estimators:
         chunk_tasks = []
-        for i in range(len(boxes)):
+        for i in range(n):
             part = delayed(_select, pure=True, name=f"part-{tag}-{i}")(parts, i)
+            task = curvature_chunk.at(f"{est.name}, chunk {i + 1} of {n}")
             chunk_tasks.append(
-                delayed(curvature_chunk, pure=True, name=f"curvature-{est.name}-{tag}-{i}")(part, est, store)
+                delayed(task, pure=True, name=f"curvature-{est.name}-{tag}-{i}")(part, est, store)
             )
-        merged[est.name] = delayed(merge_curvature, pure=True, name=f"merge-{est.name}-{tag}")(
+        merged[est.name] = delayed(merge_curvature.at(est.name), pure=True, name=f"merge-{est.name}-{tag}")(
             surf, chunk_tasks
         )
-    return delayed(finish_dataset, pure=True, name=f"finish-{tag}")(
-        store, str(out_dir), surf, merged, estimators, record or {}
+    cands = delayed(dataset_candidates, pure=True, name=f"candidates-{tag}")(
+        store, surf, merged, estimators, dataset_id=dataset_id, boundary_mm=max(radius, BOUNDARY_MIN_MM)
+    )
+    return delayed(write_results, pure=True, name=f"finish-{tag}")(
+        str(out_dir), surf, merged, cands, estimators, record
     )
