@@ -272,7 +272,7 @@ def read_curvature(dataset_dir: str | os.PathLike):
     import xarray as xr
 
     path = Path(dataset_dir)
-    if path.name != CURVATURE:
+    if not (path / "zarr.json").exists():
         path = path / CURVATURE
     with xr.open_zarr(path) as ds:
         return ds.load()

@@ -270,3 +270,129 @@ def test_hemisphere_on_plane_one_cluster_matched_to_its_polyp():
     assert 0.3 * R < np.linalg.norm(centroid - c) < R  # between centre and apex
     gt = [{"polyp_id": "p", "centre_mm": c, "diameter_mm": 2 * R}]
     assert match_candidates(centroid[None], gt, margin_mm=0.0).tolist() == ["p"]
+
+
+# --- sizes in mm², open-boundary exclusion and the rows of candidates.csv --------------------
+
+
+def _sphere_mesh(R=6.0, sp=(1.0, 0.7, 0.7)):
+    from skimage.measure import marching_cubes
+
+    n = [int(2 * (R + 3) / s) for s in sp]
+    z, y, x = np.meshgrid(*[np.arange(k) * s for k, s in zip(n, sp, strict=True)], indexing="ij")
+    c = np.array([R + 3.37, R + 3.0, R + 3.0])  # the equator off the grid planes
+    f = np.sqrt((z - c[0]) ** 2 + (y - c[1]) ** 2 + (x - c[2]) ** 2) - R
+    verts, faces, _, _ = marching_cubes(f, 0.0, spacing=sp)
+    return verts, faces.astype(np.int64), c
+
+
+def test_vertex_areas_sum_to_the_sphere_area_and_cap_diameter():
+    from ctc_cad.tasks.candidates import equivalent_diameter, vertex_areas
+
+    R = 6.0
+    verts, faces, c = _sphere_mesh(R)
+    a = vertex_areas(verts, faces)
+    assert a.shape == (len(verts),) and np.all(a > 0)
+    assert a.sum() == pytest.approx(4 * np.pi * R**2, rel=0.02)
+    # the upper hemisphere as one cluster: its equivalent (hemisphere) diameter is 2R
+    cap = verts[:, 0] > c[0]
+    H = np.where(cap, -1 / R, 0.0)
+    t = find_candidates(verts, faces, H, H, H)
+    assert t["n_vertices"].tolist() == [int(cap.sum())]
+    assert t["area_mm2"][0] == pytest.approx(a[cap].sum(), rel=1e-12)
+    assert t["area_mm2"][0] == pytest.approx(2 * np.pi * R**2, rel=0.05)
+    assert t["equivalent_diameter_mm"][0] == pytest.approx(2 * R, rel=0.03)
+    assert equivalent_diameter(np.pi * 8.0**2 / 2) == pytest.approx(8.0)
+
+
+def test_select_min_area_and_min_area_filter_agree():
+    from ctc_cad.tasks.candidates import select_min_area
+
+    verts, faces, H, k1, k2 = strip_case()
+    t = find_candidates(verts, faces, H, k1, k2)
+    cut = float(np.median(t["area_mm2"]))
+    sel = select_min_area(t, cut)
+    direct = find_candidates(verts, faces, H, k1, k2, min_area_mm2=cut)
+    assert sel["area_mm2"].tolist() == direct["area_mm2"].tolist() and len(sel["area_mm2"]) >= 1
+    assert np.all(sel["area_mm2"] >= cut) and len(sel["area_mm2"]) <= len(t["area_mm2"])
+    assert np.array_equal(sel["labels"] >= 0, direct["labels"] >= 0)
+    with pytest.raises(ValueError, match="min_area_mm2"):
+        select_min_area(t, -1.0)
+
+
+def _cut_tube(R=8.0, length=40.0, sp=(1.0, 0.8, 0.8)):
+    """A cylinder along z meshed on a finite grid: open at both ends (the volume's faces)."""
+    from skimage.measure import marching_cubes
+
+    n = [int(length / sp[0]) + 1, int(2 * (R + 3) / sp[1]), int(2 * (R + 3) / sp[2])]
+    z, y, x = np.meshgrid(*[np.arange(k) * s for k, s in zip(n, sp, strict=True)], indexing="ij")
+    f = np.sqrt((y - R - 3) ** 2 + (x - R - 3) ** 2) - R
+    verts, faces, _, _ = marching_cubes(f, 0.0, spacing=sp)
+    return verts, faces.astype(np.int64), (n[0] - 1) * sp[0]
+
+
+def test_near_boundary_on_a_cut_tube_and_no_candidates_there():
+    from ctc_cad.tasks.candidates import boundary_vertices, near_boundary
+
+    verts, faces, zmax = _cut_tube()
+    edge = boundary_vertices(faces, len(verts))
+    z = verts[:, 0]
+    assert edge.any() and np.all((z[edge] < 1e-9) | (z[edge] > zmax - 1e-9))
+    r = 5.0
+    nb = near_boundary(verts, faces, radius_mm=r)
+    dist = np.minimum(z, zmax - z)  # to the nearer cut
+    assert np.all(nb[dist <= r - 0.5])  # everything clearly inside the radius is marked
+    assert not np.any(nb[dist > r + 0.5])  # nothing clearly outside (ring spacing < 0.5 mm)
+    # a closed surface has no boundary
+    sv, sf, _ = _sphere_mesh()
+    assert not near_boundary(sv, sf, radius_mm=r).any()
+    # polyp-like curvature on a cut end and in the middle: only the middle one is a candidate
+    H = np.zeros(len(verts))
+    end = z < 3.0
+    mid = np.abs(z - zmax / 2) < 1.5
+    H[end | mid] = -0.25
+    t_all = find_candidates(verts, faces, H, H, H)
+    t = find_candidates(verts, faces, H, H, H, exclude=nb)
+    assert len(t_all["z"]) == 2 and len(t["z"]) == 1
+    assert t["z"][0] == pytest.approx(zmax / 2, abs=0.5)
+
+
+def test_candidate_rows_ids_voxels_and_lps():
+    from ctc_cad.tasks.candidates import ROW_COLUMNS, candidate_rows
+
+    spacing = np.array([1.25, 0.7, 0.8])
+    origin = np.array([-123.375, 35.5, -20.0])
+    kji = np.array([[10.0, 3.2, 7.0], [4.49, 5.51, 0.0]])
+    zyx = origin + kji * spacing
+    table = {
+        "z": zyx[:, 0],
+        "y": zyx[:, 1],
+        "x": zyx[:, 2],
+        "n_vertices": np.array([12, 9]),
+        "mean_H": np.array([-0.2, -0.3]),
+        "mean_SI": np.array([0.5, 0.4]),
+        "area_mm2": np.array([20.0, 15.0]),
+        "equivalent_diameter_mm": np.array([3.5, 3.1]),
+    }
+    rows = candidate_rows(
+        table, dataset_id="P1_supine", method="kernel", spacing=spacing, origin=origin, polyp_id=["p1", ""]
+    )
+    assert [r["candidate_id"] for r in rows] == ["P1_supine-kernel-000", "P1_supine-kernel-001"]
+    assert list(rows[0]) == list(ROW_COLUMNS)
+    assert [(r["voxel_z"], r["voxel_y"], r["voxel_x"]) for r in rows] == [(10, 3, 7), (4, 6, 0)]
+    # no affine: LPS is the volume frame, (x, y, z)
+    assert [rows[0]["lps_x"], rows[0]["lps_y"], rows[0]["lps_z"]] == [zyx[0, 2], zyx[0, 1], zyx[0, 0]]
+    # a DICOM-like affine: feet-first and a column direction that flips y
+    row_dir, col_dir = np.array([1.0, 0.0, 0.0]), np.array([0.0, -1.0, 0.0])
+    normal = np.array([0.0, 0.0, -1.0])
+    ipp0 = np.array([-20.0, 35.5, 200.0])
+    A = np.eye(4)
+    A[:3, 0], A[:3, 1], A[:3, 2], A[:3, 3] = normal * 1.25, col_dir * 0.7, row_dir * 0.8, ipp0
+    rows = candidate_rows(
+        table, dataset_id="d", method="m", spacing=spacing, origin=origin, lps_affine=A.ravel().tolist()
+    )
+    for r, (k, j, i) in zip(rows, kji, strict=True):
+        want = ipp0 + k * 1.25 * normal + j * 0.7 * col_dir + i * 0.8 * row_dir
+        np.testing.assert_allclose([r["lps_x"], r["lps_y"], r["lps_z"]], want, atol=1e-9)
+    with pytest.raises(ValueError, match="lps_affine"):
+        candidate_rows(table, dataset_id="d", method="m", spacing=spacing, origin=origin, lps_affine=[1, 2])

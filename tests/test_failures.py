@@ -1,0 +1,186 @@
+"""A failure injected at every stage of one dataset is reported with that stage, the task within
+it, the original message and traceback; the other dataset completes; the exit status is 1."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ctc_cad.storage import results as rs
+from ctc_cad.storage.volume import open_volume, read_attrs
+from ctc_cad.tasks import candidates as cand_mod
+from ctc_cad.tasks import meshchunks, pipeline
+from ctc_cad.workflows import dataset as ds_mod
+from ctc_cad.workflows import report as report_mod
+from ctc_cad.workflows.cli import main as cli_main
+from ctc_cad.workflows.guard import Failure, Guarded, find_failure
+
+METHODS = "kernel,two-stage"
+CHUNK_MM = 110.0  # 4 chunks on the test volumes
+
+
+@pytest.fixture(scope="module")
+def cohort(tmp_path_factory):
+    from ctc_cad.workflows.synth import synth_cohort
+
+    root = tmp_path_factory.mktemp("fail")
+    paths = sorted(Path(p) for p in synth_cohort(root / "data", patients=1, seed=5, scale="test"))
+    target = paths[0]
+    vol = open_volume(target)
+    surf = pipeline.prepare_surface(vol.values, spacing=vol.attrs["spacing"], origin=vol.attrs["origin"])
+    n = ds_mod.chunks_for(target, chunk_mm=CHUNK_MM)
+    assert n == 4
+    owner = meshchunks.balanced_owner(surf["verts"], n)
+    info = {
+        "id": read_attrs(target)["dataset_id"],
+        "other": read_attrs(paths[1])["dataset_id"],
+        "origin": list(vol.attrs["origin"]),
+        "nv": len(surf["verts"]),
+        "verts": surf["verts"],
+        "owner": owner,
+        "n": n,
+    }
+    return root, info
+
+
+def _boom(stage):
+    raise RuntimeError(f"injected {stage} fault\nsecond line")
+
+
+def _inject(monkeypatch, stage, info):
+    """Make one stage of the target dataset raise; return the expected (stage, where)."""
+    nv = info["nv"]
+    if stage == "mesh":
+        real = pipeline.prepare_surface
+
+        def fake(hu, *, spacing, origin=(0.0, 0.0, 0.0), **kw):
+            if list(origin) == info["origin"]:
+                _boom(stage)
+            return real(hu, spacing=spacing, origin=origin, **kw)
+
+        monkeypatch.setattr(pipeline, "prepare_surface", fake)
+        return "mesh", ""
+    if stage == "split":
+        real_owner = meshchunks.balanced_owner
+
+        def fake_owner(verts, n_chunks):
+            if len(verts) == nv:
+                _boom(stage)
+            return real_owner(verts, n_chunks)
+
+        monkeypatch.setattr(meshchunks, "balanced_owner", fake_owner)
+        return "split", ""
+    if stage.startswith("curvature"):
+        _, est_name, chunk = stage.split(":")
+        own = info["verts"][info["owner"] == int(chunk)]
+        real_est = pipeline.estimate
+
+        def fake_est(verts, normals, faces, estimator, *, seeds=None, **kw):
+            if estimator.name == est_name and seeds is not None and len(seeds) == len(own):
+                if np.array_equal(np.asarray(verts)[seeds], own):
+                    _boom(stage)
+            return real_est(verts, normals, faces, estimator, seeds=seeds, **kw)
+
+        monkeypatch.setattr(pipeline, "estimate", fake_est)
+        return "curvature", f"{est_name}, chunk {int(chunk) + 1} of {info['n']}"
+    if stage == "merge":
+        real_merge = meshchunks.merge_chunk_values
+
+        def fake_merge(n_vertices, ids, values, **kw):
+            if n_vertices == nv:
+                _boom(stage)
+            return real_merge(n_vertices, ids, values, **kw)
+
+        monkeypatch.setattr(meshchunks, "merge_chunk_values", fake_merge)
+        return "merge", "kernel"  # the first estimator's merge is the first input found
+    if stage == "candidates":
+        real_find = cand_mod.find_candidates
+
+        def fake_find(verts, *a, **kw):
+            if len(verts) == nv:
+                _boom(stage)
+            return real_find(verts, *a, **kw)
+
+        monkeypatch.setattr(cand_mod, "find_candidates", fake_find)
+        return "candidates", ""
+    if stage == "write":
+        real_write = rs.write_dataset_results
+
+        def fake_write(dataset_dir, **kw):
+            if kw["record"]["dataset_id"] == info["id"]:
+                _boom(stage)
+            return real_write(dataset_dir, **kw)
+
+        monkeypatch.setattr(rs, "write_dataset_results", fake_write)
+        return "write", ""
+    raise AssertionError(stage)
+
+
+STAGES = ["mesh", "split", "curvature:kernel:0", "curvature:two-stage:3", "merge", "candidates", "write"]
+
+
+@pytest.mark.parametrize("stage", STAGES)
+def test_failure_at_each_stage_is_reported_as_itself(cohort, tmp_path, monkeypatch, capsys, stage):
+    root, info = cohort
+    want_stage, want_where = _inject(monkeypatch, stage, info)
+    out = tmp_path / "out"
+    rc = cli_main(
+        ["run", str(root / "data"), "--out", str(out), "--methods", METHODS, "--chunk-mm", str(CHUNK_MM)]
+    )
+    assert rc == 1
+    summary = json.loads((out / "summary.json").read_text())
+    bad = summary["datasets"][info["id"]]
+    assert bad["status"] == "failed"
+    assert (bad["stage"], bad["where"]) == (want_stage, want_where)
+    assert bad["error"] == f"RuntimeError: injected {stage} fault"
+    assert "injected" in bad["traceback"] and "Traceback" in bad["traceback"]
+    assert summary["n_failed"] == 1
+    assert not (out / info["id"]).exists()
+    good = summary["datasets"][info["other"]]
+    assert good["status"] == "complete" and (out / info["other"] / "complete.json").exists()
+    err = capsys.readouterr().err
+    label = f"{want_stage} ({want_where})" if want_where else want_stage
+    assert f"failed at {label}: RuntimeError: injected {stage} fault" in err
+
+
+def test_report_failure_is_in_summary_and_exit_status(cohort, tmp_path, monkeypatch, capsys):
+    root, info = cohort
+
+    def fake_report(*a, **kw):
+        _boom("report")
+
+    monkeypatch.setattr(report_mod, "write_report", fake_report)
+    out = tmp_path / "out"
+    rc = cli_main(
+        ["run", str(root / "data"), "--out", str(out), "--methods", METHODS, "--chunk-mm", str(CHUNK_MM)]
+    )
+    assert rc == 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n_failed"] == 0
+    assert summary["report"] == {
+        "status": "failed",
+        "stage": "report",
+        "error": "RuntimeError: injected report fault",
+    }
+    assert all(d["status"] == "complete" for d in summary["datasets"].values())
+    assert "report.html was not written" in capsys.readouterr().err
+
+
+def test_find_failure_looks_inside_nested_containers():
+    f = Failure("merge", "ValueError: x", "tb", "kernel")
+    assert find_failure({"kernel": {"values": [1, (2, {"deep": f})]}}) is f
+    assert find_failure({f: 1}) is f
+    assert find_failure([np.zeros(3), {"a": {1, 2}}]) is None
+
+    def needs_dict(d):
+        return d["kernel"]["values"]  # would raise TypeError on a Failure
+
+    task = Guarded(needs_dict, "candidates")
+    assert task({"kernel": f}) is f  # the original failure, not a TypeError at "candidates"
+    out = task({"kernel": {"values": 3}})
+    assert out == 3
+    err = Guarded(needs_dict, "candidates").at("chunk 2")({})
+    assert isinstance(err, Failure) and err.stage == "candidates" and err.where == "chunk 2"
+    assert err.error == "KeyError: 'kernel'" and "needs_dict" in err.detail
+    assert err.label == "candidates (chunk 2)"
