@@ -73,6 +73,12 @@ def test_results_layout_and_schema(cohort, reference_run):
     np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
     rows = rs.read_csv(out / did / "candidates.csv")
     assert rows and {"method", "z", "y", "x", "n_vertices", "mean_H", "mean_SI", "polyp_id"} <= set(rows[0])
+    assert list(rows[0]) == rs.CANDIDATE_COLUMNS
+    assert len({r["candidate_id"] for r in rows}) == len(rows)
+    assert all(r["candidate_id"].startswith(f"{did}-{r['method']}-") for r in rows)
+    assert all(float(r["area_mm2"]) > 0 for r in rows)
+    assert ds["near_boundary"].dtype == np.int8 and ds["n_samples"].dtype == np.int32
+    assert "seeds" not in ds
     summary_file = json.loads((out / "summary.json").read_text())
     assert set(summary_file["methods"]) == {"kernel", "two-stage"}
     assert (out / "report.html").exists()
