@@ -99,7 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--chunk-mm",
         type=float,
         default=None,
-        help="edge of the spatial mesh chunks sent to workers, mm (default 100)",
+        help="mesh chunks per dataset = cells of a grid of this edge over the volume, at most 16; "
+        "the chunks are balanced by vertex count (default 100 mm; results do not depend on it)",
     )
     p.add_argument(
         "--performance-report",
