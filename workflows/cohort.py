@@ -27,6 +27,7 @@ def run_parameters(estimators, chunk_mm=None) -> dict:
         "estimators": [e.__dict__ for e in estimators],
         "tau": getattr(patch, "TAU", None),
         "code_version": ds_graph.CODE_VERSION,
+        "results_schema": rs.RESULTS_SCHEMA,
     }
 
 
@@ -192,6 +193,7 @@ def evaluate_results(out, status, estimators) -> dict:
                 sel = [r for r in rows if r["method"] == e.name]
                 tables[e.name][dataset_id] = {
                     "n_vertices": np.array([int(r["n_vertices"]) for r in sel], dtype=np.int64),
+                    "area_mm2": np.array([float(r.get("area_mm2") or "nan") for r in sel]),
                     "polyp_id": [r["polyp_id"] for r in sel],
                     "fp_source": [r.get("fp_source", "") for r in sel],
                 }
