@@ -134,7 +134,7 @@ def test_failure_at_each_stage_is_reported_as_itself(cohort, tmp_path, monkeypat
     assert bad["status"] == "failed"
     assert (bad["stage"], bad["where"]) == (want_stage, want_where)
     assert bad["error"] == f"RuntimeError: injected {stage} fault"
-    assert "injected" in bad["traceback"] and "Traceback" in bad["traceback"]
+    assert "in _boom" in bad["traceback"] and "injected" in bad["traceback"]
     assert summary["n_failed"] == 1
     assert not (out / info["id"]).exists()
     good = summary["datasets"][info["other"]]

@@ -95,7 +95,8 @@ class Guarded:
         try:
             return self.fn(*args, **kwargs)
         except Exception as exc:  # noqa: BLE001 - isolate the dataset, record the error
-            return Failure(self.stage, one_line(exc), traceback.format_exc(limit=12), self.where)
+            # the innermost frames (where it was raised) are the informative ones
+            return Failure(self.stage, one_line(exc), traceback.format_exc(limit=-20), self.where)
 
     @property
     def __name__(self) -> str:  # dask names tasks after the function
