@@ -131,3 +131,18 @@ def test_chunk_count_and_bad_input():
         meshchunks.split_mesh(
             np.zeros((3, 3)), np.zeros((0, 3), int), np.array([0, 1, 2]), n_chunks=2, halo_mm=1.0
         )
+
+
+@pytest.mark.parametrize("chunk_mm,expect", [(None, 16), (250.0, 8), (1e4, 1)])
+def test_graph_has_a_bounded_fixed_number_of_tasks(tmp_path, chunk_mm, expect):
+    """A paper-scale extent (450 x 360 x 360 mm): at most 16 chunk tasks + 1 merge per estimator."""
+    from ctc_cad.storage.volume import write_volume
+    from ctc_cad.tasks.methods import parse_methods
+    from ctc_cad.workflows.dataset import dataset_graph
+
+    store = write_volume(tmp_path / "s.zarr", np.zeros((10, 9, 9), np.int16), spacing=(50.0, 45.0, 45.0))
+    graph = dataset_graph(store, tmp_path / "out" / "s", parse_methods("kernel,two-stage"), chunk_mm=chunk_mm)
+    keys = [str(k) for k in dict(graph.__dask_graph__())]
+    for est in ("kernel", "two-stage"):
+        per_est = [k for k in keys if k.startswith((f"curvature-{est}-", f"merge-{est}-"))]
+        assert len(per_est) == expect + 1 <= 20

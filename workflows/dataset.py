@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 from dask import delayed
+from dask.base import tokenize
 
 from ctc_cad import __version__
 from ctc_cad.storage import results as rs
@@ -242,23 +243,32 @@ def dataset_graph(store, out_dir, estimators, *, chunk_mm=None, n_chunks=None, r
     dataset_id = str(record.get("dataset_id") or tag)
     record.setdefault("dataset_id", dataset_id)
     record["n_chunks"] = n
-    surf = delayed(mesh_surface, pure=True, name=f"mesh-{tag}")(store)
-    parts = delayed(split_surface, pure=True, name=f"split-{tag}")(surf, n, halo)
+    # explicit keys named as in docs/workflow.md, so the dashboard and the performance report
+    # show the stages; the token keeps two runs on one shared cluster from sharing keys
+    tag = f"{tag}-{tokenize(store, str(out_dir), [e.name for e in estimators], n, record)[:8]}"
+    surf = delayed(mesh_surface, pure=True)(store, dask_key_name=f"mesh-{tag}")
+    parts = delayed(split_surface, pure=True)(surf, n, halo, dask_key_name=f"split-{tag}")
+    selected = [delayed(_select, pure=True)(parts, i, dask_key_name=f"part-{tag}-{i}") for i in range(n)]
     merged = {}
     for est in estimators:
-        chunk_tasks = []
-        for i in range(n):
-            part = delayed(_select, pure=True, name=f"part-{tag}-{i}")(parts, i)
-            task = curvature_chunk.at(f"{est.name}, chunk {i + 1} of {n}")
-            chunk_tasks.append(
-                delayed(task, pure=True, name=f"curvature-{est.name}-{tag}-{i}")(part, est, store)
+        chunk_tasks = [
+            delayed(curvature_chunk.at(f"{est.name}, chunk {i + 1} of {n}"), pure=True)(
+                selected[i], est, store, dask_key_name=f"curvature-{est.name}-{tag}-{i}"
             )
-        merged[est.name] = delayed(merge_curvature.at(est.name), pure=True, name=f"merge-{est.name}-{tag}")(
-            surf, chunk_tasks
+            for i in range(n)
+        ]
+        merged[est.name] = delayed(merge_curvature.at(est.name), pure=True)(
+            surf, chunk_tasks, dask_key_name=f"merge-{est.name}-{tag}"
         )
-    cands = delayed(dataset_candidates, pure=True, name=f"candidates-{tag}")(
-        store, surf, merged, estimators, dataset_id=dataset_id, boundary_mm=max(radius, BOUNDARY_MIN_MM)
+    cands = delayed(dataset_candidates, pure=True)(
+        store,
+        surf,
+        merged,
+        estimators,
+        dataset_id=dataset_id,
+        boundary_mm=max(radius, BOUNDARY_MIN_MM),
+        dask_key_name=f"candidates-{tag}",
     )
-    return delayed(write_results, pure=True, name=f"finish-{tag}")(
-        str(out_dir), surf, merged, cands, estimators, record
+    return delayed(write_results, pure=True)(
+        str(out_dir), surf, merged, cands, estimators, record, dask_key_name=f"finish-{tag}"
     )
