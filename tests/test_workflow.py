@@ -45,9 +45,18 @@ def reference_run(cohort):
 def _same_candidates(a, b):
     assert len(a) == len(b)
     for ra, rb in zip(a, b, strict=True):
-        for k in ("method", "n_vertices", "polyp_id", "fp_source"):
+        for k in (
+            "candidate_id",
+            "method",
+            "n_vertices",
+            "polyp_id",
+            "fp_source",
+            "voxel_z",
+            "voxel_y",
+            "voxel_x",
+        ):
             assert ra[k] == rb[k]
-        for k in ("z", "y", "x", "mean_H", "mean_SI"):
+        for k in ("z", "y", "x", "mean_H", "mean_SI", "area_mm2", "lps_x", "lps_y", "lps_z"):
             assert float(ra[k]) == pytest.approx(float(rb[k]), rel=1e-9, abs=1e-12)
 
 
@@ -129,6 +138,7 @@ def test_independent_of_chunks_workers_scheduler(
         a, b = _curv(ref_out, did), _curv(out, did)
         for key in ("k1", "k2", "H", "K"):
             np.testing.assert_allclose(a[key].values, b[key].values, rtol=1e-9, atol=1e-12, equal_nan=True)
+        np.testing.assert_array_equal(a["near_boundary"].values, b["near_boundary"].values)
         _same_candidates(
             rs.read_csv(ref_out / did / "candidates.csv"), rs.read_csv(out / did / "candidates.csv")
         )
