@@ -45,9 +45,18 @@ def reference_run(cohort):
 def _same_candidates(a, b):
     assert len(a) == len(b)
     for ra, rb in zip(a, b, strict=True):
-        for k in ("method", "n_vertices", "polyp_id", "fp_source"):
+        for k in (
+            "candidate_id",
+            "method",
+            "n_vertices",
+            "polyp_id",
+            "fp_source",
+            "voxel_z",
+            "voxel_y",
+            "voxel_x",
+        ):
             assert ra[k] == rb[k]
-        for k in ("z", "y", "x", "mean_H", "mean_SI"):
+        for k in ("z", "y", "x", "mean_H", "mean_SI", "area_mm2", "lps_x", "lps_y", "lps_z"):
             assert float(ra[k]) == pytest.approx(float(rb[k]), rel=1e-9, abs=1e-12)
 
 
@@ -73,6 +82,12 @@ def test_results_layout_and_schema(cohort, reference_run):
     np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
     rows = rs.read_csv(out / did / "candidates.csv")
     assert rows and {"method", "z", "y", "x", "n_vertices", "mean_H", "mean_SI", "polyp_id"} <= set(rows[0])
+    assert list(rows[0]) == rs.CANDIDATE_COLUMNS
+    assert len({r["candidate_id"] for r in rows}) == len(rows)
+    assert all(r["candidate_id"].startswith(f"{did}-{r['method']}-") for r in rows)
+    assert all(float(r["area_mm2"]) > 0 for r in rows)
+    assert ds["near_boundary"].dtype == np.int8 and ds["n_samples"].dtype == np.int32
+    assert "seeds" not in ds
     summary_file = json.loads((out / "summary.json").read_text())
     assert set(summary_file["methods"]) == {"kernel", "two-stage"}
     assert (out / "report.html").exists()
@@ -95,7 +110,9 @@ def test_equals_unchunked_computation(cohort, reference_run):
 
 
 @pytest.mark.parametrize(
-    "scheduler,workers,chunk_mm", [("threads", 2, 25.0), ("threads", 1, 40.0), ("synchronous", None, 17.0)]
+    # about 96 x 137 x 137 mm volumes: 16 (the cap), 8 and 4 balanced chunks against 1
+    "scheduler,workers,chunk_mm",
+    [("threads", 2, 25.0), ("threads", 1, 80.0), ("synchronous", None, 110.0)],
 )
 def test_independent_of_chunks_workers_scheduler(
     cohort, reference_run, tmp_path, scheduler, workers, chunk_mm
@@ -113,11 +130,15 @@ def test_independent_of_chunks_workers_scheduler(
         progress=False,
     )
     assert summary["n_failed"] == 0
+    expect = {25.0: 16, 80.0: 8, 110.0: 4}[chunk_mm]
     for store in stores[:2]:
         did = read_attrs(store)["dataset_id"]
+        assert rs.read_completion(out / did)["n_chunks"] == expect
+        assert rs.read_completion(ref_out / did)["n_chunks"] == 1
         a, b = _curv(ref_out, did), _curv(out, did)
         for key in ("k1", "k2", "H", "K"):
             np.testing.assert_allclose(a[key].values, b[key].values, rtol=1e-9, atol=1e-12, equal_nan=True)
+        np.testing.assert_array_equal(a["near_boundary"].values, b["near_boundary"].values)
         _same_candidates(
             rs.read_csv(ref_out / did / "candidates.csv"), rs.read_csv(out / did / "candidates.csv")
         )

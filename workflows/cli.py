@@ -111,7 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--chunk-mm",
         type=float,
         default=None,
-        help="edge of the spatial mesh chunks sent to workers, mm (default 100)",
+        help="mesh chunks per dataset = cells of a grid of this edge over the volume, at most 16; "
+        "the chunks are balanced by vertex count (default 100 mm; results do not depend on it)",
     )
     p.add_argument(
         "--performance-report",
@@ -211,6 +212,9 @@ def _cmd_run(args) -> int:
             f"ctc-cad: {len(failed)} dataset(s) failed: {', '.join(failed)} (see summary.json)",
             file=sys.stderr,
         )
+        return 1
+    if summary.get("report", {}).get("status") == "failed":
+        print("ctc-cad: the results are complete but report.html was not written", file=sys.stderr)
         return 1
     return 0
 

@@ -27,6 +27,7 @@ def run_parameters(estimators, chunk_mm=None) -> dict:
         "estimators": [e.__dict__ for e in estimators],
         "tau": getattr(patch, "TAU", None),
         "code_version": ds_graph.CODE_VERSION,
+        "results_schema": rs.RESULTS_SCHEMA,
     }
 
 
@@ -125,10 +126,12 @@ def run_cohort(
             status[dataset_id] = {
                 "status": "failed",
                 "stage": res.stage,
+                "where": res.where,
                 "error": res.error,
+                "traceback": res.detail,
                 "store": str(store),
             }
-            print(f"ctc-cad: dataset {dataset_id} failed at {res.stage}: {res.error}", file=sys.stderr)
+            print(f"ctc-cad: dataset {dataset_id} failed at {res.label}: {res.error}", file=sys.stderr)
         elif isinstance(res, Exception):
             status[dataset_id] = {
                 "status": "failed",
@@ -150,6 +153,8 @@ def run_cohort(
         write_report(out, summary)
     except Exception as exc:  # noqa: BLE001 - the numbers are in summary.json either way
         print(f"ctc-cad: report not written: {_one_line(exc)}", file=sys.stderr)
+        summary["report"] = {"status": "failed", "stage": "report", "error": _one_line(exc)}
+        rs.write_json(out / "summary.json", summary)
     return summary
 
 
@@ -188,6 +193,7 @@ def evaluate_results(out, status, estimators) -> dict:
                 sel = [r for r in rows if r["method"] == e.name]
                 tables[e.name][dataset_id] = {
                     "n_vertices": np.array([int(r["n_vertices"]) for r in sel], dtype=np.int64),
+                    "area_mm2": np.array([float(r.get("area_mm2") or "nan") for r in sel]),
                     "polyp_id": [r["polyp_id"] for r in sel],
                     "fp_source": [r.get("fp_source", "") for r in sel],
                 }

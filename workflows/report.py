@@ -330,14 +330,9 @@ def render_candidates_from_results(results_dir, summary, *, method=None, max_ima
 
 
 def _read_H(dataset_dir: Path, method: str) -> np.ndarray:
-    import warnings
-
-    import xarray as xr
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # zarr v3 notes on consolidated metadata and strings
-        with xr.open_zarr(dataset_dir / rs.CURVATURE) as ds:
-            return np.asarray(ds["H"].sel(estimator=method).values, dtype=np.float64)
+    # the report reads results only through storage, which owns the curvature.zarr schema
+    ds = rs.read_curvature(dataset_dir)
+    return np.asarray(ds["H"].sel(estimator=method).values, dtype=np.float64)
 
 
 # ---- pages --------------------------------------------------------------------------------
