@@ -31,6 +31,10 @@ CURVATURE_FIELDS = ("k1", "k2", "H", "K")
 def prepare_surface(hu, *, spacing, origin=(0.0, 0.0, 0.0), level=None, block_shape=None):
     """Cleansed CT, lumen mask, colon-wall mesh and vertex normals into the lumen.
 
+    The lumen is anatomy-aware (:func:`ctc_cad.tasks.lumen.colonic_lumen`): only tagged
+    content in contact with colonic gas is cleansed; bone, metal and contrast-filled organs
+    are never turned into air.
+
     Parameters
     ----------
     hu : (Z, Y, X) array
@@ -40,22 +44,39 @@ def prepare_surface(hu, *, spacing, origin=(0.0, 0.0, 0.0), level=None, block_sh
 
     Returns
     -------
-    dict with ``verts`` (V, 3) mm, ``faces`` (F, 3), ``normals`` (V, 3) and ``clean`` (the
-    cleansed volume the mesh and the kernel derivatives are taken from).
+    dict with ``verts`` (V, 3) mm, ``faces`` (F, 3), ``normals`` (V, 3), ``clean`` (the
+    cleansed volume the mesh and the kernel derivatives are taken from), ``lumen_report``
+    (JSON-able record of every gas component kept or dropped, with ``summary``) and
+    ``colonic_tagged`` ((R, 4) int32 run-length code of the colonic tagged voxels,
+    :func:`ctc_cad.tasks.lumen.mask_to_runs`: a region of the volume cleanses exactly like the
+    whole with ``cleanse_tagged(region, colonic=runs_to_mask(runs, lo, hi))``).
+
+    Raises
+    ------
+    ctc_cad.tasks.lumen.NoColonicGasError
+        (a ValueError) when the volume has no colonic gas.
     """
+    from . import lumen as lumen_mod
     from . import surface
 
     hu = np.asarray(hu)
     if hu.ndim != 3:
         raise ValueError(f"hu must be a 3-D volume, got shape {hu.shape}")
-    clean = surface.cleanse_tagged(hu, spacing=spacing)
-    lumen = surface.lumen_mask(clean, spacing=spacing)
+    seg = lumen_mod.colonic_lumen(hu, spacing=spacing, origin=origin)
+    clean, lumen = seg["clean"], seg["lumen"]
     kwargs = {} if level is None else {"level": level}
     verts, faces = surface.wall_mesh(
         clean, spacing=spacing, origin=origin, lumen=lumen, block_shape=block_shape, **kwargs
     )
     normals = surface.surface_normals(clean, verts, faces, spacing=spacing, origin=origin)
-    return {"verts": verts, "faces": faces, "normals": normals, "clean": clean}
+    return {
+        "verts": verts,
+        "faces": faces,
+        "normals": normals,
+        "clean": clean,
+        "lumen_report": seg["report"],
+        "colonic_tagged": lumen_mod.mask_to_runs(seg["colonic_tagged"]),
+    }
 
 
 def estimate(

@@ -129,8 +129,9 @@ def _ellipsoid(radii):
 def cleanse_halo(spacing=None, *, rim_mm=1.5):
     """Voxel radius (hz, hy, hx) of the neighbourhood :func:`cleanse_tagged` reads.
 
-    The cleansed value of a voxel depends only on the input within this many voxels of it, so a
-    block cleansed with at least this halo equals the same block of the cleansed whole volume.
+    Given the colonic mask, the cleansed value of a voxel depends only on the input and the mask
+    within this many voxels of it, so a block cleansed with at least this halo (and the same
+    block of the mask) equals the same block of the cleansed whole volume.
     """
     r = _rim_voxels(spacing, rim_mm)
     return tuple(int(v) + 2 for v in r)  # rim dilation after the opening (radius 1 + 1)
@@ -146,15 +147,30 @@ def _rim_voxels(spacing, rim_mm):
 
 
 def cleanse_tagged(
-    hu, *, spacing=None, tagged_hu=200.0, air_hu=-700.0, tissue_hu=40.0, air_value=-1000.0, rim_mm=1.5
+    hu,
+    *,
+    spacing=None,
+    colonic=None,
+    tagged_hu=200.0,
+    air_hu=-700.0,
+    tissue_hu=40.0,
+    air_value=-1000.0,
+    rim_mm=1.5,
+    max_content_hu=2000.0,
 ):
-    """Map tagged fluid/stool and its partial-volume rim to air (simple electronic cleansing).
+    """Map colonic tagged fluid/stool and its partial-volume rim to air (electronic cleansing).
 
-    Rules, all local (the output at a voxel depends on the input within
-    :func:`cleanse_halo` voxels):
+    Only *colonic* tagged voxels are removed: those in ``colonic``, by default the tagged
+    content in contact with colonic gas found by
+    :func:`ctc_cad.tasks.lumen.lumen_segmentation` (a global decision, by connectivity). Bone,
+    metal, bladder or vascular contrast are not in it and are never changed. Given
+    ``colonic``, the rules are local (the output at a voxel depends on the input and on
+    ``colonic`` within :func:`cleanse_halo` voxels), so a region with that halo, and the same
+    region of the mask, cleanses exactly like the whole volume:
 
-    1. Tagged = ``hu > tagged_hu``, opened with the 6-neighbour cross so that isolated noise
-       voxels and layers thinner than 3 voxels are not treated as tagging.
+    1. Tagged = ``colonic``. Protected = the other tagged-looking voxels (``hu > tagged_hu``
+       opened with the 6-neighbour cross, :func:`ctc_cad.tasks.lumen.tagged_mask`) and every
+       voxel above ``max_content_hu``: rules 3 and 4 never change them.
     2. Zone = tagged dilated by ``rim_mm`` (ellipsoid, 1-2 voxels per axis).
     3. Zone voxels within ``rim_mm`` of air (``hu < air_hu``): set to ``air_value``. This erases
        the air-fluid level and its partial-volume sheet, whose intermediate values would
@@ -176,9 +192,13 @@ def cleanse_tagged(
         CT in HU.
     spacing : 3 floats, optional
         Voxel spacing (dz, dy, dx) in mm; ``None`` treats voxels as 1 mm cubes.
+    colonic : (Z, Y, X) bool, optional
+        The colonic tagged voxels (``lumen_segmentation(...)["colonic_tagged"]``, or its region
+        for a region of the volume). Default: computed from ``hu`` itself (whole volume only).
     tagged_hu : float
-        Tagged material is brighter than this (Näppi & Yoshida 2007 use > 100 HU; bone is
-        also bright, but only tagged voxels within the rim of air are erased outright).
+        Tagged material is brighter than this (Näppi & Yoshida 2007 use > 100 HU).
+    max_content_hu : float
+        Voxels brighter than this (metal, dense cortex) are never changed.
     air_hu, tissue_hu, air_value : float
         Air threshold, soft-tissue level and the value written for air, HU.
     rim_mm : float
@@ -195,20 +215,25 @@ def cleanse_tagged(
     if not air_value < tissue_hu:
         raise ValueError(f"air_value ({air_value}) must be below tissue_hu ({tissue_hu})")
     r = _rim_voxels(spacing, rim_mm)
+    from .lumen import lumen_segmentation, tagged_mask
+
+    if colonic is None:
+        sp = (1.0, 1.0, 1.0) if spacing is None else spacing
+        colonic = lumen_segmentation(
+            hu, spacing=sp, tagged_hu=tagged_hu, air_hu=air_hu, max_content_hu=max_content_hu
+        )["colonic_tagged"]
+    colonic = np.asarray(colonic)
+    if colonic.shape != hu.shape or colonic.dtype != bool:
+        raise ValueError(
+            f"colonic must be a bool array of shape {hu.shape}, got {colonic.dtype} {colonic.shape}"
+        )
     out = np.array(hu, dtype=np.float32)
-    tagged = out > tagged_hu
+    tagged = colonic
     if not tagged.any():
         return out
-    cross = ndimage.generate_binary_structure(3, 1)
-    # outside the volume counts as tagged for the erosion only, so a pool cut by the border
-    # is not eroded from that side
-    tagged = ndimage.binary_dilation(
-        ndimage.binary_erosion(tagged, structure=cross, border_value=1), structure=cross
-    )
-    if not tagged.any():
-        return out
+    protected = (tagged_mask(out, tagged_hu=tagged_hu) & ~tagged) | (out > max_content_hu)
     foot = _ellipsoid(r)
-    zone = ndimage.binary_dilation(tagged, structure=foot)
+    zone = ndimage.binary_dilation(tagged, structure=foot) & ~protected
     near_air = ndimage.binary_dilation(out < air_hu, structure=foot)
     # local tagged level: the brightest tagged voxel within the rim. It reads low in thin or
     # small pools (the edge blur reaches their middle) and high with noise; either way the
@@ -230,28 +255,28 @@ def cleanse_tagged(
 
 
 def lumen_mask(
-    hu, *, spacing, air_hu=-700.0, body_hu=-300.0, min_volume_mm3=100.0, min_fraction=0.1, lung_hu=-920.0
+    hu,
+    *,
+    spacing,
+    air_hu=-700.0,
+    body_hu=-300.0,
+    min_volume_mm3=100.0,
+    min_fraction=0.1,
+    lung_hu=-920.0,
+    stomach_mm=60.0,
 ):
-    """Insufflated colonic air: air inside the body that is neither lung nor a noise pocket.
+    """Colonic gas of an already cleansed CT (the gas rules of
+    :func:`ctc_cad.tasks.lumen.lumen_segmentation`, without content and without a report).
 
-    Rules (pass the *cleansed* CT, see :func:`cleanse_tagged`):
+    For an uncleansed CT use :func:`ctc_cad.tasks.lumen.colonic_lumen`, which also decides
+    which tagged voxels are colonic content and reports every gas component.
 
-    1. Body = ``hu > body_hu`` with holes filled slice by slice in each axial (z) slice. A
-       slice-wise fill, not a 3-D one, because in a crop the colon leaves through the top and
-       bottom slices and would otherwise connect to "outside". The body must therefore lie
-       inside the (y, x) field of view.
-    2. Candidate air = ``hu < air_hu`` inside the body, split into 6-connected components.
-    3. Components smaller than ``min_volume_mm3`` are dropped (noise pockets).
-    4. Components whose median HU is above ``lung_hu`` are dropped as lung: aerated lung
-       parenchyma reads about -900 to -800 HU (alveolar walls and vessels), insufflated
-       colonic gas about -1000 HU.
-    5. Of the rest, components smaller than ``min_fraction`` of the largest are dropped:
-       the insufflated colon is by far the largest gas space, small-bowel gas pockets are a
-       few percent of it (a distended colon holds 1-3 litres).
-
-    Lost: colon segments cut off by a collapse and smaller than ``min_fraction`` of the main
-    lumen; segments completely filled with fluid that no air touches (not cleansed). Kept by
-    mistake: a gas space as large as ``min_fraction`` of the colon (a distended stomach).
+    Rules: outside air (non-body voxels connected slice by slice to the slice border) is
+    excluded; the remaining gas ``hu < air_hu`` is split into 6-connected components;
+    components under ``min_volume_mm3`` (noise pockets), with median HU above ``lung_hu``
+    (lungs) or smaller than ``min_fraction`` of the largest (small bowel) are dropped, and so
+    is, when lungs are present, a component under half the largest within ``stomach_mm`` (z) of
+    them (stomach; ``None`` disables).
 
     Parameters
     ----------
@@ -259,50 +284,24 @@ def lumen_mask(
         Cleansed CT in HU.
     spacing : 3 floats
         Voxel spacing (dz, dy, dx), mm.
-    air_hu, body_hu : float
-        Air threshold and body-outline threshold, HU.
-    min_volume_mm3 : float
-        Smallest component kept, mm³.
-    min_fraction : float
-        Smallest component kept relative to the largest non-lung component (0 keeps all).
-    lung_hu : float or None
-        Median-HU limit for lung; ``None`` keeps every component.
 
     Returns
     -------
     lumen : (Z, Y, X) bool
     """
-    hu = _check_volume(hu)
-    sp = _check_triple(spacing, "spacing", positive=True)
-    if not air_hu < body_hu:
-        raise ValueError(f"air_hu ({air_hu}) must be below body_hu ({body_hu})")
-    # slice-wise hole filling in one pass: label the non-body voxels with in-slice (y, x)
-    # connectivity; the pieces that touch the slice border are outside, the rest are holes
-    in_slice = np.zeros((3, 3, 3), dtype=bool)
-    in_slice[1] = ndimage.generate_binary_structure(2, 1)
-    outside_lab, n_out = ndimage.label(hu <= body_hu, structure=in_slice)
-    border = np.zeros(n_out + 1, dtype=bool)
-    for face in (outside_lab[:, 0, :], outside_lab[:, -1, :], outside_lab[:, :, 0], outside_lab[:, :, -1]):
-        border[np.unique(face)] = True
-    border[0] = False
-    air = (hu < air_hu) & ~border[outside_lab]
-    del outside_lab
-    labels, n = ndimage.label(air)
-    if n == 0:
-        return air
-    counts = np.bincount(labels.ravel(), minlength=n + 1)[1:]
-    keep = counts * float(np.prod(sp)) >= min_volume_mm3
-    if lung_hu is not None and keep.any():
-        boxes = ndimage.find_objects(labels)
-        for i in np.flatnonzero(keep):
-            box = boxes[i]
-            if np.median(hu[box][labels[box] == i + 1]) > lung_hu:
-                keep[i] = False
-    if min_fraction > 0 and keep.any():
-        keep &= counts >= min_fraction * counts[keep].max()
-    lut = np.zeros(n + 1, dtype=bool)
-    lut[1:] = keep
-    return lut[labels]
+    from .lumen import lumen_segmentation
+
+    return lumen_segmentation(
+        hu,
+        spacing=spacing,
+        air_hu=air_hu,
+        body_hu=body_hu,
+        tagged_hu=None,
+        min_volume_mm3=min_volume_mm3,
+        min_fraction=min_fraction,
+        lung_hu=lung_hu,
+        stomach_mm=stomach_mm,
+    )["gas"]
 
 
 # ---- marching cubes --------------------------------------------------------------------------

@@ -6,6 +6,7 @@ from scipy import ndimage
 from scipy.special import erfc
 
 from ctc_cad.tasks import surface as S
+from ctc_cad.tasks.lumen import lumen_segmentation, mask_to_runs, runs_to_mask
 
 SPACING = np.array([1.5, 0.7, 0.7])
 AIR, TISSUE = -1000.0, 40.0
@@ -195,8 +196,10 @@ def test_lumen_mask_keeps_colon_drops_outside_air_lung_bowel_and_pockets():
     # each rule is what removes its structure
     no_lung = S.lumen_mask(hu, spacing=SPACING, lung_hu=None)
     assert no_lung[ndimage.binary_erosion(parts["lung"])].all()
-    no_frac = S.lumen_mask(hu, spacing=SPACING, min_fraction=0.0)
+    no_frac = S.lumen_mask(hu, spacing=SPACING, min_fraction=0.0, stomach_mm=None)
     assert no_frac[ndimage.binary_erosion(parts["bowel"])].all()
+    # without the size rule, a gas space near the lung bases is taken for the stomach
+    assert not S.lumen_mask(hu, spacing=SPACING, min_fraction=0.0)[parts["bowel"]].any()
     assert not no_frac[parts["pocket"]].any()
     no_min = S.lumen_mask(hu, spacing=SPACING, min_fraction=0.0, min_volume_mm3=0.0, lung_hu=None)
     assert no_min[parts["pocket"] & (hu < -700)].any()
@@ -248,12 +251,21 @@ def test_cleansing_removes_the_air_fluid_level_and_keeps_the_wall():
 
 
 def test_cleansing_is_local_within_its_halo():
+    # given the (global) colonic mask, a region with the halo cleanses like the whole volume;
+    # the mask travels as run-length code and is decoded for the region alone
     hu, _, _ = _fluid_tube()
+    colonic = lumen_segmentation(hu, spacing=SPACING)["colonic_tagged"]
+    assert colonic.any()
+    runs = mask_to_runs(colonic)
+    assert np.array_equal(runs_to_mask(runs, (0, 0, 0), hu.shape), colonic)
     full = S.cleanse_tagged(hu, spacing=SPACING)
+    assert np.array_equal(full, S.cleanse_tagged(hu, spacing=SPACING, colonic=colonic))
     h = np.array(S.cleanse_halo(SPACING))
     lo, hi = np.array([2, 20, 9]), np.array([9, 40, 30])
     a, b = np.maximum(lo - h, 0), np.minimum(hi + h, hu.shape)
-    part = S.cleanse_tagged(hu[a[0] : b[0], a[1] : b[1], a[2] : b[2]], spacing=SPACING)
+    part = S.cleanse_tagged(
+        hu[a[0] : b[0], a[1] : b[1], a[2] : b[2]], spacing=SPACING, colonic=runs_to_mask(runs, a, b)
+    )
     inner = part[lo[0] - a[0] : hi[0] - a[0], lo[1] - a[1] : hi[1] - a[1], lo[2] - a[2] : hi[2] - a[2]]
     assert np.array_equal(inner, full[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]])
     assert not np.array_equal(full, hu)

@@ -90,6 +90,8 @@ def mesh_surface(store: str) -> dict:
         "verts": surf["verts"],
         "faces": surf["faces"],
         "normals": surf["normals"],
+        "lumen": surf["lumen_report"],  # every gas component kept or dropped (JSON-able)
+        "colonic_tagged": surf["colonic_tagged"],  # run-length code, for the kernel regions
         "seconds": time.perf_counter() - t0,
     }
 
@@ -101,6 +103,7 @@ def split_surface(surf: dict, boxes, halo_mm: float) -> list:
     for p in parts:
         p["verts"] = surf["verts"][p["vertex_ids"]]
         p["normals"] = surf["normals"][p["vertex_ids"]]
+        p["colonic_tagged"] = surf["colonic_tagged"]
     return parts
 
 
@@ -117,7 +120,7 @@ def curvature_chunk(part: dict, estimator: Estimator, store: str) -> dict:
     if len(part["own"]) == 0:
         return {"own_ids": part["own_ids"], "values": {}, "seconds": 0.0}
     if estimator.kind == "kernel":
-        volume, spacing, origin = _volume_region(store, part["verts"][part["own"]])
+        volume, spacing, origin = _volume_region(store, part["verts"][part["own"]], part["colonic_tagged"])
         vals = estimate(
             part["verts"],
             part["normals"],
@@ -133,9 +136,10 @@ def curvature_chunk(part: dict, estimator: Estimator, store: str) -> dict:
     return {"own_ids": part["own_ids"], "values": vals, "seconds": time.perf_counter() - t0}
 
 
-def _volume_region(store, pts_mm):
+def _volume_region(store, pts_mm, colonic_runs):
     """The cleansed volume around some vertices, with the kernel filter's and cleansing's halo."""
     from ctc_cad.tasks.deriche import filter_halo
+    from ctc_cad.tasks.lumen import runs_to_mask
     from ctc_cad.tasks.surface import cleanse_halo, cleanse_tagged
 
     attrs = read_attrs(store)
@@ -155,7 +159,9 @@ def _volume_region(store, pts_mm):
     region = read_region(store, lo, hi)
     # cleansing near the region's faces may differ from the whole volume's; those voxels lie
     # in the halo, beyond what the filter reads for the owned vertices
-    return cleanse_tagged(region, spacing=tuple(spacing)), tuple(spacing), tuple(origin + lo * spacing)
+    colonic = runs_to_mask(colonic_runs, lo, hi)  # the mesh task's global decision, this region
+    clean = cleanse_tagged(region, spacing=tuple(spacing), colonic=colonic)
+    return clean, tuple(spacing), tuple(origin + lo * spacing)
 
 
 @guarded("merge")

@@ -1,0 +1,465 @@
+"""Anatomy-aware colonic lumen: which gas is colon, which bright voxels are colonic content.
+
+A CT colonography volume holds gas in many places (outside the body, lungs, stomach, small
+bowel, the insufflated colon, dark metal streaks) and bright voxels in many more (bone, metal,
+calcifications, contrast in the bladder, kidneys and vessels, tagged fluid and stool in the
+colon). Electronic cleansing may turn bright voxels into air only where they are colonic
+content. :func:`lumen_segmentation` decides this from connectivity:
+
+1. **Outside air** is the non-body region (``hu <= body_hu``) connected, slice by slice, to the
+   (y, x) border of the slice (it includes the table's foam core and the padding outside a
+   truncated field of view, -2000 or -3024 HU).
+2. The remaining gas (``hu < air_hu``) is split into 6-connected components. Components under
+   ``min_volume_mm3`` are noise pockets ("small"); components whose median HU is above
+   ``lung_hu`` are "lungs" (aerated lung reads -900..-800 HU, colonic gas about -1000); gas
+   lying mostly within ``streak_mm`` of metal (``hu > metal_hu``) is "bone/metal" (dark streaks
+   of photon starvation read as air next to a prosthesis).
+3. **Content.** Tagged voxels (``tagged_hu < hu <= max_content_hu``, opened with the
+   6-neighbour cross) are split into 26-connected components. A component is content of a gas
+   component when it comes within ``contact_mm`` of it: tagged fluid lies under its gas with
+   a flat level, tagged stool touches the gas. Bone, metal, bladder or vascular contrast never
+   touch intestinal gas, so they are never content.
+4. **Pieces.** Gas components joined through shared content form one piece (a segment filled
+   with tagged fluid between two gas pockets is one colon). The largest piece is colon; pieces
+   smaller than ``min_fraction`` of it are dropped ("small bowel": CT cannot tell a small
+   bowel loop, a gastric bubble and a cut-off colon segment of that size apart); when lungs are
+   present, a further piece within ``stomach_mm`` (along z) of the lung bases and under half
+   the colon's volume is dropped as "stomach".
+
+What CT does not allow: a small-bowel loop or a stomach as large as the colon and not near the
+lungs is kept; a colon segment cut off by a collapse and smaller than ``min_fraction`` of the
+rest is lost; bone or bladder contrast separated from tagged colonic fluid by less than the
+blur (about 2 mm of tissue) joins the fluid's component and is cleansed with it, except voxels
+above ``max_content_hu``, which are never changed.
+
+The result is reported per gas component (volume, centroid, reason) so every run says what it
+took as colon (:func:`lumen_summary`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage, sparse
+from scipy.sparse import csgraph
+
+from .surface import _check_triple, _check_volume
+
+__all__ = [
+    "MAX_CONTENT_HU",
+    "METAL_HU",
+    "DROP_REASONS",
+    "NoColonicGasError",
+    "outside_mask",
+    "tagged_mask",
+    "lumen_segmentation",
+    "colonic_lumen",
+    "lumen_summary",
+    "mask_to_runs",
+    "runs_to_mask",
+]
+
+#: Tagged colonic content is at most this bright; brighter voxels (dense cortex, metal) are never
+#: changed by cleansing. Barium/iodine tagging reads 300-1100 HU (AMC phantom) and rarely more.
+MAX_CONTENT_HU = 2000.0
+#: Metal (prostheses, screws): at or above the top of the 12-bit scale, 3071 HU, on most scanners.
+METAL_HU = 2500.0
+#: The reasons a gas component can be dropped for, in the order the summary lists them.
+DROP_REASONS = ("lungs", "outside air", "stomach", "small bowel", "bone/metal", "small")
+
+
+class NoColonicGasError(ValueError):
+    """The volume has no gas that can be an insufflated colon."""
+
+
+def _in_slice_structure():
+    s = np.zeros((3, 3, 3), dtype=bool)
+    s[1] = ndimage.generate_binary_structure(2, 1)
+    return s
+
+
+def outside_mask(hu, *, body_hu=-300.0):
+    """Non-body voxels connected, within their axial slice, to the slice's (y, x) border.
+
+    A slice-wise test, not a 3-D one: in a crop the colon leaves through the first and last
+    slices and would otherwise join "outside". Padding outside a truncated field of view
+    (-2000 or -3024 HU) and the table's foam core are outside too.
+
+    Parameters
+    ----------
+    hu : (Z, Y, X) array
+        CT in HU.
+
+    Returns
+    -------
+    outside : (Z, Y, X) bool
+    """
+    hu = _check_volume(hu)
+    lab, n = ndimage.label(hu <= body_hu, structure=_in_slice_structure())
+    border = np.zeros(n + 1, dtype=bool)
+    for face in (lab[:, 0, :], lab[:, -1, :], lab[:, :, 0], lab[:, :, -1]):
+        border[np.unique(face)] = True
+    border[0] = False
+    return border[lab]
+
+
+def tagged_mask(hu, *, tagged_hu=200.0):
+    """Tagged-looking voxels: ``hu > tagged_hu`` opened with the 6-neighbour cross.
+
+    The opening keeps single bright noise voxels and layers thinner than 3 voxels out. Outside
+    the volume counts as tagged for the erosion, so a pool cut by the border is not eroded from
+    that side. Local: depends on the input within 2 voxels.
+    """
+    hu = _check_volume(hu)
+    cross = ndimage.generate_binary_structure(3, 1)
+    t = hu > tagged_hu
+    if not t.any():
+        return t
+    return ndimage.binary_dilation(
+        ndimage.binary_erosion(t, structure=cross, border_value=1), structure=cross
+    )
+
+
+def _box_max(a, radii):
+    """Maximum over a (2r+1) box per axis, by separable 1-D filters (fast on big volumes)."""
+    out = a
+    for axis, r in enumerate(radii):
+        if r > 0:
+            out = ndimage.maximum_filter1d(out, 2 * int(r) + 1, axis=axis, mode="constant", cval=0)
+    return out
+
+
+def _fmt_ml(ml):
+    if ml >= 1000.0:
+        return f"{ml / 1000.0:.3g} l"
+    if ml >= 1.0:
+        return f"{ml:.0f} ml"
+    return f"{ml:.2g} ml"
+
+
+def lumen_summary(report):
+    """One line for a lumen report, e.g. ``lumen: 1 piece, 1.21 l; dropped: lungs 3.1 l, ...``."""
+    kept = report.get("kept", [])
+    total = sum(k["volume_ml"] for k in kept)
+    head = f"lumen: {len(kept)} piece{'s' if len(kept) != 1 else ''}, {_fmt_ml(total)}"
+    parts = []
+    for reason in DROP_REASONS:
+        items = [d for d in report.get("dropped", []) if d["reason"] == reason]
+        if not items:
+            continue
+        n = sum(int(d.get("count", 1)) for d in items)
+        vol = sum(d["volume_ml"] for d in items)
+        if reason == "outside air":
+            parts.append("outside air")
+        elif reason == "lungs":
+            parts.append(f"lungs {_fmt_ml(vol)}")
+        else:
+            parts.append(f"{n} pocket{'s' if n != 1 else ''} {_fmt_ml(vol)} ({reason})")
+    return head + ("; dropped: " + ", ".join(parts) if parts else "")
+
+
+def lumen_segmentation(
+    hu,
+    *,
+    spacing,
+    origin=(0.0, 0.0, 0.0),
+    air_hu=-700.0,
+    body_hu=-300.0,
+    tagged_hu: float | None = 200.0,
+    max_content_hu=MAX_CONTENT_HU,
+    metal_hu=METAL_HU,
+    min_volume_mm3=100.0,
+    min_fraction=0.1,
+    lung_hu: float | None = -920.0,
+    contact_mm=2.5,
+    streak_mm=40.0,
+    stomach_mm: float | None = 60.0,
+):
+    """Colonic gas, colonic tagged content and a record of every gas component (module doc).
+
+    Parameters
+    ----------
+    hu : (Z, Y, X) array
+        CT in HU (uncleansed).
+    spacing, origin : 3 floats
+        Voxel spacing and position of voxel (0, 0, 0), mm, (z, y, x).
+    tagged_hu : float or None
+        Content threshold; ``None`` takes no content (for a CT that is already cleansed).
+    lung_hu : float or None
+        Median-HU limit for lungs; ``None`` keeps lung-like gas.
+    Other parameters: thresholds in HU, sizes in mm or mm³, as in the module doc.
+
+    Returns
+    -------
+    dict
+        ``gas`` (Z, Y, X) bool, the kept gas; ``colonic_tagged`` (Z, Y, X) bool, the tagged
+        voxels that are colonic content (pass to :func:`ctc_cad.tasks.surface.cleanse_tagged`);
+        ``outside`` (Z, Y, X) bool; ``report``: JSON-able dict ``kept`` (one entry per piece:
+        ``volume_ml``, ``gas_ml``, ``content_ml``, ``voxels``, ``centroid_mm``), ``dropped``
+        (one entry per gas component with ``reason`` in :data:`DROP_REASONS`, ``volume_ml``,
+        ``voxels``, ``centroid_mm``; components under ``min_volume_mm3`` are summed in one entry
+        with ``count``), ``summary`` (:func:`lumen_summary`).
+    """
+    hu = _check_volume(hu)
+    sp = _check_triple(spacing, "spacing", positive=True)
+    org = _check_triple(origin, "origin")
+    if not air_hu < body_hu:
+        raise ValueError(f"air_hu ({air_hu}) must be below body_hu ({body_hu})")
+    if tagged_hu is not None and not tagged_hu < max_content_hu:
+        raise ValueError(f"tagged_hu ({tagged_hu}) must be below max_content_hu ({max_content_hu})")
+    if not 0.0 <= min_fraction <= 1.0:
+        raise ValueError(f"min_fraction must be in [0, 1], got {min_fraction!r}")
+    vox_mm3 = float(np.prod(sp))
+    outside = outside_mask(hu, body_hu=body_hu)
+    air = hu < air_hu
+    n_out_air = int(np.count_nonzero(air & outside))
+    labels, n = ndimage.label(air & ~outside)
+    del air
+    counts = np.bincount(labels.ravel(), minlength=n + 1)
+    reason = np.array([""] * (n + 1), dtype=object)
+    reason[0] = "-"
+    small = counts * vox_mm3 < min_volume_mm3
+    small[0] = False
+    reason[small] = "small"
+    boxes = ndimage.find_objects(labels)
+    big = [i for i in range(1, n + 1) if not small[i]]
+    if lung_hu is not None:
+        for i in big:
+            box = boxes[i - 1]
+            if np.median(hu[box][labels[box] == i]) > lung_hu:
+                reason[i] = "lungs"
+    metal = hu > metal_hu
+    if metal.any():
+        _mark_streak_gas(labels, counts, reason, metal, sp, streak_mm)
+    del metal
+    cand = np.array([i for i in big if reason[i] == ""], dtype=np.int64)
+
+    # content: tagged components within contact_mm of candidate gas
+    if tagged_hu is not None and len(cand):
+        t_open = tagged_mask(hu, tagged_hu=tagged_hu)
+        t_lab, n_t = ndimage.label(t_open & (hu <= max_content_hu), structure=np.ones((3, 3, 3), bool))
+        del t_open
+        t_counts = np.bincount(t_lab.ravel(), minlength=n_t + 1)
+        lut = np.zeros(n + 1, dtype=labels.dtype)
+        lut[cand] = cand
+        reach = np.clip(np.rint(contact_mm / sp), 1, 3).astype(int)
+        near_gas = _box_max(lut[labels], reach)
+        both = (t_lab > 0) & (near_gas > 0)
+        pairs = np.unique(np.stack([t_lab[both], near_gas[both]], axis=1), axis=0)
+        del near_gas, both
+    else:
+        t_lab, n_t, t_counts = None, 0, np.zeros(1, np.int64)
+        pairs = np.zeros((0, 2), np.int64)
+
+    # pieces: gas components joined through shared content (bipartite graph gas <-> content)
+    g_nodes = n + 1
+    rows = pairs[:, 1].astype(np.int64)
+    cols = g_nodes + pairs[:, 0].astype(np.int64)
+    graph = sparse.coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(g_nodes + n_t + 1,) * 2)
+    _, comp = csgraph.connected_components(graph, directed=False)
+    piece_of_gas = comp[:g_nodes]
+    content_of = {int(t): int(g) for t, g in pairs}  # content component -> one gas component
+    pieces = {}
+    for i in cand:
+        pieces.setdefault(int(piece_of_gas[i]), {"gas": [], "content": []})["gas"].append(int(i))
+    for t, g in content_of.items():
+        pieces[int(piece_of_gas[g])]["content"].append(t)
+    for p in pieces.values():
+        p["gas_vox"] = int(counts[p["gas"]].sum())
+        p["content_vox"] = int(t_counts[p["content"]].sum()) if p["content"] else 0
+        p["vox"] = p["gas_vox"] + p["content_vox"]
+        z = np.concatenate([_z_extent(boxes[i - 1], sp, org) for i in p["gas"]])
+        p["z_range"] = (float(z.min()), float(z.max()))
+
+    lungs = [i for i in range(1, n + 1) if reason[i] == "lungs"]
+    lung_z = np.concatenate([_z_extent(boxes[i - 1], sp, org) for i in lungs]) if lungs else None
+    kept = []
+    if pieces:
+        largest = max(pieces, key=lambda k: pieces[k]["vox"])
+        big_vox = pieces[largest]["vox"]
+        for key, p in pieces.items():
+            why = ""
+            if key != largest and p["vox"] < min_fraction * big_vox:
+                why = "small bowel"
+            elif (
+                key != largest and stomach_mm is not None and lung_z is not None and p["vox"] < 0.5 * big_vox
+            ):
+                gap = max(lung_z.min() - p["z_range"][1], p["z_range"][0] - lung_z.max(), 0.0)
+                if gap < stomach_mm:
+                    why = "stomach"
+            if why:
+                reason[p["gas"]] = why
+            else:
+                kept.append(p)
+
+    keep_gas = np.zeros(n + 1, dtype=bool)
+    for p in kept:
+        keep_gas[p["gas"]] = True
+    gas = keep_gas[labels]
+    colonic = np.zeros(hu.shape, dtype=bool)
+    if t_lab is not None:
+        keep_t = np.zeros(n_t + 1, dtype=bool)
+        for p in kept:
+            keep_t[p["content"]] = True
+        colonic = keep_t[t_lab]
+        del t_lab
+
+    ids = np.arange(1, n + 1)
+    cents = (
+        np.asarray(ndimage.center_of_mass(np.ones(hu.shape, np.int8), labels, ids), dtype=np.float64)
+        if n
+        else np.zeros((0, 3))
+    )
+    cents = org + cents.reshape(-1, 3) * sp
+
+    def entry(vox, c):
+        return {
+            "volume_ml": round(vox * vox_mm3 / 1000.0, 3),
+            "voxels": int(vox),
+            "centroid_mm": [round(float(v), 2) for v in c],
+        }
+
+    kept_rows = []
+    for p in sorted(kept, key=lambda p: -p["vox"]):
+        w = counts[p["gas"]].astype(np.float64)
+        c = (cents[np.asarray(p["gas"]) - 1] * w[:, None]).sum(axis=0) / w.sum()
+        row = entry(p["vox"], c)
+        row["gas_ml"] = round(p["gas_vox"] * vox_mm3 / 1000.0, 3)
+        row["content_ml"] = round(p["content_vox"] * vox_mm3 / 1000.0, 3)
+        kept_rows.append(row)
+    dropped = []
+    if n_out_air:
+        dropped.append({"reason": "outside air", "volume_ml": round(n_out_air * vox_mm3 / 1000.0, 3)})
+    for i in range(1, n + 1):
+        if reason[i] not in ("", "small"):
+            dropped.append({"reason": str(reason[i]), **entry(counts[i], cents[i - 1])})
+    if small.any():
+        n_small = int(small.sum())
+        dropped.append(
+            {
+                "reason": "small",
+                "count": n_small,
+                "volume_ml": round(float(counts[small].sum()) * vox_mm3 / 1000.0, 3),
+                "voxels": int(counts[small].sum()),
+            }
+        )
+    report = {"kept": kept_rows, "dropped": dropped}
+    report["summary"] = lumen_summary(report)
+    return {"gas": gas, "colonic_tagged": colonic, "outside": outside, "report": report}
+
+
+def _z_extent(box, sp, org):
+    return org[0] + sp[0] * np.array([box[0].start, box[0].stop - 1], dtype=np.float64)
+
+
+def _mark_streak_gas(labels, counts, reason, metal, sp, streak_mm):
+    """Mark as "bone/metal" the gas components lying mostly within ``streak_mm`` of metal."""
+    idx = np.argwhere(metal)
+    pad = np.ceil(streak_mm / sp).astype(int)
+    lo = np.maximum(idx.min(axis=0) - pad, 0)
+    hi = np.minimum(idx.max(axis=0) + pad + 1, labels.shape)
+    box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
+    dist = ndimage.distance_transform_edt(~metal[box], sampling=sp)
+    lab = labels[box]
+    near = np.bincount(lab[(dist <= streak_mm) & (lab > 0)], minlength=len(counts))
+    frac = near / np.maximum(counts, 1)
+    for i in np.flatnonzero(frac >= 0.5):
+        if i > 0 and reason[i] == "":
+            reason[i] = "bone/metal"
+
+
+def mask_to_runs(mask):
+    """Run-length code of a bool volume along x: (R, 4) int32 rows ``z, y, x0, x1`` (x1 exclusive).
+
+    Compact for masks made of blobs (a colonic-content mask of a paper-scale scan is a few
+    hundred kB), and a region can be decoded without the whole volume (:func:`runs_to_mask`).
+    """
+    m = np.asarray(mask)
+    if m.ndim != 3 or m.dtype != bool:
+        raise ValueError(f"mask must be a 3-D bool array, got {m.dtype} {m.shape}")
+    pad = np.zeros(m.shape[:2] + (m.shape[2] + 2,), dtype=np.int8)
+    pad[:, :, 1:-1] = m
+    d = np.diff(pad, axis=2)
+    zs, ys, x0 = np.nonzero(d == 1)
+    _, _, x1 = np.nonzero(d == -1)  # same (z, y) row order as the starts
+    return np.stack([zs, ys, x0, x1], axis=1).astype(np.int32)
+
+
+def runs_to_mask(runs, lo, hi):
+    """The box ``[lo, hi)`` (voxel indices, z, y, x) of a volume coded by :func:`mask_to_runs`.
+
+    Returns
+    -------
+    mask : (hi - lo) bool
+    """
+    r = np.asarray(runs).reshape(-1, 4).astype(np.int64)
+    lo = np.asarray(lo, dtype=np.int64)
+    hi = np.asarray(hi, dtype=np.int64)
+    if lo.shape != (3,) or hi.shape != (3,) or np.any(hi < lo):
+        raise ValueError(f"lo and hi must be 3 indices with lo <= hi, got {lo!r}, {hi!r}")
+    shape = tuple(int(v) for v in hi - lo)
+    sel = (r[:, 0] >= lo[0]) & (r[:, 0] < hi[0]) & (r[:, 1] >= lo[1]) & (r[:, 1] < hi[1])
+    r = r[sel]
+    x0 = np.clip(r[:, 2] - lo[2], 0, shape[2])
+    x1 = np.clip(r[:, 3] - lo[2], 0, shape[2])
+    ok = x1 > x0
+    r, x0, x1 = r[ok], x0[ok], x1[ok]
+    diff = np.zeros(shape[:2] + (shape[2] + 1,), dtype=np.int32)
+    zz, yy = r[:, 0] - lo[0], r[:, 1] - lo[1]
+    np.add.at(diff, (zz, yy, x0), 1)
+    np.add.at(diff, (zz, yy, x1), -1)
+    return np.cumsum(diff, axis=2)[:, :, :-1] > 0
+
+
+def colonic_lumen(hu, *, spacing, origin=(0.0, 0.0, 0.0), rim_mm=1.5, **options):
+    """Cleansed CT and lumen mask of an uncleansed CT, with the lumen report.
+
+    :func:`lumen_segmentation`, then :func:`ctc_cad.tasks.surface.cleanse_tagged` of the colonic
+    content only; the lumen is the kept gas plus the cleansed content that became air.
+
+    Parameters
+    ----------
+    hu : (Z, Y, X) array
+        CT in HU.
+    spacing, origin : 3 floats
+        mm, (z, y, x).
+    rim_mm : float
+        Cleansing rim (:func:`ctc_cad.tasks.surface.cleanse_tagged`).
+    **options
+        Passed to :func:`lumen_segmentation`.
+
+    Returns
+    -------
+    dict
+        ``clean`` (Z, Y, X) float32, ``lumen`` (Z, Y, X) bool, ``colonic_tagged`` (Z, Y, X) bool,
+        ``report`` (JSON-able, see :func:`lumen_segmentation`).
+
+    Raises
+    ------
+    NoColonicGasError
+        When no gas component can be colon (a gas-free crop, a volume of lungs and bone only).
+    """
+    from .surface import _ellipsoid, _rim_voxels, cleanse_tagged
+
+    seg = lumen_segmentation(hu, spacing=spacing, origin=origin, **options)
+    rep = seg["report"]
+    if not rep["kept"]:
+        dropped = rep["summary"].partition("; dropped: ")[2] or "no gas inside the body"
+        raise NoColonicGasError(
+            f"no colonic gas found (dropped: {dropped}); CT colonography needs an insufflated colon"
+        )
+    keys = ("tagged_hu", "air_hu", "max_content_hu")
+    kw = {k: options[k] for k in keys if k in options and options[k] is not None}
+    colonic = seg["colonic_tagged"]
+    clean = cleanse_tagged(hu, spacing=spacing, colonic=colonic, rim_mm=rim_mm, **kw)
+    lumen = seg["gas"].copy()
+    if colonic.any():
+        # the cleansed content that became air joins the lumen (only near the content)
+        r = _rim_voxels(spacing, rim_mm)
+        idx = np.argwhere(colonic)
+        lo = np.maximum(idx.min(axis=0) - r - 1, 0)
+        hi = np.minimum(idx.max(axis=0) + r + 2, colonic.shape)
+        box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
+        zone = ndimage.binary_dilation(colonic[box], structure=_ellipsoid(r))
+        air_hu = options.get("air_hu", -700.0)
+        lumen[box] |= zone & (clean[box] < air_hu) & ~seg["outside"][box]
+    return {"clean": clean, "lumen": lumen, "colonic_tagged": colonic, "report": rep}
