@@ -73,6 +73,14 @@ LABELS = {
     "tagged_fluid": 8,
     "lumen": 9,
     "other_air": 10,
+    "bone": 11,
+    "metal": 12,
+    "bladder": 13,
+    "table": 14,
+    "fov_padding": 15,
+    "stomach_gas": 16,
+    "small_bowel_gas": 17,
+    "calcification": 18,
 }
 # diameter ranges (mm) drawn per class; the evaluation's class edges are 6, 10, 20 mm
 SIZE_CLASSES = {"small": (3.0, 5.5), "medium": (6.0, 9.5), "large": (10.0, 19.5), "mass": (20.0, 32.0)}
@@ -82,6 +90,7 @@ _SCALES = ("test", "paper")
 _POSITIONS = ("supine", "prone")
 _DS = 0.5  # centreline sample step, mm
 _AIR_HU = -1000.0
+_TEST_PELVIS_MM = 18.0  # test scale: slices below the colon segment for femoral heads, bladder
 
 _L = LABELS
 
@@ -681,7 +690,7 @@ def patient_spec(patient, *, scale="test"):
             for _ in range(6)
         ],
     }
-    return {
+    core = {
         "patient_id": patient["patient_id"],
         "index": index,
         "seed": seed,
@@ -699,8 +708,528 @@ def patient_spec(patient, *, scale="test"):
         "other_air": other_air,
         "bumps": bumps,
         "rectal_tube": tube,
-        "spine": ({"y": 0.62 * ay, "ry": 16.0, "rx": 20.0} if paper else None),
     }
+    # what real CT has besides the colon, from its own stream (the colon and lesions above are
+    # unchanged by it)
+    rng_x = _rng(seed, 5, index)
+    _thin_folds(folds, rng_x)
+    core["extras"] = _anatomy_extras(core, rng_x)
+    return core
+
+
+# ---------------------------------------------------------------------------------------------
+# what real CT has besides the colon: bone, metal, contrast-filled bladder, stomach gas
+
+
+def _fib_sphere(n=48):
+    i = np.arange(n) + 0.5
+    polar = np.arccos(1.0 - 2.0 * i / n)
+    az = np.pi * (1.0 + 5**0.5) * i
+    return np.stack([np.cos(polar), np.sin(polar) * np.sin(az), np.sin(polar) * np.cos(az)], axis=1)
+
+
+_SPHERE = _fib_sphere()
+
+
+def _prim_sdf(prim, qz, qy, qx):
+    if prim["type"] == "column":  # elliptic cylinder along z between z0 and z1 (flat ends)
+        f = _ellipsoid_sdf(qx - prim["x"], qy - prim["y"], np.zeros_like(qx), prim["rx"], prim["ry"], 1.0)
+        return np.maximum(f, np.maximum(prim["z0"] - qz, qz - prim["z1"]))
+    if prim["type"] == "ellipsoid":
+        c, r = prim["c"], prim["r"]
+        return _ellipsoid_sdf(qz - c[0], qy - c[1], qx - c[2], *r)
+    return _capsule_sdf(qz, qy, qx, np.asarray(prim["a"]), np.asarray(prim["b"]), prim["r"])
+
+
+def _prims_sdf(prims, qz, qy, qx):
+    f = None
+    for p in prims:
+        g = _prim_sdf(p, qz, qy, qx)
+        f = g if f is None else np.minimum(f, g)
+    return f
+
+
+def _parts_sdf(spec, prims, bx, qz, qy, qx, k0, k1):
+    """Union of primitives on the box ``bx``, each evaluated on its own (smaller) box only."""
+    f = np.full(qz[bx].shape, np.inf, dtype=np.float32)
+    lo = np.array([s.start for s in bx])
+    for p in prims:
+        centre, bound = _bound([p])
+        pb = _box(spec, centre, bound, k0, k1)
+        if pb is None:
+            continue
+        a = np.maximum([s.start for s in pb], lo)
+        b = np.minimum([s.stop for s in pb], [s.stop for s in bx])
+        if np.any(b <= a):
+            continue
+        sub = tuple(slice(int(u), int(v)) for u, v in zip(a, b, strict=True))
+        loc = tuple(slice(int(u - o), int(v - o)) for u, v, o in zip(a, b, lo, strict=True))
+        f[loc] = np.minimum(f[loc], _prim_sdf(p, qz[sub], qy[sub], qx[sub]))
+    return f
+
+
+def _prim_points(prim):
+    """Sample points of a primitive with the radius each stands for (for clearance tests)."""
+    if prim["type"] == "column":  # its outline every 2 mm along z
+        z = np.arange(prim["z0"], prim["z1"] + 2.0, 2.0)
+        a = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
+        zz = np.repeat(z, len(a))
+        yy = prim["y"] + prim["ry"] * np.tile(np.sin(a), len(z))
+        xx = prim["x"] + prim["rx"] * np.tile(np.cos(a), len(z))
+        return np.stack([zz, yy, xx], axis=1), np.zeros(len(zz))
+    if prim["type"] == "ellipsoid":
+        c, r = np.asarray(prim["c"]), np.asarray(prim["r"])
+        return np.vstack([c + _SPHERE * r, c]), np.r_[np.zeros(len(_SPHERE)), min(r)]
+    a, b = np.asarray(prim["a"]), np.asarray(prim["b"])
+    n = max(2, int(np.linalg.norm(b - a) / 2.0) + 1)
+    t = np.linspace(0.0, 1.0, n)[:, None]
+    return a + t * (b - a), np.full(n, prim["r"])
+
+
+def _bound(prims):
+    pts, rad = zip(*(_prim_points(p) for p in prims), strict=True)
+    pts, rad = np.vstack(pts), np.concatenate(rad)
+    lo, hi = (pts - rad[:, None]).min(axis=0), (pts + rad[:, None]).max(axis=0)
+    centre = (lo + hi) / 2
+    return centre.tolist(), float(np.linalg.norm(hi - lo) / 2 + 1.0)
+
+
+class _Room:
+    """Clearance of new structures from the colon, the body outline and what is placed already."""
+
+    def __init__(self, pat_core, margin):
+        cl = pat_core["centreline"]
+        self.tree = cKDTree(cl["c"])
+        self.r = cl["r"] + pat_core["wall_mm"]
+        self.body = pat_core["body"]
+        self.margin = margin
+        self.taken = []  # (points, radii) of placed structures
+
+    def fits(self, prims, *, depth_mm, margin=None):
+        m = self.margin if margin is None else margin
+        pts, rad = zip(*(_prim_points(p) for p in prims), strict=True)
+        pts, rad = np.vstack(pts), np.concatenate(rad)
+        d, i = self.tree.query(pts)
+        if np.min(d - self.r[i] - rad) < m:
+            return False
+        b = self.body
+        shrink = 1.0 - b["wobble"]
+        ell = np.sqrt((pts[:, 2] / (b["ax"] * shrink)) ** 2 + (pts[:, 1] / (b["ay"] * shrink)) ** 2)
+        if np.min((1.0 - ell) * min(b["ax"], b["ay"]) * shrink - rad) < depth_mm:
+            return False
+        for tp, tr in self.taken:
+            dd = np.linalg.norm(pts[:, None, :] - tp[None, :, :], axis=2)
+            if np.min(dd - rad[:, None] - tr[None, :]) < 1.0:
+                return False
+        return True
+
+    def take(self, prims):
+        pts, rad = zip(*(_prim_points(p) for p in prims), strict=True)
+        self.taken.append((np.vstack(pts), np.concatenate(rad)))
+
+
+def _ell(c, r):
+    return {"type": "ellipsoid", "c": [float(v) for v in c], "r": [float(v) for v in r]}
+
+
+def _cap(a, b, r):
+    return {"type": "capsule", "a": [float(v) for v in a], "b": [float(v) for v in b], "r": float(r)}
+
+
+def _solid(kind, prims, *, label, cortex_mm, cortex_hu, marrow_hu, discs=None):
+    centre, bound = _bound(prims)
+    return {
+        "kind": kind,
+        "label": int(label),
+        "parts": prims,
+        "cortex_mm": float(cortex_mm),
+        "cortex_hu": float(cortex_hu),
+        "marrow_hu": float(marrow_hu),
+        "discs": discs,
+        "centre": centre,
+        "bound_mm": bound,
+    }
+
+
+def _place(room, make, tries, *, depth_mm, margin=None):
+    """The first candidate ``make(k)`` (k = 0..tries-1) that fits; it is then taken."""
+    for k in range(tries):
+        prims = make(k)
+        if prims and room.fits(prims, depth_mm=depth_mm, margin=margin):
+            room.take(prims)
+            return prims
+    return None
+
+
+def _anatomy_extras(core, rng):
+    """Bones, a hip prosthesis (some patients), the bladder, stomach gas and an aorta with
+    calcified plaques (paper scale), each clear of the colon by a few mm and inside the body.
+
+    Attenuation (docs/phantom.md): vertebral cancellous bone 300-700 HU inside a 1000-1500 HU
+    cortex, discs 70-100 HU; metal (CoCr/steel/Ti alloys) saturates the 12-bit scale (3071 HU);
+    excreted iodinated contrast in the bladder 300-1000 HU; stomach gas above its fluid.
+    """
+    paper = core["scale"] == "paper"
+    b = core["body"]
+    ax, ay = b["ax"], b["ay"]
+    k = 1.0 if paper else 0.4  # test scale: a body about 0.4 times the size
+    cl = core["centreline"]
+    zlo = float((cl["c"][:, 0] - cl["r"]).min())
+    ztop = core["z_range_mm"][1]
+    room = _Room(core, margin=(4.0 if paper else 2.5))
+    solids = []
+    cortex_hu = float(rng.uniform(1000.0, 1500.0))
+    marrow_hu = float(rng.uniform(300.0, 700.0))
+
+    def bone(kind, prims, cortex_mm, marrow=None, discs=None):
+        solids.append(
+            _solid(
+                kind,
+                prims,
+                label=_L["bone"],
+                cortex_mm=cortex_mm,
+                cortex_hu=cortex_hu,
+                marrow_hu=marrow_hu if marrow is None else marrow,
+                discs=discs,
+            )
+        )
+
+    # vertebral column: an elliptic column behind the colon with discs every ~30 mm (paper)
+    rx, ry = 20.0 * k, 16.0 * k
+    depth_sub = b["subq_mm"] + b["muscle_mm"]
+    zs = (zlo - 60.0 * k, ztop + 60.0 * k)
+    ys = np.linspace(0.62 * ay, ay - depth_sub - ry - 1.0, 6)
+
+    def column(j):
+        y = float(ys[j])
+        return [{"type": "column", "z0": zs[0], "z1": zs[1], "y": y, "x": 0.0, "ry": ry, "rx": rx}]
+
+    col = _place(room, column, len(ys), depth_mm=0.0)
+    spine = None
+    if col is not None:
+        period = 30.0 * k
+        discs = {"z0": float(rng.uniform(0, period)), "period": period, "thick": 8.0 * k, "hu": 85.0}
+        bone("vertebral_body", col, 1.5 * k + 0.3, discs=discs)
+        spine = {"y": col[0]["y"], "ry": ry, "rx": rx}
+
+    # femoral heads and necks low in the pelvis, iliac wings above them
+    z_f = zlo + (-10.0 if paper else -14.0)
+    r_f = 23.0 * k
+    heads = {}
+    for side in (-1.0, 1.0):
+
+        def head(j, side=side):
+            x = side * (0.5 + 0.04 * (j % 4)) * ax
+            z = z_f - 8.0 * k * (j // 4)
+            c = np.array([z, 0.05 * ay, x])
+            neck_end = c + np.array([-30.0 * k, 0.0, side * 25.0 * k])
+            return [
+                _ell(c, [r_f, r_f, r_f]),
+                _cap(c, neck_end, 14.0 * k),
+                _cap(neck_end, neck_end - [200.0 * k, 0, 0], 13.0 * k),
+            ]
+
+        got = _place(room, head, 12, depth_mm=b["subq_mm"])
+        if got is not None:
+            heads[side] = got
+    for side in (-1.0, 1.0):
+
+        def ilium(j, side=side):
+            rz = (50.0 * k) * (1.0 - 0.15 * (j % 3))
+            c = np.array([z_f + r_f + rz - 15.0 * k * (j // 3), 0.25 * ay, side * 0.64 * ax])
+            return [_ell(c, [rz, 0.38 * ay, 8.0 * k + 1.0])]
+
+        got = _place(room, ilium, 12, depth_mm=depth_sub)
+        if got is not None:
+            bone("ilium", got, 1.2 * k + 0.3)
+
+    # a metal hip prosthesis (a quarter of patients) replaces one femoral head
+    prosthesis = None
+    if heads and rng.random() < 0.25:
+        side = float(rng.choice(sorted(heads)))
+        h = heads.pop(side)
+        c, neck, shaft = h
+        metal = [
+            _ell(c["c"], [0.9 * r_f] * 3),
+            _cap(c["c"], neck["b"], 6.0 * k + 0.5),
+            _cap(neck["b"], np.asarray(neck["b"]) - [150.0 * k, 0, 0], 5.0 * k + 0.5),
+        ]
+        bone("femur", [shaft], 2.0 * k + 0.3, marrow=float(rng.uniform(-60, 40)))
+        centre, bound = _bound(metal)
+        prosthesis = {
+            "kind": "hip_prosthesis",
+            "side": side,
+            "parts": metal,
+            "hu": 3071.0,
+            "centre": centre,
+            "bound_mm": bound,
+        }
+    for _side, h in sorted(heads.items()):
+        bone("femoral_head", h, 1.5 * k + 0.3)
+
+    # lower ribs round the upper abdomen, in the muscle layer, running down towards the front
+    ribs = 5 if paper else 2
+    r_rib = 4.5 * k + 0.4
+    for i in range(ribs):
+        z_post = ztop + (10.0 - 25.0 * i) * k
+        for side in (-1.0, 1.0):
+            th = np.deg2rad(np.linspace(110.0, 220.0, 8))  # from beside the spine round the flank
+            depth = b["subq_mm"] + 0.5 * b["muscle_mm"]
+            rr_x, rr_y = ax - depth, ay - depth
+            pts = np.stack(
+                [
+                    z_post - 25.0 * k * (th - th[0]) / (th[-1] - th[0]),
+                    rr_y * np.sin(th),
+                    side * rr_x * -np.cos(th),
+                ],
+                axis=1,
+            )
+            prims = [_cap(pts[j], pts[j + 1], r_rib) for j in range(len(pts) - 1)]
+            if room.fits(prims, depth_mm=-r_rib - 1.0):
+                room.take(prims)
+                bone("rib", prims, 0.8 * k + 0.3, marrow=float(rng.uniform(250, 400)))
+
+    # bladder (contrast-filled in most patients: excreted iodine), in front, low in the pelvis
+    def bladder(j):
+        s = (1.0, 0.85, 0.7, 0.55)[j % 4]
+        c = [z_f + (15.0 + 6.0 * (j // 4)) * k, -0.35 * ay, 0.0]
+        return [_ell(c, np.array([32.0, 26.0, 36.0]) * k * s)]
+
+    got = _place(room, bladder, 12, depth_mm=depth_sub)
+    bladder_spec = None
+    if got is not None:
+        contrast = bool(rng.random() < 0.75)
+        bladder_spec = {
+            "centre": got[0]["c"],
+            "radii_mm": got[0]["r"],
+            "wall_mm": 2.5 * k + 0.5,
+            "contrast": contrast,
+            "hu": float(rng.uniform(300.0, 1000.0) if contrast else rng.uniform(5.0, 15.0)),
+        }
+
+    # stomach (paper: under the left lung base; test: when it fits): gas over fluid
+    def stomach(j):
+        s = (1.0, 0.8, 0.6)[j % 3]
+        z = ztop - (40.0 + 20.0 * (j // 3)) * k
+        return [_ell([z, -0.25 * ay, 0.4 * ax], np.array([45.0, 35.0, 45.0]) * k * s)]
+
+    got = _place(room, stomach, 9, depth_mm=depth_sub) if (paper or rng.random() < 0.5) else None
+    stomach_spec = None
+    if got is not None:
+        stomach_spec = {
+            "centre": got[0]["c"],
+            "radii_mm": got[0]["r"],
+            "wall_mm": 3.0 * k + 0.5,
+            "gas_fraction": float(rng.uniform(0.3, 0.6)),
+            "fluid_hu": float(rng.uniform(5.0, 30.0)),
+        }
+
+    # abdominal aorta with calcified plaques (paper scale)
+    aorta = None
+    if paper and spine is not None:
+        y_a = spine["y"] - spine["ry"] - 14.0
+
+        def vessel(j):
+            return [_cap([zlo + 120.0 + 30.0 * j, y_a, 0.1 * ax], [ztop + 40.0, y_a, 0.1 * ax], 11.0)]
+
+        got = _place(room, vessel, 8, depth_mm=depth_sub)
+        if got is not None:
+            aorta = {"parts": got, "hu": float(rng.uniform(35, 50))}
+            a, bb = np.asarray(got[0]["a"]), np.asarray(got[0]["b"])
+            for _ in range(int(rng.integers(3, 9))):
+                t = float(rng.uniform(0.0, 0.6))
+                ang = float(rng.uniform(0, 2 * np.pi))
+                c = a + t * (bb - a) + 10.5 * np.array([0.0, math.sin(ang), math.cos(ang)])
+                rc = float(rng.uniform(1.5, 3.0))
+                solids.append(
+                    _solid(
+                        "calcification",
+                        [_ell(c, [rc * 1.5, rc, rc])],
+                        label=_L["calcification"],
+                        cortex_mm=0.0,
+                        cortex_hu=float(rng.uniform(500, 1000)),
+                        marrow_hu=0.0,
+                    )
+                )
+    return {
+        "solids": solids,
+        "prosthesis": prosthesis,
+        "bladder": bladder_spec,
+        "stomach": stomach_spec,
+        "aorta": aorta,
+        "spine": spine,
+    }
+
+
+def _thin_folds(folds, rng):
+    """A third of the folds thin (1-2 mm) and tilted up to 30 deg off the cross-section, so that
+    they cross thick slices obliquely (drawn after the polyps: their placement is unchanged)."""
+    for f in folds:
+        thin = rng.random() < 0.35
+        t, tilt, az = (
+            float(rng.uniform(1.0, 2.0)),
+            float(rng.uniform(0.15, 0.5)),
+            float(rng.uniform(0, 2 * np.pi)),
+        )
+        if thin:
+            f["thickness_mm"] = t
+            f["tilt"] = [tilt, az]
+        else:
+            f["tilt"] = [0.0, 0.0]
+
+
+def _dataset_extras(spec, rng):
+    """Per scan: the table under the body, the reconstruction field of view, metal streaks."""
+    pat = spec["patient"]
+    b = pat["body"]
+    paper = pat["scale"] == "paper"
+    nz, ny, nx = spec["shape"]
+    dz, dy, dx = spec["spacing"]
+    oz, oy, ox = spec["origin"]
+    R = np.asarray(spec["transform"]["R"])
+    theta = math.atan2(R[2, 1], R[1, 1])
+    half_y = math.hypot(b["ay"] * math.cos(theta), b["ax"] * math.sin(theta)) * (1.0 + b["wobble"])
+    top = spec["transform"]["pivot_ds"][1] + half_y + float(rng.uniform(0.5, 2.0))
+    thick = float(rng.uniform(40.0, 60.0) if paper else rng.uniform(8.0, 12.0))
+    table = {
+        "top_y_mm": float(top),
+        "thick_mm": thick,
+        "shell_mm": 2.0 if paper else 1.5,
+        "shell_hu": float(rng.uniform(150.0, 300.0)),
+        "core_hu": float(rng.uniform(-960.0, -900.0)),
+    }
+    cy, cx = oy + (ny - 1) / 2 * dy, ox + (nx - 1) / 2 * dx
+    half = min(ny * dy, nx * dx) / 2
+    u = rng.random()
+    fov = None
+    if u < 0.6:  # padded outside the reconstruction circle; a third of these truncate the body
+        radius = half if u < 0.4 else float(rng.uniform(0.9, 0.97)) * b["ax"]
+        fov = {
+            "centre_yx": [cy, cx],
+            "radius_mm": float(radius),
+            "pad_hu": float(rng.choice([-3024.0, -2000.0])),
+        }
+    streaks = None
+    pro = pat["extras"]["prosthesis"]
+    if pro is not None:
+        pts = to_dataset_frame(spec, np.vstack([_prim_points(p)[0] for p in pro["parts"]]))
+        c = to_dataset_frame(spec, pro["parts"][0]["c"])[0]
+        n = int(rng.integers(4, 8))
+        streaks = {
+            "centre_yx": [float(c[1]), float(c[2])],
+            "z_range_mm": [float(pts[:, 0].min()), float(pts[:, 0].max())],
+            "angles": [float(v) for v in rng.uniform(0, np.pi, n)],
+            "amps": [float(v) for v in rng.uniform(200.0, 700.0, n) * rng.choice([-1.0, 1.0], n)],
+            "width_mm": float(rng.uniform(0.8, 1.5)),
+            "decay_mm": 60.0 if paper else 20.0,
+        }
+    return {"table": table, "fov": fov, "streaks": streaks}
+
+
+def _fov_outside(spec):
+    fov = spec["extras"]["fov"]
+    if fov is None:
+        return None
+    _, ny, nx = spec["shape"]
+    _, dy, dx = spec["spacing"]
+    _, oy, ox = spec["origin"]
+    y = oy + dy * np.arange(ny)[:, None] - fov["centre_yx"][0]
+    x = ox + dx * np.arange(nx)[None, :] - fov["centre_yx"][1]
+    return (y * y + x * x) > fov["radius_mm"] ** 2
+
+
+def _render_extras(spec, hu, lab, qz, qy, qx, py, px, pz, k0, k1, w):
+    """Solids, prosthesis, bladder, stomach, aorta on their boxes (after the colon), in place."""
+    pat = spec["patient"]
+    ex = pat["extras"]
+    if ex["aorta"] is not None:
+        a = ex["aorta"]
+        c, bound = _bound(a["parts"])
+        bx = _box(spec, c, bound, k0, k1)
+        if bx is not None:
+            f = _prims_sdf(a["parts"], qz[bx], qy[bx], qx[bx])
+            hu[bx] = _lerp(hu[bx], a["hu"], _ramp(f, w))
+            lab[bx][f < 0] = _L["body"]
+    for s in ex["solids"]:
+        bx = _box(spec, s["centre"], s["bound_mm"], k0, k1)
+        if bx is None:
+            continue
+        f = _parts_sdf(spec, s["parts"], bx, qz, qy, qx, k0, k1)
+        sub_hu = _lerp(hu[bx], s["cortex_hu"], _ramp(f, w))
+        if s["cortex_mm"] > 0:
+            sub_hu = _lerp(sub_hu, s["marrow_hu"], _ramp(f + s["cortex_mm"], w))
+        sub_lab = lab[bx]
+        sub_lab[f < 0] = s["label"]
+        d = s["discs"]
+        if d is not None:
+            ph = np.mod(qz[bx] - d["z0"], d["period"]) - d["period"] / 2
+            disc = np.clip(0.5 - (np.abs(ph) - d["thick"] / 2) / w, 0.0, 1.0)
+            sub_hu = _lerp(sub_hu, d["hu"], (disc * _ramp(f, w)).astype(np.float32))
+            sub_lab[(f < 0) & (disc > 0.5)] = _L["body"]
+        hu[bx] = sub_hu
+    pro = ex["prosthesis"]
+    if pro is not None:
+        bx = _box(spec, pro["centre"], pro["bound_mm"], k0, k1)
+        if bx is not None:
+            f = _prims_sdf(pro["parts"], qz[bx], qy[bx], qx[bx])
+            hu[bx] = _lerp(hu[bx], pro["hu"], _ramp(f, w))
+            lab[bx][f < 0] = _L["metal"]
+    bl = ex["bladder"]
+    if bl is not None:
+        bx = _box(spec, bl["centre"], max(bl["radii_mm"]) + 3.0, k0, k1)
+        if bx is not None:
+            c, r = bl["centre"], bl["radii_mm"]
+            f = _ellipsoid_sdf(qz[bx] - c[0], qy[bx] - c[1], qx[bx] - c[2], *r)
+            hu[bx] = _lerp(hu[bx], pat["tissue"]["muscle_hu"], _ramp(f, w))
+            hu[bx] = _lerp(hu[bx], bl["hu"], _ramp(f + bl["wall_mm"], w))
+            sub = lab[bx]
+            sub[f < 0] = _L["body"]
+            sub[f + bl["wall_mm"] < 0] = _L["bladder"]
+    st = ex["stomach"]
+    if st is not None:
+        bx = _box(spec, st["centre"], max(st["radii_mm"]) + 3.0, k0, k1)
+        if bx is not None:
+            c, r = st["centre"], st["radii_mm"]
+            f = _ellipsoid_sdf(qz[bx] - c[0], qy[bx] - c[1], qx[bx] - c[2], *r)
+            level = spec["stomach_level_y_mm"]
+            gas = _ramp(py[bx] - level, w)  # gas above the level (smaller y: away from the table)
+            content = _lerp(np.float32(st["fluid_hu"]), np.float32(spec["air_hu"]), gas)
+            hu[bx] = _lerp(hu[bx], pat["tissue"]["wall_hu"], _ramp(f, w))
+            hu[bx] = _lerp(hu[bx], content, _ramp(f + st["wall_mm"], w))
+            sub = lab[bx]
+            sub[f < 0] = _L["body"]
+            sub[(f + st["wall_mm"] < 0) & (py[bx] < level)] = _L["stomach_gas"]
+    sk = spec["extras"]["streaks"]
+    if sk is not None:
+        z0, z1 = sk["z_range_mm"]
+        zf = np.clip(1.0 - np.maximum(z0 - pz[:, 0, 0], pz[:, 0, 0] - z1) / 3.0, 0.0, 1.0)  # 3 mm taper
+        ks = np.flatnonzero(zf > 0)
+        if len(ks):
+            # the pattern is the same in every slice (the metal's axis is close to z): once in 2-D
+            yy = py[0, :, :1] - np.float32(sk["centre_yx"][0])
+            xx = px[0, :1, :] - np.float32(sk["centre_yx"][1])
+            rho = np.sqrt(yy * yy + xx * xx)
+            s2 = np.zeros(rho.shape, dtype=np.float32)
+            for ang, amp in zip(sk["angles"], sk["amps"], strict=True):
+                dline = np.float32(-math.sin(ang)) * yy + np.float32(math.cos(ang)) * xx
+                s2 += np.float32(amp) * np.exp(-0.5 * (dline / np.float32(sk["width_mm"])) ** 2)
+            s2 *= np.exp(-rho / np.float32(sk["decay_mm"]))
+            sub, sl = hu[ks], lab[ks]
+            # streaks in tissue only (not in the gas, not in the metal): a reconstruction artefact
+            tissue = (sub > -500.0) & (sl != _L["metal"])
+            hu[ks] = np.where(tissue, sub + s2[None] * zf[ks, None, None].astype(np.float32), sub)
+
+
+def _render_table(spec, hu, lab, py, body_out):
+    t = spec["extras"]["table"]
+    d = py - t["top_y_mm"]
+    shell = ((d >= 0) & (d < t["shell_mm"])) | ((d >= t["thick_mm"] - t["shell_mm"]) & (d < t["thick_mm"]))
+    core = (d >= t["shell_mm"]) & (d < t["thick_mm"] - t["shell_mm"])
+    shell = shell & body_out
+    core = core & body_out
+    hu[shell] = t["shell_hu"]
+    hu[core] = t["core_hu"]
+    lab[shell | core] = _L["table"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -769,8 +1298,8 @@ def _acquisition(pat, rng):
         dyx = max(dyx, (2 * b["ax"] + 16.0) / nx)
         ny = nx
         dz = float(np.round(rng.uniform(1.0, 1.5), 2))
-        zlen = max(float(rng.uniform(84.0, 95.0)), pat["z_range_mm"][1] + 10.0)
-        nz = int(np.clip(math.ceil(zlen / dz), 64, 96))
+        zlen = max(float(rng.uniform(84.0, 95.0)), pat["z_range_mm"][1] + 10.0) + _TEST_PELVIS_MM
+        nz = int(np.clip(math.ceil(zlen / dz), 64, 112))
     return {
         "shape": [nz, ny, nx],
         "spacing": [dz, dyx, dyx],
@@ -820,8 +1349,9 @@ def _dataset_core(pat, position):
     pivot = np.array([zmid, 0.0, 0.0])
     pivot_ds = pivot + shift
     # z range of the scan: the colon fits, the body is centred in the field of view
+    below = 0.0 if paper else _TEST_PELVIS_MM
     origin = [
-        float(np.round(pivot_ds[0] - zmid, 3)),
+        float(np.round(pivot_ds[0] - zmid - below, 3)),
         float(np.round(-(ny - 1) / 2 * dy + rng.uniform(-3, 3), 3)),
         float(np.round(-(nx - 1) / 2 * dx + rng.uniform(-3, 3), 3)),
     ]
@@ -956,6 +1486,14 @@ def _dataset_core(pat, position):
             )
             break
     spec["stool"] = stool
+    # table, field of view, metal streaks: their own stream (the draws above are unchanged)
+    spec["extras"] = _dataset_extras(spec, _rng(pat["seed"], 4, pat["index"], pi))
+    st = pat["extras"]["stomach"]
+    if st is not None:  # stomach gas rises away from the table (smaller y), over its fluid
+        c = to_dataset_frame(spec, st["centre"])[0]
+        theta = math.atan2(R[2, 1], R[1, 1])
+        ry = math.hypot(st["radii_mm"][1] * math.cos(theta), st["radii_mm"][2] * math.sin(theta))
+        spec["stomach_level_y_mm"] = float(c[1] - ry + 2.0 * ry * st["gas_fraction"])
     return spec
 
 
@@ -1167,12 +1705,6 @@ def _raw(spec, k0, k1):
     band_f = -(body_sdf + b["subq_mm"])
     hu = _lerp(hu, tis["fat_hu"], _ramp(band_f, w))
     lab[band_f < 0] = _L["fat"]
-    sp = pat["spine"]
-    if sp is not None:
-        vsdf = _ellipsoid_sdf(qx, qy - sp["y"], np.zeros_like(qx), sp["rx"], sp["ry"], 1.0)
-        hu = _lerp(hu, 650.0, _ramp(vsdf, w))
-        hu = _lerp(hu, 230.0, _ramp(vsdf + 2.0, w))
-        lab[vsdf < 0] = _L["body"]
 
     # colon: distance, arclength and angle from the centreline KD-tree
     cl = pat["centreline"]
@@ -1209,8 +1741,10 @@ def _raw(spec, k0, k1):
         fphi = np.array([f["phi0"] for f in pat["folds"]])[j]
         farc = np.array([f["arc"] for f in pat["folds"]])[j]
         wig = np.array([f["wiggle"] for f in pat["folds"]])[j]
+        tilt = np.array([f.get("tilt", [0.0, 0.0]) for f in pat["folds"]])[j]
         hgt = _fold_height(fh, phi, fphi, farc, wig[:, 0], wig[:, 1], wig[:, 2])
-        ds_ = s - fs[j]
+        # a tilted fold plane: oblique to the cross-section (and so to thick slices)
+        ds_ = s - fs[j] - np.tan(tilt[:, 0]) * d * np.cos(phi - tilt[:, 1])
         rho = r - d  # depth into the lumen from the nominal wall
         hc = hgt - ft / 2
         fold_n = np.where(rho <= hc, np.abs(ds_), np.sqrt(ds_**2 + (rho - hc) ** 2)) - ft / 2
@@ -1316,6 +1850,7 @@ def _raw(spec, k0, k1):
     in_lumen = lumen < 0
     lab[in_lumen] = _L["lumen"]
     lab[in_lumen & fluid_hard] = _L["tagged_fluid"] if spec["tagged"] else _L["fluid"]
+    _render_extras(spec, hu, lab, qz, qy, qx, py, px, pz, k0, k1, w)
     if tube_solid is not None:
         bx, solid = tube_solid
         hu[bx] = _lerp(hu[bx], tube["hu"], _ramp(solid, w))
@@ -1338,10 +1873,15 @@ def _raw(spec, k0, k1):
             hu[bx] = _lerp(hu[bx], tis["wall_hu"], _ramp(f - 1.5, w))
             hu[bx] = _lerp(hu[bx], spec["air_hu"], _ramp(f, w))
             sub[f - 1.5 < 0] = _L["body"]
-        sub[f < 0] = _L["other_air"]
+        sub[f < 0] = _L["other_air"] if o["kind"] == "lung" else _L["small_bowel_gas"]
     hu = _lerp(_AIR_HU, hu, _ramp(body_sdf, w))
     lab[body_sdf >= 0] = _L["outside"]
-    return hu.astype(np.float32), lab
+    hu = np.asarray(hu, dtype=np.float32)
+    _render_table(spec, hu, lab, py, _ramp(body_sdf, w) == 0)
+    out_fov = _fov_outside(spec)
+    if out_fov is not None:
+        lab[:, out_fov] = _L["fov_padding"]
+    return hu, lab
 
 
 def _noise_slice(spec, k, shape2d):
@@ -1369,7 +1909,11 @@ def _finish(spec, raw, k0, z0, z1, *, noise):
         tissue_frac = np.clip((out + 1000.0) / 1000.0, 0.0, 1.0)  # sigma: air at -1000, tissue from 0 HU
         std = nh["air"] + (nh["tissue"] - nh["air"]) * tissue_frac
         out = out + std * np.stack([_noise_slice(spec, k, out.shape[1:]) for k in range(z0, z1)])
-    return np.clip(np.rint(out), -1024, 3071).astype(np.int16)
+    out = np.clip(np.rint(out), -1024, 3071).astype(np.int16)
+    out_fov = _fov_outside(spec)
+    if out_fov is not None:  # the scanner's padding outside its reconstruction circle
+        out[:, out_fov] = np.int16(spec["extras"]["fov"]["pad_hu"])
+    return out
 
 
 def _check_range(spec, z0, z1):
@@ -1458,6 +2002,58 @@ def _r3(v):
     return [round(float(x), 3) for x in np.asarray(v, dtype=np.float64).ravel()]
 
 
+def _extras_truth(spec):
+    """Bones, metal, bladder, stomach, table and field of view in the dataset's frame."""
+    ex = spec["patient"]["extras"]
+    dx = spec["extras"]
+
+    def at(c):
+        return _r3(to_dataset_frame(spec, c)[0])
+
+    out = {
+        "solids": [
+            {"kind": s["kind"], "centre_mm": at(s["centre"]), "label": s["label"]} for s in ex["solids"]
+        ],
+        "prosthesis": None,
+        "bladder": None,
+        "stomach": None,
+        "table": {k: round(float(v), 3) for k, v in dx["table"].items()},
+        "fov": None,
+        "streaks": dx["streaks"] is not None,
+    }
+    if ex["prosthesis"] is not None:
+        out["prosthesis"] = {
+            "side": "left" if ex["prosthesis"]["side"] > 0 else "right",
+            "head_mm": at(ex["prosthesis"]["parts"][0]["c"]),
+            "hu": ex["prosthesis"]["hu"],
+            "label": _L["metal"],
+        }
+    if ex["bladder"] is not None:
+        bl = ex["bladder"]
+        out["bladder"] = {
+            "centre_mm": at(bl["centre"]),
+            "radii_mm": _r3(bl["radii_mm"]),
+            "contrast": bl["contrast"],
+            "hu": round(bl["hu"], 1),
+            "label": _L["bladder"],
+        }
+    if ex["stomach"] is not None:
+        out["stomach"] = {
+            "centre_mm": at(ex["stomach"]["centre"]),
+            "radii_mm": _r3(ex["stomach"]["radii_mm"]),
+            "level_y_mm": round(spec["stomach_level_y_mm"], 3),
+            "label": _L["stomach_gas"],
+        }
+    if dx["fov"] is not None:
+        out["fov"] = {
+            "centre_yx_mm": _r3(dx["fov"]["centre_yx"]),
+            "radius_mm": round(dx["fov"]["radius_mm"], 3),
+            "pad_hu": dx["fov"]["pad_hu"],
+            "truncates_body": bool(dx["fov"]["radius_mm"] < spec["patient"]["body"]["ax"] * 1.05),
+        }
+    return out
+
+
 def ground_truth(spec):
     """Ground truth of a dataset, JSON-able, positions in the dataset's own frame (mm).
 
@@ -1523,6 +2119,7 @@ def ground_truth(spec):
                 "height_mm": round(f["height_mm"], 2),
                 "thickness_mm": round(f["thickness_mm"], 2),
                 "arc_deg": round(float(np.rad2deg(f["arc"])), 1),
+                "tilt_deg": round(float(np.rad2deg(np.arctan(f.get("tilt", [0.0])[0]))), 1),
             }
         )
     stool = [
@@ -1590,6 +2187,7 @@ def ground_truth(spec):
         ],
         "other_air": other,
         "rectal_tube": tube,
+        "anatomy": _extras_truth(spec),
         "acquisition": {
             "shape": list(spec["shape"]),
             "spacing": _r3(spec["spacing"]),

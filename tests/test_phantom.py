@@ -173,8 +173,17 @@ def test_folds_and_stool_present(cohort):
             assert counts[ph.LABELS["stool"]] > 0
         n_stool += len(d["gt"]["stool"])
         for f in d["gt"]["folds"]:
-            assert 1.5 <= f["thickness_mm"] <= 4 and 0 < f["height_mm"] <= 12 and 120 <= f["arc_deg"] <= 270
+            assert 1.0 <= f["thickness_mm"] <= 4 and 0 < f["height_mm"] <= 12 and 120 <= f["arc_deg"] <= 270
     assert n_stool >= len(cohort)
+    # a third of the folds are thin (1-2 mm), and those are tilted off the cross-section
+    folds = folds_all(cohort)
+    thin = [f for f in folds if f["tilt_deg"] > 0]
+    assert 0.15 * len(folds) <= len(thin) <= 0.6 * len(folds)
+    assert all(1.0 <= f["thickness_mm"] <= 2.0 and 8.0 <= f["tilt_deg"] <= 27.0 for f in thin)
+
+
+def folds_all(cohort):
+    return [f for d in cohort.values() for f in d["gt"]["folds"]]
 
 
 def test_polyps_are_tissue_protruding_into_air(cohort):
