@@ -44,17 +44,22 @@ SIZE_CLASSES = (
     ("mass", 20.0, math.inf),
 )
 
-FP_CATEGORIES = ("polyp-adjacent", "stool", "fluid", "fold", "wall", "other")
+FP_CATEGORIES = ("polyp-adjacent", "bone-metal", "extracolonic", "stool", "fluid", "fold", "wall", "other")
 
-# Structure labels of the synthetic volumes (docs/internal-api.md) grouped by FP category.
+# Structure labels of the synthetic volumes (docs/internal-api.md) grouped by FP category, in
+# priority order. Bone/metal (11 bone, 12 metal, 18 calcification) and extracolonic (13 bladder,
+# 14 table, 16 stomach gas, 17 small-bowel gas) come first: a candidate there means the wall
+# surface itself is wrong (segmentation), whatever colonic structure is also near.
 _LABEL_GROUPS = {
     "polyp-adjacent": (5,),
+    "bone-metal": (11, 12, 18),
+    "extracolonic": (13, 14, 16, 17),
     "stool": (6,),
     "fluid": (7, 8),
     "fold": (4,),
     "wall": (1, 2, 3),
 }
-_AIR_LABELS = (0, 9, 10)
+_AIR_LABELS = (0, 9, 10, 15)
 
 DEFAULT_MARGIN_MM = 3.0
 
@@ -400,8 +405,9 @@ def fp_sources(
         Either ``f(zyx) -> labels`` returning the label values sampled near one centroid, or
         the samples themselves, one array per candidate (the workflow reads them from the
         labels volume, e.g. a 5 mm cube around each centroid). Label values as in
-        ``docs/internal-api.md`` (0/9/10 air, 1 body, 2 fat, 3 wall, 4 fold, 5 polyp,
-        6 stool, 7/8 fluid).
+        ``docs/internal-api.md`` (0/9/10 air, 15 field-of-view padding, 1 body, 2 fat, 3 wall,
+        4 fold, 5 polyp, 6 stool, 7/8 fluid, 11 bone, 12 metal, 18 calcification, 13 bladder,
+        14 table, 16 stomach gas, 17 small-bowel gas).
     polyps : sequence of dict, keyword-only
         Ground truth (``centre_mm``, ``diameter_mm``, ``polyp_id``); a candidate within
         ``diameter/2 + adjacent_mm`` of a polyp centre is "polyp-adjacent".
@@ -413,10 +419,12 @@ def fp_sources(
     Returns
     -------
     category : (C,) ndarray of str
-        One of :data:`FP_CATEGORIES`. The first category, in the order polyp-adjacent, stool,
-        fluid, fold, wall, whose labels make up at least ``min_fraction`` of the non-air
-        samples; "other" when there is no non-air sample or no category reaches the share.
-        Wall (with body and fat) comes last because every surface point touches some wall.
+        One of :data:`FP_CATEGORIES`. The first category, in the order polyp-adjacent,
+        bone-metal, extracolonic, stool, fluid, fold, wall, whose labels make up at least
+        ``min_fraction`` of the non-air samples; "other" when there is no non-air sample or no
+        category reaches the share. Wall (with body and fat) comes last because every surface
+        point touches some wall. Stomach and small-bowel gas count as (extracolonic) samples,
+        not as air: a candidate on their surface is a segmentation error.
     """
     if labels_lookup is None:
         labels_lookup = list(cand_zyx)

@@ -1119,7 +1119,7 @@ def _dataset_extras(spec, rng):
             "centre_yx": [float(c[1]), float(c[2])],
             "z_range_mm": [float(pts[:, 0].min()), float(pts[:, 0].max())],
             "angles": [float(v) for v in rng.uniform(0, np.pi, n)],
-            "amps": [float(v) for v in rng.uniform(200.0, 700.0, n) * rng.choice([-1.0, 1.0], n)],
+            "amps": [float(v) for v in rng.uniform(300.0, 900.0, n) * rng.choice([-1.0, 1.0], n)],
             "width_mm": float(rng.uniform(0.8, 1.5)),
             "decay_mm": 60.0 if paper else 20.0,
         }

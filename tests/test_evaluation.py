@@ -268,7 +268,31 @@ def test_fp_sources_by_label_share_and_priority():
     assert cats == ["fold", "stool", "fluid", "wall", "other", "wall", "polyp-adjacent"]
     counts = count_fp_sources(cats)
     assert list(counts) == list(FP_CATEGORIES)
-    assert counts == {"polyp-adjacent": 1, "stool": 1, "fluid": 1, "fold": 1, "wall": 2, "other": 1}
+    assert counts == {
+        **dict.fromkeys(FP_CATEGORIES, 0),
+        **{"polyp-adjacent": 1, "stool": 1, "fluid": 1, "fold": 1, "wall": 2, "other": 1},
+    }
+
+
+def test_fp_sources_bone_metal_and_extracolonic_come_first():
+    samples = [
+        [9, 11, 11, 4, 4, 4, 3],  # bone near a fold: the surface is wrong, bone wins
+        [12, 12, 1, 1, 1, 1, 1, 1],  # metal (a prosthesis meshed as wall)
+        [18, 3, 3, 3],  # calcified plaque
+        [13, 13, 13, 3, 3, 1],  # contrast-filled bladder
+        [17, 17, 1, 1, 2, 2, 2],  # small-bowel gas is not colonic air
+        [15, 15, 0, 9, 4, 4],  # field-of-view padding counts as air
+        [9, 11, 3, 3, 3, 3, 3, 3, 3, 3, 3],  # one bone sample in ten: wall
+    ]
+    assert fp_sources(samples).tolist() == [
+        "bone-metal",
+        "bone-metal",
+        "bone-metal",
+        "extracolonic",
+        "extracolonic",
+        "fold",
+        "wall",
+    ]
 
 
 def test_fp_sources_geometric_adjacency_and_callable_lookup():
