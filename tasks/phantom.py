@@ -38,6 +38,7 @@ detection. Proc. SPIE 5746, Medical Imaging 2005. The published facts behind the
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -815,7 +816,9 @@ class _Room:
         b = self.body
         shrink = 1.0 - b["wobble"]
         ell = np.sqrt((pts[:, 2] / (b["ax"] * shrink)) ** 2 + (pts[:, 1] / (b["ay"] * shrink)) ** 2)
-        if np.min((1.0 - ell) * min(b["ax"], b["ay"]) * shrink - rad) < depth_mm:
+        # depth under the outline along the ray from the body axis (0.9: the ray is not the normal)
+        depth = 0.9 * np.hypot(pts[:, 1], pts[:, 2]) * (1.0 / np.maximum(ell, 1e-6) - 1.0)
+        if np.min(depth - rad) < depth_mm:
             return False
         for tp, tr in self.taken:
             dd = np.linalg.norm(pts[:, None, :] - tp[None, :, :], axis=2)
@@ -851,6 +854,16 @@ def _solid(kind, prims, *, label, cortex_mm, cortex_hu, marrow_hu, discs=None):
     }
 
 
+def _place_grid(room, make, *axes, depth_mm, margin=None):
+    """The first ``make(*params)`` over the product of ``axes`` that fits; it is then taken."""
+    for params in itertools.product(*axes):
+        prims = make(*params)
+        if prims and room.fits(prims, depth_mm=depth_mm, margin=margin):
+            room.take(prims)
+            return prims
+    return None
+
+
 def _place(room, make, tries, *, depth_mm, margin=None):
     """The first candidate ``make(k)`` (k = 0..tries-1) that fits; it is then taken."""
     for k in range(tries):
@@ -877,6 +890,8 @@ def _anatomy_extras(core, rng):
     zlo = float((cl["c"][:, 0] - cl["r"]).min())
     ztop = core["z_range_mm"][1]
     room = _Room(core, margin=(4.0 if paper else 2.5))
+    for o in core["other_air"]:  # lungs and small-bowel gas are there already
+        room.take([_ell(o["centre"], o["radii_mm"])])
     solids = []
     cortex_hu = float(rng.uniform(1000.0, 1500.0))
     marrow_hu = float(rng.uniform(300.0, 700.0))
@@ -898,13 +913,14 @@ def _anatomy_extras(core, rng):
     rx, ry = 20.0 * k, 16.0 * k
     depth_sub = b["subq_mm"] + b["muscle_mm"]
     zs = (zlo - 60.0 * k, ztop + 60.0 * k)
-    ys = np.linspace(0.62 * ay, ay - depth_sub - ry - 1.0, 6)
+    ys = np.linspace(0.62 * ay, ay - depth_sub - ry - 1.0, 3)
 
-    def column(j):
-        y = float(ys[j])
-        return [{"type": "column", "z0": zs[0], "z1": zs[1], "y": y, "x": 0.0, "ry": ry, "rx": rx}]
+    def column(dz, y):  # the lumbar column, starting higher where the rectum lies in front of it
+        return [
+            {"type": "column", "z0": zs[0] + dz, "z1": zs[1], "y": float(y), "x": 0.0, "ry": ry, "rx": rx}
+        ]
 
-    col = _place(room, column, len(ys), depth_mm=0.0)
+    col = _place_grid(room, column, np.arange(0.0, 260.0 * k, 20.0 * k), ys, depth_mm=0.0)
     spine = None
     if col is not None:
         period = 30.0 * k
@@ -934,12 +950,20 @@ def _anatomy_extras(core, rng):
             heads[side] = got
     for side in (-1.0, 1.0):
 
-        def ilium(j, side=side):
-            rz = (50.0 * k) * (1.0 - 0.15 * (j % 3))
-            c = np.array([z_f + r_f + rz - 15.0 * k * (j // 3), 0.25 * ay, side * 0.64 * ax])
-            return [_ell(c, [rz, 0.38 * ay, 8.0 * k + 1.0])]
+        def ilium(s, dz, xf, yf, side=side):
+            rz = 50.0 * k * s
+            c = np.array([z_f + r_f + rz - dz * k, yf * ay, side * xf * ax])
+            return [_ell(c, [rz, 0.38 * ay * s, 8.0 * k + 1.0])]
 
-        got = _place(room, ilium, 12, depth_mm=depth_sub)
+        got = _place_grid(
+            room,
+            ilium,
+            (1.0, 0.8, 0.6, 0.45),
+            (0.0, 20.0, 40.0),
+            (0.6, 0.7, 0.8),
+            (0.25, 0.45, 0.6),
+            depth_mm=depth_sub,
+        )
         if got is not None:
             bone("ilium", got, 1.2 * k + 0.3)
 
@@ -990,12 +1014,13 @@ def _anatomy_extras(core, rng):
                 bone("rib", prims, 0.8 * k + 0.3, marrow=float(rng.uniform(250, 400)))
 
     # bladder (contrast-filled in most patients: excreted iodine), in front, low in the pelvis
-    def bladder(j):
-        s = (1.0, 0.85, 0.7, 0.55)[j % 4]
-        c = [z_f + (15.0 + 6.0 * (j // 4)) * k, -0.35 * ay, 0.0]
+    def bladder(s, dz, yf):
+        c = [z_f + dz * k, yf * ay, 0.0]
         return [_ell(c, np.array([32.0, 26.0, 36.0]) * k * s)]
 
-    got = _place(room, bladder, 12, depth_mm=depth_sub)
+    got = _place_grid(
+        room, bladder, (1.0, 0.85, 0.7, 0.55), (15.0, 25.0, 5.0), (-0.35, -0.45, -0.25), depth_mm=depth_sub
+    )
     bladder_spec = None
     if got is not None:
         contrast = bool(rng.random() < 0.75)
@@ -1008,12 +1033,12 @@ def _anatomy_extras(core, rng):
         }
 
     # stomach (paper: under the left lung base; test: when it fits): gas over fluid
-    def stomach(j):
-        s = (1.0, 0.8, 0.6)[j % 3]
-        z = ztop - (40.0 + 20.0 * (j // 3)) * k
-        return [_ell([z, -0.25 * ay, 0.4 * ax], np.array([45.0, 35.0, 45.0]) * k * s)]
+    def stomach(s, dz, xf, yf):
+        return [_ell([ztop - dz * k, yf * ay, xf * ax], np.array([45.0, 35.0, 45.0]) * k * s)]
 
-    got = _place(room, stomach, 9, depth_mm=depth_sub) if (paper or rng.random() < 0.5) else None
+    wanted = paper or rng.random() < 0.5
+    grid = ((1.0, 0.75, 0.5, 0.35), (0.0, 20.0, 40.0, 60.0), (0.3, 0.15, 0.45, -0.3), (-0.35, -0.15, 0.05))
+    got = _place_grid(room, stomach, *grid, depth_mm=depth_sub) if wanted else None
     stomach_spec = None
     if got is not None:
         stomach_spec = {
@@ -1026,13 +1051,16 @@ def _anatomy_extras(core, rng):
 
     # abdominal aorta with calcified plaques (paper scale)
     aorta = None
-    if paper and spine is not None:
-        y_a = spine["y"] - spine["ry"] - 14.0
+    if paper:
+        y0 = spine["y"] - spine["ry"] - 14.0 if spine is not None else 0.3 * ay
 
-        def vessel(j):
-            return [_cap([zlo + 120.0 + 30.0 * j, y_a, 0.1 * ax], [ztop + 40.0, y_a, 0.1 * ax], 11.0)]
+        def vessel(dz, dy, xf):
+            y_a = y0 - dy
+            return [_cap([zlo + 120.0 + dz, y_a, xf * ax], [ztop + 40.0, y_a, xf * ax], 11.0)]
 
-        got = _place(room, vessel, 8, depth_mm=depth_sub)
+        got = _place_grid(
+            room, vessel, np.arange(0.0, 200.0, 25.0), (0.0, 10.0, 20.0), (0.1, 0.0, -0.1), depth_mm=depth_sub
+        )
         if got is not None:
             aorta = {"parts": got, "hu": float(rng.uniform(35, 50))}
             a, bb = np.asarray(got[0]["a"]), np.asarray(got[0]["b"])

@@ -173,9 +173,12 @@ def test_stomach_near_the_lungs_is_dropped():
 @pytest.fixture(scope="module")
 def phantom_prosthesis():
     """Test-scale patient with a metal hip prosthesis and a contrast-filled bladder."""
-    entry = ph.cohort_plan(3, seed=2)[0]
-    pat = ph.patient_spec(entry, scale="test")
-    assert pat["extras"]["prosthesis"] is not None and pat["extras"]["bladder"]["contrast"]
+    pats = (ph.patient_spec(e, scale="test") for s in range(20) for e in ph.cohort_plan(3, seed=s))
+    pat = next(
+        p
+        for p in pats
+        if p["extras"]["prosthesis"] is not None and (p["extras"]["bladder"] or {}).get("contrast")
+    )
     out = {}
     for pos in ("supine", "prone"):
         spec = ph.dataset_spec(pat, pos)
