@@ -11,7 +11,8 @@ content. :func:`lumen_segmentation` decides this from connectivity:
    truncated field of view, -2000 or -3024 HU).
 2. The remaining gas (``hu < air_hu``) is split into 6-connected components. Components under
    ``min_volume_mm3`` are noise pockets ("small"); components whose median HU is above
-   ``lung_hu`` are "lungs" (aerated lung reads -900..-800 HU, colonic gas about -1000); gas
+   ``lung_hu`` are "lungs" (aerated lung reads -900..-800 HU, colonic gas about -1000) when at
+   least ``lung_min_mm3`` (2 ml), "small" otherwise (a thin channel, partial volume); gas
    lying mostly within ``streak_mm`` of metal (``hu > metal_hu``) is "bone/metal" (dark streaks
    of photon starvation read as air next to a prosthesis).
 3. **Content.** Tagged voxels (``tagged_hu < hu <= max_content_hu``, opened with the
@@ -173,6 +174,7 @@ def lumen_segmentation(
     contact_mm=2.5,
     streak_mm=40.0,
     stomach_mm: float | None = 60.0,
+    lung_min_mm3=2000.0,
 ):
     """Colonic gas, colonic tagged content and a record of every gas component (module doc).
 
@@ -222,15 +224,17 @@ def lumen_segmentation(
     reason[small] = "small"
     boxes = ndimage.find_objects(labels)
     big = [i for i in range(1, n + 1) if not small[i]]
-    if lung_hu is not None:
-        for i in big:
-            box = boxes[i - 1]
-            if np.median(hu[box][labels[box] == i]) > lung_hu:
-                reason[i] = "lungs"
+    # metal first: dark streaks read between lung and gas, and must not be called lungs
     metal = hu > metal_hu
     if metal.any():
         _mark_streak_gas(labels, counts, reason, metal, sp, streak_mm)
     del metal
+    if lung_hu is not None:
+        for i in big:
+            box = boxes[i - 1]
+            if reason[i] == "" and np.median(hu[box][labels[box] == i]) > lung_hu:
+                # lung-like HU in a small component: a thin channel or a partial-volume pocket
+                reason[i] = "lungs" if counts[i] * vox_mm3 >= lung_min_mm3 else "small"
     cand = np.array([i for i in big if reason[i] == ""], dtype=np.int64)
 
     # content: tagged components within contact_mm of candidate gas
@@ -278,14 +282,13 @@ def lumen_segmentation(
         big_vox = pieces[largest]["vox"]
         for key, p in pieces.items():
             why = ""
-            if key != largest and p["vox"] < min_fraction * big_vox:
-                why = "small bowel"
-            elif (
-                key != largest and stomach_mm is not None and lung_z is not None and p["vox"] < 0.5 * big_vox
-            ):
+            # position first (the more specific reason), then size
+            if key != largest and stomach_mm is not None and lung_z is not None and p["vox"] < 0.5 * big_vox:
                 gap = max(lung_z.min() - p["z_range"][1], p["z_range"][0] - lung_z.max(), 0.0)
                 if gap < stomach_mm:
                     why = "stomach"
+            if not why and key != largest and p["vox"] < min_fraction * big_vox:
+                why = "small bowel"
             if why:
                 reason[p["gas"]] = why
             else:
@@ -332,6 +335,7 @@ def lumen_segmentation(
     for i in range(1, n + 1):
         if reason[i] not in ("", "small"):
             dropped.append({"reason": str(reason[i]), **entry(counts[i], cents[i - 1])})
+    small = reason == "small"
     if small.any():
         n_small = int(small.sum())
         dropped.append(

@@ -925,7 +925,7 @@ def _anatomy_extras(core, rng):
     if col is not None:
         period = 30.0 * k
         discs = {"z0": float(rng.uniform(0, period)), "period": period, "thick": 8.0 * k, "hu": 85.0}
-        bone("vertebral_body", col, 1.5 * k + 0.3, discs=discs)
+        bone("vertebral_body", col, 1.5 * k + 0.6, discs=discs)
         spine = {"y": col[0]["y"], "ry": ry, "rx": rx}
 
     # femoral heads and necks low in the pelvis, iliac wings above them
@@ -965,7 +965,7 @@ def _anatomy_extras(core, rng):
             depth_mm=depth_sub,
         )
         if got is not None:
-            bone("ilium", got, 1.2 * k + 0.3)
+            bone("ilium", got, 1.2 * k + 0.6)
 
     # a metal hip prosthesis (a quarter of patients) replaces one femoral head
     prosthesis = None
@@ -984,12 +984,12 @@ def _anatomy_extras(core, rng):
             "kind": "hip_prosthesis",
             "side": side,
             "parts": metal,
-            "hu": 3071.0,
+            "hu": 12000.0,  # steel or CoCr on an extended scale; the 12-bit image saturates at 3071
             "centre": centre,
             "bound_mm": bound,
         }
     for _side, h in sorted(heads.items()):
-        bone("femoral_head", h, 1.5 * k + 0.3)
+        bone("femoral_head", h, 1.5 * k + 0.6)
 
     # lower ribs round the upper abdomen, in the muscle layer, running down towards the front
     ribs = 5 if paper else 2

@@ -59,8 +59,8 @@ def _torso(*, colon=True, noise=15.0, seed=0):
         (x - (cx + 22.0)) / 11.0
     ) ** 2 < 1
     hu[parts["bladder"]] = 700.0
-    parts["lung"] = ((z - 20.0) / 14.0) ** 2 + ((y - (cy + 5.0)) / 8.0) ** 2 + (
-        (x - (cx - 38.0)) / 6.0
+    parts["lung"] = ((z - 22.0) / 16.0) ** 2 + ((y - (cy + 5.0)) / 10.0) ** 2 + (
+        (x - (cx - 36.0)) / 7.0
     ) ** 2 < 1
     hu[parts["lung"]] = -850.0
     hu = ndimage.gaussian_filter(hu, 0.7 / SP, mode="nearest")
@@ -119,6 +119,19 @@ def test_every_gas_component_is_reported_with_its_reason(torso):
     assert inner <= lung["volume_ml"] <= parts["lung"].sum() * vox
     assert rep["summary"].startswith("lumen: 1 piece, ")
     assert "lungs" in rep["summary"] and "outside air" in rep["summary"] and "(bone/metal)" in rep["summary"]
+
+
+def test_lung_like_thin_channel_is_not_called_lungs():
+    # a 2 mm channel of air (a rectal tube) has lung-like median HU from partial volume
+    shape = (30, 60, 60)
+    z, y, x = _grid(shape)
+    hu = np.full(shape, TISSUE)
+    hu[np.hypot(y - 20, x - 20) < 9] = AIR  # colon
+    channel = (np.hypot(y - 35, x - 35) < 1.2) & (z > 3) & (z < 27)
+    hu[channel] = AIR
+    hu = ndimage.gaussian_filter(hu, 0.7 / SP, mode="nearest").astype(np.float32)
+    rep = lumen_segmentation(hu, spacing=SP, min_volume_mm3=10.0)["report"]
+    assert [d["reason"] for d in rep["dropped"]] == ["small"] and rep["dropped"][0]["count"] == 1
 
 
 def test_without_size_rules_bright_structures_still_never_become_lumen(torso):

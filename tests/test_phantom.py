@@ -368,3 +368,71 @@ def test_synth_cohort_writes_stores(tmp_path):
     assert np.array_equal(open_labels(paths[1]).values, labels)
     with pytest.raises(FileExistsError):
         synth_cohort(tmp_path, patients=1, seed=SEED)
+
+
+# ---- what real CT has besides the colon ------------------------------------------------------
+
+
+def test_bone_bladder_table_at_real_attenuation(cohort):
+    for d in cohort.values():
+        lab, clean, gt = d["labels"], d["clean"], d["gt"]
+        anat = gt["anatomy"]
+        bone = lab == ph.LABELS["bone"]
+        assert bone.sum() > 500 and any(s["kind"] == "vertebral_body" for s in anat["solids"])
+        core = ndimage.binary_erosion(bone)
+        # cancellous 300-700 HU inside a 1000-1500 HU cortex (blurred: the peak is lower)
+        assert 250 < np.median(clean[core]) < 900 and clean[bone].max() > 800
+        if anat["bladder"] is not None and anat["bladder"]["contrast"]:
+            inner = ndimage.binary_erosion(lab == ph.LABELS["bladder"], iterations=2)
+            # (metal streaks cross it in prosthesis patients)
+            assert abs(np.median(clean[inner]) - anat["bladder"]["hu"]) < 0.1 * anat["bladder"]["hu"] + 20
+        # the table under the body in the scanner frame (+y), in both positions
+        table = lab == ph.LABELS["table"]
+        assert table.any()
+        body_y = np.flatnonzero(np.isin(lab, (1, 2)).any(axis=(0, 2))).max()
+        assert np.argwhere(table)[:, 1].mean() > body_y and not (table & np.isin(lab, (1, 2))).any()
+
+
+def test_anatomy_is_the_same_supine_and_prone(cohort):
+    for pid in {d["gt"]["patient_id"] for d in cohort.values()}:
+        sup, pro = cohort[f"{pid}_supine"], cohort[f"{pid}_prone"]
+        a, b = sup["gt"]["anatomy"], pro["gt"]["anatomy"]
+        assert [s["kind"] for s in a["solids"]] == [s["kind"] for s in b["solids"]]
+        # the same bones, turned with the body: the vertebral body is posterior (+y, towards
+        # the table) supine and anterior (-y) prone
+        va = next(s for s in a["solids"] if s["kind"] == "vertebral_body")
+        vb = next(s for s in b["solids"] if s["kind"] == "vertebral_body")
+        assert va["centre_mm"][1] > 15.0 and vb["centre_mm"][1] < -15.0
+        n_a, n_b = ((d["labels"] == ph.LABELS["bone"]).sum() for d in (sup, pro))
+        assert 0.6 < n_a / n_b < 1.6  # different fields of view along z, the same skeleton
+
+
+def test_prosthesis_metal_streaks_and_padding():
+    pats = (ph.patient_spec(e, scale="test") for s in range(20) for e in ph.cohort_plan(3, seed=s))
+    pat = next(p for p in pats if p["extras"]["prosthesis"] is not None)
+    spec = ph.dataset_spec(pat, "supine")
+    hu, lab = ph.render(spec)
+    clean, _ = ph.render(spec, noise=False)
+    metal = lab == ph.LABELS["metal"]
+    core = ndimage.binary_erosion(metal)  # the rim is blurred into its surroundings
+    assert metal.sum() > 100 and core.sum() > 30 and (hu[core] >= 3000).mean() > 0.8
+    gt = ph.ground_truth(spec)
+    assert gt["anatomy"]["prosthesis"]["label"] == ph.LABELS["metal"] and gt["anatomy"]["streaks"]
+    # streaks: soft tissue in the metal's slices varies far more than in slices away from it
+    zs = np.flatnonzero(metal.any(axis=(1, 2)))
+    soft = ndimage.binary_erosion(lab == ph.LABELS["body"], iterations=2)
+    near, far = np.zeros_like(soft), np.zeros_like(soft)
+    near[zs] = soft[zs]
+    far[zs.max() + 15 :] = soft[zs.max() + 15 :]
+    assert clean[near].std() > 2 * clean[far].std()
+    # padding: exactly the pad value wherever the field of view is padded
+    for s in range(6):
+        for e in ph.cohort_plan(2, seed=s):
+            sp = ph.dataset_spec(ph.patient_spec(e, scale="test"), "prone")
+            if sp["extras"]["fov"] is not None:
+                h, lb = ph.render_block(sp, 0, 3)
+                pad = lb == ph.LABELS["fov_padding"]
+                assert pad.any() and np.all(h[pad] == sp["extras"]["fov"]["pad_hu"])
+                assert sp["extras"]["fov"]["pad_hu"] in (-3024.0, -2000.0)
+                return
+    raise AssertionError("no padded dataset found")

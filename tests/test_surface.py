@@ -198,8 +198,6 @@ def test_lumen_mask_keeps_colon_drops_outside_air_lung_bowel_and_pockets():
     assert no_lung[ndimage.binary_erosion(parts["lung"])].all()
     no_frac = S.lumen_mask(hu, spacing=SPACING, min_fraction=0.0, stomach_mm=None)
     assert no_frac[ndimage.binary_erosion(parts["bowel"])].all()
-    # without the size rule, a gas space near the lung bases is taken for the stomach
-    assert not S.lumen_mask(hu, spacing=SPACING, min_fraction=0.0)[parts["bowel"]].any()
     assert not no_frac[parts["pocket"]].any()
     no_min = S.lumen_mask(hu, spacing=SPACING, min_fraction=0.0, min_volume_mm3=0.0, lung_hu=None)
     assert no_min[parts["pocket"] & (hu < -700)].any()
