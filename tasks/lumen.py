@@ -246,10 +246,17 @@ def lumen_segmentation(
         lut = np.zeros(n + 1, dtype=labels.dtype)
         lut[cand] = cand
         reach = np.clip(np.rint(contact_mm / sp), 1, 3).astype(int)
-        near_gas = _box_max(lut[labels], reach)
-        both = (t_lab > 0) & (near_gas > 0)
-        pairs = np.unique(np.stack([t_lab[both], near_gas[both]], axis=1), axis=0)
-        del near_gas, both
+        # only within the candidates' bounding box (plus the reach): not the table, outside, lungs
+        lo = np.min([[s.start for s in boxes[i - 1]] for i in cand], axis=0) - reach
+        hi = np.max([[s.stop for s in boxes[i - 1]] for i in cand], axis=0) + reach
+        box = tuple(
+            slice(int(a), int(b)) for a, b in zip(np.maximum(lo, 0), np.minimum(hi, hu.shape), strict=True)
+        )
+        near_gas = _box_max(lut[labels[box]], reach)
+        t_box = t_lab[box]
+        both = (t_box > 0) & (near_gas > 0)
+        pairs = np.unique(np.stack([t_box[both], near_gas[both]], axis=1), axis=0)
+        del near_gas, both, t_box
     else:
         t_lab, n_t, t_counts = None, 0, np.zeros(1, np.int64)
         pairs = np.zeros((0, 2), np.int64)
@@ -306,13 +313,14 @@ def lumen_segmentation(
         colonic = keep_t[t_lab]
         del t_lab
 
-    ids = np.arange(1, n + 1)
-    cents = (
-        np.asarray(ndimage.center_of_mass(np.ones(hu.shape, np.int8), labels, ids), dtype=np.float64)
-        if n
-        else np.zeros((0, 3))
-    )
-    cents = org + cents.reshape(-1, 3) * sp
+    # centroids by bincount over the gas voxels (ndimage.center_of_mass walks the whole volume)
+    flat = np.flatnonzero(labels)
+    lab_flat = labels.ravel()[flat]
+    cents = np.zeros((n, 3))
+    for axis, coord in enumerate(np.unravel_index(flat, labels.shape)):
+        cents[:, axis] = np.bincount(lab_flat, weights=coord, minlength=n + 1)[1:] / np.maximum(counts[1:], 1)
+    del flat, lab_flat
+    cents = org + cents * sp
 
     def entry(vox, c):
         return {

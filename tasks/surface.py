@@ -227,10 +227,18 @@ def cleanse_tagged(
         raise ValueError(
             f"colonic must be a bool array of shape {hu.shape}, got {colonic.dtype} {colonic.shape}"
         )
-    out = np.array(hu, dtype=np.float32)
-    tagged = colonic
-    if not tagged.any():
-        return out
+    result = np.array(hu, dtype=np.float32)
+    if not colonic.any():
+        return result
+    # every change lies within the rim of the colonic voxels and reads within the rim of those
+    # (plus 2 voxels for the opening): work in that box only, the same result, much faster
+    idx = np.argwhere(colonic)
+    pad = 2 * r + 3
+    lo = np.maximum(idx.min(axis=0) - pad, 0)
+    hi = np.minimum(idx.max(axis=0) + pad + 1, colonic.shape)
+    box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
+    out = result[box]  # a view: written in place
+    tagged = colonic[box]
     protected = (tagged_mask(out, tagged_hu=tagged_hu) & ~tagged) | (out > max_content_hu)
     foot = _ellipsoid(r)
     zone = ndimage.binary_dilation(tagged, structure=foot) & ~protected
@@ -248,7 +256,7 @@ def cleanse_tagged(
     frac_tissue = np.clip((t - v) / (t - tissue_hu), 0.0, 1.0)
     out[unmix] = air_value + frac_tissue * (tissue_hu - air_value)
     out[zone & near_air] = air_value
-    return out
+    return result
 
 
 # ---- lumen -----------------------------------------------------------------------------------
