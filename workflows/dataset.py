@@ -57,6 +57,8 @@ def _mesh_surface(store: str) -> dict:
         "verts": surf["verts"],
         "faces": surf["faces"],
         "normals": surf["normals"],
+        "lumen": surf["lumen_report"],  # every gas component kept or dropped (JSON-able)
+        "colonic_tagged": surf["colonic_tagged"],  # run-length code, for the kernel regions
         "seconds": time.perf_counter() - t0,
     }
 
@@ -69,6 +71,7 @@ def _split_surface(surf: dict, n_chunks: int, halo_mm: float) -> list:
     for p in parts:
         p["verts"] = surf["verts"][p["vertex_ids"]]
         p["normals"] = surf["normals"][p["vertex_ids"]]
+        p["colonic_tagged"] = surf["colonic_tagged"]
     return parts
 
 
@@ -84,7 +87,7 @@ def _curvature_chunk(part: dict, estimator: Estimator, store: str) -> dict:
     if len(part["own"]) == 0:
         return {"own_ids": part["own_ids"], "values": {}, "seconds": 0.0}
     if estimator.kind == "kernel":
-        volume, spacing, origin = _volume_region(store, part["verts"][part["own"]])
+        volume, spacing, origin = _volume_region(store, part["verts"][part["own"]], part["colonic_tagged"])
         vals = estimate(
             part["verts"],
             part["normals"],
@@ -101,9 +104,10 @@ def _curvature_chunk(part: dict, estimator: Estimator, store: str) -> dict:
     return {"own_ids": part["own_ids"], "values": vals, "seconds": time.perf_counter() - t0}
 
 
-def _volume_region(store, pts_mm):
+def _volume_region(store, pts_mm, colonic_runs):
     """The cleansed volume around some vertices, with the kernel filter's and cleansing's halo."""
     from ctc_cad.tasks.deriche import filter_halo
+    from ctc_cad.tasks.lumen import runs_to_mask
     from ctc_cad.tasks.surface import cleanse_halo, cleanse_tagged
 
     attrs = read_attrs(store)
@@ -123,7 +127,9 @@ def _volume_region(store, pts_mm):
     region = read_region(store, lo, hi)
     # cleansing near the region's faces may differ from the whole volume's; those voxels lie
     # in the halo, beyond what the filter reads for the owned vertices
-    return cleanse_tagged(region, spacing=tuple(spacing)), tuple(spacing), tuple(origin + lo * spacing)
+    colonic = runs_to_mask(colonic_runs, lo, hi)  # the mesh task's global decision, this region
+    clean = cleanse_tagged(region, spacing=tuple(spacing), colonic=colonic)
+    return clean, tuple(spacing), tuple(origin + lo * spacing)
 
 
 def _merge_curvature(surf: dict, chunk_results: list) -> dict:
