@@ -17,7 +17,7 @@ from ctc_cad.workflows.cli import main as cli_main
 from ctc_cad.workflows.guard import Failure, Guarded, find_failure
 
 METHODS = "kernel,two-stage"
-CHUNK_MM = 110.0  # 4 chunks on the test volumes
+CHUNK_MM = 110.0  # 4-8 chunks on the test volumes
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +30,7 @@ def cohort(tmp_path_factory):
     vol = open_volume(target)
     surf = pipeline.prepare_surface(vol.values, spacing=vol.attrs["spacing"], origin=vol.attrs["origin"])
     n = ds_mod.chunks_for(target, chunk_mm=CHUNK_MM)
-    assert n == 4
+    assert n >= 4  # several chunks, so "chunk i of n" names one of them
     owner = meshchunks.balanced_owner(surf["verts"], n)
     info = {
         "id": read_attrs(target)["dataset_id"],

@@ -16,7 +16,9 @@ import xarray as xr
 
 from ctc_cad.storage import results as rs
 from ctc_cad.storage.volume import open_volume, read_attrs, write_volume
+from ctc_cad.tasks import meshchunks
 from ctc_cad.tasks.pipeline import surface_curvature
+from ctc_cad.workflows import dataset as ds_graph
 from ctc_cad.workflows.cli import main as cli_main
 from ctc_cad.workflows.cohort import run_cohort
 
@@ -80,12 +82,22 @@ def test_results_layout_and_schema(cohort, reference_run):
     assert bool((ds["k1"].where(ok) >= ds["k2"].where(ok) - 1e-12).all())
     n = np.stack([ds["nz"], ds["ny"], ds["nx"]], axis=1)
     np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
-    rows = rs.read_csv(out / did / "candidates.csv")
-    assert rows and {"method", "z", "y", "x", "n_vertices", "mean_H", "mean_SI", "polyp_id"} <= set(rows[0])
-    assert list(rows[0]) == rs.CANDIDATE_COLUMNS
-    assert len({r["candidate_id"] for r in rows}) == len(rows)
-    assert all(r["candidate_id"].startswith(f"{did}-{r['method']}-") for r in rows)
-    assert all(float(r["area_mm2"]) > 0 for r in rows)
+    n_rows = 0
+    for store in stores:
+        # a dataset may have no candidate at all (no polyp, nothing polyp-shaped): check each
+        # table that has rows, and that the cohort has some
+        sid = read_attrs(store)["dataset_id"]
+        header = (out / sid / "candidates.csv").read_text().splitlines()[0].split(",")
+        assert header == list(rs.CANDIDATE_COLUMNS)
+        rows = rs.read_csv(out / sid / "candidates.csv")
+        n_rows += len(rows)
+        assert len({r["candidate_id"] for r in rows}) == len(rows)
+        assert all(r["candidate_id"].startswith(f"{sid}-{r['method']}-") for r in rows)
+        assert all(float(r["area_mm2"]) > 0 for r in rows)
+        record = json.loads((out / sid / "complete.json").read_text())
+        assert record["lumen"]["kept"] and record["lumen"]["summary"].startswith("lumen: ")
+        assert isinstance(record["warnings"], list)
+    assert n_rows > 0
     assert ds["near_boundary"].dtype == np.int8 and ds["n_samples"].dtype == np.int32
     assert "seeds" not in ds
     summary_file = json.loads((out / "summary.json").read_text())
@@ -110,7 +122,7 @@ def test_equals_unchunked_computation(cohort, reference_run):
 
 
 @pytest.mark.parametrize(
-    # about 96 x 137 x 137 mm volumes: 16 (the cap), 8 and 4 balanced chunks against 1
+    # about 110 x 137 x 137 mm volumes: 16 (the cap) and fewer balanced chunks against 1
     "scheduler,workers,chunk_mm",
     [("threads", 2, 25.0), ("threads", 1, 80.0), ("synchronous", None, 110.0)],
 )
@@ -130,9 +142,11 @@ def test_independent_of_chunks_workers_scheduler(
         progress=False,
     )
     assert summary["n_failed"] == 0
-    expect = {25.0: 16, 80.0: 8, 110.0: 4}[chunk_mm]
     for store in stores[:2]:
         did = read_attrs(store)["dataset_id"]
+        # the count set at graph time from the volume's extent; 25 mm hits the cap
+        expect = ds_graph.chunks_for(store, chunk_mm=chunk_mm)
+        assert expect > 1 and (expect == meshchunks.MAX_CHUNKS) == (chunk_mm == 25.0)
         assert rs.read_completion(out / did)["n_chunks"] == expect
         assert rs.read_completion(ref_out / did)["n_chunks"] == 1
         a, b = _curv(ref_out, did), _curv(out, did)

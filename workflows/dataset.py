@@ -17,6 +17,7 @@ from dask.base import tokenize
 
 from ctc_cad import __version__
 from ctc_cad.storage import results as rs
+from ctc_cad.storage.ingest import acquisition_warnings
 from ctc_cad.storage.volume import read_attrs, read_region
 from ctc_cad.tasks import meshchunks
 from ctc_cad.tasks.methods import Estimator
@@ -196,6 +197,7 @@ def _write_results(out_dir: str, surf: dict, merged: dict, cands: dict, estimato
     record["n_vertices"] = int(len(verts))
     record["n_faces"] = int(len(faces))
     record["n_near_boundary"] = int(np.count_nonzero(cands["near_boundary"]))
+    record["lumen"] = surf.get("lumen")  # every gas component kept or dropped, with its reason
     record["status"] = "complete"
     record["completed_at"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     rs.write_dataset_results(
@@ -249,6 +251,9 @@ def dataset_graph(store, out_dir, estimators, *, chunk_mm=None, n_chunks=None, r
     dataset_id = str(record.get("dataset_id") or tag)
     record.setdefault("dataset_id", dataset_id)
     record["n_chunks"] = n
+    # outside CTC acquisition guidance (thick slices, coarse pixels, short coverage): the run
+    # goes on, but the dataset says so in complete.json, summary.json and the report
+    record["warnings"] = acquisition_warnings(read_attrs(store))
     # explicit keys named as in docs/workflow.md, so the dashboard and the performance report
     # show the stages; the token keeps two runs on one shared cluster from sharing keys
     tag = f"{tag}-{tokenize(store, str(out_dir), [e.name for e in estimators], n, record)[:8]}"
