@@ -2,13 +2,22 @@
 
 RESULTS_DIR/<dataset_id>/curvature.zarr   xarray Dataset, dims (estimator, vertex)
 RESULTS_DIR/<dataset_id>/candidates.csv   one row per candidate
-RESULTS_DIR/<dataset_id>/complete.json    completion record: fingerprint of input and parameters
+RESULTS_DIR/<dataset_id>/complete.json    completion record: fingerprints of input, parameters, results
 RESULTS_DIR/summary.json                  cohort figures per method
+RESULTS_DIR/.ctc-cad.lock                 held (flock) by the run using the folder
+
+A folder ``RESULTS_DIR/<dataset_id>`` is ours (may be replaced by a rerun) only if it holds a
+completion record naming that dataset (:func:`is_result_dir`); anything else of that name is a
+user's and is never replaced or deleted. Dataset ids are checked with
+:func:`ctc_cad.storage.paths.check_dataset_id` and every dataset folder with
+:func:`ctc_cad.storage.paths.inside` before anything is written.
 """
 
 from __future__ import annotations
 
 import csv
+import errno
+import fcntl
 import hashlib
 import json
 import math
@@ -16,16 +25,24 @@ import os
 import shutil
 import uuid
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_directory, is_temporary_name
+from .atomic import MARKER, atomic_directory, is_our_temporary, is_temporary_name
+from .paths import check_dataset_id, inside
 
 COMPLETE = "complete.json"
 CURVATURE = "curvature.zarr"
 CANDIDATES = "candidates.csv"
 MESH = "mesh.npz"
+LOCK = ".ctc-cad.lock"
+
+
+class ResultsBusyError(RuntimeError):
+    """Another ctc-cad run holds the results folder's lock."""
 
 
 def store_fingerprint(store: str | os.PathLike) -> str:
@@ -43,6 +60,113 @@ def store_fingerprint(store: str | os.PathLike) -> str:
             for block in iter(lambda: f.read(1 << 20), b""):
                 h.update(block)
     return h.hexdigest()
+
+
+def results_fingerprint(dataset_dir: str | os.PathLike) -> str:
+    """Content hash of a dataset's result files (every file but the completion record).
+
+    Stored in ``complete.json`` as ``results_fingerprint``; a rerun recomputes it, so a deleted or
+    altered result file makes the dataset be computed again.
+    """
+    dataset_dir = Path(dataset_dir)
+    h = hashlib.blake2b(digest_size=16)
+    for path in sorted(p for p in dataset_dir.rglob("*") if p.is_file() and not p.is_symlink()):
+        rel = path.relative_to(dataset_dir)
+        if str(rel) in (COMPLETE, MARKER):  # the marker exists only while the folder is a temporary
+            continue
+        h.update(str(rel).encode())
+        h.update(b"\0")
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
+
+
+def is_result_dir(path: str | os.PathLike, dataset_id: str | None = None) -> bool:
+    """True if ``path`` is a results folder written by ctc-cad (for ``dataset_id``, if given).
+
+    The test is the completion record: a real folder (not a link) holding a ``complete.json``
+    whose ``dataset_id`` matches and which carries the input and parameter fingerprints.
+    """
+    path = Path(path)
+    if path.is_symlink() or not path.is_dir():
+        return False
+    rec = read_completion(path)
+    if not isinstance(rec, dict) or not {"fingerprint", "params_fingerprint"} <= set(rec):
+        return False
+    return dataset_id is None or rec.get("dataset_id") == dataset_id
+
+
+def dataset_results_dir(out: str | os.PathLike, dataset_id: str) -> Path:
+    """``out / dataset_id``, after checking the id and that the folder lies inside ``out``.
+
+    Raises
+    ------
+    ValueError
+        Unsafe id, or the folder would resolve outside ``out`` (a symbolic link, say), or a
+        folder of that name exists and is not a ctc-cad result folder for this dataset.
+    """
+    check_dataset_id(dataset_id)
+    ddir = Path(out) / dataset_id
+    inside(out, ddir, what=f"results folder of dataset {dataset_id}")
+    if (ddir.exists() or ddir.is_symlink()) and not is_result_dir(ddir, dataset_id):
+        raise ValueError(
+            f"{ddir} exists and is not a ctc-cad result folder for {dataset_id}; move it out of the way"
+        )
+    return ddir
+
+
+def results_current(ddir: str | os.PathLike, *, fingerprint: str, params_fp: str) -> dict | None:
+    """The completion record if the folder's results are current (same input, parameters and
+    untouched result files), else None."""
+    done = read_completion(ddir)
+    if (
+        not isinstance(done, dict)
+        or done.get("fingerprint") != fingerprint
+        or done.get("params_fingerprint") != params_fp
+    ):
+        return None
+    # records without a results fingerprint (older runs) are recomputed once
+    if done.get("results_fingerprint") != results_fingerprint(ddir):
+        return None
+    return done
+
+
+@contextmanager
+def results_lock(results_dir: str | os.PathLike) -> Iterator[Path]:
+    """Hold the results folder's lock file for the duration of a run.
+
+    An advisory ``flock`` on ``RESULTS_DIR/.ctc-cad.lock``: released by the kernel when the process
+    ends however it ends (kill -9 included), so a lock is never stale. The file is left in place.
+
+    Raises
+    ------
+    ResultsBusyError
+        Another process holds the lock (a second run into the same folder).
+    """
+    results_dir = Path(results_dir)
+    path = results_dir / LOCK
+    if path.is_symlink():
+        raise ValueError(f"{path} is a symbolic link; refusing to use it as the lock")
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                raise
+            try:
+                holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
+            except OSError:
+                holder = "?"
+            raise ResultsBusyError(
+                f"another ctc-cad run (pid {holder}) is using {results_dir}; wait for it or use another --out"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield path
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def params_fingerprint(params: dict) -> str:
@@ -117,11 +241,18 @@ def write_dataset_results(
 
     The folder is assembled under a temporary sibling name and renamed into place, so an
     interrupted write never leaves a folder that looks complete. An older result is replaced
-    only once the new one is whole.
+    only once the new one is whole, and only if it is a ctc-cad result folder of the same dataset
+    (:func:`is_result_dir`); a user's folder of that name raises FileExistsError untouched.
+    The record gains ``results_fingerprint`` (:func:`results_fingerprint` of the files written).
     """
     dataset_dir = Path(dataset_dir)
+    dataset_id = record.get("dataset_id", dataset_dir.name)
     dataset_dir.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_directory(dataset_dir, overwrite=True) as tmp:
+    # the folder the cohort run chose; re-checked here, where it is written
+    inside(dataset_dir.parent, dataset_dir, what="results folder")
+    with atomic_directory(
+        dataset_dir, overwrite=True, may_replace=lambda p: is_result_dir(p, dataset_id)
+    ) as tmp:
         with warnings.catch_warnings():
             # zarr warns that consolidated metadata and fixed-width strings (the estimator
             # names) are not in the v3 spec yet; xarray reads both
@@ -129,24 +260,30 @@ def write_dataset_results(
             curvature.to_zarr(tmp / CURVATURE, mode="w", consolidated=True)
         np.savez_compressed(tmp / MESH, **mesh)
         write_csv(tmp / CANDIDATES, candidate_columns, candidates)
+        record = dict(record, results_fingerprint=results_fingerprint(tmp))
         write_json(tmp / COMPLETE, record)
     return dataset_dir
 
 
-def remove_incomplete(dataset_dir: str | os.PathLike) -> None:
-    """Remove a dataset folder that has no completion record (a failed or older layout)."""
-    dataset_dir = Path(dataset_dir)
-    if dataset_dir.exists() and read_completion(dataset_dir) is None:
-        shutil.rmtree(dataset_dir, ignore_errors=True)
+def clean_temporaries(results_dir: str | os.PathLike) -> list[Path]:
+    """Remove temporaries left by an interrupted run; return what was removed.
 
-
-def clean_temporaries(results_dir: str | os.PathLike) -> None:
-    """Remove temporary folders left by an interrupted run."""
+    Only what we made: folders of the temporary-name pattern holding our marker
+    (:func:`ctc_cad.storage.atomic.is_our_temporary`), and regular files of that pattern (the
+    atomic JSON writes). Call it with the results lock held, so another run's live temporaries
+    are never touched.
+    """
     results_dir = Path(results_dir)
+    removed = []
     if results_dir.exists():
         for p in results_dir.iterdir():
-            if is_temporary_name(p):
-                shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+            if is_our_temporary(p):
+                shutil.rmtree(p, ignore_errors=True)
+                removed.append(p)
+            elif is_temporary_name(p) and p.is_file() and not p.is_symlink():
+                p.unlink(missing_ok=True)
+                removed.append(p)
+    return removed
 
 
 def load_mesh(dataset_dir: str | os.PathLike) -> dict:
@@ -156,13 +293,22 @@ def load_mesh(dataset_dir: str | os.PathLike) -> dict:
 
 def find_stores(inputs) -> list[Path]:
     """Dataset stores named on the command line: stores themselves, or folders holding them."""
-    stores: list[Path] = []
+    return [s for s, _ in find_stores_named(inputs)]
+
+
+def find_stores_named(inputs) -> list[tuple[Path, str]]:
+    """Like :func:`find_stores`, each store with its path relative to the input that named it.
+
+    The relative name (``X.zarr`` for a store given directly or found in a given folder) is what
+    outputs record: an absolute path can carry a patient's name in a folder name.
+    """
+    stores: list[tuple[Path, str]] = []
     for item in inputs:
         item = Path(item)
         if not item.exists():
             raise FileNotFoundError(f"input {item} does not exist")
         if (item / "zarr.json").exists():
-            stores.append(item)
+            stores.append((item, item.resolve().name))
         elif item.is_dir():
             found = sorted(
                 p
@@ -171,14 +317,14 @@ def find_stores(inputs) -> list[Path]:
             )
             if not found:
                 raise ValueError(f"input {item} is neither a zarr store nor a folder of stores")
-            stores.extend(found)
+            stores.extend((p, p.name) for p in found)
         else:
             raise ValueError(f"input {item} is neither a zarr store nor a folder of stores")
     seen = set()
     unique = []
-    for s in stores:
+    for s, name in stores:
         key = s.resolve()
         if key not in seen:
             seen.add(key)
-            unique.append(s)
+            unique.append((s, name))
     return unique

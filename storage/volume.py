@@ -23,6 +23,14 @@ set just before the rename.  :func:`open_volume` refuses a temporary name and a
 store whose ``complete`` flag is missing, so neither a crashed writer's leftover
 nor a copy interrupted half-way is taken for a dataset.
 
+Integrity: each chunk ends with a CRC-32C of its bytes (zarr v3's ``crc32c`` codec, last in
+the codec chain), so zarr refuses a damaged chunk on read; and ``attributes["ctc_cad"]["integrity"]``,
+written at commit, holds a digest of the dataset attributes and of every array's metadata plus a
+manifest of the stored chunk files with a BLAKE2b hash of each (:func:`verify_store` checks all of it;
+:func:`read_region` checks the digest and that the chunks it reads are present, and names a
+damaged chunk).  Stores written before this (no ``integrity`` record, no ``crc32c`` codec) still
+open and read; for them a missing chunk still reads as air.
+
 Compression: Blosc zstd level 1 with byte shuffle (4x on CT-like data, ~100 MiB/s
 writing on one busy core); HU fill value -1024, so all-air chunks are not stored.
 
@@ -34,8 +42,10 @@ gets (32, 256, 256) = 4 MiB chunks; small test volumes get one or a few chunks.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import re
 from collections.abc import Mapping
 from importlib import metadata as _metadata
 from pathlib import Path
@@ -43,7 +53,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from .atomic import atomic_directory, is_temporary_name
+from .atomic import atomic_directory, is_temporary_name, mark_temporary
 
 __all__ = [
     "POSITIONS",
@@ -57,6 +67,9 @@ __all__ = [
     "open_volume",
     "open_labels",
     "read_attrs",
+    "read_region",
+    "verify_store",
+    "DEFAULT_MAX_VOXELS",
 ]
 
 POSITIONS = ("supine", "prone", "unknown")
@@ -67,6 +80,11 @@ _CHUNK_YX = 256
 _HU_ARRAY = "0"
 _LABELS_ARRAY = "labels"
 _AXES = ("z", "y", "x")
+_INTEGRITY_VERSION = 1
+# a paper-scale CT is ~1.2e8 voxels; 2**30 (2 GiB of int16) leaves 9x headroom and keeps the
+# mesh task's working set (docs/robustness.md, "Memory budget") within a 32 GB machine
+DEFAULT_MAX_VOXELS = 2**30
+_MAX_CHUNKS = 10**6
 
 _SPACE_UNITS = frozenset(
     "angstrom attometer centimeter decimeter exameter femtometer foot gigameter "
@@ -376,7 +394,7 @@ def _dataset_attrs(path: Path, spacing, origin, attrs: Mapping | None) -> dict:
         raise ValueError(f"patient_id must be a string, got {type(out['patient_id']).__name__}")
     if out["ground_truth"] is not None and not isinstance(out["ground_truth"], Mapping):
         raise ValueError("ground_truth must be a dict (JSON object) or None")
-    for reserved in ("spacing", "origin", "complete"):
+    for reserved in ("spacing", "origin", "complete", "integrity"):
         given.pop(reserved, None)  # ours, derived from the arguments
     out.update(given)
     out["spacing"] = list(spacing)
@@ -456,15 +474,18 @@ class VolumeWriter:
         self._cm = None
         self._group = None
         self._written = np.zeros(self.shape[0], dtype=bool)
+        self._tmp: Path | None = None
 
     def __enter__(self) -> VolumeWriter:
         import zarr
-        from zarr.codecs import BloscCodec
+        from zarr.codecs import BloscCodec, Crc32cCodec
 
         self._cm = atomic_directory(self.path, overwrite=self.overwrite)
         tmp = self._cm.__enter__()
+        self._tmp = tmp
         try:
             group = zarr.open_group(store=str(tmp), mode="w", zarr_format=3)
+            mark_temporary(tmp)  # mode="w" emptied the folder, our marker with it
             group.attrs.update(
                 {
                     "ome": ome_metadata(self._attrs["dataset_id"], self.spacing, self.origin),
@@ -472,7 +493,8 @@ class VolumeWriter:
                 }
             )
             # zstd level 1: ~2x faster writes than level 5 on CT for ~4 % larger chunks
-            codec = BloscCodec(cname="zstd", clevel=1, shuffle="shuffle")
+            # the CRC-32C comes last: it covers the compressed bytes as stored
+            codec = (BloscCodec(cname="zstd", clevel=1, shuffle="shuffle"), Crc32cCodec())
             self._hu = group.create_array(
                 _HU_ARRAY,
                 shape=self.shape,
@@ -548,6 +570,9 @@ class VolumeWriter:
                 )
             attrs = dict(group.attrs["ctc_cad"])
             attrs["complete"] = True
+            arrays = [_HU_ARRAY] + ([_LABELS_ARRAY] if self.with_labels else [])
+            assert self._tmp is not None  # set by __enter__
+            attrs["integrity"] = _integrity_record(self._tmp, attrs, arrays)
             group.attrs["ctc_cad"] = attrs  # last write before the rename
         except BaseException as err:
             cm.__exit__(type(err), err, err.__traceback__)
@@ -608,6 +633,172 @@ def write_volume(
     return Path(path)
 
 
+# ---------------------------------------------------------------- integrity
+
+_CHUNK_KEY_RE = re.compile(r"c(/[0-9]{1,9}){1,8}")
+_MAX_METADATA_BYTES = 16 * 2**20  # a zarr.json beyond this is not ours (and not read into memory)
+
+
+def _chunk_files(array_dir: Path) -> dict[str, Path]:
+    """Stored chunk files of one array: key (path under the array folder, '/'-separated) -> path."""
+    out = {}
+    for p in array_dir.rglob("*"):
+        if p.parent == array_dir and p.name == "zarr.json":
+            continue
+        if p.is_file() or p.is_symlink():
+            out[p.relative_to(array_dir).as_posix()] = p
+    return out
+
+
+def _chunk_hash(path: Path) -> str:
+    # not the file's CRC-32C: over data followed by its own CRC that is a constant (the CRC residue)
+    h = hashlib.blake2b(digest_size=8)
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _read_metadata(path: Path) -> dict:
+    if path.stat().st_size > _MAX_METADATA_BYTES:
+        raise ValueError(f"{path} is larger than {_MAX_METADATA_BYTES >> 20} MiB; not a ctc-cad store")
+    with open(path) as f:
+        meta = json.load(f)
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path} does not hold a JSON object")
+    return meta
+
+
+def _metadata_digest(root: Path, ctc: Mapping, arrays) -> str:
+    """Digest of the dataset attributes (less the integrity record) and each array's metadata."""
+    doc: dict[str, Any] = {"ctc_cad": {k: v for k, v in ctc.items() if k != "integrity"}, "arrays": {}}
+    for name in arrays:
+        meta = _read_metadata(root / name / "zarr.json")
+        meta.pop("attributes", None)
+        doc["arrays"][name] = meta
+    text = json.dumps(doc, sort_keys=True, separators=(",", ":"))
+    return hashlib.blake2b(text.encode(), digest_size=16).hexdigest()
+
+
+def _integrity_record(root: Path, ctc: Mapping, arrays) -> dict:
+    return {
+        "version": _INTEGRITY_VERSION,
+        "metadata": _metadata_digest(root, ctc, arrays),
+        "chunks": {
+            name: {key: _chunk_hash(p) for key, p in sorted(_chunk_files(root / name).items())}
+            for name in arrays
+        },
+    }
+
+
+def _check_integrity_record(path: Path, ctc: Mapping) -> dict | None:
+    """The store's integrity record after checking its form and the metadata digest.
+
+    None for a store written before integrity records (it is read unverified). Raises a
+    one-line ValueError when the record is malformed or the metadata changed since writing.
+    """
+    integ = ctc.get("integrity")
+    if integ is None:
+        return None
+    chunks = integ.get("chunks") if isinstance(integ, Mapping) else None
+    if (
+        not isinstance(integ, Mapping)
+        or integ.get("version") != _INTEGRITY_VERSION
+        or not isinstance(integ.get("metadata"), str)
+        or not isinstance(chunks, Mapping)
+        or _HU_ARRAY not in chunks
+        or not set(chunks) <= {_HU_ARRAY, _LABELS_ARRAY}
+        or not all(
+            isinstance(m, Mapping)
+            and all(
+                isinstance(k, str) and _CHUNK_KEY_RE.fullmatch(k) and isinstance(v, str) for k, v in m.items()
+            )
+            for m in chunks.values()
+        )
+    ):
+        raise ValueError(f"{path}: malformed integrity record in its metadata")
+    present = {n for n in (_HU_ARRAY, _LABELS_ARRAY) if (path / n / "zarr.json").exists()}
+    if present != set(chunks):
+        raise ValueError(f"{path}: arrays {sorted(present)} differ from those written {sorted(chunks)}")
+    if _metadata_digest(path, ctc, sorted(chunks)) != integ["metadata"]:
+        raise ValueError(f"{path}: metadata changed since the store was written (integrity digest mismatch)")
+    return dict(integ)
+
+
+def verify_store(path, *, max_voxels: int | None = DEFAULT_MAX_VOXELS) -> dict:
+    """Check a store before it is used: declared size, metadata digest, every chunk present and intact.
+
+    Parameters
+    ----------
+    path : str or path-like
+        A committed volume store.
+    max_voxels : int or None, keyword-only
+        Refuse arrays declaring more voxels than this (checked from the metadata, before anything
+        is allocated). None: no cap.
+
+    Returns
+    -------
+    report : dict
+        ``{"verified": bool, "chunks": int}``; ``verified`` is False for a store written before
+        integrity records (only its size is checked).
+
+    Raises
+    ------
+    ValueError
+        One line naming the problem: too many voxels or chunks, changed metadata, a missing,
+        unexpected or damaged chunk (named by its array and key, e.g. ``0/c/1/0/0``).
+    """
+    path = Path(path)
+    group, ctc = _open_group(path)
+    integ = ctc.get("integrity")
+    for name in (_HU_ARRAY, _LABELS_ARRAY):
+        try:
+            arr = group[name]
+        except KeyError:
+            continue
+        n_vox = math.prod(int(v) for v in arr.shape)
+        if max_voxels is not None and n_vox > max_voxels:
+            raise ValueError(
+                f"{path}: array {name} declares {' x '.join(str(v) for v in arr.shape)} = {n_vox:.3g} voxels, "
+                f"more than the cap of {max_voxels:.3g} (ctc_cad.max-voxels)"
+            )
+        n_chunks = math.prod(math.ceil(int(s) / int(c)) for s, c in zip(arr.shape, arr.chunks, strict=True))
+        if n_chunks > _MAX_CHUNKS:
+            raise ValueError(
+                f"{path}: array {name} has a grid of {n_chunks:.3g} chunks (at most {_MAX_CHUNKS:.0e})"
+            )
+    if integ is None:
+        return {"verified": False, "chunks": 0}
+    n = 0
+    for name, manifest in sorted(integ["chunks"].items()):
+        files = _chunk_files(path / name)
+        missing = sorted(set(manifest) - set(files))
+        if missing:
+            raise ValueError(
+                f"{path}: chunk {name}/{missing[0]} is missing ({len(missing)} of {len(manifest)} chunks)"
+            )
+        extra = sorted(set(files) - set(manifest))
+        if extra:
+            raise ValueError(f"{path}: unexpected file {name}/{extra[0]} (not written with the store)")
+        for key in sorted(manifest):
+            if files[key].is_symlink() or _chunk_hash(files[key]) != manifest[key]:
+                raise ValueError(f"{path}: chunk {name}/{key} is damaged (checksum mismatch)")
+            n += 1
+    return {"verified": True, "chunks": n}
+
+
+def _chunks_in_box(manifest: Mapping, chunk_shape, lo, hi) -> list[str]:
+    """Manifest keys of the chunks overlapping the index box [lo, hi)."""
+    first = [int(a) // int(c) for a, c in zip(lo, chunk_shape, strict=True)]
+    last = [(max(int(b), 1) - 1) // int(c) for b, c in zip(hi, chunk_shape, strict=True)]
+    keys = []
+    for key in manifest:
+        idx = [int(v) for v in key.split("/")[1:]]
+        if len(idx) == len(first) and all(f <= i <= la for i, f, la in zip(idx, first, last, strict=True)):
+            keys.append(key)
+    return sorted(keys)
+
+
 # ---------------------------------------------------------------- reading
 
 
@@ -622,6 +813,9 @@ def _open_group(path):
         raise ValueError(f"{path} is an unfinished temporary store, not a dataset")
     if not path.is_dir() or not (path / "zarr.json").is_file():
         raise ValueError(f"{path} is not a zarr v3 volume store (no zarr.json)")
+    for meta in (path / "zarr.json", path / _HU_ARRAY / "zarr.json", path / _LABELS_ARRAY / "zarr.json"):
+        if meta.is_file() and meta.stat().st_size > _MAX_METADATA_BYTES:
+            raise ValueError(f"{meta} is larger than {_MAX_METADATA_BYTES >> 20} MiB; not a ctc-cad store")
     try:
         group = zarr.open_group(store=str(path), mode="r", zarr_format=3)
     except Exception as exc:  # zarr raises several types for a broken store
@@ -642,6 +836,7 @@ def _open_group(path):
         raise ValueError(f"{path} has no HU array '{_HU_ARRAY}'") from None
     if arr.ndim != 3 or arr.dtype != np.int16:
         raise ValueError(f"{path}: HU array must be 3-D int16, got {arr.ndim}-D {arr.dtype}")
+    _check_integrity_record(path, ctc)
     return group, ctc
 
 
@@ -754,7 +949,7 @@ def read_region(path, lo=None, hi=None, *, labels=False):
     Tasks running on a Dask worker use this rather than ``open_volume(...).values``: a dask
     compute inside a task would be scheduled on the same, busy cluster and wait for it.
     """
-    group, _ = _open_group(path)
+    group, ctc = _open_group(path)
     name = _LABELS_ARRAY if labels else _HU_ARRAY
     try:
         arr = group[name]
@@ -762,8 +957,25 @@ def read_region(path, lo=None, hi=None, *, labels=False):
         if labels:
             return None
         raise ValueError(f"{path} has no array {name!r}") from None
-    if lo is None and hi is None:
-        return arr[...]
     lo = [0, 0, 0] if lo is None else [int(v) for v in lo]
     hi = list(arr.shape) if hi is None else [int(v) for v in hi]
-    return arr[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+    integ = ctc.get("integrity")
+    keys: list[str] = []
+    if integ is not None:
+        # zarr reads an absent chunk as the fill value: check the ones this box needs exist
+        manifest = integ["chunks"][name]
+        keys = _chunks_in_box(manifest, arr.chunks, lo, hi)
+        for key in keys:
+            if not (Path(path) / name / key).is_file():
+                raise ValueError(f"{path}: chunk {name}/{key} is missing")
+    try:
+        return arr[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+    except Exception as exc:
+        # zarr's checksum error does not say which chunk: find it
+        if integ is not None:
+            for key in keys:
+                if _chunk_hash(Path(path) / name / key) != manifest[key]:
+                    raise ValueError(f"{path}: chunk {name}/{key} is damaged (checksum mismatch)") from None
+        if "checksum" in str(exc).lower():
+            raise ValueError(f"{path}: a chunk of array {name} is damaged ({str(exc)[:80]})") from None
+        raise

@@ -7,7 +7,9 @@ import logging
 import sys
 from pathlib import Path
 
+from ctc_cad.storage.results import ResultsBusyError
 from ctc_cad.tasks.methods import DEFAULT_METHODS, parse_methods
+from ctc_cad.workflows.schedulers import SchedulerError
 
 log = logging.getLogger("ctc_cad")
 
@@ -19,6 +21,16 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"{value} must be at least 1")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"{text} must be a positive number")
     return value
 
 
@@ -108,6 +120,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="write Dask's HTML performance report here (distributed schedulers)",
     )
     p.add_argument("--force", action="store_true", help="recompute datasets that are already complete")
+    p.add_argument(
+        "--max-voxels",
+        type=_positive_int,
+        default=None,
+        help="refuse stores declaring more voxels than this (default 2**30; dask.config ctc_cad.max-voxels)",
+    )
 
     p = sub.add_parser(
         "demo",
@@ -143,6 +161,24 @@ def _add_scheduler_options(p: argparse.ArgumentParser, default: str = "threads")
         type=_positive_int,
         default=None,
         help="workers (threads or processes; default: the machine's cores)",
+    )
+    p.add_argument(
+        "--memory-limit",
+        default=None,
+        help="memory a worker may use, e.g. 4GiB (default: 80%% of the machine shared among the "
+        "local workers; dask.config ctc_cad.memory-limit)",
+    )
+    p.add_argument(
+        "--connect-timeout",
+        type=_positive_float,
+        default=None,
+        help="seconds to reach a tcp:// scheduler (default 5; dask.config ctc_cad.connect-timeout)",
+    )
+    p.add_argument(
+        "--worker-timeout",
+        type=_positive_float,
+        default=None,
+        help="seconds a cluster may have no workers (default 10; dask.config ctc_cad.worker-timeout)",
     )
 
 
@@ -184,6 +220,8 @@ def _cmd_run(args) -> int:
         chunk_mm=args.chunk_mm,
         performance_report=args.performance_report,
         force=args.force,
+        max_voxels=args.max_voxels,
+        **_cluster_options(args),
     )
     failed = [d for d, s in summary["datasets"].items() if s["status"] == "failed"]
     print(f"report: {args.out / 'report.html'}")
@@ -196,11 +234,24 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def _cluster_options(args) -> dict:
+    return {
+        "memory_limit": args.memory_limit,
+        "connect_timeout": args.connect_timeout,
+        "worker_timeout": args.worker_timeout,
+    }
+
+
 def _cmd_demo(args) -> int:
     from ctc_cad.workflows.cohort import run_demo
 
     report = run_demo(
-        args.out, patients=args.patients, methods=args.methods, scheduler=args.scheduler, workers=args.workers
+        args.out,
+        patients=args.patients,
+        methods=args.methods,
+        scheduler=args.scheduler,
+        workers=args.workers,
+        **_cluster_options(args),
     )
     print(f"report: {report}")
     return 0
@@ -219,7 +270,15 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("ctc-cad: interrupted; completed datasets are kept", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError, PermissionError) as exc:
+    except (
+        ValueError,
+        FileNotFoundError,
+        FileExistsError,
+        NotADirectoryError,
+        PermissionError,
+        SchedulerError,
+        ResultsBusyError,
+    ) as exc:
         # One line, no traceback: bad input is the user's to fix, not a crash.
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         print(f"ctc-cad: error: {msg}", file=sys.stderr)

@@ -2,21 +2,34 @@
 
 from __future__ import annotations
 
+import csv
 import logging
 import sys
 import time
 from pathlib import Path
 
+import dask
 import numpy as np
 
 from ctc_cad.storage import results as rs
-from ctc_cad.storage.volume import read_attrs
+from ctc_cad.storage.paths import RESERVED_RESULT_NAMES, UnsafePathError, check_dataset_id, overlaps
+from ctc_cad.storage.volume import DEFAULT_MAX_VOXELS, read_attrs, verify_store
 from ctc_cad.tasks.methods import PAPER_METHODS, parse_methods
 
 from . import dataset as ds_graph
-from .schedulers import compute_all
+from .schedulers import (
+    DEFAULT_CONNECT_TIMEOUT,
+    DEFAULT_WORKER_TIMEOUT,
+    check_scheduler,
+    compute_all,
+    parse_memory_limit,
+)
 
 log = logging.getLogger("ctc_cad")
+
+MAX_MESH_CHUNKS = 4096  # a paper-scale CT makes ~80 at the default 100 mm
+# peak memory of a dataset's mesh task per voxel of the volume (docs/robustness.md, "Memory budget")
+MESH_BYTES_PER_VOXEL = 40.0
 
 
 def run_parameters(estimators, chunk_mm=None) -> dict:
@@ -30,6 +43,51 @@ def run_parameters(estimators, chunk_mm=None) -> dict:
     }
 
 
+def _setting(value, key: str, default):
+    """An explicit argument, else dask.config ``ctc_cad.<key>`` (env DASK_CTC_CAD__<KEY>), else default."""
+    if value is not None:
+        return value
+    return dask.config.get(f"ctc_cad.{key}", default)
+
+
+def _check_out(out: Path, inputs, stores) -> None:
+    """Refuse an --out that is an input store, lies inside one, or is a folder of input stores."""
+    for store in stores:
+        if out.resolve() == store.resolve() or out.resolve().is_relative_to(store.resolve()):
+            raise UnsafePathError(f"--out {out} is inside the input store {store}; choose a separate folder")
+    for item in inputs:
+        if Path(item).is_dir() and out.resolve() == Path(item).resolve():
+            raise UnsafePathError(f"--out {out} is the input folder {item}; choose a separate folder")
+
+
+def _store_key(store: Path, index: int) -> str:
+    """Status key of a store whose dataset id is not known (yet): its folder name if safe."""
+    name = store.name.removesuffix(".zarr")
+    try:
+        return check_dataset_id(name)
+    except ValueError:
+        return f"invalid-name-{index}"
+
+
+def _graph_size_check(attrs: dict, chunk_mm: float | None, *, bytes_per_voxel: float, memory_limit) -> None:
+    """Refuse, before any graph is built, a dataset whose task graph or mesh task cannot fit."""
+    shape = np.asarray(attrs["shape"], dtype=np.float64)
+    spacing = np.asarray(attrs["spacing"], dtype=np.float64)
+    edge = ds_graph.DEFAULT_CHUNK_MM if chunk_mm is None else float(chunk_mm)
+    n_boxes = float(np.prod(np.maximum(1.0, np.ceil((shape - 1) * spacing / edge))))
+    if n_boxes > MAX_MESH_CHUNKS:
+        raise ValueError(
+            f"extent {np.round((shape - 1) * spacing).tolist()} mm in {edge:g} mm chunks makes {n_boxes:.3g} "
+            f"mesh chunks (at most {MAX_MESH_CHUNKS}); raise --chunk-mm"
+        )
+    need = float(np.prod(shape)) * bytes_per_voxel
+    if memory_limit and need > memory_limit:
+        raise ValueError(
+            f"its mesh task needs about {need / 2**30:.1f} GiB ({bytes_per_voxel:g} bytes a voxel), "
+            f"more than the {memory_limit / 2**30:.1f} GiB a worker may use (--memory-limit)"
+        )
+
+
 def run_cohort(
     inputs,
     out,
@@ -41,70 +99,139 @@ def run_cohort(
     performance_report=None,
     force=False,
     progress=True,
+    max_voxels=None,
+    memory_limit=None,
+    connect_timeout=None,
+    worker_timeout=None,
 ) -> dict:
     """Run every dataset in one graph; write results, summary.json and report.html.
 
-    Datasets already complete with the same input fingerprint and parameters are skipped;
-    failed, missing or changed ones are (re)computed. A failing dataset is recorded in
-    summary.json and never stops the others.
+    Datasets already complete with the same input fingerprint, parameters and untouched result
+    files are skipped; failed, missing or changed ones are (re)computed. A failing dataset
+    (unsafe id, damaged or oversized store, failed task) is recorded in summary.json with a
+    one-line error and never stops the others. Nothing is written outside ``out`` and nothing in
+    it is replaced unless ctc-cad wrote it (docs/robustness.md).
+
+    ``max_voxels``, ``memory_limit`` (bytes per worker), ``connect_timeout`` and
+    ``worker_timeout`` (seconds) default to dask.config ``ctc_cad.max-voxels``,
+    ``ctc_cad.memory-limit``, ``ctc_cad.connect-timeout``, ``ctc_cad.worker-timeout``.
+
+    Raises
+    ------
+    UnsafePathError
+        ``out`` is, or lies inside, an input store, or is an input folder.
+    ctc_cad.storage.results.ResultsBusyError
+        Another run holds ``out``'s lock.
     """
     t_start = time.perf_counter()
     estimators = parse_methods(methods) if isinstance(methods, str) else list(methods)
-    stores = rs.find_stores(inputs)
+    check_scheduler(scheduler)
+    named = rs.find_stores_named(inputs)
     out = Path(out)
+    _check_out(out, inputs, [s for s, _ in named])
     out.mkdir(parents=True, exist_ok=True)
-    rs.clean_temporaries(out)
+    max_voxels = int(_setting(max_voxels, "max-voxels", DEFAULT_MAX_VOXELS))
+    memory_limit = parse_memory_limit(_setting(memory_limit, "memory-limit", None), workers, scheduler)
+    with rs.results_lock(out):
+        rs.clean_temporaries(out)  # with the lock held: no other run's temporaries exist
+        return _run_locked(
+            named,
+            out,
+            estimators,
+            t_start=t_start,
+            scheduler=scheduler,
+            workers=workers,
+            chunk_mm=chunk_mm,
+            performance_report=performance_report,
+            force=force,
+            progress=progress,
+            max_voxels=max_voxels,
+            memory_limit=memory_limit,
+            connect_timeout=float(_setting(connect_timeout, "connect-timeout", DEFAULT_CONNECT_TIMEOUT)),
+            worker_timeout=float(_setting(worker_timeout, "worker-timeout", DEFAULT_WORKER_TIMEOUT)),
+        )
+
+
+def _run_locked(
+    named,
+    out,
+    estimators,
+    *,
+    t_start,
+    scheduler,
+    workers,
+    chunk_mm,
+    performance_report,
+    force,
+    progress,
+    max_voxels,
+    memory_limit,
+    connect_timeout,
+    worker_timeout,
+) -> dict:
+    # ~90 lines: the per-store guard (open, verify, plan, graph) then the run and the summary;
+    # split further it would pass a dozen locals around
     params = run_parameters(estimators, chunk_mm)
     pfp = rs.params_fingerprint(params)
+    all_stores = [s for s, _ in named]
 
     status: dict[str, dict] = {}
+    truth: dict[str, object] = {}
     todo, graphs = [], []
-    for store in stores:
-        key = store.name.removesuffix(".zarr")
+    for index, (store, rel) in enumerate(named):
+        key, stage = _store_key(store, index), "open"
         try:
             attrs = read_attrs(store)
-            dataset_id = str(attrs.get("dataset_id") or key)
+            dataset_id = check_dataset_id(
+                attrs.get("dataset_id") or store.name.removesuffix(".zarr"), what="dataset id"
+            )
+            key = dataset_id
+            if dataset_id.lower() in RESERVED_RESULT_NAMES:
+                raise ValueError(f"dataset id {dataset_id!r} is a name the run writes in --out")
             if dataset_id in status:
                 raise ValueError(
                     f"dataset id {dataset_id!r} appears twice (also {status[dataset_id]['store']})"
                 )
+            ddir = rs.dataset_results_dir(out, dataset_id)
+            for other in all_stores:
+                if overlaps(ddir, other):
+                    raise UnsafePathError(
+                        f"results folder {dataset_id} would overlap the input store {other.name}"
+                    )
+            verify_store(store, max_voxels=max_voxels)
             fingerprint = rs.store_fingerprint(store)
-        except Exception as exc:  # noqa: BLE001 - a bad input is that dataset's failure only
-            status[key] = {"status": "failed", "stage": "open", "error": _one_line(exc), "store": str(store)}
-            continue
-        ddir = out / dataset_id
-        done = rs.read_completion(ddir)
-        if (
-            not force
-            and done
-            and done.get("fingerprint") == fingerprint
-            and done.get("params_fingerprint") == pfp
-        ):
-            status[dataset_id] = {"status": "skipped", "store": str(store), "record": done}
-            continue
-        record = {
-            "dataset_id": dataset_id,
-            "store": str(store.resolve()),
-            "fingerprint": fingerprint,
-            "params_fingerprint": pfp,
-            "params": params,
-            "patient_id": attrs.get("patient_id"),
-            "position": attrs.get("position"),
-        }
-        try:
-            graphs.append(ds_graph.dataset_graph(store, ddir, estimators, chunk_mm=chunk_mm, record=record))
-            todo.append((dataset_id, store))
-        except Exception as exc:  # noqa: BLE001
-            status[dataset_id] = {
-                "status": "failed",
-                "stage": "graph",
-                "error": _one_line(exc),
-                "store": str(store),
+            done = None if force else rs.results_current(ddir, fingerprint=fingerprint, params_fp=pfp)
+            if done is not None:
+                status[dataset_id] = {
+                    "status": "skipped",
+                    "store": rel,
+                    "record": done,
+                    "_truth": attrs.get("ground_truth"),
+                }
+                continue
+            record = {
+                "dataset_id": dataset_id,
+                "store": rel,
+                "fingerprint": fingerprint,
+                "params_fingerprint": pfp,
+                "params": params,
+                "patient_id": attrs.get("patient_id"),
+                "position": attrs.get("position"),
             }
+            stage = "graph"
+            _graph_size_check(
+                attrs, chunk_mm, bytes_per_voxel=MESH_BYTES_PER_VOXEL, memory_limit=memory_limit
+            )
+            graphs.append(ds_graph.dataset_graph(store, ddir, estimators, chunk_mm=chunk_mm, record=record))
+            todo.append((dataset_id, store, rel))
+            truth[dataset_id] = attrs.get("ground_truth")
+        except Exception as exc:  # noqa: BLE001 - a bad input is that dataset's failure only
+            key = key if key not in status else f"{key}-{index}"
+            status[key] = _failed(stage, _one_line(exc), store, rel)
 
     log.info(
         "%d datasets: %d to compute, %d already complete",
-        len(stores),
+        len(named),
         len(todo),
         sum(s["status"] == "skipped" for s in status.values()),
     )
@@ -115,33 +242,34 @@ def run_cohort(
             workers=workers,
             performance_report=performance_report,
             progress=progress,
+            memory_limit=memory_limit,
+            connect_timeout=connect_timeout,
+            worker_timeout=worker_timeout,
         )
         if graphs
         else []
     )
-    for (dataset_id, store), res in zip(todo, results, strict=True):
+    for (dataset_id, store, rel), res in zip(todo, results, strict=True):
         if isinstance(res, ds_graph.Failure):
-            rs.remove_incomplete(out / dataset_id)
-            status[dataset_id] = {
-                "status": "failed",
-                "stage": res.stage,
-                "error": res.error,
-                "store": str(store),
-            }
-            print(f"ctc-cad: dataset {dataset_id} failed at {res.stage}: {res.error}", file=sys.stderr)
+            # a failed dataset leaves no folder (results are written atomically); an older
+            # complete result of it, if any, stays as it was
+            status[dataset_id] = _failed(res.stage, res.error, store, rel)
         elif isinstance(res, Exception):
-            status[dataset_id] = {
-                "status": "failed",
-                "stage": "scheduler",
-                "error": _one_line(res),
-                "store": str(store),
-            }
+            status[dataset_id] = _failed("scheduler", _one_line(res), store, rel)
         else:
-            status[dataset_id] = {"status": "complete", "store": str(store), "record": res}
+            status[dataset_id] = {
+                "status": "complete",
+                "store": rel,
+                "record": res,
+                "_truth": truth[dataset_id],
+            }
+    for dataset_id, st in sorted(status.items()):
+        if st["status"] == "failed":
+            print(f"ctc-cad: dataset {dataset_id} failed at {st['stage']}: {st['error']}", file=sys.stderr)
 
     summary = evaluate_results(out, status, estimators)
     summary["wall_seconds"] = time.perf_counter() - t_start
-    summary["scheduler"] = scheduler
+    summary["scheduler"] = scheduler if "://" not in scheduler else scheduler.split("://")[0] + "://"
     summary["params"] = params
     rs.write_json(out / "summary.json", summary)
     try:
@@ -151,6 +279,13 @@ def run_cohort(
     except Exception as exc:  # noqa: BLE001 - the numbers are in summary.json either way
         print(f"ctc-cad: report not written: {_one_line(exc)}", file=sys.stderr)
     return summary
+
+
+def _failed(stage: str, error: str, store: Path, rel: str) -> dict:
+    """A failure entry; the store's path in the message is replaced by its name relative to the input."""
+    for form in sorted({str(store), str(store.resolve()), str(store.absolute())}, key=len, reverse=True):
+        error = error.replace(form, rel)
+    return {"status": "failed", "stage": stage, "error": error, "store": rel}
 
 
 def _one_line(exc) -> str:
@@ -167,23 +302,25 @@ def evaluate_results(out, status, estimators) -> dict:
     timing: dict[str, float] = {}
     datasets = {}
     for dataset_id, st in sorted(status.items()):
-        entry = {k: v for k, v in st.items() if k != "record"}
+        entry = {k: v for k, v in st.items() if not k.startswith("_") and k != "record"}
         if st["status"] in ("complete", "skipped"):
             rec = st["record"]
+            try:
+                rows = rs.read_csv(out / dataset_id / rs.CANDIDATES)
+            except (OSError, ValueError, csv.Error) as exc:  # removed or damaged since it was written
+                datasets[dataset_id] = _failed("evaluate", _one_line(exc), Path(out), Path(out).name)
+                continue
             entry["n_vertices"] = rec.get("n_vertices")
             entry["timing"] = rec.get("timing", {})
             for k, v in rec.get("timing", {}).items():
                 timing[k] = timing.get(k, 0.0) + float(v)
-            try:
-                gt = read_attrs(st["store"]).get("ground_truth") or {}
-            except Exception:  # noqa: BLE001 - store moved since the run: no truth, still counted
-                gt = {}
+            # the truth read when the store was opened: the store may be gone by now
+            gt = st.get("_truth") or {}
             truths[dataset_id] = {
                 "patient_id": rec.get("patient_id") or dataset_id,
                 "position": rec.get("position"),
                 "polyps": gt.get("polyps", []) if isinstance(gt, dict) else [],
             }
-            rows = rs.read_csv(out / dataset_id / rs.CANDIDATES)
             for e in estimators:
                 sel = [r for r in rows if r["method"] == e.name]
                 tables[e.name][dataset_id] = {
@@ -201,11 +338,11 @@ def evaluate_results(out, status, estimators) -> dict:
         "methods": methods,
         "timing_seconds": timing,
         "n_datasets": len(status),
-        "n_failed": sum(s["status"] == "failed" for s in status.values()),
+        "n_failed": sum(d["status"] == "failed" for d in datasets.values()),
     }
 
 
-def run_demo(out, *, patients=4, methods=None, scheduler="processes", workers=None) -> Path:
+def run_demo(out, *, patients=4, methods=None, scheduler="processes", workers=None, **run_options) -> Path:
     """Make a small synthetic cohort if absent and run every method on it."""
     from .synth import synth_cohort
 
@@ -216,5 +353,5 @@ def run_demo(out, *, patients=4, methods=None, scheduler="processes", workers=No
         synth_cohort(data, patients=patients, seed=2005, scale="test")
     estimators = methods or parse_methods(PAPER_METHODS)
     results = out / "results"
-    run_cohort([data], results, methods=estimators, scheduler=scheduler, workers=workers)
+    run_cohort([data], results, methods=estimators, scheduler=scheduler, workers=workers, **run_options)
     return results / "report.html"

@@ -1,16 +1,63 @@
 """Scheduler choice: local threads / synchronous, a LocalCluster with the dashboard, or an
-existing cluster at tcp://HOST:PORT. Library code builds graphs; this is where they run."""
+existing cluster at tcp://HOST:PORT. Library code builds graphs; this is where they run.
+
+Nothing here waits forever (docs/robustness.md): reaching a tcp:// scheduler is bounded by
+``connect_timeout`` (a scheduler that accepts and never answers, a stopped one, an unreachable
+address), a cluster with no workers is reported after ``worker_timeout``, and while the graph runs
+a lost scheduler or a cluster left without workers ends the run after the same bounds; each
+raises :class:`SchedulerError` with one line.
+"""
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import logging
 import os
 import sys
+import time
 
 import dask
 
 log = logging.getLogger("ctc_cad")
+
+DEFAULT_CONNECT_TIMEOUT = 5.0  # seconds to reach a tcp:// scheduler (dask.config ctc_cad.connect-timeout)
+DEFAULT_WORKER_TIMEOUT = 10.0  # seconds a cluster may have no worker (ctc_cad.worker-timeout)
+
+
+class SchedulerError(RuntimeError):
+    """The cluster cannot run the graph: unreachable, silent, lost, or without workers."""
+
+
+def check_scheduler(scheduler: str) -> str:
+    """``scheduler`` if it names one we can use, else a one-line ValueError (checked before any work)."""
+    if scheduler in ("threads", "synchronous", "processes") or (
+        isinstance(scheduler, str) and scheduler.startswith(("tcp://", "tls://")) and len(scheduler) > 6
+    ):
+        return scheduler
+    raise ValueError(
+        f"unknown scheduler {scheduler!r}; use threads, synchronous, processes or tcp://HOST:PORT"
+    )
+
+
+def parse_memory_limit(value, workers: int | None, scheduler: str) -> int | None:
+    """Bytes a worker may use: ``value`` (int, or text such as ``"4GiB"``), else an equal share of
+    80 % of the machine's memory among the local workers; None for a remote cluster (its workers
+    set their own limits)."""
+    from dask.utils import parse_bytes
+
+    if value not in (None, "", "auto"):
+        n = parse_bytes(value) if isinstance(value, str) else int(value)
+        if n <= 0:
+            raise ValueError(f"memory limit must be positive, got {value!r}")
+        return int(n)
+    if "://" in scheduler:
+        return None
+    total = _total_memory()
+    if not total:
+        return None
+    n_proc = (workers or _default_workers()) if scheduler == "processes" else 1
+    return int(0.8 * total / n_proc)
 
 
 def _default_workers() -> int:
@@ -28,11 +75,21 @@ def compute_all(
     performance_report=None,
     dashboard_address: str = "127.0.0.1:8787",
     progress: bool = True,
+    memory_limit: int | None = None,
+    connect_timeout: float = DEFAULT_CONNECT_TIMEOUT,
+    worker_timeout: float = DEFAULT_WORKER_TIMEOUT,
 ) -> list:
     """Compute a list of delayed objects on the chosen scheduler, with a progress bar.
 
     Returns the results in order. A result that raised (a lost worker, say) comes back as the
-    exception instance, so one dataset never takes the others down.
+    exception instance, so one dataset never takes the others down. ``memory_limit`` (bytes per
+    worker) is enforced by the local cluster's nannies (``processes``); ``connect_timeout`` and
+    ``worker_timeout`` (seconds) bound every wait on a cluster.
+
+    Raises
+    ------
+    SchedulerError
+        The cluster could not be reached, has no workers, or was lost during the run.
     """
     workers = workers or _default_workers()
     if scheduler in ("threads", "synchronous") and performance_report is None:
@@ -67,29 +124,137 @@ def compute_all(
         performance_report=performance_report,
         dashboard_address=dashboard_address,
         progress=progress,
+        memory_limit=memory_limit,
+        connect_timeout=float(connect_timeout),
+        worker_timeout=float(worker_timeout),
     )
 
 
-def _compute_distributed(delayeds, *, scheduler, workers, performance_report, dashboard_address, progress):
+async def _probe(address: str, timeout: float) -> None:
+    from distributed.comm import connect
+
+    comm = await connect(address, timeout=timeout)
+    try:
+        await comm.write({"op": "identity"})
+        reply = await comm.read()
+    finally:
+        comm.abort()
+    if not isinstance(reply, dict) or reply.get("type") != "Scheduler":
+        raise SchedulerError(f"{address} answered, but not as a Dask scheduler")
+
+
+def probe_scheduler(address: str, *, timeout: float = DEFAULT_CONNECT_TIMEOUT) -> None:
+    """Ask ``address`` for its identity; raise :class:`SchedulerError` unless a Dask scheduler
+    answers within ``timeout`` seconds. ``distributed.Client`` alone can wait forever on a peer
+    that accepts the connection and never speaks."""
+
+    async def bounded():
+        await asyncio.wait_for(_probe(address, timeout), timeout)
+
+    t0 = time.monotonic()
+    try:
+        asyncio.run(bounded())
+    except SchedulerError:
+        raise
+    except TimeoutError:
+        raise SchedulerError(
+            f"no answer from the scheduler at {address} within {timeout:g} s (ctc_cad.connect-timeout)"
+        ) from None
+    except Exception as exc:  # noqa: BLE001 - refused, unreachable, reset, a non-Dask peer
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise SchedulerError(
+            f"cannot reach the scheduler at {address} ({time.monotonic() - t0:.0f} s): {text[:160]}"
+        ) from None
+
+
+def _connect(address: str, *, connect_timeout: float, worker_timeout: float):
+    from distributed import Client
+
+    probe_scheduler(address, timeout=connect_timeout)
+    with dask.config.set({"distributed.comm.timeouts.connect": f"{connect_timeout}s"}):
+        try:
+            client = Client(address, timeout=f"{connect_timeout}s")
+        except Exception as exc:  # noqa: BLE001
+            raise SchedulerError(
+                f"cannot connect to the scheduler at {address}: {type(exc).__name__}"
+            ) from None
+    try:
+        client.wait_for_workers(1, timeout=worker_timeout)
+    except Exception:  # noqa: BLE001 - distributed raises TimeoutError (or OSError if lost)
+        _close(client, connect_timeout)
+        raise SchedulerError(
+            f"the scheduler at {address} has no workers after {worker_timeout:g} s (ctc_cad.worker-timeout)"
+        ) from None
+    return client
+
+
+def _close(client, timeout: float) -> None:
+    with contextlib.suppress(Exception):
+        client.close(timeout=timeout)
+
+
+def _watch(client, futures, *, address: str, connect_timeout: float, worker_timeout: float, progress: bool):
+    """Wait for the futures, ending the run if the scheduler is lost or has no workers for too long."""
+    from distributed import wait
+
+    lost_since = idle_since = None
+    last_note, n_done_noted = time.monotonic(), -1
+    while True:
+        try:
+            wait(futures, timeout=1.0)
+            return
+        except TimeoutError:
+            pass
+        now = time.monotonic()
+        if client.status != "running":
+            lost_since = lost_since or now
+            if now - lost_since > connect_timeout:
+                raise SchedulerError(f"lost the scheduler at {address} during the run")
+        else:
+            lost_since = None
+            n_workers = len(client.scheduler_info(n_workers=-1).get("workers", {}))
+            idle_since = (idle_since or now) if n_workers == 0 else None
+            if idle_since is not None and now - idle_since > worker_timeout:
+                raise SchedulerError(f"the cluster at {address} has had no workers for {worker_timeout:g} s")
+        n_done = sum(f.done() for f in futures)
+        if progress and n_done != n_done_noted and now - last_note > (1.0 if sys.stderr.isatty() else 10.0):
+            print(f"ctc-cad: {n_done} of {len(futures)} datasets done", file=sys.stderr, flush=True)
+            last_note, n_done_noted = now, n_done
+
+
+def _compute_distributed(
+    delayeds,
+    *,
+    scheduler,
+    workers,
+    performance_report,
+    dashboard_address,
+    progress,
+    memory_limit,
+    connect_timeout,
+    worker_timeout,
+):
     from distributed import Client, LocalCluster, wait
     from distributed import performance_report as perf_report
+
+    remote = scheduler.startswith("tcp://") or scheduler.startswith("tls://")
 
     if not log.isEnabledFor(logging.INFO):
         # the scheduler's and nannies' INFO chatter hides the progress bar
         logging.getLogger("distributed").setLevel(logging.WARNING)
     cluster = None
-    if scheduler.startswith("tcp://") or scheduler.startswith("tls://"):
-        client = Client(scheduler, timeout="20s")
+    if remote:
+        client = _connect(scheduler, connect_timeout=connect_timeout, worker_timeout=worker_timeout)
     elif scheduler in ("processes", "threads", "synchronous"):
         processes = scheduler == "processes"
-        total = _total_memory()
         cluster = LocalCluster(
             n_workers=workers if processes else 1,
             threads_per_worker=1 if processes else workers,
             processes=processes,
             dashboard_address=dashboard_address,
-            # bounded memory per worker: an equal share of the machine
-            memory_limit=int(0.8 * total / (workers if processes else 1)) if total else "auto",
+            # bounded memory per worker (the nanny restarts a worker beyond it): an equal share
+            # of the machine unless --memory-limit says otherwise
+            memory_limit=memory_limit or parse_memory_limit(None, workers, scheduler) or "auto",
             silence_logs=logging.ERROR,
         )
         client = Client(cluster)
@@ -104,7 +269,16 @@ def _compute_distributed(delayeds, *, scheduler, workers, performance_report, da
         )
         with ctx:
             futures = client.compute(delayeds)
-            if progress:
+            if remote:
+                _watch(
+                    client,
+                    futures,
+                    address=scheduler,
+                    connect_timeout=connect_timeout,
+                    worker_timeout=worker_timeout,
+                    progress=progress,
+                )
+            elif progress:
                 from distributed import progress as dprogress
 
                 dprogress(futures, interval="100ms" if sys.stderr.isatty() else "10s")
@@ -118,7 +292,7 @@ def _compute_distributed(delayeds, *, scheduler, workers, performance_report, da
                     out.append(exc)
         return out
     finally:
-        client.close()
+        _close(client, connect_timeout)
         if cluster is not None:
             cluster.close()
 

@@ -1,0 +1,115 @@
+"""One rule for every path ctc-cad writes or deletes (docs/robustness.md, "Hostile and damaged inputs").
+
+* A dataset id, wherever it comes from (``ingest --id``, a store's ``ctc_cad.dataset_id``, a store's
+  folder name), is accepted only by :func:`check_dataset_id`: 1-128 characters of letters, digits,
+  ``.``, ``_`` or ``-``, starting with a letter or digit, so never ``.``, ``..``, a path, a hidden or
+  temporary name, or anything with a newline.
+* Every path built from such an id is resolved and checked by :func:`inside` to lie strictly inside
+  the folder it belongs to before anything is created, replaced or removed (symbolic links are
+  followed, so a link pointing out of ``--out`` is refused too).
+* A results folder never overlaps an input store (:func:`overlaps`).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+__all__ = [
+    "DATASET_ID_PATTERN",
+    "RESERVED_RESULT_NAMES",
+    "UnsafePathError",
+    "check_dataset_id",
+    "inside",
+    "overlaps",
+]
+
+# fullmatch, not match: "$" would accept a trailing newline
+DATASET_ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+
+# Names the cohort run writes at the top of --out (workflows/cohort.py, workflows/report.py): a dataset
+# with one of these ids would overwrite, or be overwritten by, the run's own files. Compared
+# case-insensitively (case-insensitive file systems).
+RESERVED_RESULT_NAMES = frozenset(
+    {"summary.json", "report.html", "snapshots", "fig8_fp_vs_n.png", "sensitivity_by_size.csv", "timing.csv"}
+)
+
+
+class UnsafePathError(ValueError):
+    """A path would leave the folder it must stay in, or would overwrite something not ours."""
+
+
+def check_dataset_id(value: object, *, what: str = "dataset id") -> str:
+    """Return ``value`` if it is a safe dataset id, else raise a one-line ValueError.
+
+    Parameters
+    ----------
+    value : object
+        Candidate id (from ``--id``, a store's metadata or a store's folder name).
+    what : str, keyword-only
+        How the error message names the value (e.g. ``"dataset id in store metadata"``).
+
+    Returns
+    -------
+    dataset_id : str
+        ``value`` unchanged.
+
+    Raises
+    ------
+    ValueError
+        Not a string, or not 1-128 characters of letters, digits, ``.``, ``_``, ``-`` starting
+        with a letter or digit (this excludes ``.``, ``..``, ``/``, absolute paths, hidden and
+        temporary names, whitespace and control characters).
+
+    Examples
+    --------
+    >>> check_dataset_id("P001_supine")
+    'P001_supine'
+    >>> check_dataset_id("../victim")
+    Traceback (most recent call last):
+    ...
+    ValueError: dataset id '../victim' must be 1-128 characters of letters, digits, '.', '_' or '-', starting with a letter or digit
+    """
+    if not isinstance(value, str) or not DATASET_ID_PATTERN.fullmatch(value):
+        shown = repr(value) if len(repr(value)) <= 80 else repr(value)[:77] + "..."
+        raise ValueError(
+            f"{what} {shown} must be 1-128 characters of letters, digits, '.', '_' or '-', "
+            "starting with a letter or digit"
+        )
+    return value
+
+
+def inside(root: str | os.PathLike, path: str | os.PathLike, *, what: str = "path") -> Path:
+    """``path`` resolved, after checking it lies strictly inside ``root`` (also resolved).
+
+    Parameters
+    ----------
+    root : str or path-like
+        The folder ``path`` must stay in (e.g. ``--out``).
+    path : str or path-like
+        Absolute, or relative to the current directory.
+    what : str, keyword-only
+        How the error message names ``path``.
+
+    Returns
+    -------
+    resolved : pathlib.Path
+
+    Raises
+    ------
+    UnsafePathError
+        ``path`` resolves to ``root`` itself or to anything outside it (``..``, an absolute path,
+        a symbolic link pointing elsewhere).
+    """
+    root_r = Path(root).resolve()
+    path_r = Path(path).resolve()
+    if path_r == root_r or not path_r.is_relative_to(root_r):
+        raise UnsafePathError(f"{what} {str(path)!r} is not inside {str(root)!r}; refusing to write there")
+    return path_r
+
+
+def overlaps(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """True if ``a`` and ``b`` (resolved) are the same, or one lies inside the other."""
+    ra, rb = Path(a).resolve(), Path(b).resolve()
+    return ra == rb or ra.is_relative_to(rb) or rb.is_relative_to(ra)
