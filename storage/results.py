@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import MARKER, atomic_directory, is_our_temporary, is_temporary_name
-from .paths import check_dataset_id, inside
+from .paths import UnsafePathError, check_dataset_id, inside
 
 COMPLETE = "complete.json"
 CURVATURE = "curvature.zarr"
@@ -108,10 +108,16 @@ def dataset_results_dir(out: str | os.PathLike, dataset_id: str) -> Path:
     """
     check_dataset_id(dataset_id)
     ddir = Path(out) / dataset_id
-    inside(out, ddir, what=f"results folder of dataset {dataset_id}")
+    # messages name the folder relative to --out: outputs carry no absolute paths
+    try:
+        inside(out, ddir)
+    except ValueError:
+        raise UnsafePathError(
+            f"results folder {dataset_id} would lie outside --out (a symbolic link?); refusing to write there"
+        ) from None
     if (ddir.exists() or ddir.is_symlink()) and not is_result_dir(ddir, dataset_id):
-        raise ValueError(
-            f"{ddir} exists and is not a ctc-cad result folder for {dataset_id}; move it out of the way"
+        raise UnsafePathError(
+            f"--out already holds {dataset_id}, which is not a ctc-cad result folder; move it out of the way"
         )
     return ddir
 

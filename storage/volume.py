@@ -54,6 +54,7 @@ from typing import Any, Literal
 import numpy as np
 
 from .atomic import atomic_directory, is_temporary_name, mark_temporary
+from .paths import check_dataset_id
 
 __all__ = [
     "POSITIONS",
@@ -388,8 +389,7 @@ def _dataset_attrs(path: Path, spacing, origin, attrs: Mapping | None) -> dict:
     }
     if out["position"] not in POSITIONS:
         raise ValueError(f"position must be one of {', '.join(POSITIONS)}; got {out['position']!r}")
-    if not isinstance(out["dataset_id"], str) or not out["dataset_id"]:
-        raise ValueError(f"dataset_id must be a non-empty string, got {out['dataset_id']!r}")
+    check_dataset_id(out["dataset_id"])  # the one rule for ids (storage/paths.py)
     if out["patient_id"] is not None and not isinstance(out["patient_id"], str):
         raise ValueError(f"patient_id must be a string, got {type(out['patient_id']).__name__}")
     if out["ground_truth"] is not None and not isinstance(out["ground_truth"], Mapping):

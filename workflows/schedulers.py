@@ -93,14 +93,8 @@ def compute_all(
     """
     workers = workers or _default_workers()
     if scheduler in ("threads", "synchronous") and performance_report is None:
-        from dask.diagnostics import ProgressBar
-
         # redirected to a log: a line every 10 s instead of a redraw every 0.1 s
-        bar = (
-            ProgressBar(out=sys.stderr, dt=0.1 if sys.stderr.isatty() else 10.0)
-            if progress
-            else contextlib.nullcontext()
-        )
+        bar = _progress_bar(0.1 if sys.stderr.isatty() else 10.0) if progress else contextlib.nullcontext()
         cfg: dict = {"scheduler": scheduler}
         if scheduler == "threads":
             cfg["num_workers"] = workers
@@ -128,6 +122,25 @@ def compute_all(
         connect_timeout=float(connect_timeout),
         worker_timeout=float(worker_timeout),
     )
+
+
+def _progress_bar(every: float):
+    """dask's ProgressBar drawing every ``every`` seconds, but ending as soon as the graph ends
+    (its timer thread sleeps ``dt`` between draws and is joined at the end: dt = 10 s made every
+    run last up to 10 s longer)."""
+    from dask.diagnostics import ProgressBar
+
+    class _Bar(ProgressBar):
+        def _timer_func(self):  # dask's loop, with a short sleep and a separate drawing period
+            last = -float("inf")
+            while self._running:
+                elapsed = time.perf_counter() - self._start_time
+                if elapsed > self._minimum and elapsed - last >= every:
+                    self._update_bar(elapsed)
+                    last = elapsed
+                time.sleep(0.05)
+
+    return _Bar(out=sys.stderr, dt=0.05)
 
 
 async def _probe(address: str, timeout: float) -> None:
