@@ -445,8 +445,11 @@ def test_memory_budget_refuses_a_dataset_that_cannot_fit(work):
     need = 40 * 36 * 36 * cohort.MESH_BYTES_PER_VOXEL
     summary = run(data, out, memory_limit=int(need * 0.5))
     assert status(summary) == {"S0": "failed", "S1": "failed"}
-    assert all("a worker may use" in v["error"] for v in summary["datasets"].values())
+    assert all("a task may use" in v["error"] for v in summary["datasets"].values())
     assert status(run(data, tmp / "o2", memory_limit="1GiB")) == {"S0": "complete", "S1": "complete"}
+    # the threads scheduler shares one process's limit among its threads
+    summary = run(data, tmp / "o3", memory_limit=int(need * 1.5), scheduler="threads", workers=2)
+    assert status(summary) == {"S0": "failed", "S1": "failed"}
 
 
 def test_graph_construction_error_is_that_datasets_failure(work, monkeypatch):

@@ -23,13 +23,16 @@ from .schedulers import (
     check_scheduler,
     compute_all,
     parse_memory_limit,
+    task_memory_budget,
 )
 
 log = logging.getLogger("ctc_cad")
 
 MAX_MESH_CHUNKS = 4096  # a paper-scale CT makes ~80 at the default 100 mm
-# peak memory of a dataset's mesh task per voxel of the volume (docs/robustness.md, "Memory budget")
-MESH_BYTES_PER_VOXEL = 40.0
+# peak memory of a dataset's mesh task per voxel of its volume, with ~20 % headroom over the
+# measured 25 B (3.2 GB per worker at 450 x 512^2, BENCHMARKS.md) and 21 B (test scale, tracemalloc);
+# docs/robustness.md, "Memory budget"
+MESH_BYTES_PER_VOXEL = 30.0
 
 
 def run_parameters(estimators, chunk_mm=None) -> dict:
@@ -84,7 +87,7 @@ def _graph_size_check(attrs: dict, chunk_mm: float | None, *, bytes_per_voxel: f
     if memory_limit and need > memory_limit:
         raise ValueError(
             f"its mesh task needs about {need / 2**30:.1f} GiB ({bytes_per_voxel:g} bytes a voxel), "
-            f"more than the {memory_limit / 2**30:.1f} GiB a worker may use (--memory-limit)"
+            f"more than the {memory_limit / 2**30:.1f} GiB a task may use (--memory-limit, --workers)"
         )
 
 
@@ -220,7 +223,10 @@ def _run_locked(
             }
             stage = "graph"
             _graph_size_check(
-                attrs, chunk_mm, bytes_per_voxel=MESH_BYTES_PER_VOXEL, memory_limit=memory_limit
+                attrs,
+                chunk_mm,
+                bytes_per_voxel=MESH_BYTES_PER_VOXEL,
+                memory_limit=task_memory_budget(memory_limit, workers, scheduler),
             )
             graphs.append(ds_graph.dataset_graph(store, ddir, estimators, chunk_mm=chunk_mm, record=record))
             todo.append((dataset_id, store, rel))

@@ -40,6 +40,16 @@ def check_scheduler(scheduler: str) -> str:
     )
 
 
+def task_memory_budget(memory_limit: int | None, workers: int | None, scheduler: str) -> int | None:
+    """Memory one task may use: the worker's limit shared among the tasks it runs at once (the
+    threads of the ``threads`` scheduler's single process; one task a worker otherwise)."""
+    if memory_limit is None:
+        return None
+    if scheduler == "threads":
+        return int(memory_limit / (workers or _default_workers()))
+    return int(memory_limit)
+
+
 def parse_memory_limit(value, workers: int | None, scheduler: str) -> int | None:
     """Bytes a worker may use: ``value`` (int, or text such as ``"4GiB"``), else an equal share of
     80 % of the machine's memory among the local workers; None for a remote cluster (its workers
