@@ -519,13 +519,17 @@ def _closed_port():
     return port
 
 
-@pytest.mark.parametrize("kind", ["silent", "closed"])
+@pytest.mark.parametrize("kind", ["silent", "closed", "unreachable"])
 def test_unanswering_scheduler_ends_in_seconds_with_one_line(work, kind, silent_port, capsys):
     tmp, data, out, victim = work
-    port = silent_port if kind == "silent" else _closed_port()
+    address = {
+        "silent": f"tcp://127.0.0.1:{silent_port}",
+        "closed": f"tcp://127.0.0.1:{_closed_port()}",
+        "unreachable": "tcp://192.0.2.1:8786",  # TEST-NET-1: never routed
+    }[kind]
     t0 = time.monotonic()
     rc, err = cli(["run", str(data), "--out", str(out), "--methods", METHODS,
-                   "--scheduler", f"tcp://127.0.0.1:{port}", "--connect-timeout", "2"], capsys)  # fmt: skip
+                   "--scheduler", address, "--connect-timeout", "2"], capsys)  # fmt: skip
     took = time.monotonic() - t0
     assert rc == 2 and took < 10
     assert len(err) == 1 and err[0].startswith("ctc-cad: error: ") and "scheduler" in err[0]
