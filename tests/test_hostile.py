@@ -8,6 +8,7 @@ Every run here uses two tiny sphere stores (tests/hostile_helpers.py) on the syn
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import resource
@@ -561,6 +562,42 @@ def test_scheduler_without_workers_is_reported(work, capsys):
         assert rc == 2 and time.monotonic() - t0 < 10
         assert len([e for e in err if e.startswith("ctc-cad: error:")]) == 1
         assert "has no workers" in err[-1]
+
+
+_RELEASE = threading.Event()  # module level: the graph is pickled even for an in-process cluster
+_REAL_MESH = cohort.ds_graph.mesh_surface
+
+
+def _slow_mesh(store):
+    _RELEASE.wait(30)
+    return _REAL_MESH(store)
+
+
+@pytest.mark.parametrize("event", ["scheduler", "workers"])
+def test_cluster_lost_during_the_run_ends_it(work, monkeypatch, event, capsys):
+    """The scheduler stops, or its last worker leaves, while tasks run: one line, exit 2, in seconds."""
+    from distributed import LocalCluster
+
+    tmp, data, out, victim = work
+    _RELEASE.clear()
+    monkeypatch.setattr(cohort.ds_graph, "mesh_surface", _slow_mesh)
+    cluster = LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp://",
+                           host="127.0.0.1", dashboard_address=":0")  # fmt: skip
+    try:
+        if event == "scheduler":
+            threading.Timer(2.0, cluster.close).start()
+        else:
+            threading.Timer(2.0, lambda: cluster.scale(0)).start()
+        t0 = time.monotonic()
+        rc, err = cli(["run", str(data), "--out", str(out), "--methods", METHODS, "--scheduler",
+                       cluster.scheduler_address, "--connect-timeout", "2", "--worker-timeout", "2"], capsys)  # fmt: skip
+        assert rc == 2 and time.monotonic() - t0 < 20
+        errors = [e for e in err if e.startswith("ctc-cad: error:")]
+        assert len(errors) == 1 and ("scheduler" in errors[0] or "no workers" in errors[0])
+    finally:
+        _RELEASE.set()
+        with contextlib.suppress(Exception):  # closed already by the timer
+            cluster.close()
 
 
 def test_real_scheduler_passes_the_probe_and_runs(work, pristine):

@@ -16,6 +16,7 @@ import logging
 import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import dask
 
@@ -217,32 +218,49 @@ def _close(client, timeout: float) -> None:
 
 
 def _watch(client, futures, *, address: str, connect_timeout: float, worker_timeout: float, progress: bool):
-    """Wait for the futures, ending the run if the scheduler is lost or has no workers for too long."""
+    """Wait for the futures, ending the run if the scheduler is lost, stops answering, or has no
+    workers for too long; a text line of progress every 10 s (1 s on a terminal)."""
     from distributed import wait
 
+    # scheduler_info is a synchronous call to the scheduler: run it where its wait can be bounded
+    pool = ThreadPoolExecutor(1, thread_name_prefix="ctc-cad-watch")
     lost_since = idle_since = None
     last_note, n_done_noted = time.monotonic(), -1
-    while True:
-        try:
-            wait(futures, timeout=1.0)
-            return
-        except TimeoutError:
-            pass
-        now = time.monotonic()
-        if client.status != "running":
-            lost_since = lost_since or now
-            if now - lost_since > connect_timeout:
-                raise SchedulerError(f"lost the scheduler at {address} during the run")
-        else:
-            lost_since = None
-            n_workers = len(client.scheduler_info(n_workers=-1).get("workers", {}))
-            idle_since = (idle_since or now) if n_workers == 0 else None
-            if idle_since is not None and now - idle_since > worker_timeout:
-                raise SchedulerError(f"the cluster at {address} has had no workers for {worker_timeout:g} s")
-        n_done = sum(f.done() for f in futures)
-        if progress and n_done != n_done_noted and now - last_note > (1.0 if sys.stderr.isatty() else 10.0):
-            print(f"ctc-cad: {n_done} of {len(futures)} datasets done", file=sys.stderr, flush=True)
-            last_note, n_done_noted = now, n_done
+    try:
+        while True:
+            try:
+                wait(futures, timeout=1.0)
+                return
+            except TimeoutError:
+                pass
+            now = time.monotonic()
+            if client.status != "running":
+                lost_since = lost_since or now
+                if now - lost_since > connect_timeout:
+                    raise SchedulerError(f"lost the scheduler at {address} during the run")
+            else:
+                lost_since = None
+                try:
+                    info = pool.submit(client.scheduler_info, n_workers=-1).result(timeout=connect_timeout)
+                except Exception:  # noqa: BLE001 - a timeout or a lost connection
+                    raise SchedulerError(
+                        f"the scheduler at {address} stopped answering during the run"
+                    ) from None
+                idle_since = (idle_since or now) if not info.get("workers") else None
+                if idle_since is not None and now - idle_since > worker_timeout:
+                    raise SchedulerError(
+                        f"the cluster at {address} has had no workers for {worker_timeout:g} s"
+                    )
+            n_done = sum(f.done() for f in futures)
+            if (
+                progress
+                and n_done != n_done_noted
+                and now - last_note > (1.0 if sys.stderr.isatty() else 10.0)
+            ):
+                print(f"ctc-cad: {n_done} of {len(futures)} datasets done", file=sys.stderr, flush=True)
+                last_note, n_done_noted = now, n_done
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
 
 
 def _compute_distributed(
