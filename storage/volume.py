@@ -70,6 +70,7 @@ __all__ = [
     "read_attrs",
     "read_region",
     "verify_store",
+    "is_volume_store",
     "DEFAULT_MAX_VOXELS",
 ]
 
@@ -723,6 +724,20 @@ def _check_integrity_record(path: Path, ctc: Mapping) -> dict | None:
     if _metadata_digest(path, ctc, sorted(chunks)) != integ["metadata"]:
         raise ValueError(f"{path}: metadata changed since the store was written (integrity digest mismatch)")
     return dict(integ)
+
+
+def is_volume_store(path) -> bool:
+    """True if ``path`` is a ctc-cad volume store (a real folder whose zarr.json carries ``ctc_cad``
+    attributes), finished or not: what ``ingest --overwrite`` may replace. Reads only zarr.json."""
+    path = Path(path)
+    if path.is_symlink() or not path.is_dir() or not (path / "zarr.json").is_file():
+        return False
+    try:
+        meta = _read_metadata(path / "zarr.json")
+    except (OSError, ValueError):
+        return False
+    attrs = meta.get("attributes")
+    return isinstance(attrs, dict) and isinstance(attrs.get("ctc_cad"), dict)
 
 
 def verify_store(path, *, max_voxels: int | None = DEFAULT_MAX_VOXELS) -> dict:

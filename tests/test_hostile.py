@@ -248,6 +248,18 @@ def test_only_our_temporaries_are_cleaned(tmp_path):
     assert theirs.exists() and (theirs / "keep").exists() and linked.is_symlink()
 
 
+def test_is_volume_store(work, tmp_path):
+    from ctc_cad.storage.volume import is_volume_store
+
+    _, data, _, victim = work
+    assert is_volume_store(data / "S0.zarr")
+    assert not is_volume_store(victim) and not is_volume_store(victim / "notes.txt")
+    (victim / "zarr.json").write_text('{"attributes": {}}')
+    assert not is_volume_store(victim)
+    (tmp_path / "link.zarr").symlink_to(data / "S0.zarr")
+    assert not is_volume_store(tmp_path / "link.zarr")
+
+
 def test_replacing_only_what_we_made(tmp_path):
     target = tmp_path / "S0"
     target.mkdir()
