@@ -286,6 +286,26 @@ def test_out_inside_an_input_is_refused(work, where, capsys):
     assert snapshot(data) == before
 
 
+def test_failure_keyed_by_folder_name_does_not_hide_the_dataset_with_that_id(work):
+    tmp, data, out, victim = work
+    # "A.zarr" claims id S0 first; the folder "S0.zarr" fails (bad id) and "S1.zarr" duplicates it
+    copy_store(data / "S0.zarr", data / "A.zarr")
+    edit_attrs(data / "S0.zarr", lambda c: c.update(dataset_id="../x"))
+    edit_attrs(data / "S1.zarr", lambda c: c.update(dataset_id="S0"))
+    summary = run(data, out)
+    entries = summary["datasets"]
+    assert entries["S0"]["status"] == "complete" and entries["S0"]["store"] == "A.zarr"
+    failed = sorted((v["store"], v["error"]) for v in entries.values() if v["status"] == "failed")
+    assert [f[0] for f in failed] == ["S0.zarr", "S1.zarr"]
+    assert "appears twice (also A.zarr)" in failed[1][1] and "dataset id '../x'" in failed[0][1]
+    # the other order: the failure keyed "S0" comes first, then "T.zarr" claims id S0
+    shutil.move(data / "A.zarr", data / "T.zarr")
+    shutil.rmtree(data / "S1.zarr")
+    entries = run(data, tmp / "o2")["datasets"]
+    assert entries["S0"]["status"] == "complete" and entries["S0"]["store"] == "T.zarr"
+    assert [v["store"] for v in entries.values() if v["status"] == "failed"] == ["S0.zarr"]
+
+
 def test_reserved_names_are_refused(work):
     tmp, data, out, victim = work
     edit_attrs(data / "S0.zarr", lambda c: c.update(dataset_id="summary.json"))

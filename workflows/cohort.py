@@ -180,6 +180,7 @@ def _run_locked(
 
     status: dict[str, dict] = {}
     truth: dict[str, object] = {}
+    claimed: dict[str, str] = {}  # dataset id -> the store that has it (failed ones too)
     todo, graphs = [], []
     for index, (store, rel) in enumerate(named):
         key, stage = _store_key(store, index), "open"
@@ -191,10 +192,11 @@ def _run_locked(
             key = dataset_id
             if dataset_id.lower() in RESERVED_RESULT_NAMES:
                 raise ValueError(f"dataset id {dataset_id!r} is a name the run writes in --out")
-            if dataset_id in status:
-                raise ValueError(
-                    f"dataset id {dataset_id!r} appears twice (also {status[dataset_id]['store']})"
-                )
+            if dataset_id in claimed:
+                raise ValueError(f"dataset id {dataset_id!r} appears twice (also {claimed[dataset_id]})")
+            claimed[dataset_id] = rel
+            if dataset_id in status:  # an earlier failure keyed by its folder name gives way
+                status[f"{dataset_id}-{len(named) + index}"] = status.pop(dataset_id)
             ddir = rs.dataset_results_dir(out, dataset_id)
             for other in all_stores:
                 if overlaps(ddir, other):
@@ -205,7 +207,7 @@ def _run_locked(
             fingerprint = rs.store_fingerprint(store)
             done = None if force else rs.results_current(ddir, fingerprint=fingerprint, params_fp=pfp)
             if done is not None:
-                status[dataset_id] = {
+                status[dataset_id] = {  # the id is claimed: no other entry can hold it
                     "status": "skipped",
                     "store": rel,
                     "record": done,
@@ -232,8 +234,8 @@ def _run_locked(
             todo.append((dataset_id, store, rel))
             truth[dataset_id] = attrs.get("ground_truth")
         except Exception as exc:  # noqa: BLE001 - a bad input is that dataset's failure only
-            key = key if key not in status else f"{key}-{index}"
-            status[key] = _failed(stage, _one_line(exc), store, rel)
+            taken = key in status or claimed.get(key, rel) != rel
+            status[key if not taken else f"{key}-{index}"] = _failed(stage, _one_line(exc), store, rel)
 
     log.info(
         "%d datasets: %d to compute, %d already complete",
