@@ -333,9 +333,20 @@ def _compute_distributed(
                     out.append(exc)
         return out
     finally:
-        _close(client, connect_timeout)
-        if cluster is not None:
-            cluster.close()
+        if remote:
+            _close(client, connect_timeout)
+        else:
+            # the progress bar's feed is cancelled at shutdown, which the scheduler logs as an
+            # ERROR with a traceback: not an error of the run
+            sched_log = logging.getLogger("distributed.scheduler")
+            level = sched_log.level
+            sched_log.setLevel(logging.CRITICAL)
+            try:
+                client.close()
+                if cluster is not None:
+                    cluster.close()
+            finally:
+                sched_log.setLevel(level)
 
 
 def _total_memory() -> int | None:
