@@ -302,6 +302,11 @@ def find_stores(inputs) -> list[Path]:
     return [s for s, _ in find_stores_named(inputs)]
 
 
+def _shown(name: str) -> str:
+    # a name with a newline or control character would break one-line messages
+    return name if name.isprintable() else ascii(name)
+
+
 def find_stores_named(inputs) -> list[tuple[Path, str]]:
     """Like :func:`find_stores`, each store with its path relative to the input that named it.
 
@@ -314,7 +319,7 @@ def find_stores_named(inputs) -> list[tuple[Path, str]]:
         if not item.exists():
             raise FileNotFoundError(f"input {item} does not exist")
         if (item / "zarr.json").exists():
-            stores.append((item, item.resolve().name))
+            stores.append((item, _shown(item.resolve().name)))
         elif item.is_dir():
             found = sorted(
                 p
@@ -323,7 +328,7 @@ def find_stores_named(inputs) -> list[tuple[Path, str]]:
             )
             if not found:
                 raise ValueError(f"input {item} is neither a zarr store nor a folder of stores")
-            stores.extend((p, p.name) for p in found)
+            stores.extend((p, _shown(p.name)) for p in found)
         else:
             raise ValueError(f"input {item} is neither a zarr store nor a folder of stores")
     seen = set()

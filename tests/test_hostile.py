@@ -195,8 +195,8 @@ def test_store_names_with_newline_or_temporary_pattern(work, capsys):
     st = status(summary)
     assert st["S1"] == "complete" and sum(v == "failed" for v in st.values()) == 1
     assert all("\n" not in k for k in st)
-    err = [v["error"] for v in summary["datasets"].values() if v["status"] == "failed"][0]
-    assert "dataset id" in err and "\n" not in err
+    bad = [v for v in summary["datasets"].values() if v["status"] == "failed"][0]
+    assert "dataset id" in bad["error"] and "\n" not in bad["error"] and bad["store"] == "'S\\n0.zarr'"
     # a store whose folder has our temporary-name pattern is never taken for a dataset
     tmpname = data / f".S1.zarr.tmp-{HEX}"
     shutil.copytree(data / "S1.zarr", tmpname)
