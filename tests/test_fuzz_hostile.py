@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from hostile_helpers import METHODS, chunk_files, make_cohort, reseal, snapshot
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from ctc_cad.storage import results as rs
@@ -211,6 +211,7 @@ def test_fuzzed_store_completes_correctly_or_fails_that_dataset(base, m):
         others = [k for k in ds if k != "S1"]
         assert len(others) == 1, ds
         entry = ds[others[0]]
+        event(f"{m[0]}: {entry['status']}")  # the mix shows with --hypothesis-show-statistics
         if entry["status"] == "failed":
             assert entry["error"] and "\n" not in entry["error"] and str(work) not in entry["error"]
             assert not (out / others[0]).exists() or others[0] == "S1"
