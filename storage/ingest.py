@@ -65,6 +65,7 @@ from typing import Any
 import numpy as np
 
 from .atomic import is_temporary_name
+from .paths import check_dataset_id
 from .volume import _check_vector, to_int16_hu
 
 __all__ = [
@@ -104,7 +105,6 @@ MAX_GIB_ENV = "CTC_CAD_MAX_GIB"
 DEFAULT_MAX_GIB = 2.0
 _POSITION_MAP = {"HFS": "supine", "FFS": "supine", "HFP": "prone", "FFP": "prone"}
 _GEOMETRY = ("ImagePositionPatient", "ImageOrientationPatient", "PixelSpacing", "Rows", "Columns")
-_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 _UID_RE = re.compile(r"[0-9]+(\.[0-9]+)*")
 _UNDEFINED_LENGTH = 0xFFFFFFFF
 # acquisition guidance for CT colonography (docs/ingest.md, "Acquisition record and checks")
@@ -128,11 +128,11 @@ def validate_dataset_id(value: Any, *, what: str = "dataset id") -> str:
     what : str, keyword-only
         Name used in the message (``"dataset id"``, ``"patient id"``).
     """
-    if not isinstance(value, str) or not _ID_RE.fullmatch(value) or is_temporary_name(value):
-        raise ValueError(
-            f"{what} {value!r} must be 1-128 characters of letters, digits, '.', '_' or '-', "
-            "starting with a letter or digit"
-        )
+    # one rule for ids wherever they come from (storage/paths.py); temporary names are excluded
+    # there too, and again here in case that pattern is ever widened
+    check_dataset_id(value, what=what)
+    if is_temporary_name(value):
+        raise ValueError(f"{what} {value!r} looks like a ctc-cad temporary name")
     return value
 
 
