@@ -32,7 +32,15 @@ DATASET_ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 # with one of these ids would overwrite, or be overwritten by, the run's own files. Compared
 # case-insensitively (case-insensitive file systems).
 RESERVED_RESULT_NAMES = frozenset(
-    {"summary.json", "report.html", "snapshots", "fig8_fp_vs_n.png", "sensitivity_by_size.csv", "timing.csv"}
+    {
+        "summary.json",
+        "report.html",
+        "datasets",  # one report page per dataset
+        "snapshots",
+        "fig8_fp_vs_n.png",
+        "sensitivity_by_size.csv",
+        "timing.csv",
+    }
 )
 
 

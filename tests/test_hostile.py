@@ -35,7 +35,7 @@ from hostile_helpers import (
 
 from ctc_cad.storage import results as rs
 from ctc_cad.storage.atomic import MARKER, atomic_directory
-from ctc_cad.storage.paths import check_dataset_id, inside
+from ctc_cad.storage.paths import RESERVED_RESULT_NAMES, check_dataset_id, inside
 from ctc_cad.storage.volume import open_volume, read_region, verify_store
 from ctc_cad.workflows import cohort
 from ctc_cad.workflows.cli import main as cli_main
@@ -165,7 +165,7 @@ def test_dataset_id_in_store_metadata_cannot_escape_out(work, hostile, capsys):
         k: v for k, v in before.items() if not k.startswith("out")
     }
     folders = sorted(p.name for p in out.iterdir() if p.is_dir() and not p.name.startswith("."))
-    assert [f for f in folders if f != "snapshots"] == ["S1"]
+    assert [f for f in folders if f not in RESERVED_RESULT_NAMES] == ["S1"]
 
 
 def test_store_named_dotdot_zarr_cannot_wipe_out(work, capsys):

@@ -303,12 +303,14 @@ def _failed(stage: str, error: str, store: Path, rel: str, *, where: str = "", d
     for form in sorted({str(store), str(store.resolve()), str(store.absolute())}, key=len, reverse=True):
         error = error.replace(form, rel)
         detail = detail.replace(form, rel)
-    entry = {"status": "failed", "stage": stage, "error": error, "store": rel}
-    if where:
-        entry["where"] = where
-    if detail:
-        entry["traceback"] = detail
-    return entry
+    return {
+        "status": "failed",
+        "stage": stage,
+        "where": where,
+        "error": error,
+        "traceback": detail,
+        "store": rel,
+    }
 
 
 def _one_line(exc) -> str:
