@@ -10,10 +10,10 @@ module finds those vertices over the mesh's edge graph:
 
 All three are compiled with numba, run over many seeds in one call, and
 release the GIL, so a thread pool (``n_jobs``) or Dask threads run them in
-parallel. Results are a pure function of the global vertex order: neighbours
-are visited in ascending index order, so an order-preserving relabelling of a
-submesh (with a halo wide enough for the radius) gives the same
-neighbourhoods.
+parallel. Results are a pure function of the geometry: neighbours are visited
+by increasing edge length, ties by position, never by vertex index, so any
+relabelling of the vertices, any face order and any submesh with a halo wide
+enough for the radius gives the same neighbourhoods.
 
 References
 ----------
@@ -350,8 +350,9 @@ def _dijkstra_kernel(
 
     Where stamp[v] is this seed's mark, best[v] is v's tentative distance and
     where[v] its heap slot, or -1 once settled. Decrease-key instead of lazy
-    deletion: 2x faster, the heap holds each vertex once. Ties pop by vertex
-    index, so the order is deterministic.
+    deletion: 2x faster, the heap holds each vertex once. Ties pop in the
+    geometric order of :func:`_before`, so the result does not depend on the
+    vertex numbering.
     """
     one = np.uint64(1)
     zero = np.uint64(0)
@@ -388,11 +389,11 @@ def _dijkstra_kernel(
                     if c + one < n:
                         c2d = heap_d[c + one]
                         c2v = np.uint64(heap_v[c + one])
-                        if c2d < cd or (c2d == cd and c2v < cv):
+                        if c2d < cd or (c2d == cd and _before(verts, c2v, cv)):
                             c += one
                             cd = c2d
                             cv = c2v
-                    if cd < xd or (cd == xd and cv < xv):
+                    if cd < xd or (cd == xd and _before(verts, cv, xv)):
                         heap_d[i] = cd
                         heap_v[i] = cv
                         where[cv] = i
@@ -434,7 +435,7 @@ def _dijkstra_kernel(
                     p = (i - one) >> one
                     pd = heap_d[p]
                     pv = np.uint64(heap_v[p])
-                    if nd < pd or (nd == pd and w < pv):
+                    if nd < pd or (nd == pd and _before(verts, w, pv)):
                         heap_d[i] = pd
                         heap_v[i] = pv
                         where[pv] = i
@@ -537,10 +538,14 @@ def _check_seeds(seeds, n_v):
 
 
 def _prepare(verts, indptr, indices):
-    """Checked arrays, edge lengths, int32 indices when they fit, mean edge length.
+    """Checked arrays, geometrically ordered rows, edge lengths, mean edge length.
 
     One compiled pass over the graph does the checks and the rest: this runs on
-    every call, so it is kept cheap (about 20 ms for 0.6 M vertices, 3.7 M edges).
+    every call, so it is kept cheap (about 40 ms for 0.6 M vertices, 3.7 M edges).
+    Every row of the returned graph is sorted by edge length, ties by the
+    neighbour's position (:func:`_before`): the searches visit neighbours in that
+    order, so no result depends on how the vertices are numbered or on the order
+    of the input rows. The caller's arrays are not modified.
     """
     verts = np.asarray(verts)
     if verts.ndim != 2 or verts.shape[1] != 3:
@@ -556,48 +561,62 @@ def _prepare(verts, indptr, indices):
     elen = np.empty(indices.shape[0], np.float64)
     # int32 copy when it fits: the searches run ~10 % faster on it
     small = n_v < 2**31 - 1
-    idx32 = np.empty(indices.shape[0] if small else 0, np.int32)
-    problem, total = _scan_graph(verts, indptr, indices, elen, idx32)
+    ordered = np.empty(indices.shape[0], np.int32 if small else np.int64)
+    seen = np.zeros(n_v, np.int64)
+    problem, total = _scan_graph(verts, indptr, indices, elen, ordered, seen)
     if problem == 1:
         raise ValueError("indptr must be non-decreasing")
     if problem == 2:
         raise ValueError(f"indices must be vertex indices in [0, {n_v})")
     if problem == 3:
-        # the BFS order, hence the PGD result, depends on the row order
-        raise ValueError(
-            "each row of indices must be sorted ascending without duplicates (use mesh_adjacency)"
-        )
+        raise ValueError("a row of indices lists a neighbour twice (use mesh_adjacency)")
     mean_edge = total / elen.size if elen.size else 1.0
-    return verts, indptr, idx32 if small else indices, elen, mean_edge
+    return verts, indptr, ordered, elen, mean_edge
 
 
 @numba.njit(cache=True, nogil=True)
-def _scan_graph(verts, indptr, indices, elen, idx32):
+def _before(verts, a, b):
+    """True when vertex a comes before b in the geometric order: (z, y, x)
+    lexicographic; the index decides only between coincident vertices."""
+    for c in range(3):
+        if verts[a, c] != verts[b, c]:
+            return verts[a, c] < verts[b, c]
+    return a < b
+
+
+@numba.njit(cache=True, nogil=True)
+def _scan_graph(verts, indptr, indices, elen, ordered, seen):
     n_v = verts.shape[0]
     for v in range(n_v):
         if indptr[v + 1] < indptr[v]:
             return 1, 0.0
-    copy32 = idx32.shape[0] == indices.shape[0]
     total = 0.0
     for v in range(n_v):
         zi = verts[v, 0]
         yi = verts[v, 1]
         xi = verts[v, 2]
-        prev = -1
-        for e in range(indptr[v], indptr[v + 1]):
+        lo = indptr[v]
+        hi = indptr[v + 1]
+        for e in range(lo, hi):
             j = indices[e]
             if j < 0 or j >= n_v:
                 return 2, 0.0
-            if j <= prev:
+            if seen[j] == v + 1:
                 return 3, 0.0
-            prev = j
+            seen[j] = v + 1
             dz = zi - verts[j, 0]
             dy = yi - verts[j, 1]
             dx = xi - verts[j, 2]
-            elen[e] = math.sqrt(dz * dz + dy * dy + dx * dx)
-            total += elen[e]
-            if copy32:
-                idx32[e] = j
+            d = math.sqrt(dz * dz + dy * dy + dx * dx)
+            total += d
+            # insertion sort by (edge length, position): rows hold about 6 entries
+            k = e
+            while k > lo and (elen[k - 1] > d or (elen[k - 1] == d and _before(verts, j, ordered[k - 1]))):
+                elen[k] = elen[k - 1]
+                ordered[k] = ordered[k - 1]
+                k -= 1
+            elen[k] = d
+            ordered[k] = j
     return 0, total
 
 
@@ -645,7 +664,9 @@ def pseudo_geodesic_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=No
 
     For each seed p0, exactly the paper's pseudo-code (§2.2.2): d0 = 0, put p0
     in Σ and in a FIFO queue; while the queue is not empty, pop p_i and, for
-    every neighbour p_j of p_i (ascending index) that is not in Σ, compute
+    every neighbour p_j of p_i (nearest first; the paper leaves this order open,
+    and visiting by index would make Σ depend on the vertex numbering) that is
+    not in Σ, compute
     d_j = d_i + ‖p_i − p_j‖; if d_j < r, put p_j in Σ and push it. A vertex
     discovered but rejected (d_j ≥ r) is not in Σ, so it can be discovered
     again, and accepted, via another vertex. A vertex's distance is fixed
@@ -656,7 +677,7 @@ def pseudo_geodesic_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=No
     verts : (V, 3) float array
         Vertex positions in mm, (z, y, x).
     indptr, indices : (V + 1,) and (E2,) int arrays
-        Edge graph from :func:`mesh_adjacency` (rows sorted ascending).
+        Edge graph from :func:`mesh_adjacency` (any row order).
     radius_mm : float
         Neighbourhood radius r in mm (> 0).
     seeds : (S,) int array, optional
@@ -697,7 +718,7 @@ def geodesic_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=None, max
     Returns
     -------
     Neighbourhoods
-        Per seed, vertices sorted by distance (ties by vertex index), seed
+        Per seed, vertices sorted by distance (ties by position), seed
         first; ``max_size`` keeps the nearest ones.
     """
     return _run(_dijkstra_kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs)

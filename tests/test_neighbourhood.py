@@ -44,8 +44,13 @@ def edge_weight_matrix(verts, indptr, indices):
     return sp.csr_matrix((w, indices, indptr), shape=(verts.shape[0],) * 2)
 
 
+def _edge(verts, i, j):
+    dz, dy, dx = verts[i] - verts[j]
+    return math.sqrt(dz * dz + dy * dy + dx * dx)
+
+
 def reference_pgd(verts, indptr, indices, radius, p0):
-    """The paper's pseudo-code, line by line (§2.2.2)."""
+    """The paper's pseudo-code, line by line (§2.2.2), neighbours nearest first (ties by position)."""
     d = {p0: 0.0}
     sigma = [p0]
     in_sigma = {p0}
@@ -53,8 +58,9 @@ def reference_pgd(verts, indptr, indices, radius, p0):
     while q:
         pi = q.popleft()
         di = d[pi]
-        for pj in indices[indptr[pi] : indptr[pi + 1]]:
-            pj = int(pj)
+        row = [int(j) for j in indices[indptr[pi] : indptr[pi + 1]]]
+        row.sort(key=lambda j: (_edge(verts, pi, j), *verts[j]))
+        for pj in row:
             if pj not in in_sigma:
                 dz, dy, dx = verts[pi] - verts[pj]
                 dj = di + math.sqrt(dz * dz + dy * dy + dx * dx)
@@ -152,9 +158,10 @@ def test_pgd_grid_by_hand():
     assert nb.indices.tolist() == [4, 1, 3, 5, 7]  # the √2 diagonals are out
     np.testing.assert_array_equal(nb.distance, [0, 1, 1, 1, 1])
     nb = pseudo_geodesic_neighbourhood(verts, indptr, indices, 2.5, seeds=[4])
-    # ring 1 in index order, then 2 (from 1) and 6 (from 3) at two edges
-    assert nb.indices.tolist() == [4, 0, 1, 3, 5, 7, 8, 2, 6]
-    np.testing.assert_array_equal(nb.distance, [0, s2, 1, 1, 1, 1, s2, 2, 2])
+    # nearest first (ties by position, (z, y, x)): the four unit edges, the two diagonals,
+    # then 2 (from 1) and 6 (from 3) at two edges
+    assert nb.indices.tolist() == [4, 1, 3, 5, 7, 0, 8, 2, 6]
+    np.testing.assert_array_equal(nb.distance, [0, 1, 1, 1, 1, s2, s2, 2, 2])
 
 
 def test_pgd_fig2_style_path_lengths():
@@ -292,14 +299,36 @@ def test_relabelled_submesh_gives_same_neighbourhoods(sphere):
         np.testing.assert_array_equal(part.indptr, whole.indptr)
         np.testing.assert_array_equal(glob[part.indices], whole.indices)
         np.testing.assert_array_equal(part.distance, whole.distance)
-    # the order is what matters: reversed labels change some PGD neighbourhoods
+    # the order of the labels does not matter either: reversed labels, same neighbourhoods
     rev = glob[::-1]
     rev_ptr, rev_idx = mesh_adjacency(glob.size - 1 - sub_faces, glob.size)
-    part = pseudo_geodesic_neighbourhood(verts[rev], rev_ptr, rev_idx, r, seeds=glob.size - 1 - sub_seeds)
-    whole = pseudo_geodesic_neighbourhood(verts, indptr, indices, r, seeds=core)
-    assert not (
-        np.array_equal(part.indptr, whole.indptr) and np.array_equal(rev[part.indices], whole.indices)
-    )
+    for fn in (pseudo_geodesic_neighbourhood, geodesic_neighbourhood, euclidean_ball_neighbourhood):
+        part = fn(verts[rev], rev_ptr, rev_idx, r, seeds=glob.size - 1 - sub_seeds)
+        whole = fn(verts, indptr, indices, r, seeds=core)
+        np.testing.assert_array_equal(part.indptr, whole.indptr)
+        np.testing.assert_array_equal(rev[part.indices], whole.indices)
+        np.testing.assert_array_equal(part.distance, whole.distance)
+
+
+@pytest.mark.parametrize(
+    "fn", [pseudo_geodesic_neighbourhood, geodesic_neighbourhood, euclidean_ball_neighbourhood]
+)
+def test_neighbourhoods_do_not_depend_on_vertex_numbering(sphere, fn):
+    """A random relabelling, shuffled faces with rotated corners, shuffled CSR rows: same result."""
+    verts, faces, indptr, indices = sphere
+    rng = np.random.default_rng(7)
+    perm = rng.permutation(verts.shape[0])  # new vertex i is old vertex perm[i]
+    inv = np.argsort(perm)
+    f2 = np.roll(inv[faces][rng.permutation(len(faces))], 1, axis=1)
+    p2, i2 = mesh_adjacency(f2, verts.shape[0])
+    for v in range(verts.shape[0]):  # rows in any order are accepted
+        i2[p2[v] : p2[v + 1]] = rng.permutation(i2[p2[v] : p2[v + 1]])
+    seeds = rng.choice(verts.shape[0], 400, replace=False)
+    a = fn(verts, indptr, indices, 5.0, seeds=seeds)
+    b = fn(verts[perm], p2, i2, 5.0, seeds=inv[seeds])
+    np.testing.assert_array_equal(a.indptr, b.indptr)
+    np.testing.assert_array_equal(a.indices, perm[b.indices])
+    np.testing.assert_array_equal(a.distance, b.distance)
 
 
 # ----------------------------------------------------------------------------
@@ -445,8 +474,10 @@ def test_bad_graph_input():
         geodesic_neighbourhood(verts, indptr[:-1], indices, 3.0)
     with pytest.raises(ValueError, match="indices"):
         euclidean_ball_neighbourhood(verts, indptr, indices + 9, 3.0)
-    with pytest.raises(ValueError, match="sorted"):
-        pseudo_geodesic_neighbourhood(verts, indptr, indices[::-1].copy(), 3.0)
+    dup = indices.copy()
+    dup[1] = dup[0]
+    with pytest.raises(ValueError, match="twice"):
+        pseudo_geodesic_neighbourhood(verts, indptr, dup, 3.0)
     bad = indptr.copy()
     bad[3] = bad[5]
     with pytest.raises(ValueError, match="non-decreasing"):

@@ -1,0 +1,92 @@
+"""Curvature must not depend on how the mesh is numbered (issue 10).
+
+Every estimator is run on a mesh and on the same mesh with its vertices relabelled at random,
+its faces shuffled and each face's corners rotated (same orientation). H must agree to 1e-9
+relative at every vertex: the neighbourhoods and fits see only geometry.
+"""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from skimage.measure import marching_cubes
+
+from ctc_cad.tasks.methods import DEFAULT_METHODS, PATCH_MODELS
+from ctc_cad.tasks.pipeline import estimate, prepare_surface
+from ctc_cad.tasks.surface import mesh_vertex_normals
+
+_BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+MESH_ESTIMATORS = (*PATCH_MODELS, "spline@3", "two-stage", "two-stage-spline", "two-stage@4/2")
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, _BENCH / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _relabelled(verts, normals, faces, seed):
+    """The same mesh numbered differently: new vertex i is old vertex perm[i]."""
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(len(verts))
+    inv = np.argsort(perm)
+    f2 = inv[faces][rng.permutation(len(faces))]
+    f2 = np.roll(f2, rng.integers(1, 3), axis=1)  # rotate the corners: same winding
+    return verts[perm], normals[perm], f2, perm, inv
+
+
+@pytest.fixture(scope="module")
+def ball():
+    """Marching-cubes ball, R = 8 mm at 0.7 mm, centre off the grid; mesh normals."""
+    h = 0.7
+    g = np.arange(-11.0, 11.01, h)
+    Z, Y, X = np.meshgrid(g, g, g, indexing="ij")
+    r = np.sqrt((Z - 0.13) ** 2 + (Y + 0.21) ** 2 + (X - 0.07) ** 2)
+    v, f, _, _ = marching_cubes(r, 8.0, spacing=(h,) * 3)
+    v = v.astype(np.float64) + g[0]
+    return v, mesh_vertex_normals(v, f), f
+
+
+@pytest.fixture(scope="module")
+def ct_tube():
+    """CT-like air tube (R = 6 mm, 1.5 x 0.7 x 0.7 mm, 20 HU noise) through prepare_surface."""
+    pa = _load("phantom_accuracy")
+    ph = pa.tube(pa.GRIDS["aniso"], R=6.0, length=24.0)
+    surf = prepare_surface(ph.hu, spacing=ph.spacing, origin=ph.origin)
+    return ph, surf
+
+
+def _check(a, b, name):
+    assert a.shape == b.shape
+    both = np.isfinite(a) & np.isfinite(b)
+    np.testing.assert_array_equal(np.isfinite(a), np.isfinite(b), err_msg=name)
+    assert both.mean() > 0.9, name
+    rel = np.abs(a[both] - b[both]) / np.maximum(np.abs(a[both]), 1e-12)
+    assert rel.max() <= 1e-9, f"{name}: max relative change {rel.max():.3g}"
+
+
+@pytest.mark.parametrize(
+    "method", MESH_ESTIMATORS + tuple(m for m in DEFAULT_METHODS.split(",") if m != "kernel")
+)
+def test_ball_numbering_invariance(ball, method):
+    v, n, f = ball
+    v2, n2, f2, perm, inv = _relabelled(v, n, f, seed=3)
+    a = estimate(v, n, f, method)["H"]
+    b = estimate(v2, n2, f2, method)["H"][inv]
+    _check(a, b, method)
+
+
+@pytest.mark.parametrize("method", MESH_ESTIMATORS + tuple(DEFAULT_METHODS.split(",")))
+def test_ct_tube_numbering_invariance(ct_tube, method):
+    ph, surf = ct_tube
+    v, n, f = surf["verts"], surf["normals"], surf["faces"]
+    v2, n2, f2, perm, inv = _relabelled(v, n, f, seed=5)
+    kw = {"volume": surf["clean"], "spacing": ph.spacing, "origin": ph.origin}
+    seeds = np.random.default_rng(0).choice(len(v), min(len(v), 3000), replace=False)
+    a = estimate(v, n, f, method, seeds=seeds, **kw)["H"]
+    b = estimate(v2, n2, f2, method, seeds=inv[seeds], **kw)["H"]
+    _check(a, b, method)
