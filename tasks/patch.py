@@ -40,6 +40,8 @@ __all__ = [
     "FLAG_GRAPH",
     "FLAG_NAN",
     "FLAG_FIT_ERROR",
+    "FLAG_FALLBACK",
+    "FALLBACK_RADII",
     "MODEL_CODES",
     "RCOND",
     "TAU",
@@ -55,6 +57,12 @@ FLAG_ILL_CONDITIONED = 2  # the degeneracy gate rejected a model that was tried
 FLAG_GRAPH = 4  # some neighbour normal has n_i . n <= 0: the patch is not a graph over the frame
 FLAG_NAN = 8  # no model could be fitted, or the result is not finite: curvatures are NaN
 FLAG_FIT_ERROR = 16  # two-stage only: the last stage tried still had fit error > tau
+FLAG_FALLBACK = 32  # two-stage only: stage 2 was not a graph; a smaller quadratic patch was used
+
+# Two-stage fallback radii (mm), tried in turn where the stage-2 patch fails the graph test or
+# cannot be fitted (a 3 mm patch wraps over a 2-2.5 mm fold crest, whose normal turns by 180
+# degrees over 3.1-3.9 mm of arc). The paper's method ends at stage 2; NaN there was ours.
+FALLBACK_RADII = (2.0, 1.5, 1.0)
 
 # model codes reported in ``model_used``; 0 = none
 MODEL_CODES = {"paraboloid": 1, "quadratic": 2, "spline": 3}
@@ -671,8 +679,10 @@ def two_stage_curvature(
     Stage 1 fits the bicubic on the pseudo-geodesic neighbourhood of radius ``r1``. Where its
     fit error ``e_rms / r1`` exceeds ``tau``, the graph test fails or no fit was possible, stage
     2 refits on radius ``r2`` with ``second``. Where stage 2 still has eps > tau, its result is
-    kept and ``flag`` has ``FLAG_FIT_ERROR``; where stage 2 fails the graph test or cannot be
-    fitted, the curvatures are NaN and ``flag`` has ``FLAG_NAN``.
+    kept and ``flag`` has ``FLAG_FIT_ERROR``. Where stage 2 fails the graph test or cannot be
+    fitted (thin fold crests), the quadratic is refitted on the smaller radii of
+    ``FALLBACK_RADII`` below ``r2`` in turn (``stage`` 3, ``FLAG_FALLBACK``); only where all of
+    them fail are the curvatures NaN (``FLAG_NAN``).
 
     Parameters
     ----------
@@ -697,7 +707,7 @@ def two_stage_curvature(
     Returns
     -------
     dict of (S,) arrays
-        ``k1, k2, H, K`` (mm^-1, lumen convention), ``stage`` (uint8: 1 or 2),
+        ``k1, k2, H, K`` (mm^-1, lumen convention), ``stage`` (uint8: 1, 2, or 3 = fallback),
         ``fit_error`` (of the stage used), ``fit_error_stage1``, ``n_samples`` (of the stage
         used), ``flag`` (uint8, flags of the stage used plus ``FLAG_FIT_ERROR``), ``seeds``.
     """
@@ -751,7 +761,22 @@ def _two_stage_block(verts, normals, indptr, indices, seeds, r1, r2, second, tau
         fail = (s2["flag"] & (FLAG_GRAPH | FLAG_NAN)) != 0
         f = out["flag"]
         f[idx[high]] |= FLAG_FIT_ERROR
-        f[idx[fail]] |= FLAG_NAN
+        todo = idx[fail]
+        for r3 in (r for r in FALLBACK_RADII if r < r2):
+            if not len(todo):
+                break
+            nb3 = pseudo_geodesic_neighbourhood(verts, indptr, indices, r3, seeds=s1["seeds"][todo])
+            s3 = fit_patches(
+                verts, normals, nb3, model="quadratic", radius_mm=r3, constant_term=constant_term
+            )
+            ok = (s3["flag"] & (FLAG_GRAPH | FLAG_NAN)) == 0
+            for k in ("k1", "k2", "H", "K", "fit_error", "n_samples"):
+                out[k][todo[ok]] = s3[k][ok]
+            high3 = np.where(s3["fit_error"][ok] <= tau, 0, FLAG_FIT_ERROR).astype(np.uint8)
+            f[todo[ok]] = s3["flag"][ok] | FLAG_FALLBACK | high3
+            out["stage"][todo[ok]] = 3
+            todo = todo[~ok]
+        f[todo] |= FLAG_NAN
         for k in ("k1", "k2", "H", "K"):
-            out[k][idx[fail]] = np.nan
+            out[k][todo] = np.nan
     return out

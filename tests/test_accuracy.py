@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+from ctc_cad.tasks.patch import FLAG_FALLBACK
 from ctc_cad.tasks.pipeline import estimate
 
 _BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
@@ -146,8 +147,13 @@ def test_fold_crest_is_never_polyp_like(fold):
     np.testing.assert_allclose(truth["k2"], -1 / pa.FOLD_RHO)
     for m in ("kernel", "two-stage"):
         assert out[m][1]["polyp_like"] == 0.0
-    # two-stage: the 3 mm stage-2 patch wraps over the crest (graph test) -> mostly NaN
-    assert out["two-stage"][1]["nan_frac"] > 0.5
+        assert out[m][1]["nan_frac"] == 0.0
+        assert out[m][1]["ridge_like"] == 1.0
+    # two-stage: the 3 mm stage-2 patch wraps over the crest (graph test); the smaller
+    # fallback patches (stage 3) give a value instead of NaN (68 % NaN before)
+    est = out["two-stage"][0]
+    assert np.mean(est["stage"] == 3) > 0.5
+    assert np.all((est["flag"][est["stage"] == 3] & FLAG_FALLBACK) != 0)
 
 
 # ---- peers ------------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ from ctc_cad.tasks.neighbourhood import (
     pseudo_geodesic_neighbourhood,
 )
 from ctc_cad.tasks.patch import (
+    FLAG_FALLBACK,
     FLAG_FIT_ERROR,
     FLAG_GRAPH,
     FLAG_ILL_CONDITIONED,
@@ -398,7 +399,7 @@ def test_two_stage_switches_exactly_where_error_exceeds_tau(sphere):
     out = two_stage_curvature(noisy, normals, indptr, indices, r1=5.0, r2=3.0, tau=tau, seeds=seeds)
     two = s1["fit_error"] > tau
     assert 0.3 < two.mean() < 0.7
-    np.testing.assert_array_equal(out["stage"], np.where(two, 2, 1))
+    np.testing.assert_array_equal(out["stage"] == 1, ~two)
     np.testing.assert_array_equal(out["fit_error_stage1"], s1["fit_error"])
     np.testing.assert_array_equal(out["H"][~two], s1["H"][~two])
     nb2 = pseudo_geodesic_neighbourhood(noisy, indptr, indices, 3.0, seeds=seeds[two])
@@ -408,11 +409,16 @@ def test_two_stage_switches_exactly_where_error_exceeds_tau(sphere):
     # stage 2 is used as fitted: a large stage-2 error is flagged, not discarded
     good2 = (s2["flag"] & (FLAG_GRAPH | FLAG_NAN)) == 0
     np.testing.assert_array_equal(out["H"][two][good2], s2["H"][good2])
-    np.testing.assert_array_equal(out["fit_error"][two], s2["fit_error"])
-    assert np.all(np.isnan(out["H"][two][~good2]))
+    np.testing.assert_array_equal(out["fit_error"][two][good2], s2["fit_error"][good2])
+    np.testing.assert_array_equal(out["stage"][two], np.where(good2, 2, 3))
     f = out["flag"][two]
-    assert np.all((f[~ok2] & FLAG_FIT_ERROR) != 0) and not np.any(f[ok2] & FLAG_FIT_ERROR)
-    assert np.all((f[~good2] & FLAG_NAN) != 0) and not np.any(f[good2] & FLAG_NAN)
+    g = good2 & ok2
+    assert not np.any(f[g] & (FLAG_FIT_ERROR | FLAG_NAN | FLAG_FALLBACK))
+    assert np.all((f[good2 & ~ok2] & FLAG_FIT_ERROR) != 0)
+    # where stage 2 is not a graph, a smaller quadratic patch (stage 3) or NaN, never silently
+    fb = ~good2
+    assert np.all((f[fb] & (FLAG_FALLBACK | FLAG_NAN)) != 0)
+    np.testing.assert_array_equal(np.isnan(out["H"][two][fb]), (f[fb] & FLAG_NAN) != 0)
     blocked = two_stage_curvature(
         noisy, normals, indptr, indices, r1=5.0, r2=3.0, tau=tau, seeds=seeds, block_size=37
     )
