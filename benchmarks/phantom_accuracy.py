@@ -259,6 +259,34 @@ def torus(spacing, *, noise=NOISE_HU, seed=0, R=TORUS_R, r=TORUS_r):
     return Phantom("torus", _to_hu(tissue, noise, seed), tuple(spacing), origin, truth)
 
 
+def cap(R, spacing, *, noise=NOISE_HU, seed=0):
+    """Polyp cap: a tissue ball of radius R whose centre is R/2 above a flat wall (y < 0).
+
+    The cap rises 1.5 R into the air and meets the wall at 120 degrees from its apex; only
+    the cap within 90 degrees of the apex (at least R/2 above the wall) is scored, where the
+    truth is k1 = k2 = -1/R.
+    """
+    half = R + 10.0 + FRAME_MM
+    lo = np.array([-(R + 8.0), -5.0, -half])
+    hi = np.array([R + 8.0, 1.5 * R + 8.0 + FRAME_MM, half])
+    origin, shape = _grid(lo, hi, spacing)
+    z, y, x = _coords(origin, shape, spacing)
+    Z, Y, X = np.meshgrid(z, y, x, indexing="ij")
+    c = OFFSET + np.array([0.0, 0.5 * R, 0.0])
+    r = np.sqrt((Z - c[0]) ** 2 + (Y - c[1]) ** 2 + (X - c[2]) ** 2)
+    wall = _phi(OFFSET[1] - Y)
+    tissue = _union(_blurred_ball(r, R), wall, _phi(_frame_sd(Y, X, lo, hi)))
+
+    def truth(v):
+        q = v - c
+        d = np.linalg.norm(q, axis=1)
+        k = np.full(len(v), -1.0 / R)
+        use = (np.abs(d - R) < NEAR_MM) & (q[:, 1] >= 0.0)  # within 90 degrees of the apex
+        return _truth_dict(k, k, np.abs(d - R), use)
+
+    return Phantom(f"cap{R:g}", _to_hu(tissue, noise, seed), tuple(spacing), origin, truth)
+
+
 def _fold_sd(Z, Y, rho=FOLD_RHO, height=FOLD_HEIGHT):
     """Signed distance (positive in tissue) of wall (y < 0) plus fold (|z| <= rho, rounded top)."""
     yc = height - rho
@@ -375,6 +403,8 @@ def make_phantom(name, grid, noise, seed=0):
     sp = GRIDS[grid] if isinstance(grid, str) else tuple(grid)
     if name.startswith("sphere"):
         return sphere(float(name[len("sphere") :]), sp, noise=noise, seed=seed)
+    if name.startswith("cap"):
+        return cap(float(name[len("cap") :]), sp, noise=noise, seed=seed)
     if name.startswith("fold") and name != "fold":  # "fold2": 2 mm thick
         return fold(sp, noise=noise, seed=seed, rho=float(name[4:]) / 2)
     return {"tube": tube, "torus": torus, "fold": fold, "ellipsoid": ellipsoid}[name](

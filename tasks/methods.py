@@ -4,6 +4,11 @@
 ``two-stage`` (bicubic spline 5 mm, quadratic 3 mm where the fit error is too large) and
 ``two-stage-spline`` (spline 5 mm, then spline 3 mm). A radius suffix selects the paper's
 variants: ``spline@3``, ``two-stage@4/3``, ``two-stage@6/3``, ``two-stage-spline@5/3``.
+
+``adaptive`` is the project's own estimator (``tasks.adaptive``: a Gaussian-weighted fit of the
+normal field on a per-vertex radius clip(0.8/|k|max, 1, 10) mm); ``adaptive@R`` caps the radius
+at R mm. ``normal-fit@R`` is the same fit at one fixed radius R (a candidate kept for the
+comparison in docs/curvature.md).
 """
 
 from __future__ import annotations
@@ -11,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 PATCH_MODELS = ("paraboloid", "quadratic", "spline")
-DEFAULT_METHODS = "kernel,two-stage"
+DEFAULT_METHODS = "kernel,two-stage,adaptive"
 # The paper's five curves of Fig. 8.
 PAPER_METHODS = "kernel,two-stage@4/3,two-stage@5/3,two-stage@6/3,two-stage-spline@5/3"
 
@@ -21,14 +26,18 @@ class Estimator:
     """One curvature estimator as named on the command line."""
 
     name: str  # the name given by the user, used as the ``estimator`` coordinate
-    kind: str  # "kernel", "patch" or "two-stage"
+    kind: str  # "kernel", "patch", "two-stage", "adaptive" or "normal-fit"
     model: str | None = None  # patch model, or the second-stage model for two-stage
-    r1: float = 5.0  # patch radius / stage-1 radius in mm
+    r1: float = 5.0  # patch radius / stage-1 radius / adaptive's largest radius, mm
     r2: float = 3.0  # stage-2 radius in mm
 
     @property
     def radius_mm(self) -> float:
         """Largest neighbourhood radius this estimator reads (0 for the kernel method)."""
+        if self.kind == "adaptive":
+            from .adaptive import reach_mm
+
+            return reach_mm(self.r1)  # the coarse cells reach beyond the largest patch
         return 0.0 if self.kind == "kernel" else max(self.r1, self.r2 if self.kind == "two-stage" else 0.0)
 
 
@@ -50,6 +59,18 @@ def parse_estimator(name: str) -> Estimator:
         if suffix:
             raise ValueError(f"estimator {name!r}: the kernel method takes no radius")
         return Estimator(name, "kernel")
+    if base == "adaptive":
+        from .adaptive import ADAPTIVE_DEFAULTS
+
+        r = _radius(suffix, name) if suffix else ADAPTIVE_DEFAULTS["r_max"]
+        if r < ADAPTIVE_DEFAULTS["r_fine"]:
+            raise ValueError(
+                f"estimator {name!r}: the largest radius must be >= {ADAPTIVE_DEFAULTS['r_fine']} mm"
+            )
+        return Estimator(name, "adaptive", None, r, r)
+    if base == "normal-fit":
+        r = _radius(suffix, name) if suffix else 3.0
+        return Estimator(name, "normal-fit", None, r, r)
     if base in PATCH_MODELS:
         r = _radius(suffix, name) if suffix else 5.0
         return Estimator(name, "patch", base, r, r)
@@ -65,8 +86,8 @@ def parse_estimator(name: str) -> Estimator:
         second = "quadratic" if base == "two-stage" else "spline"
         return Estimator(name, "two-stage", second, r1, r2)
     raise ValueError(
-        f"unknown estimator {name!r}; choose from kernel, paraboloid, quadratic, spline, "
-        "two-stage, two-stage-spline (optionally with @R or @R1/R2)"
+        f"unknown estimator {name!r}; choose from kernel, adaptive, paraboloid, quadratic, spline, "
+        "normal-fit, two-stage, two-stage-spline (optionally with @R or @R1/R2)"
     )
 
 

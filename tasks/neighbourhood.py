@@ -33,6 +33,8 @@ import numpy as np
 
 __all__ = [
     "Neighbourhoods",
+    "PreparedGraph",
+    "prepare_graph",
     "mesh_adjacency",
     "pseudo_geodesic_neighbourhood",
     "geodesic_neighbourhood",
@@ -620,8 +622,26 @@ def _scan_graph(verts, indptr, indices, elen, ordered, seen):
     return 0, total
 
 
+@dataclass(frozen=True)
+class PreparedGraph:
+    """A checked edge graph with geometrically ordered rows and edge lengths (:func:`prepare_graph`)."""
+
+    parts: tuple
+
+
+def prepare_graph(verts, indptr, indices) -> PreparedGraph:
+    """Check a mesh graph and order its rows once, for many searches on the same mesh.
+
+    Every search below does this on each call (about 65 ms on a 280 000-vertex mesh); code
+    that searches one mesh in many seed blocks passes the result as ``graph=`` instead.
+    """
+    return PreparedGraph(_prepare(verts, indptr, indices))
+
+
 def _run(kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs, prepared=None):
-    # iter_neighbourhoods passes _prepare's output once for all batches
+    # iter_neighbourhoods and graph= pass _prepare's output once for all batches
+    if isinstance(prepared, PreparedGraph):
+        prepared = prepared.parts
     verts, indptr, indices, elen, mean_edge = prepared or _prepare(verts, indptr, indices)
     seeds = _check_seeds(seeds, verts.shape[0])
     radius = float(radius_mm)
@@ -659,7 +679,9 @@ def _run(kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs, pre
     return Neighbourhoods(indptr=ptr, indices=idx, distance=dist, seeds=seeds)
 
 
-def pseudo_geodesic_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=None, max_size=None, n_jobs=1):
+def pseudo_geodesic_neighbourhood(
+    verts, indptr, indices, radius_mm, *, seeds=None, max_size=None, n_jobs=1, graph=None
+):
     """Pseudo-geodesic distance (PGD) neighbourhoods, the seed paper's BFS.
 
     For each seed p0, exactly the paper's pseudo-code (§2.2.2): d0 = 0, put p0
@@ -689,6 +711,8 @@ def pseudo_geodesic_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=No
     n_jobs : int, default 1
         Threads; seeds are split into contiguous blocks, so the result does
         not depend on ``n_jobs``.
+    graph : PreparedGraph, optional
+        :func:`prepare_graph` of this same mesh, to skip the per-call checks.
 
     Returns
     -------
@@ -706,10 +730,12 @@ def pseudo_geodesic_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=No
     >>> nb.indices.tolist(), nb.distance.tolist()
     ([0, 1, 2], [0.0, 1.0, 2.0])
     """
-    return _run(_pgd_kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs)
+    return _run(_pgd_kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs, graph)
 
 
-def geodesic_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=None, max_size=None, n_jobs=1):
+def geodesic_neighbourhood(
+    verts, indptr, indices, radius_mm, *, seeds=None, max_size=None, n_jobs=1, graph=None
+):
     """Exact edge-graph geodesic neighbourhoods (Dijkstra bounded by r).
 
     The shortest path length over mesh edges d(p0, q); q is kept when
@@ -721,10 +747,12 @@ def geodesic_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=None, max
         Per seed, vertices sorted by distance (ties by position), seed
         first; ``max_size`` keeps the nearest ones.
     """
-    return _run(_dijkstra_kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs)
+    return _run(_dijkstra_kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs, graph)
 
 
-def euclidean_ball_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=None, max_size=None, n_jobs=1):
+def euclidean_ball_neighbourhood(
+    verts, indptr, indices, radius_mm, *, seeds=None, max_size=None, n_jobs=1, graph=None
+):
     """BFS over mesh edges kept inside the Euclidean ball ‖q − p0‖ ≤ r.
 
     The part of the mesh inside the ball that is edge-connected to the seed
@@ -737,7 +765,7 @@ def euclidean_ball_neighbourhood(verts, indptr, indices, radius_mm, *, seeds=Non
         Per seed, vertices in BFS order (seed first); ``distance`` is the
         Euclidean distance to the seed.
     """
-    return _run(_ball_kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs)
+    return _run(_ball_kernel, verts, indptr, indices, radius_mm, seeds, max_size, n_jobs, graph)
 
 
 # ----------------------------------------------------------------------------

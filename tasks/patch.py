@@ -719,14 +719,16 @@ def two_stage_curvature(
         raise ValueError(f"radii must be > 0, got r1={r1}, r2={r2}")
     if int(block_size) < 1:
         raise ValueError(f"block_size must be >= 1, got {block_size}")
+    from .neighbourhood import prepare_graph
+
     verts = _as_points(verts, "verts")
     seeds = np.arange(len(verts)) if seeds is None else np.asarray(seeds, dtype=np.int64).ravel()
+    graph = prepare_graph(verts, indptr, indices)  # once, not per block and stage
     parts = [
         _two_stage_block(
             verts,
             normals,
-            indptr,
-            indices,
+            graph,
             seeds[k : k + int(block_size)],
             r1,
             r2,
@@ -739,10 +741,11 @@ def two_stage_curvature(
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-def _two_stage_block(verts, normals, indptr, indices, seeds, r1, r2, second, tau, constant_term):
+def _two_stage_block(verts, normals, graph, seeds, r1, r2, second, tau, constant_term):
     from .neighbourhood import pseudo_geodesic_neighbourhood
 
-    nb1 = pseudo_geodesic_neighbourhood(verts, indptr, indices, r1, seeds=seeds)
+    indptr = indices = None  # the searches read the prepared graph
+    nb1 = pseudo_geodesic_neighbourhood(verts, indptr, indices, r1, seeds=seeds, graph=graph)
     s1 = fit_patches(verts, normals, nb1, model="spline", radius_mm=r1, constant_term=constant_term)
     out = {k: s1[k].copy() for k in ("k1", "k2", "H", "K", "fit_error", "n_samples", "flag")}
     out["fit_error_stage1"] = s1["fit_error"]
@@ -751,7 +754,7 @@ def _two_stage_block(verts, normals, indptr, indices, seeds, r1, r2, second, tau
     out["stage"] = np.where(redo, 2, 1).astype(np.uint8)
     idx = np.flatnonzero(redo)
     if len(idx):
-        nb2 = pseudo_geodesic_neighbourhood(verts, indptr, indices, r2, seeds=s1["seeds"][idx])
+        nb2 = pseudo_geodesic_neighbourhood(verts, indptr, indices, r2, seeds=s1["seeds"][idx], graph=graph)
         s2 = fit_patches(verts, normals, nb2, model=second, radius_mm=r2, constant_term=constant_term)
         for k in ("k1", "k2", "H", "K", "fit_error", "n_samples", "flag"):
             out[k][idx] = s2[k]
@@ -765,7 +768,9 @@ def _two_stage_block(verts, normals, indptr, indices, seeds, r1, r2, second, tau
         for r3 in (r for r in FALLBACK_RADII if r < r2):
             if not len(todo):
                 break
-            nb3 = pseudo_geodesic_neighbourhood(verts, indptr, indices, r3, seeds=s1["seeds"][todo])
+            nb3 = pseudo_geodesic_neighbourhood(
+                verts, indptr, indices, r3, seeds=s1["seeds"][todo], graph=graph
+            )
             s3 = fit_patches(
                 verts, normals, nb3, model="quadratic", radius_mm=r3, constant_term=constant_term
             )

@@ -103,7 +103,18 @@ def estimate(
         from .neighbourhood import mesh_adjacency, pseudo_geodesic_neighbourhood
 
         indptr, indices = mesh_adjacency(faces, len(verts))
-        if estimator.kind == "patch":
+        if estimator.kind == "adaptive":
+            from .adaptive import adaptive_curvature
+
+            out = adaptive_curvature(
+                verts, normals, indptr, indices, seeds=seeds, faces=faces, r_max=estimator.r1
+            )
+        elif estimator.kind == "normal-fit":
+            from .adaptive import normal_fit_curvature
+
+            nb = pseudo_geodesic_neighbourhood(verts, indptr, indices, estimator.r1, seeds=seeds)
+            out = normal_fit_curvature(verts, normals, nb, radius_mm=estimator.r1)
+        elif estimator.kind == "patch":
             nb = pseudo_geodesic_neighbourhood(verts, indptr, indices, estimator.r1, seeds=seeds)
             out = patch.fit_patches(
                 verts, normals, nb, model=estimator.model, seeds=seeds, radius_mm=estimator.r1
@@ -124,7 +135,7 @@ def estimate(
     return {k: np.asarray(v) for k, v in out.items()}
 
 
-def surface_curvature(hu, *, spacing, origin=(0.0, 0.0, 0.0), methods="kernel,two-stage"):
+def surface_curvature(hu, *, spacing, origin=(0.0, 0.0, 0.0), methods="kernel,two-stage,adaptive"):
     """Colon-wall mesh of a CT volume and per-vertex curvature by each estimator.
 
     Returns

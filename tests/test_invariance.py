@@ -18,7 +18,15 @@ from ctc_cad.tasks.pipeline import estimate, prepare_surface
 from ctc_cad.tasks.surface import mesh_vertex_normals
 
 _BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
-MESH_ESTIMATORS = (*PATCH_MODELS, "spline@3", "two-stage", "two-stage-spline", "two-stage@4/2")
+MESH_ESTIMATORS = (
+    *PATCH_MODELS,
+    "spline@3",
+    "two-stage",
+    "two-stage-spline",
+    "two-stage@4/2",
+    "normal-fit@3",
+    "adaptive@6",
+)
 
 
 def _load(name):
@@ -90,3 +98,34 @@ def test_ct_tube_numbering_invariance(ct_tube, method):
     a = estimate(v, n, f, method, seeds=seeds, **kw)["H"]
     b = estimate(v2, n2, f2, method, seeds=inv[seeds], **kw)["H"]
     _check(a, b, method)
+
+
+@pytest.mark.parametrize("axis", [0, 2])
+def test_default_agrees_on_an_axis_flipped_volume(ct_tube, axis):
+    """The mirrored volume meshes to mirrored vertices with a different triangulation."""
+    from scipy.spatial import cKDTree
+
+    ph, surf = ct_tube
+    hu2 = np.ascontiguousarray(np.flip(ph.hu, axis=axis))
+    surf2 = prepare_surface(hu2, spacing=ph.spacing, origin=ph.origin)
+    # position in the original frame of each flipped-volume vertex
+    lo = ph.origin[axis]
+    hi = ph.origin[axis] + (ph.hu.shape[axis] - 1) * ph.spacing[axis]
+    back = surf2["verts"].copy()
+    back[:, axis] = lo + hi - back[:, axis]
+    dist, match = cKDTree(surf["verts"]).query(back)
+    assert np.median(dist) < 1e-6 and np.mean(dist < 1e-6) > 0.99
+    f2 = surf2["faces"]
+    same = {tuple(sorted(t)) for t in match[f2].tolist()} == {
+        tuple(sorted(t)) for t in surf["faces"].tolist()
+    }
+    for method in DEFAULT_METHODS.split(","):
+        if method == "kernel":
+            continue
+        a = estimate(surf["verts"], surf["normals"], surf["faces"], method)["H"]
+        b = estimate(surf2["verts"], surf2["normals"], f2, method)["H"]
+        ok = dist < 1e-6
+        rel = np.abs(a[match[ok]] - b[ok]) / np.abs(a[match[ok]])
+        print(method, axis, "same triangulation" if same else "different triangulation", np.median(rel))
+        if method == "adaptive":
+            assert np.nanmedian(rel) <= 0.01

@@ -17,11 +17,16 @@ def test_parse_estimators():
     e = parse_estimator("spline@3")
     assert (e.kind, e.model, e.r1) == ("patch", "spline", 3.0)
     assert parse_estimator("kernel").radius_mm == 0.0
+    e = parse_estimator("adaptive")
+    # the halo covers the coarse cells around the largest patch (10 mm)
+    assert e.kind == "adaptive" and e.r1 == 10.0 and e.radius_mm > 10.0 + 3 * 1.5
+    assert parse_estimator("adaptive@6").radius_mm < e.radius_mm
+    assert parse_estimator("normal-fit@3").radius_mm == 3.0
     assert [m.name for m in parse_methods("kernel, two-stage")] == ["kernel", "two-stage"]
 
 
 @pytest.mark.parametrize(
-    "bad", ["foo", "kernel@3", "two-stage@3/5", "spline@x", "two-stage@5", "", "kernel,kernel"]
+    "bad", ["foo", "kernel@3", "two-stage@3/5", "spline@x", "two-stage@5", "", "kernel,kernel", "adaptive@2"]
 )
 def test_parse_rejects(bad):
     with pytest.raises(ValueError):
@@ -50,7 +55,9 @@ def test_chunk_grid_tiles_and_split_owns_each_vertex_once():
         assert np.array_equal(p["vertex_ids"][p["own"]], p["own_ids"])
 
 
-@pytest.mark.parametrize("method", ["spline", "two-stage", "quadratic@3"])
+@pytest.mark.parametrize(
+    "method", ["spline", "two-stage", "quadratic@3", "adaptive", "adaptive@6", "normal-fit@3"]
+)
 @pytest.mark.parametrize("chunk_mm", [7.0, 13.0, 40.0])
 def test_chunked_patch_curvature_equals_whole_mesh(method, chunk_mm):
     verts, faces, normals = _ellipsoid_mesh()

@@ -1,0 +1,645 @@
+"""The project's own curvature estimator: a normal-field fit with a per-vertex adaptive radius.
+
+At a seed vertex ``p0`` with unit normal ``n0`` (into the lumen) and tangent frame ``(e1, e2)``,
+every neighbour ``i`` gives its tangent offset ``(u_i, v_i) = ((p_i - p0).e1, (p_i - p0).e2)``
+and the tangent components of its normal ``(alpha_i, beta_i) = (n_i.e1, n_i.e2)``. The normal
+of a surface turns with the shape operator S (the Weingarten map): to first order
+
+    alpha_i = alpha0 - (a u_i + b v_i),    beta_i = beta0 - (b u_i + c v_i),
+
+with ``S = [[a, b], [b, c]]`` in the lumen convention (curvature > 0 where the surface bends
+toward the normal). ``a, b, c`` and the two intercepts are fitted by Gaussian-weighted least
+squares (weights ``exp(-d^2 / (2 (r/2)^2))`` on the pseudo-geodesic distance ``d < r``); the
+principal curvatures are the eigenvalues of S. The intercepts keep the seed's own normal
+error out of the slope.
+
+Why normals: the project's normals come from the smoothed CT gradient (tasks.surface), which is
+far less noisy than the marching-cubes vertex positions on 1.5 mm slices. And the model has no
+bias on spheres and cylinders at any radius: there ``n(p)`` is exactly linear in ``p``
+(``n = (c - p) / R``, or the same with the axis component removed), so the tangent components
+above are exact, whereas a height fit of fixed degree is biased by O((r/R)^2). Curvature that
+varies over the patch (tori, polyp caps meeting the wall, fold crests) still biases a large
+patch, hence the adaptive radius: a first pass at ``r0`` measures ``|k|max`` and the second pass
+uses ``r = clip(c / |k|max, r_min, r_max)``, about ``c`` radians of arc on the most curved
+direction. Only neighbours whose normal is within 90 degrees of the seed's enter a fit (no
+sample from the far side of a thin fold). Where a fit is ill-conditioned (too few samples in a
+small patch), the radius grows by 1.5x up to ``r_max``; NaN only if even that fails.
+
+Neighbourhoods come from ``tasks.neighbourhood.pseudo_geodesic_neighbourhood`` at ``r_max``
+(numbering-invariant); both passes reuse them, so one search per seed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .patch import _as_points, local_frames
+
+__all__ = [
+    "ADAPTIVE_DEFAULTS",
+    "adaptive_curvature",
+    "normal_fit_curvature",
+    "oriented_mesh_normals",
+    "reach_mm",
+]
+
+#: Defaults of :func:`adaptive_curvature` (mm, dimensionless c); docs/curvature.md says how
+#: they were chosen.
+ADAPTIVE_DEFAULTS = {
+    "r0": 3.0,
+    "c": 0.8,
+    "r_min": 1.0,
+    "r_max": 10.0,
+    "r_fine": 4.0,
+    "cell_mm": 1.37,
+    "sigma_frac": 0.75,
+    "blend": (1.5, 3.0),
+}
+
+
+@njit(cache=True, nogil=True)
+def _solve_s(cuu, cuv, cvv, cau, cav, cbu, cbv, det):
+    """(a, b, c) of the normal equations
+    [cuu, cuv, 0; cuv, cuu + cvv, cuv; 0, cuv, cvv] x = -[cau, cav + cbu, cbv] (Cramer)."""
+    r1 = -cau
+    r2 = -(cav + cbu)
+    r3 = -cbv
+    a = (r1 * ((cuu + cvv) * cvv - cuv * cuv) - cuv * (r2 * cvv - cuv * r3)) / det
+    b = (cuu * (r2 * cvv - cuv * r3) - r1 * (cuv * cvv)) / det
+    c = (cuu * ((cuu + cvv) * r3 - cuv * r2) - cuv * (cuv * r3) + r1 * (cuv * cuv)) / det
+    return a, b, c
+
+
+@njit(cache=True, nogil=True)
+def _normal_fit_kernel(
+    verts, normals, normals2, e1, e2, seeds, indptr, indices, distance, radius, r_cap, sigma_frac, out, used
+):
+    """Per seed: weighted LS of the tangent normal components of two normal fields at once.
+
+    out[i] = (a, b, c) from ``normals``, (a, b, c) from ``normals2``, n_used. radius[i] is the
+    patch radius; where the 3x3 system is singular (or fewer than 4 samples) the radius grows
+    by 1.5x up to r_cap. used[i] is the radius finally used (NaN: none). The graph test
+    (sample normal within 90 degrees of the seed's) uses ``normals``.
+    """
+    for i in range(seeds.shape[0]):
+        s = seeds[i]
+        n0z, n0y, n0x = normals[s, 0], normals[s, 1], normals[s, 2]
+        f1z, f1y, f1x = e1[i, 0], e1[i, 1], e1[i, 2]
+        f2z, f2y, f2x = e2[i, 0], e2[i, 1], e2[i, 2]
+        r = radius[i]
+        for q in range(7):
+            out[i, q] = np.nan
+        out[i, 6] = 0.0
+        used[i] = np.nan
+        if not (r > 0.0):
+            continue  # not asked for
+        while True:
+            inv2 = 1.0 / (2.0 * (sigma_frac * r) ** 2)
+            sw = su = sv = suu = suv = svv = 0.0
+            sa = sb = sau = sav = sbu = sbv = 0.0
+            ta = tb = tau = tav = tbu = tbv = 0.0
+            cnt = 0
+            for k in range(indptr[i], indptr[i + 1]):
+                d = distance[k]
+                if d >= r:
+                    continue
+                q = indices[k]
+                nz, ny, nx = normals[q, 0], normals[q, 1], normals[q, 2]
+                if nz * n0z + ny * n0y + nx * n0x <= 0.0:
+                    continue  # not a graph over the tangent plane: the far side of a fold
+                dz = verts[q, 0] - verts[s, 0]
+                dy = verts[q, 1] - verts[s, 1]
+                dx = verts[q, 2] - verts[s, 2]
+                u = dz * f1z + dy * f1y + dx * f1x
+                v = dz * f2z + dy * f2y + dx * f2x
+                w = np.exp(-d * d * inv2)
+                wu = w * u
+                wv = w * v
+                sw += w
+                su += wu
+                sv += wv
+                suu += wu * u
+                suv += wu * v
+                svv += wv * v
+                al = nz * f1z + ny * f1y + nx * f1x
+                be = nz * f2z + ny * f2y + nx * f2x
+                sa += w * al
+                sb += w * be
+                sau += wu * al
+                sav += wv * al
+                sbu += wu * be
+                sbv += wv * be
+                mz, my, mx = normals2[q, 0], normals2[q, 1], normals2[q, 2]
+                al = mz * f1z + my * f1y + mx * f1x
+                be = mz * f2z + my * f2y + mx * f2x
+                ta += w * al
+                tb += w * be
+                tau += wu * al
+                tav += wv * al
+                tbu += wu * be
+                tbv += wv * be
+                cnt += 1
+            ok = False
+            if cnt >= 4 and sw > 0.0:
+                # the intercepts alpha0, beta0 eliminated by weighted centring
+                mu = su / sw
+                mv = sv / sw
+                cuu = suu - sw * mu * mu
+                cuv = suv - sw * mu * mv
+                cvv = svv - sw * mv * mv
+                det = cuu * ((cuu + cvv) * cvv - cuv * cuv) - cuv * (cuv * cvv)
+                scale = (cuu + cvv) ** 3
+                if scale > 0.0 and det > 1e-6 * scale:
+                    a, b, c = _solve_s(
+                        cuu, cuv, cvv, sau - sa * mu, sav - sa * mv, sbu - sb * mu, sbv - sb * mv, det
+                    )
+                    out[i, 0] = a
+                    out[i, 1] = b
+                    out[i, 2] = c
+                    a, b, c = _solve_s(
+                        cuu, cuv, cvv, tau - ta * mu, tav - ta * mv, tbu - tb * mu, tbv - tb * mv, det
+                    )
+                    out[i, 3] = a
+                    out[i, 4] = b
+                    out[i, 5] = c
+                    out[i, 6] = cnt
+                    used[i] = r
+                    ok = True
+            if ok or r >= r_cap:
+                break
+            r = min(1.5 * r, r_cap)
+
+
+def _principal(a, b, c):
+    H = 0.5 * (a + c)
+    K = a * c - b * b
+    d = np.sqrt(np.maximum(H * H - K, 0.0))
+    return H + d, H - d, H, K
+
+
+def _fit(verts, normals, normals2, nbhd, radius, cap, sigma_frac):
+    seeds = np.asarray(nbhd.seeds, dtype=np.int64)
+    S = len(seeds)
+    out = np.empty((S, 7))
+    used = np.empty(S)
+    if S:
+        nn = normals[seeds]
+        nn = nn / np.linalg.norm(nn, axis=1, keepdims=True)
+        e1, e2 = local_frames(nn)
+        _normal_fit_kernel(
+            verts,
+            normals,
+            normals2,
+            np.ascontiguousarray(e1),
+            np.ascontiguousarray(e2),
+            seeds,
+            np.asarray(nbhd.indptr, dtype=np.int64),
+            np.asarray(nbhd.indices, dtype=np.int64),
+            np.asarray(nbhd.distance, dtype=np.float64),
+            radius,
+            float(cap),
+            float(sigma_frac),
+            out,
+            used,
+        )
+    return out, used
+
+
+def normal_fit_curvature(verts, normals, nbhd, *, radius_mm, r_cap=None, sigma_frac=0.5):
+    """Curvature from a Gaussian-weighted fit of the normal field on given neighbourhoods.
+
+    Parameters
+    ----------
+    verts, normals : (V, 3) array
+        Vertices (mm, z/y/x) and unit normals into the lumen.
+    nbhd : Neighbourhoods
+        From ``tasks.neighbourhood`` (vertex ids and distances per seed), at least ``r_cap``.
+    radius_mm : float or (S,) array
+        Patch radius per seed (samples with distance < r).
+    r_cap : float, optional
+        Largest radius an ill-conditioned fit may grow to; default ``max(radius_mm)``.
+    sigma_frac : float
+        Gaussian weight sigma as a fraction of the radius.
+
+    Returns
+    -------
+    dict of (S,) arrays
+        ``k1, k2, H, K`` (mm^-1, lumen convention, k1 >= k2), ``radius`` (mm actually used,
+        NaN where no fit), ``n_samples`` and ``seeds``.
+    """
+    verts = _as_points(verts, "verts")
+    normals = _as_points(normals, "normals")
+    if normals.shape != verts.shape:
+        raise ValueError(f"normals shape {normals.shape} does not match verts {verts.shape}")
+    S = len(nbhd.seeds)
+    radius = np.broadcast_to(np.asarray(radius_mm, dtype=np.float64), (S,)).copy()
+    if S and not np.all(radius > 0):  # (NaN too: the kernel reads NaN as "skip")
+        raise ValueError("radius_mm must be > 0")
+    cap = float(np.max(radius)) if r_cap is None and S else float(r_cap or 1.0)
+    out, used = _fit(verts, normals, normals, nbhd, radius, cap, sigma_frac)
+    k1, k2, H, K = _principal(out[:, 0], out[:, 1], out[:, 2])
+    return {
+        "k1": k1,
+        "k2": k2,
+        "H": H,
+        "K": K,
+        "radius": used,
+        "n_samples": out[:, 6].astype(np.int64),
+        "seeds": np.asarray(nbhd.seeds, dtype=np.int64),
+    }
+
+
+def oriented_mesh_normals(verts, faces, normals):
+    """Area-weighted mesh vertex normals, each flipped to agree with ``normals`` (V, 3).
+
+    Where a vertex has no face (or a zero one), ``normals`` is kept.
+    """
+    faces = np.asarray(faces)
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"faces must have shape (F, 3), got {faces.shape}")
+    if faces.size and (faces.min() < 0 or faces.max() >= len(verts)):
+        raise ValueError("faces refer to vertices outside verts")
+    out = np.zeros_like(verts)
+    _face_normal_sum(verts, np.ascontiguousarray(faces, dtype=np.int64), out)
+    norm = np.linalg.norm(out, axis=1)
+    ok = norm > 0
+    out[ok] /= norm[ok, None]
+    out[~ok] = normals[~ok]
+    flip = np.sum(out * normals, axis=1) < 0
+    out[flip] *= -1.0
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _face_normal_sum(verts, faces, out):
+    # the same area-weighted sum as tasks.surface.mesh_vertex_normals, 3x faster than np.add.at
+    for t in range(faces.shape[0]):
+        a, b, c = faces[t, 0], faces[t, 1], faces[t, 2]
+        uz = verts[b, 0] - verts[a, 0]
+        uy = verts[b, 1] - verts[a, 1]
+        ux = verts[b, 2] - verts[a, 2]
+        wz = verts[c, 0] - verts[a, 0]
+        wy = verts[c, 1] - verts[a, 1]
+        wx = verts[c, 2] - verts[a, 2]
+        # numpy's cross of the stored (z, y, x) components, as mesh_vertex_normals computes it
+        cz = uy * wx - ux * wy
+        cy = ux * wz - uz * wx
+        cx = uz * wy - uy * wz
+        for v in (a, b, c):
+            out[v, 0] += cz
+            out[v, 1] += cy
+            out[v, 2] += cx
+
+
+@njit(cache=True, nogil=True)
+def _cell_fit_kernel(pos, nrm, e1, e2, row, indptr, indices, cc, agg, cg, radius, sigma_frac, out):
+    """Coarse-level fit of seed i (position pos[i], normal nrm[i]) on the cells of
+    neighbourhood row[i].
+
+    Each cell q holds exact sums over its vertices, relative to its centroid cc[q]:
+    agg[q] = (N, sum n (3), sum (p-c)(p-c)^T (zz, zy, zx, yy, yx, xx), sum (p-c) n^T (3x3,
+    row-major)); with p - s = (p - c) + (c - s) these give the vertex-level sums of the fit
+    exactly, only the weight is taken at the centroid. A cell enters when its centroid is
+    closer than radius[i] and its CT normal cg[q] is within 90 degrees of the seed's (N = 0
+    marks a cell whose normals cancel: both sides of a thin fold). out[i] = (a, b, c, n_cells).
+    """
+    m = np.empty(26)
+    for i in range(pos.shape[0]):
+        r = radius[i]
+        inv2 = 1.0 / (2.0 * (sigma_frac * r) ** 2)
+        sz, sy, sx = pos[i, 0], pos[i, 1], pos[i, 2]
+        n0z, n0y, n0x = nrm[i, 0], nrm[i, 1], nrm[i, 2]
+        for t in range(26):
+            m[t] = 0.0
+        cnt = 0
+        j = row[i]
+        for k in range(indptr[j], indptr[j + 1]):
+            q = indices[k]
+            N = agg[q, 0]
+            if N <= 0.0 or cg[q, 0] * n0z + cg[q, 1] * n0y + cg[q, 2] * n0x <= 0.0:
+                continue
+            dz = cc[q, 0] - sz
+            dy = cc[q, 1] - sy
+            dx = cc[q, 2] - sx
+            d2 = dz * dz + dy * dy + dx * dx
+            if d2 >= r * r:
+                continue
+            w = np.exp(-d2 * inv2)
+            wn = w * N
+            nz, ny, nx = agg[q, 1], agg[q, 2], agg[q, 3]
+            m[0] += wn
+            m[1] += wn * dz
+            m[2] += wn * dy
+            m[3] += wn * dx
+            m[4] += w * nz
+            m[5] += w * ny
+            m[6] += w * nx
+            # sum (p-s)(p-s)^T = Q + N d d^T
+            m[7] += w * agg[q, 4] + wn * dz * dz
+            m[8] += w * agg[q, 5] + wn * dz * dy
+            m[9] += w * agg[q, 6] + wn * dz * dx
+            m[10] += w * agg[q, 7] + wn * dy * dy
+            m[11] += w * agg[q, 8] + wn * dy * dx
+            m[12] += w * agg[q, 9] + wn * dx * dx
+            # sum (p-s) n^T = R + d (sum n)^T
+            m[13] += w * (agg[q, 10] + dz * nz)
+            m[14] += w * (agg[q, 11] + dz * ny)
+            m[15] += w * (agg[q, 12] + dz * nx)
+            m[16] += w * (agg[q, 13] + dy * nz)
+            m[17] += w * (agg[q, 14] + dy * ny)
+            m[18] += w * (agg[q, 15] + dy * nx)
+            m[19] += w * (agg[q, 16] + dx * nz)
+            m[20] += w * (agg[q, 17] + dx * ny)
+            m[21] += w * (agg[q, 18] + dx * nx)
+            cnt += 1
+        out[i, 0] = np.nan
+        out[i, 1] = np.nan
+        out[i, 2] = np.nan
+        out[i, 3] = cnt
+        sw = m[0]
+        if cnt < 4 or not (sw > 0.0):
+            continue
+        f = e1[i]
+        g = e2[i]
+        su = m[1] * f[0] + m[2] * f[1] + m[3] * f[2]
+        sv = m[1] * g[0] + m[2] * g[1] + m[3] * g[2]
+        sa = m[4] * f[0] + m[5] * f[1] + m[6] * f[2]
+        sb = m[4] * g[0] + m[5] * g[1] + m[6] * g[2]
+
+        def quad(a0, a1, a2, b0, b1, b2):
+            # a^T PP b with the symmetric PP in m[7:13]
+            return (
+                a0 * (m[7] * b0 + m[8] * b1 + m[9] * b2)
+                + a1 * (m[8] * b0 + m[10] * b1 + m[11] * b2)
+                + a2 * (m[9] * b0 + m[11] * b1 + m[12] * b2)
+            )
+
+        def cross(a0, a1, a2, b0, b1, b2):
+            # a^T PN b with PN row-major in m[13:22]
+            return (
+                a0 * (m[13] * b0 + m[14] * b1 + m[15] * b2)
+                + a1 * (m[16] * b0 + m[17] * b1 + m[18] * b2)
+                + a2 * (m[19] * b0 + m[20] * b1 + m[21] * b2)
+            )
+
+        suu = quad(f[0], f[1], f[2], f[0], f[1], f[2])
+        suv = quad(f[0], f[1], f[2], g[0], g[1], g[2])
+        svv = quad(g[0], g[1], g[2], g[0], g[1], g[2])
+        sau = cross(f[0], f[1], f[2], f[0], f[1], f[2])  # sum u alpha
+        sav = cross(g[0], g[1], g[2], f[0], f[1], f[2])  # sum v alpha
+        sbu = cross(f[0], f[1], f[2], g[0], g[1], g[2])  # sum u beta
+        sbv = cross(g[0], g[1], g[2], g[0], g[1], g[2])  # sum v beta
+        mu = su / sw
+        mv = sv / sw
+        cuu = suu - sw * mu * mu
+        cuv = suv - sw * mu * mv
+        cvv = svv - sw * mv * mv
+        det = cuu * ((cuu + cvv) * cvv - cuv * cuv) - cuv * (cuv * cvv)
+        scale = (cuu + cvv) ** 3
+        if scale > 0.0 and det > 1e-6 * scale:
+            a, b, c = _solve_s(cuu, cuv, cvv, sau - sa * mu, sav - sa * mv, sbu - sb * mu, sbv - sb * mv, det)
+            out[i, 0] = a
+            out[i, 1] = b
+            out[i, 2] = c
+
+
+def reach_mm(
+    r_max: float = ADAPTIVE_DEFAULTS["r_max"], cell_mm: float = ADAPTIVE_DEFAULTS["cell_mm"]
+) -> float:
+    """How far (mm) from a seed :func:`adaptive_curvature` reads the mesh: the halo a chunk needs.
+
+    A seed is within ``sqrt(3) h`` of its cell's centroid, the cell search reaches
+    ``r_max + sqrt(3) h`` from there, and each cell found extends ``sqrt(3) h`` around its
+    centroid: ``r_max + 3 sqrt(3) h``. Every cell that can enter a seed's fit then has all its
+    vertices in the chunk, so chunked and whole-mesh results agree.
+    """
+    return float(r_max + 3.0 * np.sqrt(3.0) * cell_mm)
+
+
+def _coarse_cells(verts, indptr, indices, mesh_n, ct_n, h):
+    """Cells of a global grid of spacing h holding mesh vertices, as a coarse graph.
+
+    Returns (cell (V,) cell id per vertex, centroids (C, 3), aggregates (C, 19) as read by
+    ``_cell_fit_kernel`` (N = 0 where the mesh or CT normals of the cell cancel to less than
+    half: a cell holding both sides of a thin fold), unit CT normals (C, 3), indptr, indices).
+    Cell ids are in lexicographic order of the grid index, so they do not depend on the
+    vertex numbering; the grid is fixed in space, so a chunk with a wide enough halo has the
+    same cells around its own vertices.
+    """
+    key3 = np.floor(verts / h).astype(np.int64)
+    key3 -= key3.min(axis=0) if len(key3) else 0
+    span = key3.max(axis=0) + 1 if len(key3) else np.ones(3, np.int64)
+    key = (key3[:, 0] * span[1] + key3[:, 1]) * span[2] + key3[:, 2]
+    _, cell = np.unique(key, return_inverse=True)
+    cell = cell.ravel()
+    C = int(cell.max()) + 1 if len(cell) else 0
+
+    def total(x):
+        return np.bincount(cell, x, C)
+
+    cnt = np.bincount(cell, minlength=C).astype(np.float64)
+    cc = np.stack([total(verts[:, k]) for k in range(3)], axis=1) / cnt[:, None]
+    rel = verts - cc[cell]
+    sn = np.stack([total(mesh_n[:, k]) for k in range(3)], axis=1)
+    sg = np.stack([total(ct_n[:, k]) for k in range(3)], axis=1)
+    Q = [total(rel[:, a] * rel[:, b]) for a, b in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
+    R = [total(rel[:, a] * mesh_n[:, b]) for a in range(3) for b in range(3)]
+    ok = (np.linalg.norm(sn, axis=1) > 0.5 * cnt) & (np.linalg.norm(sg, axis=1) > 0.5 * cnt)
+    agg = np.column_stack([np.where(ok, cnt, 0.0), sn, *Q, *R])
+    cg = sg / np.maximum(np.linalg.norm(sg, axis=1), 1e-300)[:, None]
+    order = np.argsort(cell, kind="stable")
+    cptr, cidx = _cell_graph(cell, order, np.bincount(cell, minlength=C), indptr, indices, C)
+    return cell, cc, agg, cg, cptr, cidx
+
+
+@njit(cache=True, nogil=True)
+def _cell_graph(cell, order, counts, indptr, indices, C):
+    """CSR of the cells joined by a mesh edge; rows sorted ascending, no duplicates."""
+    stamp = np.full(C, -1, np.int64)
+    ptr = np.zeros(C + 1, np.int64)
+    cap = max(16, 8 * C)
+    out = np.empty(cap, np.int64)
+    pos = 0
+    k = 0
+    for c in range(C):
+        start = pos
+        for _ in range(counts[c]):
+            v = order[k]
+            k += 1
+            for e in range(indptr[v], indptr[v + 1]):
+                d = cell[indices[e]]
+                if d != c and stamp[d] != c:
+                    stamp[d] = c
+                    if pos >= out.shape[0]:
+                        grown = np.empty(2 * out.shape[0], np.int64)
+                        grown[:pos] = out[:pos]
+                        out = grown
+                    out[pos] = d
+                    pos += 1
+        out[start:pos].sort()
+        ptr[c + 1] = pos
+    return ptr, out[:pos].copy()
+
+
+def adaptive_curvature(
+    verts,
+    normals,
+    indptr,
+    indices,
+    *,
+    seeds=None,
+    faces=None,
+    r0=ADAPTIVE_DEFAULTS["r0"],
+    c=ADAPTIVE_DEFAULTS["c"],
+    r_min=ADAPTIVE_DEFAULTS["r_min"],
+    r_max=ADAPTIVE_DEFAULTS["r_max"],
+    r_fine=ADAPTIVE_DEFAULTS["r_fine"],
+    cell_mm=ADAPTIVE_DEFAULTS["cell_mm"],
+    sigma_frac=ADAPTIVE_DEFAULTS["sigma_frac"],
+    blend=ADAPTIVE_DEFAULTS["blend"],
+    block_size=16384,
+):
+    """The ``adaptive`` estimator: normal-field fit, radius ``clip(c / |k|max, r_min, r_max)``.
+
+    Parameters
+    ----------
+    verts, normals : (V, 3) array
+        Vertices (mm, z/y/x) and unit normals into the lumen (the CT-gradient normals of
+        ``tasks.surface``).
+    indptr, indices : 1-D int arrays
+        Vertex adjacency in CSR form (``tasks.neighbourhood.mesh_adjacency``).
+    seeds : (S,) int array, optional
+        Vertices to compute; default all.
+    faces : (F, 3) int array, optional
+        The mesh's faces: the fits on patches of radius >= ``blend[1]`` use the mesh's own
+        vertex normals (area-weighted face normals, flipped to agree with ``normals``); smaller
+        patches, and every patch when ``faces`` is None, use ``normals`` (blended linearly in
+        between). docs/curvature.md says why.
+    r0 : float
+        First-pass radius (mm) that measures ``|k|max``.
+    c : float
+        Arc (radians) the second-pass patch spans on the most curved direction.
+    r_min, r_max : float
+        Clip of the second-pass radius (mm).
+    r_fine : float
+        Patches up to this radius are fitted on the mesh vertices (pseudo-geodesic
+        neighbourhoods); larger ones on the cells of a ``cell_mm`` grid (centroids, mean mesh
+        normals, vertex counts as weights), 3-4x fewer samples where the surface is nearly flat
+        and a vertex-level fit would be slow. The distributed workflow's halo must cover
+        :func:`reach_mm` (``Estimator.radius_mm``).
+    cell_mm : float
+        Cell size of the coarse level.
+    sigma_frac : float
+        Gaussian weight sigma as a fraction of the radius.
+    blend : (float, float)
+        Radii (mm) between which the CT-gradient normals hand over to the mesh normals.
+    block_size : int
+        Seeds per block (bounds memory; the result does not depend on it).
+
+    Returns
+    -------
+    dict of (S,) arrays
+        ``k1, k2, H, K`` (mm^-1, lumen convention), ``radius`` (second-pass radius),
+        ``n_samples`` (vertices, or cells on the coarse level), ``seeds``.
+    """
+    from .neighbourhood import prepare_graph, pseudo_geodesic_neighbourhood
+
+    if not (0 < r_min <= r0 <= r_fine <= r_max):
+        raise ValueError(
+            f"radii must satisfy 0 < r_min <= r0 <= r_fine <= r_max, got {r_min}, {r0}, {r_fine}, {r_max}"
+        )
+    if not (c > 0 and cell_mm > 0 and sigma_frac > 0):
+        raise ValueError(f"c, cell_mm and sigma_frac must be > 0, got {c}, {cell_mm}, {sigma_frac}")
+    if not (0 < blend[0] < blend[1]):
+        raise ValueError(f"blend must be two increasing radii, got {blend}")
+    if int(block_size) < 1:
+        raise ValueError(f"block_size must be >= 1, got {block_size}")
+    verts = _as_points(verts, "verts")
+    normals = _as_points(normals, "normals")
+    if normals.shape != verts.shape:
+        raise ValueError(f"normals shape {normals.shape} does not match verts {verts.shape}")
+    mesh_n = normals if faces is None else oriented_mesh_normals(verts, faces, normals)
+    seeds = np.arange(len(verts)) if seeds is None else np.asarray(seeds, dtype=np.int64).ravel()
+    S = len(seeds)
+    lo, hi = blend
+    graph = prepare_graph(verts, indptr, indices)  # once for all blocks
+    Sop = np.full((S, 3), np.nan)
+    radius = np.empty(S)
+    n_samples = np.zeros(S, np.int64)
+
+    def blended(out, r):
+        # small patches (strong curvature) trust the CT-gradient normals, large ones (weak
+        # curvature) the mesh normals: docs/curvature.md
+        t = np.clip((r - lo) / (hi - lo), 0.0, 1.0)[:, None]
+        return (1.0 - t) * out[:, 0:3] + t * out[:, 3:6]
+
+    for k in range(0, S, int(block_size)):
+        sl = slice(k, min(S, k + int(block_size)))
+        nb = pseudo_geodesic_neighbourhood(verts, None, None, r_fine, seeds=seeds[sl], graph=graph)
+        r = np.full(len(nb), float(r0))
+        out, _ = _fit(verts, normals, mesh_n, nb, r, r_fine, sigma_frac)
+        k1, k2, _, _ = _principal(*blended(out, r).T)
+        kmax = np.maximum(np.abs(k1), np.abs(k2))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.clip(c / kmax, r_min, r_max)
+        r = np.where(np.isfinite(r), r, r_max)
+        radius[sl] = r
+        fine = r <= r_fine
+        out, _ = _fit(verts, normals, mesh_n, nb, np.where(fine, r, np.nan), r_fine, sigma_frac)
+        Sop[sl][fine] = blended(out, r)[fine]
+        n_samples[sl][fine] = out[fine, 6].astype(np.int64)
+    coarse = np.flatnonzero(radius > r_fine)
+    if len(coarse):
+        _coarse_fit(
+            verts,
+            normals,
+            mesh_n,
+            graph,
+            indptr,
+            indices,
+            seeds,
+            coarse,
+            radius,
+            r_max,
+            cell_mm,
+            sigma_frac,
+            Sop,
+            n_samples,
+        )
+    k1, k2, H, K = _principal(Sop[:, 0], Sop[:, 1], Sop[:, 2])
+    return {"k1": k1, "k2": k2, "H": H, "K": K, "radius": radius, "n_samples": n_samples, "seeds": seeds}
+
+
+def _coarse_fit(
+    verts, normals, mesh_n, graph, indptr, indices, seeds, rows, radius, r_max, h, sigma_frac, Sop, n_samples
+):
+    """Fits of ``seeds[rows]`` on the coarse cells (see ``adaptive_curvature``), into Sop."""
+    from .neighbourhood import pseudo_geodesic_neighbourhood
+
+    ptr, idx = graph.parts[1], graph.parts[2]
+    cell, cp, agg, cg, cptr, cidx = _coarse_cells(verts, ptr, idx, mesh_n, normals, h)
+    sv = seeds[rows]
+    own, inv = np.unique(cell[sv], return_inverse=True)
+    # one search per cell (from its centroid), wide enough for every seed in the cell
+    nb = pseudo_geodesic_neighbourhood(cp, cptr, cidx, r_max + np.sqrt(3.0) * h, seeds=own)
+    nn = normals[sv]
+    e1, e2 = local_frames(nn)
+    out = np.empty((len(sv), 4))
+    _cell_fit_kernel(
+        verts[sv],
+        nn,
+        np.ascontiguousarray(e1),
+        np.ascontiguousarray(e2),
+        inv.ravel().astype(np.int64),
+        nb.indptr,
+        nb.indices,
+        cp,
+        agg,
+        cg,
+        radius[rows],
+        float(sigma_frac),
+        out,
+    )
+    Sop[rows] = out[:, 0:3]
+    n_samples[rows] = out[:, 3].astype(np.int64)
