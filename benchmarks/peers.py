@@ -1,7 +1,7 @@
 """The phantom meshes of ``phantom_accuracy.py`` through the peer libraries (issue 3, item 9).
 
 Peers (the ``peers`` extra: ``pip install trimesh vtk libigl``, plus ``rtree``, which
-trimesh's mean-curvature measure imports):
+trimesh's mean-curvature measure imports, and ``pymeshlab``):
 
 - libigl ``igl.principal_curvature(V, F, radius=k)`` (quadric fit on a k-ring; ``radius`` in
   units of the mean edge length), radii 2, 5 (its default) and 8;
@@ -9,7 +9,9 @@ trimesh's mean-curvature measure imports):
   (Cohen-Steiner & Morvan normal-cycle measures in a ball), ball radius 1.5 and 3 mm, divided
   by the mesh area inside the ball (faces whose centroid is inside) to give H and K;
   k1, k2 = H +- sqrt(max(H^2 - K, 0));
-- VTK ``vtkCurvatures`` mean and Gaussian (1-ring, no scale parameter); k1, k2 as for trimesh.
+- VTK ``vtkCurvatures`` mean and Gaussian (1-ring, no scale parameter); k1, k2 as for trimesh;
+- MeshLab (``pymeshlab``) ``compute_curvature_principal_directions_per_vertex``: its quadric
+  fit, and its scale-dependent quadric fit at 1.5 and 3 mm; k1, k2 as for trimesh.
 
 Every peer gets exactly the project's mesh (``prepare_surface``: the same ``verts`` and
 ``faces`` arrays, in (z, y, x) rows; axis order does not matter to them) and is scored on the
@@ -22,7 +24,8 @@ lumen, so per vertex ``H_L = -s * H_peer`` with ``s = sign(n_wind . n_ours)``, `
 area-weighted face normal of the winding and ``n_ours`` the project's normal; K is unchanged;
 principal values are negated the same way and re-sorted (k1 >= k2).
 
-The project's ``two-stage`` and ``kernel`` are run in the same process on the same meshes.
+The project's ``two-stage``, ``kernel`` and ``adaptive`` are run in the same process on the same
+meshes.
 Speed is points per second of wall time for the curvature call alone (libigl and VTK always
 compute every mesh vertex; trimesh and ours only the scored ones; on the torus all vertices
 are scored, so its line compares like with like).
@@ -49,8 +52,15 @@ from ctc_cad.tasks.pipeline import estimate  # noqa: E402
 from ctc_cad.tasks.surface import mesh_vertex_normals  # noqa: E402
 
 IGL_RADII = (2, 5, 8)
+# MeshLab (pymeshlab) principal-curvature filters: its 1-ring quadric fit, and its
+# scale-dependent quadric fit at these absolute scales (mm)
+MESHLAB = (
+    ("Quadric Fitting", None),
+    ("Scale Dependent Quadric Fitting", 1.5),
+    ("Scale Dependent Quadric Fitting", 3.0),
+)
 TRIMESH_RADII = (1.5, 3.0)
-OURS = ("two-stage", "kernel")
+OURS = ("two-stage", "kernel", "adaptive")
 
 
 def _k_from_hk(H, K):
@@ -84,6 +94,32 @@ def trimesh_curvature(verts, faces, points_idx, *, radius):
     H, K = hm / ball_area, km / ball_area
     ka, kb = _k_from_hk(H, K)
     return {"H": H, "K": K, "ka": ka, "kb": kb}
+
+
+def meshlab_curvature(verts, faces, *, method, scale=None):
+    """pymeshlab ``compute_curvature_principal_directions_per_vertex`` mean and Gaussian
+    curvature (one call each; the vertex order is kept, ``autoclean=False``)."""
+    import pymeshlab
+
+    out = {}
+    for kind in ("Mean", "Gaussian"):
+        ms = pymeshlab.MeshSet()
+        ms.add_mesh(
+            pymeshlab.Mesh(
+                vertex_matrix=np.ascontiguousarray(verts, dtype=np.float64),
+                face_matrix=np.ascontiguousarray(faces, dtype=np.int32),
+            )
+        )
+        kw = {} if scale is None else {"scale": pymeshlab.PureValue(float(scale))}
+        ms.compute_curvature_principal_directions_per_vertex(
+            method=method, curvcolormethod=f"{kind} Curvature", autoclean=False, **kw
+        )
+        m = ms.current_mesh()
+        if m.vertex_number() != len(verts):
+            raise RuntimeError("meshlab changed the vertex count")
+        out[kind] = np.asarray(m.vertex_scalar_array(), dtype=np.float64)
+    ka, kb = _k_from_hk(out["Mean"], out["Gaussian"])
+    return {"H": out["Mean"], "K": out["Gaussian"], "ka": ka, "kb": kb}
 
 
 def vtk_curvature(verts, faces):
@@ -137,6 +173,7 @@ def check_conventions(R=5.03):
         "igl": np.median(igl_curvature(v, f, radius=5)["H"][idx]),
         "trimesh": np.median(trimesh_curvature(v, f, idx, radius=2.0)["H"]),
         "vtk": np.median(vtk_curvature(v, f)["H"][idx]),
+        "meshlab": np.median(meshlab_curvature(v, f, method="Quadric Fitting")["H"][idx]),
     }
     for name, H in got.items():
         if not 0.5 < H * R < 1.5:  # a sign check: VTK's 1-ring H reads ~17 % high here
@@ -193,6 +230,12 @@ def run_case(name, grid, noise, seed=0):
     res = vtk_curvature(verts, faces)
     dt = time.perf_counter() - t0
     add("vtk", "1-ring", to_lumen({k: v[seeds] for k, v in res.items()}, sign[seeds]), dt, len(verts))
+    for method, scale in MESHLAB:
+        t0 = time.perf_counter()
+        res = meshlab_curvature(verts, faces, method=method, scale=scale)
+        dt = time.perf_counter() - t0
+        param = "quadric 1-ring" if scale is None else f"scale-dependent {scale:g}mm"
+        add("meshlab", param, to_lumen({k: v[seeds] for k, v in res.items()}, sign[seeds]), dt, len(verts))
     return rows
 
 
@@ -237,38 +280,39 @@ def read_csv(path):
 
 
 def best_peer_table(rows):
-    """Per phantom/grid/noise: our two-stage and kernel, each peer at its best parameter."""
+    """Per phantom/grid/noise: ours (two-stage, kernel, adaptive), each peer at its best parameter."""
     keys = []
     for r in rows:
         k = (r["phantom"], r["grid"], float(r["noise_hu"]))
         if k not in keys:
             keys.append(k)
     lines = [
-        "| phantom | grid | noise | two-stage | kernel | libigl (best k) "
-        "| trimesh (best ball) | VTK | best peer | two-stage ≤ best peer? |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| phantom | grid | noise | two-stage | kernel | **adaptive** | libigl (best k) "
+        "| trimesh (best ball) | VTK | meshlab (best) | best peer | adaptive ≤ best peer? |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     verdicts = []
     for k in keys:
         sel = [r for r in rows if (r["phantom"], r["grid"], float(r["noise_hu"])) == k]
         ours = {r["param"]: r for r in sel if r["library"] == "ctc-cad"}
         best = {}
-        for lib in ("libigl", "trimesh", "vtk"):
+        for lib in ("libigl", "trimesh", "vtk", "meshlab"):
             cand = [r for r in sel if r["library"] == lib and np.isfinite(r["med_dH"])]
             if cand:
                 best[lib] = min(cand, key=lambda r: r["med_dH"])
         top = min(best.values(), key=lambda r: r["med_dH"])
-        ok = ours["two-stage"]["med_dH"] <= top["med_dH"]
+        ok = ours["adaptive"]["med_dH"] <= top["med_dH"]
         verdicts.append(ok)
 
         def cell(r, param=False):
             s = f"{r['med_dH']:.4f}"
             return s + (f" ({r['param'].split('=')[-1]})" if param else "")
 
+        ml = cell(best["meshlab"], True) if "meshlab" in best else "–"
         lines.append(
             f"| {k[0]} | {k[1]} | {k[2]:g} | {cell(ours['two-stage'])} "
-            f"| {cell(ours['kernel'])} | {cell(best['libigl'], True)} "
-            f"| {cell(best['trimesh'], True)} | {cell(best['vtk'])} "
+            f"| {cell(ours['kernel'])} | **{cell(ours['adaptive'])}** | {cell(best['libigl'], True)} "
+            f"| {cell(best['trimesh'], True)} | {cell(best['vtk'])} | {ml} "
             f"| {top['library']} | {'yes' if ok else '**no**'} |"
         )
     return "\n".join(lines), verdicts
@@ -321,6 +365,7 @@ def plot(rows, path):
     series = (
         ("ctc-cad", "two-stage"),
         ("ctc-cad", "kernel"),
+        ("ctc-cad", "adaptive"),
         ("libigl", None),
         ("trimesh", None),
         ("vtk", None),
@@ -382,7 +427,7 @@ def main(argv=None):
     table, verdicts = best_peer_table(rows)
     print("\n### median |ΔH| (mm^-1)\n")
     print(table)
-    print(f"\ntwo-stage no worse than the best peer in {sum(verdicts)} of {len(verdicts)} cases")
+    print(f"\nadaptive no worse than the best peer in {sum(verdicts)} of {len(verdicts)} cases")
     for grid in ("aniso", "iso"):
         print(f"\n### all peers, {grid}, noise {pa.NOISE_HU:g} HU\n")
         print(detail_table(rows, grid=grid, noise=pa.NOISE_HU))

@@ -16,6 +16,8 @@ Each phantom is an analytic tissue (40 HU) / air (-1000 HU) object blurred by a 
   recedes so far that too few vertices lie within 1 mm of the true crest to score it.)
 - ``ellipsoid``: a tissue ellipsoid with semi-axes 6, 4, 3 mm, rotated off the grid axes;
   supersampled.
+- ``cap4.5``, ``cap6``: polyp caps, a tissue ball of radius R whose centre is R/2 above a flat
+  wall; the cap within 90 degrees of its apex is scored. Blur exact (ball and half-space).
 
 Air phantoms in tissue need nothing else; tissue objects in air sit inside a 3 mm tissue
 frame on the y and x borders so that the project's lumen rule (air enclosed by body in every
@@ -69,8 +71,20 @@ METHODS = (
     "spline@3",
     "two-stage",
     "two-stage-spline",
+    "adaptive",
 )
-PHANTOMS = ("sphere2.5", "sphere5", "tube", "torus", "fold", "fold2", "ellipsoid")
+PHANTOMS = (
+    "sphere2.5",
+    "sphere5",
+    "sphere10",
+    "cap4.5",
+    "cap6",
+    "tube",
+    "torus",
+    "fold",
+    "fold2",
+    "ellipsoid",
+)
 # Centre of every phantom off the voxel grid (mm), so no symmetry of the grid helps.
 OFFSET = np.array([0.31, 0.17, -0.12])
 

@@ -51,8 +51,8 @@ ADAPTIVE_DEFAULTS = {
     "c": 0.8,
     "r_min": 1.0,
     "r_max": 10.0,
-    "r_fine": 4.0,
-    "cell_mm": 1.37,
+    "r_fine": 5.0,
+    "cell_mm": 1.9,
     "sigma_frac": 0.75,
     "blend": (1.5, 3.0),
 }

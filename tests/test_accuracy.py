@@ -49,12 +49,14 @@ def _run(ph, methods):
 
 @pytest.fixture(scope="module")
 def sphere5():
-    return _run(pa.make_phantom("sphere5", "aniso", pa.NOISE_HU), ("kernel", "spline", "two-stage"))
+    return _run(
+        pa.make_phantom("sphere5", "aniso", pa.NOISE_HU), ("kernel", "spline", "two-stage", "adaptive")
+    )
 
 
 @pytest.fixture(scope="module")
 def fold():
-    return _run(pa.make_phantom("fold", "aniso", pa.NOISE_HU), ("kernel", "two-stage"))
+    return _run(pa.make_phantom("fold", "aniso", pa.NOISE_HU), ("kernel", "two-stage", "adaptive"))
 
 
 # ---- the truth machinery ------------------------------------------------------------------------
@@ -130,9 +132,27 @@ def test_sphere5_two_stage_misses_the_5_percent_target_by_model_bias(sphere5):
     assert out["two-stage"][1]["polyp_like"] >= 0.95  # still inside the candidate window
 
 
+def test_sphere5_adaptive_meets_3_percent(sphere5):
+    _, _, _, out = sphere5
+    s = out["adaptive"][1]
+    assert s["med_rel_H"] <= 0.03  # full run: 1.9 % (aniso, 20 HU)
+    assert s["nan_frac"] == 0.0 and s["sign_ok"] == 1.0 and s["polyp_like"] >= 0.99
+
+
+def test_cap_adaptive_accuracy():
+    # a polyp cap on the wall: the adaptive radius stays on the cap (full run: 3.0 %)
+    ph = pa.make_phantom("cap6", "aniso", pa.NOISE_HU)
+    _, seeds, truth, out = _run(ph, ("adaptive", "two-stage"))
+    np.testing.assert_allclose(truth["H"], -1 / 6.0)
+    assert out["adaptive"][1]["med_rel_H"] <= 0.03  # full run: 1.2 %
+    assert out["two-stage"][1]["med_rel_H"] > 2 * out["adaptive"][1]["med_rel_H"]
+
+
 def test_tube_two_stage_error_and_sign():
     ph = pa.make_phantom("tube", "aniso", pa.NOISE_HU)
-    _, _, _, out = _run(ph, ("kernel", "two-stage"))
+    _, _, _, out = _run(ph, ("kernel", "two-stage", "adaptive"))
+    assert out["adaptive"][1]["med_rel_H"] <= 0.03  # full run: 2.2 %
+    assert out["adaptive"][1]["sign_ok"] >= 0.99
     s = out["two-stage"][1]
     assert s["sign_ok"] >= 0.99
     assert s["med_rel_H"] <= 0.08  # full run: 6.6 % (aniso, 20 HU), 3.4 % (iso, 20 HU)
@@ -145,10 +165,12 @@ def test_fold_crest_is_never_polyp_like(fold):
     _, seeds, truth, out = fold
     assert len(seeds) > 50
     np.testing.assert_allclose(truth["k2"], -1 / pa.FOLD_RHO)
-    for m in ("kernel", "two-stage"):
+    for m in ("kernel", "two-stage", "adaptive"):
         assert out[m][1]["polyp_like"] == 0.0
         assert out[m][1]["nan_frac"] == 0.0
         assert out[m][1]["ridge_like"] == 1.0
+    # adaptive reads the crest within 0.03 mm^-1 (full run: 0.013-0.03; trimesh 0.004-0.03)
+    assert out["adaptive"][1]["med_dH"] < 0.03
     # two-stage: the 3 mm stage-2 patch wraps over the crest (graph test); the smaller
     # fallback patches (stage 3) give a value instead of NaN (68 % NaN before)
     est = out["two-stage"][0]

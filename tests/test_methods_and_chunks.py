@@ -19,7 +19,7 @@ def test_parse_estimators():
     assert parse_estimator("kernel").radius_mm == 0.0
     e = parse_estimator("adaptive")
     # the halo covers the coarse cells around the largest patch (10 mm)
-    assert e.kind == "adaptive" and e.r1 == 10.0 and e.radius_mm > 10.0 + 3 * 1.5
+    assert e.kind == "adaptive" and e.r1 == 10.0 and e.radius_mm > 10.0 + 3 * 1.9
     assert parse_estimator("adaptive@6").radius_mm < e.radius_mm
     assert parse_estimator("normal-fit@3").radius_mm == 3.0
     assert [m.name for m in parse_methods("kernel, two-stage")] == ["kernel", "two-stage"]

@@ -1,0 +1,165 @@
+"""The project's own estimator (tasks/adaptive.py) against analytic truth.
+
+Lumen convention throughout: curvature > 0 where the surface bends toward its normal. A ball
+with outward normals (a polyp seen from the air) has H = -1/R; a tube seen from inside H = +1/(2R).
+"""
+
+import numpy as np
+import pytest
+from skimage.measure import marching_cubes
+
+from ctc_cad.tasks.adaptive import adaptive_curvature, normal_fit_curvature, oriented_mesh_normals, reach_mm
+from ctc_cad.tasks.neighbourhood import mesh_adjacency, pseudo_geodesic_neighbourhood
+from ctc_cad.tasks.surface import mesh_vertex_normals
+
+H_VOX = 0.7
+C = np.array([0.13, -0.21, 0.07])
+
+
+def _mesh(field, lo, hi, level=0.0):
+    g = [np.arange(a, b + 1e-9, H_VOX) for a, b in zip(lo, hi, strict=True)]
+    Z, Y, X = np.meshgrid(*g, indexing="ij")
+    v, f, _, _ = marching_cubes(field(Z, Y, X), level, spacing=(H_VOX,) * 3)
+    return v.astype(np.float64) + np.array([a[0] for a in g]), f.astype(np.int64)
+
+
+@pytest.fixture(scope="module")
+def ball():
+    R = 6.0
+    v, f = _mesh(
+        lambda Z, Y, X: np.sqrt((Z - C[0]) ** 2 + (Y - C[1]) ** 2 + (X - C[2]) ** 2) - R, [-9] * 3, [9] * 3
+    )
+    n = (v - C) / np.linalg.norm(v - C, axis=1, keepdims=True)  # out of the ball, into the air
+    return R, v, f, n
+
+
+@pytest.fixture(scope="module")
+def torus():
+    """Air torus seen from inside: ring radius 12 mm in the (y, x) plane, tube radius 4 mm."""
+    Rr, r = 12.0, 4.0
+
+    def sd(Z, Y, X):
+        rho = np.sqrt((Y - C[1]) ** 2 + (X - C[2]) ** 2)
+        return np.sqrt((rho - Rr) ** 2 + (Z - C[0]) ** 2) - r
+
+    v, f = _mesh(sd, [-6, -18, -18], [6, 18, 18])
+    q = v - C
+    rho = np.sqrt(q[:, 1] ** 2 + q[:, 2] ** 2)
+    core = np.stack([np.zeros(len(v)), q[:, 1] * Rr / rho, q[:, 2] * Rr / rho], axis=1)
+    n = core - q  # toward the tube's core circle: into the air (lumen)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    cosv = (rho - Rr) / np.linalg.norm(q - core, axis=1)
+    k_tube, k_ring = 1.0 / r, cosv / (Rr + r * cosv)
+    return v, f, n, 0.5 * (k_tube + k_ring), k_tube * k_ring
+
+
+def _adaptive(v, f, n, **kw):
+    ip, ix = mesh_adjacency(f, len(v))
+    return adaptive_curvature(v, n, ip, ix, **kw)
+
+
+def test_normal_fit_is_unbiased_on_a_sphere_at_any_radius(ball):
+    # n(p) = (p - c)/R is linear in p: the fit has no (r/R)^2 bias, unlike a height fit
+    R, v, f, n = ball
+    ip, ix = mesh_adjacency(f, len(v))
+    seeds = np.arange(0, len(v), 7)
+    nb = pseudo_geodesic_neighbourhood(v, ip, ix, 8.0, seeds=seeds)
+    for r in (1.5, 3.0, 6.0, 8.0):
+        out = normal_fit_curvature(v, n, nb, radius_mm=r)
+        assert np.max(np.abs(out["H"] * R + 1.0)) < 0.01, r  # vertex radii are within 0.3 %
+        assert np.max(np.abs(out["K"] * R * R - 1.0)) < 0.02, r
+        assert np.all(out["k1"] >= out["k2"])
+
+
+def test_adaptive_on_a_sphere(ball):
+    R, v, f, n = ball
+    for faces in (None, f):  # exact normals, then the mesh's own normals on large patches
+        out = _adaptive(v, f, n, faces=faces)
+        assert np.all(np.isfinite(out["H"]))
+        assert abs(np.median(out["H"]) * R + 1.0) < 0.01
+        assert np.percentile(np.abs(out["H"] * R + 1.0), 95) < (0.01 if faces is None else 0.03)
+        # the radius follows the curvature: about 0.8 R
+        assert np.all(np.abs(out["radius"] - 0.8 * R) < 0.1 * R)
+
+
+def test_adaptive_on_a_torus_from_inside(torus):
+    v, f, n, H, K = torus
+    out = _adaptive(v, f, n, faces=f)
+    rel = np.abs(out["H"] - H) / np.abs(H)
+    assert np.median(rel) < 0.03
+    assert np.median(np.abs(out["K"] - K)) < 0.01 * np.max(np.abs(K)) * 5
+    # the inner equator is a saddle (K < 0), the outer one elliptic
+    assert np.mean(np.sign(out["K"]) == np.sign(K)) > 0.95
+
+
+def test_adaptive_on_a_quadric_saddle():
+    """Height field z = (x^2 - y^2) / (2a) as a triangulated grid, exact normals: at the
+    origin k1 = 1/a, k2 = -1/a, H = 0, K = -1/a^2."""
+    a = 10.0
+    g = np.arange(-12.0, 12.01, 0.6)
+    Yg, Xg = np.meshgrid(g, g, indexing="ij")
+    Zg = (Xg**2 - Yg**2) / (2 * a)
+    v = np.stack([Zg.ravel(), Yg.ravel(), Xg.ravel()], axis=1)
+    m = len(g)
+    idx = np.arange(m * m).reshape(m, m)
+    f = np.concatenate(
+        [
+            np.stack([idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()], 1),
+            np.stack([idx[:-1, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], 1),
+        ]
+    )
+    # normal (1, -f_y, -f_x) in (z, y, x): bending toward +z is positive curvature
+    n = np.stack([np.ones(len(v)), Yg.ravel() / a, -Xg.ravel() / a], axis=1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    centre = np.flatnonzero((np.abs(v[:, 1]) < 1.0) & (np.abs(v[:, 2]) < 1.0))
+    W = 1 + (v[centre, 1] ** 2 + v[centre, 2] ** 2) / a**2
+    K_true = -1.0 / (a * a * W * W)
+    ip, ix = mesh_adjacency(f, len(v))
+    nb = pseudo_geodesic_neighbourhood(v, ip, ix, 3.0, seeds=centre)
+    small = normal_fit_curvature(v, n, nb, radius_mm=3.0)
+    np.testing.assert_allclose(small["K"], K_true, rtol=0.05)
+    np.testing.assert_allclose(small["k1"], 1.0 / a, rtol=0.03)
+    np.testing.assert_allclose(small["k2"], -1.0 / a, rtol=0.03)
+    # adaptive picks r = 0.8/|k| = 8 mm, where this saddle's curvature has halved (it varies
+    # on the scale 1/|k|, unlike a sphere's, cylinder's or the colon's tori): each principal
+    # curvature reads 14 % low (docs/curvature.md); H = 0 by symmetry
+    out = _adaptive(v, f, n, seeds=centre)
+    assert np.all(out["K"] < 0) and np.max(np.abs(out["H"])) < 0.002
+    np.testing.assert_allclose(out["k1"], 1.0 / a, rtol=0.2)
+    np.testing.assert_allclose(out["k2"], -1.0 / a, rtol=0.2)
+
+
+def test_adaptive_radius_and_coarse_cells():
+    # a nearly flat surface (R = 60 mm) is fitted at r_max on the coarse cells; K, H still right
+    R = 60.0
+    v, f = _mesh(
+        lambda Z, Y, X: np.sqrt((Z - C[0] - R) ** 2 + (Y - C[1]) ** 2 + (X - C[2]) ** 2) - R,
+        [-2, -14, -14],
+        [3, 14, 14],
+    )
+    n = (v - (C + [R, 0, 0])) / np.linalg.norm(v - (C + [R, 0, 0]), axis=1, keepdims=True)
+    keep = np.flatnonzero(np.hypot(v[:, 1], v[:, 2]) < 2.0)
+    out = _adaptive(v, f, n, seeds=keep)
+    assert np.all(out["radius"] == 10.0)
+    np.testing.assert_allclose(out["H"], -1.0 / R, rtol=0.05)
+
+
+def test_oriented_mesh_normals_match_surface(ball):
+    _, v, f, n = ball
+    mn = oriented_mesh_normals(v, f, n)
+    ref = mesh_vertex_normals(v, f)
+    ref[np.sum(ref * n, axis=1) < 0] *= -1
+    np.testing.assert_allclose(mn, ref, atol=1e-12)
+    assert np.all(np.sum(mn * n, axis=1) > 0.95)
+
+
+def test_reach_and_bad_input(ball):
+    _, v, f, n = ball
+    assert reach_mm(10.0, 1.9) == pytest.approx(10.0 + 3 * np.sqrt(3) * 1.9)
+    ip, ix = mesh_adjacency(f, len(v))
+    with pytest.raises(ValueError, match="radii"):
+        adaptive_curvature(v, n, ip, ix, r_min=5.0, r0=3.0)
+    with pytest.raises(ValueError, match="c, cell_mm"):
+        adaptive_curvature(v, n, ip, ix, c=0.0)
+    with pytest.raises(ValueError, match="normals"):
+        adaptive_curvature(v, n[:-1], ip, ix)
