@@ -21,7 +21,7 @@ from ctc_cad.storage.volume import open_volume
 from ctc_cad.tasks import patch
 from ctc_cad.tasks.isosurface import kernel_curvature
 from ctc_cad.tasks.neighbourhood import mesh_adjacency, pseudo_geodesic_neighbourhood
-from ctc_cad.tasks.pipeline import prepare_surface
+from ctc_cad.tasks.pipeline import estimate, prepare_surface
 
 
 def _rss_mb():
@@ -51,6 +51,7 @@ def main(store):
                 w["verts"], w["normals"], pseudo_geodesic_neighbourhood(w["verts"], ip, ix, 5.0), model=m
             )
         kernel_curvature(w["clean"], w["verts"], spacing=spacing, origin=origin)
+        estimate(w["verts"], w["normals"], w["faces"], "adaptive")
     rows = []
     print(f"volume {hu.shape}, spacing {tuple(round(s, 3) for s in spacing)} mm")
     print("| stage | wall s | CPU s | vertices/s (CPU) | peak RSS MB |\n|---|---|---|---|---|")
@@ -87,9 +88,21 @@ def main(store):
         V,
         rows,
     )
+    ad = timed(
+        "adaptive end to end (estimate: adjacency + mesh normals + both passes)",
+        lambda: estimate(v, n, f, "adaptive"),
+        V,
+        rows,
+    )
+    print(
+        f"adaptive: {np.mean(ad['radius'] > 5.0):.1%} of vertices on the coarse cells, "
+        f"median radius {np.median(ad['radius']):.1f} mm"
+    )
     two = [r for r in rows if r[0].startswith("two-stage")][0]
     ker = [r for r in rows if r[0].startswith("kernel")][0]
+    ada = [r for r in rows if r[0].startswith("adaptive")][0]
     print(f"two-stage / kernel CPU time: {two[2] / ker[2]:.2f}")
+    print(f"adaptive / kernel CPU time: {ada[2] / ker[2]:.2f}")
 
 
 if __name__ == "__main__":

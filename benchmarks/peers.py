@@ -122,6 +122,36 @@ def meshlab_curvature(verts, faces, *, method, scale=None):
     return {"H": out["Mean"], "K": out["Gaussian"], "ka": ka, "kb": kb}
 
 
+def _meshlab_child(conn, verts, faces, method, scale):
+    try:
+        conn.send(meshlab_curvature(verts, faces, method=method, scale=scale))
+    except Exception as e:  # reported by the parent
+        conn.send(repr(e))
+    conn.close()
+
+
+def meshlab_curvature_isolated(verts, faces, *, method, scale=None):
+    """:func:`meshlab_curvature` in a child process: pymeshlab's scale-dependent fit aborts the
+    process on some small meshes (glibc "double free"); then every value is NaN."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_meshlab_child, args=(child, verts, faces, method, scale))
+    proc.start()
+    child.close()
+    try:
+        res = parent.recv() if parent.poll(600) else "timeout"
+    except EOFError:  # the child died
+        res = None
+    proc.join()
+    if isinstance(res, dict):
+        return res
+    print(f"meshlab {method} {scale}: failed ({res if isinstance(res, str) else proc.exitcode})")
+    nan = np.full(len(verts), np.nan)
+    return {"H": nan, "K": nan, "ka": nan, "kb": nan}
+
+
 def vtk_curvature(verts, faces):
     """VTK vtkCurvatures mean and Gaussian curvature at every vertex."""
     import vtk
@@ -232,7 +262,7 @@ def run_case(name, grid, noise, seed=0):
     add("vtk", "1-ring", to_lumen({k: v[seeds] for k, v in res.items()}, sign[seeds]), dt, len(verts))
     for method, scale in MESHLAB:
         t0 = time.perf_counter()
-        res = meshlab_curvature(verts, faces, method=method, scale=scale)
+        res = meshlab_curvature_isolated(verts, faces, method=method, scale=scale)
         dt = time.perf_counter() - t0
         param = "quadric 1-ring" if scale is None else f"scale-dependent {scale:g}mm"
         add("meshlab", param, to_lumen({k: v[seeds] for k, v in res.items()}, sign[seeds]), dt, len(verts))

@@ -54,7 +54,7 @@ ADAPTIVE_DEFAULTS = {
     "r_fine": 5.0,
     "cell_mm": 1.9,
     "sigma_frac": 0.75,
-    "blend": (1.5, 3.0),
+    "blend": (0.7, 1.3),
 }
 
 
@@ -512,10 +512,10 @@ def adaptive_curvature(
     seeds : (S,) int array, optional
         Vertices to compute; default all.
     faces : (F, 3) int array, optional
-        The mesh's faces: the fits on patches of radius >= ``blend[1]`` use the mesh's own
-        vertex normals (area-weighted face normals, flipped to agree with ``normals``); smaller
-        patches, and every patch when ``faces`` is None, use ``normals`` (blended linearly in
-        between). docs/curvature.md says why.
+        The mesh's faces: fits on patches larger than ``blend[1]`` times the local edge length
+        use the mesh's own vertex normals (area-weighted face normals, flipped to agree with
+        ``normals``); smaller patches, and every patch when ``faces`` is None, use ``normals``
+        (blended linearly in between). docs/curvature.md says why.
     r0 : float
         First-pass radius (mm) that measures ``|k|max``.
     c : float
@@ -533,7 +533,9 @@ def adaptive_curvature(
     sigma_frac : float
         Gaussian weight sigma as a fraction of the radius.
     blend : (float, float)
-        Radii (mm) between which the CT-gradient normals hand over to the mesh normals.
+        Patch radii, in units of the longest mesh edge within two edges of the seed, between
+        which the CT-gradient normals hand over to the mesh normals (the coarse cells always
+        use the mesh normals).
     block_size : int
         Seeds per block (bounds memory; the result does not depend on it).
 
@@ -552,7 +554,7 @@ def adaptive_curvature(
     if not (c > 0 and cell_mm > 0 and sigma_frac > 0):
         raise ValueError(f"c, cell_mm and sigma_frac must be > 0, got {c}, {cell_mm}, {sigma_frac}")
     if not (0 < blend[0] < blend[1]):
-        raise ValueError(f"blend must be two increasing radii, got {blend}")
+        raise ValueError(f"blend must be two increasing edge multiples, got {blend}")
     if int(block_size) < 1:
         raise ValueError(f"block_size must be >= 1, got {block_size}")
     verts = _as_points(verts, "verts")
@@ -568,10 +570,21 @@ def adaptive_curvature(
     radius = np.empty(S)
     n_samples = np.zeros(S, np.int64)
 
-    def blended(out, r):
+    # longest edge at each seed: the mesh's own sampling there (1.5 mm slices: ~1.6 mm)
+    gptr, elen = graph.parts[1], graph.parts[3]
+    longest = np.zeros(len(verts))
+    has = np.diff(gptr) > 0
+    if elen.size:
+        longest[has] = np.maximum.reduceat(elen, gptr[:-1][has])
+    ring = longest.copy()  # the longest edge within two edges of the vertex: steadier
+    if elen.size:
+        ring[has] = np.maximum(ring[has], np.maximum.reduceat(longest[graph.parts[2]], gptr[:-1][has]))
+    edge = ring[seeds]
+
+    def blended(out, r, sl=slice(None)):
         # small patches (strong curvature) trust the CT-gradient normals, large ones (weak
-        # curvature) the mesh normals: docs/curvature.md
-        t = np.clip((r - lo) / (hi - lo), 0.0, 1.0)[:, None]
+        # curvature) the mesh normals; "small" relative to the mesh's edges: docs/curvature.md
+        t = np.clip((r / np.maximum(edge[sl], 1e-9) - lo) / (hi - lo), 0.0, 1.0)[:, None]
         return (1.0 - t) * out[:, 0:3] + t * out[:, 3:6]
 
     for k in range(0, S, int(block_size)):
@@ -579,7 +592,7 @@ def adaptive_curvature(
         nb = pseudo_geodesic_neighbourhood(verts, None, None, r_fine, seeds=seeds[sl], graph=graph)
         r = np.full(len(nb), float(r0))
         out, _ = _fit(verts, normals, mesh_n, nb, r, r_fine, sigma_frac)
-        k1, k2, _, _ = _principal(*blended(out, r).T)
+        k1, k2, _, _ = _principal(*blended(out, r, sl).T)
         kmax = np.maximum(np.abs(k1), np.abs(k2))
         with np.errstate(divide="ignore", invalid="ignore"):
             r = np.clip(c / kmax, r_min, r_max)
@@ -587,7 +600,7 @@ def adaptive_curvature(
         radius[sl] = r
         fine = r <= r_fine
         out, _ = _fit(verts, normals, mesh_n, nb, np.where(fine, r, np.nan), r_fine, sigma_frac)
-        Sop[sl][fine] = blended(out, r)[fine]
+        Sop[sl][fine] = blended(out, r, sl)[fine]
         n_samples[sl][fine] = out[fine, 6].astype(np.int64)
     coarse = np.flatnonzero(radius > r_fine)
     if len(coarse):
