@@ -46,6 +46,8 @@ __all__ = [
 
 #: Defaults of :func:`adaptive_curvature` (mm, dimensionless c); docs/curvature.md says how
 #: they were chosen.
+EDGE_DISC_MM = 2.0  # radius of the disc whose longest mesh edge sets the normal blend's scale
+
 ADAPTIVE_DEFAULTS = {
     "r0": 3.0,
     "c": 0.8,
@@ -533,7 +535,7 @@ def adaptive_curvature(
     sigma_frac : float
         Gaussian weight sigma as a fraction of the radius.
     blend : (float, float)
-        Patch radii, in units of the longest mesh edge within two edges of the seed, between
+        Patch radii, in units of the longest mesh edge within 2 mm of the seed, between
         which the CT-gradient normals hand over to the mesh normals (the coarse cells always
         use the mesh normals).
     block_size : int
@@ -576,10 +578,7 @@ def adaptive_curvature(
     has = np.diff(gptr) > 0
     if elen.size:
         longest[has] = np.maximum.reduceat(elen, gptr[:-1][has])
-    ring = longest.copy()  # the longest edge within two edges of the vertex: steadier
-    if elen.size:
-        ring[has] = np.maximum(ring[has], np.maximum.reduceat(longest[graph.parts[2]], gptr[:-1][has]))
-    edge = ring[seeds]
+    edge = np.empty(S)  # per seed: the longest edge within 2 mm (set per block below)
 
     def blended(out, r, sl=slice(None)):
         # small patches (strong curvature) trust the CT-gradient normals, large ones (weak
@@ -590,9 +589,15 @@ def adaptive_curvature(
     for k in range(0, S, int(block_size)):
         sl = slice(k, min(S, k + int(block_size)))
         nb = pseudo_geodesic_neighbourhood(verts, None, None, r_fine, seeds=seeds[sl], graph=graph)
+        # the mesh's own sampling near the seed (about 1.6 mm on 1.5 mm slices, 1 mm on 0.7 mm
+        # voxels): a maximum over a 2 mm disc barely depends on the triangulation
+        near = np.where(nb.distance < EDGE_DISC_MM, longest[nb.indices], 0.0)
+        edge[sl] = np.maximum.reduceat(near, nb.indptr[:-1]) if len(near) else 0.0
         r = np.full(len(nb), float(r0))
         out, _ = _fit(verts, normals, mesh_n, nb, r, r_fine, sigma_frac)
-        k1, k2, _, _ = _principal(*blended(out, r, sl).T)
+        # the radius comes from the CT normals alone: they do not depend on the triangulation,
+        # so the radius (and the fine/coarse choice) is the same for any meshing of the volume
+        k1, k2, _, _ = _principal(*out[:, 0:3].T)
         kmax = np.maximum(np.abs(k1), np.abs(k2))
         with np.errstate(divide="ignore", invalid="ignore"):
             r = np.clip(c / kmax, r_min, r_max)

@@ -116,16 +116,20 @@ def test_default_agrees_on_an_axis_flipped_volume(ct_tube, axis):
     dist, match = cKDTree(surf["verts"]).query(back)
     assert np.median(dist) < 1e-6 and np.mean(dist < 1e-6) > 0.99
     f2 = surf2["faces"]
-    same = {tuple(sorted(t)) for t in match[f2].tolist()} == {
+    # a different triangulation: some faces of the mirror image are not faces of the original
+    assert {tuple(sorted(t)) for t in match[f2].tolist()} != {
         tuple(sorted(t)) for t in surf["faces"].tolist()
     }
+    # score the tube's wall (H = 1/(2R)), not its flat end caps where H = 0
+    q = surf["verts"] - _load("phantom_accuracy").OFFSET
+    wall = (np.abs(np.hypot(q[:, 0], q[:, 2]) - 6.0) < 1.0) & (np.abs(q[:, 1]) < 8.0)
     for method in DEFAULT_METHODS.split(","):
         if method == "kernel":
             continue
         a = estimate(surf["verts"], surf["normals"], surf["faces"], method)["H"]
         b = estimate(surf2["verts"], surf2["normals"], f2, method)["H"]
-        ok = dist < 1e-6
+        ok = (dist < 1e-6) & wall[match]
         rel = np.abs(a[match[ok]] - b[ok]) / np.abs(a[match[ok]])
-        print(method, axis, "same triangulation" if same else "different triangulation", np.median(rel))
+        print(method, axis, np.median(rel))
         if method == "adaptive":
-            assert np.nanmedian(rel) <= 0.01
+            assert np.median(rel) <= 0.01  # measured 0.5-0.7 %
