@@ -56,7 +56,7 @@ ADAPTIVE_DEFAULTS = {
     "r_fine": 5.0,
     "cell_mm": 1.9,
     "sigma_frac": 0.75,
-    "blend": (0.7, 1.3),
+    "blend": (0.8, 1.4),
 }
 
 
