@@ -9,24 +9,29 @@ of a surface turns with the shape operator S (the Weingarten map): to first orde
 
 with ``S = [[a, b], [b, c]]`` in the lumen convention (curvature > 0 where the surface bends
 toward the normal). ``a, b, c`` and the two intercepts are fitted by Gaussian-weighted least
-squares (weights ``exp(-d^2 / (2 (r/2)^2))`` on the pseudo-geodesic distance ``d < r``); the
-principal curvatures are the eigenvalues of S. The intercepts keep the seed's own normal
-error out of the slope.
+squares (sigma = 0.75 r, cut at pseudo-geodesic distance r); the principal curvatures are the
+eigenvalues of S. The intercepts keep the seed's own normal error out of the slope.
 
-Why normals: the project's normals come from the smoothed CT gradient (tasks.surface), which is
-far less noisy than the marching-cubes vertex positions on 1.5 mm slices. And the model has no
-bias on spheres and cylinders at any radius: there ``n(p)`` is exactly linear in ``p``
-(``n = (c - p) / R``, or the same with the axis component removed), so the tangent components
-above are exact, whereas a height fit of fixed degree is biased by O((r/R)^2). Curvature that
-varies over the patch (tori, polyp caps meeting the wall, fold crests) still biases a large
-patch, hence the adaptive radius: a first pass at ``r0`` measures ``|k|max`` and the second pass
-uses ``r = clip(c / |k|max, r_min, r_max)``, about ``c`` radians of arc on the most curved
-direction. Only neighbours whose normal is within 90 degrees of the seed's enter a fit (no
-sample from the far side of a thin fold). Where a fit is ill-conditioned (too few samples in a
-small patch), the radius grows by 1.5x up to ``r_max``; NaN only if even that fails.
+Why normals: the model has no bias on spheres and cylinders at any radius, since there
+``n(p)`` is exactly linear in ``p`` (``n = (c - p) / R``, or the same with the axis component
+removed), whereas a height fit of fixed degree is biased by O((r/R)^2). Curvature that varies
+over the patch (a polyp cap meeting the wall, a fold crest) still biases a large patch, hence
+the adaptive radius: a first pass at ``r0`` with the CT normals measures ``|k|max``, and the
+final patch has ``r = clip(c / |k|max, r_min, r_max)``, about ``c`` radians of arc on the most
+curved direction.
 
-Neighbourhoods come from ``tasks.neighbourhood.pseudo_geodesic_neighbourhood`` at ``r_max``
-(numbering-invariant); both passes reuse them, so one search per seed.
+Two normal fields are fitted at once: the CT-gradient normals (``tasks.surface``) and the
+mesh's own vertex normals. The CT normals have an orientation-dependent error of about 2
+degrees that costs 10 % of H on a weakly curved wall; the mesh normals are poor where few
+vertices sample a strong curvature (a thin fold across 1.5 mm slices). The fit blends from the
+first to the second as the patch radius grows from 0.8 to 1.4 times the local edge length.
+
+Patches up to ``r_fine`` = 5 mm are fitted on the vertices; larger ones on the cells of a fixed
+1.9 mm grid that keep the exact vertex sums of the fit (only the weight is taken at the cell
+centroid), 3-4x fewer samples, one search per cell. Only samples whose normal is within 90
+degrees of the seed's enter a fit (never the far side of a thin fold); an ill-conditioned fit
+grows its radius by 1.5x. Every step is a function of the geometry, never of the vertex
+numbering. docs/curvature.md has the measurements behind each choice.
 """
 
 from __future__ import annotations
@@ -78,6 +83,9 @@ def _normal_fit_kernel(
     verts, normals, normals2, e1, e2, seeds, indptr, indices, distance, radius, r_cap, sigma_frac, out, used
 ):
     """Per seed: weighted LS of the tangent normal components of two normal fields at once.
+
+    (Long because it is one compiled loop per seed: the sums of both fits share one pass
+    over the samples.)
 
     out[i] = (a, b, c) from ``normals``, (a, b, c) from ``normals2``, n_used. radius[i] is the
     patch radius; where the 3x3 system is singular (or fewer than 4 samples) the radius grows
@@ -208,7 +216,7 @@ def _fit(verts, normals, normals2, nbhd, radius, cap, sigma_frac):
     return out, used
 
 
-def normal_fit_curvature(verts, normals, nbhd, *, radius_mm, r_cap=None, sigma_frac=0.5):
+def normal_fit_curvature(verts, normals, nbhd, *, radius_mm, r_cap=None, sigma_frac=0.75):
     """Curvature from a Gaussian-weighted fit of the normal field on given neighbourhoods.
 
     Parameters
@@ -297,7 +305,7 @@ def _face_normal_sum(verts, faces, out):
 @njit(cache=True, nogil=True)
 def _cell_fit_kernel(pos, nrm, e1, e2, row, indptr, indices, cc, agg, cg, radius, sigma_frac, out):
     """Coarse-level fit of seed i (position pos[i], normal nrm[i]) on the cells of
-    neighbourhood row[i].
+    neighbourhood row[i]. (One compiled loop per seed, hence its length.)
 
     Each cell q holds exact sums over its vertices, relative to its centroid cc[q]:
     agg[q] = (N, sum n (3), sum (p-c)(p-c)^T (zz, zy, zx, yy, yx, xx), sum (p-c) n^T (3x3,
