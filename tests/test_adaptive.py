@@ -163,3 +163,19 @@ def test_reach_and_bad_input(ball):
         adaptive_curvature(v, n, ip, ix, c=0.0)
     with pytest.raises(ValueError, match="normals"):
         adaptive_curvature(v, n[:-1], ip, ix)
+
+
+def test_adaptive_on_a_cylinder_from_inside():
+    """Air cylinder R = 7 mm along y seen from inside: k1 = 1/R, k2 = 0, H = 1/(2R), K = 0."""
+    R = 7.0
+    v, f = _mesh(lambda Z, Y, X: np.hypot(Z - C[0], X - C[2]) - R, [-9, -15, -9], [9, 15, 9])
+    q = v - C
+    n = -np.stack([q[:, 0], np.zeros(len(v)), q[:, 2]], axis=1)  # toward the axis: the lumen
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    body = np.flatnonzero(np.abs(q[:, 1]) < 2.0)  # far from the open ends
+    out = _adaptive(v, f, n, faces=f, seeds=body)
+    assert np.median(np.abs(out["H"] * 2 * R - 1.0)) < 0.01
+    assert np.percentile(np.abs(out["H"] * 2 * R - 1.0), 95) < 0.03
+    assert np.median(np.abs(out["K"])) < 0.02 / R**2
+    np.testing.assert_allclose(np.median(out["k1"]), 1.0 / R, rtol=0.02)
+    assert np.median(np.abs(out["k2"])) < 0.02 / R
