@@ -116,7 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=_methods,
         default=parse_methods(DEFAULT_METHODS),
         help=f"comma-separated estimators (default {DEFAULT_METHODS}); "
-        "kernel, paraboloid, quadratic, spline[@R], two-stage[@R1/R2], two-stage-spline[@R1/R2]",
+        "kernel, paraboloid, quadratic, spline[@R], two-stage[@R1/R2], two-stage-spline[@R1/R2], "
+        "adaptive[@RMAX] (the project's own), normal-fit@R",
     )
     _add_scheduler_options(p)
     p.add_argument(
