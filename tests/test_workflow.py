@@ -102,6 +102,11 @@ def test_results_layout_and_schema(cohort, reference_run):
     assert "seeds" not in ds
     summary_file = json.loads((out / "summary.json").read_text())
     assert set(summary_file["methods"]) == {"kernel", "two-stage"}
+    # test-scale phantoms are short segments with coarse pixels: outside CTC guidance, and said so
+    warned = summary_file["acquisition_warnings"]
+    assert set(warned) == {read_attrs(s)["dataset_id"] for s in stores}
+    assert all(any("coverage" in w for w in ws) for ws in warned.values())
+    assert all(summary_file["datasets"][k]["lumen"].startswith("lumen: ") for k in warned)
     assert (out / "report.html").exists()
 
 

@@ -263,11 +263,6 @@ def _run_locked(
             # a failed dataset leaves no folder (results are written atomically); an older
             # complete result of it, if any, stays as it was
             status[dataset_id] = _failed(res.stage, res.error, store, rel, where=res.where, detail=res.detail)
-            label = f"{res.stage} ({res.where})" if res.where else res.stage
-            print(
-                f"ctc-cad: dataset {dataset_id} failed at {label}: {status[dataset_id]['error']}",
-                file=sys.stderr,
-            )
         elif isinstance(res, Exception):
             status[dataset_id] = _failed("scheduler", _one_line(res), store, rel)
         else:
@@ -279,7 +274,12 @@ def _run_locked(
             }
     for dataset_id, st in sorted(status.items()):
         if st["status"] == "failed":
-            print(f"ctc-cad: dataset {dataset_id} failed at {st['stage']}: {st['error']}", file=sys.stderr)
+            label = f"{st['stage']} ({st['where']})" if st.get("where") else st["stage"]
+            print(f"ctc-cad: dataset {dataset_id} failed at {label}: {st['error']}", file=sys.stderr)
+        elif st["status"] == "complete":
+            # outside CTC acquisition guidance: the results stand, but say so
+            for w in (st.get("record") or {}).get("warnings") or []:
+                print(f"ctc-cad: warning: dataset {dataset_id}: {w}", file=sys.stderr)
 
     summary = evaluate_results(out, status, estimators)
     summary["wall_seconds"] = time.perf_counter() - t_start
@@ -336,6 +336,8 @@ def evaluate_results(out, status, estimators) -> dict:
                 datasets[dataset_id] = _failed("evaluate", _one_line(exc), Path(out), Path(out).name)
                 continue
             entry["n_vertices"] = rec.get("n_vertices")
+            entry["warnings"] = list(rec.get("warnings") or [])
+            entry["lumen"] = (rec.get("lumen") or {}).get("summary", "")
             entry["timing"] = rec.get("timing", {})
             for k, v in rec.get("timing", {}).items():
                 timing[k] = timing.get(k, 0.0) + float(v)
@@ -365,6 +367,8 @@ def evaluate_results(out, status, estimators) -> dict:
         "timing_seconds": timing,
         "n_datasets": len(status),
         "n_failed": sum(d["status"] == "failed" for d in datasets.values()),
+        # datasets outside CTC acquisition guidance (storage.ingest.acquisition_warnings)
+        "acquisition_warnings": {k: d["warnings"] for k, d in datasets.items() if d.get("warnings")},
     }
 
 
