@@ -4,6 +4,8 @@ RESULTS_DIR/<dataset_id>/curvature.zarr   xarray Dataset, dims (estimator, verte
                                           read_curvature own its schema (CURVATURE_VARIABLES)
 RESULTS_DIR/<dataset_id>/candidates.csv   one row per candidate, columns CANDIDATE_COLUMNS
 RESULTS_DIR/<dataset_id>/complete.json    completion record: fingerprint of input and parameters
+RESULTS_DIR/<dataset_id>/mesh.ply, *.mrk.json, points.csv, sr.dcm
+                                          viewer files in the patient frame (storage/viewers.py)
 RESULTS_DIR/summary.json                  cohort figures per method
 """
 
@@ -294,12 +296,14 @@ def write_dataset_results(
     candidates: list[dict],
     candidate_columns: list[str] | None = None,
     record: dict,
+    viewers: dict | None = None,
 ) -> Path:
     """Write one dataset's results atomically; the completion record is written last.
 
     The folder is assembled under a temporary sibling name and renamed into place, so an
     interrupted write never leaves a folder that looks complete. An older result is replaced
-    only once the new one is whole.
+    only once the new one is whole. ``viewers`` (keys ``frame``, ``per_vertex``, ``detected``:
+    :func:`ctc_cad.storage.viewers.write_viewer_files`) adds the patient-frame files.
     """
     dataset_dir = Path(dataset_dir)
     dataset_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -307,6 +311,10 @@ def write_dataset_results(
         write_curvature(tmp / CURVATURE, curvature)
         np.savez_compressed(tmp / MESH, **mesh)
         write_csv(tmp / CANDIDATES, candidate_columns or CANDIDATE_COLUMNS, candidates)
+        if viewers is not None:
+            from .viewers import write_viewer_files
+
+            write_viewer_files(tmp, mesh=mesh, near_boundary=curvature.get("near_boundary"), **viewers)
         write_json(tmp / COMPLETE, record)
     return dataset_dir
 

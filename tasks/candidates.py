@@ -42,6 +42,8 @@ __all__ = [
     "equivalent_diameter",
     "candidates_to_rows",
     "candidate_rows",
+    "detected_rows",
+    "DETECTION_MIN_VERTICES",
     "CANDIDATE_COLUMNS",
     "ROW_COLUMNS",
 ]
@@ -82,6 +84,11 @@ ROW_COLUMNS = (
 )
 
 _NAN_SI_RULES = ("cylinder", "exclude")
+
+# the candidates the viewer files and the DICOM SR report as "detected": the paper's filter at the
+# smallest N of its sweep (Fig. 8, N = 9..16; tasks.evaluation's n_range starts there), until a
+# classifier decides (see detected_rows)
+DETECTION_MIN_VERTICES = 9
 
 
 def sphericity_index(k1, k2):
@@ -570,3 +577,33 @@ def candidate_rows(
             }
         )
     return rows
+
+
+def detected_rows(rows, *, min_vertices: int = DETECTION_MIN_VERTICES) -> list[dict]:
+    """The candidates.csv rows that count as detected: the one place that decides it.
+
+    Parameters
+    ----------
+    rows : sequence of dict
+        candidates.csv rows (as written, or read back as strings).
+    min_vertices : int, keyword-only
+        The paper's cluster-size threshold N (default :data:`DETECTION_MIN_VERTICES`).
+
+    Returns
+    -------
+    rows : list of dict
+        A row whose ``detected`` column is set (a classifier's verdict: true/false, 1/0) is kept
+        if it says so; otherwise the row is kept if ``n_vertices >= min_vertices``.
+    """
+    if int(min_vertices) != min_vertices or min_vertices < 1:
+        raise ValueError(f"min_vertices must be a positive integer, got {min_vertices}")
+    out = []
+    for r in rows:
+        verdict = r.get("detected")
+        if verdict not in (None, ""):
+            keep = str(verdict).strip().lower() in ("1", "true", "yes")
+        else:
+            keep = int(float(r["n_vertices"])) >= min_vertices
+        if keep:
+            out.append(dict(r))
+    return out

@@ -92,3 +92,36 @@ def test_candidates_land_on_their_voxel_in_the_patient_frame(dicom_run):
         assert np.all(np.abs(lps - voxel_lps) <= np.array([dx, dy, 1.25]) / 2 + 1e-6)
         near_polyp += np.linalg.norm(lps - polyp) < 4.0
     assert near_polyp >= 1
+
+
+def test_viewer_files_agree_with_candidates_in_the_patient_frame(dicom_run):
+    """mesh.ply's candidate labels sit where candidates.csv's LPS says (the map is affine, so a
+    cluster's LPS centroid is the LPS of its centroid); the markups hold the detected ones."""
+    import json
+
+    import meshio
+
+    from ctc_cad.tasks.candidates import detected_rows
+
+    store, _, out, _ = dicom_run
+    folder = out / "case_supine"
+    rows = rs.read_candidates(folder)
+    m = meshio.read(folder / "mesh.ply")
+    assert len(m.points) == rs.read_completion(folder)["n_vertices"]
+    for est, token in (("kernel", "kernel"), ("two-stage", "two_stage")):
+        label = m.point_data[f"candidate_{token}"]
+        mine = [r for r in rows if r["method"] == est]
+        assert label.max() == len(mine) - 1
+        for r in mine:
+            k = int(r["candidate_id"].rsplit("-", 1)[1])
+            assert np.count_nonzero(label == k) == int(r["n_vertices"])
+            centroid = m.points[label == k].mean(axis=0)
+            np.testing.assert_allclose(
+                centroid, [float(r[c]) for c in ("lps_x", "lps_y", "lps_z")], atol=1e-6
+            )
+        doc = json.loads((folder / f"case_supine.{token}.mrk.json").read_text())
+        cps = doc["markups"][0]["controlPoints"]
+        assert [c["label"] for c in cps] == [r["candidate_id"] for r in detected_rows(mine)]
+        for c, r in zip(cps, detected_rows(mine), strict=True):
+            np.testing.assert_allclose(c["position"], [float(r[k]) for k in ("lps_x", "lps_y", "lps_z")])
+    assert any(int(r["n_vertices"]) >= 9 for r in rows), "nothing detected: the test would be vacuous"

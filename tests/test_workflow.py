@@ -88,6 +88,14 @@ def test_results_layout_and_schema(cohort, reference_run):
     assert all(float(r["area_mm2"]) > 0 for r in rows)
     assert ds["near_boundary"].dtype == np.int8 and ds["n_samples"].dtype == np.int32
     assert "seeds" not in ds
+    # viewer files; a synthetic store has no lps_affine: LPS is (x, y, z) of the volume frame
+    import meshio
+
+    m = meshio.read(out / did / "mesh.ply")
+    np.testing.assert_allclose(m.points, np.stack([ds["x"], ds["y"], ds["z"]], axis=1))
+    assert {"H_kernel", "K_two_stage", "SI_kernel", "candidate_two_stage"} <= set(m.point_data)
+    assert (out / did / f"{did}.kernel.mrk.json").exists() and (out / did / "points.csv").exists()
+    assert not (out / did / "sr.dcm").exists()  # not DICOM: no SR
     summary_file = json.loads((out / "summary.json").read_text())
     assert set(summary_file["methods"]) == {"kernel", "two-stage"}
     assert (out / "report.html").exists()

@@ -35,6 +35,18 @@ HALO_MARGIN_MM = 1.0
 # 5 mm patch radius, more if an estimator reads further)
 BOUNDARY_MIN_MM = 5.0
 CANDIDATE_COLUMNS = rs.CANDIDATE_COLUMNS
+# store attributes the write step needs for the patient-frame files (storage/viewers.py, the SR)
+_FRAME_ATTRS = (
+    "dataset_id",
+    "patient_id",
+    "spacing",
+    "origin",
+    "lps_affine",
+    "frame_of_reference_uid",
+    "study_instance_uid",
+    "series_instance_uid",
+    "sop_instance_uids",
+)
 
 
 # ---- tasks run on the workers ------------------------------------------------------------
@@ -148,9 +160,11 @@ def _dataset_candidates(
     edge = near_boundary(verts, faces, radius_mm=boundary_mm)
     labels = None
     rows = []
+    vertex_labels = {}  # per estimator, the candidate row of each vertex (-1: none), for mesh.ply
     for est in estimators:
         v = merged[est.name]["values"]
         cand = find_candidates(verts, faces, v["H"], v["k1"], v["k2"], min_vertices=1, exclude=edge)
+        vertex_labels[est.name] = cand["labels"]
         zyx = np.stack([cand["z"], cand["y"], cand["x"]], axis=1)
         pid = match_candidates(zyx, polyps) if polyps else [""] * len(zyx)
         if labels is None and not all(pid):
@@ -166,7 +180,14 @@ def _dataset_candidates(
             polyp_id=pid,
             fp_source=src,
         )
-    return {"rows": rows, "near_boundary": edge, "seconds": time.perf_counter() - t0}
+    frame = {k: attrs.get(k) for k in _FRAME_ATTRS}  # the patient frame and UIDs the viewer files need
+    return {
+        "rows": rows,
+        "near_boundary": edge,
+        "labels": vertex_labels,
+        "frame": frame,
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 def _write_results(out_dir: str, surf: dict, merged: dict, cands: dict, estimators, record: dict) -> dict:
@@ -199,8 +220,22 @@ def _write_results(out_dir: str, surf: dict, merged: dict, cands: dict, estimato
         candidates=cands["rows"],
         candidate_columns=CANDIDATE_COLUMNS,
         record=record,
+        viewers=_viewer_inputs(names, merged, cands),
     )
     return record
+
+
+def _viewer_inputs(names, merged: dict, cands: dict) -> dict:
+    """What storage.viewers writes: per-vertex H, K, SI and candidate label per estimator, the
+    detected candidates (tasks.candidates.detected_rows) and the store's patient frame."""
+    from ctc_cad.tasks.candidates import detected_rows, sphericity_index
+
+    per_vertex = {}
+    for n in names:
+        v = merged[n]["values"]
+        si = sphericity_index(v["k1"], v["k2"])
+        per_vertex[n] = {"H": v["H"], "K": v["K"], "SI": si, "label": cands["labels"][n]}
+    return {"frame": cands["frame"], "per_vertex": per_vertex, "detected": detected_rows(cands["rows"])}
 
 
 mesh_surface = Guarded(_mesh_surface, "mesh")
