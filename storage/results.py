@@ -314,7 +314,10 @@ def write_dataset_results(
         if viewers is not None:
             from .viewers import write_viewer_files
 
-            write_viewer_files(tmp, mesh=mesh, near_boundary=curvature.get("near_boundary"), **viewers)
+            record = dict(record)
+            record["viewer_files"] = write_viewer_files(
+                tmp, mesh=mesh, near_boundary=curvature.get("near_boundary"), **viewers
+            )
         write_json(tmp / COMPLETE, record)
     return dataset_dir
 

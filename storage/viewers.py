@@ -299,7 +299,8 @@ def write_viewer_files(
     per_vertex: Mapping[str, Mapping[str, np.ndarray]],
     detected: Sequence[Mapping],
     near_boundary=None,
-) -> list[str]:
+    version: str = "unknown",
+) -> dict:
     """Write a dataset's viewer files into ``folder`` (the module docstring lists them).
 
     Parameters
@@ -319,12 +320,17 @@ def write_viewer_files(
         The detected candidates' candidates.csv rows, all estimators.
     near_boundary : (V,) array_like, optional
         Written as the uint8 property ``near_boundary``.
+    version : str, keyword-only
+        Software version recorded in the DICOM SR.
 
     Returns
     -------
-    names : list of str
-        The files written.
+    dict
+        ``files``: the names written; ``sr``: ``"written"`` or why no ``sr.dcm`` was written
+        (:func:`ctc_cad.storage.dicom_sr.sr_inputs_missing`, e.g. ``"not a DICOM input"``).
     """
+    from .dicom_sr import NO_DETECTION, SR_FILE, sr_inputs_missing, write_structured_report
+
     folder = Path(folder)
     dataset_id = str(frame.get("dataset_id") or folder.name)
     verts_lps, faces_lps, normals_lps = mesh_to_lps(frame, mesh["verts"], mesh["faces"], mesh["normals"])
@@ -345,4 +351,8 @@ def write_viewer_files(
         written.append(name)
     write_napari_points(folder / NAPARI_POINTS, list(detected))
     written.append(NAPARI_POINTS)
-    return written
+    why = sr_inputs_missing(frame) or (None if detected else NO_DETECTION)
+    if why is None:
+        write_structured_report(folder / SR_FILE, frame, list(detected), version=version)
+        written.append(SR_FILE)
+    return {"files": written, "sr": why or "written"}

@@ -125,3 +125,34 @@ def test_viewer_files_agree_with_candidates_in_the_patient_frame(dicom_run):
         for c, r in zip(cps, detected_rows(mine), strict=True):
             np.testing.assert_allclose(c["position"], [float(r[k]) for k in ("lps_x", "lps_y", "lps_z")])
     assert any(int(r["n_vertices"]) >= 9 for r in rows), "nothing detected: the test would be vacuous"
+
+
+def test_dicom_sr_points_are_the_detected_candidates(dicom_run):
+    """sr.dcm of a DICOM input: read back by highdicom, one SCOORD3D point per detected
+    candidate at candidates.csv's LPS, in the series' frame of reference, citing its slices."""
+    import highdicom as hd
+
+    from ctc_cad.tasks.candidates import detected_rows
+
+    store, paths, out, _ = dicom_run
+    folder = out / "case_supine"
+    attrs = read_attrs(store)
+    detected = detected_rows(rs.read_candidates(folder))
+    assert detected and rs.read_completion(folder)["viewer_files"]["sr"] == "written"
+    ds = pydicom.dcmread(folder / "sr.dcm")
+    src = pydicom.dcmread(paths[0])
+    assert ds.StudyInstanceUID == src.StudyInstanceUID == attrs["study_instance_uid"]
+    assert ds.PatientID == attrs["patient_id"] != src.PatientID and str(ds.PatientName) == ""
+    series = ds.CurrentRequestedProcedureEvidenceSequence[0].ReferencedSeriesSequence[0]
+    assert series.SeriesInstanceUID == src.SeriesInstanceUID
+    cited = [s.ReferencedSOPInstanceUID for s in series.ReferencedSOPSequence]
+    assert sorted(cited) == sorted(
+        str(pydicom.dcmread(p, stop_before_pixels=True).SOPInstanceUID) for p in paths.values()
+    )
+    groups = hd.sr.srread(folder / "sr.dcm").content.get_planar_roi_measurement_groups()
+    assert [g.tracking_identifier for g in groups] == [r["candidate_id"] for r in detected]
+    for g, r in zip(groups, detected, strict=True):
+        assert g.roi.frame_of_reference_uid == src.FrameOfReferenceUID
+        np.testing.assert_allclose(
+            g.roi.value[0], [float(r[k]) for k in ("lps_x", "lps_y", "lps_z")], atol=1e-4
+        )

@@ -84,7 +84,13 @@ def test_ply_positions_winding_and_properties(tmp_path, name):
         detected=[],
         near_boundary=np.arange(nv) % 2 == 0,
     )
-    assert set(written) == {"mesh.ply", "points.csv", "case.kernel.mrk.json", "case.two_stage_4_3.mrk.json"}
+    assert set(written["files"]) == {
+        "mesh.ply",
+        "points.csv",
+        "case.kernel.mrk.json",
+        "case.two_stage_4_3.mrk.json",
+    }
+    assert written["sr"] == "not a DICOM input" and not (tmp_path / "sr.dcm").exists()
     head = (tmp_path / "mesh.ply").read_bytes()[:2000]
     assert b"format binary_little_endian 1.0" in head
     m = meshio.read(tmp_path / "mesh.ply")

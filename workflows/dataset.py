@@ -235,7 +235,12 @@ def _viewer_inputs(names, merged: dict, cands: dict) -> dict:
         v = merged[n]["values"]
         si = sphericity_index(v["k1"], v["k2"])
         per_vertex[n] = {"H": v["H"], "K": v["K"], "SI": si, "label": cands["labels"][n]}
-    return {"frame": cands["frame"], "per_vertex": per_vertex, "detected": detected_rows(cands["rows"])}
+    return {
+        "frame": cands["frame"],
+        "per_vertex": per_vertex,
+        "detected": detected_rows(cands["rows"]),
+        "version": CODE_VERSION,
+    }
 
 
 mesh_surface = Guarded(_mesh_surface, "mesh")
