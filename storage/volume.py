@@ -4,13 +4,22 @@ Layout of ``NAME.zarr``::
 
     zarr.json        group; attributes {"ome": {...OME-Zarr 0.5...}, "ctc_cad": {...}}
     0/               int16 CT in HU, dimension_names ("z", "y", "x")
-    labels/          optional uint8 structure labels (synthetic data), same shape/chunks
+    1/, 2/, ...      the multiscale pyramid (pyramid_factors): 2x cell means in y, x (and z
+                     while it stays within the in-plane spacing) until y, x <= 256
+    labels/          optional OME-Zarr labels group {"ome": {"labels": ["structures"]}}
+      structures/    label image: multiscales + "image-label" (source ../../, properties)
+        0/, 1/, ...  uint8 structure labels (synthetic data); level 0 same shape/chunks as
+                     the CT, further levels the first voxel of each cell (values never mixed)
+
+Stores written before the labels group have a bare uint8 ``labels`` array; :func:`open_labels`
+and :func:`read_region` read both. Every reader uses level 0.
 
 ``attributes["ome"]`` holds one ``multiscales`` entry with axes z, y, x (type
-``space``, unit ``millimeter``) and one dataset ``"0"`` whose
+``space``, unit ``millimeter``) and one dataset per level; level ``"0"``'s
 coordinateTransformations are ``scale = spacing`` then ``translation = origin``,
 so NGFF viewers place voxel ``i`` at ``origin + i * spacing`` mm, the same rule
-as ``docs/internal-api.md``.
+as ``docs/internal-api.md``; level k with factor f has ``scale = f * spacing`` and
+``translation = origin + (f - 1) / 2 * spacing`` (the centre of the cell it averages).
 
 ``attributes["ctc_cad"]`` holds ``dataset_id``, ``patient_id`` (pseudonymous),
 ``position`` (supine/prone/unknown), ``source_format``, ``ingest_version``,
@@ -58,6 +67,7 @@ __all__ = [
     "open_volume",
     "open_labels",
     "read_attrs",
+    "pyramid_factors",
 ]
 
 POSITIONS = ("supine", "prone", "unknown")
@@ -66,7 +76,12 @@ _CHUNK_TARGET_BYTES = 4 * 2**20
 _CHUNK_Z_RANGE = (32, 64)
 _CHUNK_YX = 256
 _HU_ARRAY = "0"
-_LABELS_ARRAY = "labels"
+_LABELS_ARRAY = "labels"  # the labels group (OME-Zarr's reserved name); a bare array in old stores
+_LABEL_IMAGE = "structures"  # the one label image in it
+_LABELS_PATH = f"{_LABELS_ARRAY}/{_LABEL_IMAGE}/0"  # its level 0
+# multiscale pyramid: halve y and x (and z while its spacing stays within the new in-plane
+# spacing) until y and x are at most this many voxels; level 0 is the full-resolution volume
+_PYRAMID_TARGET = 256
 _AXES = ("z", "y", "x")
 
 _SPACE_UNITS = frozenset(
@@ -412,6 +427,8 @@ class VolumeWriter:
         ``self.chunks[0]`` avoid read-modify-write of chunks.
     overwrite : bool, keyword-only
         Replace an existing store (only once the new one is complete).
+    label_names : mapping of str to int, optional, keyword-only
+        Structure name of each label value, written as the label image's ``properties``.
 
     Notes
     -----
@@ -445,6 +462,7 @@ class VolumeWriter:
         with_labels=False,
         chunks=None,
         overwrite=False,
+        label_names=None,
     ):
         self.path = Path(path)
         self.shape = _check_shape(shape)
@@ -452,6 +470,7 @@ class VolumeWriter:
         self.origin = _check_vector("origin", origin, positive=False)
         self.chunks = _check_chunks(chunks, self.shape)
         self.with_labels = bool(with_labels)
+        self._label_names = _check_label_names(label_names)
         self.overwrite = bool(overwrite)
         self._attrs = _dataset_attrs(self.path, self.spacing, self.origin, attrs)
         self._cm = None
@@ -485,8 +504,11 @@ class VolumeWriter:
             )
             self._labels = None
             if self.with_labels:
+                _create_labels_groups(
+                    group, self._attrs["dataset_id"], self._label_names, self.spacing, self.origin
+                )
                 self._labels = group.create_array(
-                    _LABELS_ARRAY,
+                    _LABELS_PATH,
                     shape=self.shape,
                     dtype="uint8",
                     chunks=self.chunks,
@@ -547,6 +569,7 @@ class VolumeWriter:
                     f"volume incomplete: {missing.size} of {self.shape[0]} slices never written "
                     f"(first missing z={missing[0]})"
                 )
+            _write_pyramids(group, self._attrs["dataset_id"], self.spacing, self.origin, self.with_labels)
             attrs = dict(group.attrs["ctc_cad"])
             attrs["complete"] = True
             group.attrs["ctc_cad"] = attrs  # last write before the rename
@@ -712,9 +735,8 @@ def open_labels(path, *, chunks=None):
         Same coordinates and attrs as :func:`open_volume`.
     """
     group, ctc = _open_group(path)
-    try:
-        arr = group[_LABELS_ARRAY]
-    except KeyError:
+    arr = _labels_level0(group)
+    if arr is None:
         return None
     return _as_dataarray(arr, ctc, "labels", chunks)
 
@@ -756,15 +778,191 @@ def read_region(path, lo=None, hi=None, *, labels=False):
     compute inside a task would be scheduled on the same, busy cluster and wait for it.
     """
     group, _ = _open_group(path)
-    name = _LABELS_ARRAY if labels else _HU_ARRAY
-    try:
-        arr = group[name]
-    except KeyError:
-        if labels:
-            return None
-        raise ValueError(f"{path} has no array {name!r}") from None
+    arr = _labels_level0(group) if labels else group[_HU_ARRAY]
+    if arr is None:
+        return None
     if lo is None and hi is None:
         return arr[...]
     lo = [0, 0, 0] if lo is None else [int(v) for v in lo]
     hi = list(arr.shape) if hi is None else [int(v) for v in hi]
     return arr[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+
+
+# ---------------------------------------------------------------- labels group and pyramid
+
+
+def _labels_level0(group):
+    """Level 0 of the structure labels: ``labels/structures/0`` (OME-Zarr labels group), or
+    the bare ``labels`` array of stores written before the labels group; None if absent."""
+    import zarr
+
+    try:
+        node = group[_LABELS_ARRAY]
+    except KeyError:
+        return None
+    if isinstance(node, zarr.Array):
+        return node  # an old store
+    try:
+        return group[_LABELS_PATH]
+    except KeyError:
+        return None
+
+
+def _check_label_names(names) -> dict[str, int] | None:
+    if names is None:
+        return None
+    if not isinstance(names, Mapping):
+        raise ValueError("label_names must map structure names to label values")
+    out = {}
+    for k, v in names.items():
+        if (
+            not isinstance(k, str)
+            or isinstance(v, bool)
+            or not isinstance(v, (int, np.integer))
+            or not 0 <= v <= 255
+        ):
+            raise ValueError(f"label_names: {k!r} -> {v!r} is not a name and a uint8 value")
+        out[k] = int(v)
+    return out
+
+
+def _create_labels_groups(group, name: str, label_names: Mapping[str, int] | None, spacing, origin) -> None:
+    """The OME-Zarr 0.5 labels group and its one label image (metadata for level 0; the
+    pyramid's levels are added by :func:`_write_pyramids`)."""
+    labels = group.create_group(_LABELS_ARRAY)
+    labels.attrs["ome"] = {"version": "0.5", "labels": [_LABEL_IMAGE]}
+    image = labels.create_group(_LABEL_IMAGE)
+    image_label: dict[str, Any] = {"source": {"image": "../../"}}
+    if label_names:
+        image_label["properties"] = [
+            {"label-value": v, "name": k} for k, v in sorted(label_names.items(), key=lambda kv: kv[1])
+        ]
+    ome = ome_metadata(f"{name} {_LABEL_IMAGE}", spacing, origin)
+    ome["image-label"] = image_label
+    image.attrs["ome"] = ome
+
+
+def pyramid_factors(shape, spacing, *, target: int | None = None) -> list[tuple[int, int, int]]:
+    """Downsampling factor of each pyramid level relative to level 0, (z, y, x).
+
+    Parameters
+    ----------
+    shape : (3,) int
+        Level-0 shape (nz, ny, nx).
+    spacing : (3,) float
+        Level-0 spacing (dz, dy, dx), mm.
+    target : int, optional, keyword-only
+        Stop once y and x are at most this many voxels (default 256).
+
+    Returns
+    -------
+    factors : list of (fz, fy, fx)
+        ``[(1, 1, 1), ...]``; each further level halves y and x, and z too while twice its
+        spacing stays within the new in-plane spacing (so thick slices are never thinned
+        further, thin ones are kept near isotropic). A volume already within ``target`` has
+        level 0 only.
+
+    Examples
+    --------
+    >>> pyramid_factors((437, 512, 512), (1.5, 0.7, 0.7))
+    [(1, 1, 1), (1, 2, 2)]
+    >>> pyramid_factors((600, 1024, 1024), (0.6, 0.7, 0.7))
+    [(1, 1, 1), (2, 2, 2), (4, 4, 4)]
+    """
+    target = _PYRAMID_TARGET if target is None else int(target)
+    shp = np.asarray(_check_shape(shape), dtype=np.int64)
+    sp = np.asarray(_check_vector("spacing", spacing, positive=True))
+    f = np.ones(3, dtype=np.int64)
+    out = [(1, 1, 1)]
+    while max(-(-shp[1] // f[1]), -(-shp[2] // f[2])) > target:
+        f[1:] *= 2
+        if -(-shp[0] // f[0]) > 1 and 2 * f[0] * sp[0] <= f[1:].min() * sp[1:].min() + 1e-9:
+            f[0] *= 2
+        out.append((int(f[0]), int(f[1]), int(f[2])))
+    return out
+
+
+def _downsample(block: np.ndarray, step: tuple[int, int, int], *, mean: bool) -> np.ndarray:
+    """One pyramid step of a (z, y, x) block: the mean of each step-sized cell (odd edges
+    repeat the last voxel), or its first voxel (labels: values are never mixed)."""
+    if not mean:
+        return block[:: step[0], :: step[1], :: step[2]]
+    pad = [(0, (-n) % s) for n, s in zip(block.shape, step, strict=True)]
+    b = np.pad(block, pad, mode="edge") if any(p[1] for p in pad) else block
+    nz, ny, nx = (n // s for n, s in zip(b.shape, step, strict=True))
+    # integer sums are exact (at most 8 int16 values) and faster than a float mean
+    total = b.reshape(nz, step[0], ny, step[1], nx, step[2]).sum(axis=(1, 3, 5), dtype=np.int32)
+    return np.rint(total / float(np.prod(step))).astype(block.dtype)
+
+
+def _write_levels(parent, level0, factors, *, mean: bool) -> None:
+    """Arrays "1", "2", ... of ``parent`` from ``level0``, each from the one before, slab by slab."""
+    prev, prev_f = level0, factors[0]
+    for i, f in enumerate(factors[1:], start=1):
+        step = tuple(a // b for a, b in zip(f, prev_f, strict=True))
+        shape = tuple(-(-n // s) for n, s in zip(prev.shape, step, strict=True))
+        arr = parent.create_array(
+            str(i),
+            shape=shape,
+            dtype=prev.dtype,
+            chunks=default_chunks(shape, itemsize=prev.dtype.itemsize),
+            filters=prev.filters,
+            serializer=prev.serializer,
+            compressors=prev.compressors,
+            fill_value=prev.fill_value,
+            dimension_names=_AXES,
+        )
+        slab = arr.chunks[0]
+        for z0 in range(0, shape[0], slab):
+            z1 = min(shape[0], z0 + slab)
+            arr[z0:z1] = _downsample(prev[z0 * step[0] : z1 * step[0]], step, mean=mean)
+        prev, prev_f = arr, f
+
+
+def _level_datasets(factors, spacing, origin, *, centred: bool) -> list[dict]:
+    """``datasets`` entries: level i's voxel j is at origin + (j * f + (f - 1) / 2) * spacing
+    (a cell mean, ``centred``) or origin + j * f * spacing (a cell's first voxel)."""
+    out = []
+    for i, f in enumerate(factors):
+        scale = [s * k for s, k in zip(spacing, f, strict=True)]
+        shift = [
+            o + ((k - 1) / 2 * s if centred else 0.0) for o, s, k in zip(origin, spacing, f, strict=True)
+        ]
+        out.append(
+            {
+                "path": str(i),
+                "coordinateTransformations": [
+                    {"type": "scale", "scale": scale},
+                    {"type": "translation", "translation": shift},
+                ],
+            }
+        )
+    return out
+
+
+def _write_pyramids(group, name: str, spacing, origin, with_labels: bool) -> None:
+    """The pyramid levels of the CT (cell means) and of the labels (cell's first voxel), and
+    their multiscales metadata; level 0 is left as written."""
+    hu = group[_HU_ARRAY]
+    factors = pyramid_factors(hu.shape, spacing)
+    if len(factors) > 1:
+        _write_levels(group, hu, factors, mean=True)
+    ome = dict(group.attrs["ome"])
+    ms = dict(ome["multiscales"][0])
+    ms["datasets"] = _level_datasets(factors, spacing, origin, centred=True)
+    if len(factors) > 1:
+        ms["type"] = "local mean"
+    ome["multiscales"] = [ms]
+    group.attrs["ome"] = ome
+    if with_labels:
+        image = group[f"{_LABELS_ARRAY}/{_LABEL_IMAGE}"]
+        if len(factors) > 1:
+            _write_levels(image, image["0"], factors, mean=False)
+        ome = dict(image.attrs["ome"])
+        ms = dict(ome["multiscales"][0])
+        ms["datasets"] = _level_datasets(factors, spacing, origin, centred=False)
+        if len(factors) > 1:
+            ms["type"] = "nearest"
+        ms["name"] = f"{name} {_LABEL_IMAGE}"
+        ome["multiscales"] = [ms]
+        image.attrs["ome"] = ome

@@ -195,7 +195,7 @@ def test_zarr_json_layout(tmp_path, volume):
     assert arr["fill_value"] == -1024
     codecs = json.dumps(arr["codecs"])
     assert "blosc" in codecs and "zstd" in codecs
-    lab = json.loads((p / "labels" / "zarr.json").read_text())
+    lab = json.loads((p / "labels" / "structures" / "0" / "zarr.json").read_text())
     assert lab["data_type"] == "uint8" and lab["chunk_grid"] == arr["chunk_grid"]
 
 

@@ -62,6 +62,7 @@ def synth_dataset(out_dir, patient, position, *, scale="test", overwrite=False) 
         origin=spec["origin"],
         attrs=attrs,
         with_labels=True,
+        label_names=phantom.LABELS,
         chunks=chunks,
         overwrite=overwrite,
     ) as w:
