@@ -148,6 +148,7 @@ def write_mesh_ply(
     normals_lps,
     *,
     vertex_data: Mapping[str, np.ndarray],
+    comments: Sequence[str] = (),
 ) -> None:
     """Write a triangle mesh as binary little-endian PLY with per-vertex properties (meshio).
 
@@ -164,6 +165,8 @@ def write_mesh_ply(
     vertex_data : mapping of str to (V,) array
         Further vertex properties, written in their dtype (float32, int32, uint8 ...); names
         must be PLY tokens (letters, digits, '_').
+    comments : sequence of str, keyword-only
+        Header comment lines, after ``comment SPACE=LPS`` (the frame, as 3D Slicer reads it).
     """
     import meshio
 
@@ -181,6 +184,20 @@ def write_mesh_ply(
         point_data[name] = a
     mesh = meshio.Mesh(verts_lps, [("triangle", np.asarray(faces, dtype=np.int32))], point_data=point_data)
     meshio.write(Path(path), mesh, file_format="ply", binary=True)
+    _set_ply_comments(Path(path), ["SPACE=LPS", *comments])
+
+
+def _set_ply_comments(path: Path, comments: Sequence[str]) -> None:
+    """Replace the PLY header's comments (meshio's carries a time stamp) by ours. 3D Slicer reads
+    ``SPACE=LPS`` / ``SPACE=RAS`` from a model file's header comments."""
+    data = path.read_bytes()
+    end = data.index(b"end_header\n")
+    lines = [ln for ln in data[:end].decode("ascii").split("\n") if ln and not ln.startswith("comment ")]
+    for c in comments:
+        if "\n" in c or not c.isascii():
+            raise ValueError(f"PLY comment must be one ASCII line, got {c!r}")
+    header = lines[:2] + [f"comment {c}" for c in comments] + lines[2:]
+    path.write_bytes(("\n".join(header) + "\n").encode("ascii") + data[end:])
 
 
 def markups_name(dataset_id: str, method: str) -> str:
@@ -342,7 +359,13 @@ def write_viewer_files(
         data[f"candidate_{token}"] = np.asarray(vals["label"], dtype=np.int32)
     if near_boundary is not None:
         data["near_boundary"] = np.asarray(near_boundary).astype(np.uint8)
-    write_mesh_ply(folder / MESH_PLY, verts_lps, faces_lps, normals_lps, vertex_data=data)
+    comments = [
+        f"ctc-cad wall mesh of {dataset_id}: LPS mm; nx ny nz unit normal into the lumen; faces wound into the lumen",
+        "H_<est> mean curvature 1/mm (polyp < 0), K_<est> Gaussian 1/mm^2, SI_<est> sphericity index",
+        "candidate_<est>: k of candidate <dataset_id>-<est>-<k> in candidates.csv, -1 none",
+        *(f"estimator {ply_name(e)} = {e}" for e in per_vertex),
+    ]
+    write_mesh_ply(folder / MESH_PLY, verts_lps, faces_lps, normals_lps, vertex_data=data, comments=comments)
     written = [MESH_PLY]
     for est in per_vertex:
         rows = [r for r in detected if r.get("method") == est]

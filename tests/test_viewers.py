@@ -92,7 +92,8 @@ def test_ply_positions_winding_and_properties(tmp_path, name):
     }
     assert written["sr"] == "not a DICOM input" and not (tmp_path / "sr.dcm").exists()
     head = (tmp_path / "mesh.ply").read_bytes()[:2000]
-    assert b"format binary_little_endian 1.0" in head
+    assert head.startswith(b"ply\nformat binary_little_endian 1.0\ncomment SPACE=LPS\n")  # as Slicer reads it
+    assert b"comment estimator two_stage_4_3 = two-stage@4/3\n" in head and b"meshio" not in head
     m = meshio.read(tmp_path / "mesh.ply")
     f = m.cells_dict["triangle"]
     # positions: the store's affine on the fractional voxel index (or x, y, z without one)
