@@ -3,6 +3,8 @@
 RESULTS_DIR/<dataset_id>/mesh.ply                       the wall mesh (binary little-endian PLY):
                                                         LPS positions, lumen normals, per estimator
                                                         H, K, SI and the candidate each vertex is in
+RESULTS_DIR/<dataset_id>/mesh.vtk                       the same mesh and arrays as legacy VTK (ParaView,
+                                                        Slicer: VTK's PLY reader drops custom properties)
 RESULTS_DIR/<dataset_id>/<dataset_id>.<method>.mrk.json 3D Slicer markups: one Fiducial list per
                                                         estimator, a control point per detected
                                                         candidate (label = candidate_id)
@@ -32,6 +34,8 @@ from .ingest import zyx_mm_to_lps
 
 __all__ = [
     "MESH_PLY",
+    "MESH_VTK",
+    "write_mesh_vtk",
     "NAPARI_POINTS",
     "SLICER_SCHEMA",
     "zyx_to_lps_linear",
@@ -46,6 +50,7 @@ __all__ = [
 ]
 
 MESH_PLY = "mesh.ply"
+MESH_VTK = "mesh.vtk"
 NAPARI_POINTS = "points.csv"
 SLICER_SCHEMA = (
     "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/"
@@ -185,6 +190,37 @@ def write_mesh_ply(
     mesh = meshio.Mesh(verts_lps, [("triangle", np.asarray(faces, dtype=np.int32))], point_data=point_data)
     meshio.write(Path(path), mesh, file_format="ply", binary=True)
     _set_ply_comments(Path(path), ["SPACE=LPS", *comments])
+
+
+def write_mesh_vtk(
+    path: str | os.PathLike, verts_lps, faces, normals_lps, *, vertex_data, title: str
+) -> None:
+    """The same mesh as legacy VTK 4.2 binary (meshio), for ParaView and 3D Slicer.
+
+    VTK's PLY reader, which ParaView and Slicer use, keeps only positions and normals (VTK 9.7:
+    the custom properties are dropped), so the per-vertex arrays reach them through this file:
+    an unstructured grid of triangles with point data ``Normals`` (3 components) and every
+    ``vertex_data`` array. The title line starts ``SPACE=LPS``, which Slicer reads.
+    """
+    import meshio
+
+    point_data = {"Normals": np.asarray(normals_lps, dtype=np.float32)}
+    point_data.update({k: np.asarray(v) for k, v in vertex_data.items()})
+    mesh = meshio.Mesh(
+        np.asarray(verts_lps, dtype=np.float64),
+        [("triangle", np.asarray(faces, dtype=np.int32))],
+        point_data=point_data,
+    )
+    path = Path(path)
+    # 4.2, not meshio's default 5.1: VTK 9.7 cannot read 5.1's vtktypeint32 point data
+    meshio.write(path, mesh, file_format="vtk42", binary=True)
+    data = path.read_bytes()
+    first = data.index(b"\n")
+    second = data.index(b"\n", first + 1)
+    line = f"SPACE=LPS {title}"[:255]
+    if "\n" in line or not line.isascii():
+        raise ValueError(f"VTK title must be one ASCII line, got {title!r}")
+    path.write_bytes(data[: first + 1] + line.encode("ascii") + data[second:])
 
 
 def _set_ply_comments(path: Path, comments: Sequence[str]) -> None:
@@ -366,7 +402,9 @@ def write_viewer_files(
         *(f"estimator {ply_name(e)} = {e}" for e in per_vertex),
     ]
     write_mesh_ply(folder / MESH_PLY, verts_lps, faces_lps, normals_lps, vertex_data=data, comments=comments)
-    written = [MESH_PLY]
+    title = f"ctc-cad wall mesh of {dataset_id}, mm, normals into the lumen"
+    write_mesh_vtk(folder / MESH_VTK, verts_lps, faces_lps, normals_lps, vertex_data=data, title=title)
+    written = [MESH_PLY, MESH_VTK]
     for est in per_vertex:
         rows = [r for r in detected if r.get("method") == est]
         name = markups_name(dataset_id, est)

@@ -86,6 +86,7 @@ def test_ply_positions_winding_and_properties(tmp_path, name):
     )
     assert set(written["files"]) == {
         "mesh.ply",
+        "mesh.vtk",
         "points.csv",
         "case.kernel.mrk.json",
         "case.two_stage_4_3.mrk.json",
@@ -117,6 +118,45 @@ def test_ply_positions_winding_and_properties(tmp_path, name):
     assert pd["candidate_kernel"].dtype == np.int32 and pd["SI_two_stage_4_3"].dtype == np.float32
     assert np.isnan(pd["H_two_stage_4_3"]).all()
     np.testing.assert_array_equal(pd["near_boundary"], (np.arange(nv) % 2 == 0).astype(np.uint8))
+    # mesh.vtk: the same mesh and arrays (meshio reads it back), titled SPACE=LPS for Slicer
+    assert (tmp_path / "mesh.vtk").read_bytes().split(b"\n")[1].startswith(b"SPACE=LPS ")
+    v = meshio.read(tmp_path / "mesh.vtk")
+    np.testing.assert_array_equal(v.points, m.points)
+    np.testing.assert_array_equal(v.cells_dict["triangle"], f)
+    np.testing.assert_allclose(v.point_data["Normals"], n_lps)
+    for key in pd:
+        if key not in ("nx", "ny", "nz"):
+            np.testing.assert_array_equal(v.point_data[key], pd[key])
+
+
+def test_vtk_reads_what_paraview_and_slicer_get(tmp_path):
+    """VTK itself (ParaView's and Slicer's reader) on both files: the PLY gives positions and
+    normals only, the legacy VTK file every per-vertex array."""
+    vtk = pytest.importorskip("vtk")  # the 'peers' extra
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    verts, faces, normals = _air_ball()
+    nv = len(verts)
+    label = np.arange(nv) % 3 - 1
+    per_vertex = {
+        "kernel": {"H": np.linspace(-1, 1, nv), "K": np.zeros(nv), "SI": np.ones(nv), "label": label}
+    }
+    mesh = {"verts": verts, "faces": faces, "normals": normals}
+    vw.write_viewer_files(tmp_path, frame=_frame("axial"), mesh=mesh, per_vertex=per_vertex, detected=[])
+    r = vtk.vtkDataSetReader()
+    r.SetFileName(str(tmp_path / "mesh.vtk"))
+    r.Update()
+    out = r.GetOutput()
+    assert out.GetNumberOfPoints() == nv and out.GetNumberOfCells() == len(faces)
+    got = out.GetPointData()
+    np.testing.assert_allclose(vtk_to_numpy(got.GetArray("H_kernel")), per_vertex["kernel"]["H"], rtol=1e-6)
+    np.testing.assert_array_equal(vtk_to_numpy(got.GetArray("candidate_kernel")), label)
+    ply = vtk.vtkPLYReader()
+    ply.SetFileName(str(tmp_path / "mesh.ply"))
+    ply.Update()
+    lps = zyx_mm_to_lps(_frame("axial"), verts)
+    np.testing.assert_allclose(vtk_to_numpy(ply.GetOutput().GetPoints().GetData()), lps, atol=1e-4)
+    assert ply.GetOutput().GetPointData().GetArray("H_kernel") is None  # why mesh.vtk exists
 
 
 def test_naive_swap_would_reverse_the_winding():

@@ -95,6 +95,7 @@ def test_results_layout_and_schema(cohort, reference_run):
     np.testing.assert_allclose(m.points, np.stack([ds["x"], ds["y"], ds["z"]], axis=1))
     assert {"H_kernel", "K_two_stage", "SI_kernel", "candidate_two_stage"} <= set(m.point_data)
     assert (out / did / f"{did}.kernel.mrk.json").exists() and (out / did / "points.csv").exists()
+    assert meshio.read(out / did / "mesh.vtk").point_data["H_kernel"].shape == (ds.sizes["vertex"],)
     assert not (out / did / "sr.dcm").exists()  # not DICOM: no SR, and the record says why
     assert rs.read_completion(out / did)["viewer_files"]["sr"] == "not a DICOM input"
     summary_file = json.loads((out / "summary.json").read_text())
