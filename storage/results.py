@@ -30,8 +30,9 @@ CURVATURE = "curvature.zarr"
 CANDIDATES = "candidates.csv"
 MESH = "mesh.npz"
 # version of the layout below; part of the run parameters, so results written under another
-# layout are recomputed rather than reused (2: candidate ids, sizes, LPS, near_boundary)
-RESULTS_SCHEMA = 2
+# layout are recomputed rather than reused (2: candidate ids, sizes, LPS, near_boundary;
+# 3: viewer files and the DICOM SR, storage/viewers.py)
+RESULTS_SCHEMA = 3
 
 # candidates.csv, in column order (rows are made by tasks.candidates.candidate_rows; the
 # volume frame is (z, y, x) mm, lps_* the DICOM patient frame, voxel_* the centroid's voxel)
