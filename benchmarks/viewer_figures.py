@@ -7,6 +7,9 @@ matplotlib renders of exactly what those viewers read, as a stand-in:
   property, with the Slicer markups' control points (``<id>.two_stage.mrk.json``, LPS) drawn on
   it, whole colon and a close-up of the largest detected candidate whose ``candidate_two_stage``
   vertices are outlined;
+- ``viewers_vtk.png``: mesh.vtk read and rendered offscreen by VTK (the library under ParaView
+  and 3D Slicer; needs the ``peers`` extra), coloured by its ``H_two_stage`` point array, with
+  the markups' control points as spheres;
 - ``viewers_points.png``: an axial CT plane of the store placed in world mm by its OME-Zarr
   scale and translation (as napari-ome-zarr places it), with points.csv's ``axis-1, axis-2``
   drawn on it unconverted: the napari convention (volume frame, mm) puts them on the polyps.
@@ -145,6 +148,98 @@ def points_figure(store: Path, folder: Path, out: Path) -> None:
     plt.close(fig)
 
 
+def vtk_figure(folder: Path, dataset_id: str, out: Path) -> bool:
+    """mesh.vtk read and rendered by VTK itself (the reader and renderer under ParaView and 3D
+    Slicer), offscreen; the markups' control points as spheres. False if VTK is not installed."""
+    try:
+        import vtk
+    except ImportError:
+        return False
+    reader = vtk.vtkDataSetReader()
+    reader.SetFileName(str(folder / "mesh.vtk"))
+    reader.Update()
+    cps = json.loads((folder / f"{dataset_id}.two_stage.mrk.json").read_text())["markups"][0]["controlPoints"]
+    lut = vtk.vtkColorTransferFunction()
+    for v, rgb in ((-0.3, (0.23, 0.30, 0.75)), (0.0, (0.87, 0.87, 0.87)), (0.3, (0.71, 0.02, 0.15))):
+        lut.AddRGBPoint(v, *rgb)
+    panels = []
+    best = max(cps, key=lambda c: int(c["description"].split(", ")[1].split()[0])) if cps else None
+    for close_up in (False, True):
+        window = vtk.vtkRenderWindow()
+        window.SetOffScreenRendering(1)
+        window.SetSize(560, 460)
+        ren = vtk.vtkRenderer()
+        ren.SetBackground(1, 1, 1)
+        window.AddRenderer(ren)
+        mapper = vtk.vtkDataSetMapper()
+        mapper.SetInputConnection(reader.GetOutputPort())
+        mapper.SetScalarModeToUsePointFieldData()
+        mapper.SelectColorArray("H_two_stage")
+        mapper.SetLookupTable(lut)
+        mapper.SetScalarRange(-0.3, 0.3)
+        actor = vtk.vtkActor()
+        actor.SetMapper(mapper)
+        ren.AddActor(actor)
+        for c in cps:
+            ball = vtk.vtkSphereSource()
+            ball.SetCenter(*c["position"])
+            ball.SetRadius(1.0 if close_up else 2.0)
+            m = vtk.vtkPolyDataMapper()
+            m.SetInputConnection(ball.GetOutputPort())
+            a = vtk.vtkActor()
+            a.SetMapper(m)
+            a.GetProperty().SetColor(0.1, 0.9, 0.1)
+            ren.AddActor(a)
+        cam = ren.GetActiveCamera()
+        if close_up and best is not None:
+            mesh = reader.GetOutput()
+            arr = mesh.GetPointData().GetArray("candidate_two_stage")
+            lab = np.array([arr.GetValue(i) for i in range(arr.GetNumberOfTuples())])
+            nrm = mesh.GetPointData().GetArray("Normals")
+            k = int(best["label"].rsplit("-", 1)[1])
+            n = np.array([nrm.GetTuple3(i) for i in np.flatnonzero(lab == k)]).mean(axis=0)
+            centre = np.asarray(best["position"])
+            cam.SetFocalPoint(*centre)
+            cam.SetPosition(*(centre + 12.0 * n / np.linalg.norm(n)))  # inside the lumen
+            cam.SetViewAngle(75)
+            cam.SetViewUp(*np.cross(n, [1.0, 0.0, 0.0]))
+            ren.ResetCameraClippingRange()
+        else:
+            cam.Elevation(-60)
+            ren.ResetCamera()
+            cam.Zoom(1.6)
+        text = vtk.vtkTextActor()
+        text.SetInput(
+            f"close-up from the lumen: {best['label']}" if close_up and best else "mesh.vtk, H_two_stage"
+        )
+        text.GetTextProperty().SetColor(0, 0, 0)
+        text.GetTextProperty().SetFontSize(16)
+        ren.AddViewProp(text)
+        window.Render()
+        grab = vtk.vtkWindowToImageFilter()
+        grab.SetInput(window)
+        grab.Update()
+        img = grab.GetOutput()
+        nx, ny, _ = img.GetDimensions()
+        from vtk.util.numpy_support import vtk_to_numpy
+
+        pixels = vtk_to_numpy(img.GetPointData().GetScalars()).reshape(ny, nx, -1)[::-1]
+        panels.append(pixels[..., :3])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
+    for ax, px in zip(axes, panels, strict=True):
+        ax.imshow(px)
+        ax.axis("off")
+    fig.colorbar(
+        plt.cm.ScalarMappable(norm=plt.Normalize(-0.3, 0.3), cmap="coolwarm"),
+        ax=axes,
+        shrink=0.7,
+        label="H (1/mm)",
+    )
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return True
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("docs/figures"))
@@ -159,6 +254,8 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     mesh_figure(folder, dataset_id, args.out / "viewers_mesh.png")
     points_figure(store, folder, args.out / "viewers_points.png")
+    if not vtk_figure(folder, dataset_id, args.out / "viewers_vtk.png"):
+        print("vtk not installed (pip install 'ctc-cad[peers]'): viewers_vtk.png not made")
     print(f"results in {folder}; figures in {args.out}")
 
 
