@@ -93,3 +93,22 @@ def test_sr_inputs_missing():
         structured_report({}, [], version="1")
     with pytest.raises(ValueError, match="no finite lps_x"):
         structured_report(_frame(), [dict(_rows()[0], lps_x="")], version="1")
+
+
+def test_dcmtk_reads_the_sr_without_complaint(tmp_path):
+    """DCMTK's dsrdump (an independent SR implementation; Debian package dcmtk) parses the
+    document as a Comprehensive 3D SR with no warning. Skipped where DCMTK is not installed."""
+    import shutil
+    import subprocess
+
+    exe = shutil.which("dsrdump")
+    if exe is None:
+        pytest.skip("DCMTK's dsrdump is not installed (apt-get install dcmtk)")
+    write_structured_report(tmp_path / "sr.dcm", _frame(), _rows(), version="9.9")
+    out = subprocess.run([exe, "-v", str(tmp_path / "sr.dcm")], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "W:" not in out.stderr and "E:" not in out.stderr, out.stderr
+    assert out.stdout.startswith("Comprehensive 3D SR Document")
+    assert out.stdout.count("SCOORD3D") == len(_rows()) and out.stdout.count("(POINT,") == len(_rows())
+    for r in _rows():
+        assert f'"{r["candidate_id"]}"' in out.stdout
