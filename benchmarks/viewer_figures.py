@@ -142,7 +142,10 @@ def points_figure(store: Path, folder: Path, out: Path) -> None:
             f"{r['candidate_id']}\nz = {zmm:.1f} mm, {r['n_vertices']} vertices, truth {r['polyp_id'] or '-'}",
             fontsize=8,
         )
-    fig.suptitle("points.csv on the CT placed in mm by its OME-Zarr transforms (napari's view)", fontsize=9)
+    fig.suptitle(
+        "points.csv on the CT placed in mm by its OME-Zarr transforms (napari's view, translation applied)",
+        fontsize=9,
+    )
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)

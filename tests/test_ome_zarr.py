@@ -147,3 +147,21 @@ def test_old_store_with_a_bare_labels_array_still_reads(tmp_path):
     np.testing.assert_array_equal(open_volume(p).values, hu)
     with pytest.raises(Exception, match="group at labels"):
         Image.from_zarr(zarr.open_group(str(p), mode="r"))  # why the new layout exists
+
+
+def test_napari_ome_zarr_reads_the_pyramid_and_labels(tmp_path):
+    """napari's OME-Zarr plugin (where installed; not a test dependency) opens a store as a
+    multiscale image with every level and the labels group as a labels layer."""
+    reader_mod = pytest.importorskip("napari_ome_zarr")
+    rng = np.random.default_rng(0)
+    hu = rng.integers(-1000, 1000, size=(20, 600, 520)).astype(np.int16)
+    labels = rng.integers(0, 11, size=hu.shape).astype(np.uint8)
+    p = write_volume(tmp_path / "n.zarr", hu, spacing=(0.6, 0.7, 0.7), origin=(-10, 5, -7.5), labels=labels)
+    layers = reader_mod.napari_get_reader(str(p))(str(p))
+    kinds = {kind: (data, meta) for data, meta, kind in layers}
+    assert set(kinds) == {"image", "labels"}
+    shapes = [tuple(d.shape) for d in kinds["image"][0]]
+    assert shapes == [(20, 600, 520), (10, 300, 260), (5, 150, 130)]
+    assert [tuple(d.shape) for d in kinds["labels"][0]] == shapes
+    assert kinds["image"][1]["scale"] == pytest.approx([0.6, 0.7, 0.7])
+    np.testing.assert_array_equal(np.asarray(kinds["labels"][0][0]), labels)

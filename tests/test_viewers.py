@@ -240,3 +240,17 @@ def test_napari_points_csv_follows_napari_column_rule(tmp_path):
     props = {c: body[:, i] for i, c in enumerate(header) if not c.startswith("axis-") and i > 0}
     assert list(props["candidate_id"]) == [r["candidate_id"] for r in rows]
     assert props["n_vertices"].astype(int).tolist() == [30, 9]
+
+
+def test_napari_own_reader_makes_a_points_layer(tmp_path):
+    """napari's built-in CSV reader itself, where napari is installed (it is not a test
+    dependency: Qt and vispy are heavy)."""
+    io = pytest.importorskip("napari_builtins.io")
+    rows = detected_rows(_rows())
+    vw.write_napari_points(tmp_path / "points.csv", rows)
+    data, meta, kind = io.csv_to_layer_data(str(tmp_path / "points.csv"), require_type="points")
+    assert kind == "points"
+    np.testing.assert_array_equal(data, [[r["z"], r["y"], r["x"]] for r in rows])
+    assert list(meta["properties"]["candidate_id"]) == [r["candidate_id"] for r in rows]
+    assert meta["properties"]["n_vertices"].tolist() == [30, 9]
+    assert "index" not in meta["properties"]
