@@ -138,13 +138,24 @@ def test_old_store_with_a_bare_labels_array_still_reads(tmp_path):
     hu = rng.integers(-1000, 1000, size=(6, 10, 12)).astype(np.int16)
     labels = rng.integers(0, 11, size=hu.shape).astype(np.uint8)
     p = write_volume(tmp_path / "old.zarr", hu, spacing=(1.0, 1.0, 1.0), labels=labels)
-    # rewrite it in the layout of stores written before the labels group
+    # rewrite it in the layout of stores written before the labels group (and before integrity
+    # records), then of those written with an integrity record but a bare labels array
     g = zarr.open_group(str(p), mode="a")
     del g["labels"]
     g.create_array("labels", shape=hu.shape, dtype="uint8", chunks=hu.shape, fill_value=0)[...] = labels
-    np.testing.assert_array_equal(open_labels(p).values, labels)
-    np.testing.assert_array_equal(read_region(p, [1, 2, 3], [4, 5, 6], labels=True), labels[1:4, 2:5, 3:6])
-    np.testing.assert_array_equal(open_volume(p).values, hu)
+    ctc = dict(g.attrs["ctc_cad"])
+    ctc.pop("integrity", None)
+    g.attrs["ctc_cad"] = ctc
+    for integrity in (False, True):
+        if integrity:
+            ctc["integrity"] = vol._integrity_record(p, ctc, ["0", "labels"])
+            g.attrs["ctc_cad"] = ctc
+            assert vol.verify_store(p)["verified"]
+        np.testing.assert_array_equal(open_labels(p).values, labels)
+        np.testing.assert_array_equal(
+            read_region(p, [1, 2, 3], [4, 5, 6], labels=True), labels[1:4, 2:5, 3:6]
+        )
+        np.testing.assert_array_equal(open_volume(p).values, hu)
     with pytest.raises(Exception, match="group at labels"):
         Image.from_zarr(zarr.open_group(str(p), mode="r"))  # why the new layout exists
 

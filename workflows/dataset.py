@@ -17,6 +17,7 @@ from dask.base import tokenize
 
 from ctc_cad import __version__
 from ctc_cad.storage import results as rs
+from ctc_cad.storage.ingest import acquisition_warnings
 from ctc_cad.storage.volume import read_attrs, read_region
 from ctc_cad.tasks import meshchunks
 from ctc_cad.tasks.methods import Estimator
@@ -69,6 +70,8 @@ def _mesh_surface(store: str) -> dict:
         "verts": surf["verts"],
         "faces": surf["faces"],
         "normals": surf["normals"],
+        "lumen": surf["lumen_report"],  # every gas component kept or dropped (JSON-able)
+        "colonic_tagged": surf["colonic_tagged"],  # run-length code, for the kernel regions
         "seconds": time.perf_counter() - t0,
     }
 
@@ -81,6 +84,7 @@ def _split_surface(surf: dict, n_chunks: int, halo_mm: float) -> list:
     for p in parts:
         p["verts"] = surf["verts"][p["vertex_ids"]]
         p["normals"] = surf["normals"][p["vertex_ids"]]
+        p["colonic_tagged"] = surf["colonic_tagged"]
     return parts
 
 
@@ -96,7 +100,7 @@ def _curvature_chunk(part: dict, estimator: Estimator, store: str) -> dict:
     if len(part["own"]) == 0:
         return {"own_ids": part["own_ids"], "values": {}, "seconds": 0.0}
     if estimator.kind == "kernel":
-        volume, spacing, origin = _volume_region(store, part["verts"][part["own"]])
+        volume, spacing, origin = _volume_region(store, part["verts"][part["own"]], part["colonic_tagged"])
         vals = estimate(
             part["verts"],
             part["normals"],
@@ -113,9 +117,10 @@ def _curvature_chunk(part: dict, estimator: Estimator, store: str) -> dict:
     return {"own_ids": part["own_ids"], "values": vals, "seconds": time.perf_counter() - t0}
 
 
-def _volume_region(store, pts_mm):
+def _volume_region(store, pts_mm, colonic_runs):
     """The cleansed volume around some vertices, with the kernel filter's and cleansing's halo."""
     from ctc_cad.tasks.deriche import filter_halo
+    from ctc_cad.tasks.lumen import runs_to_mask
     from ctc_cad.tasks.surface import cleanse_halo, cleanse_tagged
 
     attrs = read_attrs(store)
@@ -135,7 +140,9 @@ def _volume_region(store, pts_mm):
     region = read_region(store, lo, hi)
     # cleansing near the region's faces may differ from the whole volume's; those voxels lie
     # in the halo, beyond what the filter reads for the owned vertices
-    return cleanse_tagged(region, spacing=tuple(spacing)), tuple(spacing), tuple(origin + lo * spacing)
+    colonic = runs_to_mask(colonic_runs, lo, hi)  # the mesh task's global decision, this region
+    clean = cleanse_tagged(region, spacing=tuple(spacing), colonic=colonic)
+    return clean, tuple(spacing), tuple(origin + lo * spacing)
 
 
 def _merge_curvature(surf: dict, chunk_results: list) -> dict:
@@ -211,6 +218,7 @@ def _write_results(out_dir: str, surf: dict, merged: dict, cands: dict, estimato
     record["n_vertices"] = int(len(verts))
     record["n_faces"] = int(len(faces))
     record["n_near_boundary"] = int(np.count_nonzero(cands["near_boundary"]))
+    record["lumen"] = surf.get("lumen")  # every gas component kept or dropped, with its reason
     record["status"] = "complete"
     record["completed_at"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     rs.write_dataset_results(
@@ -283,6 +291,9 @@ def dataset_graph(store, out_dir, estimators, *, chunk_mm=None, n_chunks=None, r
     dataset_id = str(record.get("dataset_id") or tag)
     record.setdefault("dataset_id", dataset_id)
     record["n_chunks"] = n
+    # outside CTC acquisition guidance (thick slices, coarse pixels, short coverage): the run
+    # goes on, but the dataset says so in complete.json, summary.json and the report
+    record["warnings"] = acquisition_warnings(read_attrs(store))
     # explicit keys named as in docs/workflow.md, so the dashboard and the performance report
     # show the stages; the token keeps two runs on one shared cluster from sharing keys
     tag = f"{tag}-{tokenize(store, str(out_dir), [e.name for e in estimators], n, record)[:8]}"
