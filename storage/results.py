@@ -4,6 +4,8 @@ RESULTS_DIR/<dataset_id>/curvature.zarr   xarray Dataset, dims (estimator, verte
                                           read_curvature own its schema (CURVATURE_VARIABLES)
 RESULTS_DIR/<dataset_id>/candidates.csv   one row per candidate, columns CANDIDATE_COLUMNS
 RESULTS_DIR/<dataset_id>/complete.json    completion record: fingerprints of input, parameters, results
+RESULTS_DIR/<dataset_id>/mesh.vtk, mesh.ply, *.mrk.json, points.csv, sr.dcm
+                                          viewer files in the patient frame (storage/viewers.py)
 RESULTS_DIR/summary.json                  cohort figures per method
 RESULTS_DIR/.ctc-cad.lock                 held (flock) by the run using the folder
 
@@ -40,8 +42,9 @@ CURVATURE = "curvature.zarr"
 CANDIDATES = "candidates.csv"
 MESH = "mesh.npz"
 # version of the layout below; part of the run parameters, so results written under another
-# layout are recomputed rather than reused (2: candidate ids, sizes, LPS, near_boundary)
-RESULTS_SCHEMA = 2
+# layout are recomputed rather than reused (2: candidate ids, sizes, LPS, near_boundary;
+# 3: viewer files and the DICOM SR, storage/viewers.py)
+RESULTS_SCHEMA = 3
 
 # candidates.csv, in column order (rows are made by tasks.candidates.candidate_rows; the
 # volume frame is (z, y, x) mm, lps_* the DICOM patient frame, voxel_* the centroid's voxel)
@@ -425,6 +428,7 @@ def write_dataset_results(
     candidates: list[dict],
     candidate_columns: list[str] | None = None,
     record: dict,
+    viewers: dict | None = None,
 ) -> Path:
     """Write one dataset's results atomically; the completion record is written last.
 
@@ -433,6 +437,9 @@ def write_dataset_results(
     only once the new one is whole, and only if it is a ctc-cad result folder of the same dataset
     (:func:`is_result_dir`); a user's folder of that name raises FileExistsError untouched.
     The record gains ``results_fingerprint`` (:func:`results_fingerprint` of the files written).
+    ``viewers`` (keys ``frame``, ``per_vertex``, ``detected``:
+    :func:`ctc_cad.storage.viewers.write_viewer_files`) adds the patient-frame files; the record
+    then gains ``viewer_files``.
     """
     dataset_dir = Path(dataset_dir)
     dataset_id = record.get("dataset_id", dataset_dir.name)
@@ -445,7 +452,14 @@ def write_dataset_results(
         write_curvature(tmp / CURVATURE, curvature)
         np.savez_compressed(tmp / MESH, **mesh)
         write_csv(tmp / CANDIDATES, candidate_columns or CANDIDATE_COLUMNS, candidates)
-        record = dict(record, results_fingerprint=results_fingerprint(tmp))
+        record = dict(record)
+        if viewers is not None:
+            from .viewers import write_viewer_files
+
+            record["viewer_files"] = write_viewer_files(
+                tmp, mesh=mesh, near_boundary=curvature.get("near_boundary"), **viewers
+            )
+        record["results_fingerprint"] = results_fingerprint(tmp)  # viewer files included
         write_json(tmp / COMPLETE, record)
     return dataset_dir
 
