@@ -554,3 +554,311 @@ def fp_source_of(cand_zyx, polyp_ids, labels, *, spacing, origin, look_mm: float
     for i, cat in zip(fp, fp_sources(samples), strict=True):
         out[i] = str(cat)
     return out
+
+
+# ---- FROC analysis ---------------------------------------------------------------------------
+# A candidate is kept at threshold t when its score >= t (higher = more polyp-like); any score
+# works: the paper's filter is the FROC of score = n_vertices (or area_mm2), a classifier's is
+# its probability. Polyps count once per patient, found in either position, as above.
+
+__all__ += ["froc_inputs", "froc", "froc_bootstrap", "sensitivity_at_fp", "DEFAULT_BOOTSTRAP"]
+
+# resamples of the per-patient bootstrap (2000: the Monte-Carlo error of a 95 % percentile
+# bound is then well under a percentage point of sensitivity for cohorts of tens of patients)
+DEFAULT_BOOTSTRAP = 2000
+
+
+def froc_inputs(candidate_tables, ground_truths, *, score="n_vertices", margin_mm=DEFAULT_MARGIN_MM):
+    """Per-patient scores that every FROC quantity is computed from.
+
+    Parameters
+    ----------
+    candidate_tables, ground_truths : mapping of dataset_id -> dict
+        As for :func:`cohort_metrics`; each table needs the ``score`` column (NaN: never
+        kept) and ``polyp_id`` or ``z, y, x``.
+    score : str, keyword-only
+        Column used as the score (default ``n_vertices``: the paper's size filter).
+    margin_mm : float, keyword-only
+        Passed to :func:`match_candidates` for tables without ``polyp_id``.
+
+    Returns
+    -------
+    inputs : dict
+        ``patients`` (P,) sorted ids; ``n_datasets`` (P,) int; ``fp_scores``: list of P arrays,
+        the scores of the patient's false positives (all its datasets); ``polyps``: list of
+        P lists of ``(polyp_id, size_class, best_score)``, best_score the largest score of a
+        candidate hitting the polyp in any of the patient's datasets (−inf if none does);
+        ``score``: the column name.
+    """
+    if set(candidate_tables) != set(ground_truths):
+        raise ValueError("candidate_tables and ground_truths must have the same datasets")
+    names = {c for c, _, _ in SIZE_CLASSES}
+    fp: dict[str, list] = {}
+    best: dict[str, dict] = {}
+    size: dict[str, dict] = {}
+    n_ds: dict[str, int] = {}
+    for ds in sorted(ground_truths):
+        gt = ground_truths[ds]
+        if not isinstance(gt, Mapping) or "patient_id" not in gt:
+            raise ValueError(f"ground truth of {ds!r} has no 'patient_id'")
+        patient = str(gt["patient_id"])
+        n_ds[patient] = n_ds.get(patient, 0) + 1
+        polyps = list(gt.get("polyps", []))
+        ids, _, diam = _polyp_arrays(polyps)
+        pb = best.setdefault(patient, {})
+        ps = size.setdefault(patient, {})
+        for p, pid, d in zip(polyps, ids, diam, strict=True):
+            given = p.get("size_class")
+            ps.setdefault(pid, given if given in names else size_class(d))
+            pb.setdefault(pid, -math.inf)
+        table = candidate_tables[ds]
+        if score not in table:
+            raise ValueError(f"candidate table of {ds!r} has no score column {score!r}")
+        s = np.asarray(table[score], dtype=np.float64).reshape(-1)
+        s = np.where(np.isnan(s), -math.inf, s)
+        _, pid = _polyp_ids_of(
+            {**table, "n_vertices": np.zeros(s.shape)}, gt, margin_mm=margin_mm, dataset_id=ds
+        )
+        if pid.shape != s.shape:
+            raise ValueError(f"candidate table of {ds!r}: {score!r} has the wrong length")
+        unknown = set(pid[pid != ""]) - set(ids)
+        if unknown:
+            raise ValueError(f"candidates of {ds!r} name polyps not in its ground truth: {sorted(unknown)}")
+        fp.setdefault(patient, []).append(s[pid == ""])
+        for p in set(pid[pid != ""]):
+            pb[p] = max(pb[p], float(s[pid == p].max()))
+    patients = sorted(n_ds)
+    return {
+        "score": score,
+        "patients": patients,
+        "n_datasets": np.array([n_ds[p] for p in patients], dtype=np.int64),
+        "fp_scores": [np.concatenate(fp[p]) if fp[p] else np.empty(0) for p in patients],
+        "polyps": [[(k, size[p][k], best[p][k]) for k in sorted(best[p])] for p in patients],
+    }
+
+
+def _froc_counts(inputs, thresholds):
+    """(P, T) found polyps per class and all, (P, T) false positives, (P,) totals per class."""
+    t = np.asarray(thresholds, dtype=np.float64)
+    P = len(inputs["patients"])
+    classes = [c for c, _, _ in SIZE_CLASSES]
+    found = {c: np.zeros((P, t.size), dtype=np.int64) for c in classes}
+    total = {c: np.zeros(P, dtype=np.int64) for c in classes}
+    fp = np.zeros((P, t.size), dtype=np.int64)
+    for i in range(P):
+        s = np.sort(inputs["fp_scores"][i])
+        fp[i] = s.size - np.searchsorted(s, t, side="left")  # scores >= t
+        for _, cls, b in inputs["polyps"][i]:
+            total[cls][i] += 1
+            found[cls][i] += b >= t
+    found_all = sum(found.values())
+    total_all = sum(total.values())
+    return found, found_all, total, total_all, fp
+
+
+def _default_thresholds(inputs):
+    scores = np.concatenate(
+        inputs["fp_scores"] + [np.array([b for _, _, b in ps], dtype=np.float64) for ps in inputs["polyps"]]
+    )
+    scores = scores[np.isfinite(scores)]
+    return np.unique(scores)[::-1]
+
+
+def froc(inputs, *, thresholds=None):
+    """The FROC curve: sensitivity against false positives, one point per score threshold.
+
+    Parameters
+    ----------
+    inputs : dict
+        From :func:`froc_inputs`.
+    thresholds : (T,) array_like of float, optional, keyword-only
+        Keep candidates with score ≥ t. Default: every distinct finite score, descending
+        (each point of the curve).
+
+    Returns
+    -------
+    curve : dict
+        ``threshold`` (T,), ``found`` (T,) int, ``total`` int, ``sensitivity`` (T,) (NaN if
+        no polyps), ``fp_total`` (T,) int, ``fp_per_dataset`` and ``fp_per_patient`` (T,),
+        ``by_size`` {class: {"total", "found" (T,), "sensitivity" (T,)}}, ``n_patients``,
+        ``n_datasets``, ``score``.
+
+    Examples
+    --------
+    >>> gt = {"a": {"patient_id": "p", "polyps": [{"polyp_id": "q", "centre_mm": (0, 0, 0), "diameter_mm": 8}]}}
+    >>> tab = {"a": {"score": np.array([3.0, 2.0, 1.0]), "polyp_id": ["", "q", ""]}}
+    >>> c = froc(froc_inputs(tab, gt, score="score"))
+    >>> c["threshold"].tolist(), c["sensitivity"].tolist(), c["fp_per_dataset"].tolist()
+    ([3.0, 2.0, 1.0], [0.0, 1.0, 1.0], [1.0, 1.0, 2.0])
+    """
+    t = _default_thresholds(inputs) if thresholds is None else np.asarray(thresholds, dtype=np.float64)
+    if t.ndim != 1:
+        raise ValueError(f"thresholds must be 1-D, got shape {t.shape}")
+    found, found_all, total, total_all, fp = _froc_counts(inputs, t)
+    n_ds = int(inputs["n_datasets"].sum())
+    P = len(inputs["patients"])
+    T = int(total_all.sum()) if P else 0
+
+    def _sens(f, tot):
+        return f / tot if tot else np.full(t.size, np.nan)
+
+    fp_sum = fp.sum(axis=0)
+    return {
+        "score": inputs["score"],
+        "threshold": t,
+        "n_patients": P,
+        "n_datasets": n_ds,
+        "total": T,
+        "found": found_all.sum(axis=0) if P else np.zeros(t.size, dtype=np.int64),
+        "sensitivity": _sens(found_all.sum(axis=0), T) if P else np.full(t.size, np.nan),
+        "fp_total": fp_sum,
+        "fp_per_dataset": fp_sum / n_ds if n_ds else np.full(t.size, np.nan),
+        "fp_per_patient": fp_sum / P if P else np.full(t.size, np.nan),
+        "by_size": {
+            c: {
+                "total": int(total[c].sum()),
+                "found": found[c].sum(axis=0),
+                "sensitivity": _sens(found[c].sum(axis=0), int(total[c].sum())),
+            }
+            for c in found
+        },
+    }
+
+
+def sensitivity_at_fp(curve, fp_levels, *, per="dataset", size=None):
+    """Highest sensitivity of a FROC curve at no more than each false-positive rate.
+
+    Parameters
+    ----------
+    curve : dict
+        From :func:`froc` (thresholds descending, so false positives never decrease).
+    fp_levels : (L,) array_like of float
+        False positives per dataset (or per patient) allowed.
+    per : {"dataset", "patient"}, keyword-only
+    size : str or sequence of str, optional, keyword-only
+        Size classes pooled (e.g. ``("medium", "large", "mass")`` for polyps ≥ 6 mm); default
+        all polyps.
+
+    Returns
+    -------
+    point : dict
+        ``fp_level`` (L,), ``sensitivity`` (L,) (0 where even the strictest threshold has more
+        false positives than the level, i.e. nothing is kept; NaN if there are no polyps),
+        ``threshold`` (L,) (the lowest threshold meeting the level, +inf if none), ``fp`` (L,)
+        the false positives at that threshold.
+    """
+    if per not in ("dataset", "patient"):
+        raise ValueError(f"per must be 'dataset' or 'patient', got {per!r}")
+    levels = np.asarray(fp_levels, dtype=np.float64).reshape(-1)
+    fp = np.asarray(curve[f"fp_per_{per}"], dtype=np.float64)
+    found, total = _pooled(curve, size)
+    ok = fp[None, :] <= levels[:, None] + 1e-12  # (L, T); thresholds descending
+    # fp is non-decreasing along the curve: the last allowed index is the best point
+    last = np.where(ok.any(axis=1), ok.shape[1] - 1 - np.argmax(ok[:, ::-1], axis=1), -1)
+    sens = np.where(
+        last >= 0, found[np.maximum(last, 0)] / total if total else np.nan, 0.0 if total else np.nan
+    )
+    thr = np.where(last >= 0, np.asarray(curve["threshold"], dtype=np.float64)[np.maximum(last, 0)], np.inf)
+    fps = np.where(last >= 0, fp[np.maximum(last, 0)], 0.0)
+    return {"fp_level": levels, "sensitivity": sens, "threshold": thr, "fp": fps}
+
+
+def _pooled(curve, size):
+    if size is None:
+        return np.asarray(curve["found"], dtype=np.float64), int(curve["total"])
+    classes = [size] if isinstance(size, str) else list(size)
+    bad = set(classes) - {c for c, _, _ in SIZE_CLASSES}
+    if bad:
+        raise ValueError(f"unknown size classes {sorted(bad)}")
+    found = sum(np.asarray(curve["by_size"][c]["found"], dtype=np.float64) for c in classes)
+    return found, int(sum(curve["by_size"][c]["total"] for c in classes))
+
+
+def froc_bootstrap(
+    inputs,
+    *,
+    thresholds=None,
+    fp_levels=(1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 10.0),
+    n_boot=DEFAULT_BOOTSTRAP,
+    seed=0,
+    level=0.95,
+):
+    """FROC with per-patient bootstrap confidence intervals.
+
+    Patients (each with both positions, their polyps and their false positives) are resampled
+    with replacement ``n_boot`` times (seeded, so the intervals are reproducible); each
+    resample gives a curve, and the intervals are the percentiles (1 ± level)/2 of the
+    resampled quantities.
+
+    Parameters
+    ----------
+    inputs : dict
+        From :func:`froc_inputs`.
+    thresholds : (T,) array_like, optional, keyword-only
+        As for :func:`froc`.
+    fp_levels : (L,) array_like of float, keyword-only
+        False positives per dataset at which sensitivity is read off (:func:`sensitivity_at_fp`).
+    n_boot : int, keyword-only
+        Resamples (default :data:`DEFAULT_BOOTSTRAP`).
+    seed : int, keyword-only
+        Seed of the resampling (numpy ``default_rng``).
+    level : float, keyword-only
+        Confidence level (default 0.95).
+
+    Returns
+    -------
+    result : dict
+        ``curve`` (:func:`froc`) with, per threshold, ``sensitivity_ci``, ``fp_per_dataset_ci``
+        and ``fp_per_patient_ci`` (T, 2); ``at_fp``: {"all", "ge6mm"} each
+        :func:`sensitivity_at_fp` per dataset plus ``sensitivity_ci`` (L, 2); ``n_boot``,
+        ``seed``, ``level``.
+    """
+    if int(n_boot) != n_boot or n_boot < 1:
+        raise ValueError(f"n_boot must be a positive integer, got {n_boot}")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    curve = froc(inputs, thresholds=thresholds)
+    t = curve["threshold"]
+    found, found_all, total, total_all, fp = _froc_counts(inputs, t)
+    P = len(inputs["patients"])
+    rng = np.random.default_rng(seed)
+    # resample weights: how often each patient is drawn; every pooled count is then W @ counts
+    W = (
+        np.stack([np.bincount(rng.integers(0, P, P), minlength=P) for _ in range(int(n_boot))]).astype(
+            np.float64
+        )
+        if P
+        else np.zeros((int(n_boot), 0))
+    )
+    q = [(1 - level) / 2 * 100, (1 + level) / 2 * 100]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n_ds_b = W @ inputs["n_datasets"].astype(np.float64)
+        fp_b = W @ fp
+        fpd_b = fp_b / n_ds_b[:, None]
+        fpp_b = fp_b / float(P) if P else fp_b
+        sens_b = (W @ found_all) / (W @ total_all.astype(np.float64))[:, None]
+    curve["sensitivity_ci"] = np.nanpercentile(sens_b, q, axis=0).T if sens_b.size else np.empty((t.size, 2))
+    curve["fp_per_dataset_ci"] = np.percentile(fpd_b, q, axis=0).T
+    curve["fp_per_patient_ci"] = np.percentile(fpp_b, q, axis=0).T
+    at_fp = {}
+    for name, classes in (("all", None), ("ge6mm", ("medium", "large", "mass"))):
+        point = sensitivity_at_fp(curve, fp_levels, size=classes)
+        f = found_all if classes is None else sum(found[c] for c in classes)
+        tot = total_all if classes is None else sum(total[c] for c in classes)
+        sb = np.empty((int(n_boot), point["fp_level"].size))
+        for b in range(int(n_boot)):
+            boot = {
+                "threshold": t,
+                "fp_per_dataset": fpd_b[b],
+                "found": W[b] @ f,
+                "total": float(W[b] @ tot),
+            }
+            sb[b] = sensitivity_at_fp(boot, fp_levels)["sensitivity"]
+        with np.errstate(invalid="ignore"):
+            point["sensitivity_ci"] = (
+                np.nanpercentile(sb, q, axis=0).T
+                if np.isfinite(sb).any()
+                else np.full((sb.shape[1], 2), np.nan)
+            )
+        at_fp[name] = point
+    return {"curve": curve, "at_fp": at_fp, "n_boot": int(n_boot), "seed": int(seed), "level": float(level)}

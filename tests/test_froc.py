@@ -1,0 +1,153 @@
+"""FROC analysis: exact points on a hand cohort, agreement with the N sweep, bootstrap intervals."""
+
+import numpy as np
+import pytest
+
+from ctc_cad.tasks.evaluation import (
+    cohort_metrics,
+    froc,
+    froc_bootstrap,
+    froc_inputs,
+    sensitivity_at_fp,
+)
+
+
+def polyp(pid, centre, diameter):
+    return {"polyp_id": pid, "centre_mm": centre, "diameter_mm": diameter}
+
+
+def table(rows):
+    return {
+        "n_vertices": np.array([r[0] for r in rows], dtype=np.int64),
+        "polyp_id": np.array([r[1] for r in rows], dtype="<U8"),
+    }
+
+
+def hand_cohort():
+    """P1: p1 small (4 mm), p2 medium; P2: q1 mass, its own p1 large (never hit)."""
+    p1 = [polyp("p1", (0, 0, 0), 4.0), polyp("p2", (50, 0, 0), 8.0)]
+    p2 = [polyp("q1", (0, 0, 0), 25.0), polyp("p1", (80, 0, 0), 12.0)]
+    gts = {
+        "A": {"patient_id": "P1", "position": "supine", "polyps": p1},
+        "B": {"patient_id": "P1", "position": "prone", "polyps": p1},
+        "C": {"patient_id": "P2", "position": "supine", "polyps": p2},
+        "D": {"patient_id": "P2", "position": "prone", "polyps": p2},
+    }
+    tables = {
+        "A": table([(10, "p1"), (20, ""), (9, "")]),
+        "B": table([(15, "p2"), (12, "p1"), (30, "")]),
+        "C": table([(11, "q1"), (16, "")]),
+        "D": table([]),
+    }
+    return tables, gts
+
+
+def test_froc_exact_points_either_position():
+    tables, gts = hand_cohort()
+    inp = froc_inputs(tables, gts)  # score = n_vertices, the paper's filter
+    # P1/p1 is hit at 10 (supine) and 12 (prone): its best score is 12
+    assert inp["polyps"][0] == [("p1", "small", 12.0), ("p2", "medium", 15.0)]
+    assert inp["polyps"][1][0][2] == -np.inf  # P2's own p1: never hit
+    c = froc(inp)
+    np.testing.assert_array_equal(c["threshold"], [30, 20, 16, 15, 12, 11, 9])
+    np.testing.assert_array_equal(c["found"], [0, 0, 0, 1, 2, 3, 3])
+    np.testing.assert_allclose(c["sensitivity"], np.array([0, 0, 0, 1, 2, 3, 3]) / 4)
+    np.testing.assert_array_equal(c["fp_total"], [1, 2, 3, 3, 3, 3, 4])
+    np.testing.assert_allclose(c["fp_per_dataset"], np.array([1, 2, 3, 3, 3, 3, 4]) / 4)
+    np.testing.assert_allclose(c["fp_per_patient"], np.array([1, 2, 3, 3, 3, 3, 4]) / 2)
+    np.testing.assert_array_equal(c["by_size"]["mass"]["found"], [0, 0, 0, 0, 0, 1, 1])
+    np.testing.assert_array_equal(c["by_size"]["large"]["found"], [0] * 7)
+    assert (c["total"], c["n_patients"], c["n_datasets"]) == (4, 2, 4)
+
+
+def test_froc_of_vertex_count_is_the_paper_n_sweep():
+    tables, gts = hand_cohort()
+    m = cohort_metrics(tables, gts, n_range=range(9, 17))
+    c = froc(froc_inputs(tables, gts), thresholds=np.arange(9, 17))
+    np.testing.assert_array_equal(c["found"], m["found"])
+    np.testing.assert_allclose(c["fp_per_dataset"], m["fp_per_dataset"])
+    np.testing.assert_allclose(c["fp_per_patient"], m["fp_per_patient"])
+    for cls in m["by_size"]:
+        np.testing.assert_array_equal(c["by_size"][cls]["found"], m["by_size"][cls]["found"])
+
+
+def test_sensitivity_at_fp_levels():
+    c = froc(froc_inputs(*hand_cohort()))
+    p = sensitivity_at_fp(c, [0.1, 0.5, 0.75, 1.0])
+    np.testing.assert_allclose(p["sensitivity"], [0.0, 0.0, 0.75, 0.75])
+    np.testing.assert_array_equal(p["threshold"], [np.inf, 20, 11, 9])
+    # polyps >= 6 mm: P1/p2 (found from 15), P2/q1 (from 11), P2/p1 (never) -> 2/3 at 0.75
+    g = sensitivity_at_fp(c, [0.75], size=("medium", "large", "mass"))
+    np.testing.assert_allclose(g["sensitivity"], [2 / 3])
+    pp = sensitivity_at_fp(c, [1.0], per="patient")  # 1 FP per patient = t 20
+    np.testing.assert_allclose(pp["sensitivity"], [0.0])
+    with pytest.raises(ValueError, match="per"):
+        sensitivity_at_fp(c, [1.0], per="scan")
+    with pytest.raises(ValueError, match="size classes"):
+        sensitivity_at_fp(c, [1.0], size="huge")
+
+
+def test_froc_any_score_column_and_nan_never_kept():
+    tables, gts = hand_cohort()
+    for t in tables.values():
+        t["score"] = -t["n_vertices"].astype(float)  # reversed ranking
+    tables["B"]["score"][1] = np.nan
+    c = froc(froc_inputs(tables, gts, score="score"))
+    # P1/p1 now best at -10 (supine), B's hit is NaN
+    inp = froc_inputs(tables, gts, score="score")
+    assert inp["polyps"][0][0][2] == -10.0
+    assert c["threshold"][0] == -9.0 and c["fp_total"][0] == 1
+    with pytest.raises(ValueError, match="no score column"):
+        froc_inputs(tables, gts, score="prob")
+
+
+def random_cohort(n_patients, seed):
+    """Patients with two datasets, 1-2 polyps and a few FPs each; scores drawn at random."""
+    rng = np.random.default_rng(seed)
+    tables, gts = {}, {}
+    for i in range(n_patients):
+        polyps = [polyp(f"p{k}", (0, 0, 0), float(rng.uniform(3, 15))) for k in range(rng.integers(1, 3))]
+        for pos in ("supine", "prone"):
+            ds = f"P{i}_{pos}"
+            gts[ds] = {"patient_id": f"P{i}", "position": pos, "polyps": polyps}
+            pid = [p["polyp_id"] for p in polyps if rng.random() < 0.7] + [""] * int(rng.integers(0, 6))
+            score = [rng.normal(1.0) if x else rng.normal(0.0) for x in pid]
+            tables[ds] = {"score": np.array(score), "polyp_id": np.array(pid, dtype="<U4")}
+    return tables, gts
+
+
+def test_bootstrap_ci_contains_estimate_and_shrinks_with_patients():
+    widths = []
+    for n in (10, 160):
+        inp = froc_inputs(*random_cohort(n, seed=5), score="score")
+        thr = np.linspace(2.0, -2.0, 9)
+        r = froc_bootstrap(inp, thresholds=thr, fp_levels=[1.0, 2.0], n_boot=400, seed=3)
+        c = r["curve"]
+        for key in ("sensitivity", "fp_per_dataset", "fp_per_patient"):
+            lo, hi = c[f"{key}_ci"].T
+            assert np.all(lo <= c[key] + 1e-12) and np.all(c[key] <= hi + 1e-12), key
+        a = r["at_fp"]["all"]
+        assert np.all(a["sensitivity_ci"][:, 0] <= a["sensitivity"] + 1e-12)
+        assert np.all(a["sensitivity"] <= a["sensitivity_ci"][:, 1] + 1e-12)
+        widths.append(np.mean(np.diff(c["sensitivity_ci"], axis=1)))
+    # the width falls about as 1/sqrt(patients): 16 x the patients, ~4 x narrower
+    assert widths[1] < widths[0] / 2.5
+
+
+def test_bootstrap_is_seeded_and_identical_patients_give_zero_width():
+    inp = froc_inputs(*random_cohort(12, seed=8), score="score")
+    a = froc_bootstrap(inp, n_boot=200, seed=1)
+    b = froc_bootstrap(inp, n_boot=200, seed=1)
+    np.testing.assert_array_equal(a["curve"]["sensitivity_ci"], b["curve"]["sensitivity_ci"])
+    # every patient the same: every resample is the cohort itself
+    tables, gts = {}, {}
+    for i in range(6):
+        for pos in ("supine", "prone"):
+            gts[f"{i}{pos}"] = {"patient_id": str(i), "polyps": [polyp("a", (0, 0, 0), 8.0)]}
+            tables[f"{i}{pos}"] = {"score": np.array([2.0, 1.0]), "polyp_id": np.array(["a", ""])}
+    r = froc_bootstrap(froc_inputs(tables, gts, score="score"), n_boot=50)
+    c = r["curve"]
+    np.testing.assert_allclose(c["sensitivity_ci"], np.c_[c["sensitivity"], c["sensitivity"]])
+    np.testing.assert_allclose(c["fp_per_dataset_ci"], np.c_[c["fp_per_dataset"], c["fp_per_dataset"]])
+    with pytest.raises(ValueError, match="n_boot"):
+        froc_bootstrap(inp, n_boot=0)
