@@ -28,8 +28,9 @@ CURVATURE = "curvature.zarr"
 CANDIDATES = "candidates.csv"
 MESH = "mesh.npz"
 # version of the layout below; part of the run parameters, so results written under another
-# layout are recomputed rather than reused (2: candidate ids, sizes, LPS, near_boundary)
-RESULTS_SCHEMA = 2
+# layout are recomputed rather than reused (2: candidate ids, sizes, LPS, near_boundary;
+# 3: candidate features, score and detected)
+RESULTS_SCHEMA = 3
 
 # candidates.csv, in column order (rows are made by tasks.candidates.candidate_rows; the
 # volume frame is (z, y, x) mm, lps_* the DICOM patient frame, voxel_* the centroid's voxel)
@@ -53,6 +54,30 @@ CANDIDATE_COLUMNS = [
     "lps_y",
     "lps_z",
 ]
+# candidate features after those (tasks.features.FEATURES less the columns above: names and
+# units there), then the classifier's score (higher: more polyp-like; empty without a model)
+# and detected (1 at the model's operating point, 0 below it, empty without a model)
+FEATURE_COLUMNS = [
+    "sd_H",
+    "mean_K",
+    "sd_K",
+    "mean_shape_index",
+    "sd_shape_index",
+    "mean_curvedness",
+    "sd_curvedness",
+    "height_mm",
+    "elongation",
+    "hu_mean",
+    "hu_sd",
+    "air_fraction",
+    "tagged_fraction",
+    "texture_hu_per_mm",
+    "normal_gravity_cos",
+    "dependent",
+    "fluid_distance_mm",
+]
+SCORE_COLUMNS = ["score", "detected"]
+CANDIDATE_COLUMNS += FEATURE_COLUMNS + SCORE_COLUMNS
 
 # curvature.zarr variables: name -> (units, long_name). Per-estimator ones have dims
 # (estimator, vertex), the rest (vertex,). Estimator extras not listed here are stored with

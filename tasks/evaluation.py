@@ -862,3 +862,66 @@ def froc_bootstrap(
             )
         at_fp[name] = point
     return {"curve": curve, "at_fp": at_fp, "n_boot": int(n_boot), "seed": int(seed), "level": float(level)}
+
+
+__all__ += ["froc_thresholds", "froc_summary"]
+
+
+def froc_thresholds(inputs, *, max_points=200):
+    """A short threshold list that keeps every FROC sensitivity-at-FP value exact.
+
+    Sensitivity changes only at the polyps' best scores, so the lowest threshold meeting a
+    false-positive level has the sensitivity of the lowest polyp score at or above it: all
+    polyp scores plus ``max_points`` quantiles of the false positives' scores (for the shape of
+    the curve) give the same :func:`sensitivity_at_fp` as every distinct score, resampled or not.
+    """
+    fp = np.concatenate(inputs["fp_scores"]) if inputs["fp_scores"] else np.empty(0)
+    fp = fp[np.isfinite(fp)]
+    polyp = np.array([b for ps in inputs["polyps"] for _, _, b in ps], dtype=np.float64)
+    grid = np.quantile(fp, np.linspace(0.0, 1.0, max_points)) if fp.size else np.empty(0)
+    t = np.unique(np.concatenate([grid, polyp[np.isfinite(polyp)]]))[::-1]
+    return t
+
+
+def froc_summary(candidate_tables, ground_truths, *, score="n_vertices", n_boot=DEFAULT_BOOTSTRAP, seed=0):
+    """JSON-ready FROC with bootstrap intervals (summary.json's ``froc`` entries).
+
+    Returns
+    -------
+    entry : dict
+        ``score``, ``n_boot``, ``seed``, ``level``, ``n_patients``, ``n_datasets``, ``total``;
+        ``curve``: lists ``threshold``, ``sensitivity``, ``sensitivity_ci`` ([lo, hi] per
+        point), ``fp_per_dataset``, ``fp_per_dataset_ci``, ``fp_per_patient``,
+        ``fp_per_patient_ci``, and ``by_size`` {class: {"total", "sensitivity"}}; ``at_fp``:
+        {"all", "ge6mm"} each {"fp_level", "sensitivity", "sensitivity_ci", "threshold", "fp"}
+        at 1, 2, 3, 4, 6, 8 and 10 false positives per dataset.
+    """
+    inputs = froc_inputs(candidate_tables, ground_truths, score=score)
+    r = froc_bootstrap(inputs, thresholds=froc_thresholds(inputs), n_boot=n_boot, seed=seed)
+    c = r["curve"]
+    keys = (
+        "threshold",
+        "sensitivity",
+        "sensitivity_ci",
+        "fp_per_dataset",
+        "fp_per_dataset_ci",
+        "fp_per_patient",
+        "fp_per_patient_ci",
+    )
+    curve = {k: c[k] for k in keys}
+    curve["by_size"] = {
+        k: {"total": v["total"], "sensitivity": v["sensitivity"]} for k, v in c["by_size"].items()
+    }
+    return jsonable(
+        {
+            "score": score,
+            "n_boot": r["n_boot"],
+            "seed": r["seed"],
+            "level": r["level"],
+            "n_patients": c["n_patients"],
+            "n_datasets": c["n_datasets"],
+            "total": c["total"],
+            "curve": curve,
+            "at_fp": r["at_fp"],
+        }
+    )

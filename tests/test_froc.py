@@ -151,3 +151,16 @@ def test_bootstrap_is_seeded_and_identical_patients_give_zero_width():
     np.testing.assert_allclose(c["fp_per_dataset_ci"], np.c_[c["fp_per_dataset"], c["fp_per_dataset"]])
     with pytest.raises(ValueError, match="n_boot"):
         froc_bootstrap(inp, n_boot=0)
+
+
+def test_short_threshold_list_keeps_sensitivity_at_fp_exact():
+    from ctc_cad.tasks.evaluation import froc_summary, froc_thresholds
+
+    inp = froc_inputs(*random_cohort(40, seed=2), score="score")
+    levels = [0.5, 1.0, 2.0, 3.0]
+    full = sensitivity_at_fp(froc(inp), levels)["sensitivity"]
+    t = froc_thresholds(inp, max_points=5)
+    assert len(t) < len(froc(inp)["threshold"])
+    np.testing.assert_array_equal(sensitivity_at_fp(froc(inp, thresholds=t), levels)["sensitivity"], full)
+    s = froc_summary(*random_cohort(6, seed=2), score="score", n_boot=20)
+    assert set(s["at_fp"]) == {"all", "ge6mm"} and len(s["curve"]["sensitivity_ci"][0]) == 2

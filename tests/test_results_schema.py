@@ -78,4 +78,11 @@ def test_curvature_dataset_rejects_bad_input():
 
 
 def test_candidate_columns_are_the_rows_of_the_task():
-    assert list(ROW_COLUMNS) == rs.CANDIDATE_COLUMNS
+    from ctc_cad.tasks.features import FEATURE_NAMES
+
+    n = len(ROW_COLUMNS)
+    assert list(ROW_COLUMNS) == rs.CANDIDATE_COLUMNS[:n]
+    assert rs.CANDIDATE_COLUMNS[n:] == [f for f in FEATURE_NAMES if f not in ROW_COLUMNS] + [
+        "score",
+        "detected",
+    ]

@@ -109,6 +109,50 @@ def build_parser() -> argparse.ArgumentParser:
         help="write Dask's HTML performance report here (distributed schedulers)",
     )
     p.add_argument("--force", action="store_true", help="recompute datasets that are already complete")
+    p.add_argument(
+        "--model",
+        default="none",
+        help="candidate classifier: a model JSON file from 'ctc-cad train', 'default' (the shipped "
+        "model) or 'none' (default: no score; the paper's size filter only)",
+    )
+
+    p = sub.add_parser(
+        "train",
+        help="train the candidate classifier on stores with ground truth",
+        description="Run the workflow on training stores (synthetic ground truth, or --truth), fit "
+        "the classifier with patient-level cross-validation and write it as JSON.",
+    )
+    p.add_argument(
+        "inputs", nargs="+", type=Path, metavar="COHORT", help="dataset stores (.zarr) or folders of them"
+    )
+    p.add_argument("--out", required=True, type=Path, help="model file to write (JSON)")
+    p.add_argument(
+        "--results",
+        type=Path,
+        default=None,
+        help="results folder of the training run (default: MODEL.results beside --out; reused)",
+    )
+    p.add_argument(
+        "--truth",
+        type=Path,
+        default=None,
+        help="CSV of polyps: dataset_id, patient_id, polyp_id, z, y, x (mm, volume frame), diameter_mm",
+    )
+    p.add_argument("--method", default="kernel", help="estimator whose candidates train the model")
+    p.add_argument(
+        "--kind",
+        choices=["logistic", "gradient-boosting"],
+        default="logistic",
+        help="model (default logistic)",
+    )
+    p.add_argument(
+        "--fp-target",
+        type=float,
+        default=3.0,
+        help="operating point: the lowest threshold with at most this many false positives per "
+        "dataset in cross-validation (default 3)",
+    )
+    _add_scheduler_options(p)
 
     p = sub.add_parser(
         "demo",
@@ -174,6 +218,7 @@ def _cmd_synth(args) -> int:
 
 
 def _cmd_run(args) -> int:
+    from ctc_cad.workflows.classify import read_model
     from ctc_cad.workflows.cohort import run_cohort
 
     summary = run_cohort(
@@ -185,6 +230,7 @@ def _cmd_run(args) -> int:
         chunk_mm=args.chunk_mm,
         performance_report=args.performance_report,
         force=args.force,
+        model=read_model(args.model),
     )
     failed = [d for d, s in summary["datasets"].items() if s["status"] == "failed"]
     print(f"report: {args.out / 'report.html'}")
@@ -197,6 +243,24 @@ def _cmd_run(args) -> int:
     if summary.get("report", {}).get("status") == "failed":
         print("ctc-cad: the results are complete but report.html was not written", file=sys.stderr)
         return 1
+    return 0
+
+
+def _cmd_train(args) -> int:
+    from ctc_cad.workflows.train import train_command
+
+    report = train_command(
+        args.inputs,
+        args.out,
+        results=args.results,
+        truth=args.truth,
+        method=args.method,
+        kind=args.kind,
+        fp_target=args.fp_target,
+        scheduler=args.scheduler,
+        workers=args.workers,
+    )
+    print(report)
     return 0
 
 
@@ -217,7 +281,13 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.INFO if args.verbose else logging.WARNING,
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
-    handler = {"ingest": _cmd_ingest, "synth": _cmd_synth, "run": _cmd_run, "demo": _cmd_demo}[args.command]
+    handler = {
+        "ingest": _cmd_ingest,
+        "synth": _cmd_synth,
+        "run": _cmd_run,
+        "train": _cmd_train,
+        "demo": _cmd_demo,
+    }[args.command]
     try:
         return handler(args)
     except KeyboardInterrupt:

@@ -19,15 +19,18 @@ from .schedulers import compute_all
 log = logging.getLogger("ctc_cad")
 
 
-def run_parameters(estimators, chunk_mm=None) -> dict:
+def run_parameters(estimators, chunk_mm=None, model=None) -> dict:
     """Everything that changes a dataset's results (chunk size does not, by design)."""
     from ctc_cad.tasks import patch
+
+    from .classify import model_fingerprint
 
     return {
         "estimators": [e.__dict__ for e in estimators],
         "tau": getattr(patch, "TAU", None),
         "code_version": ds_graph.CODE_VERSION,
         "results_schema": rs.RESULTS_SCHEMA,
+        "model": model_fingerprint(model),
     }
 
 
@@ -42,12 +45,14 @@ def run_cohort(
     performance_report=None,
     force=False,
     progress=True,
+    model=None,
 ) -> dict:
     """Run every dataset in one graph; write results, summary.json and report.html.
 
     Datasets already complete with the same input fingerprint and parameters are skipped;
     failed, missing or changed ones are (re)computed. A failing dataset is recorded in
-    summary.json and never stops the others.
+    summary.json and never stops the others. ``model`` (a validated classifier dict, see
+    ``tasks.classifier``) fills candidates.csv's ``score`` and ``detected``.
     """
     t_start = time.perf_counter()
     estimators = parse_methods(methods) if isinstance(methods, str) else list(methods)
@@ -55,7 +60,7 @@ def run_cohort(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rs.clean_temporaries(out)
-    params = run_parameters(estimators, chunk_mm)
+    params = run_parameters(estimators, chunk_mm, model)
     pfp = rs.params_fingerprint(params)
 
     status: dict[str, dict] = {}
@@ -93,7 +98,9 @@ def run_cohort(
             "position": attrs.get("position"),
         }
         try:
-            graphs.append(ds_graph.dataset_graph(store, ddir, estimators, chunk_mm=chunk_mm, record=record))
+            graphs.append(
+                ds_graph.dataset_graph(store, ddir, estimators, chunk_mm=chunk_mm, record=record, model=model)
+            )
             todo.append((dataset_id, store))
         except Exception as exc:  # noqa: BLE001
             status[dataset_id] = {
@@ -196,19 +203,34 @@ def evaluate_results(out, status, estimators) -> dict:
                     "area_mm2": np.array([float(r.get("area_mm2") or "nan") for r in sel]),
                     "polyp_id": [r["polyp_id"] for r in sel],
                     "fp_source": [r.get("fp_source", "") for r in sel],
+                    "score": np.array([float(r.get("score") or "nan") for r in sel]),
                 }
         datasets[dataset_id] = entry
     methods = {}
+    froc: dict[str, dict] = {}
     if truths:
         for e in estimators:
             methods[e.name] = cohort_metrics(tables[e.name], truths)
+            froc[e.name] = _froc_entries(tables[e.name], truths)
     return {
+        "froc": froc,
         "datasets": datasets,
         "methods": methods,
         "timing_seconds": timing,
         "n_datasets": len(status),
         "n_failed": sum(s["status"] == "failed" for s in status.values()),
     }
+
+
+def _froc_entries(tables, truths) -> dict:
+    """FROC of the paper's size filter (score = cluster vertices) and, where candidates were
+    scored, of the classifier (score = its probability), with bootstrap intervals."""
+    from ctc_cad.tasks.evaluation import froc_summary
+
+    out = {"n_vertices": froc_summary(tables, truths, score="n_vertices")}
+    if any(np.isfinite(t["score"]).any() for t in tables.values()):
+        out["score"] = froc_summary(tables, truths, score="score")
+    return out
 
 
 def run_demo(out, *, patients=4, methods=None, scheduler="processes", workers=None) -> Path:

@@ -134,11 +134,20 @@ def _merge_curvature(surf: dict, chunk_results: list) -> dict:
 
 
 def _dataset_candidates(
-    store: str, surf: dict, merged: dict, estimators, *, dataset_id: str, boundary_mm: float
+    store: str,
+    surf: dict,
+    merged: dict,
+    estimators,
+    *,
+    dataset_id: str,
+    boundary_mm: float,
+    model: dict | None = None,
 ) -> dict:
     """Candidates of every estimator, matched to the ground truth, as candidates.csv rows."""
     from ctc_cad.tasks.candidates import candidate_rows, find_candidates, near_boundary
     from ctc_cad.tasks.evaluation import fp_source_of, match_candidates
+
+    from .classify import dataset_context, feature_rows
 
     t0 = time.perf_counter()
     attrs = read_attrs(store)
@@ -148,9 +157,11 @@ def _dataset_candidates(
     edge = near_boundary(verts, faces, radius_mm=boundary_mm)
     labels = None
     rows = []
+    context = dataset_context(store, attrs)  # the HU volume, gravity, air-fluid levels
     for est in estimators:
         v = merged[est.name]["values"]
         cand = find_candidates(verts, faces, v["H"], v["k1"], v["k2"], min_vertices=1, exclude=edge)
+        extra = feature_rows(surf, cand, v, context, model=model)  # features, score, detected
         zyx = np.stack([cand["z"], cand["y"], cand["x"]], axis=1)
         pid = match_candidates(zyx, polyps) if polyps else [""] * len(zyx)
         if labels is None and not all(pid):
@@ -166,6 +177,8 @@ def _dataset_candidates(
             polyp_id=pid,
             fp_source=src,
         )
+        for row, more in zip(rows[len(rows) - len(extra) :], extra, strict=True):
+            row.update(more)
     return {"rows": rows, "near_boundary": edge, "seconds": time.perf_counter() - t0}
 
 
@@ -224,9 +237,12 @@ def chunks_for(store, *, chunk_mm: float | None = None) -> int:
     return meshchunks.chunk_count(np.maximum(shape - 1, 0) * spacing, chunk_mm=chunk_mm)
 
 
-def dataset_graph(store, out_dir, estimators, *, chunk_mm=None, n_chunks=None, record=None):
+def dataset_graph(store, out_dir, estimators, *, chunk_mm=None, n_chunks=None, record=None, model=None):
     """Delayed object computing one dataset's results; it returns its completion record, or a
     :class:`Failure` (it never raises, so one bad dataset cannot stop the cohort).
+
+    ``model`` (a JSON model dict, ``tasks.classifier``) scores the candidates: the ``score``
+    and ``detected`` columns of candidates.csv (empty without a model).
 
     The number of mesh chunks (``n_chunks``, default :func:`chunks_for` of ``chunk_mm``) is
     fixed here, before the mesh exists; the split task then cuts the mesh into that many
@@ -267,6 +283,7 @@ def dataset_graph(store, out_dir, estimators, *, chunk_mm=None, n_chunks=None, r
         estimators,
         dataset_id=dataset_id,
         boundary_mm=max(radius, BOUNDARY_MIN_MM),
+        model=model,
         dask_key_name=f"candidates-{tag}",
     )
     return delayed(write_results, pure=True)(

@@ -1,0 +1,185 @@
+"""Candidate classifier: a model stored as plain JSON and scored in numpy (issue 11).
+
+A model is a JSON object (never a pickle: opening a model file must not execute code), made by
+``ctc-cad train`` (``workflows/train.py``, scikit-learn) and read here without scikit-learn:
+
+``format``
+    ``"ctc-cad-classifier"``; ``version`` 1.
+``kind``
+    ``"logistic"`` (a StandardScaler and a LogisticRegression) or ``"gradient-boosting"`` (a
+    scikit-learn GradientBoostingClassifier's trees).
+``features``, ``transform``, ``fill``
+    Feature names (columns of candidates.csv, :data:`tasks.features.FEATURES`), a transform per
+    feature (``"none"`` or ``"log1p"``, applied first) and the value that replaces a missing
+    (NaN) transformed feature (the training median).
+``mean``, ``scale``, ``coef``, ``intercept`` (logistic)
+    Standardisation and the linear model: score = expit(((x − mean) / scale) · coef + intercept).
+``init``, ``learning_rate``, ``trees`` (gradient-boosting)
+    Raw score = init + learning_rate · Σ tree(x); each tree is ``children_left``,
+    ``children_right``, ``feature``, ``threshold``, ``value`` (scikit-learn's arrays; a node
+    goes left when x[feature] ≤ threshold, compared in float32 as scikit-learn does).
+``threshold``
+    The operating point on the score: ``detected`` = score ≥ threshold.
+``min_vertices``
+    Candidates smaller than this are not scored (score 0, never detected).
+``training``
+    What the model was trained on and its cross-validated figures (informative only).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+
+import numpy as np
+
+__all__ = ["MODEL_FORMAT", "validate_model", "load_model", "feature_matrix", "predict_proba", "score_table"]
+
+MODEL_FORMAT = "ctc-cad-classifier"
+_TRANSFORMS = ("none", "log1p")
+_KINDS = ("logistic", "gradient-boosting")
+
+
+def _expit(x):
+    # scipy.special.expit's formula, as scikit-learn's predict_proba uses it
+    with np.errstate(over="ignore"):
+        return 1.0 / (1.0 + np.exp(-x))
+
+
+def validate_model(model):
+    """Check a model dict (see the module docstring); return it with numpy arrays.
+
+    Raises
+    ------
+    ValueError
+        Naming the first missing or inconsistent field.
+    """
+    if not isinstance(model, Mapping):
+        raise ValueError("model must be a JSON object")
+    if model.get("format") != MODEL_FORMAT or model.get("version") != 1:
+        raise ValueError(f"not a {MODEL_FORMAT} version 1 model")
+    kind = model.get("kind")
+    if kind not in _KINDS:
+        raise ValueError(f"model kind must be one of {_KINDS}, got {kind!r}")
+    feats = list(model.get("features") or [])
+    if not feats or not all(isinstance(f, str) for f in feats):
+        raise ValueError("model features must be a non-empty list of names")
+    m = dict(model)
+    nf = len(feats)
+    for key in ("transform", "fill"):
+        if len(model.get(key) or []) != nf:
+            raise ValueError(f"model {key!r} must have one entry per feature ({nf})")
+    if set(model["transform"]) - set(_TRANSFORMS):
+        raise ValueError(f"model transforms must be among {_TRANSFORMS}")
+    m["fill"] = np.asarray(model["fill"], dtype=np.float64)
+    if kind == "logistic":
+        for key in ("mean", "scale", "coef"):
+            a = np.asarray(model.get(key, []), dtype=np.float64)
+            if a.shape != (nf,) or not np.all(np.isfinite(a)):
+                raise ValueError(f"model {key!r} must be {nf} finite numbers")
+            m[key] = a
+        if np.any(m["scale"] <= 0):
+            raise ValueError("model 'scale' must be positive")
+        m["intercept"] = float(model.get("intercept", math.nan))
+        if not math.isfinite(m["intercept"]):
+            raise ValueError("model 'intercept' must be a finite number")
+    else:
+        trees = []
+        for k, t in enumerate(model.get("trees") or []):
+            arr = {
+                "children_left": np.asarray(t["children_left"], dtype=np.int64),
+                "children_right": np.asarray(t["children_right"], dtype=np.int64),
+                "feature": np.asarray(t["feature"], dtype=np.int64),
+                "threshold": np.asarray(t["threshold"], dtype=np.float64),
+                "value": np.asarray(t["value"], dtype=np.float64).reshape(-1),
+            }
+            n = arr["feature"].size
+            if any(a.shape != (n,) for a in arr.values()) or n == 0:
+                raise ValueError(f"model tree {k}: arrays must have one entry per node")
+            inner = arr["children_left"] >= 0
+            if np.any(arr["feature"][inner] >= nf) or np.any(arr["children_left"] >= n):
+                raise ValueError(f"model tree {k}: node indices out of range")
+            trees.append(arr)
+        if not trees:
+            raise ValueError("a gradient-boosting model needs trees")
+        m["trees"] = trees
+        m["init"] = float(model["init"])
+        m["learning_rate"] = float(model["learning_rate"])
+    m["threshold"] = float(model.get("threshold", 0.5))
+    m["min_vertices"] = int(model.get("min_vertices", 1))
+    return m
+
+
+def load_model(text):
+    """A validated model from its JSON text (``json.loads`` only: nothing is executed)."""
+    try:
+        obj = json.loads(text)
+    except ValueError as exc:
+        raise ValueError(f"model is not valid JSON: {exc}") from None
+    return validate_model(obj)
+
+
+def feature_matrix(table, model):
+    """The (C, F) model input of a candidate table: transformed, NaN replaced by ``fill``.
+
+    Parameters
+    ----------
+    table : mapping of str -> (C,) array_like
+        Must hold every one of the model's features (strings as in a CSV are converted; ''
+        is NaN).
+    model : dict
+        From :func:`validate_model`.
+    """
+    cols = []
+    for name, tr in zip(model["features"], model["transform"], strict=True):
+        if name not in table:
+            raise ValueError(f"candidate table has no feature {name!r}")
+        col = np.array([math.nan if v in ("", None) else float(v) for v in table[name]], dtype=np.float64)
+        if tr == "log1p":
+            with np.errstate(invalid="ignore", divide="ignore"):
+                col = np.log1p(np.maximum(col, 0.0))
+        cols.append(col)
+    X = np.stack(cols, axis=1) if cols and len(cols[0]) else np.empty((0, len(cols)))
+    return np.where(np.isfinite(X), X, model["fill"][None, :])
+
+
+def _tree_predict(tree, X32):
+    node = np.zeros(len(X32), dtype=np.int64)
+    left, right = tree["children_left"], tree["children_right"]
+    feat, thr = tree["feature"], tree["threshold"]
+    active = left[node] >= 0
+    while active.any():  # depth of the tree iterations, all samples at once
+        i = np.flatnonzero(active)
+        n = node[i]
+        go_left = X32[i, feat[n]] <= thr[n]
+        node[i] = np.where(go_left, left[n], right[n])
+        active = left[node] >= 0
+    return tree["value"][node]
+
+
+def predict_proba(model, X):
+    """Probability of the polyp class for each row of a (C, F) :func:`feature_matrix`."""
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != len(model["features"]):
+        raise ValueError(f"X must be (C, {len(model['features'])}), got {X.shape}")
+    if model["kind"] == "logistic":
+        z = ((X - model["mean"]) / model["scale"]) @ model["coef"] + model["intercept"]
+        return _expit(z)
+    X32 = X.astype(np.float32)  # scikit-learn's trees split float32 features
+    raw = np.full(len(X), model["init"])
+    for tree in model["trees"]:
+        raw += model["learning_rate"] * _tree_predict(tree, X32)
+    return _expit(raw)
+
+
+def score_table(table, model):
+    """``score`` (C,) and ``detected`` (C,) bool of a candidate table under a model.
+
+    Candidates with fewer than the model's ``min_vertices`` get score 0 and are not detected.
+    """
+    X = feature_matrix(table, model)
+    s = predict_proba(model, X) if len(X) else np.empty(0)
+    n = np.asarray([float(v) for v in table["n_vertices"]], dtype=np.float64)
+    s = np.where(n >= model["min_vertices"], s, 0.0)
+    return s, (s >= model["threshold"]) & (n >= model["min_vertices"])

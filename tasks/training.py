@@ -1,0 +1,280 @@
+"""Fitting the candidate classifier (scikit-learn) and exporting it as a JSON model.
+
+Pure functions on candidate tables (dicts of (C,) arrays, one per dataset, with the feature
+columns and ``polyp_id``) and ground truths (as for :func:`tasks.evaluation.cohort_metrics`).
+The exported model is scored by :mod:`tasks.classifier` without scikit-learn.
+
+Cross-validation is by patient (GroupKFold: both positions of a patient are in the same fold),
+and the operating point is chosen on the out-of-fold scores of the training cohort only: the
+lowest threshold whose false positives per dataset do not exceed ``fp_target``.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+
+from .classifier import MODEL_FORMAT, feature_matrix, predict_proba, validate_model
+from .evaluation import froc, froc_inputs, froc_thresholds, jsonable, sensitivity_at_fp
+from .features import FEATURE_NAMES
+
+__all__ = ["MODEL_FEATURES", "FEATURE_GROUPS", "training_arrays", "fit_model", "export_model"]
+
+# model inputs: the features plus the paper's mean sphericity index; heavy-tailed ones log1p
+MODEL_FEATURES = (*FEATURE_NAMES, "mean_SI")
+_LOG1P = {"n_vertices", "area_mm2", "hu_sd", "texture_hu_per_mm", "fluid_distance_mm", "elongation"}
+FEATURE_GROUPS = {
+    "size": ("n_vertices", "area_mm2"),
+    "curvature": (
+        "mean_H",
+        "sd_H",
+        "mean_K",
+        "sd_K",
+        "mean_shape_index",
+        "sd_shape_index",
+        "mean_curvedness",
+        "sd_curvedness",
+        "mean_SI",
+    ),
+    "geometry": ("height_mm", "elongation"),
+    "attenuation": ("hu_mean", "hu_sd", "air_fraction", "tagged_fraction", "texture_hu_per_mm"),
+    "position": ("normal_gravity_cos", "dependent", "fluid_distance_mm"),
+}
+GE6 = ("medium", "large", "mass")
+
+
+def _raw_matrix(table, features, transform):
+    """Transformed (C, F) matrix with NaN kept (the fill comes from the training medians)."""
+    stub = {"features": list(features), "transform": list(transform), "fill": np.full(len(features), np.nan)}
+    return feature_matrix(table, stub)
+
+
+def training_arrays(tables, *, features=MODEL_FEATURES, min_vertices=1):
+    """Stack candidate tables: X (N, F) transformed (NaN kept), y (N,) 1 = hits a polyp,
+    dataset index (N,), and the row of each sample in its table.
+
+    Candidates with fewer than ``min_vertices`` vertices are left out.
+    """
+    transform = ["log1p" if f in _LOG1P else "none" for f in features]
+    Xs, ys, ds, rows = [], [], [], []
+    for i, name in enumerate(sorted(tables)):
+        t = tables[name]
+        n = np.asarray([float(v) for v in t["n_vertices"]])
+        keep = n >= min_vertices
+        X = _raw_matrix(t, features, transform)
+        Xs.append(X[keep])
+        ys.append((np.asarray(t["polyp_id"]).astype(str) != "")[keep].astype(np.int64))
+        ds.append(np.full(int(keep.sum()), i))
+        rows.append(np.flatnonzero(keep))
+    cat = np.concatenate
+    return cat(Xs) if Xs else np.empty((0, len(features))), cat(ys), cat(ds), cat(rows), transform
+
+
+def _estimator(kind, seed):
+    from sklearn.ensemble import GradientBoostingClassifier
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    if kind == "logistic":
+        # balanced classes: polyps are a few per cent of the candidates
+        return make_pipeline(
+            StandardScaler(), LogisticRegression(C=1.0, class_weight="balanced", max_iter=10000)
+        )
+    if kind == "gradient-boosting":
+        return GradientBoostingClassifier(
+            n_estimators=150, max_depth=3, learning_rate=0.05, subsample=0.8, random_state=seed
+        )
+    raise ValueError(f"kind must be 'logistic' or 'gradient-boosting', got {kind!r}")
+
+
+def export_model(est, *, kind, features, transform, fill, threshold, min_vertices, training=None):
+    """The JSON model dict of a fitted estimator (see :mod:`tasks.classifier`)."""
+    model = {
+        "format": MODEL_FORMAT,
+        "version": 1,
+        "kind": kind,
+        "features": list(features),
+        "transform": list(transform),
+        "fill": [float(v) for v in fill],
+        "threshold": float(threshold),
+        "min_vertices": int(min_vertices),
+    }
+    if kind == "logistic":
+        scaler, lr = est.steps[0][1], est.steps[-1][1]
+        model.update(
+            mean=scaler.mean_.tolist(),
+            scale=scaler.scale_.tolist(),
+            coef=lr.coef_[0].tolist(),
+            intercept=float(lr.intercept_[0]),
+        )
+    else:
+        p = float(est.init_.class_prior_[1])
+        trees = []
+        for t in est.estimators_[:, 0]:
+            tr = t.tree_
+            trees.append(
+                {
+                    "children_left": tr.children_left.tolist(),
+                    "children_right": tr.children_right.tolist(),
+                    "feature": tr.feature.tolist(),
+                    "threshold": tr.threshold.tolist(),
+                    "value": tr.value[:, 0, 0].tolist(),
+                }
+            )
+        model.update(init=math.log(p / (1 - p)), learning_rate=float(est.learning_rate), trees=trees)
+    if training is not None:
+        model["training"] = jsonable(training)
+    return model
+
+
+def _oof_scores(X, y, groups, *, kind, seed, n_splits):
+    from sklearn.model_selection import GroupKFold
+
+    oof = np.full(len(y), np.nan)
+    for tr, te in GroupKFold(n_splits=n_splits).split(X, y, groups):
+        if len(set(y[tr])) < 2:
+            continue
+        est = _estimator(kind, seed).fit(X[tr], y[tr])
+        oof[te] = est.predict_proba(X[te])[:, 1]
+    return oof
+
+
+def _scored_tables(tables, scores, ds, rows):
+    out = {}
+    for i, name in enumerate(sorted(tables)):
+        t = tables[name]
+        s = np.full(len(t["n_vertices"]), np.nan)  # left-out small candidates: never kept
+        s[rows[ds == i]] = scores[ds == i]
+        out[name] = {"score": s, "polyp_id": np.asarray(t["polyp_id"]).astype(str)}
+    return out
+
+
+def fit_model(
+    tables,
+    truths,
+    *,
+    kind="logistic",
+    fp_target=3.0,
+    min_vertices=9,
+    features=MODEL_FEATURES,
+    seed=0,
+    n_splits=5,
+    ablation=True,
+):
+    """Train, cross-validate by patient, choose the operating point, export.
+
+    Parameters
+    ----------
+    tables : mapping of dataset_id -> dict of (C,) arrays
+        Candidates with every name of ``features``, ``n_vertices`` and ``polyp_id``.
+    truths : mapping of dataset_id -> dict
+        ``patient_id`` and ``polyps`` per dataset (:func:`tasks.evaluation.froc_inputs`).
+    kind : {"logistic", "gradient-boosting"}, keyword-only
+    fp_target : float, keyword-only
+        False positives per dataset at the operating point (out-of-fold, training cohort).
+    min_vertices : int, keyword-only
+        Candidates smaller than this are neither trained on nor scored (default 9: the paper's
+        smallest N).
+    seed : int, keyword-only
+        Of the gradient-boosting subsampling.
+    n_splits : int, keyword-only
+        Patient folds (at most the number of patients).
+    ablation : bool, keyword-only
+        Also cross-validate without each feature group (:data:`FEATURE_GROUPS`).
+
+    Returns
+    -------
+    model : dict
+        JSON model; ``training`` holds the cohort counts, the out-of-fold FROC points, the
+        feature weights and the ablation.
+    """
+    if set(tables) != set(truths):
+        raise ValueError("tables and truths must have the same datasets")
+    X, y, ds, rows, transform = training_arrays(tables, features=features, min_vertices=min_vertices)
+    if y.sum() == 0 or y.sum() == len(y):
+        raise ValueError("training needs candidates that hit polyps and candidates that do not")
+    names = sorted(tables)
+    patient_of = np.array([str(truths[n]["patient_id"]) for n in names])
+    groups = patient_of[ds]
+    n_patients = len(set(groups))
+    k = max(2, min(n_splits, n_patients))
+    if n_patients < 2:
+        raise ValueError("patient-level cross-validation needs at least two patients")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN feature: filled with 0 below
+        fill = np.nanmedian(np.where(np.isfinite(X), X, np.nan), axis=0)
+    fill = np.where(np.isfinite(fill), fill, 0.0)
+    Xf = np.where(np.isfinite(X), X, fill[None, :])
+
+    def _cv(cols):
+        oof = _oof_scores(Xf[:, cols], y, groups, kind=kind, seed=seed, n_splits=k)
+        inp = froc_inputs(_scored_tables(tables, oof, ds, rows), truths, score="score")
+        curve = froc(inp, thresholds=froc_thresholds(inp))
+        return curve
+
+    all_cols = list(range(len(features)))
+    curve = _cv(all_cols)
+    levels = [1.0, 2.0, 3.0, 4.0, 6.0, float(fp_target)]
+    op = sensitivity_at_fp(curve, [fp_target])
+    threshold = float(op["threshold"][0])
+    if not math.isfinite(threshold):
+        threshold = 1.0  # nothing meets the target: detect nothing rather than everything
+    cv = {
+        "folds": k,
+        "fp_levels": levels,
+        "sensitivity_all": sensitivity_at_fp(curve, levels)["sensitivity"],
+        "sensitivity_ge6mm": sensitivity_at_fp(curve, levels, size=GE6)["sensitivity"],
+        "operating_point": {
+            "threshold": threshold,
+            "fp_per_dataset": float(op["fp"][0]),
+            "sensitivity_all": float(op["sensitivity"][0]),
+            "sensitivity_ge6mm": float(sensitivity_at_fp(curve, [fp_target], size=GE6)["sensitivity"][0]),
+        },
+    }
+    abl = {}
+    if ablation:
+        for g, members in FEATURE_GROUPS.items():
+            cols = [i for i, f in enumerate(features) if f not in members]
+            c = _cv(cols)
+            abl[g] = {
+                "sensitivity_ge6mm_at_target": float(
+                    sensitivity_at_fp(c, [fp_target], size=GE6)["sensitivity"][0]
+                ),
+                "sensitivity_all_at_target": float(sensitivity_at_fp(c, [fp_target])["sensitivity"][0]),
+            }
+    est = _estimator(kind, seed).fit(Xf, y)
+    if kind == "logistic":
+        w = est.steps[-1][1].coef_[0]  # per SD of the standardised feature
+    else:
+        w = est.feature_importances_
+    weights = sorted(zip(features, (float(v) for v in w), strict=True), key=lambda t: -abs(t[1]))
+    training = {
+        "n_datasets": len(names),
+        "n_patients": n_patients,
+        "n_polyps": int(sum(len(ps) for ps in froc_inputs(tables, truths, score="n_vertices")["polyps"])),
+        "n_candidates": int(len(y)),
+        "n_positive": int(y.sum()),
+        "fp_target": float(fp_target),
+        "cv": cv,
+        "feature_weights": [{"feature": f, "weight": v} for f, v in weights],
+        "ablation_without_group": abl,
+    }
+    model = export_model(
+        est,
+        kind=kind,
+        features=features,
+        transform=transform,
+        fill=fill,
+        threshold=threshold,
+        min_vertices=min_vertices,
+        training=training,
+    )
+    # the exported model must reproduce the estimator (pure-numpy scorer)
+    m = validate_model(model)
+    ref = est.predict_proba(Xf)[:, 1]
+    if not np.allclose(predict_proba(m, Xf), ref, rtol=0, atol=1e-9):
+        raise AssertionError("exported model does not reproduce scikit-learn")
+    return model

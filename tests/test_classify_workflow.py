@@ -1,0 +1,88 @@
+"""Features, scores and FROC in the cohort workflow; ``ctc-cad train`` end to end (test scale)."""
+
+import json
+import math
+
+import pytest
+
+from ctc_cad.storage import results as rs
+from ctc_cad.workflows.classify import read_model
+from ctc_cad.workflows.cli import main
+from ctc_cad.workflows.cohort import run_cohort
+from ctc_cad.workflows.synth import synth_cohort
+
+pytest.importorskip("sklearn")
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("classify")
+    synth_cohort(root / "data", patients=3, seed=11, scale="test")
+    model = root / "model.json"
+    rc = main(
+        ["train", str(root / "data"), "--out", str(model), "--method", "kernel", "--scheduler", "synchronous"]
+    )
+    assert rc == 0
+    return root, model
+
+
+def test_training_run_writes_features_and_no_score(trained):
+    root, _ = trained
+    res = root / "model.results"
+    summary = json.loads((res / "summary.json").read_text())
+    rows = [r for d in summary["datasets"] for r in rs.read_csv(res / d / "candidates.csv")]
+    assert rows and list(rows[0]) == rs.CANDIDATE_COLUMNS
+    for r in rows:
+        assert r["score"] == "" and r["detected"] == ""
+        assert r["dependent"] in ("0.0", "1.0")  # synthetic stores know their position
+        assert -1.0 <= float(r["normal_gravity_cos"]) <= 1.0
+        assert 0.0 <= float(r["tagged_fraction"]) <= 1.0 and math.isfinite(float(r["hu_mean"]))
+        assert float(r["elongation"]) >= 1.0
+    # the FROC of the paper's filter is in summary.json, with intervals
+    f = summary["froc"]["kernel"]["n_vertices"]
+    assert f["score"] == "n_vertices" and f["n_boot"] == 2000
+    c = f["curve"]
+    assert len(c["threshold"]) == len(c["sensitivity"]) == len(c["sensitivity_ci"])
+    assert "score" not in summary["froc"]["kernel"]
+
+
+def test_trained_model_scores_a_run(trained):
+    root, model_path = trained
+    model = json.loads(model_path.read_text())
+    assert model["format"] == "ctc-cad-classifier" and model["training"]["method"] == "kernel"
+    assert model["training"]["n_patients"] == 3
+    m = read_model(model_path)
+    out = root / "scored"
+    summary = run_cohort(
+        [root / "data"], out, methods="kernel", scheduler="synchronous", model=m, progress=False
+    )
+    n_scored = 0
+    for d in summary["datasets"]:
+        for r in rs.read_csv(out / d / "candidates.csv"):
+            s = float(r["score"])
+            assert 0.0 <= s <= 1.0
+            assert int(r["detected"]) == int(
+                s >= m["threshold"] and float(r["n_vertices"]) >= m["min_vertices"]
+            )
+            n_scored += 1
+    assert n_scored
+    assert summary["froc"]["kernel"]["score"]["score"] == "score"
+    # another model means other results: the model is part of the run parameters
+    assert summary["params"]["model"] is not None
+    again = run_cohort([root / "data"], out, methods="kernel", scheduler="synchronous", progress=False)
+    assert all(s["status"] == "complete" for s in again["datasets"].values())
+
+
+def test_bad_model_and_truth_csv_are_one_line_errors(tmp_path, capsys):
+    bad = tmp_path / "m.json"
+    bad.write_text('{"format": "pickle"}')
+    assert main(["run", str(tmp_path), "--out", str(tmp_path / "o"), "--model", str(bad)]) == 2
+    assert "version 1 model" in capsys.readouterr().err
+    from ctc_cad.workflows.train import read_truth_csv
+
+    t = tmp_path / "t.csv"
+    t.write_text("dataset_id,patient_id,polyp_id,z,y,x,diameter_mm\nd1,p1,A,1,2,3,8\nd2,p1,A,1,2,x,8\n")
+    with pytest.raises(ValueError, match="line 3"):
+        read_truth_csv(t)
+    t.write_text("dataset_id,patient_id,polyp_id,z,y,x,diameter_mm\nd1,p1,A,1,2,3,8\n")
+    assert read_truth_csv(t)["d1"]["polyps"][0]["centre_mm"] == [1.0, 2.0, 3.0]

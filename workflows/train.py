@@ -1,0 +1,140 @@
+"""``ctc-cad train``: run the workflow on training stores, fit the classifier, write it as JSON.
+
+Ground truth comes from the stores (``attrs["ground_truth"]`` of the synthetic cohort) or from
+a CSV of polyps (``--truth``), one row per polyp and dataset it is visible in::
+
+    dataset_id,patient_id,polyp_id,z,y,x,diameter_mm
+    case01_supine,case01,A,112.5,80.2,140.0,8
+
+(centres in mm in the store's volume frame, (z, y, x); a polyp keeps its ``polyp_id`` in both
+positions). A dataset of the CSV's is matched to a store by its ``dataset_id``; a dataset absent
+from the CSV has no polyps. Candidates are matched to the truth here, so a CSV may replace the
+synthetic truth a run already used.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ctc_cad.storage import results as rs
+from ctc_cad.storage.volume import read_attrs
+
+__all__ = ["read_truth_csv", "load_training_set", "train_command"]
+
+_TRUTH_COLUMNS = ("dataset_id", "patient_id", "polyp_id", "z", "y", "x", "diameter_mm")
+
+
+def read_truth_csv(path) -> dict:
+    """Ground truth per dataset from a polyp CSV (see the module docstring)."""
+    path = Path(path)
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        missing = [c for c in _TRUTH_COLUMNS if c not in (reader.fieldnames or [])]
+        if missing:
+            raise ValueError(f"truth CSV {path.name} lacks columns {missing}")
+        truths: dict[str, dict] = {}
+        for k, row in enumerate(reader, start=2):
+            try:
+                centre = [float(row[c]) for c in "zyx"]
+                d = float(row["diameter_mm"])
+            except ValueError:
+                raise ValueError(f"truth CSV {path.name} line {k}: numbers expected") from None
+            if not (all(math.isfinite(c) for c in centre) and d > 0):
+                raise ValueError(
+                    f"truth CSV {path.name} line {k}: finite centre and positive diameter needed"
+                )
+            t = truths.setdefault(row["dataset_id"], {"patient_id": row["patient_id"], "polyps": []})
+            if t["patient_id"] != row["patient_id"]:
+                raise ValueError(f"truth CSV {path.name} line {k}: dataset with two patient ids")
+            t["polyps"].append({"polyp_id": row["polyp_id"], "centre_mm": centre, "diameter_mm": d})
+    return truths
+
+
+def load_training_set(results_dir, summary, method, *, truth=None):
+    """Candidate tables (every CSV column, numbers as float) and truths of a completed run."""
+    from ctc_cad.tasks.evaluation import match_candidates
+
+    tables, truths = {}, {}
+    for dataset_id, st in sorted(summary["datasets"].items()):
+        if st["status"] not in ("complete", "skipped"):
+            continue
+        attrs = read_attrs(st["store"])
+        if truth is not None:
+            gt = truth.get(dataset_id, {"patient_id": attrs.get("patient_id") or dataset_id, "polyps": []})
+        else:
+            g = attrs.get("ground_truth") or {}
+            gt = {"patient_id": attrs.get("patient_id") or dataset_id, "polyps": g.get("polyps", [])}
+        rows = [
+            r for r in rs.read_csv(Path(results_dir) / dataset_id / rs.CANDIDATES) if r["method"] == method
+        ]
+        table: dict = {}
+        for col in rs.CANDIDATE_COLUMNS:
+            if col in ("candidate_id", "method", "polyp_id", "fp_source"):
+                table[col] = np.array([r[col] for r in rows], dtype=object)
+            else:
+                table[col] = np.array([float(r[col]) if r[col] != "" else np.nan for r in rows])
+        zyx = np.stack([table[c] for c in "zyx"], axis=1) if rows else np.empty((0, 3))
+        table["polyp_id"] = match_candidates(zyx, gt["polyps"])
+        tables[dataset_id] = table
+        truths[dataset_id] = {**gt, "position": attrs.get("position")}
+    return tables, truths
+
+
+def train_command(
+    inputs,
+    out,
+    *,
+    results=None,
+    truth=None,
+    method="kernel",
+    kind="logistic",
+    fp_target=3.0,
+    min_vertices=9,
+    scheduler="threads",
+    workers=None,
+) -> str:
+    """Run ``method`` on the stores (results reused when complete), fit, write ``out``.
+
+    Returns a few lines describing the model (its cross-validated operating point and the
+    features that weigh most).
+    """
+    from ctc_cad.tasks.methods import parse_methods
+    from ctc_cad.tasks.training import fit_model
+
+    from .cohort import run_cohort
+
+    out = Path(out)
+    if out.suffix != ".json":
+        raise ValueError(f"--out must name a .json model file, got {out.name}")
+    estimators = parse_methods(method)
+    if len(estimators) != 1:
+        raise ValueError(f"--method must name one estimator, got {method!r}")
+    truth_map = read_truth_csv(truth) if truth is not None else None
+    results = Path(results) if results is not None else out.with_name(out.stem + ".results")
+    summary = run_cohort(inputs, results, methods=estimators, scheduler=scheduler, workers=workers)
+    failed = [d for d, s in summary["datasets"].items() if s["status"] == "failed"]
+    if failed:
+        raise ValueError(f"{len(failed)} training dataset(s) failed: {', '.join(failed)}")
+    tables, truths = load_training_set(results, summary, estimators[0].name, truth=truth_map)
+    model = fit_model(tables, truths, kind=kind, fp_target=fp_target, min_vertices=min_vertices)
+    model["training"]["method"] = estimators[0].name
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rs.write_json(out, model)
+    tr = model["training"]
+    op = tr["cv"]["operating_point"]
+    top = ", ".join(f"{w['feature']} {w['weight']:+.2f}" for w in tr["feature_weights"][:5])
+    lines = [
+        f"model: {out} ({kind}, {tr['n_candidates']} candidates, {tr['n_positive']} on polyps, "
+        f"{tr['n_patients']} patients)",
+        f"cross-validated operating point: threshold {op['threshold']:.3f}, "
+        f"{op['fp_per_dataset']:.2f} FP/dataset, sensitivity {op['sensitivity_all']:.3f} "
+        f"(>= 6 mm {op['sensitivity_ge6mm']:.3f})",
+        f"largest weights: {top}",
+    ]
+    print("\n".join(lines), file=sys.stderr)
+    return str(out)
