@@ -21,7 +21,7 @@ A model is a JSON object (never a pickle: opening a model file must not execute 
 ``threshold``
     The operating point on the score: ``detected`` = score ≥ threshold.
 ``min_vertices``
-    Candidates smaller than this are not scored (score 0, never detected).
+    Candidates smaller than this are not scored (score NaN, never detected).
 ``training``
     What the model was trained on and its cross-validated figures (informative only).
 """
@@ -176,10 +176,11 @@ def predict_proba(model, X):
 def score_table(table, model):
     """``score`` (C,) and ``detected`` (C,) bool of a candidate table under a model.
 
-    Candidates with fewer than the model's ``min_vertices`` get score 0 and are not detected.
+    Candidates with fewer than the model's ``min_vertices`` are not scored (score NaN, an
+    empty cell in candidates.csv; never kept in a FROC) and are not detected.
     """
     X = feature_matrix(table, model)
     s = predict_proba(model, X) if len(X) else np.empty(0)
     n = np.asarray([float(v) for v in table["n_vertices"]], dtype=np.float64)
-    s = np.where(n >= model["min_vertices"], s, 0.0)
+    s = np.where(n >= model["min_vertices"], s, np.nan)
     return s, (s >= model["threshold"]) & (n >= model["min_vertices"])

@@ -217,7 +217,7 @@ def fit_model(
 
     all_cols = list(range(len(features)))
     curve = _cv(all_cols)
-    levels = [1.0, 2.0, 3.0, 4.0, 6.0, float(fp_target)]
+    levels = sorted({1.0, 2.0, 3.0, 4.0, 6.0, float(fp_target)})
     op = sensitivity_at_fp(curve, [fp_target])
     threshold = float(op["threshold"][0])
     if not math.isfinite(threshold):

@@ -53,7 +53,7 @@ def test_feature_matrix_transform_fill_and_min_vertices():
     np.testing.assert_allclose(X, [[np.log(5), 40.0], [np.log(21), 100.0], [np.log(31), -50.0]])
     s, det = score_table(t, model)
     z = np.log(21) - 1.0 - 2.0, np.log(31) + 0.5 - 2.0
-    np.testing.assert_allclose(s, [0.0, 1 / (1 + np.exp(-z[0])), 1 / (1 + np.exp(-z[1]))])
+    np.testing.assert_allclose(s, [np.nan, 1 / (1 + np.exp(-z[0])), 1 / (1 + np.exp(-z[1]))])
     assert det.tolist() == [False, s[1] >= 0.5, s[2] >= 0.5]
     with pytest.raises(ValueError, match="no feature"):
         feature_matrix({"n_vertices": [1]}, model)

@@ -59,11 +59,12 @@ def test_trained_model_scores_a_run(trained):
     n_scored = 0
     for d in summary["datasets"]:
         for r in rs.read_csv(out / d / "candidates.csv"):
+            if float(r["n_vertices"]) < m["min_vertices"]:
+                assert r["score"] == "" and r["detected"] == "0"  # too small to be scored
+                continue
             s = float(r["score"])
             assert 0.0 <= s <= 1.0
-            assert int(r["detected"]) == int(
-                s >= m["threshold"] and float(r["n_vertices"]) >= m["min_vertices"]
-            )
+            assert int(r["detected"]) == int(s >= m["threshold"])
             n_scored += 1
     assert n_scored
     assert summary["froc"]["kernel"]["score"]["score"] == "score"

@@ -67,7 +67,7 @@ def feature_rows(surf: dict, cand: dict, values: dict, context: dict, *, model: 
     rows = []
     for k in range(n):
         row: dict[str, float | int | str] = {c: float(feats[c][k]) for c in rs.FEATURE_COLUMNS}
-        row["score"] = float(score[k]) if score is not None else ""
+        row["score"] = float(score[k]) if score is not None and np.isfinite(score[k]) else ""
         row["detected"] = int(detected[k]) if detected is not None else ""
         rows.append(row)
     return rows
