@@ -26,6 +26,8 @@ Position
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
@@ -73,6 +75,8 @@ FEATURE_NAMES = tuple(FEATURES)
 DEPTHS_MM = (1.0, 1.5, 2.0, 2.5, 3.0)  # below the surface, along the inward normal
 AIR_HU = -400.0  # a sample below this is air (an air inclusion when inside the candidate)
 TAGGED_HU = 200.0  # a sample above this is tagged (oral contrast: stool or fluid)
+FLUID_HU = -100.0  # below an air-fluid level: fluid, tagged or not (water ~0 HU)
+LEVEL_SPIKE = 4.0  # a level's plane holds this many times the interface of the planes around it
 # a vertex normal within 60 degrees of "up" (against gravity) lies on the dependent wall
 DEPENDENT_COS = -0.5
 
@@ -139,13 +143,17 @@ def gravity_direction(position, *, lps_affine=None, synthetic=False):
     return g / np.linalg.norm(g)
 
 
-def air_fluid_levels(hu, *, spacing, origin, gravity, min_area_mm2: float = 50.0):
-    """Voxels of flat air–fluid levels: tagged fluid directly below air, in a plane of their own.
+def air_fluid_levels(hu, *, spacing, origin, gravity, min_area_mm2: float = 50.0, reach_mm: float = 2.0):
+    """Voxels of flat air–fluid levels: fluid just below air, in a plane of their own.
 
-    A level is a plane perpendicular to gravity (gravity must lie along a volume axis, as in
-    an axial scan) holding at least ``min_area_mm2`` of interface voxels: tagged voxels
-    (> :data:`TAGGED_HU`) whose neighbour one voxel against gravity is air (< :data:`AIR_HU`).
-    The rounded top of tagged stool gives few interface voxels per plane and is not a level.
+    Interface voxels are the first non-air voxels (> :data:`FLUID_HU`: tagged or untagged
+    fluid) with air (< :data:`AIR_HU`) within ``reach_mm`` above them, against gravity (the
+    scanner's blur puts a voxel or two of intermediate HU between the two). A level is a plane
+    perpendicular to gravity (which must lie along a volume axis, as in an axial scan) holding
+    at least ``min_area_mm2`` of them and at least :data:`LEVEL_SPIKE` times the median of the
+    planes 2–6 voxels above it and of those below (the larger): a flat level is a spike in that profile, while curved
+    surfaces facing up (the top of a stool ball, the dependent wall, the skin) spread over
+    many planes.
 
     Parameters
     ----------
@@ -157,6 +165,8 @@ def air_fluid_levels(hu, *, spacing, origin, gravity, min_area_mm2: float = 50.0
         From :func:`gravity_direction`; None or oblique: no levels.
     min_area_mm2 : float, keyword-only
         Interface area a plane needs to count as a level (default 50 mm²).
+    reach_mm : float, keyword-only
+        How far above a tagged voxel the air may start (default 2 mm, at least one voxel).
 
     Returns
     -------
@@ -175,20 +185,33 @@ def air_fluid_levels(hu, *, spacing, origin, gravity, min_area_mm2: float = 50.0
     if abs(g[axis]) < 0.99:
         return np.empty((0, 3))
     down = 1 if g[axis] > 0 else -1
-    # tagged voxel at i with air at i - down (one step up)
-    lo = [slice(None)] * 3
-    up = [slice(None)] * 3
-    if down > 0:
-        lo[axis], up[axis] = slice(1, None), slice(None, -1)
-    else:
-        lo[axis], up[axis] = slice(None, -1), slice(1, None)
-    iface = (hu[tuple(lo)] > TAGGED_HU) & (hu[tuple(up)] < AIR_HU)
-    pad = [(0, 0)] * 3
-    pad[axis] = (1, 0) if down > 0 else (0, 1)
-    iface = np.pad(iface, pad)
+    tagged = hu > FLUID_HU
+    air = hu < AIR_HU
+    reach = max(1, int(np.ceil(reach_mm / spacing[axis] - 1e-9)))
+    n = hu.shape[axis]
+    iface = np.zeros(hu.shape, dtype=bool)
+    # first tagged voxel below air: tagged at i, not tagged at i - down, air at i - k * down
+    for k in range(1, min(reach, n - 1) + 1):
+        here = [slice(None)] * 3
+        above = [slice(None)] * 3
+        here[axis] = slice(k, None) if down > 0 else slice(None, n - k)
+        above[axis] = slice(None, n - k) if down > 0 else slice(k, None)
+        iface[tuple(here)] |= tagged[tuple(here)] & air[tuple(above)]
+    one = [slice(None)] * 3
+    prev = [slice(None)] * 3
+    one[axis] = slice(1, None) if down > 0 else slice(None, n - 1)
+    prev[axis] = slice(None, n - 1) if down > 0 else slice(1, None)
+    iface[tuple(one)] &= ~tagged[tuple(prev)]
     pixel_area = float(np.prod(np.delete(spacing, axis)))
     per_plane = iface.sum(axis=tuple(a for a in range(3) if a != axis)) * pixel_area
-    planes = np.flatnonzero(per_plane >= min_area_mm2)
+    padded = np.pad(per_plane, 6, constant_values=np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN beyond a thin volume's edge
+        above_med = np.nanmedian(np.stack([padded[6 + o : 6 + o + n] for o in (-6, -5, -4, -3, -2)]), axis=0)
+        below_med = np.nanmedian(np.stack([padded[6 + o : 6 + o + n] for o in (2, 3, 4, 5, 6)]), axis=0)
+    # a spike against both sides (NaN beyond the volume: the side that exists decides)
+    base = np.fmax(above_med, below_med)
+    planes = np.flatnonzero((per_plane >= min_area_mm2) & ~(per_plane < LEVEL_SPIKE * base))
     keep = np.zeros(hu.shape[axis], dtype=bool)
     keep[planes] = True
     shape = [1, 1, 1]

@@ -127,13 +127,27 @@ def test_two_candidates_and_empty():
 def test_air_fluid_level_found_and_distance():
     sp = (1.0, 1.0, 1.0)
     hu = np.full((40, 40, 40), -1000.0, dtype=np.float32)
-    hu[:, 30:, :] = 40.0  # wall below y = 30
-    hu[5:35, 25:30, 5:35] = 600.0  # a tagged pool, flat level at y = 25
+    zz, yy, xx = np.meshgrid(np.arange(40.0), np.arange(40.0), np.arange(40.0), indexing="ij")
+    hu[yy > 26 + (xx - 20)] = 40.0  # a sloping wall: 40 mm² facing up in every plane
+    hu[5:35, 25:40, 5:35] = np.where(hu[5:35, 25:40, 5:35] > 0, 40.0, 600.0)  # tagged pool, level y = 25
     hu[10:14, 18:22, 10:14] = 300.0  # a floating tagged blob: its top is a small patch only
     pts = air_fluid_levels(hu, spacing=sp, origin=(0, 0, 0), gravity=(0, 1, 0))
-    assert len(pts) == 30 * 30 and np.all(pts[:, 1] == 25.0)
+    # only the level's plane (the pool and where the wall crosses that plane), not the slope
+    assert np.all(pts[:, 1] == 25.0) and len(pts) >= 500
+    # blurred: a voxel of intermediate HU between air and fluid still makes a level
+    blurred = hu.copy()
+    blurred[5:35, 24, 5:35] = -160.0
+    pb = air_fluid_levels(blurred, spacing=sp, origin=(0, 0, 0), gravity=(0, 1, 0))
+    assert np.all(pb[:, 1] == 25.0) and len(pb) >= 500
+    assert len(air_fluid_levels(blurred, spacing=sp, origin=(0, 0, 0), gravity=(0, 1, 0), reach_mm=1.0)) == 0
     assert len(air_fluid_levels(hu, spacing=sp, origin=(0, 0, 0), gravity=None)) == 0
     assert len(air_fluid_levels(hu, spacing=sp, origin=(0, 0, 0), gravity=(0, 0.7, 0.7))) == 0
+    # a curved bowl facing up holds more than 50 mm² in some planes but is no spike: no level
+    bowl = np.where((zz - 20) ** 2 + (yy - 5) ** 2 + (xx - 20) ** 2 > 28**2, 40.0, -1000.0)
+    assert len(air_fluid_levels(bowl, spacing=sp, origin=(0, 0, 0), gravity=(0, 1, 0))) == 0
+    # untagged fluid (water) makes a level too
+    water = np.where(hu == 600.0, 5.0, hu).astype(np.float32)
+    assert len(air_fluid_levels(water, spacing=sp, origin=(0, 0, 0), gravity=(0, 1, 0))) >= 500
     # prone in a DICOM frame: gravity -y; the pool's level is then not below air
     assert len(air_fluid_levels(hu, spacing=sp, origin=(0, 0, 0), gravity=(0, -1, 0))) == 0
     verts, faces, nrm, zz, xx = height_field(cap(3.0), extent=4.0)
