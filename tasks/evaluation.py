@@ -18,6 +18,7 @@ give rows for a CSV writer and :func:`jsonable` gives what ``json.dump`` takes.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Mapping
 
 import numpy as np
@@ -837,7 +838,11 @@ def froc_bootstrap(
         fpd_b = fp_b / n_ds_b[:, None]
         fpp_b = fp_b / float(P) if P else fp_b
         sens_b = (W @ found_all) / (W @ total_all.astype(np.float64))[:, None]
-    curve["sensitivity_ci"] = np.nanpercentile(sens_b, q, axis=0).T if sens_b.size else np.empty((t.size, 2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # no polyps in a resample: NaN, ignored
+        curve["sensitivity_ci"] = (
+            np.nanpercentile(sens_b, q, axis=0).T if sens_b.size else np.empty((t.size, 2))
+        )
     curve["fp_per_dataset_ci"] = np.percentile(fpd_b, q, axis=0).T
     curve["fp_per_patient_ci"] = np.percentile(fpp_b, q, axis=0).T
     at_fp = {}
@@ -854,7 +859,8 @@ def froc_bootstrap(
                 "total": float(W[b] @ tot),
             }
             sb[b] = sensitivity_at_fp(boot, fp_levels)["sensitivity"]
-        with np.errstate(invalid="ignore"):
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
             point["sensitivity_ci"] = (
                 np.nanpercentile(sb, q, axis=0).T
                 if np.isfinite(sb).any()

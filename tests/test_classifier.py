@@ -116,3 +116,20 @@ def test_fit_model_cross_validates_by_patient_and_picks_the_operating_point_on_t
             {k: tables[k] for k in ("P0_supine", "P0_prone")},
             {k: truths[k] for k in ("P0_supine", "P0_prone")},
         )
+
+
+def test_shipped_default_model_loads_without_unpickling_and_scores():
+    from importlib import resources
+
+    from ctc_cad.workflows.classify import read_model
+
+    text = (resources.files("ctc_cad") / "models" / "default_classifier.json").read_text()
+    assert json.loads(text)["format"] == "ctc-cad-classifier"  # plain JSON
+    m = read_model("default")
+    assert m["features"] == list(MODEL_FEATURES) and m["kind"] == "gradient-boosting"
+    assert m["training"]["method"] == "kernel" and m["min_vertices"] == 9
+    row = {f: [0.0] for f in MODEL_FEATURES}
+    row["n_vertices"] = [20.0]
+    s, det = score_table(row, m)
+    assert 0.0 <= s[0] <= 1.0 and det[0] == (s[0] >= m["threshold"])
+    assert read_model("none") is None
