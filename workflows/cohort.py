@@ -35,15 +35,18 @@ MAX_MESH_CHUNKS = 4096  # a paper-scale CT makes ~80 at the default 100 mm
 MESH_BYTES_PER_VOXEL = 30.0
 
 
-def run_parameters(estimators, chunk_mm=None) -> dict:
+def run_parameters(estimators, chunk_mm=None, model=None) -> dict:
     """Everything that changes a dataset's results (chunk size does not, by design)."""
     from ctc_cad.tasks import patch
+
+    from .classify import model_fingerprint
 
     return {
         "estimators": [e.__dict__ for e in estimators],
         "tau": getattr(patch, "TAU", None),
         "code_version": ds_graph.CODE_VERSION,
         "results_schema": rs.RESULTS_SCHEMA,
+        "model": model_fingerprint(model),
     }
 
 
@@ -107,6 +110,7 @@ def run_cohort(
     memory_limit=None,
     connect_timeout=None,
     worker_timeout=None,
+    model=None,
 ) -> dict:
     """Run every dataset in one graph; write results, summary.json and report.html.
 
@@ -119,6 +123,8 @@ def run_cohort(
     ``max_voxels``, ``memory_limit`` (bytes per worker), ``connect_timeout`` and
     ``worker_timeout`` (seconds) default to dask.config ``ctc_cad.max-voxels``,
     ``ctc_cad.memory-limit``, ``ctc_cad.connect-timeout``, ``ctc_cad.worker-timeout``.
+    ``model`` (a validated classifier dict, see ``tasks.classifier``) fills candidates.csv's
+    ``score`` and ``detected``.
 
     Raises
     ------
@@ -153,6 +159,7 @@ def run_cohort(
             memory_limit=memory_limit,
             connect_timeout=float(_setting(connect_timeout, "connect-timeout", DEFAULT_CONNECT_TIMEOUT)),
             worker_timeout=float(_setting(worker_timeout, "worker-timeout", DEFAULT_WORKER_TIMEOUT)),
+            model=model,
         )
 
 
@@ -172,10 +179,11 @@ def _run_locked(
     memory_limit,
     connect_timeout,
     worker_timeout,
+    model,
 ) -> dict:
     # ~90 lines: the per-store guard (open, verify, plan, graph) then the run and the summary;
     # split further it would pass a dozen locals around
-    params = run_parameters(estimators, chunk_mm)
+    params = run_parameters(estimators, chunk_mm, model)
     pfp = rs.params_fingerprint(params)
     all_stores = [s for s, _ in named]
 
@@ -231,7 +239,9 @@ def _run_locked(
                 bytes_per_voxel=MESH_BYTES_PER_VOXEL,
                 memory_limit=task_memory_budget(memory_limit, workers, scheduler),
             )
-            graphs.append(ds_graph.dataset_graph(store, ddir, estimators, chunk_mm=chunk_mm, record=record))
+            graphs.append(
+                ds_graph.dataset_graph(store, ddir, estimators, chunk_mm=chunk_mm, record=record, model=model)
+            )
             todo.append((dataset_id, store, rel))
             truth[dataset_id] = attrs.get("ground_truth")
         except Exception as exc:  # noqa: BLE001 - a bad input is that dataset's failure only
@@ -355,13 +365,17 @@ def evaluate_results(out, status, estimators) -> dict:
                     "area_mm2": np.array([float(r.get("area_mm2") or "nan") for r in sel]),
                     "polyp_id": [r["polyp_id"] for r in sel],
                     "fp_source": [r.get("fp_source", "") for r in sel],
+                    "score": np.array([float(r.get("score") or "nan") for r in sel]),
                 }
         datasets[dataset_id] = entry
     methods = {}
+    froc: dict[str, dict] = {}
     if truths:
         for e in estimators:
             methods[e.name] = cohort_metrics(tables[e.name], truths)
+            froc[e.name] = _froc_entries(tables[e.name], truths)
     return {
+        "froc": froc,
         "datasets": datasets,
         "methods": methods,
         "timing_seconds": timing,
@@ -370,6 +384,17 @@ def evaluate_results(out, status, estimators) -> dict:
         # datasets outside CTC acquisition guidance (storage.ingest.acquisition_warnings)
         "acquisition_warnings": {k: d["warnings"] for k, d in datasets.items() if d.get("warnings")},
     }
+
+
+def _froc_entries(tables, truths) -> dict:
+    """FROC of the paper's size filter (score = cluster vertices) and, where candidates were
+    scored, of the classifier (score = its probability), with bootstrap intervals."""
+    from ctc_cad.tasks.evaluation import froc_summary
+
+    out = {"n_vertices": froc_summary(tables, truths, score="n_vertices")}
+    if any(np.isfinite(t["score"]).any() for t in tables.values()):
+        out["score"] = froc_summary(tables, truths, score="score")
+    return out
 
 
 def run_demo(out, *, patients=4, methods=None, scheduler="processes", workers=None, **run_options) -> Path:
