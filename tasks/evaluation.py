@@ -761,6 +761,15 @@ def sensitivity_at_fp(curve, fp_levels, *, per="dataset", size=None):
     levels = np.asarray(fp_levels, dtype=np.float64).reshape(-1)
     fp = np.asarray(curve[f"fp_per_{per}"], dtype=np.float64)
     found, total = _pooled(curve, size)
+    if fp.size == 0:  # no threshold at all (no candidate and no polyp hit): nothing is kept
+        zero = np.zeros(len(levels))
+        sens0 = zero if total else np.full(len(levels), np.nan)
+        return {
+            "fp_level": levels,
+            "sensitivity": sens0,
+            "threshold": np.full(len(levels), np.inf),
+            "fp": zero,
+        }
     ok = fp[None, :] <= levels[:, None] + 1e-12  # (L, T); thresholds descending
     # fp is non-decreasing along the curve: the last allowed index is the best point
     last = np.where(ok.any(axis=1), ok.shape[1] - 1 - np.argmax(ok[:, ::-1], axis=1), -1)

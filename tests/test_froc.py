@@ -164,3 +164,12 @@ def test_short_threshold_list_keeps_sensitivity_at_fp_exact():
     np.testing.assert_array_equal(sensitivity_at_fp(froc(inp, thresholds=t), levels)["sensitivity"], full)
     s = froc_summary(*random_cohort(6, seed=2), score="score", n_boot=20)
     assert set(s["at_fp"]) == {"all", "ge6mm"} and len(s["curve"]["sensitivity_ci"][0]) == 2
+
+
+def test_sensitivity_at_fp_of_an_empty_curve():
+    # a cohort whose datasets have no candidate at all gives a curve with no threshold
+    from ctc_cad.tasks.evaluation import sensitivity_at_fp
+
+    curve = {"threshold": [], "fp_per_dataset": [], "fp_per_patient": [], "found": [], "total": 2}
+    point = sensitivity_at_fp(curve, [1, 3])
+    assert list(point["sensitivity"]) == [0.0, 0.0] and list(point["fp"]) == [0.0, 0.0]

@@ -55,15 +55,20 @@ def read_truth_csv(path) -> dict:
     return truths
 
 
-def load_training_set(results_dir, summary, method, *, truth=None):
-    """Candidate tables (every CSV column, numbers as float) and truths of a completed run."""
+def load_training_set(results_dir, summary, method, *, truth=None, stores=None):
+    """Candidate tables (every CSV column, numbers as float) and truths of a completed run.
+
+    ``stores`` maps dataset ids to their stores; summary.json records stores only relative to
+    the inputs that named them (an absolute path may carry a patient's name), so without it
+    those relative paths are taken from the current folder.
+    """
     from ctc_cad.tasks.evaluation import match_candidates
 
     tables, truths = {}, {}
     for dataset_id, st in sorted(summary["datasets"].items()):
         if st["status"] not in ("complete", "skipped"):
             continue
-        attrs = read_attrs(st["store"])
+        attrs = read_attrs((stores or {}).get(dataset_id, st["store"]))
         if truth is not None:
             gt = truth.get(dataset_id, {"patient_id": attrs.get("patient_id") or dataset_id, "polyps": []})
         else:
@@ -120,7 +125,11 @@ def train_command(
     failed = [d for d, s in summary["datasets"].items() if s["status"] == "failed"]
     if failed:
         raise ValueError(f"{len(failed)} training dataset(s) failed: {', '.join(failed)}")
-    tables, truths = load_training_set(results, summary, estimators[0].name, truth=truth_map)
+    stores = {
+        str(read_attrs(s).get("dataset_id") or s.name.removesuffix(".zarr")): s
+        for s in rs.find_stores(inputs)
+    }
+    tables, truths = load_training_set(results, summary, estimators[0].name, truth=truth_map, stores=stores)
     model = fit_model(tables, truths, kind=kind, fp_target=fp_target, min_vertices=min_vertices)
     model["training"]["method"] = estimators[0].name
     out.parent.mkdir(parents=True, exist_ok=True)
