@@ -412,13 +412,25 @@ def equivalent_diameter(area_mm2):
     return np.sqrt(2.0 * np.asarray(area_mm2, dtype=np.float64) / np.pi)
 
 
-def boundary_vertices(faces, n_vertices: int) -> np.ndarray:
+# shortest open boundary taken as a cut (volume end, field of view): a cut colon is 75 mm or
+# more around; marching cubes leaves holes of a few mm where the lumen meets cleansed content
+MIN_BOUNDARY_LOOP_MM = 20.0
+
+
+def boundary_vertices(faces, n_vertices: int, *, verts=None, min_loop_mm: float = 0.0) -> np.ndarray:
     """Vertices on an open boundary of the mesh: ends of edges that belong to one face only.
 
     Parameters
     ----------
     faces : (F, 3) array_like of int
     n_vertices : int
+    verts : (V, 3) array_like of float, mm, optional, keyword-only
+        Needed with ``min_loop_mm``.
+    min_loop_mm : float, keyword-only
+        Keep only boundaries (connected sets of boundary edges) at least this long in total.
+        A volume end or a field-of-view cut leaves a long boundary (a cut colon is 75 mm or
+        more around); a tiny hole of a few faces that marching cubes leaves where the lumen
+        meets cleansed content is a few mm long and says nothing about a cut.
 
     Returns
     -------
@@ -430,13 +442,26 @@ def boundary_vertices(faces, n_vertices: int) -> np.ndarray:
     key = np.minimum(i, j) * np.int64(n_vertices) + np.maximum(i, j)
     uniq, count = np.unique(key, return_counts=True)
     once = uniq[count == 1]
+    a, b = once // n_vertices, once % n_vertices
     mask = np.zeros(n_vertices, dtype=bool)
-    mask[once // n_vertices] = True
-    mask[once % n_vertices] = True
+    if min_loop_mm > 0 and len(once):
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        if verts is None:
+            raise ValueError("boundary_vertices: verts are needed with min_loop_mm")
+        v = np.asarray(verts, dtype=np.float64)
+        graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(n_vertices, n_vertices))
+        _, comp = connected_components(graph, directed=False)
+        length = np.bincount(comp[a], weights=np.linalg.norm(v[a] - v[b], axis=1), minlength=comp.max() + 1)
+        keep = length[comp[a]] >= min_loop_mm
+        a, b = a[keep], b[keep]
+    mask[a] = True
+    mask[b] = True
     return mask
 
 
-def near_boundary(verts, faces, *, radius_mm: float) -> np.ndarray:
+def near_boundary(verts, faces, *, radius_mm: float, min_loop_mm: float = MIN_BOUNDARY_LOOP_MM) -> np.ndarray:
     """Vertices within ``radius_mm`` (Euclidean) of an open mesh boundary.
 
     Where the volume or the field of view ends, the colon wall mesh is cut open; patch fits and
@@ -450,6 +475,9 @@ def near_boundary(verts, faces, *, radius_mm: float) -> np.ndarray:
     faces : (F, 3) array_like of int
     radius_mm : float
         Distance to mark (the largest patch radius).
+    min_loop_mm : float, keyword-only
+        Boundaries shorter than this in total are small holes, not cuts, and are ignored
+        (:func:`boundary_vertices`).
 
     Returns
     -------
@@ -462,7 +490,7 @@ def near_boundary(verts, faces, *, radius_mm: float) -> np.ndarray:
         raise ValueError(f"verts must have shape (V, 3), got {verts.shape}")
     if not (np.isfinite(radius_mm) and radius_mm >= 0):
         raise ValueError(f"radius_mm must be a non-negative number, got {radius_mm}")
-    edge = boundary_vertices(faces, len(verts))
+    edge = boundary_vertices(faces, len(verts), verts=verts, min_loop_mm=min_loop_mm)
     if not edge.any():
         return edge
     d, _ = cKDTree(verts[edge]).query(verts, k=1, distance_upper_bound=radius_mm * (1 + 1e-9) + 1e-9)

@@ -357,6 +357,26 @@ def test_near_boundary_on_a_cut_tube_and_no_candidates_there():
     assert t["z"][0] == pytest.approx(zmax / 2, abs=0.5)
 
 
+def test_a_small_hole_is_not_a_cut():
+    # marching cubes can leave a hole of a few faces where the lumen meets cleansed content; it
+    # must not blank out everything within the patch radius (a paper-scale phantom lost three
+    # polyps that way), while the long boundary of a cut end still counts
+    from ctc_cad.tasks.candidates import boundary_vertices, near_boundary
+
+    sv, sf, _ = _sphere_mesh()
+    holed = np.delete(sf, [0, 1], axis=0)
+    raw = boundary_vertices(holed, len(sv))
+    assert raw.sum() >= 3  # the hole is there, and the plain edge test sees it
+    assert not boundary_vertices(holed, len(sv), verts=sv, min_loop_mm=20.0).any()
+    assert not near_boundary(sv, holed, radius_mm=10.0).any()
+    assert near_boundary(sv, holed, radius_mm=10.0, min_loop_mm=0.0).sum() > raw.sum()
+    verts, faces, zmax = _cut_tube()
+    assert (
+        near_boundary(verts, faces, radius_mm=5.0).sum()
+        == near_boundary(verts, faces, radius_mm=5.0, min_loop_mm=0.0).sum()
+    )
+
+
 def test_candidate_rows_ids_voxels_and_lps():
     from ctc_cad.tasks.candidates import ROW_COLUMNS, candidate_rows
 

@@ -275,6 +275,12 @@ write_results = Guarded(_write_results, "write")
 # ---- graph construction ------------------------------------------------------------------
 
 
+def _largest_patch_mm(estimators) -> float:
+    # the largest patch any estimator fits, which is what sees a cut; adaptive's radius_mm is
+    # the halo its coarse cells need (19.9 mm), its largest patch is r1 (10 mm by default)
+    return max([e.r1 if e.kind == "adaptive" else e.radius_mm for e in estimators] + [0.0])
+
+
 def chunks_for(store, *, chunk_mm: float | None = None) -> int:
     """Mesh chunks of a dataset: the cells of a ``chunk_mm`` grid over the volume's extent
     (default :data:`DEFAULT_CHUNK_MM`), at most ``meshchunks.MAX_CHUNKS``."""
@@ -333,7 +339,7 @@ def dataset_graph(store, out_dir, estimators, *, chunk_mm=None, n_chunks=None, r
         merged,
         estimators,
         dataset_id=dataset_id,
-        boundary_mm=max(radius, BOUNDARY_MIN_MM),
+        boundary_mm=max(_largest_patch_mm(estimators), BOUNDARY_MIN_MM),
         model=model,
         dask_key_name=f"candidates-{tag}",
     )
