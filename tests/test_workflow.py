@@ -120,6 +120,19 @@ def test_results_layout_and_schema(cohort, reference_run):
     assert (out / "report.html").exists()
 
 
+def test_acquisition_warnings_are_printed_for_the_first_datasets(cohort, reference_run, capsys):
+    root, stores = cohort
+    out, _ = reference_run
+    run_cohort([root / "data"], out, methods=METHODS, scheduler="synchronous", chunk_mm=1e4, progress=False)
+    err = [line for line in capsys.readouterr().err.splitlines() if "outside CTC guidance" in line]
+    # 4 test-scale datasets, all short segments: 3 named with their reasons, then a count
+    assert len(err) == 4 and all("coverage" in line for line in err[:3])
+    assert (
+        err[3]
+        == "ctc-cad: warning: 1 more dataset(s) outside CTC guidance (summary.json, acquisition_warnings)"
+    )
+
+
 def test_equals_unchunked_computation(cohort, reference_run):
     root, stores = cohort
     out, _ = reference_run

@@ -27,6 +27,7 @@ from .schedulers import (
 )
 
 log = logging.getLogger("ctc_cad")
+MAX_WARNED_SHOWN = 3  # datasets whose acquisition warnings are printed; summary.json has all
 
 MAX_MESH_CHUNKS = 4096  # a paper-scale CT makes ~80 at the default 100 mm
 # peak memory of a dataset's mesh task per voxel of its volume, with ~20 % headroom over the
@@ -282,14 +283,25 @@ def _run_locked(
                 "record": res,
                 "_truth": truth[dataset_id],
             }
+    warned = []
     for dataset_id, st in sorted(status.items()):
         if st["status"] == "failed":
             label = f"{st['stage']} ({st['where']})" if st.get("where") else st["stage"]
             print(f"ctc-cad: dataset {dataset_id} failed at {label}: {st['error']}", file=sys.stderr)
-        elif st["status"] == "complete":
-            # outside CTC acquisition guidance: the results stand, but say so
-            for w in (st.get("record") or {}).get("warnings") or []:
-                print(f"ctc-cad: warning: dataset {dataset_id}: {w}", file=sys.stderr)
+        elif st["status"] in ("complete", "skipped") and (st.get("record") or {}).get("warnings"):
+            warned.append((dataset_id, st["record"]["warnings"]))
+    # outside CTC acquisition guidance: the results stand, but say so (a line a dataset, the
+    # first few only: a cohort of short test segments would otherwise bury the rest)
+    for dataset_id, ws in warned[:MAX_WARNED_SHOWN]:
+        print(
+            f"ctc-cad: warning: dataset {dataset_id} outside CTC guidance: {'; '.join(ws)}", file=sys.stderr
+        )
+    if len(warned) > MAX_WARNED_SHOWN:
+        print(
+            f"ctc-cad: warning: {len(warned) - MAX_WARNED_SHOWN} more dataset(s) outside CTC guidance "
+            "(summary.json, acquisition_warnings)",
+            file=sys.stderr,
+        )
 
     summary = evaluate_results(out, status, estimators)
     summary["wall_seconds"] = time.perf_counter() - t_start
