@@ -2,6 +2,7 @@
 it, the original message and traceback; the other dataset completes; the exit status is 1."""
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -184,3 +185,46 @@ def test_find_failure_looks_inside_nested_containers():
     assert isinstance(err, Failure) and err.stage == "candidates" and err.where == "chunk 2"
     assert err.error == "KeyError: 'kernel'" and "needs_dict" in err.detail
     assert err.label == "candidates (chunk 2)"
+
+
+def _slow(x, delay):
+    time.sleep(delay)
+    return x * 2
+
+
+def test_task_timeout_turns_a_hung_task_into_a_failure():
+    task = Guarded(_slow, "mesh").at("chunk 1 of 2")
+    assert task.within(5.0)(3, 0.0) == 6  # finishes in time: its result
+    t0 = time.monotonic()
+    res = task.within(0.2)(3, 3.0)
+    assert time.monotonic() - t0 < 2.0  # not waited for
+    assert isinstance(res, Failure) and (res.stage, res.where) == ("mesh", "chunk 1 of 2")
+    assert res.error.startswith("TimeoutError: mesh (chunk 1 of 2) did not finish within 0.2 s")
+    err = Guarded(_boom, "split").within(5.0)("split")
+    assert isinstance(err, Failure) and err.error == "RuntimeError: injected split fault"
+    with pytest.raises(ValueError, match="task timeout"):
+        task.within(0.0)
+
+
+def test_hung_stage_fails_its_dataset_and_the_run_goes_on(cohort, tmp_path, monkeypatch, capsys):
+    root, info = cohort
+    real = pipeline.prepare_surface
+
+    def hung(hu, *, spacing, origin=(0.0, 0.0, 0.0), **kw):
+        if list(origin) == info["origin"]:
+            time.sleep(60)  # a stage that never returns, as far as the run can tell
+        return real(hu, spacing=spacing, origin=origin, **kw)
+
+    monkeypatch.setattr(pipeline, "prepare_surface", hung)
+    out = tmp_path / "out"
+    t0 = time.monotonic()
+    rc = cli_main(
+        ["run", str(root / "data"), "--out", str(out), "--methods", "kernel", "--task-timeout", "10"]
+    )
+    assert time.monotonic() - t0 < 55
+    assert rc == 1
+    summary = json.loads((out / "summary.json").read_text())
+    bad = summary["datasets"][info["id"]]
+    assert bad["stage"] == "mesh" and "did not finish within 10 s" in bad["error"]
+    assert summary["datasets"][info["other"]]["status"] == "complete"
+    assert "failed at mesh: TimeoutError" in capsys.readouterr().err

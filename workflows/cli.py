@@ -238,6 +238,12 @@ def _add_scheduler_options(p: argparse.ArgumentParser, default: str = "threads")
         default=None,
         help="seconds a cluster may have no workers (default 10; dask.config ctc_cad.worker-timeout)",
     )
+    p.add_argument(
+        "--task-timeout",
+        type=_positive_float,
+        default=None,
+        help="seconds a task may run before its dataset fails (default none; dask.config ctc_cad.task-timeout)",
+    )
 
 
 def _cmd_ingest(args) -> int:
@@ -309,6 +315,7 @@ def _cluster_options(args) -> dict:
         "memory_limit": args.memory_limit,
         "connect_timeout": args.connect_timeout,
         "worker_timeout": args.worker_timeout,
+        "task_timeout": args.task_timeout,
     }
 
 

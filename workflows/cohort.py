@@ -111,6 +111,7 @@ def run_cohort(
     memory_limit=None,
     connect_timeout=None,
     worker_timeout=None,
+    task_timeout=None,
     model=None,
 ) -> dict:
     """Run every dataset in one graph; write results, summary.json and report.html.
@@ -123,7 +124,9 @@ def run_cohort(
 
     ``max_voxels``, ``memory_limit`` (bytes per worker), ``connect_timeout`` and
     ``worker_timeout`` (seconds) default to dask.config ``ctc_cad.max-voxels``,
-    ``ctc_cad.memory-limit``, ``ctc_cad.connect-timeout``, ``ctc_cad.worker-timeout``.
+    ``ctc_cad.memory-limit``, ``ctc_cad.connect-timeout``, ``ctc_cad.worker-timeout``;
+    ``task_timeout`` (seconds, default none) to ``ctc_cad.task-timeout``: a task past it fails
+    its dataset instead of holding up the run.
     ``model`` (a validated classifier dict, see ``tasks.classifier``) fills candidates.csv's
     ``score`` and ``detected``.
 
@@ -160,6 +163,7 @@ def run_cohort(
             memory_limit=memory_limit,
             connect_timeout=float(_setting(connect_timeout, "connect-timeout", DEFAULT_CONNECT_TIMEOUT)),
             worker_timeout=float(_setting(worker_timeout, "worker-timeout", DEFAULT_WORKER_TIMEOUT)),
+            task_timeout=_setting(task_timeout, "task-timeout", None),
             model=model,
         )
 
@@ -180,6 +184,7 @@ def _run_locked(
     memory_limit,
     connect_timeout,
     worker_timeout,
+    task_timeout,
     model,
 ) -> dict:
     # ~90 lines: the per-store guard (open, verify, plan, graph) then the run and the summary;
@@ -241,7 +246,15 @@ def _run_locked(
                 memory_limit=task_memory_budget(memory_limit, workers, scheduler),
             )
             graphs.append(
-                ds_graph.dataset_graph(store, ddir, estimators, chunk_mm=chunk_mm, record=record, model=model)
+                ds_graph.dataset_graph(
+                    store,
+                    ddir,
+                    estimators,
+                    chunk_mm=chunk_mm,
+                    record=record,
+                    model=model,
+                    task_timeout=task_timeout,
+                )
             )
             todo.append((dataset_id, store, rel))
             truth[dataset_id] = attrs.get("ground_truth")

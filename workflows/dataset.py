@@ -291,18 +291,24 @@ def chunks_for(store, *, chunk_mm: float | None = None) -> int:
     return meshchunks.chunk_count(np.maximum(shape - 1, 0) * spacing, chunk_mm=chunk_mm)
 
 
-def dataset_graph(store, out_dir, estimators, *, chunk_mm=None, n_chunks=None, record=None, model=None):
+def dataset_graph(
+    store, out_dir, estimators, *, chunk_mm=None, n_chunks=None, record=None, model=None, task_timeout=None
+):
     """Delayed object computing one dataset's results; it returns its completion record, or a
     :class:`Failure` (it never raises, so one bad dataset cannot stop the cohort).
 
     ``model`` (a JSON model dict, ``tasks.classifier``) scores the candidates: the ``score``
     and ``detected`` columns of candidates.csv (empty without a model).
 
+    ``task_timeout`` (seconds, default none): a task that has not finished by then returns a
+    Failure ("did not finish within ..."), so a hung stage fails its dataset, not the run.
+
     The number of mesh chunks (``n_chunks``, default :func:`chunks_for` of ``chunk_mm``) is
     fixed here, before the mesh exists; the split task then cuts the mesh into that many
     chunks of equal vertex count. Results do not depend on it.
     """
     store = str(store)
+    timeout = None if task_timeout is None else float(task_timeout)
     record = dict(record or {})
     n = chunks_for(store, chunk_mm=chunk_mm) if n_chunks is None else int(n_chunks)
     if n < 1:
@@ -319,21 +325,21 @@ def dataset_graph(store, out_dir, estimators, *, chunk_mm=None, n_chunks=None, r
     # explicit keys named as in docs/workflow.md, so the dashboard and the performance report
     # show the stages; the token keeps two runs on one shared cluster from sharing keys
     tag = f"{tag}-{tokenize(store, str(out_dir), [e.name for e in estimators], n, record)[:8]}"
-    surf = delayed(mesh_surface, pure=True)(store, dask_key_name=f"mesh-{tag}")
-    parts = delayed(split_surface, pure=True)(surf, n, halo, dask_key_name=f"split-{tag}")
+    surf = delayed(mesh_surface.within(timeout), pure=True)(store, dask_key_name=f"mesh-{tag}")
+    parts = delayed(split_surface.within(timeout), pure=True)(surf, n, halo, dask_key_name=f"split-{tag}")
     selected = [delayed(_select, pure=True)(parts, i, dask_key_name=f"part-{tag}-{i}") for i in range(n)]
     merged = {}
     for est in estimators:
         chunk_tasks = [
-            delayed(curvature_chunk.at(f"{est.name}, chunk {i + 1} of {n}"), pure=True)(
+            delayed(curvature_chunk.at(f"{est.name}, chunk {i + 1} of {n}").within(timeout), pure=True)(
                 selected[i], est, store, dask_key_name=f"curvature-{est.name}-{tag}-{i}"
             )
             for i in range(n)
         ]
-        merged[est.name] = delayed(merge_curvature.at(est.name), pure=True)(
+        merged[est.name] = delayed(merge_curvature.at(est.name).within(timeout), pure=True)(
             surf, chunk_tasks, dask_key_name=f"merge-{est.name}-{tag}"
         )
-    cands = delayed(dataset_candidates, pure=True)(
+    cands = delayed(dataset_candidates.within(timeout), pure=True)(
         store,
         surf,
         merged,
@@ -343,6 +349,6 @@ def dataset_graph(store, out_dir, estimators, *, chunk_mm=None, n_chunks=None, r
         model=model,
         dask_key_name=f"candidates-{tag}",
     )
-    return delayed(write_results, pure=True)(
+    return delayed(write_results.within(timeout), pure=True)(
         str(out_dir), surf, merged, cands, estimators, record, dask_key_name=f"finish-{tag}"
     )

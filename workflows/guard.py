@@ -8,6 +8,7 @@ the stage that really failed, with its message and traceback.
 
 from __future__ import annotations
 
+import threading
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -76,22 +77,52 @@ def find_failure(obj: Any, _depth: int = 0) -> Failure | None:
 class Guarded:
     """A task function run so that an exception becomes a :class:`Failure`.
 
-    Picklable (a module-level function and two strings), so distributed workers receive it by
-    reference. :meth:`at` names the task within its stage.
+    Picklable (a module-level function, two strings and a number), so distributed workers
+    receive it by reference. :meth:`at` names the task within its stage; :meth:`within` bounds
+    its run time.
     """
 
     fn: Callable[..., Any]
     stage: str
     where: str = ""
+    timeout: float | None = None
 
     def at(self, where: str) -> Guarded:
         """The same task, labelled ``where`` in its Failure (e.g. ``"kernel, chunk 3 of 16"``)."""
         return replace(self, where=where)
 
+    def within(self, seconds: float | None) -> Guarded:
+        """The same task, returning a Failure if it has not finished after ``seconds``."""
+        if seconds is not None and not seconds > 0:
+            raise ValueError(f"task timeout must be a positive number of seconds, got {seconds!r}")
+        return replace(self, timeout=None if seconds is None else float(seconds))
+
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         f = find_failure((args, kwargs))
         if f is not None:
             return f
+        if self.timeout is None:
+            return self._run(args, kwargs)
+        # Python cannot stop a running thread: a task past its time is abandoned (a daemon
+        # thread that finishes or dies with the worker) and its dataset fails, so nothing waits
+        # for it; the worker's other tasks go on
+        box: list = []
+        runner = threading.Thread(
+            target=lambda: box.append(self._run(args, kwargs)), name=f"ctc-cad-{self.stage}", daemon=True
+        )
+        runner.start()
+        runner.join(self.timeout)
+        if box:
+            return box[0]
+        what = f"{self.stage} ({self.where})" if self.where else self.stage
+        return Failure(
+            self.stage,
+            f"TimeoutError: {what} did not finish within {self.timeout:g} s (ctc_cad.task-timeout)",
+            "",
+            self.where,
+        )
+
+    def _run(self, args: tuple, kwargs: dict) -> Any:
         try:
             return self.fn(*args, **kwargs)
         except Exception as exc:  # noqa: BLE001 - isolate the dataset, record the error
