@@ -286,6 +286,22 @@ def test_out_inside_an_input_is_refused(work, where, capsys):
     assert snapshot(data) == before
 
 
+@pytest.mark.parametrize("name", ["summary.json", "report.html", "datasets"])
+def test_user_item_in_place_of_a_cohort_file_is_refused(work, name, capsys):
+    tmp, data, out, victim = work
+    out.mkdir()
+    path = out / name
+    if name == "datasets":
+        path.write_text("a file where the report's page folder goes\n")
+    else:
+        path.mkdir()
+        (path / "mine.txt").write_text("keep\n")
+    before = snapshot(out)
+    rc, err = cli(["run", str(data), "--out", str(out), "--methods", METHODS], capsys)
+    assert rc == 2 and len(err) == 1 and f"named {name!r} that ctc-cad would replace" in err[0]
+    assert snapshot(out) == before
+
+
 def test_failure_keyed_by_folder_name_does_not_hide_the_dataset_with_that_id(work):
     tmp, data, out, victim = work
     # "A.zarr" claims id S0 first; the folder "S0.zarr" fails (bad id) and "S1.zarr" duplicates it

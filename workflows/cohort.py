@@ -66,6 +66,16 @@ def _check_out(out: Path, inputs, stores) -> None:
     for item in inputs:
         if Path(item).is_dir() and out.resolve() == Path(item).resolve():
             raise UnsafePathError(f"--out {out} is the input folder {item}; choose a separate folder")
+    # the cohort files are rewritten on every run: a user's folder (or link) in their place is
+    # refused, never replaced
+    for name in sorted(RESERVED_RESULT_NAMES):
+        path = out / name
+        folder = "." not in name  # datasets/, snapshots/ are folders; the rest are files
+        if path.is_symlink() or (path.exists() and path.is_dir() != folder):
+            kind = "a link" if path.is_symlink() else ("a file" if folder else "a folder")
+            raise UnsafePathError(
+                f"--out {out} holds {kind} named {name!r} that ctc-cad would replace; move it away"
+            )
 
 
 def _store_key(store: Path, index: int) -> str:
