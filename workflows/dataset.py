@@ -275,6 +275,11 @@ write_results = Guarded(_write_results, "write")
 # ---- graph construction ------------------------------------------------------------------
 
 
+def _bounded(task, timeout):
+    # a task with --task-timeout; without one, the task itself (a test may put a plain function here)
+    return task if timeout is None else task.within(timeout)
+
+
 def _largest_patch_mm(estimators) -> float:
     # the largest patch any estimator fits, which is what sees a cut; adaptive's radius_mm is
     # the halo its coarse cells need (19.9 mm), its largest patch is r1 (10 mm by default)
@@ -325,21 +330,21 @@ def dataset_graph(
     # explicit keys named as in docs/workflow.md, so the dashboard and the performance report
     # show the stages; the token keeps two runs on one shared cluster from sharing keys
     tag = f"{tag}-{tokenize(store, str(out_dir), [e.name for e in estimators], n, record)[:8]}"
-    surf = delayed(mesh_surface.within(timeout), pure=True)(store, dask_key_name=f"mesh-{tag}")
-    parts = delayed(split_surface.within(timeout), pure=True)(surf, n, halo, dask_key_name=f"split-{tag}")
+    surf = delayed(_bounded(mesh_surface, timeout), pure=True)(store, dask_key_name=f"mesh-{tag}")
+    parts = delayed(_bounded(split_surface, timeout), pure=True)(surf, n, halo, dask_key_name=f"split-{tag}")
     selected = [delayed(_select, pure=True)(parts, i, dask_key_name=f"part-{tag}-{i}") for i in range(n)]
     merged = {}
     for est in estimators:
         chunk_tasks = [
-            delayed(curvature_chunk.at(f"{est.name}, chunk {i + 1} of {n}").within(timeout), pure=True)(
+            delayed(_bounded(curvature_chunk.at(f"{est.name}, chunk {i + 1} of {n}"), timeout), pure=True)(
                 selected[i], est, store, dask_key_name=f"curvature-{est.name}-{tag}-{i}"
             )
             for i in range(n)
         ]
-        merged[est.name] = delayed(merge_curvature.at(est.name).within(timeout), pure=True)(
+        merged[est.name] = delayed(_bounded(merge_curvature.at(est.name), timeout), pure=True)(
             surf, chunk_tasks, dask_key_name=f"merge-{est.name}-{tag}"
         )
-    cands = delayed(dataset_candidates.within(timeout), pure=True)(
+    cands = delayed(_bounded(dataset_candidates, timeout), pure=True)(
         store,
         surf,
         merged,
@@ -349,6 +354,6 @@ def dataset_graph(
         model=model,
         dask_key_name=f"candidates-{tag}",
     )
-    return delayed(write_results.within(timeout), pure=True)(
+    return delayed(_bounded(write_results, timeout), pure=True)(
         str(out_dir), surf, merged, cands, estimators, record, dask_key_name=f"finish-{tag}"
     )
