@@ -133,6 +133,30 @@ def test_acquisition_warnings_are_printed_for_the_first_datasets(cohort, referen
     )
 
 
+def test_cli_rerun_says_what_it_did_and_takes_verbosity_anywhere(cohort, reference_run, capsys):
+    from ctc_cad.workflows.cli import build_parser
+
+    for argv in (["-v", "run", "x", "--out", "o"], ["run", "x", "--out", "o", "-v"]):
+        args = build_parser().parse_args(argv)
+        assert args.verbose and not args.quiet
+    assert build_parser().parse_args(["run", "x", "--out", "o", "-q"]).quiet
+    assert not build_parser().parse_args(["run", "x", "--out", "o"]).verbose
+    root, stores = cohort
+    out, summary = reference_run
+    capsys.readouterr()
+    rc = cli_main(
+        ["run", str(root / "data"), "--out", str(out), "--methods", METHODS, "--chunk-mm", "1e4", "-q"]
+    )
+    assert rc == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "4 datasets: 0 computed, 4 skipped (already complete), 0 failed"
+    for name in ("kernel", "two-stage"):
+        m = summary["methods"][name]
+        want = f"{name}: {m['found'][-1]}/{m['total']} polyps"
+        assert any(line.startswith(want) and "(N = 16)" in line for line in lines), (want, lines)
+    assert lines[-1] == f"report: {(out / 'report.html').resolve()}"
+
+
 def test_equals_unchunked_computation(cohort, reference_run):
     root, stores = cohort
     out, _ = reference_run

@@ -41,13 +41,21 @@ def _methods(text: str):
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def _add_verbosity(p: argparse.ArgumentParser, *, default) -> None:
+    # on the subcommands with SUPPRESS, so `ctc-cad -v run ...` and `ctc-cad run ... -v` both work
+    # and a subcommand that is not given the flag keeps the top level's value
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("-v", "--verbose", action="store_true", default=default, help="log progress details")
+    g.add_argument("-q", "--quiet", action="store_true", default=default, help="no progress bar and no log")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ctc-cad",
         description="Colonic polyp candidates in CT colonography by surface curvature "
         "(Huang, Summers & Hara 2005), as a Dask dataflow.",
     )
-    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    _add_verbosity(parser, default=False)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser(
@@ -204,6 +212,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="estimators (default: kernel and the paper's four two-stage variants)",
     )
     _add_scheduler_options(p, default="processes")
+    for subparser in sub.choices.values():
+        _add_verbosity(subparser, default=argparse.SUPPRESS)
     return parser
 
 
@@ -279,6 +289,27 @@ def _cmd_synth(args) -> int:
     return 0
 
 
+def closing_summary(summary: dict) -> list[str]:
+    """What a run did, in a few lines: datasets done, skipped and failed, and per method the
+    sensitivity and false positives per dataset at the paper's largest N where truth exists."""
+    states = [s.get("status") for s in summary.get("datasets", {}).values()]
+    lines = [
+        f"{len(states)} datasets: {states.count('complete')} computed, {states.count('skipped')} skipped "
+        f"(already complete), {states.count('failed')} failed"
+    ]
+    for name, m in sorted(summary.get("methods", {}).items()):
+        n, found, fp = (list(m.get(key, [])) for key in ("n", "found", "fp_per_dataset"))
+        total = int(m.get("total") or 0)
+        if not total or not n:
+            continue  # no ground truth
+        k = len(n) - 1  # the largest N of the sweep (the paper's 16)
+        lines.append(
+            f"{name}: {int(found[k])}/{total} polyps ({100.0 * found[k] / total:.1f} %) "
+            f"at {float(fp[k]):.1f} false positives per dataset (N = {int(n[k])})"
+        )
+    return lines
+
+
 def _cmd_run(args) -> int:
     from ctc_cad.workflows.classify import read_model
     from ctc_cad.workflows.cohort import run_cohort
@@ -295,9 +326,12 @@ def _cmd_run(args) -> int:
         max_voxels=args.max_voxels,
         **_cluster_options(args),
         model=read_model(args.model),
+        progress=not args.quiet,
     )
     failed = [d for d, s in summary["datasets"].items() if s["status"] == "failed"]
-    print(f"report: {args.out / 'report.html'}")
+    for line in closing_summary(summary):
+        print(line)
+    print(f"report: {(args.out / 'report.html').resolve()}")
     if failed:
         print(
             f"ctc-cad: {len(failed)} dataset(s) failed: {', '.join(failed)} (see summary.json)",
@@ -356,7 +390,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(
-        level=logging.INFO if args.verbose else logging.WARNING,
+        level=logging.INFO if args.verbose else (logging.ERROR if args.quiet else logging.WARNING),
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
     handler = {
