@@ -21,6 +21,7 @@ __all__ = [
     "RESERVED_RESULT_NAMES",
     "UnsafePathError",
     "check_dataset_id",
+    "check_reserved_names",
     "inside",
     "overlaps",
 ]
@@ -121,3 +122,26 @@ def overlaps(a: str | os.PathLike, b: str | os.PathLike) -> bool:
     """True if ``a`` and ``b`` (resolved) are the same, or one lies inside the other."""
     ra, rb = Path(a).resolve(), Path(b).resolve()
     return ra == rb or ra.is_relative_to(rb) or rb.is_relative_to(ra)
+
+
+def check_reserved_names(out: str | os.PathLike) -> None:
+    """Refuse a results folder holding a user's item where a cohort file goes.
+
+    ``summary.json``, ``report.html`` and the other :data:`RESERVED_RESULT_NAMES` are rewritten
+    on every run; a folder or link in place of one of those files (or a file or link in place
+    of the ``datasets``/``snapshots`` folders) is refused, never replaced.
+
+    Raises
+    ------
+    UnsafePathError
+        Naming the item.
+    """
+    out = Path(out)
+    for name in sorted(RESERVED_RESULT_NAMES):
+        path = out / name
+        folder = "." not in name  # datasets/, snapshots/ are folders; the rest are files
+        if path.is_symlink() or (path.exists() and path.is_dir() != folder):
+            kind = "a link" if path.is_symlink() else ("a file" if folder else "a folder")
+            raise UnsafePathError(
+                f"--out {out} holds {kind} named {name!r} that ctc-cad would replace; move it away"
+            )

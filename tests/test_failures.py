@@ -2,7 +2,6 @@
 it, the original message and traceback; the other dataset completes; the exit status is 1."""
 
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -187,17 +186,23 @@ def test_find_failure_looks_inside_nested_containers():
     assert err.label == "candidates (chunk 2)"
 
 
-def _slow(x, delay):
-    time.sleep(delay)
+def _slow(x, gate):
+    gate.wait(120)  # returns as soon as the test opens the gate
     return x * 2
 
 
 def test_task_timeout_turns_a_hung_task_into_a_failure():
+    import threading
+
     task = Guarded(_slow, "mesh").at("chunk 1 of 2")
-    assert task.within(5.0)(3, 0.0) == 6  # finishes in time: its result
-    t0 = time.monotonic()
-    res = task.within(0.2)(3, 3.0)
-    assert time.monotonic() - t0 < 2.0  # not waited for
+    open_gate = threading.Event()
+    open_gate.set()
+    assert task.within(5.0)(3, open_gate) == 6  # finishes in time: its result
+    shut = threading.Event()
+    res = task.within(0.2)(3, shut)
+    # it came back while the task was still blocked: the run does not wait for a hung task
+    assert not shut.is_set()
+    shut.set()
     assert isinstance(res, Failure) and (res.stage, res.where) == ("mesh", "chunk 1 of 2")
     assert res.error.startswith("TimeoutError: mesh (chunk 1 of 2) did not finish within 0.2 s")
     err = Guarded(_boom, "split").within(5.0)("split")
@@ -207,21 +212,29 @@ def test_task_timeout_turns_a_hung_task_into_a_failure():
 
 
 def test_hung_stage_fails_its_dataset_and_the_run_goes_on(cohort, tmp_path, monkeypatch, capsys):
+    import threading
+
     root, info = cohort
     real = pipeline.prepare_surface
+    gate = threading.Event()
+    hung_calls = []
 
     def hung(hu, *, spacing, origin=(0.0, 0.0, 0.0), **kw):
         if list(origin) == info["origin"]:
-            time.sleep(60)  # a stage that never returns, as far as the run can tell
+            hung_calls.append(1)
+            gate.wait(300)  # a stage that never returns, as far as the run can tell
         return real(hu, spacing=spacing, origin=origin, **kw)
 
     monkeypatch.setattr(pipeline, "prepare_surface", hung)
     out = tmp_path / "out"
-    t0 = time.monotonic()
-    rc = cli_main(
-        ["run", str(root / "data"), "--out", str(out), "--methods", "kernel", "--task-timeout", "10"]
-    )
-    assert time.monotonic() - t0 < 55
+    try:
+        rc = cli_main(
+            ["run", str(root / "data"), "--out", str(out), "--methods", "kernel", "--task-timeout", "10"]
+        )
+        # the run returned while the hung stage was still blocked
+        assert hung_calls and not gate.is_set()
+    finally:
+        gate.set()
     assert rc == 1
     summary = json.loads((out / "summary.json").read_text())
     bad = summary["datasets"][info["id"]]

@@ -12,11 +12,18 @@ import dask
 import numpy as np
 
 from ctc_cad.storage import results as rs
-from ctc_cad.storage.paths import RESERVED_RESULT_NAMES, UnsafePathError, check_dataset_id, overlaps
+from ctc_cad.storage.paths import (
+    RESERVED_RESULT_NAMES,
+    UnsafePathError,
+    check_dataset_id,
+    check_reserved_names,
+    overlaps,
+)
 from ctc_cad.storage.volume import DEFAULT_MAX_VOXELS, read_attrs, verify_store
 from ctc_cad.tasks.methods import PAPER_METHODS, parse_methods
 
 from . import dataset as ds_graph
+from .guard import one_line
 from .schedulers import (
     DEFAULT_CONNECT_TIMEOUT,
     DEFAULT_WORKER_TIMEOUT,
@@ -66,16 +73,7 @@ def _check_out(out: Path, inputs, stores) -> None:
     for item in inputs:
         if Path(item).is_dir() and out.resolve() == Path(item).resolve():
             raise UnsafePathError(f"--out {out} is the input folder {item}; choose a separate folder")
-    # the cohort files are rewritten on every run: a user's folder (or link) in their place is
-    # refused, never replaced
-    for name in sorted(RESERVED_RESULT_NAMES):
-        path = out / name
-        folder = "." not in name  # datasets/, snapshots/ are folders; the rest are files
-        if path.is_symlink() or (path.exists() and path.is_dir() != folder):
-            kind = "a link" if path.is_symlink() else ("a file" if folder else "a folder")
-            raise UnsafePathError(
-                f"--out {out} holds {kind} named {name!r} that ctc-cad would replace; move it away"
-            )
+    check_reserved_names(out)
 
 
 def _store_key(store: Path, index: int) -> str:
@@ -270,7 +268,7 @@ def _run_locked(
             truth[dataset_id] = attrs.get("ground_truth")
         except Exception as exc:  # noqa: BLE001 - a bad input is that dataset's failure only
             taken = key in status or claimed.get(key, rel) != rel
-            status[key if not taken else f"{key}-{index}"] = _failed(stage, _one_line(exc), store, rel)
+            status[key if not taken else f"{key}-{index}"] = _failed(stage, one_line(exc), store, rel)
 
     log.info(
         "%d datasets: %d to compute, %d already complete",
@@ -298,7 +296,7 @@ def _run_locked(
             # complete result of it, if any, stays as it was
             status[dataset_id] = _failed(res.stage, res.error, store, rel, where=res.where, detail=res.detail)
         elif isinstance(res, Exception):
-            status[dataset_id] = _failed("scheduler", _one_line(res), store, rel)
+            status[dataset_id] = _failed("scheduler", one_line(res), store, rel)
         else:
             status[dataset_id] = {
                 "status": "complete",
@@ -336,8 +334,8 @@ def _run_locked(
 
         write_report(out, summary)
     except Exception as exc:  # noqa: BLE001 - the numbers are in summary.json either way
-        print(f"ctc-cad: report not written: {_one_line(exc)}", file=sys.stderr)
-        summary["report"] = {"status": "failed", "stage": "report", "error": _one_line(exc)}
+        print(f"ctc-cad: report not written: {one_line(exc)}", file=sys.stderr)
+        summary["report"] = {"status": "failed", "stage": "report", "error": one_line(exc)}
         rs.write_json(out / "summary.json", summary)
     return summary
 
@@ -358,11 +356,6 @@ def _failed(stage: str, error: str, store: Path, rel: str, *, where: str = "", d
     }
 
 
-def _one_line(exc) -> str:
-    text = str(exc).strip()
-    return f"{type(exc).__name__}: {text.splitlines()[0] if text else ''}"
-
-
 def evaluate_results(out, status, estimators) -> dict:
     """Cohort figures per method from the completed datasets' candidates and ground truth."""
     from ctc_cad.tasks.evaluation import cohort_metrics
@@ -378,7 +371,7 @@ def evaluate_results(out, status, estimators) -> dict:
             try:
                 rows = rs.read_csv(out / dataset_id / rs.CANDIDATES)
             except (OSError, ValueError, csv.Error) as exc:  # removed or damaged since it was written
-                datasets[dataset_id] = _failed("evaluate", _one_line(exc), Path(out), Path(out).name)
+                datasets[dataset_id] = _failed("evaluate", one_line(exc), Path(out), Path(out).name)
                 continue
             entry["n_vertices"] = rec.get("n_vertices")
             entry["warnings"] = list(rec.get("warnings") or [])
