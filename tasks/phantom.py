@@ -361,7 +361,7 @@ def _fold_height(fold_h, phi, phi0, arc, wamp=0.0, wfreq=0.0, wph=0.0):
     return np.where(inside, fold_h * prof, 0.0)
 
 
-def patient_spec(patient, *, scale="test"):
+def patient_spec(patient, *, scale="test", slice_mm=None):
     """A patient's anatomy: colon centreline and radius, folds, polyps, diverticula, fatty
     bumps (ileocecal valve, lipomas), other air (small bowel, lungs), body.
 
@@ -372,6 +372,10 @@ def patient_spec(patient, *, scale="test"):
     scale : {"test", "paper"}, keyword-only
         "paper": a whole colon (~1.2-1.6 m) in a real abdomen (512 x 512 x 300-450 voxels);
         "test": a short (~0.2 m) segment in a small volume that renders in a fraction of a second.
+    slice_mm : float, optional, keyword-only
+        Slice spacing of both positions' scans (mm, 0.5-3.0), instead of the seeded 1.0-1.5 mm:
+        for cohorts at a fixed clinical reconstruction interval (1.0, 1.25 mm). Every other draw,
+        and so the anatomy, is unchanged.
 
     Returns
     -------
@@ -379,6 +383,8 @@ def patient_spec(patient, *, scale="test"):
         Anatomy in the anatomy frame (mm, (z, y, x)); pass it to :func:`dataset_spec`.
     """
     _check_scale(scale)
+    if slice_mm is not None and not (isinstance(slice_mm, (int, float)) and 0.5 <= slice_mm <= 3.0):
+        raise ValueError(f"slice_mm must be a number of mm in 0.5-3.0, got {slice_mm!r}")
     if not isinstance(patient, dict) or not {"patient_id", "index", "seed", "polyps"} <= set(patient):
         raise ValueError("patient must be an entry of cohort_plan() (patient_id, index, seed, polyps)")
     seed, index = int(patient["seed"]), int(patient["index"])
@@ -696,6 +702,7 @@ def patient_spec(patient, *, scale="test"):
         "index": index,
         "seed": seed,
         "scale": scale,
+        "slice_mm": None if slice_mm is None else float(slice_mm),
         "body": body,
         "tissue": tissue,
         "centreline": {"s": s, "c": c, "tan": tan, "n1": n1, "n2": n2, "r": r},
@@ -1319,7 +1326,11 @@ def _acquisition(pat, rng):
         dz = float(np.round(rng.uniform(1.0, 1.5), 2))
         ny = nx = 512
         zlen = max(float(rng.uniform(440.0, 490.0)), pat["z_range_mm"][1] + 30.0)
-        nz = int(np.clip(round(zlen / dz), 300, 450))
+        if pat.get("slice_mm") is None:
+            nz = int(np.clip(round(zlen / dz), 300, 450))
+        else:  # a fixed reconstruction interval: as many slices as the coverage needs (thin slices, more)
+            dz = pat["slice_mm"]
+            nz = int(np.clip(round(zlen / dz), 160, 1000))
     else:
         dyx = float(np.round(rng.uniform(1.0, 1.3), 3))
         nx = int(np.clip(math.ceil((2 * b["ax"] + 24.0) / dyx), 96, 128))
@@ -1327,7 +1338,11 @@ def _acquisition(pat, rng):
         ny = nx
         dz = float(np.round(rng.uniform(1.0, 1.5), 2))
         zlen = max(float(rng.uniform(84.0, 95.0)), pat["z_range_mm"][1] + 10.0) + _TEST_PELVIS_MM
-        nz = int(np.clip(math.ceil(zlen / dz), 64, 112))
+        if pat.get("slice_mm") is None:
+            nz = int(np.clip(math.ceil(zlen / dz), 64, 112))
+        else:
+            dz = pat["slice_mm"]
+            nz = int(np.clip(math.ceil(zlen / dz), 32, 400))
     return {
         "shape": [nz, ny, nx],
         "spacing": [dz, dyx, dyx],

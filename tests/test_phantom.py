@@ -436,3 +436,24 @@ def test_prosthesis_metal_streaks_and_padding():
                 assert sp["extras"]["fov"]["pad_hu"] in (-3024.0, -2000.0)
                 return
     raise AssertionError("no padded dataset found")
+
+
+@pytest.mark.parametrize("slice_mm", [1.0, 1.25])
+def test_fixed_slice_spacing_changes_only_the_sampling(slice_mm):
+    """--slice-mm: a clinical reconstruction interval; the anatomy and its truth are the seed's."""
+    entry = ph.cohort_plan(2, seed=11)[1]
+    base = ph.dataset_spec(ph.patient_spec(entry, scale="paper"), "prone")
+    spec = ph.dataset_spec(ph.patient_spec(entry, scale="paper", slice_mm=slice_mm), "prone")
+    assert spec["spacing"][0] == slice_mm and spec["spacing"][1:] == base["spacing"][1:]
+    assert spec["origin"] == base["origin"]  # same (fractional) table position
+    # the same z coverage (to a slice), so thinner slices mean more of them
+    cover, cover0 = spec["shape"][0] * slice_mm, base["shape"][0] * base["spacing"][0]
+    assert spec["shape"][0] > 300 and cover >= min(cover0, 440.0) - slice_mm
+    truth, truth0 = ph.ground_truth(spec), ph.ground_truth(base)
+    assert [p["centre_mm"] for p in truth["polyps"]] == [p["centre_mm"] for p in truth0["polyps"]]
+
+
+def test_slice_spacing_out_of_range_is_refused():
+    entry = ph.cohort_plan(1, seed=0)[0]
+    with pytest.raises(ValueError, match="slice_mm"):
+        ph.patient_spec(entry, scale="test", slice_mm=5.0)

@@ -108,6 +108,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="test",
         help="test: small volumes made in well under a second; paper: 512x512x300-450",
     )
+    p.add_argument(
+        "--slice-mm",
+        type=float,
+        default=None,
+        help="slice spacing of every dataset in mm (0.5-3.0; default: seeded, 1.0-1.5)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace existing stores")
 
     p = sub.add_parser(
@@ -283,7 +289,12 @@ def _cmd_synth(args) -> int:
     from ctc_cad.workflows.synth import synth_cohort
 
     paths = synth_cohort(
-        args.out_dir, patients=args.patients, seed=args.seed, scale=args.scale, overwrite=args.overwrite
+        args.out_dir,
+        patients=args.patients,
+        seed=args.seed,
+        scale=args.scale,
+        overwrite=args.overwrite,
+        slice_mm=args.slice_mm,
     )
     print(f"{len(paths)} datasets in {args.out_dir}")
     return 0

@@ -21,7 +21,7 @@ __all__ = ["synth_cohort", "synth_dataset"]
 _SLAB = {"test": 96, "paper": 16}
 
 
-def synth_dataset(out_dir, patient, position, *, scale="test", overwrite=False) -> Path:
+def synth_dataset(out_dir, patient, position, *, scale="test", overwrite=False, slice_mm=None) -> Path:
     """Render and write one dataset of a patient of :func:`~ctc_cad.tasks.phantom.cohort_plan`.
 
     Parameters
@@ -34,13 +34,15 @@ def synth_dataset(out_dir, patient, position, *, scale="test", overwrite=False) 
     scale : {"test", "paper"}, keyword-only
     overwrite : bool, keyword-only
         Replace an existing store.
+    slice_mm : float, optional, keyword-only
+        Fixed slice spacing (mm) instead of the seeded one.
 
     Returns
     -------
     path : pathlib.Path
         The committed store.
     """
-    pat = phantom.patient_spec(patient, scale=scale)
+    pat = phantom.patient_spec(patient, scale=scale, slice_mm=slice_mm)
     spec = phantom.dataset_spec(pat, position)
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     path = Path(out_dir) / f"{spec['dataset_id']}.zarr"
@@ -71,7 +73,9 @@ def synth_dataset(out_dir, patient, position, *, scale="test", overwrite=False) 
     return path
 
 
-def synth_cohort(out_dir, *, patients=29, seed=0, scale="test", overwrite=False, threads=None) -> list[Path]:
+def synth_cohort(
+    out_dir, *, patients=29, seed=0, scale="test", overwrite=False, threads=None, slice_mm=None
+) -> list[Path]:
     """Write a synthetic cohort of ``patients`` patients (two datasets each).
 
     Parameters
@@ -89,6 +93,9 @@ def synth_cohort(out_dir, *, patients=29, seed=0, scale="test", overwrite=False,
         Replace existing stores; otherwise an existing store raises FileExistsError.
     threads : int, optional, keyword-only
         Datasets rendered at once; default 2 at test scale, 1 at paper scale (memory).
+    slice_mm : float, optional, keyword-only
+        Every dataset at this slice spacing (mm), e.g. 1.0 or 1.25, instead of the seeded
+        1.0-1.5 mm; the anatomy is that of the same seed.
 
     Returns
     -------
@@ -109,7 +116,12 @@ def synth_cohort(out_dir, *, patients=29, seed=0, scale="test", overwrite=False,
     jobs = [(p, pos) for p in plan for pos in ("supine", "prone")]
     n = threads or (2 if scale == "test" else 1)
     if n <= 1:
-        return [synth_dataset(out, p, pos, scale=scale, overwrite=overwrite) for p, pos in jobs]
+        return [
+            synth_dataset(out, p, pos, scale=scale, overwrite=overwrite, slice_mm=slice_mm) for p, pos in jobs
+        ]
     with ThreadPoolExecutor(max_workers=n) as ex:
-        futures = [ex.submit(synth_dataset, out, p, pos, scale=scale, overwrite=overwrite) for p, pos in jobs]
+        futures = [
+            ex.submit(synth_dataset, out, p, pos, scale=scale, overwrite=overwrite, slice_mm=slice_mm)
+            for p, pos in jobs
+        ]
         return [f.result() for f in futures]
