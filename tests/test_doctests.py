@@ -16,7 +16,8 @@ def _modules():
     for sub in ("tasks", "storage", "workflows"):
         pkg = importlib.import_module(f"ctc_cad.{sub}")
         names.append(pkg.__name__)
-        names += [m.name for m in pkgutil.iter_modules(pkg.__path__, prefix=f"{pkg.__name__}.")]
+        # walk_packages: subpackages (tasks/phantom/) and their modules too
+        names += [m.name for m in pkgutil.walk_packages(pkg.__path__, prefix=f"{pkg.__name__}.")]
     return sorted(names)
 
 
@@ -26,6 +27,7 @@ MODULES = _modules()
 def test_every_package_module_is_collected():
     # a renamed package directory must not silently leave its examples untested
     assert {"ctc_cad.tasks.pipeline", "ctc_cad.storage.volume", "ctc_cad.workflows.cli"} <= set(MODULES)
+    assert "ctc_cad.tasks.phantom.plan" in MODULES
 
 
 @pytest.mark.parametrize("name", MODULES)
