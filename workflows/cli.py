@@ -115,6 +115,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="slice spacing of every dataset in mm (0.5-3.0; default: seeded, 1.0-1.5)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace existing stores")
+    p.add_argument(
+        "--stress",
+        action="store_true",
+        help="the stress variant: stool without air pockets, at the polyps' HU, less tagged",
+    )
 
     p = sub.add_parser(
         "run",
@@ -262,6 +267,17 @@ def _add_scheduler_options(p: argparse.ArgumentParser, default: str = "threads")
     )
 
 
+def _progress_line(verb: str, quiet: bool):
+    """A ``progress(done, total, path, seconds)`` printing one line per dataset to stderr, or None."""
+    if quiet:
+        return None
+
+    def line(done: int, total: int, path: Path, seconds: float) -> None:
+        print(f"{verb} {done}/{total} {Path(path).name} {seconds:.1f} s", file=sys.stderr, flush=True)
+
+    return line
+
+
 def _cmd_ingest(args) -> int:
     from ctc_cad.storage.ingest import acquisition_warnings
     from ctc_cad.storage.volume import read_attrs
@@ -278,6 +294,7 @@ def _cmd_ingest(args) -> int:
         series=args.series,
         max_gib=args.max_gib,
         remap_uids=args.remap_uids,
+        progress=_progress_line("ingest", args.quiet),
     )
     for warning in acquisition_warnings(read_attrs(out)):
         print(f"ctc-cad: warning: {warning}", file=sys.stderr)
@@ -295,6 +312,8 @@ def _cmd_synth(args) -> int:
         scale=args.scale,
         overwrite=args.overwrite,
         slice_mm=args.slice_mm,
+        stress=args.stress,
+        progress=_progress_line("synth", args.quiet),
     )
     print(f"{len(paths)} datasets in {args.out_dir}")
     return 0

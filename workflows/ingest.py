@@ -19,6 +19,8 @@ field that could identify a patient is stored or logged.
 from __future__ import annotations
 
 import logging
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 from ctc_cad.storage.ingest import (
@@ -70,6 +72,7 @@ def ingest(
     series=None,
     max_gib=None,
     remap_uids=False,
+    progress: Callable[[int, int, Path, float], None] | None = None,
 ) -> Path:
     """Ingest one CT dataset into a zarr v3 / OME-Zarr 0.5 volume store.
 
@@ -99,6 +102,9 @@ def ingest(
         Cap on the decompressed pixel data, GiB (default ``$CTC_CAD_MAX_GIB``, else 2).
     remap_uids : bool, keyword-only
         Store keyed replacements of the DICOM UIDs instead of the UIDs themselves.
+    progress : callable, optional, keyword-only
+        Called as ``progress(1, 1, store, seconds)`` once the store is committed (the CLI's
+        progress line, as for ``synth``).
 
     Returns
     -------
@@ -113,6 +119,7 @@ def ingest(
     ValueError
         Any bad input (see the readers); nothing is left at ``store_path``.
     """
+    t0 = time.perf_counter()
     input_path, store_path = Path(input_path), Path(store_path)
     if position not in POSITIONS:
         raise ValueError(f"position must be one of {', '.join(POSITIONS)}; got {position!r}")
@@ -177,6 +184,8 @@ def ingest(
         store_path.name,
         dataset_id,
     )
+    if progress is not None:
+        progress(1, 1, store_path, time.perf_counter() - t0)
     return store_path
 
 

@@ -24,6 +24,7 @@ from .params import (
     POSITIONS,
     PRONE,
     STOOL,
+    STRESS,
     TEST_PELVIS_MM,
 )
 
@@ -38,7 +39,7 @@ def _pos_index(position):
     return POSITIONS.index(position)
 
 
-def dataset_spec(patient, position):
+def dataset_spec(patient, position, *, stress=False):
     """One scan of a patient: acquisition, rigid+deformable pose, fluid pools, stool.
 
     Parameters
@@ -48,6 +49,12 @@ def dataset_spec(patient, position):
     position : {"supine", "prone"}
         The dataset's random stream derives from the patient's seed, index and position, so a
         dataset can be rebuilt alone.
+    stress : bool, keyword-only
+        The stress variant for robustness tests: the stool's cues are weakened (no air pockets,
+        untagged stool at the polyps' attenuation, less of it tagged; :data:`.params.STRESS`),
+        from a stream of its own, so that everything else (anatomy, pose, fluid, the stool's
+        position, size and shape, the labels) is the default dataset's. Recorded as
+        ``spec["variant"] = "stress"`` (absent by default).
 
     Returns
     -------
@@ -65,9 +72,11 @@ def dataset_spec(patient, position):
     """
     if not isinstance(patient, dict) or "centreline" not in patient:
         raise ValueError("patient must come from patient_spec()")
-    spec = _dataset_core(patient, position)
+    if not isinstance(stress, bool):
+        raise ValueError(f"stress must be True or False, got {stress!r}")
+    spec = _dataset_core(patient, position, stress=stress)
     if position == "prone" and spec["pools"] and patient["polyps"]:
-        sup = _dataset_core(patient, "supine")
+        sup = _dataset_core(patient, "supine", stress=stress)
         wet_sup = [submerged(sup, p) for p in patient["polyps"]]
         keep = []
         for pool in spec["pools"]:
@@ -89,7 +98,7 @@ def submerged(spec, polyp):
     return False
 
 
-def _dataset_core(pat, position):
+def _dataset_core(pat, position, *, stress=False):
     """The dataset before the supine/prone fluid check of :func:`dataset_spec`."""
     pi = _pos_index(position)
     rng = rng_for(pat["seed"], 2, pat["index"], pi)
@@ -103,6 +112,9 @@ def _dataset_core(pat, position):
     spec["polyp_pose"] = _polyp_poses(pat, g_anat)
     spec["pools"] = _pools(spec, rng)
     spec["stool"] = _stool(spec, rng, g_anat)
+    if stress:  # its own stream: the draws above and below are the default's
+        spec["variant"] = "stress"
+        _weaken_stool_cues(spec["stool"], rng_for(pat["seed"], 6, pat["index"], pi))
     # table, field of view, metal streaks: their own stream (the draws above are unchanged)
     spec["extras"] = scanner_extras(spec, rng_for(pat["seed"], 4, pat["index"], pi))
     st = pat["extras"]["stomach"]
@@ -296,3 +308,15 @@ def _stool_ball(spec, rng, k, centre, R_s, D, s_st):
         "s_mm": s_st,
         "hu": float(rng.uniform(*STOOL["hu"]["tagged" if tagged else "untagged"])),
     }
+
+
+def _weaken_stool_cues(stool, rng):
+    """The stress variant's stool (in place): no air pockets, less tagging, untagged stool at
+    the polyps' attenuation (:data:`.params.STRESS`)."""
+    mean, sd, lo, hi = STRESS["untagged_hu"]
+    for st in stool:
+        st["pockets"] = []
+        if st["tagged"] and rng.random() < STRESS["p_keep_tagged"]:
+            continue  # still tagged, at its default attenuation
+        st["tagged"] = False
+        st["hu"] = float(np.clip(rng.normal(mean, sd), lo, hi))

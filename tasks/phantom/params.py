@@ -289,3 +289,12 @@ STREAKS = {
     "decay_mm": {"paper": 60.0, "test": 20.0},
     "taper_mm": 3.0,
 }
+
+# ---- the stress variant (dataset_spec(..., stress=True), ``ctc-cad synth --stress``) ---------
+
+#: Stool cues a classifier could learn from the generator instead of from anatomy, weakened:
+#: no air pockets in stool; untagged stool drawn from the polyps' attenuation (mean, SD, clip,
+#: as POLYP["hu"]) instead of STOOL["hu"]["untagged"]; of the stool tagged by default only this
+#: share stays tagged (0.5 x 0.3: 15 % of the stool of a tagged dataset instead of 50 %). The
+#: stool's position, size and shape, and everything else in the dataset, are the default's.
+STRESS = {"p_keep_tagged": 0.3, "untagged_hu": POLYP["hu"]}
