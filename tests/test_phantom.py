@@ -457,3 +457,35 @@ def test_slice_spacing_out_of_range_is_refused():
     entry = ph.cohort_plan(1, seed=0)[0]
     with pytest.raises(ValueError, match="slice_mm"):
         ph.patient_spec(entry, scale="test", slice_mm=5.0)
+
+
+# ---- package layout and parameter tables -----------------------------------------------------
+
+
+def test_public_names_and_parameter_tables():
+    from ctc_cad.tasks.phantom import params
+
+    for name in ph.__all__:
+        assert getattr(ph, name) is not None, name
+    assert ph.LABELS is params.LABELS and ph.SIZE_CLASSES is params.SIZE_CLASSES
+
+    def plain(v, where):
+        # a NumPy scalar in a table would promote the float32 image arithmetic to float64
+        if isinstance(v, dict):
+            for k, x in v.items():
+                plain(x, f"{where}[{k!r}]")
+        elif isinstance(v, (tuple, list)):
+            for x in v:
+                plain(x, where)
+        else:
+            assert type(v) in (int, float, str, bool), (where, type(v))
+
+    tables = {k: v for k, v in vars(params).items() if k.isupper()}
+    assert len(tables) > 40
+    for k, v in tables.items():
+        plain(v, k)
+    # every (lo, hi) range of a table is ordered
+    for k, v in tables.items():
+        for rng in v.values() if isinstance(v, dict) else [v]:
+            if isinstance(rng, tuple) and len(rng) == 2 and all(isinstance(x, float) for x in rng):
+                assert rng[0] <= rng[1], (k, rng)

@@ -329,8 +329,8 @@ def _other_air(rng, cl, body, wall_mm, *, paper):
                 SMALL_BOWEL["paper_factor"] if paper else 1.0
             )
             zc = float(rng.uniform(c[:, 0].min(), c[:, 0].max()))
-            yc = float(rng.uniform(-0.6, 0.4) * ay)
-            xc = float(rng.uniform(-0.6, 0.6) * ax)
+            yc = float(rng.uniform(*SMALL_BOWEL["y_frac"]) * ay)
+            xc = float(rng.uniform(*SMALL_BOWEL["x_frac"]) * ax)
             p = np.array([zc, yc, xc])
             dist, j = tree.query(p)
             ell = math.hypot(xc / ax, yc / ay)

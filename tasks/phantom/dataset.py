@@ -293,9 +293,15 @@ def _stool_ball(spec, rng, k, centre, R_s, D, s_st):
         for _ in range(STOOL["lobes"])
     ]
     pockets = []
+    r_lo = STOOL["pocket_radius_mm"]
     for _ in range(int(rng.integers(*STOOL["pockets"]))):
         off = unit(rng.normal(size=3)) * R_s * float(rng.uniform(*STOOL["pocket_offset"]))
-        pockets.append(([float(v) for v in centre + off], float(rng.uniform(0.8, 0.3 * R_s + 0.8))))
+        pockets.append(
+            (
+                [float(v) for v in centre + off],
+                float(rng.uniform(r_lo, STOOL["pocket_radius_frac"] * R_s + r_lo)),
+            )
+        )
     tagged = spec["tagged"] and rng.random() < STOOL["p_tagged"]
     return {
         "stool_id": f"{spec['patient_id']}-S{k + 1:02d}",

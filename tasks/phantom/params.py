@@ -172,7 +172,13 @@ ICV = {"from_end_mm": 45.0, "diameter_mm": (20.0, 28.0), "hu": (-60.0, -20.0)}
 LIPOMA = {"n_paper": (0, 3), "p_test": 0.3, "diameter_mm": (6.0, 16.0), "hu": (-110.0, -70.0)}
 BUMP_HEIGHT_RATIO = (0.3, 0.45)
 #: other air the lumen segmentation must not take
-SMALL_BOWEL = {"n": (0, 3), "radii_mm": ((5.0, 10.0), (5.0, 12.0), (5.0, 12.0)), "paper_factor": 1.6}
+SMALL_BOWEL = {
+    "n": (0, 3),
+    "radii_mm": ((5.0, 10.0), (5.0, 12.0), (5.0, 12.0)),  # (z, y, x) semi-axes at test scale
+    "paper_factor": 1.6,
+    "y_frac": (-0.6, 0.4),  # centre, as a fraction of the body's semi-axes (anterior is -y)
+    "x_frac": (-0.6, 0.6),
+}
 RECTAL_TUBE = {
     "tip_mm": 25.0,
     "length_mm": 120.0,
@@ -263,6 +269,8 @@ STOOL = {
     "lobe_amp": (-0.25, 0.3),
     "pockets": (1, 4),
     "pocket_offset": (0.0, 0.45),  # of the stool radius
+    "pocket_radius_mm": 0.8,  # a pocket's radius is drawn in 0.8 .. 0.8 + 0.3 x the stool radius
+    "pocket_radius_frac": 0.3,
     "pocket_hu": -900.0,
     "p_tagged": 0.5,  # in tagged datasets
     "hu": {"tagged": (400.0, 900.0), "untagged": (-60.0, 30.0)},
