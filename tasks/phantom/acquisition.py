@@ -59,12 +59,10 @@ def acquisition(pat, rng):
 def scanner_extras(spec, rng):
     """Per scan: the table under the body, the reconstruction field of view, metal streaks."""
     pat = spec["patient"]
-    paper = pat["scale"] == "paper"
-    scale = pat["scale"]
     return {
-        "table": _table(spec, rng, scale),
+        "table": _table(spec, rng, pat["scale"]),
         "fov": _fov(spec, rng),
-        "streaks": _streaks(spec, rng, paper) if pat["extras"]["prosthesis"] is not None else None,
+        "streaks": _streaks(spec, rng, pat["scale"]) if pat["extras"]["prosthesis"] is not None else None,
     }
 
 
@@ -103,7 +101,7 @@ def _fov(spec, rng):
     return {"centre_yx": [cy, cx], "radius_mm": float(radius), "pad_hu": float(rng.choice(FOV["pad_hu"]))}
 
 
-def _streaks(spec, rng, paper):
+def _streaks(spec, rng, scale):
     """Metal streaks: lines through the prosthesis head's axis at random angles, decaying away."""
     pro = spec["patient"]["extras"]["prosthesis"]
     pts = to_dataset_frame(spec, np.vstack([prim_points(p)[0] for p in pro["parts"]]))
@@ -115,7 +113,7 @@ def _streaks(spec, rng, paper):
         "angles": [float(v) for v in rng.uniform(0, np.pi, n)],
         "amps": [float(v) for v in rng.uniform(*STREAKS["amp_hu"], n) * rng.choice([-1.0, 1.0], n)],
         "width_mm": float(rng.uniform(*STREAKS["width_mm"])),
-        "decay_mm": STREAKS["decay_mm"]["paper" if paper else "test"],
+        "decay_mm": STREAKS["decay_mm"][scale],
     }
 
 

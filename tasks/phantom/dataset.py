@@ -2,7 +2,8 @@
 
 Gravity is +y (towards the table) in every dataset's frame. The dataset's draws come from the
 stream ``(2, index, position)``, the table, field of view and streaks from ``(4, index,
-position)`` (:mod:`.acquisition`), the noise from ``(3, index, position, slice)``.
+position)`` (:mod:`.acquisition`), the noise from ``(3, index, position, slice)`` and the
+stress variant's stool from ``(6, index, position)``.
 """
 
 from __future__ import annotations

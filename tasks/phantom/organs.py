@@ -68,12 +68,12 @@ class _Room:
 
     def place_grid(self, make, *axes, depth_mm, margin=None):
         """The first ``make(*params)`` over the product of ``axes`` that fits; it is then taken."""
-        return self.place(make, itertools.product(*axes), depth_mm=depth_mm, margin=margin, star=True)
+        return self.place(lambda p: make(*p), itertools.product(*axes), depth_mm=depth_mm, margin=margin)
 
-    def place(self, make, params, *, depth_mm, margin=None, star=False):
+    def place(self, make, params, *, depth_mm, margin=None):
         """The first candidate ``make(p)`` for p in ``params`` that fits; it is then taken."""
         for p in params:
-            prims = make(*p) if star else make(p)
+            prims = make(p)
             if prims and self.fits(prims, depth_mm=depth_mm, margin=margin):
                 self.take(prims)
                 return prims

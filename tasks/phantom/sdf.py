@@ -75,8 +75,8 @@ def stool_sdf(st, qz, qy, qx):
 def polyp_sdf(p, qz, qy, qx, pose=None):
     """Field of a polyp (or fatty bump) on the wall: a head on a stalk, or an ellipsoidal cap.
 
-    ``pose`` (the dataset's, :func:`..dataset.polyp_poses`) turns a pedunculated head towards
-    gravity; without it the anatomy's axis is used.
+    ``pose`` (the dataset's ``polyp_pose`` entry: axis, t1, t2) turns a pedunculated head
+    towards gravity; without it the anatomy's axis is used.
     """
     b = [float(v) for v in p["base"]]
     if pose is not None:
