@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from ctc_cad.storage.results import ResultsBusyError
@@ -267,7 +268,7 @@ def _add_scheduler_options(p: argparse.ArgumentParser, default: str = "threads")
     )
 
 
-def _progress_line(verb: str, quiet: bool):
+def _progress_line(verb: str, quiet: bool) -> Callable[[int, int, Path, float], None] | None:
     """A ``progress(done, total, path, seconds)`` printing one line per dataset to stderr, or None."""
     if quiet:
         return None
