@@ -31,6 +31,9 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse import csgraph
 
+from . import validate
+from .types import CANDIDATE_FIELDS, CandidateTable
+
 __all__ = [
     "sphericity_index",
     "find_candidates",
@@ -49,19 +52,12 @@ __all__ = [
 ]
 
 # Per-candidate columns of the table returned by find_candidates (``labels`` is per vertex).
-CANDIDATE_COLUMNS = (
-    "z",
-    "y",
-    "x",
-    "n_vertices",
-    "mean_H",
-    "mean_SI",
-    "n_si_defined",
-    "area_mm2",
-    "equivalent_diameter_mm",
-)
+CANDIDATE_COLUMNS = CANDIDATE_FIELDS
 
-# Columns of the rows made by :func:`candidate_rows`, in the order of candidates.csv.
+# Columns of the rows made by :func:`candidate_rows`, in the order of candidates.csv: the science
+# columns tasks own. storage.results.CANDIDATE_COLUMNS (the file's schema: these, then the feature
+# and score columns) may import nothing from tasks and mirrors this; tests/test_results_schema.py
+# keeps the two equal.
 ROW_COLUMNS = (
     "candidate_id",
     "method",
@@ -137,14 +133,7 @@ def sphericity_index(k1, k2):
 
 
 def _edges(faces, n_vertices):
-    faces = np.asarray(faces)
-    if faces.ndim != 2 or faces.shape[1] != 3:
-        raise ValueError(f"faces must have shape (F, 3), got {faces.shape}")
-    if faces.size and not np.issubdtype(faces.dtype, np.integer):
-        raise ValueError(f"faces must be integer vertex indices, got dtype {faces.dtype}")
-    faces = faces.astype(np.int64, copy=False)
-    if faces.size and (faces.min() < 0 or faces.max() >= n_vertices):
-        raise ValueError(f"faces index vertices outside 0..{n_vertices - 1}")
+    faces = validate.faces3(faces, n_vertices)
     i = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
     j = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])
     return i, j
@@ -163,7 +152,7 @@ def find_candidates(
     min_area_mm2=0.0,
     nan_si="cylinder",
     exclude=None,
-):
+) -> CandidateTable:
     """Polyp candidates: clusters of mesh vertices with polyp-like curvature (paper §3.1).
 
     Parameters
@@ -176,9 +165,8 @@ def find_candidates(
         Mean and principal curvatures in mm⁻¹, lumen convention (polyp: H < 0,
         k2 ≤ k1 < 0). NaN where the estimator failed.
     h_window_cm : (2,) float, keyword-only
-        Mean-curvature window in cm⁻¹, inclusive at both ends; the order of the two bounds
-        does not matter (the paper writes "−1 ≤ H ≤ −8"). Default (−8, −1) cm⁻¹, i.e.
-        −0.8 ≤ H ≤ −0.1 mm⁻¹ (sphere radii 1.25–10 mm).
+        Mean-curvature window in cm⁻¹, inclusive, bounds in either order (the paper writes
+        "−1 ≤ H ≤ −8"). Default (−8, −1) cm⁻¹: −0.8 ≤ H ≤ −0.1 mm⁻¹ (sphere radii 1.25–10 mm).
     si_max : float, keyword-only
         Keep clusters whose mean sphericity index is ≤ ``si_max`` (paper: 1.2).
     min_vertices : int, keyword-only
@@ -188,51 +176,64 @@ def find_candidates(
         Keep clusters of at least this surface area (default 0: all); the area sweep is
         :func:`select_min_area`.
     nan_si : {"cylinder", "exclude"}, keyword-only
-        What a vertex in the H window whose SI is undefined (k1 > 0: a saddle, typical of a
-        fold/wall junction) contributes to its cluster's mean SI. ``"cylinder"`` (default)
-        counts it as SI = 2, the least spherical value the index takes; the raw Eq. 15 would
-        give it SI > 2, so this is the closest bounded reading of the paper and it keeps
-        saddle-rich fold clusters from passing on a few elliptic vertices. ``"exclude"``
-        leaves it out of the mean (a cluster with no defined SI then has mean SI NaN and is
-        dropped).
+        What a vertex in the H window with undefined SI (k1 > 0: a saddle, typical of a
+        fold/wall junction) adds to its cluster's mean SI. ``"cylinder"`` (default): SI = 2,
+        the least spherical value (Eq. 15 would give > 2: the closest bounded reading, and it
+        keeps saddle-rich folds from passing on a few elliptic vertices). ``"exclude"``: left
+        out of the mean (a cluster with no defined SI has mean SI NaN and is dropped).
     exclude : (V,) array_like of bool, optional, keyword-only
         Vertices that never enter a cluster (e.g. :func:`near_boundary`).
 
     Returns
     -------
-    table : dict of ndarray
-        One row per kept candidate, sorted by (z, y, x):
-
-        - ``z``, ``y``, ``x`` : (C,) float64, centroid (unweighted vertex mean) in mm;
-        - ``n_vertices`` : (C,) int64, cluster size;
-        - ``mean_H`` : (C,) float64, mean of H over the cluster in mm⁻¹;
-        - ``mean_SI`` : (C,) float64, mean sphericity index (see ``nan_si``);
-        - ``n_si_defined`` : (C,) int64, vertices of the cluster with a defined SI;
-        - ``area_mm2`` : (C,) float64, sum of the cluster's :func:`vertex_areas`;
-        - ``equivalent_diameter_mm`` : (C,) float64, :func:`equivalent_diameter` of the area;
-        - ``labels`` : (V,) int64, row of the candidate each vertex belongs to, −1 if none.
-
-    Notes
-    -----
-    A vertex passes the H test only if H, k1 and k2 are all finite, so NaN curvature never
-    enters a cluster. Clusters are the connected components of the subgraph of the mesh
-    induced by the passing vertices (an edge counts only if both its ends pass).
-
-    References
-    ----------
-    .. [1] A. Huang, R. M. Summers, A. K. Hara, Proc. SPIE 5746 (2005), §3.1.
+    table : CandidateTable
+        One row per kept candidate, sorted by (z, y, x): centroid ``z, y, x`` (unweighted
+        vertex mean, mm), ``n_vertices``, ``mean_H`` (mm⁻¹), ``mean_SI`` (see ``nan_si``),
+        ``n_si_defined``, ``area_mm2`` (sum of :func:`vertex_areas`),
+        ``equivalent_diameter_mm`` and per vertex ``labels`` (row, −1 if none). A vertex
+        passes the H test only if H, k1 and k2 are all finite, so NaN curvature never enters
+        a cluster; clusters are connected over mesh edges whose both ends pass.
     """
-    verts = np.asarray(verts, dtype=np.float64)
-    if verts.ndim != 2 or verts.shape[1] != 3:
-        raise ValueError(f"verts must have shape (V, 3), got {verts.shape}")
+    verts = validate.points3(verts, name="verts")
     nv = verts.shape[0]
-    arrays = []
-    for name, a in (("H", H), ("k1", k1), ("k2", k2)):
-        a = np.asarray(a, dtype=np.float64)
-        if a.shape != (nv,):
-            raise ValueError(f"{name} must have shape ({nv},) to match verts, got {a.shape}")
-        arrays.append(a)
-    H, k1, k2 = arrays
+    H, k1, k2 = (validate.per_vertex(a, nv, name=n) for n, a in (("H", H), ("k1", k1), ("k2", k2)))
+    h_lo, h_hi = _check_filter(h_window_cm, si_max, min_vertices, min_area_mm2, nan_si)
+    i, j = _edges(faces, nv)
+    passing = _passing(H, k1, k2, h_lo, h_hi, exclude)
+    idx = np.flatnonzero(passing)
+    if idx.size == 0:
+        return CandidateTable.empty(nv)
+    n_comp, comp = _components(passing, idx, i, j)
+    stats = _cluster_stats(verts, faces, H[idx], k1[idx], k2[idx], idx, comp, n_comp, nan_si=nan_si)
+    ok = (
+        (stats["mean_SI"] <= si_max)  # NaN SI fails
+        & (stats["n_vertices"] >= min_vertices)
+        & (stats["area_mm2"] >= min_area_mm2)
+    )
+    kept = np.flatnonzero(ok)
+    if kept.size == 0:
+        return CandidateTable.empty(nv)
+    order = kept[np.lexsort((stats["x"][kept], stats["y"][kept], stats["z"][kept]))]
+    row_of_comp = np.full(n_comp, -1, dtype=np.int64)
+    row_of_comp[order] = np.arange(order.size)
+    labels = np.full(nv, -1, dtype=np.int64)
+    labels[idx] = row_of_comp[comp]
+    return CandidateTable(**{c: stats[c][order] for c in CANDIDATE_COLUMNS}, labels=labels)
+
+
+def _passing(H, k1, k2, h_lo, h_hi, exclude):
+    """(V,) bool: finite curvature with H in the window, not excluded."""
+    passing = np.isfinite(H) & np.isfinite(k1) & np.isfinite(k2) & (H >= h_lo) & (H <= h_hi)
+    if exclude is not None:
+        exclude = np.asarray(exclude)
+        if exclude.shape != H.shape:
+            raise ValueError(f"exclude must have shape {H.shape} to match verts, got {exclude.shape}")
+        passing &= ~exclude.astype(bool)
+    return passing
+
+
+def _check_filter(h_window_cm, si_max, min_vertices, min_area_mm2, nan_si):
+    """The filter's parameters checked; returns the H window in mm⁻¹ (low, high)."""
     h_window_cm = np.asarray(h_window_cm, dtype=np.float64)
     if h_window_cm.shape != (2,) or not np.all(np.isfinite(h_window_cm)):
         raise ValueError(f"h_window_cm must be two finite numbers, got {h_window_cm.tolist()}")
@@ -244,36 +245,26 @@ def find_candidates(
         raise ValueError(f"nan_si must be one of {_NAN_SI_RULES}, got {nan_si!r}")
     if not (np.isfinite(min_area_mm2) and min_area_mm2 >= 0):
         raise ValueError(f"min_area_mm2 must be a non-negative number, got {min_area_mm2}")
-    if exclude is not None:
-        exclude = np.asarray(exclude)
-        if exclude.shape != (nv,):
-            raise ValueError(f"exclude must have shape ({nv},) to match verts, got {exclude.shape}")
-        exclude = exclude.astype(bool)
-    i, j = _edges(faces, nv)
-
     h_lo, h_hi = np.sort(h_window_cm) / 10.0  # cm⁻¹ -> mm⁻¹
-    finite = np.isfinite(H) & np.isfinite(k1) & np.isfinite(k2)
-    passing = finite & (H >= h_lo) & (H <= h_hi)
-    if exclude is not None:
-        passing &= ~exclude
+    return h_lo, h_hi
 
-    idx = np.flatnonzero(passing)
-    labels = np.full(nv, -1, dtype=np.int64)
-    empty = _empty_table(labels)
-    if idx.size == 0:
-        return empty
 
-    # Connected components of the induced subgraph, on the passing vertices only.
-    local = np.full(nv, -1, dtype=np.int64)
+def _components(passing, idx, i, j):
+    """Connected components of the subgraph induced by the passing vertices (``idx``): an
+    edge (i, j) counts only if both its ends pass. Returns (count, component of each idx)."""
+    local = np.full(passing.shape[0], -1, dtype=np.int64)
     local[idx] = np.arange(idx.size)
     keep = passing[i] & passing[j]
     graph = sparse.coo_matrix(
         (np.ones(int(keep.sum()), dtype=np.int8), (local[i[keep]], local[j[keep]])),
         shape=(idx.size, idx.size),
     ).tocsr()
-    n_comp, comp = csgraph.connected_components(graph, directed=False)
+    return csgraph.connected_components(graph, directed=False)
 
-    si = sphericity_index(k1[idx], k2[idx])
+
+def _cluster_stats(verts, faces, H, k1, k2, idx, comp, n_comp, *, nan_si):
+    """Per-component columns (unsorted) of the passing vertices ``idx`` (H, k1, k2 at idx)."""
+    si = sphericity_index(k1, k2)
     defined = np.isfinite(si)
     if nan_si == "cylinder":
         si_used = np.where(defined, si, 2.0)
@@ -281,49 +272,23 @@ def find_candidates(
     else:
         si_used = np.where(defined, si, 0.0)
         w = defined.astype(np.float64)
-
     count = np.bincount(comp, minlength=n_comp)
-    n_def = np.bincount(comp, weights=defined, minlength=n_comp).astype(np.int64)
-    centroid = np.stack(
-        [np.bincount(comp, weights=verts[idx, a], minlength=n_comp) / count for a in range(3)],
-        axis=1,
-    )
-    mean_H = np.bincount(comp, weights=H[idx], minlength=n_comp) / count
+    centroid = [np.bincount(comp, weights=verts[idx, a], minlength=n_comp) / count for a in range(3)]
     w_sum = np.bincount(comp, weights=w, minlength=n_comp)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean_si = np.bincount(comp, weights=si_used * w, minlength=n_comp) / w_sum
-
     area = np.bincount(comp, weights=vertex_areas(verts, faces)[idx], minlength=n_comp)
-
-    ok = (mean_si <= si_max) & (count >= min_vertices) & (area >= min_area_mm2)  # NaN SI fails
-    kept = np.flatnonzero(ok)
-    if kept.size == 0:
-        return empty
-    order = kept[np.lexsort((centroid[kept, 2], centroid[kept, 1], centroid[kept, 0]))]
-
-    row_of_comp = np.full(n_comp, -1, dtype=np.int64)
-    row_of_comp[order] = np.arange(order.size)
-    labels[idx] = row_of_comp[comp]
     return {
-        "z": centroid[order, 0].copy(),
-        "y": centroid[order, 1].copy(),
-        "x": centroid[order, 2].copy(),
-        "n_vertices": count[order].astype(np.int64),
-        "mean_H": mean_H[order],
-        "mean_SI": mean_si[order],
-        "n_si_defined": n_def[order],
-        "area_mm2": area[order],
-        "equivalent_diameter_mm": equivalent_diameter(area[order]),
-        "labels": labels,
+        "z": centroid[0],
+        "y": centroid[1],
+        "x": centroid[2],
+        "n_vertices": count.astype(np.int64),
+        "mean_H": np.bincount(comp, weights=H, minlength=n_comp) / count,
+        "mean_SI": mean_si,
+        "n_si_defined": np.bincount(comp, weights=defined, minlength=n_comp).astype(np.int64),
+        "area_mm2": area,
+        "equivalent_diameter_mm": equivalent_diameter(area),
     }
-
-
-def _empty_table(labels):
-    table = {c: np.empty(0, dtype=np.float64) for c in CANDIDATE_COLUMNS}
-    table["n_vertices"] = np.empty(0, dtype=np.int64)
-    table["n_si_defined"] = np.empty(0, dtype=np.int64)
-    table["labels"] = labels
-    return table
 
 
 def select_min_vertices(table, min_vertices):
@@ -331,9 +296,10 @@ def select_min_vertices(table, min_vertices):
 
     Parameters
     ----------
-    table : dict of ndarray
-        As returned by :func:`find_candidates`; per-row columns have length C. Extra per-row
-        columns (same length C, e.g. ``polyp_id``) are filtered too.
+    table : CandidateTable or dict of ndarray
+        As returned by :func:`find_candidates` (then a CandidateTable is returned); per-row
+        columns have length C. Extra per-row columns of a dict (same length C, e.g.
+        ``polyp_id``) are filtered too.
     min_vertices : int
         The threshold N; a cluster with exactly N vertices is kept.
 
@@ -365,6 +331,8 @@ def select_min_area(table, min_area_mm2):
 
 
 def _select_rows(table, keep):
+    if isinstance(table, CandidateTable):
+        return table.select(keep)
     n = keep.shape[0]
     out = {}
     for key, col in table.items():
@@ -485,9 +453,7 @@ def near_boundary(verts, faces, *, radius_mm: float, min_loop_mm: float = MIN_BO
     """
     from scipy.spatial import cKDTree
 
-    verts = np.asarray(verts, dtype=np.float64)
-    if verts.ndim != 2 or verts.shape[1] != 3:
-        raise ValueError(f"verts must have shape (V, 3), got {verts.shape}")
+    verts = validate.points3(verts, name="verts")
     if not (np.isfinite(radius_mm) and radius_mm >= 0):
         raise ValueError(f"radius_mm must be a non-negative number, got {radius_mm}")
     edge = boundary_vertices(faces, len(verts), verts=verts, min_loop_mm=min_loop_mm)
@@ -539,8 +505,9 @@ def candidate_rows(
 
     Parameters
     ----------
-    table : dict of ndarray
-        From :func:`find_candidates` (rows in its deterministic (z, y, x) order).
+    table : CandidateTable
+        From :func:`find_candidates` (rows in its deterministic (z, y, x) order); any mapping
+        with its columns will do.
     dataset_id, method : str
         ``candidate_id`` is ``f"{dataset_id}-{method}-{k:03d}"``, k the row of ``table``
         (the value in its ``labels``).
@@ -561,50 +528,45 @@ def candidate_rows(
     """
     n = len(np.asarray(table["n_vertices"]))
     zyx = np.stack([np.asarray(table[c], dtype=np.float64) for c in "zyx"], axis=1).reshape(n, 3)
-    spacing = np.asarray(spacing, dtype=np.float64)
-    origin = np.asarray(origin, dtype=np.float64)
-    if spacing.shape != (3,) or origin.shape != (3,) or np.any(spacing <= 0):
-        raise ValueError("spacing and origin must be three numbers, spacing positive")
-    frac = (zyx - origin) / spacing
-    voxel = np.floor(frac + 0.5).astype(np.int64)
-    if lps_affine is None:
-        lps = zyx[:, ::-1]
-    else:
-        A = np.asarray(lps_affine, dtype=np.float64)
-        if A.shape == (16,):
-            A = A.reshape(4, 4)
-        if A.shape != (4, 4) or not np.all(np.isfinite(A)):
-            raise ValueError(f"lps_affine must be a finite 4x4 matrix, got shape {A.shape}")
-        lps = (np.c_[frac, np.ones(n)] @ A.T)[:, :3]
+    voxel, lps = _voxel_and_lps(zyx, spacing=spacing, origin=origin, lps_affine=lps_affine)
     polyp_id = [""] * n if polyp_id is None else list(polyp_id)
     fp_source = [""] * n if fp_source is None else list(fp_source)
     if len(polyp_id) != n or len(fp_source) != n:
         raise ValueError(f"polyp_id and fp_source must have {n} entries")
-    rows = []
-    for k in range(n):
-        rows.append(
-            {
-                "candidate_id": f"{dataset_id}-{method}-{k:03d}",
-                "method": method,
-                "z": float(zyx[k, 0]),
-                "y": float(zyx[k, 1]),
-                "x": float(zyx[k, 2]),
-                "n_vertices": int(table["n_vertices"][k]),
-                "mean_H": float(table["mean_H"][k]),
-                "mean_SI": float(table["mean_SI"][k]),
-                "polyp_id": str(polyp_id[k] or ""),
-                "fp_source": str(fp_source[k] or ""),
-                "area_mm2": float(table["area_mm2"][k]),
-                "equivalent_diameter_mm": float(table["equivalent_diameter_mm"][k]),
-                "voxel_z": int(voxel[k, 0]),
-                "voxel_y": int(voxel[k, 1]),
-                "voxel_x": int(voxel[k, 2]),
-                "lps_x": float(lps[k, 0]),
-                "lps_y": float(lps[k, 1]),
-                "lps_z": float(lps[k, 2]),
-            }
-        )
-    return rows
+    f64 = {
+        c: np.asarray(table[c], dtype=np.float64)
+        for c in ("mean_H", "mean_SI", "area_mm2", "equivalent_diameter_mm")
+    }
+    columns = {
+        "candidate_id": [f"{dataset_id}-{method}-{k:03d}" for k in range(n)],
+        "method": [method] * n,
+        **{c: zyx[:, a].tolist() for a, c in enumerate("zyx")},
+        "n_vertices": np.asarray(table["n_vertices"]).astype(np.int64).tolist(),
+        **{c: v.tolist() for c, v in f64.items()},
+        "polyp_id": [str(p or "") for p in polyp_id],
+        "fp_source": [str(p or "") for p in fp_source],
+        **{f"voxel_{c}": voxel[:, a].tolist() for a, c in enumerate("zyx")},
+        **{f"lps_{c}": lps[:, a].tolist() for a, c in enumerate("xyz")},
+    }
+    # ROW_COLUMNS is the one list of these columns and their order (storage's candidates.csv
+    # schema starts with it: tests/test_results_schema.py)
+    return [{c: columns[c][k] for c in ROW_COLUMNS} for k in range(n)]
+
+
+def _voxel_and_lps(zyx, *, spacing, origin, lps_affine):
+    """(C, 3) nearest voxel index and (C, 3) LPS position (x, y, z) of centroids in the volume frame."""
+    spacing = np.asarray(validate.spacing3(spacing))
+    origin = np.asarray(validate.origin3(origin))
+    frac = (zyx - origin) / spacing
+    voxel = np.floor(frac + 0.5).astype(np.int64)
+    if lps_affine is None:
+        return voxel, zyx[:, ::-1]
+    A = np.asarray(lps_affine, dtype=np.float64)
+    if A.shape == (16,):
+        A = A.reshape(4, 4)
+    if A.shape != (4, 4) or not np.all(np.isfinite(A)):
+        raise ValueError(f"lps_affine must be a finite 4x4 matrix, got shape {A.shape}")
+    return voxel, (np.c_[frac, np.ones(len(zyx))] @ A.T)[:, :3]
 
 
 def detected_rows(rows, *, min_vertices: int = DETECTION_MIN_VERTICES) -> list[dict]:

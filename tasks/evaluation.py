@@ -23,13 +23,18 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from .types import CohortMetrics, SizeClassMetrics
+
 __all__ = [
     "SIZE_CLASSES",
     "FP_CATEGORIES",
     "size_class",
     "match_candidates",
     "cohort_metrics",
+    "method_metrics",
     "operating_point",
+    "common_target_sensitivity",
+    "operating_thresholds",
     "fp_at_matched_sensitivity",
     "fp_sources",
     "count_fp_sources",
@@ -197,7 +202,8 @@ def cohort_metrics(
     Returns
     -------
     metrics : dict
-        With L = len(n_range):
+        The JSON-facing form (summary.json's ``methods`` entries) of :func:`method_metrics`'s
+        :class:`~ctc_cad.tasks.types.CohortMetrics`; with L = len(n_range):
 
         - ``n`` : (L,) int, the thresholds;
         - ``n_datasets``, ``n_patients``, ``total`` (polyps, once per patient) : int;
@@ -219,6 +225,18 @@ def cohort_metrics(
           :func:`fp_sources`) : {category: (L,) int} over :data:`FP_CATEGORIES` and
           "unlabelled" (empty or missing source), counting the kept false positives.
     """
+    return method_metrics(candidate_tables, ground_truths, n_range=n_range, margin_mm=margin_mm).to_dict()
+
+
+def method_metrics(
+    candidate_tables,
+    ground_truths,
+    *,
+    n_range=range(9, 17),
+    margin_mm=DEFAULT_MARGIN_MM,
+) -> CohortMetrics:
+    """:func:`cohort_metrics` as a :class:`~ctc_cad.tasks.types.CohortMetrics` (same
+    parameters; its fields are that dict's keys)."""
     if set(candidate_tables) != set(ground_truths):
         only_c = sorted(set(candidate_tables) - set(ground_truths))
         only_g = sorted(set(ground_truths) - set(candidate_tables))
@@ -226,94 +244,109 @@ def cohort_metrics(
     ns = np.array(sorted({int(n) for n in n_range}), dtype=np.int64)
     if ns.size == 0 or ns.min() < 1:
         raise ValueError(f"n_range must hold positive integers, got {list(n_range)}")
-    L = ns.size
-
-    polyp_size = {}  # (patient, polyp_id) -> class
-    found = {}  # (patient, polyp_id) -> (L,) bool
-    fp_by_dataset = {}
-    patient_of = {}
-    tp_candidates = np.zeros(L, dtype=np.int64)
-    best_n = {}  # (patient, polyp_id) -> {position: largest hitting cluster}
-    src_names = FP_CATEGORIES + ("unlabelled",)
-    src_counts = {name: np.zeros(L, dtype=np.int64) for name in src_names}
-    any_sources = any("fp_source" in t for t in candidate_tables.values())
+    tally = _Tally(ns, any_sources=any("fp_source" in t for t in candidate_tables.values()))
     for ds in sorted(ground_truths):
-        gt = ground_truths[ds]
+        tally.add(ds, ground_truths[ds], candidate_tables[ds], margin_mm=margin_mm)
+    return tally.metrics()
+
+
+_SOURCE_NAMES = FP_CATEGORIES + ("unlabelled",)
+
+
+class _Tally:
+    """The counts of :func:`method_metrics`, one dataset at a time (L thresholds ``ns``)."""
+
+    def __init__(self, ns, *, any_sources):
+        L = ns.size
+        self.ns = ns
+        self.polyp_size = {}  # (patient, polyp_id) -> class
+        self.found = {}  # (patient, polyp_id) -> (L,) bool
+        self.fp_by_dataset = {}
+        self.patient_of = {}
+        self.tp_candidates = np.zeros(L, dtype=np.int64)
+        self.best_n = {}  # (patient, polyp_id) -> {position: largest hitting cluster}
+        self.any_sources = any_sources
+        self.src_counts = {name: np.zeros(L, dtype=np.int64) for name in _SOURCE_NAMES}
+
+    def add(self, ds, gt, table, *, margin_mm):
         if not isinstance(gt, Mapping) or "patient_id" not in gt:
             raise ValueError(f"ground truth of {ds!r} has no 'patient_id'")
         patient = str(gt["patient_id"])
-        patient_of[ds] = patient
+        self.patient_of[ds] = patient
         polyps = list(gt.get("polyps", []))
         ids, _, diam = _polyp_arrays(polyps)
         names = {c for c, _, _ in SIZE_CLASSES}
         for p, pid, d in zip(polyps, ids, diam, strict=True):
             key = (patient, pid)
             given = p.get("size_class")  # the phantom's own class wins over the diameter
-            polyp_size.setdefault(key, given if given in names else size_class(d))
-            found.setdefault(key, np.zeros(L, dtype=bool))
-        n, pid = _polyp_ids_of(candidate_tables[ds], gt, margin_mm=margin_mm, dataset_id=ds)
+            self.polyp_size.setdefault(key, given if given in names else size_class(d))
+            self.found.setdefault(key, np.zeros(self.ns.size, dtype=bool))
+        n, pid = _polyp_ids_of(table, gt, margin_mm=margin_mm, dataset_id=ds)
         unknown = set(pid[pid != ""]) - set(ids)
         if unknown:
             raise ValueError(f"candidates of {ds!r} name polyps not in its ground truth: {sorted(unknown)}")
-        kept = n[None, :] >= ns[:, None]  # (L, C)
+        kept = n[None, :] >= self.ns[:, None]  # (L, C)
         is_fp = pid == ""
-        fp_by_dataset[ds] = (kept & is_fp[None, :]).sum(axis=1)
-        tp_candidates += (kept & ~is_fp[None, :]).sum(axis=1)
-        if any_sources:
-            src = candidate_tables[ds].get("fp_source")
-            src = np.full(n.shape, "", dtype="<U1") if src is None else np.asarray(src).astype(str)
-            if src.shape != n.shape:
-                raise ValueError(f"candidate table of {ds!r}: fp_source has the wrong length")
-            src = np.where(src == "", "unlabelled", src)
-            bad = set(src[is_fp]) - set(src_names)
-            if bad:
-                raise ValueError(f"candidates of {ds!r} have unknown fp_source {sorted(bad)}")
-            for name in src_names:
-                src_counts[name] += (kept & (is_fp & (src == name))[None, :]).sum(axis=1)
+        self.fp_by_dataset[ds] = (kept & is_fp[None, :]).sum(axis=1)
+        self.tp_candidates += (kept & ~is_fp[None, :]).sum(axis=1)
+        if self.any_sources:
+            self._add_sources(ds, table, n, kept, is_fp)
         for p in set(pid[~is_fp]):
-            found[(patient, p)] |= (kept & (pid == p)[None, :]).any(axis=1)
+            self.found[(patient, p)] |= (kept & (pid == p)[None, :]).any(axis=1)
         pos = str(gt.get("position") or ds)
         for p in ids:
-            slot = best_n.setdefault((patient, p), {})
+            slot = self.best_n.setdefault((patient, p), {})
             key = ds if pos in slot else pos
             slot[key] = int(n[pid == p].max()) if (pid == p).any() else 0
 
-    datasets = sorted(ground_truths)
-    patients = sorted(set(patient_of.values()))
-    fp = np.array([fp_by_dataset[d] for d in datasets]).reshape(len(datasets), L)
-    fp_patient = np.array(
-        [fp[[i for i, d in enumerate(datasets) if patient_of[d] == p]].sum(axis=0) for p in patients]
-    ).reshape(len(patients), L)
+    def _add_sources(self, ds, table, n, kept, is_fp):
+        src = table.get("fp_source")
+        src = np.full(n.shape, "", dtype="<U1") if src is None else np.asarray(src).astype(str)
+        if src.shape != n.shape:
+            raise ValueError(f"candidate table of {ds!r}: fp_source has the wrong length")
+        src = np.where(src == "", "unlabelled", src)
+        bad = set(src[is_fp]) - set(_SOURCE_NAMES)
+        if bad:
+            raise ValueError(f"candidates of {ds!r} have unknown fp_source {sorted(bad)}")
+        for name in _SOURCE_NAMES:
+            self.src_counts[name] += (kept & (is_fp & (src == name))[None, :]).sum(axis=1)
 
-    keys = sorted(found)
-    hits = np.array([found[k] for k in keys], dtype=bool).reshape(len(keys), L)
+    def metrics(self) -> CohortMetrics:
+        L = self.ns.size
+        datasets = sorted(self.fp_by_dataset)
+        patients = sorted(set(self.patient_of.values()))
+        fp = np.array([self.fp_by_dataset[d] for d in datasets]).reshape(len(datasets), L)
+        fp_patient = np.array(
+            [fp[[i for i, d in enumerate(datasets) if self.patient_of[d] == p]].sum(axis=0) for p in patients]
+        ).reshape(len(patients), L)
+        keys = sorted(self.found)
+        hits = np.array([self.found[k] for k in keys], dtype=bool).reshape(len(keys), L)
 
-    def _sens(f, t):
-        return f / t if t else np.full(L, np.nan)
+        def _sens(f, t):
+            return f / t if t else np.full(L, np.nan)
 
-    by_size = {}
-    for name, _, _ in SIZE_CLASSES:
-        rows = [i for i, k in enumerate(keys) if polyp_size[k] == name]
-        f = hits[rows].sum(axis=0).astype(np.int64)
-        by_size[name] = {"total": len(rows), "found": f, "sensitivity": _sens(f, len(rows))}
-    f_all = hits.sum(axis=0).astype(np.int64)
-    extra = {"fp_sources": src_counts} if any_sources else {}
-    return {
-        **extra,
-        "n": ns,
-        "n_datasets": len(datasets),
-        "n_patients": len(patients),
-        "total": len(keys),
-        "found": f_all,
-        "sensitivity": _sens(f_all, len(keys)),
-        "by_size": by_size,
-        "fp_total": fp.sum(axis=0).astype(np.int64),
-        "fp_per_dataset": fp.mean(axis=0) if len(datasets) else np.full(L, np.nan),
-        "fp_per_patient": fp_patient.mean(axis=0) if len(patients) else np.full(L, np.nan),
-        "tp_candidates": tp_candidates,
-        "best_n": {f"{k[0]}/{k[1]}": best_n.get(k, {}) for k in keys},
-        "missed": [[f"{k[0]}/{k[1]}" for i, k in enumerate(keys) if not hits[i, j]] for j in range(L)],
-    }
+        by_size = {}
+        for name, _, _ in SIZE_CLASSES:
+            rows = [i for i, k in enumerate(keys) if self.polyp_size[k] == name]
+            f = hits[rows].sum(axis=0).astype(np.int64)
+            by_size[name] = SizeClassMetrics(len(rows), f, _sens(f, len(rows)))
+        f_all = hits.sum(axis=0).astype(np.int64)
+        return CohortMetrics(
+            n=self.ns,
+            n_datasets=len(datasets),
+            n_patients=len(patients),
+            total=len(keys),
+            found=f_all,
+            sensitivity=_sens(f_all, len(keys)),
+            by_size=by_size,
+            fp_total=fp.sum(axis=0).astype(np.int64),
+            fp_per_dataset=fp.mean(axis=0) if len(datasets) else np.full(L, np.nan),
+            fp_per_patient=fp_patient.mean(axis=0) if len(patients) else np.full(L, np.nan),
+            tp_candidates=self.tp_candidates,
+            best_n={f"{k[0]}/{k[1]}": self.best_n.get(k, {}) for k in keys},
+            missed=[[f"{k[0]}/{k[1]}" for i, k in enumerate(keys) if not hits[i, j]] for j in range(L)],
+            fp_sources=self.src_counts if self.any_sources else None,
+        )
 
 
 def operating_point(metrics, *, target_sensitivity):
@@ -346,14 +379,57 @@ def operating_point(metrics, *, target_sensitivity):
     if not ok.any():
         return None
     j = int(np.flatnonzero(ok)[np.argmax(np.asarray(metrics["n"])[ok])])
+
+    def at(key):  # summary.json writes NaN as null; float64 reads it back as NaN
+        return float(np.asarray(metrics[key], dtype=np.float64)[j])
+
     return {
-        "n": int(metrics["n"][j]),
-        "sensitivity": float(metrics["sensitivity"][j]),
+        "n": int(np.asarray(metrics["n"])[j]),
+        "sensitivity": at("sensitivity"),
         "found": int(found[j]),
         "total": total,
-        "fp_per_dataset": float(metrics["fp_per_dataset"][j]),
-        "fp_per_patient": float(metrics["fp_per_patient"][j]),
+        "fp_per_dataset": at("fp_per_dataset"),
+        "fp_per_patient": at("fp_per_patient"),
     }
+
+
+def common_target_sensitivity(metrics_by_method) -> float:
+    """The highest sensitivity every method reaches at some N (0 if one finds nothing).
+
+    The methods are compared at this sensitivity (the paper's 47/53 for both of its methods):
+    each at its :func:`operating_point` for it.
+
+    Parameters
+    ----------
+    metrics_by_method : mapping of str -> metrics
+        :class:`~ctc_cad.tasks.types.CohortMetrics` or their dicts (also from summary.json).
+    """
+    reach = []
+    for m in metrics_by_method.values():
+        found = np.asarray(m["found"], dtype=np.float64)
+        total = int(m["total"])
+        reach.append(float(found.max()) / total if total and found.size else 0.0)
+    return min(reach) if reach else 0.0
+
+
+def operating_thresholds(metrics_by_method, *, target_sensitivity=None, default_n: int = 9) -> dict[str, int]:
+    """Per method, the N at which its candidates count as detected (the report's pages).
+
+    The N of the method's :func:`operating_point` at ``target_sensitivity`` (default
+    :func:`common_target_sensitivity`: every method at the same sensitivity); a method that
+    misses the target gets the smallest N of its sweep (``default_n`` if it has none).
+    """
+    if target_sensitivity is None:
+        target_sensitivity = common_target_sensitivity(metrics_by_method)
+    out = {}
+    for name, m in metrics_by_method.items():
+        op = operating_point(m, target_sensitivity=target_sensitivity)
+        if op is not None:
+            out[name] = int(op["n"])
+        else:
+            ns = list(np.asarray(m.get("n", [default_n])).tolist())
+            out[name] = int(min(ns)) if ns else int(default_n)
+    return out
 
 
 def fp_at_matched_sensitivity(metrics_a, metrics_b, *, target_sensitivity=None):
@@ -862,29 +938,33 @@ def froc_bootstrap(
         )
     curve["fp_per_dataset_ci"] = np.percentile(fpd_b, q, axis=0).T
     curve["fp_per_patient_ci"] = np.percentile(fpp_b, q, axis=0).T
-    at_fp = {}
-    for name, classes in (("all", None), ("ge6mm", ("medium", "large", "mass"))):
-        point = sensitivity_at_fp(curve, fp_levels, size=classes)
-        f = found_all if classes is None else sum(found[c] for c in classes)
-        tot = total_all if classes is None else sum(total[c] for c in classes)
-        sb = np.empty((int(n_boot), point["fp_level"].size))
-        for b in range(int(n_boot)):
-            boot = {
-                "threshold": t,
-                "fp_per_dataset": fpd_b[b],
-                "found": W[b] @ f,
-                "total": float(W[b] @ tot),
-            }
-            sb[b] = sensitivity_at_fp(boot, fp_levels)["sensitivity"]
-        with np.errstate(invalid="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            point["sensitivity_ci"] = (
-                np.nanpercentile(sb, q, axis=0).T
-                if np.isfinite(sb).any()
-                else np.full((sb.shape[1], 2), np.nan)
-            )
-        at_fp[name] = point
+    at_fp = {
+        name: _at_fp_with_ci(
+            curve, fp_levels, classes, counts=(found, found_all, total, total_all), W=W, fpd_b=fpd_b, q=q
+        )
+        for name, classes in (("all", None), ("ge6mm", ("medium", "large", "mass")))
+    }
     return {"curve": curve, "at_fp": at_fp, "n_boot": int(n_boot), "seed": int(seed), "level": float(level)}
+
+
+def _at_fp_with_ci(curve, fp_levels, classes, *, counts, W, fpd_b, q):
+    """:func:`sensitivity_at_fp` of ``curve`` for some size classes, with its bootstrap interval
+    (``sensitivity_ci`` (L, 2)) from resample weights ``W`` (B, P) and FP rates ``fpd_b`` (B, T)."""
+    found, found_all, total, total_all = counts
+    t = curve["threshold"]
+    point = sensitivity_at_fp(curve, fp_levels, size=classes)
+    f = found_all if classes is None else sum(found[c] for c in classes)
+    tot = total_all if classes is None else sum(total[c] for c in classes)
+    sb = np.empty((W.shape[0], point["fp_level"].size))
+    for b in range(W.shape[0]):
+        boot = {"threshold": t, "fp_per_dataset": fpd_b[b], "found": W[b] @ f, "total": float(W[b] @ tot)}
+        sb[b] = sensitivity_at_fp(boot, fp_levels)["sensitivity"]
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        point["sensitivity_ci"] = (
+            np.nanpercentile(sb, q, axis=0).T if np.isfinite(sb).any() else np.full((sb.shape[1], 2), np.nan)
+        )
+    return point
 
 
 __all__ += ["froc_thresholds", "froc_summary"]

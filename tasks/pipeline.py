@@ -21,14 +21,18 @@ An air-filled ball of radius 10 mm in soft tissue, seen from inside, has H = 1/R
 
 from __future__ import annotations
 
+from typing import overload
+
 import numpy as np
 
-from .methods import parse_estimator, parse_methods
+from . import validate
+from .methods import Estimator, parse_estimator, parse_methods
+from .types import CURVATURE_FIELDS, CurvatureTable, SurfaceMesh
 
-CURVATURE_FIELDS = ("k1", "k2", "H", "K")
+__all__ = ["prepare_surface", "estimate", "surface_curvature", "CURVATURE_FIELDS"]
 
 
-def prepare_surface(hu, *, spacing, origin=(0.0, 0.0, 0.0), level=None, block_shape=None):
+def prepare_surface(hu, *, spacing, origin=(0.0, 0.0, 0.0), level=None, block_shape=None) -> SurfaceMesh:
     """Cleansed CT, lumen mask, colon-wall mesh and vertex normals into the lumen.
 
     The lumen is anatomy-aware (:func:`ctc_cad.tasks.lumen.colonic_lumen`): only tagged
@@ -44,12 +48,13 @@ def prepare_surface(hu, *, spacing, origin=(0.0, 0.0, 0.0), level=None, block_sh
 
     Returns
     -------
-    dict with ``verts`` (V, 3) mm, ``faces`` (F, 3), ``normals`` (V, 3), ``clean`` (the
-    cleansed volume the mesh and the kernel derivatives are taken from), ``lumen_report``
-    (JSON-able record of every gas component kept or dropped, with ``summary``) and
-    ``colonic_tagged`` ((R, 4) int32 run-length code of the colonic tagged voxels,
-    :func:`ctc_cad.tasks.lumen.mask_to_runs`: a region of the volume cleanses exactly like the
-    whole with ``cleanse_tagged(region, colonic=runs_to_mask(runs, lo, hi))``).
+    mesh : SurfaceMesh
+        ``verts`` (V, 3) mm, ``faces`` (F, 3), ``normals`` (V, 3), ``clean`` (the cleansed
+        volume the mesh and the kernel derivatives are taken from), ``lumen_report`` (JSON-able
+        record of every gas component kept or dropped, with ``summary``) and
+        ``colonic_tagged`` ((R, 4) int32 run-length code of the colonic tagged voxels,
+        :func:`ctc_cad.tasks.lumen.mask_to_runs`: a region of the volume cleanses exactly like
+        the whole with ``cleanse_tagged(region, colonic=runs_to_mask(runs, lo, hi))``).
 
     Raises
     ------
@@ -59,9 +64,7 @@ def prepare_surface(hu, *, spacing, origin=(0.0, 0.0, 0.0), level=None, block_sh
     from . import lumen as lumen_mod
     from . import surface
 
-    hu = np.asarray(hu)
-    if hu.ndim != 3:
-        raise ValueError(f"hu must be a 3-D volume, got shape {hu.shape}")
+    hu = validate.volume3d(hu, name="hu")
     seg = lumen_mod.colonic_lumen(hu, spacing=spacing, origin=origin)
     clean, lumen = seg["clean"], seg["lumen"]
     kwargs = {} if level is None else {"level": level}
@@ -69,50 +72,85 @@ def prepare_surface(hu, *, spacing, origin=(0.0, 0.0, 0.0), level=None, block_sh
         clean, spacing=spacing, origin=origin, lumen=lumen, block_shape=block_shape, **kwargs
     )
     normals = surface.surface_normals(clean, verts, faces, spacing=spacing, origin=origin)
-    return {
-        "verts": verts,
-        "faces": faces,
-        "normals": normals,
-        "clean": clean,
-        "lumen_report": seg["report"],
-        "colonic_tagged": lumen_mod.mask_to_runs(seg["colonic_tagged"]),
-    }
+    return SurfaceMesh(
+        verts=verts,
+        faces=faces,
+        normals=normals,
+        clean=clean,
+        lumen_report=seg["report"],
+        colonic_tagged=lumen_mod.mask_to_runs(seg["colonic_tagged"]),
+    )
 
 
+@overload
 def estimate(
-    verts,
-    normals,
-    faces,
-    estimator,
+    mesh: SurfaceMesh,
+    estimator: Estimator | str,
+    /,
     *,
     seeds=None,
     volume=None,
     spacing=None,
     origin=(0.0, 0.0, 0.0),
     tau=None,
-):
+) -> CurvatureTable: ...
+
+
+@overload
+def estimate(
+    verts,
+    normals,
+    faces,
+    estimator: Estimator | str,
+    /,
+    *,
+    seeds=None,
+    volume=None,
+    spacing=None,
+    origin=(0.0, 0.0, 0.0),
+    tau=None,
+) -> CurvatureTable: ...
+
+
+def estimate(
+    *args, seeds=None, volume=None, spacing=None, origin=(0.0, 0.0, 0.0), tau=None
+) -> CurvatureTable:
     """Curvature at ``seeds`` (default: every vertex) by one estimator.
+
+    Called as ``estimate(mesh, estimator, ...)`` with a :class:`~ctc_cad.tasks.types.SurfaceMesh`
+    (its adjacency is built once and reused by every estimator on it), or as
+    ``estimate(verts, normals, faces, estimator, ...)`` on plain arrays (a mesh is made for
+    the one call).
 
     Parameters
     ----------
-    verts, normals : (V, 3) float
-        Mesh vertices (mm) and unit normals into the lumen.
-    faces : (F, 3) int
+    mesh : SurfaceMesh
+        Or ``verts, normals`` (V, 3) float (mm; unit normals into the lumen), ``faces`` (F, 3) int.
     estimator : Estimator or str
         For example ``"kernel"``, ``"spline@3"``, ``"two-stage@5/3"``.
-    volume : (Z, Y, X) array, optional
+    seeds : (S,) int, optional, keyword-only
+    volume : (Z, Y, X) array, optional, keyword-only
         The (cleansed) CT for the kernel method; ``origin`` is the position of its voxel 0.
 
     Returns
     -------
-    dict of (S,) arrays: k1, k2, H, K (mm^-1, lumen convention) and estimator extras.
+    table : CurvatureTable
+        (S,) arrays k1, k2, H, K (mm^-1, lumen convention) and estimator extras; as a mapping,
+        the dict of those arrays.
     """
+    if len(args) == 2 and isinstance(args[0], SurfaceMesh):
+        mesh, estimator = args
+    elif len(args) == 4:
+        verts, normals, faces, estimator = args
+        mesh = SurfaceMesh(verts=verts, faces=faces, normals=normals)
+    else:
+        raise TypeError("estimate takes (mesh, estimator) or (verts, normals, faces, estimator)")
     if isinstance(estimator, str):
         estimator = parse_estimator(estimator)
-    verts = np.asarray(verts, dtype=np.float64)
+    verts, normals, faces = mesh.verts, mesh.normals, mesh.faces
     seeds = np.arange(len(verts)) if seeds is None else np.asarray(seeds, dtype=np.int64)
     if len(seeds) == 0:
-        return {k: np.zeros(0) for k in CURVATURE_FIELDS}
+        return CurvatureTable(estimator.name, {k: np.zeros(0) for k in CURVATURE_FIELDS})
     if estimator.kind == "kernel":
         from .isosurface import kernel_curvature
 
@@ -121,9 +159,9 @@ def estimate(
         out = kernel_curvature(volume, verts[seeds], spacing=spacing, origin=origin)
     else:
         from . import patch
-        from .neighbourhood import mesh_adjacency, pseudo_geodesic_neighbourhood
+        from .neighbourhood import pseudo_geodesic_neighbourhood
 
-        indptr, indices = mesh_adjacency(faces, len(verts))
+        indptr, indices = mesh.adjacency
         if estimator.kind == "adaptive":
             from .adaptive import adaptive_curvature
 
@@ -153,28 +191,28 @@ def estimate(
                 seeds=seeds,
                 **kw,
             )
-    return {k: np.asarray(v) for k, v in out.items()}
+    return CurvatureTable(estimator.name, {k: np.asarray(v) for k, v in out.items()})
 
 
-def surface_curvature(hu, *, spacing, origin=(0.0, 0.0, 0.0), methods="kernel,two-stage,adaptive"):
+def surface_curvature(hu, *, spacing, origin=(0.0, 0.0, 0.0), methods="kernel,two-stage,adaptive") -> dict:
     """Colon-wall mesh of a CT volume and per-vertex curvature by each estimator.
 
     Returns
     -------
-    dict with ``verts``, ``faces``, ``normals`` and one dict of (V,) arrays per estimator name
-    (``k1``, ``k2``, ``H``, ``K`` in mm^-1, lumen convention, plus extras).
+    dict with ``mesh`` (:class:`~ctc_cad.tasks.types.SurfaceMesh`, without the cleansed
+    volume), its ``verts``, ``faces``, ``normals``, and one
+    :class:`~ctc_cad.tasks.types.CurvatureTable` of (V,) arrays per estimator name (``k1``,
+    ``k2``, ``H``, ``K`` in mm^-1, lumen convention, plus extras). The estimators share the
+    mesh's adjacency, built once.
     """
     estimators = parse_methods(methods) if isinstance(methods, str) else list(methods)
     surf = prepare_surface(hu, spacing=spacing, origin=origin)
-    out = {k: surf[k] for k in ("verts", "faces", "normals")}
+    out: dict = {
+        "mesh": surf.subset(clean=None),
+        "verts": surf.verts,
+        "faces": surf.faces,
+        "normals": surf.normals,
+    }
     for est in estimators:
-        out[est.name] = estimate(
-            surf["verts"],
-            surf["normals"],
-            surf["faces"],
-            est,
-            volume=surf["clean"],
-            spacing=spacing,
-            origin=origin,
-        )
+        out[est.name] = estimate(surf, est, volume=surf.clean, spacing=spacing, origin=origin)
     return out

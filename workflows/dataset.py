@@ -21,6 +21,7 @@ from ctc_cad.storage.ingest import acquisition_warnings
 from ctc_cad.storage.volume import read_attrs, read_region
 from ctc_cad.tasks import meshchunks
 from ctc_cad.tasks.methods import Estimator
+from ctc_cad.tasks.types import CurvatureTable, SurfaceMesh
 
 from .guard import Failure, Guarded, find_failure, guarded
 
@@ -77,14 +78,18 @@ def _mesh_surface(store: str) -> dict:
 
 
 def _split_surface(surf: dict, n_chunks: int, halo_mm: float) -> list:
-    """``n_chunks`` mesh chunks balanced by vertex count, with halos, carrying their own
-    slices of vertices and normals. Ownership is one chunk index per vertex."""
+    """``n_chunks`` mesh chunks balanced by vertex count, with halos, each carrying its own
+    :class:`SurfaceMesh` (``part["mesh"]``: its adjacency is built once and shared by every
+    estimator of the chunk that runs where the part is). Ownership is one chunk index per vertex."""
     owner = meshchunks.balanced_owner(surf["verts"], n_chunks)
     parts = meshchunks.split_mesh(surf["verts"], surf["faces"], owner, n_chunks=n_chunks, halo_mm=halo_mm)
     for p in parts:
-        p["verts"] = surf["verts"][p["vertex_ids"]]
-        p["normals"] = surf["normals"][p["vertex_ids"]]
-        p["colonic_tagged"] = surf["colonic_tagged"]
+        p["mesh"] = SurfaceMesh(
+            verts=surf["verts"][p["vertex_ids"]],
+            faces=p["faces"],
+            normals=surf["normals"][p["vertex_ids"]],
+            colonic_tagged=surf["colonic_tagged"],
+        )
     return parts
 
 
@@ -99,21 +104,13 @@ def _curvature_chunk(part: dict, estimator: Estimator, store: str) -> dict:
     t0 = time.perf_counter()
     if len(part["own"]) == 0:
         return {"own_ids": part["own_ids"], "values": {}, "seconds": 0.0}
+    mesh = part["mesh"]
     if estimator.kind == "kernel":
-        volume, spacing, origin = _volume_region(store, part["verts"][part["own"]], part["colonic_tagged"])
-        vals = estimate(
-            part["verts"],
-            part["normals"],
-            part["faces"],
-            estimator,
-            seeds=part["own"],
-            volume=volume,
-            spacing=spacing,
-            origin=origin,
-        )
+        volume, spacing, origin = _volume_region(store, mesh.verts[part["own"]], mesh.colonic_tagged)
+        vals = estimate(mesh, estimator, seeds=part["own"], volume=volume, spacing=spacing, origin=origin)
     else:
-        vals = estimate(part["verts"], part["normals"], part["faces"], estimator, seeds=part["own"])
-    vals.pop("seeds", None)  # chunk-local vertex indices: meaningless once merged
+        vals = estimate(mesh, estimator, seeds=part["own"])
+    vals = vals.drop("seeds")  # chunk-local vertex indices: meaningless once merged
     return {"own_ids": part["own_ids"], "values": vals, "seconds": time.perf_counter() - t0}
 
 
@@ -146,10 +143,15 @@ def _volume_region(store, pts_mm, colonic_runs):
 
 
 def _merge_curvature(surf: dict, chunk_results: list) -> dict:
+    """One estimator's chunks as one :class:`CurvatureTable` over every vertex (``values``)."""
     values = meshchunks.merge_chunk_values(
         len(surf["verts"]), [c["own_ids"] for c in chunk_results], [c["values"] for c in chunk_results]
     )
-    return {"values": values, "seconds": float(sum(c["seconds"] for c in chunk_results))}
+    method = next(c["values"].method for c in chunk_results if isinstance(c["values"], CurvatureTable))
+    return {
+        "values": CurvatureTable(method, values),
+        "seconds": float(sum(c["seconds"] for c in chunk_results)),
+    }
 
 
 def _dataset_candidates(
@@ -183,7 +185,7 @@ def _dataset_candidates(
         cand = find_candidates(verts, faces, v["H"], v["k1"], v["k2"], min_vertices=1, exclude=edge)
         vertex_labels[est.name] = cand["labels"]
         extra = feature_rows(surf, cand, v, context, model=model)  # features, score, detected
-        zyx = np.stack([cand["z"], cand["y"], cand["x"]], axis=1)
+        zyx = cand.centroids
         pid = match_candidates(zyx, polyps) if polyps else [""] * len(zyx)
         if labels is None and not all(pid):
             labels = read_region(store, labels=True)

@@ -41,8 +41,10 @@ from ctc_cad.tasks import views
 from ctc_cad.tasks.evaluation import (
     FP_CATEGORIES,
     SIZE_CLASSES,
+    common_target_sensitivity,
     fp_at_matched_sensitivity,
     operating_point,
+    operating_thresholds,
 )
 
 from . import figures as fg
@@ -86,12 +88,9 @@ def _fmt(v, digits=1):
 
 
 def common_target(metrics_by_method):
-    """The highest sensitivity every method reaches at some N (0 if one finds nothing)."""
-    reach = []
-    for m in metrics_by_method.values():
-        m = as_metrics(m)
-        reach.append(m["found"].max() / m["total"] if m["total"] and m["found"].size else 0.0)
-    return min(reach) if reach else 0.0
+    """The highest sensitivity every method reaches at some N (0 if one finds nothing):
+    :func:`ctc_cad.tasks.evaluation.common_target_sensitivity`."""
+    return common_target_sensitivity(metrics_by_method)
 
 
 def sensitivity_table(metrics_by_method, *, target_sensitivity=None, paper=True):
@@ -493,21 +492,10 @@ def _cohort_sections(results_dir: Path, methods: dict) -> dict:
 
 
 def detection_thresholds(methods: dict) -> dict:
-    """Per method, the N at which its candidates count as detected in the pages.
-
-    The N of the method's row in :func:`sensitivity_table` (matched sensitivity), else the
-    smallest N of the sweep (9).
-    """
-    out = {}
-    if methods:
-        for row in sensitivity_table(methods, paper=False):
-            if row["n"] != "":
-                out[row["method"]] = int(row["n"])
-    for name, m in methods.items():
-        if name not in out:
-            ns = list(np.asarray(m.get("n", [9])).tolist())
-            out[name] = int(min(ns)) if ns else 9
-    return out
+    """Per method, the N at which its candidates count as detected in the pages: the N of its
+    row in :func:`sensitivity_table` (matched sensitivity), else the smallest N of the sweep
+    (:func:`ctc_cad.tasks.evaluation.operating_thresholds`)."""
+    return operating_thresholds(methods)
 
 
 def _dataset_context(results_dir, dataset_id, entry, detect_n, *, gallery, min_n):
