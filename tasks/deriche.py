@@ -28,6 +28,8 @@ import numpy as np
 from numba import njit
 from scipy import ndimage, signal
 
+from . import validate
+
 __all__ = [
     "DERIVATIVES",
     "READINGS",
@@ -194,13 +196,7 @@ def iir_deriche(x, alpha, order, *, axis=-1):
 
 
 def _check_spacing(spacing):
-    try:
-        s = np.asarray(spacing, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        raise ValueError(f"spacing must be 3 positive numbers (dz, dy, dx) in mm, got {spacing!r}") from None
-    if s.size != 3 or not np.all(np.isfinite(s)) or np.any(s <= 0):
-        raise ValueError(f"spacing must be 3 positive numbers (dz, dy, dx) in mm, got {spacing!r}")
-    return s
+    return np.asarray(validate.spacing3(spacing), dtype=np.float64)
 
 
 def _kernel_sigma(alpha, taps):
@@ -349,12 +345,7 @@ def _scale(spacing, name):
 
 
 def _check_volume(volume):
-    volume = np.asarray(volume)
-    if volume.ndim != 3:
-        raise ValueError(f"volume must be a 3-D (z, y, x) array, got shape {volume.shape}")
-    if volume.dtype.kind not in "iuf" or volume.dtype.itemsize > 8:
-        raise ValueError(f"volume must be a real numeric array, got dtype {volume.dtype}")
-    return volume
+    return validate.volume3d(volume, name="volume", numeric=True)
 
 
 def volume_derivatives(

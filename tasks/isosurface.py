@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import validate
 from .deriche import _check_spacing, derivatives_at
 
 __all__ = ["DEFAULT_EPS", "isosurface_curvature", "kernel_curvature"]
@@ -139,15 +140,8 @@ def kernel_curvature(
         ``k1``, ``k2``, ``H`` (mm⁻¹), ``K`` (mm⁻²), ``grad_norm`` (HU/mm); lumen convention.
     """
     spacing = _check_spacing(spacing)
-    try:
-        origin = np.asarray(origin, dtype=np.float64).reshape(-1)
-        verts = np.asarray(verts_mm, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError("origin must be 3 numbers and verts_mm a (V, 3) float array") from None
-    if origin.size != 3 or not np.all(np.isfinite(origin)):
-        raise ValueError(f"origin must be 3 finite numbers (oz, oy, ox) in mm, got {origin!r}")
-    if verts.ndim != 2 or verts.shape[1] != 3:
-        raise ValueError(f"verts_mm must have shape (V, 3), got {verts.shape}")
+    origin = np.asarray(validate.origin3(origin), dtype=np.float64)
+    verts = validate.points3(verts_mm, name="verts_mm")
     pts = (verts - origin) / spacing
     g, hess = derivatives_at(
         volume,

@@ -21,6 +21,8 @@ import math
 
 import numpy as np
 
+from . import validate
+
 __all__ = [
     "MAX_CHUNKS",
     "chunk_count",
@@ -84,9 +86,7 @@ def balanced_owner(verts, n_chunks: int) -> np.ndarray:
         Values in 0..n_chunks-1; chunk c holds ``V // n_chunks`` or one more vertex (chunks are
         empty only when V < n_chunks).
     """
-    verts = np.asarray(verts, dtype=np.float64)
-    if verts.ndim != 2 or verts.shape[1] != 3:
-        raise ValueError(f"verts must have shape (V, 3), got {verts.shape}")
+    verts = validate.points3(verts, name="verts")
     if int(n_chunks) != n_chunks or n_chunks < 1:
         raise ValueError(f"n_chunks must be a positive integer, got {n_chunks}")
     n_chunks = int(n_chunks)
@@ -134,9 +134,7 @@ def grid_owner(verts, lo_mm, *, chunk_mm: float, counts) -> np.ndarray:
     -------
     owner : (V,) int64, the flat (C-order) cell index in 0..prod(counts)-1.
     """
-    verts = np.asarray(verts, dtype=np.float64)
-    if verts.ndim != 2 or verts.shape[1] != 3:
-        raise ValueError(f"verts must have shape (V, 3), got {verts.shape}")
+    verts = validate.points3(verts, name="verts")
     if not (math.isfinite(chunk_mm) and chunk_mm > 0):
         raise ValueError(f"chunk_mm must be a positive number, got {chunk_mm}")
     counts = np.asarray(counts, dtype=np.int64)
@@ -170,8 +168,8 @@ def split_mesh(verts, faces, owner, *, n_chunks: int, halo_mm: float) -> list[di
     ``faces`` (Fc, 3) local faces, ``own`` (N,) local indices of the owned vertices,
     ``own_ids`` (N,) their global ids (sorted).
     """
-    verts = np.asarray(verts, dtype=np.float64)
-    faces = np.asarray(faces, dtype=np.int64)
+    verts = validate.points3(verts, name="verts")
+    faces = validate.faces3(faces, len(verts))
     owner = np.asarray(owner)
     if owner.shape != (len(verts),) or (owner.size and not np.issubdtype(owner.dtype, np.integer)):
         raise ValueError(f"owner must be ({len(verts)},) integers, got {owner.shape} {owner.dtype}")

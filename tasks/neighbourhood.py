@@ -31,6 +31,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from . import validate
+
 __all__ = [
     "Neighbourhoods",
     "PreparedGraph",
@@ -162,18 +164,7 @@ def mesh_adjacency(faces, n_vertices):
     [0, 2, 3]
     """
     n_vertices = _check_count(n_vertices, "n_vertices")
-    faces = np.asarray(faces)
-    if faces.size == 0:
-        faces = faces.reshape(0, 3)
-    if faces.ndim != 2 or faces.shape[1] != 3:
-        raise ValueError(f"faces must have shape (F, 3), got {faces.shape}")
-    if faces.size and not np.issubdtype(faces.dtype, np.integer):
-        raise ValueError(f"faces must be integer vertex indices, got dtype {faces.dtype}")
-    faces = np.ascontiguousarray(faces, dtype=np.int64)
-    if faces.size and (faces.min() < 0 or faces.max() >= n_vertices):
-        raise ValueError(
-            f"faces hold vertex indices outside [0, {n_vertices}): min {faces.min()}, max {faces.max()}"
-        )
+    faces = validate.faces3(faces, n_vertices)
     return _adjacency_kernel(faces, n_vertices)
 
 
@@ -549,10 +540,7 @@ def _prepare(verts, indptr, indices):
     order, so no result depends on how the vertices are numbered or on the order
     of the input rows. The caller's arrays are not modified.
     """
-    verts = np.asarray(verts)
-    if verts.ndim != 2 or verts.shape[1] != 3:
-        raise ValueError(f"verts must have shape (V, 3), got {verts.shape}")
-    verts = np.ascontiguousarray(verts, dtype=np.float64)
+    verts = np.ascontiguousarray(validate.points3(verts, name="verts"))
     n_v = verts.shape[0]
     indptr = np.ascontiguousarray(indptr, dtype=np.int64)
     indices = np.ascontiguousarray(indices, dtype=np.int64)

@@ -34,6 +34,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from . import validate
+
 __all__ = [
     "FLAG_TOO_FEW",
     "FLAG_ILL_CONDITIONED",
@@ -146,9 +148,7 @@ def local_frames(normals):
     e1, e2 : (N, 3) ndarray
         Unit tangent vectors in (z, y, x) order.
     """
-    n = np.asarray(normals, dtype=np.float64)
-    if n.ndim != 2 or n.shape[1] != 3:
-        raise ValueError(f"normals must have shape (N, 3), got {n.shape}")
+    n = validate.points3(normals, name="normals", rows="N")
     norm = np.linalg.norm(n, axis=1, keepdims=True)
     if not np.all(np.isfinite(norm)) or np.any(norm == 0):
         raise ValueError("normals contain zero or non-finite vectors")
@@ -465,10 +465,7 @@ def _fit_numpy(
 
 
 def _as_points(a, name):
-    a = np.asarray(a, dtype=np.float64)
-    if a.ndim != 2 or a.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
-    return a
+    return validate.points3(a, name=name, rows="N")
 
 
 def fit_patches(
