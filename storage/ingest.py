@@ -814,9 +814,54 @@ def _series_geometry(
 ) -> DicomSeries:
     """Sort the slices and derive spacing, origin, patient frame, UIDs and acquisition record.
 
-    Long because it is one pass over the geometry that must be checked in this order: equal
-    orientation/size, orthogonal axes, no in-plane shift (tilt), then the slice spacing.
+    The geometry is checked in this order: equal orientation/size, orthogonal axes
+    (:func:`_slice_axes`), no in-plane shift (tilt, :func:`_slice_order`), then the slice spacing.
     """
+    row, col, normal = _slice_axes(files, parsed)
+    ps0 = parsed[0]["ps"]
+    ipp, order, along = _slice_order(parsed, normal, ps0)
+    if spacing is not None:
+        sp = _check_vector("spacing", spacing, positive=True)
+    else:
+        sp = (_slice_spacing(along, [files[i].name for i in order]), float(ps0[0]), float(ps0[1]))
+        _check_vector("spacing", sp, positive=True)
+
+    sorted_headers = [headers[i] for i in order]
+    first = sorted_headers[0]
+    key = site_key()
+    origin = (float(ipp[order[0]] @ normal), float(ipp[order[0]] @ col), float(ipp[order[0]] @ row))
+    info = _series_info(
+        first,
+        sorted_headers,
+        notes,
+        np.stack([normal, col, row]),
+        sp,
+        origin,
+        len(files),
+        key=key,
+        remap_uids=remap_uids,
+    )
+    notes = list(dict.fromkeys(notes))  # one note per kind of dropped UID
+    patient_id = str(_get(first, "PatientID", files[order[0]], "") or "").strip()
+    raw_series = _series_uid(first) or "\x00".join(
+        str(_optional(ds, "SOPInstanceUID")) for ds in sorted_headers
+    )
+    return DicomSeries(
+        files=[files[i] for i in order],
+        shape=(len(files), parsed[0]["rows"], parsed[0]["cols"]),
+        spacing=tuple(float(v) for v in sp),
+        origin=origin,
+        position=_POSITION_MAP.get(str(_optional(first, "PatientPosition") or "").strip().upper(), "unknown"),
+        patient_hash=pseudonym(patient_id, key=key) if patient_id else None,
+        series_hash=pseudonym(raw_series, key=key),
+        info=info,
+        notes=notes,
+        _rescale=[parsed[i]["rescale"] for i in order],
+    )
+
+
+def _slice_axes(files: list, parsed: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row, column and slice-normal unit vectors (LPS) shared by every slice, or a ValueError."""
     iop0, ps0 = parsed[0]["iop"], parsed[0]["ps"]
     size0 = (parsed[0]["rows"], parsed[0]["cols"])
     for f, h in zip(files[1:], parsed[1:], strict=True):
@@ -826,7 +871,6 @@ def _series_geometry(
             raise ValueError(f"{f.name}: PixelSpacing differs from the other slices")
         if (h["rows"], h["cols"]) != size0:
             raise ValueError(f"{f.name}: Rows x Columns differ from the other slices")
-
     row, col = iop0[:3], iop0[3:]
     if not (
         np.isclose(np.linalg.norm(row), 1, atol=1e-3)
@@ -837,7 +881,11 @@ def _series_geometry(
     row, col = row / np.linalg.norm(row), col / np.linalg.norm(col)
     normal = np.cross(row, col)
     normal /= np.linalg.norm(normal)
+    return row, col, normal
 
+
+def _slice_order(parsed: list, normal: np.ndarray, ps0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(S, 3) slice positions, their order along the normal and the sorted positions along it."""
     ipp = np.array([h["ipp"] for h in parsed])
     along = ipp @ normal
     # a gantry tilt shifts slices within their plane: a (z, y, x) grid would misplace them
@@ -849,28 +897,21 @@ def _series_geometry(
             "gantry tilt or sheared series)"
         )
     order = np.argsort(along, kind="stable")
-    along = along[order]
+    return ipp, order, along[order]
 
-    if spacing is not None:
-        sp = _check_vector("spacing", spacing, positive=True)
-    else:
-        sp = (_slice_spacing(along, [files[i].name for i in order]), float(ps0[0]), float(ps0[1]))
-        _check_vector("spacing", sp, positive=True)
 
-    sorted_headers = [headers[i] for i in order]
-    first = sorted_headers[0]
-    rescale = [parsed[i]["rescale"] for i in order]
-
-    key = site_key()
+def _series_info(
+    first, sorted_headers: list, notes: list, axes, sp, origin, n_slices: int, *, key, remap_uids: bool
+) -> dict:
+    """The store attributes of a series: patient frame, UIDs (remapped if asked) and acquisition."""
     uid_key = key if remap_uids else None
+    # in the order their notes are collected (series, slices, frame of reference, study)
     series_uid = _clean_uid(_optional(first, "SeriesInstanceUID"), notes, "SeriesInstanceUID", key=uid_key)
     sops = [
         _clean_uid(_optional(ds, "SOPInstanceUID"), notes, "SOPInstanceUID", key=uid_key)
         for ds in sorted_headers
     ]
-    origin = (float(ipp[order[0]] @ normal), float(ipp[order[0]] @ col), float(ipp[order[0]] @ row))
-    axes = np.stack([normal, col, row])
-    info = {
+    return {
         "patient_frame": "LPS",
         "axes_patient": axes.tolist(),
         "lps_affine": _lps_affine(axes, sp, origin),
@@ -889,27 +930,10 @@ def _series_geometry(
             "pixel_size_mm": [float(sp[1]), float(sp[2])],
             "convolution_kernel": _kernel(_optional(first, "ConvolutionKernel")),
             "kvp": _float_or_none(_optional(first, "KVP")),
-            "coverage_mm": float((len(files) - 1) * sp[0]),
-            "n_slices": len(files),
+            "coverage_mm": float((n_slices - 1) * sp[0]),
+            "n_slices": n_slices,
         },
     }
-    notes = list(dict.fromkeys(notes))  # one note per kind of dropped UID
-    patient_id = str(_get(first, "PatientID", files[order[0]], "") or "").strip()
-    raw_series = _series_uid(first) or "\x00".join(
-        str(_optional(ds, "SOPInstanceUID")) for ds in sorted_headers
-    )
-    return DicomSeries(
-        files=[files[i] for i in order],
-        shape=(len(files), *size0),
-        spacing=tuple(float(v) for v in sp),
-        origin=origin,
-        position=_POSITION_MAP.get(str(_optional(first, "PatientPosition") or "").strip().upper(), "unknown"),
-        patient_hash=pseudonym(patient_id, key=key) if patient_id else None,
-        series_hash=pseudonym(raw_series, key=key),
-        info=info,
-        notes=notes,
-        _rescale=rescale,
-    )
 
 
 def _slice_spacing(along: np.ndarray, names: list) -> float:

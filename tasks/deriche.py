@@ -408,6 +408,8 @@ def volume_derivatives(
 # derivatives at points (gather + separable contraction, numba)
 
 
+# ~100 lines: one numba kernel, the per-point loop nest (window, separable taps, trilinear
+# weights) the JIT needs in one function
 @njit(cache=True, nogil=True)
 def _points_kernel(vol, pts, kz, ky, kx, pairs, derivs, nearest, out):  # pragma: no cover
     # For each point: copy the clamped (tz+1, ty+1, tx+1) block, fold the linear

@@ -318,6 +318,8 @@ def _ball_kernel(
     return seeds.shape[0], pos, 0
 
 
+# ~120 lines: one numba kernel, the per-seed Dijkstra loop nest with its indexed binary heap
+# inlined (sift up / sift down on the heap buffers): one loop nest the JIT compiles as one function
 @numba.njit(cache=True, nogil=True)
 def _dijkstra_kernel(
     verts,

@@ -183,6 +183,8 @@ def _cholesky_inplace(G, nc):
     return True
 
 
+# ~200 lines: one numba kernel, the per-seed loop nest (frame, design matrix, Cholesky, model
+# fallback chain) the JIT compiles as one function; split, it would pass scratch arrays per seed
 @njit(cache=True, nogil=True)
 def _fit_kernel(
     verts,
@@ -486,11 +488,9 @@ def fit_patches(
 
     Parameters
     ----------
-    verts : (V, 3) array
-        Vertex positions in mm, (z, y, x).
-    normals : (V, 3) array
-        Unit vertex normals into the lumen. The seed's normal is the patch's ``+z`` axis; the
-        graph test compares every sample's normal with it.
+    verts, normals : (V, 3) array
+        Vertex positions (mm, (z, y, x)) and unit normals into the lumen; the seed's normal is
+        the patch's ``+z`` axis, and the graph test compares every sample's normal with it.
     nbhd : Neighbourhoods
         From ``tasks.neighbourhood``: ``indptr (S+1,)``, ``indices`` (vertex ids, seed first, BFS
         order), ``distance`` (pseudo-geodesic, mm) and ``seeds (S,)`` (``None`` = all vertices).
@@ -526,6 +526,33 @@ def fit_patches(
         raise ValueError(f"model must be one of {_MODELS}, got {model!r}")
     if backend not in ("numba", "numpy"):
         raise ValueError(f"backend must be 'numba' or 'numpy', got {backend!r}")
+    samples = _patch_samples(nbhd, seeds, len(verts))  # seed_ids, then the samples' CSR
+    max_m = np.iinfo(np.int64).max if max_samples is None else int(max_samples)
+    if max_m < 1:
+        raise ValueError(f"max_samples must be >= 1, got {max_samples}")
+    frames = _seed_frames(normals, samples[0], seed_normals)
+    if radius_mm is not None and not (float(radius_mm) > 0):
+        raise ValueError(f"radius_mm must be > 0, got {radius_mm}")
+    radius = np.full(len(samples[0]), np.nan if radius_mm is None else float(radius_mm))
+    fit = _fit_numba if backend == "numba" else _fit_numpy
+    d, err, n_samples, flag, model_used = fit(
+        verts, normals, *frames, *samples, max_m, radius, _chain(model), constant_term, float(rcond)
+    )
+    k1, k2, H, K = principal_curvatures_from_derivatives(*d.T)
+    bad = ~(np.isfinite(k1) & np.isfinite(k2))
+    flag[bad] |= FLAG_NAN
+    for a in (k1, k2, H, K):
+        a[bad] = np.nan
+    out = {"k1": k1, "k2": k2, "H": H, "K": K, "fit_error": err, "n_samples": n_samples, "flag": flag}
+    out["model_used"] = model_used
+    out.update((name, d[:, i]) for i, name in enumerate(("fx", "fy", "fxx", "fxy", "fyy")))
+    out["seeds"] = samples[0]
+    return out
+
+
+def _patch_samples(nbhd, seeds, n_verts):
+    """The neighbourhood rows of the seeds fitted: ``(seed_ids (S,), sub_ptr (S+1,), sub_idx,
+    sub_dist)``, a CSR of sample vertex ids and their distances (mm) per seed."""
     indptr = np.asarray(nbhd.indptr, dtype=np.int64)
     indices = np.asarray(nbhd.indices, dtype=np.int64)
     distance = np.asarray(nbhd.distance, dtype=np.float64)
@@ -534,7 +561,7 @@ def fit_patches(
     nb_seeds = np.arange(n_nb) if nb_seeds is None else np.asarray(nb_seeds, dtype=np.int64)
     if len(nb_seeds) != n_nb or len(indices) != indptr[-1] or len(distance) != len(indices):
         raise ValueError("nbhd arrays are inconsistent (indptr, indices, distance, seeds)")
-    if len(indices) and (indices.min() < 0 or indices.max() >= len(verts)):
+    if len(indices) and (indices.min() < 0 or indices.max() >= n_verts):
         raise ValueError("nbhd.indices refers to vertices outside verts")
     if seeds is None:
         rows = np.arange(n_nb)
@@ -546,19 +573,15 @@ def fit_patches(
         rows = order[k] if n_nb else k
         if n_nb == 0 or np.any(nb_seeds[rows] != seeds):
             raise ValueError("seeds contains vertices that are not seeds of nbhd")
-    seed_ids = nb_seeds[rows]
     sub_ptr = np.concatenate([[0], np.cumsum(indptr[rows + 1] - indptr[rows])]).astype(np.int64)
     if np.array_equal(rows, np.arange(n_nb)):
-        sub_idx, sub_dist = indices, distance
-    else:
-        take = np.repeat(indptr[rows] - sub_ptr[:-1], np.diff(sub_ptr)) + np.arange(sub_ptr[-1])
-        sub_idx, sub_dist = indices[take], distance[take]
-    if max_samples is None:
-        max_m = np.iinfo(np.int64).max
-    else:
-        max_m = int(max_samples)
-        if max_m < 1:
-            raise ValueError(f"max_samples must be >= 1, got {max_samples}")
+        return nb_seeds[rows], sub_ptr, indices, distance
+    take = np.repeat(indptr[rows] - sub_ptr[:-1], np.diff(sub_ptr)) + np.arange(sub_ptr[-1])
+    return nb_seeds[rows], sub_ptr, indices[take], distance[take]
+
+
+def _seed_frames(normals, seed_ids, seed_normals):
+    """Unit frame normals of the seeds and their tangents ``(n, e1, e2)``, each (S, 3)."""
     S = len(seed_ids)
     if seed_normals is None:
         frame_n = normals[seed_ids]
@@ -566,95 +589,71 @@ def fit_patches(
         frame_n = _as_points(seed_normals, "seed_normals")
         if len(frame_n) != S:
             raise ValueError(f"seed_normals has {len(frame_n)} rows, expected {S}")
-    if S:
-        fn = np.linalg.norm(frame_n, axis=1, keepdims=True)
-        if not np.all(fn > 0):
-            raise ValueError("normals of some seeds are zero or not finite")
-        frame_n = frame_n / fn
-        e1, e2 = local_frames(frame_n)
-    else:
-        e1 = e2 = frame_n = np.zeros((0, 3))
-    if radius_mm is None:
-        radius = np.full(S, np.nan)
-    else:
-        if not (float(radius_mm) > 0):
-            raise ValueError(f"radius_mm must be > 0, got {radius_mm}")
-        radius = np.full(S, float(radius_mm))
-    chain = _chain(model)
-    if backend == "numba":
-        exps = np.zeros((len(chain), 16, 2), np.int64)
-        ncoefs = np.zeros(len(chain), np.int64)
-        codes = np.zeros(len(chain), np.uint8)
-        for lev, mname in enumerate(chain):
-            ex = _exponents(mname, constant_term)
-            exps[lev, : len(ex)] = ex
-            ncoefs[lev] = len(ex)
-            codes[lev] = MODEL_CODES[mname]
-        d = np.empty((S, 5))
-        err = np.empty(S)
-        n_samples = np.empty(S, np.int64)
-        flag = np.empty(S, np.uint8)
-        model_used = np.empty(S, np.uint8)
-        _fit_kernel(
-            verts,
-            normals,
-            frame_n,
-            e1,
-            e2,
-            seed_ids,
-            sub_ptr,
-            sub_idx,
-            sub_dist,
-            max_m,
-            radius,
-            exps,
-            ncoefs,
-            codes,
-            float(rcond),
-            d,
-            err,
-            n_samples,
-            flag,
-            model_used,
-        )
-    else:
-        d, err, n_samples, flag, model_used = _fit_numpy(
-            verts,
-            normals,
-            frame_n,
-            e1,
-            e2,
-            seed_ids,
-            sub_ptr,
-            sub_idx,
-            sub_dist,
-            max_m,
-            radius,
-            chain,
-            constant_term,
-            float(rcond),
-        )
-    k1, k2, H, K = principal_curvatures_from_derivatives(*d.T)
-    bad = ~(np.isfinite(k1) & np.isfinite(k2))
-    flag[bad] |= FLAG_NAN
-    for a in (k1, k2, H, K):
-        a[bad] = np.nan
-    return {
-        "k1": k1,
-        "k2": k2,
-        "H": H,
-        "K": K,
-        "fit_error": err,
-        "n_samples": n_samples,
-        "flag": flag,
-        "model_used": model_used,
-        "fx": d[:, 0],
-        "fy": d[:, 1],
-        "fxx": d[:, 2],
-        "fxy": d[:, 3],
-        "fyy": d[:, 4],
-        "seeds": seed_ids,
-    }
+    if not S:
+        z = np.zeros((0, 3))
+        return z, z, z
+    fn = np.linalg.norm(frame_n, axis=1, keepdims=True)
+    if not np.all(fn > 0):
+        raise ValueError("normals of some seeds are zero or not finite")
+    frame_n = frame_n / fn
+    e1, e2 = local_frames(frame_n)
+    return frame_n, e1, e2
+
+
+def _fit_numba(
+    verts,
+    normals,
+    frame_n,
+    e1,
+    e2,
+    seed_ids,
+    sub_ptr,
+    sub_idx,
+    sub_dist,
+    max_m,
+    radius,
+    chain,
+    constant_term,
+    rcond,
+):
+    """:func:`_fit_kernel` with its model tables and output buffers (signature of :func:`_fit_numpy`)."""
+    exps = np.zeros((len(chain), 16, 2), np.int64)
+    ncoefs = np.zeros(len(chain), np.int64)
+    codes = np.zeros(len(chain), np.uint8)
+    for lev, mname in enumerate(chain):
+        ex = _exponents(mname, constant_term)
+        exps[lev, : len(ex)] = ex
+        ncoefs[lev] = len(ex)
+        codes[lev] = MODEL_CODES[mname]
+    S = len(seed_ids)
+    d = np.empty((S, 5))
+    err = np.empty(S)
+    n_samples = np.empty(S, np.int64)
+    flag = np.empty(S, np.uint8)
+    model_used = np.empty(S, np.uint8)
+    _fit_kernel(
+        verts,
+        normals,
+        frame_n,
+        e1,
+        e2,
+        seed_ids,
+        sub_ptr,
+        sub_idx,
+        sub_dist,
+        max_m,
+        radius,
+        exps,
+        ncoefs,
+        codes,
+        rcond,
+        d,
+        err,
+        n_samples,
+        flag,
+        model_used,
+    )
+    return d, err, n_samples, flag, model_used
 
 
 def two_stage_curvature(

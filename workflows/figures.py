@@ -124,37 +124,7 @@ def fig8_figure(metrics_by_method: dict, *, paper: bool = True) -> tuple[Figure,
     n_lo, n_hi = (min(n_all), max(n_all)) if n_all else (9, 16)
     top = 1.15 * max(ours) if ours and max(ours) > 0 else 1.0
     if paper:
-        points = PAPER_OPERATING_POINTS.items()
-        n_lo, n_hi = min([n_lo] + [n for _, (n, _) in points]), max([n_hi] + [n for _, (n, _) in points])
-        fits = all(fp <= 1.6 * top / 1.15 for _, (_, fp) in points)
-        if fits:
-            top = max(top, 1.1 * max(fp for _, (_, fp) in points))
-        for name, (n, fp) in points:
-            # labels point inwards so the right-most one is not cut off by the frame
-            ha = "right" if n > (n_lo + n_hi) / 2 else "left"
-            dx = -6 if ha == "right" else 6
-            if fits:
-                ax.plot([n], [fp], marker="*", markersize=12, linestyle="none", color="0.3")
-                ax.annotate(
-                    f"paper {name}: {fp:g}",
-                    (n, fp),
-                    textcoords="offset points",
-                    xytext=(dx, 4),
-                    ha=ha,
-                    fontsize=8,
-                    color="0.3",
-                )
-            else:
-                ax.annotate(
-                    f"paper {name}: {fp:g} (off scale) ↑",
-                    (n, top),
-                    xytext=(n, 0.9 * top),
-                    arrowprops={"arrowstyle": "->", "color": "0.3"},
-                    ha=ha,
-                    va="top",
-                    fontsize=8,
-                    color="0.3",
-                )
+        n_lo, n_hi, top = _paper_points(ax, n_lo, n_hi, top)
     ax.set_xlim(n_lo - 0.5, n_hi + 0.5)
     ax.set_ylim(0, top)
     ax.set_xlabel("threshold N (minimum vertices per cluster)")
@@ -163,6 +133,44 @@ def fig8_figure(metrics_by_method: dict, *, paper: bool = True) -> tuple[Figure,
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="lower left")
     return fig, rows
+
+
+def _paper_points(ax, n_lo, n_hi, top):
+    """Draw the paper's operating points on Fig. 8: stars where they fit the run's y range (up
+    to 1.6x the largest value), else labelled arrows at the top edge. Returns the widened x range
+    and the y top."""
+    points = PAPER_OPERATING_POINTS.items()
+    n_lo, n_hi = min([n_lo] + [n for _, (n, _) in points]), max([n_hi] + [n for _, (n, _) in points])
+    fits = all(fp <= 1.6 * top / 1.15 for _, (_, fp) in points)
+    if fits:
+        top = max(top, 1.1 * max(fp for _, (_, fp) in points))
+    for name, (n, fp) in points:
+        # labels point inwards so the right-most one is not cut off by the frame
+        ha = "right" if n > (n_lo + n_hi) / 2 else "left"
+        dx = -6 if ha == "right" else 6
+        if fits:
+            ax.plot([n], [fp], marker="*", markersize=12, linestyle="none", color="0.3")
+            ax.annotate(
+                f"paper {name}: {fp:g}",
+                (n, fp),
+                textcoords="offset points",
+                xytext=(dx, 4),
+                ha=ha,
+                fontsize=8,
+                color="0.3",
+            )
+        else:
+            ax.annotate(
+                f"paper {name}: {fp:g} (off scale) ↑",
+                (n, top),
+                xytext=(n, 0.9 * top),
+                arrowprops={"arrowstyle": "->", "color": "0.3"},
+                ha=ha,
+                va="top",
+                fontsize=8,
+                color="0.3",
+            )
+    return n_lo, n_hi, top
 
 
 def fig8_fp_vs_n(metrics_by_method: dict, path, *, paper: bool = True) -> Path:

@@ -275,33 +275,19 @@ def _compute_distributed(
     connect_timeout,
     worker_timeout,
 ):
-    from distributed import Client, LocalCluster, wait
     from distributed import performance_report as perf_report
+    from distributed import wait
 
     remote = scheduler.startswith("tcp://") or scheduler.startswith("tls://")
-
     if not log.isEnabledFor(logging.INFO):
         # the scheduler's and nannies' INFO chatter hides the progress bar
         logging.getLogger("distributed").setLevel(logging.WARNING)
-    cluster = None
     if remote:
         client = _connect(scheduler, connect_timeout=connect_timeout, worker_timeout=worker_timeout)
-    elif scheduler in ("processes", "threads", "synchronous"):
-        processes = scheduler == "processes"
-        cluster = LocalCluster(
-            n_workers=workers if processes else 1,
-            threads_per_worker=1 if processes else workers,
-            processes=processes,
-            dashboard_address=dashboard_address,
-            # bounded memory per worker (the nanny restarts a worker beyond it): an equal share
-            # of the machine unless --memory-limit says otherwise
-            memory_limit=memory_limit or parse_memory_limit(None, workers, scheduler) or "auto",
-            silence_logs=logging.ERROR,
-        )
-        client = Client(cluster)
+        cluster = None
     else:
-        raise ValueError(
-            f"unknown scheduler {scheduler!r}; use threads, synchronous, processes or tcp://HOST:PORT"
+        client, cluster = _local_client(
+            scheduler, workers=workers, dashboard_address=dashboard_address, memory_limit=memory_limit
         )
     try:
         print(f"Dask dashboard: {client.dashboard_link}", file=sys.stderr, flush=True)
@@ -336,17 +322,43 @@ def _compute_distributed(
         if remote:
             _close(client, connect_timeout)
         else:
-            # the progress bar's feed is cancelled at shutdown, which the scheduler logs as an
-            # ERROR with a traceback: not an error of the run
-            sched_log = logging.getLogger("distributed.scheduler")
-            level = sched_log.level
-            sched_log.setLevel(logging.CRITICAL)
-            try:
-                client.close()
-                if cluster is not None:
-                    cluster.close()
-            finally:
-                sched_log.setLevel(level)
+            _close_local(client, cluster)
+
+
+def _local_client(scheduler, *, workers, dashboard_address, memory_limit):
+    """A client of a new ``LocalCluster`` for ``processes``, ``threads`` or ``synchronous``."""
+    from distributed import Client, LocalCluster
+
+    if scheduler not in ("processes", "threads", "synchronous"):
+        raise ValueError(
+            f"unknown scheduler {scheduler!r}; use threads, synchronous, processes or tcp://HOST:PORT"
+        )
+    processes = scheduler == "processes"
+    cluster = LocalCluster(
+        n_workers=workers if processes else 1,
+        threads_per_worker=1 if processes else workers,
+        processes=processes,
+        dashboard_address=dashboard_address,
+        # bounded memory per worker (the nanny restarts a worker beyond it): an equal share
+        # of the machine unless --memory-limit says otherwise
+        memory_limit=memory_limit or parse_memory_limit(None, workers, scheduler) or "auto",
+        silence_logs=logging.ERROR,
+    )
+    return Client(cluster), cluster
+
+
+def _close_local(client, cluster) -> None:
+    # the progress bar's feed is cancelled at shutdown, which the scheduler logs as an
+    # ERROR with a traceback: not an error of the run
+    sched_log = logging.getLogger("distributed.scheduler")
+    level = sched_log.level
+    sched_log.setLevel(logging.CRITICAL)
+    try:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    finally:
+        sched_log.setLevel(level)
 
 
 def _total_memory() -> int | None:
