@@ -208,7 +208,7 @@ def surface_curvature(hu, *, spacing, origin=(0.0, 0.0, 0.0), methods="kernel,tw
     estimators = parse_methods(methods) if isinstance(methods, str) else list(methods)
     surf = prepare_surface(hu, spacing=spacing, origin=origin)
     out: dict = {
-        "mesh": surf.subset(clean=None),
+        "mesh": surf.replace(clean=None),
         "verts": surf.verts,
         "faces": surf.faces,
         "normals": surf.normals,

@@ -1,18 +1,18 @@
 """Typed results passed between the stages: mesh, curvature, candidates, cohort metrics.
 
-=====================  ==============================================  ==========================
-type                   made by                                          read by
-=====================  ==============================================  ==========================
-:class:`SurfaceMesh`   ``tasks.pipeline.prepare_surface``, the          ``tasks.pipeline.estimate``,
-                       workflow's mesh and split tasks                  candidates, features
-:class:`CurvatureTable` ``tasks.pipeline.estimate``                     candidates, storage
-:class:`CandidateTable` ``tasks.candidates.find_candidates``            ``candidate_rows``, features
-:class:`CohortMetrics` ``tasks.evaluation.method_metrics``              operating points, report
-=====================  ==============================================  ==========================
+- :class:`SurfaceMesh`: made by ``tasks.pipeline.prepare_surface`` and the workflow's split task,
+  read by ``tasks.pipeline.estimate`` (which uses its cached adjacency);
+- :class:`CurvatureTable`: made by ``tasks.pipeline.estimate``, read by the candidates, the
+  features and ``storage.results.curvature_dataset``;
+- :class:`CandidateTable`: made by ``tasks.candidates.find_candidates``, read by
+  ``candidate_rows`` and the features;
+- :class:`CohortMetrics`: made by ``tasks.evaluation.method_metrics`` (``cohort_metrics`` gives
+  its dict for summary.json, :meth:`CohortMetrics.from_dict` reads that back), read by the
+  operating-point functions of ``tasks.evaluation``.
 
 They are frozen dataclasses of numpy arrays (mm, (z, y, x), curvature in mm⁻¹, lumen convention:
 ``docs/internal-api.md``), checked once when made, and they pickle (they travel to Dask
-workers). Arrays inside are not copied and must not be modified in place.
+workers). Arrays already of the right dtype are not copied: do not modify them in place.
 
 Each also reads as a mapping of its fields (``mesh["verts"]``, ``{**table}``), the keys of the
 dicts these stages returned before, so code written against those dicts keeps working. Optional
@@ -162,8 +162,8 @@ class SurfaceMesh(_FieldMapping):
                     self.__dict__["_adjacency"] = cached  # a cache, not a field: frozen stays true
         return cached
 
-    def subset(self, **changes) -> SurfaceMesh:
-        """A copy with some fields replaced (the adjacency is rebuilt if faces change)."""
+    def replace(self, **changes) -> SurfaceMesh:
+        """A copy with some fields replaced (the adjacency is kept unless verts or faces change)."""
         kw = {f.name: getattr(self, f.name) for f in fields(self)}
         kw.update(changes)
         out = SurfaceMesh(**kw)

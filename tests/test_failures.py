@@ -76,11 +76,11 @@ def _inject(monkeypatch, stage, info):
         own = info["verts"][info["owner"] == int(chunk)]
         real_est = pipeline.estimate
 
-        def fake_est(verts, normals, faces, estimator, *, seeds=None, **kw):
+        def fake_est(mesh, estimator, *, seeds=None, **kw):  # the workflow passes a SurfaceMesh
             if estimator.name == est_name and seeds is not None and len(seeds) == len(own):
-                if np.array_equal(np.asarray(verts)[seeds], own):
+                if np.array_equal(mesh.verts[seeds], own):
                     _boom(stage)
-            return real_est(verts, normals, faces, estimator, seeds=seeds, **kw)
+            return real_est(mesh, estimator, seeds=seeds, **kw)
 
         monkeypatch.setattr(pipeline, "estimate", fake_est)
         return "curvature", f"{est_name}, chunk {int(chunk) + 1} of {info['n']}"

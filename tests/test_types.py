@@ -124,6 +124,15 @@ def test_cohort_metrics_round_trip_and_json_form():
     assert np.isnan(back.by_size["small"].sensitivity).all()  # no small polyp: NaN, not null
     assert operating_point(back, target_sensitivity=1.0) == operating_point(d, target_sensitivity=1.0)
     assert pickle.loads(pickle.dumps(m)).to_dict().keys() == d.keys()
+    # operating points (tasks.evaluation): both at the highest sensitivity both reach, 1/1 at N <= 12
+    from ctc_cad.tasks.evaluation import common_target_sensitivity, operating_thresholds
+
+    assert common_target_sensitivity({"a": js, "b": m}) == 1.0
+    assert operating_thresholds({"a": js, "b": m}) == {"a": 12, "b": 12}
+    # a method that finds nothing pulls the common target to 0: every N reaches it, the largest wins
+    nothing = method_metrics({k: {**t, "polyp_id": [""] * len(t["polyp_id"])} for k, t in tables.items()}, gt)
+    assert common_target_sensitivity({"a": m, "none": nothing}) == 0.0
+    assert operating_thresholds({"a": m, "none": nothing}) == {"a": 16, "none": 16}
     with pytest.raises(ValueError, match="lack"):
         CohortMetrics.from_dict({"n": [9]})
 
@@ -176,3 +185,20 @@ def test_validators_return_what_callers_compute_in():
     assert validate.faces3([]).shape == (0, 3)
     f = validate.faces3(np.array([[0, 1, 2]], dtype=np.int32), 3)
     assert f.dtype == np.int64 and f.flags.c_contiguous
+
+
+def test_dataset_graph_builds_each_chunks_adjacency_once_for_all_estimators(tmp_path, monkeypatch):
+    import dask
+
+    from ctc_cad.tasks.methods import parse_methods
+    from ctc_cad.workflows import dataset as ds_graph
+    from ctc_cad.workflows.synth import synth_cohort
+
+    store = sorted(synth_cohort(tmp_path / "data", patients=1, seed=5, scale="test"))[0]
+    calls = _count_adjacency_calls(monkeypatch)
+    estimators = parse_methods("quadratic@3,two-stage,adaptive@6")
+    graph = ds_graph.dataset_graph(store, tmp_path / "out" / "d", estimators, n_chunks=3)
+    (record,) = dask.compute(graph, scheduler="synchronous")
+    assert record["status"] == "complete", record
+    # three chunks, three estimators each: one build per chunk (the part's SurfaceMesh keeps it)
+    assert len(calls) == 3, calls
