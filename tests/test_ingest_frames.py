@@ -208,7 +208,8 @@ def test_acquisition_record_and_warnings(tmp_path, capsys):
     # the command line prints them, and still succeeds
     assert main(["ingest", str(tmp_path / "s"), str(tmp_path / "cli.zarr")]) == 0
     err = capsys.readouterr().err.splitlines()
-    assert err == [f"ctc-cad: warning: {w}" for w in expected]
+    assert err[0].startswith("ingest 1/1 cli.zarr ")  # the progress line, then the warnings
+    assert err[1:] == [f"ctc-cad: warning: {w}" for w in expected]
 
 
 def _acq(**kw):

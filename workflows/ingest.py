@@ -121,47 +121,23 @@ def ingest(
     """
     t0 = time.perf_counter()
     input_path, store_path = Path(input_path), Path(store_path)
-    if position not in POSITIONS:
-        raise ValueError(f"position must be one of {', '.join(POSITIONS)}; got {position!r}")
-    if dataset_id is not None:
-        validate_dataset_id(dataset_id)
-    if patient_id is not None:
-        validate_dataset_id(patient_id, what="patient id")
-    if spacing is not None:
-        spacing = _check_vector("spacing", spacing, positive=True)
-    max_bytes = max_input_bytes(max_gib)
-    fmt = detect_format(input_path)
-    if series is not None and fmt != "dicom":
-        raise ValueError("--series selects a series in a DICOM folder; the input is not one")
-    _check_target(input_path, store_path, overwrite)
-    if not store_path.parent.is_dir():
-        raise FileNotFoundError(f"parent directory of {store_path} does not exist")
-    given_id = dataset_id
-    if dataset_id is None and fmt != "dicom":
-        dataset_id = _id_from_store_name(store_path)  # before reading: a bad name fails fast
-
-    source: DicomSeries | ArrayVolume
-    if fmt == "dicom":
-        source = scan_dicom_series(
-            input_path, spacing=spacing, series=series, max_bytes=max_bytes, remap_uids=remap_uids
-        )
-        if position == "unknown":
-            position = source.position
-        if dataset_id is None and source.patient_hash is not None:
-            dataset_id = f"{source.patient_hash}-{position}"
-            if position == "unknown":
-                dataset_id += f"-{source.series_hash[:8]}"
-        dataset_id = dataset_id or _id_from_store_name(store_path)
-        patient_id = patient_id or source.patient_hash or dataset_id
-    else:
-        if fmt == "nifti":
-            source = open_nifti(input_path, spacing=spacing, max_bytes=max_bytes)
-        else:
-            source = open_npy(input_path, spacing=spacing, max_bytes=max_bytes)
-        patient_id = patient_id or given_id or pseudonym(f"{fmt}-content\x00{source.content_hash}")
+    spacing, fmt = _check_arguments(
+        input_path, store_path, position, dataset_id, patient_id, spacing, series, overwrite
+    )
+    source, dataset_id, patient_id, position = _open_source(
+        input_path,
+        store_path,
+        fmt,
+        spacing=spacing,
+        series=series,
+        max_bytes=max_input_bytes(max_gib),
+        remap_uids=remap_uids,
+        dataset_id=dataset_id,
+        patient_id=patient_id,
+        position=position,
+    )
     for note in source.notes:
         log.warning("%s: %s", input_path.name, note)
-
     attrs = {"source_format": fmt, "ingest_version": INGEST_VERSION, **source.info}
     attrs.update(dataset_id=dataset_id, patient_id=patient_id, position=position)
     with VolumeWriter(
@@ -187,6 +163,57 @@ def ingest(
     if progress is not None:
         progress(1, 1, store_path, time.perf_counter() - t0)
     return store_path
+
+
+def _check_arguments(input_path, store_path, position, dataset_id, patient_id, spacing, series, overwrite):
+    """Every check that needs no pixel data, before anything is read: (spacing, format)."""
+    if position not in POSITIONS:
+        raise ValueError(f"position must be one of {', '.join(POSITIONS)}; got {position!r}")
+    if dataset_id is not None:
+        validate_dataset_id(dataset_id)
+    if patient_id is not None:
+        validate_dataset_id(patient_id, what="patient id")
+    if spacing is not None:
+        spacing = _check_vector("spacing", spacing, positive=True)
+    fmt = detect_format(input_path)
+    if series is not None and fmt != "dicom":
+        raise ValueError("--series selects a series in a DICOM folder; the input is not one")
+    _check_target(input_path, store_path, overwrite)
+    if not store_path.parent.is_dir():
+        raise FileNotFoundError(f"parent directory of {store_path} does not exist")
+    if dataset_id is None and fmt != "dicom":
+        _id_from_store_name(store_path)  # before reading: a bad name fails fast
+    return spacing, fmt
+
+
+def _open_source(
+    input_path, store_path, fmt, *, spacing, series, max_bytes, remap_uids, dataset_id, patient_id, position
+):
+    """The reader for ``fmt`` and the ids and position to store: (source, dataset_id,
+    patient_id, position). DICOM ids are pseudonyms of the patient; NIfTI and .npy patient ids
+    come from the pixel content, never from the file name."""
+    source: DicomSeries | ArrayVolume
+    if fmt == "dicom":
+        source = scan_dicom_series(
+            input_path, spacing=spacing, series=series, max_bytes=max_bytes, remap_uids=remap_uids
+        )
+        if position == "unknown":
+            position = source.position
+        if dataset_id is None and source.patient_hash is not None:
+            dataset_id = f"{source.patient_hash}-{position}"
+            if position == "unknown":
+                dataset_id += f"-{source.series_hash[:8]}"
+        dataset_id = dataset_id or _id_from_store_name(store_path)
+        patient_id = patient_id or source.patient_hash or dataset_id
+        return source, dataset_id, patient_id, position
+    if fmt == "nifti":
+        source = open_nifti(input_path, spacing=spacing, max_bytes=max_bytes)
+    else:
+        source = open_npy(input_path, spacing=spacing, max_bytes=max_bytes)
+    given = dataset_id
+    dataset_id = dataset_id or _id_from_store_name(store_path)
+    patient_id = patient_id or given or pseudonym(f"{fmt}-content\x00{source.content_hash}")
+    return source, dataset_id, patient_id, position
 
 
 def _id_from_store_name(store_path: Path) -> str:
