@@ -43,8 +43,9 @@ CANDIDATES = "candidates.csv"
 MESH = "mesh.npz"
 # version of the layout below; part of the run parameters, so results written under another
 # layout are recomputed rather than reused (2: candidate ids, sizes, LPS, near_boundary;
-# 3: viewer files and the DICOM SR, storage/viewers.py; candidate features, score and detected)
-RESULTS_SCHEMA = 3
+# 3: viewer files and the DICOM SR, storage/viewers.py; candidate features, score and detected;
+# 4: curvature.zarr positions as coordinates, no dataset-wide units)
+RESULTS_SCHEMA = 4
 
 # candidates.csv, in column order (rows are made by tasks.candidates.candidate_rows; the
 # volume frame is (z, y, x) mm, lps_* the DICOM patient frame, voxel_* the centroid's voxel)
@@ -93,8 +94,8 @@ FEATURE_COLUMNS = [
 SCORE_COLUMNS = ["score", "detected"]
 CANDIDATE_COLUMNS += FEATURE_COLUMNS + SCORE_COLUMNS
 
-# curvature.zarr variables: name -> (units, long_name). Per-estimator ones have dims
-# (estimator, vertex), the rest (vertex,). Estimator extras not listed here are stored with
+# curvature.zarr variables and coordinates: name -> (units, long_name). Per-estimator ones have
+# dims (estimator, vertex), the rest (vertex,); z, y, x are coordinates along vertex. Estimator extras not listed here are stored with
 # their name as long_name and no units.
 CURVATURE_VARIABLES = {
     "k1": ("mm^-1", "larger principal curvature (lumen convention)"),
@@ -108,6 +109,8 @@ CURVATURE_VARIABLES = {
     "flag": ("1", "patch-fit flag bits (tasks.patch FLAG_*; 0 ok)"),
     "stage": ("1", "two-stage: stage whose fit gave the curvature (1 or 2)"),
     "model_used": ("1", "patch model code fitted (tasks.patch; 0 none)"),
+    "estimator": ("", "curvature estimator (ctc-cad run --methods)"),
+    "vertex": ("", "vertex index into mesh.npz verts"),
     "z": ("mm", "vertex position z (volume frame)"),
     "y": ("mm", "vertex position y (volume frame)"),
     "x": ("mm", "vertex position x (volume frame)"),
@@ -332,7 +335,8 @@ def curvature_dataset(
     estimators : list of str
         Estimator names, the ``estimator`` coordinate (variable-length strings).
     verts, normals : (V, 3) float
-        Vertex positions (mm) and unit normals, (z, y, x); stored as ``z, y, x, nz, ny, nx``.
+        Vertex positions (mm) and unit normals, (z, y, x); stored as the coordinates
+        ``z, y, x`` along ``vertex`` and the variables ``nz, ny, nx``.
     values : dict
         ``values[name][key]`` (V,) per estimator: ``k1, k2, H, K`` and extras. Float extras an
         estimator lacks are NaN; integer ones are stored as int32 with
@@ -344,7 +348,8 @@ def curvature_dataset(
 
     Returns
     -------
-    xarray.Dataset with dims (estimator, vertex).
+    xarray.Dataset with dims (estimator, vertex); every variable and coordinate has
+    ``long_name`` and, where it has a unit, ``units``.
     """
     import xarray as xr
 
@@ -356,6 +361,35 @@ def curvature_dataset(
     missing = [n for n in estimators if n not in values]
     if missing:
         raise ValueError(f"no curvature values for estimators {missing}")
+    data_vars = _estimator_variables(estimators, values, nv)
+    # positions are coordinates along the vertex dim (a viewer or xarray plot finds them there);
+    # the normals and the boundary mask are per-vertex data
+    coords: dict[str, tuple] = {
+        "estimator": ("estimator", np.array(list(estimators), dtype=object), _var_attrs("estimator")),
+        "vertex": ("vertex", np.arange(nv, dtype=np.int64), _var_attrs("vertex")),
+    }
+    for i, c in enumerate("zyx"):
+        coords[c] = (("vertex",), verts[:, i], _var_attrs(c))
+        data_vars[f"n{c}"] = (("vertex",), normals[:, i], _var_attrs(f"n{c}"))
+    if near_boundary is not None:
+        nb = np.asarray(near_boundary)
+        if nb.shape != (nv,):
+            raise ValueError(f"near_boundary has shape {nb.shape}, expected ({nv},)")
+        data_vars["near_boundary"] = (("vertex",), nb.astype(np.int8), _var_attrs("near_boundary"))
+    # no dataset-wide units: every variable and coordinate carries its own
+    return xr.Dataset(
+        data_vars,
+        coords=coords,
+        attrs={
+            "convention": "lumen: polyp H<0, K>0; colon tube H>0",
+            "frame": "volume frame (z, y, x) mm: origin + index * spacing",
+            **(attrs or {}),
+        },
+    )
+
+
+def _estimator_variables(estimators: list[str], values: dict, nv: int) -> dict[str, tuple]:
+    """(estimator, vertex) variables: every key any estimator gives, int32 where all are integers."""
     keys: list[str] = []
     for n in estimators:
         keys += [k for k in values[n] if k not in keys and k not in _NOT_WRITTEN]
@@ -379,27 +413,7 @@ def curvature_dataset(
         if integer and len(present) < len(estimators):
             var_attrs["not_applicable"] = NOT_APPLICABLE
         data_vars[key] = (("estimator", "vertex"), np.stack(stack), var_attrs)
-    for i, c in enumerate("zyx"):
-        data_vars[c] = (("vertex",), verts[:, i], _var_attrs(c))
-        data_vars[f"n{c}"] = (("vertex",), normals[:, i], _var_attrs(f"n{c}"))
-    if near_boundary is not None:
-        nb = np.asarray(near_boundary)
-        if nb.shape != (nv,):
-            raise ValueError(f"near_boundary has shape {nb.shape}, expected ({nv},)")
-        data_vars["near_boundary"] = (("vertex",), nb.astype(np.int8), _var_attrs("near_boundary"))
-    return xr.Dataset(
-        data_vars,
-        coords={
-            "estimator": ("estimator", np.array(list(estimators), dtype=object)),
-            "vertex": ("vertex", np.arange(nv, dtype=np.int64)),
-        },
-        attrs={
-            "units": "mm^-1",
-            "convention": "lumen: polyp H<0, K>0; colon tube H>0",
-            "frame": "volume frame (z, y, x) mm: origin + index * spacing",
-            **(attrs or {}),
-        },
-    )
+    return data_vars
 
 
 def _var_attrs(key: str) -> dict:

@@ -52,9 +52,21 @@ def test_curvature_round_trip_dtypes_and_attrs(tmp_path):
     np.testing.assert_array_equal(back["flag"].sel(estimator="two-stage").values, values["two-stage"]["flag"])
     assert np.all(np.isnan(back["grad_norm"].sel(estimator="two-stage").values))
     assert "seeds" not in back
-    for v in back.data_vars:
+    for v in back.variables:  # data variables and coordinates alike
         assert "long_name" in back[v].attrs, v
     assert back["H"].attrs["units"] == "mm^-1" and back["K"].attrs["units"] == "mm^-2"
+    # positions are coordinates along vertex, in mm; no dataset-wide unit that would be wrong for them
+    for c in "zyx":
+        assert c in back.coords and c not in back.data_vars, c
+        assert back[c].dims == ("vertex",) and back[c].attrs["units"] == "mm"
+        assert back[c].attrs["long_name"] == f"vertex position {c} (volume frame)"
+        assert back[f"n{c}"].attrs["units"] == "1" and f"n{c}" in back.data_vars
+    assert "units" not in back.attrs
+    assert back["fit_error"].attrs["units"] == "mm" and back["grad_norm"].attrs["units"] == "HU mm^-1"
+    # the coordinates travel with every selection, as xarray users expect
+    sel = back["H"].sel(estimator="kernel")
+    np.testing.assert_array_equal(sel["z"].values, verts[:, 0])
+    np.testing.assert_array_equal(back["H"].isel(vertex=7)["x"].values, verts[7, 2])
     assert back.attrs["dataset_id"] == "d1" and "lumen" in back.attrs["convention"]
     # xarray reads it without our helper, as the README promises
     with xr.open_zarr(tmp_path / "curvature.zarr") as ds2:
