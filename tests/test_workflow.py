@@ -150,6 +150,20 @@ def test_cli_rerun_says_what_it_did_and_takes_verbosity_anywhere(cohort, referen
     assert rc == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == "4 datasets: 0 computed, 4 skipped (already complete), 0 failed"
+    ids = sorted(summary["datasets"])
+    assert lines[1] == f"skipped (results kept, timing from their complete.json): {', '.join(ids)}"
+    # the rerun keeps every dataset's stage times (read from its complete.json), not its own wall time
+    rerun = json.loads((out / "summary.json").read_text())
+    assert rerun["skipped"] == ids
+    for did in ids:
+        assert rerun["datasets"][did]["timing"] == rs.read_completion(out / did)["timing"]
+    assert rerun["timing_seconds"] == pytest.approx(summary["timing_seconds"], rel=1e-12)
+    total = sum(summary["timing_seconds"].values())
+    assert rerun["results_seconds"] == pytest.approx(total, rel=1e-12)
+    page = (out / "report.html").read_text()
+    assert f"<td>skipped (already complete)</td><td>4: {', '.join(ids)}</td>" in page
+    assert f"from each dataset&#39;s complete.json)</td><td>{total:.1f}</td>" in page
+    assert f"<td>wall time of this run (s)</td><td>{rerun['wall_seconds']:.1f}</td>" in page
     for name in ("kernel", "two-stage"):
         m = summary["methods"][name]
         want = f"{name}: {m['found'][-1]}/{m['total']} polyps"

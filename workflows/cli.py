@@ -12,6 +12,7 @@ from ctc_cad.tasks.methods import DEFAULT_METHODS, parse_methods
 from ctc_cad.workflows.schedulers import SchedulerError
 
 log = logging.getLogger("ctc_cad")
+MAX_NAMED = 8  # skipped datasets named in the closing summary; summary.json lists all
 
 
 def _positive_int(text: str) -> int:
@@ -301,13 +302,19 @@ def _cmd_synth(args) -> int:
 
 
 def closing_summary(summary: dict) -> list[str]:
-    """What a run did, in a few lines: datasets done, skipped and failed, and per method the
+    """What a run did, in a few lines: datasets done, skipped (named) and failed, and per method the
     sensitivity and false positives per dataset at the paper's largest N where truth exists."""
     states = [s.get("status") for s in summary.get("datasets", {}).values()]
     lines = [
         f"{len(states)} datasets: {states.count('complete')} computed, {states.count('skipped')} skipped "
         f"(already complete), {states.count('failed')} failed"
     ]
+    skipped = sorted(k for k, s in summary.get("datasets", {}).items() if s.get("status") == "skipped")
+    if skipped:
+        shown = ", ".join(skipped[:MAX_NAMED]) + (
+            f" and {len(skipped) - MAX_NAMED} more" if len(skipped) > MAX_NAMED else ""
+        )
+        lines.append(f"skipped (results kept, timing from their complete.json): {shown}")
     for name, m in sorted(summary.get("methods", {}).items()):
         n, found, fp = (list(m.get(key, [])) for key in ("n", "found", "fp_per_dataset"))
         total = int(m.get("total") or 0)

@@ -326,6 +326,10 @@ def _run_locked(
 
     summary = evaluate_results(out, status, estimators)
     summary["wall_seconds"] = time.perf_counter() - t_start
+    # a rerun's wall time covers only what it computed: name the datasets it reused, whose stage
+    # times (from their complete.json) are in timing_seconds with the others'
+    summary["skipped"] = sorted(k for k, st in status.items() if st["status"] == "skipped")
+    summary["results_seconds"] = float(sum(summary["timing_seconds"].values()))
     summary["scheduler"] = scheduler if "://" not in scheduler else scheduler.split("://")[0] + "://"
     summary["params"] = params
     rs.write_json(out / "summary.json", summary)

@@ -665,16 +665,10 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60)
     ds_rows = _write_dataset_pages(
         env, results_dir, datasets, detect_n, gallery=gallery, min_n=min_n, written=written
     )
-    info = [
-        ("datasets", summary.get("n_datasets", len(datasets))),
-        ("failed", summary.get("n_failed", "")),
-        ("scheduler", summary.get("scheduler", "")),
-        ("wall time (s)", _fmt(summary.get("wall_seconds"), 1)),
-    ]
     page = env.get_template("cohort.html").render(
         title="ctc-cad report",
         written=written,
-        info=_table([{"item": k, "value": v} for k, v in info]),
+        info=_table([{"item": k, "value": v} for k, v in _run_facts(summary, timing)]),
         datasets=_table(
             ds_rows, links={"dataset": lambda r: "datasets/" + quote(dataset_page_name(r["dataset"]))}
         ),
@@ -687,6 +681,34 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60)
     out = results_dir / "report.html"
     _write_text(out, page)
     return out
+
+
+def _run_facts(summary: dict, timing: dict) -> list[tuple[str, object]]:
+    """The cohort page's run facts. A rerun that reused datasets names them, and the time of
+    every result comes from the completion records: this run's wall time alone would make a
+    rerun of a finished cohort look like a cohort computed in a second."""
+    datasets = summary.get("datasets") or {}
+    skipped = sorted(k for k, e in datasets.items() if (e or {}).get("status") == "skipped")
+    computed = sum(1 for e in datasets.values() if (e or {}).get("status") == "complete")
+    facts: list[tuple[str, object]] = [
+        ("datasets", summary.get("n_datasets", len(datasets))),
+        ("computed in this run", computed),
+    ]
+    if skipped:
+        facts.append(("skipped (already complete)", f"{len(skipped)}: {', '.join(skipped)}"))
+    facts += [
+        ("failed", summary.get("n_failed", "")),
+        ("scheduler", summary.get("scheduler", "")),
+        ("wall time of this run (s)", _fmt(summary.get("wall_seconds"), 1)),
+    ]
+    if timing:
+        facts.append(
+            (
+                "stage time of all results (s, from each dataset's complete.json)",
+                _fmt(float(sum(float(v) for v in timing.values())), 1),
+            )
+        )
+    return facts
 
 
 def _write_dataset_pages(env, results_dir, datasets, detect_n, *, gallery, min_n, written):
@@ -712,6 +734,8 @@ def _write_dataset_pages(env, results_dir, datasets, detect_n, *, gallery, min_n
                 "stage": entry.get("stage", ""),
                 "vertices": entry.get("n_vertices", ""),
                 f"clusters ≥ {min_n} vertices": len(ctx["candidates"]["rows"]) or "",
+                # a skipped dataset's time is that of the run that computed it (complete.json)
+                "stage time (s)": round(sum(float(v) for v in (entry.get("timing") or {}).values()), 1) or "",
                 "warnings": len(ctx["warnings"]) or "",
                 "error": entry.get("error", ""),
             }
