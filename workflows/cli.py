@@ -6,6 +6,7 @@ import argparse
 import logging
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 from ctc_cad.storage.results import ResultsBusyError
 from ctc_cad.tasks.methods import DEFAULT_METHODS, parse_methods
@@ -50,8 +51,15 @@ def _add_verbosity(p: argparse.ArgumentParser, *, default) -> None:
     g.add_argument("-q", "--quiet", action="store_true", default=default, help="no progress bar and no log")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (the usage block would bury the message; --help has it)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"ctc-cad: error: {message.strip().splitlines()[0]} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="ctc-cad",
         description="Colonic polyp candidates in CT colonography by surface curvature "
         "(Huang, Summers & Hara 2005), as a Dask dataflow.",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import logging
+import socket
 import sys
 import time
 from pathlib import Path
@@ -27,9 +28,11 @@ from .guard import one_line
 from .schedulers import (
     DEFAULT_CONNECT_TIMEOUT,
     DEFAULT_WORKER_TIMEOUT,
+    SchedulerError,
     check_scheduler,
     compute_all,
     parse_memory_limit,
+    probe_scheduler,
     task_memory_budget,
 )
 
@@ -74,6 +77,27 @@ def _check_out(out: Path, inputs, stores) -> None:
         if Path(item).is_dir() and out.resolve() == Path(item).resolve():
             raise UnsafePathError(f"--out {out} is the input folder {item}; choose a separate folder")
     check_reserved_names(out)
+
+
+def check_cluster(scheduler: str, *, connect_timeout: float) -> None:
+    """A known scheduler name and, for tcp:// or tls://, a Dask scheduler answering within
+    ``connect_timeout`` s (one-line ValueError / SchedulerError); run before any store is read."""
+    check_scheduler(scheduler)
+    if "://" not in scheduler:
+        return
+    # a plain TCP connect first: distributed's own connect retries a refused port until the
+    # timeout, a closed port should be reported at once
+    hostport = scheduler.split("://", 1)[1].rstrip("/")
+    host, _, port = hostport.rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]") or hostport, int(port)), timeout=connect_timeout):
+            pass
+    except ValueError:
+        raise ValueError(f"scheduler address {scheduler!r} has no port; use tcp://HOST:PORT") from None
+    except OSError as exc:
+        reason = "no answer" if isinstance(exc, TimeoutError) else (exc.strerror or type(exc).__name__)
+        raise SchedulerError(f"cannot reach the scheduler at {scheduler}: {reason}") from None
+    probe_scheduler(scheduler, timeout=connect_timeout)
 
 
 def _store_key(store: Path, index: int) -> str:
@@ -146,14 +170,17 @@ def run_cohort(
         Another run holds ``out``'s lock.
     """
     t_start = time.perf_counter()
+    # every argument and the scheduler first: a typo or an unreachable cluster costs seconds,
+    # not the time to open and hash every store
     estimators = parse_methods(methods) if isinstance(methods, str) else list(methods)
-    check_scheduler(scheduler)
+    connect_timeout = float(_setting(connect_timeout, "connect-timeout", DEFAULT_CONNECT_TIMEOUT))
+    check_cluster(scheduler, connect_timeout=connect_timeout)
+    max_voxels = int(_setting(max_voxels, "max-voxels", DEFAULT_MAX_VOXELS))
+    memory_limit = parse_memory_limit(_setting(memory_limit, "memory-limit", None), workers, scheduler)
     named = rs.find_stores_named(inputs)
     out = Path(out)
     _check_out(out, inputs, [s for s, _ in named])
     out.mkdir(parents=True, exist_ok=True)
-    max_voxels = int(_setting(max_voxels, "max-voxels", DEFAULT_MAX_VOXELS))
-    memory_limit = parse_memory_limit(_setting(memory_limit, "memory-limit", None), workers, scheduler)
     with rs.results_lock(out):
         rs.clean_temporaries(out)  # with the lock held: no other run's temporaries exist
         return _run_locked(
@@ -169,7 +196,7 @@ def run_cohort(
             progress=progress,
             max_voxels=max_voxels,
             memory_limit=memory_limit,
-            connect_timeout=float(_setting(connect_timeout, "connect-timeout", DEFAULT_CONNECT_TIMEOUT)),
+            connect_timeout=connect_timeout,
             worker_timeout=float(_setting(worker_timeout, "worker-timeout", DEFAULT_WORKER_TIMEOUT)),
             task_timeout=_setting(task_timeout, "task-timeout", None),
             model=model,
@@ -434,6 +461,14 @@ def run_demo(out, *, patients=4, methods=None, scheduler="processes", workers=No
     from .synth import synth_cohort
 
     out = Path(out)
+    # the cluster and the options before the cohort is made (minutes at paper scale)
+    check_cluster(
+        scheduler,
+        connect_timeout=float(
+            _setting(run_options.get("connect_timeout"), "connect-timeout", DEFAULT_CONNECT_TIMEOUT)
+        ),
+    )
+    parse_memory_limit(_setting(run_options.get("memory_limit"), "memory-limit", None), workers, scheduler)
     data = out / "data"
     if not data.exists() or not any(data.glob("*.zarr")):
         print(f"making a synthetic cohort of {patients} patients in {data}", file=sys.stderr)

@@ -1,0 +1,139 @@
+"""Arguments and the scheduler are checked before any store is read (issue 12): a bad option or an
+unreachable cluster is one line, a non-zero exit and a few seconds, and no store is opened."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import pytest
+
+from ctc_cad.workflows import cohort
+from ctc_cad.workflows.cli import main
+
+
+def _closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]  # closed again when the block ends: nothing listens there
+
+
+@pytest.fixture
+def silent_port():
+    """A socket that accepts connections and never answers (a hung or foreign service)."""
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(8)
+    held, stop = [], threading.Event()
+
+    def serve():
+        srv.settimeout(0.1)
+        while not stop.is_set():
+            try:
+                held.append(srv.accept()[0])
+            except OSError:
+                pass
+
+    t = threading.Thread(target=serve, daemon=True)
+    t.start()
+    yield srv.getsockname()[1]
+    stop.set()
+    t.join()
+    for c in held:
+        c.close()
+    srv.close()
+
+
+@pytest.fixture
+def no_store_may_be_read(tmp_path, monkeypatch):
+    """A folder that looks like a cohort, and store readers that fail the test if called."""
+    data = tmp_path / "data"
+    (data / "S1.zarr").mkdir(parents=True)
+    (data / "S1.zarr" / "zarr.json").write_text("{}")
+    touched: list[str] = []
+
+    def forbidden(name):
+        def f(*args, **kwargs):
+            touched.append(name)
+            raise AssertionError(f"{name} called before the arguments were checked")
+
+        return f
+
+    for name in ("read_attrs", "verify_store"):
+        monkeypatch.setattr(cohort, name, forbidden(name))
+    for name in ("find_stores_named", "store_fingerprint", "results_current"):
+        monkeypatch.setattr(cohort.rs, name, forbidden(f"rs.{name}"))
+    import ctc_cad.workflows.synth as synth
+
+    monkeypatch.setattr(synth, "synth_cohort", forbidden("synth_cohort"))
+    return data, touched
+
+
+def _one_line_error(capsys, argv):
+    t0 = time.monotonic()
+    rc = main(argv)
+    took = time.monotonic() - t0
+    cap = capsys.readouterr()
+    err = cap.err.strip().splitlines()
+    assert rc != 0, argv
+    assert len(err) == 1 and err[0].startswith("ctc-cad: error: "), err
+    assert cap.out == ""
+    return err[0], took
+
+
+def _exit_code(capsys, argv):
+    try:
+        return _one_line_error(capsys, argv)
+    except SystemExit as exc:  # argparse: exit status 2 after its (one-line) message
+        assert exc.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("ctc-cad: error: "), err
+        return err[0], 0.0
+
+
+@pytest.mark.parametrize(
+    "extra, expect",
+    [
+        (["--methods", "kernel,bogus"], "unknown estimator 'bogus'"),
+        (["--methods", "spline@-3"], "--methods"),
+        (["--model", "missing-model.json"], "does not exist"),
+        (["--scheduler", "thread"], "unknown scheduler 'thread'"),
+        (["--scheduler", "tcp://"], "unknown scheduler"),
+        (["--memory-limit", "lots"], "lots"),
+        (["--workers", "0"], "--workers"),
+        (["--connect-timeout", "-1"], "--connect-timeout"),
+    ],
+)
+def test_bad_run_arguments_are_one_line_before_any_store_is_read(
+    no_store_may_be_read, tmp_path, capsys, extra, expect
+):
+    data, touched = no_store_may_be_read
+    line, took = _exit_code(capsys, ["run", str(data), "--out", str(tmp_path / "out"), *extra])
+    assert expect in line and took < 5
+    assert touched == [] and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("kind", ["closed", "silent"])
+def test_unreachable_scheduler_is_one_line_within_5_s_and_no_store_is_read(
+    no_store_may_be_read, tmp_path, capsys, silent_port, kind
+):
+    data, touched = no_store_may_be_read
+    port = _closed_port() if kind == "closed" else silent_port
+    argv = ["run", str(data), "--out", str(tmp_path / "out"), "--scheduler", f"tcp://127.0.0.1:{port}"]
+    # the silent one waits for the default connect timeout (5 s) less a margin, given explicitly
+    line, took = _one_line_error(capsys, argv + (["--connect-timeout", "3"] if kind == "silent" else []))
+    assert f"127.0.0.1:{port}" in line and took < 5, (line, took)
+    assert touched == [] and not (tmp_path / "out").exists()
+
+
+def test_demo_checks_the_scheduler_before_making_the_cohort(no_store_may_be_read, tmp_path, capsys):
+    _, touched = no_store_may_be_read
+    port = _closed_port()
+    line, took = _one_line_error(
+        capsys, ["demo", "--out", str(tmp_path / "demo"), "--scheduler", f"tcp://127.0.0.1:{port}"]
+    )
+    assert "cannot reach the scheduler" in line and took < 5
+    line, _ = _one_line_error(capsys, ["demo", "--out", str(tmp_path / "demo"), "--scheduler", "nope"])
+    assert "unknown scheduler 'nope'" in line
+    assert touched == [] and not (tmp_path / "demo").exists()
