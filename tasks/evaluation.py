@@ -839,15 +839,7 @@ def froc_bootstrap(
     t = curve["threshold"]
     found, found_all, total, total_all, fp = _froc_counts(inputs, t)
     P = len(inputs["patients"])
-    rng = np.random.default_rng(seed)
-    # resample weights: how often each patient is drawn; every pooled count is then W @ counts
-    W = (
-        np.stack([np.bincount(rng.integers(0, P, P), minlength=P) for _ in range(int(n_boot))]).astype(
-            np.float64
-        )
-        if P
-        else np.zeros((int(n_boot), 0))
-    )
+    W = _boot_weights(P, n_boot, seed)
     q = [(1 - level) / 2 * 100, (1 + level) / 2 * 100]
     with np.errstate(invalid="ignore", divide="ignore"):
         n_ds_b = W @ inputs["n_datasets"].astype(np.float64)
@@ -887,7 +879,60 @@ def froc_bootstrap(
     return {"curve": curve, "at_fp": at_fp, "n_boot": int(n_boot), "seed": int(seed), "level": float(level)}
 
 
-__all__ += ["froc_thresholds", "froc_summary"]
+def _boot_weights(P: int, n_boot: int, seed: int) -> np.ndarray:
+    """(n_boot, P) resample weights: how often each patient is drawn; every pooled count of a
+    resample is then ``W @ counts`` (one seeded stream, shared by every bootstrap here)."""
+    rng = np.random.default_rng(seed)
+    if not P:
+        return np.zeros((int(n_boot), 0))
+    return np.stack([np.bincount(rng.integers(0, P, P), minlength=P) for _ in range(int(n_boot))]).astype(
+        np.float64
+    )
+
+
+def size_class_bootstrap(inputs, *, thresholds, n_boot=DEFAULT_BOOTSTRAP, seed=0, level=0.95):
+    """Per-polyp sensitivity of each size class with per-patient bootstrap intervals.
+
+    The resamples are those of :func:`froc_bootstrap` with the same ``seed`` (patients with
+    both positions, their polyps and false positives); a resample without a polyp of a class
+    has no sensitivity for it and is left out of that class's percentiles.
+
+    Parameters
+    ----------
+    inputs : dict
+        From :func:`froc_inputs`.
+    thresholds : (T,) array_like of float, keyword-only
+        Keep candidates with score ≥ t.
+    n_boot, seed, level : keyword-only
+        As for :func:`froc_bootstrap`.
+
+    Returns
+    -------
+    by_size : dict
+        {class: {"total" int, "found" (T,) int, "sensitivity" (T,), "sensitivity_ci" (T, 2)}}
+        for every class of :data:`SIZE_CLASSES` (NaN where the class has no polyp).
+    """
+    t = np.asarray(thresholds, dtype=np.float64).reshape(-1)
+    found, _, total, _, _ = _froc_counts(inputs, t)
+    W = _boot_weights(len(inputs["patients"]), n_boot, seed)
+    q = [(1 - level) / 2 * 100, (1 + level) / 2 * 100]
+    out = {}
+    for c, f in found.items():
+        tot = int(total[c].sum())
+        with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # classes absent from a resample: NaN
+            sens_b = (W @ f) / (W @ total[c].astype(np.float64))[:, None]
+            ci = np.nanpercentile(sens_b, q, axis=0).T if tot else np.full((t.size, 2), np.nan)
+        out[c] = {
+            "total": tot,
+            "found": f.sum(axis=0),
+            "sensitivity": f.sum(axis=0) / tot if tot else np.full(t.size, np.nan),
+            "sensitivity_ci": ci,
+        }
+    return out
+
+
+__all__ += ["size_class_bootstrap", "froc_thresholds", "froc_summary"]
 
 
 def froc_thresholds(inputs, *, max_points=200):
@@ -915,7 +960,8 @@ def froc_summary(candidate_tables, ground_truths, *, score="n_vertices", n_boot=
         ``score``, ``n_boot``, ``seed``, ``level``, ``n_patients``, ``n_datasets``, ``total``;
         ``curve``: lists ``threshold``, ``sensitivity``, ``sensitivity_ci`` ([lo, hi] per
         point), ``fp_per_dataset``, ``fp_per_dataset_ci``, ``fp_per_patient``,
-        ``fp_per_patient_ci``, and ``by_size`` {class: {"total", "sensitivity"}}; ``at_fp``:
+        ``fp_per_patient_ci``, and ``by_size`` {class: {"total", "found", "sensitivity",
+        "sensitivity_ci"}} (:func:`size_class_bootstrap`, the same resamples); ``at_fp``:
         {"all", "ge6mm"} each {"fp_level", "sensitivity", "sensitivity_ci", "threshold", "fp"}
         at 1, 2, 3, 4, 6, 8 and 10 false positives per dataset.
     """
@@ -932,9 +978,9 @@ def froc_summary(candidate_tables, ground_truths, *, score="n_vertices", n_boot=
         "fp_per_patient_ci",
     )
     curve = {k: c[k] for k in keys}
-    curve["by_size"] = {
-        k: {"total": v["total"], "sensitivity": v["sensitivity"]} for k, v in c["by_size"].items()
-    }
+    curve["by_size"] = size_class_bootstrap(
+        inputs, thresholds=c["threshold"], n_boot=n_boot, seed=seed, level=r["level"]
+    )
     return jsonable(
         {
             "score": score,

@@ -173,3 +173,58 @@ def test_sensitivity_at_fp_of_an_empty_curve():
     curve = {"threshold": [], "fp_per_dataset": [], "fp_per_patient": [], "found": [], "total": 2}
     point = sensitivity_at_fp(curve, [1, 3])
     assert list(point["sensitivity"]) == [0.0, 0.0] and list(point["fp"]) == [0.0, 0.0]
+
+
+def test_size_class_bootstrap_equals_explicit_resampling():
+    """Reference: draw the patients with the same seeded stream, rebuild each resampled cohort
+    and compute its FROC from scratch; the weighted counts must give the same intervals."""
+    from ctc_cad.tasks.evaluation import SIZE_CLASSES, size_class_bootstrap
+
+    inp = froc_inputs(*random_cohort(9, seed=4), score="score")
+    t = np.linspace(2.0, -2.0, 7)
+    n_boot, seed = 60, 7
+    got = size_class_bootstrap(inp, thresholds=t, n_boot=n_boot, seed=seed)
+    P = len(inp["patients"])
+    rng = np.random.default_rng(seed)
+    ref = {c: [] for c, _, _ in SIZE_CLASSES}
+    for _ in range(n_boot):
+        idx = rng.integers(0, P, P)
+        res = {
+            "score": inp["score"],
+            "patients": [f"{i}-{k}" for k, i in enumerate(idx)],
+            "n_datasets": inp["n_datasets"][idx],
+            "fp_scores": [inp["fp_scores"][i] for i in idx],
+            "polyps": [inp["polyps"][i] for i in idx],
+        }
+        c = froc(res, thresholds=t)
+        for cls in ref:
+            ref[cls].append(c["by_size"][cls]["sensitivity"])
+    whole = froc(inp, thresholds=t)
+    assert sum(got[c]["total"] > 0 for c in got) >= 2  # the check below is not vacuous
+    for cls, b in ref.items():
+        b = np.array(b)
+        np.testing.assert_array_equal(got[cls]["found"], whole["by_size"][cls]["found"])
+        assert got[cls]["total"] == whole["by_size"][cls]["total"]
+        if got[cls]["total"] == 0:
+            assert np.isnan(got[cls]["sensitivity_ci"]).all()
+            continue
+        keep = ~np.isnan(b)
+        want = np.array([np.percentile(b[keep[:, j], j], [2.5, 97.5]) for j in range(t.size)])
+        np.testing.assert_allclose(got[cls]["sensitivity_ci"], want, rtol=0, atol=1e-12)
+        lo, hi = got[cls]["sensitivity_ci"].T
+        s = got[cls]["sensitivity"]
+        assert np.all(lo <= s + 1e-12) and np.all(s <= hi + 1e-12)
+
+
+def test_size_class_ci_of_a_class_in_one_patient():
+    """The hand cohort's mass q1 is P2's only hit: every resample holding P2 finds it at N <= 11,
+    one without P2 has no mass at all, so the interval is [1, 1] there and [0, 0] above 11."""
+    from ctc_cad.tasks.evaluation import froc_summary
+
+    s = froc_summary(*hand_cohort(), n_boot=200)
+    c = s["curve"]
+    mass = c["by_size"]["mass"]
+    for t, sens, ci in zip(c["threshold"], mass["sensitivity"], mass["sensitivity_ci"], strict=True):
+        want = 1.0 if t <= 11 else 0.0
+        assert sens == want and ci == [want, want], (t, sens, ci)
+    assert mass["total"] == 1 and c["by_size"]["small"]["total"] == 1

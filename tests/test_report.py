@@ -38,6 +38,11 @@ def table(rows):
 
 
 def two_methods():
+    kernel, patch, gts = two_method_tables()
+    return {"kernel": cohort_metrics(kernel, gts), "two-stage": cohort_metrics(patch, gts)}
+
+
+def two_method_tables():
     p1 = [polyp("p1", (0, 0, 0), 4.0), polyp("p2", (50, 0, 0), 8.0)]
     p2 = [polyp("q1", (0, 0, 0), 25.0), polyp("p1", (80, 0, 0), 12.0)]
     gts = {
@@ -58,7 +63,7 @@ def two_methods():
         "C": table([(11, "q1")]),
         "D": table([]),
     }
-    return {"kernel": cohort_metrics(kernel, gts), "two-stage": cohort_metrics(patch, gts)}
+    return kernel, patch, gts
 
 
 def sphere_mesh(radius=6.0, spacing=1.0):
@@ -492,3 +497,75 @@ def test_fig8_shows_the_paper_points_when_they_are_on_our_scale():
     assert fig.axes[0].get_ylim()[1] > 33.5
     texts = _text_inside_figure(fig)
     assert "paper kernel: 33.5" in texts and "paper two-stage: 18.6" in texts  # stars, no arrows
+
+
+def froc_summary_of_two_methods(n_boot=300):
+    from ctc_cad.tasks.evaluation import froc_summary
+
+    kernel, patch, gts = two_method_tables()
+    summary = report_summary()
+    summary["froc"] = {
+        name: {"n_vertices": froc_summary(t, gts, n_boot=n_boot, seed=0)}
+        for name, t in (("kernel", kernel), ("two-stage", patch))
+    }
+    return json.loads(json.dumps(jsonable(summary))), (kernel, patch, gts)
+
+
+def test_cohort_page_froc_with_bands_and_size_class_intervals_from_summary(tmp_path):
+    """The FROC figure with its bootstrap bands is on the page, and the size-class intervals
+    shown are summary.json's, at exactly the cut N of the sensitivity table."""
+    from ctc_cad.tasks.evaluation import froc_inputs, size_class_bootstrap
+    from ctc_cad.workflows.figures import froc_ci_figure
+
+    summary, (kernel, patch, gts) = froc_summary_of_two_methods()
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    page = write_report(tmp_path, summary, snapshots=0).read_text()
+    assert 'alt="FROC: per-polyp sensitivity against false positives per dataset as the cluster-size' in page
+    assert "per-patient bootstrap 95 % interval" in page
+    assert len(embedded_pngs(page)) == 2  # Fig. 8 and the FROC
+    assert "Sensitivity by size class with 95 % confidence intervals" in page
+    back = json.loads((tmp_path / "summary.json").read_text())
+    rows = rs.read_csv(tmp_path / "sensitivity_by_size_ci.csv")
+    assert {r["method"] for r in rows} == {"kernel", "two-stage"}
+    metrics = summary["methods"]
+    for name, tables in (("kernel", kernel), ("two-stage", patch)):
+        mine = [r for r in rows if r["method"] == name]
+        n = int(mine[0]["n"])
+        # independent of the curve's sampled thresholds: the same resamples at exactly N
+        ref = size_class_bootstrap(froc_inputs(tables, gts), thresholds=[n], n_boot=300, seed=0)
+        j = list(metrics[name]["n"]).index(n)
+        curve = back["froc"][name]["n_vertices"]["curve"]
+        for r in mine:
+            cls = r["size"]
+            if cls == "all":
+                assert (
+                    int(r["found"]) == metrics[name]["found"][j] and int(r["total"]) == metrics[name]["total"]
+                )
+                continue
+            c = ref[cls]
+            assert int(r["total"]) == c["total"] == metrics[name]["by_size"][cls]["total"]
+            assert int(r["found"]) == int(c["found"][0]) == metrics[name]["by_size"][cls]["found"][j]
+            if not c["total"]:
+                assert r["sensitivity"] == r["ci_low"] == "" and "no polyps" in page
+                continue
+            lo, hi = c["sensitivity_ci"][0]
+            assert float(r["ci_low"]) == pytest.approx(lo, abs=1e-12)
+            assert float(r["ci_high"]) == pytest.approx(hi, abs=1e-12)
+            # and those are summary.json's numbers, at one of its curve points
+            k = [i for i, t in enumerate(curve["threshold"]) if t >= n][-1]
+            assert curve["by_size"][cls]["sensitivity_ci"][k] == pytest.approx([lo, hi], abs=1e-12)
+            cell = (
+                f"{int(r['found'])}/{c['total']}: {100 * float(r['sensitivity']):.0f} % "
+                f"({100 * lo:.0f}–{100 * hi:.0f})"
+            )
+            assert f"<td>{cell}</td>" in page, cell
+    # the figure: one step curve and one band per method, the curve's own numbers
+    fig = froc_ci_figure(summary["froc"])
+    ax = fig.axes[0]
+    assert len(ax.collections) == 2
+    for line, name in zip(ax.lines, ("kernel", "two-stage"), strict=True):
+        c = summary["froc"][name]["n_vertices"]["curve"]
+        np.testing.assert_allclose(line.get_xdata(), c["fp_per_dataset"])
+        np.testing.assert_allclose(line.get_ydata(), 100 * np.array(c["sensitivity"]))
+    no_external_resources(page)
+    well_formed(page)

@@ -33,6 +33,7 @@ __all__ = [
     "fig8_figure",
     "fig8_fp_vs_n",
     "froc_figure",
+    "froc_ci_figure",
     "candidate_figure",
     "render_candidate",
     "ct_thumbnail",
@@ -225,6 +226,74 @@ def froc_figure(metrics_by_method: dict) -> Figure:
     ax.set_xlabel("false positives per dataset")
     ax.set_ylabel("per-polyp sensitivity (%)")
     ax.set_title("FROC: sensitivity against false positives, N = 9…16", fontsize=10)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    return fig
+
+
+def froc_ci_figure(froc_by_method: dict, *, marks: dict | None = None, fp_max: float | None = None) -> Figure:
+    """FROC curves with their per-patient bootstrap 95 % bands, from summary.json's ``froc``.
+
+    Parameters
+    ----------
+    froc_by_method : dict
+        ``summary["froc"]``: {method: {"n_vertices": entry, optionally "score": entry}}, each
+        entry from :func:`ctc_cad.tasks.evaluation.froc_summary` (``curve`` with
+        ``threshold``, ``sensitivity``, ``sensitivity_ci``, ``fp_per_dataset``). The paper's
+        size filter (``n_vertices``) is drawn solid with its band; a classifier's score, where
+        present, dashed with its band.
+    marks : dict of str -> (str, float, float), optional, keyword-only
+        Per method, an operating point to mark on its size-filter curve: (label, false
+        positives per dataset, sensitivity 0-1), e.g. the report's matched-sensitivity N.
+    fp_max : float, optional, keyword-only
+        Right end of the x axis (default: the largest false-positive rate drawn, at most 4× the
+        largest marked one, so a long tail of tiny clusters does not squash the useful part).
+
+    Returns
+    -------
+    fig : Figure
+    """
+    if not froc_by_method:
+        raise ValueError("froc_ci_figure: no methods to plot")
+    fig = Figure(figsize=(6.4, 4.4), layout="constrained")
+    ax = fig.add_subplot()
+    right, marked = 0.0, []
+    for name, entries in froc_by_method.items():
+        colour = None
+        for score, style in (("n_vertices", "-"), ("score", "--")):
+            entry = (entries or {}).get(score)
+            if not entry:
+                continue
+            c = entry["curve"]
+            x = np.asarray(c["fp_per_dataset"], dtype=np.float64)
+            y = 100 * np.asarray(c["sensitivity"], dtype=np.float64)
+            ci = 100 * np.asarray(c["sensitivity_ci"], dtype=np.float64).reshape(-1, 2)
+            if not x.size:
+                continue
+            label = name if score == "n_vertices" else f"{name}, classifier score"
+            (line,) = ax.plot(x, y, style, drawstyle="steps-post", label=label, color=colour, lw=1.4)
+            colour = line.get_color()
+            ax.fill_between(x, ci[:, 0], ci[:, 1], step="post", color=colour, alpha=0.15, lw=0)
+            right = max([right] + [v for v in x.tolist() if np.isfinite(v)])
+            if score == "n_vertices" and marks and name in marks:
+                label_n, fp, sens = marks[name]
+                ax.plot([fp], [100 * sens], "o", color=colour, markersize=5)
+                ax.annotate(
+                    label_n,
+                    (fp, 100 * sens),
+                    textcoords="offset points",
+                    xytext=(4, -11),
+                    fontsize=7,
+                    color=colour,
+                )
+                marked.append(float(fp))
+    if fp_max is None:
+        fp_max = min(right, 4 * max(marked)) if marked and max(marked) > 0 else right
+    ax.set_xlim(0, fp_max * 1.05 if fp_max > 0 else 1.0)
+    ax.set_ylim(0, 105)
+    ax.set_xlabel("false positives per dataset")
+    ax.set_ylabel("per-polyp sensitivity (%)")
+    ax.set_title("FROC with per-patient bootstrap 95 % bands", fontsize=10)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
     return fig

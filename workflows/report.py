@@ -56,6 +56,8 @@ __all__ = [
     "timing_table",
     "write_timing_table",
     "render_candidates_from_results",
+    "point_at",
+    "size_ci_rows",
     "dataset_page_name",
     "detection_thresholds",
     "write_report",
@@ -424,12 +426,16 @@ def _short(v) -> str:
     return _fmt(v, 3) if isinstance(v, float) else str(v)
 
 
-def _cohort_sections(results_dir: Path, methods: dict) -> dict:
+def _cohort_sections(results_dir: Path, methods: dict, froc: dict) -> dict:
     """Tables, comparisons and figures of the cohort page (empty when no metrics)."""
     if not methods:
-        return {"sensitivity": None}
+        return {"sensitivity": None, "size_ci": None}
     fig8_png = fg.fig8_fp_vs_n(methods, results_dir / "fig8_fp_vs_n.png")
     rows = write_sensitivity_table(methods, results_dir / "sensitivity_by_size.csv")
+    ci_rows = size_ci_rows(methods, froc)
+    if ci_rows:
+        rs.write_csv(results_dir / "sensitivity_by_size_ci.csv", list(ci_rows[0]), ci_rows)
+    size_ci = _size_ci_table(ci_rows)
     target = common_target(methods)
     base = "kernel" if "kernel" in methods else next(iter(methods))
     comparisons = []
@@ -484,12 +490,124 @@ def _cohort_sections(results_dir: Path, methods: dict) -> dict:
                 "numbers in fig8_fp_vs_n.csv",
                 _data_uri(fig8_png.read_bytes()),
             ),
-            (
-                "FROC: per-polyp sensitivity against false positives per dataset, one point per N",
-                _data_uri(fg.png_bytes(fg.froc_figure(methods))),
-            ),
+            _froc_figure(methods, froc),
         ],
+        "size_ci": _table(size_ci) if size_ci else None,
     }
+
+
+def _froc_figure(methods: dict, froc: dict) -> tuple[str, str]:
+    """The FROC with bootstrap bands from summary.json's ``froc`` (else the N = 9…16 points)."""
+    if not any((froc.get(name) or {}).get("n_vertices") for name in methods):
+        return (
+            "FROC: per-polyp sensitivity against false positives per dataset, one point per N",
+            _data_uri(fg.png_bytes(fg.froc_figure(methods))),
+        )
+    marks = {}
+    for row in sensitivity_table(methods, paper=False):
+        if row["n"] != "":
+            m = as_metrics(methods[row["method"]])
+            j = int(np.flatnonzero(m["n"] == row["n"])[0])
+            marks[row["method"]] = (
+                f"N={row['n']}",
+                float(m["fp_per_dataset"][j]),
+                float(m["sensitivity"][j]),
+            )
+    fig = fg.froc_ci_figure({k: v for k, v in froc.items() if k in methods}, marks=marks)
+    caption = (
+        "FROC: per-polyp sensitivity against false positives per dataset as the cluster-size "
+        "threshold falls (solid; dashed: the classifier's score where candidates were scored), "
+        "shaded: per-patient bootstrap 95 % interval; dots: the matched-sensitivity N of the table"
+    )
+    return caption, _data_uri(fg.png_bytes(fig))
+
+
+def point_at(thresholds, n: float) -> int | None:
+    """Index of a summary FROC curve's point for "score ≥ n": its smallest threshold ≥ n.
+
+    Sensitivity changes only at polyp scores, and a summary curve has every polyp score among
+    its thresholds (:func:`ctc_cad.tasks.evaluation.froc_thresholds`), so that point has
+    exactly the sensitivity, per size class too, and the bootstrap interval of the cut at n
+    (its false positives may be fewer). None when no threshold reaches n: nothing is found.
+    """
+    t = np.asarray(thresholds, dtype=np.float64)
+    ok = np.flatnonzero(t >= n - 1e-9)
+    return int(ok[-1]) if ok.size else None
+
+
+def size_ci_rows(methods: dict, froc: dict) -> list[dict]:
+    """Sensitivity by size class with bootstrap 95 % intervals at each method's table N.
+
+    Read from summary.json's ``froc[method]["n_vertices"]`` (the paper's size filter) at
+    :func:`point_at` the N of the method's :func:`sensitivity_table` row.
+
+    Returns
+    -------
+    rows : list of dict
+        One per (method, class), classes of :data:`SIZE_CLASSES` then ``all``: ``method``,
+        ``n``, ``size``, ``found``, ``total``, ``sensitivity``, ``ci_low``, ``ci_high``
+        (fractions; empty where the class has no polyp).
+    """
+    rows = []
+    for row in sensitivity_table(methods, paper=False):
+        entry = (froc.get(row["method"]) or {}).get("n_vertices")
+        if row["n"] == "" or not entry:
+            continue
+        c = entry["curve"]
+        j = point_at(c["threshold"], row["n"])
+        parts = [(cls, c["by_size"].get(cls)) for cls, _, _ in SIZE_CLASSES]
+        parts.append(
+            (
+                "all",
+                {
+                    "total": entry["total"],
+                    "sensitivity": c["sensitivity"],
+                    "sensitivity_ci": c["sensitivity_ci"],
+                },
+            )
+        )
+        for cls, part in parts:
+            if not part or "sensitivity_ci" not in part:
+                continue  # a summary written before the per-class intervals
+            total = int(part["total"])
+            sens: float | str
+            lo: float | str
+            hi: float | str
+            if not total:
+                sens, lo, hi = "", "", ""
+            elif j is None:
+                sens, lo, hi = 0.0, 0.0, 0.0
+            else:
+                sens = part["sensitivity"][j]
+                lo, hi = part["sensitivity_ci"][j]
+            rows.append(
+                {
+                    "method": row["method"],
+                    "n": row["n"],
+                    "size": cls,
+                    "found": int(round(float(sens) * total)) if total else 0,
+                    "total": total,
+                    "sensitivity": sens,
+                    "ci_low": lo,
+                    "ci_high": hi,
+                }
+            )
+    return rows
+
+
+def _size_ci_table(rows: list[dict]) -> list[dict]:
+    """size_ci_rows as one row per method: "found/total: sens % (lo–hi)" per class."""
+    out: dict[str, dict] = {}
+    for r in rows:
+        t = out.setdefault(r["method"], {"method": r["method"], "N": r["n"]})
+        if r["total"]:
+            t[r["size"]] = (
+                f"{r['found']}/{r['total']}: {100 * r['sensitivity']:.0f} % "
+                f"({100 * r['ci_low']:.0f}–{100 * r['ci_high']:.0f})"
+            )
+        else:
+            t[r["size"]] = "no polyps"
+    return list(out.values())
 
 
 def detection_thresholds(methods: dict) -> dict:
@@ -646,7 +764,7 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60)
     env = _environment()
     written = time.strftime("%Y-%m-%d %H:%M:%S")
 
-    cohort = _cohort_sections(results_dir, methods)
+    cohort = _cohort_sections(results_dir, methods, summary.get("froc") or {})
     shown = list(cohort.pop("figures", []))
     snap_note = ""
     if snapshots and methods:
