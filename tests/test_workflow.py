@@ -118,6 +118,11 @@ def test_results_layout_and_schema(cohort, reference_run):
     assert all(any("coverage" in w for w in ws) for ws in warned.values())
     assert all(summary_file["datasets"][k]["lumen"].startswith("lumen: ") for k in warned)
     assert (out / "report.html").exists()
+    # the dataset pages read the CT from the stores the run was given (summary.json names them
+    # only by folder name): the gallery is there wherever the command was run from
+    pages = [p.read_text() for p in (out / "datasets").glob("*.html")]
+    assert len(pages) == 4 and not any("input store is not readable" in p for p in pages)
+    assert any("CT planes through the detected candidates" in p for p in pages)
 
 
 def test_acquisition_warnings_are_printed_for_the_first_datasets(cohort, reference_run, capsys):

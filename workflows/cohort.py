@@ -231,6 +231,7 @@ def _run_locked(
     status: dict[str, dict] = {}
     truth: dict[str, object] = {}
     claimed: dict[str, str] = {}  # dataset id -> the store that has it (failed ones too)
+    where: dict[str, Path] = {}  # dataset id -> its store's path (never written: the report reads CT)
     todo, graphs = [], []
     for index, (store, rel) in enumerate(named):
         key, stage = _store_key(store, index), "open"
@@ -245,6 +246,7 @@ def _run_locked(
             if dataset_id in claimed:
                 raise ValueError(f"dataset id {dataset_id!r} appears twice (also {claimed[dataset_id]})")
             claimed[dataset_id] = rel
+            where[dataset_id] = store
             if dataset_id in status:  # an earlier failure keyed by its folder name gives way
                 status[f"{dataset_id}-{len(named) + index}"] = status.pop(dataset_id)
             ddir = rs.dataset_results_dir(out, dataset_id)
@@ -363,7 +365,7 @@ def _run_locked(
     try:
         from .report import write_report
 
-        write_report(out, summary)
+        write_report(out, summary, stores=where)
     except Exception as exc:  # noqa: BLE001 - the numbers are in summary.json either way
         print(f"ctc-cad: report not written: {one_line(exc)}", file=sys.stderr)
         summary["report"] = {"status": "failed", "stage": "report", "error": one_line(exc)}

@@ -628,7 +628,7 @@ def detection_thresholds(methods: dict) -> dict:
     return out
 
 
-def _dataset_context(results_dir, dataset_id, entry, detect_n, *, gallery, min_n):
+def _dataset_context(results_dir, dataset_id, entry, detect_n, *, gallery, min_n, store=None):
     """Everything the dataset page shows (reads the completion record and candidates)."""
     ddir = results_dir / dataset_id
     record = rs.read_completion(ddir) or {}
@@ -655,7 +655,7 @@ def _dataset_context(results_dir, dataset_id, entry, detect_n, *, gallery, min_n
                 n_small += 1
             else:
                 rows.append(r)
-    store = entry.get("store") or record.get("store")
+    store = store or entry.get("store") or record.get("store")
     table, shots, note = _candidates_and_gallery(rows, detect_n, store, gallery=gallery, min_n=min_n)
     return {
         "dataset_id": dataset_id,
@@ -729,7 +729,7 @@ def _thumbnailer(store, *, half_mm=30.0):
     return thumb
 
 
-def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60):
+def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60, stores=None):
     """Write ``results_dir/report.html`` and ``results_dir/datasets/*.html`` from a run summary.
 
     Parameters
@@ -747,6 +747,10 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60)
         (0: none). A snapshot that cannot be rendered is reported in the page, not raised.
     gallery : int, keyword-only
         At most this many CT thumbnails per dataset page (0: none).
+    stores : dict of str -> path, optional, keyword-only
+        Each dataset's input store, where the gallery reads its CT (the run passes them:
+        ``summary.json`` records only the store's name, never its path). Without it the
+        recorded name is tried relative to the working folder.
 
     Returns
     -------
@@ -781,7 +785,14 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60)
     detect_n = detection_thresholds(methods)
     min_n = min([int(min(np.asarray(m.get("n", [9])).tolist() or [9])) for m in methods.values()] or [9])
     ds_rows = _write_dataset_pages(
-        env, results_dir, datasets, detect_n, gallery=gallery, min_n=min_n, written=written
+        env,
+        results_dir,
+        datasets,
+        detect_n,
+        gallery=gallery,
+        min_n=min_n,
+        written=written,
+        stores=stores or {},
     )
     page = env.get_template("cohort.html").render(
         title="ctc-cad report",
@@ -829,7 +840,7 @@ def _run_facts(summary: dict, timing: dict) -> list[tuple[str, object]]:
     return facts
 
 
-def _write_dataset_pages(env, results_dir, datasets, detect_n, *, gallery, min_n, written):
+def _write_dataset_pages(env, results_dir, datasets, detect_n, *, gallery, min_n, written, stores):
     """Write ``datasets/<id>.html`` for every dataset (and drop pages of older runs' datasets).
 
     Returns the cohort page's dataset rows.
@@ -839,7 +850,15 @@ def _write_dataset_pages(env, results_dir, datasets, detect_n, *, gallery, min_n
     ds_rows, names = [], set()
     for dataset_id, entry in sorted(datasets.items()):
         entry = entry or {}
-        ctx = _dataset_context(results_dir, dataset_id, entry, detect_n, gallery=gallery, min_n=min_n)
+        ctx = _dataset_context(
+            results_dir,
+            dataset_id,
+            entry,
+            detect_n,
+            gallery=gallery,
+            min_n=min_n,
+            store=stores.get(dataset_id),
+        )
         page = env.get_template("dataset.html").render(
             title=f"ctc-cad: {dataset_id}", written=written, cohort_href="../report.html", **ctx
         )
