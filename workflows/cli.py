@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from pathlib import Path
@@ -407,8 +408,12 @@ def _cmd_demo(args) -> int:
         scheduler=args.scheduler,
         workers=args.workers,
         **_cluster_options(args),
+        progress=not args.quiet,
     )
-    print(f"report: {report}")
+    # the same closing lines as run: what was computed, and the detection figures
+    for line in closing_summary(json.loads((report.parent / "summary.json").read_text())):
+        print(line)
+    print(f"report: {report.resolve()}")
     return 0
 
 
