@@ -137,3 +137,21 @@ def test_demo_checks_the_scheduler_before_making_the_cohort(no_store_may_be_read
     line, _ = _one_line_error(capsys, ["demo", "--out", str(tmp_path / "demo"), "--scheduler", "nope"])
     assert "unknown scheduler 'nope'" in line
     assert touched == [] and not (tmp_path / "demo").exists()
+
+
+@pytest.mark.slow
+def test_demo_prints_its_closing_summary_and_shows_the_froc(tmp_path, capsys):
+    """`ctc-cad demo` is a run: the same closing lines, and its report carries the FROC curve."""
+    import json
+
+    argv = ["demo", "--out", str(tmp_path / "demo"), "--patients", "1", "--methods", "kernel"]
+    assert main([*argv, "--scheduler", "synchronous", "-q"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    results = tmp_path / "demo" / "results"
+    assert out[0] == "2 datasets: 2 computed, 0 skipped (already complete), 0 failed"
+    assert out[-1] == f"report: {(results / 'report.html').resolve()}"
+    summary = json.loads((results / "summary.json").read_text())
+    page = (results / "report.html").read_text()
+    assert summary["methods"]["kernel"]["total"] > 0  # the demo's seed gives patient 1 polyps
+    assert any(line.startswith("kernel: ") and "polyps" in line for line in out)
+    assert 'alt="FROC: per-polyp sensitivity' in page and "bootstrap 95 % interval" in page

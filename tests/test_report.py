@@ -559,6 +559,19 @@ def test_cohort_page_froc_with_bands_and_size_class_intervals_from_summary(tmp_p
                 f"({100 * lo:.0f}–{100 * hi:.0f})"
             )
             assert f"<td>{cell}</td>" in page, cell
+    # sensitivity at a false-positive budget: summary.json's at_fp, cell for cell
+    fp_rows = rs.read_csv(tmp_path / "sensitivity_at_fp.csv")
+    assert len(fp_rows) == 2 * 2 * 7  # methods x (all, >= 6 mm) x levels
+    for r in fp_rows:
+        a = back["froc"][r["method"]]["n_vertices"]["at_fp"]["all" if r["polyps"] == "all" else "ge6mm"]
+        k = a["fp_level"].index(float(r["fp_per_dataset"]))
+        assert float(r["sensitivity"]) == pytest.approx(a["sensitivity"][k], abs=1e-12)
+        assert [float(r["ci_low"]), float(r["ci_high"])] == pytest.approx(a["sensitivity_ci"][k], abs=1e-12)
+    a = back["froc"]["kernel"]["n_vertices"]["at_fp"]["all"]
+    k = a["fp_level"].index(3.0)
+    lo, hi = a["sensitivity_ci"][k]
+    assert f"<td>{100 * a['sensitivity'][k]:.0f} % ({100 * lo:.0f}–{100 * hi:.0f})</td>" in page
+    assert "<th>≤ 3 FP</th>" in page
     # the figure: one step curve and one band per method, the curve's own numbers
     fig = froc_ci_figure(summary["froc"])
     ax = fig.axes[0]

@@ -58,6 +58,7 @@ __all__ = [
     "render_candidates_from_results",
     "point_at",
     "size_ci_rows",
+    "at_fp_rows",
     "dataset_page_name",
     "detection_thresholds",
     "write_report",
@@ -429,13 +430,16 @@ def _short(v) -> str:
 def _cohort_sections(results_dir: Path, methods: dict, froc: dict) -> dict:
     """Tables, comparisons and figures of the cohort page (empty when no metrics)."""
     if not methods:
-        return {"sensitivity": None, "size_ci": None}
+        return {"sensitivity": None, "size_ci": None, "at_fp": None}
     fig8_png = fg.fig8_fp_vs_n(methods, results_dir / "fig8_fp_vs_n.png")
     rows = write_sensitivity_table(methods, results_dir / "sensitivity_by_size.csv")
     ci_rows = size_ci_rows(methods, froc)
     if ci_rows:
         rs.write_csv(results_dir / "sensitivity_by_size_ci.csv", list(ci_rows[0]), ci_rows)
     size_ci = _size_ci_table(ci_rows)
+    fp_rows = at_fp_rows({k: v for k, v in froc.items() if k in methods})
+    if fp_rows:
+        rs.write_csv(results_dir / "sensitivity_at_fp.csv", list(fp_rows[0]), fp_rows)
     target = common_target(methods)
     base = "kernel" if "kernel" in methods else next(iter(methods))
     comparisons = []
@@ -493,6 +497,7 @@ def _cohort_sections(results_dir: Path, methods: dict, froc: dict) -> dict:
             _froc_figure(methods, froc),
         ],
         "size_ci": _table(size_ci) if size_ci else None,
+        "at_fp": _table(_at_fp_table(fp_rows)) if fp_rows else None,
     }
 
 
@@ -593,6 +598,57 @@ def size_ci_rows(methods: dict, froc: dict) -> list[dict]:
                 }
             )
     return rows
+
+
+def at_fp_rows(froc: dict) -> list[dict]:
+    """Sensitivity with its bootstrap 95 % interval at fixed false-positive rates, per method.
+
+    From summary.json's ``froc[method][score]["at_fp"]`` (all polyps and polyps ≥ 6 mm, at 1,
+    2, 3, 4, 6, 8 and 10 false positives per dataset): the highest sensitivity of any threshold
+    keeping at most that many false positives per dataset.
+
+    Returns
+    -------
+    rows : list of dict
+        ``method``, ``score`` (``n_vertices``: the paper's size filter; ``score``: a
+        classifier's), ``polyps`` (``all`` or ``>= 6 mm``), ``fp_per_dataset``,
+        ``sensitivity``, ``ci_low``, ``ci_high``, ``threshold``.
+    """
+    rows = []
+    for method, entries in froc.items():
+        for score, entry in (entries or {}).items():
+            for key, label in (("all", "all"), ("ge6mm", ">= 6 mm")):
+                a = (entry.get("at_fp") or {}).get(key)
+                if not a:
+                    continue
+                for k, level in enumerate(a["fp_level"]):
+                    lo, hi = a["sensitivity_ci"][k]
+                    rows.append(
+                        {
+                            "method": method,
+                            "score": score,
+                            "polyps": label,
+                            "fp_per_dataset": level,
+                            "sensitivity": a["sensitivity"][k],
+                            "ci_low": lo,
+                            "ci_high": hi,
+                            "threshold": a["threshold"][k],
+                        }
+                    )
+    return rows
+
+
+def _at_fp_table(rows: list[dict]) -> list[dict]:
+    """at_fp_rows as one row per (method, score, polyps), one column per false-positive rate."""
+    out: dict[tuple, dict] = {}
+    for r in rows:
+        name = r["method"] if r["score"] == "n_vertices" else f"{r['method']} (classifier)"
+        t = out.setdefault((name, r["polyps"]), {"method": name, "polyps": r["polyps"]})
+        cell = ""
+        if r["sensitivity"] is not None and r["ci_low"] is not None:
+            cell = f"{100 * r['sensitivity']:.0f} % ({100 * r['ci_low']:.0f}–{100 * r['ci_high']:.0f})"
+        t[f"≤ {r['fp_per_dataset']:g} FP"] = cell
+    return list(out.values())
 
 
 def _size_ci_table(rows: list[dict]) -> list[dict]:
