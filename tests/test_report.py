@@ -361,10 +361,17 @@ def test_dataset_page_gallery_of_ct_planes(tmp_path):
         "polyp_id": "",
         "fp_source": "",
     }
+    # the patient frame (here a made-up one: LPS = (x, -y, z)), size and classifier score
+    cols += ["equivalent_diameter_mm", "lps_x", "lps_y", "lps_z", "score"]
+    row.update(equivalent_diameter_mm=4.46, lps_x=centre[2], lps_y=-centre[1], lps_z=centre[0], score=0.8123)
     rs.write_csv(ddir / rs.CANDIDATES, cols, [row])
-    summary = {"datasets": {"A": {"status": "complete", "store": str(store)}}}
-    write_report(tmp_path / "out", summary)
+    # the run passes the store's path (summary.json has only its name): that one is read
+    summary = {"datasets": {"A": {"status": "complete", "store": "A.zarr"}}}
+    write_report(tmp_path / "out", summary, stores={"A": store})
     sub = (tmp_path / "out" / "datasets" / "A.html").read_text()
+    assert "<th>LPS x, y, z (mm)</th>" in sub and "<td>15.0, -10.0, 30.0</td>" in sub
+    assert "<td>4.5</td>" in sub and "<td>0.812</td>" in sub and "<th>score</th>" in sub
+    assert 'alt="#1 kernel: FP, 40 vertices, 4.5 mm, LPS (15.0, -10.0, 30.0) mm"' in sub
     (png,) = embedded_pngs(sub)
     from matplotlib.image import imread
 

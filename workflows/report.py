@@ -733,6 +733,7 @@ def _candidates_and_gallery(rows, detect_n, store, *, gallery, min_n):
     rows = sorted(rows, key=lambda r: (r["method"], -int(r["n_vertices"])))
     table_rows, shots = [], []
     thumbs = _thumbnailer(store) if rows and gallery else None
+    scored = any(r.get("score") not in (None, "") for r in rows)
     for k, r in enumerate(rows, 1):
         n = int(r["n_vertices"])
         n_detect = detect_n.get(r["method"], min_n)
@@ -740,28 +741,46 @@ def _candidates_and_gallery(rows, detect_n, store, *, gallery, min_n):
             truth = f"polyp {r['polyp_id']}"
         else:
             truth = f"FP: {r['fp_source']}" if r.get("fp_source") else "FP"
-        table_rows.append(
-            {
-                "#": k,
-                "method": r["method"],
-                "z, y, x (mm)": f"{float(r['z']):.1f}, {float(r['y']):.1f}, {float(r['x']):.1f}",
-                "vertices": n,
-                "mean H (cm⁻¹)": f"{10 * float(r['mean_H']):.2f}",
-                "mean SI": f"{float(r['mean_SI']):.2f}",
-                "truth": truth,
-                "detected": f"yes (N ≥ {n_detect})" if n >= n_detect else "",
-            }
-        )
+        # the patient frame a viewer jumps to, and the size a radiologist reports
+        lps = _numbers(r, ("lps_x", "lps_y", "lps_z"))
+        size = _numbers(r, ("equivalent_diameter_mm",))
+        row = {
+            "#": k,
+            "method": r["method"],
+            "z, y, x (mm)": f"{float(r['z']):.1f}, {float(r['y']):.1f}, {float(r['x']):.1f}",
+            "LPS x, y, z (mm)": ", ".join(f"{v:.1f}" for v in lps) if lps else "",
+            "vertices": n,
+            "size (mm)": f"{size[0]:.1f}" if size else "",
+            "mean H (cm⁻¹)": f"{10 * float(r['mean_H']):.2f}",
+            "mean SI": f"{float(r['mean_SI']):.2f}",
+        }
+        if scored:
+            row["score"] = f"{float(r['score']):.3f}" if r.get("score") not in (None, "") else ""
+        row["truth"] = truth
+        row["detected"] = f"yes (N ≥ {n_detect})" if n >= n_detect else ""
+        table_rows.append(row)
         if n >= n_detect and thumbs is not None and len(shots) < gallery:
             img = thumbs(_centroid(r))
             if img is not None:
-                shots.append({"caption": f"#{k} {r['method']}: {truth}, {n} vertices", "src": _data_uri(img)})
+                where = f", LPS ({row['LPS x, y, z (mm)']}) mm" if lps else ""
+                what = f"{n} vertices" + (f", {size[0]:.1f} mm" if size else "")
+                shots.append(
+                    {"caption": f"#{k} {r['method']}: {truth}, {what}{where}", "src": _data_uri(img)}
+                )
     note = ""
     if thumbs is None and rows and gallery:
         note = "CT planes not shown: the input store is not readable from here."
     elif thumbs is not None and sum(1 for t in table_rows if t["detected"]) > len(shots):
         note = f"CT planes of the first {len(shots)} detected candidates shown."
     return _table(table_rows), shots, note
+
+
+def _numbers(row: dict, keys) -> list[float] | None:
+    """The row's values of ``keys`` as floats, or None if any is missing or empty (older tables)."""
+    try:
+        return [float(row[k]) for k in keys]
+    except (KeyError, TypeError, ValueError):
+        return None
 
 
 def _thumbnailer(store, *, half_mm=30.0):
