@@ -845,14 +845,8 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60,
 
     cohort = _cohort_sections(results_dir, methods, summary.get("froc") or {})
     shown = list(cohort.pop("figures", []))
-    snap_note = ""
-    if snapshots and methods:
-        try:
-            for caption, png in render_candidates_from_results(results_dir, summary, max_images=snapshots):
-                shown.append((caption, _data_uri(png.read_bytes())))
-        except Exception as exc:  # noqa: BLE001 - pictures are optional, numbers are not
-            snap_note = f"candidate snapshots not rendered: {exc}"
-    shown += [(caption, _data_uri(p.read_bytes())) for caption, p in extra]
+    snaps, snap_note = _snapshots(results_dir, summary, snapshots) if methods else ([], "")
+    shown += snaps + [(caption, _data_uri(p.read_bytes())) for caption, p in extra]
 
     timing = summary.get("timing_seconds") or {}
     timing_rows = write_timing_table(timing, results_dir / "timing.csv", datasets=datasets) if timing else []
@@ -885,6 +879,19 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60,
     out = results_dir / "report.html"
     _write_text(out, page)
     return out
+
+
+def _snapshots(results_dir: Path, summary: dict, limit: int) -> tuple[list, str]:
+    """Up to ``limit`` candidate snapshots as (caption, data URI), and a note if they failed."""
+    shown: list[tuple[str, str]] = []
+    if not limit:
+        return shown, ""
+    try:
+        for caption, png in render_candidates_from_results(results_dir, summary, max_images=limit):
+            shown.append((caption, _data_uri(png.read_bytes())))
+    except Exception as exc:  # noqa: BLE001 - pictures are optional, numbers are not
+        return shown, f"candidate snapshots not rendered: {exc}"
+    return shown, ""
 
 
 def _run_facts(summary: dict, timing: dict) -> list[tuple[str, object]]:
