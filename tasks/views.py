@@ -235,3 +235,61 @@ def ring(shape, centre_rc, radius_px: float, *, width_px: float = 1.0) -> np.nda
     r, c = np.ogrid[: int(shape[0]), : int(shape[1])]
     d = np.hypot(r - float(centre_rc[0]), c - float(centre_rc[1]))
     return np.abs(d - radius_px) <= width_px / 2.0
+
+
+__all__ += ["patch_projection"]
+
+
+def patch_projection(verts, faces, centre, normal, radius_mm: float, *, tilt_deg: float = 35.0) -> dict:
+    """The mesh patch around a point as a camera on the lumen side sees it (orthographic).
+
+    The camera looks at ``centre`` along ``-w``, with ``w`` the lumen normal tilted by
+    ``tilt_deg`` towards the same tangent as :func:`oblique_view_angles`; the image plane is
+    spanned by ``u`` (right) and ``v`` (up, the part of the patient's +z not along ``w``, else
+    +y). Faces are returned far to near, so drawing them in order hides what is behind.
+
+    Parameters
+    ----------
+    verts : (V, 3) array_like of float
+        Vertices in mm, (z, y, x).
+    faces : (F, 3) array_like of int
+    centre, normal : (3,) array_like of float
+        The point and the direction into the lumen there, (z, y, x).
+    radius_mm : float
+        Faces with all three vertices within this distance of ``centre`` are kept.
+    tilt_deg : float, keyword-only
+
+    Returns
+    -------
+    view : dict
+        ``xy`` (F', 3, 2) triangle corners in the image plane (mm, centre at 0); ``faces``
+        (F', 3) the faces drawn, far to near; ``depth`` (F',) towards the camera (mm);
+        ``facing`` (F',) cosine between each face's normal and ``w`` (1: facing the camera;
+        the sign follows the face winding, so use its absolute value for shading).
+    """
+    verts = np.asarray(verts, dtype=np.float64)
+    c = _vec3(centre, "centre")
+    n = _vec3(normal, "normal")
+    if not np.linalg.norm(n) > 0:
+        raise ValueError("normal must be non-zero")
+    if not 0.0 <= tilt_deg < 90.0:
+        raise ValueError(f"tilt_deg must be in [0, 90), got {tilt_deg}")
+    sel = faces_within(verts, faces, c, radius_mm)
+    # in (x, y, z), a right-handed frame, so the picture is not mirrored; the same tangent as
+    # oblique_view_angles
+    n = n[::-1] / np.linalg.norm(n)
+    t = np.cross(n, np.eye(3)[np.argmin(np.abs(n))])
+    w = n + np.tan(np.radians(tilt_deg)) * t / np.linalg.norm(t)
+    w /= np.linalg.norm(w)
+    up = np.array([0.0, 0.0, 1.0]) if abs(w[2]) < 0.95 else np.array([0.0, 1.0, 0.0])
+    v = up - (up @ w) * w
+    v /= np.linalg.norm(v)
+    u = np.cross(v, w)  # right x up = towards the camera
+    p = (verts[sel] - c)[..., ::-1]  # (F', 3, 3), x, y, z
+    depth = (p @ w).mean(axis=1)
+    fn = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    norm = np.linalg.norm(fn, axis=1)
+    facing = np.divide(fn @ w, norm, out=np.zeros(len(sel)), where=norm > 0)
+    order = np.argsort(depth, kind="stable")
+    xy = np.stack([p @ u, p @ v], axis=-1)
+    return {"xy": xy[order], "faces": sel[order], "depth": depth[order], "facing": facing[order]}

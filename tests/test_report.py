@@ -372,7 +372,7 @@ def test_dataset_page_gallery_of_ct_planes(tmp_path):
     assert "<th>LPS x, y, z (mm)</th>" in sub and "<td>15.0, -10.0, 30.0</td>" in sub
     assert "<td>4.5</td>" in sub and "<td>0.812</td>" in sub and "<th>score</th>" in sub
     assert 'alt="#1 kernel: FP, 40 vertices, 4.5 mm, LPS (15.0, -10.0, 30.0) mm"' in sub
-    (png,) = embedded_pngs(sub)
+    (png,) = embedded_pngs(sub)  # no mesh in the results folder: CT planes only
     from matplotlib.image import imread
 
     img = imread(io.BytesIO(png))
@@ -589,3 +589,39 @@ def test_cohort_page_froc_with_bands_and_size_class_intervals_from_summary(tmp_p
         np.testing.assert_allclose(line.get_ydata(), 100 * np.array(c["sensitivity"]))
     no_external_resources(page)
     well_formed(page)
+
+
+@pytest.mark.filterwarnings("ignore:The data type", "ignore:Consolidated metadata")
+def test_gallery_shows_the_surface_patch_coloured_by_H(tmp_path):
+    """With the dataset's mesh and curvature beside candidates.csv, each detected candidate also
+    gets its surface patch: a sphere of H < 0 everywhere (red), framed in black."""
+    import xarray as xr
+    from matplotlib.image import imread
+
+    from ctc_cad.storage.volume import write_volume
+
+    verts, faces = sphere_mesh(radius=6.0)
+    normals = verts / np.linalg.norm(verts, axis=1, keepdims=True)
+    centre = np.array([0.0, 0.0, 6.0])  # on the sphere, +x side
+    hu = np.full((21, 21, 21), -1000, np.int16)
+    store = write_volume(tmp_path / "A.zarr", hu, spacing=(1.0, 1.0, 1.0), origin=(-10.0, -10.0, -10.0))
+    ddir = tmp_path / "out" / "A"
+    ddir.mkdir(parents=True)
+    rs.write_json(ddir / rs.COMPLETE, {"status": "complete"})
+    np.savez(ddir / "mesh.npz", verts=verts, faces=faces, normals=normals)
+    xr.Dataset(
+        {"H": (("estimator", "vertex"), np.full((1, len(verts)), -1 / 6.0))},
+        coords={"estimator": ["kernel"], "vertex": np.arange(len(verts))},
+    ).to_zarr(ddir / "curvature.zarr")
+    cols = ["method", "z", "y", "x", "n_vertices", "mean_H", "mean_SI", "polyp_id", "fp_source"]
+    row = dict(zip(cols, ["kernel", *centre, 40, -1 / 6.0, 1.0, "p1", ""], strict=True))
+    rs.write_csv(ddir / rs.CANDIDATES, cols, [row])
+    write_report(tmp_path / "out", {"datasets": {"A": {"status": "complete"}}}, stores={"A": store})
+    sub = (tmp_path / "out" / "datasets" / "A.html").read_text()
+    ct, patch = embedded_pngs(sub)
+    assert 'alt="#1 kernel: polyp p1, 40 vertices: surface patch coloured by H"' in sub
+    img = imread(io.BytesIO(patch))[..., :3]
+    assert img.shape == (160, 160, 3)
+    assert img[80, 80, 0] > 0.5 and img[80, 80, 0] > 1.5 * img[80, 80, 2]  # red: H < 0
+    assert img[2, 2].max() < 0.05  # outside the patch: black
+    well_formed(sub)

@@ -70,3 +70,54 @@ def test_window_and_ring():
     m = views.ring((41, 41), (20, 20), 10.0, width_px=1.0)
     rr, cc = np.nonzero(m)
     assert np.all(np.abs(np.hypot(rr - 20, cc - 20) - 10.0) <= 0.5) and m.sum() > 50
+
+
+def _plane_mesh(n=21, step=1.0):
+    """A flat square grid in the plane z = 0 (mm, (z, y, x) vertices), two triangles a cell."""
+    g = (np.arange(n) - n // 2) * step
+    y, x = np.meshgrid(g, g, indexing="ij")
+    verts = np.stack([np.zeros(x.size), y.ravel(), x.ravel()], axis=1)
+    k = np.arange(n * n).reshape(n, n)
+    a, b, c, d = k[:-1, :-1].ravel(), k[:-1, 1:].ravel(), k[1:, :-1].ravel(), k[1:, 1:].ravel()
+    faces = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    return verts, faces
+
+
+def test_patch_projection_of_a_plane_seen_along_its_normal_is_the_plane():
+    verts, faces = _plane_mesh()
+    v = views.patch_projection(verts, faces, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), 5.0, tilt_deg=0.0)
+    assert len(v["faces"]) == len(views.faces_within(verts, faces, (0, 0, 0), 5.0)) > 0
+    # camera on +z looking down, up = +y: the picture is (x, y), not mirrored
+    np.testing.assert_allclose(v["xy"], verts[v["faces"]][..., [2, 1]], atol=1e-12)
+    np.testing.assert_allclose(v["depth"], 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.abs(v["facing"]), 1.0)
+
+
+@pytest.mark.parametrize("tilt", [20.0, 35.0, 60.0])
+def test_patch_projection_tilted_foreshortens_and_orders_far_to_near(tilt):
+    verts, faces = _plane_mesh()
+    v = views.patch_projection(verts, faces, (0.0, 0.0, 0.0), (2.0, 0.0, 0.0), 8.0, tilt_deg=tilt)
+    # a plane seen at the tilt: every face is cos(tilt) facing, areas shrink by cos(tilt)
+    np.testing.assert_allclose(np.abs(v["facing"]), np.cos(np.radians(tilt)), atol=1e-12)
+    xy = v["xy"]
+    e1, e2 = xy[:, 1] - xy[:, 0], xy[:, 2] - xy[:, 0]
+    area2d = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    np.testing.assert_allclose(area2d, 0.5 * np.cos(np.radians(tilt)), atol=1e-12)
+    assert np.all(np.diff(v["depth"]) >= 0)  # painter's order: far first
+    # orthographic: distances in the picture never exceed those in space
+    p = verts[v["faces"]]
+    assert np.all(
+        np.linalg.norm(xy[:, 0] - xy[:, 1], axis=1) <= np.linalg.norm(p[:, 0] - p[:, 1], axis=1) + 1e-12
+    )
+
+
+def test_patch_projection_of_a_bump_puts_its_top_nearest():
+    """A spherical cap on the plane, seen down the normal: its faces are the nearest, drawn last."""
+    verts, faces = _plane_mesh(n=41, step=0.5)
+    r = np.hypot(verts[:, 1], verts[:, 2])
+    verts[:, 0] = np.where(r < 3.0, np.sqrt(np.maximum(3.0**2 - r**2, 0.0)), 0.0)
+    v = views.patch_projection(verts, faces, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), 9.0, tilt_deg=0.0)
+    on_cap = (r[v["faces"]] < 2.5).all(axis=1)
+    assert on_cap[-10:].all() and not on_cap[:10].any()
+    with pytest.raises(ValueError, match="non-zero"):
+        views.patch_projection(verts, faces, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 5.0)

@@ -37,6 +37,7 @@ __all__ = [
     "candidate_figure",
     "render_candidate",
     "ct_thumbnail",
+    "patch_view_png",
 ]
 
 #: Huang, Summers & Hara 2005, Fig. 8: (N, FP per dataset) where each method found 47/53.
@@ -469,3 +470,54 @@ def ct_thumbnail(
     buf = io.BytesIO()
     imsave(buf, np.concatenate(row[:-1], axis=1), format="png")
     return buf.getvalue()
+
+
+def patch_view_png(
+    verts, faces, H, centre, normal, *, radius_mm: float = 15.0, h_range_cm: float = 4.0, px: int = 160
+) -> bytes:
+    """A candidate's surface patch seen from the lumen, faces coloured by mean curvature, as PNG.
+
+    A fast 2-D drawing of :func:`ctc_cad.tasks.views.patch_projection` (orthographic, 35° off
+    the normal, far faces first, shaded by how squarely each face looks at the camera), cheap
+    enough for one picture per detected candidate; :func:`render_candidate` is the slower 3-D
+    figure with axes and a colour bar.
+
+    Parameters
+    ----------
+    verts : (V, 3) array_like of float
+        Vertices in mm, (z, y, x).
+    faces : (F, 3) array_like of int
+    H : (V,) array_like of float
+        Mean curvature, mm⁻¹ (colour scale ±``h_range_cm`` cm⁻¹, polyp-like H < 0 red; NaN grey).
+    centre, normal : (3,) array_like of float
+        The candidate's centroid and the direction into the lumen there, (z, y, x).
+    radius_mm : float, keyword-only
+        Faces within this distance of ``centre`` are drawn; the picture spans ±radius_mm.
+    h_range_cm : float, keyword-only
+    px : int, keyword-only
+        Width and height of the picture in pixels.
+
+    Returns
+    -------
+    png : bytes
+    """
+    from matplotlib.collections import PolyCollection
+
+    H = np.asarray(H, dtype=np.float64)
+    if H.shape != (len(np.asarray(verts)),):
+        raise ValueError(f"H must have shape ({len(np.asarray(verts))},), got {H.shape}")
+    view = views.patch_projection(verts, faces, centre, normal, radius_mm)
+    face_h = 10.0 * H[view["faces"]].mean(axis=1)  # cm⁻¹
+    rgba = colormaps["coolwarm_r"](Normalize(-h_range_cm, h_range_cm)(np.nan_to_num(face_h)))
+    rgba[~np.isfinite(face_h)] = (0.6, 0.6, 0.6, 1.0)
+    rgba[:, :3] *= (0.35 + 0.65 * np.abs(view["facing"]))[:, None]
+    fig = Figure(figsize=(px / 100, px / 100), dpi=100)
+    ax = fig.add_axes((0, 0, 1, 1))
+    ax.add_collection(PolyCollection(view["xy"], facecolors=rgba, edgecolors="none", antialiased=False))
+    ax.set_xlim(-radius_mm, radius_mm)
+    ax.set_ylim(-radius_mm, radius_mm)
+    ax.set_aspect("equal")
+    ax.set_facecolor("black")
+    ax.set_axis_off()
+    fig.patch.set_facecolor("black")
+    return png_bytes(fig, dpi=100)

@@ -712,7 +712,14 @@ def _dataset_context(results_dir, dataset_id, entry, detect_n, *, gallery, min_n
             else:
                 rows.append(r)
     store = store or entry.get("store") or record.get("store")
-    table, shots, note = _candidates_and_gallery(rows, detect_n, store, gallery=gallery, min_n=min_n)
+    table, shots, note = _candidates_and_gallery(
+        rows,
+        detect_n,
+        store,
+        gallery=gallery,
+        min_n=min_n,
+        patches=_patcher(ddir) if rows and gallery else None,
+    )
     return {
         "dataset_id": dataset_id,
         "facts": _table([{"item": k, "value": v} for k, v in facts.items() if v not in ("", None)]),
@@ -728,7 +735,7 @@ def _dataset_context(results_dir, dataset_id, entry, detect_n, *, gallery, min_n
     }
 
 
-def _candidates_and_gallery(rows, detect_n, store, *, gallery, min_n):
+def _candidates_and_gallery(rows, detect_n, store, *, gallery, min_n, patches=None):
     """The candidates table (by method, largest first) and CT thumbnails of the detected ones."""
     rows = sorted(rows, key=lambda r: (r["method"], -int(r["n_vertices"])))
     table_rows, shots = [], []
@@ -764,8 +771,13 @@ def _candidates_and_gallery(rows, detect_n, store, *, gallery, min_n):
             if img is not None:
                 where = f", LPS ({row['LPS x, y, z (mm)']}) mm" if lps else ""
                 what = f"{n} vertices" + (f", {size[0]:.1f} mm" if size else "")
+                patch = patches(r["method"], _centroid(r)) if patches is not None else None
                 shots.append(
-                    {"caption": f"#{k} {r['method']}: {truth}, {what}{where}", "src": _data_uri(img)}
+                    {
+                        "caption": f"#{k} {r['method']}: {truth}, {what}{where}",
+                        "src": _data_uri(img),
+                        "patch": _data_uri(patch) if patch is not None else "",
+                    }
                 )
     note = ""
     if thumbs is None and rows and gallery:
@@ -781,6 +793,33 @@ def _numbers(row: dict, keys) -> list[float] | None:
         return [float(row[k]) for k in keys]
     except (KeyError, TypeError, ValueError):
         return None
+
+
+def _patcher(dataset_dir: Path, *, radius_mm: float = 15.0):
+    """A function (method, centroid) -> PNG bytes of the candidate's surface patch coloured by
+    that method's H, or None when the dataset's mesh or curvature table cannot be read."""
+    try:
+        mesh = rs.load_mesh(dataset_dir)
+        curvature = rs.read_curvature(dataset_dir)
+    except Exception:  # noqa: BLE001 - no mesh, no patch views; the CT planes stay
+        return None
+    cache: dict[str, np.ndarray] = {}
+
+    def patch(method, centre):
+        if method not in cache:
+            if method not in list(curvature["estimator"].values):
+                return None
+            cache[method] = np.asarray(curvature["H"].sel(estimator=method).values, dtype=np.float64)
+        normal = (
+            views.mean_normal_near(mesh["verts"], mesh["normals"], centre, 3.0) if "normals" in mesh else None
+        )
+        if normal is None or not len(views.faces_within(mesh["verts"], mesh["faces"], centre, radius_mm)):
+            return None
+        return fg.patch_view_png(
+            mesh["verts"], mesh["faces"], cache[method], centre, normal, radius_mm=radius_mm
+        )
+
+    return patch
 
 
 def _thumbnailer(store, *, half_mm=30.0):
