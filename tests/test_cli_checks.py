@@ -136,6 +136,8 @@ def test_demo_checks_the_scheduler_before_making_the_cohort(no_store_may_be_read
     assert "cannot reach the scheduler" in line and took < 5
     line, _ = _one_line_error(capsys, ["demo", "--out", str(tmp_path / "demo"), "--scheduler", "nope"])
     assert "unknown scheduler 'nope'" in line
+    line, _ = _one_line_error(capsys, ["demo", "--out", str(tmp_path / "demo"), "--model", "nowhere.json"])
+    assert "model nowhere.json does not exist" in line
     assert touched == [] and not (tmp_path / "demo").exists()
 
 

@@ -164,12 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="refuse stores declaring more voxels than this (default 2**30; dask.config ctc_cad.max-voxels)",
     )
-    p.add_argument(
-        "--model",
-        default="none",
-        help="candidate classifier: a model JSON file from 'ctc-cad train', 'default' (the shipped "
-        "model) or 'none' (default: no score; the paper's size filter only)",
-    )
+    _add_model_option(p)
 
     p = sub.add_parser(
         "train",
@@ -227,10 +222,24 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="estimators (default: kernel and the paper's four two-stage variants)",
     )
+    _add_model_option(p)
     _add_scheduler_options(p, default="processes")
     for subparser in sub.choices.values():
         _add_verbosity(subparser, default=argparse.SUPPRESS)
     return parser
+
+
+# run and demo score candidates with the same model by default (demo is a run)
+DEFAULT_MODEL_SPEC = "none"
+
+
+def _add_model_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--model",
+        default=DEFAULT_MODEL_SPEC,
+        help="candidate classifier: a model JSON file from 'ctc-cad train', 'default' (the shipped "
+        f"model) or 'none' (no score; the paper's size filter only); default {DEFAULT_MODEL_SPEC}",
+    )
 
 
 def _add_scheduler_options(p: argparse.ArgumentParser, default: str = "threads") -> None:
@@ -399,8 +408,10 @@ def _cmd_train(args) -> int:
 
 
 def _cmd_demo(args) -> int:
+    from ctc_cad.workflows.classify import read_model
     from ctc_cad.workflows.cohort import run_demo
 
+    model = read_model(args.model)  # before the cohort is made: a bad path costs nothing
     report = run_demo(
         args.out,
         patients=args.patients,
@@ -409,6 +420,7 @@ def _cmd_demo(args) -> int:
         workers=args.workers,
         **_cluster_options(args),
         progress=not args.quiet,
+        model=model,
     )
     # the same closing lines as run: what was computed, and the detection figures
     for line in closing_summary(json.loads((report.parent / "summary.json").read_text())):
