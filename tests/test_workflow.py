@@ -118,6 +118,11 @@ def test_results_layout_and_schema(cohort, reference_run):
     assert all(any("coverage" in w for w in ws) for ws in warned.values())
     assert all(summary_file["datasets"][k]["lumen"].startswith("lumen: ") for k in warned)
     assert (out / "report.html").exists()
+    # the dataset pages read the CT from the stores the run was given (summary.json names them
+    # only by folder name): the gallery is there wherever the command was run from
+    pages = [p.read_text() for p in (out / "datasets").glob("*.html")]
+    assert len(pages) == 4 and not any("input store is not readable" in p for p in pages)
+    assert any("CT planes through the detected candidates" in p for p in pages)
 
 
 def test_acquisition_warnings_are_printed_for_the_first_datasets(cohort, reference_run, capsys):
@@ -150,6 +155,20 @@ def test_cli_rerun_says_what_it_did_and_takes_verbosity_anywhere(cohort, referen
     assert rc == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == "4 datasets: 0 computed, 4 skipped (already complete), 0 failed"
+    ids = sorted(summary["datasets"])
+    assert lines[1] == f"skipped (results kept, timing from their complete.json): {', '.join(ids)}"
+    # the rerun keeps every dataset's stage times (read from its complete.json), not its own wall time
+    rerun = json.loads((out / "summary.json").read_text())
+    assert rerun["skipped"] == ids
+    for did in ids:
+        assert rerun["datasets"][did]["timing"] == rs.read_completion(out / did)["timing"]
+    assert rerun["timing_seconds"] == pytest.approx(summary["timing_seconds"], rel=1e-12)
+    total = sum(summary["timing_seconds"].values())
+    assert rerun["results_seconds"] == pytest.approx(total, rel=1e-12)
+    page = (out / "report.html").read_text()
+    assert f"<td>skipped (already complete)</td><td>4: {', '.join(ids)}</td>" in page
+    assert f"from each dataset&#39;s complete.json)</td><td>{total:.1f}</td>" in page
+    assert f"<td>wall time of this run (s)</td><td>{rerun['wall_seconds']:.1f}</td>" in page
     for name in ("kernel", "two-stage"):
         m = summary["methods"][name]
         want = f"{name}: {m['found'][-1]}/{m['total']} polyps"

@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import NoReturn
 
 from ctc_cad.storage.results import ResultsBusyError
 from ctc_cad.tasks.methods import DEFAULT_METHODS, parse_methods
 from ctc_cad.workflows.schedulers import SchedulerError
 
 log = logging.getLogger("ctc_cad")
+MAX_NAMED = 8  # skipped datasets named in the closing summary; summary.json lists all
 
 
 def _positive_int(text: str) -> int:
@@ -50,8 +53,15 @@ def _add_verbosity(p: argparse.ArgumentParser, *, default) -> None:
     g.add_argument("-q", "--quiet", action="store_true", default=default, help="no progress bar and no log")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (the usage block would bury the message; --help has it)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"ctc-cad: error: {message.strip().splitlines()[0]} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="ctc-cad",
         description="Colonic polyp candidates in CT colonography by surface curvature "
         "(Huang, Summers & Hara 2005), as a Dask dataflow.",
@@ -160,12 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="refuse stores declaring more voxels than this (default 2**30; dask.config ctc_cad.max-voxels)",
     )
-    p.add_argument(
-        "--model",
-        default="none",
-        help="candidate classifier: a model JSON file from 'ctc-cad train', 'default' (the shipped "
-        "model) or 'none' (default: no score; the paper's size filter only)",
-    )
+    _add_model_option(p)
 
     p = sub.add_parser(
         "train",
@@ -223,10 +228,24 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="estimators (default: kernel and the paper's four two-stage variants)",
     )
+    _add_model_option(p)
     _add_scheduler_options(p, default="processes")
     for subparser in sub.choices.values():
         _add_verbosity(subparser, default=argparse.SUPPRESS)
     return parser
+
+
+# run and demo score candidates with the same model by default (demo is a run)
+DEFAULT_MODEL_SPEC = "none"
+
+
+def _add_model_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--model",
+        default=DEFAULT_MODEL_SPEC,
+        help="candidate classifier: a model JSON file from 'ctc-cad train', 'default' (the shipped "
+        f"model) or 'none' (no score; the paper's size filter only); default {DEFAULT_MODEL_SPEC}",
+    )
 
 
 def _add_scheduler_options(p: argparse.ArgumentParser, default: str = "threads") -> None:
@@ -321,13 +340,19 @@ def _cmd_synth(args) -> int:
 
 
 def closing_summary(summary: dict) -> list[str]:
-    """What a run did, in a few lines: datasets done, skipped and failed, and per method the
+    """What a run did, in a few lines: datasets done, skipped (named) and failed, and per method the
     sensitivity and false positives per dataset at the paper's largest N where truth exists."""
     states = [s.get("status") for s in summary.get("datasets", {}).values()]
     lines = [
         f"{len(states)} datasets: {states.count('complete')} computed, {states.count('skipped')} skipped "
         f"(already complete), {states.count('failed')} failed"
     ]
+    skipped = sorted(k for k, s in summary.get("datasets", {}).items() if s.get("status") == "skipped")
+    if skipped:
+        shown = ", ".join(skipped[:MAX_NAMED]) + (
+            f" and {len(skipped) - MAX_NAMED} more" if len(skipped) > MAX_NAMED else ""
+        )
+        lines.append(f"skipped (results kept, timing from their complete.json): {shown}")
     for name, m in sorted(summary.get("methods", {}).items()):
         n, found, fp = (list(m.get(key, [])) for key in ("n", "found", "fp_per_dataset"))
         total = int(m.get("total") or 0)
@@ -403,8 +428,10 @@ def _cmd_train(args) -> int:
 
 
 def _cmd_demo(args) -> int:
+    from ctc_cad.workflows.classify import read_model
     from ctc_cad.workflows.cohort import run_demo
 
+    model = read_model(args.model)  # before the cohort is made: a bad path costs nothing
     report = run_demo(
         args.out,
         patients=args.patients,
@@ -412,8 +439,13 @@ def _cmd_demo(args) -> int:
         scheduler=args.scheduler,
         workers=args.workers,
         **_cluster_options(args),
+        progress=not args.quiet,
+        model=model,
     )
-    print(f"report: {report}")
+    # the same closing lines as run: what was computed, and the detection figures
+    for line in closing_summary(json.loads((report.parent / "summary.json").read_text())):
+        print(line)
+    print(f"report: {report.resolve()}")
     return 0
 
 

@@ -58,6 +58,9 @@ __all__ = [
     "timing_table",
     "write_timing_table",
     "render_candidates_from_results",
+    "point_at",
+    "size_ci_rows",
+    "at_fp_rows",
     "dataset_page_name",
     "detection_thresholds",
     "write_report",
@@ -423,12 +426,19 @@ def _short(v) -> str:
     return _fmt(v, 3) if isinstance(v, float) else str(v)
 
 
-def _cohort_sections(results_dir: Path, methods: dict) -> dict:
+def _cohort_sections(results_dir: Path, methods: dict, froc: dict) -> dict:
     """Tables, comparisons and figures of the cohort page (empty when no metrics)."""
     if not methods:
-        return {"sensitivity": None}
+        return {"sensitivity": None, "size_ci": None, "at_fp": None}
     fig8_png = fg.fig8_fp_vs_n(methods, results_dir / "fig8_fp_vs_n.png")
     rows = write_sensitivity_table(methods, results_dir / "sensitivity_by_size.csv")
+    ci_rows = size_ci_rows(methods, froc)
+    if ci_rows:
+        rs.write_csv(results_dir / "sensitivity_by_size_ci.csv", list(ci_rows[0]), ci_rows)
+    size_ci = _size_ci_table(ci_rows)
+    fp_rows = at_fp_rows({k: v for k, v in froc.items() if k in methods})
+    if fp_rows:
+        rs.write_csv(results_dir / "sensitivity_at_fp.csv", list(fp_rows[0]), fp_rows)
     target = common_target(methods)
     base = "kernel" if "kernel" in methods else next(iter(methods))
     comparisons = []
@@ -483,12 +493,176 @@ def _cohort_sections(results_dir: Path, methods: dict) -> dict:
                 "numbers in fig8_fp_vs_n.csv",
                 _data_uri(fig8_png.read_bytes()),
             ),
-            (
-                "FROC: per-polyp sensitivity against false positives per dataset, one point per N",
-                _data_uri(fg.png_bytes(fg.froc_figure(methods))),
-            ),
+            _froc_figure(methods, froc),
         ],
+        "size_ci": _table(size_ci) if size_ci else None,
+        "at_fp": _table(_at_fp_table(fp_rows)) if fp_rows else None,
     }
+
+
+def _froc_figure(methods: dict, froc: dict) -> tuple[str, str]:
+    """The FROC with bootstrap bands from summary.json's ``froc`` (else the N = 9…16 points)."""
+    if not any((froc.get(name) or {}).get("n_vertices") for name in methods):
+        return (
+            "FROC: per-polyp sensitivity against false positives per dataset, one point per N",
+            _data_uri(fg.png_bytes(fg.froc_figure(methods))),
+        )
+    marks = {}
+    for row in sensitivity_table(methods, paper=False):
+        if row["n"] != "":
+            m = as_metrics(methods[row["method"]])
+            j = int(np.flatnonzero(m["n"] == row["n"])[0])
+            marks[row["method"]] = (
+                f"N={row['n']}",
+                float(m["fp_per_dataset"][j]),
+                float(m["sensitivity"][j]),
+            )
+    fig = fg.froc_ci_figure({k: v for k, v in froc.items() if k in methods}, marks=marks)
+    caption = (
+        "FROC: per-polyp sensitivity against false positives per dataset as the cluster-size "
+        "threshold falls (solid; dashed: the classifier's score where candidates were scored), "
+        "shaded: per-patient bootstrap 95 % interval; dots: the matched-sensitivity N of the table"
+    )
+    return caption, _data_uri(fg.png_bytes(fig))
+
+
+def point_at(thresholds, n: float) -> int | None:
+    """Index of a summary FROC curve's point for "score ≥ n": its smallest threshold ≥ n.
+
+    Sensitivity changes only at polyp scores, and a summary curve has every polyp score among
+    its thresholds (:func:`ctc_cad.tasks.evaluation.froc_thresholds`), so that point has
+    exactly the sensitivity, per size class too, and the bootstrap interval of the cut at n
+    (its false positives may be fewer). None when no threshold reaches n: nothing is found.
+    """
+    t = np.asarray(thresholds, dtype=np.float64)
+    ok = np.flatnonzero(t >= n - 1e-9)
+    return int(ok[-1]) if ok.size else None
+
+
+def size_ci_rows(methods: dict, froc: dict) -> list[dict]:
+    """Sensitivity by size class with bootstrap 95 % intervals at each method's table N.
+
+    Read from summary.json's ``froc[method]["n_vertices"]`` (the paper's size filter) at
+    :func:`point_at` the N of the method's :func:`sensitivity_table` row.
+
+    Returns
+    -------
+    rows : list of dict
+        One per (method, class), classes of :data:`SIZE_CLASSES` then ``all``: ``method``,
+        ``n``, ``size``, ``found``, ``total``, ``sensitivity``, ``ci_low``, ``ci_high``
+        (fractions; empty where the class has no polyp).
+    """
+    rows = []
+    for row in sensitivity_table(methods, paper=False):
+        entry = (froc.get(row["method"]) or {}).get("n_vertices")
+        if row["n"] == "" or not entry:
+            continue
+        c = entry["curve"]
+        j = point_at(c["threshold"], row["n"])
+        parts = [(cls, c["by_size"].get(cls)) for cls, _, _ in SIZE_CLASSES]
+        parts.append(
+            (
+                "all",
+                {
+                    "total": entry["total"],
+                    "sensitivity": c["sensitivity"],
+                    "sensitivity_ci": c["sensitivity_ci"],
+                },
+            )
+        )
+        for cls, part in parts:
+            if not part or "sensitivity_ci" not in part:
+                continue  # a summary written before the per-class intervals
+            total = int(part["total"])
+            sens: float | str
+            lo: float | str
+            hi: float | str
+            if not total:
+                sens, lo, hi = "", "", ""
+            elif j is None:
+                sens, lo, hi = 0.0, 0.0, 0.0
+            else:
+                sens = part["sensitivity"][j]
+                lo, hi = part["sensitivity_ci"][j]
+            rows.append(
+                {
+                    "method": row["method"],
+                    "n": row["n"],
+                    "size": cls,
+                    "found": int(round(float(sens) * total)) if total else 0,
+                    "total": total,
+                    "sensitivity": sens,
+                    "ci_low": lo,
+                    "ci_high": hi,
+                }
+            )
+    return rows
+
+
+def at_fp_rows(froc: dict) -> list[dict]:
+    """Sensitivity with its bootstrap 95 % interval at fixed false-positive rates, per method.
+
+    From summary.json's ``froc[method][score]["at_fp"]`` (all polyps and polyps ≥ 6 mm, at 1,
+    2, 3, 4, 6, 8 and 10 false positives per dataset): the highest sensitivity of any threshold
+    keeping at most that many false positives per dataset.
+
+    Returns
+    -------
+    rows : list of dict
+        ``method``, ``score`` (``n_vertices``: the paper's size filter; ``score``: a
+        classifier's), ``polyps`` (``all`` or ``>= 6 mm``), ``fp_per_dataset``,
+        ``sensitivity``, ``ci_low``, ``ci_high``, ``threshold``.
+    """
+    rows = []
+    for method, entries in froc.items():
+        for score, entry in (entries or {}).items():
+            for key, label in (("all", "all"), ("ge6mm", ">= 6 mm")):
+                a = (entry.get("at_fp") or {}).get(key)
+                if not a:
+                    continue
+                for k, level in enumerate(a["fp_level"]):
+                    lo, hi = a["sensitivity_ci"][k]
+                    rows.append(
+                        {
+                            "method": method,
+                            "score": score,
+                            "polyps": label,
+                            "fp_per_dataset": level,
+                            "sensitivity": a["sensitivity"][k],
+                            "ci_low": lo,
+                            "ci_high": hi,
+                            "threshold": a["threshold"][k],
+                        }
+                    )
+    return rows
+
+
+def _at_fp_table(rows: list[dict]) -> list[dict]:
+    """at_fp_rows as one row per (method, score, polyps), one column per false-positive rate."""
+    out: dict[tuple, dict] = {}
+    for r in rows:
+        name = r["method"] if r["score"] == "n_vertices" else f"{r['method']} (classifier)"
+        t = out.setdefault((name, r["polyps"]), {"method": name, "polyps": r["polyps"]})
+        cell = ""
+        if r["sensitivity"] is not None and r["ci_low"] is not None:
+            cell = f"{100 * r['sensitivity']:.0f} % ({100 * r['ci_low']:.0f}–{100 * r['ci_high']:.0f})"
+        t[f"≤ {r['fp_per_dataset']:g} FP"] = cell
+    return list(out.values())
+
+
+def _size_ci_table(rows: list[dict]) -> list[dict]:
+    """size_ci_rows as one row per method: "found/total: sens % (lo–hi)" per class."""
+    out: dict[str, dict] = {}
+    for r in rows:
+        t = out.setdefault(r["method"], {"method": r["method"], "N": r["n"]})
+        if r["total"]:
+            t[r["size"]] = (
+                f"{r['found']}/{r['total']}: {100 * r['sensitivity']:.0f} % "
+                f"({100 * r['ci_low']:.0f}–{100 * r['ci_high']:.0f})"
+            )
+        else:
+            t[r["size"]] = "no polyps"
+    return list(out.values())
 
 
 def detection_thresholds(methods: dict) -> dict:
@@ -498,7 +672,7 @@ def detection_thresholds(methods: dict) -> dict:
     return operating_thresholds(methods)
 
 
-def _dataset_context(results_dir, dataset_id, entry, detect_n, *, gallery, min_n):
+def _dataset_context(results_dir, dataset_id, entry, detect_n, *, gallery, min_n, store=None):
     """Everything the dataset page shows (reads the completion record and candidates)."""
     ddir = results_dir / dataset_id
     record = rs.read_completion(ddir) or {}
@@ -525,8 +699,15 @@ def _dataset_context(results_dir, dataset_id, entry, detect_n, *, gallery, min_n
                 n_small += 1
             else:
                 rows.append(r)
-    store = entry.get("store") or record.get("store")
-    table, shots, note = _candidates_and_gallery(rows, detect_n, store, gallery=gallery, min_n=min_n)
+    store = store or entry.get("store") or record.get("store")
+    table, shots, note = _candidates_and_gallery(
+        rows,
+        detect_n,
+        store,
+        gallery=gallery,
+        min_n=min_n,
+        patches=_patcher(ddir) if rows and gallery else None,
+    )
     return {
         "dataset_id": dataset_id,
         "facts": _table([{"item": k, "value": v} for k, v in facts.items() if v not in ("", None)]),
@@ -542,11 +723,12 @@ def _dataset_context(results_dir, dataset_id, entry, detect_n, *, gallery, min_n
     }
 
 
-def _candidates_and_gallery(rows, detect_n, store, *, gallery, min_n):
+def _candidates_and_gallery(rows, detect_n, store, *, gallery, min_n, patches=None):
     """The candidates table (by method, largest first) and CT thumbnails of the detected ones."""
     rows = sorted(rows, key=lambda r: (r["method"], -int(r["n_vertices"])))
     table_rows, shots = [], []
     thumbs = _thumbnailer(store) if rows and gallery else None
+    scored = any(r.get("score") not in (None, "") for r in rows)
     for k, r in enumerate(rows, 1):
         n = int(r["n_vertices"])
         n_detect = detect_n.get(r["method"], min_n)
@@ -554,28 +736,78 @@ def _candidates_and_gallery(rows, detect_n, store, *, gallery, min_n):
             truth = f"polyp {r['polyp_id']}"
         else:
             truth = f"FP: {r['fp_source']}" if r.get("fp_source") else "FP"
-        table_rows.append(
-            {
-                "#": k,
-                "method": r["method"],
-                "z, y, x (mm)": f"{float(r['z']):.1f}, {float(r['y']):.1f}, {float(r['x']):.1f}",
-                "vertices": n,
-                "mean H (cm⁻¹)": f"{10 * float(r['mean_H']):.2f}",
-                "mean SI": f"{float(r['mean_SI']):.2f}",
-                "truth": truth,
-                "detected": f"yes (N ≥ {n_detect})" if n >= n_detect else "",
-            }
-        )
+        # the patient frame a viewer jumps to, and the size a radiologist reports
+        lps = _numbers(r, ("lps_x", "lps_y", "lps_z"))
+        size = _numbers(r, ("equivalent_diameter_mm",))
+        row = {
+            "#": k,
+            "method": r["method"],
+            "z, y, x (mm)": f"{float(r['z']):.1f}, {float(r['y']):.1f}, {float(r['x']):.1f}",
+            "LPS x, y, z (mm)": ", ".join(f"{v:.1f}" for v in lps) if lps else "",
+            "vertices": n,
+            "size (mm)": f"{size[0]:.1f}" if size else "",
+            "mean H (cm⁻¹)": f"{10 * float(r['mean_H']):.2f}",
+            "mean SI": f"{float(r['mean_SI']):.2f}",
+        }
+        if scored:
+            row["score"] = f"{float(r['score']):.3f}" if r.get("score") not in (None, "") else ""
+        row["truth"] = truth
+        row["detected"] = f"yes (N ≥ {n_detect})" if n >= n_detect else ""
+        table_rows.append(row)
         if n >= n_detect and thumbs is not None and len(shots) < gallery:
             img = thumbs(_centroid(r))
             if img is not None:
-                shots.append({"caption": f"#{k} {r['method']}: {truth}, {n} vertices", "src": _data_uri(img)})
+                where = f", LPS ({row['LPS x, y, z (mm)']}) mm" if lps else ""
+                what = f"{n} vertices" + (f", {size[0]:.1f} mm" if size else "")
+                patch = patches(r["method"], _centroid(r)) if patches is not None else None
+                shots.append(
+                    {
+                        "caption": f"#{k} {r['method']}: {truth}, {what}{where}",
+                        "src": _data_uri(img),
+                        "patch": _data_uri(patch) if patch is not None else "",
+                    }
+                )
     note = ""
     if thumbs is None and rows and gallery:
         note = "CT planes not shown: the input store is not readable from here."
     elif thumbs is not None and sum(1 for t in table_rows if t["detected"]) > len(shots):
         note = f"CT planes of the first {len(shots)} detected candidates shown."
     return _table(table_rows), shots, note
+
+
+def _numbers(row: dict, keys) -> list[float] | None:
+    """The row's values of ``keys`` as floats, or None if any is missing or empty (older tables)."""
+    try:
+        return [float(row[k]) for k in keys]
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def _patcher(dataset_dir: Path, *, radius_mm: float = 15.0):
+    """A function (method, centroid) -> PNG bytes of the candidate's surface patch coloured by
+    that method's H, or None when the dataset's mesh or curvature table cannot be read."""
+    try:
+        mesh = rs.load_mesh(dataset_dir)
+        curvature = rs.read_curvature(dataset_dir)
+    except Exception:  # noqa: BLE001 - no mesh, no patch views; the CT planes stay
+        return None
+    cache: dict[str, np.ndarray] = {}
+
+    def patch(method, centre):
+        if method not in cache:
+            if method not in list(curvature["estimator"].values):
+                return None
+            cache[method] = np.asarray(curvature["H"].sel(estimator=method).values, dtype=np.float64)
+        normal = (
+            views.mean_normal_near(mesh["verts"], mesh["normals"], centre, 3.0) if "normals" in mesh else None
+        )
+        if normal is None or not len(views.faces_within(mesh["verts"], mesh["faces"], centre, radius_mm)):
+            return None
+        return fg.patch_view_png(
+            mesh["verts"], mesh["faces"], cache[method], centre, normal, radius_mm=radius_mm
+        )
+
+    return patch
 
 
 def _thumbnailer(store, *, half_mm=30.0):
@@ -599,7 +831,7 @@ def _thumbnailer(store, *, half_mm=30.0):
     return thumb
 
 
-def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60):
+def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60, stores=None):
     """Write ``results_dir/report.html`` and ``results_dir/datasets/*.html`` from a run summary.
 
     Parameters
@@ -617,6 +849,10 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60)
         (0: none). A snapshot that cannot be rendered is reported in the page, not raised.
     gallery : int, keyword-only
         At most this many CT thumbnails per dataset page (0: none).
+    stores : dict of str -> path, optional, keyword-only
+        Each dataset's input store, where the gallery reads its CT (the run passes them:
+        ``summary.json`` records only the store's name, never its path). Without it the
+        recorded name is tried relative to the working folder.
 
     Returns
     -------
@@ -634,16 +870,10 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60)
     env = _environment()
     written = time.strftime("%Y-%m-%d %H:%M:%S")
 
-    cohort = _cohort_sections(results_dir, methods)
+    cohort = _cohort_sections(results_dir, methods, summary.get("froc") or {})
     shown = list(cohort.pop("figures", []))
-    snap_note = ""
-    if snapshots and methods:
-        try:
-            for caption, png in render_candidates_from_results(results_dir, summary, max_images=snapshots):
-                shown.append((caption, _data_uri(png.read_bytes())))
-        except Exception as exc:  # noqa: BLE001 - pictures are optional, numbers are not
-            snap_note = f"candidate snapshots not rendered: {exc}"
-    shown += [(caption, _data_uri(p.read_bytes())) for caption, p in extra]
+    snaps, snap_note = _snapshots(results_dir, summary, snapshots) if methods else ([], "")
+    shown += snaps + [(caption, _data_uri(p.read_bytes())) for caption, p in extra]
 
     timing = summary.get("timing_seconds") or {}
     timing_rows = write_timing_table(timing, results_dir / "timing.csv", datasets=datasets) if timing else []
@@ -651,18 +881,19 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60)
     detect_n = detection_thresholds(methods)
     min_n = min([int(min(np.asarray(m.get("n", [9])).tolist() or [9])) for m in methods.values()] or [9])
     ds_rows = _write_dataset_pages(
-        env, results_dir, datasets, detect_n, gallery=gallery, min_n=min_n, written=written
+        env,
+        results_dir,
+        datasets,
+        detect_n,
+        gallery=gallery,
+        min_n=min_n,
+        written=written,
+        stores=stores or {},
     )
-    info = [
-        ("datasets", summary.get("n_datasets", len(datasets))),
-        ("failed", summary.get("n_failed", "")),
-        ("scheduler", summary.get("scheduler", "")),
-        ("wall time (s)", _fmt(summary.get("wall_seconds"), 1)),
-    ]
     page = env.get_template("cohort.html").render(
         title="ctc-cad report",
         written=written,
-        info=_table([{"item": k, "value": v} for k, v in info]),
+        info=_table([{"item": k, "value": v} for k, v in _run_facts(summary, timing)]),
         datasets=_table(
             ds_rows, links={"dataset": lambda r: "datasets/" + quote(dataset_page_name(r["dataset"]))}
         ),
@@ -677,7 +908,48 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60)
     return out
 
 
-def _write_dataset_pages(env, results_dir, datasets, detect_n, *, gallery, min_n, written):
+def _snapshots(results_dir: Path, summary: dict, limit: int) -> tuple[list, str]:
+    """Up to ``limit`` candidate snapshots as (caption, data URI), and a note if they failed."""
+    shown: list[tuple[str, str]] = []
+    if not limit:
+        return shown, ""
+    try:
+        for caption, png in render_candidates_from_results(results_dir, summary, max_images=limit):
+            shown.append((caption, _data_uri(png.read_bytes())))
+    except Exception as exc:  # noqa: BLE001 - pictures are optional, numbers are not
+        return shown, f"candidate snapshots not rendered: {exc}"
+    return shown, ""
+
+
+def _run_facts(summary: dict, timing: dict) -> list[tuple[str, object]]:
+    """The cohort page's run facts. A rerun that reused datasets names them, and the time of
+    every result comes from the completion records: this run's wall time alone would make a
+    rerun of a finished cohort look like a cohort computed in a second."""
+    datasets = summary.get("datasets") or {}
+    skipped = sorted(k for k, e in datasets.items() if (e or {}).get("status") == "skipped")
+    computed = sum(1 for e in datasets.values() if (e or {}).get("status") == "complete")
+    facts: list[tuple[str, object]] = [
+        ("datasets", summary.get("n_datasets", len(datasets))),
+        ("computed in this run", computed),
+    ]
+    if skipped:
+        facts.append(("skipped (already complete)", f"{len(skipped)}: {', '.join(skipped)}"))
+    facts += [
+        ("failed", summary.get("n_failed", "")),
+        ("scheduler", summary.get("scheduler", "")),
+        ("wall time of this run (s)", _fmt(summary.get("wall_seconds"), 1)),
+    ]
+    if timing:
+        facts.append(
+            (
+                "stage time of all results (s, from each dataset's complete.json)",
+                _fmt(float(sum(float(v) for v in timing.values())), 1),
+            )
+        )
+    return facts
+
+
+def _write_dataset_pages(env, results_dir, datasets, detect_n, *, gallery, min_n, written, stores):
     """Write ``datasets/<id>.html`` for every dataset (and drop pages of older runs' datasets).
 
     Returns the cohort page's dataset rows.
@@ -687,7 +959,15 @@ def _write_dataset_pages(env, results_dir, datasets, detect_n, *, gallery, min_n
     ds_rows, names = [], set()
     for dataset_id, entry in sorted(datasets.items()):
         entry = entry or {}
-        ctx = _dataset_context(results_dir, dataset_id, entry, detect_n, gallery=gallery, min_n=min_n)
+        ctx = _dataset_context(
+            results_dir,
+            dataset_id,
+            entry,
+            detect_n,
+            gallery=gallery,
+            min_n=min_n,
+            store=stores.get(dataset_id),
+        )
         page = env.get_template("dataset.html").render(
             title=f"ctc-cad: {dataset_id}", written=written, cohort_href="../report.html", **ctx
         )
@@ -700,6 +980,8 @@ def _write_dataset_pages(env, results_dir, datasets, detect_n, *, gallery, min_n
                 "stage": entry.get("stage", ""),
                 "vertices": entry.get("n_vertices", ""),
                 f"clusters ≥ {min_n} vertices": len(ctx["candidates"]["rows"]) or "",
+                # a skipped dataset's time is that of the run that computed it (complete.json)
+                "stage time (s)": round(sum(float(v) for v in (entry.get("timing") or {}).values()), 1) or "",
                 "warnings": len(ctx["warnings"]) or "",
                 "error": entry.get("error", ""),
             }
