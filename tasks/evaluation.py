@@ -959,7 +959,6 @@ def _at_fp_with_ci(curve, fp_levels, classes, *, counts, W, fpd_b, q):
     return point
 
 
-
 def _boot_weights(P: int, n_boot: int, seed: int) -> np.ndarray:
     """(n_boot, P) resample weights: how often each patient is drawn; every pooled count of a
     resample is then ``W @ counts`` (one seeded stream, shared by every bootstrap here)."""
