@@ -188,6 +188,19 @@ def _principal(a, b, c):
     return H + d, H - d, H, K
 
 
+def _kmax(out):
+    """Largest |principal curvature| of the first normal field's fits (NaN: no fit)."""
+    k1, k2, _, _ = _principal(out[:, 0], out[:, 1], out[:, 2])
+    return np.maximum(np.abs(k1), np.abs(k2))
+
+
+def _radius(kmax, c, r_min, r_max):
+    """The second-pass radius clip(c / |k|max, r_min, r_max); r_max where there is no first pass."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.clip(c / kmax, r_min, r_max)
+    return np.where(np.isfinite(r), r, r_max)
+
+
 def _fit(verts, normals, normals2, nbhd, radius, cap, sigma_frac):
     seeds = np.asarray(nbhd.seeds, dtype=np.int64)
     S = len(seeds)
@@ -588,33 +601,42 @@ def adaptive_curvature(
         longest[has] = np.maximum.reduceat(elen, gptr[:-1][has])
     edge = np.empty(S)  # per seed: the longest edge within 2 mm (set per block below)
 
-    def blended(out, r, sl=slice(None)):
+    def blended(out, r, edge_len):
         # small patches (strong curvature) trust the CT-gradient normals, large ones (weak
         # curvature) the mesh normals; "small" relative to the mesh's edges: docs/curvature.md
-        t = np.clip((r / np.maximum(edge[sl], 1e-9) - lo) / (hi - lo), 0.0, 1.0)[:, None]
+        t = np.clip((r / np.maximum(edge_len, 1e-9) - lo) / (hi - lo), 0.0, 1.0)[:, None]
         return (1.0 - t) * out[:, 0:3] + t * out[:, 3:6]
 
     for k in range(0, S, int(block_size)):
         sl = slice(k, min(S, k + int(block_size)))
-        nb = pseudo_geodesic_neighbourhood(verts, None, None, r_fine, seeds=seeds[sl], graph=graph)
+        # first pass on r0 neighbourhoods: a 3 mm search costs a quarter of a 5 mm one, and
+        # most seeds (the weakly curved wall) never need more from the vertex level
+        nb = pseudo_geodesic_neighbourhood(verts, None, None, r0, seeds=seeds[sl], graph=graph)
         # the mesh's own sampling near the seed (about 1.6 mm on 1.5 mm slices, 1 mm on 0.7 mm
         # voxels): a maximum over a 2 mm disc barely depends on the triangulation
         near = np.where(nb.distance < EDGE_DISC_MM, longest[nb.indices], 0.0)
         edge[sl] = np.maximum.reduceat(near, nb.indptr[:-1]) if len(near) else 0.0
-        r = np.full(len(nb), float(r0))
-        out, _ = _fit(verts, normals, mesh_n, nb, r, r_fine, sigma_frac)
+        out, _ = _fit(verts, normals, normals, nb, np.full(len(nb), float(r0)), r0, sigma_frac)
         # the radius comes from the CT normals alone: they do not depend on the triangulation,
         # so the radius (and the fine/coarse choice) is the same for any meshing of the volume
-        k1, k2, _, _ = _principal(*out[:, 0:3].T)
-        kmax = np.maximum(np.abs(k1), np.abs(k2))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            r = np.clip(c / kmax, r_min, r_max)
-        r = np.where(np.isfinite(r), r, r_max)
+        kmax = _kmax(out)
+        retry = ~np.isfinite(kmax)  # too few samples within r0: retried on r_fine below
+        r = _radius(kmax, c, r_min, r_max)
+        fine = (r <= r_fine) | retry
+        sub = np.flatnonzero(fine)
+        if len(sub):
+            nb = pseudo_geodesic_neighbourhood(verts, None, None, r_fine, seeds=seeds[sl][sub], graph=graph)
+            again = retry[sub]
+            if again.any():
+                # the first pass again, its radius free to grow up to r_fine
+                out, _ = _fit(verts, normals, normals, nb, np.where(again, r0, np.nan), r_fine, sigma_frac)
+                r[sub[again]] = _radius(_kmax(out)[again], c, r_min, r_max)
+            take = r[sub] <= r_fine
+            out, _ = _fit(verts, normals, mesh_n, nb, np.where(take, r[sub], np.nan), r_fine, sigma_frac)
+            rows = sub[take]
+            Sop[sl][rows] = blended(out[take], r[rows], edge[sl][rows])
+            n_samples[sl][rows] = out[take, 6].astype(np.int64)
         radius[sl] = r
-        fine = r <= r_fine
-        out, _ = _fit(verts, normals, mesh_n, nb, np.where(fine, r, np.nan), r_fine, sigma_frac)
-        Sop[sl][fine] = blended(out, r, sl)[fine]
-        n_samples[sl][fine] = out[fine, 6].astype(np.int64)
     coarse = np.flatnonzero(radius > r_fine)
     if len(coarse):
         _coarse_fit(
