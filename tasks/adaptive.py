@@ -80,7 +80,21 @@ def _solve_s(cuu, cuv, cvv, cau, cav, cbu, cbv, det):
 
 @njit(cache=True, nogil=True)
 def _normal_fit_kernel(
-    verts, normals, normals2, e1, e2, seeds, indptr, indices, distance, radius, r_cap, sigma_frac, out, used
+    verts,
+    normals,
+    normals2,
+    e1,
+    e2,
+    seeds,
+    indptr,
+    indices,
+    distance,
+    radius,
+    r_cap,
+    sigma_frac,
+    both,
+    out,
+    used,
 ):
     """Per seed: weighted LS of the tangent normal components of two normal fields at once.
 
@@ -90,7 +104,8 @@ def _normal_fit_kernel(
     out[i] = (a, b, c) from ``normals``, (a, b, c) from ``normals2``, n_used. radius[i] is the
     patch radius; where the 3x3 system is singular (or fewer than 4 samples) the radius grows
     by 1.5x up to r_cap. used[i] is the radius finally used (NaN: none). The graph test
-    (sample normal within 90 degrees of the seed's) uses ``normals``.
+    (sample normal within 90 degrees of the seed's) uses ``normals``. Without ``both`` the
+    second field is skipped (out[i, 3:6] is then meaningless).
     """
     for i in range(seeds.shape[0]):
         s = seeds[i]
@@ -140,6 +155,9 @@ def _normal_fit_kernel(
                 sav += wv * al
                 sbu += wu * be
                 sbv += wv * be
+                cnt += 1
+                if not both:
+                    continue
                 mz, my, mx = normals2[q, 0], normals2[q, 1], normals2[q, 2]
                 al = mz * f1z + my * f1y + mx * f1x
                 be = mz * f2z + my * f2y + mx * f2x
@@ -149,7 +167,6 @@ def _normal_fit_kernel(
                 tav += wv * al
                 tbu += wu * be
                 tbv += wv * be
-                cnt += 1
             ok = False
             if cnt >= 4 and sw > 0.0:
                 # the intercepts alpha0, beta0 eliminated by weighted centring
@@ -202,6 +219,7 @@ def _radius(kmax, c, r_min, r_max):
 
 
 def _fit(verts, normals, normals2, nbhd, radius, cap, sigma_frac):
+    # normals2 None: the first field only (the first pass needs no mesh normals)
     seeds = np.asarray(nbhd.seeds, dtype=np.int64)
     S = len(seeds)
     out = np.empty((S, 7))
@@ -213,7 +231,7 @@ def _fit(verts, normals, normals2, nbhd, radius, cap, sigma_frac):
         _normal_fit_kernel(
             verts,
             normals,
-            normals2,
+            normals if normals2 is None else normals2,
             np.ascontiguousarray(e1),
             np.ascontiguousarray(e2),
             seeds,
@@ -223,6 +241,7 @@ def _fit(verts, normals, normals2, nbhd, radius, cap, sigma_frac):
             radius,
             float(cap),
             float(sigma_frac),
+            normals2 is not None,
             out,
             used,
         )
@@ -260,7 +279,7 @@ def normal_fit_curvature(verts, normals, nbhd, *, radius_mm, r_cap=None, sigma_f
     if S and not np.all(radius > 0):  # (NaN too: the kernel reads NaN as "skip")
         raise ValueError("radius_mm must be > 0")
     cap = float(np.max(radius)) if r_cap is None and S else float(r_cap or 1.0)
-    out, used = _fit(verts, normals, normals, nbhd, radius, cap, sigma_frac)
+    out, used = _fit(verts, normals, None, nbhd, radius, cap, sigma_frac)
     k1, k2, H, K = _principal(out[:, 0], out[:, 1], out[:, 2])
     return {
         "k1": k1,
@@ -330,6 +349,7 @@ def _cell_fit_kernel(pos, nrm, e1, e2, row, indptr, indices, cc, agg, cg, radius
     m = np.empty(26)
     for i in range(pos.shape[0]):
         r = radius[i]
+        r2 = r * r
         inv2 = 1.0 / (2.0 * (sigma_frac * r) ** 2)
         sz, sy, sx = pos[i, 0], pos[i, 1], pos[i, 2]
         n0z, n0y, n0x = nrm[i, 0], nrm[i, 1], nrm[i, 2]
@@ -339,14 +359,14 @@ def _cell_fit_kernel(pos, nrm, e1, e2, row, indptr, indices, cc, agg, cg, radius
         j = row[i]
         for k in range(indptr[j], indptr[j + 1]):
             q = indices[k]
-            N = agg[q, 0]
-            if N <= 0.0 or cg[q, 0] * n0z + cg[q, 1] * n0y + cg[q, 2] * n0x <= 0.0:
-                continue
             dz = cc[q, 0] - sz
             dy = cc[q, 1] - sy
             dx = cc[q, 2] - sx
             d2 = dz * dz + dy * dy + dx * dx
-            if d2 >= r * r:
+            if d2 >= r2:
+                continue  # (first: a third of the row lies beyond r)
+            N = agg[q, 0]
+            if N <= 0.0 or cg[q, 0] * n0z + cg[q, 1] * n0y + cg[q, 2] * n0x <= 0.0:
                 continue
             w = np.exp(-d2 * inv2)
             wn = w * N
@@ -616,7 +636,7 @@ def adaptive_curvature(
         # voxels): a maximum over a 2 mm disc barely depends on the triangulation
         near = np.where(nb.distance < EDGE_DISC_MM, longest[nb.indices], 0.0)
         edge[sl] = np.maximum.reduceat(near, nb.indptr[:-1]) if len(near) else 0.0
-        out, _ = _fit(verts, normals, normals, nb, np.full(len(nb), float(r0)), r0, sigma_frac)
+        out, _ = _fit(verts, normals, None, nb, np.full(len(nb), float(r0)), r0, sigma_frac)
         # the radius comes from the CT normals alone: they do not depend on the triangulation,
         # so the radius (and the fine/coarse choice) is the same for any meshing of the volume
         kmax = _kmax(out)
@@ -629,7 +649,7 @@ def adaptive_curvature(
             again = retry[sub]
             if again.any():
                 # the first pass again, its radius free to grow up to r_fine
-                out, _ = _fit(verts, normals, normals, nb, np.where(again, r0, np.nan), r_fine, sigma_frac)
+                out, _ = _fit(verts, normals, None, nb, np.where(again, r0, np.nan), r_fine, sigma_frac)
                 r[sub[again]] = _radius(_kmax(out)[again], c, r_min, r_max)
             take = r[sub] <= r_fine
             out, _ = _fit(verts, normals, mesh_n, nb, np.where(take, r[sub], np.nan), r_fine, sigma_frac)
@@ -667,6 +687,9 @@ def _coarse_fit(
 
     ptr, idx = graph.parts[1], graph.parts[2]
     cell, cp, agg, cg, cptr, cidx = _coarse_cells(verts, ptr, idx, mesh_n, normals, h)
+    # seeds grouped by cell: the seeds of one cell read the same row of cells one after the
+    # other, while it is in the cache (each seed's own sums are unchanged)
+    rows = rows[np.argsort(cell[seeds[rows]], kind="stable")]
     sv = seeds[rows]
     own, inv = np.unique(cell[sv], return_inverse=True)
     # one search per cell (from its centroid), wide enough for every seed in the cell

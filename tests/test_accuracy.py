@@ -139,6 +139,20 @@ def test_sphere5_adaptive_meets_3_percent(sphere5):
     assert s["nan_frac"] == 0.0 and s["sign_ok"] == 1.0 and s["polyp_like"] >= 0.99
 
 
+def test_sphere2_5_adaptive_reads_the_level_set():
+    """Why the 8 % target on the 2.5 mm ball is out of reach of any mesh-faithful estimator:
+    the -480 HU level set of the blurred ball (PSF 0.7 mm), which marching cubes meshes, is
+    itself 9 % more curved than the ball. adaptive reads that level set within 3 % (full run:
+    1.1-2.1 %), so its error against the ball is the level set's (full run: 8.0-10.3 %)."""
+    ph = pa.make_phantom("sphere2.5", "aniso", pa.NOISE_HU)
+    assert 0.085 < ph.iso_H / -0.4 - 1.0 < 0.095  # exact: r_iso = 2.2924 mm
+    _, _, _, out = _run(ph, ("adaptive",))
+    s = out["adaptive"][1]
+    assert s["med_rel_H_iso"] <= 0.03
+    assert s["nan_frac"] == 0.0 and s["polyp_like"] == 1.0
+    assert s["bias_rel_H"] > 0.05  # too curved, as the level set is
+
+
 def test_cap_adaptive_accuracy():
     # a polyp cap on the wall: the adaptive radius stays on the cap (full run: 3.0 %)
     ph = pa.make_phantom("cap6", "aniso", pa.NOISE_HU)
