@@ -30,7 +30,7 @@ Speed is points per second of wall time for the curvature call alone (libigl and
 compute every mesh vertex; trimesh and ours only the scored ones; on the torus all vertices
 are scored, so its line compares like with like).
 
-    python benchmarks/peers.py [--out docs/figures] [--quick]
+    python benchmarks/peers.py [--out docs/figures] [--quick] [--ours-only]
 
 Writes ``accuracy_peers.{csv,png}`` and prints the tables of docs/curvature.md.
 """
@@ -214,7 +214,8 @@ def check_conventions(R=5.03):
     return got
 
 
-def run_case(name, grid, noise, seed=0):
+def run_case(name, grid, noise, seed=0, *, peers=True):
+    """Rows of one phantom/grid/noise case: ours, then (``peers``) every peer library."""
     ph = pa.make_phantom(name, grid, noise, seed)
     surf, seeds, truth = pa.surface_and_targets(ph)
     verts, faces, normals = surf["verts"], surf["faces"], surf["normals"]
@@ -241,6 +242,8 @@ def run_case(name, grid, noise, seed=0):
             verts, normals, faces, m, seeds=seeds, volume=surf["clean"], spacing=ph.spacing, origin=ph.origin
         )
         add("ctc-cad", m, est, time.perf_counter() - t0, len(seeds))
+    if not peers:
+        return rows
     for r in IGL_RADII:
         t0 = time.perf_counter()
         res = igl_curvature(verts, faces, radius=r)
@@ -435,6 +438,12 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="aniso grid with noise only")
     ap.add_argument("--phantoms", default=",".join(pa.PHANTOMS))
     ap.add_argument("--from-csv", action="store_true")
+    ap.add_argument(
+        "--ours-only",
+        action="store_true",
+        help="recompute only ctc-cad's rows; keep the peers' rows of the existing CSV (the same "
+        "seeded meshes, so the same peer results; their timings are then from that earlier run)",
+    )
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -442,7 +451,9 @@ def main(argv=None):
     if args.from_csv:
         rows = read_csv(path)
     else:
-        print("conventions (H on an outward sphere, R = 5.03 mm):", check_conventions())
+        kept = [r for r in read_csv(path) if r["library"] != "ctc-cad"] if args.ours_only else []
+        if not args.ours_only:
+            print("conventions (H on an outward sphere, R = 5.03 mm):", check_conventions())
         rows = []
         grids = ("aniso",) if args.quick else ("aniso", "iso")
         noises = (pa.NOISE_HU,) if args.quick else (pa.NOISE_HU, 0.0)
@@ -450,7 +461,9 @@ def main(argv=None):
             for grid in grids:
                 for noise in noises:
                     t0 = time.perf_counter()
-                    rows += run_case(name, grid, noise)
+                    rows += run_case(name, grid, noise, peers=not args.ours_only)
+                    key = (name, grid, float(noise))
+                    rows += [r for r in kept if (r["phantom"], r["grid"], r["noise_hu"]) == key]
                     print(f"{name} {grid} noise={noise:g}: {time.perf_counter() - t0:.1f} s", flush=True)
         write_csv(rows, path)
     plot(rows, out / "accuracy_peers.png")

@@ -1,0 +1,96 @@
+"""CPU time of the ``adaptive`` estimator end to end against the kernel method, one process, one thread.
+
+    NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 \\
+        python benchmarks/bench_adaptive.py STORE.zarr [--repeats 3] [--baseline OLD_ADAPTIVE.py]
+
+STORE is a paper-scale dataset (``ctc-cad synth DIR --scale paper --patients 1``). The wall mesh
+is made once (``prepare_surface``, not timed); then, ``--repeats`` times in turn, every contender
+computes every vertex: ``adaptive`` as ``tasks.pipeline.estimate`` runs it (mesh adjacency,
+mesh normals, both passes, the coarse cells), the kernel method (``kernel_curvature`` on the
+cleansed volume) and, with ``--baseline``, an older ``tasks/adaptive.py`` loaded from a file
+(for example ``git show 308d289:tasks/adaptive.py > /tmp/adaptive_308d289.py``; its relative
+imports are rewritten to the installed package). Alternating the contenders keeps the ratios
+meaningful on a shared machine; the medians of the per-round CPU seconds and ratios are printed.
+Numba kernels are compiled (or loaded from the cache) by a warm-up first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ctc_cad.storage.volume import open_volume
+from ctc_cad.tasks import adaptive
+from ctc_cad.tasks.isosurface import kernel_curvature
+from ctc_cad.tasks.neighbourhood import mesh_adjacency
+from ctc_cad.tasks.pipeline import prepare_surface
+
+
+def _load_baseline(path):
+    src = Path(path).read_text()
+    src = src.replace("from .patch import", "from ctc_cad.tasks.patch import")
+    src = src.replace("from .neighbourhood import", "from ctc_cad.tasks.neighbourhood import")
+    tmp = Path(tempfile.mkdtemp()) / "adaptive_baseline.py"
+    tmp.write_text(src)
+    spec = importlib.util.spec_from_file_location("adaptive_baseline", tmp)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("store")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--baseline", help="an older tasks/adaptive.py to time beside this one")
+    args = ap.parse_args(argv)
+    vol = open_volume(args.store)
+    spacing, origin = tuple(vol.attrs["spacing"]), tuple(vol.attrs["origin"])
+    surf = prepare_surface(vol.values, spacing=spacing, origin=origin)
+    v, f, n, clean = surf["verts"], surf["faces"], surf["normals"], surf["clean"]
+    V = len(v)
+    print(f"mesh: {V:,} vertices, {len(f):,} faces")
+
+    def with_module(mod):
+        def run(seeds=None):
+            ip, ix = mesh_adjacency(f, V)  # as estimate() does
+            return mod.adaptive_curvature(v, n, ip, ix, seeds=seeds, faces=f)
+
+        return run
+
+    contenders = {"adaptive": with_module(adaptive)}
+    if args.baseline:
+        contenders["adaptive (baseline)"] = with_module(_load_baseline(args.baseline))
+    contenders["kernel"] = lambda seeds=None: kernel_curvature(
+        clean, v if seeds is None else v[seeds], spacing=spacing, origin=origin
+    )
+    warm = np.arange(min(V, 3000))
+    for fn in contenders.values():
+        fn(warm)
+    cpu = {k: [] for k in contenders}
+    for _ in range(args.repeats):
+        for name, fn in contenders.items():
+            c0 = time.process_time()
+            out = fn()
+            cpu[name].append(time.process_time() - c0)
+            if name == "adaptive":
+                coarse = float(np.mean(out["radius"] > adaptive.ADAPTIVE_DEFAULTS["r_fine"]))
+    print("| contender | CPU s per round | median CPU s | vertices/s per core |\n|---|---|---|---|")
+    for name, t in cpu.items():
+        runs = ", ".join(f"{x:.2f}" for x in t)
+        print(f"| {name} | {runs} | {np.median(t):.2f} | {V / np.median(t):,.0f} |")
+    ref = np.array(cpu["adaptive"])
+    for name in cpu:
+        if name != "adaptive":
+            print(f"adaptive / {name}: {np.median(ref / np.array(cpu[name])):.2f} (median of the rounds)")
+    print(f"adaptive: {coarse:.1%} of the vertices on the coarse cells")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
