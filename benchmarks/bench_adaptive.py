@@ -8,7 +8,7 @@ is made once (``prepare_surface``, not timed); then, ``--repeats`` times in turn
 computes every vertex: ``adaptive`` as ``tasks.pipeline.estimate`` runs it (mesh adjacency,
 mesh normals, both passes, the coarse cells), the kernel method (``kernel_curvature`` on the
 cleansed volume) and, with ``--baseline``, an older ``tasks/adaptive.py`` loaded from a file
-(for example ``git show 308d289:tasks/adaptive.py > /tmp/adaptive_308d289.py``; its relative
+(for example ``git show 308d289:tasks/adaptive.py > adaptive_308d289.py``; its relative
 imports are rewritten to the installed package). Alternating the contenders keeps the ratios
 meaningful on a shared machine; the medians of the per-round CPU seconds and ratios are printed.
 Numba kernels are compiled (or loaded from the cache) by a warm-up first.

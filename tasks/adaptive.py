@@ -560,7 +560,8 @@ def adaptive_curvature(
         ``normals``); smaller patches, and every patch when ``faces`` is None, use ``normals``
         (blended linearly in between). docs/curvature.md says why.
     r0 : float
-        First-pass radius (mm) that measures ``|k|max``.
+        First-pass radius (mm) that measures ``|k|max`` (CT normals, on r0 neighbourhoods;
+        only seeds that stay on the vertex level, or whose r0 fit fails, get an r_fine search).
     c : float
         Arc (radians) the second-pass patch spans on the most curved direction.
     r_min, r_max : float
