@@ -62,6 +62,7 @@ ADAPTIVE_DEFAULTS = {
     "cell_mm": 1.9,
     "sigma_frac": 0.75,
     "blend": (0.8, 1.4),
+    "thin": (0.7, 1.15),
 }
 
 
@@ -541,6 +542,7 @@ def adaptive_curvature(
     cell_mm=ADAPTIVE_DEFAULTS["cell_mm"],
     sigma_frac=ADAPTIVE_DEFAULTS["sigma_frac"],
     blend=ADAPTIVE_DEFAULTS["blend"],
+    thin=ADAPTIVE_DEFAULTS["thin"],
     block_size=16384,
 ):
     """The ``adaptive`` estimator: normal-field fit, radius ``clip(c / |k|max, r_min, r_max)``.
@@ -580,6 +582,11 @@ def adaptive_curvature(
         Patch radii, in units of the longest mesh edge within 2 mm of the seed, between
         which the CT-gradient normals hand over to the mesh normals (the coarse cells always
         use the mesh normals).
+    thin : (float, float) or None
+        ``(k_thin, edge_mm)``: where the first pass reads ``|k|max >= k_thin`` (mm^-1) and the
+        longest mesh edge within 2 mm of the seed is at most ``edge_mm``, the fit uses the mesh
+        normals alone (a thin fold crest on a finely sampled mesh, docs/curvature.md). None:
+        the blend alone decides.
     block_size : int
         Seeds per block (bounds memory; the result does not depend on it).
 
@@ -599,6 +606,8 @@ def adaptive_curvature(
         raise ValueError(f"c, cell_mm and sigma_frac must be > 0, got {c}, {cell_mm}, {sigma_frac}")
     if not (0 < blend[0] < blend[1]):
         raise ValueError(f"blend must be two increasing edge multiples, got {blend}")
+    if thin is not None and not (len(thin) == 2 and thin[0] > 0 and thin[1] > 0):
+        raise ValueError(f"thin must be None or (k_thin > 0, edge_mm > 0), got {thin}")
     if int(block_size) < 1:
         raise ValueError(f"block_size must be >= 1, got {block_size}")
     verts = _as_points(verts, "verts")
@@ -622,10 +631,16 @@ def adaptive_curvature(
         longest[has] = np.maximum.reduceat(elen, gptr[:-1][has])
     edge = np.empty(S)  # per seed: the longest edge within 2 mm (set per block below)
 
-    def blended(out, r, edge_len):
+    def blended(out, r, edge_len, kmax=None):
         # small patches (strong curvature) trust the CT-gradient normals, large ones (weak
         # curvature) the mesh normals; "small" relative to the mesh's edges: docs/curvature.md
-        t = np.clip((r / np.maximum(edge_len, 1e-9) - lo) / (hi - lo), 0.0, 1.0)[:, None]
+        t = np.clip((r / np.maximum(edge_len, 1e-9) - lo) / (hi - lo), 0.0, 1.0)
+        if thin is not None and kmax is not None:
+            # a crest sharper than 1/k_thin (a fold thinner than about 3 mm): the derivative
+            # filter behind the CT normals sees both sides and reads it flat; where the mesh
+            # samples it finely (0.7 mm voxels) its own normals are the better ones
+            t = np.where((kmax >= thin[0]) & (edge_len <= thin[1]), 1.0, t)
+        t = t[:, None]
         return (1.0 - t) * out[:, 0:3] + t * out[:, 3:6]
 
     for k in range(0, S, int(block_size)):
@@ -655,7 +670,7 @@ def adaptive_curvature(
             take = r[sub] <= r_fine
             out, _ = _fit(verts, normals, mesh_n, nb, np.where(take, r[sub], np.nan), r_fine, sigma_frac)
             rows = sub[take]
-            Sop[sl][rows] = blended(out[take], r[rows], edge[sl][rows])
+            Sop[sl][rows] = blended(out[take], r[rows], edge[sl][rows], kmax[rows])
             n_samples[sl][rows] = out[take, 6].astype(np.int64)
         radius[sl] = r
     coarse = np.flatnonzero(radius > r_fine)

@@ -217,3 +217,32 @@ def test_peers_oriented_to_the_lumen_convention(sphere5):
         assert 0.6 < np.median(lum["H"]) / truth["H"][0] < 1.4, name
         assert np.mean(lum["H"] < 0) >= 0.9, name  # VTK's noisy 1-ring H: 94 % here
         assert np.all(lum["k1"] >= lum["k2"])
+
+
+def test_thin_fold_crest_uses_the_mesh_normals_on_a_fine_grid():
+    """The 2 mm fold on the 0.7 mm grid: the CT normals, smoothed by the derivative filter
+    across the thin fold, read the crest about 13 % flat; the thin-crest rule hands such
+    crests to the mesh normals where the mesh samples them finely (full run: median |dH|
+    0.026 mm^-1 against 0.068 without the rule; trimesh's best 0.054)."""
+    from ctc_cad.tasks.adaptive import adaptive_curvature
+    from ctc_cad.tasks.neighbourhood import mesh_adjacency
+
+    ph = pa.make_phantom("fold2", "iso", pa.NOISE_HU)
+    surf, seeds, truth = pa.surface_and_targets(ph)
+    v, n, f = surf["verts"], surf["normals"], surf["faces"]
+    ip, ix = mesh_adjacency(f, len(v))
+    scores = {
+        thin: pa.score(adaptive_curvature(v, n, ip, ix, seeds=seeds, faces=f, **kw), truth)
+        for thin, kw in (("rule", {}), ("none", {"thin": None}))
+    }
+    assert scores["rule"]["med_dH"] < 0.035
+    assert scores["none"]["med_dH"] > 1.8 * scores["rule"]["med_dH"]
+    assert scores["rule"]["polyp_like"] == 0.0 and scores["rule"]["nan_frac"] == 0.0
+    # on 1.5 mm slices (longest edges 1.2 mm) the rule stays out: the CT normals are kept
+    ph = pa.make_phantom("fold2", "aniso", pa.NOISE_HU)
+    surf, seeds, truth = pa.surface_and_targets(ph)
+    v, n, f = surf["verts"], surf["normals"], surf["faces"]
+    ip, ix = mesh_adjacency(f, len(v))
+    a = adaptive_curvature(v, n, ip, ix, seeds=seeds, faces=f)
+    b = adaptive_curvature(v, n, ip, ix, seeds=seeds, faces=f, thin=None)
+    assert np.median(np.abs(a["H"] - b["H"])) < 1e-12

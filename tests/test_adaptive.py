@@ -163,6 +163,8 @@ def test_reach_and_bad_input(ball):
         adaptive_curvature(v, n, ip, ix, c=0.0)
     with pytest.raises(ValueError, match="normals"):
         adaptive_curvature(v, n[:-1], ip, ix)
+    with pytest.raises(ValueError, match="thin"):
+        adaptive_curvature(v, n, ip, ix, thin=(0.0, 1.0))
 
 
 def test_adaptive_on_a_cylinder_from_inside():
