@@ -24,7 +24,9 @@ Two normal fields are fitted at once: the CT-gradient normals (``tasks.surface``
 mesh's own vertex normals. The CT normals have an orientation-dependent error of about 2
 degrees that costs 10 % of H on a weakly curved wall; the mesh normals are poor where few
 vertices sample a strong curvature (a thin fold across 1.5 mm slices). The fit blends from the
-first to the second as the patch radius grows from 0.8 to 1.4 times the local edge length.
+first to the second as the patch radius grows from 0.8 to 1.4 times the local edge length,
+except on a crest sharper than 0.7 mm^-1 sampled by edges of at most 1.05 mm (a thin fold on a
+fine mesh), where the CT normals are smoothed across the fold and the mesh normals are used.
 
 Patches up to ``r_fine`` = 5 mm are fitted on the vertices; larger ones on the cells of a fixed
 1.9 mm grid that keep the exact vertex sums of the fit (only the weight is taken at the cell
@@ -62,7 +64,7 @@ ADAPTIVE_DEFAULTS = {
     "cell_mm": 1.9,
     "sigma_frac": 0.75,
     "blend": (0.8, 1.4),
-    "thin": (0.7, 1.15),
+    "thin": (0.7, 1.05),
 }
 
 
