@@ -24,7 +24,9 @@ Two normal fields are fitted at once: the CT-gradient normals (``tasks.surface``
 mesh's own vertex normals. The CT normals have an orientation-dependent error of about 2
 degrees that costs 10 % of H on a weakly curved wall; the mesh normals are poor where few
 vertices sample a strong curvature (a thin fold across 1.5 mm slices). The fit blends from the
-first to the second as the patch radius grows from 0.8 to 1.4 times the local edge length.
+first to the second as the patch radius grows from 0.8 to 1.4 times the local edge length,
+except on a crest sharper than 0.7 mm^-1 sampled by edges of at most 1.05 mm (a thin fold on a
+fine mesh), where the CT normals are smoothed across the fold and the mesh normals are used.
 
 Patches up to ``r_fine`` = 5 mm are fitted on the vertices; larger ones on the cells of a fixed
 1.9 mm grid that keep the exact vertex sums of the fit (only the weight is taken at the cell
@@ -62,6 +64,7 @@ ADAPTIVE_DEFAULTS = {
     "cell_mm": 1.9,
     "sigma_frac": 0.75,
     "blend": (0.8, 1.4),
+    "thin": (0.7, 1.05),
 }
 
 
@@ -80,7 +83,21 @@ def _solve_s(cuu, cuv, cvv, cau, cav, cbu, cbv, det):
 
 @njit(cache=True, nogil=True)
 def _normal_fit_kernel(
-    verts, normals, normals2, e1, e2, seeds, indptr, indices, distance, radius, r_cap, sigma_frac, out, used
+    verts,
+    normals,
+    normals2,
+    e1,
+    e2,
+    seeds,
+    indptr,
+    indices,
+    distance,
+    radius,
+    r_cap,
+    sigma_frac,
+    both,
+    out,
+    used,
 ):
     """Per seed: weighted LS of the tangent normal components of two normal fields at once.
 
@@ -90,7 +107,8 @@ def _normal_fit_kernel(
     out[i] = (a, b, c) from ``normals``, (a, b, c) from ``normals2``, n_used. radius[i] is the
     patch radius; where the 3x3 system is singular (or fewer than 4 samples) the radius grows
     by 1.5x up to r_cap. used[i] is the radius finally used (NaN: none). The graph test
-    (sample normal within 90 degrees of the seed's) uses ``normals``.
+    (sample normal within 90 degrees of the seed's) uses ``normals``. Without ``both`` the
+    second field is skipped (out[i, 3:6] is then meaningless).
     """
     for i in range(seeds.shape[0]):
         s = seeds[i]
@@ -140,6 +158,9 @@ def _normal_fit_kernel(
                 sav += wv * al
                 sbu += wu * be
                 sbv += wv * be
+                cnt += 1
+                if not both:
+                    continue
                 mz, my, mx = normals2[q, 0], normals2[q, 1], normals2[q, 2]
                 al = mz * f1z + my * f1y + mx * f1x
                 be = mz * f2z + my * f2y + mx * f2x
@@ -149,7 +170,6 @@ def _normal_fit_kernel(
                 tav += wv * al
                 tbu += wu * be
                 tbv += wv * be
-                cnt += 1
             ok = False
             if cnt >= 4 and sw > 0.0:
                 # the intercepts alpha0, beta0 eliminated by weighted centring
@@ -188,7 +208,21 @@ def _principal(a, b, c):
     return H + d, H - d, H, K
 
 
+def _kmax(out):
+    """Largest |principal curvature| of the first normal field's fits (NaN: no fit)."""
+    k1, k2, _, _ = _principal(out[:, 0], out[:, 1], out[:, 2])
+    return np.maximum(np.abs(k1), np.abs(k2))
+
+
+def _radius(kmax, c, r_min, r_max):
+    """The second-pass radius clip(c / |k|max, r_min, r_max); r_max where there is no first pass."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.clip(c / kmax, r_min, r_max)
+    return np.where(np.isfinite(r), r, r_max)
+
+
 def _fit(verts, normals, normals2, nbhd, radius, cap, sigma_frac):
+    # normals2 None: the first field only (the first pass needs no mesh normals)
     seeds = np.asarray(nbhd.seeds, dtype=np.int64)
     S = len(seeds)
     out = np.empty((S, 7))
@@ -200,7 +234,7 @@ def _fit(verts, normals, normals2, nbhd, radius, cap, sigma_frac):
         _normal_fit_kernel(
             verts,
             normals,
-            normals2,
+            normals if normals2 is None else normals2,
             np.ascontiguousarray(e1),
             np.ascontiguousarray(e2),
             seeds,
@@ -210,6 +244,7 @@ def _fit(verts, normals, normals2, nbhd, radius, cap, sigma_frac):
             radius,
             float(cap),
             float(sigma_frac),
+            normals2 is not None,
             out,
             used,
         )
@@ -247,7 +282,7 @@ def normal_fit_curvature(verts, normals, nbhd, *, radius_mm, r_cap=None, sigma_f
     if S and not np.all(radius > 0):  # (NaN too: the kernel reads NaN as "skip")
         raise ValueError("radius_mm must be > 0")
     cap = float(np.max(radius)) if r_cap is None and S else float(r_cap or 1.0)
-    out, used = _fit(verts, normals, normals, nbhd, radius, cap, sigma_frac)
+    out, used = _fit(verts, normals, None, nbhd, radius, cap, sigma_frac)
     k1, k2, H, K = _principal(out[:, 0], out[:, 1], out[:, 2])
     return {
         "k1": k1,
@@ -317,6 +352,7 @@ def _cell_fit_kernel(pos, nrm, e1, e2, row, indptr, indices, cc, agg, cg, radius
     m = np.empty(26)
     for i in range(pos.shape[0]):
         r = radius[i]
+        r2 = r * r
         inv2 = 1.0 / (2.0 * (sigma_frac * r) ** 2)
         sz, sy, sx = pos[i, 0], pos[i, 1], pos[i, 2]
         n0z, n0y, n0x = nrm[i, 0], nrm[i, 1], nrm[i, 2]
@@ -326,14 +362,14 @@ def _cell_fit_kernel(pos, nrm, e1, e2, row, indptr, indices, cc, agg, cg, radius
         j = row[i]
         for k in range(indptr[j], indptr[j + 1]):
             q = indices[k]
-            N = agg[q, 0]
-            if N <= 0.0 or cg[q, 0] * n0z + cg[q, 1] * n0y + cg[q, 2] * n0x <= 0.0:
-                continue
             dz = cc[q, 0] - sz
             dy = cc[q, 1] - sy
             dx = cc[q, 2] - sx
             d2 = dz * dz + dy * dy + dx * dx
-            if d2 >= r * r:
+            if d2 >= r2:
+                continue  # (first: a third of the row lies beyond r)
+            N = agg[q, 0]
+            if N <= 0.0 or cg[q, 0] * n0z + cg[q, 1] * n0y + cg[q, 2] * n0x <= 0.0:
                 continue
             w = np.exp(-d2 * inv2)
             wn = w * N
@@ -508,6 +544,7 @@ def adaptive_curvature(
     cell_mm=ADAPTIVE_DEFAULTS["cell_mm"],
     sigma_frac=ADAPTIVE_DEFAULTS["sigma_frac"],
     blend=ADAPTIVE_DEFAULTS["blend"],
+    thin=ADAPTIVE_DEFAULTS["thin"],
     block_size=16384,
 ):
     """The ``adaptive`` estimator: normal-field fit, radius ``clip(c / |k|max, r_min, r_max)``.
@@ -527,7 +564,8 @@ def adaptive_curvature(
         ``normals``); smaller patches, and every patch when ``faces`` is None, use ``normals``
         (blended linearly in between). docs/curvature.md says why.
     r0 : float
-        First-pass radius (mm) that measures ``|k|max``.
+        First-pass radius (mm) that measures ``|k|max`` (CT normals, on r0 neighbourhoods;
+        only seeds that stay on the vertex level, or whose r0 fit fails, get an r_fine search).
     c : float
         Arc (radians) the second-pass patch spans on the most curved direction.
     r_min, r_max : float
@@ -546,6 +584,11 @@ def adaptive_curvature(
         Patch radii, in units of the longest mesh edge within 2 mm of the seed, between
         which the CT-gradient normals hand over to the mesh normals (the coarse cells always
         use the mesh normals).
+    thin : (float, float) or None
+        ``(k_thin, edge_mm)``: where the first pass reads ``|k|max >= k_thin`` (mm^-1) and the
+        longest mesh edge within 2 mm of the seed is at most ``edge_mm``, the fit uses the mesh
+        normals alone (a thin fold crest on a finely sampled mesh, docs/curvature.md). None:
+        the blend alone decides.
     block_size : int
         Seeds per block (bounds memory; the result does not depend on it).
 
@@ -565,6 +608,8 @@ def adaptive_curvature(
         raise ValueError(f"c, cell_mm and sigma_frac must be > 0, got {c}, {cell_mm}, {sigma_frac}")
     if not (0 < blend[0] < blend[1]):
         raise ValueError(f"blend must be two increasing edge multiples, got {blend}")
+    if thin is not None and not (len(thin) == 2 and thin[0] > 0 and thin[1] > 0):
+        raise ValueError(f"thin must be None or (k_thin > 0, edge_mm > 0), got {thin}")
     if int(block_size) < 1:
         raise ValueError(f"block_size must be >= 1, got {block_size}")
     verts = _as_points(verts, "verts")
@@ -588,33 +633,48 @@ def adaptive_curvature(
         longest[has] = np.maximum.reduceat(elen, gptr[:-1][has])
     edge = np.empty(S)  # per seed: the longest edge within 2 mm (set per block below)
 
-    def blended(out, r, sl=slice(None)):
+    def blended(out, r, edge_len, kmax=None):
         # small patches (strong curvature) trust the CT-gradient normals, large ones (weak
         # curvature) the mesh normals; "small" relative to the mesh's edges: docs/curvature.md
-        t = np.clip((r / np.maximum(edge[sl], 1e-9) - lo) / (hi - lo), 0.0, 1.0)[:, None]
+        t = np.clip((r / np.maximum(edge_len, 1e-9) - lo) / (hi - lo), 0.0, 1.0)
+        if thin is not None and kmax is not None:
+            # a crest sharper than 1/k_thin (a fold thinner than about 3 mm): the derivative
+            # filter behind the CT normals sees both sides and reads it flat; where the mesh
+            # samples it finely (0.7 mm voxels) its own normals are the better ones
+            t = np.where((kmax >= thin[0]) & (edge_len <= thin[1]), 1.0, t)
+        t = t[:, None]
         return (1.0 - t) * out[:, 0:3] + t * out[:, 3:6]
 
     for k in range(0, S, int(block_size)):
         sl = slice(k, min(S, k + int(block_size)))
-        nb = pseudo_geodesic_neighbourhood(verts, None, None, r_fine, seeds=seeds[sl], graph=graph)
+        # first pass on r0 neighbourhoods: a 3 mm search costs a quarter of a 5 mm one, and
+        # most seeds (the weakly curved wall) never need more from the vertex level
+        nb = pseudo_geodesic_neighbourhood(verts, None, None, r0, seeds=seeds[sl], graph=graph)
         # the mesh's own sampling near the seed (about 1.6 mm on 1.5 mm slices, 1 mm on 0.7 mm
         # voxels): a maximum over a 2 mm disc barely depends on the triangulation
         near = np.where(nb.distance < EDGE_DISC_MM, longest[nb.indices], 0.0)
         edge[sl] = np.maximum.reduceat(near, nb.indptr[:-1]) if len(near) else 0.0
-        r = np.full(len(nb), float(r0))
-        out, _ = _fit(verts, normals, mesh_n, nb, r, r_fine, sigma_frac)
+        out, _ = _fit(verts, normals, None, nb, np.full(len(nb), float(r0)), r0, sigma_frac)
         # the radius comes from the CT normals alone: they do not depend on the triangulation,
         # so the radius (and the fine/coarse choice) is the same for any meshing of the volume
-        k1, k2, _, _ = _principal(*out[:, 0:3].T)
-        kmax = np.maximum(np.abs(k1), np.abs(k2))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            r = np.clip(c / kmax, r_min, r_max)
-        r = np.where(np.isfinite(r), r, r_max)
+        kmax = _kmax(out)
+        retry = ~np.isfinite(kmax)  # too few samples within r0: retried on r_fine below
+        r = _radius(kmax, c, r_min, r_max)
+        fine = (r <= r_fine) | retry
+        sub = np.flatnonzero(fine)
+        if len(sub):
+            nb = pseudo_geodesic_neighbourhood(verts, None, None, r_fine, seeds=seeds[sl][sub], graph=graph)
+            again = retry[sub]
+            if again.any():
+                # the first pass again, its radius free to grow up to r_fine
+                out, _ = _fit(verts, normals, None, nb, np.where(again, r0, np.nan), r_fine, sigma_frac)
+                r[sub[again]] = _radius(_kmax(out)[again], c, r_min, r_max)
+            take = r[sub] <= r_fine
+            out, _ = _fit(verts, normals, mesh_n, nb, np.where(take, r[sub], np.nan), r_fine, sigma_frac)
+            rows = sub[take]
+            Sop[sl][rows] = blended(out[take], r[rows], edge[sl][rows], kmax[rows])
+            n_samples[sl][rows] = out[take, 6].astype(np.int64)
         radius[sl] = r
-        fine = r <= r_fine
-        out, _ = _fit(verts, normals, mesh_n, nb, np.where(fine, r, np.nan), r_fine, sigma_frac)
-        Sop[sl][fine] = blended(out, r, sl)[fine]
-        n_samples[sl][fine] = out[fine, 6].astype(np.int64)
     coarse = np.flatnonzero(radius > r_fine)
     if len(coarse):
         _coarse_fit(
@@ -645,6 +705,9 @@ def _coarse_fit(
 
     ptr, idx = graph.parts[1], graph.parts[2]
     cell, cp, agg, cg, cptr, cidx = _coarse_cells(verts, ptr, idx, mesh_n, normals, h)
+    # seeds grouped by cell: the seeds of one cell read the same row of cells one after the
+    # other, while it is in the cache (each seed's own sums are unchanged)
+    rows = rows[np.argsort(cell[seeds[rows]], kind="stable")]
     sv = seeds[rows]
     own, inv = np.unique(cell[sv], return_inverse=True)
     # one search per cell (from its centroid), wide enough for every seed in the cell
