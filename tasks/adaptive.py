@@ -598,20 +598,9 @@ def adaptive_curvature(
         ``k1, k2, H, K`` (mm^-1, lumen convention), ``radius`` (second-pass radius),
         ``n_samples`` (vertices, or cells on the coarse level), ``seeds``.
     """
-    from .neighbourhood import prepare_graph, pseudo_geodesic_neighbourhood
+    from .neighbourhood import prepare_graph
 
-    if not (0 < r_min <= r0 <= r_fine <= r_max):
-        raise ValueError(
-            f"radii must satisfy 0 < r_min <= r0 <= r_fine <= r_max, got {r_min}, {r0}, {r_fine}, {r_max}"
-        )
-    if not (c > 0 and cell_mm > 0 and sigma_frac > 0):
-        raise ValueError(f"c, cell_mm and sigma_frac must be > 0, got {c}, {cell_mm}, {sigma_frac}")
-    if not (0 < blend[0] < blend[1]):
-        raise ValueError(f"blend must be two increasing edge multiples, got {blend}")
-    if thin is not None and not (len(thin) == 2 and thin[0] > 0 and thin[1] > 0):
-        raise ValueError(f"thin must be None or (k_thin > 0, edge_mm > 0), got {thin}")
-    if int(block_size) < 1:
-        raise ValueError(f"block_size must be >= 1, got {block_size}")
+    _check_parameters(r0, c, r_min, r_max, r_fine, cell_mm, sigma_frac, blend, thin, block_size)
     verts = _as_points(verts, "verts")
     normals = _as_points(normals, "normals")
     if normals.shape != verts.shape:
@@ -619,62 +608,22 @@ def adaptive_curvature(
     mesh_n = normals if faces is None else oriented_mesh_normals(verts, faces, normals)
     seeds = np.arange(len(verts)) if seeds is None else np.asarray(seeds, dtype=np.int64).ravel()
     S = len(seeds)
-    lo, hi = blend
     graph = prepare_graph(verts, indptr, indices)  # once for all blocks
     Sop = np.full((S, 3), np.nan)
     radius = np.empty(S)
     n_samples = np.zeros(S, np.int64)
-
-    # longest edge at each seed: the mesh's own sampling there (1.5 mm slices: ~1.6 mm)
+    # longest edge at each vertex: the mesh's own sampling there (1.5 mm slices: ~1.6 mm)
     gptr, elen = graph.parts[1], graph.parts[3]
     longest = np.zeros(len(verts))
     has = np.diff(gptr) > 0
     if elen.size:
         longest[has] = np.maximum.reduceat(elen, gptr[:-1][has])
-    edge = np.empty(S)  # per seed: the longest edge within 2 mm (set per block below)
-
-    def blended(out, r, edge_len, kmax=None):
-        # small patches (strong curvature) trust the CT-gradient normals, large ones (weak
-        # curvature) the mesh normals; "small" relative to the mesh's edges: docs/curvature.md
-        t = np.clip((r / np.maximum(edge_len, 1e-9) - lo) / (hi - lo), 0.0, 1.0)
-        if thin is not None and kmax is not None:
-            # a crest sharper than 1/k_thin (a fold thinner than about 3 mm): the derivative
-            # filter behind the CT normals sees both sides and reads it flat; where the mesh
-            # samples it finely (0.7 mm voxels) its own normals are the better ones
-            t = np.where((kmax >= thin[0]) & (edge_len <= thin[1]), 1.0, t)
-        t = t[:, None]
-        return (1.0 - t) * out[:, 0:3] + t * out[:, 3:6]
-
+    fit = {"r0": r0, "c": c, "r_min": r_min, "r_max": r_max, "r_fine": r_fine, "sigma_frac": sigma_frac}
     for k in range(0, S, int(block_size)):
         sl = slice(k, min(S, k + int(block_size)))
-        # first pass on r0 neighbourhoods: a 3 mm search costs a quarter of a 5 mm one, and
-        # most seeds (the weakly curved wall) never need more from the vertex level
-        nb = pseudo_geodesic_neighbourhood(verts, None, None, r0, seeds=seeds[sl], graph=graph)
-        # the mesh's own sampling near the seed (about 1.6 mm on 1.5 mm slices, 1 mm on 0.7 mm
-        # voxels): a maximum over a 2 mm disc barely depends on the triangulation
-        near = np.where(nb.distance < EDGE_DISC_MM, longest[nb.indices], 0.0)
-        edge[sl] = np.maximum.reduceat(near, nb.indptr[:-1]) if len(near) else 0.0
-        out, _ = _fit(verts, normals, None, nb, np.full(len(nb), float(r0)), r0, sigma_frac)
-        # the radius comes from the CT normals alone: they do not depend on the triangulation,
-        # so the radius (and the fine/coarse choice) is the same for any meshing of the volume
-        kmax = _kmax(out)
-        retry = ~np.isfinite(kmax)  # too few samples within r0: retried on r_fine below
-        r = _radius(kmax, c, r_min, r_max)
-        fine = (r <= r_fine) | retry
-        sub = np.flatnonzero(fine)
-        if len(sub):
-            nb = pseudo_geodesic_neighbourhood(verts, None, None, r_fine, seeds=seeds[sl][sub], graph=graph)
-            again = retry[sub]
-            if again.any():
-                # the first pass again, its radius free to grow up to r_fine
-                out, _ = _fit(verts, normals, None, nb, np.where(again, r0, np.nan), r_fine, sigma_frac)
-                r[sub[again]] = _radius(_kmax(out)[again], c, r_min, r_max)
-            take = r[sub] <= r_fine
-            out, _ = _fit(verts, normals, mesh_n, nb, np.where(take, r[sub], np.nan), r_fine, sigma_frac)
-            rows = sub[take]
-            Sop[sl][rows] = blended(out[take], r[rows], edge[sl][rows], kmax[rows])
-            n_samples[sl][rows] = out[take, 6].astype(np.int64)
-        radius[sl] = r
+        Sop[sl], radius[sl], n_samples[sl] = _fine_block(
+            verts, normals, mesh_n, graph, seeds[sl], longest, fit=fit, blend=blend, thin=thin
+        )
     coarse = np.flatnonzero(radius > r_fine)
     if len(coarse):
         _coarse_fit(
@@ -695,6 +644,73 @@ def adaptive_curvature(
         )
     k1, k2, H, K = _principal(Sop[:, 0], Sop[:, 1], Sop[:, 2])
     return {"k1": k1, "k2": k2, "H": H, "K": K, "radius": radius, "n_samples": n_samples, "seeds": seeds}
+
+
+def _check_parameters(r0, c, r_min, r_max, r_fine, cell_mm, sigma_frac, blend, thin, block_size):
+    if not (0 < r_min <= r0 <= r_fine <= r_max):
+        raise ValueError(
+            f"radii must satisfy 0 < r_min <= r0 <= r_fine <= r_max, got {r_min}, {r0}, {r_fine}, {r_max}"
+        )
+    if not (c > 0 and cell_mm > 0 and sigma_frac > 0):
+        raise ValueError(f"c, cell_mm and sigma_frac must be > 0, got {c}, {cell_mm}, {sigma_frac}")
+    if not (0 < blend[0] < blend[1]):
+        raise ValueError(f"blend must be two increasing edge multiples, got {blend}")
+    if thin is not None and not (len(thin) == 2 and thin[0] > 0 and thin[1] > 0):
+        raise ValueError(f"thin must be None or (k_thin > 0, edge_mm > 0), got {thin}")
+    if int(block_size) < 1:
+        raise ValueError(f"block_size must be >= 1, got {block_size}")
+
+
+def _blended(out, r, edge_len, kmax, blend, thin):
+    # small patches (strong curvature) trust the CT-gradient normals, large ones (weak
+    # curvature) the mesh normals; "small" relative to the mesh's edges: docs/curvature.md
+    lo, hi = blend
+    t = np.clip((r / np.maximum(edge_len, 1e-9) - lo) / (hi - lo), 0.0, 1.0)
+    if thin is not None:
+        # a crest sharper than 1/k_thin (a fold thinner than about 3 mm): the derivative
+        # filter behind the CT normals sees both sides and reads it flat; where the mesh
+        # samples it finely (0.7 mm voxels) its own normals are the better ones
+        t = np.where((kmax >= thin[0]) & (edge_len <= thin[1]), 1.0, t)
+    t = t[:, None]
+    return (1.0 - t) * out[:, 0:3] + t * out[:, 3:6]
+
+
+def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, thin):
+    """One block of seeds: the first pass (radius from |k|max) and the vertex-level second
+    pass; (S_op (B, 3) with NaN rows left for the coarse level, radius (B,), n_samples (B,))."""
+    from .neighbourhood import pseudo_geodesic_neighbourhood
+
+    r0, r_fine, sf = fit["r0"], fit["r_fine"], fit["sigma_frac"]
+    B = len(seeds)
+    Sop = np.full((B, 3), np.nan)
+    n_samples = np.zeros(B, np.int64)
+    # first pass on r0 neighbourhoods: a 3 mm search costs a quarter of a 5 mm one, and
+    # most seeds (the weakly curved wall) never need more from the vertex level
+    nb = pseudo_geodesic_neighbourhood(verts, None, None, r0, seeds=seeds, graph=graph)
+    # the mesh's own sampling near the seed (about 1.6 mm on 1.5 mm slices, 1 mm on 0.7 mm
+    # voxels): a maximum over a 2 mm disc barely depends on the triangulation
+    near = np.where(nb.distance < EDGE_DISC_MM, longest[nb.indices], 0.0)
+    edge = np.maximum.reduceat(near, nb.indptr[:-1]) if len(near) else np.zeros(B)
+    out, _ = _fit(verts, normals, None, nb, np.full(len(nb), float(r0)), r0, sf)
+    # the radius comes from the CT normals alone: they do not depend on the triangulation,
+    # so the radius (and the fine/coarse choice) is the same for any meshing of the volume
+    kmax = _kmax(out)
+    retry = ~np.isfinite(kmax)  # too few samples within r0: retried on r_fine below
+    r = _radius(kmax, fit["c"], fit["r_min"], fit["r_max"])
+    sub = np.flatnonzero((r <= r_fine) | retry)
+    if len(sub):
+        nb = pseudo_geodesic_neighbourhood(verts, None, None, r_fine, seeds=seeds[sub], graph=graph)
+        again = retry[sub]
+        if again.any():
+            # the first pass again, its radius free to grow up to r_fine
+            out, _ = _fit(verts, normals, None, nb, np.where(again, r0, np.nan), r_fine, sf)
+            r[sub[again]] = _radius(_kmax(out)[again], fit["c"], fit["r_min"], fit["r_max"])
+        take = r[sub] <= r_fine
+        out, _ = _fit(verts, normals, mesh_n, nb, np.where(take, r[sub], np.nan), r_fine, sf)
+        rows = sub[take]
+        Sop[rows] = _blended(out[take], r[rows], edge[rows], kmax[rows], blend, thin)
+        n_samples[rows] = out[take, 6].astype(np.int64)
+    return Sop, r, n_samples
 
 
 def _coarse_fit(
