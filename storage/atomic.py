@@ -22,6 +22,7 @@ import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 __all__ = ["MARKER", "atomic_directory", "is_temporary_name", "is_our_temporary", "mark_temporary"]
 
@@ -30,9 +31,11 @@ _TEMP_RE = re.compile(r"\..+\.(tmp|old)-[0-9a-f]{32}")
 MARKER = ".ctc-cad-partial"
 
 
-def is_temporary_name(name: str | os.PathLike) -> bool:
-    """True if ``name`` (a path or its last component) is one of our temporaries."""
-    return bool(_TEMP_RE.fullmatch(Path(name).name))
+def is_temporary_name(name: str | os.PathLike | Any) -> bool:
+    """True if ``name`` (a path, a storage.location.RemotePath, or its last component) is one of our
+    temporaries."""
+    base = Path(name).name if isinstance(name, (str, os.PathLike)) else str(name.name)
+    return bool(_TEMP_RE.fullmatch(base))
 
 
 def is_our_temporary(path: str | os.PathLike) -> bool:

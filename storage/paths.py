@@ -8,13 +8,17 @@
   the folder it belongs to before anything is created, replaced or removed (symbolic links are
   followed, so a link pointing out of ``--out`` is refused too).
 * A results folder never overlaps an input store (:func:`overlaps`).
+* The same rules hold for fsspec URLs (storage/location.py): there a path is normalised (``..``
+  refused), there are no links, and a URL is inside another only under the same scheme and
+  prefix; a URL and a local path never overlap.
 """
 
 from __future__ import annotations
 
-import os
 import re
 from pathlib import Path
+
+from .location import RemotePath, Where, location
 
 __all__ = [
     "DATASET_ID_PATTERN",
@@ -23,6 +27,7 @@ __all__ = [
     "check_dataset_id",
     "check_reserved_names",
     "inside",
+    "is_within",
     "overlaps",
 ]
 
@@ -89,7 +94,7 @@ def check_dataset_id(value: object, *, what: str = "dataset id") -> str:
     return value
 
 
-def inside(root: str | os.PathLike, path: str | os.PathLike, *, what: str = "path") -> Path:
+def inside(root: Where, path: Where, *, what: str = "path") -> Path | RemotePath:
     """``path`` resolved, after checking it lies strictly inside ``root`` (also resolved).
 
     Parameters
@@ -111,20 +116,40 @@ def inside(root: str | os.PathLike, path: str | os.PathLike, *, what: str = "pat
         ``path`` resolves to ``root`` itself or to anything outside it (``..``, an absolute path,
         a symbolic link pointing elsewhere).
     """
-    root_r = Path(root).resolve()
-    path_r = Path(path).resolve()
+    root_l, path_l = location(root), location(path)
+    if isinstance(root_l, RemotePath) or isinstance(path_l, RemotePath):
+        if not (
+            isinstance(root_l, RemotePath)
+            and isinstance(path_l, RemotePath)
+            and path_l != root_l
+            and path_l.is_relative_to(root_l)
+        ):
+            raise UnsafePathError(
+                f"{what} {str(path)!r} is not inside {str(root)!r}; refusing to write there"
+            )
+        return path_l
+    root_r = root_l.resolve()
+    path_r = path_l.resolve()
     if path_r == root_r or not path_r.is_relative_to(root_r):
         raise UnsafePathError(f"{what} {str(path)!r} is not inside {str(root)!r}; refusing to write there")
     return path_r
 
 
-def overlaps(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+def is_within(path: Where, root: Where) -> bool:
+    """True if ``path`` (resolved) is ``root`` or lies inside it; a URL and a local path: False."""
+    p, r = location(path), location(root)
+    if isinstance(p, RemotePath) or isinstance(r, RemotePath):
+        return isinstance(p, RemotePath) and p.is_relative_to(r)
+    rp, rr = p.resolve(), r.resolve()
+    return rp == rr or rp.is_relative_to(rr)
+
+
+def overlaps(a: Where, b: Where) -> bool:
     """True if ``a`` and ``b`` (resolved) are the same, or one lies inside the other."""
-    ra, rb = Path(a).resolve(), Path(b).resolve()
-    return ra == rb or ra.is_relative_to(rb) or rb.is_relative_to(ra)
+    return is_within(a, b) or is_within(b, a)
 
 
-def check_reserved_names(out: str | os.PathLike) -> None:
+def check_reserved_names(out: Where) -> None:
     """Refuse a results folder holding a user's item where a cohort file goes.
 
     ``summary.json``, ``report.html`` and the other :data:`RESERVED_RESULT_NAMES` are rewritten
@@ -136,9 +161,9 @@ def check_reserved_names(out: str | os.PathLike) -> None:
     UnsafePathError
         Naming the item.
     """
-    out = Path(out)
+    root = location(out)
     for name in sorted(RESERVED_RESULT_NAMES):
-        path = out / name
+        path = root / name
         folder = "." not in name  # datasets/, snapshots/ are folders; the rest are files
         if path.is_symlink() or (path.exists() and path.is_dir() != folder):
             kind = "a link" if path.is_symlink() else ("a file" if folder else "a folder")

@@ -7,13 +7,21 @@ RESULTS_DIR/<dataset_id>/complete.json    completion record: fingerprints of inp
 RESULTS_DIR/<dataset_id>/mesh.vtk, mesh.ply, *.mrk.json, points.csv, sr.dcm
                                           viewer files in the patient frame (storage/viewers.py)
 RESULTS_DIR/summary.json                  cohort figures per method
-RESULTS_DIR/.ctc-cad.lock                 held (flock) by the run using the folder
+RESULTS_DIR/.ctc-cad.lock                 held (flock) by the run using the folder; on an object store
+                                          a lock object (owner, heartbeat), see results_lock
 
 A folder ``RESULTS_DIR/<dataset_id>`` is ours (may be replaced by a rerun) only if it holds a
 completion record naming that dataset (:func:`is_result_dir`); anything else of that name is a
 user's and is never replaced or deleted. Dataset ids are checked with
 :func:`ctc_cad.storage.paths.check_dataset_id` and every dataset folder with
 :func:`ctc_cad.storage.paths.inside` before anything is written.
+
+RESULTS_DIR may be a local path or an fsspec URL (storage/location.py). Locally a dataset folder is
+built under a temporary name and renamed into place (storage/atomic.py). An object store has no
+rename, so there the folder is built on local disk and published by :func:`publish_dataset_dir`:
+our marker object first, the old completion record deleted, the files uploaded, ``complete.json``
+LAST (the commit point), the marker removed. A folder without its completion record is incomplete:
+the next run computes it again and overwrites it (docs/storage.md).
 """
 
 from __future__ import annotations
@@ -25,7 +33,12 @@ import hashlib
 import json
 import math
 import os
+import posixpath
 import shutil
+import socket
+import tempfile
+import threading
+import time
 import uuid
 import warnings
 from collections.abc import Iterator
@@ -35,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import MARKER, atomic_directory, is_our_temporary, is_temporary_name
+from .location import RemotePath, Where, location, relpath, zarr_store
 from .paths import UnsafePathError, check_dataset_id, inside
 
 COMPLETE = "complete.json"
@@ -121,65 +135,68 @@ _NOT_WRITTEN = ("seeds",)
 NOT_APPLICABLE = -1  # integer extras of an estimator that does not produce them
 
 LOCK = ".ctc-cad.lock"
+# a remote lock object whose heartbeat is older than this (s) belongs to a run that died; the
+# holder rewrites it every LOCK_STALE_SECONDS / 4 (dask.config ctc_cad.lock-stale overrides)
+LOCK_STALE_SECONDS = 120.0
 
 
 class ResultsBusyError(RuntimeError):
     """Another ctc-cad run holds the results folder's lock."""
 
 
-def store_fingerprint(store: str | os.PathLike) -> str:
+def store_fingerprint(store: Where) -> str:
     """Content hash of a dataset store: every file's relative path and bytes.
 
     Chunks are compressed, so hashing them reads a fraction of the volume's size; any change to
     the voxels or the metadata changes the fingerprint.
     """
-    store = Path(store)
+    root = location(store)
     h = hashlib.blake2b(digest_size=16)
-    for path in sorted(p for p in store.rglob("*") if p.is_file()):
-        h.update(str(path.relative_to(store)).encode())
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+        h.update(relpath(path, root).encode())
         h.update(b"\0")
-        with open(path, "rb") as f:
+        with path.open("rb") as f:
             for block in iter(lambda: f.read(1 << 20), b""):
                 h.update(block)
     return h.hexdigest()
 
 
-def results_fingerprint(dataset_dir: str | os.PathLike) -> str:
+def results_fingerprint(dataset_dir: Where) -> str:
     """Content hash of a dataset's result files (every file but the completion record).
 
     Stored in ``complete.json`` as ``results_fingerprint``; a rerun recomputes it, so a deleted or
     altered result file makes the dataset be computed again.
     """
-    dataset_dir = Path(dataset_dir)
+    root = location(dataset_dir)
     h = hashlib.blake2b(digest_size=16)
-    for path in sorted(p for p in dataset_dir.rglob("*") if p.is_file() and not p.is_symlink()):
-        rel = path.relative_to(dataset_dir)
-        if str(rel) in (COMPLETE, MARKER):  # the marker exists only while the folder is a temporary
+    for path in sorted(p for p in root.rglob("*") if p.is_file() and not p.is_symlink()):
+        rel = relpath(path, root)
+        if rel in (COMPLETE, MARKER):  # the marker exists only while the folder is a temporary
             continue
-        h.update(str(rel).encode())
+        h.update(rel.encode())
         h.update(b"\0")
-        with open(path, "rb") as f:
+        with path.open("rb") as f:
             for block in iter(lambda: f.read(1 << 20), b""):
                 h.update(block)
     return h.hexdigest()
 
 
-def is_result_dir(path: str | os.PathLike, dataset_id: str | None = None) -> bool:
+def is_result_dir(path: Where, dataset_id: str | None = None) -> bool:
     """True if ``path`` is a results folder written by ctc-cad (for ``dataset_id``, if given).
 
     The test is the completion record: a real folder (not a link) holding a ``complete.json``
     whose ``dataset_id`` matches and which carries the input and parameter fingerprints.
     """
-    path = Path(path)
-    if path.is_symlink() or not path.is_dir():
+    folder = location(path)
+    if folder.is_symlink() or not folder.is_dir():
         return False
-    rec = read_completion(path)
+    rec = read_completion(folder)
     if not isinstance(rec, dict) or not {"fingerprint", "params_fingerprint"} <= set(rec):
         return False
     return dataset_id is None or rec.get("dataset_id") == dataset_id
 
 
-def dataset_results_dir(out: str | os.PathLike, dataset_id: str) -> Path:
+def dataset_results_dir(out: Where, dataset_id: str) -> Path | RemotePath:
     """``out / dataset_id``, after checking the id and that the folder lies inside ``out``.
 
     Raises
@@ -189,7 +206,7 @@ def dataset_results_dir(out: str | os.PathLike, dataset_id: str) -> Path:
         folder of that name exists and is not a ctc-cad result folder for this dataset.
     """
     check_dataset_id(dataset_id)
-    ddir = Path(out) / dataset_id
+    ddir = location(out) / dataset_id
     # messages name the folder relative to --out: outputs carry no absolute paths
     try:
         inside(out, ddir)
@@ -197,14 +214,36 @@ def dataset_results_dir(out: str | os.PathLike, dataset_id: str) -> Path:
         raise UnsafePathError(
             f"results folder {dataset_id} would lie outside --out (a symbolic link?); refusing to write there"
         ) from None
-    if (ddir.exists() or ddir.is_symlink()) and not is_result_dir(ddir, dataset_id):
+    if (ddir.exists() or ddir.is_symlink()) and not (
+        is_result_dir(ddir, dataset_id) or _is_our_partial(ddir, dataset_id)
+    ):
         raise UnsafePathError(
             f"--out already holds {dataset_id}, which is not a ctc-cad result folder; move it out of the way"
         )
     return ddir
 
 
-def results_current(ddir: str | os.PathLike, *, fingerprint: str, params_fp: str) -> dict | None:
+def _is_our_partial(ddir: Path | RemotePath, dataset_id: str) -> bool:
+    """An object-store dataset folder without a completion record that ctc-cad wrote: an interrupted
+    upload (it holds our marker object, written before anything else and removed after
+    complete.json), or a folder holding only names ctc-cad writes there (its record deleted).
+    Such a folder is incomplete, computed again and overwritten. Locally never: there an
+    interrupted write is a temporary folder, cleaned up by :func:`clean_temporaries`."""
+    if not isinstance(ddir, RemotePath):
+        return False
+    if (ddir / MARKER).is_file():
+        return True
+    from .viewers import MESH_PLY, MESH_VTK, NAPARI_POINTS
+
+    ours = {CURVATURE, MESH, CANDIDATES, COMPLETE, MESH_PLY, MESH_VTK, NAPARI_POINTS, "sr.dcm"}
+    for f in ddir.rglob("*"):
+        top = relpath(f, ddir).split("/", 1)[0]
+        if not (top in ours or (top.startswith(f"{dataset_id}.") and top.endswith(".mrk.json"))):
+            return False  # a file ctc-cad never writes: the folder is a user's
+    return True
+
+
+def results_current(ddir: Where, *, fingerprint: str, params_fp: str) -> dict | None:
     """The completion record if the folder's results are current (same input, parameters and
     untouched result files), else None."""
     done = read_completion(ddir)
@@ -221,7 +260,7 @@ def results_current(ddir: str | os.PathLike, *, fingerprint: str, params_fp: str
 
 
 @contextmanager
-def results_lock(results_dir: str | os.PathLike) -> Iterator[Path]:
+def results_lock(results_dir: Where) -> Iterator[Path]:
     """Hold the results folder's lock file for the duration of a run.
 
     An advisory ``flock`` on ``RESULTS_DIR/.ctc-cad.lock``: released by the kernel when the process
@@ -232,8 +271,12 @@ def results_lock(results_dir: str | os.PathLike) -> Iterator[Path]:
     ResultsBusyError
         Another process holds the lock (a second run into the same folder).
     """
-    results_dir = Path(results_dir)
-    path = results_dir / LOCK
+    target = location(results_dir)
+    if isinstance(target, RemotePath):
+        with _remote_lock(target) as lock:
+            yield lock  # type: ignore[misc]
+        return
+    path = target / LOCK
     if path.is_symlink():
         raise ValueError(f"{path} is a symbolic link; refusing to use it as the lock")
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -257,17 +300,84 @@ def results_lock(results_dir: str | os.PathLike) -> Iterator[Path]:
         os.close(fd)  # releases the lock
 
 
+def _read_lock(path: RemotePath) -> dict | None:
+    try:
+        rec = json.loads(path.read_bytes())
+    except FileNotFoundError:
+        return None
+    except ValueError:
+        return {}  # damaged: treated as held by nobody known, hence stale
+    return rec if isinstance(rec, dict) else {}
+
+
+@contextmanager
+def _remote_lock(results_dir: RemotePath, *, stale: float | None = None) -> Iterator[RemotePath]:
+    """Best-effort lock on a results folder in an object store (no flock there).
+
+    A lock object ``RESULTS_DIR/.ctc-cad.lock`` holds ``{"owner", "host", "pid", "acquired",
+    "heartbeat"}``; a thread rewrites ``heartbeat`` every ``stale / 4`` seconds. A lock whose
+    heartbeat is fresher than ``stale`` (default :data:`LOCK_STALE_SECONDS`, dask.config
+    ``ctc_cad.lock-stale``) refuses the run; an older one is a dead run's and is taken over. After
+    writing its lock the run reads it back and gives way if another run's write replaced it. Two
+    runs starting within the same fraction of a second can still both pass: this relies on no
+    compare-and-swap from the store (docs/storage.md). The object is deleted at the end if still ours.
+    """
+    import dask
+
+    stale = float(dask.config.get("ctc_cad.lock-stale", LOCK_STALE_SECONDS) if stale is None else stale)
+    path = results_dir / LOCK
+    held = _read_lock(path)
+    now = time.time()
+    if held is not None and now - float(held.get("heartbeat") or 0) < stale:
+        raise ResultsBusyError(
+            f"another ctc-cad run (pid {held.get('pid', '?')} on {held.get('host', '?')}, seen "
+            f"{now - float(held['heartbeat']):.0f} s ago) is using {results_dir}; wait for it or use another --out"
+        )
+    owner = uuid.uuid4().hex
+    rec = {"owner": owner, "host": socket.gethostname(), "pid": os.getpid(), "acquired": now}
+
+    def beat() -> None:
+        path.write_bytes(json.dumps({**rec, "heartbeat": time.time()}).encode())
+
+    beat()
+    time.sleep(0.2)  # a run that wrote just after us wins; its write is what we read back
+    if (_read_lock(path) or {}).get("owner") != owner:
+        raise ResultsBusyError(f"another ctc-cad run took {results_dir} at the same time; use another --out")
+    done = threading.Event()
+
+    def heartbeat() -> None:
+        while not done.wait(stale / 4):
+            try:
+                if (_read_lock(path) or {}).get("owner") == owner:
+                    beat()
+            except Exception:  # noqa: BLE001 - a missed beat; the next one may get through
+                pass
+
+    thread = threading.Thread(target=heartbeat, name="ctc-cad-lock", daemon=True)
+    thread.start()
+    try:
+        yield path
+    finally:
+        done.set()
+        thread.join(timeout=5)
+        try:
+            if (_read_lock(path) or {}).get("owner") == owner:
+                path.unlink(missing_ok=True)
+        except Exception:  # noqa: BLE001 - a lock left behind goes stale by itself
+            pass
+
+
 def params_fingerprint(params: dict) -> str:
     """Hash of the run parameters that change a dataset's results."""
     text = json.dumps(params, sort_keys=True, default=str)
     return hashlib.blake2b(text.encode(), digest_size=16).hexdigest()
 
 
-def read_completion(dataset_dir: str | os.PathLike) -> dict | None:
+def read_completion(dataset_dir: Where) -> dict | None:
     """The completion record of a dataset's results, or None if absent or unreadable."""
-    path = Path(dataset_dir) / COMPLETE
+    path = location(dataset_dir) / COMPLETE
     try:
-        with open(path) as f:
+        with path.open("r") as f:
             return json.load(f)
     except (OSError, ValueError):
         return None
@@ -288,18 +398,21 @@ def _clean(value):
     return value
 
 
-def write_json(path: str | os.PathLike, obj) -> None:
-    """Write JSON atomically (temporary file, then rename)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
+def write_json(path: Where, obj) -> None:
+    """Write JSON atomically (temporary file, then rename; on an object store one put)."""
+    target = location(path)
+    if isinstance(target, RemotePath):
+        target.write_text(json.dumps(_clean(obj), indent=2, sort_keys=True))
+        return
+    tmp = target.with_name(f".{target.name}.tmp-{uuid.uuid4().hex}")
     with open(tmp, "w") as f:
         json.dump(_clean(obj), f, indent=2, sort_keys=True)
-    os.replace(tmp, path)
+    os.replace(tmp, target)
 
 
-def write_csv(path: str | os.PathLike, columns: list[str], rows: list[dict]) -> None:
+def write_csv(path: Where, columns: list[str], rows: list[dict]) -> None:
     """Write a CSV with the given columns (NaN written as empty)."""
-    with open(path, "w", newline="") as f:
+    with location(path).open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
         w.writeheader()
         for row in rows:
@@ -311,8 +424,8 @@ def write_csv(path: str | os.PathLike, columns: list[str], rows: list[dict]) -> 
             )
 
 
-def read_csv(path: str | os.PathLike) -> list[dict]:
-    with open(path, newline="") as f:
+def read_csv(path: Where) -> list[dict]:
+    with location(path).open("r", newline="") as f:
         return list(csv.DictReader(f))
 
 
@@ -418,7 +531,7 @@ def write_curvature(path: str | os.PathLike, curvature) -> None:
         curvature.to_zarr(Path(path), mode="w", consolidated=True)
 
 
-def read_curvature(dataset_dir: str | os.PathLike):
+def read_curvature(dataset_dir: Where):
     """The curvature table of a dataset's results (loaded into memory).
 
     Parameters
@@ -432,20 +545,20 @@ def read_curvature(dataset_dir: str | os.PathLike):
     """
     import xarray as xr
 
-    path = Path(dataset_dir)
+    path = location(dataset_dir)
     if not (path / "zarr.json").exists():
         path = path / CURVATURE
-    with xr.open_zarr(path) as ds:
+    with xr.open_zarr(zarr_store(path)) as ds:
         return ds.load()
 
 
-def read_candidates(dataset_dir: str | os.PathLike) -> list[dict]:
+def read_candidates(dataset_dir: Where) -> list[dict]:
     """The rows of a dataset's candidates.csv (strings, as in the file)."""
-    return read_csv(Path(dataset_dir) / CANDIDATES)
+    return read_csv(location(dataset_dir) / CANDIDATES)
 
 
 def write_dataset_results(
-    dataset_dir: str | os.PathLike,
+    dataset_dir: Where,
     *,
     curvature,
     mesh: dict,
@@ -464,31 +577,132 @@ def write_dataset_results(
     ``viewers`` (keys ``frame``, ``per_vertex``, ``detected``:
     :func:`ctc_cad.storage.viewers.write_viewer_files`) adds the patient-frame files; the record
     then gains ``viewer_files``.
+
+    ``dataset_dir`` may be a :class:`~ctc_cad.storage.location.RemotePath` (or its URL): the folder
+    is then built in a local temporary folder and published by :func:`publish_dataset_dir`.
     """
-    dataset_dir = Path(dataset_dir)
-    dataset_id = record.get("dataset_id", dataset_dir.name)
+    fill = dict(
+        curvature=curvature,
+        mesh=mesh,
+        candidates=candidates,
+        candidate_columns=candidate_columns,
+        record=record,
+        viewers=viewers,
+    )
+    target = location(dataset_dir)
+    dataset_id = record.get("dataset_id", target.name)
+    if isinstance(target, RemotePath):
+        with tempfile.TemporaryDirectory(prefix="ctc-cad-") as stage:
+            staged = Path(stage) / target.name
+            staged.mkdir()
+            _fill_dataset_dir(staged, **fill)
+            publish_dataset_dir(staged, target, dataset_id=dataset_id)
+        return target  # type: ignore[return-value]  # a Path locally, the RemotePath otherwise
+    dataset_dir = target
     dataset_dir.parent.mkdir(parents=True, exist_ok=True)
     # the folder the cohort run chose; re-checked here, where it is written
     inside(dataset_dir.parent, dataset_dir, what="results folder")
     with atomic_directory(
         dataset_dir, overwrite=True, may_replace=lambda p: is_result_dir(p, dataset_id)
     ) as tmp:
-        write_curvature(tmp / CURVATURE, curvature)
-        np.savez_compressed(tmp / MESH, **mesh)
-        write_csv(tmp / CANDIDATES, candidate_columns or CANDIDATE_COLUMNS, candidates)
-        record = dict(record)
-        if viewers is not None:
-            from .viewers import write_viewer_files
-
-            record["viewer_files"] = write_viewer_files(
-                tmp, mesh=mesh, near_boundary=curvature.get("near_boundary"), **viewers
-            )
-        record["results_fingerprint"] = results_fingerprint(tmp)  # viewer files included
-        write_json(tmp / COMPLETE, record)
+        _fill_dataset_dir(tmp, **fill)
     return dataset_dir
 
 
-def clean_temporaries(results_dir: str | os.PathLike) -> list[Path]:
+def _fill_dataset_dir(tmp: Path, *, curvature, mesh, candidates, candidate_columns, record, viewers) -> None:
+    """Write a dataset's result files into the (empty, local) folder ``tmp``, complete.json last."""
+    write_curvature(tmp / CURVATURE, curvature)
+    np.savez_compressed(tmp / MESH, **mesh)
+    write_csv(tmp / CANDIDATES, candidate_columns or CANDIDATE_COLUMNS, candidates)
+    record = dict(record)
+    if viewers is not None:
+        from .viewers import write_viewer_files
+
+        record["viewer_files"] = write_viewer_files(
+            tmp, mesh=mesh, near_boundary=curvature.get("near_boundary"), **viewers
+        )
+    record["results_fingerprint"] = results_fingerprint(tmp)  # viewer files included
+    write_json(tmp / COMPLETE, record)
+
+
+def _local_files(folder: Path) -> dict[str, Path]:
+    return {p.relative_to(folder).as_posix(): p for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def publish_dataset_dir(staged: str | os.PathLike, target: RemotePath, *, dataset_id: str) -> None:
+    """Upload a finished local dataset folder to an object store, ``complete.json`` last.
+
+    The commit protocol where nothing can be renamed: (1) ``target`` must be ours (empty, a
+    result folder of ``dataset_id``, an interrupted upload holding our marker, or only files
+    ctc-cad writes there), else
+    FileExistsError and nothing is touched; (2) the marker object goes first; (3) the old
+    completion record is deleted, so from here a reader sees an incomplete dataset; (4) old files
+    the new folder lacks are deleted and the new ones uploaded; (5) ``complete.json`` is uploaded,
+    the commit point; (6) the marker is deleted. An interruption anywhere before (5) leaves a folder
+    without a completion record: incomplete, computed again and overwritten by the next run.
+    """
+    staged = Path(staged)
+    files = _local_files(staged)
+    if COMPLETE not in files:
+        raise ValueError(f"{staged.name}: no {COMPLETE} to publish")
+    if target.exists() and not (is_result_dir(target, dataset_id) or _is_our_partial(target, dataset_id)):
+        raise FileExistsError(f"{target} already exists and was not made by ctc-cad; refusing to replace it")
+    (target / MARKER).write_text("ctc-cad upload in progress: this folder is incomplete\n")
+    (target / COMPLETE).unlink(missing_ok=True)
+    for old in list(target.rglob("*")):
+        rel = old.relative_to(target).as_posix()
+        if rel not in files and rel != MARKER:
+            old.unlink(missing_ok=True)
+    names = [n for n in files if n != COMPLETE]
+    lpaths = [str(files[n]) for n in names]
+    rpaths = [(target / n).path for n in names]
+    if not target.is_object_store:
+        for parent in sorted({posixpath.dirname(r) for r in rpaths}):
+            target.fs.makedirs(parent, exist_ok=True)
+    if names:
+        target.fs.put(lpaths, rpaths)  # concurrent on async file systems (s3fs)
+    (target / COMPLETE).put(files[COMPLETE])  # the commit point
+    (target / MARKER).unlink(missing_ok=True)
+
+
+# what the report reads of a dataset's results (workflows/report.py); the viewer files it does not
+REPORT_INPUTS = (COMPLETE, CANDIDATES, MESH, CURVATURE)
+
+
+def fetch_for_report(ddir: RemotePath, local: str | os.PathLike) -> None:
+    """Download the files of a remote dataset folder the report reads into ``local``."""
+    local = Path(local)
+    remote, dest = [], []
+    for name in REPORT_INPUTS:
+        src = ddir / name
+        found = list(src.rglob("*")) if name == CURVATURE else ([src] if src.is_file() else [])
+        for f in found:
+            target = local / f.relative_to(ddir)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            remote.append(f.path)
+            dest.append(str(target))
+    if remote:
+        ddir.fs.get(remote, dest)
+
+
+def publish_report(stage: str | os.PathLike, out: RemotePath, *, skip: set[str]) -> None:
+    """Upload the report written in the local folder ``stage`` to ``out`` (top-level entries named
+    in ``skip``, the dataset folders, are not uploaded); remote dataset pages that the new report
+    no longer has are deleted, as the local report does."""
+    stage = Path(stage)
+    files = {rel: p for rel, p in _local_files(stage).items() if rel.split("/", 1)[0] not in skip}
+    if files:
+        if not out.is_object_store:
+            for parent in sorted({posixpath.dirname(r) for r in files}):
+                out.fs.makedirs((out / parent).path, exist_ok=True)
+        out.fs.put([str(p) for p in files.values()], [(out / rel).path for rel in files])
+    for old in (out / "datasets").rglob("*"):
+        rel = old.relative_to(out).as_posix()
+        if rel.endswith(".html") and rel not in files:
+            old.unlink(missing_ok=True)
+
+
+def clean_temporaries(results_dir: Where) -> list[Path]:
     """Remove temporaries left by an interrupted run; return what was removed.
 
     Only what we made: folders of the temporary-name pattern holding our marker
@@ -496,10 +710,12 @@ def clean_temporaries(results_dir: str | os.PathLike) -> list[Path]:
     atomic JSON writes). Call it with the results lock held, so another run's live temporaries
     are never touched.
     """
-    results_dir = Path(results_dir)
+    root = location(results_dir)
+    if isinstance(root, RemotePath):
+        return []  # nothing is renamed there: an interrupted upload is an incomplete dataset folder
     removed = []
-    if results_dir.exists():
-        for p in results_dir.iterdir():
+    if root.exists():
+        for p in root.iterdir():
             if is_our_temporary(p):
                 shutil.rmtree(p, ignore_errors=True)
                 removed.append(p)
@@ -509,12 +725,12 @@ def clean_temporaries(results_dir: str | os.PathLike) -> list[Path]:
     return removed
 
 
-def load_mesh(dataset_dir: str | os.PathLike) -> dict:
-    with np.load(Path(dataset_dir) / MESH) as z:
+def load_mesh(dataset_dir: Where) -> dict:
+    with (location(dataset_dir) / MESH).open("rb") as f, np.load(f) as z:
         return {k: z[k] for k in z.files}
 
 
-def find_stores(inputs) -> list[Path]:
+def find_stores(inputs) -> list[Path | RemotePath]:
     """Dataset stores named on the command line: stores themselves, or folders holding them."""
     return [s for s, _ in find_stores_named(inputs)]
 
@@ -524,15 +740,16 @@ def _shown(name: str) -> str:
     return name if name.isprintable() else ascii(name)
 
 
-def find_stores_named(inputs) -> list[tuple[Path, str]]:
+def find_stores_named(inputs) -> list[tuple[Path | RemotePath, str]]:
     """Like :func:`find_stores`, each store with its path relative to the input that named it.
 
     The relative name (``X.zarr`` for a store given directly or found in a given folder) is what
-    outputs record: an absolute path can carry a patient's name in a folder name.
+    outputs record: an absolute path can carry a patient's name in a folder name. Inputs may be
+    fsspec URLs (``s3://bucket/cohort/``); a folder of stores there is listed through fsspec.
     """
-    stores: list[tuple[Path, str]] = []
-    for item in inputs:
-        item = Path(item)
+    stores: list[tuple[Path | RemotePath, str]] = []
+    for given in inputs:
+        item = location(given)
         if not item.exists():
             raise FileNotFoundError(f"input {item} does not exist")
         if (item / "zarr.json").exists():

@@ -64,6 +64,7 @@ from typing import Any, Literal
 import numpy as np
 
 from .atomic import atomic_directory, is_temporary_name, mark_temporary
+from .location import RemotePath, location, relpath, zarr_store
 from .paths import check_dataset_id
 
 __all__ = [
@@ -664,37 +665,37 @@ _CHUNK_KEY_RE = re.compile(r"c(/[0-9]{1,9}){1,8}")
 _MAX_METADATA_BYTES = 16 * 2**20  # a zarr.json beyond this is not ours (and not read into memory)
 
 
-def _chunk_files(array_dir: Path) -> dict[str, Path]:
+def _chunk_files(array_dir: Path | RemotePath) -> dict[str, Any]:
     """Stored chunk files of one array: key (path under the array folder, '/'-separated) -> path."""
     out = {}
     for p in array_dir.rglob("*"):
         if p.parent == array_dir and p.name == "zarr.json":
             continue
         if p.is_file() or p.is_symlink():
-            out[p.relative_to(array_dir).as_posix()] = p
+            out[relpath(p, array_dir)] = p
     return out
 
 
-def _chunk_hash(path: Path) -> str:
+def _chunk_hash(path: Path | RemotePath) -> str:
     # not the file's CRC-32C: over data followed by its own CRC that is a constant (the CRC residue)
     h = hashlib.blake2b(digest_size=8)
-    with open(path, "rb") as f:
+    with path.open("rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
 
 
-def _read_metadata(path: Path) -> dict:
+def _read_metadata(path: Path | RemotePath) -> dict:
     if path.stat().st_size > _MAX_METADATA_BYTES:
         raise ValueError(f"{path} is larger than {_MAX_METADATA_BYTES >> 20} MiB; not a ctc-cad store")
-    with open(path) as f:
+    with path.open("r") as f:
         meta = json.load(f)
     if not isinstance(meta, dict):
         raise ValueError(f"{path} does not hold a JSON object")
     return meta
 
 
-def _metadata_digest(root: Path, ctc: Mapping, arrays) -> str:
+def _metadata_digest(root: Path | RemotePath, ctc: Mapping, arrays) -> str:
     """Digest of the dataset attributes (less the integrity record) and each array's metadata."""
     doc: dict[str, Any] = {"ctc_cad": {k: v for k, v in ctc.items() if k != "integrity"}, "arrays": {}}
     for name in arrays:
@@ -705,7 +706,7 @@ def _metadata_digest(root: Path, ctc: Mapping, arrays) -> str:
     return hashlib.blake2b(text.encode(), digest_size=16).hexdigest()
 
 
-def _integrity_record(root: Path, ctc: Mapping, arrays) -> dict:
+def _integrity_record(root: Path | RemotePath, ctc: Mapping, arrays) -> dict:
     return {
         "version": _INTEGRITY_VERSION,
         "metadata": _metadata_digest(root, ctc, arrays),
@@ -716,7 +717,7 @@ def _integrity_record(root: Path, ctc: Mapping, arrays) -> dict:
     }
 
 
-def _check_integrity_record(path: Path, ctc: Mapping) -> dict | None:
+def _check_integrity_record(path: Path | RemotePath, ctc: Mapping) -> dict | None:
     """The store's integrity record after checking its form and the metadata digest.
 
     None for a store written before integrity records (it is read unverified). Raises a
@@ -753,7 +754,7 @@ def _check_integrity_record(path: Path, ctc: Mapping) -> dict | None:
 def is_volume_store(path) -> bool:
     """True if ``path`` is a ctc-cad volume store (a real folder whose zarr.json carries ``ctc_cad``
     attributes), finished or not: what ``ingest --overwrite`` may replace. Reads only zarr.json."""
-    path = Path(path)
+    path = location(path)
     if path.is_symlink() or not path.is_dir() or not (path / "zarr.json").is_file():
         return False
     try:
@@ -787,7 +788,7 @@ def verify_store(path, *, max_voxels: int | None = DEFAULT_MAX_VOXELS) -> dict:
         One line naming the problem: too many voxels or chunks, changed metadata, a missing,
         unexpected or damaged chunk (named by its array and key, e.g. ``0/c/1/0/0``).
     """
-    path = Path(path)
+    path = location(path)
     group, ctc = _open_group(path)
     integ = ctc.get("integrity")
     for name in (_HU_ARRAY, _label_array_name(path)):
@@ -847,7 +848,7 @@ def _open_group(path):
     """Open a committed store read-only, or raise a one-line error."""
     import zarr
 
-    path = Path(path)
+    path = location(path)  # a local path or an fsspec URL (storage/location.py)
     if not path.exists():
         raise FileNotFoundError(f"volume store {path} does not exist")
     if is_temporary_name(path):
@@ -859,7 +860,7 @@ def _open_group(path):
         if meta.is_file() and meta.stat().st_size > _MAX_METADATA_BYTES:
             raise ValueError(f"{meta} is larger than {_MAX_METADATA_BYTES >> 20} MiB; not a ctc-cad store")
     try:
-        group = zarr.open_group(store=str(path), mode="r", zarr_format=3)
+        group = zarr.open_group(store=zarr_store(path), mode="r", zarr_format=3)
     except Exception as exc:  # zarr raises several types for a broken store
         raise ValueError(f"{path} is not a readable zarr v3 group: {type(exc).__name__}") from None
     attrs = group.attrs.asdict()
@@ -990,8 +991,9 @@ def read_region(path, lo=None, hi=None, *, labels=False):
     Tasks running on a Dask worker use this rather than ``open_volume(...).values``: a dask
     compute inside a task would be scheduled on the same, busy cluster and wait for it.
     """
+    path = location(path)
     group, ctc = _open_group(path)
-    name = _label_array_name(Path(path)) if labels else _HU_ARRAY
+    name = _label_array_name(path) if labels else _HU_ARRAY
     if name is None:
         return None
     arr = group[name]
@@ -1004,7 +1006,7 @@ def read_region(path, lo=None, hi=None, *, labels=False):
         manifest = integ["chunks"][name]
         keys = _chunks_in_box(manifest, arr.chunks, lo, hi)
         for key in keys:
-            if not (Path(path) / name / key).is_file():
+            if not (path / name / key).is_file():
                 raise ValueError(f"{path}: chunk {name}/{key} is missing")
     try:
         return arr[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
@@ -1012,7 +1014,7 @@ def read_region(path, lo=None, hi=None, *, labels=False):
         # zarr's checksum error does not say which chunk: find it
         if integ is not None:
             for key in keys:
-                if _chunk_hash(Path(path) / name / key) != manifest[key]:
+                if _chunk_hash(path / name / key) != manifest[key]:
                     raise ValueError(f"{path}: chunk {name}/{key} is damaged (checksum mismatch)") from None
         if "checksum" in str(exc).lower():
             raise ValueError(f"{path}: a chunk of array {name} is damaged ({str(exc)[:80]})") from None
@@ -1022,7 +1024,7 @@ def read_region(path, lo=None, hi=None, *, labels=False):
 # ---------------------------------------------------------------- labels group and pyramid
 
 
-def _label_array_name(path: Path) -> str | None:
+def _label_array_name(path: Path | RemotePath) -> str | None:
     """Path of the labels' level-0 array in a store: ``labels/structures/0``, or ``labels`` in
     stores written before the labels group (a bare array there); None if the store has none."""
     meta = path / _LABELS_ARRAY / "zarr.json"

@@ -7,6 +7,7 @@ import logging
 import sys
 from pathlib import Path
 
+from ctc_cad.storage.location import is_url, location, remote_errors
 from ctc_cad.storage.results import ResultsBusyError
 from ctc_cad.tasks.methods import DEFAULT_METHODS, parse_methods
 from ctc_cad.workflows.schedulers import SchedulerError
@@ -32,6 +33,11 @@ def _positive_float(text: str) -> float:
     if not value > 0 or value == float("inf"):
         raise argparse.ArgumentTypeError(f"{text} must be a positive number")
     return value
+
+
+def _where(text: str) -> Path | str:
+    """A local path, or an fsspec URL kept as text (``Path`` would fold ``s3://`` to ``s3:/``)."""
+    return text if is_url(text) else Path(text)
 
 
 def _methods(text: str):
@@ -122,9 +128,13 @@ def build_parser() -> argparse.ArgumentParser:
         description="Curvature, candidates and evaluation for every dataset, in one Dask graph.",
     )
     p.add_argument(
-        "inputs", nargs="+", type=Path, metavar="INPUT", help="dataset stores (.zarr) or folders of them"
+        "inputs",
+        nargs="+",
+        type=_where,
+        metavar="INPUT",
+        help="dataset stores (.zarr) or folders of them: paths or fsspec URLs (s3://bucket/cohort/)",
     )
-    p.add_argument("--out", required=True, type=Path, help="results folder")
+    p.add_argument("--out", required=True, type=_where, help="results folder: a path or an fsspec URL")
     p.add_argument(
         "--methods",
         type=_methods,
@@ -342,7 +352,7 @@ def _cmd_run(args) -> int:
     failed = [d for d, s in summary["datasets"].items() if s["status"] == "failed"]
     for line in closing_summary(summary):
         print(line)
-    print(f"report: {(args.out / 'report.html').resolve()}")
+    print(f"report: {(location(args.out) / 'report.html').resolve()}")
     if failed:
         print(
             f"ctc-cad: {len(failed)} dataset(s) failed: {', '.join(failed)} (see summary.json)",
@@ -412,7 +422,9 @@ def main(argv: list[str] | None = None) -> int:
         "demo": _cmd_demo,
     }[args.command]
     try:
-        return handler(args)
+        # a remote store's back end error (unreachable endpoint, refused credentials): one line
+        with remote_errors():
+            return handler(args)
     except KeyboardInterrupt:
         print("ctc-cad: interrupted; completed datasets are kept", file=sys.stderr)
         return 130

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import logging
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -12,11 +13,13 @@ import dask
 import numpy as np
 
 from ctc_cad.storage import results as rs
+from ctc_cad.storage.location import RemotePath, location
 from ctc_cad.storage.paths import (
     RESERVED_RESULT_NAMES,
     UnsafePathError,
     check_dataset_id,
     check_reserved_names,
+    is_within,
     overlaps,
 )
 from ctc_cad.storage.volume import DEFAULT_MAX_VOXELS, read_attrs, verify_store
@@ -65,18 +68,19 @@ def _setting(value, key: str, default):
     return dask.config.get(f"ctc_cad.{key}", default)
 
 
-def _check_out(out: Path, inputs, stores) -> None:
+def _check_out(out, inputs, stores) -> None:
     """Refuse an --out that is an input store, lies inside one, or is a folder of input stores."""
     for store in stores:
-        if out.resolve() == store.resolve() or out.resolve().is_relative_to(store.resolve()):
+        if is_within(out, store):
             raise UnsafePathError(f"--out {out} is inside the input store {store}; choose a separate folder")
     for item in inputs:
-        if Path(item).is_dir() and out.resolve() == Path(item).resolve():
+        item = location(item)
+        if is_within(out, item) and is_within(item, out) and item.is_dir():
             raise UnsafePathError(f"--out {out} is the input folder {item}; choose a separate folder")
     check_reserved_names(out)
 
 
-def _store_key(store: Path, index: int) -> str:
+def _store_key(store, index: int) -> str:
     """Status key of a store whose dataset id is not known (yet): its folder name if safe."""
     name = store.name.removesuffix(".zarr")
     try:
@@ -138,6 +142,12 @@ def run_cohort(
     ``model`` (a validated classifier dict, see ``tasks.classifier``) fills candidates.csv's
     ``score`` and ``detected``.
 
+    ``inputs`` and ``out`` may be fsspec URLs (``s3://bucket/cohort/``, docs/storage.md): stores
+    are read through zarr's FsspecStore, results written through fsspec with ``complete.json``
+    last; credentials come from the environment or fsspec's config only. A remote back end's
+    exceptions (unreachable endpoint, refused credentials) propagate; the CLI shows them as one
+    line (``storage.location.remote_errors``).
+
     Raises
     ------
     UnsafePathError
@@ -149,7 +159,7 @@ def run_cohort(
     estimators = parse_methods(methods) if isinstance(methods, str) else list(methods)
     check_scheduler(scheduler)
     named = rs.find_stores_named(inputs)
-    out = Path(out)
+    out = location(out)
     _check_out(out, inputs, [s for s, _ in named])
     out.mkdir(parents=True, exist_ok=True)
     max_voxels = int(_setting(max_voxels, "max-voxels", DEFAULT_MAX_VOXELS))
@@ -330,9 +340,7 @@ def _run_locked(
     summary["params"] = params
     rs.write_json(out / "summary.json", summary)
     try:
-        from .report import write_report
-
-        write_report(out, summary)
+        _write_report(out, summary)
     except Exception as exc:  # noqa: BLE001 - the numbers are in summary.json either way
         print(f"ctc-cad: report not written: {one_line(exc)}", file=sys.stderr)
         summary["report"] = {"status": "failed", "stage": "report", "error": one_line(exc)}
@@ -340,7 +348,23 @@ def _run_locked(
     return summary
 
 
-def _failed(stage: str, error: str, store: Path, rel: str, *, where: str = "", detail: str = "") -> dict:
+def _write_report(out, summary) -> None:
+    """report.html and its pages; for a remote ``out`` built on local disk from the files the report
+    reads (records, candidates, meshes, curvature tables) and uploaded (storage.results)."""
+    from .report import write_report
+
+    if not isinstance(out, RemotePath):
+        write_report(out, summary)
+        return
+    done = [d for d, e in summary["datasets"].items() if e.get("status") in ("complete", "skipped")]
+    with tempfile.TemporaryDirectory(prefix="ctc-cad-report-") as stage:
+        for dataset_id in done:
+            rs.fetch_for_report(out / dataset_id, Path(stage) / dataset_id)
+        write_report(Path(stage), summary)
+        rs.publish_report(Path(stage), out, skip=set(summary["datasets"]))
+
+
+def _failed(stage: str, error: str, store, rel: str, *, where: str = "", detail: str = "") -> dict:
     """A failure entry; the store's path in the message (and traceback) is replaced by its name
     relative to the input."""
     for form in sorted({str(store), str(store.resolve()), str(store.absolute())}, key=len, reverse=True):
@@ -371,7 +395,7 @@ def evaluate_results(out, status, estimators) -> dict:
             try:
                 rows = rs.read_csv(out / dataset_id / rs.CANDIDATES)
             except (OSError, ValueError, csv.Error) as exc:  # removed or damaged since it was written
-                datasets[dataset_id] = _failed("evaluate", one_line(exc), Path(out), Path(out).name)
+                datasets[dataset_id] = _failed("evaluate", one_line(exc), location(out), location(out).name)
                 continue
             entry["n_vertices"] = rec.get("n_vertices")
             entry["warnings"] = list(rec.get("warnings") or [])

@@ -235,7 +235,7 @@ def _write_results(out_dir: str, surf: dict, merged: dict, cands: dict, estimato
     record["status"] = "complete"
     record["completed_at"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     rs.write_dataset_results(
-        Path(out_dir),
+        out_dir,  # a path or an fsspec URL: storage picks the atomic rename or the upload protocol
         curvature=curvature,
         mesh={"verts": verts, "faces": faces, "normals": surf["normals"]},
         candidates=cands["rows"],
@@ -320,7 +320,7 @@ def dataset_graph(
         raise ValueError(f"n_chunks must be at least 1, got {n_chunks}")
     radius = max([e.radius_mm for e in estimators] + [0.0])
     halo = radius + HALO_MARGIN_MM
-    tag = Path(out_dir).name
+    tag = Path(str(out_dir)).name  # the last component of a path or an fsspec URL
     dataset_id = str(record.get("dataset_id") or tag)
     record.setdefault("dataset_id", dataset_id)
     record["n_chunks"] = n
