@@ -55,6 +55,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import posixpath
 import re
 from collections.abc import Mapping
 from importlib import metadata as _metadata
@@ -82,6 +83,7 @@ __all__ = [
     "read_region",
     "verify_store",
     "is_volume_store",
+    "publish_store",
     "DEFAULT_MAX_VOXELS",
     "pyramid_factors",
 ]
@@ -763,6 +765,49 @@ def is_volume_store(path) -> bool:
         return False
     attrs = meta.get("attributes")
     return isinstance(attrs, dict) and isinstance(attrs.get("ctc_cad"), dict)
+
+
+def publish_store(local: str | Path, target: RemotePath | str, *, overwrite: bool = False) -> RemotePath:
+    """Upload a committed local store to an object store (or any fsspec URL), root ``zarr.json`` last.
+
+    Until the root ``zarr.json`` (which carries ``complete: true``) is in place there is no group
+    to open, so a reader never takes a half-uploaded store for a dataset. With ``overwrite`` an
+    existing ctc-cad store there (:func:`is_volume_store`) is replaced: its root ``zarr.json`` goes
+    first, then the rest; anything else there raises FileExistsError untouched.
+
+    Parameters
+    ----------
+    local : path
+        A committed local store (checked with :func:`read_attrs`).
+    target : RemotePath or str
+        Where the store goes (``s3://bucket/cohort/P001_supine.zarr``).
+    overwrite : bool, keyword-only
+
+    Returns
+    -------
+    target : RemotePath
+    """
+    local = Path(local)
+    read_attrs(local)  # a committed, readable store only
+    dest = location(target)
+    if not isinstance(dest, RemotePath):
+        raise ValueError(f"publish_store uploads to a URL, got the local path {dest}")
+    if dest.exists():
+        if not overwrite:
+            raise FileExistsError(f"{dest} already exists (pass --overwrite / overwrite=True to replace it)")
+        if not is_volume_store(dest):
+            raise FileExistsError(f"{dest} already exists and is not a ctc-cad store; refusing to replace it")
+        (dest / "zarr.json").unlink(missing_ok=True)  # no store there from now on
+        dest.rmtree()
+    files = {p.relative_to(local).as_posix(): p for p in sorted(local.rglob("*")) if p.is_file()}
+    rest = [k for k in files if k != "zarr.json"]
+    if not dest.is_object_store:
+        for parent in sorted({posixpath.dirname((dest / k).path) for k in files}):
+            dest.fs.makedirs(parent, exist_ok=True)
+    if rest:
+        dest.fs.put([str(files[k]) for k in rest], [(dest / k).path for k in rest])
+    (dest / "zarr.json").put(files["zarr.json"])  # the commit point
+    return dest
 
 
 def verify_store(path, *, max_voxels: int | None = DEFAULT_MAX_VOXELS) -> dict:

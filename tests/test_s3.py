@@ -124,14 +124,14 @@ def s3(tmp_path_factory):
         if started is None:
             pytest.skip(f"no S3 server could start: seaweedfs: {why}; moto: {why_moto}")
     endpoint, stop = started
-    saved_env = {
-        k: os.environ.get(k) for k in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION")
-    }
+    names = ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION", "FSSPEC_S3_ENDPOINT_URL")
+    saved_env = {k: os.environ.get(k) for k in names}
     saved_conf = fsspec.config.conf.get("s3")
     os.environ.update(AWS_ACCESS_KEY_ID=KEY, AWS_SECRET_ACCESS_KEY=SECRET, AWS_DEFAULT_REGION="us-east-1")
-    # the endpoint the way a deployment gives it: fsspec's config (FSSPEC_S3_ENDPOINT_URL in a
-    # fresh process, as the unreachable-endpoint test does)
+    # the endpoint the way a deployment gives it: fsspec's config, here in this process and, for
+    # worker processes (read when they import fsspec), the environment
     fsspec.config.conf["s3"] = {"endpoint_url": endpoint}
+    os.environ["FSSPEC_S3_ENDPOINT_URL"] = endpoint
     fs = fsspec.filesystem("s3", skip_instance_cache=True)
     fs.mkdir(BUCKET)
     try:
@@ -254,6 +254,23 @@ def test_rerun_skips_and_a_dataset_without_its_marker_is_recomputed(runs, s3, ca
     assert rs.read_completion(partial)["results_fingerprint"] == rs.results_fingerprint(partial)
 
 
+@pytest.mark.slow
+def test_worker_processes_read_and_write_the_bucket_themselves(runs, s3):
+    """A distributed.LocalCluster: the workers are other processes that find the endpoint and the
+    keys in their own environment; only URLs travel in the graph."""
+    local_out, _, _, _ = runs
+    out = location(f"s3://{BUCKET}/processes")
+    store = f"s3://{BUCKET}/cohort/P001_supine.zarr"
+    summary = run_cohort([store], out, methods="kernel", scheduler="processes", workers=1, progress=False)
+    assert summary["datasets"]["P001_supine"]["status"] == "complete"
+    a = rs.read_curvature(local_out / "P001_supine")
+    b = rs.read_curvature(out / "P001_supine")
+    for name in ("k1", "k2", "H", "K"):
+        np.testing.assert_array_equal(
+            a[name].sel(estimator="kernel").values, b[name].sel(estimator="kernel").values
+        )
+
+
 def test_user_prefix_is_never_replaced(cohort, s3):
     from ctc_cad.storage.volume import read_attrs
 
@@ -350,3 +367,23 @@ def test_cli_refuses_a_url_with_credentials_in_one_line(tmp_path, capsys):
     rc = cli_main(["run", "s3://AKIDSECRET:hunter2@bucket/cohort", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and "hunter2" not in err and "AKIDSECRET" not in err
+
+
+def test_synth_to_a_url_uploads_stores_that_read_like_local_ones(cohort, s3, capsys):
+    from ctc_cad.storage.volume import read_region, verify_store
+
+    root, stores = cohort
+    assert cli_main(["-q", "synth", f"s3://{BUCKET}/synth/", "--patients", "2", "--seed", "11"]) == 0
+    assert "4 datasets in s3://" in capsys.readouterr().out
+    remote = rs.find_stores(["s3://ctc/synth/"])
+    assert [r.name for r in remote] == [s.name for s in stores]
+    for local, up in zip(stores, remote, strict=True):
+        assert verify_store(up)["verified"]
+        np.testing.assert_array_equal(read_region(up), read_region(local))  # the same seed, the same CT
+    # an existing store is not replaced without --overwrite, and a user's prefix never
+    assert cli_main(["synth", f"s3://{BUCKET}/synth/", "--patients", "1", "--seed", "11"]) == 2
+    assert "already exists" in capsys.readouterr().err
+    (location(f"s3://{BUCKET}/mine/P001_prone.zarr") / "notes.txt").write_text("mine")
+    rc = cli_main(["synth", f"s3://{BUCKET}/mine/", "--patients", "1", "--seed", "11", "--overwrite"])
+    assert rc == 2 and "not a ctc-cad store" in capsys.readouterr().err
+    assert (location(f"s3://{BUCKET}/mine/P001_prone.zarr") / "notes.txt").read_text() == "mine"

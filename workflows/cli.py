@@ -105,7 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="make a synthetic CTC cohort with ground truth",
         description="Make a seeded synthetic CTC cohort: supine and prone datasets per patient.",
     )
-    p.add_argument("out_dir", type=Path)
+    p.add_argument(
+        "out_dir", type=_where, help="folder to write into: a path or an fsspec URL (s3://bucket/cohort/)"
+    )
     p.add_argument("--patients", type=_positive_int, default=29, help="number of patients (default 29)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument(
@@ -296,16 +298,20 @@ def _cmd_ingest(args) -> int:
 
 
 def _cmd_synth(args) -> int:
+    import tempfile
+
+    from ctc_cad.storage.volume import publish_store
     from ctc_cad.workflows.synth import synth_cohort
 
-    paths = synth_cohort(
-        args.out_dir,
-        patients=args.patients,
-        seed=args.seed,
-        scale=args.scale,
-        overwrite=args.overwrite,
-        slice_mm=args.slice_mm,
-    )
+    options = dict(patients=args.patients, seed=args.seed, scale=args.scale, slice_mm=args.slice_mm)
+    if not is_url(args.out_dir):
+        paths = synth_cohort(args.out_dir, overwrite=args.overwrite, **options)
+    else:  # rendered on local disk (TMPDIR), each store uploaded with its root zarr.json last
+        with tempfile.TemporaryDirectory(prefix="ctc-cad-synth-") as stage:
+            made = synth_cohort(stage, **options)
+            paths = [
+                publish_store(p, location(args.out_dir) / p.name, overwrite=args.overwrite) for p in made
+            ]
     print(f"{len(paths)} datasets in {args.out_dir}")
     return 0
 
