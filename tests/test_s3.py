@@ -118,7 +118,9 @@ def s3(tmp_path_factory):
     import fsspec
 
     root = tmp_path_factory.mktemp("s3server")
-    started, why = _start_seaweedfs(root)
+    # CTC_CAD_TEST_S3=moto runs the suite on the fallback server (to check the fallback itself)
+    forced = os.environ.get("CTC_CAD_TEST_S3") == "moto"
+    started, why = (None, "not tried (CTC_CAD_TEST_S3=moto)") if forced else _start_seaweedfs(root)
     if started is None:
         started, why_moto = _start_moto()
         if started is None:
