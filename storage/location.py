@@ -40,6 +40,7 @@ __all__ = [
 ]
 
 _SCHEME = re.compile(r"([A-Za-z][A-Za-z0-9+.-]*)://")
+_FOLDED = re.compile(r"[A-Za-z][A-Za-z0-9+.-]+:")  # what pathlib leaves of "s3://": a part "s3:"
 # file systems with no real folders (a "folder" is a key prefix) and no rename
 OBJECT_STORE_PROTOCOLS = frozenset({"s3", "s3a", "gs", "gcs", "az", "abfs", "abfss", "adl", "oss", "r2"})
 
@@ -73,10 +74,14 @@ def location(target: Any) -> Path | RemotePath:
         ``file://`` URL, a chained URL (``a::b://``), or a protocol fsspec cannot load (its
         package missing).
     """
-    if isinstance(target, (RemotePath, Path)):
+    if isinstance(target, RemotePath):
         return target
     if not isinstance(target, str):
-        return Path(target)
+        path = Path(target)
+        if path.parts and _FOLDED.fullmatch(path.parts[0]):
+            # Path("s3://b/x") is the local path s3:/b/x: writing there would be a silent mistake
+            raise ValueError(f"{path} looks like a URL folded by pathlib; pass the URL as a string")
+        return path
     m = _SCHEME.match(target)
     if not m:
         if "://" in target or "::" in target.split("/", 1)[0]:

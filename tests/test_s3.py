@@ -365,6 +365,18 @@ def test_bad_urls_are_refused_without_echoing_secrets(url, message):
     assert "hunter2" not in str(info.value) and "AKIDSECRET" not in str(info.value)
 
 
+def test_a_url_folded_by_pathlib_is_refused_not_written_locally(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for call in (
+        lambda: location(Path("s3://bucket/results")),
+        lambda: rs.write_json(Path("s3://bucket/results/summary.json"), {}),
+        lambda: rs.find_stores([Path("gs://bucket/cohort")]),
+    ):
+        with pytest.raises(ValueError, match="folded by pathlib"):
+            call()
+    assert not list(tmp_path.iterdir())
+
+
 def test_cli_refuses_a_url_with_credentials_in_one_line(tmp_path, capsys):
     rc = cli_main(["run", "s3://AKIDSECRET:hunter2@bucket/cohort", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
