@@ -328,6 +328,17 @@ class RemoteStorageError(ValueError):
 _BACKEND_MODULES = ("botocore", "aiobotocore", "aiohttp", "s3fs", "fsspec", "gcsfs", "adlfs", "urllib3")
 
 
+def _from_backend(exc: BaseException) -> bool:
+    """True if ``exc`` or an exception it was raised from comes from a storage back end."""
+    seen = 0
+    while exc is not None and seen < 8:
+        if (type(exc).__module__ or "").startswith(_BACKEND_MODULES):
+            return True
+        exc = exc.__cause__ or exc.__context__  # type: ignore[assignment]
+        seen += 1
+    return False
+
+
 @contextmanager
 def remote_errors(what: str = "remote storage") -> Iterator[None]:
     """Turn a storage back end's exception (or a connection error) into :class:`RemoteStorageError`.
@@ -336,7 +347,14 @@ def remote_errors(what: str = "remote storage") -> Iterator[None]:
     credentials (botocore and s3fs do not put them in messages)."""
     try:
         yield
-    except (FileNotFoundError, FileExistsError, PermissionError, IsADirectoryError, NotADirectoryError):
+    except PermissionError as exc:
+        if not _from_backend(exc):
+            raise  # a local file's: its own message names the path
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else "access denied"
+        raise RemoteStorageError(
+            f"cannot use {what}: access refused (keys, or their rights): {text}"[:400]
+        ) from None
+    except (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError):
         raise
     except Exception as exc:
         module = type(exc).__module__ or ""

@@ -121,6 +121,7 @@ def s3(tmp_path_factory):
     # CTC_CAD_TEST_S3=moto runs the suite on the fallback server (to check the fallback itself)
     forced = os.environ.get("CTC_CAD_TEST_S3") == "moto"
     started, why = (None, "not tried (CTC_CAD_TEST_S3=moto)") if forced else _start_seaweedfs(root)
+    server = "seaweedfs" if started is not None else "moto"
     if started is None:
         started, why_moto = _start_moto()
         if started is None:
@@ -137,7 +138,7 @@ def s3(tmp_path_factory):
     fs = fsspec.filesystem("s3", skip_instance_cache=True)
     fs.mkdir(BUCKET)
     try:
-        yield {"endpoint": endpoint, "fs": fs}
+        yield {"endpoint": endpoint, "fs": fs, "server": server}
     finally:
         stop()
         for k, v in saved_env.items():
@@ -333,6 +334,49 @@ def test_unreachable_endpoint_is_one_line_and_nonzero(tmp_path):
     assert len(lines) == 1 and lines[0].startswith("ctc-cad: error: cannot use "), proc.stderr
     assert "Traceback" not in proc.stderr and SECRET not in proc.stderr + proc.stdout
     assert not (tmp_path / "o").exists()
+
+
+def test_ingest_to_a_url(tmp_path, s3, capsys):
+    from ctc_cad.storage.volume import read_attrs, read_region
+
+    hu = np.random.default_rng(3).integers(-1000, 400, size=(12, 16, 16)).astype(np.int16)
+    np.save(tmp_path / "ct.npy", hu)
+    url = f"s3://{BUCKET}/ingested/case01.zarr"
+    argv = ["ingest", str(tmp_path / "ct.npy"), url, "--spacing", "1.25", "0.7", "0.7", "--id", "case01"]
+    assert cli_main(["-q", *argv]) == 0
+    assert capsys.readouterr().out.strip() == url
+    np.testing.assert_array_equal(read_region(url), hu)
+    assert read_attrs(url)["dataset_id"] == "case01" and read_attrs(url)["spacing"] == [1.25, 0.7, 0.7]
+    assert cli_main(argv) == 2 and "already exists" in capsys.readouterr().err
+    assert cli_main([*argv, "--overwrite"]) == 0
+
+
+def test_missing_input_and_refused_keys_are_one_line(s3, tmp_path, capsys):
+    rc = cli_main(["run", f"s3://{BUCKET}/no-such-cohort/", "--out", f"s3://{BUCKET}/o"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "does not exist" in err
+    if s3["server"] == "moto":
+        return  # moto accepts any keys
+    env = {**os.environ, "AWS_SECRET_ACCESS_KEY": "wrong-secret"}  # a fresh process: no cached keys
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ctc_cad.workflows.cli",
+            "run",
+            f"s3://{BUCKET}/cohort/",
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("ctc-cad: error:"), proc.stderr
+    assert "access refused" in lines[0]
+    assert "wrong-secret" not in proc.stderr and SECRET not in proc.stderr
 
 
 # ---- URL rules (no server needed) --------------------------------------------------------------

@@ -70,7 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Ingest one CT volume into a zarr v3 store (OME-Zarr 0.5 metadata).",
     )
     p.add_argument("input", type=Path, help="DICOM series folder, .nii/.nii.gz file or .npy array")
-    p.add_argument("store", type=Path, help="output store, e.g. case01_supine.zarr")
+    p.add_argument(
+        "store", type=_where, help="output store, e.g. case01_supine.zarr or s3://bucket/cohort/case01.zarr"
+    )
     p.add_argument(
         "--spacing",
         type=float,
@@ -279,18 +281,26 @@ def _cmd_ingest(args) -> int:
     from ctc_cad.storage.volume import read_attrs
     from ctc_cad.workflows.ingest import ingest
 
-    out = ingest(
-        args.input,
-        args.store,
+    options = dict(
         spacing=args.spacing,
         dataset_id=args.dataset_id,
         patient_id=args.patient_id,
         position=args.position or "unknown",
-        overwrite=args.overwrite,
         series=args.series,
         max_gib=args.max_gib,
         remap_uids=args.remap_uids,
     )
+    if not is_url(args.store):
+        out = ingest(args.input, args.store, overwrite=args.overwrite, **options)
+    else:  # written on local disk (TMPDIR) under the same name, then uploaded, root zarr.json last
+        import tempfile
+
+        from ctc_cad.storage.volume import publish_store
+
+        target = location(args.store)
+        with tempfile.TemporaryDirectory(prefix="ctc-cad-ingest-") as stage:
+            made = ingest(args.input, Path(stage) / target.name, **options)
+            out = publish_store(made, target, overwrite=args.overwrite)
     for warning in acquisition_warnings(read_attrs(out)):
         print(f"ctc-cad: warning: {warning}", file=sys.stderr)
     print(out)
