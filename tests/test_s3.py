@@ -286,6 +286,12 @@ def test_user_prefix_is_never_replaced(cohort, s3):
     assert entry["status"] == "failed" and "not a ctc-cad result folder" in entry["error"]
     assert (out / dataset_id / "notes.txt").read_text() == "mine"
     assert sorted(p.name for p in (out / dataset_id).rglob("*")) == ["notes.txt"]
+    # a user's "folder" (a prefix) where a run-level file goes is refused, never written over
+    other = location(f"s3://{BUCKET}/userfolder2")
+    (other / "summary.json" / "mine.txt").write_text("mine too")
+    with pytest.raises(ValueError, match="holds a folder named 'summary.json'"):
+        run_cohort([stores[0]], other, methods="kernel", progress=False)
+    assert sorted(str(p) for p in other.rglob("*")) == [f"s3://{BUCKET}/userfolder2/summary.json/mine.txt"]
 
 
 def test_lock_object_refuses_a_live_run_and_takes_over_a_dead_ones(s3):
