@@ -76,17 +76,15 @@ def location(target: Any) -> Path | RemotePath:
     """
     if isinstance(target, RemotePath):
         return target
-    if not isinstance(target, str):
+    m = _SCHEME.match(target) if isinstance(target, str) else None
+    if not m:
+        if isinstance(target, str) and ("://" in target or "::" in target.split("/", 1)[0]):
+            raise ValueError(f"{target!r} is not a supported URL (scheme://bucket/path, no chaining)")
         path = Path(target)
         if path.parts and _FOLDED.fullmatch(path.parts[0]):
             # Path("s3://b/x") is the local path s3:/b/x: writing there would be a silent mistake
             raise ValueError(f"{path} looks like a URL folded by pathlib; pass the URL as a string")
         return path
-    m = _SCHEME.match(target)
-    if not m:
-        if "://" in target or "::" in target.split("/", 1)[0]:
-            raise ValueError(f"{target!r} is not a supported URL (scheme://bucket/path, no chaining)")
-        return Path(target)
     scheme = m.group(1).lower()
     parts = urlsplit(target)
     if parts.query or parts.fragment:

@@ -421,6 +421,7 @@ def test_a_url_folded_by_pathlib_is_refused_not_written_locally(tmp_path, monkey
         lambda: location(Path("s3://bucket/results")),
         lambda: rs.write_json(Path("s3://bucket/results/summary.json"), {}),
         lambda: rs.find_stores([Path("gs://bucket/cohort")]),
+        lambda: location("s3:/bucket/one-slash"),
     ):
         with pytest.raises(ValueError, match="folded by pathlib"):
             call()
