@@ -452,3 +452,32 @@ def test_synth_to_a_url_uploads_stores_that_read_like_local_ones(cohort, s3, cap
     rc = cli_main(["synth", f"s3://{BUCKET}/mine/", "--patients", "1", "--seed", "11", "--overwrite"])
     assert rc == 2 and "not a ctc-cad store" in capsys.readouterr().err
     assert (location(f"s3://{BUCKET}/mine/P001_prone.zarr") / "notes.txt").read_text() == "mine"
+
+
+def test_any_fsspec_file_system_with_folders_memory(tmp_path):
+    """The same code on fsspec's in-memory file system (real folders, no server): stores upload
+    and verify, and a results folder publishes, reads back and is current."""
+    import uuid
+
+    from ctc_cad.storage.volume import publish_store, read_region, verify_store, write_volume
+
+    base = f"memory://ctc-{uuid.uuid4().hex}"
+    hu = np.random.default_rng(1).integers(-1000, 300, (20, 24, 24)).astype(np.int16)
+    local = write_volume(tmp_path / "a.zarr", hu, spacing=(1.0, 0.7, 0.7))
+    store = publish_store(local, f"{base}/cohort/a.zarr")
+    assert verify_store(store)["verified"] and np.array_equal(read_region(store), hu)
+    assert rs.store_fingerprint(store) == rs.store_fingerprint(local)
+    assert rs.find_stores([f"{base}/cohort"]) == [store]
+
+    verts = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    values = {"kernel": {k: np.array([0.1, 0.2, 0.3]) for k in ("k1", "k2", "H", "K")}}
+    curv = rs.curvature_dataset(estimators=["kernel"], verts=verts, normals=np.eye(3), values=values)
+    record = {"dataset_id": "a", "fingerprint": "f", "params_fingerprint": "p"}
+    mesh = {"verts": verts, "faces": np.array([[0, 1, 2]]), "normals": np.eye(3)}
+    out = location(f"{base}/results")
+    for _ in range(2):  # the second write replaces the first, ours
+        rs.write_dataset_results(out / "a", curvature=curv, mesh=mesh, candidates=[], record=record)
+    done = rs.results_current(out / "a", fingerprint="f", params_fp="p")
+    assert done is not None and rs.is_result_dir(out / "a", "a")
+    np.testing.assert_array_equal(rs.read_curvature(out / "a")["H"].values, curv["H"].values)
+    assert not (out / "a" / ".ctc-cad-partial").exists()
