@@ -10,6 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import NoReturn
 
+from ctc_cad.storage.location import is_url, location, remote_errors
 from ctc_cad.storage.results import ResultsBusyError
 from ctc_cad.tasks.methods import DEFAULT_METHODS, parse_methods
 from ctc_cad.workflows.schedulers import SchedulerError
@@ -36,6 +37,11 @@ def _positive_float(text: str) -> float:
     if not value > 0 or value == float("inf"):
         raise argparse.ArgumentTypeError(f"{text} must be a positive number")
     return value
+
+
+def _where(text: str) -> Path | str:
+    """A local path, or an fsspec URL kept as text (``Path`` would fold ``s3://`` to ``s3:/``)."""
+    return text if is_url(text) else Path(text)
 
 
 def _methods(text: str):
@@ -75,7 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Ingest one CT volume into a zarr v3 store (OME-Zarr 0.5 metadata).",
     )
     p.add_argument("input", type=Path, help="DICOM series folder, .nii/.nii.gz file or .npy array")
-    p.add_argument("store", type=Path, help="output store, e.g. case01_supine.zarr")
+    p.add_argument(
+        "store", type=_where, help="output store, e.g. case01_supine.zarr or s3://bucket/cohort/case01.zarr"
+    )
     p.add_argument(
         "--spacing",
         type=float,
@@ -110,7 +118,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="make a synthetic CTC cohort with ground truth",
         description="Make a seeded synthetic CTC cohort: supine and prone datasets per patient.",
     )
-    p.add_argument("out_dir", type=Path)
+    p.add_argument(
+        "out_dir", type=_where, help="folder to write into: a path or an fsspec URL (s3://bucket/cohort/)"
+    )
     p.add_argument("--patients", type=_positive_int, default=29, help="number of patients (default 29)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument(
@@ -138,9 +148,13 @@ def build_parser() -> argparse.ArgumentParser:
         description="Curvature, candidates and evaluation for every dataset, in one Dask graph.",
     )
     p.add_argument(
-        "inputs", nargs="+", type=Path, metavar="INPUT", help="dataset stores (.zarr) or folders of them"
+        "inputs",
+        nargs="+",
+        type=_where,
+        metavar="INPUT",
+        help="dataset stores (.zarr) or folders of them: paths or fsspec URLs (s3://bucket/cohort/)",
     )
-    p.add_argument("--out", required=True, type=Path, help="results folder")
+    p.add_argument("--out", required=True, type=_where, help="results folder: a path or an fsspec URL")
     p.add_argument(
         "--methods",
         type=_methods,
@@ -303,19 +317,27 @@ def _cmd_ingest(args) -> int:
     from ctc_cad.storage.volume import read_attrs
     from ctc_cad.workflows.ingest import ingest
 
-    out = ingest(
-        args.input,
-        args.store,
+    options = dict(
         spacing=args.spacing,
         dataset_id=args.dataset_id,
         patient_id=args.patient_id,
         position=args.position or "unknown",
-        overwrite=args.overwrite,
         series=args.series,
         max_gib=args.max_gib,
         remap_uids=args.remap_uids,
         progress=_progress_line("ingest", args.quiet),
     )
+    if not is_url(args.store):
+        out = ingest(args.input, args.store, overwrite=args.overwrite, **options)
+    else:  # written on local disk (TMPDIR) under the same name, then uploaded, root zarr.json last
+        import tempfile
+
+        from ctc_cad.storage.volume import publish_store
+
+        target = location(args.store)
+        with tempfile.TemporaryDirectory(prefix="ctc-cad-ingest-") as stage:
+            made = ingest(args.input, Path(stage) / target.name, **options)
+            out = publish_store(made, target, overwrite=args.overwrite)
     for warning in acquisition_warnings(read_attrs(out)):
         print(f"ctc-cad: warning: {warning}", file=sys.stderr)
     print(out)
@@ -323,18 +345,27 @@ def _cmd_ingest(args) -> int:
 
 
 def _cmd_synth(args) -> int:
+    import tempfile
+
+    from ctc_cad.storage.volume import publish_store
     from ctc_cad.workflows.synth import synth_cohort
 
-    paths = synth_cohort(
-        args.out_dir,
+    options = dict(
         patients=args.patients,
         seed=args.seed,
         scale=args.scale,
-        overwrite=args.overwrite,
         slice_mm=args.slice_mm,
         stress=args.stress,
         progress=_progress_line("synth", args.quiet),
     )
+    if not is_url(args.out_dir):
+        paths = synth_cohort(args.out_dir, overwrite=args.overwrite, **options)
+    else:  # rendered on local disk (TMPDIR), each store uploaded with its root zarr.json last
+        with tempfile.TemporaryDirectory(prefix="ctc-cad-synth-") as stage:
+            made = synth_cohort(stage, **options)
+            paths = [
+                publish_store(p, location(args.out_dir) / p.name, overwrite=args.overwrite) for p in made
+            ]
     print(f"{len(paths)} datasets in {args.out_dir}")
     return 0
 
@@ -387,7 +418,7 @@ def _cmd_run(args) -> int:
     failed = [d for d, s in summary["datasets"].items() if s["status"] == "failed"]
     for line in closing_summary(summary):
         print(line)
-    print(f"report: {(args.out / 'report.html').resolve()}")
+    print(f"report: {(location(args.out) / 'report.html').resolve()}")
     if failed:
         print(
             f"ctc-cad: {len(failed)} dataset(s) failed: {', '.join(failed)} (see summary.json)",
@@ -464,7 +495,9 @@ def main(argv: list[str] | None = None) -> int:
         "demo": _cmd_demo,
     }[args.command]
     try:
-        return handler(args)
+        # a remote store's back end error (unreachable endpoint, refused credentials): one line
+        with remote_errors():
+            return handler(args)
     except KeyboardInterrupt:
         print("ctc-cad: interrupted; completed datasets are kept", file=sys.stderr)
         return 130
