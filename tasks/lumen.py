@@ -39,6 +39,8 @@ took as colon (:func:`lumen_summary`).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy import ndimage, sparse
 from scipy.sparse import csgraph
@@ -54,6 +56,16 @@ __all__ = [
     "tagged_mask",
     "lumen_segmentation",
     "colonic_lumen",
+    "check_colonic_gas",
+    "join_cleansed_content",
+    "GasComponents",
+    "gas_components",
+    "classify_gas",
+    "content_labels",
+    "content_pairs",
+    "contact_reach",
+    "keep_pieces",
+    "lumen_report",
     "lumen_summary",
     "mask_to_runs",
     "runs_to_mask",
@@ -158,6 +170,238 @@ def lumen_summary(report):
     return head + ("; dropped: " + ", ".join(parts) if parts else "")
 
 
+@dataclass
+class GasComponents:
+    """Per-component statistics of the gas components 1..n (row 0, the background, unused).
+
+    Everything the keep/drop rules read, so the same rules run on the whole volume
+    (:func:`lumen_segmentation`) and on statistics merged from z-slabs
+    (:mod:`ctc_cad.tasks.lumenblocks`).
+
+    Attributes
+    ----------
+    counts : (n + 1,) int64
+        Voxels per component.
+    zmin, zmax : (n + 1,) int64
+        First and last slice of each component.
+    coord_sums : (n + 1, 3) float64
+        Sums of the voxel indices (z, y, x); integers below 2**53, so exact in any order.
+    n_outside_air : int
+        Voxels of outside air (``hu < air_hu`` and :func:`outside_mask`).
+    """
+
+    counts: np.ndarray
+    zmin: np.ndarray
+    zmax: np.ndarray
+    coord_sums: np.ndarray
+    n_outside_air: int
+
+
+def _check_segmentation_args(spacing, origin, air_hu, body_hu, tagged_hu, max_content_hu, min_fraction):
+    sp = _check_triple(spacing, "spacing", positive=True)
+    org = _check_triple(origin, "origin")
+    if not air_hu < body_hu:
+        raise ValueError(f"air_hu ({air_hu}) must be below body_hu ({body_hu})")
+    if tagged_hu is not None and not tagged_hu < max_content_hu:
+        raise ValueError(f"tagged_hu ({tagged_hu}) must be below max_content_hu ({max_content_hu})")
+    if not 0.0 <= min_fraction <= 1.0:
+        raise ValueError(f"min_fraction must be in [0, 1], got {min_fraction!r}")
+    return sp, org
+
+
+def gas_components(labels: np.ndarray, n: int, *, n_outside_air: int, z0: int = 0) -> GasComponents:
+    """:class:`GasComponents` of a labelled gas volume (or a z-slab of one starting at ``z0``).
+
+    Parameters
+    ----------
+    labels : (Z, Y, X) int
+        Component labels 1..n, 0 elsewhere.
+    """
+    counts = np.bincount(labels.ravel(), minlength=n + 1).astype(np.int64)
+    zmin = np.zeros(n + 1, np.int64)
+    zmax = np.zeros(n + 1, np.int64)
+    for i, box in enumerate(ndimage.find_objects(labels, max_label=n), start=1):
+        if box is not None:
+            zmin[i], zmax[i] = z0 + box[0].start, z0 + box[0].stop - 1
+    # centroids by bincount over the gas voxels (ndimage.center_of_mass walks the whole volume)
+    flat = np.flatnonzero(labels)
+    lab_flat = labels.ravel()[flat]
+    sums = np.zeros((n + 1, 3))
+    for axis, coord in enumerate(np.unravel_index(flat, labels.shape)):
+        sums[:, axis] = np.bincount(lab_flat, weights=coord + (z0 if axis == 0 else 0), minlength=n + 1)
+    return GasComponents(counts, zmin, zmax, sums, int(n_outside_air))
+
+
+def classify_gas(
+    gas: GasComponents, *, vox_mm3, min_volume_mm3, near_metal, median_of, lung_hu, lung_min_mm3
+):
+    """Steps 2 of the rule (module doc): "small", "bone/metal" and "lungs" per component.
+
+    Parameters
+    ----------
+    near_metal : (n + 1,) int or None
+        Voxels of each component within ``streak_mm`` of metal; None when there is no metal.
+    median_of : callable
+        ``median_of(i)`` -> the median HU of component i (asked only for the big ones).
+
+    Returns
+    -------
+    reason : (n + 1,) object
+        '' for a candidate, a :data:`DROP_REASONS` entry otherwise ('-' for the background).
+    cand : (C,) int64
+        The candidate components, increasing.
+    """
+    counts = gas.counts
+    n = len(counts) - 1
+    reason = np.array([""] * (n + 1), dtype=object)
+    reason[0] = "-"
+    small = counts * vox_mm3 < min_volume_mm3
+    small[0] = False
+    reason[small] = "small"
+    big = [i for i in range(1, n + 1) if not small[i]]
+    # metal first: dark streaks read between lung and gas, and must not be called lungs
+    if near_metal is not None:
+        frac = near_metal / np.maximum(counts, 1)
+        for i in np.flatnonzero(frac >= 0.5):
+            if i > 0 and reason[i] == "":
+                reason[i] = "bone/metal"
+    if lung_hu is not None:
+        for i in big:
+            if reason[i] == "" and median_of(i) > lung_hu:
+                # lung-like HU in a small component: a thin channel or a partial-volume pocket
+                reason[i] = "lungs" if counts[i] * vox_mm3 >= lung_min_mm3 else "small"
+    return reason, np.array([i for i in big if reason[i] == ""], dtype=np.int64)
+
+
+def contact_reach(spacing, contact_mm) -> np.ndarray:
+    """Voxels per axis (1..3) within which tagged content touches gas."""
+    return np.clip(np.rint(contact_mm / np.asarray(spacing, dtype=np.float64)), 1, 3).astype(int)
+
+
+def content_pairs(gas_labels, t_lab, cand, reach) -> np.ndarray:
+    """(P, 2) unique rows (content label, gas label): at every content voxel, the largest
+    candidate gas label within ``reach`` voxels (a box) of it.
+
+    The label arrays may be a box of the volume provided it holds every candidate voxel
+    within ``reach`` of its content voxels (outside the box counts as no gas).
+    """
+    lut = np.zeros(int(gas_labels.max(initial=0)) + 1, dtype=gas_labels.dtype)
+    c = cand[cand < len(lut)]
+    lut[c] = c
+    near_gas = _box_max(lut[gas_labels], reach)
+    both = (t_lab > 0) & (near_gas > 0)
+    return np.unique(np.stack([t_lab[both], near_gas[both]], axis=1), axis=0).reshape(-1, 2)
+
+
+def _pieces(gas: GasComponents, cand, pairs, t_counts, sp, org):
+    """Gas components joined through shared content (bipartite graph gas <-> content)."""
+    counts = gas.counts
+    g_nodes = len(counts)
+    n_t = len(t_counts) - 1
+    rows = pairs[:, 1].astype(np.int64)
+    cols = g_nodes + pairs[:, 0].astype(np.int64)
+    graph = sparse.coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(g_nodes + n_t + 1,) * 2)
+    _, comp = csgraph.connected_components(graph, directed=False)
+    piece_of_gas = comp[:g_nodes]
+    content_of = {int(t): int(g) for t, g in pairs}  # content component -> one gas component
+    pieces: dict = {}
+    for i in cand:
+        pieces.setdefault(int(piece_of_gas[i]), {"gas": [], "content": []})["gas"].append(int(i))
+    for t, g in content_of.items():
+        pieces[int(piece_of_gas[g])]["content"].append(t)
+    for p in pieces.values():
+        p["gas_vox"] = int(counts[p["gas"]].sum())
+        p["content_vox"] = int(t_counts[p["content"]].sum()) if p["content"] else 0
+        p["vox"] = p["gas_vox"] + p["content_vox"]
+        z = np.concatenate([_z_extent(gas, i, sp, org) for i in p["gas"]])
+        p["z_range"] = (float(z.min()), float(z.max()))
+    return pieces
+
+
+def keep_pieces(gas: GasComponents, reason, cand, pairs, t_counts, *, sp, org, min_fraction, stomach_mm):
+    """Steps 4 of the rule: pieces, the largest is colon, "stomach" and "small bowel" dropped.
+
+    ``reason`` is updated in place. Returns the kept pieces (dicts with ``gas`` and
+    ``content`` labels and voxel counts) and the keep flags per gas and content label.
+    """
+    pieces = _pieces(gas, cand, pairs, t_counts, sp, org)
+    lungs = [i for i in range(1, len(gas.counts)) if reason[i] == "lungs"]
+    lung_z = np.concatenate([_z_extent(gas, i, sp, org) for i in lungs]) if lungs else None
+    kept = []
+    if pieces:
+        largest = max(pieces, key=lambda k: pieces[k]["vox"])
+        big_vox = pieces[largest]["vox"]
+        for key, p in pieces.items():
+            why = ""
+            # position first (the more specific reason), then size
+            if key != largest and stomach_mm is not None and lung_z is not None and p["vox"] < 0.5 * big_vox:
+                gap = max(lung_z.min() - p["z_range"][1], p["z_range"][0] - lung_z.max(), 0.0)
+                if gap < stomach_mm:
+                    why = "stomach"
+            if not why and key != largest and p["vox"] < min_fraction * big_vox:
+                why = "small bowel"
+            if why:
+                reason[p["gas"]] = why
+            else:
+                kept.append(p)
+    keep_gas = np.zeros(len(gas.counts), dtype=bool)
+    keep_t = np.zeros(len(t_counts), dtype=bool)
+    for p in kept:
+        keep_gas[p["gas"]] = True
+        keep_t[p["content"]] = True
+    return kept, keep_gas, keep_t
+
+
+def lumen_report(gas: GasComponents, reason, kept, *, sp, org) -> dict:
+    """The JSON-able record of every gas component (:func:`lumen_segmentation`, Returns)."""
+    vox_mm3 = float(np.prod(sp))
+    counts = gas.counts
+    n = len(counts) - 1
+    cents = gas.coord_sums[1:] / np.maximum(counts[1:], 1)[:, None]
+    cents = org + cents * sp
+
+    def entry(vox, c):
+        return {
+            "volume_ml": round(vox * vox_mm3 / 1000.0, 3),
+            "voxels": int(vox),
+            "centroid_mm": [round(float(v), 2) for v in c],
+        }
+
+    kept_rows = []
+    for p in sorted(kept, key=lambda p: -p["vox"]):
+        w = counts[p["gas"]].astype(np.float64)
+        c = (cents[np.asarray(p["gas"]) - 1] * w[:, None]).sum(axis=0) / w.sum()
+        row = entry(p["vox"], c)
+        row["gas_ml"] = round(p["gas_vox"] * vox_mm3 / 1000.0, 3)
+        row["content_ml"] = round(p["content_vox"] * vox_mm3 / 1000.0, 3)
+        kept_rows.append(row)
+    dropped: list[dict] = []
+    if gas.n_outside_air:
+        dropped.append({"reason": "outside air", "volume_ml": round(gas.n_outside_air * vox_mm3 / 1000.0, 3)})
+    for i in range(1, n + 1):
+        if reason[i] not in ("", "small"):
+            dropped.append({"reason": str(reason[i]), **entry(counts[i], cents[i - 1])})
+    small = reason == "small"
+    if small.any():
+        dropped.append(
+            {
+                "reason": "small",
+                "count": int(small.sum()),
+                "volume_ml": round(float(counts[small].sum()) * vox_mm3 / 1000.0, 3),
+                "voxels": int(counts[small].sum()),
+            }
+        )
+    report: dict = {"kept": kept_rows, "dropped": dropped}
+    report["summary"] = lumen_summary(report)
+    return report
+
+
+def content_labels(hu, *, tagged_hu, max_content_hu):
+    """26-connected components of the tagged-looking voxels at most ``max_content_hu``."""
+    t_open = tagged_mask(hu, tagged_hu=tagged_hu)
+    return ndimage.label(t_open & (hu <= max_content_hu), structure=np.ones((3, 3, 3), bool))
+
+
 def lumen_segmentation(
     hu,
     *,
@@ -202,181 +446,82 @@ def lumen_segmentation(
         with ``count``), ``summary`` (:func:`lumen_summary`).
     """
     hu = _check_volume(hu)
-    sp = _check_triple(spacing, "spacing", positive=True)
-    org = _check_triple(origin, "origin")
-    if not air_hu < body_hu:
-        raise ValueError(f"air_hu ({air_hu}) must be below body_hu ({body_hu})")
-    if tagged_hu is not None and not tagged_hu < max_content_hu:
-        raise ValueError(f"tagged_hu ({tagged_hu}) must be below max_content_hu ({max_content_hu})")
-    if not 0.0 <= min_fraction <= 1.0:
-        raise ValueError(f"min_fraction must be in [0, 1], got {min_fraction!r}")
-    vox_mm3 = float(np.prod(sp))
+    sp, org = _check_segmentation_args(
+        spacing, origin, air_hu, body_hu, tagged_hu, max_content_hu, min_fraction
+    )
     outside = outside_mask(hu, body_hu=body_hu)
     air = hu < air_hu
     n_out_air = int(np.count_nonzero(air & outside))
     labels, n = ndimage.label(air & ~outside)
     del air
-    counts = np.bincount(labels.ravel(), minlength=n + 1)
-    reason = np.array([""] * (n + 1), dtype=object)
-    reason[0] = "-"
-    small = counts * vox_mm3 < min_volume_mm3
-    small[0] = False
-    reason[small] = "small"
+    gas = gas_components(labels, n, n_outside_air=n_out_air)
     boxes = ndimage.find_objects(labels)
-    big = [i for i in range(1, n + 1) if not small[i]]
-    # metal first: dark streaks read between lung and gas, and must not be called lungs
     metal = hu > metal_hu
-    if metal.any():
-        _mark_streak_gas(labels, counts, reason, metal, sp, streak_mm)
+    near = _near_metal_counts(labels, n, metal, sp, streak_mm) if metal.any() else None
     del metal
-    if lung_hu is not None:
-        for i in big:
-            box = boxes[i - 1]
-            if reason[i] == "" and np.median(hu[box][labels[box] == i]) > lung_hu:
-                # lung-like HU in a small component: a thin channel or a partial-volume pocket
-                reason[i] = "lungs" if counts[i] * vox_mm3 >= lung_min_mm3 else "small"
-    cand = np.array([i for i in big if reason[i] == ""], dtype=np.int64)
 
-    # content: tagged components within contact_mm of candidate gas
+    def median_of(i):
+        box = boxes[i - 1]
+        return np.median(hu[box][labels[box] == i])
+
+    reason, cand = classify_gas(
+        gas,
+        vox_mm3=float(np.prod(sp)),
+        min_volume_mm3=min_volume_mm3,
+        near_metal=near,
+        median_of=median_of,
+        lung_hu=lung_hu,
+        lung_min_mm3=lung_min_mm3,
+    )
+    t_lab, t_counts, pairs = None, np.zeros(1, np.int64), np.zeros((0, 2), np.int64)
     if tagged_hu is not None and len(cand):
-        t_open = tagged_mask(hu, tagged_hu=tagged_hu)
-        t_lab, n_t = ndimage.label(t_open & (hu <= max_content_hu), structure=np.ones((3, 3, 3), bool))
-        del t_open
+        t_lab, n_t = content_labels(hu, tagged_hu=tagged_hu, max_content_hu=max_content_hu)
         t_counts = np.bincount(t_lab.ravel(), minlength=n_t + 1)
-        lut = np.zeros(n + 1, dtype=labels.dtype)
-        lut[cand] = cand
-        reach = np.clip(np.rint(contact_mm / sp), 1, 3).astype(int)
-        # only within the candidates' bounding box (plus the reach): not the table, outside, lungs
-        lo = np.min([[s.start for s in boxes[i - 1]] for i in cand], axis=0) - reach
-        hi = np.max([[s.stop for s in boxes[i - 1]] for i in cand], axis=0) + reach
-        box = tuple(
-            slice(int(a), int(b)) for a, b in zip(np.maximum(lo, 0), np.minimum(hi, hu.shape), strict=True)
-        )
-        near_gas = _box_max(lut[labels[box]], reach)
-        t_box = t_lab[box]
-        both = (t_box > 0) & (near_gas > 0)
-        pairs = np.unique(np.stack([t_box[both], near_gas[both]], axis=1), axis=0)
-        del near_gas, both, t_box
-    else:
-        t_lab, n_t, t_counts = None, 0, np.zeros(1, np.int64)
-        pairs = np.zeros((0, 2), np.int64)
-
-    # pieces: gas components joined through shared content (bipartite graph gas <-> content)
-    g_nodes = n + 1
-    rows = pairs[:, 1].astype(np.int64)
-    cols = g_nodes + pairs[:, 0].astype(np.int64)
-    graph = sparse.coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(g_nodes + n_t + 1,) * 2)
-    _, comp = csgraph.connected_components(graph, directed=False)
-    piece_of_gas = comp[:g_nodes]
-    content_of = {int(t): int(g) for t, g in pairs}  # content component -> one gas component
-    pieces = {}
-    for i in cand:
-        pieces.setdefault(int(piece_of_gas[i]), {"gas": [], "content": []})["gas"].append(int(i))
-    for t, g in content_of.items():
-        pieces[int(piece_of_gas[g])]["content"].append(t)
-    for p in pieces.values():
-        p["gas_vox"] = int(counts[p["gas"]].sum())
-        p["content_vox"] = int(t_counts[p["content"]].sum()) if p["content"] else 0
-        p["vox"] = p["gas_vox"] + p["content_vox"]
-        z = np.concatenate([_z_extent(boxes[i - 1], sp, org) for i in p["gas"]])
-        p["z_range"] = (float(z.min()), float(z.max()))
-
-    lungs = [i for i in range(1, n + 1) if reason[i] == "lungs"]
-    lung_z = np.concatenate([_z_extent(boxes[i - 1], sp, org) for i in lungs]) if lungs else None
-    kept = []
-    if pieces:
-        largest = max(pieces, key=lambda k: pieces[k]["vox"])
-        big_vox = pieces[largest]["vox"]
-        for key, p in pieces.items():
-            why = ""
-            # position first (the more specific reason), then size
-            if key != largest and stomach_mm is not None and lung_z is not None and p["vox"] < 0.5 * big_vox:
-                gap = max(lung_z.min() - p["z_range"][1], p["z_range"][0] - lung_z.max(), 0.0)
-                if gap < stomach_mm:
-                    why = "stomach"
-            if not why and key != largest and p["vox"] < min_fraction * big_vox:
-                why = "small bowel"
-            if why:
-                reason[p["gas"]] = why
-            else:
-                kept.append(p)
-
-    keep_gas = np.zeros(n + 1, dtype=bool)
-    for p in kept:
-        keep_gas[p["gas"]] = True
-    gas = keep_gas[labels]
-    colonic = np.zeros(hu.shape, dtype=bool)
-    if t_lab is not None:
-        keep_t = np.zeros(n_t + 1, dtype=bool)
-        for p in kept:
-            keep_t[p["content"]] = True
-        colonic = keep_t[t_lab]
-        del t_lab
-
-    # centroids by bincount over the gas voxels (ndimage.center_of_mass walks the whole volume)
-    flat = np.flatnonzero(labels)
-    lab_flat = labels.ravel()[flat]
-    cents = np.zeros((n, 3))
-    for axis, coord in enumerate(np.unravel_index(flat, labels.shape)):
-        cents[:, axis] = np.bincount(lab_flat, weights=coord, minlength=n + 1)[1:] / np.maximum(counts[1:], 1)
-    del flat, lab_flat
-    cents = org + cents * sp
-
-    def entry(vox, c):
-        return {
-            "volume_ml": round(vox * vox_mm3 / 1000.0, 3),
-            "voxels": int(vox),
-            "centroid_mm": [round(float(v), 2) for v in c],
-        }
-
-    kept_rows = []
-    for p in sorted(kept, key=lambda p: -p["vox"]):
-        w = counts[p["gas"]].astype(np.float64)
-        c = (cents[np.asarray(p["gas"]) - 1] * w[:, None]).sum(axis=0) / w.sum()
-        row = entry(p["vox"], c)
-        row["gas_ml"] = round(p["gas_vox"] * vox_mm3 / 1000.0, 3)
-        row["content_ml"] = round(p["content_vox"] * vox_mm3 / 1000.0, 3)
-        kept_rows.append(row)
-    dropped = []
-    if n_out_air:
-        dropped.append({"reason": "outside air", "volume_ml": round(n_out_air * vox_mm3 / 1000.0, 3)})
-    for i in range(1, n + 1):
-        if reason[i] not in ("", "small"):
-            dropped.append({"reason": str(reason[i]), **entry(counts[i], cents[i - 1])})
-    small = reason == "small"
-    if small.any():
-        n_small = int(small.sum())
-        dropped.append(
-            {
-                "reason": "small",
-                "count": n_small,
-                "volume_ml": round(float(counts[small].sum()) * vox_mm3 / 1000.0, 3),
-                "voxels": int(counts[small].sum()),
-            }
-        )
-    report = {"kept": kept_rows, "dropped": dropped}
-    report["summary"] = lumen_summary(report)
-    return {"gas": gas, "colonic_tagged": colonic, "outside": outside, "report": report}
+        box = _candidate_box(boxes, cand, contact_reach(sp, contact_mm), hu.shape)
+        pairs = content_pairs(labels[box], t_lab[box], cand, contact_reach(sp, contact_mm))
+    kept, keep_gas, keep_t = keep_pieces(
+        gas, reason, cand, pairs, t_counts, sp=sp, org=org, min_fraction=min_fraction, stomach_mm=stomach_mm
+    )
+    colonic = keep_t[t_lab] if t_lab is not None else np.zeros(hu.shape, dtype=bool)
+    report = lumen_report(gas, reason, kept, sp=sp, org=org)
+    return {"gas": keep_gas[labels], "colonic_tagged": colonic, "outside": outside, "report": report}
 
 
-def _z_extent(box, sp, org):
-    return org[0] + sp[0] * np.array([box[0].start, box[0].stop - 1], dtype=np.float64)
+def _candidate_box(boxes, cand, reach, shape):
+    # only within the candidates' bounding box (plus the reach): not the table, outside, lungs
+    lo = np.min([[s.start for s in boxes[i - 1]] for i in cand], axis=0) - reach
+    hi = np.max([[s.stop for s in boxes[i - 1]] for i in cand], axis=0) + reach
+    return tuple(slice(int(a), int(b)) for a, b in zip(np.maximum(lo, 0), np.minimum(hi, shape), strict=True))
 
 
-def _mark_streak_gas(labels, counts, reason, metal, sp, streak_mm):
-    """Mark as "bone/metal" the gas components lying mostly within ``streak_mm`` of metal."""
+def _z_extent(gas: GasComponents, i, sp, org):
+    return org[0] + sp[0] * np.array([gas.zmin[i], gas.zmax[i]], dtype=np.float64)
+
+
+def _near_metal_counts(labels, n, metal, sp, streak_mm, *, core=None):
+    """Voxels of each gas component (labels 1..n) within ``streak_mm`` of a ``metal`` voxel.
+
+    ``core`` (a z slice) restricts the count to those slices of ``labels`` and ``metal`` (a
+    slab with the metal around it); the distance still sees all of ``metal``.
+    """
     idx = np.argwhere(metal)
     pad = np.ceil(streak_mm / sp).astype(int)
     lo = np.maximum(idx.min(axis=0) - pad, 0)
     hi = np.minimum(idx.max(axis=0) + pad + 1, labels.shape)
+    if core is not None:  # the distance box need not reach past the core's own pad
+        lo[0] = max(lo[0], core.start - pad[0])
+        hi[0] = min(hi[0], core.stop + pad[0])
     box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
+    if any(b.start >= b.stop for b in box):
+        return np.zeros(n + 1, np.int64)
     dist = ndimage.distance_transform_edt(~metal[box], sampling=sp)
     lab = labels[box]
-    near = np.bincount(lab[(dist <= streak_mm) & (lab > 0)], minlength=len(counts))
-    frac = near / np.maximum(counts, 1)
-    for i in np.flatnonzero(frac >= 0.5):
-        if i > 0 and reason[i] == "":
-            reason[i] = "bone/metal"
+    near = (dist <= streak_mm) & (lab > 0)
+    if core is not None:
+        keep = np.zeros(lab.shape[0], bool)
+        keep[max(core.start - box[0].start, 0) : max(core.stop - box[0].start, 0)] = True
+        near &= keep[:, None, None]
+    return np.bincount(lab[near], minlength=n + 1)
 
 
 def mask_to_runs(mask):
@@ -415,11 +560,21 @@ def runs_to_mask(runs, lo, hi):
     x1 = np.clip(r[:, 3] - lo[2], 0, shape[2])
     ok = x1 > x0
     r, x0, x1 = r[ok], x0[ok], x1[ok]
-    diff = np.zeros(shape[:2] + (shape[2] + 1,), dtype=np.int32)
+    # int16: runs from mask_to_runs never overlap, and a slab-sized int64 cumsum is not cheap
+    diff = np.zeros(shape[:2] + (shape[2] + 1,), dtype=np.int16)
     zz, yy = r[:, 0] - lo[0], r[:, 1] - lo[1]
     np.add.at(diff, (zz, yy, x0), 1)
     np.add.at(diff, (zz, yy, x1), -1)
-    return np.cumsum(diff, axis=2)[:, :, :-1] > 0
+    return np.cumsum(diff, axis=2, dtype=np.int16)[:, :, :-1] > 0
+
+
+def check_colonic_gas(report: dict) -> None:
+    """Raise :class:`NoColonicGasError` when a lumen report keeps no piece."""
+    if not report["kept"]:
+        dropped = report["summary"].partition("; dropped: ")[2] or "no gas inside the body"
+        raise NoColonicGasError(
+            f"no colonic gas found (dropped: {dropped}); CT colonography needs an insufflated colon"
+        )
 
 
 def colonic_lumen(hu, *, spacing, origin=(0.0, 0.0, 0.0), rim_mm=1.5, **options):
@@ -450,28 +605,40 @@ def colonic_lumen(hu, *, spacing, origin=(0.0, 0.0, 0.0), rim_mm=1.5, **options)
     NoColonicGasError
         When no gas component can be colon (a gas-free crop, a volume of lungs and bone only).
     """
-    from .surface import _ellipsoid, _rim_voxels, cleanse_tagged
+    from .surface import cleanse_tagged
 
     seg = lumen_segmentation(hu, spacing=spacing, origin=origin, **options)
     rep = seg["report"]
-    if not rep["kept"]:
-        dropped = rep["summary"].partition("; dropped: ")[2] or "no gas inside the body"
-        raise NoColonicGasError(
-            f"no colonic gas found (dropped: {dropped}); CT colonography needs an insufflated colon"
-        )
+    check_colonic_gas(rep)
     keys = ("tagged_hu", "air_hu", "max_content_hu")
     kw = {k: options[k] for k in keys if k in options and options[k] is not None}
     colonic = seg["colonic_tagged"]
     clean = cleanse_tagged(hu, spacing=spacing, colonic=colonic, rim_mm=rim_mm, **kw)
     lumen = seg["gas"].copy()
-    if colonic.any():
-        # the cleansed content that became air joins the lumen (only near the content)
-        r = _rim_voxels(spacing, rim_mm)
-        idx = np.argwhere(colonic)
-        lo = np.maximum(idx.min(axis=0) - r - 1, 0)
-        hi = np.minimum(idx.max(axis=0) + r + 2, colonic.shape)
-        box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
-        zone = ndimage.binary_dilation(colonic[box], structure=_ellipsoid(r))
-        air_hu = options.get("air_hu", -700.0)
-        lumen[box] |= zone & (clean[box] < air_hu) & ~seg["outside"][box]
+    air_hu = options.get("air_hu", -700.0)
+    join_cleansed_content(
+        lumen, colonic, clean, lambda zs: seg["outside"][zs], spacing=spacing, rim_mm=rim_mm, air_hu=air_hu
+    )
     return {"clean": clean, "lumen": lumen, "colonic_tagged": colonic, "report": rep}
+
+
+def join_cleansed_content(lumen, colonic, clean, outside_of, *, spacing, rim_mm=1.5, air_hu=-700.0):
+    """Add to ``lumen`` (in place) the cleansed content that became air: voxels within the
+    cleansing rim of ``colonic`` below ``air_hu`` in ``clean`` and not outside air.
+
+    Local (the rim, at most 2 voxels), so a z-slab with that halo gets the whole volume's
+    answer. ``outside_of(z_slice)`` returns :func:`outside_mask` of those slices (whole (y, x)
+    planes): the whole volume's mask, or the slab's own (it is slice by slice).
+    """
+    from .surface import _ellipsoid, _rim_voxels
+
+    if not colonic.any():
+        return
+    # only near the content: the box of the colonic voxels grown by the rim
+    r = _rim_voxels(spacing, rim_mm)
+    idx = np.argwhere(colonic)
+    lo = np.maximum(idx.min(axis=0) - r - 1, 0)
+    hi = np.minimum(idx.max(axis=0) + r + 2, colonic.shape)
+    box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
+    zone = ndimage.binary_dilation(colonic[box], structure=_ellipsoid(r))
+    lumen[box] |= zone & (clean[box] < air_hu) & ~outside_of(box[0])[:, box[1], box[2]]

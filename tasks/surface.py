@@ -45,7 +45,9 @@ __all__ = [
     "lumen_mask",
     "marching_cubes_block",
     "merge_mesh_blocks",
+    "merged_blocks",
     "remove_small_components",
+    "large_component_vertices",
     "wall_mesh",
     "mesh_vertex_normals",
     "vertex_normals",
@@ -166,25 +168,8 @@ def cleanse_tagged(
     metal, bladder or vascular contrast are not in it and are never changed. Given
     ``colonic``, the rules are local (the output at a voxel depends on the input and on
     ``colonic`` within :func:`cleanse_halo` voxels), so a region with that halo, and the same
-    region of the mask, cleanses exactly like the whole volume:
-
-    1. Tagged = ``colonic``. Protected = the other tagged-looking voxels (``hu > tagged_hu``
-       opened with the 6-neighbour cross, :func:`ctc_cad.tasks.lumen.tagged_mask`) and every
-       voxel above ``max_content_hu``: rules 3 and 4 never change them.
-    2. Zone = tagged dilated by ``rim_mm`` (ellipsoid, 1-2 voxels per axis).
-    3. Zone voxels within ``rim_mm`` of air (``hu < air_hu``): set to ``air_value``. This erases
-       the air-fluid level and its partial-volume sheet, whose intermediate values would
-       otherwise look like a tissue surface.
-    4. Other zone voxels brighter than ``tissue_hu`` (the tissue/fluid interface under the
-       fluid): two-material unmixing, ``air + (T - v) / (T - tissue) * (tissue - air)``
-       clipped to [air, tissue], with T the local tagged level (brightest tagged voxel within
-       the rim). Soft tissue keeps its value, pure fluid becomes air and
-       the tissue/fluid midpoint becomes the air/tissue midpoint, so the wall surface under the
-       fluid stays where it was.
-
-    What is lost: the wall within ``rim_mm`` of the air-fluid-wall contact line (rule 3 carves
-    a groove about ``rim_mm`` deep there); tagged layers thinner than 3 voxels; untagged fluid
-    and stool (they look like tissue); the unmixing assumes two materials per voxel.
+    region of the mask, cleanses exactly like the whole volume. It applies
+    the rules of :func:`_cleanse_in_place` (docs/surface.md, "Tagged fluid and stool").
 
     Parameters
     ----------
@@ -215,9 +200,9 @@ def cleanse_tagged(
     if not air_value < tissue_hu:
         raise ValueError(f"air_value ({air_value}) must be below tissue_hu ({tissue_hu})")
     r = _rim_voxels(spacing, rim_mm)
-    from .lumen import lumen_segmentation, tagged_mask
-
     if colonic is None:
+        from .lumen import lumen_segmentation
+
         sp = (1.0, 1.0, 1.0) if spacing is None else spacing
         colonic = lumen_segmentation(
             hu, spacing=sp, tagged_hu=tagged_hu, air_hu=air_hu, max_content_hu=max_content_hu
@@ -237,8 +222,34 @@ def cleanse_tagged(
     lo = np.maximum(idx.min(axis=0) - pad, 0)
     hi = np.minimum(idx.max(axis=0) + pad + 1, colonic.shape)
     box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
-    out = result[box]  # a view: written in place
-    tagged = colonic[box]
+    levels = (tagged_hu, air_hu, tissue_hu, air_value, max_content_hu)
+    _cleanse_in_place(result[box], colonic[box], r, *levels)  # result[box] is a view
+    return result
+
+
+def _cleanse_in_place(out, tagged, r, tagged_hu, air_hu, tissue_hu, air_value, max_content_hu):
+    """The cleansing rules on ``out`` (float32, written in place), ``tagged`` its colonic mask.
+
+    1. Tagged = ``colonic``. Protected = the other tagged-looking voxels (``hu > tagged_hu``
+       opened with the 6-neighbour cross, :func:`ctc_cad.tasks.lumen.tagged_mask`) and every
+       voxel above ``max_content_hu``: rules 3 and 4 never change them.
+    2. Zone = tagged dilated by ``rim_mm`` (ellipsoid, 1-2 voxels per axis).
+    3. Zone voxels within ``rim_mm`` of air (``hu < air_hu``): set to ``air_value``. This erases
+       the air-fluid level and its partial-volume sheet, whose intermediate values would
+       otherwise look like a tissue surface.
+    4. Other zone voxels brighter than ``tissue_hu`` (the tissue/fluid interface under the
+       fluid): two-material unmixing, ``air + (T - v) / (T - tissue) * (tissue - air)``
+       clipped to [air, tissue], with T the local tagged level (brightest tagged voxel within
+       the rim). Soft tissue keeps its value, pure fluid becomes air and
+       the tissue/fluid midpoint becomes the air/tissue midpoint, so the wall surface under the
+       fluid stays where it was.
+
+    What is lost: the wall within ``rim_mm`` of the air-fluid-wall contact line (rule 3 carves
+    a groove about ``rim_mm`` deep there); tagged layers thinner than 3 voxels; untagged fluid
+    and stool (they look like tissue); the unmixing assumes two materials per voxel.
+    """
+    from .lumen import tagged_mask
+
     protected = (tagged_mask(out, tagged_hu=tagged_hu) & ~tagged) | (out > max_content_hu)
     foot = _ellipsoid(r)
     zone = ndimage.binary_dilation(tagged, structure=foot) & ~protected
@@ -256,7 +267,6 @@ def cleanse_tagged(
     frac_tissue = np.clip((t - v) / (t - tissue_hu), 0.0, 1.0)
     out[unmix] = air_value + frac_tissue * (tissue_hu - air_value)
     out[zone & near_air] = air_value
-    return result
 
 
 # ---- lumen -----------------------------------------------------------------------------------
@@ -498,6 +508,21 @@ def merge_mesh_blocks(blocks):
     verts : (V, 3) float64
     faces : (F, 3) int64
     """
+    verts, faces, _ = merged_blocks(blocks)
+    return verts, faces
+
+
+def merged_blocks(blocks):
+    """:func:`merge_mesh_blocks`, also returning, for each merged vertex, the row of the
+    concatenated block vertices it came from (the first of its bitwise-equal copies), so
+    per-vertex values computed in the blocks follow the merge.
+
+    Returns
+    -------
+    verts : (V, 3) float64
+    faces : (F, 3) int64
+    source : (V,) int64
+    """
     vs, fs, n = [], [], 0
     for item in blocks:
         try:
@@ -509,7 +534,7 @@ def merge_mesh_blocks(blocks):
         fs.append(f + n)
         n += len(v)
     if n == 0:
-        return np.zeros((0, 3), np.float64), np.zeros((0, 3), np.int64)
+        return np.zeros((0, 3), np.float64), np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
     verts = np.concatenate(vs)
     faces = np.concatenate(fs)
     order = np.lexsort((verts[:, 2], verts[:, 1], verts[:, 0]))
@@ -520,7 +545,7 @@ def merge_mesh_blocks(blocks):
     remap = np.empty(len(verts), np.int64)
     remap[order] = rank
     faces = remap[faces]
-    return sv[new], _canonical_faces(faces)
+    return sv[new], _canonical_faces(faces), order[new]
 
 
 def _canonical_faces(faces):
@@ -545,9 +570,21 @@ def remove_small_components(verts, faces, *, min_vertices=100):
     faces : (F', 3) int64
     """
     verts, faces = _check_mesh(verts, faces)
-    nv = len(verts)
     if len(faces) == 0:
         return np.zeros((0, 3), np.float64), np.zeros((0, 3), np.int64)
+    keep_v = large_component_vertices(verts, faces, min_vertices=min_vertices)
+    keep_f = keep_v[faces[:, 0]]
+    new_index = np.cumsum(keep_v) - 1
+    return verts[keep_v], new_index[faces[keep_f]]
+
+
+def large_component_vertices(verts, faces, *, min_vertices=100):
+    """(V,) bool: the vertices :func:`remove_small_components` keeps (in components of at
+    least ``min_vertices`` vertices, and referenced by a face)."""
+    verts, faces = _check_mesh(verts, faces)
+    nv = len(verts)
+    if len(faces) == 0:
+        return np.zeros(nv, dtype=bool)
     rows = np.concatenate([faces[:, 0], faces[:, 1]])
     cols = np.concatenate([faces[:, 1], faces[:, 2]])
     g = sparse.coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(nv, nv))
@@ -555,10 +592,7 @@ def remove_small_components(verts, faces, *, min_vertices=100):
     used = np.zeros(nv, dtype=bool)
     used[faces.ravel()] = True
     size = np.bincount(comp[used], minlength=comp.max() + 1)
-    keep_v = used & (size[comp] >= min_vertices)
-    keep_f = keep_v[faces[:, 0]]
-    new_index = np.cumsum(keep_v) - 1
-    return verts[keep_v], new_index[faces[keep_f]]
+    return used & (size[comp] >= min_vertices)
 
 
 def _block_starts(n_cubes, size):
