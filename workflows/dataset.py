@@ -55,15 +55,26 @@ _FRAME_ATTRS = (
 # unpickles it by reference and an exception becomes a Failure naming the stage.
 
 
-def _mesh_surface(store: str) -> dict:
-    """Read the volume, cleanse, segment the lumen, mesh the wall, compute normals."""
-    from ctc_cad.tasks.pipeline import prepare_surface
+def _mesh_surface(store: str, slab_slices: int | None = None) -> dict:
+    """Cleanse, segment the lumen, mesh the wall and compute normals, slab by slab.
+
+    The volume is read one z-slab (plus halo) at a time (tasks.blockmesh.blocked_surface), so
+    the task's memory is set by the slab, not the volume; the result equals the unblocked
+    ``tasks.pipeline.prepare_surface`` bitwise.
+    """
+    from ctc_cad.tasks.blockmesh import blocked_surface
 
     t0 = time.perf_counter()
     attrs = read_attrs(store)
     spacing = tuple(float(s) for s in attrs["spacing"])
     origin = tuple(float(o) for o in attrs["origin"])
-    surf = prepare_surface(read_region(store), spacing=spacing, origin=origin)
+    surf = blocked_surface(
+        lambda lo, hi: read_region(store, lo, hi),
+        attrs["shape"],
+        spacing=spacing,
+        origin=origin,
+        slab_slices=slab_slices,
+    )
     if len(surf["verts"]) == 0:
         raise ValueError("no colon wall found (empty lumen mesh)")
     return {

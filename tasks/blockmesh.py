@@ -1,0 +1,274 @@
+"""The mesh stage over z-slabs: memory set by the slab, result equal to the whole volume's.
+
+:func:`ctc_cad.tasks.pipeline.prepare_surface` holds the whole volume and its intermediates
+(labels, masks, the cleansed copy): about 4-5 bytes of working memory per voxel beyond the
+volume itself. :func:`blocked_surface` computes the same mesh slab by slab, reading each slab
+(plus a halo of a few slices) through a callable, so a worker holds one slab at a time:
+
+1. **Statistics** per slab (:func:`ctc_cad.tasks.lumenblocks.slab_statistics`): gas and
+   tagged-content components labelled on their own, their counts, extents, centroid sums and
+   HU histograms, kept as run-length code.
+2. **Merge** (:func:`ctc_cad.tasks.lumenblocks.segment_slabs`): the labels joined across the
+   slab faces, the statistics merged, and the keep/drop rules of
+   :func:`ctc_cad.tasks.lumen.lumen_segmentation` applied to the merged components (the same
+   functions). Out come the kept gas and the colonic content as run-length code, and the
+   lumen report.
+3. **Mesh** per slab (:func:`mesh_slab`): cleansing, the lumen, seam-free marching cubes of
+   the slab's cubes and the Deriche gradient at the slab's vertices, on the slab read with
+   the halo that cleansing, the lumen dilation and the gradient filter need.
+4. **Concatenation** (:func:`merge_slab_meshes`): the canonical merge of
+   :func:`ctc_cad.tasks.surface.merge_mesh_blocks`, small components removed, the normals of
+   :func:`ctc_cad.tasks.surface.vertex_normals` on the whole mesh.
+
+Every step is exact, so vertices, faces, normals, the lumen report and the colonic-content
+runs equal :func:`~ctc_cad.tasks.pipeline.prepare_surface`'s bitwise (docs/surface.md,
+"Blocked mesh stage"; ``tests/test_blockmesh.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from scipy import ndimage
+
+from . import lumenblocks as lb
+from .lumen import check_colonic_gas, join_cleansed_content, outside_mask, runs_to_mask
+from .surface import (
+    DEFAULT_LEVEL,
+    NORMAL_EPS,
+    _check_triple,
+    _check_volume,
+    cleanse_halo,
+    cleanse_tagged,
+    large_component_vertices,
+    marching_cubes_block,
+    merged_blocks,
+    vertex_normals,
+)
+
+__all__ = ["SLAB_VOXELS", "slab_slices_for", "mesh_halo", "mesh_slab", "merge_slab_meshes", "blocked_surface"]
+
+#: Voxels per slab by default (64 slices of 512 x 512): the slab, its halo and the working
+#: arrays of one step stay well under a gigabyte (BENCHMARKS.md, "Blocked mesh stage").
+SLAB_VOXELS = 64 * 512 * 512
+
+# the options of colonic_lumen that cleansing also takes
+_CLEANSE_KEYS = ("tagged_hu", "air_hu", "max_content_hu")
+
+
+def slab_slices_for(shape, *, slab_voxels: int = SLAB_VOXELS) -> int:
+    """Slices per slab: ``slab_voxels`` // (Y * X), at least 8 (the halos stay a minor part)."""
+    if len(shape) != 3 or min(shape) < 1:
+        raise ValueError(f"shape must be 3 positive sizes, got {shape!r}")
+    return max(8, int(slab_voxels) // (int(shape[1]) * int(shape[2])))
+
+
+def mesh_halo(spacing) -> int:
+    """Slices :func:`mesh_slab` reads beyond its slab on each side.
+
+    The gradient filter reads ``filter_halo`` slices around a vertex; each cleansed voxel
+    reads ``cleanse_halo`` slices of the CT and of the content mask. That also covers the
+    lumen's one-voxel dilation and the cube above the slab's last slice.
+    """
+    from .deriche import filter_halo
+
+    sp = _check_triple(spacing, "spacing", positive=True)
+    return int(max(filter_halo(tuple(sp))[0], 2)) + int(cleanse_halo(tuple(sp))[0])
+
+
+def mesh_slab(
+    hu_ext,
+    *,
+    ext_z0: int,
+    z0: int,
+    z1: int,
+    n_slices: int,
+    gas_runs,
+    colonic_runs,
+    spacing,
+    origin=(0.0, 0.0, 0.0),
+    level=DEFAULT_LEVEL,
+    rim_mm=1.5,
+    body_hu=-300.0,
+    **options,
+):
+    """Wall mesh of the cubes whose lower corner lies in slices ``[z0, z1)``, with the gradient.
+
+    Parameters
+    ----------
+    hu_ext : (Z', Y, X) array
+        Uncleansed CT of slices ``[ext_z0, ext_z0 + Z')``: the slab with :func:`mesh_halo`
+        slices on each side where the volume (``n_slices`` slices) has them.
+    gas_runs, colonic_runs : (R, 4) int32
+        The kept gas and the colonic content of the whole volume
+        (:func:`ctc_cad.tasks.lumenblocks.segment_slabs`).
+    spacing, origin : 3 floats
+        mm, (z, y, x).
+    options
+        ``tagged_hu``, ``air_hu``, ``max_content_hu`` as given to the segmentation.
+
+    Returns
+    -------
+    verts_idx : (N, 3) float64
+        Global voxel index coordinates (:func:`ctc_cad.tasks.surface.marching_cubes_block`).
+    faces : (F, 3) int64
+    gradient : (N, 3) float64
+        Deriche gradient (HU/mm) of the cleansed CT at each vertex.
+    """
+    from .deriche import gradient_at
+
+    hu_ext = _check_volume(hu_ext, "hu_ext")
+    sp = _check_triple(spacing, "spacing", positive=True)
+    org = _check_triple(origin, "origin")
+    e1 = ext_z0 + hu_ext.shape[0]
+    need_lo, need_hi = max(z0 - mesh_halo(sp), 0), min(z1 + 1 + mesh_halo(sp), n_slices)
+    if ext_z0 > need_lo or e1 < need_hi or not 0 <= z0 < z1 <= n_slices:
+        raise ValueError(
+            f"hu_ext must hold slices [{need_lo}, {need_hi}) of the slab [{z0}, {z1}), got [{ext_z0}, {e1})"
+        )
+    lo, hi = (ext_z0, 0, 0), (e1,) + hu_ext.shape[1:]
+    kw = {k: options[k] for k in _CLEANSE_KEYS if options.get(k) is not None}
+    colonic = runs_to_mask(colonic_runs, lo, hi)
+    clean = cleanse_tagged(hu_ext, spacing=tuple(sp), colonic=colonic, rim_mm=rim_mm, **kw)
+    lumen = runs_to_mask(gas_runs, lo, hi)
+    join_cleansed_content(
+        lumen,
+        colonic,
+        clean,
+        lambda zs: outside_mask(hu_ext[zs], body_hu=body_hu),  # slice by slice: the slab's own
+        spacing=tuple(sp),
+        rim_mm=rim_mm,
+        air_hu=options.get("air_hu", -700.0),
+    )
+    del colonic
+    # cubes z0 .. z1 - 1 (the last slab: up to the volume's last cube) read slices z0 .. z1,
+    # their keep mask the lumen one slice further
+    a, b = z0 - ext_z0, min(z1, n_slices - 1) - ext_z0 + 1
+    keep = ndimage.binary_dilation(lumen[max(a - 1, 0) : b + 1], structure=np.ones((3, 3, 3), bool))
+    keep = keep[a - max(a - 1, 0) :][: b - a]
+    del lumen
+    empty = np.zeros((0, 3), np.float64), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.float64)
+    if b - a < 2 or not keep.any():
+        return empty
+    verts_idx, faces = marching_cubes_block(clean[a:b], level=level, offset_idx=(z0, 0, 0), keep_mask=keep)
+    if len(verts_idx) == 0:
+        return empty
+    # the points exactly as surface_normals computes them on the whole volume, then shifted by
+    # an integer (exact), so every vertex sees the same values and the same gradient
+    pts = ((org + verts_idx * sp) - org) / sp
+    pts[:, 0] -= ext_z0
+    g = gradient_at(clean, pts, spacing=tuple(sp), reading="E")
+    return verts_idx, faces, g
+
+
+def merge_slab_meshes(blocks, *, spacing, origin=(0.0, 0.0, 0.0), min_component_vertices=100, eps=NORMAL_EPS):
+    """One canonical mesh from :func:`mesh_slab` results: verts (mm), faces, normals.
+
+    The merge, the small-component removal and the normals are those of
+    :func:`ctc_cad.tasks.surface.wall_mesh` and :func:`ctc_cad.tasks.surface.surface_normals`;
+    a vertex shared by two slabs has bitwise the same position and gradient in both.
+    """
+    sp = _check_triple(spacing, "spacing", positive=True)
+    org = _check_triple(origin, "origin")
+    blocks = list(blocks)
+    verts_idx, faces, source = merged_blocks([(v, f) for v, f, _ in blocks])
+    grad = np.concatenate([g for _, _, g in blocks]) if blocks else np.zeros((0, 3))
+    grad = grad[source]
+    if min_component_vertices > 0 and len(faces):
+        keep = large_component_vertices(verts_idx, faces, min_vertices=min_component_vertices)
+        new_index = np.cumsum(keep) - 1
+        faces = new_index[faces[keep[faces[:, 0]]]]
+        verts_idx, grad = verts_idx[keep], grad[keep]
+    elif min_component_vertices > 0:
+        verts_idx, grad = verts_idx[:0], grad[:0]
+    verts = org + verts_idx * sp
+    if len(verts) == 0:
+        return verts, faces, np.zeros((0, 3), np.float64)
+    return verts, faces, vertex_normals(verts, faces, gradient=grad, eps=eps)
+
+
+def blocked_surface(
+    read: Callable,
+    shape,
+    *,
+    spacing,
+    origin=(0.0, 0.0, 0.0),
+    slab_slices: int | None = None,
+    level=None,
+    **options,
+) -> dict:
+    """:func:`ctc_cad.tasks.pipeline.prepare_surface` slab by slab (the module doc), without
+    ``clean``: the mesh, normals, lumen report and colonic-content runs, bitwise the same.
+
+    Parameters
+    ----------
+    read : callable
+        ``read(lo, hi)`` -> the uncleansed CT box ``[lo, hi)`` (z, y, x) as a numpy array; every
+        read is whole (y, x) planes of at most a slab plus its halo (the streak rule near metal
+        reads a slab plus ``streak_mm``).
+    shape : 3 ints
+        The volume's shape (z, y, x).
+    spacing, origin : 3 floats
+        mm, (z, y, x).
+    slab_slices : int, optional
+        Slices per slab; default :func:`slab_slices_for` the shape.
+    options
+        Options of :func:`ctc_cad.tasks.lumen.lumen_segmentation` (and ``rim_mm``).
+
+    Returns
+    -------
+    dict with ``verts`` (V, 3) mm, ``faces`` (F, 3), ``normals`` (V, 3), ``lumen_report`` and
+    ``colonic_tagged`` ((R, 4) int32 runs), as :func:`~ctc_cad.tasks.pipeline.prepare_surface`.
+
+    Raises
+    ------
+    ctc_cad.tasks.lumen.NoColonicGasError
+        (a ValueError) when the volume has no colonic gas.
+    """
+    shape = tuple(int(s) for s in shape)
+    z_n = shape[0]
+    sp = _check_triple(spacing, "spacing", positive=True)
+    ranges = lb.slab_ranges(z_n, slab_slices or slab_slices_for(shape))
+    stat_keys = ("air_hu", "body_hu", "tagged_hu", "max_content_hu", "metal_hu")
+    stat_kw = {k: options[k] for k in stat_keys if k in options}
+    slabs = []
+    for z0, z1 in ranges:
+        e0, e1 = max(z0 - lb.SLAB_HALO, 0), min(z1 + lb.SLAB_HALO, z_n)
+        hu = read((e0, 0, 0), (e1, shape[1], shape[2]))
+        slabs.append(lb.slab_statistics(hu, z0=z0, z1=z1, ext_z0=e0, **stat_kw))
+        del hu
+    seg_kw = {k: v for k, v in options.items() if k != "rim_mm"}
+    seg = lb.segment_slabs(slabs, read=read, shape=shape, spacing=sp, origin=origin, **seg_kw)
+    del slabs
+    check_colonic_gas(seg["report"])
+    mesh_kw = {k: options[k] for k in ("rim_mm", "body_hu", *_CLEANSE_KEYS) if k in options}
+    halo = mesh_halo(sp)
+    blocks = []
+    for z0, z1 in ranges:
+        e0, e1 = max(z0 - halo, 0), min(z1 + 1 + halo, z_n)
+        hu = read((e0, 0, 0), (e1, shape[1], shape[2]))
+        blocks.append(
+            mesh_slab(
+                hu,
+                ext_z0=e0,
+                z0=z0,
+                z1=z1,
+                n_slices=z_n,
+                gas_runs=seg["gas_runs"],
+                colonic_runs=seg["colonic_runs"],
+                spacing=sp,
+                origin=origin,
+                level=DEFAULT_LEVEL if level is None else level,
+                **mesh_kw,
+            )
+        )
+        del hu
+    verts, faces, normals = merge_slab_meshes(blocks, spacing=sp, origin=origin)
+    return {
+        "verts": verts,
+        "faces": faces,
+        "normals": normals,
+        "lumen_report": seg["report"],
+        "colonic_tagged": seg["colonic_runs"],
+    }
