@@ -9,8 +9,8 @@ import pytest
 
 from ctc_cad.storage import results as rs
 from ctc_cad.storage.volume import open_volume, read_attrs
+from ctc_cad.tasks import blockmesh, meshchunks, pipeline
 from ctc_cad.tasks import candidates as cand_mod
-from ctc_cad.tasks import meshchunks, pipeline
 from ctc_cad.workflows import dataset as ds_mod
 from ctc_cad.workflows import report as report_mod
 from ctc_cad.workflows.cli import main as cli_main
@@ -52,14 +52,14 @@ def _inject(monkeypatch, stage, info):
     """Make one stage of the target dataset raise; return the expected (stage, where)."""
     nv = info["nv"]
     if stage == "mesh":
-        real = pipeline.prepare_surface
+        real = blockmesh.blocked_surface  # what the mesh task runs
 
-        def fake(hu, *, spacing, origin=(0.0, 0.0, 0.0), **kw):
+        def fake(read, shape, *, spacing, origin=(0.0, 0.0, 0.0), **kw):
             if list(origin) == info["origin"]:
                 _boom(stage)
-            return real(hu, spacing=spacing, origin=origin, **kw)
+            return real(read, shape, spacing=spacing, origin=origin, **kw)
 
-        monkeypatch.setattr(pipeline, "prepare_surface", fake)
+        monkeypatch.setattr(blockmesh, "blocked_surface", fake)
         return "mesh", ""
     if stage == "split":
         real_owner = meshchunks.balanced_owner
@@ -215,17 +215,17 @@ def test_hung_stage_fails_its_dataset_and_the_run_goes_on(cohort, tmp_path, monk
     import threading
 
     root, info = cohort
-    real = pipeline.prepare_surface
+    real = blockmesh.blocked_surface
     gate = threading.Event()
     hung_calls = []
 
-    def hung(hu, *, spacing, origin=(0.0, 0.0, 0.0), **kw):
+    def hung(read, shape, *, spacing, origin=(0.0, 0.0, 0.0), **kw):
         if list(origin) == info["origin"]:
             hung_calls.append(1)
             gate.wait(300)  # a stage that never returns, as far as the run can tell
-        return real(hu, spacing=spacing, origin=origin, **kw)
+        return real(read, shape, spacing=spacing, origin=origin, **kw)
 
-    monkeypatch.setattr(pipeline, "prepare_surface", hung)
+    monkeypatch.setattr(blockmesh, "blocked_surface", hung)
     out = tmp_path / "out"
     try:
         rc = cli_main(
