@@ -37,10 +37,10 @@ log = logging.getLogger("ctc_cad")
 MAX_WARNED_SHOWN = 3  # datasets whose acquisition warnings are printed; summary.json has all
 
 MAX_MESH_CHUNKS = 4096  # a paper-scale CT makes ~80 at the default 100 mm
-# peak memory of a dataset's mesh task per voxel of its volume, with ~20 % headroom over the
-# measured 25 B (3.2 GB per worker at 450 x 512^2, BENCHMARKS.md) and 21 B (test scale, tracemalloc);
-# docs/robustness.md, "Memory budget"
-MESH_BYTES_PER_VOXEL = 30.0
+# peak memory of a dataset's mesh task per voxel of its volume: the blocked mesh stage measured
+# 5.8 B (0.67 GB at 437 x 512^2) and 3.1 B (0.69 GB at 855 x 512^2; BENCHMARKS.md, "Blocked mesh
+# stage"), the unblocked one 25 B; docs/robustness.md, "Memory budget"
+MESH_BYTES_PER_VOXEL = 10.0
 
 
 def run_parameters(estimators, chunk_mm=None, model=None) -> dict:
