@@ -132,15 +132,9 @@ def mesh_slab(
     colonic = runs_to_mask(colonic_runs, lo, hi)
     clean = cleanse_tagged(hu_ext, spacing=tuple(sp), colonic=colonic, rim_mm=rim_mm, **kw)
     lumen = runs_to_mask(gas_runs, lo, hi)
-    join_cleansed_content(
-        lumen,
-        colonic,
-        clean,
-        lambda zs: outside_mask(hu_ext[zs], body_hu=body_hu),  # slice by slice: the slab's own
-        spacing=tuple(sp),
-        rim_mm=rim_mm,
-        air_hu=options.get("air_hu", -700.0),
-    )
+    air_hu = options.get("air_hu", -700.0)
+    outside_of = lambda zs: outside_mask(hu_ext[zs], body_hu=body_hu)  # noqa: E731 - per slice
+    join_cleansed_content(lumen, colonic, clean, outside_of, spacing=tuple(sp), rim_mm=rim_mm, air_hu=air_hu)
     del colonic
     # cubes z0 .. z1 - 1 (the last slab: up to the volume's last cube) read slices z0 .. z1,
     # their keep mask the lumen one slice further
@@ -232,38 +226,14 @@ def blocked_surface(
     ranges = lb.slab_ranges(z_n, slab_slices or slab_slices_for(shape))
     stat_keys = ("air_hu", "body_hu", "tagged_hu", "max_content_hu", "metal_hu")
     stat_kw = {k: options[k] for k in stat_keys if k in options}
-    slabs = []
-    for z0, z1 in ranges:
-        e0, e1 = max(z0 - lb.SLAB_HALO, 0), min(z1 + lb.SLAB_HALO, z_n)
-        hu = read((e0, 0, 0), (e1, shape[1], shape[2]))
-        slabs.append(lb.slab_statistics(hu, z0=z0, z1=z1, ext_z0=e0, **stat_kw))
-        del hu
+    slabs = [_statistics_of(read, shape, z0, z1, stat_kw) for z0, z1 in ranges]
     seg_kw = {k: v for k, v in options.items() if k != "rim_mm"}
     seg = lb.segment_slabs(slabs, read=read, shape=shape, spacing=sp, origin=origin, **seg_kw)
     del slabs
     check_colonic_gas(seg["report"])
     mesh_kw = {k: options[k] for k in ("rim_mm", "body_hu", *_CLEANSE_KEYS) if k in options}
-    halo = mesh_halo(sp)
-    blocks = []
-    for z0, z1 in ranges:
-        e0, e1 = max(z0 - halo, 0), min(z1 + 1 + halo, z_n)
-        hu = read((e0, 0, 0), (e1, shape[1], shape[2]))
-        blocks.append(
-            mesh_slab(
-                hu,
-                ext_z0=e0,
-                z0=z0,
-                z1=z1,
-                n_slices=z_n,
-                gas_runs=seg["gas_runs"],
-                colonic_runs=seg["colonic_runs"],
-                spacing=sp,
-                origin=origin,
-                level=DEFAULT_LEVEL if level is None else level,
-                **mesh_kw,
-            )
-        )
-        del hu
+    mesh_kw["level"] = DEFAULT_LEVEL if level is None else level
+    blocks = [_mesh_of(read, shape, z0, z1, seg, sp, origin, mesh_kw) for z0, z1 in ranges]
     verts, faces, normals = merge_slab_meshes(blocks, spacing=sp, origin=origin)
     return {
         "verts": verts,
@@ -272,3 +242,18 @@ def blocked_surface(
         "lumen_report": seg["report"],
         "colonic_tagged": seg["colonic_runs"],
     }
+
+
+def _statistics_of(read, shape, z0, z1, kw):
+    """:func:`~ctc_cad.tasks.lumenblocks.slab_statistics` of one slab, read with its halo."""
+    e0, e1 = max(z0 - lb.SLAB_HALO, 0), min(z1 + lb.SLAB_HALO, shape[0])
+    return lb.slab_statistics(read((e0, 0, 0), (e1, shape[1], shape[2])), z0=z0, z1=z1, ext_z0=e0, **kw)
+
+
+def _mesh_of(read, shape, z0, z1, seg, sp, origin, kw):
+    """:func:`mesh_slab` of one slab, read with :func:`mesh_halo`."""
+    halo = mesh_halo(sp)
+    e0, e1 = max(z0 - halo, 0), min(z1 + 1 + halo, shape[0])
+    hu = read((e0, 0, 0), (e1, shape[1], shape[2]))
+    runs = {"gas_runs": seg["gas_runs"], "colonic_runs": seg["colonic_runs"]}
+    return mesh_slab(hu, ext_z0=e0, z0=z0, z1=z1, n_slices=shape[0], spacing=sp, origin=origin, **runs, **kw)

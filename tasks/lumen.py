@@ -353,7 +353,13 @@ def keep_pieces(gas: GasComponents, reason, cand, pairs, t_counts, *, sp, org, m
 
 
 def lumen_report(gas: GasComponents, reason, kept, *, sp, org) -> dict:
-    """The JSON-able record of every gas component (:func:`lumen_segmentation`, Returns)."""
+    """The JSON-able record of every gas component.
+
+    ``kept``: one entry per piece (``volume_ml``, ``gas_ml``, ``content_ml``, ``voxels``,
+    ``centroid_mm``); ``dropped``: one entry per gas component with ``reason`` in
+    :data:`DROP_REASONS`, ``volume_ml``, ``voxels``, ``centroid_mm`` (components under
+    ``min_volume_mm3`` summed in one entry with ``count``); ``summary`` (:func:`lumen_summary`).
+    """
     vox_mm3 = float(np.prod(sp))
     counts = gas.counts
     n = len(counts) - 1
@@ -439,11 +445,7 @@ def lumen_segmentation(
     dict
         ``gas`` (Z, Y, X) bool, the kept gas; ``colonic_tagged`` (Z, Y, X) bool, the tagged
         voxels that are colonic content (pass to :func:`ctc_cad.tasks.surface.cleanse_tagged`);
-        ``outside`` (Z, Y, X) bool; ``report``: JSON-able dict ``kept`` (one entry per piece:
-        ``volume_ml``, ``gas_ml``, ``content_ml``, ``voxels``, ``centroid_mm``), ``dropped``
-        (one entry per gas component with ``reason`` in :data:`DROP_REASONS`, ``volume_ml``,
-        ``voxels``, ``centroid_mm``; components under ``min_volume_mm3`` are summed in one entry
-        with ``count``), ``summary`` (:func:`lumen_summary`).
+        ``outside`` (Z, Y, X) bool; ``report``: the JSON-able record of :func:`lumen_report`.
     """
     hu = _check_volume(hu)
     sp, org = _check_segmentation_args(
