@@ -563,11 +563,24 @@ def runs_to_mask(runs, lo, hi):
     ok = x1 > x0
     r, x0, x1 = r[ok], x0[ok], x1[ok]
     # int16: runs from mask_to_runs never overlap, and a slab-sized int64 cumsum is not cheap
-    diff = np.zeros(shape[:2] + (shape[2] + 1,), dtype=np.int16)
-    zz, yy = r[:, 0] - lo[0], r[:, 1] - lo[1]
-    np.add.at(diff, (zz, yy, x0), 1)
-    np.add.at(diff, (zz, yy, x1), -1)
-    return np.cumsum(diff, axis=2, dtype=np.int16)[:, :, :-1] > 0
+    ones = np.ones(len(r), np.int16)
+    return fill_runs(shape, r[:, 0] - lo[0], r[:, 1] - lo[1], x0, x1, ones, np.int16) > 0
+
+
+def fill_runs(shape, zz, yy, x0, x1, values, dtype) -> np.ndarray:
+    """A ``shape`` array of ``dtype``, ``values`` added over each run ``[x0, x1)`` of row
+    (zz, yy), 0 elsewhere. Works on the rows that have runs only (a difference array and a
+    cumulative sum per row), so decoding a slab of a sparse mask is cheap."""
+    out = np.zeros(shape, dtype=dtype)
+    if len(zz) == 0:
+        return out
+    rows, inv = np.unique(np.asarray(zz, np.int64) * shape[1] + yy, return_inverse=True)
+    diff = np.zeros((len(rows), shape[2] + 1), dtype=dtype)
+    v = np.asarray(values, dtype=dtype)
+    np.add.at(diff, (inv, x0), v)
+    np.add.at(diff, (inv, x1), -v)
+    out.reshape(-1, shape[2])[rows] = np.cumsum(diff, axis=1, dtype=dtype)[:, :-1]
+    return out
 
 
 def check_colonic_gas(report: dict) -> None:

@@ -45,6 +45,7 @@ from .lumen import (
     classify_gas,
     contact_reach,
     content_pairs,
+    fill_runs,
     gas_components,
     keep_pieces,
     lumen_report,
@@ -95,18 +96,20 @@ def labels_to_runs(labels: np.ndarray, *, z0: int = 0) -> tuple[np.ndarray, np.n
     if lab.ndim != 3 or lab.dtype.kind not in "iu":
         raise ValueError(f"labels must be a 3-D integer array, got {lab.dtype} {lab.shape}")
     z_n, y_n, x_n = lab.shape
-    pad = np.zeros((z_n, y_n, x_n + 2), dtype=lab.dtype)
-    pad[:, :, 1:-1] = lab
-    change = pad[:, :, 1:] != pad[:, :, :-1]  # (Z, Y, X + 1): a run starts or ends at x
+    flat = lab.reshape(-1, x_n)
+    rows = np.flatnonzero(flat.any(axis=1))  # only rows with labels (a fifth of a CT's rows)
+    sub = flat[rows]
+    pad = np.zeros((len(rows), x_n + 2), dtype=lab.dtype)
+    pad[:, 1:-1] = sub
+    r, xs = np.nonzero(pad[:, 1:] != pad[:, :-1])  # (rows, X + 1): a run starts or ends at x
     del pad
-    zs, ys, xs = np.nonzero(change)
-    del change
     # a labelled run starts at a change and ends at the next change of the same row
     start = xs < x_n
-    start[start] = lab[zs[start], ys[start], xs[start]] != 0
+    start[start] = sub[r[start], xs[start]] != 0
     idx = np.flatnonzero(start)
-    runs = np.stack([zs[idx] + z0, ys[idx], xs[idx], xs[idx + 1]], axis=1).astype(np.int32)
-    return runs.reshape(-1, 4), lab[zs[idx], ys[idx], xs[idx]].astype(np.int32)
+    zs, ys = np.divmod(rows[r[idx]], y_n)
+    runs = np.stack([zs + z0, ys, xs[idx], xs[idx + 1]], axis=1).astype(np.int32)
+    return runs.reshape(-1, 4), sub[r[idx], xs[idx]].astype(np.int32)
 
 
 def runs_to_labels(runs, values, lo, hi) -> np.ndarray:
@@ -129,11 +132,7 @@ def runs_to_labels(runs, values, lo, hi) -> np.ndarray:
     x1 = np.clip(r[:, 3] - lo[2], 0, shape[2])
     ok = x1 > x0
     r, v, x0, x1 = r[ok], v[ok], x0[ok], x1[ok]
-    diff = np.zeros(shape[:2] + (shape[2] + 1,), dtype=np.int32)
-    zz, yy = r[:, 0] - lo[0], r[:, 1] - lo[1]
-    np.add.at(diff, (zz, yy, x0), v.astype(np.int32))
-    np.add.at(diff, (zz, yy, x1), -v.astype(np.int32))
-    return np.cumsum(diff, axis=2, dtype=np.int32)[:, :, :-1]
+    return fill_runs(shape, r[:, 0] - lo[0], r[:, 1] - lo[1], x0, x1, v, np.int32)
 
 
 def _value_histogram(hu, labels):
