@@ -69,6 +69,7 @@ __all__ = [
     "lumen_summary",
     "mask_to_runs",
     "runs_to_mask",
+    "fill_runs",
 ]
 
 #: Tagged colonic content is at most this bright; brighter voxels (dense cortex, metal) are never
