@@ -38,7 +38,7 @@ MAX_WARNED_SHOWN = 3  # datasets whose acquisition warnings are printed; summary
 
 MAX_MESH_CHUNKS = 4096  # a paper-scale CT makes ~80 at the default 100 mm
 # peak memory of a dataset's mesh task per voxel of its volume: the blocked mesh stage measured
-# 5.8 B (0.67 GB at 437 x 512^2) and 3.1 B (0.69 GB at 855 x 512^2; BENCHMARKS.md, "Blocked mesh
+# 6.1 B (0.70 GB at 437 x 512^2) and 3.1 B (0.70 GB at 855 x 512^2; BENCHMARKS.md, "Blocked mesh
 # stage"), the unblocked one 25 B; docs/robustness.md, "Memory budget"
 MESH_BYTES_PER_VOXEL = 10.0
 
