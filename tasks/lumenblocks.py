@@ -21,9 +21,9 @@ volume. Three things make slabs the natural cut:
   slice, sums of voxel indices (integers, exact in float64), the median HU (from per-slab
   value histograms), the voxels near metal (per slab, with the metal within ``streak_mm``).
 
-A slab keeps its labels as run-length code with a label per run (a few MB for a paper-scale
-scan), so the later passes (metal distance, content contact) decode any z-range again without
-the volume. The result is the whole volume's: the kept gas and the colonic content as
+A slab keeps its labels as run-length code with a label per run (20 bytes a run, far less than
+the labels themselves), so the later passes (metal distance, content contact) decode any
+z-range again without the volume. The result is the whole volume's: the kept gas and the colonic content as
 run-length code (:func:`ctc_cad.tasks.lumen.mask_to_runs` rows) and the lumen report, equal
 to :func:`~ctc_cad.tasks.lumen.lumen_segmentation`'s (``tests/test_blockmesh.py``).
 """
