@@ -69,7 +69,7 @@ CANDIDATE_COLUMNS = [
     "lps_z",
 ]
 # candidate features after those (tasks.features.FEATURES less the columns above: names and
-# units there), then the classifier's score (higher: more polyp-like; empty without a model)
+# units there; then the supine-prone correspondence, tasks.matching.MATCH_FEATURES), then the classifier's score (higher: more polyp-like; empty without a model)
 # and detected (1 at the model's operating point, 0 below it, empty without a model)
 FEATURE_COLUMNS = [
     "sd_H",
@@ -89,6 +89,8 @@ FEATURE_COLUMNS = [
     "normal_gravity_cos",
     "dependent",
     "fluid_distance_mm",
+    "matched",
+    "match_distance_mm",
 ]
 SCORE_COLUMNS = ["score", "detected"]
 CANDIDATE_COLUMNS += FEATURE_COLUMNS + SCORE_COLUMNS

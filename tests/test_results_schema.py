@@ -79,10 +79,12 @@ def test_curvature_dataset_rejects_bad_input():
 
 def test_candidate_columns_are_the_rows_of_the_task():
     from ctc_cad.tasks.features import FEATURE_NAMES
+    from ctc_cad.tasks.matching import MATCH_FEATURES
 
     n = len(ROW_COLUMNS)
     assert list(ROW_COLUMNS) == rs.CANDIDATE_COLUMNS[:n]
     assert rs.CANDIDATE_COLUMNS[n:] == [f for f in FEATURE_NAMES if f not in ROW_COLUMNS] + [
+        *MATCH_FEATURES,
         "score",
         "detected",
     ]

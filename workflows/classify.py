@@ -15,11 +15,24 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ctc_cad.storage import results as rs
 from ctc_cad.storage.volume import read_region
 
-__all__ = ["dataset_context", "feature_rows", "read_model", "model_fingerprint", "DEFAULT_MODEL"]
+__all__ = [
+    "dataset_context",
+    "feature_rows",
+    "centreline_of",
+    "match_inputs",
+    "match_columns",
+    "pair_datasets",
+    "score_rows",
+    "read_model",
+    "model_fingerprint",
+    "DEFAULT_MODEL",
+    "MATCH_MIN_VERTICES",
+]
 
 # the shipped model, package data of ctc_cad (_ctc_cad/models/ in the source tree); "--model default" selects it
 DEFAULT_MODEL = "default_classifier.json"
@@ -42,9 +55,15 @@ def dataset_context(store: str, attrs: dict) -> dict:
 
 
 def feature_rows(surf: dict, cand: dict, values: dict, context: dict, *, model: dict | None = None) -> list:
-    """Feature columns (and score, detected) for each candidate row of ``cand``."""
+    """Feature columns (and score, detected) for each candidate row of ``cand``.
+
+    The supine–prone columns (``tasks.matching.MATCH_FEATURES``) are left empty: they need the
+    other position's candidates (:func:`match_columns`). ``model`` scores here only if it does
+    not use them (:func:`score_rows` scores once they are filled).
+    """
     from ctc_cad.tasks.classifier import score_table
     from ctc_cad.tasks.features import candidate_features
+    from ctc_cad.tasks.matching import MATCH_FEATURES
 
     feats = candidate_features(
         surf["verts"],
@@ -62,15 +81,102 @@ def feature_rows(surf: dict, cand: dict, values: dict, context: dict, *, model: 
     if any(len(v) != n for v in feats.values()):
         raise ValueError("feature rows do not match the candidate rows")
     score = detected = None
-    if model is not None and n:
+    if model is not None and n and not set(MATCH_FEATURES) & set(model["features"]):
         score, detected = score_table({**cand, **feats}, model)
     rows = []
     for k in range(n):
-        row: dict[str, float | int | str] = {c: float(feats[c][k]) for c in rs.FEATURE_COLUMNS}
+        row: dict[str, float | int | str] = {
+            c: float(feats[c][k]) if c in feats else "" for c in rs.FEATURE_COLUMNS
+        }
         row["score"] = float(score[k]) if score is not None and np.isfinite(score[k]) else ""
         row["detected"] = int(detected[k]) if detected is not None else ""
         rows.append(row)
     return rows
+
+
+# candidates of the other position that count as partners: the paper's smallest cluster (N = 9);
+# smaller clusters are everywhere and would match anything
+MATCH_MIN_VERTICES = 9
+
+
+def centreline_of(surf: dict) -> dict | None:
+    """The lumen centreline of a dataset's wall mesh (``tasks.matching.lumen_centreline``) as
+    JSON-able lists, or None when the mesh holds no lumen large enough."""
+    from ctc_cad.tasks.matching import lumen_centreline
+
+    try:
+        cl = lumen_centreline(surf["verts"], surf["normals"])
+    except ValueError:
+        return None
+    return {"points": np.round(cl["points"], 3).tolist(), "s_mm": np.round(cl["s_mm"], 3).tolist()}
+
+
+def match_inputs(rows: list, centreline: dict | None) -> dict:
+    """What the other position needs of a dataset: its centreline and, per method, the
+    positions (N, 3) mm of its candidates of at least :data:`MATCH_MIN_VERTICES` vertices."""
+    zyx: dict[str, list] = {}
+    for r in rows:
+        if int(float(r["n_vertices"])) >= MATCH_MIN_VERTICES:
+            zyx.setdefault(str(r["method"]), []).append([float(r[c]) for c in "zyx"])
+    return {"centreline": centreline, "zyx": zyx}
+
+
+def match_columns(rows: list, own: dict, partner: dict | None) -> list:
+    """``matched`` and ``match_distance_mm`` for each candidates.csv row of a dataset.
+
+    ``own`` and ``partner`` come from :func:`match_inputs` (the partner: the patient's other
+    position). Every row (of any size) is carried into the other position and measured against
+    the partner's candidates of its own method; the distance is capped at
+    ``tasks.matching.MATCH_CAP_MM`` (also when the partner has no such candidate). Both columns
+    are empty without a partner or a centreline.
+    """
+    from ctc_cad.tasks.matching import MATCH_CAP_MM, MATCH_TOLERANCE_MM, map_points, register_centrelines
+
+    empty = [{"matched": "", "match_distance_mm": ""} for _ in rows]
+    if partner is None or own.get("centreline") is None or partner.get("centreline") is None:
+        return empty
+    a = {k: np.asarray(v, dtype=np.float64) for k, v in own["centreline"].items()}
+    b = {k: np.asarray(v, dtype=np.float64) for k, v in partner["centreline"].items()}
+    reg = register_centrelines(a["points"], a["s_mm"], b["points"], b["s_mm"])
+    zyx = np.array([[float(r[c]) for c in "zyx"] for r in rows]).reshape(-1, 3)
+    moved = map_points(zyx, a["points"], reg)
+    out = []
+    trees: dict = {}
+    for k, r in enumerate(rows):
+        m = str(r["method"])
+        if m not in trees:
+            pts = np.asarray(partner["zyx"].get(m, []), dtype=np.float64).reshape(-1, 3)
+            trees[m] = cKDTree(pts) if len(pts) else None
+        d = MATCH_CAP_MM if trees[m] is None else min(float(trees[m].query(moved[k])[0]), MATCH_CAP_MM)
+        out.append({"matched": int(d <= MATCH_TOLERANCE_MM), "match_distance_mm": d})
+    return out
+
+
+def pair_datasets(info: dict) -> dict:
+    """The other position of each dataset: ``info`` maps dataset ids to (patient_id, position);
+    a dataset is paired when its patient has exactly one supine and one prone dataset."""
+    by_patient: dict = {}
+    for d, (patient, position) in info.items():
+        by_patient.setdefault(str(patient), {}).setdefault(str(position).lower(), []).append(d)
+    pairs = {}
+    for pos in by_patient.values():
+        sup, pro = pos.get("supine", []), pos.get("prone", [])
+        if len(sup) == 1 and len(pro) == 1:
+            pairs[sup[0]], pairs[pro[0]] = pro[0], sup[0]
+    return pairs
+
+
+def score_rows(rows: list, model: dict | None) -> None:
+    """Fill ``score`` and ``detected`` of candidates.csv rows (in place) with a model."""
+    from ctc_cad.tasks.classifier import score_table
+
+    if model is None or not rows:
+        return
+    table = {f: [r[f] for r in rows] for f in [*model["features"], "n_vertices"]}
+    score, detected = score_table(table, model)
+    for r, s, d in zip(rows, score, detected, strict=True):
+        r["score"] = float(s) if np.isfinite(s) else ""
+        r["detected"] = int(d)
 
 
 def read_model(spec: str | Path | None) -> dict | None:
