@@ -23,7 +23,13 @@ from pathlib import Path
 import numpy as np
 
 from ctc_cad.storage import results as rs
-from ctc_cad.workflows.classify import MATCH_MIN_VERTICES, centreline_of, match_columns, match_inputs, pair_datasets
+from ctc_cad.workflows.classify import (
+    MATCH_MIN_VERTICES,
+    centreline_of,
+    match_columns,
+    match_inputs,
+    pair_datasets,
+)
 
 
 def main(argv=None) -> int:
@@ -55,7 +61,7 @@ def main(argv=None) -> int:
             stats.setdefault(r["method"], {}).setdefault(kind, []).append(float(m["match_distance_mm"]))
         (args.out / d).mkdir(parents=True, exist_ok=True)
         rs.write_csv(args.out / d / rs.CANDIDATES, rs.CANDIDATE_COLUMNS, rows[d])
-    for d, s in done.items():
+    for s in done.values():
         s["store"] = str((args.data / s["store"]).resolve())
     rs.write_json(args.out / "summary.json", summary)
     print(f"{len(done)} datasets, {len(pairs) // 2} patients paired")

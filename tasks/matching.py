@@ -178,7 +178,9 @@ def lumen_centreline(
     free = set(range(len(paths))) - {k0}
     while free:
         tail = chain[-1][-1]
-        k, e = min(((k, e) for k in free for e in (0, -1)), key=lambda ke: np.linalg.norm(paths[ke[0]][ke[1]] - tail))
+        k, e = min(
+            ((k, e) for k in free for e in (0, -1)), key=lambda ke: np.linalg.norm(paths[ke[0]][ke[1]] - tail)
+        )
         chain.append(paths[k] if e == 0 else paths[k][::-1])
         free.remove(k)
     pts = np.concatenate(chain)
@@ -245,8 +247,9 @@ def register_centrelines(
        cannot capture it); the arclength map is kept monotonic; the rigid fit is redone.
     3. Each A sample gets the rigid fit of the pairs within ``window_mm`` of arclength around
        it (the deformation is smooth along the colon); where that stretch of centreline is
-       nearly straight (its second principal spread below ``min_spread_mm``) the rotation
-       about the axis is not determined and the global fit stands.
+       nearly straight (its RMS spread off its main axis below ``min_spread_mm``) the rotation
+       about the axis is not determined: the global rotation stands, with the stretch's own
+       shift (the centroids' difference).
 
     Parameters
     ----------
@@ -290,6 +293,8 @@ def register_centrelines(
             continue
         spread = np.linalg.svd(a_points[win] - a_points[win].mean(axis=0), compute_uv=False)
         if spread[1] / np.sqrt(win.sum()) < min_spread_mm:
+            # the roll is not determined: the global rotation, the stretch's own shift
+            tl[i] = a_points[win].mean(axis=0) - R @ pb[win].mean(axis=0)
             continue
         Rl[i], tl[i] = kabsch(pb[win], a_points[win])
     resid = np.linalg.norm(np.einsum("pij,pj->pi", Rl, pb) + tl - a_points, axis=1)

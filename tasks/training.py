@@ -19,12 +19,22 @@ import numpy as np
 from .classifier import MODEL_FORMAT, feature_matrix, predict_proba, validate_model
 from .evaluation import froc, froc_inputs, froc_thresholds, jsonable, sensitivity_at_fp
 from .features import FEATURE_NAMES
+from .matching import MATCH_FEATURES
 
 __all__ = ["MODEL_FEATURES", "FEATURE_GROUPS", "training_arrays", "fit_model", "export_model"]
 
-# model inputs: the features plus the paper's mean sphericity index; heavy-tailed ones log1p
-MODEL_FEATURES = (*FEATURE_NAMES, "mean_SI")
-_LOG1P = {"n_vertices", "area_mm2", "hu_sd", "texture_hu_per_mm", "fluid_distance_mm", "elongation"}
+# model inputs: the features, the supine-prone match and the paper's mean sphericity index;
+# heavy-tailed ones log1p
+MODEL_FEATURES = (*FEATURE_NAMES, *MATCH_FEATURES, "mean_SI")
+_LOG1P = {
+    "n_vertices",
+    "area_mm2",
+    "hu_sd",
+    "texture_hu_per_mm",
+    "fluid_distance_mm",
+    "elongation",
+    "match_distance_mm",
+}
 FEATURE_GROUPS = {
     "size": ("n_vertices", "area_mm2"),
     "curvature": (
@@ -41,6 +51,7 @@ FEATURE_GROUPS = {
     "geometry": ("height_mm", "elongation"),
     "attenuation": ("hu_mean", "hu_sd", "air_fraction", "tagged_fraction", "texture_hu_per_mm"),
     "position": ("normal_gravity_cos", "dependent", "fluid_distance_mm"),
+    "correspondence": MATCH_FEATURES,
 }
 GE6 = ("medium", "large", "mass")
 

@@ -3,6 +3,7 @@
 import json
 import math
 
+import numpy as np
 import pytest
 
 from ctc_cad.storage import results as rs
@@ -38,6 +39,19 @@ def test_training_run_writes_features_and_no_score(trained):
         assert -1.0 <= float(r["normal_gravity_cos"]) <= 1.0
         assert 0.0 <= float(r["tagged_fraction"]) <= 1.0 and math.isfinite(float(r["hu_mean"]))
         assert float(r["elongation"]) >= 1.0
+        # every dataset has its patient's other position: the match columns are filled
+        assert r["matched"] in ("0", "1") and 0.0 <= float(r["match_distance_mm"]) <= 50.0
+    for d in summary["datasets"]:
+        cl = json.loads((res / d / "complete.json").read_text())["centreline"]
+        assert len(cl["points"]) == len(cl["s_mm"]) > 10 and all(np.diff(cl["s_mm"]) > 0)
+    # polyps stay where they are between the positions, stool and fluid do not
+    big = [r for r in rows if int(r["n_vertices"]) >= 9]
+    on_polyp = [int(r["matched"]) for r in big if r["polyp_id"]]
+    off_polyp = [int(r["matched"]) for r in big if not r["polyp_id"] and r["fp_source"] in ("stool", "fluid")]
+    # (test scale, seed 11: 9 of 12 polyp candidates, 0 of 5 stool and fluid ones; a polyp's
+    # cluster may be below 9 vertices in the other position)
+    assert on_polyp and np.mean(on_polyp) > 0.6
+    assert off_polyp and np.mean(off_polyp) < np.mean(on_polyp) - 0.3
     # the FROC of the paper's filter is in summary.json, with intervals
     f = summary["froc"]["kernel"]["n_vertices"]
     assert f["score"] == "n_vertices" and f["n_boot"] == 2000

@@ -262,6 +262,7 @@ def _run_locked(
                     record=record,
                     model=model,
                     task_timeout=task_timeout,
+                    finish=False,  # the match task needs the other position (below)
                 )
             )
             todo.append((dataset_id, store, rel))
@@ -270,6 +271,7 @@ def _run_locked(
             taken = key in status or claimed.get(key, rel) != rel
             status[key if not taken else f"{key}-{index}"] = _failed(stage, one_line(exc), store, rel)
 
+    graphs = _finish_graphs(graphs, todo, status, out)
     log.info(
         "%d datasets: %d to compute, %d already complete",
         len(named),
@@ -338,6 +340,37 @@ def _run_locked(
         summary["report"] = {"status": "failed", "stage": "report", "error": one_line(exc)}
         rs.write_json(out / "summary.json", summary)
     return summary
+
+
+def _finish_graphs(graphs: list, todo: list, status: dict, out: Path) -> list:
+    """Each dataset's graph finished with its partner, the patient's other position: that one's
+    candidates task when it is computed in this run too, else what its finished results hold
+    (its completion record's centreline and its candidates.csv), else none."""
+    from .classify import match_inputs, pair_datasets
+
+    info = {
+        d: (g["record"].get("patient_id") or d, g["record"].get("position"))
+        for (d, _, _), g in zip(todo, graphs, strict=True)
+    }
+    for d, st in status.items():
+        if st["status"] == "skipped":
+            info[d] = (st["record"].get("patient_id") or d, st["record"].get("position"))
+    pairs = pair_datasets(info)
+    computed = {d: g for (d, _, _), g in zip(todo, graphs, strict=True)}
+    done = []
+    for (d, _, _), g in zip(todo, graphs, strict=True):
+        p = pairs.get(d)
+        partner = None
+        if p in computed:
+            partner = ds_graph.candidates_of(computed[p])
+        elif p is not None:
+            try:
+                rows = rs.read_csv(rs.dataset_results_dir(out, p) / rs.CANDIDATES)
+                partner = match_inputs(rows, status[p]["record"].get("centreline"))
+            except (OSError, ValueError, KeyError, csv.Error):  # unreadable: unmatched, not failed
+                partner = None
+        done.append(ds_graph.finish_graph(g, partner=partner))
+    return done
 
 
 def _failed(stage: str, error: str, store: Path, rel: str, *, where: str = "", detail: str = "") -> dict:

@@ -166,7 +166,7 @@ def _dataset_candidates(
     from ctc_cad.tasks.candidates import candidate_rows, find_candidates, near_boundary
     from ctc_cad.tasks.evaluation import fp_source_of, match_candidates
 
-    from .classify import dataset_context, feature_rows
+    from .classify import centreline_of, dataset_context, feature_rows
 
     t0 = time.perf_counter()
     attrs = read_attrs(store)
@@ -203,11 +203,38 @@ def _dataset_candidates(
     frame = {k: attrs.get(k) for k in _FRAME_ATTRS}  # the patient frame and UIDs the viewer files need
     return {
         "rows": rows,
+        "centreline": centreline_of(surf),  # for the supine-prone match (match task)
+        "patient_id": attrs.get("patient_id"),
+        "position": attrs.get("position"),
         "near_boundary": edge,
         "labels": vertex_labels,
         "frame": frame,
         "seconds": time.perf_counter() - t0,
     }
+
+
+def partner_inputs(cands) -> dict | None:
+    """What a dataset's match task needs of the other position's candidates task: None when
+    that failed (a failed partner leaves this dataset unmatched, not failed). Not guarded: it
+    must see the Failure."""
+    from .classify import match_inputs
+
+    if isinstance(cands, Failure) or not isinstance(cands, dict):
+        return None
+    return match_inputs(cands["rows"], cands.get("centreline"))
+
+
+def _match_candidates(cands: dict, partner: dict | None, model: dict | None) -> dict:
+    """The supine-prone columns against the patient's other position, then the model's scores."""
+    from .classify import match_columns, match_inputs, score_rows
+
+    t0 = time.perf_counter()
+    rows = [dict(r) for r in cands["rows"]]
+    own = match_inputs(rows, cands.get("centreline"))
+    for r, m in zip(rows, match_columns(rows, own, partner), strict=True):
+        r.update(m)
+    score_rows(rows, model)
+    return {**cands, "rows": rows, "seconds": cands["seconds"] + time.perf_counter() - t0}
 
 
 def _write_results(out_dir: str, surf: dict, merged: dict, cands: dict, estimators, record: dict) -> dict:
@@ -232,6 +259,7 @@ def _write_results(out_dir: str, surf: dict, merged: dict, cands: dict, estimato
     record["n_faces"] = int(len(faces))
     record["n_near_boundary"] = int(np.count_nonzero(cands["near_boundary"]))
     record["lumen"] = surf.get("lumen")  # every gas component kept or dropped, with its reason
+    record["centreline"] = cands.get("centreline")  # the other position's match reads it from here
     record["status"] = "complete"
     record["completed_at"] = time.strftime("%Y-%m-%dT%H:%M:%S")
     rs.write_dataset_results(
@@ -269,6 +297,7 @@ split_surface = Guarded(_split_surface, "split")
 curvature_chunk = Guarded(_curvature_chunk, "curvature")
 merge_curvature = Guarded(_merge_curvature, "merge")
 dataset_candidates = Guarded(_dataset_candidates, "candidates")
+match_candidates = Guarded(_match_candidates, "match")
 write_results = Guarded(_write_results, "write")
 
 
@@ -297,13 +326,29 @@ def chunks_for(store, *, chunk_mm: float | None = None) -> int:
 
 
 def dataset_graph(
-    store, out_dir, estimators, *, chunk_mm=None, n_chunks=None, record=None, model=None, task_timeout=None
+    store,
+    out_dir,
+    estimators,
+    *,
+    chunk_mm=None,
+    n_chunks=None,
+    record=None,
+    model=None,
+    task_timeout=None,
+    partner=None,
+    finish=True,
 ):
     """Delayed object computing one dataset's results; it returns its completion record, or a
     :class:`Failure` (it never raises, so one bad dataset cannot stop the cohort).
 
     ``model`` (a JSON model dict, ``tasks.classifier``) scores the candidates: the ``score``
     and ``detected`` columns of candidates.csv (empty without a model).
+
+    ``partner``: the patient's other position, for the ``matched`` and ``match_distance_mm``
+    columns: its candidates task (``candidates_of(graph)`` of its own graph, built with
+    ``finish=False``) or its :func:`classify.match_inputs` read from its finished results;
+    None leaves both columns empty. With ``finish=False`` the unfinished graph is returned
+    (pass it to :func:`finish_graph` once the partners are known).
 
     ``task_timeout`` (seconds, default none): a task that has not finished by then returns a
     Failure ("did not finish within ..."), so a hung stage fails its dataset, not the run.
@@ -354,6 +399,39 @@ def dataset_graph(
         model=model,
         dask_key_name=f"candidates-{tag}",
     )
+    graph = {
+        "out_dir": str(out_dir),
+        "surf": surf,
+        "merged": merged,
+        "cands": cands,
+        "estimators": estimators,
+        "record": record,
+        "model": model,
+        "timeout": timeout,
+        "tag": tag,
+    }
+    return finish_graph(graph, partner=partner) if finish else graph
+
+
+def candidates_of(graph: dict):
+    """The candidates task of an unfinished graph (a partner for the other position)."""
+    return graph["cands"]
+
+
+def finish_graph(graph: dict, *, partner=None):
+    """The match, score and write tasks of a graph from ``dataset_graph(..., finish=False)``."""
+    timeout, tag = graph["timeout"], graph["tag"]
+    if partner is not None and not isinstance(partner, dict):  # the other position's task
+        partner = delayed(partner_inputs, pure=True)(partner, dask_key_name=f"partner-{tag}")
+    matched = delayed(_bounded(match_candidates, timeout), pure=True)(
+        graph["cands"], partner, graph["model"], dask_key_name=f"match-{tag}"
+    )
     return delayed(_bounded(write_results, timeout), pure=True)(
-        str(out_dir), surf, merged, cands, estimators, record, dask_key_name=f"finish-{tag}"
+        graph["out_dir"],
+        graph["surf"],
+        graph["merged"],
+        matched,
+        graph["estimators"],
+        graph["record"],
+        dask_key_name=f"finish-{tag}",
     )
