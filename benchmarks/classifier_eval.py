@@ -1,6 +1,6 @@
 """FROC of the paper's size filter and of a trained classifier on a held-out results folder.
 
-    python benchmarks/classifier_eval.py RESULTS_DIR MODEL.json [--method kernel] [--csv OUT.csv]
+    python benchmarks/classifier_eval.py RESULTS_DIR MODEL.json [--method METHOD] [--csv OUT.csv]
 
 RESULTS_DIR is a ``ctc-cad run`` results folder of stores with ground truth (run with or without
 ``--model``: the candidates' features are scored here with the model, exactly as
@@ -31,11 +31,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("results", type=Path)
     ap.add_argument("model", type=str)
-    ap.add_argument("--method", default="kernel")
+    ap.add_argument("--method", default=None, help="default: the model's own method")
     ap.add_argument("--csv", type=Path, default=None, help="write the table here too")
     args = ap.parse_args(argv)
     summary = json.loads((args.results / "summary.json").read_text())
     model = read_model(args.model)
+    args.method = args.method or model.get("method") or "kernel"
     tables, truths = load_training_set(args.results, summary, args.method)
     scored = {}
     n_det = n_tp = 0

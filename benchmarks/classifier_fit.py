@@ -26,7 +26,7 @@ from ctc_cad.workflows.train import load_training_set
 def _fit(results, summary, method, kind, fp_target, folds, ablation=True):
     tables, truths = load_training_set(results, summary, method)
     model = fit_model(tables, truths, kind=kind, fp_target=fp_target, n_splits=folds, ablation=ablation)
-    model["training"]["method"] = method
+    model["method"] = model["training"]["method"] = method  # as ctc-cad train writes it
     return model
 
 

@@ -18,6 +18,8 @@ A model is a JSON object (never a pickle: opening a model file must not execute 
     Raw score = init + learning_rate · Σ tree(x); each tree is ``children_left``,
     ``children_right``, ``feature``, ``threshold``, ``value`` (scikit-learn's arrays; a node
     goes left when x[feature] ≤ threshold, compared in float32 as scikit-learn does).
+``method`` (optional)
+    The estimator whose candidates the model scores (``ctc-cad train --method``); absent: any.
 ``threshold``
     The operating point on the score: ``detected`` = score ≥ threshold.
 ``min_vertices``
@@ -106,6 +108,10 @@ def validate_model(model):
         m["trees"] = trees
         m["init"] = float(model["init"])
         m["learning_rate"] = float(model["learning_rate"])
+    method = model.get("method")
+    if method is not None and not isinstance(method, str):
+        raise ValueError("model 'method' must be an estimator name")
+    m["method"] = method
     m["threshold"] = float(model.get("threshold", 0.5))
     m["min_vertices"] = int(model.get("min_vertices", 1))
     return m

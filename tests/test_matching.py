@@ -254,7 +254,14 @@ def test_score_rows_uses_the_match_columns():
         {"n_vertices": "5", "matched": "1", "match_distance_mm": "3.0"},
         {"n_vertices": "20", "matched": "", "match_distance_mm": ""},  # no partner: the fill
     ]
-    score_rows(rows, validate_model(model))
+    for r in rows:
+        r.update(method="kernel", score="", detected="")
+    other = {"method": "two-stage", "n_vertices": "20", "matched": "1", "match_distance_mm": "3.0"}
+    other.update(score="", detected="")
+    rows.append(other)
+    score_rows(rows, validate_model(dict(model, method="kernel")))
+    assert other["score"] == "" and other["detected"] == ""  # another estimator's: not scored
+    rows.pop()
     expit = lambda z: 1 / (1 + np.exp(-z))  # noqa: E731
     assert rows[0]["score"] == pytest.approx(expit(2.0 - 0.3)) and rows[0]["detected"] == 1
     assert rows[1]["score"] == pytest.approx(expit(-4.0)) and rows[1]["detected"] == 0

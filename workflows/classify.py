@@ -81,7 +81,12 @@ def feature_rows(surf: dict, cand: dict, values: dict, context: dict, *, model: 
     if any(len(v) != n for v in feats.values()):
         raise ValueError("feature rows do not match the candidate rows")
     score = detected = None
-    if model is not None and n and not set(MATCH_FEATURES) & set(model["features"]):
+    if (
+        model is not None
+        and n
+        and not set(MATCH_FEATURES) & set(model["features"])
+        and not model.get("method")
+    ):
         score, detected = score_table({**cand, **feats}, model)
     rows = []
     for k in range(n):
@@ -167,10 +172,18 @@ def pair_datasets(info: dict) -> dict:
 
 
 def score_rows(rows: list, model: dict | None) -> None:
-    """Fill ``score`` and ``detected`` of candidates.csv rows (in place) with a model."""
+    """Fill ``score`` and ``detected`` of candidates.csv rows (in place) with a model.
+
+    A model trained on one estimator's candidates (its ``method``) scores only that
+    estimator's rows; the other rows keep both columns empty.
+    """
     from ctc_cad.tasks.classifier import score_table
 
-    if model is None or not rows:
+    if model is None:
+        return
+    if model.get("method") is not None:
+        rows = [r for r in rows if r.get("method") == model["method"]]
+    if not rows:
         return
     table = {f: [r[f] for r in rows] for f in [*model["features"], "n_vertices"]}
     score, detected = score_table(table, model)

@@ -156,9 +156,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--model",
-        default="none",
-        help="candidate classifier: a model JSON file from 'ctc-cad train', 'default' (the shipped "
-        "model) or 'none' (default: no score; the paper's size filter only)",
+        default="default",
+        help="candidate classifier: 'default' (the shipped model; the default), a model JSON file "
+        "from 'ctc-cad train', or 'none' (no score: the paper's size filter only)",
     )
 
     p = sub.add_parser(
@@ -383,6 +383,7 @@ def _cmd_train(args) -> int:
 
 
 def _cmd_demo(args) -> int:
+    from ctc_cad.workflows.classify import read_model
     from ctc_cad.workflows.cohort import run_demo
 
     report = run_demo(
@@ -392,6 +393,7 @@ def _cmd_demo(args) -> int:
         scheduler=args.scheduler,
         workers=args.workers,
         **_cluster_options(args),
+        model=read_model("default"),  # the detector 'run' gives, and its FROC curve
     )
     print(f"report: {report}")
     return 0

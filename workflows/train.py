@@ -131,7 +131,7 @@ def train_command(
     }
     tables, truths = load_training_set(results, summary, estimators[0].name, truth=truth_map, stores=stores)
     model = fit_model(tables, truths, kind=kind, fp_target=fp_target, min_vertices=min_vertices)
-    model["training"]["method"] = estimators[0].name
+    model["method"] = model["training"]["method"] = estimators[0].name  # the candidates it scores
     out.parent.mkdir(parents=True, exist_ok=True)
     rs.write_json(out, model)
     tr = model["training"]
