@@ -7,6 +7,8 @@ RESULTS_DIR is a ``ctc-cad run`` results folder of stores with ground truth (run
 ``run --model`` does, so one held-out run serves several models). Prints, for each score, the
 sensitivity (all polyps and polyps >= 6 mm) at 1, 2, 3, 4, 6 and 8 false positives per dataset with
 per-patient bootstrap 95 % intervals (2000 resamples, seed 0), and the model's operating point.
+Several results folders make one cohort (their datasets and patients prefixed by the folder's
+name, so two cohorts' P001 stay two patients).
 """
 
 from __future__ import annotations
@@ -29,15 +31,20 @@ LEVELS = (1.0, 2.0, 3.0, 4.0, 6.0, 8.0)
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("results", type=Path)
+    ap.add_argument("results", type=Path, nargs="+")
     ap.add_argument("model", type=str)
     ap.add_argument("--method", default=None, help="default: the model's own method")
     ap.add_argument("--csv", type=Path, default=None, help="write the table here too")
     args = ap.parse_args(argv)
-    summary = json.loads((args.results / "summary.json").read_text())
     model = read_model(args.model)
     args.method = args.method or model.get("method") or "kernel"
-    tables, truths = load_training_set(args.results, summary, args.method)
+    tables, truths = {}, {}
+    for res in args.results:
+        summary = json.loads((res / "summary.json").read_text())
+        t, g = load_training_set(res, summary, args.method)
+        pre = f"{res.name}:" if len(args.results) > 1 else ""
+        tables.update({pre + d: v for d, v in t.items()})
+        truths.update({pre + d: dict(v, patient_id=pre + str(v["patient_id"])) for d, v in g.items()})
     scored = {}
     n_det = n_tp = 0
     for d, t in tables.items():
