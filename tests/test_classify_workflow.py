@@ -65,14 +65,18 @@ def test_trained_model_scores_a_run(trained):
     model = json.loads(model_path.read_text())
     assert model["format"] == "ctc-cad-classifier" and model["training"]["method"] == "kernel"
     assert model["training"]["n_patients"] == 3
+    assert model["method"] == "kernel" and "match_distance_mm" in model["features"]
     m = read_model(model_path)
     out = root / "scored"
     summary = run_cohort(
-        [root / "data"], out, methods="kernel", scheduler="synchronous", model=m, progress=False
+        [root / "data"], out, methods="kernel,two-stage", scheduler="synchronous", model=m, progress=False
     )
     n_scored = 0
     for d in summary["datasets"]:
         for r in rs.read_csv(out / d / "candidates.csv"):
+            if r["method"] != "kernel":  # a kernel model scores only the kernel's candidates
+                assert r["score"] == "" and r["detected"] == ""
+                continue
             if float(r["n_vertices"]) < m["min_vertices"]:
                 assert r["score"] == "" and r["detected"] == "0"  # too small to be scored
                 continue
@@ -82,9 +86,13 @@ def test_trained_model_scores_a_run(trained):
             n_scored += 1
     assert n_scored
     assert summary["froc"]["kernel"]["score"]["score"] == "score"
+    assert "score" not in summary["froc"]["two-stage"]
+    assert "FROC of the classifier" in (out / "report.html").read_text()
     # another model means other results: the model is part of the run parameters
     assert summary["params"]["model"] is not None
-    again = run_cohort([root / "data"], out, methods="kernel", scheduler="synchronous", progress=False)
+    again = run_cohort(
+        [root / "data"], out, methods="kernel,two-stage", scheduler="synchronous", progress=False
+    )
     assert all(s["status"] == "complete" for s in again["datasets"].values())
 
 

@@ -30,6 +30,7 @@ __all__ = [
     "score_rows",
     "read_model",
     "model_fingerprint",
+    "score_froc_figure",
     "DEFAULT_MODEL",
     "MATCH_MIN_VERTICES",
 ]
@@ -225,3 +226,37 @@ def model_fingerprint(model: dict | None) -> str | None:
 
     text = json.dumps(_plain({k: v for k, v in model.items() if k != "training"}), sort_keys=True)
     return hashlib.blake2b(text.encode(), digest_size=16).hexdigest()
+
+
+def score_froc_figure(froc: dict):
+    """The classifier's FROC (summary.json ``froc``, entries ``score``): sensitivity against
+    false positives per dataset with the bootstrap 95 % band, beside the paper's size filter
+    of the same method; None when no method was scored."""
+    from matplotlib.figure import Figure
+
+    scored = {m: f for m, f in (froc or {}).items() if "score" in f}
+    if not scored:
+        return None
+    fig = Figure(figsize=(6.0, 4.2), layout="constrained")
+    ax = fig.add_subplot()
+    for method, f in scored.items():
+        for key, style in (("score", "-"), ("n_vertices", ":")):
+            c = f.get(key, {}).get("curve")
+            if not c:
+                continue
+            x = np.asarray(c["fp_per_dataset"], dtype=float)
+            y = 100 * np.asarray(c["sensitivity"], dtype=float)
+            label = f"{method}, classifier" if key == "score" else f"{method}, size filter (N)"
+            (line,) = ax.step(x, y, style, where="post", label=label)
+            ci = np.asarray(c["sensitivity_ci"], dtype=float).reshape(-1, 2)
+            if key == "score" and len(ci) == len(x):
+                ax.fill_between(
+                    x, 100 * ci[:, 0], 100 * ci[:, 1], step="post", alpha=0.15, color=line.get_color()
+                )
+    ax.axvline(3.0, color="0.6", lw=0.8)
+    ax.set_xlim(0, 12)
+    ax.set_ylim(0, 102)
+    ax.set_xlabel("false positives per dataset")
+    ax.set_ylabel("polyps found (%)")
+    ax.legend(fontsize=8, loc="lower right")
+    return fig

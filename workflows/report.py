@@ -648,6 +648,12 @@ def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60)
 
     cohort = _cohort_sections(results_dir, methods)
     shown = list(cohort.pop("figures", []))
+    from .classify import score_froc_figure  # the classifier's FROC, when the run had a model
+
+    froc_fig = score_froc_figure(summary.get("froc") or {})
+    if froc_fig is not None:
+        caption = "FROC of the classifier (band: per-patient bootstrap 95 %) and of the size filter"
+        shown.append((caption, _data_uri(fg.png_bytes(froc_fig))))
     snap_note = ""
     if snapshots and methods:
         try:
