@@ -144,10 +144,8 @@ def test_cli_rerun_says_what_it_did_and_takes_verbosity_anywhere(cohort, referen
     root, stores = cohort
     out, summary = reference_run
     capsys.readouterr()
-    # the reference run had no model ("run" scores with the shipped one unless --model none)
     rc = cli_main(
         ["run", str(root / "data"), "--out", str(out), "--methods", METHODS, "--chunk-mm", "1e4", "-q"]
-        + ["--model", "none"]
     )
     assert rc == 0
     lines = capsys.readouterr().out.splitlines()

@@ -120,7 +120,7 @@ def run_cohort(
     connect_timeout=None,
     worker_timeout=None,
     task_timeout=None,
-    model=None,
+    model="default",
 ) -> dict:
     """Run every dataset in one graph; write results, summary.json and report.html.
 
@@ -135,7 +135,8 @@ def run_cohort(
     ``ctc_cad.memory-limit``, ``ctc_cad.connect-timeout``, ``ctc_cad.worker-timeout``;
     ``task_timeout`` (seconds, default none) to ``ctc_cad.task-timeout``: a task past it fails
     its dataset instead of holding up the run.
-    ``model`` (a validated classifier dict, see ``tasks.classifier``) fills candidates.csv's
+    ``model`` (a validated classifier dict, see ``tasks.classifier``; ``"default"``, the
+    default: the shipped model, as ``ctc-cad run``; None: no model) fills candidates.csv's
     ``score`` and ``detected``.
 
     Raises
@@ -147,6 +148,10 @@ def run_cohort(
     """
     t_start = time.perf_counter()
     estimators = parse_methods(methods) if isinstance(methods, str) else list(methods)
+    if isinstance(model, str):  # "default", "none" or a model file, as on the command line
+        from .classify import read_model
+
+        model = read_model(model)
     check_scheduler(scheduler)
     named = rs.find_stores_named(inputs)
     out = Path(out)

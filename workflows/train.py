@@ -121,7 +121,9 @@ def train_command(
         raise ValueError(f"--method must name one estimator, got {method!r}")
     truth_map = read_truth_csv(truth) if truth is not None else None
     results = Path(results) if results is not None else out.with_name(out.stem + ".results")
-    summary = run_cohort(inputs, results, methods=estimators, scheduler=scheduler, workers=workers)
+    summary = run_cohort(
+        inputs, results, methods=estimators, scheduler=scheduler, workers=workers, model=None
+    )
     failed = [d for d, s in summary["datasets"].items() if s["status"] == "failed"]
     if failed:
         raise ValueError(f"{len(failed)} training dataset(s) failed: {', '.join(failed)}")
