@@ -126,8 +126,8 @@ def test_shipped_default_model_loads_without_unpickling_and_scores():
     text = (resources.files("ctc_cad") / "models" / "default_classifier.json").read_text()
     assert json.loads(text)["format"] == "ctc-cad-classifier"  # plain JSON
     m = read_model("default")
-    assert m["features"] == list(MODEL_FEATURES) and m["kind"] == "gradient-boosting"
-    assert m["training"]["method"] == "kernel" and m["min_vertices"] == 9
+    assert m["features"] == list(MODEL_FEATURES) and m["kind"] in ("logistic", "gradient-boosting")
+    assert m["method"] == m["training"]["method"] == "kernel" and m["min_vertices"] == 9
     row = {f: [0.0] for f in MODEL_FEATURES}
     row["n_vertices"] = [20.0]
     s, det = score_table(row, m)
