@@ -43,18 +43,23 @@ def main(argv=None) -> int:
     summary = json.loads((args.results / "summary.json").read_text())
     if args.compare:
         methods = summary["params"]["estimators"]
-        print("method     kind               cv sens>=6mm at 2/3/4 FP   all at 3 FP   op FP")
+        print("method     kind               cv sens>=6mm at 2/3/4 FP   all at 2/3 FP   op FP")
+        ranked = []
         for e in methods:
             for kind in ("logistic", "gradient-boosting"):
                 m = _fit(args.results, summary, e["name"], kind, args.fp_target, args.folds, ablation=False)
                 cv = m["training"]["cv"]
                 lv = cv["fp_levels"]
                 g6 = [cv["sensitivity_ge6mm"][lv.index(x)] for x in (2.0, 3.0, 4.0)]
-                a3 = cv["sensitivity_all"][lv.index(3.0)]
+                a = [cv["sensitivity_all"][lv.index(x)] for x in (2.0, 3.0)]
                 print(
                     f"{e['name']:10s} {kind:18s} {g6[0]:.3f} {g6[1]:.3f} {g6[2]:.3f}          "
-                    f"{a3:.3f}        {cv['operating_point']['fp_per_dataset']:.2f}"
+                    f"{a[0]:.3f} {a[1]:.3f}   {cv['operating_point']['fp_per_dataset']:.2f}"
                 )
+                # the choice: polyps >= 6 mm at the target, then all polyps there, then at 2 FP
+                ranked.append(((g6[1], a[1], g6[0], a[0]), e["name"], kind))
+        best = max(ranked, key=lambda r: r[0])
+        print(f"best by cross-validation: {best[1]} {best[2]}")
         return 0
     if args.out is None:
         ap.error("--out is required without --compare")

@@ -143,6 +143,8 @@ def match_columns(rows: list, own: dict, partner: dict | None) -> list:
         return empty
     a = {k: np.asarray(v, dtype=np.float64) for k, v in own["centreline"].items()}
     b = {k: np.asarray(v, dtype=np.float64) for k, v in partner["centreline"].items()}
+    if min(len(a["s_mm"]), len(b["s_mm"])) < 3:  # a lumen too short to have a course
+        return empty
     reg = register_centrelines(a["points"], a["s_mm"], b["points"], b["s_mm"])
     zyx = np.array([[float(r[c]) for c in "zyx"] for r in rows]).reshape(-1, 3)
     moved = map_points(zyx, a["points"], reg)
