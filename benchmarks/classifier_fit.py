@@ -1,7 +1,7 @@
 """Fit the classifier on a finished results folder, as ``ctc-cad train`` does after its run.
 
     python benchmarks/classifier_fit.py RESULTS_DIR --out MODEL.json [--method kernel]
-        [--kind logistic] [--fp-target 3] [--folds 4] [--compare]
+        [--kind logistic] [--fp-target 3] [--folds 4] [--without GROUP] [--compare]
 
 RESULTS_DIR is a ``ctc-cad run`` folder (or the output of ``benchmarks/classifier_matching.py``)
 of stores with ground truth; its candidates.csv rows are labelled and fitted with
@@ -19,13 +19,17 @@ import sys
 from pathlib import Path
 
 from ctc_cad.storage import results as rs
-from ctc_cad.tasks.training import fit_model
+from ctc_cad.tasks.training import FEATURE_GROUPS, MODEL_FEATURES, fit_model
 from ctc_cad.workflows.train import load_training_set
 
 
-def _fit(results, summary, method, kind, fp_target, folds, ablation=True):
+def _fit(results, summary, method, kind, fp_target, folds, ablation=True, without=()):
     tables, truths = load_training_set(results, summary, method)
-    model = fit_model(tables, truths, kind=kind, fp_target=fp_target, n_splits=folds, ablation=ablation)
+    drop = {f for g in without for f in FEATURE_GROUPS[g]}
+    features = tuple(f for f in MODEL_FEATURES if f not in drop)
+    model = fit_model(
+        tables, truths, kind=kind, fp_target=fp_target, n_splits=folds, ablation=ablation, features=features
+    )
     model["method"] = model["training"]["method"] = method  # as ctc-cad train writes it
     return model
 
@@ -39,6 +43,13 @@ def main(argv=None) -> int:
     ap.add_argument("--fp-target", type=float, default=3.0)
     ap.add_argument("--folds", type=int, default=4)
     ap.add_argument("--compare", action="store_true")
+    ap.add_argument(
+        "--without",
+        action="append",
+        default=[],
+        choices=sorted(FEATURE_GROUPS),
+        help="leave a feature group out",
+    )
     args = ap.parse_args(argv)
     summary = json.loads((args.results / "summary.json").read_text())
     if args.compare:
@@ -63,7 +74,9 @@ def main(argv=None) -> int:
         return 0
     if args.out is None:
         ap.error("--out is required without --compare")
-    model = _fit(args.results, summary, args.method, args.kind, args.fp_target, args.folds)
+    model = _fit(
+        args.results, summary, args.method, args.kind, args.fp_target, args.folds, without=args.without
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     rs.write_json(args.out, model)
     tr = model["training"]
