@@ -8,7 +8,8 @@ the candidates task computes from the same mesh), datasets are paired by patient
 (``pair_datasets``), and ``match_columns`` fills ``matched`` and ``match_distance_mm``.
 OUT_DIR receives a copy of summary.json (store paths made absolute under DATA_DIR) and one
 candidates.csv per dataset with every column of ``storage.results.CANDIDATE_COLUMNS``; that is
-what ``workflows.train.load_training_set`` and ``benchmarks/classifier_eval.py`` read.
+what ``workflows.train.load_training_set`` and ``benchmarks/classifier_eval.py`` read. Without
+a summary.json (a run still going) the datasets already finished are taken.
 Prints, per method, how often a candidate of >= 9 vertices is matched: polyps against the false
 positives by source.
 """
@@ -38,7 +39,16 @@ def main(argv=None) -> int:
     ap.add_argument("data", type=Path)
     ap.add_argument("out", type=Path)
     args = ap.parse_args(argv)
-    summary = json.loads((args.results / "summary.json").read_text())
+    if (args.results / "summary.json").is_file():
+        summary = json.loads((args.results / "summary.json").read_text())
+    else:  # a run still going: the datasets it has finished (each folder written whole)
+        recs = {p.parent.name: json.loads(p.read_text()) for p in args.results.glob("*/complete.json")}
+        params = next(iter(recs.values()))["params"] if recs else {}
+        summary = {
+            "datasets": {d: {"status": "complete", "store": r["store"]} for d, r in recs.items()},
+            "params": params,
+            "partial": True,
+        }
     done = {d: s for d, s in summary["datasets"].items() if s["status"] in ("complete", "skipped")}
     info, rows, inputs = {}, {}, {}
     for d in sorted(done):
