@@ -250,15 +250,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # run and demo score candidates with the same model by default (demo is a run)
-DEFAULT_MODEL_SPEC = "none"
+DEFAULT_MODEL_SPEC = "default"
 
 
 def _add_model_option(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--model",
         default=DEFAULT_MODEL_SPEC,
-        help="candidate classifier: a model JSON file from 'ctc-cad train', 'default' (the shipped "
-        f"model) or 'none' (no score; the paper's size filter only); default {DEFAULT_MODEL_SPEC}",
+        help="candidate classifier: 'default' (the shipped model), a model JSON file from 'ctc-cad "
+        f"train', or 'none' (no score; the paper's size filter only); default {DEFAULT_MODEL_SPEC}",
     )
 
 

@@ -148,7 +148,7 @@ def run_cohort(
     connect_timeout=None,
     worker_timeout=None,
     task_timeout=None,
-    model=None,
+    model="default",
 ) -> dict:
     """Run every dataset in one graph; write results, summary.json and report.html.
 
@@ -163,7 +163,8 @@ def run_cohort(
     ``ctc_cad.memory-limit``, ``ctc_cad.connect-timeout``, ``ctc_cad.worker-timeout``;
     ``task_timeout`` (seconds, default none) to ``ctc_cad.task-timeout``: a task past it fails
     its dataset instead of holding up the run.
-    ``model`` (a validated classifier dict, see ``tasks.classifier``) fills candidates.csv's
+    ``model`` (a validated classifier dict, see ``tasks.classifier``; ``"default"``, the
+    default: the shipped model, as ``ctc-cad run``; None: no model) fills candidates.csv's
     ``score`` and ``detected``.
 
     ``inputs`` and ``out`` may be fsspec URLs (``s3://bucket/cohort/``, docs/storage.md): stores
@@ -183,6 +184,10 @@ def run_cohort(
     # every argument and the scheduler first: a typo or an unreachable cluster costs seconds,
     # not the time to open and hash every store
     estimators = parse_methods(methods) if isinstance(methods, str) else list(methods)
+    if isinstance(model, str):  # "default", "none" or a model file, as on the command line
+        from .classify import read_model
+
+        model = read_model(model)
     connect_timeout = float(_setting(connect_timeout, "connect-timeout", DEFAULT_CONNECT_TIMEOUT))
     check_cluster(scheduler, connect_timeout=connect_timeout)
     max_voxels = int(_setting(max_voxels, "max-voxels", DEFAULT_MAX_VOXELS))
@@ -301,6 +306,7 @@ def _run_locked(
                     record=record,
                     model=model,
                     task_timeout=task_timeout,
+                    finish=False,  # the match task needs the other position (below)
                 )
             )
             todo.append((dataset_id, store, rel))
@@ -309,6 +315,7 @@ def _run_locked(
             taken = key in status or claimed.get(key, rel) != rel
             status[key if not taken else f"{key}-{index}"] = _failed(stage, one_line(exc), store, rel)
 
+    graphs = _finish_graphs(graphs, todo, status, out)
     log.info(
         "%d datasets: %d to compute, %d already complete",
         len(named),
@@ -395,6 +402,37 @@ def _write_report(out, summary, *, stores=None) -> None:
             rs.fetch_for_report(out / dataset_id, Path(stage) / dataset_id)
         write_report(Path(stage), summary, stores=stores)
         rs.publish_report(Path(stage), out, skip=set(summary["datasets"]))
+
+
+def _finish_graphs(graphs: list, todo: list, status: dict, out: Path) -> list:
+    """Each dataset's graph finished with its partner, the patient's other position: that one's
+    candidates task when it is computed in this run too, else what its finished results hold
+    (its completion record's centreline and its candidates.csv), else none."""
+    from .classify import match_inputs, pair_datasets
+
+    info = {
+        d: (g["record"].get("patient_id") or d, g["record"].get("position"))
+        for (d, _, _), g in zip(todo, graphs, strict=True)
+    }
+    for d, st in status.items():
+        if st["status"] == "skipped":
+            info[d] = (st["record"].get("patient_id") or d, st["record"].get("position"))
+    pairs = pair_datasets(info)
+    computed = {d: g for (d, _, _), g in zip(todo, graphs, strict=True)}
+    done = []
+    for (d, _, _), g in zip(todo, graphs, strict=True):
+        p = pairs.get(d)
+        partner = None
+        if p in computed:
+            partner = ds_graph.candidates_of(computed[p])
+        elif p is not None:
+            try:
+                rows = rs.read_csv(rs.dataset_results_dir(out, p) / rs.CANDIDATES)
+                partner = match_inputs(rows, status[p]["record"].get("centreline"))
+            except (OSError, ValueError, KeyError, csv.Error):  # unreadable: unmatched, not failed
+                partner = None
+        done.append(ds_graph.finish_graph(g, partner=partner))
+    return done
 
 
 def _failed(stage: str, error: str, store, rel: str, *, where: str = "", detail: str = "") -> dict:
