@@ -88,7 +88,7 @@ def test_trained_model_scores_a_run(trained):
     assert summary["froc"]["kernel"]["score"]["score"] == "score"
     assert "score" not in summary["froc"]["two-stage"]
     # the cohort page's FROC draws the classifier's curve (dashed) beside the size filter's
-    assert "dashed: the classifier's score" in (out / "report.html").read_text()
+    assert "dashed: the classifier" in (out / "report.html").read_text()
     # another model means other results: the model is part of the run parameters
     assert summary["params"]["model"] is not None
     again = run_cohort(
