@@ -93,10 +93,13 @@ def lps_to_zyx(attrs: Mapping, lps) -> np.ndarray:
     return np.linalg.solve(M, (lps - t).T).T
 
 
-def content_tree(items, depth: int = 0) -> list[str]:
+def content_tree(items, depth: int = 0, *, max_groups: int | None = None) -> list[str]:
     """An SR content sequence (pydicom items) as indented lines, one per content item:
-    ``<RelationshipType> <ValueType> (<concept name>) = <value>``, children indented below."""
+    ``<RelationshipType> <ValueType> (<concept name>) = <value>``, children indented below.
+    With ``max_groups``, only the first that many "Measurement Group" containers of a level are
+    listed, then one line saying how many were left out."""
     lines = []
+    groups = 0
     for it in items:
         name = it.ConceptNameCodeSequence[0].CodeMeaning if "ConceptNameCodeSequence" in it else ""
         vt = it.ValueType
@@ -117,25 +120,32 @@ def content_tree(items, depth: int = 0) -> list[str]:
             value = f"image {it.ReferencedSOPSequence[0].ReferencedSOPInstanceUID}"
         else:
             value = ""
+        if vt == "CONTAINER" and name == "Measurement Group":
+            groups += 1
+            if max_groups is not None and groups > max_groups:
+                continue
         rel = f"{it.RelationshipType} " if "RelationshipType" in it else ""
         lines.append("  " * depth + f"{rel}{vt} ({name})" + (f" = {value}" if value else ""))
         if "ContentSequence" in it:
-            lines.extend(content_tree(it.ContentSequence, depth + 1))
+            lines.extend(content_tree(it.ContentSequence, depth + 1, max_groups=max_groups))
+    if max_groups is not None and groups > max_groups:
+        lines.append("  " * depth + f"... {groups - max_groups} more Measurement Group(s), {groups} in all")
     return lines
 
 
-def sr_text(path: str | os.PathLike) -> str:
-    """A DICOM SR file as text: its SOP class and series, then the whole content tree from the
-    root container (read with highdicom, which checks it is a structured report)."""
+def sr_text(path: str | os.PathLike, *, max_groups: int | None = None) -> str:
+    """A DICOM SR file as text: its SOP class and series, then the content tree from the root
+    container (read with highdicom, which checks it is a structured report); ``max_groups`` as
+    in ``content_tree``."""
     import highdicom as hd
 
     sr = hd.sr.srread(path)
     root = sr.ConceptNameCodeSequence[0].CodeMeaning
     head = [
-        f"{sr.SOPClassUID.name}, series {sr.SeriesNumber} '{sr.SeriesDescription}'",
+        f"{sr.SOPClassUID.name}, series {sr.SeriesNumber}, {type(sr).__name__} (highdicom)",
         f"CONTAINER ({root})",
     ]
-    return "\n".join(head + content_tree(sr.ContentSequence, 1)) + "\n"
+    return "\n".join(head + content_tree(sr.ContentSequence, 1, max_groups=max_groups)) + "\n"
 
 
 def replace_block(text: str, name: str, body: str) -> str:
@@ -402,7 +412,7 @@ def dicom_run(store: Path, work: Path, method: str) -> Path:
         write_series(series, hu, spacing=tuple(attrs["spacing"]), origin_lps=tuple(attrs["origin"][::-1]))
     dataset_id = f"{attrs['dataset_id']}_dicom"
     (work / "data").mkdir(parents=True, exist_ok=True)
-    st = ingest(series, work / "data" / f"{dataset_id}.zarr", dataset_id=dataset_id)
+    st = ingest(series, work / "data" / f"{dataset_id}.zarr", dataset_id=dataset_id, overwrite=True)
     run_cohort([st], work / "out", methods=f"kernel,{method}", progress=False)
     return work / "out" / dataset_id / "sr.dcm"
 
@@ -453,7 +463,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             text = sr_text(sr)
             (args.out / "viewers_sr.txt").write_text(text)
             if args.docs is not None:
-                args.docs.write_text(replace_block(args.docs.read_text(), SR_BLOCK, f"```\n{text}```"))
+                short = sr_text(sr, max_groups=2)
+                args.docs.write_text(replace_block(args.docs.read_text(), SR_BLOCK, f"```\n{short}```"))
             print(f"sr: {sr} ({text.count(chr(10))} lines)")
         else:
             print(f"sr: {sr} does not exist (not a DICOM input; use --dicom-run WORK): skipped")
