@@ -22,9 +22,12 @@ From a real run's outputs (``RESULTS_DIR/ID/``) and its input store (``DATA_DIR/
   ``<!-- /sr-tree -->`` of that page.
 
 Viewer packages are needed by this script only, never by the project or its tests:
-``pip install 'napari[pyqt5]' napari-ome-zarr pyvista`` and, where napari's OpenGL needs a
-display, Debian's ``xvfb`` (the script starts ``Xvfb`` itself when ``DISPLAY`` is unset and it is
-installed; otherwise Qt runs with ``QT_QPA_PLATFORM=offscreen``). Every PNG is at most 1000 px
+``pip install 'napari[pyside6]' napari-ome-zarr pyvista`` (napari 0.9 calls its PyQt5 support
+deprecated) and, as napari's OpenGL canvas needs a display, Debian's ``xvfb`` with the libraries
+Qt's xcb platform loads (``libxcb-icccm4 libxcb-image0 libxcb-keysyms1 libxcb-render-util0
+libxcb-xkb1 libxkbcommon-x11-0 libxcb-cursor0``). The script starts ``Xvfb`` itself when
+``DISPLAY`` is unset and it is installed, else tries ``QT_QPA_PLATFORM=offscreen``. PyVista
+renders offscreen with no display at all. Every PNG is at most 1000 px
 wide and saved as a palette PNG.
 """
 
