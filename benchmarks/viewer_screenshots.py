@@ -26,8 +26,8 @@ Viewer packages are needed by this script only, never by the project or its test
 deprecated) and, as napari's OpenGL canvas needs a display, Debian's ``xvfb`` with the libraries
 Qt's xcb platform loads (``libxcb-icccm4 libxcb-image0 libxcb-keysyms1 libxcb-render-util0
 libxcb-xkb1 libxkbcommon-x11-0 libxcb-cursor0``). The script starts ``Xvfb`` itself when
-``DISPLAY`` is unset and it is installed, else tries ``QT_QPA_PLATFORM=offscreen``. PyVista
-renders offscreen with no display at all. Every PNG is at most 1000 px
+``DISPLAY`` is unset (Qt's ``QT_QPA_PLATFORM=offscreen`` gives vispy no OpenGL context).
+PyVista renders offscreen with no display at all. Every PNG is at most 1000 px
 wide and saved as a palette PNG.
 """
 
@@ -184,13 +184,19 @@ def save_small_png(rgb: np.ndarray, path: Path, *, max_width: int = MAX_WIDTH, c
 
 
 def _ensure_display() -> subprocess.Popen | None:
-    """Start Xvfb on a free display when there is none and Xvfb is installed (napari's vispy
-    canvas needs an OpenGL context, which Qt's offscreen platform does not always give)."""
+    """Start Xvfb on a free display when there is none (napari's vispy canvas needs an OpenGL
+    context, which Qt's offscreen platform does not give: napari 0.9.2 with PySide6 6.12 fails
+    in vispy's glGetParameter).
+
+    Raises
+    ------
+    RuntimeError
+        If there is no display and Xvfb is not installed.
+    """
     if os.environ.get("DISPLAY"):
         return None
     if shutil.which("Xvfb") is None:
-        os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
-        return None
+        raise RuntimeError("napari needs a display: set DISPLAY or install Xvfb (apt-get install xvfb)")
     for n in range(99, 120):
         if not Path(f"/tmp/.X11-unix/X{n}").exists() and not Path(f"/tmp/.X{n}-lock").exists():
             break
@@ -472,7 +478,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             print(f"sr: {sr} does not exist (not a DICOM input; use --dicom-run WORK): skipped")
     if "napari" not in skip:
-        xvfb = _ensure_display()
+        try:
+            xvfb = _ensure_display()
+        except RuntimeError as exc:
+            print(f"napari: not made ({exc})", file=sys.stderr)
+            return 1
         try:
             how = napari_screenshot(store, folder, row, args.out / "viewers_napari.png")
         finally:
