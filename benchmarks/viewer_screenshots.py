@@ -278,7 +278,9 @@ def napari_screenshot(store: Path, folder: Path, row: Mapping, out: Path) -> str
 
 
 def pyvista_screenshot(folder: Path, dataset_id: str, method: str, row: Mapping, out: Path) -> None:
-    """mesh.vtk in PyVista, offscreen: whole colon and a close-up from the lumen of ``row``."""
+    """mesh.vtk in PyVista, offscreen: whole colon and a close-up from the lumen of ``row``.
+
+    (Long only because the two panels' plotter settings are spelled out one keyword a line.)"""
     import pyvista as pv
 
     from ctc_cad.storage.viewers import markups_name, ply_name
