@@ -418,3 +418,36 @@ def test_killed_run_loses_nothing_completed(cohort, tmp_path):
         assert (out / did / "complete.json").read_bytes() == record
     assert all(s in ("skipped", "complete") for s in st.values()) and len(st) == 4
     assert not list(out.glob(".*tmp-*"))
+
+
+@pytest.mark.slow
+def test_local_cluster_run_shuts_down_without_a_traceback(tmp_path):
+    """`--scheduler processes`: the workers are retired before the scheduler closes, so no
+    worker logs a failed heartbeat (an ERROR with a traceback) after a successful run."""
+    from ctc_cad.workflows.synth import synth_cohort
+
+    synth_cohort(tmp_path / "data", patients=1, seed=2)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ctc_cad.workflows.cli",
+            "run",
+            str(tmp_path / "data"),
+            "--out",
+            str(tmp_path / "out"),
+            "--methods",
+            "kernel",
+            "--scheduler",
+            "processes",
+            "--workers",
+            "2",
+            "-q",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr and " ERROR " not in proc.stderr, proc.stderr[-2000:]
+    assert "2 datasets: 2 computed" in proc.stdout

@@ -354,11 +354,25 @@ def _close_local(client, cluster) -> None:
     level = sched_log.level
     sched_log.setLevel(logging.CRITICAL)
     try:
+        if cluster is not None:
+            _retire_workers(cluster)
         client.close()
         if cluster is not None:
             cluster.close()
     finally:
         sched_log.setLevel(level)
+
+
+def _retire_workers(cluster, timeout: float = 10.0) -> None:
+    # workers first, while the scheduler still answers: closing the scheduler under them lets a
+    # worker's heartbeat meet a closed socket, which it logs as an ERROR with a traceback
+    try:
+        cluster.scale(0)
+        deadline = time.monotonic() + timeout
+        while cluster.workers and time.monotonic() < deadline:
+            time.sleep(0.05)
+    except Exception as exc:  # noqa: BLE001 - cluster.close() below still ends them
+        log.debug("retiring workers before shutdown: %s", exc)
 
 
 def _total_memory() -> int | None:
