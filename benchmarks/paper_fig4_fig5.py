@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 from skimage.measure import marching_cubes
 
+from ctc_cad.tasks.adaptive import oriented_mesh_normals
 from ctc_cad.tasks.neighbourhood import mesh_adjacency, pseudo_geodesic_neighbourhood
 from ctc_cad.tasks.patch import fit_patches, two_stage_curvature
 
@@ -53,16 +54,6 @@ def sphere_mesh(R=R_MM, h=1.0, centre=(0.0, 0.0, 0.0)):
     verts = verts + g[0]
     normals = verts / np.linalg.norm(verts, axis=1, keepdims=True)
     return verts + np.asarray(centre), faces, normals
-
-
-def mesh_normals(verts, faces, reference):
-    """Area-weighted face normals at the vertices, oriented like ``reference``."""
-    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
-    n = np.zeros_like(verts)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    return np.where(np.sum(n * reference, axis=1, keepdims=True) < 0, -n, n)
 
 
 def tilt(normals, angle_deg, rng):
@@ -206,7 +197,7 @@ def main(argv=None):
         f"{np.mean(sizes >= M_MAX):.0%} of vertices have >= {M_MAX}"
     )
     t0 = time.perf_counter()
-    mn = mesh_normals(verts, faces, normals)
+    mn = oriented_mesh_normals(verts, faces, normals)
     err = np.degrees(np.arccos(np.clip(np.sum(mn * normals, axis=1), -1, 1)))
     print(f"mesh normals: angular error mean {err.mean():.2f}, max {err.max():.2f} degrees")
     for tag, nrm, what in (("", mn, "mesh normals"), ("_exact_normals", normals, "exact normals")):

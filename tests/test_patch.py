@@ -7,6 +7,7 @@ import pytest
 from scipy import interpolate
 from skimage.measure import marching_cubes
 
+from ctc_cad.tasks.adaptive import oriented_mesh_normals
 from ctc_cad.tasks.neighbourhood import (
     Neighbourhoods,
     mesh_adjacency,
@@ -431,15 +432,6 @@ def test_two_stage_switches_exactly_where_error_exceeds_tau(sphere):
 # ------------------------------------------------------------------ paper Figs. 4 and 5 findings
 
 
-def _mesh_normals(verts, faces, reference):
-    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
-    n = np.zeros_like(verts)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    return np.where(np.sum(n * reference, axis=1, keepdims=True) < 0, -n, n)
-
-
 def _sphere_error(res, R=10.0):
     """Mean over vertices of the relative error of |k| (both principal curvatures)."""
     return float(np.mean(np.abs(np.abs(np.stack([res["k1"], res["k2"]])) * R - 1)))
@@ -450,7 +442,7 @@ def sphere_nbhd(sphere):
     verts, faces, normals, indptr, indices = sphere
     seeds = np.arange(0, len(verts), 3)
     nb = pseudo_geodesic_neighbourhood(verts, indptr, indices, 5.0, seeds=seeds)
-    return nb, _mesh_normals(verts, faces, normals)
+    return nb, oriented_mesh_normals(verts, faces, normals)
 
 
 def test_fig4_sample_size_findings(sphere, sphere_nbhd):

@@ -19,6 +19,7 @@ from scipy.spatial import cKDTree
 
 from ctc_cad.storage import results as rs
 from ctc_cad.storage.volume import read_region
+from ctc_cad.tasks.evaluation import jsonable
 
 __all__ = [
     "dataset_context",
@@ -216,14 +217,5 @@ def model_fingerprint(model: dict | None) -> str | None:
     if model is None:
         return None
 
-    def _plain(v):
-        if isinstance(v, np.ndarray):
-            return v.tolist()
-        if isinstance(v, list):
-            return [_plain(x) for x in v]
-        if isinstance(v, dict):
-            return {k: _plain(x) for k, x in v.items()}
-        return v
-
-    text = json.dumps(_plain({k: v for k, v in model.items() if k != "training"}), sort_keys=True)
+    text = json.dumps(jsonable({k: v for k, v in model.items() if k != "training"}), sort_keys=True)
     return hashlib.blake2b(text.encode(), digest_size=16).hexdigest()
