@@ -66,7 +66,12 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"ctc-cad: error: {message.strip().splitlines()[0]} (see {self.prog} --help)\n")
 
 
+# the object ``add_subparsers`` returns; each ``_add_*_parser`` adds one subcommand to it
+_Subparsers = argparse._SubParsersAction
+
+
 def build_parser() -> argparse.ArgumentParser:
+    """The ``ctc-cad`` parser: global options, then one subparser per command (help order)."""
     parser = _Parser(
         prog="ctc-cad",
         description="Colonic polyp candidates in CT colonography by surface curvature "
@@ -75,6 +80,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_verbosity(parser, default=False)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
+    _add_ingest_parser(sub)
+    _add_synth_parser(sub)
+    _add_run_parser(sub)
+    _add_train_parser(sub)
+    _add_demo_parser(sub)
+    for subparser in sub.choices.values():
+        _add_verbosity(subparser, default=argparse.SUPPRESS)
+    return parser
+
+
+def _add_ingest_parser(sub: _Subparsers) -> None:
+    """The ``ingest`` subcommand: one CT volume -> one dataset store."""
     p = sub.add_parser(
         "ingest",
         help="DICOM series folder, NIfTI or .npy -> one zarr dataset store",
@@ -113,6 +130,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--remap-uids", action="store_true", help="store keyed replacements of the DICOM UIDs, not the UIDs"
     )
 
+
+def _add_synth_parser(sub: _Subparsers) -> None:
+    """The ``synth`` subcommand: a seeded synthetic cohort with ground truth."""
     p = sub.add_parser(
         "synth",
         help="make a synthetic CTC cohort with ground truth",
@@ -142,6 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="the stress variant: stool without air pockets, at the polyps' HU, less tagged",
     )
 
+
+def _add_run_parser(sub: _Subparsers) -> None:
+    """The ``run`` subcommand: the cohort workflow on dataset stores."""
     p = sub.add_parser(
         "run",
         help="run the cohort workflow on dataset stores",
@@ -186,6 +209,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_model_option(p)
 
+
+def _add_train_parser(sub: _Subparsers) -> None:
+    """The ``train`` subcommand: fit the candidate classifier on stores with ground truth."""
     p = sub.add_parser(
         "train",
         help="train the candidate classifier on stores with ground truth",
@@ -224,6 +250,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_scheduler_options(p)
 
+
+def _add_demo_parser(sub: _Subparsers) -> None:
+    """The ``demo`` subcommand: synthetic cohort + full run on a local cluster."""
     p = sub.add_parser(
         "demo",
         help="synthetic cohort + full run on a local cluster with the dashboard",
@@ -244,9 +273,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_model_option(p)
     _add_scheduler_options(p, default="processes")
-    for subparser in sub.choices.values():
-        _add_verbosity(subparser, default=argparse.SUPPRESS)
-    return parser
 
 
 # run and demo score candidates with the same model by default (demo is a run)
