@@ -9,6 +9,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import dask
 import numpy as np
@@ -28,6 +29,10 @@ from ctc_cad.tasks.methods import PAPER_METHODS, parse_methods
 
 from . import dataset as ds_graph
 from .guard import one_line
+
+if TYPE_CHECKING:
+    from dask.delayed import Delayed
+
 from .schedulers import (
     DEFAULT_CONNECT_TIMEOUT,
     DEFAULT_WORKER_TIMEOUT,
@@ -237,84 +242,24 @@ def _run_locked(
     task_timeout,
     model,
 ) -> dict:
-    # ~90 lines: the per-store guard (open, verify, plan, graph) then the run and the summary;
-    # split further it would pass a dozen locals around
+    """``run_cohort`` with ``out``'s lock held: plan every store, compute, summarise, report."""
     params = run_parameters(estimators, chunk_mm, model)
-    pfp = rs.params_fingerprint(params)
-    all_stores = [s for s, _ in named]
-
-    status: dict[str, dict] = {}
-    truth: dict[str, object] = {}
-    claimed: dict[str, str] = {}  # dataset id -> the store that has it (failed ones too)
-    where: dict[str, Path] = {}  # dataset id -> its store's path (never written: the report reads CT)
-    todo, graphs = [], []
-    for index, (store, rel) in enumerate(named):
-        key, stage = _store_key(store, index), "open"
-        try:
-            attrs = read_attrs(store)
-            dataset_id = check_dataset_id(
-                attrs.get("dataset_id") or store.name.removesuffix(".zarr"), what="dataset id"
-            )
-            key = dataset_id
-            if dataset_id.lower() in RESERVED_RESULT_NAMES:
-                raise ValueError(f"dataset id {dataset_id!r} is a name the run writes in --out")
-            if dataset_id in claimed:
-                raise ValueError(f"dataset id {dataset_id!r} appears twice (also {claimed[dataset_id]})")
-            claimed[dataset_id] = rel
-            where[dataset_id] = store
-            if dataset_id in status:  # an earlier failure keyed by its folder name gives way
-                status[f"{dataset_id}-{len(named) + index}"] = status.pop(dataset_id)
-            ddir = rs.dataset_results_dir(out, dataset_id)
-            for other in all_stores:
-                if overlaps(ddir, other):
-                    raise UnsafePathError(
-                        f"results folder {dataset_id} would overlap the input store {other.name}"
-                    )
-            verify_store(store, max_voxels=max_voxels)
-            fingerprint = rs.store_fingerprint(store)
-            done = None if force else rs.results_current(ddir, fingerprint=fingerprint, params_fp=pfp)
-            if done is not None:
-                status[dataset_id] = {  # the id is claimed: no other entry can hold it
-                    "status": "skipped",
-                    "store": rel,
-                    "record": done,
-                    "_truth": attrs.get("ground_truth"),
-                }
-                continue
-            record = {
-                "dataset_id": dataset_id,
-                "store": rel,
-                "fingerprint": fingerprint,
-                "params_fingerprint": pfp,
-                "params": params,
-                "patient_id": attrs.get("patient_id"),
-                "position": attrs.get("position"),
-            }
-            stage = "graph"
-            _graph_size_check(
-                attrs,
-                chunk_mm,
-                bytes_per_voxel=MESH_BYTES_PER_VOXEL,
-                memory_limit=task_memory_budget(memory_limit, workers, scheduler),
-            )
-            graphs.append(
-                ds_graph.dataset_graph(
-                    store,
-                    ddir,
-                    estimators,
-                    chunk_mm=chunk_mm,
-                    record=record,
-                    model=model,
-                    task_timeout=task_timeout,
-                    finish=False,  # the match task needs the other position (below)
-                )
-            )
-            todo.append((dataset_id, store, rel))
-            truth[dataset_id] = attrs.get("ground_truth")
-        except Exception as exc:  # noqa: BLE001 - a bad input is that dataset's failure only
-            taken = key in status or claimed.get(key, rel) != rel
-            status[key if not taken else f"{key}-{index}"] = _failed(stage, one_line(exc), store, rel)
-
+    status, truth, where, todo, graphs = _plan_stores(
+        named,
+        out,
+        estimators,
+        params=params,
+        force=force,
+        max_voxels=max_voxels,
+        graph_options={
+            "chunk_mm": chunk_mm,
+            "memory_limit": memory_limit,
+            "workers": workers,
+            "scheduler": scheduler,
+            "model": model,
+            "task_timeout": task_timeout,
+        },
+    )
     graphs = _finish_graphs(graphs, todo, status, out)
     log.info(
         "%d datasets: %d to compute, %d already complete",
@@ -336,6 +281,129 @@ def _run_locked(
         if graphs
         else []
     )
+    _collect_results(todo, results, status, truth)
+    _print_failures_and_warnings(status)
+    return _write_summary(
+        out, status, estimators, params=params, scheduler=scheduler, t_start=t_start, stores=where
+    )
+
+
+def _plan_stores(
+    named,
+    out,
+    estimators,
+    *,
+    params,
+    force,
+    max_voxels,
+    graph_options: dict,
+) -> tuple[dict[str, dict], dict[str, object], dict[str, Path], list, list]:
+    """Open, verify and plan every store: skipped (current results), to compute (its graph, not
+    yet finished) or failed (a one-line error), never stopping at one bad store.
+
+    Returns ``(status, truth, where, todo, graphs)``: status by dataset id (skipped and failed so
+    far), ground truth of the datasets to compute, each dataset id's store path, the
+    ``(dataset_id, store, rel)`` to compute and their graphs, in the same order.
+    ``graph_options`` are ``_dataset_graph``'s keyword arguments after ``record``.
+    """
+    pfp = rs.params_fingerprint(params)
+    status: dict[str, dict] = {}
+    truth: dict[str, object] = {}
+    claimed: dict[str, str] = {}  # dataset id -> the store that has it (failed ones too)
+    where: dict[str, Path] = {}  # dataset id -> its store's path (never written: the report reads CT)
+    todo, graphs = [], []
+    for index, (store, rel) in enumerate(named):
+        key, stage = _store_key(store, index), "open"
+        try:
+            attrs = read_attrs(store)
+            dataset_id = check_dataset_id(
+                attrs.get("dataset_id") or store.name.removesuffix(".zarr"), what="dataset id"
+            )
+            key = dataset_id
+            ddir = _claim_dataset(
+                dataset_id, store, rel, index, out, named, status=status, claimed=claimed, where=where
+            )
+            verify_store(store, max_voxels=max_voxels)
+            fingerprint = rs.store_fingerprint(store)
+            done = None if force else rs.results_current(ddir, fingerprint=fingerprint, params_fp=pfp)
+            if done is not None:
+                status[dataset_id] = {  # the id is claimed: no other entry can hold it
+                    "status": "skipped",
+                    "store": rel,
+                    "record": done,
+                    "_truth": attrs.get("ground_truth"),
+                }
+                continue
+            stage = "graph"
+            graphs.append(
+                _dataset_graph(
+                    store,
+                    ddir,
+                    attrs,
+                    estimators,
+                    record={
+                        "dataset_id": dataset_id,
+                        "store": rel,
+                        "fingerprint": fingerprint,
+                        "params_fingerprint": pfp,
+                        "params": params,
+                        "patient_id": attrs.get("patient_id"),
+                        "position": attrs.get("position"),
+                    },
+                    **graph_options,
+                )
+            )
+            todo.append((dataset_id, store, rel))
+            truth[dataset_id] = attrs.get("ground_truth")
+        except Exception as exc:  # noqa: BLE001 - a bad input is that dataset's failure only
+            taken = key in status or claimed.get(key, rel) != rel
+            status[key if not taken else f"{key}-{index}"] = _failed(stage, one_line(exc), store, rel)
+    return status, truth, where, todo, graphs
+
+
+def _dataset_graph(
+    store, ddir, attrs, estimators, *, record, chunk_mm, memory_limit, workers, scheduler, model, task_timeout
+) -> Delayed:
+    """One dataset's graph, unfinished (``_finish_graphs`` adds the match task, which needs the
+    other position); ValueError first if its graph or mesh task could not fit (``_graph_size_check``)."""
+    _graph_size_check(
+        attrs,
+        chunk_mm,
+        bytes_per_voxel=MESH_BYTES_PER_VOXEL,
+        memory_limit=task_memory_budget(memory_limit, workers, scheduler),
+    )
+    return ds_graph.dataset_graph(
+        store,
+        ddir,
+        estimators,
+        chunk_mm=chunk_mm,
+        record=record,
+        model=model,
+        task_timeout=task_timeout,
+        finish=False,
+    )
+
+
+def _claim_dataset(dataset_id, store, rel, index, out, named, *, status, claimed, where) -> Path:
+    """Claim ``dataset_id`` for the store at ``rel`` (filling ``claimed`` and ``where``) and return
+    its results folder; ValueError or UnsafePathError if the id or that folder is unusable."""
+    if dataset_id.lower() in RESERVED_RESULT_NAMES:
+        raise ValueError(f"dataset id {dataset_id!r} is a name the run writes in --out")
+    if dataset_id in claimed:
+        raise ValueError(f"dataset id {dataset_id!r} appears twice (also {claimed[dataset_id]})")
+    claimed[dataset_id] = rel
+    where[dataset_id] = store
+    if dataset_id in status:  # an earlier failure keyed by its folder name gives way
+        status[f"{dataset_id}-{len(named) + index}"] = status.pop(dataset_id)
+    ddir = rs.dataset_results_dir(out, dataset_id)
+    for other, _ in named:
+        if overlaps(ddir, other):
+            raise UnsafePathError(f"results folder {dataset_id} would overlap the input store {other.name}")
+    return ddir
+
+
+def _collect_results(todo: list, results: list, status: dict, truth: dict) -> None:
+    """Enter each computed dataset's outcome in ``status``: complete, or failed with its stage."""
     for (dataset_id, store, rel), res in zip(todo, results, strict=True):
         if isinstance(res, ds_graph.Failure):
             # a failed dataset leaves no folder (results are written atomically); an older
@@ -350,6 +418,10 @@ def _run_locked(
                 "record": res,
                 "_truth": truth[dataset_id],
             }
+
+
+def _print_failures_and_warnings(status: dict) -> None:
+    """One stderr line per failed dataset, then the acquisition warnings (the first few)."""
     warned = []
     for dataset_id, st in sorted(status.items()):
         if st["status"] == "failed":
@@ -370,6 +442,9 @@ def _run_locked(
             file=sys.stderr,
         )
 
+
+def _write_summary(out, status: dict, estimators, *, params, scheduler, t_start, stores) -> dict:
+    """Evaluate, write summary.json, then the report (a failed report is noted in summary.json)."""
     summary = evaluate_results(out, status, estimators)
     summary["wall_seconds"] = time.perf_counter() - t_start
     # a rerun's wall time covers only what it computed: name the datasets it reused, whose stage
@@ -380,7 +455,7 @@ def _run_locked(
     summary["params"] = params
     rs.write_json(out / "summary.json", summary)
     try:
-        _write_report(out, summary, stores=where)
+        _write_report(out, summary, stores=stores)
     except Exception as exc:  # noqa: BLE001 - the numbers are in summary.json either way
         print(f"ctc-cad: report not written: {one_line(exc)}", file=sys.stderr)
         summary["report"] = {"status": "failed", "stage": "report", "error": one_line(exc)}
