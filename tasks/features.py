@@ -295,6 +295,124 @@ def _sample_rays(hu, pts, normals, *, spacing, origin, depths):
     return np.where(inside, vals.astype(np.float64), np.nan)
 
 
+def _checked_inputs(verts, normals, labels, curvature):
+    """``verts``, ``normals`` (V, 3), ``labels`` (V,) and the four curvature arrays, as float64/int64."""
+    verts = np.asarray(verts, dtype=np.float64)
+    normals = np.asarray(normals, dtype=np.float64)
+    nv = len(verts)
+    if verts.shape != (nv, 3) or normals.shape != (nv, 3):
+        raise ValueError(f"verts and normals must both be (V, 3), got {verts.shape} and {normals.shape}")
+    labels = np.asarray(labels, dtype=np.int64).reshape(-1)
+    if labels.shape != (nv,):
+        raise ValueError(f"labels must have shape ({nv},), got {labels.shape}")
+    curv = {}
+    for key in ("H", "K", "k1", "k2"):
+        if key not in curvature:
+            raise ValueError(f"curvature has no {key!r}")
+        curv[key] = np.asarray(curvature[key], dtype=np.float64).reshape(-1)
+        if curv[key].shape != (nv,):
+            raise ValueError(f"curvature {key!r} must have shape ({nv},)")
+    return verts, normals, labels, curv
+
+
+def _shape_statistics(
+    out: dict, labels: np.ndarray, curv: dict, count: np.ndarray, area_v: np.ndarray
+) -> None:
+    """Size and curvature statistics of each of the ``len(count)`` clusters, into ``out``."""
+    C = len(count)
+    member = labels >= 0
+    out["n_vertices"] = count
+    out["area_mm2"] = np.bincount(labels[member], weights=area_v[member], minlength=C)
+    si = shape_index(curv["k1"], curv["k2"])
+    cv = curvedness(curv["k1"], curv["k2"])
+    for name, values in (("H", curv["H"]), ("K", curv["K"]), ("shape_index", si), ("curvedness", cv)):
+        out[f"mean_{name}"], out[f"sd_{name}"] = _cluster_stats(values, labels, C)
+
+
+def _cluster_frame(verts: np.ndarray, normals: np.ndarray, labels: np.ndarray, count: np.ndarray):
+    """Centroid (C, 3), unit mean normal (C, 3) and each member vertex's offset from its
+    cluster's centroid (P, 3), P the member vertices in order."""
+    C = len(count)
+    member = labels >= 0
+    lab = labels[member]
+    centroid = np.stack([np.bincount(lab, weights=verts[member, a], minlength=C) for a in range(3)], 1)
+    centroid /= np.maximum(count, 1)[:, None]
+    nsum = np.stack([np.bincount(lab, weights=normals[member, a], minlength=C) for a in range(3)], 1)
+    norm = np.linalg.norm(nsum, axis=1, keepdims=True)
+    nbar = np.where(norm > 0, nsum / np.where(norm > 0, norm, 1.0), [[0.0, 0.0, 1.0]])
+    rel = verts[member] - centroid[lab]
+    return centroid, nbar, rel
+
+
+def _height_mm(verts, normals, labels, centroid, nbar, rel) -> np.ndarray:
+    """Height of each cluster above its surrounding wall (:func:`_height`), (C,) mm."""
+    C = len(centroid)
+    lab = labels[labels >= 0]
+    axial = np.einsum("ij,ij->i", rel, nbar[lab])
+    lateral = np.linalg.norm(rel - axial[:, None] * nbar[lab], axis=1)
+    lat_max = np.zeros(C)
+    np.maximum.at(lat_max, lab, lateral)
+    ax_max = np.full(C, -np.inf)
+    np.maximum.at(ax_max, lab, axial)
+    return _height(verts, normals, labels, centroid, nbar, lat_max, ax_max)
+
+
+def _elongation(
+    labels: np.ndarray, nbar: np.ndarray, rel: np.ndarray, count: np.ndarray, area_v
+) -> np.ndarray:
+    """Ratio of the principal spreads of each cluster in its tangent plane, (C,) ≥ 1.
+
+    PCA in the tangent plane; each vertex stands for a patch of its own area, whose variance
+    (a/12 per axis, a uniform square) keeps a 1-2 vertex cluster finite.
+    """
+    C = len(count)
+    member = labels >= 0
+    lab = labels[member]
+    u, w = _tangent_basis(nbar)
+    pu = np.einsum("ij,ij->i", rel, u[lab])
+    pw = np.einsum("ij,ij->i", rel, w[lab])
+    suu = np.bincount(lab, weights=pu * pu, minlength=C) / count
+    sww = np.bincount(lab, weights=pw * pw, minlength=C) / count
+    suw = np.bincount(lab, weights=pu * pw, minlength=C) / count
+    reg = np.bincount(lab, weights=area_v[member], minlength=C) / count / 12.0
+    half_tr = (suu + sww) / 2.0
+    disc = np.sqrt(((suu - sww) / 2.0) ** 2 + suw**2)
+    return np.sqrt((half_tr + disc + reg) / (half_tr - disc + reg))
+
+
+def _attenuation(out: dict, hu, verts, normals, labels, C: int, *, spacing, origin, depths_mm) -> None:
+    """HU statistics of each cluster sampled ``depths_mm`` below its surface, into ``out``."""
+    member = labels >= 0
+    lab = labels[member]
+    rays = _sample_rays(hu, verts[member], normals[member], spacing=spacing, origin=origin, depths=depths_mm)
+    flat = rays.reshape(-1)
+    flab = np.repeat(lab, rays.shape[1])
+    out["hu_mean"], out["hu_sd"] = _cluster_stats(flat, np.where(np.isfinite(flat), flab, -1), C)
+    n_ok = np.bincount(flab[np.isfinite(flat)], minlength=C).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out["air_fraction"] = np.bincount(flab, weights=flat < AIR_HU, minlength=C) / n_ok
+        out["tagged_fraction"] = np.bincount(flab, weights=flat > TAGGED_HU, minlength=C) / n_ok
+    step = np.diff(np.asarray(depths_mm, dtype=np.float64))
+    if step.size:
+        grad = np.abs(np.diff(rays, axis=1)) / step[None, :]  # (P, D-1) HU/mm
+        out["texture_hu_per_mm"], _ = _cluster_stats(
+            grad.reshape(-1), np.repeat(lab, grad.shape[1]).reshape(-1), C
+        )
+
+
+def _position(out: dict, centroid: np.ndarray, nbar: np.ndarray, *, gravity, fluid_points) -> None:
+    """Orientation to gravity and distance to the nearest air–fluid level, into ``out``."""
+    if gravity is not None:
+        g = np.asarray(gravity, dtype=np.float64)
+        g = g / np.linalg.norm(g)
+        cos = nbar @ g
+        out["normal_gravity_cos"] = cos
+        out["dependent"] = (cos <= DEPENDENT_COS).astype(np.float64)
+    if fluid_points is not None and len(fluid_points):
+        dist, _ = cKDTree(np.asarray(fluid_points, dtype=np.float64)).query(centroid)
+        out["fluid_distance_mm"] = dist
+
+
 def candidate_features(
     verts,
     faces,
@@ -338,91 +456,20 @@ def candidate_features(
     features : dict of str -> (C,) float64
         Every name of :data:`FEATURES`, in that order.
     """
-    verts = np.asarray(verts, dtype=np.float64)
-    normals = np.asarray(normals, dtype=np.float64)
-    nv = len(verts)
-    if verts.shape != (nv, 3) or normals.shape != (nv, 3):
-        raise ValueError(f"verts and normals must both be (V, 3), got {verts.shape} and {normals.shape}")
-    labels = np.asarray(labels, dtype=np.int64).reshape(-1)
-    if labels.shape != (nv,):
-        raise ValueError(f"labels must have shape ({nv},), got {labels.shape}")
-    curv = {}
-    for key in ("H", "K", "k1", "k2"):
-        if key not in curvature:
-            raise ValueError(f"curvature has no {key!r}")
-        curv[key] = np.asarray(curvature[key], dtype=np.float64).reshape(-1)
-        if curv[key].shape != (nv,):
-            raise ValueError(f"curvature {key!r} must have shape ({nv},)")
+    verts, normals, labels, curv = _checked_inputs(verts, normals, labels, curvature)
     if hu is not None and (spacing is None or origin is None):
         raise ValueError("spacing and origin are required with hu")
-    C = int(labels.max()) + 1 if nv else 0
+    C = int(labels.max()) + 1 if len(verts) else 0
     out = {name: np.full(C, np.nan) for name in FEATURE_NAMES}
     if C == 0:
         return out
-    member = labels >= 0
-    lab = labels[member]
-    count = np.bincount(lab, minlength=C).astype(np.float64)
-    out["n_vertices"] = count
+    count = np.bincount(labels[labels >= 0], minlength=C).astype(np.float64)
     area_v = vertex_areas(verts, faces)
-    out["area_mm2"] = np.bincount(lab, weights=area_v[member], minlength=C)
-    si = shape_index(curv["k1"], curv["k2"])
-    cv = curvedness(curv["k1"], curv["k2"])
-    for name, values in (("H", curv["H"]), ("K", curv["K"]), ("shape_index", si), ("curvedness", cv)):
-        out[f"mean_{name}"], out[f"sd_{name}"] = _cluster_stats(values, labels, C)
-
-    # cluster frame: centroid, mean normal, tangent plane
-    centroid = np.stack([np.bincount(lab, weights=verts[member, a], minlength=C) for a in range(3)], 1)
-    centroid /= np.maximum(count, 1)[:, None]
-    nsum = np.stack([np.bincount(lab, weights=normals[member, a], minlength=C) for a in range(3)], 1)
-    norm = np.linalg.norm(nsum, axis=1, keepdims=True)
-    nbar = np.where(norm > 0, nsum / np.where(norm > 0, norm, 1.0), [[0.0, 0.0, 1.0]])
-    rel = verts[member] - centroid[lab]
-    axial = np.einsum("ij,ij->i", rel, nbar[lab])
-    lateral = np.linalg.norm(rel - axial[:, None] * nbar[lab], axis=1)
-    lat_max = np.zeros(C)
-    np.maximum.at(lat_max, lab, lateral)
-    ax_max = np.full(C, -np.inf)
-    np.maximum.at(ax_max, lab, axial)
-    out["height_mm"] = _height(verts, normals, labels, centroid, nbar, lat_max, ax_max)
-
-    # elongation: PCA in the tangent plane; each vertex stands for a patch of its own area,
-    # whose variance (a/12 per axis, a uniform square) keeps a 1-2 vertex cluster finite
-    u, w = _tangent_basis(nbar)
-    pu = np.einsum("ij,ij->i", rel, u[lab])
-    pw = np.einsum("ij,ij->i", rel, w[lab])
-    suu = np.bincount(lab, weights=pu * pu, minlength=C) / count
-    sww = np.bincount(lab, weights=pw * pw, minlength=C) / count
-    suw = np.bincount(lab, weights=pu * pw, minlength=C) / count
-    reg = np.bincount(lab, weights=area_v[member], minlength=C) / count / 12.0
-    half_tr = (suu + sww) / 2.0
-    disc = np.sqrt(((suu - sww) / 2.0) ** 2 + suw**2)
-    out["elongation"] = np.sqrt((half_tr + disc + reg) / (half_tr - disc + reg))
-
+    _shape_statistics(out, labels, curv, count, area_v)
+    centroid, nbar, rel = _cluster_frame(verts, normals, labels, count)
+    out["height_mm"] = _height_mm(verts, normals, labels, centroid, nbar, rel)
+    out["elongation"] = _elongation(labels, nbar, rel, count, area_v)
     if hu is not None:
-        rays = _sample_rays(
-            hu, verts[member], normals[member], spacing=spacing, origin=origin, depths=depths_mm
-        )
-        flat = rays.reshape(-1)
-        flab = np.repeat(lab, rays.shape[1])
-        out["hu_mean"], out["hu_sd"] = _cluster_stats(flat, np.where(np.isfinite(flat), flab, -1), C)
-        n_ok = np.bincount(flab[np.isfinite(flat)], minlength=C).astype(np.float64)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            out["air_fraction"] = np.bincount(flab, weights=flat < AIR_HU, minlength=C) / n_ok
-            out["tagged_fraction"] = np.bincount(flab, weights=flat > TAGGED_HU, minlength=C) / n_ok
-        step = np.diff(np.asarray(depths_mm, dtype=np.float64))
-        if step.size:
-            grad = np.abs(np.diff(rays, axis=1)) / step[None, :]  # (P, D-1) HU/mm
-            out["texture_hu_per_mm"], _ = _cluster_stats(
-                grad.reshape(-1), np.repeat(lab, grad.shape[1]).reshape(-1), C
-            )
-
-    if gravity is not None:
-        g = np.asarray(gravity, dtype=np.float64)
-        g = g / np.linalg.norm(g)
-        cos = nbar @ g
-        out["normal_gravity_cos"] = cos
-        out["dependent"] = (cos <= DEPENDENT_COS).astype(np.float64)
-    if fluid_points is not None and len(fluid_points):
-        dist, _ = cKDTree(np.asarray(fluid_points, dtype=np.float64)).query(centroid)
-        out["fluid_distance_mm"] = dist
+        _attenuation(out, hu, verts, normals, labels, C, spacing=spacing, origin=origin, depths_mm=depths_mm)
+    _position(out, centroid, nbar, gravity=gravity, fluid_points=fluid_points)
     return out
