@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from typing import NamedTuple
 
 import numpy as np
 
@@ -163,6 +164,107 @@ def _scored_tables(tables, scores, ds, rows):
     return out
 
 
+class _Cohort(NamedTuple):
+    """The training samples of :func:`fit_model`, NaN filled, with their patient folds."""
+
+    Xf: np.ndarray  # (N, F) transformed features, NaN replaced by ``fill``
+    y: np.ndarray  # (N,) 1 = hits a polyp
+    ds: np.ndarray  # (N,) index of the dataset (sorted names)
+    rows: np.ndarray  # (N,) row in that dataset's table
+    groups: np.ndarray  # (N,) patient of each sample
+    n_patients: int
+    folds: int
+    fill: np.ndarray  # (F,) training medians (0 for an all-NaN feature)
+    transform: list
+
+
+def _training_cohort(tables, truths, *, features, min_vertices, n_splits) -> _Cohort:
+    """Stack, check and NaN-fill the candidates of ``tables``; patient of each sample."""
+    if set(tables) != set(truths):
+        raise ValueError("tables and truths must have the same datasets")
+    X, y, ds, rows, transform = training_arrays(tables, features=features, min_vertices=min_vertices)
+    if y.sum() == 0 or y.sum() == len(y):
+        raise ValueError("training needs candidates that hit polyps and candidates that do not")
+    names = sorted(tables)
+    patient_of = np.array([str(truths[n]["patient_id"]) for n in names])
+    groups = patient_of[ds]
+    n_patients = len(set(groups))
+    k = max(2, min(n_splits, n_patients))
+    if n_patients < 2:
+        raise ValueError("patient-level cross-validation needs at least two patients")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN feature: filled with 0 below
+        fill = np.nanmedian(np.where(np.isfinite(X), X, np.nan), axis=0)
+    fill = np.where(np.isfinite(fill), fill, 0.0)
+    Xf = np.where(np.isfinite(X), X, fill[None, :])
+    return _Cohort(Xf, y, ds, rows, groups, n_patients, k, fill, transform)
+
+
+def _cv_froc(cohort: _Cohort, cols, tables, truths, *, kind, seed) -> dict:
+    """Out-of-fold FROC curve (:func:`tasks.evaluation.froc`) on the feature columns ``cols``."""
+    c = cohort
+    oof = _oof_scores(c.Xf[:, cols], c.y, c.groups, kind=kind, seed=seed, n_splits=c.folds)
+    inp = froc_inputs(_scored_tables(tables, oof, c.ds, c.rows), truths, score="score")
+    return froc(inp, thresholds=froc_thresholds(inp))
+
+
+def _operating_point(curve: dict, *, fp_target, folds: int) -> tuple[float, dict]:
+    """Threshold at ``fp_target`` false positives per dataset and the cross-validation summary."""
+    levels = sorted({1.0, 2.0, 3.0, 4.0, 6.0, float(fp_target)})
+    op = sensitivity_at_fp(curve, [fp_target])
+    threshold = float(op["threshold"][0])
+    if not math.isfinite(threshold):
+        threshold = 1.0  # nothing meets the target: detect nothing rather than everything
+    cv = {
+        "folds": folds,
+        "fp_levels": levels,
+        "sensitivity_all": sensitivity_at_fp(curve, levels)["sensitivity"],
+        "sensitivity_ge6mm": sensitivity_at_fp(curve, levels, size=GE6)["sensitivity"],
+        "operating_point": {
+            "threshold": threshold,
+            "fp_per_dataset": float(op["fp"][0]),
+            "sensitivity_all": float(op["sensitivity"][0]),
+            "sensitivity_ge6mm": float(sensitivity_at_fp(curve, [fp_target], size=GE6)["sensitivity"][0]),
+        },
+    }
+    return threshold, cv
+
+
+def _ablation(cohort: _Cohort, tables, truths, *, features, fp_target, kind, seed) -> dict:
+    """Out-of-fold sensitivities at ``fp_target`` without each of :data:`FEATURE_GROUPS`."""
+    abl = {}
+    for g, members in FEATURE_GROUPS.items():
+        cols = [i for i, f in enumerate(features) if f not in members]
+        c = _cv_froc(cohort, cols, tables, truths, kind=kind, seed=seed)
+        abl[g] = {
+            "sensitivity_ge6mm_at_target": float(
+                sensitivity_at_fp(c, [fp_target], size=GE6)["sensitivity"][0]
+            ),
+            "sensitivity_all_at_target": float(sensitivity_at_fp(c, [fp_target])["sensitivity"][0]),
+        }
+    return abl
+
+
+def _feature_weights(est, *, kind, features) -> list:
+    """``{"feature", "weight"}`` of the fitted estimator, largest magnitude first."""
+    if kind == "logistic":
+        w = est.steps[-1][1].coef_[0]  # per SD of the standardised feature
+    else:
+        w = est.feature_importances_
+    weights = sorted(zip(features, (float(v) for v in w), strict=True), key=lambda t: -abs(t[1]))
+    return [{"feature": f, "weight": v} for f, v in weights]
+
+
+def _checked_export(est, Xf: np.ndarray, **export) -> dict:
+    """:func:`export_model`, checked to reproduce the estimator on ``Xf`` (pure-numpy scorer)."""
+    model = export_model(est, **export)
+    m = validate_model(model)
+    ref = est.predict_proba(Xf)[:, 1]
+    if not np.allclose(predict_proba(m, Xf), ref, rtol=0, atol=1e-9):
+        raise AssertionError("exported model does not reproduce scikit-learn")
+    return model
+
+
 def fit_model(
     tables,
     truths,
@@ -202,90 +304,32 @@ def fit_model(
         JSON model; ``training`` holds the cohort counts, the out-of-fold FROC points, the
         feature weights and the ablation.
     """
-    if set(tables) != set(truths):
-        raise ValueError("tables and truths must have the same datasets")
-    X, y, ds, rows, transform = training_arrays(tables, features=features, min_vertices=min_vertices)
-    if y.sum() == 0 or y.sum() == len(y):
-        raise ValueError("training needs candidates that hit polyps and candidates that do not")
-    names = sorted(tables)
-    patient_of = np.array([str(truths[n]["patient_id"]) for n in names])
-    groups = patient_of[ds]
-    n_patients = len(set(groups))
-    k = max(2, min(n_splits, n_patients))
-    if n_patients < 2:
-        raise ValueError("patient-level cross-validation needs at least two patients")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN feature: filled with 0 below
-        fill = np.nanmedian(np.where(np.isfinite(X), X, np.nan), axis=0)
-    fill = np.where(np.isfinite(fill), fill, 0.0)
-    Xf = np.where(np.isfinite(X), X, fill[None, :])
-
-    def _cv(cols):
-        oof = _oof_scores(Xf[:, cols], y, groups, kind=kind, seed=seed, n_splits=k)
-        inp = froc_inputs(_scored_tables(tables, oof, ds, rows), truths, score="score")
-        curve = froc(inp, thresholds=froc_thresholds(inp))
-        return curve
-
-    all_cols = list(range(len(features)))
-    curve = _cv(all_cols)
-    levels = sorted({1.0, 2.0, 3.0, 4.0, 6.0, float(fp_target)})
-    op = sensitivity_at_fp(curve, [fp_target])
-    threshold = float(op["threshold"][0])
-    if not math.isfinite(threshold):
-        threshold = 1.0  # nothing meets the target: detect nothing rather than everything
-    cv = {
-        "folds": k,
-        "fp_levels": levels,
-        "sensitivity_all": sensitivity_at_fp(curve, levels)["sensitivity"],
-        "sensitivity_ge6mm": sensitivity_at_fp(curve, levels, size=GE6)["sensitivity"],
-        "operating_point": {
-            "threshold": threshold,
-            "fp_per_dataset": float(op["fp"][0]),
-            "sensitivity_all": float(op["sensitivity"][0]),
-            "sensitivity_ge6mm": float(sensitivity_at_fp(curve, [fp_target], size=GE6)["sensitivity"][0]),
-        },
-    }
+    cohort = _training_cohort(tables, truths, features=features, min_vertices=min_vertices, n_splits=n_splits)
+    curve = _cv_froc(cohort, list(range(len(features))), tables, truths, kind=kind, seed=seed)
+    threshold, cv = _operating_point(curve, fp_target=fp_target, folds=cohort.folds)
     abl = {}
     if ablation:
-        for g, members in FEATURE_GROUPS.items():
-            cols = [i for i, f in enumerate(features) if f not in members]
-            c = _cv(cols)
-            abl[g] = {
-                "sensitivity_ge6mm_at_target": float(
-                    sensitivity_at_fp(c, [fp_target], size=GE6)["sensitivity"][0]
-                ),
-                "sensitivity_all_at_target": float(sensitivity_at_fp(c, [fp_target])["sensitivity"][0]),
-            }
-    est = _estimator(kind, seed).fit(Xf, y)
-    if kind == "logistic":
-        w = est.steps[-1][1].coef_[0]  # per SD of the standardised feature
-    else:
-        w = est.feature_importances_
-    weights = sorted(zip(features, (float(v) for v in w), strict=True), key=lambda t: -abs(t[1]))
+        abl = _ablation(cohort, tables, truths, features=features, fp_target=fp_target, kind=kind, seed=seed)
+    est = _estimator(kind, seed).fit(cohort.Xf, cohort.y)
     training = {
-        "n_datasets": len(names),
-        "n_patients": n_patients,
+        "n_datasets": len(tables),
+        "n_patients": cohort.n_patients,
         "n_polyps": int(sum(len(ps) for ps in froc_inputs(tables, truths, score="n_vertices")["polyps"])),
-        "n_candidates": int(len(y)),
-        "n_positive": int(y.sum()),
+        "n_candidates": int(len(cohort.y)),
+        "n_positive": int(cohort.y.sum()),
         "fp_target": float(fp_target),
         "cv": cv,
-        "feature_weights": [{"feature": f, "weight": v} for f, v in weights],
+        "feature_weights": _feature_weights(est, kind=kind, features=features),
         "ablation_without_group": abl,
     }
-    model = export_model(
+    return _checked_export(
         est,
+        cohort.Xf,
         kind=kind,
         features=features,
-        transform=transform,
-        fill=fill,
+        transform=cohort.transform,
+        fill=cohort.fill,
         threshold=threshold,
         min_vertices=min_vertices,
         training=training,
     )
-    # the exported model must reproduce the estimator (pure-numpy scorer)
-    m = validate_model(model)
-    ref = est.predict_proba(Xf)[:, 1]
-    if not np.allclose(predict_proba(m, Xf), ref, rtol=0, atol=1e-9):
-        raise AssertionError("exported model does not reproduce scikit-learn")
-    return model
