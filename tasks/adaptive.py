@@ -81,6 +81,7 @@ def _solve_s(cuu, cuv, cvv, cau, cav, cbu, cbv, det):
     return a, b, c
 
 
+# one function on purpose: a single loop nest that numba JIT-compiles as one unit
 @njit(cache=True, nogil=True)
 def _normal_fit_kernel(
     verts,
@@ -337,6 +338,7 @@ def _face_normal_sum(verts, faces, out):
             out[v, 2] += cx
 
 
+# one function on purpose: a single loop nest that numba JIT-compiles as one unit
 @njit(cache=True, nogil=True)
 def _cell_fit_kernel(pos, nrm, e1, e2, row, indptr, indices, cc, agg, cg, radius, sigma_frac, out):
     """Coarse-level fit of seed i (position pos[i], normal nrm[i]) on the cells of
@@ -528,6 +530,7 @@ def _cell_graph(cell, order, counts, indptr, indices, C):
     return ptr, out[:pos].copy()
 
 
+# long only by its numpydoc docstring (under 70 lines of code)
 def adaptive_curvature(
     verts,
     normals,

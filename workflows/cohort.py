@@ -132,6 +132,7 @@ def _graph_size_check(attrs: dict, chunk_mm: float | None, *, bytes_per_voxel: f
         )
 
 
+# long only by its numpydoc docstring (under 70 lines of code)
 def run_cohort(
     inputs,
     out,

@@ -60,6 +60,7 @@ def _check_target(input_path: Path, store_path: Path, overwrite: bool) -> None:
         )
 
 
+# long only by its numpydoc docstring (under 70 lines of code)
 def ingest(
     input_path,
     store_path,
