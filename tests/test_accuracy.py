@@ -4,29 +4,15 @@ Only claims the full run confirms are asserted, on its smallest cases: CT-like p
 0.7 x 0.7 x 1.5 mm with 20 HU noise, through the project's prepare_surface / estimate.
 """
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
+from bench_modules import load_benchmark
 from scipy import ndimage
 
 from ctc_cad.tasks.patch import FLAG_FALLBACK
 from ctc_cad.tasks.pipeline import estimate
 
-_BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, _BENCH / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
-pa = _load("phantom_accuracy")
+pa = load_benchmark("phantom_accuracy")
 
 
 def _run(ph, methods):
@@ -200,7 +186,7 @@ def test_peers_oriented_to_the_lumen_convention(sphere5):
     pytest.importorskip("trimesh")
     pytest.importorskip("vtk")
     pytest.importorskip("rtree")
-    peers = _load("peers")
+    peers = load_benchmark("peers")
     surf, seeds, truth, _ = sphere5
     from ctc_cad.tasks.surface import mesh_vertex_normals
 

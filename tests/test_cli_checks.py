@@ -3,46 +3,13 @@ unreachable cluster is one line, a non-zero exit and a few seconds, and no store
 
 from __future__ import annotations
 
-import socket
-import threading
 import time
 
 import pytest
+from hostile_helpers import closed_port
 
 from ctc_cad.workflows import cohort
 from ctc_cad.workflows.cli import main
-
-
-def _closed_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]  # closed again when the block ends: nothing listens there
-
-
-@pytest.fixture
-def silent_port():
-    """A socket that accepts connections and never answers (a hung or foreign service)."""
-    srv = socket.socket()
-    srv.bind(("127.0.0.1", 0))
-    srv.listen(8)
-    held, stop = [], threading.Event()
-
-    def serve():
-        srv.settimeout(0.1)
-        while not stop.is_set():
-            try:
-                held.append(srv.accept()[0])
-            except OSError:
-                pass
-
-    t = threading.Thread(target=serve, daemon=True)
-    t.start()
-    yield srv.getsockname()[1]
-    stop.set()
-    t.join()
-    for c in held:
-        c.close()
-    srv.close()
 
 
 @pytest.fixture
@@ -119,7 +86,7 @@ def test_unreachable_scheduler_is_one_line_within_5_s_and_no_store_is_read(
     no_store_may_be_read, tmp_path, capsys, silent_port, kind
 ):
     data, touched = no_store_may_be_read
-    port = _closed_port() if kind == "closed" else silent_port
+    port = closed_port() if kind == "closed" else silent_port
     argv = ["run", str(data), "--out", str(tmp_path / "out"), "--scheduler", f"tcp://127.0.0.1:{port}"]
     # the silent one waits for the default connect timeout (5 s) less a margin, given explicitly
     line, took = _one_line_error(capsys, argv + (["--connect-timeout", "3"] if kind == "silent" else []))
@@ -129,7 +96,7 @@ def test_unreachable_scheduler_is_one_line_within_5_s_and_no_store_is_read(
 
 def test_demo_checks_the_scheduler_before_making_the_cohort(no_store_may_be_read, tmp_path, capsys):
     _, touched = no_store_may_be_read
-    port = _closed_port()
+    port = closed_port()
     line, took = _one_line_error(
         capsys, ["demo", "--out", str(tmp_path / "demo"), "--scheduler", f"tcp://127.0.0.1:{port}"]
     )

@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+from hand_cohort import hand_cohort, polyp, table
 
 from ctc_cad.tasks.evaluation import (
     FP_CATEGORIES,
@@ -18,11 +19,6 @@ from ctc_cad.tasks.evaluation import (
     operating_point,
     size_class,
 )
-
-
-def polyp(pid, centre, diameter):
-    return {"polyp_id": pid, "centre_mm": centre, "diameter_mm": diameter}
-
 
 # --- matching --------------------------------------------------------------------------------
 
@@ -77,31 +73,6 @@ def test_size_classes_paper_bounds():
 
 
 # --- cohort metrics on a hand example -----------------------------------------------------------
-
-
-def table(rows):
-    n = np.array([r[0] for r in rows], dtype=np.int64)
-    pid = np.array([r[1] for r in rows], dtype="<U8")
-    return {"n_vertices": n, "polyp_id": pid}
-
-
-def hand_cohort():
-    """Two patients x (supine, prone). P2 also has a polyp called 'p1' (a different polyp)."""
-    p1 = [polyp("p1", (0, 0, 0), 4.0), polyp("p2", (50, 0, 0), 8.0)]
-    p2 = [polyp("q1", (0, 0, 0), 25.0), polyp("p1", (80, 0, 0), 12.0)]
-    gts = {
-        "A": {"patient_id": "P1", "position": "supine", "polyps": p1},
-        "B": {"patient_id": "P1", "position": "prone", "polyps": p1},
-        "C": {"patient_id": "P2", "position": "supine", "polyps": p2},
-        "D": {"patient_id": "P2", "position": "prone", "polyps": p2},
-    }
-    tables = {
-        "A": table([(10, "p1"), (20, ""), (9, "")]),
-        "B": table([(15, "p2"), (12, "p1"), (30, "")]),
-        "C": table([(11, "q1"), (16, "")]),
-        "D": table([]),
-    }
-    return tables, gts
 
 
 def test_cohort_sensitivity_either_position_and_per_patient_identity():

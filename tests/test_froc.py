@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from hand_cohort import hand_cohort, polyp
 
 from ctc_cad.tasks.evaluation import (
     cohort_metrics,
@@ -10,36 +11,6 @@ from ctc_cad.tasks.evaluation import (
     froc_inputs,
     sensitivity_at_fp,
 )
-
-
-def polyp(pid, centre, diameter):
-    return {"polyp_id": pid, "centre_mm": centre, "diameter_mm": diameter}
-
-
-def table(rows):
-    return {
-        "n_vertices": np.array([r[0] for r in rows], dtype=np.int64),
-        "polyp_id": np.array([r[1] for r in rows], dtype="<U8"),
-    }
-
-
-def hand_cohort():
-    """P1: p1 small (4 mm), p2 medium; P2: q1 mass, its own p1 large (never hit)."""
-    p1 = [polyp("p1", (0, 0, 0), 4.0), polyp("p2", (50, 0, 0), 8.0)]
-    p2 = [polyp("q1", (0, 0, 0), 25.0), polyp("p1", (80, 0, 0), 12.0)]
-    gts = {
-        "A": {"patient_id": "P1", "position": "supine", "polyps": p1},
-        "B": {"patient_id": "P1", "position": "prone", "polyps": p1},
-        "C": {"patient_id": "P2", "position": "supine", "polyps": p2},
-        "D": {"patient_id": "P2", "position": "prone", "polyps": p2},
-    }
-    tables = {
-        "A": table([(10, "p1"), (20, ""), (9, "")]),
-        "B": table([(15, "p2"), (12, "p1"), (30, "")]),
-        "C": table([(11, "q1"), (16, "")]),
-        "D": table([]),
-    }
-    return tables, gts
 
 
 def test_froc_exact_points_either_position():

@@ -13,7 +13,6 @@ import json
 import os
 import resource
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -25,6 +24,7 @@ import pytest
 from hostile_helpers import (
     METHODS,
     chunk_files,
+    closed_port,
     copy_store,
     edit_attrs,
     make_cohort,
@@ -534,46 +534,12 @@ def test_store_deleted_after_its_dataset_completed(work, monkeypatch):
 # ---------------------------------------------------------------- no hangs
 
 
-@pytest.fixture
-def silent_port():
-    """A socket that accepts connections and never says a word."""
-    srv = socket.socket()
-    srv.bind(("127.0.0.1", 0))
-    srv.listen(16)
-    held, stop = [], threading.Event()
-
-    def serve():
-        srv.settimeout(0.2)
-        while not stop.is_set():
-            try:
-                held.append(srv.accept()[0])
-            except OSError:
-                pass
-
-    t = threading.Thread(target=serve, daemon=True)
-    t.start()
-    yield srv.getsockname()[1]
-    stop.set()
-    t.join()
-    for c in held:
-        c.close()
-    srv.close()
-
-
-def _closed_port():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
 @pytest.mark.parametrize("kind", ["silent", "closed", "unreachable"])
 def test_unanswering_scheduler_ends_in_seconds_with_one_line(work, kind, silent_port, capsys):
     tmp, data, out, victim = work
     address = {
         "silent": f"tcp://127.0.0.1:{silent_port}",
-        "closed": f"tcp://127.0.0.1:{_closed_port()}",
+        "closed": f"tcp://127.0.0.1:{closed_port()}",
         "unreachable": "tcp://192.0.2.1:8786",  # TEST-NET-1: never routed
     }[kind]
     t0 = time.monotonic()

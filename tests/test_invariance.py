@@ -5,19 +5,15 @@ its faces shuffled and each face's corners rotated (same orientation). H must ag
 relative at every vertex: the neighbourhoods and fits see only geometry.
 """
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
+from bench_modules import load_benchmark
 from skimage.measure import marching_cubes
 
 from ctc_cad.tasks.methods import DEFAULT_METHODS, PATCH_MODELS
 from ctc_cad.tasks.pipeline import estimate, prepare_surface
 from ctc_cad.tasks.surface import mesh_vertex_normals
 
-_BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 MESH_ESTIMATORS = (
     *PATCH_MODELS,
     "spline@3",
@@ -27,14 +23,6 @@ MESH_ESTIMATORS = (
     "normal-fit@3",
     "adaptive@6",
 )
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, _BENCH / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _relabelled(verts, normals, faces, seed):
@@ -62,7 +50,7 @@ def ball():
 @pytest.fixture(scope="module")
 def ct_tube():
     """CT-like air tube (R = 6 mm, 1.5 x 0.7 x 0.7 mm, 20 HU noise) through prepare_surface."""
-    pa = _load("phantom_accuracy")
+    pa = load_benchmark("phantom_accuracy")
     ph = pa.tube(pa.GRIDS["aniso"], R=6.0, length=24.0)
     surf = prepare_surface(ph.hu, spacing=ph.spacing, origin=ph.origin)
     return ph, surf
@@ -121,7 +109,7 @@ def test_default_agrees_on_an_axis_flipped_volume(ct_tube, axis):
         tuple(sorted(t)) for t in surf["faces"].tolist()
     }
     # score the tube's wall (H = 1/(2R)), not its flat end caps where H = 0
-    q = surf["verts"] - _load("phantom_accuracy").OFFSET
+    q = surf["verts"] - load_benchmark("phantom_accuracy").OFFSET
     wall = (np.abs(np.hypot(q[:, 0], q[:, 2]) - 6.0) < 1.0) & (np.abs(q[:, 1]) < 8.0)
     for method in DEFAULT_METHODS.split(","):
         if method == "kernel":

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hand_cohort import hand_truth, table
 from skimage.measure import marching_cubes
 
 from ctc_cad.storage import results as rs
@@ -26,31 +27,13 @@ from ctc_cad.workflows.report import (
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-def polyp(pid, centre, diameter):
-    return {"polyp_id": pid, "centre_mm": centre, "diameter_mm": diameter}
-
-
-def table(rows):
-    return {
-        "n_vertices": np.array([r[0] for r in rows], dtype=np.int64),
-        "polyp_id": np.array([r[1] for r in rows], dtype="<U8"),
-    }
-
-
 def two_methods():
     kernel, patch, gts = two_method_tables()
     return {"kernel": cohort_metrics(kernel, gts), "two-stage": cohort_metrics(patch, gts)}
 
 
 def two_method_tables():
-    p1 = [polyp("p1", (0, 0, 0), 4.0), polyp("p2", (50, 0, 0), 8.0)]
-    p2 = [polyp("q1", (0, 0, 0), 25.0), polyp("p1", (80, 0, 0), 12.0)]
-    gts = {
-        "A": {"patient_id": "P1", "position": "supine", "polyps": p1},
-        "B": {"patient_id": "P1", "position": "prone", "polyps": p1},
-        "C": {"patient_id": "P2", "position": "supine", "polyps": p2},
-        "D": {"patient_id": "P2", "position": "prone", "polyps": p2},
-    }
+    gts = hand_truth()
     kernel = {
         "A": table([(10, "p1"), (20, ""), (9, "")]),
         "B": table([(15, "p2"), (12, "p1"), (30, "")]),

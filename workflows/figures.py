@@ -230,14 +230,21 @@ def froc_figure(metrics_by_method: dict) -> Figure:
                     fontsize=7,
                     color=line.get_color(),
                 )
-    ax.set_xlim(0, 1.15 * xmax if xmax > 0 else 1.0)
+    _finish_froc_axes(
+        ax, 1.15 * xmax if xmax > 0 else 1.0, "FROC: sensitivity against false positives, N = 9…16"
+    )
+    return fig
+
+
+def _finish_froc_axes(ax, x_right: float, title: str) -> None:
+    """Limits, labels, grid and legend shared by the FROC figures."""
+    ax.set_xlim(0, x_right)
     ax.set_ylim(0, 105)
     ax.set_xlabel("false positives per dataset")
     ax.set_ylabel("per-polyp sensitivity (%)")
-    ax.set_title("FROC: sensitivity against false positives, N = 9…16", fontsize=10)
+    ax.set_title(title, fontsize=10)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
-    return fig
 
 
 def froc_ci_figure(froc_by_method: dict, *, marks: dict | None = None, fp_max: float | None = None) -> Figure:
@@ -298,13 +305,7 @@ def froc_ci_figure(froc_by_method: dict, *, marks: dict | None = None, fp_max: f
                 marked.append(float(fp))
     if fp_max is None:
         fp_max = min(right, 4 * max(marked)) if marked and max(marked) > 0 else right
-    ax.set_xlim(0, fp_max * 1.05 if fp_max > 0 else 1.0)
-    ax.set_ylim(0, 105)
-    ax.set_xlabel("false positives per dataset")
-    ax.set_ylabel("per-polyp sensitivity (%)")
-    ax.set_title("FROC with per-patient bootstrap 95 % bands", fontsize=10)
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
+    _finish_froc_axes(ax, fp_max * 1.05 if fp_max > 0 else 1.0, "FROC with per-patient bootstrap 95 % bands")
     return fig
 
 

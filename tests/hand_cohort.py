@@ -1,0 +1,42 @@
+"""A hand-made two-patient cohort (supine + prone each) with known candidate tables, shared by
+the evaluation, FROC and report tests."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def polyp(pid, centre, diameter):
+    return {"polyp_id": pid, "centre_mm": centre, "diameter_mm": diameter}
+
+
+def table(rows):
+    """A candidate table from (n_vertices, polyp_id) rows ('' for a false positive)."""
+    return {
+        "n_vertices": np.array([r[0] for r in rows], dtype=np.int64),
+        "polyp_id": np.array([r[1] for r in rows], dtype="<U8"),
+    }
+
+
+def hand_truth():
+    """P1: p1 small (4 mm), p2 medium; P2: q1 mass, and a different polyp also called 'p1'
+    (large)."""
+    p1 = [polyp("p1", (0, 0, 0), 4.0), polyp("p2", (50, 0, 0), 8.0)]
+    p2 = [polyp("q1", (0, 0, 0), 25.0), polyp("p1", (80, 0, 0), 12.0)]
+    return {
+        "A": {"patient_id": "P1", "position": "supine", "polyps": p1},
+        "B": {"patient_id": "P1", "position": "prone", "polyps": p1},
+        "C": {"patient_id": "P2", "position": "supine", "polyps": p2},
+        "D": {"patient_id": "P2", "position": "prone", "polyps": p2},
+    }
+
+
+def hand_cohort():
+    """(tables, truth): P2's own p1 is never hit; dataset D has no candidate."""
+    tables = {
+        "A": table([(10, "p1"), (20, ""), (9, "")]),
+        "B": table([(15, "p2"), (12, "p1"), (30, "")]),
+        "C": table([(11, "q1"), (16, "")]),
+        "D": table([]),
+    }
+    return tables, hand_truth()
