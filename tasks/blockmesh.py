@@ -30,10 +30,10 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from scipy import ndimage
 
 from . import lumenblocks as lb
 from .lumen import check_colonic_gas, join_cleansed_content, outside_mask, runs_to_mask
+from .morphology import box_max
 from .surface import (
     DEFAULT_LEVEL,
     NORMAL_EPS,
@@ -139,7 +139,7 @@ def mesh_slab(
     # cubes z0 .. z1 - 1 (the last slab: up to the volume's last cube) read slices z0 .. z1,
     # their keep mask the lumen one slice further
     a, b = z0 - ext_z0, min(z1, n_slices - 1) - ext_z0 + 1
-    keep = ndimage.binary_dilation(lumen[max(a - 1, 0) : b + 1], structure=np.ones((3, 3, 3), bool))
+    keep = box_max(lumen[max(a - 1, 0) : b + 1], (1, 1, 1))  # the 3x3x3 dilation, fast
     keep = keep[a - max(a - 1, 0) :][: b - a]
     del lumen
     empty = np.zeros((0, 3), np.float64), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.float64)

@@ -37,6 +37,8 @@ import numpy as np
 from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
+from .morphology import box_max
+
 __all__ = [
     "DEFAULT_LEVEL",
     "NORMAL_EPS",
@@ -652,7 +654,7 @@ def wall_mesh(
         bs = np.asarray(block_shape)
         if bs.shape != (3,) or bs.dtype.kind not in "iu" or np.any(bs < 1) or np.any(bs > _MAX_BLOCK):
             raise ValueError(f"block_shape must be 3 integers in 1..{_MAX_BLOCK}, got {block_shape!r}")
-    keep = ndimage.binary_dilation(lumen, structure=np.ones((3, 3, 3), bool))
+    keep = box_max(lumen, (1, 1, 1))  # the 3x3x3 dilation, fast
     n_cubes = [s - 1 for s in hu.shape]
     blocks = []
     for z0 in _block_starts(n_cubes[0], int(bs[0])):

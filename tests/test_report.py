@@ -374,6 +374,44 @@ def test_dataset_page_gallery_of_ct_planes(tmp_path):
     assert red.any() and abs(np.hypot(rr - r, cc - c).mean() - 6.0 / p) < 0.5
 
 
+def test_gallery_follows_the_classifier_when_it_decided(tmp_path):
+    """With a ``detected`` column (a model scored the rows), only its marks get CT planes:
+    a large cluster it rejected does not, whatever the paper's N says."""
+    from ctc_cad.storage.volume import write_volume
+
+    hu = np.full((30, 40, 40), 40, np.int16)
+    store = write_volume(tmp_path / "A.zarr", hu, spacing=(1.5, 0.75, 0.75), origin=(10.0, -5.0, 0.0))
+    ddir = tmp_path / "out" / "A"
+    ddir.mkdir(parents=True)
+    rs.write_json(ddir / rs.COMPLETE, {"status": "complete"})
+    cols = [
+        "method",
+        "z",
+        "y",
+        "x",
+        "n_vertices",
+        "mean_H",
+        "mean_SI",
+        "polyp_id",
+        "fp_source",
+        "score",
+        "detected",
+    ]
+    base = dict(method="kernel", z=30.0, y=10.0, x=15.0, mean_H=-0.25, mean_SI=0.9, polyp_id="", fp_source="")
+    rows = [
+        {**base, "n_vertices": 80, "score": 0.01, "detected": 0},  # large, rejected by the model
+        {**base, "n_vertices": 20, "score": 0.9, "detected": 1, "polyp_id": "p1"},
+        {**base, "method": "two-stage", "n_vertices": 50, "score": "", "detected": ""},  # not scored
+    ]
+    rs.write_csv(ddir / rs.CANDIDATES, cols, rows)
+    write_report(tmp_path / "out", {"datasets": {"A": {"status": "complete"}}}, stores={"A": store})
+    sub = (tmp_path / "out" / "datasets" / "A.html").read_text()
+    assert len(embedded_pngs(sub)) == 1 and 'alt="#2 kernel: polyp p1, 20 vertices' in sub
+    assert sub.count("yes (classifier)") == 1 and "yes (N ≥ 9)" in sub  # the two-stage row's N rule
+    assert "detected candidates shown" not in sub
+    well_formed(sub)
+
+
 @pytest.mark.filterwarnings("ignore:The data type", "ignore:Consolidated metadata")
 def test_snapshots_from_results_folder(tmp_path):
     import xarray as xr

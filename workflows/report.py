@@ -729,6 +729,10 @@ def _candidates_and_gallery(rows, detect_n, store, *, gallery, min_n, patches=No
     table_rows, shots = [], []
     thumbs = _thumbnailer(store) if rows and gallery else None
     scored = any(r.get("score") not in (None, "") for r in rows)
+    # rows a classifier decided (its "detected" column): the gallery shows its marks only, a
+    # few per dataset, not every cluster over the paper's N (60 pictures cost ~10 s a page)
+    decided = any(r.get("detected") not in (None, "") for r in rows)
+    n_eligible = 0
     for k, r in enumerate(rows, 1):
         n = int(r["n_vertices"])
         n_detect = detect_n.get(r["method"], min_n)
@@ -752,9 +756,15 @@ def _candidates_and_gallery(rows, detect_n, store, *, gallery, min_n, patches=No
         if scored:
             row["score"] = f"{float(r['score']):.3f}" if r.get("score") not in (None, "") else ""
         row["truth"] = truth
-        row["detected"] = f"yes (N ≥ {n_detect})" if n >= n_detect else ""
+        if r.get("detected") not in (None, ""):
+            is_detected = str(r["detected"]).strip().lower() in ("1", "true", "yes")
+            row["detected"] = "yes (classifier)" if is_detected else ""
+        else:
+            is_detected = n >= n_detect and not decided
+            row["detected"] = f"yes (N ≥ {n_detect})" if n >= n_detect else ""
         table_rows.append(row)
-        if n >= n_detect and thumbs is not None and len(shots) < gallery:
+        n_eligible += is_detected
+        if is_detected and thumbs is not None and len(shots) < gallery:
             img = thumbs(_centroid(r))
             if img is not None:
                 where = f", LPS ({row['LPS x, y, z (mm)']}) mm" if lps else ""
@@ -770,7 +780,7 @@ def _candidates_and_gallery(rows, detect_n, store, *, gallery, min_n, patches=No
     note = ""
     if thumbs is None and rows and gallery:
         note = "CT planes not shown: the input store is not readable from here."
-    elif thumbs is not None and sum(1 for t in table_rows if t["detected"]) > len(shots):
+    elif thumbs is not None and n_eligible > len(shots):
         note = f"CT planes of the first {len(shots)} detected candidates shown."
     return _table(table_rows), shots, note
 
