@@ -29,6 +29,7 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
+from numba import njit
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
@@ -185,25 +186,13 @@ def air_fluid_levels(hu, *, spacing, origin, gravity, min_area_mm2: float = 50.0
     if abs(g[axis]) < 0.99:
         return np.empty((0, 3))
     down = 1 if g[axis] > 0 else -1
-    tagged = hu > FLUID_HU
-    air = hu < AIR_HU
     reach = max(1, int(np.ceil(reach_mm / spacing[axis] - 1e-9)))
     n = hu.shape[axis]
-    iface = np.zeros(hu.shape, dtype=bool)
-    # first tagged voxel below air: tagged at i, not tagged at i - down, air at i - k * down
-    for k in range(1, min(reach, n - 1) + 1):
-        here = [slice(None)] * 3
-        above = [slice(None)] * 3
-        here[axis] = slice(k, None) if down > 0 else slice(None, n - k)
-        above[axis] = slice(None, n - k) if down > 0 else slice(k, None)
-        iface[tuple(here)] |= tagged[tuple(here)] & air[tuple(above)]
-    one = [slice(None)] * 3
-    prev = [slice(None)] * 3
-    one[axis] = slice(1, None) if down > 0 else slice(None, n - 1)
-    prev[axis] = slice(None, n - 1) if down > 0 else slice(1, None)
-    iface[tuple(one)] &= ~tagged[tuple(prev)]
+    if hu.dtype.kind not in "iuf":
+        hu = hu.astype(np.float32)
+    per_plane_count = _interface_voxels(hu, axis, down, min(reach, n - 1), np.zeros(0, np.bool_))[0]
     pixel_area = float(np.prod(np.delete(spacing, axis)))
-    per_plane = iface.sum(axis=tuple(a for a in range(3) if a != axis)) * pixel_area
+    per_plane = per_plane_count * pixel_area
     padded = np.pad(per_plane, 6, constant_values=np.nan)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN beyond a thin volume's edge
@@ -214,10 +203,59 @@ def air_fluid_levels(hu, *, spacing, origin, gravity, min_area_mm2: float = 50.0
     planes = np.flatnonzero((per_plane >= min_area_mm2) & ~(per_plane < LEVEL_SPIKE * base))
     keep = np.zeros(hu.shape[axis], dtype=bool)
     keep[planes] = True
-    shape = [1, 1, 1]
-    shape[axis] = -1
-    idx = np.argwhere(iface & keep.reshape(shape))
+    idx = (
+        _interface_voxels(hu, axis, down, min(reach, n - 1), keep)[1]
+        if len(planes)
+        else np.zeros((0, 3), np.int64)
+    )
     return origin + idx * spacing
+
+
+# one pass over the volume instead of ~8 whole-volume bool arrays (5x faster at paper scale).
+# An interface voxel: fluid (> FLUID_HU), the voxel one step against gravity not fluid, and air
+# (< AIR_HU) within ``reach`` steps against gravity. Returns the count per plane along ``axis``
+# and, when ``keep`` is given (a bool per plane), the interface voxels of the kept planes in
+# raster (np.argwhere) order.
+@njit(cache=True, nogil=True)
+def _interface_voxels(hu, axis, down, reach, keep):
+    n_z, n_y, n_x = hu.shape
+    n = hu.shape[axis]
+    counts = np.zeros(n, np.int64)
+    collect = keep.shape[0] > 0
+    pts = np.zeros((1024, 3), np.int64)
+    m = 0
+    for z in range(n_z):
+        for y in range(n_y):
+            for x in range(n_x):
+                if not hu[z, y, x] > FLUID_HU:
+                    continue
+                i = z if axis == 0 else (y if axis == 1 else x)
+                if collect and not keep[i]:
+                    continue
+                j = i - down
+                if 0 <= j < n:
+                    v = hu[j, y, x] if axis == 0 else (hu[z, j, x] if axis == 1 else hu[z, y, j])
+                    if v > FLUID_HU:
+                        continue
+                hit = False
+                for k in range(1, reach + 1):
+                    j = i - k * down
+                    if 0 <= j < n:
+                        v = hu[j, y, x] if axis == 0 else (hu[z, j, x] if axis == 1 else hu[z, y, j])
+                        if v < AIR_HU:
+                            hit = True
+                            break
+                if not hit:
+                    continue
+                counts[i] += 1
+                if collect:
+                    if m == pts.shape[0]:
+                        grown = np.zeros((2 * m, 3), np.int64)
+                        grown[:m] = pts
+                        pts = grown
+                    pts[m, 0], pts[m, 1], pts[m, 2] = z, y, x
+                    m += 1
+    return counts, pts[:m]
 
 
 def _cluster_stats(values, labels, n):
@@ -289,8 +327,13 @@ def _sample_rays(hu, pts, normals, *, spacing, origin, depths):
     idx = (q - origin) / spacing
     shape = np.asarray(hu.shape)
     inside = np.all((idx >= 0) & (idx <= shape - 1), axis=2)
+    # linear interpolation reads the int16 HU as doubles, as it would a float32 copy (exact):
+    # no whole-volume copy per call
+    hu = np.asarray(hu)
+    if hu.dtype.kind not in "iuf" or hu.dtype.itemsize > 4:
+        hu = hu.astype(np.float32)
     vals = ndimage.map_coordinates(
-        np.asarray(hu, dtype=np.float32), idx.reshape(-1, 3).T, order=1, mode="nearest"
+        hu, idx.reshape(-1, 3).T, order=1, mode="nearest", output=np.float32
     ).reshape(idx.shape[:2])
     return np.where(inside, vals.astype(np.float64), np.nan)
 

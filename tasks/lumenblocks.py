@@ -210,8 +210,17 @@ def slab_statistics(
         t_lab, n_t, content = _labelled(t_open, _CUBE, z0)
         del t_open
         out["content"] = content
-        out["content_counts"] = np.bincount(t_lab.ravel(), minlength=n_t + 1).astype(np.int64)
+        out["content_counts"] = _run_counts(content["runs"], content["values"], n_t, t_lab.size)
     return out
+
+
+def _run_counts(runs, values, n, size):
+    """Voxels per label 0..n of a label volume of ``size`` voxels from its run-length code
+    (``np.bincount(labels.ravel())`` without another pass over the volume)."""
+    lengths = (runs[:, 3].astype(np.int64) - runs[:, 2]).astype(np.float64)  # exact below 2**53
+    counts = np.bincount(values, weights=lengths, minlength=n + 1).astype(np.int64)
+    counts[0] = size - counts[1:].sum()
+    return counts
 
 
 def _face_pairs(below, above, diagonal):

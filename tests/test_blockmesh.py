@@ -199,3 +199,17 @@ def test_no_colonic_gas_and_bad_slabs_fail_clearly():
         lb.slab_ranges(10, 0)
     with pytest.raises(ValueError, match="cover"):
         lb.segment_slabs([], read=_reader(hu), shape=hu.shape, spacing=SP)
+
+
+def test_label_counts_from_runs_equal_bincount():
+    from scipy import ndimage
+
+    from ctc_cad.tasks.lumenblocks import _run_counts, labels_to_runs
+
+    rng = np.random.default_rng(3)
+    for shape in [(1, 1, 1), (4, 9, 7), (9, 16, 33)]:
+        lab, n = ndimage.label(rng.random(shape) < 0.4, structure=np.ones((3, 3, 3), bool))
+        runs, values = labels_to_runs(lab, z0=5)
+        assert np.array_equal(
+            _run_counts(runs, values, n, lab.size), np.bincount(lab.ravel(), minlength=n + 1)
+        )

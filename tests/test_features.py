@@ -168,3 +168,41 @@ def test_gravity_direction_positions_and_affine():
     # an axial series with rows along -y (flipped): affine voxel (k, j, i) -> (x, y, z)
     A = np.array([[0, 0, 0.7, 0], [0, -0.7, 0, 0], [1.25, 0, 0, 0], [0, 0, 0, 1.0]])
     np.testing.assert_allclose(gravity_direction("supine", lps_affine=A), [0, -1, 0])
+
+
+def _interface_reference(hu, axis, down, reach):
+    """Interface voxels by whole-array shifts (the straightforward form of the rule)."""
+    from ctc_cad.tasks.features import AIR_HU, FLUID_HU
+
+    tagged, air = hu > FLUID_HU, hu < AIR_HU
+    n = hu.shape[axis]
+    iface = np.zeros(hu.shape, dtype=bool)
+    for k in range(1, min(reach, n - 1) + 1):
+        here, above = [slice(None)] * 3, [slice(None)] * 3
+        here[axis] = slice(k, None) if down > 0 else slice(None, n - k)
+        above[axis] = slice(None, n - k) if down > 0 else slice(k, None)
+        iface[tuple(here)] |= tagged[tuple(here)] & air[tuple(above)]
+    one, prev = [slice(None)] * 3, [slice(None)] * 3
+    one[axis] = slice(1, None) if down > 0 else slice(None, n - 1)
+    prev[axis] = slice(None, n - 1) if down > 0 else slice(1, None)
+    iface[tuple(one)] &= ~tagged[tuple(prev)]
+    return iface
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+@pytest.mark.parametrize("down", [1, -1])
+def test_interface_voxels_equal_the_array_rule(axis, down):
+    from ctc_cad.tasks.features import _interface_voxels
+
+    rng = np.random.default_rng(axis * 7 + down + 1)
+    hu = rng.choice(np.array([-1000, -600, -50, 40, 300], np.int16), size=(7, 9, 11))
+    for reach in (1, 2, 3):
+        want = _interface_reference(hu, axis, down, reach)
+        r = min(reach, hu.shape[axis] - 1)
+        counts, _ = _interface_voxels(hu, axis, down, r, np.zeros(0, np.bool_))
+        assert np.array_equal(counts, want.sum(axis=tuple(a for a in range(3) if a != axis)))
+        keep = rng.random(hu.shape[axis]) < 0.5
+        shape = [1, 1, 1]
+        shape[axis] = -1
+        _, pts = _interface_voxels(hu, axis, down, r, keep)
+        assert np.array_equal(pts, np.argwhere(want & keep.reshape(shape)))
