@@ -46,7 +46,7 @@ from numba import njit
 from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
-from .morphology import box_max, dilate_cross, erode_cross
+from .morphology import bounding_box, box_max, dilate_cross, erode_cross
 from .surface import _check_triple, _check_volume
 
 __all__ = [
@@ -667,9 +667,9 @@ def join_cleansed_content(lumen, colonic, clean, outside_of, *, spacing, rim_mm=
         return
     # only near the content: the box of the colonic voxels grown by the rim
     r = _rim_voxels(spacing, rim_mm)
-    idx = np.argwhere(colonic)
-    lo = np.maximum(idx.min(axis=0) - r - 1, 0)
-    hi = np.minimum(idx.max(axis=0) + r + 2, colonic.shape)
+    first, last = bounding_box(colonic)  # type: ignore[misc]  # colonic.any() above
+    lo = np.maximum(first - r - 1, 0)
+    hi = np.minimum(last + r + 2, colonic.shape)
     box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
     zone = ndimage.binary_dilation(colonic[box], structure=_ellipsoid(r))
     lumen[box] |= zone & (clean[box] < air_hu) & ~outside_of(box[0])[:, box[1], box[2]]

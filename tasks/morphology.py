@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["box_max", "erode_cross", "dilate_cross"]
+__all__ = ["box_max", "erode_cross", "dilate_cross", "bounding_box"]
 
 
 def _pair(ndim: int, axis: int, k: int) -> tuple[tuple[slice, ...], tuple[slice, ...]]:
@@ -91,3 +91,20 @@ def dilate_cross(mask: np.ndarray) -> np.ndarray:
             dst, s = _pair(mask.ndim, axis, k)
             out[dst] |= mask[s]
     return out
+
+
+def bounding_box(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """First and last index per axis of the True voxels (inclusive), or None if there is none.
+
+    ``np.argwhere(mask).min(axis=0)`` / ``.max(axis=0)`` without the (N, 3) index array: one
+    ``any`` projection per axis (a tagged slab can hold millions of True voxels).
+    """
+    lo, hi = [], []
+    for axis in range(mask.ndim):
+        other = tuple(a for a in range(mask.ndim) if a != axis)
+        hit = np.flatnonzero(mask.any(axis=other))
+        if len(hit) == 0:
+            return None
+        lo.append(hit[0])
+        hi.append(hit[-1])
+    return np.array(lo, dtype=np.int64), np.array(hi, dtype=np.int64)

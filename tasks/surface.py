@@ -37,7 +37,7 @@ import numpy as np
 from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
-from .morphology import box_max
+from .morphology import bounding_box, box_max
 
 __all__ = [
     "DEFAULT_LEVEL",
@@ -219,10 +219,10 @@ def cleanse_tagged(
         return result
     # every change lies within the rim of the colonic voxels and reads within the rim of those
     # (plus 2 voxels for the opening): work in that box only, the same result, much faster
-    idx = np.argwhere(colonic)
+    first, last = bounding_box(colonic)  # type: ignore[misc]  # colonic.any() above
     pad = 2 * r + 3
-    lo = np.maximum(idx.min(axis=0) - pad, 0)
-    hi = np.minimum(idx.max(axis=0) + pad + 1, colonic.shape)
+    lo = np.maximum(first - pad, 0)
+    hi = np.minimum(last + pad + 1, colonic.shape)
     box = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi, strict=True))
     levels = (tagged_hu, air_hu, tissue_hu, air_value, max_content_hu)
     _cleanse_in_place(result[box], colonic[box], r, *levels)  # result[box] is a view

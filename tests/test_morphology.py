@@ -42,3 +42,15 @@ def test_box_matches_scipy(mask):
 def test_box_max_refuses_negative_values():
     with pytest.raises(ValueError, match="non-negative"):
         box_max(np.array([[[-1, 0]]]), (0, 0, 1))
+
+
+@pytest.mark.parametrize("mask", list(_masks()))
+def test_bounding_box_equals_argwhere_extremes(mask):
+    from ctc_cad.tasks.morphology import bounding_box
+
+    idx = np.argwhere(mask)
+    got = bounding_box(mask)
+    if len(idx) == 0:
+        assert got is None
+    else:
+        assert np.array_equal(got[0], idx.min(axis=0)) and np.array_equal(got[1], idx.max(axis=0))
