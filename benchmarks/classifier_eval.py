@@ -4,7 +4,8 @@
 
 RESULTS_DIR is a ``ctc-cad run`` results folder of stores with ground truth (run with or without
 ``--model``: the candidates' features are scored here with the model, exactly as
-``run --model`` does, so one held-out run serves several models). Prints, for each score, the
+``run --model`` does, so one held-out run serves several models; a model of several estimators
+is scored on their candidates together and its FROC counts marks). Prints, for each score, the
 sensitivity (all polyps and polyps >= 6 mm) at 1, 2, 3, 4, 6 and 8 false positives per dataset with
 per-patient bootstrap 95 % intervals (2000 resamples, seed 0), and the model's operating point.
 Several results folders make one cohort (their datasets and patients prefixed by the folder's
@@ -21,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ctc_cad.storage import results as rs
-from ctc_cad.tasks.classifier import score_table
+from ctc_cad.tasks.classifier import score_marks
 from ctc_cad.tasks.evaluation import froc_bootstrap, froc_inputs, froc_thresholds
 from ctc_cad.workflows.classify import read_model
 from ctc_cad.workflows.train import load_training_set
@@ -37,22 +38,25 @@ def main(argv=None) -> int:
     ap.add_argument("--csv", type=Path, default=None, help="write the table here too")
     args = ap.parse_args(argv)
     model = read_model(args.model)
-    args.method = args.method or model.get("method") or "kernel"
+    names = [args.method] if args.method else model.get("methods") or [model.get("method") or "kernel"]
     tables, truths = {}, {}
     for res in args.results:
         summary = json.loads((res / "summary.json").read_text())
-        t, g = load_training_set(res, summary, args.method)
+        t, g = load_training_set(res, summary, names)
         pre = f"{res.name}:" if len(args.results) > 1 else ""
         tables.update({pre + d: v for d, v in t.items()})
         truths.update({pre + d: dict(v, patient_id=pre + str(v["patient_id"])) for d, v in g.items()})
     scored = {}
     n_det = n_tp = 0
     for d, t in tables.items():
-        s, det = score_table(t, model)
+        s, det, mark = score_marks(t, model)
+        first = mark == np.arange(len(s))  # a mark counts once: its first candidate
         stored = t["score"]
         if np.isfinite(stored).any() and not np.allclose(stored, s, equal_nan=True, rtol=0, atol=1e-9):
             print(f"warning: {d}: the run's scores are not this model's", file=sys.stderr)
-        scored[d] = {"score": s, "n_vertices": t["n_vertices"], "polyp_id": t["polyp_id"]}
+        # the paper's filter: the first estimator's candidates by size
+        nv = np.where(t["method"] == names[0], t["n_vertices"], np.nan)
+        scored[d] = {"score": np.where(first, s, np.nan), "n_vertices": nv, "polyp_id": t["polyp_id"]}
         n_det += int(det.sum())
         n_tp += int((det & (t["polyp_id"] != "")).sum())
     rows = []
@@ -78,14 +82,14 @@ def main(argv=None) -> int:
     r = froc_bootstrap(inp, thresholds=np.array([model["threshold"]]), fp_levels=[1e9], seed=0)
     c = r["curve"]
     n_patients = len(inp["patients"])
-    print(f"{len(tables)} datasets, {n_patients} patients, {c['total']} polyps; method {args.method}")
+    print(f"{len(tables)} datasets, {n_patients} patients, {c['total']} polyps; methods {','.join(names)}")
     print(
         f"operating point (threshold {model['threshold']:.4f}): sensitivity {c['sensitivity'][0]:.3f} "
         f"[{c['sensitivity_ci'][0, 0]:.3f}, {c['sensitivity_ci'][0, 1]:.3f}], >= 6 mm "
         f"{c['by_size']['medium']['found'][0] + c['by_size']['large']['found'][0] + c['by_size']['mass']['found'][0]}"
         f"/{sum(c['by_size'][k]['total'] for k in ('medium', 'large', 'mass'))}, "
         f"{c['fp_per_dataset'][0]:.2f} FP/dataset [{c['fp_per_dataset_ci'][0, 0]:.2f}, "
-        f"{c['fp_per_dataset_ci'][0, 1]:.2f}]; {n_det} detected, {n_tp} on polyps"
+        f"{c['fp_per_dataset_ci'][0, 1]:.2f}]; {n_det} marks detected, {n_tp} on polyps"
     )
     print("| score | polyps | FP/dataset <= | sensitivity | 95 % CI | FP/dataset |")
     print("|---|---|---|---|---|---|")

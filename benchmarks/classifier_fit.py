@@ -1,14 +1,17 @@
 """Fit the classifier on a finished results folder, as ``ctc-cad train`` does after its run.
 
-    python benchmarks/classifier_fit.py RESULTS_DIR --out MODEL.json [--method kernel]
-        [--kind logistic] [--fp-target 3] [--folds 4] [--without GROUP] [--compare]
+    python benchmarks/classifier_fit.py RESULTS_DIR --out MODEL.json [--method kernel,two-stage]
+        [--kind gradient-boosting] [--fp-target 3] [--fp-confidence 0.9] [--folds 4]
+        [--without GROUP] [--compare]
 
 RESULTS_DIR is a ``ctc-cad run`` folder (or the output of ``benchmarks/classifier_matching.py``)
 of stores with ground truth; its candidates.csv rows are labelled and fitted with
 ``tasks.training.fit_model`` (patient-level cross-validation, operating point on the
-out-of-fold scores of this cohort only). ``--compare`` prints the cross-validated sensitivity
-at 2, 3 and 4 FP/dataset of every method and model kind in the folder instead (the choice of
-the default model), without writing a model.
+out-of-fold scores of this cohort only). ``--method`` with several estimators (comma separated)
+trains one model of their candidates together, merged into marks. ``--compare`` prints the
+cross-validated sensitivity at 1, 2, 3 and 4 FP/dataset of every method, of kernel + two-stage
+and of all the folder's methods together, for each model kind, instead (the choice of the default
+model), without writing a model.
 """
 
 from __future__ import annotations
@@ -20,17 +23,33 @@ from pathlib import Path
 
 from ctc_cad.storage import results as rs
 from ctc_cad.tasks.training import FEATURE_GROUPS, MODEL_FEATURES, fit_model
-from ctc_cad.workflows.train import load_training_set
+from ctc_cad.workflows.train import (
+    DEFAULT_FP_CONFIDENCE,
+    DEFAULT_TRAIN_KIND,
+    DEFAULT_TRAIN_METHODS,
+    load_training_set,
+)
 
 
-def _fit(results, summary, method, kind, fp_target, folds, ablation=True, without=()):
-    tables, truths = load_training_set(results, summary, method)
+def _fit(results, summary, method, kind, fp_target, folds, ablation=True, without=(), fp_confidence=None):
+    names = method.split(",")
+    tables, truths = load_training_set(results, summary, names)
     drop = {f for g in without for f in FEATURE_GROUPS[g]}
     features = tuple(f for f in MODEL_FEATURES if f not in drop)
     model = fit_model(
-        tables, truths, kind=kind, fp_target=fp_target, n_splits=folds, ablation=ablation, features=features
+        tables,
+        truths,
+        kind=kind,
+        fp_target=fp_target,
+        fp_confidence=fp_confidence,
+        n_splits=folds,
+        ablation=ablation,
+        features=features,
+        methods=names if len(names) > 1 else None,
     )
-    model["method"] = model["training"]["method"] = method  # as ctc-cad train writes it
+    model["training"]["method"] = method  # as ctc-cad train writes it
+    if len(names) == 1:
+        model["method"] = method
     return model
 
 
@@ -38,9 +57,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("results", type=Path)
     ap.add_argument("--out", type=Path)
-    ap.add_argument("--method", default="kernel")
-    ap.add_argument("--kind", default="logistic")
+    ap.add_argument("--method", default=DEFAULT_TRAIN_METHODS)
+    ap.add_argument("--kind", default=DEFAULT_TRAIN_KIND)
     ap.add_argument("--fp-target", type=float, default=3.0)
+    ap.add_argument("--fp-confidence", type=float, default=DEFAULT_FP_CONFIDENCE, help="0: no margin")
     ap.add_argument("--folds", type=int, default=4)
     ap.add_argument("--compare", action="store_true")
     ap.add_argument(
@@ -53,29 +73,37 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     summary = json.loads((args.results / "summary.json").read_text())
     if args.compare:
-        methods = summary["params"]["estimators"]
-        print("method     kind               cv sens>=6mm at 2/3/4 FP   all at 2/3 FP   op FP")
+        single = [e["name"] for e in summary["params"]["estimators"]]
+        methods = [*single, "kernel,two-stage", ",".join(single)] if len(single) > 2 else single
+        print("method                     kind               cv sens>=6mm at 1/2/3/4 FP   all at 1/2/3 FP")
         ranked = []
-        for e in methods:
+        for method in dict.fromkeys(methods):
             for kind in ("logistic", "gradient-boosting"):
-                m = _fit(args.results, summary, e["name"], kind, args.fp_target, args.folds, ablation=False)
+                m = _fit(args.results, summary, method, kind, args.fp_target, args.folds, ablation=False)
                 cv = m["training"]["cv"]
                 lv = cv["fp_levels"]
-                g6 = [cv["sensitivity_ge6mm"][lv.index(x)] for x in (2.0, 3.0, 4.0)]
-                a = [cv["sensitivity_all"][lv.index(x)] for x in (2.0, 3.0)]
+                g6 = [cv["sensitivity_ge6mm"][lv.index(x)] for x in (1.0, 2.0, 3.0, 4.0)]
+                a = [cv["sensitivity_all"][lv.index(x)] for x in (1.0, 2.0, 3.0)]
                 print(
-                    f"{e['name']:10s} {kind:18s} {g6[0]:.3f} {g6[1]:.3f} {g6[2]:.3f}          "
-                    f"{a[0]:.3f} {a[1]:.3f}   {cv['operating_point']['fp_per_dataset']:.2f}"
+                    f"{method:26s} {kind:18s} {g6[0]:.3f} {g6[1]:.3f} {g6[2]:.3f} {g6[3]:.3f}     "
+                    f"{a[0]:.3f} {a[1]:.3f} {a[2]:.3f}"
                 )
-                # the choice: polyps >= 6 mm at the target, then all polyps there, then at 2 FP
-                ranked.append(((g6[1], a[1], g6[0], a[0]), e["name"], kind))
-        best = max(ranked, key=lambda r: r[0])
+                # the choice: polyps >= 6 mm at the target, then at 2 and 1 FP, then all polyps
+                ranked.append(((g6[2], g6[1], g6[0], a[2], a[1], a[0]), method, kind))
+        best = max(ranked, key=lambda r: r[0])  # ties: the first listed (fewer methods, logistic)
         print(f"best by cross-validation: {best[1]} {best[2]}")
         return 0
     if args.out is None:
         ap.error("--out is required without --compare")
     model = _fit(
-        args.results, summary, args.method, args.kind, args.fp_target, args.folds, without=args.without
+        args.results,
+        summary,
+        args.method,
+        args.kind,
+        args.fp_target,
+        args.folds,
+        without=args.without,
+        fp_confidence=args.fp_confidence or None,
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     rs.write_json(args.out, model)
@@ -84,7 +112,11 @@ def main(argv=None) -> int:
     print("weights:", ", ".join(f"{w['feature']} {w['weight']:+.2f}" for w in tr["feature_weights"][:8]))
     print("ablation (sensitivity >= 6 mm at the target without each group):")
     for g, a in tr["ablation_without_group"].items():
-        print(f"  {g:15s} {a['sensitivity_ge6mm_at_target']:.3f} (all {a['sensitivity_all_at_target']:.3f})")
+        low = " / ".join(f"{v:.3f}" for v in a["sensitivity_ge6mm_at_levels"])
+        print(
+            f"  {g:15s} {a['sensitivity_ge6mm_at_target']:.3f} (all {a['sensitivity_all_at_target']:.3f}); "
+            f">= 6 mm at 1 / 2 FP {low}"
+        )
     return 0
 
 

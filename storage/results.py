@@ -107,7 +107,7 @@ FEATURE_COLUMNS = [
     "matched",
     "match_distance_mm",
 ]
-SCORE_COLUMNS = ["score", "detected"]
+SCORE_COLUMNS = ["score", "detected", "mark"]
 CANDIDATE_COLUMNS += FEATURE_COLUMNS + SCORE_COLUMNS
 
 # curvature.zarr variables and coordinates: name -> (units, long_name). Per-estimator ones have

@@ -20,6 +20,12 @@ A model is a JSON object (never a pickle: opening a model file must not execute 
     goes left when x[feature] ≤ threshold, compared in float32 as scikit-learn does).
 ``method`` (optional)
     The estimator whose candidates the model scores (``ctc-cad train --method``); absent: any.
+``methods``, ``merge_mm`` (optional)
+    A model of several estimators' candidates together (``ctc-cad train --method
+    kernel,two-stage``): it scores the candidates of every estimator named, and candidates
+    within ``merge_mm`` of a higher-scoring one (any of those estimators) are merged into its
+    mark (:func:`merge_marks`), so a polyp found by any estimator can be detected and a spot
+    counts once. Its features may include ``method=<name>`` (1 for that estimator's rows).
 ``threshold``
     The operating point on the score: ``detected`` = score ≥ threshold.
 ``min_vertices``
@@ -36,11 +42,23 @@ from collections.abc import Mapping
 
 import numpy as np
 
-__all__ = ["MODEL_FORMAT", "validate_model", "load_model", "feature_matrix", "predict_proba", "score_table"]
+__all__ = [
+    "MODEL_FORMAT",
+    "METHOD_FEATURE",
+    "validate_model",
+    "load_model",
+    "feature_matrix",
+    "predict_proba",
+    "score_table",
+    "merge_marks",
+    "score_marks",
+]
 
 MODEL_FORMAT = "ctc-cad-classifier"
 _TRANSFORMS = ("none", "log1p")
 _KINDS = ("logistic", "gradient-boosting")
+# a feature "method=<name>" is 1 on the rows of that estimator (models of several estimators)
+METHOD_FEATURE = "method="
 
 
 def _expit(x):
@@ -112,6 +130,14 @@ def validate_model(model):
     if method is not None and not isinstance(method, str):
         raise ValueError("model 'method' must be an estimator name")
     m["method"] = method
+    methods = model.get("methods")
+    if methods is not None:
+        if not methods or not all(isinstance(e, str) and e for e in methods):
+            raise ValueError("model 'methods' must be a non-empty list of estimator names")
+        merge = float(model.get("merge_mm", math.nan))
+        if not (math.isfinite(merge) and merge > 0):
+            raise ValueError("model 'merge_mm' must be a positive number of mm")
+        m["methods"], m["merge_mm"] = list(methods), merge
     m["threshold"] = float(model.get("threshold", 0.5))
     m["min_vertices"] = int(model.get("min_vertices", 1))
     return m
@@ -139,6 +165,12 @@ def feature_matrix(table, model):
     """
     cols = []
     for name, tr in zip(model["features"], model["transform"], strict=True):
+        if name.startswith(METHOD_FEATURE):
+            if "method" not in table:
+                raise ValueError(f"candidate table has no 'method' column (feature {name!r})")
+            want = name.removeprefix(METHOD_FEATURE)
+            cols.append(np.array([str(v) == want for v in table["method"]], dtype=np.float64))
+            continue
         if name not in table:
             raise ValueError(f"candidate table has no feature {name!r}")
         col = np.array([math.nan if v in ("", None) else float(v) for v in table[name]], dtype=np.float64)
@@ -190,3 +222,88 @@ def score_table(table, model):
     n = np.asarray([float(v) for v in table["n_vertices"]], dtype=np.float64)
     s = np.where(n >= model["min_vertices"], s, np.nan)
     return s, (s >= model["threshold"]) & (n >= model["min_vertices"])
+
+
+def merge_marks(zyx, score, *, radius_mm: float) -> np.ndarray:
+    """The mark each candidate belongs to: greedy non-maximum suppression by score.
+
+    The highest-scoring candidate not yet merged opens a mark and takes every candidate not yet
+    merged within ``radius_mm`` of its centroid; the next highest opens the next mark, and so
+    on. Candidates with a NaN score belong to no mark.
+
+    Parameters
+    ----------
+    zyx : (C, 3) array_like of float
+        Candidate centroids in mm.
+    score : (C,) array_like of float
+        Higher is more polyp-like; NaN: not scored.
+    radius_mm : float, keyword-only
+        Candidates this close to a mark's first candidate join it.
+
+    Returns
+    -------
+    mark : (C,) ndarray of int
+        Index of the candidate that opened each candidate's mark (itself for a mark's first
+        candidate), −1 for unscored candidates. Ties are broken by row order.
+    """
+    from scipy.spatial import cKDTree
+
+    zyx = np.asarray(zyx, dtype=np.float64).reshape(-1, 3)
+    score = np.asarray(score, dtype=np.float64).reshape(-1)
+    if len(score) != len(zyx):
+        raise ValueError(f"score has {len(score)} entries for {len(zyx)} candidates")
+    if not (math.isfinite(radius_mm) and radius_mm >= 0):
+        raise ValueError(f"radius_mm must be a non-negative number, got {radius_mm}")
+    mark = np.full(len(score), -1, dtype=np.int64)
+    ok = np.isfinite(score)
+    if not ok.any():
+        return mark
+    tree = cKDTree(zyx[ok])
+    idx = np.flatnonzero(ok)
+    for i in idx[np.argsort(-score[ok], kind="stable")]:
+        if mark[i] >= 0:
+            continue
+        near = idx[tree.query_ball_point(zyx[i], radius_mm)]
+        mark[near[mark[near] < 0]] = i  # i itself is among them
+    return mark
+
+
+def score_marks(table, model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``score``, ``detected`` and ``mark`` (C,) of a dataset's candidates (every estimator's).
+
+    Only rows of the model's estimators (``methods``, else ``method``, else all) with at least
+    ``min_vertices`` vertices are scored. A model of several estimators merges them into marks
+    (:func:`merge_marks` at ``merge_mm``); otherwise every scored candidate is its own mark.
+    ``detected`` is true on a mark's first candidate when its score reaches the threshold, so
+    the detected rows are the marks a reader sees, each once.
+
+    Parameters
+    ----------
+    table : mapping of str -> (C,) array_like
+        The model's features, ``n_vertices``, ``method``, and ``z, y, x`` (mm) for a model of
+        several estimators.
+    model : dict
+        From :func:`validate_model`.
+    """
+    n = len(table["n_vertices"])
+    score = np.full(n, np.nan)
+    names = model.get("methods") or ([model["method"]] if model.get("method") else None)
+    rows = np.arange(n)
+    if names is not None:
+        rows = np.flatnonzero([str(v) in names for v in table.get("method", [""] * n)])
+    if len(rows):
+        sub = {
+            k: [table[k][i] for i in rows] for k in {*model["features"], "n_vertices", "method"} if k in table
+        }
+        score[rows] = score_table(sub, model)[0]
+    if model.get("methods"):
+        zyx = (
+            np.stack([np.asarray([float(v) for v in table[c]]) for c in "zyx"], axis=1)
+            if n
+            else np.empty((0, 3))
+        )
+        mark = merge_marks(zyx, score, radius_mm=model["merge_mm"])
+    else:
+        mark = np.where(np.isfinite(score), np.arange(n), -1)
+    first = mark == np.arange(n)
+    return score, first & (score >= model["threshold"]), mark

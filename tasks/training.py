@@ -6,7 +6,13 @@ The exported model is scored by :mod:`tasks.classifier` without scikit-learn.
 
 Cross-validation is by patient (GroupKFold: both positions of a patient are in the same fold),
 and the operating point is chosen on the out-of-fold scores of the training cohort only: the
-lowest threshold whose false positives per dataset do not exceed ``fp_target``.
+lowest threshold whose false positives per dataset do not exceed ``fp_target`` (or, with
+``fp_confidence``, whose per-patient bootstrap upper bound does not).
+
+A model of several estimators (``methods``) is trained on all their candidates at once, with a
+``method=<name>`` indicator feature for each but the first; its FROC (in cross-validation and
+in use) counts marks: candidates within ``merge_mm`` of a higher-scoring one merge into its
+mark (:func:`tasks.classifier.merge_marks`), and a mark is a hit or a false positive once.
 """
 
 from __future__ import annotations
@@ -17,12 +23,26 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .classifier import MODEL_FORMAT, feature_matrix, predict_proba, validate_model
-from .evaluation import froc, froc_inputs, froc_thresholds, jsonable, sensitivity_at_fp
+from .classifier import (
+    METHOD_FEATURE,
+    MODEL_FORMAT,
+    feature_matrix,
+    merge_marks,
+    predict_proba,
+    validate_model,
+)
+from .evaluation import froc, froc_bootstrap, froc_inputs, froc_thresholds, jsonable, sensitivity_at_fp
 from .features import FEATURE_NAMES
 from .matching import MATCH_FEATURES
 
-__all__ = ["MODEL_FEATURES", "FEATURE_GROUPS", "training_arrays", "fit_model", "export_model"]
+__all__ = [
+    "MODEL_FEATURES",
+    "FEATURE_GROUPS",
+    "DEFAULT_MERGE_MM",
+    "training_arrays",
+    "fit_model",
+    "export_model",
+]
 
 # model inputs: the features, the supine-prone match and the paper's mean sphericity index;
 # heavy-tailed ones log1p
@@ -55,6 +75,9 @@ FEATURE_GROUPS = {
     "correspondence": MATCH_FEATURES,
 }
 GE6 = ("medium", "large", "mass")
+# candidates of several estimators closer than this are one mark: the spot of one finding (a
+# polyp's clusters of two estimators lie 1-3 mm apart; two findings are rarely within 5 mm)
+DEFAULT_MERGE_MM = 5.0
 
 
 def _raw_matrix(table, features, transform):
@@ -63,11 +86,12 @@ def _raw_matrix(table, features, transform):
     return feature_matrix(table, stub)
 
 
-def training_arrays(tables, *, features=MODEL_FEATURES, min_vertices=1):
+def training_arrays(tables, *, features=MODEL_FEATURES, min_vertices=1, methods=None):
     """Stack candidate tables: X (N, F) transformed (NaN kept), y (N,) 1 = hits a polyp,
     dataset index (N,), and the row of each sample in its table.
 
-    Candidates with fewer than ``min_vertices`` vertices are left out.
+    Candidates with fewer than ``min_vertices`` vertices, or (with ``methods``) of another
+    estimator (column ``method``), are left out.
     """
     transform = ["log1p" if f in _LOG1P else "none" for f in features]
     Xs, ys, ds, rows = [], [], [], []
@@ -75,6 +99,8 @@ def training_arrays(tables, *, features=MODEL_FEATURES, min_vertices=1):
         t = tables[name]
         n = np.asarray([float(v) for v in t["n_vertices"]])
         keep = n >= min_vertices
+        if methods is not None:
+            keep &= np.isin(np.asarray(t["method"]).astype(str), list(methods))
         X = _raw_matrix(t, features, transform)
         Xs.append(X[keep])
         ys.append((np.asarray(t["polyp_id"]).astype(str) != "")[keep].astype(np.int64))
@@ -154,12 +180,18 @@ def _oof_scores(X, y, groups, *, kind, seed, n_splits):
     return oof
 
 
-def _scored_tables(tables, scores, ds, rows):
+def _scored_tables(tables, scores, ds, rows, merge_mm=None):
+    """Per dataset the scores of its rows (NaN: not scored); with ``merge_mm`` only the first
+    candidate of each mark keeps its score (the others are part of that mark)."""
     out = {}
     for i, name in enumerate(sorted(tables)):
         t = tables[name]
         s = np.full(len(t["n_vertices"]), np.nan)  # left-out small candidates: never kept
         s[rows[ds == i]] = scores[ds == i]
+        if merge_mm is not None:
+            zyx = np.stack([np.asarray(t[c], dtype=np.float64) for c in "zyx"], axis=1).reshape(-1, 3)
+            mark = merge_marks(zyx, s, radius_mm=merge_mm)
+            s = np.where(mark == np.arange(len(s)), s, np.nan)
         out[name] = {"score": s, "polyp_id": np.asarray(t["polyp_id"]).astype(str)}
     return out
 
@@ -176,13 +208,18 @@ class _Cohort(NamedTuple):
     folds: int
     fill: np.ndarray  # (F,) training medians (0 for an all-NaN feature)
     transform: list
+    merge_mm: float | None  # marks of several estimators' candidates (None: one estimator)
 
 
-def _training_cohort(tables, truths, *, features, min_vertices, n_splits) -> _Cohort:
+def _training_cohort(
+    tables, truths, *, features, min_vertices, n_splits, methods=None, merge_mm=None
+) -> _Cohort:
     """Stack, check and NaN-fill the candidates of ``tables``; patient of each sample."""
     if set(tables) != set(truths):
         raise ValueError("tables and truths must have the same datasets")
-    X, y, ds, rows, transform = training_arrays(tables, features=features, min_vertices=min_vertices)
+    X, y, ds, rows, transform = training_arrays(
+        tables, features=features, min_vertices=min_vertices, methods=methods
+    )
     if y.sum() == 0 or y.sum() == len(y):
         raise ValueError("training needs candidates that hit polyps and candidates that do not")
     names = sorted(tables)
@@ -197,24 +234,48 @@ def _training_cohort(tables, truths, *, features, min_vertices, n_splits) -> _Co
         fill = np.nanmedian(np.where(np.isfinite(X), X, np.nan), axis=0)
     fill = np.where(np.isfinite(fill), fill, 0.0)
     Xf = np.where(np.isfinite(X), X, fill[None, :])
-    return _Cohort(Xf, y, ds, rows, groups, n_patients, k, fill, transform)
+    return _Cohort(Xf, y, ds, rows, groups, n_patients, k, fill, transform, merge_mm)
 
 
-def _cv_froc(cohort: _Cohort, cols, tables, truths, *, kind, seed) -> dict:
-    """Out-of-fold FROC curve (:func:`tasks.evaluation.froc`) on the feature columns ``cols``."""
+def _cv_froc(cohort: _Cohort, cols, tables, truths, *, kind, seed, inputs=False):
+    """Out-of-fold FROC curve (:func:`tasks.evaluation.froc`) on the feature columns ``cols``
+    (with ``inputs``: also its :func:`tasks.evaluation.froc_inputs`)."""
     c = cohort
     oof = _oof_scores(c.Xf[:, cols], c.y, c.groups, kind=kind, seed=seed, n_splits=c.folds)
-    inp = froc_inputs(_scored_tables(tables, oof, c.ds, c.rows), truths, score="score")
-    return froc(inp, thresholds=froc_thresholds(inp))
+    inp = froc_inputs(_scored_tables(tables, oof, c.ds, c.rows, c.merge_mm), truths, score="score")
+    curve = froc(inp, thresholds=froc_thresholds(inp))
+    return (curve, inp) if inputs else curve
 
 
-def _operating_point(curve: dict, *, fp_target, folds: int) -> tuple[float, dict]:
-    """Threshold at ``fp_target`` false positives per dataset and the cross-validation summary."""
+def _confident_threshold(inp: dict, *, fp_target: float, confidence: float, seed: int) -> float:
+    """Lowest out-of-fold threshold whose per-patient bootstrap ``confidence`` quantile of the
+    false positives per dataset is at most ``fp_target`` (+inf if none is).
+
+    Out-of-fold false positives of a few training patients are an estimate: a held-out cohort
+    meets the target more often when the operating point leaves that estimate's spread as margin.
+    """
+    b = froc_bootstrap(
+        inp, thresholds=froc_thresholds(inp), fp_levels=[fp_target], level=2 * confidence - 1, seed=seed
+    )
+    c = b["curve"]
+    upper = np.asarray(c["fp_per_dataset_ci"], dtype=np.float64).reshape(-1, 2)[:, 1]
+    ok = np.flatnonzero(upper <= fp_target)  # thresholds descend: false positives never fall
+    return float(np.asarray(c["threshold"])[ok[-1]]) if len(ok) else math.inf
+
+
+def _operating_point(curve: dict, *, fp_target, folds: int, threshold=None) -> tuple[float, dict]:
+    """Threshold at ``fp_target`` false positives per dataset (or the given ``threshold``, e.g.
+    :func:`_confident_threshold`) and the cross-validation summary."""
     levels = sorted({1.0, 2.0, 3.0, 4.0, 6.0, float(fp_target)})
     op = sensitivity_at_fp(curve, [fp_target])
-    threshold = float(op["threshold"][0])
+    if threshold is None:
+        threshold = float(op["threshold"][0])
     if not math.isfinite(threshold):
         threshold = 1.0  # nothing meets the target: detect nothing rather than everything
+    th = np.asarray(curve["threshold"], dtype=np.float64)
+    kept = np.flatnonzero(th >= threshold)  # the curve's point at this threshold
+    at = int(kept[-1]) if len(kept) else None
+    found, total = _ge6_counts(curve)
     cv = {
         "folds": folds,
         "fp_levels": levels,
@@ -222,12 +283,18 @@ def _operating_point(curve: dict, *, fp_target, folds: int) -> tuple[float, dict
         "sensitivity_ge6mm": sensitivity_at_fp(curve, levels, size=GE6)["sensitivity"],
         "operating_point": {
             "threshold": threshold,
-            "fp_per_dataset": float(op["fp"][0]),
-            "sensitivity_all": float(op["sensitivity"][0]),
-            "sensitivity_ge6mm": float(sensitivity_at_fp(curve, [fp_target], size=GE6)["sensitivity"][0]),
+            "fp_per_dataset": float(curve["fp_per_dataset"][at]) if at is not None else 0.0,
+            "sensitivity_all": float(curve["sensitivity"][at]) if at is not None else 0.0,
+            "sensitivity_ge6mm": float(found[at] / total) if at is not None and total else 0.0,
         },
     }
     return threshold, cv
+
+
+def _ge6_counts(curve: dict) -> tuple[np.ndarray, int]:
+    """Polyps >= 6 mm found at each threshold of a FROC curve, and their number."""
+    found = sum(np.asarray(curve["by_size"][k]["found"], dtype=np.int64) for k in GE6)
+    return found, int(sum(curve["by_size"][k]["total"] for k in GE6))
 
 
 def _ablation(cohort: _Cohort, tables, truths, *, features, fp_target, kind, seed) -> dict:
@@ -241,6 +308,9 @@ def _ablation(cohort: _Cohort, tables, truths, *, features, fp_target, kind, see
                 sensitivity_at_fp(c, [fp_target], size=GE6)["sensitivity"][0]
             ),
             "sensitivity_all_at_target": float(sensitivity_at_fp(c, [fp_target])["sensitivity"][0]),
+            # lower rates too: a model at its ceiling at the target shows what a group adds here
+            "fp_levels": [1.0, 2.0],
+            "sensitivity_ge6mm_at_levels": sensitivity_at_fp(c, [1.0, 2.0], size=GE6)["sensitivity"].tolist(),
         }
     return abl
 
@@ -276,6 +346,9 @@ def fit_model(
     seed=0,
     n_splits=5,
     ablation=True,
+    methods=None,
+    merge_mm=DEFAULT_MERGE_MM,
+    fp_confidence=None,
 ):
     """Train, cross-validate by patient, choose the operating point, export.
 
@@ -297,6 +370,18 @@ def fit_model(
         Patient folds (at most the number of patients).
     ablation : bool, keyword-only
         Also cross-validate without each feature group (:data:`FEATURE_GROUPS`).
+    methods : sequence of str, optional, keyword-only
+        Train one model on the candidates of these estimators together (tables need
+        ``method`` and ``z, y, x``): ``method=<name>`` indicator features are added for all
+        but the first, and the FROC counts marks (candidates within ``merge_mm`` mm of a
+        higher-scoring one are one mark). Default: every row, no marks (one estimator).
+    merge_mm : float, keyword-only
+        Radius of a mark (with ``methods``).
+    fp_confidence : float, optional, keyword-only
+        In (0.5, 1): the operating point is the lowest threshold whose per-patient bootstrap
+        ``fp_confidence`` quantile of the out-of-fold false positives per dataset is at most
+        ``fp_target`` (a margin for the transfer to another cohort); default: the out-of-fold
+        false positives themselves.
 
     Returns
     -------
@@ -304,9 +389,30 @@ def fit_model(
         JSON model; ``training`` holds the cohort counts, the out-of-fold FROC points, the
         feature weights and the ablation.
     """
-    cohort = _training_cohort(tables, truths, features=features, min_vertices=min_vertices, n_splits=n_splits)
-    curve = _cv_froc(cohort, list(range(len(features))), tables, truths, kind=kind, seed=seed)
-    threshold, cv = _operating_point(curve, fp_target=fp_target, folds=cohort.folds)
+    if methods is not None:
+        methods = [str(m) for m in methods]
+        if not methods:
+            raise ValueError("methods must name at least one estimator")
+        features = (*features, *(f"{METHOD_FEATURE}{m}" for m in methods[1:]))
+    if fp_confidence is not None and not 0.5 < fp_confidence < 1:
+        raise ValueError(f"fp_confidence must be in (0.5, 1), got {fp_confidence}")
+    cohort = _training_cohort(
+        tables,
+        truths,
+        features=features,
+        min_vertices=min_vertices,
+        n_splits=n_splits,
+        methods=methods,
+        merge_mm=float(merge_mm) if methods is not None else None,
+    )
+    curve, inp = _cv_froc(
+        cohort, list(range(len(features))), tables, truths, kind=kind, seed=seed, inputs=True
+    )
+    confident = None
+    if fp_confidence is not None:
+        confident = _confident_threshold(inp, fp_target=fp_target, confidence=fp_confidence, seed=seed)
+    threshold, cv = _operating_point(curve, fp_target=fp_target, folds=cohort.folds, threshold=confident)
+    cv["fp_confidence"] = fp_confidence
     abl = {}
     if ablation:
         abl = _ablation(cohort, tables, truths, features=features, fp_target=fp_target, kind=kind, seed=seed)
@@ -318,11 +424,12 @@ def fit_model(
         "n_candidates": int(len(cohort.y)),
         "n_positive": int(cohort.y.sum()),
         "fp_target": float(fp_target),
+        "methods": methods,
         "cv": cv,
         "feature_weights": _feature_weights(est, kind=kind, features=features),
         "ablation_without_group": abl,
     }
-    return _checked_export(
+    model = _checked_export(
         est,
         cohort.Xf,
         kind=kind,
@@ -333,3 +440,6 @@ def fit_model(
         min_vertices=min_vertices,
         training=training,
     )
+    if methods is not None:
+        model.update(methods=methods, merge_mm=float(merge_mm))
+    return model

@@ -126,10 +126,148 @@ def test_shipped_default_model_loads_without_unpickling_and_scores():
     text = (resources.files("ctc_cad") / "models" / "default_classifier.json").read_text()
     assert json.loads(text)["format"] == "ctc-cad-classifier"  # plain JSON
     m = read_model("default")
-    assert m["features"] == list(MODEL_FEATURES) and m["kind"] in ("logistic", "gradient-boosting")
-    assert m["method"] == m["training"]["method"] == "kernel" and m["min_vertices"] == 9
+    assert m["features"] == [*MODEL_FEATURES, "method=two-stage"] and m["kind"] == "gradient-boosting"
+    # the kernel's and two-stage's candidates together, merged into marks
+    assert m["methods"] == ["kernel", "two-stage"] and m["method"] is None and m["min_vertices"] == 9
+    assert m["training"]["method"] == "kernel,two-stage" and 0 < m["merge_mm"] <= 10
     row = {f: [0.0] for f in MODEL_FEATURES}
-    row["n_vertices"] = [20.0]
+    row.update(n_vertices=[20.0], method=["two-stage"], z=[0.0], y=[0.0], x=[0.0])
     s, det = score_table(row, m)
     assert 0.0 <= s[0] <= 1.0 and det[0] == (s[0] >= m["threshold"])
     assert read_model("none") is None
+
+
+def test_merge_marks_is_greedy_by_score_and_does_not_chain():
+    from ctc_cad.tasks.classifier import merge_marks
+
+    zyx = [[0, 0, 0], [4, 0, 0], [8, 0, 0], [0, 40, 0], [0, 42, 0], [0, 0, 90]]
+    score = [0.7, 0.9, 0.8, 0.1, 0.2, np.nan]
+    # 1 (0.9) opens a mark and takes 0 (4 mm) and 2 (4 mm); 4 (0.2) takes 3 (2 mm); 5 unscored
+    assert merge_marks(zyx, score, radius_mm=5.0).tolist() == [1, 1, 1, 4, 4, -1]
+    # with 0 the highest, 1 joins 0, and 2 (8 mm from 0, 4 mm from 1) opens its own mark:
+    # a mark is a radius around its best candidate, not a chain of neighbours
+    score = [0.9, 0.8, 0.7, 0.1, 0.2, 0.3]
+    assert merge_marks(zyx, score, radius_mm=5.0).tolist() == [0, 0, 2, 4, 4, 5]
+    assert merge_marks(zyx, score, radius_mm=0.0).tolist() == [0, 1, 2, 3, 4, 5]
+    with pytest.raises(ValueError, match="score"):
+        merge_marks(zyx, score[:2], radius_mm=5.0)
+
+
+def _union_model(threshold=0.5):
+    """A logistic model of kernel and two-stage candidates: score = expit(hu_mean / 10)."""
+    return validate_model(
+        {
+            "format": "ctc-cad-classifier",
+            "version": 1,
+            "kind": "logistic",
+            "features": ["hu_mean", "method=two-stage"],
+            "transform": ["none", "none"],
+            "fill": [0.0, 0.0],
+            "mean": [0.0, 0.0],
+            "scale": [10.0, 1.0],
+            "coef": [1.0, 0.0],
+            "intercept": 0.0,
+            "threshold": threshold,
+            "min_vertices": 9,
+            "methods": ["kernel", "two-stage"],
+            "merge_mm": 5.0,
+        }
+    )
+
+
+def _hand_union_table():
+    # a polyp both estimators find (rows 0, 1), a stool ball both find (2, 3), a polyp only
+    # two-stage finds (4), a small kernel cluster (5), an adaptive candidate on the stool (6)
+    return {
+        "method": ["kernel", "two-stage", "kernel", "two-stage", "two-stage", "kernel", "adaptive"],
+        "z": [0.0, 1.5, 30.0, 32.0, 60.0, 61.0, 30.5],
+        "y": [0.0] * 7,
+        "x": [0.0] * 7,
+        "n_vertices": [40, 35, 25, 30, 20, 5, 30],
+        "hu_mean": [30.0, 20.0, 10.0, 15.0, 5.0, 50.0, 90.0],
+        "polyp_id": np.array(["a", "a", "", "", "b", "", ""]),
+    }
+
+
+def test_score_marks_merges_the_estimators_candidates_into_marks():
+    from ctc_cad.tasks.classifier import score_marks
+    from ctc_cad.tasks.evaluation import froc, froc_inputs
+
+    t = _hand_union_table()
+    s, det, mark = score_marks(t, _union_model())
+    expit = lambda z: 1 / (1 + np.exp(-z))  # noqa: E731
+    np.testing.assert_allclose(s[:5], expit(np.array([3.0, 2.0, 1.0, 1.5, 0.5])))
+    assert np.isnan(s[5]) and np.isnan(s[6])  # too small; another estimator's
+    assert mark.tolist() == [0, 0, 3, 3, 4, -1, -1]  # each spot one mark, at its best row
+    assert det.tolist() == [True, False, False, True, True, False, False]
+    # the FROC of the marks: both polyps found, the stool ball one false positive (not two)
+    first = mark == np.arange(len(s))
+    inp = froc_inputs(
+        {"d": {"score": np.where(first, s, np.nan), "polyp_id": t["polyp_id"]}},
+        {"d": {"patient_id": "p", "polyps": [{"polyp_id": i, "centre_mm": (0, 0, 0), "diameter_mm": 8} for i in "ab"]}},
+        score="score",
+    )
+    c = froc(inp, thresholds=np.array([0.5]))
+    assert c["sensitivity"][0] == 1.0 and c["fp_per_dataset"][0] == 1.0
+    # a model of the kernel alone scores its rows only, each its own mark, and misses polyp b
+    kernel = dict(_union_model(), method="kernel")
+    del kernel["methods"]
+    s, det, mark = score_marks(t, kernel)
+    assert np.isfinite(s).tolist() == [True, False, True, False, False, False, False]
+    assert mark.tolist() == [0, -1, 2, -1, -1, -1, -1]
+
+
+def _two_estimator_tables(n_patients, seed):
+    """synthetic_tables' candidates as kernel rows with a two-stage copy 1 mm away, except the
+    polyp: in even patients only the kernel finds it, in odd ones only two-stage."""
+    base, truths = synthetic_tables(n_patients, seed)
+    tables = {}
+    for name, t in base.items():
+        odd = int(name.split("_")[0][1:]) % 2
+        n = len(t["polyp_id"])
+        z = np.arange(n) * 20.0
+        keep_k = np.ones(n, bool)
+        keep_t = np.ones(n, bool)
+        (keep_k if odd else keep_t)[0] = False  # the polyp is row 0
+        rows = {k: np.concatenate([np.asarray(v)[keep_k], np.asarray(v)[keep_t]]) for k, v in t.items()}
+        rows["method"] = np.array(["kernel"] * int(keep_k.sum()) + ["two-stage"] * int(keep_t.sum()))
+        rows["z"] = np.concatenate([z[keep_k], z[keep_t] + 1.0])
+        rows["y"] = rows["x"] = np.zeros(len(rows["z"]))
+        tables[name] = rows
+    return tables, truths
+
+
+def test_fit_model_of_two_estimators_finds_what_either_finds_and_counts_marks():
+    from ctc_cad.tasks.classifier import score_marks
+
+    tables, truths = _two_estimator_tables(12, seed=4)
+    union = fit_model(tables, truths, fp_target=2.0, methods=["kernel", "two-stage"], ablation=False)
+    assert union["methods"] == ["kernel", "two-stage"] and union["merge_mm"] == 5.0
+    assert union["features"][-1] == "method=two-stage" and "method" not in union
+    op = union["training"]["cv"]["operating_point"]
+    assert op["sensitivity_all"] > 0.9 and op["fp_per_dataset"] <= 2.0
+    kernel_tables = {d: {k: np.asarray(v)[t["method"] == "kernel"] for k, v in t.items()} for d, t in tables.items()}
+    alone = fit_model(kernel_tables, truths, fp_target=2.0, ablation=False)
+    assert alone["training"]["cv"]["operating_point"]["sensitivity_all"] <= 0.5  # half the polyps
+    # held out, each false-positive spot (a kernel and a two-stage row 1 mm apart) is one mark
+    m = validate_model(json.loads(json.dumps(union)))
+    test, _ = _two_estimator_tables(6, seed=99)
+    hits = marks = 0
+    for t in test.values():
+        s, det, mark = score_marks(t, m)
+        assert len(set(mark[mark >= 0])) == 13  # 12 false-positive spots and the polyp
+        hits += int(det[t["polyp_id"] != ""].sum())
+        marks += int(det.sum())
+    assert hits >= 10 and (marks - hits) / len(test) <= 3.0
+
+
+def test_operating_point_with_confidence_leaves_a_margin():
+    tables, truths = synthetic_tables(12, seed=5)
+    plain = fit_model(tables, truths, fp_target=2.0, ablation=False)
+    margin = fit_model(tables, truths, fp_target=2.0, ablation=False, fp_confidence=0.9)
+    assert margin["threshold"] >= plain["threshold"]
+    op = margin["training"]["cv"]["operating_point"]
+    assert op["fp_per_dataset"] <= plain["training"]["cv"]["operating_point"]["fp_per_dataset"] <= 2.0
+    assert margin["training"]["cv"]["fp_confidence"] == 0.9
+    with pytest.raises(ValueError, match="fp_confidence"):
+        fit_model(tables, truths, fp_confidence=0.3)

@@ -99,4 +99,5 @@ def test_candidate_columns_are_the_rows_of_the_task():
         *MATCH_FEATURES,
         "score",
         "detected",
+        "mark",
     ]

@@ -87,6 +87,7 @@ def feature_rows(surf: dict, cand: dict, values: dict, context: dict, *, model: 
         and n
         and not set(MATCH_FEATURES) & set(model["features"])
         and not model.get("method")
+        and not model.get("methods")
     ):
         score, detected = score_table({**cand, **feats}, model)
     rows = []
@@ -96,6 +97,7 @@ def feature_rows(surf: dict, cand: dict, values: dict, context: dict, *, model: 
         }
         row["score"] = float(score[k]) if score is not None and np.isfinite(score[k]) else ""
         row["detected"] = int(detected[k]) if detected is not None else ""
+        row["mark"] = ""  # the candidate ids come later: score_rows names the marks
         rows.append(row)
     return rows
 
@@ -175,24 +177,33 @@ def pair_datasets(info: dict) -> dict:
 
 
 def score_rows(rows: list, model: dict | None) -> None:
-    """Fill ``score`` and ``detected`` of candidates.csv rows (in place) with a model.
+    """Fill ``score``, ``detected`` and ``mark`` of candidates.csv rows (in place) with a model.
 
     A model trained on one estimator's candidates (its ``method``) scores only that
-    estimator's rows; the other rows keep both columns empty.
+    estimator's rows; a model of several (``methods``) scores theirs and merges them into marks
+    (``tasks.classifier.score_marks``). Other rows keep the three columns empty. ``mark`` is
+    the ``candidate_id`` of the mark a scored row belongs to; ``detected`` is 1 on the first
+    row of each mark at the operating point, so each detected spot is one row.
     """
-    from ctc_cad.tasks.classifier import score_table
+    from ctc_cad.tasks.classifier import score_marks
 
-    if model is None:
+    if model is None or not rows:
         return
-    if model.get("method") is not None:
-        rows = [r for r in rows if r.get("method") == model["method"]]
-    if not rows:
-        return
-    table = {f: [r[f] for r in rows] for f in [*model["features"], "n_vertices"]}
-    score, detected = score_table(table, model)
-    for r, s, d in zip(rows, score, detected, strict=True):
-        r["score"] = float(s) if np.isfinite(s) else ""
-        r["detected"] = int(d)
+    cols = {*model["features"], "n_vertices", "method", "z", "y", "x"}
+    table = {f: [r.get(f, "") for r in rows] for f in cols if f == "method" or f in rows[0]}
+    score, detected, mark = score_marks(table, model)
+    for k, r in enumerate(rows):
+        if mark[k] < 0 and not _scored_method(r, model):
+            continue  # another estimator's row: not this model's
+        r["score"] = float(score[k]) if np.isfinite(score[k]) else ""
+        r["detected"] = int(detected[k])
+        r["mark"] = str(rows[mark[k]].get("candidate_id", mark[k])) if mark[k] >= 0 else ""
+
+
+def _scored_method(row: dict, model: dict) -> bool:
+    """Whether the model scores this row's estimator (small rows of it are left unscored)."""
+    names = model.get("methods") or ([model["method"]] if model.get("method") else None)
+    return names is None or str(row.get("method")) in names
 
 
 def read_model(spec: str | Path | None) -> dict | None:

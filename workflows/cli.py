@@ -14,6 +14,7 @@ from ctc_cad.storage.location import is_url, location, remote_errors
 from ctc_cad.storage.results import ResultsBusyError
 from ctc_cad.tasks.methods import DEFAULT_METHODS, parse_methods
 from ctc_cad.workflows.schedulers import SchedulerError
+from ctc_cad.workflows.train import DEFAULT_FP_CONFIDENCE, DEFAULT_TRAIN_KIND, DEFAULT_TRAIN_METHODS
 
 log = logging.getLogger("ctc_cad")
 MAX_NAMED = 8  # skipped datasets named in the closing summary; summary.json lists all
@@ -219,7 +220,11 @@ def _add_train_parser(sub: _Subparsers) -> None:
         "the classifier with patient-level cross-validation and write it as JSON.",
     )
     p.add_argument(
-        "inputs", nargs="+", type=Path, metavar="COHORT", help="dataset stores (.zarr) or folders of them"
+        "inputs",
+        nargs="+",
+        type=str,  # as given: storage.location reads paths, file:// and other fsspec URLs
+        metavar="COHORT",
+        help="dataset stores (.zarr) or folders of them: paths or fsspec URLs (file://, s3://)",
     )
     p.add_argument("--out", required=True, type=Path, help="model file to write (JSON)")
     p.add_argument(
@@ -234,12 +239,25 @@ def _add_train_parser(sub: _Subparsers) -> None:
         default=None,
         help="CSV of polyps: dataset_id, patient_id, polyp_id, z, y, x (mm, volume frame), diameter_mm",
     )
-    p.add_argument("--method", default="kernel", help="estimator whose candidates train the model")
+    p.add_argument(
+        "--method",
+        default=DEFAULT_TRAIN_METHODS,
+        help="estimator whose candidates train the model, or several comma separated: one model of "
+        f"their candidates together, merged into marks (default {DEFAULT_TRAIN_METHODS})",
+    )
     p.add_argument(
         "--kind",
         choices=["logistic", "gradient-boosting"],
-        default="logistic",
-        help="model (default logistic)",
+        default=DEFAULT_TRAIN_KIND,
+        help=f"model (default {DEFAULT_TRAIN_KIND})",
+    )
+    p.add_argument(
+        "--fp-confidence",
+        type=float,
+        default=DEFAULT_FP_CONFIDENCE,
+        help="operating point with a margin: the lowest threshold whose per-patient bootstrap "
+        "quantile at this level of the cross-validated false positives per dataset is at most "
+        f"--fp-target (0 = no margin; default {DEFAULT_FP_CONFIDENCE})",
     )
     p.add_argument(
         "--fp-target",
@@ -477,6 +495,7 @@ def _cmd_train(args) -> int:
         method=args.method,
         kind=args.kind,
         fp_target=args.fp_target,
+        fp_confidence=args.fp_confidence or None,
         scheduler=args.scheduler,
         workers=args.workers,
     )

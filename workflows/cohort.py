@@ -535,6 +535,8 @@ def evaluate_results(out, status, estimators) -> dict:
     truths = {}
     timing: dict[str, float] = {}
     datasets = {}
+    marks: dict[str, dict] = {}
+    marked: set[str] = set()
     for dataset_id, st in sorted(status.items()):
         entry = {k: v for k, v in st.items() if not k.startswith("_") and k != "record"}
         if st["status"] in ("complete", "skipped"):
@@ -566,6 +568,13 @@ def evaluate_results(out, status, estimators) -> dict:
                     "fp_source": [r.get("fp_source", "") for r in sel],
                     "score": np.array([float(r.get("score") or "nan") for r in sel]),
                 }
+            # the detector's marks (a model of several estimators: each spot once, at its first row)
+            first = [r for r in rows if r.get("mark") and r["mark"] == r["candidate_id"]]
+            marks[dataset_id] = {
+                "polyp_id": [r["polyp_id"] for r in first],
+                "score": [float(r["score"]) for r in first],
+            }
+            marked |= {r["method"] for r in rows if r.get("mark")}
         datasets[dataset_id] = entry
     methods = {}
     froc: dict[str, dict] = {}
@@ -573,6 +582,10 @@ def evaluate_results(out, status, estimators) -> dict:
         for e in estimators:
             methods[e.name] = cohort_metrics(tables[e.name], truths)
             froc[e.name] = _froc_entries(tables[e.name], truths)
+        if len(marked) > 1:  # scored by a model of several estimators: the marks' own FROC
+            from ctc_cad.tasks.evaluation import froc_summary
+
+            froc[DETECTOR] = {"score": froc_summary(marks, truths, score="score")}
     return {
         "froc": froc,
         "datasets": datasets,
@@ -583,6 +596,10 @@ def evaluate_results(out, status, estimators) -> dict:
         # datasets outside CTC acquisition guidance (storage.ingest.acquisition_warnings)
         "acquisition_warnings": {k: d["warnings"] for k, d in datasets.items() if d.get("warnings")},
     }
+
+
+# summary.json's froc key of the marks of a model of several estimators (tasks.classifier.score_marks)
+DETECTOR = "detector"
 
 
 def _froc_entries(tables, truths) -> dict:

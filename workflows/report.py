@@ -436,7 +436,7 @@ def _cohort_sections(results_dir: Path, methods: dict, froc: dict) -> dict:
     if ci_rows:
         rs.write_csv(results_dir / "sensitivity_by_size_ci.csv", list(ci_rows[0]), ci_rows)
     size_ci = _size_ci_table(ci_rows)
-    fp_rows = at_fp_rows({k: v for k, v in froc.items() if k in methods})
+    fp_rows = at_fp_rows({k: v for k, v in froc.items() if k in methods or k == "detector"})
     if fp_rows:
         rs.write_csv(results_dir / "sensitivity_at_fp.csv", list(fp_rows[0]), fp_rows)
     target = common_target(methods)
@@ -517,7 +517,7 @@ def _froc_figure(methods: dict, froc: dict) -> tuple[str, str]:
                 float(m["fp_per_dataset"][j]),
                 float(m["sensitivity"][j]),
             )
-    fig = fg.froc_ci_figure({k: v for k, v in froc.items() if k in methods}, marks=marks)
+    fig = fg.froc_ci_figure({k: v for k, v in froc.items() if k in methods or k == "detector"}, marks=marks)
     caption = (
         "FROC: per-polyp sensitivity against false positives per dataset as the cluster-size "
         "threshold falls (solid; dashed: the classifier's score where candidates were scored), "

@@ -24,9 +24,21 @@ import numpy as np
 from ctc_cad.storage import results as rs
 from ctc_cad.storage.volume import read_attrs
 
-__all__ = ["read_truth_csv", "load_training_set", "train_command"]
+__all__ = [
+    "read_truth_csv",
+    "load_training_set",
+    "train_command",
+    "DEFAULT_TRAIN_METHODS",
+    "DEFAULT_TRAIN_KIND",
+    "DEFAULT_FP_CONFIDENCE",
+]
 
 _TRUTH_COLUMNS = ("dataset_id", "patient_id", "polyp_id", "z", "y", "x", "diameter_mm")
+# the recipe of the shipped model (docs/classifier.md): kernel and two-stage candidates together,
+# gradient boosting, operating point with 90 % confidence of <= fp_target FP per dataset
+DEFAULT_TRAIN_METHODS = "kernel,two-stage"
+DEFAULT_TRAIN_KIND = "gradient-boosting"
+DEFAULT_FP_CONFIDENCE = 0.9
 
 
 def read_truth_csv(path) -> dict:
@@ -58,6 +70,9 @@ def read_truth_csv(path) -> dict:
 def load_training_set(results_dir, summary, method, *, truth=None, stores=None):
     """Candidate tables (every CSV column, numbers as float) and truths of a completed run.
 
+    ``method`` is an estimator's name, or a sequence of names: their rows together (column
+    ``method`` tells them apart), for a model of several estimators.
+
     ``stores`` maps dataset ids to their stores; summary.json records stores only relative to
     the inputs that named them (an absolute path may carry a patient's name), so without it
     those relative paths are taken from the current folder.
@@ -74,12 +89,15 @@ def load_training_set(results_dir, summary, method, *, truth=None, stores=None):
         else:
             g = attrs.get("ground_truth") or {}
             gt = {"patient_id": attrs.get("patient_id") or dataset_id, "polyps": g.get("polyps", [])}
+        wanted = {method} if isinstance(method, str) else set(method)
         rows = [
-            r for r in rs.read_csv(Path(results_dir) / dataset_id / rs.CANDIDATES) if r["method"] == method
+            r for r in rs.read_csv(Path(results_dir) / dataset_id / rs.CANDIDATES) if r["method"] in wanted
         ]
         table: dict = {}
         for col in rs.CANDIDATE_COLUMNS:
-            if col in ("candidate_id", "method", "polyp_id", "fp_source"):
+            if rows and col not in rows[0]:  # a results folder from before the column existed
+                table[col] = np.full(len(rows), np.nan)
+            elif col in ("candidate_id", "method", "polyp_id", "fp_source", "mark"):
                 table[col] = np.array([r[col] for r in rows], dtype=object)
             else:
                 table[col] = np.array([float(r[col]) if r[col] != "" else np.nan for r in rows])
@@ -96,17 +114,21 @@ def train_command(
     *,
     results=None,
     truth=None,
-    method="kernel",
-    kind="logistic",
+    method=DEFAULT_TRAIN_METHODS,
+    kind=DEFAULT_TRAIN_KIND,
     fp_target=3.0,
+    fp_confidence=DEFAULT_FP_CONFIDENCE,
     min_vertices=9,
     scheduler="threads",
     workers=None,
 ) -> str:
     """Run ``method`` on the stores (results reused when complete), fit, write ``out``.
 
-    Returns a few lines describing the model (its cross-validated operating point and the
-    features that weigh most).
+    ``method`` names one estimator (the model scores its candidates) or several, comma
+    separated (one model of their candidates together, merged into marks; the default, as the
+    shipped model). ``fp_confidence`` (None: off) sets the operating point with a margin
+    (``tasks.training.fit_model``). Returns a few lines describing the model (its
+    cross-validated operating point and the features that weigh most).
     """
     from ctc_cad.tasks.methods import parse_methods
     from ctc_cad.tasks.training import fit_model
@@ -117,8 +139,9 @@ def train_command(
     if out.suffix != ".json":
         raise ValueError(f"--out must name a .json model file, got {out.name}")
     estimators = parse_methods(method)
-    if len(estimators) != 1:
-        raise ValueError(f"--method must name one estimator, got {method!r}")
+    names = [e.name for e in estimators]
+    if len(set(names)) != len(names):
+        raise ValueError(f"--method names an estimator twice: {method!r}")
     truth_map = read_truth_csv(truth) if truth is not None else None
     results = Path(results) if results is not None else out.with_name(out.stem + ".results")
     summary = run_cohort(
@@ -131,9 +154,19 @@ def train_command(
         str(read_attrs(s).get("dataset_id") or s.name.removesuffix(".zarr")): s
         for s in rs.find_stores(inputs)
     }
-    tables, truths = load_training_set(results, summary, estimators[0].name, truth=truth_map, stores=stores)
-    model = fit_model(tables, truths, kind=kind, fp_target=fp_target, min_vertices=min_vertices)
-    model["method"] = model["training"]["method"] = estimators[0].name  # the candidates it scores
+    tables, truths = load_training_set(results, summary, names, truth=truth_map, stores=stores)
+    model = fit_model(
+        tables,
+        truths,
+        kind=kind,
+        fp_target=fp_target,
+        fp_confidence=fp_confidence,
+        min_vertices=min_vertices,
+        methods=names if len(names) > 1 else None,
+    )
+    model["training"]["method"] = ",".join(names)
+    if len(names) == 1:
+        model["method"] = names[0]  # the candidates it scores (several: model["methods"])
     out.parent.mkdir(parents=True, exist_ok=True)
     rs.write_json(out, model)
     tr = model["training"]
