@@ -204,7 +204,12 @@ def test_score_marks_merges_the_estimators_candidates_into_marks():
     first = mark == np.arange(len(s))
     inp = froc_inputs(
         {"d": {"score": np.where(first, s, np.nan), "polyp_id": t["polyp_id"]}},
-        {"d": {"patient_id": "p", "polyps": [{"polyp_id": i, "centre_mm": (0, 0, 0), "diameter_mm": 8} for i in "ab"]}},
+        {
+            "d": {
+                "patient_id": "p",
+                "polyps": [{"polyp_id": i, "centre_mm": (0, 0, 0), "diameter_mm": 8} for i in "ab"],
+            }
+        },
         score="score",
     )
     c = froc(inp, thresholds=np.array([0.5]))
@@ -246,7 +251,9 @@ def test_fit_model_of_two_estimators_finds_what_either_finds_and_counts_marks():
     assert union["features"][-1] == "method=two-stage" and "method" not in union
     op = union["training"]["cv"]["operating_point"]
     assert op["sensitivity_all"] > 0.9 and op["fp_per_dataset"] <= 2.0
-    kernel_tables = {d: {k: np.asarray(v)[t["method"] == "kernel"] for k, v in t.items()} for d, t in tables.items()}
+    kernel_tables = {
+        d: {k: np.asarray(v)[t["method"] == "kernel"] for k, v in t.items()} for d, t in tables.items()
+    }
     alone = fit_model(kernel_tables, truths, fp_target=2.0, ablation=False)
     assert alone["training"]["cv"]["operating_point"]["sensitivity_all"] <= 0.5  # half the polyps
     # held out, each false-positive spot (a kernel and a two-stage row 1 mm apart) is one mark

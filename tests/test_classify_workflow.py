@@ -95,6 +95,66 @@ def test_trained_model_scores_a_run(trained):
         [root / "data"], out, methods="kernel,two-stage", scheduler="synchronous", progress=False
     )
     assert all(s["status"] == "complete" for s in again["datasets"].values())
+    assert again["params"]["model"] != summary["params"]["model"]
+
+
+def test_default_run_scores_kernel_and_two_stage_marks(trained):
+    """``run`` with no --model: the shipped model scores both estimators' candidates, merges them
+    into marks, and the marks' FROC is in summary.json and the report."""
+    root, _ = trained
+    out = root / "scored"  # test_trained_model_scores_a_run's second run used the default model
+    if not (out / "summary.json").is_file():
+        run_cohort([root / "data"], out, methods="kernel,two-stage", scheduler="synchronous", progress=False)
+    summary = json.loads((out / "summary.json").read_text())
+    m = read_model("default")
+    n_marks = n_joined = 0
+    for d in summary["datasets"]:
+        rows = rs.read_csv(out / d / "candidates.csv")
+        by_id = {r["candidate_id"]: r for r in rows}
+        for r in rows:
+            if int(r["n_vertices"]) < m["min_vertices"]:
+                assert r["score"] == "" and r["mark"] == "" and r["detected"] == "0"
+                continue
+            assert r["method"] in ("kernel", "two-stage") and 0.0 <= float(r["score"]) <= 1.0
+            first = by_id[r["mark"]]  # every scored row belongs to a mark ...
+            assert first["mark"] == first["candidate_id"]  # ... that its best row opened
+            assert float(first["score"]) >= float(r["score"])
+            zyx = np.array([[float(x[c]) for c in "zyx"] for x in (r, first)])
+            assert np.linalg.norm(zyx[0] - zyx[1]) <= m["merge_mm"] + 1e-6
+            is_first = r["mark"] == r["candidate_id"]
+            assert int(r["detected"]) == int(is_first and float(r["score"]) >= m["threshold"])
+            n_marks += is_first
+            n_joined += first["method"] != r["method"]
+    assert n_marks and n_joined  # some spots are found by both estimators: one mark each
+    det = summary["froc"]["detector"]["score"]
+    assert det["score"] == "score" and det["n_datasets"] == len(summary["datasets"])
+    assert "score" in summary["froc"]["kernel"] and "score" in summary["froc"]["two-stage"]
+    assert ">detector (classifier)<" in (out / "report.html").read_text()  # sensitivity-at-FP rows
+
+
+def test_train_accepts_a_file_url(trained, tmp_path):
+    root, model_path = trained
+    model = tmp_path / "url_model.json"
+    url = (root / "data").resolve().as_uri()  # file:///...
+    rc = main(
+        [
+            "train",
+            url,
+            "--out",
+            str(model),
+            "--method",
+            "kernel",
+            "--results",
+            str(root / "model.results"),
+            "--kind",
+            "logistic",
+            "--scheduler",
+            "synchronous",
+        ]
+    )
+    assert rc == 0
+    a, b = json.loads(model.read_text()), json.loads(model_path.read_text())
+    assert a["training"]["n_candidates"] == b["training"]["n_candidates"] > 0
 
 
 def test_bad_model_and_truth_csv_are_one_line_errors(tmp_path, capsys):
