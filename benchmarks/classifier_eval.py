@@ -87,7 +87,8 @@ def main(argv=None) -> int:
         f"operating point (threshold {model['threshold']:.4f}): sensitivity {c['sensitivity'][0]:.3f} "
         f"[{c['sensitivity_ci'][0, 0]:.3f}, {c['sensitivity_ci'][0, 1]:.3f}], >= 6 mm "
         f"{c['by_size']['medium']['found'][0] + c['by_size']['large']['found'][0] + c['by_size']['mass']['found'][0]}"
-        f"/{sum(c['by_size'][k]['total'] for k in ('medium', 'large', 'mass'))}, "
+        f"/{sum(c['by_size'][k]['total'] for k in ('medium', 'large', 'mass'))} "
+        f"[{r['at_fp']['ge6mm']['sensitivity_ci'][0, 0]:.3f}, {r['at_fp']['ge6mm']['sensitivity_ci'][0, 1]:.3f}], "
         f"{c['fp_per_dataset'][0]:.2f} FP/dataset [{c['fp_per_dataset_ci'][0, 0]:.2f}, "
         f"{c['fp_per_dataset_ci'][0, 1]:.2f}]; {n_det} marks detected, {n_tp} on polyps"
     )
