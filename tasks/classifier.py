@@ -52,6 +52,8 @@ __all__ = [
     "score_table",
     "merge_marks",
     "score_marks",
+    "scores_method",
+    "estimator_key",
 ]
 
 MODEL_FORMAT = "ctc-cad-classifier"
@@ -59,6 +61,20 @@ _TRANSFORMS = ("none", "log1p")
 _KINDS = ("logistic", "gradient-boosting")
 # a feature "method=<name>" is 1 on the rows of that estimator (models of several estimators)
 METHOD_FEATURE = "method="
+
+
+def estimator_key(name) -> tuple:
+    """What an estimator computes, whatever it is called: ``two-stage`` and ``two-stage@5/3``
+    are one estimator (``tasks.methods.parse_estimator`` without the name); a name that does
+    not parse is its own key."""
+    from dataclasses import astuple
+
+    from .methods import parse_estimator
+
+    try:
+        return astuple(parse_estimator(str(name)))[1:]
+    except ValueError:
+        return (str(name),)
 
 
 def _expit(x):
@@ -168,8 +184,9 @@ def feature_matrix(table, model):
         if name.startswith(METHOD_FEATURE):
             if "method" not in table:
                 raise ValueError(f"candidate table has no 'method' column (feature {name!r})")
-            want = name.removeprefix(METHOD_FEATURE)
-            cols.append(np.array([str(v) == want for v in table["method"]], dtype=np.float64))
+            want = estimator_key(name.removeprefix(METHOD_FEATURE))
+            keys = {v: estimator_key(v) == want for v in set(map(str, table["method"]))}
+            cols.append(np.array([keys[str(v)] for v in table["method"]], dtype=np.float64))
             continue
         if name not in table:
             raise ValueError(f"candidate table has no feature {name!r}")
@@ -268,6 +285,16 @@ def merge_marks(zyx, score, *, radius_mm: float) -> np.ndarray:
     return mark
 
 
+def scores_method(method, model) -> bool:
+    """Whether ``model`` scores the candidates of estimator ``method`` (its ``methods``, else its
+    ``method``, else any), by :func:`estimator_key`: ``two-stage`` also scores ``two-stage@5/3``."""
+    names = model.get("methods") or ([model["method"]] if model.get("method") else None)
+    if names is None:
+        return True
+    key = estimator_key(method)
+    return any(estimator_key(m) == key for m in names)
+
+
 def score_marks(table, model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``score``, ``detected`` and ``mark`` (C,) of a dataset's candidates (every estimator's).
 
@@ -284,13 +311,19 @@ def score_marks(table, model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         several estimators.
     model : dict
         From :func:`validate_model`.
+
+    Returns
+    -------
+    score : (C,) ndarray of float
+        NaN where not scored.
+    detected : (C,) ndarray of bool
+        True on the first candidate of each mark whose score reaches the threshold.
+    mark : (C,) ndarray of int
+        Row of the first candidate of each candidate's mark (−1: not scored).
     """
     n = len(table["n_vertices"])
     score = np.full(n, np.nan)
-    names = model.get("methods") or ([model["method"]] if model.get("method") else None)
-    rows = np.arange(n)
-    if names is not None:
-        rows = np.flatnonzero([str(v) in names for v in table.get("method", [""] * n)])
+    rows = np.flatnonzero([scores_method(v, model) for v in table.get("method", [""] * n)])
     if len(rows):
         sub = {
             k: [table[k][i] for i in rows] for k in {*model["features"], "n_vertices", "method"} if k in table

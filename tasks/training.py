@@ -352,6 +352,8 @@ def fit_model(
 ):
     """Train, cross-validate by patient, choose the operating point, export.
 
+    (Long by its docstring: the body is the sequence of steps, each a helper above.)
+
     Parameters
     ----------
     tables : mapping of dataset_id -> dict of (C,) arrays

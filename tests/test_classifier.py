@@ -214,6 +214,15 @@ def test_score_marks_merges_the_estimators_candidates_into_marks():
     )
     c = froc(inp, thresholds=np.array([0.5]))
     assert c["sensitivity"][0] == 1.0 and c["fp_per_dataset"][0] == 1.0
+    # the paper's name of the same estimator (the demo's methods) is scored alike; 4/3 is not it
+    for name, same in (("two-stage@5/3", True), ("two-stage@4/3", False)):
+        renamed = dict(t, method=[name if m == "two-stage" else m for m in t["method"]])
+        s2, _, mark2 = score_marks(renamed, _union_model())
+        if same:
+            np.testing.assert_array_equal(s2, s)
+            assert mark2.tolist() == mark.tolist()
+        else:
+            assert np.isfinite(s2).tolist() == [True, False, True, False, False, False, False]
     # a model of the kernel alone scores its rows only, each its own mark, and misses polyp b
     kernel = dict(_union_model(), method="kernel")
     del kernel["methods"]

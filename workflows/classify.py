@@ -185,7 +185,7 @@ def score_rows(rows: list, model: dict | None) -> None:
     the ``candidate_id`` of the mark a scored row belongs to; ``detected`` is 1 on the first
     row of each mark at the operating point, so each detected spot is one row.
     """
-    from ctc_cad.tasks.classifier import score_marks
+    from ctc_cad.tasks.classifier import score_marks, scores_method
 
     if model is None or not rows:
         return
@@ -193,17 +193,11 @@ def score_rows(rows: list, model: dict | None) -> None:
     table = {f: [r.get(f, "") for r in rows] for f in cols if f == "method" or f in rows[0]}
     score, detected, mark = score_marks(table, model)
     for k, r in enumerate(rows):
-        if mark[k] < 0 and not _scored_method(r, model):
+        if mark[k] < 0 and not scores_method(r.get("method", ""), model):
             continue  # another estimator's row: not this model's
         r["score"] = float(score[k]) if np.isfinite(score[k]) else ""
         r["detected"] = int(detected[k])
         r["mark"] = str(rows[mark[k]].get("candidate_id", mark[k])) if mark[k] >= 0 else ""
-
-
-def _scored_method(row: dict, model: dict) -> bool:
-    """Whether the model scores this row's estimator (small rows of it are left unscored)."""
-    names = model.get("methods") or ([model["method"]] if model.get("method") else None)
-    return names is None or str(row.get("method")) in names
 
 
 def read_model(spec: str | Path | None) -> dict | None:
