@@ -166,6 +166,9 @@ def test_bad_model_and_truth_csv_are_one_line_errors(tmp_path, capsys):
 
     t = tmp_path / "t.csv"
     t.write_text("dataset_id,patient_id,polyp_id,z,y,x,diameter_mm\nd1,p1,A,1,2,3,8\nd2,p1,A,1,2,x,8\n")
+    assert main(["train", str(tmp_path), "--out", str(tmp_path / "m2.json"), "--fp-confidence", "0.4"]) == 2
+    assert "--fp-confidence" in capsys.readouterr().err
+    assert not (tmp_path / "m2.results").exists()  # refused before any run
     with pytest.raises(ValueError, match="line 3"):
         read_truth_csv(t)
     t.write_text("dataset_id,patient_id,polyp_id,z,y,x,diameter_mm\nd1,p1,A,1,2,3,8\n")

@@ -264,7 +264,7 @@ def _add_train_parser(sub: _Subparsers) -> None:
         type=float,
         default=3.0,
         help="operating point: the lowest threshold with at most this many false positives per "
-        "dataset in cross-validation (default 3)",
+        "dataset in cross-validation (default 3; see --fp-confidence)",
     )
     _add_scheduler_options(p)
 

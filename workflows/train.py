@@ -138,6 +138,8 @@ def train_command(
     out = Path(out)
     if out.suffix != ".json":
         raise ValueError(f"--out must name a .json model file, got {out.name}")
+    if fp_confidence is not None and not 0.5 < fp_confidence < 1:  # before the run, not after
+        raise ValueError(f"--fp-confidence must be in (0.5, 1) or 0, got {fp_confidence}")
     estimators = parse_methods(method)
     names = [e.name for e in estimators]
     if len(set(names)) != len(names):
