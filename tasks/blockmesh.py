@@ -87,6 +87,7 @@ def mesh_slab(
     gas_runs,
     colonic_runs,
     spacing,
+    outside_runs=None,
     origin=(0.0, 0.0, 0.0),
     level=DEFAULT_LEVEL,
     rim_mm=1.5,
@@ -103,6 +104,9 @@ def mesh_slab(
     gas_runs, colonic_runs : (R, 4) int32
         The kept gas and the colonic content of the whole volume
         (:func:`ctc_cad.tasks.lumenblocks.segment_slabs`).
+    outside_runs : (R, 4) int32, optional
+        :func:`ctc_cad.tasks.lumen.outside_mask` of the volume as run-length code (the slabs'
+        ``outside_runs``); computed again from ``hu_ext`` when None (the same mask).
     spacing, origin : 3 floats
         mm, (z, y, x).
     options
@@ -133,7 +137,15 @@ def mesh_slab(
     clean = cleanse_tagged(hu_ext, spacing=tuple(sp), colonic=colonic, rim_mm=rim_mm, **kw)
     lumen = runs_to_mask(gas_runs, lo, hi)
     air_hu = options.get("air_hu", -700.0)
-    outside_of = lambda zs: outside_mask(hu_ext[zs], body_hu=body_hu)  # noqa: E731 - per slice
+    if outside_runs is None:
+        outside_of = lambda zs: outside_mask(hu_ext[zs], body_hu=body_hu)  # noqa: E731 - per slice
+    else:  # the statistics pass's masks, decoded for those slices
+
+        def outside_of(zs):
+            return runs_to_mask(
+                outside_runs, (ext_z0 + zs.start, 0, 0), (ext_z0 + zs.stop,) + hu_ext.shape[1:]
+            )
+
     join_cleansed_content(lumen, colonic, clean, outside_of, spacing=tuple(sp), rim_mm=rim_mm, air_hu=air_hu)
     del colonic
     # cubes z0 .. z1 - 1 (the last slab: up to the volume's last cube) read slices z0 .. z1,
@@ -229,6 +241,7 @@ def blocked_surface(
     slabs = [_statistics_of(read, shape, z0, z1, stat_kw) for z0, z1 in ranges]
     seg_kw = {k: v for k, v in options.items() if k != "rim_mm"}
     seg = lb.segment_slabs(slabs, read=read, shape=shape, spacing=sp, origin=origin, **seg_kw)
+    seg["outside_runs"] = np.concatenate([s["outside_runs"] for s in slabs])
     del slabs
     check_colonic_gas(seg["report"])
     mesh_kw = {k: options[k] for k in ("rim_mm", "body_hu", *_CLEANSE_KEYS) if k in options}
@@ -255,5 +268,5 @@ def _mesh_of(read, shape, z0, z1, seg, sp, origin, kw):
     halo = mesh_halo(sp)
     e0, e1 = max(z0 - halo, 0), min(z1 + 1 + halo, shape[0])
     hu = read((e0, 0, 0), (e1, shape[1], shape[2]))
-    runs = {"gas_runs": seg["gas_runs"], "colonic_runs": seg["colonic_runs"]}
+    runs = {k: seg[k] for k in ("gas_runs", "colonic_runs", "outside_runs")}
     return mesh_slab(hu, ext_z0=e0, z0=z0, z1=z1, n_slices=shape[0], spacing=sp, origin=origin, **runs, **kw)

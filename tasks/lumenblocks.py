@@ -52,6 +52,7 @@ from .lumen import (
     outside_mask,
     tagged_mask,
 )
+from .morphology import bounding_box
 from .surface import _check_volume
 
 __all__ = [
@@ -151,7 +152,13 @@ def _value_histogram(hu, labels):
 
 
 def _labelled(mask, structure, z0):
-    lab, n = ndimage.label(mask, structure=structure)
+    # label the mask's bounding box only: components lie inside it, and raster order (hence
+    # the numbering) is the same in the box as in the slab
+    lab, n = np.zeros(mask.shape, np.int32), 0
+    box = bounding_box(mask)
+    if box is not None:
+        sub = tuple(slice(int(a), int(b) + 1) for a, b in zip(*box, strict=True))
+        lab[sub], n = ndimage.label(mask[sub], structure=structure)
     runs, values = labels_to_runs(lab, z0=z0)
     return lab, n, {"n": n, "runs": runs, "values": values, "first": lab[0].copy(), "last": lab[-1].copy()}
 
@@ -197,9 +204,12 @@ def slab_statistics(
     outside = outside_mask(core, body_hu=body_hu)
     air = core < air_hu
     n_out_air = int(np.count_nonzero(air & outside))
+    # kept for the mesh pass, which needs the outside air again near the content (slice-wise,
+    # so the slabs' masks together are the volume's)
+    out_runs, _ = labels_to_runs(outside.view(np.uint8), z0=z0)
     lab, n, gas = _labelled(air & ~outside, None, z0)
     del air, outside
-    out = {"z0": z0, "z1": z1, "gas": gas}
+    out = {"z0": z0, "z1": z1, "gas": gas, "outside_runs": out_runs}
     out["gas_stats"] = gas_components(lab, n, n_outside_air=n_out_air, z0=z0)
     out["histogram"] = _value_histogram(core, lab)
     del lab

@@ -14,7 +14,7 @@ from test_lumen import SP, _torso
 from ctc_cad.tasks import blockmesh as bm
 from ctc_cad.tasks import lumenblocks as lb
 from ctc_cad.tasks import phantom as ph
-from ctc_cad.tasks.lumen import NoColonicGasError, lumen_segmentation, mask_to_runs
+from ctc_cad.tasks.lumen import NoColonicGasError, lumen_segmentation, mask_to_runs, outside_mask
 from ctc_cad.tasks.pipeline import prepare_surface
 
 
@@ -144,6 +144,9 @@ def test_slab_segmentation_equals_the_whole_volume_on_random_blobs(seed, dtype):
         assert np.array_equal(seg["gas_runs"], mask_to_runs(ref["gas"])), slab
         assert np.array_equal(seg["colonic_runs"], mask_to_runs(ref["colonic_tagged"])), slab
         assert json.dumps(seg["report"]) == json.dumps(ref["report"]), slab
+        # the slabs' outside air, kept for the mesh pass, is the volume's
+        outside = np.concatenate([s["outside_runs"] for s in slabs])
+        assert np.array_equal(outside, mask_to_runs(outside_mask(hu))), slab
 
 
 @pytest.mark.parametrize("diagonal", [False, True])
