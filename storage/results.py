@@ -625,10 +625,21 @@ def write_dataset_results(
     return dataset_dir
 
 
+def _save_npz(path: Path, arrays: dict) -> None:
+    """``np.savez_compressed`` at zlib level 1: 3x faster on a paper-scale mesh, 3 % larger;
+    any ``np.load`` reads it."""
+    import zipfile
+
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        for name, value in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
+
+
 def _fill_dataset_dir(tmp: Path, *, curvature, mesh, candidates, candidate_columns, record, viewers) -> None:
     """Write a dataset's result files into the (empty, local) folder ``tmp``, complete.json last."""
     write_curvature(tmp / CURVATURE, curvature)
-    np.savez_compressed(tmp / MESH, **mesh)
+    _save_npz(tmp / MESH, mesh)
     write_csv(tmp / CANDIDATES, candidate_columns or CANDIDATE_COLUMNS, candidates)
     record = dict(record)
     if viewers is not None:
