@@ -578,9 +578,11 @@ def runs_to_mask(runs, lo, hi):
     x1 = np.clip(r[:, 3] - lo[2], 0, shape[2])
     ok = x1 > x0
     r, x0, x1 = r[ok], x0[ok], x1[ok]
-    # int16: runs from mask_to_runs never overlap, and a slab-sized int64 cumsum is not cheap
-    ones = np.ones(len(r), np.int16)
-    return fill_runs(shape, r[:, 0] - lo[0], r[:, 1] - lo[1], x0, x1, ones, np.int16) > 0
+    out = np.zeros(shape, dtype=bool)
+    if len(r) and out.size:
+        rows = (r[:, 0] - lo[0]) * shape[1] + (r[:, 1] - lo[1])
+        _set_runs(out.reshape(-1, shape[2]), rows, x0, x1)
+    return out
 
 
 def fill_runs(shape, zz, yy, x0, x1, values, dtype) -> np.ndarray:
@@ -588,15 +590,27 @@ def fill_runs(shape, zz, yy, x0, x1, values, dtype) -> np.ndarray:
     (zz, yy), 0 elsewhere. Works on the rows that have runs only (a difference array and a
     cumulative sum per row), so decoding a slab of a sparse mask is cheap."""
     out = np.zeros(shape, dtype=dtype)
-    if len(zz) == 0:
+    if len(zz) == 0 or out.size == 0:
         return out
-    rows, inv = np.unique(np.asarray(zz, np.int64) * shape[1] + yy, return_inverse=True)
-    diff = np.zeros((len(rows), shape[2] + 1), dtype=dtype)
+    rows = np.asarray(zz, np.int64) * shape[1] + np.asarray(yy, np.int64)
     v = np.asarray(values, dtype=dtype)
-    np.add.at(diff, (inv, x0), v)
-    np.add.at(diff, (inv, x1), -v)
-    out.reshape(-1, shape[2])[rows] = np.cumsum(diff, axis=1, dtype=dtype)[:, :-1]
+    _add_runs(out.reshape(-1, shape[2]), rows, np.asarray(x0, np.int64), np.asarray(x1, np.int64), v)
     return out
+
+
+# plain loops over the runs (numba): a slab of outside air has ~70 000 runs, and the
+# difference-array form (np.unique + np.add.at + cumsum) took 10x longer
+@njit(cache=True, nogil=True)
+def _add_runs(out, rows, x0, x1, values):
+    for i in range(len(rows)):
+        for x in range(x0[i], x1[i]):
+            out[rows[i], x] += values[i]
+
+
+@njit(cache=True, nogil=True)
+def _set_runs(out, rows, x0, x1):
+    for i in range(len(rows)):
+        out[rows[i], x0[i] : x1[i]] = True
 
 
 def check_colonic_gas(report: dict) -> None:
