@@ -34,6 +34,7 @@ from __future__ import annotations
 import functools
 
 import numpy as np
+from numba import njit
 from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
@@ -355,12 +356,26 @@ def _conditioned(block, level):
     Pointwise, so a voxel gets the same value in every block. float32 subtraction is correctly
     rounded, so the sign of ``v - level`` (which decides inside/outside) is exact.
     """
-    d = np.array(block, dtype=np.float32)
-    d -= np.float32(level)
-    np.clip(d, -_CLIP_HU, _CLIP_HU, out=d)
-    d[(d > 0) & (d < _PUSH_HU)] = _PUSH_HU
-    d[(d <= 0) & (d > -_PUSH_HU)] = -_PUSH_HU
+    src = np.ascontiguousarray(block)
+    d = np.empty(src.shape, np.float32)
+    _condition(src.reshape(-1), d.reshape(-1), np.float32(level), np.float32(_CLIP_HU), np.float32(_PUSH_HU))
     return d
+
+
+# one pass instead of five whole-block numpy operations; float32 throughout, as numpy did
+@njit(cache=True, nogil=True)
+def _condition(src, out, level, clip, push):
+    for i in range(src.shape[0]):
+        v = np.float32(src[i]) - level
+        if v > clip:
+            v = clip
+        elif v < -clip:
+            v = -clip
+        if v > 0 and v < push:
+            v = push
+        elif v <= 0 and v > -push:
+            v = -push
+        out[i] = v
 
 
 def _cube_keep(keep_mask):

@@ -335,3 +335,20 @@ def test_empty_and_bad_input():
         S.vertex_normals(np.zeros((3, 3)), np.array([[0, 1, 2]]), gradient=np.zeros((2, 3)))
     with pytest.raises(ValueError, match="faces"):
         S.mesh_vertex_normals(np.zeros((3, 3)), np.array([[0, 1, 3]]))
+
+
+@pytest.mark.parametrize("dtype", [np.int16, np.float32, np.float64])
+def test_conditioned_block_equals_the_numpy_rule(dtype):
+    """The one-pass conditioning: float32 ``v - level``, clipped, pushed off zero."""
+    from ctc_cad.tasks.surface import _CLIP_HU, _PUSH_HU, _conditioned
+
+    rng = np.random.default_rng(2)
+    block = rng.normal(-400.0, 1500.0, (9, 10, 11)).astype(dtype)
+    block.flat[:40] = (-400.0 + rng.normal(0.0, 0.5, 40)).astype(dtype)  # near the level
+    for level in (-400.0, -400.3):
+        want = np.array(block, dtype=np.float32) - np.float32(level)
+        np.clip(want, -_CLIP_HU, _CLIP_HU, out=want)
+        want[(want > 0) & (want < _PUSH_HU)] = _PUSH_HU
+        want[(want <= 0) & (want > -_PUSH_HU)] = -_PUSH_HU
+        got = _conditioned(block, level)
+        assert got.dtype == np.float32 and np.array_equal(got, want)
