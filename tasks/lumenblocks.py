@@ -374,17 +374,18 @@ def _pairs(slabs, g_luts, t_luts, cand, n_gas, shape, sp, contact_mm):
         z0, z1 = s["z0"], s["z1"]
         e0, e1 = max(z0 - int(reach[0]), 0), min(z1 + int(reach[0]), shape[0])
         c = s["content"]
-        t = np.zeros((e1 - e0,) + tuple(shape[1:]), np.int32)
-        t[z0 - e0 : z1 - e0] = runs_to_labels(
-            c["runs"], t_lut[c["values"]], (z0, 0, 0), (z1,) + tuple(shape[1:])
-        )
-        rows, cols = np.flatnonzero(t.any(axis=(0, 2))), np.flatnonzero(t.any(axis=(0, 1)))
-        if len(rows) == 0:
+        c_runs, c_vals = c["runs"], t_lut[c["values"]]
+        c_runs = c_runs[c_vals != 0]
+        if len(c_runs) == 0:
             continue
-        # only the (y, x) box of the content plus the reach: nothing else can pair
-        lo = (e0, max(rows[0] - int(reach[1]), 0), max(cols[0] - int(reach[2]), 0))
-        hi = (e1, min(rows[-1] + int(reach[1]) + 1, shape[1]), min(cols[-1] + int(reach[2]) + 1, shape[2]))
-        t = t[:, lo[1] : hi[1], lo[2] : hi[2]]
+        # only the (y, x) box of the content plus the reach: nothing else can pair (the box
+        # read off the runs, so only it is decoded)
+        y_lo, y_hi = int(c_runs[:, 1].min()), int(c_runs[:, 1].max())
+        x_lo, x_hi = int(c_runs[:, 2].min()), int(c_runs[:, 3].max()) - 1
+        lo = (e0, max(y_lo - int(reach[1]), 0), max(x_lo - int(reach[2]), 0))
+        hi = (e1, min(y_hi + int(reach[1]) + 1, shape[1]), min(x_hi + int(reach[2]) + 1, shape[2]))
+        t = np.zeros((e1 - e0, hi[1] - lo[1], hi[2] - lo[2]), np.int32)
+        t[z0 - e0 : z1 - e0] = runs_to_labels(c["runs"], c_vals, (z0, lo[1], lo[2]), (z1, hi[1], hi[2]))
         runs, vals = _slab_runs(slabs, "gas", g_luts, e0, e1, cand_lut)
         out.append(content_pairs(runs_to_labels(runs, vals, lo, hi), t, cand, reach).astype(np.int64))
     return np.unique(np.concatenate(out), axis=0)
