@@ -564,7 +564,7 @@ def read_curvature(dataset_dir: Where):
     path = location(dataset_dir)
     if not (path / "zarr.json").exists():
         path = path / CURVATURE
-    with xr.open_zarr(zarr_store(path)) as ds:
+    with xr.open_zarr(zarr_store(path), chunks=None) as ds:  # numpy reads, no dask graph
         return ds.load()
 
 
