@@ -549,6 +549,8 @@ def adaptive_curvature(
     blend=ADAPTIVE_DEFAULTS["blend"],
     thin=ADAPTIVE_DEFAULTS["thin"],
     block_size=16384,
+    psf_sigma=None,
+    psf_hess_mm=None,
 ):
     """The ``adaptive`` estimator: normal-field fit, radius ``clip(c / |k|max, r_min, r_max)``.
 
@@ -608,10 +610,45 @@ def adaptive_curvature(
     normals = _as_points(normals, "normals")
     if normals.shape != verts.shape:
         raise ValueError(f"normals shape {normals.shape} does not match verts {verts.shape}")
+    if psf_sigma is not None and not (np.isfinite(psf_sigma) and 0.0 <= psf_sigma <= 3.0):
+        raise ValueError(f"psf_sigma must be None or a PSF sigma in 0..3 mm, got {psf_sigma!r}")
     mesh_n = normals if faces is None else oriented_mesh_normals(verts, faces, normals)
     seeds = np.arange(len(verts)) if seeds is None else np.asarray(seeds, dtype=np.int64).ravel()
-    S = len(seeds)
     graph = prepare_graph(verts, indptr, indices)  # once for all blocks
+    params = {
+        "r0": r0,
+        "c": c,
+        "r_min": r_min,
+        "r_max": r_max,
+        "r_fine": r_fine,
+        "cell_mm": cell_mm,
+        "sigma_frac": sigma_frac,
+        "blend": blend,
+        "thin": thin,
+        "block_size": block_size,
+    }
+    if psf_sigma:  # None or 0: the uncorrected estimator, bitwise
+        from .psf import psf_corrected_shape
+
+        def shape_at(ids):
+            return _shape_operators(verts, normals, mesh_n, graph, indptr, indices, ids, **params)
+
+        Sop, radius, n_samples = psf_corrected_shape(
+            verts, normals, graph, seeds, shape_at, sigma=float(psf_sigma), hess_mm=psf_hess_mm
+        )
+    else:
+        Sop, radius, n_samples = _shape_operators(verts, normals, mesh_n, graph, indptr, indices, seeds, **params)
+    k1, k2, H, K = _principal(Sop[:, 0], Sop[:, 1], Sop[:, 2])
+    return {"k1": k1, "k2": k2, "H": H, "K": K, "radius": radius, "n_samples": n_samples, "seeds": seeds}
+
+
+def _shape_operators(
+    verts, normals, mesh_n, graph, indptr, indices, seeds, *, r0, c, r_min, r_max, r_fine, cell_mm, sigma_frac, blend, thin, block_size
+):
+    """Shape operators (a, b, c) of ``seeds`` in the frames ``local_frames(normals[seeds])``,
+    (S, 3), with the second-pass radius (S,) and sample counts (S,): ``adaptive_curvature``
+    without the final eigenvalues. Each seed's result does not depend on the other seeds."""
+    S = len(seeds)
     Sop = np.full((S, 3), np.nan)
     radius = np.empty(S)
     n_samples = np.zeros(S, np.int64)
@@ -645,8 +682,7 @@ def adaptive_curvature(
             Sop,
             n_samples,
         )
-    k1, k2, H, K = _principal(Sop[:, 0], Sop[:, 1], Sop[:, 2])
-    return {"k1": k1, "k2": k2, "H": H, "K": K, "radius": radius, "n_samples": n_samples, "seeds": seeds}
+    return Sop, radius, n_samples
 
 
 def _check_parameters(r0, c, r_min, r_max, r_fine, cell_mm, sigma_frac, blend, thin, block_size):

@@ -1,0 +1,334 @@
+"""The scanner's blur (PSF) in the curvature of a CT iso-surface: estimate it, undo it.
+
+A Gaussian blur of standard deviation ``sigma`` applied to the indicator of a solid moves the
+level sets of the result, to first order in ``sigma^2``, by mean-curvature flow for the time
+``t = sigma^2 / 2``: each point moves toward its centres of curvature with speed
+``h = k1 + k2`` (a sphere of radius R: ``r^2 = R^2 - 2 sigma^2``; a cylinder:
+``r^2 = R^2 - sigma^2``). The -480 HU surface that marching cubes meshes is that level set, so
+a mesh-faithful estimator reads a small polyp too curved (+9 % on a 2.5 mm ball at
+``sigma = 0.7 mm``).
+
+**Undoing it (lumen convention, docs/methods.md §b: normal n into the lumen, k > 0 where the
+surface bends toward n).** The blur displaced the true surface by ``f = t h`` along n. A normal
+displacement ``f`` changes the shape operator to ``S + f S^2 + Hess f`` (first order; ``Hess``
+the tangential Hessian). So, with ``H = h / 2``::
+
+    S_true = S (I + sigma^2 H S)^-1 - sigma^2 Hess H
+
+The first term is the parallel-surface formula (exact for spheres and cylinders, where H is
+constant), per principal curvature ``k / (1 + sigma^2 H k)``; the second matters where H varies
+on the scale of the blur: on a fold crest, whose flanks stay where they are while the tip
+recedes (the tip's curvature hardly changes, and the first term alone would read it 12-25 %
+flat), and at the foot of a polyp, where the cap meets the wall. ``Hess H`` comes from a
+Gaussian-weighted quadratic fit of the estimator's own H over a pseudo-geodesic disc.
+
+**Estimating sigma** (:func:`psf_sigma`): a blurred step of contrast C has its largest
+gradient ``C / (sigma sqrt(2 pi))`` on its mid level, where the mesh vertices lie. The CT is
+sampled along each vertex normal (trilinear, every 0.1 mm over +-4 mm); the profile's
+plateaus give the contrast and its steepest central difference the gradient, and the
+trilinear interpolation's own smoothing is removed from the result (calibrated on an exact
+blurred step at the same spacing and orientation). The median over the mesh is the dataset's
+sigma.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .patch import local_frames
+
+__all__ = ["PSF_DEFAULTS", "hessian_of_field", "psf_corrected_shape", "undo_blur"]
+
+#: ``hess_mm``: radius (mm) of the disc the Hessian of H is fitted on, at least; the fit uses
+#: the larger of it and the seed's own patch radius (capped at ``hess_cap_mm``).
+PSF_DEFAULTS = {"hess_mm": 2.0, "hess_cap_mm": 5.0}
+
+
+# one compiled loop per seed, hence its length
+@njit(cache=True, nogil=True)
+def _hessian_kernel(verts, normals, field, e1, e2, seeds, indptr, indices, distance, radius, out):
+    """Gaussian-weighted (sigma = radius / 2) quadratic fit of ``field`` around each seed:
+    ``f(u, v) = f0 + g.(u, v) + (A u^2 + 2 B uv + C v^2) / 2``; out[i] = (A, B, C, n)."""
+    M = np.empty((6, 6))
+    rhs = np.empty(6)
+    row = np.empty(6)
+    for i in range(seeds.shape[0]):
+        s = seeds[i]
+        r = radius[i]
+        inv2 = 1.0 / (2.0 * (0.5 * r) ** 2)
+        for a in range(6):
+            rhs[a] = 0.0
+            for b in range(6):
+                M[a, b] = 0.0
+        n0z, n0y, n0x = normals[s, 0], normals[s, 1], normals[s, 2]
+        cnt = 0
+        for k in range(indptr[i], indptr[i + 1]):
+            d = distance[k]
+            if d >= r:
+                continue
+            q = indices[k]
+            fq = field[q]
+            if not np.isfinite(fq):
+                continue
+            if normals[q, 0] * n0z + normals[q, 1] * n0y + normals[q, 2] * n0x <= 0.0:
+                continue  # the far side of a thin fold
+            dz = verts[q, 0] - verts[s, 0]
+            dy = verts[q, 1] - verts[s, 1]
+            dx = verts[q, 2] - verts[s, 2]
+            u = dz * e1[i, 0] + dy * e1[i, 1] + dx * e1[i, 2]
+            v = dz * e2[i, 0] + dy * e2[i, 1] + dx * e2[i, 2]
+            w = np.exp(-d * d * inv2)
+            row[0] = 1.0
+            row[1] = u
+            row[2] = v
+            row[3] = 0.5 * u * u
+            row[4] = u * v
+            row[5] = 0.5 * v * v
+            for a in range(6):
+                rhs[a] += w * row[a] * fq
+                for b in range(6):
+                    M[a, b] += w * row[a] * row[b]
+            cnt += 1
+        out[i, 0] = np.nan
+        out[i, 1] = np.nan
+        out[i, 2] = np.nan
+        out[i, 3] = cnt
+        if cnt < 10:
+            continue
+        # scale-free conditioning test on the normal matrix (r^4 terms against 1)
+        tr = 0.0
+        for a in range(6):
+            tr += M[a, a]
+        if not (tr > 0.0):
+            continue
+        try:
+            x = np.linalg.solve(M, rhs)
+        except Exception:  # noqa: BLE001 - singular: no fit (numba raises a generic error)
+            continue
+        if np.linalg.cond(M) > 1e12:
+            continue
+        out[i, 0] = x[3]
+        out[i, 1] = x[4]
+        out[i, 2] = x[5]
+
+
+def hessian_of_field(verts, normals, field, nbhd, radius):
+    """Tangential Hessian of a per-vertex field around each seed of ``nbhd``.
+
+    Parameters
+    ----------
+    verts, normals : (V, 3) array
+        Vertices (mm) and unit normals; the frame at a seed is ``local_frames(normals[seed])``.
+    field : (V,) array
+        Values per vertex (NaN: not known, left out).
+    nbhd : Neighbourhoods
+        Pseudo-geodesic neighbourhoods (``tasks.neighbourhood``) of the seeds, at least ``radius``.
+    radius : (S,) array
+        Disc radius per seed (mm); Gaussian weight of sigma ``radius / 2``.
+
+    Returns
+    -------
+    (S, 3) array
+        ``(A, B, C)``: the Hessian ``[[A, B], [B, C]]`` in the seed's frame (NaN: fewer than 10
+        samples or an ill-conditioned fit).
+    """
+    seeds = np.asarray(nbhd.seeds, dtype=np.int64)
+    out = np.empty((len(seeds), 4))
+    if len(seeds):
+        e1, e2 = local_frames(normals[seeds])
+        _hessian_kernel(
+            verts,
+            normals,
+            np.asarray(field, dtype=np.float64),
+            np.ascontiguousarray(e1),
+            np.ascontiguousarray(e2),
+            seeds,
+            np.asarray(nbhd.indptr, dtype=np.int64),
+            np.asarray(nbhd.indices, dtype=np.int64),
+            np.asarray(nbhd.distance, dtype=np.float64),
+            np.asarray(radius, dtype=np.float64),
+            out,
+        )
+    return out[:, :3]
+
+
+def undo_blur(Sop, hess, sigma):
+    """The true surface's shape operator from the blurred level set's (module docstring).
+
+    Parameters
+    ----------
+    Sop : (S, 3) array
+        ``(a, b, c)`` of the measured shape operator ``[[a, b], [b, c]]`` (mm^-1, lumen
+        convention) in some tangent frame.
+    hess : (S, 3) array or None
+        ``(A, B, C)``, the Hessian of the measured H in the same frame (mm^-3); NaN or None:
+        the parallel-surface term alone.
+    sigma : float
+        PSF sigma, mm.
+
+    Returns
+    -------
+    (S, 3) array
+        ``S (I + sigma^2 H S)^-1 - sigma^2 Hess H``.
+    """
+    a, b, c = (np.asarray(Sop[:, j], dtype=np.float64) for j in range(3))
+    s2 = float(sigma) ** 2
+    H = 0.5 * (a + c)
+    # M = I + s2 H S; S M^-1 (S and M commute: M is a polynomial in S)
+    ma, mb, mc = 1.0 + s2 * H * a, s2 * H * b, 1.0 + s2 * H * c
+    det = ma * mc - mb * mb
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ia, ib, ic = mc / det, -mb / det, ma / det
+    out = np.stack([a * ia + b * ib, a * ib + b * ic, b * ib + c * ic], axis=1)
+    # a blur too strong for this curvature (det <= 0: the level set had no parallel
+    # pre-image): leave the measurement as it is
+    bad = ~(det > 0.05)
+    out[bad] = np.column_stack([a, b, c])[bad]
+    if hess is not None:
+        h = np.nan_to_num(np.asarray(hess, dtype=np.float64), nan=0.0)
+        out -= s2 * h
+    return out
+
+
+def psf_corrected_shape(verts, normals, graph, seeds, shape_at, *, sigma, hess_mm=None, hess_cap_mm=None):
+    """Blur-corrected shape operators of ``seeds`` from an estimator's own (``shape_at``).
+
+    ``shape_at(ids)`` returns ``(Sop (n, 3), radius (n,), n_samples (n,))`` in the frames
+    ``local_frames(normals[ids])``; it is evaluated on the seeds and on every vertex of their
+    Hessian discs (so a chunk needs :func:`reach_extra_mm` more halo). Returns the same three
+    arrays for ``seeds``, Sop corrected by :func:`undo_blur`.
+    """
+    from .neighbourhood import pseudo_geodesic_neighbourhood
+
+    hess_mm = PSF_DEFAULTS["hess_mm"] if hess_mm is None else float(hess_mm)
+    cap = PSF_DEFAULTS["hess_cap_mm"] if hess_cap_mm is None else float(hess_cap_mm)
+    if not (0.0 < hess_mm <= cap):
+        raise ValueError(f"hess_mm must be in (0, {cap}] mm, got {hess_mm}")
+    V = len(verts)
+    seeds = np.asarray(seeds, dtype=np.int64)
+    nb = pseudo_geodesic_neighbourhood(verts, None, None, cap, seeds=seeds, graph=graph)
+    need = np.union1d(seeds, nb.indices)
+    Sop_all, radius_all, ns_all = shape_at(need)
+    H = np.full(V, np.nan)
+    H[need] = 0.5 * (Sop_all[:, 0] + Sop_all[:, 2])
+    pos = np.searchsorted(need, seeds)
+    Sop, radius, n_samples = Sop_all[pos], radius_all[pos], ns_all[pos]
+    rho = np.clip(np.nan_to_num(radius, nan=hess_mm), hess_mm, cap)
+    hess = hessian_of_field(verts, normals, H, nb, rho)
+    return undo_blur(Sop, hess, sigma), radius, n_samples
+
+
+def reach_extra_mm(hess_cap_mm: float = PSF_DEFAULTS["hess_cap_mm"]) -> float:
+    """Extra halo (mm) the blur correction reads beyond the estimator's own reach."""
+    return float(hess_cap_mm)
+
+
+#: Signed-distance window (mm, along the normal into the lumen) and bin width of the edge
+#: profile :func:`psf_sigma` fits; the tissue side is kept short (a thin wall has fat behind it).
+PROFILE_WINDOW_MM = (-2.0, 3.0)
+PROFILE_BIN_MM = 0.05
+
+
+def edge_profile(volume, verts, normals, *, spacing, origin=(0.0, 0.0, 0.0), window=PROFILE_WINDOW_MM):
+    """Binned CT values against signed distance to the mesh, for :func:`psf_sigma`.
+
+    Every voxel centre within the window of the mesh gets the distance ``(x - v) . n`` to the
+    tangent plane of its nearest vertex ``v`` (positive into the lumen) and enters a 0.05 mm
+    bin. The voxels are point samples of the blurred scene, so no interpolation blurs the
+    profile. The sums are additive: profiles of parts of a volume (slabs, chunks) add up to
+    the whole one's.
+
+    Parameters
+    ----------
+    volume : (Z, Y, X) array
+        The (cleansed) CT the mesh was taken from, HU.
+    verts, normals : (V, 3) array
+        Mesh vertices (mm, z/y/x) and unit normals into the lumen.
+    spacing, origin : 3 floats
+        mm, (z, y, x).
+
+    Returns
+    -------
+    dict
+        ``edges`` (B + 1,) mm, ``count`` (B,), ``sum`` (B,) HU.
+    """
+    from scipy import ndimage
+    from scipy.spatial import cKDTree
+
+    vol = np.asarray(volume)
+    sp = np.asarray(spacing, dtype=np.float64)
+    org = np.asarray(origin, dtype=np.float64)
+    lo_w, hi_w = float(window[0]), float(window[1])
+    edges = np.arange(lo_w, hi_w + 0.5 * PROFILE_BIN_MM, PROFILE_BIN_MM)
+    count = np.zeros(len(edges) - 1)
+    total = np.zeros(len(edges) - 1)
+    verts = np.asarray(verts, dtype=np.float64)
+    if vol.ndim != 3 or len(verts) == 0:
+        return {"edges": edges, "count": count, "sum": total}
+    reach = max(-lo_w, hi_w)
+    # the voxels within `reach` of a vertex: the vertices' voxels, dilated by a box
+    idx = np.rint((verts - org) / sp).astype(np.int64)
+    inside = np.all((idx >= 0) & (idx < np.array(vol.shape)), axis=1)
+    mask = np.zeros(vol.shape, bool)
+    mask[tuple(idx[inside].T)] = True
+    half = np.ceil(reach / sp).astype(int)
+    mask = ndimage.binary_dilation(mask, structure=np.ones(tuple(2 * half + 1), bool))
+    vox = np.argwhere(mask)
+    pts = org + vox * sp
+    dist, near = cKDTree(verts).query(pts, distance_upper_bound=reach)
+    ok = np.isfinite(dist)
+    d = np.einsum("ij,ij->i", pts[ok] - verts[near[ok]], np.asarray(normals, dtype=np.float64)[near[ok]])
+    hu = vol[tuple(vox[ok].T)].astype(np.float64)
+    b = np.floor((d - lo_w) / PROFILE_BIN_MM).astype(np.int64)
+    keep = (b >= 0) & (b < len(count))
+    count += np.bincount(b[keep], minlength=len(count))
+    total += np.bincount(b[keep], hu[keep], minlength=len(count))
+    return {"edges": edges, "count": count, "sum": total}
+
+
+def psf_sigma(profile, *, min_count=20):
+    """The PSF sigma (mm) that fits an :func:`edge_profile`.
+
+    The mean HU per bin is fitted by ``A + C * Phi(-(d - d0) / sigma)`` (a blurred step of
+    contrast C from tissue, d < 0, to air, d > 0), weighted by the bin counts. A mixture of
+    edges of different contrasts but one sigma has the same form, so tissue that varies along
+    the wall does not bias sigma.
+
+    Returns
+    -------
+    dict
+        ``sigma_mm``, ``contrast_hu`` (C), ``offset_mm`` (d0), ``n_voxels``; sigma NaN when
+        the profile has too few voxels or the fit fails.
+    """
+    from scipy import optimize, special
+
+    edges = np.asarray(profile["edges"], dtype=np.float64)
+    cnt = np.asarray(profile["count"], dtype=np.float64)
+    tot = np.asarray(profile["sum"], dtype=np.float64)
+    mid = 0.5 * (edges[:-1] + edges[1:])
+    ok = cnt >= min_count
+    out = {"sigma_mm": np.nan, "contrast_hu": np.nan, "offset_mm": np.nan, "n_voxels": int(cnt.sum())}
+    if ok.sum() < 20:
+        return out
+    d, y, w = mid[ok], tot[ok] / cnt[ok], np.sqrt(cnt[ok])
+    hi, lo = float(np.median(y[d < d.min() + 0.5])), float(np.median(y[d > d.max() - 0.5]))
+
+    def resid(p):
+        A, C, d0, s = p
+        return w * (A + C * 0.5 * special.erfc((d - d0) / (np.sqrt(2.0) * s)) - y)
+
+    try:
+        fit = optimize.least_squares(
+            resid,
+            [lo, hi - lo, 0.0, 0.7],
+            bounds=([-np.inf, 0.0, -1.0, 0.05], [np.inf, np.inf, 1.0, 3.0]),
+            loss="soft_l1",
+            f_scale=float(np.median(w)) * 20.0,
+        )
+    except ValueError:
+        return out
+    if fit.success:
+        A, C, d0, s = fit.x
+        out.update(sigma_mm=float(s), contrast_hu=float(C), offset_mm=float(d0))
+    return out
