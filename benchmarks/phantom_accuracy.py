@@ -501,6 +501,8 @@ def run_case(name, grid, noise, methods=METHODS, seed=0):
             **score(est, truth, iso_H=ph.iso_H),
             "seconds": dt,
         }
+        if "psf_sigma" in est:  # adaptive-psf: the PSF sigma it measured (truth: PSF_MM)
+            row["psf_sigma_mm"] = float(est["psf_sigma"][0])
         rows.append(row)
     return rows
 
@@ -533,6 +535,8 @@ COLUMNS = (
 
 
 def write_csv(rows, path, columns=COLUMNS):
+    if any("psf_sigma_mm" in r for r in rows):
+        columns = (*columns, "psf_sigma_mm")
     with open(path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
         w.writeheader()
@@ -545,8 +549,9 @@ def read_csv(path, columns=COLUMNS, first_numeric=4):
     with open(path) as fh:
         rows = list(csv.DictReader(fh))
     for r in rows:
-        for k in columns[first_numeric:]:
-            r[k] = float(r[k])
+        for k in (*columns[first_numeric:], "psf_sigma_mm"):
+            if r.get(k) not in (None, ""):
+                r[k] = float(r[k])
     return rows
 
 

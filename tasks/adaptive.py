@@ -634,7 +634,7 @@ def adaptive_curvature(
             return _shape_operators(verts, normals, mesh_n, graph, indptr, indices, ids, **params)
 
         Sop, radius, n_samples = psf_corrected_shape(
-            verts, normals, graph, seeds, shape_at, sigma=float(psf_sigma), hess_mm=psf_hess_mm
+            verts, normals, graph, seeds, shape_at, sigma=float(psf_sigma), fine_mm=r_fine, hess_mm=psf_hess_mm
         )
     else:
         Sop, radius, n_samples = _shape_operators(verts, normals, mesh_n, graph, indptr, indices, seeds, **params)

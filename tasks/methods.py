@@ -7,7 +7,9 @@ variants: ``spline@3``, ``two-stage@4/3``, ``two-stage@6/3``, ``two-stage-spline
 
 ``adaptive`` is the project's own estimator (``tasks.adaptive``: a Gaussian-weighted fit of the
 normal field on a per-vertex radius clip(0.8/|k|max, 1, 10) mm); ``adaptive@R`` caps the radius
-at R mm. ``normal-fit@R`` is the same fit at one fixed radius R (a candidate kept for the
+at R mm. ``adaptive-psf`` (``adaptive-psf@R``) is the same estimator with the scanner's blur
+undone (``tasks.psf``: the PSF sigma measured from the CT's edge profile, once per dataset;
+docs/curvature.md). ``normal-fit@R`` is the same fit at one fixed radius R (a candidate kept for the
 comparison in docs/curvature.md).
 """
 
@@ -30,14 +32,18 @@ class Estimator:
     model: str | None = None  # patch model, or the second-stage model for two-stage
     r1: float = 5.0  # patch radius / stage-1 radius / adaptive's largest radius, mm
     r2: float = 3.0  # stage-2 radius in mm
+    psf: bool = False  # adaptive only: undo the PSF blur (tasks.psf)
 
     @property
     def radius_mm(self) -> float:
         """Largest neighbourhood radius this estimator reads (0 for the kernel method)."""
         if self.kind == "adaptive":
-            from .adaptive import reach_mm
+            from .adaptive import ADAPTIVE_DEFAULTS, reach_mm
 
-            return reach_mm(self.r1)  # the coarse cells reach beyond the largest patch
+            # the coarse cells reach beyond the largest patch; the PSF correction reads the
+            # estimator's own values on a disc of up to r_fine around each seed
+            extra = ADAPTIVE_DEFAULTS["r_fine"] if self.psf else 0.0
+            return reach_mm(self.r1) + extra
         return 0.0 if self.kind == "kernel" else max(self.r1, self.r2 if self.kind == "two-stage" else 0.0)
 
 
@@ -59,7 +65,7 @@ def parse_estimator(name: str) -> Estimator:
         if suffix:
             raise ValueError(f"estimator {name!r}: the kernel method takes no radius")
         return Estimator(name, "kernel")
-    if base == "adaptive":
+    if base in ("adaptive", "adaptive-psf"):
         from .adaptive import ADAPTIVE_DEFAULTS
 
         r = _radius(suffix, name) if suffix else ADAPTIVE_DEFAULTS["r_max"]
@@ -67,7 +73,7 @@ def parse_estimator(name: str) -> Estimator:
             raise ValueError(
                 f"estimator {name!r}: the largest radius must be >= {ADAPTIVE_DEFAULTS['r_fine']} mm"
             )
-        return Estimator(name, "adaptive", None, r, r)
+        return Estimator(name, "adaptive", None, r, r, psf=base == "adaptive-psf")
     if base == "normal-fit":
         r = _radius(suffix, name) if suffix else 3.0
         return Estimator(name, "normal-fit", None, r, r)
@@ -86,7 +92,7 @@ def parse_estimator(name: str) -> Estimator:
         second = "quadratic" if base == "two-stage" else "spline"
         return Estimator(name, "two-stage", second, r1, r2)
     raise ValueError(
-        f"unknown estimator {name!r}; choose from kernel, adaptive, paraboloid, quadratic, spline, "
+        f"unknown estimator {name!r}; choose from kernel, adaptive, adaptive-psf, paraboloid, quadratic, spline, "
         "normal-fit, two-stage, two-stage-spline (optionally with @R or @R1/R2)"
     )
 

@@ -93,6 +93,7 @@ def estimate(
     spacing=None,
     origin=(0.0, 0.0, 0.0),
     tau=None,
+    psf_sigma_mm=None,
 ) -> CurvatureTable: ...
 
 
@@ -109,11 +110,12 @@ def estimate(
     spacing=None,
     origin=(0.0, 0.0, 0.0),
     tau=None,
+    psf_sigma_mm=None,
 ) -> CurvatureTable: ...
 
 
 def estimate(
-    *args, seeds=None, volume=None, spacing=None, origin=(0.0, 0.0, 0.0), tau=None
+    *args, seeds=None, volume=None, spacing=None, origin=(0.0, 0.0, 0.0), tau=None, psf_sigma_mm=None
 ) -> CurvatureTable:
     """Curvature at ``seeds`` (default: every vertex) by one estimator.
 
@@ -131,6 +133,9 @@ def estimate(
     seeds : (S,) int, optional, keyword-only
     volume : (Z, Y, X) array, optional, keyword-only
         The (cleansed) CT for the kernel method; ``origin`` is the position of its voxel 0.
+    psf_sigma_mm : float, optional, keyword-only
+        The dataset's PSF sigma for ``adaptive-psf``; measured from ``volume`` around the whole
+        mesh (``tasks.psf``) when omitted. Returned as the extra ``psf_sigma``.
 
     Returns
     -------
@@ -165,9 +170,12 @@ def estimate(
         if estimator.kind == "adaptive":
             from .adaptive import adaptive_curvature
 
+            sigma = _psf_sigma(mesh, volume, spacing, origin, psf_sigma_mm) if estimator.psf else None
             out = adaptive_curvature(
-                verts, normals, indptr, indices, seeds=seeds, faces=faces, r_max=estimator.r1
+                verts, normals, indptr, indices, seeds=seeds, faces=faces, r_max=estimator.r1, psf_sigma=sigma
             )
+            if sigma is not None:
+                out["psf_sigma"] = np.full(len(seeds), sigma)
         elif estimator.kind == "normal-fit":
             from .adaptive import normal_fit_curvature
 
@@ -192,6 +200,20 @@ def estimate(
                 **kw,
             )
     return CurvatureTable(estimator.name, {k: np.asarray(v) for k, v in out.items()})
+
+
+def _psf_sigma(mesh, volume, spacing, origin, given):
+    # adaptive-psf: the dataset's PSF sigma, given or measured once on the whole mesh
+    from .psf import edge_profile, psf_sigma
+
+    if given is not None:
+        return float(given)
+    if volume is None or spacing is None:
+        raise ValueError("adaptive-psf needs psf_sigma_mm, or the volume and its spacing to measure it")
+    sigma = psf_sigma(edge_profile(volume, mesh.verts, mesh.normals, spacing=spacing, origin=origin))["sigma_mm"]
+    if not np.isfinite(sigma):
+        raise ValueError("adaptive-psf: the PSF sigma could not be measured from the volume")
+    return float(sigma)
 
 
 def surface_curvature(hu, *, spacing, origin=(0.0, 0.0, 0.0), methods="kernel,two-stage,adaptive") -> dict:

@@ -38,11 +38,19 @@ from numba import njit
 
 from .patch import local_frames
 
-__all__ = ["PSF_DEFAULTS", "hessian_of_field", "psf_corrected_shape", "undo_blur"]
+__all__ = [
+    "PSF_DEFAULTS",
+    "blur_weight",
+    "edge_profile",
+    "hessian_of_field",
+    "psf_corrected_shape",
+    "psf_sigma",
+    "undo_blur",
+]
 
-#: ``hess_mm``: radius (mm) of the disc the Hessian of H is fitted on, at least; the fit uses
-#: the larger of it and the seed's own patch radius (capped at ``hess_cap_mm``).
-PSF_DEFAULTS = {"hess_mm": 2.0, "hess_cap_mm": 5.0}
+#: ``hess_mm``: smallest radius (mm) of the disc the Hessian of H is fitted on (the fit uses the
+#: seed's own patch radius where that is larger); ``gate``: :func:`blur_weight`.
+PSF_DEFAULTS = {"hess_mm": 1.5, "gate": (0.4, 0.5)}
 
 
 # one compiled loop per seed, hence its length
@@ -191,37 +199,58 @@ def undo_blur(Sop, hess, sigma):
     return out
 
 
-def psf_corrected_shape(verts, normals, graph, seeds, shape_at, *, sigma, hess_mm=None, hess_cap_mm=None):
+def blur_weight(kmax, sigma, gate=None):
+    """Weight (0..1) of the correction: 1 where ``sigma |k|max <= gate[0]``, 0 from ``gate[1]``.
+
+    The correction is first order in ``(sigma k)^2``. Beyond ``sigma |k| = 0.5`` (a radius of
+    curvature under two sigma: a thin fold's crest at sigma 0.6-0.7 mm, no polyp of the
+    paper's size classes) its two terms are each large and nearly cancel, and what is left
+    is noise: the measurement is kept there.
+    """
+    lo, hi = PSF_DEFAULTS["gate"] if gate is None else gate
+    x = float(sigma) * np.nan_to_num(np.asarray(kmax, dtype=np.float64), nan=np.inf)
+    return np.clip((hi - x) / (hi - lo), 0.0, 1.0)
+
+
+def psf_corrected_shape(verts, normals, graph, seeds, shape_at, *, sigma, fine_mm, hess_mm=None, gate=None):
     """Blur-corrected shape operators of ``seeds`` from an estimator's own (``shape_at``).
 
     ``shape_at(ids)`` returns ``(Sop (n, 3), radius (n,), n_samples (n,))`` in the frames
-    ``local_frames(normals[ids])``; it is evaluated on the seeds and on every vertex of their
-    Hessian discs (so a chunk needs :func:`reach_extra_mm` more halo). Returns the same three
-    arrays for ``seeds``, Sop corrected by :func:`undo_blur`.
+    ``local_frames(normals[ids])``, each row independent of the others. The Hessian of H is
+    fitted for the seeds whose patch radius is at most ``fine_mm`` (the weakly curved wall,
+    patches beyond it, gets the parallel-surface term alone: its H varies too slowly for the
+    Hessian term to matter), on a disc of radius ``clip(radius, hess_mm, fine_mm)``, which
+    needs ``shape_at`` on every vertex of those discs (a chunk needs ``fine_mm`` more halo).
+    Returns the same three arrays for ``seeds``, Sop corrected by :func:`undo_blur` and
+    weighted by :func:`blur_weight`.
     """
     from .neighbourhood import pseudo_geodesic_neighbourhood
 
     hess_mm = PSF_DEFAULTS["hess_mm"] if hess_mm is None else float(hess_mm)
-    cap = PSF_DEFAULTS["hess_cap_mm"] if hess_cap_mm is None else float(hess_cap_mm)
-    if not (0.0 < hess_mm <= cap):
-        raise ValueError(f"hess_mm must be in (0, {cap}] mm, got {hess_mm}")
-    V = len(verts)
+    if not (0.0 < hess_mm <= fine_mm):
+        raise ValueError(f"hess_mm must be in (0, {fine_mm}] mm, got {hess_mm}")
     seeds = np.asarray(seeds, dtype=np.int64)
-    nb = pseudo_geodesic_neighbourhood(verts, None, None, cap, seeds=seeds, graph=graph)
-    need = np.union1d(seeds, nb.indices)
-    Sop_all, radius_all, ns_all = shape_at(need)
-    H = np.full(V, np.nan)
-    H[need] = 0.5 * (Sop_all[:, 0] + Sop_all[:, 2])
-    pos = np.searchsorted(need, seeds)
-    Sop, radius, n_samples = Sop_all[pos], radius_all[pos], ns_all[pos]
-    rho = np.clip(np.nan_to_num(radius, nan=hess_mm), hess_mm, cap)
-    hess = hessian_of_field(verts, normals, H, nb, rho)
-    return undo_blur(Sop, hess, sigma), radius, n_samples
+    Sop, radius, n_samples = shape_at(seeds)
+    a, b, c = Sop[:, 0], Sop[:, 1], Sop[:, 2]
+    H = 0.5 * (a + c)
+    kmax = np.abs(H) + np.sqrt(np.maximum(H * H - (a * c - b * b), 0.0))
+    w = blur_weight(kmax, sigma, gate)
+    hess = np.full((len(seeds), 3), np.nan)
+    fine = np.flatnonzero((radius <= fine_mm) & (w > 0))
+    if len(fine):
+        nb = pseudo_geodesic_neighbourhood(verts, None, None, fine_mm, seeds=seeds[fine], graph=graph)
+        field = np.full(len(verts), np.nan)
+        field[seeds] = H
+        extra = np.setdiff1d(nb.indices, seeds)
+        if len(extra):
+            Se = shape_at(extra)[0]
+            field[extra] = 0.5 * (Se[:, 0] + Se[:, 2])
+        rho = np.clip(radius[fine], hess_mm, fine_mm)
+        hess[fine] = hessian_of_field(verts, normals, field, nb, rho)
+    out = Sop + w[:, None] * (undo_blur(Sop, hess, sigma) - Sop)
+    return out, radius, n_samples
 
 
-def reach_extra_mm(hess_cap_mm: float = PSF_DEFAULTS["hess_cap_mm"]) -> float:
-    """Extra halo (mm) the blur correction reads beyond the estimator's own reach."""
-    return float(hess_cap_mm)
 
 
 #: Signed-distance window (mm, along the normal into the lumen) and bin width of the edge
