@@ -1,7 +1,7 @@
 """CPU time of the ``adaptive`` estimator end to end against the kernel method, one process, one thread.
 
     NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 \\
-        python benchmarks/bench_adaptive.py STORE.zarr [--repeats 3] [--baseline OLD_ADAPTIVE.py]
+        python benchmarks/bench_adaptive.py STORE.zarr [--repeats 3] [--baseline OLD_ADAPTIVE.py] [--psf]
 
 STORE is a paper-scale dataset (``ctc-cad synth DIR --scale paper --patients 1``). The wall mesh
 is made once (``prepare_surface``, not timed); then, ``--repeats`` times in turn, every contender
@@ -11,6 +11,10 @@ cleansed volume) and, with ``--baseline``, an older ``tasks/adaptive.py`` loaded
 (for example ``git show 308d289:tasks/adaptive.py > adaptive_308d289.py``; its relative
 imports are rewritten to the installed package). Alternating the contenders keeps the ratios
 meaningful on a shared machine; the medians of the per-round CPU seconds and ratios are printed.
+With ``--psf`` the PSF-corrected ``adaptive-psf`` runs too (``adaptive_curvature(...,
+psf_sigma=...)``), with the sigma measured once from the CT (``tasks.psf``; that measurement is
+timed on its own and printed with the sigma and, for a synthetic store, the PSF it was made
+with).
 Numba kernels are compiled (or loaded from the cache) by a warm-up first.
 """
 
@@ -49,6 +53,7 @@ def main(argv=None):
     ap.add_argument("store")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--baseline", help="an older tasks/adaptive.py to time beside this one")
+    ap.add_argument("--psf", action="store_true", help="time adaptive-psf too")
     args = ap.parse_args(argv)
     vol = open_volume(args.store)
     spacing, origin = tuple(vol.attrs["spacing"]), tuple(vol.attrs["origin"])
@@ -57,14 +62,25 @@ def main(argv=None):
     V = len(v)
     print(f"mesh: {V:,} vertices, {len(f):,} faces")
 
-    def with_module(mod):
+    def with_module(mod, **kw):
         def run(seeds=None):
             ip, ix = mesh_adjacency(f, V)  # as estimate() does
-            return mod.adaptive_curvature(v, n, ip, ix, seeds=seeds, faces=f)
+            return mod.adaptive_curvature(v, n, ip, ix, seeds=seeds, faces=f, **kw)
 
         return run
 
     contenders = {"adaptive": with_module(adaptive)}
+    if args.psf:
+        from ctc_cad.tasks.psf import edge_profile, psf_sigma
+
+        c0 = time.process_time()
+        sigma = psf_sigma(edge_profile(clean, v, n, spacing=spacing, origin=origin))["sigma_mm"]
+        gt = vol.attrs.get("ground_truth") or {}
+        made = (gt.get("acquisition") or {}).get("psf_mm") if isinstance(gt, dict) else None
+        print(
+            f"PSF sigma {sigma:.3f} mm (made with {made}), measured in {time.process_time() - c0:.2f} CPU s"
+        )
+        contenders["adaptive-psf"] = with_module(adaptive, psf_sigma=sigma)
     if args.baseline:
         contenders["adaptive (baseline)"] = with_module(_load_baseline(args.baseline))
     contenders["kernel"] = lambda seeds=None: kernel_curvature(

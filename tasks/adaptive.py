@@ -634,16 +634,42 @@ def adaptive_curvature(
             return _shape_operators(verts, normals, mesh_n, graph, indptr, indices, ids, **params)
 
         Sop, radius, n_samples = psf_corrected_shape(
-            verts, normals, graph, seeds, shape_at, sigma=float(psf_sigma), fine_mm=r_fine, hess_mm=psf_hess_mm
+            verts,
+            normals,
+            graph,
+            seeds,
+            shape_at,
+            sigma=float(psf_sigma),
+            fine_mm=r_fine,
+            hess_mm=psf_hess_mm,
         )
     else:
-        Sop, radius, n_samples = _shape_operators(verts, normals, mesh_n, graph, indptr, indices, seeds, **params)
+        Sop, radius, n_samples = _shape_operators(
+            verts, normals, mesh_n, graph, indptr, indices, seeds, **params
+        )
     k1, k2, H, K = _principal(Sop[:, 0], Sop[:, 1], Sop[:, 2])
     return {"k1": k1, "k2": k2, "H": H, "K": K, "radius": radius, "n_samples": n_samples, "seeds": seeds}
 
 
 def _shape_operators(
-    verts, normals, mesh_n, graph, indptr, indices, seeds, *, r0, c, r_min, r_max, r_fine, cell_mm, sigma_frac, blend, thin, block_size
+    verts,
+    normals,
+    mesh_n,
+    graph,
+    indptr,
+    indices,
+    seeds,
+    *,
+    r0,
+    c,
+    r_min,
+    r_max,
+    r_fine,
+    cell_mm,
+    sigma_frac,
+    blend,
+    thin,
+    block_size,
 ):
     """Shape operators (a, b, c) of ``seeds`` in the frames ``local_frames(normals[seeds])``,
     (S, 3), with the second-pass radius (S,) and sample counts (S,): ``adaptive_curvature``

@@ -33,6 +33,8 @@ sigma.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numba import njit
 
@@ -121,7 +123,9 @@ def _hessian_kernel(verts, normals, field, e1, e2, seeds, indptr, indices, dista
         out[i, 2] = x[5]
 
 
-def hessian_of_field(verts, normals, field, nbhd, radius):
+def hessian_of_field(
+    verts: np.ndarray, normals: np.ndarray, field: np.ndarray, nbhd, radius: np.ndarray
+) -> np.ndarray:
     """Tangential Hessian of a per-vertex field around each seed of ``nbhd``.
 
     Parameters
@@ -161,7 +165,7 @@ def hessian_of_field(verts, normals, field, nbhd, radius):
     return out[:, :3]
 
 
-def undo_blur(Sop, hess, sigma):
+def undo_blur(Sop: np.ndarray, hess: np.ndarray | None, sigma: float) -> np.ndarray:
     """The true surface's shape operator from the blurred level set's (module docstring).
 
     Parameters
@@ -189,8 +193,8 @@ def undo_blur(Sop, hess, sigma):
     with np.errstate(invalid="ignore", divide="ignore"):
         ia, ib, ic = mc / det, -mb / det, ma / det
     out = np.stack([a * ia + b * ib, a * ib + b * ic, b * ib + c * ic], axis=1)
-    # a blur too strong for this curvature (det <= 0: the level set had no parallel
-    # pre-image): leave the measurement as it is
+    # a blur too strong for this curvature (det <= 0, only on a sharp saddle: the level
+    # set has no parallel pre-image): leave the measurement as it is
     bad = ~(det > 0.05)
     out[bad] = np.column_stack([a, b, c])[bad]
     if hess is not None:
@@ -199,7 +203,7 @@ def undo_blur(Sop, hess, sigma):
     return out
 
 
-def blur_weight(kmax, sigma, gate=None):
+def blur_weight(kmax: np.ndarray, sigma: float, gate: tuple[float, float] | None = None) -> np.ndarray:
     """Weight (0..1) of the correction: 1 where ``sigma |k|max <= gate[0]``, 0 from ``gate[1]``.
 
     The correction is first order in ``(sigma k)^2``. Beyond ``sigma |k| = 0.5`` (a radius of
@@ -212,7 +216,18 @@ def blur_weight(kmax, sigma, gate=None):
     return np.clip((hi - x) / (hi - lo), 0.0, 1.0)
 
 
-def psf_corrected_shape(verts, normals, graph, seeds, shape_at, *, sigma, fine_mm, hess_mm=None, gate=None):
+def psf_corrected_shape(
+    verts: np.ndarray,
+    normals: np.ndarray,
+    graph,
+    seeds: np.ndarray,
+    shape_at: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]],
+    *,
+    sigma: float,
+    fine_mm: float,
+    hess_mm: float | None = None,
+    gate: tuple[float, float] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Blur-corrected shape operators of ``seeds`` from an estimator's own (``shape_at``).
 
     ``shape_at(ids)`` returns ``(Sop (n, 3), radius (n,), n_samples (n,))`` in the frames
@@ -251,15 +266,21 @@ def psf_corrected_shape(verts, normals, graph, seeds, shape_at, *, sigma, fine_m
     return out, radius, n_samples
 
 
-
-
 #: Signed-distance window (mm, along the normal into the lumen) and bin width of the edge
 #: profile :func:`psf_sigma` fits; the tissue side is kept short (a thin wall has fat behind it).
 PROFILE_WINDOW_MM = (-2.0, 3.0)
 PROFILE_BIN_MM = 0.05
 
 
-def edge_profile(volume, verts, normals, *, spacing, origin=(0.0, 0.0, 0.0), window=PROFILE_WINDOW_MM):
+def edge_profile(
+    volume: np.ndarray,
+    verts: np.ndarray,
+    normals: np.ndarray,
+    *,
+    spacing,
+    origin=(0.0, 0.0, 0.0),
+    window: tuple[float, float] = PROFILE_WINDOW_MM,
+) -> dict:
     """Binned CT values against signed distance to the mesh, for :func:`psf_sigma`.
 
     Every voxel centre within the window of the mesh gets the distance ``(x - v) . n`` to the
@@ -316,7 +337,7 @@ def edge_profile(volume, verts, normals, *, spacing, origin=(0.0, 0.0, 0.0), win
     return {"edges": edges, "count": count, "sum": total}
 
 
-def psf_sigma(profile, *, min_count=20):
+def psf_sigma(profile: dict, *, min_count: int = 20) -> dict:
     """The PSF sigma (mm) that fits an :func:`edge_profile`.
 
     The mean HU per bin is fitted by ``A + C * Phi(-(d - d0) / sigma)`` (a blurred step of

@@ -1,0 +1,310 @@
+"""The PSF correction of the adaptive estimator (tasks/psf.py, ``adaptive-psf``).
+
+Lumen convention: a tissue ball seen from the air (a polyp) has k = -1/R, an air cylinder seen
+from inside (the lumen) k1 = +1/R. A Gaussian blur of sigma shrinks both level sets (toward
+their centres of curvature), so the mesh reads both too curved; the correction must bring both
+back, i.e. make |k| smaller on the convex and on the concave side alike.
+"""
+
+import numpy as np
+import pytest
+from bench_modules import load_benchmark
+from scipy import optimize, stats
+from skimage.measure import marching_cubes
+
+from ctc_cad.tasks import meshchunks
+from ctc_cad.tasks.adaptive import adaptive_curvature
+from ctc_cad.tasks.methods import parse_estimator
+from ctc_cad.tasks.neighbourhood import mesh_adjacency, pseudo_geodesic_neighbourhood
+from ctc_cad.tasks.pipeline import estimate, prepare_surface
+from ctc_cad.tasks.psf import blur_weight, edge_profile, hessian_of_field, psf_sigma, undo_blur
+from ctc_cad.tasks.surface import mesh_vertex_normals
+
+pa = load_benchmark("phantom_accuracy")
+
+
+def _level_radius(R, sigma, dim):
+    """Radius of the 0.5 level set of a Gaussian-blurred ball (dim 3) or disc (dim 2) of radius
+    R: the blurred indicator at distance rho is the noncentral chi-square CDF (exact)."""
+    f = lambda rho: stats.ncx2.cdf(R**2 / sigma**2, dim, rho**2 / sigma**2) - 0.5  # noqa: E731
+    return optimize.brentq(f, 0.3 * R, R)
+
+
+def _rotated(k1, k2, angle):
+    """(a, b, c) of diag(k1, k2) in a tangent frame rotated by ``angle``."""
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.array([[c, -s], [s, c]])
+    S = R @ np.diag([k1, k2]) @ R.T
+    return np.array([[S[0, 0], S[0, 1], S[1, 1]]])
+
+
+def _eig(Sop):
+    a, b, c = Sop[0]
+    return np.sort(np.linalg.eigvalsh(np.array([[a, b], [b, c]])))[::-1]
+
+
+@pytest.mark.parametrize("R", [2.5, 5.0])
+@pytest.mark.parametrize("sigma", [0.6, 0.7, 1.0])
+def test_undo_blur_on_the_exact_level_sets(R, sigma):
+    """Sphere (a polyp: convex, k < 0) and cylinder (the lumen: concave, k > 0), exactly
+    blurred: the parallel-surface inverse brings the level set's curvature back to 1/R."""
+    r_ball = _level_radius(R, sigma, 3)
+    r_tube = _level_radius(R, sigma, 2)
+    assert r_ball < r_tube < R  # both shrink; the ball twice as fast (first order)
+    ball = undo_blur(_rotated(-1 / r_ball, -1 / r_ball, 0.4), None, sigma)
+    tube = undo_blur(_rotated(1 / r_tube, 0.0, 1.1), None, sigma)
+    k_ball, k_tube = _eig(ball), _eig(tube)
+    # uncorrected: 1/r is 3-30 % too curved; corrected within 0.3 % x (sigma / R)^2 / 0.02
+    tol = 0.15 * (sigma / R) ** 2
+    assert abs(r_ball / R - 1) > 2 * tol
+    np.testing.assert_allclose(k_ball, [-1 / R, -1 / R], rtol=tol)
+    np.testing.assert_allclose(k_tube[0], 1 / R, rtol=tol)
+    assert abs(k_tube[1]) < 1e-15
+    # magnitudes decrease on both sides: the sign convention of the correction
+    assert np.all(np.abs(k_ball) < 1 / r_ball) and k_tube[0] < 1 / r_tube
+
+
+def test_undo_blur_is_frame_covariant_and_leaves_strong_blur_alone():
+    a = _rotated(-0.4, 0.1, 0.0)
+    b = _rotated(-0.4, 0.1, 0.9)
+    hess_a = _rotated(0.02, -0.01, 0.0)
+    hess_b = _rotated(0.02, -0.01, 0.9)
+    np.testing.assert_allclose(_eig(undo_blur(a, hess_a, 0.7)), _eig(undo_blur(b, hess_b, 0.7)), rtol=1e-12)
+    # a saddle so sharp that 1 + sigma^2 H k changes sign (no parallel pre-image): unchanged
+    sharp = _rotated(3.0, -5.0, 0.3)
+    np.testing.assert_array_equal(undo_blur(sharp, None, 1.0), sharp)
+    assert blur_weight(np.array([0.5, 0.6, 0.7, 1.0]), 0.7).tolist() == pytest.approx([1.0, 0.8, 0.1, 0.0])
+    assert blur_weight(np.array([np.nan]), 0.7)[0] == 0.0
+
+
+def test_hessian_of_a_quadratic_field_is_exact():
+    g = np.arange(-4.0, 4.01, 0.5)
+    Y, X = np.meshgrid(g, g, indexing="ij")
+    verts = np.column_stack([np.zeros(Y.size), Y.ravel(), X.ravel()])
+    n = len(g)
+    idx = np.arange(Y.size).reshape(n, n)
+    a, b, c = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel()
+    d = idx[1:, 1:].ravel()
+    faces = np.concatenate([np.column_stack([a, b, d]), np.column_stack([a, d, c])])
+    normals = np.tile([1.0, 0.0, 0.0], (len(verts), 1))
+    y, x = verts[:, 1], verts[:, 2]
+    field = 0.3 + 0.1 * y - 0.2 * x + 0.5 * (0.8 * y * y + 2 * 0.25 * y * x - 0.6 * x * x)
+    ip, ix = mesh_adjacency(faces, len(verts))
+    seeds = idx[6:11, 6:11].ravel()
+    nb = pseudo_geodesic_neighbourhood(verts, ip, ix, 2.0, seeds=seeds)
+    hess = hessian_of_field(verts, normals, field, nb, np.full(len(seeds), 2.0))
+    # the frame of normal +z is e1 = +y... whichever it is, the tensor's invariants are exact
+    A, B, C = hess.T
+    np.testing.assert_allclose(A + C, 0.8 - 0.6, atol=1e-9)
+    np.testing.assert_allclose(A * C - B * B, 0.8 * -0.6 - 0.25**2, atol=1e-9)
+
+
+def test_off_is_bitwise_the_uncorrected_estimator():
+    ph = pa.make_phantom("sphere5", "aniso", pa.NOISE_HU)
+    surf = prepare_surface(ph.hu, spacing=ph.spacing, origin=ph.origin)
+    v, n, f = surf["verts"], surf["normals"], surf["faces"]
+    ip, ix = mesh_adjacency(f, len(v))
+    seeds = np.arange(0, len(v), 7)
+    base = adaptive_curvature(v, n, ip, ix, seeds=seeds, faces=f)
+    for off in (None, 0.0):
+        again = adaptive_curvature(v, n, ip, ix, seeds=seeds, faces=f, psf_sigma=off)
+        for k in ("k1", "k2", "H", "K", "radius", "n_samples"):
+            np.testing.assert_array_equal(again[k], base[k])
+    on = adaptive_curvature(v, n, ip, ix, seeds=seeds, faces=f, psf_sigma=0.7)
+    assert not np.array_equal(on["H"], base["H"])
+    with pytest.raises(ValueError, match="psf_sigma"):
+        adaptive_curvature(v, n, ip, ix, seeds=seeds, faces=f, psf_sigma=-1.0)
+    with pytest.raises(ValueError, match="psf_sigma_mm"):
+        estimate(v, n, f, "adaptive-psf", seeds=seeds)  # no sigma and no volume to measure it
+
+
+def test_estimator_names():
+    e = parse_estimator("adaptive-psf")
+    assert e.kind == "adaptive" and e.psf and not parse_estimator("adaptive").psf
+    assert e.radius_mm == pytest.approx(parse_estimator("adaptive").radius_mm + 5.0)
+    assert parse_estimator("adaptive-psf@6").r1 == 6.0
+
+
+def _air_tube(sigma, spacing, *, R=6.0, noise=20.0, seed=0):
+    """Air cylinder (radius R, along y) in 40 HU tissue, edge blurred by sigma (erfc of the
+    signed distance), with white noise."""
+    lo = np.array([-(R + 6.0), -14.0, -(R + 6.0)])
+    origin, shape = pa._grid(lo, -lo, spacing)
+    z, y, x = pa._coords(origin, shape, spacing)
+    Z, Y, X = np.meshgrid(z, y, x, indexing="ij")
+    d = np.sqrt((Z - 0.31) ** 2 + (X + 0.12) ** 2)
+    tissue = 1.0 - pa._phi(np.minimum(R - d, 12.0 - np.abs(Y - 0.17)), sigma)
+    return pa._to_hu(tissue, noise, seed), origin
+
+
+@pytest.mark.parametrize("sigma", [0.5, 1.0])
+@pytest.mark.parametrize("grid", ["aniso", "iso"])
+def test_sigma_recovered_on_volumes_of_known_blur(sigma, grid):
+    sp = pa.GRIDS[grid]
+    hu, origin = _air_tube(sigma, sp)
+    surf = prepare_surface(hu, spacing=sp, origin=origin)
+    prof = edge_profile(surf["clean"], surf["verts"], surf["normals"], spacing=sp, origin=origin)
+    got = psf_sigma(prof)
+    assert abs(got["sigma_mm"] / sigma - 1.0) < 0.1  # measured: +0.3 to +5.6 % (docs/curvature.md)
+    assert abs(got["contrast_hu"] / (pa.TISSUE_HU - pa.AIR_HU) - 1.0) < 0.05
+    # the profile is additive: two halves of the mesh sum to the whole
+    half = len(surf["verts"]) // 2
+    parts = [
+        edge_profile(surf["clean"], surf["verts"][s], surf["normals"][s], spacing=sp, origin=origin)
+        for s in (slice(0, half), slice(half, None))
+    ]
+    assert sum(p["count"].sum() for p in parts) >= prof["count"].sum()
+
+
+def test_sigma_recovered_on_the_synthetic_cohort():
+    """The synthetic CT's own PSF (partial volume plus a Gaussian of psf_mm on the voxel grid)."""
+    from ctc_cad.tasks.phantom import cohort_plan, dataset_spec, patient_spec
+    from ctc_cad.tasks.phantom.render import render
+
+    plan = cohort_plan(4, seed=21)
+    for i in (1, 3):  # psf_mm 0.744 and 0.981 in this plan
+        ds = dataset_spec(patient_spec(plan[i], scale="test"), "supine")
+        hu, _ = render(ds)
+        sp, org = tuple(ds["spacing"]), tuple(ds["origin"])
+        surf = prepare_surface(hu, spacing=sp, origin=org)
+        got = psf_sigma(edge_profile(surf["clean"], surf["verts"], surf["normals"], spacing=sp, origin=org))
+        assert abs(got["sigma_mm"] / ds["acquisition"]["psf_mm"] - 1.0) < 0.1
+
+
+def _run(ph, methods=("adaptive", "adaptive-psf")):
+    surf, seeds, truth = pa.surface_and_targets(ph)
+    kw = {"seeds": seeds, "volume": surf["clean"], "spacing": ph.spacing, "origin": ph.origin}
+    out = {m: estimate(surf["verts"], surf["normals"], surf["faces"], m, **kw) for m in methods}
+    return out, truth
+
+
+def _med_rel(est, truth):
+    return float(np.median(np.abs(est["H"] - truth["H"]) / np.abs(truth["H"])))
+
+
+@pytest.mark.parametrize("grid", ["aniso", "iso"])
+def test_corrected_sphere2_5_meets_8_percent(grid):
+    """The 2.5 mm polyp: its level set is 9 % more curved than the ball; corrected, adaptive
+    reads the ball (full run: 1.5-3.0 % against 8.0-10.3 % uncorrected)."""
+    out, truth = _run(pa.make_phantom("sphere2.5", grid, pa.NOISE_HU))
+    raw, psf = _med_rel(out["adaptive"], truth), _med_rel(out["adaptive-psf"], truth)
+    assert psf <= 0.04 < 0.08 <= raw + 0.005
+    assert abs(out["adaptive-psf"]["psf_sigma"][0] / pa.PSF_MM - 1.0) < 0.05
+    assert np.all(np.isfinite(out["adaptive-psf"]["H"]))
+
+
+def _exact_tube(R, sigma, spacing, half_len=12.0):
+    """Air cylinder (radius R, along y, |y| < half_len) in tissue, exactly Gaussian-blurred: the
+    indicator is disc x interval, so its blur is the disc's (noncentral chi-square) times the
+    interval's (erf). (The benchmark's tube and torus use erfc of the signed distance, whose
+    0.5 level is the true surface: no curvature shift, nothing to correct.)"""
+    lo = np.array([-(R + 6.0), -(half_len + 4.0), -(R + 6.0)])
+    origin, shape = pa._grid(lo, -lo, spacing)
+    z, y, x = pa._coords(origin, shape, spacing)
+    Z, Y, X = np.meshgrid(z, y, x, indexing="ij")
+    c = np.array([0.31, 0.17, -0.12])
+    rho2 = (Z - c[0]) ** 2 + (X - c[2]) ** 2
+    disc = stats.ncx2.cdf(R**2 / sigma**2, 2, rho2 / sigma**2)
+    span = pa._phi(half_len - np.abs(Y - c[1]), sigma)
+    hu = pa._to_hu(1.0 - disc * span, 0.0, 0)
+
+    def truth(v):
+        q = v - c
+        dist = np.abs(np.sqrt(q[:, 0] ** 2 + q[:, 2] ** 2) - R)
+        use = (dist < pa.NEAR_MM) & (np.abs(q[:, 1]) < half_len - pa.END_MARGIN_MM)
+        return pa._truth_dict(np.full(len(v), 1.0 / R), np.zeros(len(v)), dist, use)
+
+    return pa.Phantom("tube", hu, tuple(spacing), origin, truth)
+
+
+def _blurred_torus(R, r, sigma, spacing):
+    """Air torus in tissue, blurred by a Gaussian filter of the supersampled indicator."""
+    m = 5.0
+    lo = np.array([-(r + m), -(R + r + m), -(R + r + m)])
+    origin, shape = pa._grid(lo, -lo, spacing)
+    c = pa.OFFSET
+
+    def sd_air(Z, Y, X):
+        rho = np.sqrt((Y - c[1]) ** 2 + (X - c[2]) ** 2)
+        return r - np.sqrt((rho - R) ** 2 + (Z - c[0]) ** 2)
+
+    hu = pa._to_hu(1.0 - pa._supersampled(sd_air, origin, shape, spacing, sigma), 0.0, 0)
+    truth = pa.torus(spacing, noise=0.0, R=R, r=r).truth
+    return pa.Phantom("torus", hu, tuple(spacing), origin, truth)
+
+
+def test_corrected_closer_on_a_narrow_tube_and_torus_of_known_blur():
+    """Concave (lumen) shapes, exactly blurred, noise-free, 0.7 mm iso: an air tube of radius
+    3 mm at sigma 0.7 mm (its level set 2.8 % more curved; measured 2.7 -> 0.8 %) and an air
+    torus (ring 10 mm, tube 4 mm) at sigma 1.0 mm (measured 2.5 -> 1.6 %). At sigma 0.7 mm the
+    same torus reads 1.35 % uncorrected and 1.64 % corrected: adaptive alone reads it about
+    1 % flat (a curvature that varies over the patch, docs/curvature.md), which then cancels
+    part of the blur."""
+    out, truth = _run(_exact_tube(3.0, 0.7, pa.GRIDS["iso"]))
+    raw, psf = _med_rel(out["adaptive"], truth), _med_rel(out["adaptive-psf"], truth)
+    assert psf < raw and psf <= 0.01 and raw > 0.015
+    out, truth = _run(_blurred_torus(10.0, 4.0, 1.0, pa.GRIDS["iso"]))
+    raw, psf = _med_rel(out["adaptive"], truth), _med_rel(out["adaptive-psf"], truth)
+    assert psf < raw and psf <= 0.02
+    bias = {m: np.median((out[m]["H"] - truth["H"]) / truth["H"]) for m in out}
+    assert abs(bias["adaptive-psf"]) < abs(bias["adaptive"])
+    assert abs(out["adaptive-psf"]["psf_sigma"][0] - 1.0) < 0.05
+
+
+def test_fold_crest_left_as_measured():
+    """A 2.5 mm fold crest (sigma |k| > 0.5): the first-order inverse does not apply there."""
+    out, truth = _run(pa.make_phantom("fold", "aniso", pa.NOISE_HU))
+    a, p = out["adaptive"], out["adaptive-psf"]
+    sharp = np.maximum(np.abs(a["k1"]), np.abs(a["k2"])) * p["psf_sigma"][0] >= 0.5
+    assert sharp.mean() > 0.5
+    np.testing.assert_array_equal(p["H"][sharp], a["H"][sharp])
+
+
+def _relabelled(verts, normals, faces, seed):
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(len(verts))
+    inv = np.argsort(perm)
+    f2 = np.roll(inv[faces][rng.permutation(len(faces))], rng.integers(1, 3), axis=1)
+    return verts[perm], normals[perm], f2, inv
+
+
+def test_numbering_invariance():
+    ph = pa.make_phantom("sphere2.5", "aniso", pa.NOISE_HU)
+    surf = prepare_surface(ph.hu, spacing=ph.spacing, origin=ph.origin)
+    v, n, f = surf["verts"], surf["normals"], surf["faces"]
+    v2, n2, f2, inv = _relabelled(v, n, f, seed=5)
+    kw = {"volume": surf["clean"], "spacing": ph.spacing, "origin": ph.origin}
+    a = estimate(v, n, f, "adaptive-psf", **kw)
+    b = estimate(v2, n2, f2, "adaptive-psf", **kw)
+    assert a["psf_sigma"][0] == pytest.approx(b["psf_sigma"][0], rel=1e-12)
+    ha, hb = a["H"], b["H"][inv]
+    np.testing.assert_array_equal(np.isfinite(ha), np.isfinite(hb))
+    ok = np.isfinite(ha)
+    assert ok.mean() > 0.99
+    assert np.max(np.abs(ha[ok] - hb[ok]) / np.abs(ha[ok])) <= 1e-9
+
+
+def test_chunked_equals_unchunked():
+    h = 0.7
+    g = np.arange(-8.0, 8.01, h)
+    Z, Y, X = np.meshgrid(g, g, g, indexing="ij")
+    r = np.sqrt(((Z - 0.13) / 6.0) ** 2 + ((Y + 0.21) / 4.5) ** 2 + ((X - 0.07) / 3.5) ** 2)
+    v, f, _, _ = marching_cubes(r, 1.0, spacing=(h,) * 3)
+    v = v.astype(np.float64) + g[0]
+    n = mesh_vertex_normals(v, f)
+    est = parse_estimator("adaptive-psf")
+    whole = estimate(v, n, f, est, psf_sigma_mm=0.7)
+    owner = meshchunks.balanced_owner(v, 5)
+    parts = meshchunks.split_mesh(v, f, owner, n_chunks=5, halo_mm=est.radius_mm + 1.0)
+    ids, vals = [], []
+    for p in parts:
+        if len(p["own"]):
+            ids.append(p["own_ids"])
+            sub = estimate(
+                v[p["vertex_ids"]], n[p["vertex_ids"]], p["faces"], est, seeds=p["own"], psf_sigma_mm=0.7
+            )
+            vals.append(sub.drop("seeds"))
+    merged = meshchunks.merge_chunk_values(len(v), ids, vals)
+    for key in ("k1", "k2", "H", "K"):
+        np.testing.assert_allclose(merged[key], whole[key], rtol=1e-10, atol=1e-12, equal_nan=True)
+    assert not np.allclose(whole["H"], estimate(v, n, f, "adaptive")["H"])
