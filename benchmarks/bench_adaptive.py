@@ -74,7 +74,7 @@ def main(argv=None):
         from ctc_cad.tasks.psf import edge_profile, psf_sigma
 
         c0 = time.process_time()
-        sigma = psf_sigma(edge_profile(clean, v, n, spacing=spacing, origin=origin))["sigma_mm"]
+        sigma = psf_sigma(edge_profile(clean, v, n, spacing=spacing, origin=origin, faces=f))["sigma_mm"]
         gt = vol.attrs.get("ground_truth") or {}
         made = (gt.get("acquisition") or {}).get("psf_mm") if isinstance(gt, dict) else None
         print(

@@ -24,7 +24,7 @@ lumen, so per vertex ``H_L = -s * H_peer`` with ``s = sign(n_wind . n_ours)``, `
 area-weighted face normal of the winding and ``n_ours`` the project's normal; K is unchanged;
 principal values are negated the same way and re-sorted (k1 >= k2).
 
-The project's ``two-stage``, ``kernel`` and ``adaptive`` are run in the same process on the same
+The project's ``two-stage``, ``kernel``, ``adaptive`` and ``adaptive-psf`` are run in the same process on the same
 meshes.
 Speed is points per second of wall time for the curvature call alone (libigl and VTK always
 compute every mesh vertex; trimesh and ours only the scored ones; on the torus all vertices
@@ -60,7 +60,7 @@ MESHLAB = (
     ("Scale Dependent Quadric Fitting", 3.0),
 )
 TRIMESH_RADII = (1.5, 3.0)
-OURS = ("two-stage", "kernel", "adaptive")
+OURS = ("two-stage", "kernel", "adaptive", "adaptive-psf")
 
 
 def _k_from_hk(H, K):
@@ -313,16 +313,18 @@ def read_csv(path):
 
 
 def best_peer_table(rows):
-    """Per phantom/grid/noise: ours (two-stage, kernel, adaptive), each peer at its best parameter."""
+    """Per phantom/grid/noise: ours (two-stage, kernel, adaptive, adaptive-psf where the CSV has
+    it), each peer at its best parameter; verdicts (adaptive, adaptive-psf) per case."""
     keys = []
     for r in rows:
         k = (r["phantom"], r["grid"], float(r["noise_hu"]))
         if k not in keys:
             keys.append(k)
     lines = [
-        "| phantom | grid | noise | two-stage | kernel | **adaptive** | libigl (best k) "
-        "| trimesh (best ball) | VTK | meshlab (best) | best peer | adaptive ≤ best peer? |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| phantom | grid | noise | two-stage | kernel | **adaptive** | **adaptive-psf** | libigl (best k) "
+        "| trimesh (best ball) | VTK | meshlab (best) | best peer | adaptive ≤ best peer? "
+        "| adaptive-psf ≤ best peer? |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     verdicts = []
     for k in keys:
@@ -335,7 +337,9 @@ def best_peer_table(rows):
                 best[lib] = min(cand, key=lambda r: r["med_dH"])
         top = min(best.values(), key=lambda r: r["med_dH"])
         ok = ours["adaptive"]["med_dH"] <= top["med_dH"]
-        verdicts.append(ok)
+        psf = ours.get("adaptive-psf")
+        ok_psf = psf is not None and psf["med_dH"] <= top["med_dH"]
+        verdicts.append((ok, ok_psf))
 
         def cell(r, param=False):
             s = f"{r['med_dH']:.4f}"
@@ -344,9 +348,10 @@ def best_peer_table(rows):
         ml = cell(best["meshlab"], True) if "meshlab" in best else "–"
         lines.append(
             f"| {k[0]} | {k[1]} | {k[2]:g} | {cell(ours['two-stage'])} "
-            f"| {cell(ours['kernel'])} | **{cell(ours['adaptive'])}** | {cell(best['libigl'], True)} "
+            f"| {cell(ours['kernel'])} | **{cell(ours['adaptive'])}** "
+            f"| **{cell(psf) if psf else '–'}** | {cell(best['libigl'], True)} "
             f"| {cell(best['trimesh'], True)} | {cell(best['vtk'])} | {ml} "
-            f"| {top['library']} | {'yes' if ok else '**no**'} |"
+            f"| {top['library']} | {'yes' if ok else '**no**'} | {'yes' if ok_psf else '**no**'} |"
         )
     return "\n".join(lines), verdicts
 
@@ -399,6 +404,7 @@ def plot(rows, path):
         ("ctc-cad", "two-stage"),
         ("ctc-cad", "kernel"),
         ("ctc-cad", "adaptive"),
+        ("ctc-cad", "adaptive-psf"),
         ("libigl", None),
         ("trimesh", None),
         ("vtk", None),
@@ -470,7 +476,8 @@ def main(argv=None):
     table, verdicts = best_peer_table(rows)
     print("\n### median |ΔH| (mm^-1)\n")
     print(table)
-    print(f"\nadaptive no worse than the best peer in {sum(verdicts)} of {len(verdicts)} cases")
+    for j, m in enumerate(("adaptive", "adaptive-psf")):
+        print(f"\n{m} no worse than the best peer in {sum(v[j] for v in verdicts)} of {len(verdicts)} cases")
     for grid in ("aniso", "iso"):
         print(f"\n### all peers, {grid}, noise {pa.NOISE_HU:g} HU\n")
         print(detail_table(rows, grid=grid, noise=pa.NOISE_HU))

@@ -631,7 +631,10 @@ def adaptive_curvature(
         from .psf import psf_corrected_shape
 
         def shape_at(ids):
-            return _shape_operators(verts, normals, mesh_n, graph, indptr, indices, ids, **params)
+            # the r_fine neighbourhoods the fine pass searched are kept for the Hessian fit
+            kept: list = []
+            out = _shape_operators(verts, normals, mesh_n, graph, indptr, indices, ids, keep=kept, **params)
+            return (*out, kept)
 
         Sop, radius, n_samples = psf_corrected_shape(
             verts,
@@ -670,10 +673,12 @@ def _shape_operators(
     blend,
     thin,
     block_size,
+    keep=None,
 ):
     """Shape operators (a, b, c) of ``seeds`` in the frames ``local_frames(normals[seeds])``,
     (S, 3), with the second-pass radius (S,) and sample counts (S,): ``adaptive_curvature``
-    without the final eigenvalues. Each seed's result does not depend on the other seeds."""
+    without the final eigenvalues. Each seed's result does not depend on the other seeds.
+    ``keep`` (a list): the r_fine neighbourhoods of the vertex-level seeds are appended to it."""
     S = len(seeds)
     Sop = np.full((S, 3), np.nan)
     radius = np.empty(S)
@@ -688,7 +693,7 @@ def _shape_operators(
     for k in range(0, S, int(block_size)):
         sl = slice(k, min(S, k + int(block_size)))
         Sop[sl], radius[sl], n_samples[sl] = _fine_block(
-            verts, normals, mesh_n, graph, seeds[sl], longest, fit=fit, blend=blend, thin=thin
+            verts, normals, mesh_n, graph, seeds[sl], longest, fit=fit, blend=blend, thin=thin, keep=keep
         )
     coarse = np.flatnonzero(radius > r_fine)
     if len(coarse):
@@ -740,7 +745,7 @@ def _blended(out, r, edge_len, kmax, blend, thin):
     return (1.0 - t) * out[:, 0:3] + t * out[:, 3:6]
 
 
-def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, thin):
+def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, thin, keep=None):
     """One block of seeds: the first pass (radius from |k|max) and the vertex-level second
     pass; (S_op (B, 3) with NaN rows left for the coarse level, radius (B,), n_samples (B,))."""
     from .neighbourhood import pseudo_geodesic_neighbourhood
@@ -775,6 +780,10 @@ def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, th
         rows = sub[take]
         Sop[rows] = _blended(out[take], r[rows], edge[rows], kmax[rows], blend, thin)
         n_samples[rows] = out[take, 6].astype(np.int64)
+        if keep is not None:
+            from .psf import neighbourhood_rows
+
+            keep.append(neighbourhood_rows(nb, np.flatnonzero(take)))
     return Sop, r, n_samples
 
 

@@ -22,13 +22,13 @@ recedes (the tip's curvature hardly changes, and the first term alone would read
 flat), and at the foot of a polyp, where the cap meets the wall. ``Hess H`` comes from a
 Gaussian-weighted quadratic fit of the estimator's own H over a pseudo-geodesic disc.
 
-**Estimating sigma** (:func:`psf_sigma`): a blurred step of contrast C has its largest
-gradient ``C / (sigma sqrt(2 pi))`` on its mid level, where the mesh vertices lie. The CT is
-sampled along each vertex normal (trilinear, every 0.1 mm over +-4 mm); the profile's
-plateaus give the contrast and its steepest central difference the gradient, and the
-trilinear interpolation's own smoothing is removed from the result (calibrated on an exact
-blurred step at the same spacing and orientation). The median over the mesh is the dataset's
-sigma.
+**Estimating sigma** (:func:`edge_profile`, :func:`psf_sigma`): across the wall the CT is a
+blurred step, ``A + C Phi(-d / sigma)`` at signed distance d from the mid level the mesh
+lies on (its steepest slope ``C / (sigma sqrt(2 pi))`` is what sets sigma). The voxels near
+a few thousand vertices spread over the mesh are binned by their distance to the mesh's
+tangent plane (raw voxel values: no derivative filter or interpolation adds its own blur), and
+one step is fitted to the binned means of the whole dataset: sigma, the contrast, the plateau
+and a small offset of the level, robustly (soft L1).
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ __all__ = [
 
 #: ``hess_mm``: smallest radius (mm) of the disc the Hessian of H is fitted on (the fit uses the
 #: seed's own patch radius where that is larger); ``gate``: :func:`blur_weight`.
-PSF_DEFAULTS = {"hess_mm": 1.5, "gate": (0.4, 0.5)}
+PSF_DEFAULTS = {"hess_mm": 1.5, "hess_cap_mm": 5.0, "gate": (0.4, 0.5)}
 
 
 # one compiled loop per seed, hence its length
@@ -203,6 +203,43 @@ def undo_blur(Sop: np.ndarray, hess: np.ndarray | None, sigma: float) -> np.ndar
     return out
 
 
+def neighbourhood_rows(nb, rows: np.ndarray):
+    """The neighbourhoods of seeds ``rows`` (positions in ``nb``) as a new Neighbourhoods."""
+    from .neighbourhood import Neighbourhoods
+
+    rows = np.asarray(rows, dtype=np.int64)
+    start, stop = nb.indptr[rows], nb.indptr[rows + 1]
+    sizes = stop - start
+    ptr = np.zeros(len(rows) + 1, np.int64)
+    np.cumsum(sizes, out=ptr[1:])
+    take = np.repeat(start - ptr[:-1], sizes) + np.arange(ptr[-1])
+    return Neighbourhoods(ptr, nb.indices[take], nb.distance[take], np.asarray(nb.seeds)[rows])
+
+
+def _rows_for(kept: list, want: np.ndarray):
+    """The kept neighbourhoods of the seeds ``want``, in that order (None if one is missing)."""
+    if not kept:
+        return None
+    from .neighbourhood import Neighbourhoods
+
+    ptrs, parts_i, parts_d, parts_s, off = [np.zeros(1, np.int64)], [], [], [], 0
+    for nb in kept:
+        ptrs.append(nb.indptr[1:] + off)
+        off += int(nb.indptr[-1])
+        parts_i.append(nb.indices)
+        parts_d.append(nb.distance)
+        parts_s.append(np.asarray(nb.seeds))
+    allnb = Neighbourhoods(
+        np.concatenate(ptrs), np.concatenate(parts_i), np.concatenate(parts_d), np.concatenate(parts_s)
+    )
+    order = np.argsort(allnb.seeds, kind="stable")
+    pos = np.searchsorted(allnb.seeds[order], want)
+    pos = np.minimum(pos, len(order) - 1)
+    if not np.array_equal(allnb.seeds[order][pos], want):
+        return None
+    return neighbourhood_rows(allnb, order[pos])
+
+
 def blur_weight(kmax: np.ndarray, sigma: float, gate: tuple[float, float] | None = None) -> np.ndarray:
     """Weight (0..1) of the correction: 1 where ``sigma |k|max <= gate[0]``, 0 from ``gate[1]``.
 
@@ -230,8 +267,9 @@ def psf_corrected_shape(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Blur-corrected shape operators of ``seeds`` from an estimator's own (``shape_at``).
 
-    ``shape_at(ids)`` returns ``(Sop (n, 3), radius (n,), n_samples (n,))`` in the frames
-    ``local_frames(normals[ids])``, each row independent of the others. The Hessian of H is
+    ``shape_at(ids)`` returns ``(Sop (n, 3), radius (n,), n_samples (n,), kept)`` (Sop in the
+    frames ``local_frames(normals[ids])``, each row independent of the others; ``kept`` a list
+    of the ``fine_mm`` neighbourhoods it searched, reused here, or empty). The Hessian of H is
     fitted for the seeds whose patch radius is at most ``fine_mm`` (the weakly curved wall,
     patches beyond it, gets the parallel-surface term alone: its H varies too slowly for the
     Hessian term to matter), on a disc of radius ``clip(radius, hess_mm, fine_mm)``, which
@@ -245,7 +283,7 @@ def psf_corrected_shape(
     if not (0.0 < hess_mm <= fine_mm):
         raise ValueError(f"hess_mm must be in (0, {fine_mm}] mm, got {hess_mm}")
     seeds = np.asarray(seeds, dtype=np.int64)
-    Sop, radius, n_samples = shape_at(seeds)
+    Sop, radius, n_samples, kept = shape_at(seeds)
     a, b, c = Sop[:, 0], Sop[:, 1], Sop[:, 2]
     H = 0.5 * (a + c)
     kmax = np.abs(H) + np.sqrt(np.maximum(H * H - (a * c - b * b), 0.0))
@@ -253,14 +291,17 @@ def psf_corrected_shape(
     hess = np.full((len(seeds), 3), np.nan)
     fine = np.flatnonzero((radius <= fine_mm) & (w > 0))
     if len(fine):
-        nb = pseudo_geodesic_neighbourhood(verts, None, None, fine_mm, seeds=seeds[fine], graph=graph)
+        cap = min(fine_mm, PSF_DEFAULTS["hess_cap_mm"])
+        nb = _rows_for(kept, seeds[fine]) if cap == fine_mm else None
+        if nb is None:  # (a smaller cap, or a neighbourhood not kept): search again
+            nb = pseudo_geodesic_neighbourhood(verts, None, None, cap, seeds=seeds[fine], graph=graph)
         field = np.full(len(verts), np.nan)
         field[seeds] = H
         extra = np.setdiff1d(nb.indices, seeds)
         if len(extra):
             Se = shape_at(extra)[0]
             field[extra] = 0.5 * (Se[:, 0] + Se[:, 2])
-        rho = np.clip(radius[fine], hess_mm, fine_mm)
+        rho = np.clip(radius[fine], hess_mm, cap)
         hess[fine] = hessian_of_field(verts, normals, field, nb, rho)
     out = Sop + w[:, None] * (undo_blur(Sop, hess, sigma) - Sop)
     return out, radius, n_samples
@@ -272,6 +313,26 @@ PROFILE_WINDOW_MM = (-2.0, 3.0)
 PROFILE_BIN_MM = 0.05
 
 
+def _sample_vertices(verts: np.ndarray, faces: np.ndarray | None, n_sample: int) -> np.ndarray:
+    """About ``n_sample`` vertices spread over the surface, chosen by position only: in each
+    cell of a grid of spacing L (L^2 = area / n_sample, on a 0.25 mm scale so that rounding
+    never moves it), the vertex nearest the cell's centre (ties by position)."""
+    if faces is not None and len(faces):
+        e1 = verts[faces[:, 1]] - verts[faces[:, 0]]
+        e2 = verts[faces[:, 2]] - verts[faces[:, 0]]
+        area = 0.5 * float(np.linalg.norm(np.cross(e1, e2), axis=1).sum())
+    else:
+        area = 0.5 * len(verts)  # about 0.5 mm^2 per vertex of a CT mesh
+    L = max(0.25, 0.25 * round(4.0 * np.sqrt(area / max(n_sample, 1))))
+    cell = np.floor(verts / L)
+    off = np.linalg.norm(verts - (cell + 0.5) * L, axis=1)
+    order = np.lexsort((verts[:, 2], verts[:, 1], verts[:, 0], off, cell[:, 2], cell[:, 1], cell[:, 0]))
+    c = cell[order]
+    first = np.ones(len(order), bool)
+    first[1:] = np.any(c[1:] != c[:-1], axis=1)
+    return np.sort(order[first])
+
+
 def edge_profile(
     volume: np.ndarray,
     verts: np.ndarray,
@@ -279,15 +340,18 @@ def edge_profile(
     *,
     spacing,
     origin=(0.0, 0.0, 0.0),
+    faces: np.ndarray | None = None,
     window: tuple[float, float] = PROFILE_WINDOW_MM,
+    n_sample: int = 4000,
 ) -> dict:
     """Binned CT values against signed distance to the mesh, for :func:`psf_sigma`.
 
-    Every voxel centre within the window of the mesh gets the distance ``(x - v) . n`` to the
-    tangent plane of its nearest vertex ``v`` (positive into the lumen) and enters a 0.05 mm
-    bin. The voxels are point samples of the blurred scene, so no interpolation blurs the
-    profile. The sums are additive: profiles of parts of a volume (slabs, chunks) add up to
-    the whole one's.
+    Around about ``n_sample`` vertices spread over the surface (by position, not numbering),
+    every voxel centre within 1.5 mm of the vertex's normal line and inside the window along
+    it gets the distance ``(x - v) . n`` to the tangent plane of its nearest mesh vertex ``v``
+    (positive into the lumen) and enters a 0.05 mm bin. The voxels are point samples of the
+    blurred scene, so no interpolation blurs the profile. The sums are additive: profiles of
+    parts of a volume (slabs, chunks) add up.
 
     Parameters
     ----------
@@ -297,13 +361,14 @@ def edge_profile(
         Mesh vertices (mm, z/y/x) and unit normals into the lumen.
     spacing, origin : 3 floats
         mm, (z, y, x).
+    faces : (F, 3) int array, optional
+        The mesh's faces (its area sets the sampling grid; without them 0.5 mm^2 per vertex).
 
     Returns
     -------
     dict
         ``edges`` (B + 1,) mm, ``count`` (B,), ``sum`` (B,) HU.
     """
-    from scipy import ndimage
     from scipy.spatial import cKDTree
 
     vol = np.asarray(volume)
@@ -314,21 +379,30 @@ def edge_profile(
     count = np.zeros(len(edges) - 1)
     total = np.zeros(len(edges) - 1)
     verts = np.asarray(verts, dtype=np.float64)
+    normals = np.asarray(normals, dtype=np.float64)
     if vol.ndim != 3 or len(verts) == 0:
         return {"edges": edges, "count": count, "sum": total}
     reach = max(-lo_w, hi_w)
-    # the voxels within `reach` of a vertex: the vertices' voxels, dilated by a box
-    idx = np.rint((verts - org) / sp).astype(np.int64)
-    inside = np.all((idx >= 0) & (idx < np.array(vol.shape)), axis=1)
-    mask = np.zeros(vol.shape, bool)
-    mask[tuple(idx[inside].T)] = True
+    pick = _sample_vertices(verts, faces, int(n_sample))
+    # the voxels of a box around each picked vertex, kept within 1.5 mm of its normal line
     half = np.ceil(reach / sp).astype(int)
-    mask = ndimage.binary_dilation(mask, structure=np.ones(tuple(2 * half + 1), bool))
-    vox = np.argwhere(mask)
+    box = np.stack(np.meshgrid(*[np.arange(-h, h + 1) for h in half], indexing="ij"), -1).reshape(-1, 3)
+    base = np.rint((verts[pick] - org) / sp).astype(np.int64)
+    vox = (base[:, None, :] + box[None]).reshape(-1, 3)
+    rel = (org + vox * sp) - np.repeat(verts[pick], len(box), axis=0)
+    t = np.einsum("ij,ij->i", rel, np.repeat(normals[pick], len(box), axis=0))
+    lateral2 = np.einsum("ij,ij->i", rel, rel) - t * t
+    ok = (
+        (t >= lo_w)
+        & (t < hi_w)
+        & (lateral2 <= 1.5**2)
+        & np.all((vox >= 0) & (vox < np.array(vol.shape)), axis=1)
+    )
+    vox = np.unique(vox[ok], axis=0)
     pts = org + vox * sp
     dist, near = cKDTree(verts).query(pts, distance_upper_bound=reach)
     ok = np.isfinite(dist)
-    d = np.einsum("ij,ij->i", pts[ok] - verts[near[ok]], np.asarray(normals, dtype=np.float64)[near[ok]])
+    d = np.einsum("ij,ij->i", pts[ok] - verts[near[ok]], normals[near[ok]])
     hu = vol[tuple(vox[ok].T)].astype(np.float64)
     b = np.floor((d - lo_w) / PROFILE_BIN_MM).astype(np.int64)
     keep = (b >= 0) & (b < len(count))
