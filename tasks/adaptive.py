@@ -780,10 +780,8 @@ def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, th
         rows = sub[take]
         Sop[rows] = _blended(out[take], r[rows], edge[rows], kmax[rows], blend, thin)
         n_samples[rows] = out[take, 6].astype(np.int64)
-        if keep is not None:
-            from .psf import neighbourhood_rows
-
-            keep.append(neighbourhood_rows(nb, np.flatnonzero(take)))
+        if keep is not None:  # for the PSF correction's Hessian fit (tasks.psf)
+            keep.append((nb, np.flatnonzero(take)))
     return Sop, r, n_samples
 
 

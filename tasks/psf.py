@@ -57,12 +57,17 @@ PSF_DEFAULTS = {"hess_mm": 1.5, "hess_cap_mm": 5.0, "gate": (0.4, 0.5)}
 
 # one compiled loop per seed, hence its length
 @njit(cache=True, nogil=True)
-def _hessian_kernel(verts, normals, field, e1, e2, seeds, indptr, indices, distance, radius, out):
+def _hessian_kernel(verts, normals, field, e1, e2, seeds, rows, indptr, indices, distance, radius, out):
     """Gaussian-weighted (sigma = radius / 2) quadratic fit of ``field`` around each seed:
-    ``f(u, v) = f0 + g.(u, v) + (A u^2 + 2 B uv + C v^2) / 2``; out[i] = (A, B, C, n)."""
+    ``f(u, v) = f0 + g.(u, v) + (A u^2 + 2 B uv + C v^2) / 2``; out[i] = (A, B, C, n).
+
+    Seed i's neighbourhood is CSR row ``rows[i]``. The fit is in units of the radius
+    (u / r, v / r), solved by a Cholesky factorisation whose pivots must stay above 1e-9 of
+    the largest diagonal term (else NaN: too few or too aligned samples).
+    """
     M = np.empty((6, 6))
     rhs = np.empty(6)
-    row = np.empty(6)
+    x = np.empty(6)
     for i in range(seeds.shape[0]):
         s = seeds[i]
         r = radius[i]
@@ -73,7 +78,8 @@ def _hessian_kernel(verts, normals, field, e1, e2, seeds, indptr, indices, dista
                 M[a, b] = 0.0
         n0z, n0y, n0x = normals[s, 0], normals[s, 1], normals[s, 2]
         cnt = 0
-        for k in range(indptr[i], indptr[i + 1]):
+        j = rows[i]
+        for k in range(indptr[j], indptr[j + 1]):
             d = distance[k]
             if d >= r:
                 continue
@@ -86,19 +92,20 @@ def _hessian_kernel(verts, normals, field, e1, e2, seeds, indptr, indices, dista
             dz = verts[q, 0] - verts[s, 0]
             dy = verts[q, 1] - verts[s, 1]
             dx = verts[q, 2] - verts[s, 2]
-            u = dz * e1[i, 0] + dy * e1[i, 1] + dx * e1[i, 2]
-            v = dz * e2[i, 0] + dy * e2[i, 1] + dx * e2[i, 2]
+            u = (dz * e1[i, 0] + dy * e1[i, 1] + dx * e1[i, 2]) / r
+            v = (dz * e2[i, 0] + dy * e2[i, 1] + dx * e2[i, 2]) / r
             w = np.exp(-d * d * inv2)
-            row[0] = 1.0
-            row[1] = u
-            row[2] = v
-            row[3] = 0.5 * u * u
-            row[4] = u * v
-            row[5] = 0.5 * v * v
+            x[0] = 1.0
+            x[1] = u
+            x[2] = v
+            x[3] = 0.5 * u * u
+            x[4] = u * v
+            x[5] = 0.5 * v * v
             for a in range(6):
-                rhs[a] += w * row[a] * fq
-                for b in range(6):
-                    M[a, b] += w * row[a] * row[b]
+                wa = w * x[a]
+                rhs[a] += wa * fq
+                for b in range(a, 6):
+                    M[a, b] += wa * x[b]
             cnt += 1
         out[i, 0] = np.nan
         out[i, 1] = np.nan
@@ -106,25 +113,49 @@ def _hessian_kernel(verts, normals, field, e1, e2, seeds, indptr, indices, dista
         out[i, 3] = cnt
         if cnt < 10:
             continue
-        # scale-free conditioning test on the normal matrix (r^4 terms against 1)
-        tr = 0.0
+        # Cholesky (upper triangle, in place), then the two triangular solves
+        big = 0.0
         for a in range(6):
-            tr += M[a, a]
-        if not (tr > 0.0):
+            big = max(big, M[a, a])
+        ok = big > 0.0
+        for a in range(6):
+            if not ok:
+                break
+            for b in range(a):
+                f = M[b, a]
+                for c in range(a, 6):
+                    M[a, c] -= f * M[b, c]
+            if M[a, a] <= 1e-9 * big:
+                ok = False
+                break
+            p = np.sqrt(M[a, a])
+            for c in range(a, 6):
+                M[a, c] /= p
+        if not ok:
             continue
-        try:
-            x = np.linalg.solve(M, rhs)
-        except Exception:  # noqa: BLE001 - singular: no fit (numba raises a generic error)
-            continue
-        if np.linalg.cond(M) > 1e12:
-            continue
-        out[i, 0] = x[3]
-        out[i, 1] = x[4]
-        out[i, 2] = x[5]
+        for a in range(6):  # U^T y = rhs
+            t = rhs[a]
+            for b in range(a):
+                t -= M[b, a] * x[b]
+            x[a] = t / M[a, a]
+        for a in range(5, -1, -1):  # U z = y
+            t = x[a]
+            for b in range(a + 1, 6):
+                t -= M[a, b] * x[b]
+            x[a] = t / M[a, a]
+        r2 = r * r
+        out[i, 0] = x[3] / r2
+        out[i, 1] = x[4] / r2
+        out[i, 2] = x[5] / r2
 
 
 def hessian_of_field(
-    verts: np.ndarray, normals: np.ndarray, field: np.ndarray, nbhd, radius: np.ndarray
+    verts: np.ndarray,
+    normals: np.ndarray,
+    field: np.ndarray,
+    nbhd,
+    radius: np.ndarray,
+    rows: np.ndarray | None = None,
 ) -> np.ndarray:
     """Tangential Hessian of a per-vertex field around each seed of ``nbhd``.
 
@@ -138,6 +169,8 @@ def hessian_of_field(
         Pseudo-geodesic neighbourhoods (``tasks.neighbourhood``) of the seeds, at least ``radius``.
     radius : (S,) array
         Disc radius per seed (mm); Gaussian weight of sigma ``radius / 2``.
+    rows : (S,) int array, optional
+        Fit only the seeds at these positions of ``nbhd`` (default all).
 
     Returns
     -------
@@ -145,7 +178,9 @@ def hessian_of_field(
         ``(A, B, C)``: the Hessian ``[[A, B], [B, C]]`` in the seed's frame (NaN: fewer than 10
         samples or an ill-conditioned fit).
     """
-    seeds = np.asarray(nbhd.seeds, dtype=np.int64)
+    all_seeds = np.asarray(nbhd.seeds, dtype=np.int64)
+    rows = np.arange(len(all_seeds)) if rows is None else np.asarray(rows, dtype=np.int64)
+    seeds = all_seeds[rows]
     out = np.empty((len(seeds), 4))
     if len(seeds):
         e1, e2 = local_frames(normals[seeds])
@@ -156,6 +191,7 @@ def hessian_of_field(
             np.ascontiguousarray(e1),
             np.ascontiguousarray(e2),
             seeds,
+            rows,
             np.asarray(nbhd.indptr, dtype=np.int64),
             np.asarray(nbhd.indices, dtype=np.int64),
             np.asarray(nbhd.distance, dtype=np.float64),
@@ -203,41 +239,25 @@ def undo_blur(Sop: np.ndarray, hess: np.ndarray | None, sigma: float) -> np.ndar
     return out
 
 
-def neighbourhood_rows(nb, rows: np.ndarray):
-    """The neighbourhoods of seeds ``rows`` (positions in ``nb``) as a new Neighbourhoods."""
-    from .neighbourhood import Neighbourhoods
-
-    rows = np.asarray(rows, dtype=np.int64)
-    start, stop = nb.indptr[rows], nb.indptr[rows + 1]
-    sizes = stop - start
-    ptr = np.zeros(len(rows) + 1, np.int64)
-    np.cumsum(sizes, out=ptr[1:])
-    take = np.repeat(start - ptr[:-1], sizes) + np.arange(ptr[-1])
-    return Neighbourhoods(ptr, nb.indices[take], nb.distance[take], np.asarray(nb.seeds)[rows])
-
-
-def _rows_for(kept: list, want: np.ndarray):
-    """The kept neighbourhoods of the seeds ``want``, in that order (None if one is missing)."""
+def _kept_rows(kept: list, want: np.ndarray):
+    """Where the seeds ``want`` are in the kept ``(nbhd, rows)`` blocks: a list of (nbhd, rows
+    in it, positions in ``want``); None if a seed is in none of them."""
     if not kept:
         return None
-    from .neighbourhood import Neighbourhoods
-
-    ptrs, parts_i, parts_d, parts_s, off = [np.zeros(1, np.int64)], [], [], [], 0
-    for nb in kept:
-        ptrs.append(nb.indptr[1:] + off)
-        off += int(nb.indptr[-1])
-        parts_i.append(nb.indices)
-        parts_d.append(nb.distance)
-        parts_s.append(np.asarray(nb.seeds))
-    allnb = Neighbourhoods(
-        np.concatenate(ptrs), np.concatenate(parts_i), np.concatenate(parts_d), np.concatenate(parts_s)
-    )
-    order = np.argsort(allnb.seeds, kind="stable")
-    pos = np.searchsorted(allnb.seeds[order], want)
-    pos = np.minimum(pos, len(order) - 1)
-    if not np.array_equal(allnb.seeds[order][pos], want):
+    cand = np.concatenate([np.asarray(nb.seeds)[r] for nb, r in kept])
+    block = np.concatenate([np.full(len(r), k) for k, (_, r) in enumerate(kept)])
+    row = np.concatenate([r for _, r in kept])
+    order = np.argsort(cand, kind="stable")
+    pos = np.minimum(np.searchsorted(cand[order], want), len(cand) - 1)
+    hit = order[pos]
+    if not np.array_equal(cand[hit], want):
         return None
-    return neighbourhood_rows(allnb, order[pos])
+    out = []
+    for k, (nb, _) in enumerate(kept):
+        at = np.flatnonzero(block[hit] == k)
+        if len(at):
+            out.append((nb, row[hit[at]], at))
+    return out
 
 
 def blur_weight(kmax: np.ndarray, sigma: float, gate: tuple[float, float] | None = None) -> np.ndarray:
@@ -269,7 +289,8 @@ def psf_corrected_shape(
 
     ``shape_at(ids)`` returns ``(Sop (n, 3), radius (n,), n_samples (n,), kept)`` (Sop in the
     frames ``local_frames(normals[ids])``, each row independent of the others; ``kept`` a list
-    of the ``fine_mm`` neighbourhoods it searched, reused here, or empty). The Hessian of H is
+    of ``(nbhd, rows)``: the ``fine_mm`` neighbourhoods it searched and the rows of them that
+    are its vertex-level seeds, reused here; or empty). The Hessian of H is
     fitted for the seeds whose patch radius is at most ``fine_mm`` (the weakly curved wall,
     patches beyond it, gets the parallel-surface term alone: its H varies too slowly for the
     Hessian term to matter), on a disc of radius ``clip(radius, hess_mm, fine_mm)``, which
@@ -292,17 +313,23 @@ def psf_corrected_shape(
     fine = np.flatnonzero((radius <= fine_mm) & (w > 0))
     if len(fine):
         cap = min(fine_mm, PSF_DEFAULTS["hess_cap_mm"])
-        nb = _rows_for(kept, seeds[fine]) if cap == fine_mm else None
-        if nb is None:  # (a smaller cap, or a neighbourhood not kept): search again
+        blocks = _kept_rows(kept, seeds[fine]) if cap == fine_mm else None
+        if blocks is None:  # (a smaller cap, or a neighbourhood not kept): search again
             nb = pseudo_geodesic_neighbourhood(verts, None, None, cap, seeds=seeds[fine], graph=graph)
+            blocks = [(nb, np.arange(len(fine)), np.arange(len(fine)))]
+        # H on every vertex the discs reach (the estimator run again where it is not known)
         field = np.full(len(verts), np.nan)
         field[seeds] = H
-        extra = np.setdiff1d(nb.indices, seeds)
+        reached = np.zeros(len(verts), bool)
+        for nb, _, _ in blocks:
+            reached[nb.indices] = True
+        extra = np.flatnonzero(reached & np.isnan(field))
         if len(extra):
             Se = shape_at(extra)[0]
             field[extra] = 0.5 * (Se[:, 0] + Se[:, 2])
         rho = np.clip(radius[fine], hess_mm, cap)
-        hess[fine] = hessian_of_field(verts, normals, field, nb, rho)
+        for nb, rows, at in blocks:
+            hess[fine[at]] = hessian_of_field(verts, normals, field, nb, rho[at], rows=rows)
     out = Sop + w[:, None] * (undo_blur(Sop, hess, sigma) - Sop)
     return out, radius, n_samples
 
@@ -342,7 +369,7 @@ def edge_profile(
     origin=(0.0, 0.0, 0.0),
     faces: np.ndarray | None = None,
     window: tuple[float, float] = PROFILE_WINDOW_MM,
-    n_sample: int = 4000,
+    n_sample: int = 2000,
 ) -> dict:
     """Binned CT values against signed distance to the mesh, for :func:`psf_sigma`.
 
@@ -398,7 +425,9 @@ def edge_profile(
         & (lateral2 <= 1.5**2)
         & np.all((vox >= 0) & (vox < np.array(vol.shape)), axis=1)
     )
-    vox = np.unique(vox[ok], axis=0)
+    shape = np.array(vol.shape, dtype=np.int64)
+    key = np.unique((vox[ok, 0] * shape[1] + vox[ok, 1]) * shape[2] + vox[ok, 2])  # 1-D: fast
+    vox = np.column_stack([key // (shape[1] * shape[2]), (key // shape[2]) % shape[1], key % shape[2]])
     pts = org + vox * sp
     dist, near = cKDTree(verts).query(pts, distance_upper_bound=reach)
     ok = np.isfinite(dist)
