@@ -210,9 +210,8 @@ def _psf_sigma(mesh, volume, spacing, origin, given):
         return float(given)
     if volume is None or spacing is None:
         raise ValueError("adaptive-psf needs psf_sigma_mm, or the volume and its spacing to measure it")
-    sigma = psf_sigma(edge_profile(volume, mesh.verts, mesh.normals, spacing=spacing, origin=origin))[
-        "sigma_mm"
-    ]
+    prof = edge_profile(volume, mesh.verts, mesh.normals, spacing=spacing, origin=origin, faces=mesh.faces)
+    sigma = psf_sigma(prof)["sigma_mm"]
     if not np.isfinite(sigma):
         raise ValueError("adaptive-psf: the PSF sigma could not be measured from the volume")
     return float(sigma)

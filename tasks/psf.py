@@ -42,9 +42,11 @@ from .patch import local_frames
 
 __all__ = [
     "PSF_DEFAULTS",
+    "add_profiles",
     "blur_weight",
     "edge_profile",
     "hessian_of_field",
+    "profile_vertices",
     "psf_corrected_shape",
     "psf_sigma",
     "undo_blur",
@@ -340,7 +342,7 @@ PROFILE_WINDOW_MM = (-2.0, 3.0)
 PROFILE_BIN_MM = 0.05
 
 
-def _sample_vertices(verts: np.ndarray, faces: np.ndarray | None, n_sample: int) -> np.ndarray:
+def profile_vertices(verts: np.ndarray, faces: np.ndarray | None = None, n_sample: int = 2000) -> np.ndarray:
     """About ``n_sample`` vertices spread over the surface, chosen by position only: in each
     cell of a grid of spacing L (L^2 = area / n_sample, on a 0.25 mm scale so that rounding
     never moves it), the vertex nearest the cell's centre (ties by position)."""
@@ -368,17 +370,20 @@ def edge_profile(
     spacing,
     origin=(0.0, 0.0, 0.0),
     faces: np.ndarray | None = None,
+    pick: np.ndarray | None = None,
+    index_offset=(0, 0, 0),
     window: tuple[float, float] = PROFILE_WINDOW_MM,
     n_sample: int = 2000,
 ) -> dict:
     """Binned CT values against signed distance to the mesh, for :func:`psf_sigma`.
 
-    Around about ``n_sample`` vertices spread over the surface (by position, not numbering),
-    every voxel centre within 1.5 mm of the vertex's normal line and inside the window along
-    it gets the distance ``(x - v) . n`` to the tangent plane of its nearest mesh vertex ``v``
-    (positive into the lumen) and enters a 0.05 mm bin. The voxels are point samples of the
-    blurred scene, so no interpolation blurs the profile. The sums are additive: profiles of
-    parts of a volume (slabs, chunks) add up.
+    Around about ``n_sample`` vertices spread over the surface (:func:`profile_vertices`, by
+    position, not numbering), every voxel centre within 1.5 mm of the vertex's normal line and
+    inside the window along it gets the distance ``(x - v) . n`` to the tangent plane of its
+    nearest mesh vertex ``v`` (positive into the lumen) and enters a 0.05 mm bin. The voxels are
+    point samples of the blurred scene, so no interpolation blurs the profile. A voxel counts
+    once per picked vertex it is near, so the profiles of a partition of ``pick`` (each on its
+    own region of the volume, :func:`add_profiles`) sum to the profile of the whole.
 
     Parameters
     ----------
@@ -390,6 +395,13 @@ def edge_profile(
         mm, (z, y, x).
     faces : (F, 3) int array, optional
         The mesh's faces (its area sets the sampling grid; without them 0.5 mm^2 per vertex).
+    pick : (P,) int array, optional
+        The vertices to profile around (default :func:`profile_vertices`); ``volume`` must hold
+        the voxels within 3 mm of them.
+    index_offset : 3 ints
+        ``volume`` is the region of a larger volume starting at this voxel index, ``origin``
+        and ``spacing`` being the larger volume's (voxel positions are then computed exactly
+        as on the whole volume, so regions give the same distances bit for bit).
 
     Returns
     -------
@@ -410,13 +422,15 @@ def edge_profile(
     if vol.ndim != 3 or len(verts) == 0:
         return {"edges": edges, "count": count, "sum": total}
     reach = max(-lo_w, hi_w)
-    pick = _sample_vertices(verts, faces, int(n_sample))
+    pick = profile_vertices(verts, faces, int(n_sample)) if pick is None else np.asarray(pick, dtype=np.int64)
     # the voxels of a box around each picked vertex, kept within 1.5 mm of its normal line
     half = np.ceil(reach / sp).astype(int)
     box = np.stack(np.meshgrid(*[np.arange(-h, h + 1) for h in half], indexing="ij"), -1).reshape(-1, 3)
+    off = np.asarray(index_offset, dtype=np.int64)
     base = np.rint((verts[pick] - org) / sp).astype(np.int64)
     vox = (base[:, None, :] + box[None]).reshape(-1, 3)
     rel = (org + vox * sp) - np.repeat(verts[pick], len(box), axis=0)
+    vox = vox - off  # into the region
     t = np.einsum("ij,ij->i", rel, np.repeat(normals[pick], len(box), axis=0))
     lateral2 = np.einsum("ij,ij->i", rel, rel) - t * t
     ok = (
@@ -425,10 +439,8 @@ def edge_profile(
         & (lateral2 <= 1.5**2)
         & np.all((vox >= 0) & (vox < np.array(vol.shape)), axis=1)
     )
-    shape = np.array(vol.shape, dtype=np.int64)
-    key = np.unique((vox[ok, 0] * shape[1] + vox[ok, 1]) * shape[2] + vox[ok, 2])  # 1-D: fast
-    vox = np.column_stack([key // (shape[1] * shape[2]), (key // shape[2]) % shape[1], key % shape[2]])
-    pts = org + vox * sp
+    vox = vox[ok]  # (a voxel near two picked vertices counts twice: additive over picks)
+    pts = org + (vox + off) * sp
     dist, near = cKDTree(verts).query(pts, distance_upper_bound=reach)
     ok = np.isfinite(dist)
     d = np.einsum("ij,ij->i", pts[ok] - verts[near[ok]], normals[near[ok]])
@@ -438,6 +450,13 @@ def edge_profile(
     count += np.bincount(b[keep], minlength=len(count))
     total += np.bincount(b[keep], hu[keep], minlength=len(count))
     return {"edges": edges, "count": count, "sum": total}
+
+
+def add_profiles(a: dict, b: dict) -> dict:
+    """The sum of two :func:`edge_profile` results (same bins)."""
+    if not np.array_equal(a["edges"], b["edges"]):
+        raise ValueError("edge profiles with different bins cannot be added")
+    return {"edges": a["edges"], "count": a["count"] + b["count"], "sum": a["sum"] + b["sum"]}
 
 
 def psf_sigma(profile: dict, *, min_count: int = 20) -> dict:

@@ -307,3 +307,44 @@ def test_chunked_equals_unchunked():
     for key in ("k1", "k2", "H", "K"):
         np.testing.assert_allclose(merged[key], whole[key], rtol=1e-10, atol=1e-12, equal_nan=True)
     assert not np.allclose(whole["H"], estimate(v, n, f, "adaptive")["H"])
+
+
+def test_workflow_measures_sigma_once_and_equals_the_unchunked_pipeline(tmp_path):
+    """``ctc-cad run --methods adaptive-psf``: the dataset's sigma is measured once from the
+    store, slab by slab (workflows.dataset), and the chunked result equals the unchunked
+    ``surface_curvature`` (which measures it on the whole cleansed volume)."""
+    import xarray as xr
+
+    from ctc_cad.storage.volume import open_volume
+    from ctc_cad.tasks.pipeline import surface_curvature
+    from ctc_cad.workflows.cohort import run_cohort
+    from ctc_cad.workflows.synth import synth_cohort
+
+    store = sorted(synth_cohort(tmp_path / "data", patients=1, seed=11, scale="test"))[0]
+    summary = run_cohort(
+        [store],
+        tmp_path / "out",
+        methods="adaptive,adaptive-psf",
+        scheduler="synchronous",
+        chunk_mm=40.0,
+        progress=False,
+    )
+    assert summary["n_failed"] == 0
+    vol = open_volume(store)
+    ref = surface_curvature(
+        vol.values, spacing=vol.attrs["spacing"], origin=vol.attrs["origin"], methods="adaptive-psf"
+    )
+    with xr.open_zarr(tmp_path / "out" / vol.attrs["dataset_id"] / "curvature.zarr") as ds:
+        got = ds.sel(estimator="adaptive-psf").load()
+        raw = ds.sel(estimator="adaptive").load()
+    for key in ("k1", "k2", "H", "K"):
+        np.testing.assert_allclose(
+            got[key].values, ref["adaptive-psf"][key], rtol=1e-9, atol=1e-12, equal_nan=True
+        )
+    sigma = got["psf_sigma"].values
+    assert np.all(sigma == sigma[0]) and sigma[0] == pytest.approx(
+        ref["adaptive-psf"]["psf_sigma"][0], rel=1e-9
+    )
+    made = vol.attrs["ground_truth"]["acquisition"]["psf_mm"]
+    assert abs(sigma[0] / made - 1.0) < 0.1
+    assert not np.allclose(got["H"].values, raw["H"].values)

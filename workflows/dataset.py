@@ -108,8 +108,9 @@ def _select(parts, i):
     return parts if isinstance(parts, Failure) else parts[i]
 
 
-def _curvature_chunk(part: dict, estimator: Estimator, store: str) -> dict:
-    """Curvature of one chunk's own vertices by one estimator."""
+def _curvature_chunk(part: dict, estimator: Estimator, store: str, psf_sigma_mm: float | None = None) -> dict:
+    """Curvature of one chunk's own vertices by one estimator (``psf_sigma_mm``: the dataset's,
+    for ``adaptive-psf``)."""
     from ctc_cad.tasks.pipeline import estimate
 
     t0 = time.perf_counter()
@@ -120,7 +121,7 @@ def _curvature_chunk(part: dict, estimator: Estimator, store: str) -> dict:
         volume, spacing, origin = _volume_region(store, mesh.verts[part["own"]], mesh.colonic_tagged)
         vals = estimate(mesh, estimator, seeds=part["own"], volume=volume, spacing=spacing, origin=origin)
     else:
-        vals = estimate(mesh, estimator, seeds=part["own"])
+        vals = estimate(mesh, estimator, seeds=part["own"], psf_sigma_mm=psf_sigma_mm)
     vals = vals.drop("seeds")  # chunk-local vertex indices: meaningless once merged
     return {"own_ids": part["own_ids"], "values": vals, "seconds": time.perf_counter() - t0}
 
@@ -151,6 +152,31 @@ def _volume_region(store, pts_mm, colonic_runs):
     colonic = runs_to_mask(colonic_runs, lo, hi)  # the mesh task's global decision, this region
     clean = cleanse_tagged(region, spacing=tuple(spacing), colonic=colonic)
     return clean, tuple(spacing), tuple(origin + lo * spacing)
+
+
+def _psf_sigma(store: str, surf: dict) -> float:
+    """The dataset's PSF sigma (mm) for ``adaptive-psf``: the CT's edge profile around the
+    vertices ``tasks.psf.profile_vertices`` picks, read 40 mm of z at a time (the unchunked
+    ``tasks.pipeline`` measures the same voxels at once)."""
+    from ctc_cad.tasks.psf import add_profiles, edge_profile, profile_vertices, psf_sigma
+
+    verts, normals = surf["verts"], surf["normals"]
+    attrs = read_attrs(store)
+    org0, sp0 = np.asarray(attrs["origin"], float), np.asarray(attrs["spacing"], float)
+    pick = profile_vertices(verts, surf["faces"])
+    prof = None
+    band = np.floor(verts[pick, 0] / 40.0)
+    for b in np.unique(band):
+        group = pick[band == b]
+        pad = np.concatenate([verts[group] - 3.5, verts[group] + 3.5])  # the profile's reach
+        clean, _, origin = _volume_region(store, pad, surf["colonic_tagged"])
+        lo = np.rint((np.asarray(origin) - org0) / sp0).astype(int)  # the region's first voxel
+        p = edge_profile(clean, verts, normals, spacing=sp0, origin=org0, pick=group, index_offset=lo)
+        prof = p if prof is None else add_profiles(prof, p)
+    sigma = psf_sigma(prof)["sigma_mm"] if prof is not None else float("nan")
+    if not np.isfinite(sigma):
+        raise ValueError("adaptive-psf: the PSF sigma could not be measured from the volume")
+    return float(sigma)
 
 
 def _merge_curvature(surf: dict, chunk_results: list) -> dict:
@@ -308,6 +334,7 @@ def _viewer_inputs(names, merged: dict, cands: dict) -> dict:
 mesh_surface = Guarded(_mesh_surface, "mesh")
 split_surface = Guarded(_split_surface, "split")
 curvature_chunk = Guarded(_curvature_chunk, "curvature")
+psf_sigma_of = Guarded(_psf_sigma, "psf")
 merge_curvature = Guarded(_merge_curvature, "merge")
 dataset_candidates = Guarded(_dataset_candidates, "candidates")
 match_candidates = Guarded(_match_candidates, "match")
@@ -393,10 +420,15 @@ def dataset_graph(
     parts = delayed(_bounded(split_surface, timeout), pure=True)(surf, n, halo, dask_key_name=f"split-{tag}")
     selected = [delayed(_select, pure=True)(parts, i, dask_key_name=f"part-{tag}-{i}") for i in range(n)]
     merged = {}
+    # adaptive-psf: one PSF sigma per dataset, measured once from the CT
+    sigma = None
+    if any(getattr(e, "psf", False) for e in estimators):
+        sigma = delayed(_bounded(psf_sigma_of, timeout), pure=True)(store, surf, dask_key_name=f"psf-{tag}")
     for est in estimators:
+        psf = sigma if getattr(est, "psf", False) else None
         chunk_tasks = [
             delayed(_bounded(curvature_chunk.at(f"{est.name}, chunk {i + 1} of {n}"), timeout), pure=True)(
-                selected[i], est, store, dask_key_name=f"curvature-{est.name}-{tag}-{i}"
+                selected[i], est, store, psf, dask_key_name=f"curvature-{est.name}-{tag}-{i}"
             )
             for i in range(n)
         ]
