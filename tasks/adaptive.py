@@ -34,6 +34,10 @@ centroid), 3-4x fewer samples, one search per cell. Only samples whose normal is
 degrees of the seed's enter a fit (never the far side of a thin fold); an ill-conditioned fit
 grows its radius by 1.5x. Every step is a function of the geometry, never of the vertex
 numbering. docs/curvature.md has the measurements behind each choice.
+
+With ``psf_sigma`` (the estimator ``adaptive-psf``) the shape operators are corrected for the
+scanner's blur, which moves the CT's iso-surface toward its centres of curvature
+(``tasks.psf``).
 """
 
 from __future__ import annotations
@@ -596,6 +600,14 @@ def adaptive_curvature(
         the blend alone decides.
     block_size : int
         Seeds per block (bounds memory; the result does not depend on it).
+    psf_sigma : float or None
+        The scan's PSF sigma (mm, ``tasks.psf.psf_sigma``): undo the blur's shift of the
+        iso-surface (``tasks.psf.psf_corrected_shape``; the estimator ``adaptive-psf``). None
+        or 0: the uncorrected estimator, bitwise. The correction reads the estimator's own H
+        up to ``r_fine`` beyond each seed (a chunk needs that much more halo).
+    psf_hess_mm : float, optional
+        Smallest disc radius of the correction's Hessian fit (default
+        ``tasks.psf.PSF_DEFAULTS["hess_mm"]``).
 
     Returns
     -------

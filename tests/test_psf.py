@@ -348,3 +348,30 @@ def test_workflow_measures_sigma_once_and_equals_the_unchunked_pipeline(tmp_path
     made = vol.attrs["ground_truth"]["acquisition"]["psf_mm"]
     assert abs(sigma[0] / made - 1.0) < 0.1
     assert not np.allclose(got["H"].values, raw["H"].values)
+
+
+@pytest.mark.parametrize("axis", [0, 2])
+def test_agrees_on_an_axis_flipped_volume(axis):
+    """The issue's flip protocol (tests/test_invariance.py): a CT-like tube (R = 6 mm,
+    1.5 x 0.7 x 0.7 mm, 20 HU) and its mirror image (a different triangulation), sigma
+    measured on each: adaptive-psf agrees to <= 1 % median |dH| / |H| on the wall."""
+    from scipy.spatial import cKDTree
+
+    ph = pa.tube(pa.GRIDS["aniso"], R=6.0, length=24.0)
+    kw = {"spacing": ph.spacing, "origin": ph.origin}
+    surf = prepare_surface(ph.hu, **kw)
+    surf2 = prepare_surface(np.ascontiguousarray(np.flip(ph.hu, axis=axis)), **kw)
+    lo = ph.origin[axis]
+    hi = ph.origin[axis] + (ph.hu.shape[axis] - 1) * ph.spacing[axis]
+    back = surf2["verts"].copy()
+    back[:, axis] = lo + hi - back[:, axis]
+    dist, match = cKDTree(surf["verts"]).query(back)
+    q = surf["verts"] - pa.OFFSET
+    wall = (np.abs(np.hypot(q[:, 0], q[:, 2]) - 6.0) < 1.0) & (np.abs(q[:, 1]) < 8.0)
+    a = estimate(surf, "adaptive-psf", volume=surf["clean"], **kw)
+    b = estimate(surf2, "adaptive-psf", volume=surf2["clean"], **kw)
+    assert a["psf_sigma"][0] == pytest.approx(b["psf_sigma"][0], rel=0.02)
+    ok = (dist < 1e-6) & wall[match]
+    assert ok.sum() > 500
+    rel = np.abs(a["H"][match[ok]] - b["H"][ok]) / np.abs(a["H"][match[ok]])
+    assert np.median(rel) <= 0.01
