@@ -61,7 +61,8 @@ def run_parameters(estimators, chunk_mm=None, model=None) -> dict:
     from .classify import model_fingerprint
 
     return {
-        "estimators": [e.__dict__ for e in estimators],
+        # (psf only when set: results of runs before adaptive-psf existed stay current)
+        "estimators": [{k: v for k, v in e.__dict__.items() if k != "psf" or v} for e in estimators],
         "tau": getattr(patch, "TAU", None),
         "code_version": ds_graph.CODE_VERSION,
         "results_schema": rs.RESULTS_SCHEMA,
