@@ -184,7 +184,7 @@ def _med_rel(est, truth):
 @pytest.mark.parametrize("grid", ["aniso", "iso"])
 def test_corrected_sphere2_5_meets_8_percent(grid):
     """The 2.5 mm polyp: its level set is 9 % more curved than the ball; corrected, adaptive
-    reads the ball (full run: 1.5-3.0 % against 8.0-10.3 % uncorrected)."""
+    reads the ball (full run: 1.4-3.0 % against 8.0-10.3 % uncorrected)."""
     out, truth = _run(pa.make_phantom("sphere2.5", grid, pa.NOISE_HU))
     raw, psf = _med_rel(out["adaptive"], truth), _med_rel(out["adaptive-psf"], truth)
     assert psf <= 0.04 < 0.08 <= raw + 0.005
