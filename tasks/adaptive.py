@@ -34,6 +34,10 @@ centroid), 3-4x fewer samples, one search per cell. Only samples whose normal is
 degrees of the seed's enter a fit (never the far side of a thin fold); an ill-conditioned fit
 grows its radius by 1.5x. Every step is a function of the geometry, never of the vertex
 numbering. docs/curvature.md has the measurements behind each choice.
+
+With ``psf_sigma`` (the estimator ``adaptive-psf``) the shape operators are corrected for the
+scanner's blur, which moves the CT's iso-surface toward its centres of curvature
+(``tasks.psf``).
 """
 
 from __future__ import annotations
@@ -549,6 +553,8 @@ def adaptive_curvature(
     blend=ADAPTIVE_DEFAULTS["blend"],
     thin=ADAPTIVE_DEFAULTS["thin"],
     block_size=16384,
+    psf_sigma=None,
+    psf_hess_mm=None,
 ):
     """The ``adaptive`` estimator: normal-field fit, radius ``clip(c / |k|max, r_min, r_max)``.
 
@@ -594,6 +600,14 @@ def adaptive_curvature(
         the blend alone decides.
     block_size : int
         Seeds per block (bounds memory; the result does not depend on it).
+    psf_sigma : float or None
+        The scan's PSF sigma (mm, ``tasks.psf.psf_sigma``): undo the blur's shift of the
+        iso-surface (``tasks.psf.psf_corrected_shape``; the estimator ``adaptive-psf``). None
+        or 0: the uncorrected estimator, bitwise. The correction reads the estimator's own H
+        up to ``r_fine`` beyond each seed (a chunk needs that much more halo).
+    psf_hess_mm : float, optional
+        Smallest disc radius of the correction's Hessian fit (default
+        ``tasks.psf.PSF_DEFAULTS["hess_mm"]``).
 
     Returns
     -------
@@ -608,10 +622,76 @@ def adaptive_curvature(
     normals = _as_points(normals, "normals")
     if normals.shape != verts.shape:
         raise ValueError(f"normals shape {normals.shape} does not match verts {verts.shape}")
+    if psf_sigma is not None and not (np.isfinite(psf_sigma) and 0.0 <= psf_sigma <= 3.0):
+        raise ValueError(f"psf_sigma must be None or a PSF sigma in 0..3 mm, got {psf_sigma!r}")
     mesh_n = normals if faces is None else oriented_mesh_normals(verts, faces, normals)
     seeds = np.arange(len(verts)) if seeds is None else np.asarray(seeds, dtype=np.int64).ravel()
-    S = len(seeds)
     graph = prepare_graph(verts, indptr, indices)  # once for all blocks
+    params = {
+        "r0": r0,
+        "c": c,
+        "r_min": r_min,
+        "r_max": r_max,
+        "r_fine": r_fine,
+        "cell_mm": cell_mm,
+        "sigma_frac": sigma_frac,
+        "blend": blend,
+        "thin": thin,
+        "block_size": block_size,
+    }
+    if psf_sigma:  # None or 0: the uncorrected estimator, bitwise
+        from .psf import psf_corrected_shape
+
+        def shape_at(ids):
+            # the r_fine neighbourhoods the fine pass searched are kept for the Hessian fit
+            kept: list = []
+            out = _shape_operators(verts, normals, mesh_n, graph, indptr, indices, ids, keep=kept, **params)
+            return (*out, kept)
+
+        Sop, radius, n_samples = psf_corrected_shape(
+            verts,
+            normals,
+            graph,
+            seeds,
+            shape_at,
+            sigma=float(psf_sigma),
+            fine_mm=r_fine,
+            hess_mm=psf_hess_mm,
+        )
+    else:
+        Sop, radius, n_samples = _shape_operators(
+            verts, normals, mesh_n, graph, indptr, indices, seeds, **params
+        )
+    k1, k2, H, K = _principal(Sop[:, 0], Sop[:, 1], Sop[:, 2])
+    return {"k1": k1, "k2": k2, "H": H, "K": K, "radius": radius, "n_samples": n_samples, "seeds": seeds}
+
+
+def _shape_operators(
+    verts,
+    normals,
+    mesh_n,
+    graph,
+    indptr,
+    indices,
+    seeds,
+    *,
+    r0,
+    c,
+    r_min,
+    r_max,
+    r_fine,
+    cell_mm,
+    sigma_frac,
+    blend,
+    thin,
+    block_size,
+    keep=None,
+):
+    """Shape operators (a, b, c) of ``seeds`` in the frames ``local_frames(normals[seeds])``,
+    (S, 3), with the second-pass radius (S,) and sample counts (S,): ``adaptive_curvature``
+    without the final eigenvalues. Each seed's result does not depend on the other seeds.
+    ``keep`` (a list): the r_fine neighbourhoods of the vertex-level seeds are appended to it."""
+    S = len(seeds)
     Sop = np.full((S, 3), np.nan)
     radius = np.empty(S)
     n_samples = np.zeros(S, np.int64)
@@ -625,7 +705,7 @@ def adaptive_curvature(
     for k in range(0, S, int(block_size)):
         sl = slice(k, min(S, k + int(block_size)))
         Sop[sl], radius[sl], n_samples[sl] = _fine_block(
-            verts, normals, mesh_n, graph, seeds[sl], longest, fit=fit, blend=blend, thin=thin
+            verts, normals, mesh_n, graph, seeds[sl], longest, fit=fit, blend=blend, thin=thin, keep=keep
         )
     coarse = np.flatnonzero(radius > r_fine)
     if len(coarse):
@@ -645,8 +725,7 @@ def adaptive_curvature(
             Sop,
             n_samples,
         )
-    k1, k2, H, K = _principal(Sop[:, 0], Sop[:, 1], Sop[:, 2])
-    return {"k1": k1, "k2": k2, "H": H, "K": K, "radius": radius, "n_samples": n_samples, "seeds": seeds}
+    return Sop, radius, n_samples
 
 
 def _check_parameters(r0, c, r_min, r_max, r_fine, cell_mm, sigma_frac, blend, thin, block_size):
@@ -678,7 +757,7 @@ def _blended(out, r, edge_len, kmax, blend, thin):
     return (1.0 - t) * out[:, 0:3] + t * out[:, 3:6]
 
 
-def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, thin):
+def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, thin, keep=None):
     """One block of seeds: the first pass (radius from |k|max) and the vertex-level second
     pass; (S_op (B, 3) with NaN rows left for the coarse level, radius (B,), n_samples (B,))."""
     from .neighbourhood import pseudo_geodesic_neighbourhood
@@ -713,6 +792,8 @@ def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, th
         rows = sub[take]
         Sop[rows] = _blended(out[take], r[rows], edge[rows], kmax[rows], blend, thin)
         n_samples[rows] = out[take, 6].astype(np.int64)
+        if keep is not None:  # for the PSF correction's Hessian fit (tasks.psf)
+            keep.append((nb, np.flatnonzero(take)))
     return Sop, r, n_samples
 
 

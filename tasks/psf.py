@@ -1,0 +1,506 @@
+"""The scanner's blur (PSF) in the curvature of a CT iso-surface: estimate it, undo it.
+
+A Gaussian blur of standard deviation ``sigma`` applied to the indicator of a solid moves the
+level sets of the result, to first order in ``sigma^2``, by mean-curvature flow for the time
+``t = sigma^2 / 2``: each point moves toward its centres of curvature with speed
+``h = k1 + k2`` (a sphere of radius R: ``r^2 = R^2 - 2 sigma^2``; a cylinder:
+``r^2 = R^2 - sigma^2``). The -480 HU surface that marching cubes meshes is that level set, so
+a mesh-faithful estimator reads a small polyp too curved (+9 % on a 2.5 mm ball at
+``sigma = 0.7 mm``).
+
+**Undoing it (lumen convention, docs/methods.md §b: normal n into the lumen, k > 0 where the
+surface bends toward n).** The blur displaced the true surface by ``f = t h`` along n. A normal
+displacement ``f`` changes the shape operator to ``S + f S^2 + Hess f`` (first order; ``Hess``
+the tangential Hessian). So, with ``H = h / 2``::
+
+    S_true = S (I + sigma^2 H S)^-1 - sigma^2 Hess H
+
+The first term is the parallel-surface formula (exact for spheres and cylinders, where H is
+constant), per principal curvature ``k / (1 + sigma^2 H k)``; the second matters where H varies
+on the scale of the blur: on a fold crest, whose flanks stay where they are while the tip
+recedes (the tip's curvature hardly changes, and the first term alone would read it 12-25 %
+flat), and at the foot of a polyp, where the cap meets the wall. ``Hess H`` comes from a
+Gaussian-weighted quadratic fit of the estimator's own H over a pseudo-geodesic disc.
+
+**Estimating sigma** (:func:`edge_profile`, :func:`psf_sigma`): across the wall the CT is a
+blurred step, ``A + C Phi(-d / sigma)`` at signed distance d from the mid level the mesh
+lies on (its steepest slope ``C / (sigma sqrt(2 pi))`` is what sets sigma). The voxels near
+a few thousand vertices spread over the mesh are binned by their distance to the mesh's
+tangent plane (raw voxel values: no derivative filter or interpolation adds its own blur), and
+one step is fitted to the binned means of the whole dataset: sigma, the contrast, the plateau
+and a small offset of the level, robustly (soft L1).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from numba import njit
+
+from .patch import local_frames
+
+__all__ = [
+    "PSF_DEFAULTS",
+    "add_profiles",
+    "blur_weight",
+    "edge_profile",
+    "hessian_of_field",
+    "profile_vertices",
+    "psf_corrected_shape",
+    "psf_sigma",
+    "undo_blur",
+]
+
+#: ``hess_mm``: smallest radius (mm) of the disc the Hessian of H is fitted on (the fit uses the
+#: seed's own patch radius where that is larger); ``gate``: :func:`blur_weight`.
+PSF_DEFAULTS = {"hess_mm": 1.5, "hess_cap_mm": 5.0, "gate": (0.4, 0.5)}
+
+
+# one compiled loop per seed, hence its length
+@njit(cache=True, nogil=True)
+def _hessian_kernel(verts, normals, field, e1, e2, seeds, rows, indptr, indices, distance, radius, out):
+    """Gaussian-weighted (sigma = radius / 2) quadratic fit of ``field`` around each seed:
+    ``f(u, v) = f0 + g.(u, v) + (A u^2 + 2 B uv + C v^2) / 2``; out[i] = (A, B, C, n).
+
+    Seed i's neighbourhood is CSR row ``rows[i]``. The fit is in units of the radius
+    (u / r, v / r), solved by a Cholesky factorisation whose pivots must stay above 1e-9 of
+    the largest diagonal term (else NaN: too few or too aligned samples).
+    """
+    M = np.empty((6, 6))
+    rhs = np.empty(6)
+    x = np.empty(6)
+    for i in range(seeds.shape[0]):
+        s = seeds[i]
+        r = radius[i]
+        inv2 = 1.0 / (2.0 * (0.5 * r) ** 2)
+        for a in range(6):
+            rhs[a] = 0.0
+            for b in range(6):
+                M[a, b] = 0.0
+        n0z, n0y, n0x = normals[s, 0], normals[s, 1], normals[s, 2]
+        cnt = 0
+        j = rows[i]
+        for k in range(indptr[j], indptr[j + 1]):
+            d = distance[k]
+            if d >= r:
+                continue
+            q = indices[k]
+            fq = field[q]
+            if not np.isfinite(fq):
+                continue
+            if normals[q, 0] * n0z + normals[q, 1] * n0y + normals[q, 2] * n0x <= 0.0:
+                continue  # the far side of a thin fold
+            dz = verts[q, 0] - verts[s, 0]
+            dy = verts[q, 1] - verts[s, 1]
+            dx = verts[q, 2] - verts[s, 2]
+            u = (dz * e1[i, 0] + dy * e1[i, 1] + dx * e1[i, 2]) / r
+            v = (dz * e2[i, 0] + dy * e2[i, 1] + dx * e2[i, 2]) / r
+            w = np.exp(-d * d * inv2)
+            x[0] = 1.0
+            x[1] = u
+            x[2] = v
+            x[3] = 0.5 * u * u
+            x[4] = u * v
+            x[5] = 0.5 * v * v
+            for a in range(6):
+                wa = w * x[a]
+                rhs[a] += wa * fq
+                for b in range(a, 6):
+                    M[a, b] += wa * x[b]
+            cnt += 1
+        out[i, 0] = np.nan
+        out[i, 1] = np.nan
+        out[i, 2] = np.nan
+        out[i, 3] = cnt
+        if cnt < 10:
+            continue
+        # Cholesky (upper triangle, in place), then the two triangular solves
+        big = 0.0
+        for a in range(6):
+            big = max(big, M[a, a])
+        ok = big > 0.0
+        for a in range(6):
+            if not ok:
+                break
+            for b in range(a):
+                f = M[b, a]
+                for c in range(a, 6):
+                    M[a, c] -= f * M[b, c]
+            if M[a, a] <= 1e-9 * big:
+                ok = False
+                break
+            p = np.sqrt(M[a, a])
+            for c in range(a, 6):
+                M[a, c] /= p
+        if not ok:
+            continue
+        for a in range(6):  # U^T y = rhs
+            t = rhs[a]
+            for b in range(a):
+                t -= M[b, a] * x[b]
+            x[a] = t / M[a, a]
+        for a in range(5, -1, -1):  # U z = y
+            t = x[a]
+            for b in range(a + 1, 6):
+                t -= M[a, b] * x[b]
+            x[a] = t / M[a, a]
+        r2 = r * r
+        out[i, 0] = x[3] / r2
+        out[i, 1] = x[4] / r2
+        out[i, 2] = x[5] / r2
+
+
+def hessian_of_field(
+    verts: np.ndarray,
+    normals: np.ndarray,
+    field: np.ndarray,
+    nbhd,
+    radius: np.ndarray,
+    rows: np.ndarray | None = None,
+) -> np.ndarray:
+    """Tangential Hessian of a per-vertex field around each seed of ``nbhd``.
+
+    Parameters
+    ----------
+    verts, normals : (V, 3) array
+        Vertices (mm) and unit normals; the frame at a seed is ``local_frames(normals[seed])``.
+    field : (V,) array
+        Values per vertex (NaN: not known, left out).
+    nbhd : Neighbourhoods
+        Pseudo-geodesic neighbourhoods (``tasks.neighbourhood``) of the seeds, at least ``radius``.
+    radius : (S,) array
+        Disc radius per seed (mm); Gaussian weight of sigma ``radius / 2``.
+    rows : (S,) int array, optional
+        Fit only the seeds at these positions of ``nbhd`` (default all).
+
+    Returns
+    -------
+    (S, 3) array
+        ``(A, B, C)``: the Hessian ``[[A, B], [B, C]]`` in the seed's frame (NaN: fewer than 10
+        samples or an ill-conditioned fit).
+    """
+    all_seeds = np.asarray(nbhd.seeds, dtype=np.int64)
+    rows = np.arange(len(all_seeds)) if rows is None else np.asarray(rows, dtype=np.int64)
+    seeds = all_seeds[rows]
+    out = np.empty((len(seeds), 4))
+    if len(seeds):
+        e1, e2 = local_frames(normals[seeds])
+        _hessian_kernel(
+            verts,
+            normals,
+            np.asarray(field, dtype=np.float64),
+            np.ascontiguousarray(e1),
+            np.ascontiguousarray(e2),
+            seeds,
+            rows,
+            np.asarray(nbhd.indptr, dtype=np.int64),
+            np.asarray(nbhd.indices, dtype=np.int64),
+            np.asarray(nbhd.distance, dtype=np.float64),
+            np.asarray(radius, dtype=np.float64),
+            out,
+        )
+    return out[:, :3]
+
+
+def undo_blur(Sop: np.ndarray, hess: np.ndarray | None, sigma: float) -> np.ndarray:
+    """The true surface's shape operator from the blurred level set's (module docstring).
+
+    Parameters
+    ----------
+    Sop : (S, 3) array
+        ``(a, b, c)`` of the measured shape operator ``[[a, b], [b, c]]`` (mm^-1, lumen
+        convention) in some tangent frame.
+    hess : (S, 3) array or None
+        ``(A, B, C)``, the Hessian of the measured H in the same frame (mm^-3); NaN or None:
+        the parallel-surface term alone.
+    sigma : float
+        PSF sigma, mm.
+
+    Returns
+    -------
+    (S, 3) array
+        ``S (I + sigma^2 H S)^-1 - sigma^2 Hess H``.
+    """
+    a, b, c = (np.asarray(Sop[:, j], dtype=np.float64) for j in range(3))
+    s2 = float(sigma) ** 2
+    H = 0.5 * (a + c)
+    # M = I + s2 H S; S M^-1 (S and M commute: M is a polynomial in S)
+    ma, mb, mc = 1.0 + s2 * H * a, s2 * H * b, 1.0 + s2 * H * c
+    det = ma * mc - mb * mb
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ia, ib, ic = mc / det, -mb / det, ma / det
+    out = np.stack([a * ia + b * ib, a * ib + b * ic, b * ib + c * ic], axis=1)
+    # a blur too strong for this curvature (det <= 0, only on a sharp saddle: the level
+    # set has no parallel pre-image): leave the measurement as it is
+    bad = ~(det > 0.05)
+    out[bad] = np.column_stack([a, b, c])[bad]
+    if hess is not None:
+        h = np.nan_to_num(np.asarray(hess, dtype=np.float64), nan=0.0)
+        out -= s2 * h
+    return out
+
+
+def _kept_rows(kept: list, want: np.ndarray):
+    """Where the seeds ``want`` are in the kept ``(nbhd, rows)`` blocks: a list of (nbhd, rows
+    in it, positions in ``want``); None if a seed is in none of them."""
+    if not kept:
+        return None
+    cand = np.concatenate([np.asarray(nb.seeds)[r] for nb, r in kept])
+    block = np.concatenate([np.full(len(r), k) for k, (_, r) in enumerate(kept)])
+    row = np.concatenate([r for _, r in kept])
+    order = np.argsort(cand, kind="stable")
+    pos = np.minimum(np.searchsorted(cand[order], want), len(cand) - 1)
+    hit = order[pos]
+    if not np.array_equal(cand[hit], want):
+        return None
+    out = []
+    for k, (nb, _) in enumerate(kept):
+        at = np.flatnonzero(block[hit] == k)
+        if len(at):
+            out.append((nb, row[hit[at]], at))
+    return out
+
+
+def blur_weight(kmax: np.ndarray, sigma: float, gate: tuple[float, float] | None = None) -> np.ndarray:
+    """Weight (0..1) of the correction: 1 where ``sigma |k|max <= gate[0]``, 0 from ``gate[1]``.
+
+    The correction is first order in ``(sigma k)^2``. Beyond ``sigma |k| = 0.5`` (a radius of
+    curvature under two sigma: a thin fold's crest at sigma 0.6-0.7 mm, no polyp of the
+    paper's size classes) its two terms are each large and nearly cancel, and what is left
+    is noise: the measurement is kept there.
+    """
+    lo, hi = PSF_DEFAULTS["gate"] if gate is None else gate
+    x = float(sigma) * np.nan_to_num(np.asarray(kmax, dtype=np.float64), nan=np.inf)
+    return np.clip((hi - x) / (hi - lo), 0.0, 1.0)
+
+
+def psf_corrected_shape(
+    verts: np.ndarray,
+    normals: np.ndarray,
+    graph,
+    seeds: np.ndarray,
+    shape_at: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]],
+    *,
+    sigma: float,
+    fine_mm: float,
+    hess_mm: float | None = None,
+    gate: tuple[float, float] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Blur-corrected shape operators of ``seeds`` from an estimator's own (``shape_at``).
+
+    ``shape_at(ids)`` returns ``(Sop (n, 3), radius (n,), n_samples (n,), kept)`` (Sop in the
+    frames ``local_frames(normals[ids])``, each row independent of the others; ``kept`` a list
+    of ``(nbhd, rows)``: the ``fine_mm`` neighbourhoods it searched and the rows of them that
+    are its vertex-level seeds, reused here; or empty). The Hessian of H is
+    fitted for the seeds whose patch radius is at most ``fine_mm`` (the weakly curved wall,
+    patches beyond it, gets the parallel-surface term alone: its H varies too slowly for the
+    Hessian term to matter), on a disc of radius ``clip(radius, hess_mm, fine_mm)``, which
+    needs ``shape_at`` on every vertex of those discs (a chunk needs ``fine_mm`` more halo).
+    Returns the same three arrays for ``seeds``, Sop corrected by :func:`undo_blur` and
+    weighted by :func:`blur_weight`.
+    """
+    from .neighbourhood import pseudo_geodesic_neighbourhood
+
+    hess_mm = PSF_DEFAULTS["hess_mm"] if hess_mm is None else float(hess_mm)
+    if not (0.0 < hess_mm <= fine_mm):
+        raise ValueError(f"hess_mm must be in (0, {fine_mm}] mm, got {hess_mm}")
+    seeds = np.asarray(seeds, dtype=np.int64)
+    Sop, radius, n_samples, kept = shape_at(seeds)
+    a, b, c = Sop[:, 0], Sop[:, 1], Sop[:, 2]
+    H = 0.5 * (a + c)
+    kmax = np.abs(H) + np.sqrt(np.maximum(H * H - (a * c - b * b), 0.0))
+    w = blur_weight(kmax, sigma, gate)
+    hess = np.full((len(seeds), 3), np.nan)
+    fine = np.flatnonzero((radius <= fine_mm) & (w > 0))
+    if len(fine):
+        cap = min(fine_mm, PSF_DEFAULTS["hess_cap_mm"])
+        blocks = _kept_rows(kept, seeds[fine]) if cap == fine_mm else None
+        if blocks is None:  # (a smaller cap, or a neighbourhood not kept): search again
+            nb = pseudo_geodesic_neighbourhood(verts, None, None, cap, seeds=seeds[fine], graph=graph)
+            blocks = [(nb, np.arange(len(fine)), np.arange(len(fine)))]
+        # H on every vertex the discs reach (the estimator run again where it is not known)
+        field = np.full(len(verts), np.nan)
+        field[seeds] = H
+        reached = np.zeros(len(verts), bool)
+        for nb, _, _ in blocks:
+            reached[nb.indices] = True
+        extra = np.flatnonzero(reached & np.isnan(field))
+        if len(extra):
+            Se = shape_at(extra)[0]
+            field[extra] = 0.5 * (Se[:, 0] + Se[:, 2])
+        rho = np.clip(radius[fine], hess_mm, cap)
+        for nb, rows, at in blocks:
+            hess[fine[at]] = hessian_of_field(verts, normals, field, nb, rho[at], rows=rows)
+    out = Sop + w[:, None] * (undo_blur(Sop, hess, sigma) - Sop)
+    return out, radius, n_samples
+
+
+#: Signed-distance window (mm, along the normal into the lumen) and bin width of the edge
+#: profile :func:`psf_sigma` fits; the tissue side is kept short (a thin wall has fat behind it).
+PROFILE_WINDOW_MM = (-2.0, 3.0)
+PROFILE_BIN_MM = 0.05
+
+
+def profile_vertices(verts: np.ndarray, faces: np.ndarray | None = None, n_sample: int = 2000) -> np.ndarray:
+    """About ``n_sample`` vertices spread over the surface, chosen by position only: in each
+    cell of a grid of spacing L (L^2 = area / n_sample, on a 0.25 mm scale so that rounding
+    never moves it), the vertex nearest the cell's centre (ties by position)."""
+    if faces is not None and len(faces):
+        e1 = verts[faces[:, 1]] - verts[faces[:, 0]]
+        e2 = verts[faces[:, 2]] - verts[faces[:, 0]]
+        area = 0.5 * float(np.linalg.norm(np.cross(e1, e2), axis=1).sum())
+    else:
+        area = 0.5 * len(verts)  # about 0.5 mm^2 per vertex of a CT mesh
+    L = max(0.25, 0.25 * round(4.0 * np.sqrt(area / max(n_sample, 1))))
+    cell = np.floor(verts / L)
+    off = np.linalg.norm(verts - (cell + 0.5) * L, axis=1)
+    order = np.lexsort((verts[:, 2], verts[:, 1], verts[:, 0], off, cell[:, 2], cell[:, 1], cell[:, 0]))
+    c = cell[order]
+    first = np.ones(len(order), bool)
+    first[1:] = np.any(c[1:] != c[:-1], axis=1)
+    return np.sort(order[first])
+
+
+def edge_profile(
+    volume: np.ndarray,
+    verts: np.ndarray,
+    normals: np.ndarray,
+    *,
+    spacing,
+    origin=(0.0, 0.0, 0.0),
+    faces: np.ndarray | None = None,
+    pick: np.ndarray | None = None,
+    index_offset=(0, 0, 0),
+    window: tuple[float, float] = PROFILE_WINDOW_MM,
+    n_sample: int = 2000,
+) -> dict:
+    """Binned CT values against signed distance to the mesh, for :func:`psf_sigma`.
+
+    Around about ``n_sample`` vertices spread over the surface (:func:`profile_vertices`, by
+    position, not numbering), every voxel centre within 1.5 mm of the vertex's normal line and
+    inside the window along it gets the distance ``(x - v) . n`` to the tangent plane of its
+    nearest mesh vertex ``v`` (positive into the lumen) and enters a 0.05 mm bin. The voxels are
+    point samples of the blurred scene, so no interpolation blurs the profile. A voxel counts
+    once per picked vertex it is near, so the profiles of a partition of ``pick`` (each on its
+    own region of the volume, :func:`add_profiles`) sum to the profile of the whole.
+
+    Parameters
+    ----------
+    volume : (Z, Y, X) array
+        The (cleansed) CT the mesh was taken from, HU.
+    verts, normals : (V, 3) array
+        Mesh vertices (mm, z/y/x) and unit normals into the lumen.
+    spacing, origin : 3 floats
+        mm, (z, y, x).
+    faces : (F, 3) int array, optional
+        The mesh's faces (its area sets the sampling grid; without them 0.5 mm^2 per vertex).
+    pick : (P,) int array, optional
+        The vertices to profile around (default :func:`profile_vertices`); ``volume`` must hold
+        the voxels within 3 mm of them.
+    index_offset : 3 ints
+        ``volume`` is the region of a larger volume starting at this voxel index, ``origin``
+        and ``spacing`` being the larger volume's (voxel positions are then computed exactly
+        as on the whole volume, so regions give the same distances bit for bit).
+
+    Returns
+    -------
+    dict
+        ``edges`` (B + 1,) mm, ``count`` (B,), ``sum`` (B,) HU.
+    """
+    from scipy.spatial import cKDTree
+
+    vol = np.asarray(volume)
+    sp = np.asarray(spacing, dtype=np.float64)
+    org = np.asarray(origin, dtype=np.float64)
+    lo_w, hi_w = float(window[0]), float(window[1])
+    edges = np.arange(lo_w, hi_w + 0.5 * PROFILE_BIN_MM, PROFILE_BIN_MM)
+    count = np.zeros(len(edges) - 1)
+    total = np.zeros(len(edges) - 1)
+    verts = np.asarray(verts, dtype=np.float64)
+    normals = np.asarray(normals, dtype=np.float64)
+    if vol.ndim != 3 or len(verts) == 0:
+        return {"edges": edges, "count": count, "sum": total}
+    reach = max(-lo_w, hi_w)
+    pick = profile_vertices(verts, faces, int(n_sample)) if pick is None else np.asarray(pick, dtype=np.int64)
+    # the voxels of a box around each picked vertex, kept within 1.5 mm of its normal line
+    half = np.ceil(reach / sp).astype(int)
+    box = np.stack(np.meshgrid(*[np.arange(-h, h + 1) for h in half], indexing="ij"), -1).reshape(-1, 3)
+    off = np.asarray(index_offset, dtype=np.int64)
+    base = np.rint((verts[pick] - org) / sp).astype(np.int64)
+    vox = (base[:, None, :] + box[None]).reshape(-1, 3)
+    rel = (org + vox * sp) - np.repeat(verts[pick], len(box), axis=0)
+    vox = vox - off  # into the region
+    t = np.einsum("ij,ij->i", rel, np.repeat(normals[pick], len(box), axis=0))
+    lateral2 = np.einsum("ij,ij->i", rel, rel) - t * t
+    ok = (
+        (t >= lo_w)
+        & (t < hi_w)
+        & (lateral2 <= 1.5**2)
+        & np.all((vox >= 0) & (vox < np.array(vol.shape)), axis=1)
+    )
+    vox = vox[ok]  # (a voxel near two picked vertices counts twice: additive over picks)
+    pts = org + (vox + off) * sp
+    dist, near = cKDTree(verts).query(pts, distance_upper_bound=reach)
+    ok = np.isfinite(dist)
+    d = np.einsum("ij,ij->i", pts[ok] - verts[near[ok]], normals[near[ok]])
+    hu = vol[tuple(vox[ok].T)].astype(np.float64)
+    b = np.floor((d - lo_w) / PROFILE_BIN_MM).astype(np.int64)
+    keep = (b >= 0) & (b < len(count))
+    count += np.bincount(b[keep], minlength=len(count))
+    total += np.bincount(b[keep], hu[keep], minlength=len(count))
+    return {"edges": edges, "count": count, "sum": total}
+
+
+def add_profiles(a: dict, b: dict) -> dict:
+    """The sum of two :func:`edge_profile` results (same bins)."""
+    if not np.array_equal(a["edges"], b["edges"]):
+        raise ValueError("edge profiles with different bins cannot be added")
+    return {"edges": a["edges"], "count": a["count"] + b["count"], "sum": a["sum"] + b["sum"]}
+
+
+def psf_sigma(profile: dict, *, min_count: int = 20) -> dict:
+    """The PSF sigma (mm) that fits an :func:`edge_profile`.
+
+    The mean HU per bin is fitted by ``A + C * Phi(-(d - d0) / sigma)`` (a blurred step of
+    contrast C from tissue, d < 0, to air, d > 0), weighted by the bin counts. A mixture of
+    edges of different contrasts but one sigma has the same form, so tissue that varies along
+    the wall does not bias sigma.
+
+    Returns
+    -------
+    dict
+        ``sigma_mm``, ``contrast_hu`` (C), ``offset_mm`` (d0), ``n_voxels``; sigma NaN when
+        the profile has too few voxels or the fit fails.
+    """
+    from scipy import optimize, special
+
+    edges = np.asarray(profile["edges"], dtype=np.float64)
+    cnt = np.asarray(profile["count"], dtype=np.float64)
+    tot = np.asarray(profile["sum"], dtype=np.float64)
+    mid = 0.5 * (edges[:-1] + edges[1:])
+    ok = cnt >= min_count
+    out = {"sigma_mm": np.nan, "contrast_hu": np.nan, "offset_mm": np.nan, "n_voxels": int(cnt.sum())}
+    if ok.sum() < 20:
+        return out
+    d, y, w = mid[ok], tot[ok] / cnt[ok], np.sqrt(cnt[ok])
+    hi, lo = float(np.median(y[d < d.min() + 0.5])), float(np.median(y[d > d.max() - 0.5]))
+
+    def resid(p):
+        A, C, d0, s = p
+        return w * (A + C * 0.5 * special.erfc((d - d0) / (np.sqrt(2.0) * s)) - y)
+
+    try:
+        fit = optimize.least_squares(
+            resid,
+            [lo, hi - lo, 0.0, 0.7],
+            bounds=([-np.inf, 0.0, -1.0, 0.05], [np.inf, np.inf, 1.0, 3.0]),
+            loss="soft_l1",
+            f_scale=float(np.median(w)) * 20.0,
+        )
+    except ValueError:
+        return out
+    if fit.success:
+        A, C, d0, s = fit.x
+        out.update(sigma_mm=float(s), contrast_hu=float(C), offset_mm=float(d0))
+    return out
