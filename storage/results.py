@@ -125,6 +125,7 @@ CURVATURE_VARIABLES = {
     "flag": ("1", "patch-fit flag bits (tasks.patch FLAG_*; 0 ok)"),
     "stage": ("1", "two-stage: stage whose fit gave the curvature (1 or 2)"),
     "model_used": ("1", "patch model code fitted (tasks.patch; 0 none)"),
+    "psf_sigma": ("mm", "scanner blur sigma the curvature was corrected for (adaptive-psf)"),
     "estimator": ("", "curvature estimator (ctc-cad run --methods)"),
     "vertex": ("", "vertex index into mesh.npz verts"),
     "z": ("mm", "vertex position z (volume frame)"),
