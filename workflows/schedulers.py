@@ -334,17 +334,37 @@ def _local_client(scheduler, *, workers, dashboard_address, memory_limit):
             f"unknown scheduler {scheduler!r}; use threads, synchronous, processes or tcp://HOST:PORT"
         )
     processes = scheduler == "processes"
-    cluster = LocalCluster(
-        n_workers=workers if processes else 1,
-        threads_per_worker=1 if processes else workers,
-        processes=processes,
-        dashboard_address=dashboard_address,
-        # bounded memory per worker (the nanny restarts a worker beyond it): an equal share
-        # of the machine unless --memory-limit says otherwise
-        memory_limit=memory_limit or parse_memory_limit(None, workers, scheduler) or "auto",
-        silence_logs=logging.ERROR,
-    )
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": worker_environ()}):
+        cluster = LocalCluster(
+            n_workers=workers if processes else 1,
+            threads_per_worker=1 if processes else workers,
+            processes=processes,
+            dashboard_address=dashboard_address,
+            # bounded memory per worker (the nanny restarts a worker beyond it): an equal share
+            # of the machine unless --memory-limit says otherwise
+            memory_limit=memory_limit or parse_memory_limit(None, workers, scheduler) or "auto",
+            silence_logs=logging.ERROR,
+        )
     return Client(cluster), cluster
+
+
+def worker_environ() -> dict:
+    """The environment a local cluster's nanny gives its worker processes: Dask's, without
+    ``MALLOC_TRIM_THRESHOLD_``.
+
+    Dask sets that variable (65536) so workers hand freed memory back at once; setting it also
+    turns off glibc's adaptive mmap threshold, so every array over 128 kB is a fresh mmap whose
+    pages fault in again. The mesh and candidates tasks allocate slab-sized temporaries by the
+    hundred: with the variable, the 58-dataset cohort spent 360 of its 1380 CPU seconds in the
+    kernel (BENCHMARKS.md, "Cohort speed"). Worker memory stays bounded by the slab either way.
+    A value set in the ``ctc_cad.worker-malloc-trim-threshold`` config is kept.
+    """
+    env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", default={}) or {})
+    env.pop("MALLOC_TRIM_THRESHOLD_", None)
+    keep = dask.config.get("ctc_cad.worker-malloc-trim-threshold", default=None)
+    if keep is not None:
+        env["MALLOC_TRIM_THRESHOLD_"] = keep
+    return env
 
 
 def _close_local(client, cluster) -> None:
