@@ -841,7 +841,7 @@ def _thumbnailer(store, *, half_mm=30.0):
     return thumb
 
 
-def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=60, stores=None):
+def write_report(results_dir, summary, figures=None, *, snapshots=4, gallery=20, stores=None):
     """Write ``results_dir/report.html`` and ``results_dir/datasets/*.html`` from a run summary.
 
     Parameters
