@@ -3,7 +3,7 @@
 :mod:`scipy.ndimage`'s binary erosion and dilation visit the structuring element at every
 voxel; for the one-voxel boxes and crosses of the mesh stage, a handful of whole-array
 shifted ``|`` / ``&`` / ``max`` operations give the same answer 10-20x faster on a
-64 x 512 x 512 slab (BENCHMARKS.md, "Mesh stage speed"). Each function here equals the
+64 x 512 x 512 slab (BENCHMARKS.md, "Cohort speed"). Each function here equals the
 :mod:`scipy.ndimage` call named in its docstring bit for bit (tests/test_morphology.py
 checks that on random masks).
 

@@ -42,7 +42,10 @@ def dicom_run(tmp_path_factory):
     (root / "data").mkdir()
     store = ingest(root / "series", root / "data" / "case_supine.zarr", dataset_id="case_supine")
     out = root / "out"
-    summary = run_cohort([root / "data"], out, methods="kernel,two-stage", progress=False)
+    # the paper's filter decides what is detected: these tests check the viewer files and the
+    # SR against candidates.csv, whatever decides (the shipped model may detect nothing in this
+    # small crop)
+    summary = run_cohort([root / "data"], out, methods="kernel,two-stage", progress=False, model=None)
     return store, paths, out, summary
 
 
