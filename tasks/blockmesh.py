@@ -32,7 +32,7 @@ from collections.abc import Callable
 import numpy as np
 
 from . import lumenblocks as lb
-from .lumen import check_colonic_gas, join_cleansed_content, outside_mask, runs_to_mask
+from .lumen import check_colonic_gas, join_cleansed_content, runs_to_mask
 from .morphology import box_max
 from .surface import (
     DEFAULT_LEVEL,
@@ -86,12 +86,11 @@ def mesh_slab(
     n_slices: int,
     gas_runs,
     colonic_runs,
+    outside_runs,
     spacing,
-    outside_runs=None,
     origin=(0.0, 0.0, 0.0),
     level=DEFAULT_LEVEL,
     rim_mm=1.5,
-    body_hu=-300.0,
     **options,
 ):
     """Wall mesh of the cubes whose lower corner lies in slices ``[z0, z1)``, with the gradient.
@@ -104,9 +103,9 @@ def mesh_slab(
     gas_runs, colonic_runs : (R, 4) int32
         The kept gas and the colonic content of the whole volume
         (:func:`ctc_cad.tasks.lumenblocks.segment_slabs`).
-    outside_runs : (R, 4) int32, optional
+    outside_runs : (R, 4) int32
         :func:`ctc_cad.tasks.lumen.outside_mask` of the volume as run-length code (the slabs'
-        ``outside_runs``); computed again from ``hu_ext`` when None (the same mask).
+        ``outside_runs`` of the statistics pass).
     spacing, origin : 3 floats
         mm, (z, y, x).
     options
@@ -137,14 +136,9 @@ def mesh_slab(
     clean = cleanse_tagged(hu_ext, spacing=tuple(sp), colonic=colonic, rim_mm=rim_mm, **kw)
     lumen = runs_to_mask(gas_runs, lo, hi)
     air_hu = options.get("air_hu", -700.0)
-    if outside_runs is None:
-        outside_of = lambda zs: outside_mask(hu_ext[zs], body_hu=body_hu)  # noqa: E731 - per slice
-    else:  # the statistics pass's masks, decoded for those slices
 
-        def outside_of(zs):
-            return runs_to_mask(
-                outside_runs, (ext_z0 + zs.start, 0, 0), (ext_z0 + zs.stop,) + hu_ext.shape[1:]
-            )
+    def outside_of(zs):  # the statistics pass's mask, decoded for those slices
+        return runs_to_mask(outside_runs, (ext_z0 + zs.start, 0, 0), (ext_z0 + zs.stop,) + hu_ext.shape[1:])
 
     join_cleansed_content(lumen, colonic, clean, outside_of, spacing=tuple(sp), rim_mm=rim_mm, air_hu=air_hu)
     del colonic
@@ -244,7 +238,7 @@ def blocked_surface(
     seg["outside_runs"] = np.concatenate([s["outside_runs"] for s in slabs])
     del slabs
     check_colonic_gas(seg["report"])
-    mesh_kw = {k: options[k] for k in ("rim_mm", "body_hu", *_CLEANSE_KEYS) if k in options}
+    mesh_kw = {k: options[k] for k in ("rim_mm", *_CLEANSE_KEYS) if k in options}
     mesh_kw["level"] = DEFAULT_LEVEL if level is None else level
     blocks = [_mesh_of(read, shape, z0, z1, seg, sp, origin, mesh_kw) for z0, z1 in ranges]
     verts, faces, normals = merge_slab_meshes(blocks, spacing=sp, origin=origin)

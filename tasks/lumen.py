@@ -132,11 +132,6 @@ def tagged_mask(hu, *, tagged_hu=200.0):
     return dilate_cross(erode_cross(t, border_value=True))
 
 
-def _box_max(a, radii):
-    """Maximum over a (2r+1) box per axis (outside counts as 0)."""
-    return box_max(a, radii)
-
-
 def _fmt_ml(ml):
     if ml >= 1000.0:
         return f"{ml / 1000.0:.3g} l"
@@ -304,7 +299,7 @@ def content_pairs(gas_labels, t_lab, cand, reach) -> np.ndarray:
     lut = np.zeros(int(gas_labels.max(initial=0)) + 1, dtype=gas_labels.dtype)
     c = cand[cand < len(lut)]
     lut[c] = c
-    near_gas = _box_max(lut[gas_labels], reach)
+    near_gas = box_max(lut[gas_labels], reach)
     both = (t_lab > 0) & (near_gas > 0)
     return np.unique(np.stack([t_lab[both], near_gas[both]], axis=1), axis=0).reshape(-1, 2)
 

@@ -1,5 +1,6 @@
-"""A hand-made two-patient cohort (supine + prone each) with known candidate tables, shared by
-the evaluation, FROC and report tests."""
+"""Hand-made inputs shared by several test files: a two-patient cohort (supine + prone each) with
+known candidate tables (evaluation, FROC and report tests) and small logistic models in the
+shipped JSON form (classifier and matching tests)."""
 
 from __future__ import annotations
 
@@ -40,3 +41,26 @@ def hand_cohort():
         "D": table([]),
     }
     return tables, hand_truth()
+
+
+def logistic_model(
+    features, coef, *, scale=None, fill=None, transform=None, intercept=0.0, threshold=0.5, **extra
+):
+    """A ctc-cad-classifier logistic model dict (not yet validated): zero means, unit scales,
+    no transform and zero fill unless given, the paper's N = 9 as ``min_vertices``."""
+    n = len(features)
+    return {
+        "format": "ctc-cad-classifier",
+        "version": 1,
+        "kind": "logistic",
+        "features": list(features),
+        "transform": list(transform or ["none"] * n),
+        "fill": list(fill or [0.0] * n),
+        "mean": [0.0] * n,
+        "scale": list(scale or [1.0] * n),
+        "coef": list(coef),
+        "intercept": intercept,
+        "threshold": threshold,
+        "min_vertices": 9,
+        **extra,
+    }

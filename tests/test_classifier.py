@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from hand_cohort import logistic_model
 
 from ctc_cad.tasks.classifier import feature_matrix, load_model, predict_proba, score_table, validate_model
 from ctc_cad.tasks.training import MODEL_FEATURES, _estimator, export_model, fit_model
@@ -33,20 +34,14 @@ def test_json_model_reproduces_sklearn_predict_proba(kind):
 
 def test_feature_matrix_transform_fill_and_min_vertices():
     model = validate_model(
-        {
-            "format": "ctc-cad-classifier",
-            "version": 1,
-            "kind": "logistic",
-            "features": ["n_vertices", "hu_mean"],
-            "transform": ["log1p", "none"],
-            "fill": [0.0, 40.0],
-            "mean": [0.0, 0.0],
-            "scale": [1.0, 100.0],
-            "coef": [1.0, -1.0],
-            "intercept": -2.0,
-            "threshold": 0.5,
-            "min_vertices": 9,
-        }
+        logistic_model(
+            ["n_vertices", "hu_mean"],
+            [1.0, -1.0],
+            transform=["log1p", "none"],
+            fill=[0.0, 40.0],
+            scale=[1.0, 100.0],
+            intercept=-2.0,
+        )
     )
     t = {"n_vertices": ["4", "20", "30"], "hu_mean": ["", "100", "-50"]}  # CSV strings, '' = NaN
     X = feature_matrix(t, model)
@@ -156,22 +151,14 @@ def test_merge_marks_is_greedy_by_score_and_does_not_chain():
 def _union_model(threshold=0.5):
     """A logistic model of kernel and two-stage candidates: score = expit(hu_mean / 10)."""
     return validate_model(
-        {
-            "format": "ctc-cad-classifier",
-            "version": 1,
-            "kind": "logistic",
-            "features": ["hu_mean", "method=two-stage"],
-            "transform": ["none", "none"],
-            "fill": [0.0, 0.0],
-            "mean": [0.0, 0.0],
-            "scale": [10.0, 1.0],
-            "coef": [1.0, 0.0],
-            "intercept": 0.0,
-            "threshold": threshold,
-            "min_vertices": 9,
-            "methods": ["kernel", "two-stage"],
-            "merge_mm": 5.0,
-        }
+        logistic_model(
+            ["hu_mean", "method=two-stage"],
+            [1.0, 0.0],
+            scale=[10.0, 1.0],
+            threshold=threshold,
+            methods=["kernel", "two-stage"],
+            merge_mm=5.0,
+        )
     )
 
 

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from hand_cohort import logistic_model
 from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 
@@ -232,20 +233,7 @@ def test_pair_datasets_needs_one_supine_and_one_prone():
 
 
 def test_score_rows_uses_the_match_columns():
-    model = {
-        "format": "ctc-cad-classifier",
-        "version": 1,
-        "kind": "logistic",
-        "features": ["matched", "match_distance_mm"],
-        "transform": ["none", "none"],
-        "fill": [0.0, 50.0],
-        "mean": [0.0, 0.0],
-        "scale": [1.0, 1.0],
-        "coef": [2.0, -0.1],
-        "intercept": 0.0,
-        "threshold": 0.5,
-        "min_vertices": 9,
-    }
+    model = logistic_model(["matched", "match_distance_mm"], [2.0, -0.1], fill=[0.0, 50.0])
     from ctc_cad.tasks.classifier import validate_model
 
     rows = [
