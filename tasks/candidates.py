@@ -46,6 +46,7 @@ __all__ = [
     "candidates_to_rows",
     "candidate_rows",
     "detected_rows",
+    "classifier_verdict",
     "DETECTION_MIN_VERTICES",
     "CANDIDATE_COLUMNS",
     "ROW_COLUMNS",
@@ -589,11 +590,17 @@ def detected_rows(rows, *, min_vertices: int = DETECTION_MIN_VERTICES) -> list[d
         raise ValueError(f"min_vertices must be a positive integer, got {min_vertices}")
     out = []
     for r in rows:
-        verdict = r.get("detected")
-        if verdict not in (None, ""):
-            keep = str(verdict).strip().lower() in ("1", "true", "yes")
-        else:
-            keep = int(float(r["n_vertices"])) >= min_vertices
+        verdict = classifier_verdict(r)
+        keep = int(float(r["n_vertices"])) >= min_vertices if verdict is None else verdict
         if keep:
             out.append(dict(r))
     return out
+
+
+def classifier_verdict(row) -> bool | None:
+    """A candidates.csv row's ``detected`` column as a bool (true/false, 1/0, yes/no, as
+    written or read back as a string), or None where no classifier decided (absent or empty)."""
+    verdict = row.get("detected")
+    if verdict in (None, ""):
+        return None
+    return str(verdict).strip().lower() in ("1", "true", "yes")

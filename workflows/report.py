@@ -38,6 +38,7 @@ import numpy as np
 from ctc_cad.storage import results as rs
 from ctc_cad.storage.volume import read_attrs, read_region
 from ctc_cad.tasks import views
+from ctc_cad.tasks.candidates import classifier_verdict
 from ctc_cad.tasks.evaluation import (
     FP_CATEGORIES,
     SIZE_CLASSES,
@@ -731,7 +732,7 @@ def _candidates_and_gallery(rows, detect_n, store, *, gallery, min_n, patches=No
     scored = any(r.get("score") not in (None, "") for r in rows)
     # rows a classifier decided (its "detected" column): the gallery shows its marks only, a
     # few per dataset, not every cluster over the paper's N (60 pictures cost ~10 s a page)
-    decided = any(r.get("detected") not in (None, "") for r in rows)
+    decided = any(classifier_verdict(r) is not None for r in rows)
     n_eligible = 0
     for k, r in enumerate(rows, 1):
         n = int(r["n_vertices"])
@@ -756,8 +757,9 @@ def _candidates_and_gallery(rows, detect_n, store, *, gallery, min_n, patches=No
         if scored:
             row["score"] = f"{float(r['score']):.3f}" if r.get("score") not in (None, "") else ""
         row["truth"] = truth
-        if r.get("detected") not in (None, ""):
-            is_detected = str(r["detected"]).strip().lower() in ("1", "true", "yes")
+        verdict = classifier_verdict(r)
+        if verdict is not None:
+            is_detected = verdict
             row["detected"] = "yes (classifier)" if is_detected else ""
         else:
             is_detected = n >= n_detect and not decided
