@@ -54,8 +54,9 @@ def main(argv=None) -> int:
         stored = t["score"]
         if np.isfinite(stored).any() and not np.allclose(stored, s, equal_nan=True, rtol=0, atol=1e-9):
             print(f"warning: {d}: the run's scores are not this model's", file=sys.stderr)
-        # the paper's filter: the first estimator's candidates by size
-        nv = np.where(t["method"] == names[0], t["n_vertices"], np.nan)
+        # the paper's filter: the first estimator's candidates of its rule, by size
+        paper = np.array([str(r or "paper") == "paper" for r in t["rule"]], dtype=bool)
+        nv = np.where((t["method"] == names[0]) & paper, t["n_vertices"], np.nan)
         scored[d] = {"score": np.where(first, s, np.nan), "n_vertices": nv, "polyp_id": t["polyp_id"]}
         n_det += int(det.sum())
         n_tp += int((det & (t["polyp_id"] != "")).sum())

@@ -1,11 +1,12 @@
 """Fit the classifier on a finished results folder, as ``ctc-cad train`` does after its run.
 
-    python benchmarks/classifier_fit.py RESULTS_DIR --out MODEL.json [--method kernel,two-stage]
-        [--kind gradient-boosting] [--fp-target 3] [--fp-confidence 0.9] [--folds 4]
-        [--without GROUP] [--compare]
+    python benchmarks/classifier_fit.py RESULTS_DIR... --out MODEL.json [--method kernel,two-stage]
+        [--rules paper,cap] [--kind gradient-boosting] [--fp-target 3] [--fp-confidence 0.9]
+        [--folds 4] [--without GROUP] [--compare]
 
-RESULTS_DIR is a ``ctc-cad run`` folder (or the output of ``benchmarks/classifier_matching.py``)
-of stores with ground truth; its candidates.csv rows are labelled and fitted with
+RESULTS_DIR is a ``ctc-cad run`` folder (or the output of ``benchmarks/classifier_matching.py``
+or ``benchmarks/recompute_candidates.py``) of stores with ground truth; several make one
+cohort (datasets and patients prefixed by the folder's name); its candidates.csv rows are labelled and fitted with
 ``tasks.training.fit_model`` (patient-level cross-validation, operating point on the
 out-of-fold scores of this cohort only). ``--method`` with several estimators (comma separated)
 trains one model of their candidates together, merged into marks. ``--compare`` prints the
@@ -27,13 +28,32 @@ from ctc_cad.workflows.train import (
     DEFAULT_FP_CONFIDENCE,
     DEFAULT_TRAIN_KIND,
     DEFAULT_TRAIN_METHODS,
+    DEFAULT_TRAIN_RULES,
     load_training_set,
 )
 
 
-def _fit(results, summary, method, kind, fp_target, folds, ablation=True, without=(), fp_confidence=None):
+def _fit(
+    results,
+    summary,
+    method,
+    kind,
+    fp_target,
+    folds,
+    ablation=True,
+    without=(),
+    fp_confidence=None,
+    rules=("paper",),
+):
     names = method.split(",")
-    tables, truths = load_training_set(results, summary, names)
+    tables, truths = {}, {}
+    for res, summ in zip(results, summary, strict=True):
+        t, g = load_training_set(res, summ, names)
+        # several folders make one cohort: their datasets and patients prefixed by the folder's
+        # name, so two cohorts' P001 (and their polyps P001-01) stay two
+        pre = f"{res.name}:" if len(results) > 1 else ""
+        tables.update({pre + d: v for d, v in t.items()})
+        truths.update({pre + d: dict(v, patient_id=pre + str(v["patient_id"])) for d, v in g.items()})
     drop = {f for g in without for f in FEATURE_GROUPS[g]}
     features = tuple(f for f in MODEL_FEATURES if f not in drop)
     model = fit_model(
@@ -45,7 +65,8 @@ def _fit(results, summary, method, kind, fp_target, folds, ablation=True, withou
         n_splits=folds,
         ablation=ablation,
         features=features,
-        methods=names if len(names) > 1 else None,
+        methods=names if len(names) > 1 or len(rules) > 1 else None,
+        rules=rules,
     )
     model["training"]["method"] = method  # as ctc-cad train writes it
     if len(names) == 1:
@@ -55,10 +76,11 @@ def _fit(results, summary, method, kind, fp_target, folds, ablation=True, withou
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("results", type=Path)
+    ap.add_argument("results", type=Path, nargs="+", help="one or several results folders: one cohort")
     ap.add_argument("--out", type=Path)
     ap.add_argument("--method", default=DEFAULT_TRAIN_METHODS)
     ap.add_argument("--kind", default=DEFAULT_TRAIN_KIND)
+    ap.add_argument("--rules", default=",".join(DEFAULT_TRAIN_RULES), help="candidate rules, comma separated")
     ap.add_argument("--fp-target", type=float, default=3.0)
     ap.add_argument("--fp-confidence", type=float, default=DEFAULT_FP_CONFIDENCE, help="0: no margin")
     ap.add_argument("--folds", type=int, default=4)
@@ -71,15 +93,25 @@ def main(argv=None) -> int:
         help="leave a feature group out",
     )
     args = ap.parse_args(argv)
-    summary = json.loads((args.results / "summary.json").read_text())
+    summary = [json.loads((r / "summary.json").read_text()) for r in args.results]
+    rules = tuple(r for r in args.rules.split(",") if r)
     if args.compare:
-        single = [e["name"] for e in summary["params"]["estimators"]]
+        single = [e["name"] for e in summary[0]["params"]["estimators"]]
         methods = [*single, "kernel,two-stage", ",".join(single)] if len(single) > 2 else single
         print("method                     kind               cv sens>=6mm at 1/2/3/4 FP   all at 1/2/3 FP")
         ranked = []
         for method in dict.fromkeys(methods):
             for kind in ("logistic", "gradient-boosting"):
-                m = _fit(args.results, summary, method, kind, args.fp_target, args.folds, ablation=False)
+                m = _fit(
+                    args.results,
+                    summary,
+                    method,
+                    kind,
+                    args.fp_target,
+                    args.folds,
+                    ablation=False,
+                    rules=rules,
+                )
                 cv = m["training"]["cv"]
                 lv = cv["fp_levels"]
                 g6 = [cv["sensitivity_ge6mm"][lv.index(x)] for x in (1.0, 2.0, 3.0, 4.0)]
@@ -104,6 +136,7 @@ def main(argv=None) -> int:
         args.folds,
         without=args.without,
         fp_confidence=args.fp_confidence or None,
+        rules=rules,
     )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     rs.write_json(args.out, model)

@@ -58,14 +58,16 @@ MESH = "mesh.npz"
 # version of the layout below; part of the run parameters, so results written under another
 # layout are recomputed rather than reused (2: candidate ids, sizes, LPS, near_boundary;
 # 3: viewer files and the DICOM SR, storage/viewers.py; candidate features, score and detected;
-# 4: curvature.zarr positions as coordinates, no dataset-wide units)
-RESULTS_SCHEMA = 4
+# 4: curvature.zarr positions as coordinates, no dataset-wide units; 5: candidates.csv
+# ``rule``, the cap rule's candidates beside the paper's filter)
+RESULTS_SCHEMA = 5
 
 # candidates.csv, in column order (rows are made by tasks.candidates.candidate_rows; the
 # volume frame is (z, y, x) mm, lps_* the DICOM patient frame, voxel_* the centroid's voxel)
 CANDIDATE_COLUMNS = [
     "candidate_id",
     "method",
+    "rule",
     "z",
     "y",
     "x",

@@ -23,6 +23,16 @@ divided by 10 here.
 ``find_candidates`` keeps every cluster that passes steps 1–3 together with its vertex count
 (``min_vertices=1`` by default), so the N sweep is a row filter (:func:`select_min_vertices`)
 and needs no recomputation.
+
+Beside the paper's filter the project has a second candidate rule for its detector,
+:func:`find_cap_candidates` (rule ``"cap"`` in candidates.csv; the paper's filter is rule
+``"paper"``). The paper's window starts at H = −0.1 mm⁻¹ and its SI test is a cluster mean, so
+two kinds of polyp never pass it: a flat lesion (raised 1–2.5 mm over 10–15 mm curves at
+H ≈ −0.03…−0.07 mm⁻¹) and a small polyp on a fold crest (its vertices join the crest's
+cluster, whose mean SI is that of a cylinder). The cap rule tests the sphericity index at each
+vertex instead, so a crest never joins a cap, and reaches down to H = −0.03 mm⁻¹ with a
+minimum area instead of a vertex count. It finds more spots than the paper's filter; the
+classifier sorts them (``docs/classifier.md``).
 """
 
 from __future__ import annotations
@@ -37,6 +47,10 @@ from .types import CANDIDATE_FIELDS, CandidateTable
 __all__ = [
     "sphericity_index",
     "find_candidates",
+    "find_cap_candidates",
+    "CAP_RULE",
+    "RULES",
+    "is_paper_rule",
     "select_min_vertices",
     "select_min_area",
     "vertex_areas",
@@ -62,6 +76,7 @@ CANDIDATE_COLUMNS = CANDIDATE_FIELDS
 ROW_COLUMNS = (
     "candidate_id",
     "method",
+    "rule",
     "z",
     "y",
     "x",
@@ -81,6 +96,14 @@ ROW_COLUMNS = (
 )
 
 _NAN_SI_RULES = ("cylinder", "exclude")
+
+# candidate rules (candidates.csv column ``rule``): the paper's filter and the project's cap rule
+RULES = ("paper", "cap")
+# The cap rule's constants. H window to −0.3 cm⁻¹ (a 14 mm flat lesion raised 2 mm curves at
+# −0.5 cm⁻¹ on a straight wall, less on the curved wall of the tube); a vertex is cap-like when
+# its SI ≤ 1 (k1 ≥ k2 / 3: between a sphere, 0, and the cylinder, 2); 10 mm² is the top of a
+# 4 mm cap (smaller spots of a few vertices are everywhere and carry no shape).
+CAP_RULE = {"h_window_cm": (-8.0, -0.3), "si_vertex_max": 1.0, "min_area_mm2": 10.0}
 
 # the candidates the viewer files and the DICOM SR report as "detected": the paper's filter at the
 # smallest N of its sweep (Fig. 8, N = 9..16; tasks.evaluation's n_range starts there), until a
@@ -220,6 +243,94 @@ def find_candidates(
     labels = np.full(nv, -1, dtype=np.int64)
     labels[idx] = row_of_comp[comp]
     return CandidateTable(**{c: stats[c][order] for c in CANDIDATE_COLUMNS}, labels=labels)
+
+
+def find_cap_candidates(
+    verts,
+    faces,
+    H,
+    k1,
+    k2,
+    *,
+    h_window_cm=CAP_RULE["h_window_cm"],
+    si_vertex_max=CAP_RULE["si_vertex_max"],
+    min_area_mm2=CAP_RULE["min_area_mm2"],
+    exclude=None,
+) -> CandidateTable:
+    """The cap rule: clusters of cap-shaped vertices, flat lesions and polyps on folds included.
+
+    A vertex passes when H lies in ``h_window_cm`` and its own sphericity index (Eq. 15) is at
+    most ``si_vertex_max``; passing vertices are clustered over mesh edges as in
+    :func:`find_candidates`, and clusters of at least ``min_area_mm2`` are kept. Because the
+    shape test is made per vertex, ridge vertices (a fold's crest, SI ≈ 2) never join a cap's
+    cluster, and the lower H bound reaches the gentle domes of flat lesions.
+
+    Parameters
+    ----------
+    verts : (V, 3) array_like of float
+        Vertex positions in mm, (z, y, x).
+    faces : (F, 3) array_like of int
+        Triangles as vertex indices.
+    H, k1, k2 : (V,) array_like of float
+        Mean and principal curvatures in mm⁻¹, lumen convention; NaN where not estimated.
+    h_window_cm : (2,) float, keyword-only
+        Mean-curvature window in cm⁻¹ (default −8 … −0.3).
+    si_vertex_max : float, keyword-only
+        Largest sphericity index of a passing vertex (default 1).
+    min_area_mm2 : float, keyword-only
+        Smallest cluster area kept (default 10 mm²).
+    exclude : (V,) array_like of bool, optional, keyword-only
+        Vertices that never enter a cluster.
+
+    Returns
+    -------
+    table : CandidateTable
+        As :func:`find_candidates` (``mean_SI`` is the mean over the cluster's vertices, all of
+        them defined and ≤ ``si_vertex_max``).
+
+    Examples
+    --------
+    A flat dome the paper's window misses (H = −0.05 mm⁻¹ on every vertex of a grid):
+
+    >>> import numpy as np
+    >>> yy, xx = np.mgrid[0:8, 0:8].reshape(2, -1).astype(float)
+    >>> verts = np.c_[np.zeros(64), yy, xx]
+    >>> q = np.arange(64).reshape(8, 8)[:-1, :-1].ravel()
+    >>> faces = np.r_[np.c_[q, q + 1, q + 8], np.c_[q + 1, q + 9, q + 8]]
+    >>> H, k = np.full(64, -0.05), np.full(64, -0.05)
+    >>> find_candidates(verts, faces, H, k, k).n_vertices.size, find_cap_candidates(verts, faces, H, k, k).n_vertices.size
+    (0, 1)
+    """
+    if not (np.isfinite(si_vertex_max) and 0.0 <= si_vertex_max <= 2.0):
+        raise ValueError(f"si_vertex_max must be in [0, 2], got {si_vertex_max}")
+    verts = validate.points3(verts, name="verts")
+    nv = verts.shape[0]
+    k1, k2 = (validate.per_vertex(a, nv, name=n) for n, a in (("k1", k1), ("k2", k2)))
+    with np.errstate(invalid="ignore"):
+        cap_like = sphericity_index(k1, k2) <= si_vertex_max  # NaN (saddle, flat) fails
+    off = ~cap_like
+    if exclude is not None:
+        exclude = np.asarray(exclude)
+        if exclude.shape != (nv,):
+            raise ValueError(f"exclude must have shape {(nv,)} to match verts, got {exclude.shape}")
+        off |= exclude.astype(bool)
+    return find_candidates(
+        verts,
+        faces,
+        H,
+        k1,
+        k2,
+        h_window_cm=h_window_cm,
+        si_max=si_vertex_max,
+        min_area_mm2=min_area_mm2,
+        exclude=off,
+    )
+
+
+def is_paper_rule(row) -> bool:
+    """Whether a candidates.csv row comes from the paper's filter (rule ``paper``; a results
+    folder from before the ``rule`` column has only those)."""
+    return str(row.get("rule") or "paper") == "paper"
 
 
 def _passing(H, k1, k2, h_lo, h_hi, exclude):
@@ -501,8 +612,9 @@ def candidate_rows(
     lps_affine=None,
     polyp_id=None,
     fp_source=None,
+    rule: str = "paper",
 ) -> list[dict]:
-    """Rows of candidates.csv for one estimator of one dataset (columns :data:`ROW_COLUMNS`).
+    """Rows of candidates.csv for one estimator and rule of one dataset (columns :data:`ROW_COLUMNS`).
 
     Parameters
     ----------
@@ -511,7 +623,7 @@ def candidate_rows(
         with its columns will do.
     dataset_id, method : str
         ``candidate_id`` is ``f"{dataset_id}-{method}-{k:03d}"``, k the row of ``table``
-        (the value in its ``labels``).
+        (the value in its ``labels``); ``f"{dataset_id}-{method}-cap-{k:03d}"`` for the cap rule.
     spacing, origin : (3,) float
         Of the volume, (z, y, x) mm: the centroid's voxel index (``voxel_z``, ``voxel_y``,
         ``voxel_x``) is the nearest voxel, ``floor((p - origin) / spacing + 0.5)``.
@@ -522,11 +634,15 @@ def candidate_rows(
         lps_x = x, lps_y = y, lps_z = z.
     polyp_id, fp_source : sequence of str, optional
         Per row ('' if not given).
+    rule : {"paper", "cap"}, keyword-only
+        The rule that found the candidates (:data:`RULES`).
 
     Returns
     -------
     rows : list of dict with plain int/float/str values.
     """
+    if rule not in RULES:
+        raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
     n = len(np.asarray(table["n_vertices"]))
     zyx = np.stack([np.asarray(table[c], dtype=np.float64) for c in "zyx"], axis=1).reshape(n, 3)
     voxel, lps = _voxel_and_lps(zyx, spacing=spacing, origin=origin, lps_affine=lps_affine)
@@ -539,8 +655,11 @@ def candidate_rows(
         for c in ("mean_H", "mean_SI", "area_mm2", "equivalent_diameter_mm")
     }
     columns = {
-        "candidate_id": [f"{dataset_id}-{method}-{k:03d}" for k in range(n)],
+        "candidate_id": [
+            f"{dataset_id}-{method}-{'' if rule == 'paper' else rule + '-'}{k:03d}" for k in range(n)
+        ],
         "method": [method] * n,
+        "rule": [rule] * n,
         **{c: zyx[:, a].tolist() for a, c in enumerate("zyx")},
         "n_vertices": np.asarray(table["n_vertices"]).astype(np.int64).tolist(),
         **{c: v.tolist() for c, v in f64.items()},
@@ -584,14 +703,18 @@ def detected_rows(rows, *, min_vertices: int = DETECTION_MIN_VERTICES) -> list[d
     -------
     rows : list of dict
         A row whose ``detected`` column is set (a classifier's verdict: true/false, 1/0) is kept
-        if it says so; otherwise the row is kept if ``n_vertices >= min_vertices``.
+        if it says so; otherwise a row of the paper's filter is kept if
+        ``n_vertices >= min_vertices`` (a cap-rule row only ever by a classifier's verdict).
     """
     if int(min_vertices) != min_vertices or min_vertices < 1:
         raise ValueError(f"min_vertices must be a positive integer, got {min_vertices}")
     out = []
     for r in rows:
         verdict = classifier_verdict(r)
-        keep = int(float(r["n_vertices"])) >= min_vertices if verdict is None else verdict
+        if verdict is None:
+            keep = is_paper_rule(r) and int(float(r["n_vertices"])) >= min_vertices
+        else:
+            keep = verdict
         if keep:
             out.append(dict(r))
     return out

@@ -26,6 +26,10 @@ A model is a JSON object (never a pickle: opening a model file must not execute 
     within ``merge_mm`` of a higher-scoring one (any of those estimators) are merged into its
     mark (:func:`merge_marks`), so a polyp found by any estimator can be detected and a spot
     counts once. Its features may include ``method=<name>`` (1 for that estimator's rows).
+``rules`` (optional)
+    The candidate rules whose rows it scores (``tasks.candidates.RULES``: ``"paper"``, the
+    paper's filter, and ``"cap"``, the cap rule); absent: ``["paper"]``. Its features may
+    include ``rule=<name>`` (1 for that rule's rows).
 ``threshold``
     The operating point on the score: ``detected`` = score ≥ threshold.
 ``min_vertices``
@@ -53,7 +57,10 @@ __all__ = [
     "merge_marks",
     "score_marks",
     "scores_method",
+    "scores_row",
+    "model_rules",
     "estimator_key",
+    "RULE_FEATURE",
 ]
 
 MODEL_FORMAT = "ctc-cad-classifier"
@@ -61,6 +68,8 @@ _TRANSFORMS = ("none", "log1p")
 _KINDS = ("logistic", "gradient-boosting")
 # a feature "method=<name>" is 1 on the rows of that estimator (models of several estimators)
 METHOD_FEATURE = "method="
+# a feature "rule=<name>" is 1 on the rows of that candidate rule (tasks.candidates.RULES)
+RULE_FEATURE = "rule="
 
 
 def estimator_key(name) -> tuple:
@@ -154,6 +163,12 @@ def validate_model(model):
         if not (math.isfinite(merge) and merge > 0):
             raise ValueError("model 'merge_mm' must be a positive number of mm")
         m["methods"], m["merge_mm"] = list(methods), merge
+    from .candidates import RULES
+
+    rules = model.get("rules", ["paper"])  # a model from before the cap rule: the paper's rows
+    if not rules or not isinstance(rules, list) or set(map(str, rules)) - set(RULES):
+        raise ValueError(f"model 'rules' must be a non-empty list of {RULES}, got {rules!r}")
+    m["rules"] = [str(r) for r in rules]
     m["threshold"] = float(model.get("threshold", 0.5))
     m["min_vertices"] = int(model.get("min_vertices", 1))
     return m
@@ -187,6 +202,12 @@ def feature_matrix(table, model):
             want = estimator_key(name.removeprefix(METHOD_FEATURE))
             keys = {v: estimator_key(v) == want for v in set(map(str, table["method"]))}
             cols.append(np.array([keys[str(v)] for v in table["method"]], dtype=np.float64))
+            continue
+        if name.startswith(RULE_FEATURE):
+            n_rows = len(next(iter(table.values()))) if table else 0
+            rules = [str(v or "paper") for v in table.get("rule", [""] * n_rows)]
+            want = name.removeprefix(RULE_FEATURE)
+            cols.append(np.array([r == want for r in rules], dtype=np.float64))
             continue
         if name not in table:
             raise ValueError(f"candidate table has no feature {name!r}")
@@ -295,11 +316,22 @@ def scores_method(method, model) -> bool:
     return any(estimator_key(m) == key for m in names)
 
 
+def model_rules(model) -> list[str]:
+    """The candidate rules a model scores (``rules``; a model without it: the paper's filter)."""
+    return list(model.get("rules") or ["paper"])
+
+
+def scores_row(method, rule, model) -> bool:
+    """Whether ``model`` scores a candidates.csv row of estimator ``method`` and candidate rule
+    ``rule`` ('' or None: the paper's filter): :func:`scores_method` and one of its rules."""
+    return scores_method(method, model) and str(rule or "paper") in model_rules(model)
+
+
 def score_marks(table, model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``score``, ``detected`` and ``mark`` (C,) of a dataset's candidates (every estimator's).
 
-    Only rows of the model's estimators (``methods``, else ``method``, else all) with at least
-    ``min_vertices`` vertices are scored. A model of several estimators merges them into marks
+    Only rows of the model's estimators (``methods``, else ``method``, else all) and rules
+    (:func:`model_rules`) with at least ``min_vertices`` vertices are scored. A model of several estimators merges them into marks
     (:func:`merge_marks` at ``merge_mm``); otherwise every scored candidate is its own mark.
     ``detected`` is true on a mark's first candidate when its score reaches the threshold, so
     the detected rows are the marks a reader sees, each once.
@@ -307,8 +339,8 @@ def score_marks(table, model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     Parameters
     ----------
     table : mapping of str -> (C,) array_like
-        The model's features, ``n_vertices``, ``method``, and ``z, y, x`` (mm) for a model of
-        several estimators.
+        The model's features, ``n_vertices``, ``method``, ``rule`` (absent: every row is the
+        paper's filter), and ``z, y, x`` (mm) for a model of several estimators.
     model : dict
         From :func:`validate_model`.
 
@@ -323,11 +355,15 @@ def score_marks(table, model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     n = len(table["n_vertices"])
     score = np.full(n, np.nan)
-    rows = np.flatnonzero([scores_method(v, model) for v in table.get("method", [""] * n)])
+    rows = np.flatnonzero(
+        [
+            scores_row(m, r, model)
+            for m, r in zip(table.get("method", [""] * n), table.get("rule", [""] * n), strict=True)
+        ]
+    )
     if len(rows):
-        sub = {
-            k: [table[k][i] for i in rows] for k in {*model["features"], "n_vertices", "method"} if k in table
-        }
+        wanted = {*model["features"], "n_vertices", "method", "rule"}
+        sub = {k: [table[k][i] for i in rows] for k in wanted if k in table}
         score[rows] = score_table(sub, model)[0]
     if model.get("methods"):
         zyx = (

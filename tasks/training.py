@@ -23,9 +23,11 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .candidates import RULES
 from .classifier import (
     METHOD_FEATURE,
     MODEL_FORMAT,
+    RULE_FEATURE,
     feature_matrix,
     merge_marks,
     predict_proba,
@@ -349,6 +351,7 @@ def fit_model(
     methods=None,
     merge_mm=DEFAULT_MERGE_MM,
     fp_confidence=None,
+    rules=("paper",),
 ):
     """Train, cross-validate by patient, choose the operating point, export.
 
@@ -384,6 +387,11 @@ def fit_model(
         ``fp_confidence`` quantile of the out-of-fold false positives per dataset is at most
         ``fp_target`` (a margin for the transfer to another cohort); default: the out-of-fold
         false positives themselves.
+    rules : sequence of str, keyword-only
+        Candidate rules trained on (``tasks.candidates.RULES``; a table's column ``rule``,
+        absent: every row is the paper's filter). Several: ``rule=<name>`` indicator features
+        for all but the first; needs ``methods`` (the rules' candidates of one spot are merged
+        into marks).
 
     Returns
     -------
@@ -396,6 +404,16 @@ def fit_model(
         if not methods:
             raise ValueError("methods must name at least one estimator")
         features = (*features, *(f"{METHOD_FEATURE}{m}" for m in methods[1:]))
+    rules = [str(r) for r in rules]
+    if not rules or set(rules) - set(RULES) or len(set(rules)) != len(rules):
+        raise ValueError(f"rules must name distinct rules of {RULES}, got {rules}")
+    if len(rules) > 1:
+        if methods is None:
+            raise ValueError(
+                "a model of several candidate rules needs methods (its rows are merged into marks)"
+            )
+        features = (*features, *(f"{RULE_FEATURE}{r}" for r in rules[1:]))
+    tables = {d: _rows_of_rules(t, rules) for d, t in tables.items()}
     if fp_confidence is not None and not 0.5 < fp_confidence < 1:
         raise ValueError(f"fp_confidence must be in (0.5, 1), got {fp_confidence}")
     cohort = _training_cohort(
@@ -427,6 +445,7 @@ def fit_model(
         "n_positive": int(cohort.y.sum()),
         "fp_target": float(fp_target),
         "methods": methods,
+        "rules": rules,
         "cv": cv,
         "feature_weights": _feature_weights(est, kind=kind, features=features),
         "ablation_without_group": abl,
@@ -444,4 +463,22 @@ def fit_model(
     )
     if methods is not None:
         model.update(methods=methods, merge_mm=float(merge_mm))
+    model["rules"] = rules
     return model
+
+
+def _rows_of_rules(table, rules):
+    """The rows of a candidate table whose ``rule`` (absent or '': the paper's filter) is one of
+    ``rules``; every per-row column is subset alike."""
+    n = len(table["n_vertices"])
+    rule = np.array([str(v or "paper") for v in table.get("rule", [""] * n)], dtype=object)
+    keep = np.isin(rule, list(rules))
+    if keep.all():
+        return table
+    out = {}
+    for k, v in table.items():
+        if isinstance(v, (list, tuple, np.ndarray)) and len(v) == n:
+            out[k] = np.asarray(v, dtype=object if not isinstance(v, np.ndarray) else v.dtype)[keep]
+        else:
+            out[k] = v
+    return out

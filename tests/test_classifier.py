@@ -121,14 +121,19 @@ def test_shipped_default_model_loads_without_unpickling_and_scores():
     text = (resources.files("ctc_cad") / "models" / "default_classifier.json").read_text()
     assert json.loads(text)["format"] == "ctc-cad-classifier"  # plain JSON
     m = read_model("default")
-    assert m["features"] == [*MODEL_FEATURES, "method=two-stage"] and m["kind"] == "gradient-boosting"
-    # the kernel's and two-stage's candidates together, merged into marks
+    assert (
+        m["features"] == [*MODEL_FEATURES, "method=two-stage", "rule=cap"]
+        and m["kind"] == "gradient-boosting"
+    )
+    # the kernel's and two-stage's candidates of both rules together, merged into marks
     assert m["methods"] == ["kernel", "two-stage"] and m["method"] is None and m["min_vertices"] == 9
+    assert m["rules"] == ["paper", "cap"] and m["training"]["rules"] == ["paper", "cap"]
     assert m["training"]["method"] == "kernel,two-stage" and 0 < m["merge_mm"] <= 10
     row = {f: [0.0] for f in MODEL_FEATURES}
-    row.update(n_vertices=[20.0], method=["two-stage"], z=[0.0], y=[0.0], x=[0.0])
+    row.update(n_vertices=[20.0, 20.0], method=["two-stage"] * 2, rule=["paper", "cap"], z=[0.0] * 2)
+    row.update({f: v * 2 for f, v in row.items() if len(v) == 1})
     s, det = score_table(row, m)
-    assert 0.0 <= s[0] <= 1.0 and det[0] == (s[0] >= m["threshold"])
+    assert np.all((0.0 <= s) & (s <= 1.0)) and det.tolist() == (s >= m["threshold"]).tolist()
     assert read_model("none") is None
 
 

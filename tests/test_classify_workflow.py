@@ -66,14 +66,18 @@ def test_trained_model_scores_a_run(trained):
     assert model["format"] == "ctc-cad-classifier" and model["training"]["method"] == "kernel"
     assert model["training"]["n_patients"] == 3
     assert model["method"] == "kernel" and "match_distance_mm" in model["features"]
+    # the default rules: the paper's filter and the cap rule, merged into marks
+    assert model["rules"] == ["paper", "cap"] and model["features"][-1] == "rule=cap"
     m = read_model(model_path)
     out = root / "scored"
     summary = run_cohort(
         [root / "data"], out, methods="kernel,two-stage", scheduler="synchronous", model=m, progress=False
     )
-    n_scored = 0
+    n_scored = {"paper": 0, "cap": 0}
     for d in summary["datasets"]:
-        for r in rs.read_csv(out / d / "candidates.csv"):
+        rows = rs.read_csv(out / d / "candidates.csv")
+        by_id = {r["candidate_id"]: r for r in rows}
+        for r in rows:
             if r["method"] != "kernel":  # a kernel model scores only the kernel's candidates
                 assert r["score"] == "" and r["detected"] == ""
                 continue
@@ -82,11 +86,14 @@ def test_trained_model_scores_a_run(trained):
                 continue
             s = float(r["score"])
             assert 0.0 <= s <= 1.0
-            assert int(r["detected"]) == int(s >= m["threshold"])
-            n_scored += 1
-    assert n_scored
+            first = by_id[r["mark"]]  # its mark's best row, of either rule, within 5 mm
+            assert float(first["score"]) >= s and first["mark"] == first["candidate_id"]
+            assert int(r["detected"]) == int(r is first and s >= m["threshold"])
+            n_scored[r["rule"]] += 1
+    assert n_scored["paper"] and n_scored["cap"]
     assert summary["froc"]["kernel"]["score"]["score"] == "score"
     assert "score" not in summary["froc"]["two-stage"]
+    assert summary["froc"]["detector"]["score"]["score"] == "score"  # the marks' FROC
     # the cohort page's FROC draws the classifier's curve (dashed) beside the size filter's
     assert "dashed: the classifier" in (out / "report.html").read_text()
     # another model means other results: the model is part of the run parameters
@@ -107,7 +114,7 @@ def test_default_run_scores_kernel_and_two_stage_marks(trained):
         run_cohort([root / "data"], out, methods="kernel,two-stage", scheduler="synchronous", progress=False)
     summary = json.loads((out / "summary.json").read_text())
     m = read_model("default")
-    n_marks = n_joined = 0
+    n_marks = n_joined = n_rules = 0
     for d in summary["datasets"]:
         rows = rs.read_csv(out / d / "candidates.csv")
         by_id = {r["candidate_id"]: r for r in rows}
@@ -125,7 +132,9 @@ def test_default_run_scores_kernel_and_two_stage_marks(trained):
             assert int(r["detected"]) == int(is_first and float(r["score"]) >= m["threshold"])
             n_marks += is_first
             n_joined += first["method"] != r["method"]
+            n_rules += first["rule"] != r["rule"]
     assert n_marks and n_joined  # some spots are found by both estimators: one mark each
+    assert n_rules  # and by both rules
     det = summary["froc"]["detector"]["score"]
     assert det["score"] == "score" and det["n_datasets"] == len(summary["datasets"])
     assert "score" in summary["froc"]["kernel"] and "score" in summary["froc"]["two-stage"]

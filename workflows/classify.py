@@ -120,13 +120,21 @@ def centreline_of(surf: dict) -> dict | None:
 
 
 def match_inputs(rows: list, centreline: dict | None) -> dict:
-    """What the other position needs of a dataset: its centreline and, per method, the
-    positions (N, 3) mm of its candidates of at least :data:`MATCH_MIN_VERTICES` vertices."""
+    """What the other position needs of a dataset: its centreline and, per method and
+    candidate rule, the positions (N, 3) mm of its candidates of at least
+    :data:`MATCH_MIN_VERTICES` vertices (keyed ``method`` for the paper's filter,
+    ``method/rule`` for another rule)."""
     zyx: dict[str, list] = {}
     for r in rows:
         if int(float(r["n_vertices"])) >= MATCH_MIN_VERTICES:
-            zyx.setdefault(str(r["method"]), []).append([float(r[c]) for c in "zyx"])
+            zyx.setdefault(_match_key(r), []).append([float(r[c]) for c in "zyx"])
     return {"centreline": centreline, "zyx": zyx}
+
+
+def _match_key(row) -> str:
+    """A row's partners are the other position's rows of its own estimator and rule."""
+    rule = str(row.get("rule") or "paper")
+    return str(row["method"]) if rule == "paper" else f"{row['method']}/{rule}"
 
 
 def match_columns(rows: list, own: dict, partner: dict | None) -> list:
@@ -134,7 +142,7 @@ def match_columns(rows: list, own: dict, partner: dict | None) -> list:
 
     ``own`` and ``partner`` come from :func:`match_inputs` (the partner: the patient's other
     position). Every row (of any size) is carried into the other position and measured against
-    the partner's candidates of its own method; the distance is capped at
+    the partner's candidates of its own method and rule; the distance is capped at
     ``tasks.matching.MATCH_CAP_MM`` (also when the partner has no such candidate). Both columns
     are empty without a partner or a centreline.
     """
@@ -153,7 +161,7 @@ def match_columns(rows: list, own: dict, partner: dict | None) -> list:
     out = []
     trees: dict = {}
     for k, r in enumerate(rows):
-        m = str(r["method"])
+        m = _match_key(r)
         if m not in trees:
             pts = np.asarray(partner["zyx"].get(m, []), dtype=np.float64).reshape(-1, 3)
             trees[m] = cKDTree(pts) if len(pts) else None
@@ -185,16 +193,16 @@ def score_rows(rows: list, model: dict | None) -> None:
     the ``candidate_id`` of the mark a scored row belongs to; ``detected`` is 1 on the first
     row of each mark at the operating point, so each detected spot is one row.
     """
-    from ctc_cad.tasks.classifier import score_marks, scores_method
+    from ctc_cad.tasks.classifier import score_marks, scores_row
 
     if model is None or not rows:
         return
-    cols = {*model["features"], "n_vertices", "method", "z", "y", "x"}
-    table = {f: [r.get(f, "") for r in rows] for f in cols if f == "method" or f in rows[0]}
+    cols = {*model["features"], "n_vertices", "method", "rule", "z", "y", "x"}
+    table = {f: [r.get(f, "") for r in rows] for f in cols if f in ("method", "rule") or f in rows[0]}
     score, detected, mark = score_marks(table, model)
     for k, r in enumerate(rows):
-        if mark[k] < 0 and not scores_method(r.get("method", ""), model):
-            continue  # another estimator's row: not this model's
+        if mark[k] < 0 and not scores_row(r.get("method", ""), r.get("rule", ""), model):
+            continue  # another estimator's or rule's row: not this model's
         r["score"] = float(score[k]) if np.isfinite(score[k]) else ""
         r["detected"] = int(detected[k])
         r["mark"] = str(rows[mark[k]].get("candidate_id", mark[k])) if mark[k] >= 0 else ""

@@ -14,7 +14,12 @@ from ctc_cad.storage.location import is_url, location, remote_errors
 from ctc_cad.storage.results import ResultsBusyError
 from ctc_cad.tasks.methods import DEFAULT_METHODS, parse_methods
 from ctc_cad.workflows.schedulers import SchedulerError
-from ctc_cad.workflows.train import DEFAULT_FP_CONFIDENCE, DEFAULT_TRAIN_KIND, DEFAULT_TRAIN_METHODS
+from ctc_cad.workflows.train import (
+    DEFAULT_FP_CONFIDENCE,
+    DEFAULT_TRAIN_KIND,
+    DEFAULT_TRAIN_METHODS,
+    DEFAULT_TRAIN_RULES,
+)
 
 log = logging.getLogger("ctc_cad")
 MAX_NAMED = 8  # skipped datasets named in the closing summary; summary.json lists all
@@ -244,6 +249,12 @@ def _add_train_parser(sub: _Subparsers) -> None:
         default=DEFAULT_TRAIN_METHODS,
         help="estimator whose candidates train the model, or several comma separated: one model of "
         f"their candidates together, merged into marks (default {DEFAULT_TRAIN_METHODS})",
+    )
+    p.add_argument(
+        "--rules",
+        default=",".join(DEFAULT_TRAIN_RULES),
+        help="candidate rules trained on, comma separated: paper (the paper's filter) and cap (the "
+        f"cap rule: flat lesions, polyps on folds) (default {','.join(DEFAULT_TRAIN_RULES)})",
     )
     p.add_argument(
         "--kind",
@@ -496,6 +507,7 @@ def _cmd_train(args) -> int:
         kind=args.kind,
         fp_target=args.fp_target,
         fp_confidence=args.fp_confidence or None,
+        rules=tuple(r.strip() for r in args.rules.split(",") if r.strip()),
         scheduler=args.scheduler,
         workers=args.workers,
     )

@@ -530,6 +530,7 @@ def _failed(stage: str, error: str, store, rel: str, *, where: str = "", detail:
 
 def evaluate_results(out, status, estimators) -> dict:
     """Cohort figures per method from the completed datasets' candidates and ground truth."""
+    from ctc_cad.tasks.candidates import is_paper_rule
     from ctc_cad.tasks.evaluation import cohort_metrics
 
     tables: dict[str, dict] = {e.name: {} for e in estimators}
@@ -537,7 +538,7 @@ def evaluate_results(out, status, estimators) -> dict:
     timing: dict[str, float] = {}
     datasets = {}
     marks: dict[str, dict] = {}
-    marked: set[str] = set()
+    marked: set[tuple[str, str]] = set()
     for dataset_id, st in sorted(status.items()):
         entry = {k: v for k, v in st.items() if not k.startswith("_") and k != "record"}
         if st["status"] in ("complete", "skipped"):
@@ -561,7 +562,8 @@ def evaluate_results(out, status, estimators) -> dict:
                 "polyps": gt.get("polyps", []) if isinstance(gt, dict) else [],
             }
             for e in estimators:
-                sel = [r for r in rows if r["method"] == e.name]
+                # the paper's figures: its filter's rows only (not the cap rule's)
+                sel = [r for r in rows if r["method"] == e.name and is_paper_rule(r)]
                 tables[e.name][dataset_id] = {
                     "n_vertices": np.array([int(r["n_vertices"]) for r in sel], dtype=np.int64),
                     "area_mm2": np.array([float(r.get("area_mm2") or "nan") for r in sel]),
@@ -575,7 +577,7 @@ def evaluate_results(out, status, estimators) -> dict:
                 "polyp_id": [r["polyp_id"] for r in first],
                 "score": [float(r["score"]) for r in first],
             }
-            marked |= {r["method"] for r in rows if r.get("mark")}
+            marked |= {(r["method"], r.get("rule") or "paper") for r in rows if r.get("mark")}
         datasets[dataset_id] = entry
     methods = {}
     froc: dict[str, dict] = {}
@@ -583,7 +585,7 @@ def evaluate_results(out, status, estimators) -> dict:
         for e in estimators:
             methods[e.name] = cohort_metrics(tables[e.name], truths)
             froc[e.name] = _froc_entries(tables[e.name], truths)
-        if len(marked) > 1:  # scored by a model of several estimators: the marks' own FROC
+        if len(marked) > 1:  # a model of several estimators or rules: the marks' own FROC
             from ctc_cad.tasks.evaluation import froc_summary
 
             froc[DETECTOR] = {"score": froc_summary(marks, truths, score="score")}

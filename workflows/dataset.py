@@ -202,7 +202,7 @@ def _dataset_candidates(
     model: dict | None = None,
 ) -> dict:
     """Candidates of every estimator, matched to the ground truth, as candidates.csv rows."""
-    from ctc_cad.tasks.candidates import candidate_rows, find_candidates, near_boundary
+    from ctc_cad.tasks.candidates import candidate_rows, find_candidates, find_cap_candidates, near_boundary
     from ctc_cad.tasks.evaluation import fp_source_of, match_candidates
 
     from .classify import centreline_of, dataset_context, feature_rows
@@ -219,26 +219,30 @@ def _dataset_candidates(
     context = dataset_context(store, attrs)  # the HU volume, gravity, air-fluid levels
     for est in estimators:
         v = merged[est.name]["values"]
-        cand = find_candidates(verts, faces, v["H"], v["k1"], v["k2"], min_vertices=1, exclude=edge)
-        vertex_labels[est.name] = cand["labels"]
-        extra = feature_rows(surf, cand, v, context, model=model)  # features, score, detected
-        zyx = cand.centroids
-        pid = match_candidates(zyx, polyps) if polyps else [""] * len(zyx)
-        if labels is None and not all(pid):
-            labels = read_region(store, labels=True)
-        src = fp_source_of(zyx, pid, labels, spacing=attrs["spacing"], origin=attrs["origin"])
-        rows += candidate_rows(
-            cand,
-            dataset_id=dataset_id,
-            method=est.name,
-            spacing=attrs["spacing"],
-            origin=attrs["origin"],
-            lps_affine=attrs.get("lps_affine"),
-            polyp_id=pid,
-            fp_source=src,
-        )
-        for row, more in zip(rows[len(rows) - len(extra) :], extra, strict=True):
-            row.update(more)
+        # the paper's filter, then the project's cap rule (flat lesions, polyps on folds)
+        paper = find_candidates(verts, faces, v["H"], v["k1"], v["k2"], min_vertices=1, exclude=edge)
+        cap = find_cap_candidates(verts, faces, v["H"], v["k1"], v["k2"], exclude=edge)
+        vertex_labels[est.name] = paper["labels"]  # the viewer files show the paper's clusters
+        for rule, cand in (("paper", paper), ("cap", cap)):
+            extra = feature_rows(surf, cand, v, context, model=model)  # features, score, detected
+            zyx = cand.centroids
+            pid = match_candidates(zyx, polyps) if polyps else [""] * len(zyx)
+            if labels is None and not all(pid):
+                labels = read_region(store, labels=True)
+            src = fp_source_of(zyx, pid, labels, spacing=attrs["spacing"], origin=attrs["origin"])
+            rows += candidate_rows(
+                cand,
+                dataset_id=dataset_id,
+                method=est.name,
+                rule=rule,
+                spacing=attrs["spacing"],
+                origin=attrs["origin"],
+                lps_affine=attrs.get("lps_affine"),
+                polyp_id=pid,
+                fp_source=src,
+            )
+            for row, more in zip(rows[len(rows) - len(extra) :], extra, strict=True):
+                row.update(more)
     frame = {k: attrs.get(k) for k in _FRAME_ATTRS}  # the patient frame and UIDs the viewer files need
     return {
         "rows": rows,

@@ -38,7 +38,7 @@ import numpy as np
 from ctc_cad.storage import results as rs
 from ctc_cad.storage.volume import read_attrs, read_region
 from ctc_cad.tasks import views
-from ctc_cad.tasks.candidates import classifier_verdict
+from ctc_cad.tasks.candidates import classifier_verdict, is_paper_rule
 from ctc_cad.tasks.evaluation import (
     FP_CATEGORIES,
     SIZE_CLASSES,
@@ -241,7 +241,7 @@ def _candidate_rows(results_dir: Path, summary: dict, methods) -> list[tuple[str
         if not csv_path.exists():
             continue
         for r in rs.read_csv(csv_path):
-            if r.get("method") in methods:
+            if r.get("method") in methods and is_paper_rule(r):  # the paper's clusters
                 picks.append((dataset_id, r))
     return picks
 
@@ -696,6 +696,8 @@ def _dataset_context(results_dir, dataset_id, entry, detect_n, *, gallery, min_n
     rows, n_small = [], 0
     if status in ("complete", "skipped") and (ddir / rs.CANDIDATES).exists():
         for r in rs.read_csv(ddir / rs.CANDIDATES):
+            if not is_paper_rule(r) and r.get("score") in (None, ""):
+                continue  # the cap rule's spots are the classifier's input, shown once scored
             if int(r["n_vertices"]) < min_n:
                 n_small += 1
             else:
@@ -746,7 +748,7 @@ def _candidates_and_gallery(rows, detect_n, store, *, gallery, min_n, patches=No
         size = _numbers(r, ("equivalent_diameter_mm",))
         row = {
             "#": k,
-            "method": r["method"],
+            "method": r["method"] if is_paper_rule(r) else f"{r['method']} ({r['rule']} rule)",
             "z, y, x (mm)": f"{float(r['z']):.1f}, {float(r['y']):.1f}, {float(r['x']):.1f}",
             "LPS x, y, z (mm)": ", ".join(f"{v:.1f}" for v in lps) if lps else "",
             "vertices": n,
@@ -762,8 +764,9 @@ def _candidates_and_gallery(rows, detect_n, store, *, gallery, min_n, patches=No
             is_detected = verdict
             row["detected"] = "yes (classifier)" if is_detected else ""
         else:
-            is_detected = n >= n_detect and not decided
-            row["detected"] = f"yes (N ≥ {n_detect})" if n >= n_detect else ""
+            paper_n = is_paper_rule(r) and n >= n_detect
+            is_detected = paper_n and not decided
+            row["detected"] = f"yes (N ≥ {n_detect})" if paper_n else ""
         table_rows.append(row)
         n_eligible += is_detected
         if is_detected and thumbs is not None and len(shots) < gallery:

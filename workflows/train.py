@@ -38,6 +38,8 @@ _TRUTH_COLUMNS = ("dataset_id", "patient_id", "polyp_id", "z", "y", "x", "diamet
 # gradient boosting, operating point with 90 % confidence of <= fp_target FP per dataset
 DEFAULT_TRAIN_METHODS = "kernel,two-stage"
 DEFAULT_TRAIN_KIND = "gradient-boosting"
+# the paper's filter and the cap rule (tasks.candidates: flat lesions, polyps on folds)
+DEFAULT_TRAIN_RULES = ("paper", "cap")
 DEFAULT_FP_CONFIDENCE = 0.9
 
 
@@ -95,7 +97,9 @@ def load_training_set(results_dir, summary, method, *, truth=None, stores=None):
         ]
         table: dict = {}
         for col in rs.CANDIDATE_COLUMNS:
-            if rows and col not in rows[0]:  # a results folder from before the column existed
+            if col == "rule":  # absent (a results folder from before the cap rule): the paper's
+                table[col] = np.array([r.get("rule") or "paper" for r in rows], dtype=object)
+            elif rows and col not in rows[0]:  # a results folder from before the column existed
                 table[col] = np.full(len(rows), np.nan)
             elif col in ("candidate_id", "method", "polyp_id", "fp_source", "mark"):
                 table[col] = np.array([r[col] for r in rows], dtype=object)
@@ -119,6 +123,7 @@ def train_command(
     fp_target=3.0,
     fp_confidence=DEFAULT_FP_CONFIDENCE,
     min_vertices=9,
+    rules=DEFAULT_TRAIN_RULES,
     scheduler="threads",
     workers=None,
 ) -> str:
@@ -126,7 +131,8 @@ def train_command(
 
     ``method`` names one estimator (the model scores its candidates) or several, comma
     separated (one model of their candidates together, merged into marks; the default, as the
-    shipped model). ``fp_confidence`` (None: off) sets the operating point with a margin
+    shipped model); ``rules`` the candidate rules trained on (``tasks.candidates.RULES``;
+    default both, the paper's filter and the cap rule). ``fp_confidence`` (None: off) sets the operating point with a margin
     (``tasks.training.fit_model``). Returns a few lines describing the model (its
     cross-validated operating point and the features that weigh most).
     """
@@ -140,6 +146,11 @@ def train_command(
         raise ValueError(f"--out must name a .json model file, got {out.name}")
     if fp_confidence is not None and not 0.5 < fp_confidence < 1:  # before the run, not after
         raise ValueError(f"--fp-confidence must be in (0.5, 1) or 0, got {fp_confidence}")
+    from ctc_cad.tasks.candidates import RULES
+
+    rules = tuple(rules)
+    if not rules or set(rules) - set(RULES) or len(set(rules)) != len(rules):
+        raise ValueError(f"--rules must name distinct rules of {', '.join(RULES)}, got {','.join(rules)!r}")
     estimators = parse_methods(method)
     names = [e.name for e in estimators]
     if len(set(names)) != len(names):
@@ -164,7 +175,9 @@ def train_command(
         fp_target=fp_target,
         fp_confidence=fp_confidence,
         min_vertices=min_vertices,
-        methods=names if len(names) > 1 else None,
+        # several estimators or rules: their candidates of one spot are merged into marks
+        methods=names if len(names) > 1 or len(rules) > 1 else None,
+        rules=rules,
     )
     model["training"]["method"] = ",".join(names)
     if len(names) == 1:
