@@ -104,7 +104,7 @@ def test_viewer_files_agree_with_candidates_in_the_patient_frame(dicom_run):
 
     import meshio
 
-    from ctc_cad.tasks.candidates import detected_rows
+    from ctc_cad.tasks.candidates import detected_rows, is_paper_rule
 
     store, _, out, _ = dicom_run
     folder = out / "case_supine"
@@ -113,7 +113,7 @@ def test_viewer_files_agree_with_candidates_in_the_patient_frame(dicom_run):
     assert len(m.points) == rs.read_completion(folder)["n_vertices"]
     for est, token in (("kernel", "kernel"), ("two-stage", "two_stage")):
         label = m.point_data[f"candidate_{token}"]
-        mine = [r for r in rows if r["method"] == est]
+        mine = [r for r in rows if r["method"] == est and is_paper_rule(r)]  # the labels are the paper's
         assert label.max() == len(mine) - 1
         for r in mine:
             k = int(r["candidate_id"].rsplit("-", 1)[1])
