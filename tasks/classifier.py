@@ -331,8 +331,9 @@ def score_marks(table, model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``score``, ``detected`` and ``mark`` (C,) of a dataset's candidates (every estimator's).
 
     Only rows of the model's estimators (``methods``, else ``method``, else all) and rules
-    (:func:`model_rules`) with at least ``min_vertices`` vertices are scored. A model of several estimators merges them into marks
-    (:func:`merge_marks` at ``merge_mm``); otherwise every scored candidate is its own mark.
+    (:func:`model_rules`) with at least ``min_vertices`` vertices are scored. A model of
+    several estimators merges them into marks (:func:`merge_marks` at ``merge_mm``);
+    otherwise every scored candidate is its own mark.
     ``detected`` is true on a mark's first candidate when its score reaches the threshold, so
     the detected rows are the marks a reader sees, each once.
 

@@ -477,8 +477,10 @@ def _rows_of_rules(table, rules):
         return table
     out = {}
     for k, v in table.items():
-        if isinstance(v, (list, tuple, np.ndarray)) and len(v) == n:
-            out[k] = np.asarray(v, dtype=object if not isinstance(v, np.ndarray) else v.dtype)[keep]
+        if isinstance(v, np.ndarray) and len(v) == n:
+            out[k] = v[keep]
+        elif isinstance(v, (list, tuple)) and len(v) == n:
+            out[k] = [x for x, kept in zip(v, keep, strict=True) if kept]
         else:
             out[k] = v
     return out

@@ -180,3 +180,48 @@ def test_models_score_the_rules_they_were_trained_on_and_merge_them_into_marks()
     assert scores_row("kernel", "", old) and not scores_row("two-stage", "paper", both)
     with pytest.raises(ValueError, match="rules"):
         _model(["paper", "flat"])
+
+
+def _two_rule_tables(n_patients, seed):
+    """Kernel candidates of both rules: every false positive found by both (1 mm apart), the
+    polyp only by the cap rule in odd patients (a flat lesion) and only by the paper's filter in
+    even ones."""
+    from test_classifier import synthetic_tables
+
+    base, truths = synthetic_tables(n_patients, seed)
+    tables = {}
+    for name, t in base.items():
+        odd = int(name.split("_")[0][1:]) % 2
+        n = len(t["polyp_id"])
+        z = np.arange(n) * 20.0
+        keep_p, keep_c = np.ones(n, bool), np.ones(n, bool)
+        (keep_p if odd else keep_c)[0] = False  # the polyp is row 0
+        rows = {k: np.concatenate([np.asarray(v)[keep_p], np.asarray(v)[keep_c]]) for k, v in t.items()}
+        rows["rule"] = np.array(["paper"] * int(keep_p.sum()) + ["cap"] * int(keep_c.sum()))
+        rows["method"] = np.array(["kernel"] * len(rows["rule"]))
+        rows["z"] = np.concatenate([z[keep_p], z[keep_c] + 1.0])
+        rows["y"] = rows["x"] = np.zeros(len(rows["z"]))
+        tables[name] = rows
+    return tables, truths
+
+
+def test_a_model_of_both_rules_finds_what_either_finds():
+    from ctc_cad.tasks.training import fit_model
+
+    tables, truths = _two_rule_tables(12, seed=5)
+    both = fit_model(
+        tables, truths, fp_target=2.0, methods=["kernel"], rules=("paper", "cap"), ablation=False
+    )
+    assert both["rules"] == ["paper", "cap"] and both["features"][-1] == "rule=cap"
+    assert both["training"]["rules"] == ["paper", "cap"]
+    op = both["training"]["cv"]["operating_point"]
+    assert op["sensitivity_all"] > 0.9 and op["fp_per_dataset"] <= 2.0
+    # the paper's rows alone (the cap rows dropped from the same tables) reach half the polyps
+    paper = fit_model(tables, truths, fp_target=2.0, ablation=False)
+    assert paper["rules"] == ["paper"] and "rule=cap" not in paper["features"]
+    assert paper["training"]["n_candidates"] < both["training"]["n_candidates"]
+    assert paper["training"]["cv"]["operating_point"]["sensitivity_all"] <= 0.5
+    with pytest.raises(ValueError, match="needs methods"):
+        fit_model(tables, truths, rules=("paper", "cap"), ablation=False)
+    with pytest.raises(ValueError, match="rules"):
+        fit_model(tables, truths, methods=["kernel"], rules=("paper", "paper"), ablation=False)
