@@ -369,10 +369,12 @@ def worker_environ() -> dict:
 
 def _close_local(client, cluster) -> None:
     # the progress bar's feed is cancelled at shutdown, which the scheduler logs as an
-    # ERROR with a traceback: not an error of the run
-    sched_log = logging.getLogger("distributed.scheduler")
-    level = sched_log.level
-    sched_log.setLevel(logging.CRITICAL)
+    # ERROR with a traceback: not an error of the run; and on a loaded machine a nanny warns
+    # that it killed a worker slow to exit, after every result was written
+    quiet = {"distributed.scheduler": logging.CRITICAL, "distributed.nanny": logging.ERROR}
+    levels = {name: logging.getLogger(name).level for name in quiet}
+    for name, lvl in quiet.items():
+        logging.getLogger(name).setLevel(lvl)
     try:
         if cluster is not None:
             _retire_workers(cluster)
@@ -380,7 +382,8 @@ def _close_local(client, cluster) -> None:
         if cluster is not None:
             cluster.close()
     finally:
-        sched_log.setLevel(level)
+        for name, lvl in levels.items():
+            logging.getLogger(name).setLevel(lvl)
 
 
 def _retire_workers(cluster, timeout: float = 10.0) -> None:
