@@ -366,9 +366,10 @@ def write_viewer_files(
         ``verts`` (V, 3), ``faces`` (F, 3), ``normals`` (V, 3) in the (z, y, x) mm frame.
     per_vertex : mapping
         Per estimator name: ``H``, ``K``, ``SI`` (V,) float and ``label`` (V,) int, the
-        candidate row (the ``k`` of its candidate_id) of each vertex, −1 if none. PLY properties
-        ``H_<est>``, ``K_<est>``, ``SI_<est>`` (float32) and ``candidate_<est>`` (int32), with
-        ``<est>`` = :func:`ply_name`.
+        candidate row (the ``k`` of its candidate_id) of each vertex, −1 if none; optional
+        ``cap_label`` (V,) int, the same for the cap rule's candidates (``<est>-cap-<k>``). PLY
+        properties ``H_<est>``, ``K_<est>``, ``SI_<est>`` (float32), ``candidate_<est>`` and
+        ``cap_candidate_<est>`` (int32), with ``<est>`` = :func:`ply_name`.
     detected : sequence of mapping
         The detected candidates' candidates.csv rows, all estimators.
     near_boundary : (V,) array_like, optional
@@ -393,12 +394,15 @@ def write_viewer_files(
         for key in ("H", "K", "SI"):
             data[f"{key}_{token}"] = np.asarray(vals[key], dtype=np.float32)
         data[f"candidate_{token}"] = np.asarray(vals["label"], dtype=np.int32)
+        if vals.get("cap_label") is not None:
+            data[f"cap_candidate_{token}"] = np.asarray(vals["cap_label"], dtype=np.int32)
     if near_boundary is not None:
         data["near_boundary"] = np.asarray(near_boundary).astype(np.uint8)
     comments = [
         f"ctc-cad wall mesh of {dataset_id}: LPS mm; nx ny nz unit normal into the lumen; faces wound into the lumen",
         "H_<est> mean curvature 1/mm (polyp < 0), K_<est> Gaussian 1/mm^2, SI_<est> sphericity index",
         "candidate_<est>: k of candidate <dataset_id>-<est>-<k> in candidates.csv, -1 none",
+        "cap_candidate_<est>: k of the cap rule's candidate <dataset_id>-<est>-cap-<k>, -1 none",
         *(f"estimator {ply_name(e)} = {e}" for e in per_vertex),
     ]
     write_mesh_ply(folder / MESH_PLY, verts_lps, faces_lps, normals_lps, vertex_data=data, comments=comments)

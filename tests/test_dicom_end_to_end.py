@@ -111,23 +111,29 @@ def test_viewer_files_agree_with_candidates_in_the_patient_frame(dicom_run):
     rows = rs.read_candidates(folder)
     m = meshio.read(folder / "mesh.ply")
     assert len(m.points) == rs.read_completion(folder)["n_vertices"]
+    n_caps = 0
     for est, token in (("kernel", "kernel"), ("two-stage", "two_stage")):
-        label = m.point_data[f"candidate_{token}"]
-        mine = [r for r in rows if r["method"] == est and is_paper_rule(r)]  # the labels are the paper's
-        assert label.max() == len(mine) - 1
-        for r in mine:
-            k = int(r["candidate_id"].rsplit("-", 1)[1])
-            assert np.count_nonzero(label == k) == int(r["n_vertices"])
-            centroid = m.points[label == k].mean(axis=0)
-            np.testing.assert_allclose(
-                centroid, [float(r[c]) for c in ("lps_x", "lps_y", "lps_z")], atol=1e-6
-            )
+        mine = [r for r in rows if r["method"] == est and is_paper_rule(r)]
+        caps = [r for r in rows if r["method"] == est and not is_paper_rule(r)]
+        # candidate_<est> labels the paper's clusters, cap_candidate_<est> the cap rule's
+        for key, group in ((f"candidate_{token}", mine), (f"cap_candidate_{token}", caps)):
+            label = m.point_data[key]
+            assert label.max() == len(group) - 1
+            for r in group:
+                k = int(r["candidate_id"].rsplit("-", 1)[1])
+                assert np.count_nonzero(label == k) == int(r["n_vertices"])
+                centroid = m.points[label == k].mean(axis=0)
+                np.testing.assert_allclose(
+                    centroid, [float(r[c]) for c in ("lps_x", "lps_y", "lps_z")], atol=1e-6
+                )
+        n_caps += len(caps)
         doc = json.loads((folder / f"case_supine.{token}.mrk.json").read_text())
         cps = doc["markups"][0]["controlPoints"]
         assert [c["label"] for c in cps] == [r["candidate_id"] for r in detected_rows(mine)]
         for c, r in zip(cps, detected_rows(mine), strict=True):
             np.testing.assert_allclose(c["position"], [float(r[k]) for k in ("lps_x", "lps_y", "lps_z")])
     assert any(int(r["n_vertices"]) >= 9 for r in rows), "nothing detected: the test would be vacuous"
+    assert n_caps, "no cap-rule candidate: the cap labels would go untested"
 
 
 def test_dicom_sr_points_are_the_detected_candidates(dicom_run):

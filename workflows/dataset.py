@@ -216,13 +216,14 @@ def _dataset_candidates(
     labels = None
     rows = []
     vertex_labels = {}  # per estimator, the candidate row of each vertex (-1: none), for mesh.ply
+    cap_labels = {}  # the same for the cap rule's candidates
     context = dataset_context(store, attrs)  # the HU volume, gravity, air-fluid levels
     for est in estimators:
         v = merged[est.name]["values"]
         # the paper's filter, then the project's cap rule (flat lesions, polyps on folds)
         paper = find_candidates(verts, faces, v["H"], v["k1"], v["k2"], min_vertices=1, exclude=edge)
         cap = find_cap_candidates(verts, faces, v["H"], v["k1"], v["k2"], exclude=edge)
-        vertex_labels[est.name] = paper["labels"]  # the viewer files show the paper's clusters
+        vertex_labels[est.name], cap_labels[est.name] = paper["labels"], cap["labels"]
         for rule, cand in (("paper", paper), ("cap", cap)):
             extra = feature_rows(surf, cand, v, context, model=model)  # features, score, detected
             zyx = cand.centroids
@@ -251,6 +252,7 @@ def _dataset_candidates(
         "position": attrs.get("position"),
         "near_boundary": edge,
         "labels": vertex_labels,
+        "cap_labels": cap_labels,
         "frame": frame,
         "seconds": time.perf_counter() - t0,
     }
@@ -327,6 +329,8 @@ def _viewer_inputs(names, merged: dict, cands: dict) -> dict:
         v = merged[n]["values"]
         si = sphericity_index(v["k1"], v["k2"])
         per_vertex[n] = {"H": v["H"], "K": v["K"], "SI": si, "label": cands["labels"][n]}
+        if n in cands.get("cap_labels", {}):
+            per_vertex[n]["cap_label"] = cands["cap_labels"][n]
     return {
         "frame": cands["frame"],
         "per_vertex": per_vertex,
