@@ -27,6 +27,8 @@ vertices sample a strong curvature (a thin fold across 1.5 mm slices). The fit b
 first to the second as the patch radius grows from 0.8 to 1.4 times the local edge length,
 except on a crest sharper than 0.7 mm^-1 sampled by edges of at most 1.05 mm (a thin fold on a
 fine mesh), where the CT normals are smoothed across the fold and the mesh normals are used.
+On a ridge (a fold crest: |k|max >= 0.5 mm^-1, |k|min <= 0.25 |k|max) the patch is stretched
+along the crest, where the curvature hardly varies, to twice its radius.
 
 Patches up to ``r_fine`` = 5 mm are fitted on the vertices; larger ones on the cells of a fixed
 1.9 mm grid that keep the exact vertex sums of the fit (only the weight is taken at the cell
@@ -69,6 +71,7 @@ ADAPTIVE_DEFAULTS = {
     "sigma_frac": 0.75,
     "blend": (0.8, 1.4),
     "thin": (0.7, 1.05),
+    "crest": (0.5, 0.25, 2.0),
 }
 
 
@@ -101,6 +104,8 @@ def _normal_fit_kernel(
     r_cap,
     sigma_frac,
     both,
+    along,
+    stretch,
     out,
     used,
 ):
@@ -113,7 +118,9 @@ def _normal_fit_kernel(
     patch radius; where the 3x3 system is singular (or fewer than 4 samples) the radius grows
     by 1.5x up to r_cap. used[i] is the radius finally used (NaN: none). The graph test
     (sample normal within 90 degrees of the seed's) uses ``normals``. Without ``both`` the
-    second field is skipped (out[i, 3:6] is then meaningless).
+    second field is skipped (out[i, 3:6] is then meaningless). Where stretch[i] > 1 the patch
+    is an ellipse: its axis along the tangent direction along[i] = (p, q) (in the (e1, e2)
+    frame) is stretch[i] times longer (a crest: docs/curvature.md).
     """
     for i in range(seeds.shape[0]):
         s = seeds[i]
@@ -121,6 +128,9 @@ def _normal_fit_kernel(
         f1z, f1y, f1x = e1[i, 0], e1[i, 1], e1[i, 2]
         f2z, f2y, f2x = e2[i, 0], e2[i, 1], e2[i, 2]
         r = radius[i]
+        st = stretch[i]
+        pa_, qa_ = along[i, 0], along[i, 1]
+        shrink = 1.0 - 1.0 / (st * st) if st > 1.0 else 0.0
         for q in range(7):
             out[i, q] = np.nan
         out[i, 6] = 0.0
@@ -129,13 +139,14 @@ def _normal_fit_kernel(
             continue  # not asked for
         while True:
             inv2 = 1.0 / (2.0 * (sigma_frac * r) ** 2)
+            reach = r * st if st > 1.0 else r
             sw = su = sv = suu = suv = svv = 0.0
             sa = sb = sau = sav = sbu = sbv = 0.0
             ta = tb = tau = tav = tbu = tbv = 0.0
             cnt = 0
             for k in range(indptr[i], indptr[i + 1]):
                 d = distance[k]
-                if d >= r:
+                if d >= reach:
                     continue
                 q = indices[k]
                 nz, ny, nx = normals[q, 0], normals[q, 1], normals[q, 2]
@@ -146,7 +157,15 @@ def _normal_fit_kernel(
                 dx = verts[q, 2] - verts[s, 2]
                 u = dz * f1z + dy * f1y + dx * f1x
                 v = dz * f2z + dy * f2y + dx * f2x
-                w = np.exp(-d * d * inv2)
+                if st > 1.0:
+                    # elliptical patch: the offset along the crest counts 1/stretch of its length
+                    t = pa_ * u + qa_ * v
+                    d2 = max(d * d - shrink * t * t, 0.0)
+                    if d2 >= r * r:
+                        continue
+                    w = np.exp(-d2 * inv2)
+                else:
+                    w = np.exp(-d * d * inv2)
                 wu = w * u
                 wv = w * v
                 sw += w
@@ -226,10 +245,12 @@ def _radius(kmax, c, r_min, r_max):
     return np.where(np.isfinite(r), r, r_max)
 
 
-def _fit(verts, normals, normals2, nbhd, radius, cap, sigma_frac):
+def _fit(verts, normals, normals2, nbhd, radius, cap, sigma_frac, along=None, stretch=None):
     # normals2 None: the first field only (the first pass needs no mesh normals)
     seeds = np.asarray(nbhd.seeds, dtype=np.int64)
     S = len(seeds)
+    if stretch is None:
+        along, stretch = np.zeros((S, 2)), np.ones(S)
     out = np.empty((S, 7))
     used = np.empty(S)
     if S:
@@ -250,6 +271,8 @@ def _fit(verts, normals, normals2, nbhd, radius, cap, sigma_frac):
             float(cap),
             float(sigma_frac),
             normals2 is not None,
+            np.ascontiguousarray(along, dtype=np.float64),
+            np.ascontiguousarray(stretch, dtype=np.float64),
             out,
             used,
         )
@@ -552,6 +575,7 @@ def adaptive_curvature(
     sigma_frac=ADAPTIVE_DEFAULTS["sigma_frac"],
     blend=ADAPTIVE_DEFAULTS["blend"],
     thin=ADAPTIVE_DEFAULTS["thin"],
+    crest=ADAPTIVE_DEFAULTS["crest"],
     block_size=16384,
     psf_sigma=None,
     psf_hess_mm=None,
@@ -598,6 +622,11 @@ def adaptive_curvature(
         longest mesh edge within 2 mm of the seed is at most ``edge_mm``, the fit uses the mesh
         normals alone (a thin fold crest on a finely sampled mesh, docs/curvature.md). None:
         the blend alone decides.
+    crest : (float, float, float) or None
+        ``(k_crest, ratio, stretch)``: where the first pass reads a ridge (``|k|max >= k_crest``
+        mm^-1 and ``|k|min <= ratio |k|max``: a fold crest, never a polyp's elliptic cap), the
+        second-pass patch is an ellipse whose axis along the least curved direction spans
+        ``c / |k|min`` up to ``stretch`` times the radius (and r_fine). None: round patches.
     block_size : int
         Seeds per block (bounds memory; the result does not depend on it).
     psf_sigma : float or None
@@ -617,7 +646,7 @@ def adaptive_curvature(
     """
     from .neighbourhood import prepare_graph
 
-    _check_parameters(r0, c, r_min, r_max, r_fine, cell_mm, sigma_frac, blend, thin, block_size)
+    _check_parameters(r0, c, r_min, r_max, r_fine, cell_mm, sigma_frac, blend, thin, block_size, crest)
     verts = _as_points(verts, "verts")
     normals = _as_points(normals, "normals")
     if normals.shape != verts.shape:
@@ -637,6 +666,7 @@ def adaptive_curvature(
         "sigma_frac": sigma_frac,
         "blend": blend,
         "thin": thin,
+        "crest": crest,
         "block_size": block_size,
     }
     if psf_sigma:  # None or 0: the uncorrected estimator, bitwise
@@ -685,6 +715,7 @@ def _shape_operators(
     blend,
     thin,
     block_size,
+    crest=None,
     keep=None,
 ):
     """Shape operators (a, b, c) of ``seeds`` in the frames ``local_frames(normals[seeds])``,
@@ -705,7 +736,17 @@ def _shape_operators(
     for k in range(0, S, int(block_size)):
         sl = slice(k, min(S, k + int(block_size)))
         Sop[sl], radius[sl], n_samples[sl] = _fine_block(
-            verts, normals, mesh_n, graph, seeds[sl], longest, fit=fit, blend=blend, thin=thin, keep=keep
+            verts,
+            normals,
+            mesh_n,
+            graph,
+            seeds[sl],
+            longest,
+            fit=fit,
+            blend=blend,
+            thin=thin,
+            crest=crest,
+            keep=keep,
         )
     coarse = np.flatnonzero(radius > r_fine)
     if len(coarse):
@@ -728,7 +769,7 @@ def _shape_operators(
     return Sop, radius, n_samples
 
 
-def _check_parameters(r0, c, r_min, r_max, r_fine, cell_mm, sigma_frac, blend, thin, block_size):
+def _check_parameters(r0, c, r_min, r_max, r_fine, cell_mm, sigma_frac, blend, thin, block_size, crest=None):
     if not (0 < r_min <= r0 <= r_fine <= r_max):
         raise ValueError(
             f"radii must satisfy 0 < r_min <= r0 <= r_fine <= r_max, got {r_min}, {r0}, {r_fine}, {r_max}"
@@ -739,6 +780,8 @@ def _check_parameters(r0, c, r_min, r_max, r_fine, cell_mm, sigma_frac, blend, t
         raise ValueError(f"blend must be two increasing edge multiples, got {blend}")
     if thin is not None and not (len(thin) == 2 and thin[0] > 0 and thin[1] > 0):
         raise ValueError(f"thin must be None or (k_thin > 0, edge_mm > 0), got {thin}")
+    if crest is not None and not (len(crest) == 3 and crest[0] > 0 and 0 <= crest[1] < 1 and crest[2] >= 1):
+        raise ValueError(f"crest must be None or (k_crest > 0, ratio in [0, 1), stretch >= 1), got {crest}")
     if int(block_size) < 1:
         raise ValueError(f"block_size must be >= 1, got {block_size}")
 
@@ -757,7 +800,31 @@ def _blended(out, r, edge_len, kmax, blend, thin):
     return (1.0 - t) * out[:, 0:3] + t * out[:, 3:6]
 
 
-def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, thin, keep=None):
+def _crest_patch(out, kmax, c, r, r_fine, crest):
+    """Along-crest direction (B, 2) in the (e1, e2) frames and stretch (B,) of the second-pass
+    patch: where the first pass reads a ridge (|k|max >= crest[0], |k|min <= crest[1] |k|max),
+    the patch spans c radians of arc along its least curved direction too, up to crest[2]
+    times its radius r and to r_fine (the neighbourhood searched). A fold crest's curvature
+    is nearly constant along it, so the longer axis averages the noise without adding bias."""
+    B = len(r)
+    along, stretch = np.zeros((B, 2)), np.ones(B)
+    if crest is None or B == 0:
+        return along, stretch
+    a, b, cc = out[:, 0], out[:, 1], out[:, 2]
+    k1, k2, _, _ = _principal(a, b, cc)
+    lo = np.minimum(np.abs(k1), np.abs(k2))
+    ridge = np.isfinite(kmax) & (kmax >= crest[0]) & (lo <= crest[1] * kmax)
+    # direction of the eigenvalue of smaller magnitude: theta is that of k1 (the larger)
+    theta = 0.5 * np.arctan2(2.0 * b, a - cc) + np.where(np.abs(k1) >= np.abs(k2), 0.5 * np.pi, 0.0)
+    along[:, 0], along[:, 1] = np.cos(theta), np.sin(theta)
+    with np.errstate(divide="ignore"):
+        length = np.minimum(np.minimum(c / lo, r_fine), crest[2] * r)
+    stretch = np.where(ridge & (length > r), length / r, 1.0)
+    along[stretch <= 1.0] = 0.0
+    return along, stretch
+
+
+def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, thin, crest=None, keep=None):
     """One block of seeds: the first pass (radius from |k|max) and the vertex-level second
     pass; (S_op (B, 3) with NaN rows left for the coarse level, radius (B,), n_samples (B,))."""
     from .neighbourhood import pseudo_geodesic_neighbourhood
@@ -779,6 +846,7 @@ def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, th
     kmax = _kmax(out)
     retry = ~np.isfinite(kmax)  # too few samples within r0: retried on r_fine below
     r = _radius(kmax, fit["c"], fit["r_min"], fit["r_max"])
+    along, stretch = _crest_patch(out, kmax, fit["c"], r, r_fine, crest)
     sub = np.flatnonzero((r <= r_fine) | retry)
     if len(sub):
         nb = pseudo_geodesic_neighbourhood(verts, None, None, r_fine, seeds=seeds[sub], graph=graph)
@@ -788,7 +856,9 @@ def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, th
             out, _ = _fit(verts, normals, None, nb, np.where(again, r0, np.nan), r_fine, sf)
             r[sub[again]] = _radius(_kmax(out)[again], fit["c"], fit["r_min"], fit["r_max"])
         take = r[sub] <= r_fine
-        out, _ = _fit(verts, normals, mesh_n, nb, np.where(take, r[sub], np.nan), r_fine, sf)
+        out, _ = _fit(
+            verts, normals, mesh_n, nb, np.where(take, r[sub], np.nan), r_fine, sf, along[sub], stretch[sub]
+        )
         rows = sub[take]
         Sop[rows] = _blended(out[take], r[rows], edge[rows], kmax[rows], blend, thin)
         n_samples[rows] = out[take, 6].astype(np.int64)
