@@ -27,8 +27,9 @@ vertices sample a strong curvature (a thin fold across 1.5 mm slices). The fit b
 first to the second as the patch radius grows from 0.8 to 1.4 times the local edge length,
 except on a crest sharper than 0.7 mm^-1 sampled by edges of at most 1.05 mm (a thin fold on a
 fine mesh), where the CT normals are smoothed across the fold and the mesh normals are used.
-On a ridge (a fold crest: |k|max >= 0.5 mm^-1, |k|min <= 0.25 |k|max) the patch is stretched
-along the crest, where the curvature hardly varies, to twice its radius.
+On a ridge (a fold crest: |k|max >= 0.5 mm^-1, |k|min <= 0.25 |k|max) the patch is an
+ellipse stretched along the crest, where the curvature hardly varies: c radians of arc in
+both principal directions, up to r_fine.
 
 Patches up to ``r_fine`` = 5 mm are fitted on the vertices; larger ones on the cells of a fixed
 1.9 mm grid that keep the exact vertex sums of the fit (only the weight is taken at the cell
@@ -71,7 +72,7 @@ ADAPTIVE_DEFAULTS = {
     "sigma_frac": 0.75,
     "blend": (0.8, 1.4),
     "thin": (0.7, 1.05),
-    "crest": (0.5, 0.25, 2.0),
+    "crest": (0.5, 0.25),
 }
 
 
@@ -159,8 +160,11 @@ def _normal_fit_kernel(
                 v = dz * f2z + dy * f2y + dx * f2x
                 if st > 1.0:
                     # elliptical patch: the offset along the crest counts 1/stretch of its length
+                    # (Euclidean: the pseudo-geodesic distance overestimates a long offset
+                    # along the crest, and subtracting t^2 would hand that error to the
+                    # offset across it)
                     t = pa_ * u + qa_ * v
-                    d2 = max(d * d - shrink * t * t, 0.0)
+                    d2 = max(dz * dz + dy * dy + dx * dx - shrink * t * t, 0.0)
                     if d2 >= r * r:
                         continue
                     w = np.exp(-d2 * inv2)
@@ -622,11 +626,11 @@ def adaptive_curvature(
         longest mesh edge within 2 mm of the seed is at most ``edge_mm``, the fit uses the mesh
         normals alone (a thin fold crest on a finely sampled mesh, docs/curvature.md). None:
         the blend alone decides.
-    crest : (float, float, float) or None
-        ``(k_crest, ratio, stretch)``: where the first pass reads a ridge (``|k|max >= k_crest``
-        mm^-1 and ``|k|min <= ratio |k|max``: a fold crest, never a polyp's elliptic cap), the
+    crest : (float, float) or None
+        ``(k_crest, ratio)``: where the first pass reads a ridge (``|k|max >= k_crest`` mm^-1
+        and ``|k|min <= ratio |k|max``: a fold crest, never a polyp's elliptic cap), the
         second-pass patch is an ellipse whose axis along the least curved direction spans
-        ``c / |k|min`` up to ``stretch`` times the radius (and r_fine). None: round patches.
+        ``c / |k|min`` (c radians of arc), up to r_fine. None: round patches.
     block_size : int
         Seeds per block (bounds memory; the result does not depend on it).
     psf_sigma : float or None
@@ -780,8 +784,8 @@ def _check_parameters(r0, c, r_min, r_max, r_fine, cell_mm, sigma_frac, blend, t
         raise ValueError(f"blend must be two increasing edge multiples, got {blend}")
     if thin is not None and not (len(thin) == 2 and thin[0] > 0 and thin[1] > 0):
         raise ValueError(f"thin must be None or (k_thin > 0, edge_mm > 0), got {thin}")
-    if crest is not None and not (len(crest) == 3 and crest[0] > 0 and 0 <= crest[1] < 1 and crest[2] >= 1):
-        raise ValueError(f"crest must be None or (k_crest > 0, ratio in [0, 1), stretch >= 1), got {crest}")
+    if crest is not None and not (len(crest) == 2 and crest[0] > 0 and 0 <= crest[1] < 1):
+        raise ValueError(f"crest must be None or (k_crest > 0, ratio in [0, 1)), got {crest}")
     if int(block_size) < 1:
         raise ValueError(f"block_size must be >= 1, got {block_size}")
 
@@ -803,9 +807,9 @@ def _blended(out, r, edge_len, kmax, blend, thin):
 def _crest_patch(out, kmax, c, r, r_fine, crest):
     """Along-crest direction (B, 2) in the (e1, e2) frames and stretch (B,) of the second-pass
     patch: where the first pass reads a ridge (|k|max >= crest[0], |k|min <= crest[1] |k|max),
-    the patch spans c radians of arc along its least curved direction too, up to crest[2]
-    times its radius r and to r_fine (the neighbourhood searched). A fold crest's curvature
-    is nearly constant along it, so the longer axis averages the noise without adding bias."""
+    the patch spans c radians of arc along its least curved direction too, up to r_fine (the
+    neighbourhood searched). A fold crest's curvature is nearly constant along it, so the
+    longer axis averages the noise without adding bias."""
     B = len(r)
     along, stretch = np.zeros((B, 2)), np.ones(B)
     if crest is None or B == 0:
@@ -818,7 +822,7 @@ def _crest_patch(out, kmax, c, r, r_fine, crest):
     theta = 0.5 * np.arctan2(2.0 * b, a - cc) + np.where(np.abs(k1) >= np.abs(k2), 0.5 * np.pi, 0.0)
     along[:, 0], along[:, 1] = np.cos(theta), np.sin(theta)
     with np.errstate(divide="ignore"):
-        length = np.minimum(np.minimum(c / lo, r_fine), crest[2] * r)
+        length = np.minimum(c / lo, r_fine)
     stretch = np.where(ridge & (length > r), length / r, 1.0)
     along[stretch <= 1.0] = 0.0
     return along, stretch

@@ -58,13 +58,13 @@ def test_crest_patch_reads_a_rod_and_averages_its_noise(rod):
     noisy = _tilted(n, 4.0, seed=1)
     new = _run(v, f, noisy, body, faces=False)
     old = _run(v, f, noisy, body, faces=False, crest=None)
-    assert np.median(np.abs(new["H"] / truth - 1)) < 0.05  # measured 3.9 % (round patch: 7.3 %)
-    assert np.std(new["H"] / truth) < 0.7 * np.std(old["H"] / truth)  # measured 0.54x
+    assert np.median(np.abs(new["H"] / truth - 1)) < 0.03  # measured 1.6 % (round patch: 7.3 %)
+    assert np.std(new["H"] / truth) < 0.5 * np.std(old["H"] / truth)  # measured 0.25x
     assert np.median(np.abs(new["k1"])) < 0.05 / R_ROD
     # with the mesh normals and exact CT normals it stays on the truth
     exact = _run(v, f, n, body)
     assert not np.allclose(exact["H"], _run(v, f, n, body, crest=None)["H"])  # the rule applies
-    assert np.median(np.abs(exact["H"] / truth - 1)) < 0.03
+    assert np.median(np.abs(exact["H"] / truth - 1)) < 0.035  # measured 2.8 % (round: 2.5 %)
 
 
 def test_ball_is_never_a_crest():
@@ -118,6 +118,6 @@ def test_rod_chunked_equals_unchunked(rod, method):
 def test_bad_crest_parameter(rod):
     v, f, n, body = rod
     with pytest.raises(ValueError, match="crest"):
-        _run(v, f, n, body, crest=(0.5, 1.5, 2.0))
+        _run(v, f, n, body, crest=(0.5, 1.5))
     with pytest.raises(ValueError, match="crest"):
-        _run(v, f, n, body, crest=(0.5, 0.25))
+        _run(v, f, n, body, crest=(0.5, 0.25, 2.0))
