@@ -6,7 +6,8 @@
 variants: ``spline@3``, ``two-stage@4/3``, ``two-stage@6/3``, ``two-stage-spline@5/3``.
 
 ``adaptive`` is the project's own estimator (``tasks.adaptive``: a Gaussian-weighted fit of the
-normal field on a per-vertex radius clip(0.8/|k|max, 1, 10) mm); ``adaptive@R`` caps the radius
+normal field on a per-vertex radius clip(0.8/|k|max, 1, 10) mm, stretched along fold crests);
+``adaptive@R`` caps the radius
 at R mm. ``adaptive-psf`` (``adaptive-psf@R``) is the same estimator with the scanner's blur
 undone (``tasks.psf``: the PSF sigma measured from the CT's edge profile, once per dataset;
 docs/curvature.md). ``normal-fit@R`` is the same fit at one fixed radius R (a candidate kept for the

@@ -209,7 +209,8 @@ def test_thin_fold_crest_uses_the_mesh_normals_on_a_fine_grid():
     """The 2 mm fold on the 0.7 mm grid: the CT normals, smoothed by the derivative filter
     across the thin fold, read the crest about 13 % flat; the thin-crest rule hands such
     crests to the mesh normals where the mesh samples them finely (full run: median |dH|
-    0.026 mm^-1 against 0.068 without the rule; trimesh's best 0.054)."""
+    0.026 mm^-1 against 0.068 without the rule, 0.014 with the crest patch too; trimesh's
+    best 0.054)."""
     from ctc_cad.tasks.adaptive import adaptive_curvature
     from ctc_cad.tasks.neighbourhood import mesh_adjacency
 
@@ -232,3 +233,20 @@ def test_thin_fold_crest_uses_the_mesh_normals_on_a_fine_grid():
     a = adaptive_curvature(v, n, ip, ix, seeds=seeds, faces=f)
     b = adaptive_curvature(v, n, ip, ix, seeds=seeds, faces=f, thin=None)
     assert np.median(np.abs(a["H"] - b["H"])) < 1e-12
+
+
+def test_crest_patch_on_the_fold_across_1_5_mm_slices(fold):
+    """The 2.5 mm fold on 1.5 mm slices, 20 HU: the crest patch (an ellipse stretched along the
+    ridge) averages the noise along the crest (docs/curvature.md, "Fold crests on 1.5 mm
+    slices": 0.0078 mm^-1 against 0.0127 with round patches; trimesh's best 0.0122)."""
+    from ctc_cad.tasks.adaptive import adaptive_curvature
+    from ctc_cad.tasks.neighbourhood import mesh_adjacency
+
+    surf, seeds, truth, out = fold
+    v, n, f = surf["verts"], surf["normals"], surf["faces"]
+    ip, ix = mesh_adjacency(f, len(v))
+    patch = out["adaptive"][1]
+    round_ = pa.score(adaptive_curvature(v, n, ip, ix, seeds=seeds, faces=f, crest=None), truth)
+    assert patch["med_dH"] < 0.010
+    assert round_["med_dH"] > 1.3 * patch["med_dH"]
+    assert patch["nan_frac"] == 0 and patch["polyp_like"] == 0
