@@ -7,11 +7,11 @@ variants: ``spline@3``, ``two-stage@4/3``, ``two-stage@6/3``, ``two-stage-spline
 
 ``adaptive`` is the project's own estimator (``tasks.adaptive``: a Gaussian-weighted fit of the
 normal field on a per-vertex radius clip(0.8/|k|max, 1, 10) mm, stretched along fold crests);
-``adaptive@R`` caps the radius
-at R mm. ``adaptive-psf`` (``adaptive-psf@R``) is the same estimator with the scanner's blur
-undone (``tasks.psf``: the PSF sigma measured from the CT's edge profile, once per dataset;
-docs/curvature.md). ``normal-fit@R`` is the same fit at one fixed radius R (a candidate kept for the
-comparison in docs/curvature.md).
+``adaptive@R`` caps the radius at R mm. ``adaptive-psf`` (``adaptive-psf@R``), the default, is
+the same estimator with the scanner's blur undone (``tasks.psf``: the PSF sigma measured from the
+CT's edge profile, once per dataset; docs/curvature.md); ``adaptive`` stays the uncorrected form
+under its own name. ``normal-fit@R`` is the same fit at one fixed radius R (a candidate kept for
+the comparison in docs/curvature.md).
 """
 
 from __future__ import annotations
@@ -19,7 +19,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 PATCH_MODELS = ("paraboloid", "quadratic", "spline")
-DEFAULT_METHODS = "kernel,two-stage,adaptive"
+# the paper's kernel and two-stage beside the project's own, blur-corrected estimator
+# (docs/curvature.md, "Should it be the default?")
+DEFAULT_METHODS = "kernel,two-stage,adaptive-psf"
 # The paper's five curves of Fig. 8.
 PAPER_METHODS = "kernel,two-stage@4/3,two-stage@5/3,two-stage@6/3,two-stage-spline@5/3"
 

@@ -26,7 +26,7 @@ from typing import overload
 import numpy as np
 
 from . import validate
-from .methods import Estimator, parse_estimator, parse_methods
+from .methods import DEFAULT_METHODS, Estimator, parse_estimator, parse_methods
 from .types import CURVATURE_FIELDS, CurvatureTable, SurfaceMesh
 
 __all__ = ["prepare_surface", "estimate", "surface_curvature", "CURVATURE_FIELDS"]
@@ -217,7 +217,7 @@ def _psf_sigma(mesh, volume, spacing, origin, given):
     return float(sigma)
 
 
-def surface_curvature(hu, *, spacing, origin=(0.0, 0.0, 0.0), methods="kernel,two-stage,adaptive") -> dict:
+def surface_curvature(hu, *, spacing, origin=(0.0, 0.0, 0.0), methods=DEFAULT_METHODS) -> dict:
     """Colon-wall mesh of a CT volume and per-vertex curvature by each estimator.
 
     Returns

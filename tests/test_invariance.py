@@ -10,7 +10,7 @@ import pytest
 from bench_modules import load_benchmark
 from skimage.measure import marching_cubes
 
-from ctc_cad.tasks.methods import DEFAULT_METHODS, PATCH_MODELS
+from ctc_cad.tasks.methods import DEFAULT_METHODS, PATCH_MODELS, parse_estimator
 from ctc_cad.tasks.pipeline import estimate, prepare_surface
 from ctc_cad.tasks.surface import mesh_vertex_normals
 
@@ -21,8 +21,10 @@ MESH_ESTIMATORS = (
     "two-stage-spline",
     "two-stage@4/2",
     "normal-fit@3",
+    "adaptive",  # the uncorrected form of the default adaptive-psf
     "adaptive@6",
 )
+DEFAULTS = tuple(DEFAULT_METHODS.split(","))
 
 
 def _relabelled(verts, normals, faces, seed):
@@ -65,18 +67,26 @@ def _check(a, b, name):
     assert rel.max() <= 1e-9, f"{name}: max relative change {rel.max():.3g}"
 
 
-@pytest.mark.parametrize(
-    "method", MESH_ESTIMATORS + tuple(m for m in DEFAULT_METHODS.split(",") if m != "kernel")
-)
+def test_the_default_is_the_blur_corrected_estimator():
+    """The paper's kernel and two-stage beside the project's own, PSF-corrected estimator."""
+    assert DEFAULTS == ("kernel", "two-stage", "adaptive-psf")
+    est = parse_estimator(DEFAULTS[-1])
+    assert est.kind == "adaptive" and est.psf
+    assert not parse_estimator("adaptive").psf  # the uncorrected form keeps its name
+
+
+@pytest.mark.parametrize("method", MESH_ESTIMATORS + tuple(m for m in DEFAULTS if m != "kernel"))
 def test_ball_numbering_invariance(ball, method):
     v, n, f = ball
     v2, n2, f2, perm, inv = _relabelled(v, n, f, seed=3)
-    a = estimate(v, n, f, method)["H"]
-    b = estimate(v2, n2, f2, method)["H"][inv]
+    # no volume here to measure the blur from: a fixed sigma for adaptive-psf
+    kw = {"psf_sigma_mm": 0.7} if parse_estimator(method).psf else {}
+    a = estimate(v, n, f, method, **kw)["H"]
+    b = estimate(v2, n2, f2, method, **kw)["H"][inv]
     _check(a, b, method)
 
 
-@pytest.mark.parametrize("method", MESH_ESTIMATORS + tuple(DEFAULT_METHODS.split(",")))
+@pytest.mark.parametrize("method", MESH_ESTIMATORS + DEFAULTS)
 def test_ct_tube_numbering_invariance(ct_tube, method):
     ph, surf = ct_tube
     v, n, f = surf["verts"], surf["normals"], surf["faces"]
@@ -111,13 +121,17 @@ def test_default_agrees_on_an_axis_flipped_volume(ct_tube, axis):
     # score the tube's wall (H = 1/(2R)), not its flat end caps where H = 0
     q = surf["verts"] - load_benchmark("phantom_accuracy").OFFSET
     wall = (np.abs(np.hypot(q[:, 0], q[:, 2]) - 6.0) < 1.0) & (np.abs(q[:, 1]) < 8.0)
-    for method in DEFAULT_METHODS.split(","):
-        if method == "kernel":
+    kw = {"spacing": ph.spacing, "origin": ph.origin}
+    for method in dict.fromkeys([*DEFAULTS, "adaptive"]):
+        est = parse_estimator(method)
+        if est.kind == "kernel":
             continue
-        a = estimate(surf["verts"], surf["normals"], surf["faces"], method)["H"]
-        b = estimate(surf2["verts"], surf2["normals"], f2, method)["H"]
+        # adaptive-psf measures the blur sigma on each copy from its own volume
+        a = estimate(surf, method, volume=surf["clean"], **kw)["H"]
+        b = estimate(surf2, method, volume=surf2["clean"], **kw)["H"]
         ok = (dist < 1e-6) & wall[match]
+        assert ok.sum() > 500
         rel = np.abs(a[match[ok]] - b[ok]) / np.abs(a[match[ok]])
         print(method, axis, np.median(rel))
-        if method == "adaptive":
-            assert np.median(rel) <= 0.01  # measured 0.5-0.7 %
+        if est.kind == "adaptive":
+            assert np.median(rel) <= 0.01  # measured 0.28-0.68 %

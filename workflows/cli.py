@@ -190,7 +190,8 @@ def _add_run_parser(sub: _Subparsers) -> None:
         default=parse_methods(DEFAULT_METHODS),
         help=f"comma-separated estimators (default {DEFAULT_METHODS}); "
         "kernel, paraboloid, quadratic, spline[@R], two-stage[@R1/R2], two-stage-spline[@R1/R2], "
-        "adaptive[@RMAX] (the project's own), normal-fit@R",
+        "adaptive[@RMAX] (the project's own), adaptive-psf[@RMAX] (the same with the scan's blur "
+        "undone), normal-fit@R",
     )
     _add_scheduler_options(p)
     p.add_argument(
