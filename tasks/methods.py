@@ -19,8 +19,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 PATCH_MODELS = ("paraboloid", "quadratic", "spline")
-# the paper's kernel and two-stage beside the project's own, blur-corrected estimator
-# (docs/curvature.md, "Should it be the default?")
+# the paper's kernel and two-stage beside the project's own, blur-corrected estimator (why it
+# is the default: docs/curvature.md, "Undoing the scanner's blur")
 DEFAULT_METHODS = "kernel,two-stage,adaptive-psf"
 # The paper's five curves of Fig. 8.
 PAPER_METHODS = "kernel,two-stage@4/3,two-stage@5/3,two-stage@6/3,two-stage-spline@5/3"
