@@ -5,13 +5,13 @@
 ``two-stage-spline`` (spline 5 mm, then spline 3 mm). A radius suffix selects the paper's
 variants: ``spline@3``, ``two-stage@4/3``, ``two-stage@6/3``, ``two-stage-spline@5/3``.
 
-``adaptive`` is the project's own estimator (``tasks.adaptive``: a Gaussian-weighted fit of the
-normal field on a per-vertex radius clip(0.8/|k|max, 1, 10) mm, stretched along fold crests);
-``adaptive@R`` caps the radius at R mm. ``adaptive-psf`` (``adaptive-psf@R``), the default, is
-the same estimator with the scanner's blur undone (``tasks.psf``: the PSF sigma measured from the
-CT's edge profile, once per dataset; docs/curvature.md); ``adaptive`` stays the uncorrected form
-under its own name. ``normal-fit@R`` is the same fit at one fixed radius R (a candidate kept for
-the comparison in docs/curvature.md).
+``adaptive`` is the project's own estimator and the default (``tasks.adaptive``: a
+Gaussian-weighted fit of the normal field on a per-vertex radius clip(0.8/|k|max, 1, 10) mm,
+stretched along fold crests); ``adaptive@R`` caps the radius at R mm. ``adaptive-psf``
+(``adaptive-psf@R``) is the same estimator with the scanner's blur undone (``tasks.psf``: the PSF
+sigma measured from the CT's edge profile, once per dataset; opt-in, docs/curvature.md).
+``normal-fit@R`` is the same fit at one fixed radius R (a candidate kept for the comparison in
+docs/curvature.md).
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 PATCH_MODELS = ("paraboloid", "quadratic", "spline")
-# the paper's kernel and two-stage beside the project's own, blur-corrected estimator (why it
-# is the default: docs/curvature.md, "Undoing the scanner's blur")
-DEFAULT_METHODS = "kernel,two-stage,adaptive-psf"
+# the paper's kernel and two-stage beside the project's own estimator; adaptive-psf is not the
+# default while a whole CLI run with it is slower than with the kernel method (BENCHMARKS.md)
+DEFAULT_METHODS = "kernel,two-stage,adaptive"
 # The paper's five curves of Fig. 8.
 PAPER_METHODS = "kernel,two-stage@4/3,two-stage@5/3,two-stage@6/3,two-stage-spline@5/3"
 

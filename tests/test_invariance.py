@@ -21,8 +21,8 @@ MESH_ESTIMATORS = (
     "two-stage-spline",
     "two-stage@4/2",
     "normal-fit@3",
-    "adaptive",  # the uncorrected form of the default adaptive-psf
     "adaptive@6",
+    "adaptive-psf",  # the blur-corrected, opt-in form of the default adaptive
 )
 DEFAULTS = tuple(DEFAULT_METHODS.split(","))
 
@@ -67,15 +67,18 @@ def _check(a, b, name):
     assert rel.max() <= 1e-9, f"{name}: max relative change {rel.max():.3g}"
 
 
-def test_the_default_is_the_blur_corrected_estimator():
-    """The paper's kernel and two-stage beside the project's own, PSF-corrected estimator."""
-    assert DEFAULTS == ("kernel", "two-stage", "adaptive-psf")
+def test_the_default_is_the_uncorrected_adaptive_estimator():
+    """The paper's kernel and two-stage beside the project's own estimator, without the PSF
+    correction (adaptive-psf stays opt-in: docs/curvature.md, "Undoing the scanner's blur")."""
+    assert DEFAULTS == ("kernel", "two-stage", "adaptive")
     est = parse_estimator(DEFAULTS[-1])
-    assert est.kind == "adaptive" and est.psf
-    assert not parse_estimator("adaptive").psf  # the uncorrected form keeps its name
+    assert est.kind == "adaptive" and not est.psf
+    assert parse_estimator("adaptive-psf").psf
 
 
-@pytest.mark.parametrize("method", MESH_ESTIMATORS + tuple(m for m in DEFAULTS if m != "kernel"))
+@pytest.mark.parametrize(
+    "method", tuple(dict.fromkeys(MESH_ESTIMATORS + tuple(m for m in DEFAULTS if m != "kernel")))
+)
 def test_ball_numbering_invariance(ball, method):
     v, n, f = ball
     v2, n2, f2, perm, inv = _relabelled(v, n, f, seed=3)
@@ -86,7 +89,7 @@ def test_ball_numbering_invariance(ball, method):
     _check(a, b, method)
 
 
-@pytest.mark.parametrize("method", MESH_ESTIMATORS + DEFAULTS)
+@pytest.mark.parametrize("method", tuple(dict.fromkeys(MESH_ESTIMATORS + DEFAULTS)))
 def test_ct_tube_numbering_invariance(ct_tube, method):
     ph, surf = ct_tube
     v, n, f = surf["verts"], surf["normals"], surf["faces"]
@@ -122,7 +125,7 @@ def test_default_agrees_on_an_axis_flipped_volume(ct_tube, axis):
     q = surf["verts"] - load_benchmark("phantom_accuracy").OFFSET
     wall = (np.abs(np.hypot(q[:, 0], q[:, 2]) - 6.0) < 1.0) & (np.abs(q[:, 1]) < 8.0)
     kw = {"spacing": ph.spacing, "origin": ph.origin}
-    for method in dict.fromkeys([*DEFAULTS, "adaptive"]):
+    for method in dict.fromkeys([*DEFAULTS, "adaptive-psf"]):
         est = parse_estimator(method)
         if est.kind == "kernel":
             continue
