@@ -15,7 +15,6 @@ name, so two cohorts' P001 stay two patients).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -25,7 +24,7 @@ from ctc_cad.storage import results as rs
 from ctc_cad.tasks.classifier import score_marks
 from ctc_cad.tasks.evaluation import froc_bootstrap, froc_inputs, froc_thresholds
 from ctc_cad.workflows.classify import read_model
-from ctc_cad.workflows.train import load_training_set
+from ctc_cad.workflows.train import load_training_cohorts
 
 LEVELS = (1.0, 2.0, 3.0, 4.0, 6.0, 8.0)
 
@@ -39,13 +38,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     model = read_model(args.model)
     names = [args.method] if args.method else model.get("methods") or [model.get("method") or "kernel"]
-    tables, truths = {}, {}
-    for res in args.results:
-        summary = json.loads((res / "summary.json").read_text())
-        t, g = load_training_set(res, summary, names)
-        pre = f"{res.name}:" if len(args.results) > 1 else ""
-        tables.update({pre + d: v for d, v in t.items()})
-        truths.update({pre + d: dict(v, patient_id=pre + str(v["patient_id"])) for d, v in g.items()})
+    tables, truths = load_training_cohorts(args.results, names)
     scored = {}
     n_det = n_tp = 0
     for d, t in tables.items():

@@ -23,55 +23,36 @@ import sys
 from pathlib import Path
 
 from ctc_cad.storage import results as rs
-from ctc_cad.tasks.training import FEATURE_GROUPS, MODEL_FEATURES, fit_model
+from ctc_cad.tasks.training import FEATURE_GROUPS, MODEL_FEATURES
 from ctc_cad.workflows.train import (
     DEFAULT_FP_CONFIDENCE,
     DEFAULT_TRAIN_KIND,
     DEFAULT_TRAIN_METHODS,
     DEFAULT_TRAIN_RULES,
-    load_training_set,
+    fit_detector,
+    load_training_cohorts,
 )
 
 
 def _fit(
-    results,
-    summary,
-    method,
-    kind,
-    fp_target,
-    folds,
-    ablation=True,
-    without=(),
-    fp_confidence=None,
-    rules=("paper",),
+    results, method, kind, fp_target, folds, ablation=True, without=(), fp_confidence=None, rules=("paper",)
 ):
     names = method.split(",")
-    tables, truths = {}, {}
-    for res, summ in zip(results, summary, strict=True):
-        t, g = load_training_set(res, summ, names)
-        # several folders make one cohort: their datasets and patients prefixed by the folder's
-        # name, so two cohorts' P001 (and their polyps P001-01) stay two
-        pre = f"{res.name}:" if len(results) > 1 else ""
-        tables.update({pre + d: v for d, v in t.items()})
-        truths.update({pre + d: dict(v, patient_id=pre + str(v["patient_id"])) for d, v in g.items()})
+    tables, truths = load_training_cohorts(results, names)
     drop = {f for g in without for f in FEATURE_GROUPS[g]}
     features = tuple(f for f in MODEL_FEATURES if f not in drop)
-    model = fit_model(
+    return fit_detector(  # as ctc-cad train fits it
         tables,
         truths,
+        names,
+        rules=rules,
         kind=kind,
         fp_target=fp_target,
         fp_confidence=fp_confidence,
         n_splits=folds,
         ablation=ablation,
         features=features,
-        methods=names if len(names) > 1 or len(rules) > 1 else None,
-        rules=rules,
     )
-    model["training"]["method"] = method  # as ctc-cad train writes it
-    if len(names) == 1:
-        model["method"] = method
-    return model
 
 
 def main(argv=None) -> int:
@@ -93,10 +74,10 @@ def main(argv=None) -> int:
         help="leave a feature group out",
     )
     args = ap.parse_args(argv)
-    summary = [json.loads((r / "summary.json").read_text()) for r in args.results]
+    first = json.loads((args.results[0] / "summary.json").read_text())
     rules = tuple(r for r in args.rules.split(",") if r)
     if args.compare:
-        single = [e["name"] for e in summary[0]["params"]["estimators"]]
+        single = [e["name"] for e in first["params"]["estimators"]]
         methods = [*single, "kernel,two-stage", ",".join(single)] if len(single) > 2 else single
         print("method                     kind               cv sens>=6mm at 1/2/3/4 FP   all at 1/2/3 FP")
         ranked = []
@@ -104,7 +85,6 @@ def main(argv=None) -> int:
             for kind in ("logistic", "gradient-boosting"):
                 m = _fit(
                     args.results,
-                    summary,
                     method,
                     kind,
                     args.fp_target,
@@ -129,7 +109,6 @@ def main(argv=None) -> int:
         ap.error("--out is required without --compare")
     model = _fit(
         args.results,
-        summary,
         args.method,
         args.kind,
         args.fp_target,

@@ -27,12 +27,7 @@ from pathlib import Path
 from ctc_cad.storage import results as rs
 from ctc_cad.tasks.methods import parse_methods
 from ctc_cad.workflows.classify import match_inputs, pair_datasets
-from ctc_cad.workflows.dataset import (
-    BOUNDARY_MIN_MM,
-    _dataset_candidates,
-    _largest_patch_mm,
-    _match_candidates,
-)
+from ctc_cad.workflows.dataset import _dataset_candidates, _match_candidates, candidate_boundary_mm
 
 
 def _one(results: Path, store: str, dataset_id: str, methods: str) -> dict:
@@ -50,7 +45,7 @@ def _one(results: Path, store: str, dataset_id: str, methods: str) -> dict:
         merged,
         estimators,
         dataset_id=dataset_id,
-        boundary_mm=max(_largest_patch_mm(estimators), BOUNDARY_MIN_MM),
+        boundary_mm=candidate_boundary_mm(estimators),
     )
 
 

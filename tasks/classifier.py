@@ -46,6 +46,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from .candidates import RULES
+
 __all__ = [
     "MODEL_FORMAT",
     "METHOD_FEATURE",
@@ -163,8 +165,6 @@ def validate_model(model):
         if not (math.isfinite(merge) and merge > 0):
             raise ValueError("model 'merge_mm' must be a positive number of mm")
         m["methods"], m["merge_mm"] = list(methods), merge
-    from .candidates import RULES
-
     rules = model.get("rules", ["paper"])  # a model from before the cap rule: the paper's rows
     if not rules or not isinstance(rules, list) or set(map(str, rules)) - set(RULES):
         raise ValueError(f"model 'rules' must be a non-empty list of {RULES}, got {rules!r}")

@@ -8,9 +8,9 @@ never a ridge, is left exactly as before.
 
 import numpy as np
 import pytest
+from chunk_helpers import chunked_estimate
 from skimage.measure import marching_cubes
 
-from ctc_cad.tasks import meshchunks
 from ctc_cad.tasks.adaptive import adaptive_curvature
 from ctc_cad.tasks.methods import parse_estimator
 from ctc_cad.tasks.neighbourhood import mesh_adjacency
@@ -101,16 +101,7 @@ def test_rod_chunked_equals_unchunked(rod, method):
     est = parse_estimator(method)
     kw = {"psf_sigma_mm": 0.6} if est.psf else {}
     whole = estimate(v, n, f, est, **kw)
-    owner = meshchunks.balanced_owner(v, 5)
-    parts = meshchunks.split_mesh(v, f, owner, n_chunks=5, halo_mm=est.radius_mm + 1.0)
-    ids, vals = [], []
-    for p in parts:
-        if len(p["own"]):
-            ids.append(p["own_ids"])
-            vals.append(
-                estimate(v[p["vertex_ids"]], n[p["vertex_ids"]], p["faces"], est, seeds=p["own"], **kw)
-            )
-    merged = meshchunks.merge_chunk_values(len(v), ids, vals)
+    merged = chunked_estimate(v, n, f, est, n_chunks=5, **kw)
     for key in ("k1", "k2", "H", "K"):
         np.testing.assert_allclose(merged[key], whole[key], rtol=1e-10, atol=1e-12, equal_nan=True)
 

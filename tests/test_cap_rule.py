@@ -184,25 +184,11 @@ def test_models_score_the_rules_they_were_trained_on_and_merge_them_into_marks()
 
 def _two_rule_tables(n_patients, seed):
     """Kernel candidates of both rules: every false positive found by both (1 mm apart), the
-    polyp only by the cap rule in odd patients (a flat lesion) and only by the paper's filter in
-    even ones."""
-    from test_classifier import synthetic_tables
+    polyp only by the paper's filter in even patients and only by the cap rule (a flat lesion)
+    in odd ones."""
+    from test_classifier import two_source_tables
 
-    base, truths = synthetic_tables(n_patients, seed)
-    tables = {}
-    for name, t in base.items():
-        odd = int(name.split("_")[0][1:]) % 2
-        n = len(t["polyp_id"])
-        z = np.arange(n) * 20.0
-        keep_p, keep_c = np.ones(n, bool), np.ones(n, bool)
-        (keep_p if odd else keep_c)[0] = False  # the polyp is row 0
-        rows = {k: np.concatenate([np.asarray(v)[keep_p], np.asarray(v)[keep_c]]) for k, v in t.items()}
-        rows["rule"] = np.array(["paper"] * int(keep_p.sum()) + ["cap"] * int(keep_c.sum()))
-        rows["method"] = np.array(["kernel"] * len(rows["rule"]))
-        rows["z"] = np.concatenate([z[keep_p], z[keep_c] + 1.0])
-        rows["y"] = rows["x"] = np.zeros(len(rows["z"]))
-        tables[name] = rows
-    return tables, truths
+    return two_source_tables(n_patients, seed, column="rule", first="paper", second="cap", method="kernel")
 
 
 def test_a_model_of_both_rules_finds_what_either_finds():

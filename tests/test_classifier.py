@@ -223,24 +223,32 @@ def test_score_marks_merges_the_estimators_candidates_into_marks():
     assert mark.tolist() == [0, -1, 2, -1, -1, -1, -1]
 
 
-def _two_estimator_tables(n_patients, seed):
-    """synthetic_tables' candidates as kernel rows with a two-stage copy 1 mm away, except the
-    polyp: in even patients only the kernel finds it, in odd ones only two-stage."""
+def two_source_tables(n_patients, seed, *, column, first, second, **constant):
+    """synthetic_tables' candidates found by two sources (``column`` = ``first`` / ``second``,
+    a second copy 1 mm away), except the polyp: in even patients only ``first`` finds it, in
+    odd ones only ``second``. ``constant`` columns are added to every row."""
     base, truths = synthetic_tables(n_patients, seed)
     tables = {}
     for name, t in base.items():
         odd = int(name.split("_")[0][1:]) % 2
         n = len(t["polyp_id"])
         z = np.arange(n) * 20.0
-        keep_k = np.ones(n, bool)
-        keep_t = np.ones(n, bool)
-        (keep_k if odd else keep_t)[0] = False  # the polyp is row 0
-        rows = {k: np.concatenate([np.asarray(v)[keep_k], np.asarray(v)[keep_t]]) for k, v in t.items()}
-        rows["method"] = np.array(["kernel"] * int(keep_k.sum()) + ["two-stage"] * int(keep_t.sum()))
-        rows["z"] = np.concatenate([z[keep_k], z[keep_t] + 1.0])
+        keep_a = np.ones(n, bool)
+        keep_b = np.ones(n, bool)
+        (keep_a if odd else keep_b)[0] = False  # the polyp is row 0
+        rows = {k: np.concatenate([np.asarray(v)[keep_a], np.asarray(v)[keep_b]]) for k, v in t.items()}
+        rows[column] = np.array([first] * int(keep_a.sum()) + [second] * int(keep_b.sum()))
+        for k, v in constant.items():
+            rows[k] = np.array([v] * len(rows[column]))
+        rows["z"] = np.concatenate([z[keep_a], z[keep_b] + 1.0])
         rows["y"] = rows["x"] = np.zeros(len(rows["z"]))
         tables[name] = rows
     return tables, truths
+
+
+def _two_estimator_tables(n_patients, seed):
+    """Kernel and two-stage copies of every candidate; each polyp found by one of them only."""
+    return two_source_tables(n_patients, seed, column="method", first="kernel", second="two-stage")
 
 
 def test_fit_model_of_two_estimators_finds_what_either_finds_and_counts_marks():

@@ -9,10 +9,10 @@ back, i.e. make |k| smaller on the convex and on the concave side alike.
 import numpy as np
 import pytest
 from bench_modules import load_benchmark
+from chunk_helpers import chunked_estimate
 from scipy import optimize, stats
 from skimage.measure import marching_cubes
 
-from ctc_cad.tasks import meshchunks
 from ctc_cad.tasks.adaptive import adaptive_curvature
 from ctc_cad.tasks.methods import parse_estimator
 from ctc_cad.tasks.neighbourhood import mesh_adjacency, pseudo_geodesic_neighbourhood
@@ -293,17 +293,7 @@ def test_chunked_equals_unchunked():
     n = mesh_vertex_normals(v, f)
     est = parse_estimator("adaptive-psf")
     whole = estimate(v, n, f, est, psf_sigma_mm=0.7)
-    owner = meshchunks.balanced_owner(v, 5)
-    parts = meshchunks.split_mesh(v, f, owner, n_chunks=5, halo_mm=est.radius_mm + 1.0)
-    ids, vals = [], []
-    for p in parts:
-        if len(p["own"]):
-            ids.append(p["own_ids"])
-            sub = estimate(
-                v[p["vertex_ids"]], n[p["vertex_ids"]], p["faces"], est, seeds=p["own"], psf_sigma_mm=0.7
-            )
-            vals.append(sub.drop("seeds"))
-    merged = meshchunks.merge_chunk_values(len(v), ids, vals)
+    merged = chunked_estimate(v, n, f, est, n_chunks=5, psf_sigma_mm=0.7)
     for key in ("k1", "k2", "H", "K"):
         np.testing.assert_allclose(merged[key], whole[key], rtol=1e-10, atol=1e-12, equal_nan=True)
     assert not np.allclose(whole["H"], estimate(v, n, f, "adaptive")["H"])

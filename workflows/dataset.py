@@ -329,8 +329,7 @@ def _viewer_inputs(names, merged: dict, cands: dict) -> dict:
         v = merged[n]["values"]
         si = sphericity_index(v["k1"], v["k2"])
         per_vertex[n] = {"H": v["H"], "K": v["K"], "SI": si, "label": cands["labels"][n]}
-        if n in cands.get("cap_labels", {}):
-            per_vertex[n]["cap_label"] = cands["cap_labels"][n]
+        per_vertex[n]["cap_label"] = cands["cap_labels"][n]
     return {
         "frame": cands["frame"],
         "per_vertex": per_vertex,
@@ -361,6 +360,11 @@ def _largest_patch_mm(estimators) -> float:
     # the largest patch any estimator fits, which is what sees a cut; adaptive's radius_mm is
     # the halo its coarse cells need (19.9 mm), its largest patch is r1 (10 mm by default)
     return max([e.r1 if e.kind == "adaptive" else e.radius_mm for e in estimators] + [0.0])
+
+
+def candidate_boundary_mm(estimators) -> float:
+    """Radius (mm) around an open mesh boundary whose vertices never enter a candidate."""
+    return max(_largest_patch_mm(estimators), BOUNDARY_MIN_MM)
 
 
 def chunks_for(store, *, chunk_mm: float | None = None) -> int:
@@ -449,7 +453,7 @@ def dataset_graph(
         merged,
         estimators,
         dataset_id=dataset_id,
-        boundary_mm=max(_largest_patch_mm(estimators), BOUNDARY_MIN_MM),
+        boundary_mm=candidate_boundary_mm(estimators),
         model=model,
         dask_key_name=f"candidates-{tag}",
     )

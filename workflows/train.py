@@ -15,6 +15,7 @@ synthetic truth a run already used.
 from __future__ import annotations
 
 import csv
+import json
 import math
 import sys
 from pathlib import Path
@@ -112,6 +113,44 @@ def load_training_set(results_dir, summary, method, *, truth=None, stores=None):
     return tables, truths
 
 
+def fit_detector(tables, truths, names, *, rules=DEFAULT_TRAIN_RULES, **fit_options) -> dict:
+    """``tasks.training.fit_model`` on the candidates of the estimators ``names`` and the
+    candidate ``rules``, as ``ctc-cad train`` fits them: several estimators or rules make one
+    model whose candidates of one spot merge into marks; the model records which estimators it
+    scores (``method`` for one, ``methods`` for several) and ``training["method"]``."""
+    from ctc_cad.tasks.training import fit_model
+
+    names, rules = list(names), tuple(rules)
+    model = fit_model(
+        tables,
+        truths,
+        methods=names if len(names) > 1 or len(rules) > 1 else None,
+        rules=rules,
+        **fit_options,
+    )
+    model["training"]["method"] = ",".join(names)
+    if len(names) == 1:
+        model["method"] = names[0]  # the candidates it scores (several: model["methods"])
+    return model
+
+
+def load_training_cohorts(results_dirs, method) -> tuple[dict, dict]:
+    """:func:`load_training_set` of several finished results folders as one cohort. With more
+    than one folder, datasets and patients are prefixed by the folder's name, so two cohorts'
+    P001 (and their polyps P001-01) stay two patients. Store paths in each summary.json are
+    read relative to the current folder, as in :func:`load_training_set`."""
+    results_dirs = [Path(r) for r in results_dirs]
+    tables: dict = {}
+    truths: dict = {}
+    for res in results_dirs:
+        summary = json.loads((res / "summary.json").read_text())
+        t, g = load_training_set(res, summary, method)
+        pre = f"{res.name}:" if len(results_dirs) > 1 else ""
+        tables.update({pre + d: v for d, v in t.items()})
+        truths.update({pre + d: dict(v, patient_id=pre + str(v["patient_id"])) for d, v in g.items()})
+    return tables, truths
+
+
 def train_command(
     inputs,
     out,
@@ -137,7 +176,6 @@ def train_command(
     cross-validated operating point and the features that weigh most).
     """
     from ctc_cad.tasks.methods import parse_methods
-    from ctc_cad.tasks.training import fit_model
 
     from .cohort import run_cohort
 
@@ -168,20 +206,16 @@ def train_command(
         for s in rs.find_stores(inputs)
     }
     tables, truths = load_training_set(results, summary, names, truth=truth_map, stores=stores)
-    model = fit_model(
+    model = fit_detector(
         tables,
         truths,
+        names,
+        rules=rules,
         kind=kind,
         fp_target=fp_target,
         fp_confidence=fp_confidence,
         min_vertices=min_vertices,
-        # several estimators or rules: their candidates of one spot are merged into marks
-        methods=names if len(names) > 1 or len(rules) > 1 else None,
-        rules=rules,
     )
-    model["training"]["method"] = ",".join(names)
-    if len(names) == 1:
-        model["method"] = names[0]  # the candidates it scores (several: model["methods"])
     out.parent.mkdir(parents=True, exist_ok=True)
     rs.write_json(out, model)
     tr = model["training"]
