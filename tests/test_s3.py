@@ -63,6 +63,10 @@ def _start_seaweedfs(root: Path):
     args = [weed, "server", "-ip=127.0.0.1", "-ip.bind=127.0.0.1", f"-dir={root / 'data'}", "-s3"]
     args += [f"-s3.config={root / 's3.json'}", "-master.volumeSizeLimitMB=64", "-volume.max=16"]
     args += ["-s3.port.iceberg=0", "-s3.port.lance=0", "-volume.preStopSeconds=0"]
+    # weed turns every volume read-only (each PUT then fails with InternalError) once the host's
+    # disk is under 1 % free; on a large shared CI disk that is gigabytes, while the test writes
+    # tens of MB, so the floor is an absolute one
+    args += ["-volume.minFreeSpace=256MiB"]
     # its unix sockets in the test's folder, not in /tmp where they would outlive the server
     args += [f"-filer.localSocket={root / 'filer.sock'}", f"-s3.localSocket={root / 's3.sock'}"]
     args += [f"-{n}.port={p}" for n, p in ports.items()] + [f"-{n}.port.grpc={p}" for n, p in grpc.items()]
