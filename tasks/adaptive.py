@@ -676,10 +676,14 @@ def adaptive_curvature(
     if psf_sigma:  # None or 0: the uncorrected estimator, bitwise
         from .psf import psf_corrected_shape
 
+        cache: dict = {}  # the mesh's edge lengths and coarse cells, made once for both calls
+
         def shape_at(ids):
             # the r_fine neighbourhoods the fine pass searched are kept for the Hessian fit
             kept: list = []
-            out = _shape_operators(verts, normals, mesh_n, graph, indptr, indices, ids, keep=kept, **params)
+            out = _shape_operators(
+                verts, normals, mesh_n, graph, indptr, indices, ids, keep=kept, cache=cache, **params
+            )
             return (*out, kept)
 
         Sop, radius, n_samples = psf_corrected_shape(
@@ -721,21 +725,27 @@ def _shape_operators(
     block_size,
     crest=None,
     keep=None,
+    cache=None,
 ):
     """Shape operators (a, b, c) of ``seeds`` in the frames ``local_frames(normals[seeds])``,
     (S, 3), with the second-pass radius (S,) and sample counts (S,): ``adaptive_curvature``
     without the final eigenvalues. Each seed's result does not depend on the other seeds.
-    ``keep`` (a list): the r_fine neighbourhoods of the vertex-level seeds are appended to it."""
+    ``keep`` (a list): the r_fine neighbourhoods of the vertex-level seeds are appended to it.
+    ``cache`` (a dict): what depends on the mesh alone (edge lengths, coarse cells), kept for
+    the next call on the same mesh (the PSF correction calls twice)."""
     S = len(seeds)
     Sop = np.full((S, 3), np.nan)
     radius = np.empty(S)
     n_samples = np.zeros(S, np.int64)
-    # longest edge at each vertex: the mesh's own sampling there (1.5 mm slices: ~1.6 mm)
-    gptr, elen = graph.parts[1], graph.parts[3]
-    longest = np.zeros(len(verts))
-    has = np.diff(gptr) > 0
-    if elen.size:
-        longest[has] = np.maximum.reduceat(elen, gptr[:-1][has])
+    cache = {} if cache is None else cache
+    if "longest" not in cache:
+        # longest edge at each vertex: the mesh's own sampling there (1.5 mm slices: ~1.6 mm)
+        gptr, elen = graph.parts[1], graph.parts[3]
+        cache["longest"] = np.zeros(len(verts))
+        has = np.diff(gptr) > 0
+        if elen.size:
+            cache["longest"][has] = np.maximum.reduceat(elen, gptr[:-1][has])
+    longest = cache["longest"]
     fit = {"r0": r0, "c": c, "r_min": r_min, "r_max": r_max, "r_fine": r_fine, "sigma_frac": sigma_frac}
     for k in range(0, S, int(block_size)):
         sl = slice(k, min(S, k + int(block_size)))
@@ -754,21 +764,10 @@ def _shape_operators(
         )
     coarse = np.flatnonzero(radius > r_fine)
     if len(coarse):
+        if "cells" not in cache:
+            cache["cells"] = _coarse_cells(verts, graph.parts[1], graph.parts[2], mesh_n, normals, cell_mm)
         _coarse_fit(
-            verts,
-            normals,
-            mesh_n,
-            graph,
-            indptr,
-            indices,
-            seeds,
-            coarse,
-            radius,
-            r_max,
-            cell_mm,
-            sigma_frac,
-            Sop,
-            n_samples,
+            verts, normals, seeds, coarse, radius, r_max, cell_mm, sigma_frac, Sop, n_samples, cache["cells"]
         )
     return Sop, radius, n_samples
 
@@ -871,14 +870,12 @@ def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, th
     return Sop, r, n_samples
 
 
-def _coarse_fit(
-    verts, normals, mesh_n, graph, indptr, indices, seeds, rows, radius, r_max, h, sigma_frac, Sop, n_samples
-):
-    """Fits of ``seeds[rows]`` on the coarse cells (see ``adaptive_curvature``), into Sop."""
+def _coarse_fit(verts, normals, seeds, rows, radius, r_max, h, sigma_frac, Sop, n_samples, cells):
+    """Fits of ``seeds[rows]`` on the coarse cells (``cells``: :func:`_coarse_cells` of the
+    mesh; see ``adaptive_curvature``), into Sop."""
     from .neighbourhood import pseudo_geodesic_neighbourhood
 
-    ptr, idx = graph.parts[1], graph.parts[2]
-    cell, cp, agg, cg, cptr, cidx = _coarse_cells(verts, ptr, idx, mesh_n, normals, h)
+    cell, cp, agg, cg, cptr, cidx = cells
     # seeds grouped by cell: the seeds of one cell read the same row of cells one after the
     # other, while it is in the cache (each seed's own sums are unchanged)
     rows = rows[np.argsort(cell[seeds[rows]], kind="stable")]

@@ -346,20 +346,36 @@ def profile_vertices(verts: np.ndarray, faces: np.ndarray | None = None, n_sampl
     """About ``n_sample`` vertices spread over the surface, chosen by position only: in each
     cell of a grid of spacing L (L^2 = area / n_sample, on a 0.25 mm scale so that rounding
     never moves it), the vertex nearest the cell's centre (ties by position)."""
+    verts = np.asarray(verts, dtype=np.float64)
+    if len(verts) == 0:
+        return np.zeros(0, np.int64)
     if faces is not None and len(faces):
         e1 = verts[faces[:, 1]] - verts[faces[:, 0]]
         e2 = verts[faces[:, 2]] - verts[faces[:, 0]]
-        area = 0.5 * float(np.linalg.norm(np.cross(e1, e2), axis=1).sum())
+        cross = [e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1], e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]]
+        cross.append(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+        area = 0.5 * float(np.sqrt(cross[0] ** 2 + cross[1] ** 2 + cross[2] ** 2).sum())
     else:
         area = 0.5 * len(verts)  # about 0.5 mm^2 per vertex of a CT mesh
     L = max(0.25, 0.25 * round(4.0 * np.sqrt(area / max(n_sample, 1))))
     cell = np.floor(verts / L)
     off = np.linalg.norm(verts - (cell + 0.5) * L, axis=1)
-    order = np.lexsort((verts[:, 2], verts[:, 1], verts[:, 0], off, cell[:, 2], cell[:, 1], cell[:, 0]))
-    c = cell[order]
-    first = np.ones(len(order), bool)
-    first[1:] = np.any(c[1:] != c[:-1], axis=1)
-    return np.sort(order[first])
+    # one integer per cell, ordered as (z, y, x) cells are: a sort of one key, not seven
+    ci = (cell - cell.min(axis=0)).astype(np.int64)
+    span = ci.max(axis=0) + 1
+    key = (ci[:, 0] * span[1] + ci[:, 1]) * span[2] + ci[:, 2]
+    order = np.argsort(key, kind="stable")
+    k = key[order]
+    start = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    group = np.repeat(np.arange(len(start)), np.diff(np.r_[start, len(k)]))
+    # the vertex nearest its cell's centre; a tie goes to the smallest z, then y, then x
+    o = off[order]
+    best = o == np.minimum.reduceat(o, start)[group]
+    tied = order[best]
+    pick = np.lexsort((verts[tied, 2], verts[tied, 1], verts[tied, 0], group[best]))
+    g = group[best][pick]
+    first = np.r_[True, g[1:] != g[:-1]]
+    return np.sort(tied[pick][first])
 
 
 def edge_profile(
@@ -408,8 +424,6 @@ def edge_profile(
     dict
         ``edges`` (B + 1,) mm, ``count`` (B,), ``sum`` (B,) HU.
     """
-    from scipy.spatial import cKDTree
-
     vol = np.asarray(volume)
     sp = np.asarray(spacing, dtype=np.float64)
     org = np.asarray(origin, dtype=np.float64)
@@ -441,7 +455,13 @@ def edge_profile(
     )
     vox = vox[ok]  # (a voxel near two picked vertices counts twice: additive over picks)
     pts = org + (vox + off) * sp
-    dist, near = cKDTree(verts).query(pts, distance_upper_bound=reach)
+    # the tree over the vertices within reach of these voxels only (a picked subset of a large
+    # mesh, as the chunked workflow profiles it, would otherwise index every vertex each call)
+    box_lo, box_hi = (pts.min(axis=0) - reach, pts.max(axis=0) + reach) if len(pts) else (0.0, -1.0)
+    cand = np.flatnonzero(np.all((verts >= box_lo) & (verts <= box_hi), axis=1))
+    dist, near = np.full(len(pts), np.inf), np.zeros(len(pts), np.int64)
+    if len(cand):
+        dist, near = _nearest_by_position(verts, cand, pts, reach)
     ok = np.isfinite(dist)
     d = np.einsum("ij,ij->i", pts[ok] - verts[near[ok]], normals[near[ok]])
     hu = vol[tuple(vox[ok].T)].astype(np.float64)
@@ -450,6 +470,27 @@ def edge_profile(
     count += np.bincount(b[keep], minlength=len(count))
     total += np.bincount(b[keep], hu[keep], minlength=len(count))
     return {"edges": edges, "count": count, "sum": total}
+
+
+def _nearest_by_position(verts: np.ndarray, cand: np.ndarray, pts: np.ndarray, reach: float):
+    """Distance to and index of the nearest of ``verts[cand]`` within ``reach`` of each point
+    (inf, 0 when none). Voxel centres and marching-cubes vertices share a grid, so equal
+    distances are common: a tie goes to the vertex first in (z, y, x) order, whatever the
+    numbering or the set the tree was built on."""
+    from scipy.spatial import cKDTree
+
+    k = min(8, len(cand))  # more ties than that at one voxel centre: not on a marching-cubes mesh
+    dist, hit = cKDTree(verts[cand]).query(pts, k=k, distance_upper_bound=reach)
+    dist, hit = dist.reshape(len(pts), k), hit.reshape(len(pts), k)
+    found = hit < len(cand)  # (hit == len(cand): no vertex within reach, dist inf)
+    pos = verts[cand[np.where(found, hit, 0)]]
+    tie = found & (dist == dist[:, :1])
+    for axis in range(3):  # among the tied, the smallest z, then y, then x
+        coord = np.where(tie, pos[..., axis], np.inf)
+        tie &= coord == coord.min(axis=1, keepdims=True)
+    first = np.argmax(tie, axis=1)
+    rows = np.arange(len(pts))
+    return dist[:, 0], np.where(found[:, 0], cand[hit[rows, first] * found[rows, first]], 0)
 
 
 def add_profiles(a: dict, b: dict) -> dict:

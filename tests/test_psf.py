@@ -17,7 +17,15 @@ from ctc_cad.tasks.adaptive import adaptive_curvature
 from ctc_cad.tasks.methods import parse_estimator
 from ctc_cad.tasks.neighbourhood import mesh_adjacency, pseudo_geodesic_neighbourhood
 from ctc_cad.tasks.pipeline import estimate, prepare_surface
-from ctc_cad.tasks.psf import blur_weight, edge_profile, hessian_of_field, psf_sigma, undo_blur
+from ctc_cad.tasks.psf import (
+    add_profiles,
+    blur_weight,
+    edge_profile,
+    hessian_of_field,
+    profile_vertices,
+    psf_sigma,
+    undo_blur,
+)
 from ctc_cad.tasks.surface import mesh_vertex_normals
 
 pa = load_benchmark("phantom_accuracy")
@@ -150,6 +158,56 @@ def test_sigma_recovered_on_volumes_of_known_blur(sigma, grid):
     assert abs(got["sigma_mm"] / sigma - 1.0) < 0.1  # measured: +0.3 to +5.6 % (docs/curvature.md)
     assert abs(got["contrast_hu"] / (pa.TISSUE_HU - pa.AIR_HU) - 1.0) < 0.05
     assert prof["count"].sum() > 5000
+
+
+def test_profile_vertices_is_the_vertex_nearest_each_cells_centre():
+    """Against a plain loop over the cells: per cell of the L grid, the vertex nearest the
+    centre, a tie to the smallest z, then y, then x, whatever the numbering. Points on a
+    0.1 mm lattice make many exact ties."""
+    rng = np.random.default_rng(3)
+    pts = np.round(rng.normal(size=(4000, 3)) * 6.0, 1)
+    for n_sample in (30, 400):
+        got = profile_vertices(pts, None, n_sample)
+        L = max(0.25, 0.25 * round(4.0 * np.sqrt(0.5 * len(pts) / n_sample)))
+        best: dict = {}
+        for i, p in enumerate(pts):
+            cell = tuple(np.floor(p / L))
+            key = (float(np.linalg.norm(p - (np.array(cell) + 0.5) * L)), *p)
+            if cell not in best or key < best[cell][0]:
+                best[cell] = (key, i)
+        want = {tuple(pts[i]) for _, i in best.values()}
+        assert {tuple(p) for p in pts[got]} == want and len(got) == len(best)
+        perm = rng.permutation(len(pts))
+        assert {tuple(p) for p in pts[perm][profile_vertices(pts[perm], None, n_sample)]} == want
+
+
+def test_edge_profile_independent_of_numbering_and_of_the_picked_subset():
+    """A voxel equally near two vertices (common: voxel centres and marching-cubes vertices
+    share a grid) goes to the one first in (z, y, x) order, not to whichever a k-d tree
+    returns: the profile does not depend on the numbering, nor on the vertices the tree was
+    built on (the workflow profiles one z band at a time). Here vertices on a 0.35 mm lattice
+    and voxels on a 0.7 mm one tie often, and tied vertices have different normals."""
+    rng = np.random.default_rng(4)
+    sp = (0.7, 0.7, 0.7)
+    shape = (40, 40, 40)
+    hu = rng.normal(0.0, 300.0, size=shape)
+    u = rng.normal(size=(3000, 3))
+    v = np.round((14.0 + 6.0 * u / np.linalg.norm(u, axis=1, keepdims=True)) / 0.35) * 0.35
+    v = np.unique(v, axis=0)
+    n = rng.normal(size=v.shape)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    kw = {"spacing": sp}
+    pick = profile_vertices(v, None, 300)
+    whole = edge_profile(hu, v, n, pick=pick, **kw)
+    perm = rng.permutation(len(v))
+    inv = np.argsort(perm)
+    relabelled = edge_profile(hu, v[perm], n[perm], pick=inv[pick], **kw)
+    upper = v[pick, 0] > np.median(v[pick, 0])
+    summed = add_profiles(*[edge_profile(hu, v, n, pick=pick[m], **kw) for m in (upper, ~upper)])
+    assert whole["count"].sum() > 10000
+    for other in (relabelled, summed):  # the same voxels in the same bins (summed in another order)
+        np.testing.assert_array_equal(other["count"], whole["count"])
+        np.testing.assert_allclose(other["sum"], whole["sum"], rtol=1e-12)
 
 
 def test_sigma_recovered_on_the_synthetic_cohort():
