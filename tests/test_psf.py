@@ -6,6 +6,9 @@ their centres of curvature), so the mesh reads both too curved; the correction m
 back, i.e. make |k| smaller on the convex and on the concave side alike.
 """
 
+import csv
+import json
+
 import numpy as np
 import pytest
 from bench_modules import load_benchmark
@@ -395,6 +398,12 @@ def test_workflow_measures_sigma_once_and_equals_the_unchunked_pipeline(tmp_path
     )
     made = vol.attrs["ground_truth"]["acquisition"]["psf_mm"]
     assert abs(sigma[0] / made - 1.0) < 0.1
+    # the sigma task's time is counted (timing.csv's psf row) and its value in complete.json
+    record = json.loads((tmp_path / "out" / vol.attrs["dataset_id"] / "complete.json").read_text())
+    assert record["timing"]["psf"] > 0 and record["psf_sigma_mm"] == sigma[0]
+    assert "curvature:adaptive" in record["timing"]
+    stages = [r["stage"] for r in csv.DictReader(open(tmp_path / "out" / "timing.csv"))]
+    assert "psf" in stages
     assert not np.allclose(got["H"].values, raw["H"].values)
 
 

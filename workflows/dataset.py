@@ -108,12 +108,13 @@ def _select(parts, i):
     return parts if isinstance(parts, Failure) else parts[i]
 
 
-def _curvature_chunk(part: dict, estimator: Estimator, store: str, psf_sigma_mm: float | None = None) -> dict:
-    """Curvature of one chunk's own vertices by one estimator (``psf_sigma_mm``: the dataset's,
-    for ``adaptive-psf``)."""
+def _curvature_chunk(part: dict, estimator: Estimator, store: str, psf: dict | None = None) -> dict:
+    """Curvature of one chunk's own vertices by one estimator (``psf``: the dataset's
+    :func:`_psf_sigma`, for ``adaptive-psf``)."""
     from ctc_cad.tasks.pipeline import estimate
 
     t0 = time.perf_counter()
+    psf_sigma_mm = None if psf is None else psf["sigma_mm"]
     if len(part["own"]) == 0:
         return {"own_ids": part["own_ids"], "values": {}, "seconds": 0.0}
     mesh = part["mesh"]
@@ -154,12 +155,13 @@ def _volume_region(store, pts_mm, colonic_runs):
     return clean, tuple(spacing), tuple(origin + lo * spacing)
 
 
-def _psf_sigma(store: str, surf: dict) -> float:
-    """The dataset's PSF sigma (mm) for ``adaptive-psf``: the CT's edge profile around the
-    vertices ``tasks.psf.profile_vertices`` picks, read 40 mm of z at a time (the unchunked
-    ``tasks.pipeline`` measures the same voxels at once)."""
+def _psf_sigma(store: str, surf: dict) -> dict:
+    """The dataset's PSF sigma for ``adaptive-psf`` (``sigma_mm``, and ``seconds``): the CT's
+    edge profile around the vertices ``tasks.psf.profile_vertices`` picks, read 40 mm of z at
+    a time (the unchunked ``tasks.pipeline`` measures the same voxels at once)."""
     from ctc_cad.tasks.psf import add_profiles, edge_profile, profile_vertices, psf_sigma
 
+    t0 = time.perf_counter()
     verts, normals = surf["verts"], surf["normals"]
     attrs = read_attrs(store)
     org0, sp0 = np.asarray(attrs["origin"], float), np.asarray(attrs["spacing"], float)
@@ -176,7 +178,7 @@ def _psf_sigma(store: str, surf: dict) -> float:
     sigma = psf_sigma(prof)["sigma_mm"] if prof is not None else float("nan")
     if not np.isfinite(sigma):
         raise ValueError("adaptive-psf: the PSF sigma could not be measured from the volume")
-    return float(sigma)
+    return {"sigma_mm": float(sigma), "seconds": time.perf_counter() - t0}
 
 
 def _merge_curvature(surf: dict, chunk_results: list) -> dict:
@@ -282,8 +284,11 @@ def _match_candidates(cands: dict, partner: dict | None, model: dict | None) -> 
     return {**cands, "rows": rows, "seconds": cands["seconds"] + time.perf_counter() - t0}
 
 
-def _write_results(out_dir: str, surf: dict, merged: dict, cands: dict, estimators, record: dict) -> dict:
-    """The atomic write of the dataset's results folder; returns its completion record."""
+def _write_results(
+    out_dir: str, surf: dict, merged: dict, cands: dict, estimators, record: dict, psf: dict | None = None
+) -> dict:
+    """The atomic write of the dataset's results folder; returns its completion record
+    (``psf``: the :func:`_psf_sigma` task's result, with ``adaptive-psf``)."""
     names = [e.name for e in estimators]
     verts, faces = surf["verts"], surf["faces"]
     curvature = rs.curvature_dataset(
@@ -300,6 +305,9 @@ def _write_results(out_dir: str, surf: dict, merged: dict, cands: dict, estimato
         **{f"curvature:{n}": merged[n]["seconds"] for n in names},
         "candidates": cands["seconds"],
     }
+    if psf is not None:  # the blur measurement every adaptive-psf estimator of the run shares
+        record["timing"]["psf"] = psf["seconds"]
+        record["psf_sigma_mm"] = psf["sigma_mm"]
     record["n_vertices"] = int(len(verts))
     record["n_faces"] = int(len(faces))
     record["n_near_boundary"] = int(np.count_nonzero(cands["near_boundary"]))
@@ -460,6 +468,7 @@ def dataset_graph(
     graph = {
         "out_dir": str(out_dir),
         "surf": surf,
+        "psf": sigma,
         "merged": merged,
         "cands": cands,
         "estimators": estimators,
@@ -491,5 +500,6 @@ def finish_graph(graph: dict, *, partner=None):
         matched,
         graph["estimators"],
         graph["record"],
+        graph["psf"],
         dask_key_name=f"finish-{tag}",
     )

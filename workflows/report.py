@@ -182,7 +182,8 @@ def timing_table(timing_seconds, *, datasets=None):
     ----------
     timing_seconds : dict of str -> float
         Seconds per stage summed over datasets (``summary["timing_seconds"]``: ``mesh``,
-        ``curvature:<method>``, ``candidates``).
+        ``curvature:<method>``, ``psf`` (with ``adaptive-psf``: the blur measurement),
+        ``candidates``).
     datasets : dict, optional, keyword-only
         ``summary["datasets"]``; entries with a ``timing`` dict give the dataset count per
         stage (otherwise the mean is not reported).
