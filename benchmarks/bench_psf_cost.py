@@ -1,0 +1,100 @@
+"""What ``adaptive-psf`` costs beyond ``adaptive`` in ``ctc-cad run``: the sigma task and the
+correction's work in the curvature chunks, CPU seconds, one process, one thread.
+
+    NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 \\
+        python benchmarks/bench_psf_cost.py STORE.zarr [--repeats 3] [--chunks 16]
+
+STORE is a paper-scale dataset. The wall mesh is made once by the workflow's own mesh task
+(``workflows.dataset._mesh_surface``, not timed) and cut into ``--chunks`` chunks with the halo
+``adaptive-psf`` needs (``_split_surface``). Then, ``--repeats`` times after one warm-up:
+
+- the sigma task as the workflow runs it (``_psf_sigma``: the store read band by band, cleansed,
+  the edge profiles, the fit);
+- every chunk's own vertices by ``adaptive`` and by ``adaptive-psf`` (with the sigma just
+  measured), the second split into its two shape passes (the chunk's own vertices; the halo
+  vertices the Hessian discs reach) and the rest of the correction.
+
+Medians of the CPU seconds (``time.process_time``, the zarr reader's threads included) are
+printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from ctc_cad.tasks import psf as psf_module
+from ctc_cad.tasks.methods import parse_estimator
+from ctc_cad.tasks.pipeline import estimate
+from ctc_cad.workflows import dataset as wd
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("store")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--chunks", type=int, default=16)
+    args = ap.parse_args(argv)
+    surf = wd._mesh_surface(args.store)
+    raw, psf = parse_estimator("adaptive"), parse_estimator("adaptive-psf")
+    parts = wd._split_surface(surf, args.chunks, psf.radius_mm + wd.HALO_MARGIN_MM)
+    passes: list = []
+    plain = psf_module.psf_corrected_shape
+
+    def timed_correction(verts, normals, graph, seeds, shape_at, **kw):
+        def timed_shape_at(ids):
+            t = time.process_time()
+            out = shape_at(ids)
+            passes.append(("pass", time.process_time() - t))
+            return out
+
+        t = time.process_time()
+        out = plain(verts, normals, graph, seeds, timed_shape_at, **kw)
+        passes.append(("total", time.process_time() - t))
+        return out
+
+    psf_module.psf_corrected_shape = timed_correction  # adaptive_curvature imports it per call
+    rows: dict[str, list] = {k: [] for k in ("sigma", "adaptive", "adaptive-psf", "own", "halo", "rest")}
+    for rep in range(args.repeats + 1):
+        t = time.process_time()
+        sigma = wd._psf_sigma(args.store, surf)
+        sigma = sigma["sigma_mm"] if isinstance(sigma, dict) else sigma  # (a float before 0.4.1)
+        t_sigma = time.process_time() - t
+        t = time.process_time()
+        for p in parts:
+            estimate(p["mesh"], raw, seeds=p["own"])
+        t_raw = time.process_time() - t
+        passes.clear()
+        t = time.process_time()
+        for p in parts:
+            estimate(p["mesh"], psf, seeds=p["own"], psf_sigma_mm=sigma)
+        t_psf = time.process_time() - t
+        # per chunk: the shape pass on its own vertices, then (if any is reached) on the halo
+        # vertices, then the whole correction
+        own = halo = total = 0.0
+        seen = 0
+        for kind, dt in passes:
+            if kind == "total":
+                total += dt
+                seen = 0
+            else:
+                own, halo = (own + dt, halo) if seen == 0 else (own, halo + dt)
+                seen += 1
+        if rep == 0:
+            continue  # warm-up: numba's cache, the page cache
+        for key, val in zip(rows, (t_sigma, t_raw, t_psf, own, halo, total - own - halo), strict=True):
+            rows[key].append(val)
+    med = {k: float(np.median(v)) for k, v in rows.items()}
+    print(f"{len(surf['verts'])} vertices, {args.chunks} chunks, sigma {sigma:.4f} mm")
+    print(f"sigma task {med['sigma']:.2f} CPU s (runs: {', '.join(f'{x:.2f}' for x in rows['sigma'])})")
+    print(f"adaptive chunks {med['adaptive']:.2f} CPU s, adaptive-psf chunks {med['adaptive-psf']:.2f}")
+    print(
+        f"  adaptive-psf: shape pass on the own vertices {med['own']:.2f}, on the halo vertices "
+        f"the Hessian discs reach {med['halo']:.2f}, the rest of the correction {med['rest']:.2f}"
+    )
+
+
+if __name__ == "__main__":
+    main()
