@@ -72,7 +72,16 @@ def _start_seaweedfs(root: Path):
     args += [f"-{n}.port={p}" for n, p in ports.items()] + [f"-{n}.port.grpc={p}" for n, p in grpc.items()]
     log = open(root / "weed.log", "wb")  # noqa: SIM115 - open for the server's lifetime
     env = {**os.environ, "TMPDIR": str(root)}  # and any other socket or scratch file it makes
-    proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, cwd=root, env=env)
+    # the server goes when this process goes, even killed before the fixture's teardown (Linux)
+    linux = sys.platform.startswith("linux")
+    proc = subprocess.Popen(
+        args,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        cwd=root,
+        env=env,
+        preexec_fn=_die_with_parent if linux else None,
+    )
     endpoint = f"http://127.0.0.1:{ports['s3']}"
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline and proc.poll() is None:
@@ -85,6 +94,17 @@ def _start_seaweedfs(root: Path):
     log.close()
     tail = (root / "weed.log").read_text(errors="replace").strip().splitlines()[-1:] or ["no output"]
     return None, f"weed server did not answer within 90 s ({tail[0][:120]})"
+
+
+def _die_with_parent() -> None:
+    import ctypes
+    import signal
+
+    try:
+        # SIGKILL: weed catches SIGTERM and can hang in its graceful shutdown; its data is disposable
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
 
 
 def _stop(proc, log, sockets: list[Path]) -> None:
