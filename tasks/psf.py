@@ -337,8 +337,12 @@ def psf_corrected_shape(
 
 
 #: Signed-distance window (mm, along the normal into the lumen) and bin width of the edge
-#: profile :func:`psf_sigma` fits; the tissue side is kept short (a thin wall has fat behind it).
-PROFILE_WINDOW_MM = (-2.0, 3.0)
+#: profile :func:`psf_sigma` fits. The tissue side is kept short: a colon wall is 1.5-3 mm thick
+#: with fat (-100 HU) behind it, which lowers the far end of the step and so the fitted sigma
+#: (six paper-scale synthetic datasets, against their effective blur, PSF and partial volume:
+#: 7-16 % low at -2 mm, 4-8 % at -1 mm; the thick-tissue phantoms move by at most 1.7 points;
+#: docs/curvature.md).
+PROFILE_WINDOW_MM = (-1.0, 3.0)
 PROFILE_BIN_MM = 0.05
 
 

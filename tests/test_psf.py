@@ -158,7 +158,7 @@ def test_sigma_recovered_on_volumes_of_known_blur(sigma, grid):
         surf["clean"], surf["verts"], surf["normals"], spacing=sp, origin=origin, faces=surf["faces"]
     )
     got = psf_sigma(prof)
-    assert abs(got["sigma_mm"] / sigma - 1.0) < 0.1  # measured: +0.3 to +5.6 % (docs/curvature.md)
+    assert abs(got["sigma_mm"] / sigma - 1.0) < 0.1  # measured: -3.7 to +7.5 % (docs/curvature.md)
     assert abs(got["contrast_hu"] / (pa.TISSUE_HU - pa.AIR_HU) - 1.0) < 0.05
     assert prof["count"].sum() > 5000
 
@@ -213,8 +213,16 @@ def test_edge_profile_independent_of_numbering_and_of_the_picked_subset():
         np.testing.assert_allclose(other["sum"], whole["sum"], rtol=1e-12)
 
 
+def _effective_sigma(psf_mm, spacing):
+    """The blur of the synthetic CT's edges: its partial-volume ramp (linear over w, the cube
+    root of the voxel volume, along the normal: a box of variance w^2 / 12) then the Gaussian
+    PSF; variances add, and the level set moves with the total (tasks.psf)."""
+    w = float(np.cbrt(np.prod(spacing)))
+    return float(np.sqrt(psf_mm**2 + w**2 / 12.0))
+
+
 def test_sigma_recovered_on_the_synthetic_cohort():
-    """The synthetic CT's own PSF (partial volume plus a Gaussian of psf_mm on the voxel grid)."""
+    """The synthetic CT's own blur (partial volume plus a Gaussian of psf_mm on the voxel grid)."""
     from ctc_cad.tasks.phantom import cohort_plan, dataset_spec, patient_spec
     from ctc_cad.tasks.phantom.render import render
 
@@ -228,7 +236,8 @@ def test_sigma_recovered_on_the_synthetic_cohort():
             surf["clean"], surf["verts"], surf["normals"], spacing=sp, origin=org, faces=surf["faces"]
         )
         got = psf_sigma(prof)
-        assert abs(got["sigma_mm"] / ds["acquisition"]["psf_mm"] - 1.0) < 0.1
+        want = _effective_sigma(ds["acquisition"]["psf_mm"], sp)
+        assert abs(got["sigma_mm"] / want - 1.0) < 0.05, (got["sigma_mm"], want)
 
 
 def _run(ph, methods=("adaptive", "adaptive-psf")):
@@ -396,7 +405,7 @@ def test_workflow_measures_sigma_once_and_equals_the_unchunked_pipeline(tmp_path
     assert np.all(sigma == sigma[0]) and sigma[0] == pytest.approx(
         ref["adaptive-psf"]["psf_sigma"][0], rel=1e-9
     )
-    made = vol.attrs["ground_truth"]["acquisition"]["psf_mm"]
+    made = _effective_sigma(vol.attrs["ground_truth"]["acquisition"]["psf_mm"], vol.attrs["spacing"])
     assert abs(sigma[0] / made - 1.0) < 0.1
     # the sigma task's time is counted (timing.csv's psf row) and its value in complete.json
     record = json.loads((tmp_path / "out" / vol.attrs["dataset_id"] / "complete.json").read_text())
