@@ -42,6 +42,7 @@ from .patch import local_frames
 
 __all__ = [
     "PSF_DEFAULTS",
+    "TISSUE_SIDE",
     "add_profiles",
     "blur_weight",
     "edge_profile",
@@ -337,12 +338,16 @@ def psf_corrected_shape(
 
 
 #: Signed-distance window (mm, along the normal into the lumen) and bin width of the edge
-#: profile :func:`psf_sigma` fits. The tissue side is kept short: a colon wall is 1.5-3 mm thick
-#: with fat (-100 HU) behind it, which lowers the far end of the step and so the fitted sigma
-#: (six paper-scale synthetic datasets, against their effective blur, PSF and partial volume:
-#: 7-16 % low at -2 mm, 4-8 % at -1 mm; the thick-tissue phantoms move by at most 1.7 points;
-#: docs/curvature.md).
-PROFILE_WINDOW_MM = (-1.0, 3.0)
+#: profile :func:`psf_sigma` fits.
+PROFILE_WINDOW_MM = (-2.0, 3.0)
+#: ``(k, lo, hi)``: :func:`psf_sigma` fits the tissue side out to ``clip(k sigma0, lo, hi)`` mm.
+#: A colon wall is 1.5-3 mm thick with fat (-100 HU) behind it, which lowers the far end of the
+#: step and so the fitted sigma (six paper-scale synthetic datasets, against their effective
+#: blur, PSF and partial volume: 7-16 % low with 2 mm, 4-8 % with 1 mm); but under 1.5 sigma of
+#: tissue the plateau is not reached and the fit trades contrast for sigma (a sigma of 1 mm
+#: read 12 % low with 1 mm). The thick-tissue phantoms move by at most 1.7 points
+#: (docs/curvature.md).
+TISSUE_SIDE = (1.5, 1.0, 2.0)
 PROFILE_BIN_MM = 0.05
 
 
@@ -504,30 +509,47 @@ def add_profiles(a: dict, b: dict) -> dict:
     return {"edges": a["edges"], "count": a["count"] + b["count"], "sum": a["sum"] + b["sum"]}
 
 
-def psf_sigma(profile: dict, *, min_count: int = 20) -> dict:
+def psf_sigma(profile: dict, *, min_count: int = 20, tissue=TISSUE_SIDE) -> dict:
     """The PSF sigma (mm) that fits an :func:`edge_profile`.
 
     The mean HU per bin is fitted by ``A + C * Phi(-(d - d0) / sigma)`` (a blurred step of
     contrast C from tissue, d < 0, to air, d > 0), weighted by the bin counts. A mixture of
     edges of different contrasts but one sigma has the same form, so tissue that varies along
-    the wall does not bias sigma.
+    the wall does not bias sigma. The tissue side is cut short (``tissue``, see
+    :data:`TISSUE_SIDE`): a first fit on the whole profile gives sigma0, the second fits only
+    ``d >= -clip(k * sigma0, lo, hi)``.
 
     Returns
     -------
     dict
-        ``sigma_mm``, ``contrast_hu`` (C), ``offset_mm`` (d0), ``n_voxels``; sigma NaN when
-        the profile has too few voxels or the fit fails.
+        ``sigma_mm``, ``contrast_hu`` (C), ``offset_mm`` (d0), ``n_voxels``, ``tissue_mm`` (the
+        tissue side fitted); sigma NaN when the profile has too few voxels or a fit fails.
     """
-    from scipy import optimize, special
-
     edges = np.asarray(profile["edges"], dtype=np.float64)
     cnt = np.asarray(profile["count"], dtype=np.float64)
     tot = np.asarray(profile["sum"], dtype=np.float64)
     mid = 0.5 * (edges[:-1] + edges[1:])
-    ok = cnt >= min_count
     out = {"sigma_mm": np.nan, "contrast_hu": np.nan, "offset_mm": np.nan, "n_voxels": int(cnt.sum())}
-    if ok.sum() < 20:
+    out["tissue_mm"] = np.nan
+    first = _step_fit(mid, cnt, tot, min_count)
+    if first is None:
         return out
+    k, lo_mm, hi_mm = tissue
+    side = float(np.clip(k * first[3], lo_mm, hi_mm))
+    fit = _step_fit(mid, np.where(mid >= -side, cnt, 0.0), tot, min_count)
+    if fit is not None:
+        out.update(sigma_mm=float(fit[3]), contrast_hu=float(fit[1]), offset_mm=float(fit[2]), tissue_mm=side)
+    return out
+
+
+def _step_fit(mid, cnt, tot, min_count):
+    """(A, C, d0, sigma) of the robust step fit of :func:`psf_sigma` on the bins with at least
+    ``min_count`` voxels; None when fewer than 20 bins or the fit fails."""
+    from scipy import optimize, special
+
+    ok = cnt >= min_count
+    if ok.sum() < 20:
+        return None
     d, y, w = mid[ok], tot[ok] / cnt[ok], np.sqrt(cnt[ok])
     hi, lo = float(np.median(y[d < d.min() + 0.5])), float(np.median(y[d > d.max() - 0.5]))
 
@@ -544,8 +566,5 @@ def psf_sigma(profile: dict, *, min_count: int = 20) -> dict:
             f_scale=float(np.median(w)) * 20.0,
         )
     except ValueError:
-        return out
-    if fit.success:
-        A, C, d0, s = fit.x
-        out.update(sigma_mm=float(s), contrast_hu=float(C), offset_mm=float(d0))
-    return out
+        return None
+    return fit.x if fit.success else None

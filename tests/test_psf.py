@@ -158,7 +158,7 @@ def test_sigma_recovered_on_volumes_of_known_blur(sigma, grid):
         surf["clean"], surf["verts"], surf["normals"], spacing=sp, origin=origin, faces=surf["faces"]
     )
     got = psf_sigma(prof)
-    assert abs(got["sigma_mm"] / sigma - 1.0) < 0.1  # measured: -3.7 to +7.5 % (docs/curvature.md)
+    assert abs(got["sigma_mm"] / sigma - 1.0) < 0.1  # measured: -2.6 to +7.8 % (docs/curvature.md)
     assert abs(got["contrast_hu"] / (pa.TISSUE_HU - pa.AIR_HU) - 1.0) < 0.05
     assert prof["count"].sum() > 5000
 
@@ -227,8 +227,10 @@ def test_sigma_recovered_on_the_synthetic_cohort():
     from ctc_cad.tasks.phantom.render import render
 
     plan = cohort_plan(4, seed=21)
-    for i in (1, 3):  # psf_mm 0.744 and 0.981 in this plan
-        ds = dataset_spec(patient_spec(plan[i], scale="test"), "supine")
+    # psf_mm 0.744, 0.979, 0.981; a 2 mm tissue side reads the first 10 % low (the wall's fat),
+    # a fixed 1 mm the last 12 % low (too little tissue for its effective sigma of 1.04 mm)
+    for i, position in ((1, "supine"), (3, "supine"), (3, "prone")):
+        ds = dataset_spec(patient_spec(plan[i], scale="test"), position)
         hu, _ = render(ds)
         sp, org = tuple(ds["spacing"]), tuple(ds["origin"])
         surf = prepare_surface(hu, spacing=sp, origin=org)
