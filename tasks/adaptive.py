@@ -681,9 +681,7 @@ def adaptive_curvature(
         def shape_at(ids):
             # the r_fine neighbourhoods the fine pass searched are kept for the Hessian fit
             kept: list = []
-            out = _shape_operators(
-                verts, normals, mesh_n, graph, indptr, indices, ids, keep=kept, cache=cache, **params
-            )
+            out = _shape_operators(verts, normals, mesh_n, graph, ids, keep=kept, cache=cache, **params)
             return (*out, kept)
 
         Sop, radius, n_samples = psf_corrected_shape(
@@ -697,9 +695,7 @@ def adaptive_curvature(
             hess_mm=psf_hess_mm,
         )
     else:
-        Sop, radius, n_samples = _shape_operators(
-            verts, normals, mesh_n, graph, indptr, indices, seeds, **params
-        )
+        Sop, radius, n_samples = _shape_operators(verts, normals, mesh_n, graph, seeds, **params)
     k1, k2, H, K = _principal(Sop[:, 0], Sop[:, 1], Sop[:, 2])
     return {"k1": k1, "k2": k2, "H": H, "K": K, "radius": radius, "n_samples": n_samples, "seeds": seeds}
 
@@ -709,8 +705,6 @@ def _shape_operators(
     normals,
     mesh_n,
     graph,
-    indptr,
-    indices,
     seeds,
     *,
     r0,

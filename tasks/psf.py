@@ -529,8 +529,8 @@ def psf_sigma(profile: dict, *, min_count: int = 20, tissue=TISSUE_SIDE) -> dict
     cnt = np.asarray(profile["count"], dtype=np.float64)
     tot = np.asarray(profile["sum"], dtype=np.float64)
     mid = 0.5 * (edges[:-1] + edges[1:])
-    out = {"sigma_mm": np.nan, "contrast_hu": np.nan, "offset_mm": np.nan, "n_voxels": int(cnt.sum())}
-    out["tissue_mm"] = np.nan
+    out = {"sigma_mm": np.nan, "contrast_hu": np.nan, "offset_mm": np.nan, "tissue_mm": np.nan}
+    out["n_voxels"] = int(cnt.sum())
     first = _step_fit(mid, cnt, tot, min_count)
     if first is None:
         return out
