@@ -179,6 +179,7 @@ def split_mesh(verts, faces, owner, *, n_chunks: int, halo_mm: float) -> list[di
         raise ValueError(f"halo_mm must be non-negative, got {halo_mm}")
     order = np.argsort(owner, kind="stable")  # ids ascending within each chunk
     bounds = np.searchsorted(owner[order], np.arange(n_chunks + 1))
+    local = np.empty(len(verts), dtype=np.int64)  # global -> submesh index, reset per chunk
     chunks = []
     for c in range(n_chunks):
         own_ids = order[bounds[c] : bounds[c + 1]].astype(np.int64)
@@ -188,15 +189,21 @@ def split_mesh(verts, faces, owner, *, n_chunks: int, halo_mm: float) -> list[di
         # the halo box is taken around the owned vertices themselves
         vlo = verts[own_ids].min(axis=0) - halo_mm
         vhi = verts[own_ids].max(axis=0) + halo_mm
-        halo_mask = np.all((verts >= vlo) & (verts <= vhi), axis=1)
-        face_keep = halo_mask[faces].any(axis=1)
+        inside = (verts[:, 0] >= vlo[0]) & (verts[:, 0] <= vhi[0])
+        for a in (1, 2):
+            inside &= (verts[:, a] >= vlo[a]) & (verts[:, a] <= vhi[a])
+        face_keep = inside[faces[:, 0]] | inside[faces[:, 1]] | inside[faces[:, 2]]
         sub_faces_global = faces[face_keep]
-        vertex_ids = np.unique(np.concatenate([np.flatnonzero(halo_mask), sub_faces_global.ravel()]))
+        # the box's vertices and every corner of its faces, in id order (a mark, not a sort)
+        member = inside.copy()
+        member[sub_faces_global.ravel()] = True
+        vertex_ids = np.flatnonzero(member)
+        local[vertex_ids] = np.arange(len(vertex_ids))
         chunks.append(
             {
                 "vertex_ids": vertex_ids,
-                "faces": np.searchsorted(vertex_ids, sub_faces_global).astype(np.int64),
-                "own": np.searchsorted(vertex_ids, own_ids).astype(np.int64),
+                "faces": local[sub_faces_global],
+                "own": local[own_ids],
                 "own_ids": own_ids,
             }
         )

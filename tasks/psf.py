@@ -41,12 +41,14 @@ from numba import njit
 from .patch import local_frames
 
 __all__ = [
+    "PROFILE_BANDS",
     "PSF_DEFAULTS",
     "TISSUE_SIDE",
     "add_profiles",
     "blur_weight",
     "edge_profile",
     "hessian_of_field",
+    "profile_picks",
     "profile_vertices",
     "psf_corrected_shape",
     "psf_sigma",
@@ -387,6 +389,36 @@ def profile_vertices(verts: np.ndarray, faces: np.ndarray | None = None, n_sampl
     return np.sort(tied[pick][first])
 
 
+#: ``(band_mm, every)``: the edge profile is measured in every s-th band of ``band_mm`` of z
+#: that holds picks (the 2nd, 2 + s-th, ... from the lowest), s the largest stride up to
+#: ``every`` that keeps at least three bands (s = 1, every band, under six bands). Reading and
+#: cleansing the store again is most of the sigma task's cost; on six paper-scale synthetic
+#: colons (11 bands) a third of the bands gives sigma within 1.3 % of all of them, a spread set
+#: by how the wall varies along the colon, not by the number of picks (twice as many picks in
+#: the same bands do not come closer), at 0.6-0.9 CPU s instead of 1.7-2.1 s. One band of a
+#: short colon is not enough: on a three-band test-scale colon the middle band alone read 10 %
+#: below all three (docs/curvature.md, BENCHMARKS.md).
+PROFILE_BANDS = (40.0, 3)
+
+
+def profile_picks(
+    verts: np.ndarray, faces: np.ndarray | None = None, n_sample: int = 2000, bands=PROFILE_BANDS
+) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices the edge profile is measured around: :func:`profile_vertices` in the bands
+    of :data:`PROFILE_BANDS` (by position only), and the band (an integer, floor(z / band_mm))
+    of each, for a reader that takes the volume a band at a time."""
+    verts = np.asarray(verts, dtype=np.float64)
+    pick = profile_vertices(verts, faces, n_sample)
+    band_mm, every = float(bands[0]), int(bands[1])
+    band = np.floor(verts[pick, 0] / band_mm).astype(np.int64)
+    held = np.unique(band)
+    stride = max(1, min(every, len(held) // 3))
+    if stride > 1:
+        keep = np.isin(band, held[1::stride])
+        pick, band = pick[keep], band[keep]
+    return pick, band
+
+
 def edge_profile(
     volume: np.ndarray,
     verts: np.ndarray,
@@ -402,8 +434,8 @@ def edge_profile(
 ) -> dict:
     """Binned CT values against signed distance to the mesh, for :func:`psf_sigma`.
 
-    Around about ``n_sample`` vertices spread over the surface (:func:`profile_vertices`, by
-    position, not numbering), every voxel centre within 1.5 mm of the vertex's normal line and
+    Around vertices spread over the surface (:func:`profile_picks`: about ``n_sample`` over the
+    whole mesh, kept in a third of its 40 mm bands of z; by position, not numbering), every voxel centre within 1.5 mm of the vertex's normal line and
     inside the window along it gets the distance ``(x - v) . n`` to the tangent plane of its
     nearest mesh vertex ``v`` (positive into the lumen) and enters a 0.05 mm bin. The voxels are
     point samples of the blurred scene, so no interpolation blurs the profile. A voxel counts
@@ -421,7 +453,7 @@ def edge_profile(
     faces : (F, 3) int array, optional
         The mesh's faces (its area sets the sampling grid; without them 0.5 mm^2 per vertex).
     pick : (P,) int array, optional
-        The vertices to profile around (default :func:`profile_vertices`); ``volume`` must hold
+        The vertices to profile around (default: :func:`profile_picks`); ``volume`` must hold
         the voxels within 3 mm of them.
     index_offset : 3 ints
         ``volume`` is the region of a larger volume starting at this voxel index, ``origin``
@@ -445,7 +477,7 @@ def edge_profile(
     if vol.ndim != 3 or len(verts) == 0:
         return {"edges": edges, "count": count, "sum": total}
     reach = max(-lo_w, hi_w)
-    pick = profile_vertices(verts, faces, int(n_sample)) if pick is None else np.asarray(pick, dtype=np.int64)
+    pick = profile_picks(verts, faces, int(n_sample))[0] if pick is None else np.asarray(pick, dtype=np.int64)
     # the voxels of a box around each picked vertex, kept within 1.5 mm of its normal line
     half = np.ceil(reach / sp).astype(int)
     box = np.stack(np.meshgrid(*[np.arange(-h, h + 1) for h in half], indexing="ij"), -1).reshape(-1, 3)

@@ -25,6 +25,7 @@ from ctc_cad.tasks.psf import (
     blur_weight,
     edge_profile,
     hessian_of_field,
+    profile_picks,
     profile_vertices,
     psf_sigma,
     undo_blur,
@@ -182,6 +183,26 @@ def test_profile_vertices_is_the_vertex_nearest_each_cells_centre():
         assert {tuple(p) for p in pts[got]} == want and len(got) == len(best)
         perm = rng.permutation(len(pts))
         assert {tuple(p) for p in pts[perm][profile_vertices(pts[perm], None, n_sample)]} == want
+
+
+def test_profile_picks_sample_bands_of_a_long_colon_and_all_of_a_short_one():
+    """The bands the sigma task reads: on a long surface (a tube over 11 bands of 40 mm) the
+    picks of :func:`profile_vertices` in the 2nd, 5th, 8th and 11th band only; on a short one
+    (5 bands) every pick; 6 bands take every second (three bands). By position, whatever the
+    numbering."""
+    rng = np.random.default_rng(5)
+    for length, want_bands in ((440.0, [1, 4, 7, 10]), (200.0, [0, 1, 2, 3, 4]), (240.0, [1, 3, 5])):
+        t = rng.uniform(0.0, 2 * np.pi, 20000)
+        pts = np.column_stack([rng.uniform(0.0, length, len(t)), 20 * np.cos(t), 20 * np.sin(t)])
+        pick, band = profile_picks(pts, None, 2000)
+        every = profile_vertices(pts, None, 2000)
+        np.testing.assert_array_equal(band, np.floor(pts[pick, 0] / 40.0))
+        assert sorted(set(band.tolist())) == want_bands
+        # exactly the full pick set's members in those bands
+        np.testing.assert_array_equal(pick, every[np.isin(np.floor(pts[every, 0] / 40.0), want_bands)])
+        perm = rng.permutation(len(pts))
+        moved = profile_picks(pts[perm], None, 2000)[0]
+        assert {tuple(p) for p in pts[perm][moved]} == {tuple(p) for p in pts[pick]}
 
 
 def test_edge_profile_independent_of_numbering_and_of_the_picked_subset():

@@ -157,17 +157,17 @@ def _volume_region(store, pts_mm, colonic_runs):
 
 def _psf_sigma(store: str, surf: dict) -> dict:
     """The dataset's PSF sigma for ``adaptive-psf`` (``sigma_mm``, and ``seconds``): the CT's
-    edge profile around the vertices ``tasks.psf.profile_vertices`` picks, read 40 mm of z at
-    a time (the unchunked ``tasks.pipeline`` measures the same voxels at once)."""
-    from ctc_cad.tasks.psf import add_profiles, edge_profile, profile_vertices, psf_sigma
+    edge profile around the vertices ``tasks.psf.profile_picks`` picks, read one band of z at
+    a time, only the bands it samples (the unchunked ``tasks.pipeline`` measures the same
+    voxels at once)."""
+    from ctc_cad.tasks.psf import add_profiles, edge_profile, profile_picks, psf_sigma
 
     t0 = time.perf_counter()
     verts, normals = surf["verts"], surf["normals"]
     attrs = read_attrs(store)
     org0, sp0 = np.asarray(attrs["origin"], float), np.asarray(attrs["spacing"], float)
-    pick = profile_vertices(verts, surf["faces"])
+    pick, band = profile_picks(verts, surf["faces"])
     prof = None
-    band = np.floor(verts[pick, 0] / 40.0)
     for b in np.unique(band):
         group = pick[band == b]
         pad = np.concatenate([verts[group] - 3.5, verts[group] + 3.5])  # the profile's reach
