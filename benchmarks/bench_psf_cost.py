@@ -8,11 +8,15 @@ STORE is a paper-scale dataset. The wall mesh is made once by the workflow's own
 (``workflows.dataset._mesh_surface``, not timed) and cut into ``--chunks`` chunks with the halo
 ``adaptive-psf`` needs (``_split_surface``). Then, ``--repeats`` times after one warm-up:
 
+- the split task (``_split_surface``) with the halo of ``adaptive-psf`` and with that of
+  ``kernel``;
 - the sigma task as the workflow runs it (``_psf_sigma``: the store read band by band, cleansed,
   the edge profiles, the fit);
 - every chunk's own vertices by ``adaptive`` and by ``adaptive-psf`` (with the sigma just
   measured), the second split into its two shape passes (the chunk's own vertices; the halo
-  vertices the Hessian discs reach) and the rest of the correction.
+  vertices the Hessian discs reach) and the rest of the correction;
+- for comparison, every chunk by ``kernel`` as the workflow runs it (``_curvature_chunk``: each
+  chunk's region of the store read and cleansed, then the filter), on the chunks of its own halo.
 
 Medians of the CPU seconds (``time.process_time``, the zarr reader's threads included) are
 printed.
@@ -56,8 +60,21 @@ def main(argv=None):
         return out
 
     psf_module.psf_corrected_shape = timed_correction  # adaptive_curvature imports it per call
-    rows: dict[str, list] = {k: [] for k in ("sigma", "adaptive", "adaptive-psf", "own", "halo", "rest")}
+    keys = ("split", "split_kernel", "sigma", "adaptive", "adaptive-psf", "own", "halo", "rest", "kernel")
+    rows: dict[str, list] = {k: [] for k in keys}
+    kernel = parse_estimator("kernel")
+    kernel_halo = kernel.radius_mm + wd.HALO_MARGIN_MM
     for rep in range(args.repeats + 1):
+        t = time.process_time()
+        wd._split_surface(surf, args.chunks, psf.radius_mm + wd.HALO_MARGIN_MM)
+        t_split = time.process_time() - t
+        t = time.process_time()
+        kernel_parts = wd._split_surface(surf, args.chunks, kernel_halo)
+        t_split_kernel = time.process_time() - t
+        t = time.process_time()
+        for p in kernel_parts:
+            wd._curvature_chunk(p, kernel, args.store)
+        t_kernel = time.process_time() - t
         t = time.process_time()
         sigma = wd._psf_sigma(args.store, surf)
         sigma = sigma["sigma_mm"] if isinstance(sigma, dict) else sigma  # (a float before 0.4.1)
@@ -84,12 +101,19 @@ def main(argv=None):
                 seen += 1
         if rep == 0:
             continue  # warm-up: numba's cache, the page cache
-        for key, val in zip(rows, (t_sigma, t_raw, t_psf, own, halo, total - own - halo), strict=True):
+        vals = (t_split, t_split_kernel, t_sigma, t_raw, t_psf, own, halo, total - own - halo, t_kernel)
+        for key, val in zip(rows, vals, strict=True):
             rows[key].append(val)
     med = {k: float(np.median(v)) for k, v in rows.items()}
     print(f"{len(surf['verts'])} vertices, {args.chunks} chunks, sigma {sigma:.4f} mm")
+    print(
+        f"split task {med['split']:.2f} CPU s with the adaptive-psf halo, {med['split_kernel']:.2f} with kernel's"
+    )
     print(f"sigma task {med['sigma']:.2f} CPU s (runs: {', '.join(f'{x:.2f}' for x in rows['sigma'])})")
-    print(f"adaptive chunks {med['adaptive']:.2f} CPU s, adaptive-psf chunks {med['adaptive-psf']:.2f}")
+    print(
+        f"adaptive chunks {med['adaptive']:.2f} CPU s, adaptive-psf chunks {med['adaptive-psf']:.2f}, "
+        f"kernel chunks {med['kernel']:.2f}"
+    )
     print(
         f"  adaptive-psf: shape pass on the own vertices {med['own']:.2f}, on the halo vertices "
         f"the Hessian discs reach {med['halo']:.2f}, the rest of the correction {med['rest']:.2f}"
