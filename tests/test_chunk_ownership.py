@@ -82,6 +82,15 @@ def test_balanced_split_owns_every_vertex_once_with_complete_halos(mesh, n_chunk
         touching = faces[np.isin(faces, near).any(axis=1)]
         sub = {tuple(f) for f in p["vertex_ids"][p["faces"]].tolist()}
         assert {tuple(f) for f in touching.tolist()} <= sub
+        # the submesh is the halo box's vertices plus its faces' corners, ids ascending, and
+        # the local indices point back at the global ids
+        lo, hi = verts[p["own_ids"]].min(axis=0) - halo_mm, verts[p["own_ids"]].max(axis=0) + halo_mm
+        box = np.all((verts >= lo) & (verts <= hi), axis=1)
+        in_faces = faces[box[faces].any(axis=1)]
+        want = np.union1d(np.flatnonzero(box), in_faces.ravel())
+        np.testing.assert_array_equal(p["vertex_ids"], want)
+        np.testing.assert_array_equal(p["vertex_ids"][p["faces"]], in_faces)
+        np.testing.assert_array_equal(p["vertex_ids"][p["own"]], p["own_ids"])
 
 
 @settings(max_examples=100, deadline=None)

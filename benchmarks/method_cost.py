@@ -1,0 +1,74 @@
+"""CPU seconds of the tasks of ``ctc-cad run`` that depend on the curvature method, for two
+methods in turn, in one process, one thread.
+
+    NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 \\
+        python benchmarks/method_cost.py STORE.zarr [--methods kernel adaptive-psf] [--repeats 3]
+
+The mesh task (``workflows.dataset._mesh_surface``) runs once, untimed: it does not depend on
+the method. Then, for each method in turn and ``--repeats`` times after one warm-up round, the
+workflow's own task functions on that mesh: the split (``_split_surface``, with the method's
+halo), the PSF sigma (``_psf_sigma``, ``adaptive-psf`` only), every curvature chunk and the
+merge (``_curvature_chunk``, ``_merge_curvature``) and the candidates (``_dataset_candidates``).
+Medians of ``time.process_time`` (the zarr reader's threads included) are printed. A whole CLI
+run adds the same mesh stage, writing and report to either method, so the difference between
+the two totals is what separates their whole runs (BENCHMARKS.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from ctc_cad.tasks.methods import parse_methods
+from ctc_cad.workflows import dataset as wd
+
+
+def task_seconds(store: str, surf: dict, method: str) -> dict:
+    """CPU seconds of each method-dependent task of one dataset."""
+    ests = parse_methods(method)
+    t: dict = {}
+    c = time.process_time()
+    halo = max(e.radius_mm for e in ests) + wd.HALO_MARGIN_MM
+    parts = wd._split_surface(surf, wd.chunks_for(store), halo)
+    t["split"] = time.process_time() - c
+    c = time.process_time()
+    psf = wd._psf_sigma(store, surf) if any(getattr(e, "psf", False) for e in ests) else None
+    t["psf"] = time.process_time() - c
+    c = time.process_time()
+    merged = {}
+    for est in ests:
+        own_psf = psf if getattr(est, "psf", False) else None
+        chunks = [wd._curvature_chunk(p, est, store, own_psf) for p in parts]
+        merged[est.name] = wd._merge_curvature(surf, chunks)
+    t["curvature"] = time.process_time() - c
+    c = time.process_time()
+    bound = wd.candidate_boundary_mm(ests)
+    wd._dataset_candidates(store, surf, merged, ests, dataset_id="bench", boundary_mm=bound)
+    t["candidates"] = time.process_time() - c
+    t["total"] = sum(t.values())
+    return t
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("store")
+    ap.add_argument("--methods", nargs=2, default=["kernel", "adaptive-psf"])
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args(argv)
+    surf = wd._mesh_surface(args.store)
+    rows: dict = {m: [] for m in args.methods}
+    for rep in range(args.repeats + 1):
+        for m in args.methods:
+            t = task_seconds(args.store, surf, m)
+            if rep:  # the first round warms numba's cache and the page cache
+                rows[m].append(t)
+    print(f"{len(surf['verts'])} vertices, {wd.chunks_for(args.store)} chunks")
+    for m, runs in rows.items():
+        med = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+        print(f"{m}: " + ", ".join(f"{k} {v:.2f}" for k, v in med.items()) + " CPU s (medians)")
+
+
+if __name__ == "__main__":
+    main()
