@@ -74,9 +74,11 @@ def test_balanced_split_owns_every_vertex_once_with_complete_halos(mesh, n_chunk
         assert np.all(owner[p["own_ids"]] == c)
         if not len(p["own_ids"]):
             continue
-        # every vertex within halo_mm of an owned vertex is in the submesh ...
+        # every vertex within halo_mm of an owned vertex is in the submesh ... (one exactly at
+        # halo_mm may fall on either side of the box's rounded bounds, min - halo_mm and
+        # max + halo_mm: the workflow's halo has a 1 mm margin beyond any radius)
         d = np.linalg.norm(verts[:, None, :] - verts[None, p["own_ids"], :], axis=2).min(axis=1)
-        near = np.flatnonzero(d <= halo_mm)
+        near = np.flatnonzero(d <= halo_mm - 1e-9)
         assert np.isin(near, p["vertex_ids"]).all()
         # ... with its complete 1-ring: every face touching it, relabelled in global order
         touching = faces[np.isin(faces, near).any(axis=1)]
