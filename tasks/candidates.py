@@ -176,6 +176,7 @@ def find_candidates(
     min_area_mm2=0.0,
     nan_si="cylinder",
     exclude=None,
+    areas=None,
 ) -> CandidateTable:
     """Polyp candidates: clusters of mesh vertices with polyp-like curvature (paper §3.1).
 
@@ -207,6 +208,9 @@ def find_candidates(
         out of the mean (a cluster with no defined SI has mean SI NaN and is dropped).
     exclude : (V,) array_like of bool, optional, keyword-only
         Vertices that never enter a cluster (e.g. :func:`near_boundary`).
+    areas : (V,) array_like of float, optional, keyword-only
+        :func:`vertex_areas` of this mesh, when the caller has it already (several rules or
+        estimators on one mesh); computed here otherwise.
 
     Returns
     -------
@@ -228,7 +232,8 @@ def find_candidates(
     if idx.size == 0:
         return CandidateTable.empty(nv)
     n_comp, comp = _components(passing, idx, i, j)
-    stats = _cluster_stats(verts, faces, H[idx], k1[idx], k2[idx], idx, comp, n_comp, nan_si=nan_si)
+    areas = vertex_areas(verts, faces) if areas is None else validate.per_vertex(areas, nv, name="areas")
+    stats = _cluster_stats(verts, H[idx], k1[idx], k2[idx], idx, comp, n_comp, areas[idx], nan_si=nan_si)
     ok = (
         (stats["mean_SI"] <= si_max)  # NaN SI fails
         & (stats["n_vertices"] >= min_vertices)
@@ -256,6 +261,7 @@ def find_cap_candidates(
     si_vertex_max=CAP_RULE["si_vertex_max"],
     min_area_mm2=CAP_RULE["min_area_mm2"],
     exclude=None,
+    areas=None,
 ) -> CandidateTable:
     """The cap rule: clusters of cap-shaped vertices, flat lesions and polyps on folds included.
 
@@ -281,6 +287,8 @@ def find_cap_candidates(
         Smallest cluster area kept (default 10 mm²).
     exclude : (V,) array_like of bool, optional, keyword-only
         Vertices that never enter a cluster.
+    areas : (V,) array_like of float, optional, keyword-only
+        :func:`vertex_areas` of this mesh, if already made (as :func:`find_candidates`).
 
     Returns
     -------
@@ -324,6 +332,7 @@ def find_cap_candidates(
         si_max=si_vertex_max,
         min_area_mm2=min_area_mm2,
         exclude=off,
+        areas=areas,
     )
 
 
@@ -374,8 +383,9 @@ def _components(passing, idx, i, j):
     return csgraph.connected_components(graph, directed=False)
 
 
-def _cluster_stats(verts, faces, H, k1, k2, idx, comp, n_comp, *, nan_si):
-    """Per-component columns (unsorted) of the passing vertices ``idx`` (H, k1, k2 at idx)."""
+def _cluster_stats(verts, H, k1, k2, idx, comp, n_comp, areas, *, nan_si):
+    """Per-component columns (unsorted) of the passing vertices ``idx`` (H, k1, k2, areas at
+    idx)."""
     si = sphericity_index(k1, k2)
     defined = np.isfinite(si)
     if nan_si == "cylinder":
@@ -389,7 +399,7 @@ def _cluster_stats(verts, faces, H, k1, k2, idx, comp, n_comp, *, nan_si):
     w_sum = np.bincount(comp, weights=w, minlength=n_comp)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean_si = np.bincount(comp, weights=si_used * w, minlength=n_comp) / w_sum
-    area = np.bincount(comp, weights=vertex_areas(verts, faces)[idx], minlength=n_comp)
+    area = np.bincount(comp, weights=areas, minlength=n_comp)
     return {
         "z": centroid[0],
         "y": centroid[1],

@@ -34,6 +34,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .candidates import vertex_areas
+from .validate import per_vertex
 
 __all__ = [
     "FEATURES",
@@ -469,6 +470,7 @@ def candidate_features(
     gravity=None,
     fluid_points=None,
     depths_mm=DEPTHS_MM,
+    areas=None,
 ):
     """Features of every candidate (cluster) of a mesh.
 
@@ -493,6 +495,8 @@ def candidate_features(
         is NaN.
     depths_mm : sequence of float, keyword-only
         Sampling depths below the surface (default :data:`DEPTHS_MM`, 1–3 mm).
+    areas : (V,) array_like of float, optional, keyword-only
+        :func:`ctc_cad.tasks.candidates.vertex_areas` of the mesh, if already made.
 
     Returns
     -------
@@ -507,7 +511,7 @@ def candidate_features(
     if C == 0:
         return out
     count = np.bincount(labels[labels >= 0], minlength=C).astype(np.float64)
-    area_v = vertex_areas(verts, faces)
+    area_v = vertex_areas(verts, faces) if areas is None else per_vertex(areas, len(verts), name="areas")
     _shape_statistics(out, labels, curv, count, area_v)
     centroid, nbar, rel = _cluster_frame(verts, normals, labels, count)
     out["height_mm"] = _height_mm(verts, normals, labels, centroid, nbar, rel)

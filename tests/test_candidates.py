@@ -4,10 +4,13 @@ import numpy as np
 import pytest
 
 from ctc_cad.tasks.candidates import (
+    CANDIDATE_COLUMNS,
     candidates_to_rows,
     find_candidates,
+    find_cap_candidates,
     select_min_vertices,
     sphericity_index,
+    vertex_areas,
 )
 
 
@@ -81,6 +84,28 @@ def strip_case():
     H[7], k1[7], k2[7] = -0.1, -0.1, -0.1  # upper boundary, -1 cm^-1
     H[15], k1[15], k2[15] = -0.8, -0.8, -0.8  # lower boundary, -8 cm^-1
     return verts, faces, H, k1, k2
+
+
+def test_given_vertex_areas_are_used_and_checked():
+    """``areas=`` (the workflow makes them once per mesh) gives the table computed without it;
+    other areas change only the area columns; a wrong shape is refused."""
+    verts, faces, H, k1, k2 = strip_case()
+    plain = find_candidates(verts, faces, H, k1, k2)
+    given = find_candidates(verts, faces, H, k1, k2, areas=vertex_areas(verts, faces))
+    for col in (*CANDIDATE_COLUMNS, "labels"):
+        np.testing.assert_array_equal(np.asarray(given[col]), np.asarray(plain[col]))
+    doubled = find_candidates(verts, faces, H, k1, k2, areas=2.0 * vertex_areas(verts, faces))
+    np.testing.assert_allclose(doubled["area_mm2"], 2.0 * np.asarray(plain["area_mm2"]))
+    np.testing.assert_array_equal(doubled["labels"], plain["labels"])
+    cap = find_cap_candidates(
+        verts, faces, H, k1, k2, min_area_mm2=0.0, areas=2.0 * vertex_areas(verts, faces)
+    )
+    np.testing.assert_allclose(
+        cap["area_mm2"],
+        2.0 * np.asarray(find_cap_candidates(verts, faces, H, k1, k2, min_area_mm2=0.0)["area_mm2"]),
+    )
+    with pytest.raises(ValueError, match="areas must have shape"):
+        find_candidates(verts, faces, H, k1, k2, areas=np.ones(3))
 
 
 def test_strip_clusters_exact():

@@ -55,8 +55,11 @@ def dataset_context(store: str, attrs: dict) -> dict:
     return {"hu": hu, "spacing": spacing, "origin": origin, "gravity": gravity, "fluid": fluid}
 
 
-def feature_rows(surf: dict, cand: dict, values: dict, context: dict, *, model: dict | None = None) -> list:
-    """Feature columns (and score, detected) for each candidate row of ``cand``.
+def feature_rows(
+    surf: dict, cand: dict, values: dict, context: dict, *, model: dict | None = None, areas=None
+) -> list:
+    """Feature columns (and score, detected) for each candidate row of ``cand`` (``areas``: the
+    mesh's vertex areas, if the caller has them).
 
     The supine–prone columns (``tasks.matching.MATCH_FEATURES``) are left empty: they need the
     other position's candidates (:func:`match_columns`). ``model`` scores here only if it does
@@ -77,6 +80,7 @@ def feature_rows(surf: dict, cand: dict, values: dict, context: dict, *, model: 
         origin=context["origin"],
         gravity=context["gravity"],
         fluid_points=context["fluid"],
+        areas=areas,
     )
     n = len(cand["n_vertices"])
     if any(len(v) != n for v in feats.values()):

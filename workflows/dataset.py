@@ -204,7 +204,13 @@ def _dataset_candidates(
     model: dict | None = None,
 ) -> dict:
     """Candidates of every estimator, matched to the ground truth, as candidates.csv rows."""
-    from ctc_cad.tasks.candidates import candidate_rows, find_candidates, find_cap_candidates, near_boundary
+    from ctc_cad.tasks.candidates import (
+        candidate_rows,
+        find_candidates,
+        find_cap_candidates,
+        near_boundary,
+        vertex_areas,
+    )
     from ctc_cad.tasks.evaluation import fp_source_of, match_candidates
 
     from .classify import centreline_of, dataset_context, feature_rows
@@ -215,6 +221,7 @@ def _dataset_candidates(
     polyps = gt.get("polyps", []) if isinstance(gt, dict) else []
     verts, faces = surf["verts"], surf["faces"]
     edge = near_boundary(verts, faces, radius_mm=boundary_mm)
+    areas = vertex_areas(verts, faces)  # once: every rule and estimator reads the same mesh
     labels = None
     rows = []
     vertex_labels = {}  # per estimator, the candidate row of each vertex (-1: none), for mesh.ply
@@ -223,11 +230,14 @@ def _dataset_candidates(
     for est in estimators:
         v = merged[est.name]["values"]
         # the paper's filter, then the project's cap rule (flat lesions, polyps on folds)
-        paper = find_candidates(verts, faces, v["H"], v["k1"], v["k2"], min_vertices=1, exclude=edge)
-        cap = find_cap_candidates(verts, faces, v["H"], v["k1"], v["k2"], exclude=edge)
+        paper = find_candidates(
+            verts, faces, v["H"], v["k1"], v["k2"], min_vertices=1, exclude=edge, areas=areas
+        )
+        cap = find_cap_candidates(verts, faces, v["H"], v["k1"], v["k2"], exclude=edge, areas=areas)
         vertex_labels[est.name], cap_labels[est.name] = paper["labels"], cap["labels"]
         for rule, cand in (("paper", paper), ("cap", cap)):
-            extra = feature_rows(surf, cand, v, context, model=model)  # features, score, detected
+            # features, score, detected
+            extra = feature_rows(surf, cand, v, context, model=model, areas=areas)
             zyx = cand.centroids
             pid = match_candidates(zyx, polyps) if polyps else [""] * len(zyx)
             if labels is None and not all(pid):
