@@ -227,12 +227,14 @@ def find_candidates(
     H, k1, k2 = (validate.per_vertex(a, nv, name=n) for n, a in (("H", H), ("k1", k1), ("k2", k2)))
     h_lo, h_hi = _check_filter(h_window_cm, si_max, min_vertices, min_area_mm2, nan_si)
     i, j = _edges(faces, nv)
+    if areas is not None:
+        areas = validate.per_vertex(areas, nv, name="areas", nonnegative=True)
     passing = _passing(H, k1, k2, h_lo, h_hi, exclude)
     idx = np.flatnonzero(passing)
     if idx.size == 0:
         return CandidateTable.empty(nv)
     n_comp, comp = _components(passing, idx, i, j)
-    areas = vertex_areas(verts, faces) if areas is None else validate.per_vertex(areas, nv, name="areas")
+    areas = vertex_areas(verts, faces) if areas is None else areas
     stats = _cluster_stats(verts, H[idx], k1[idx], k2[idx], idx, comp, n_comp, areas[idx], nan_si=nan_si)
     ok = (
         (stats["mean_SI"] <= si_max)  # NaN SI fails

@@ -504,6 +504,8 @@ def candidate_features(
         Every name of :data:`FEATURES`, in that order.
     """
     verts, normals, labels, curv = _checked_inputs(verts, normals, labels, curvature)
+    if areas is not None:
+        areas = per_vertex(areas, len(verts), name="areas", nonnegative=True)
     if hu is not None and (spacing is None or origin is None):
         raise ValueError("spacing and origin are required with hu")
     C = int(labels.max()) + 1 if len(verts) else 0
@@ -511,7 +513,7 @@ def candidate_features(
     if C == 0:
         return out
     count = np.bincount(labels[labels >= 0], minlength=C).astype(np.float64)
-    area_v = vertex_areas(verts, faces) if areas is None else per_vertex(areas, len(verts), name="areas")
+    area_v = vertex_areas(verts, faces) if areas is None else areas
     _shape_statistics(out, labels, curv, count, area_v)
     centroid, nbar, rel = _cluster_frame(verts, normals, labels, count)
     out["height_mm"] = _height_mm(verts, normals, labels, centroid, nbar, rel)

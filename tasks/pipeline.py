@@ -134,8 +134,9 @@ def estimate(
     volume : (Z, Y, X) array, optional, keyword-only
         The (cleansed) CT for the kernel method; ``origin`` is the position of its voxel 0.
     psf_sigma_mm : float, optional, keyword-only
-        The dataset's PSF sigma for ``adaptive-psf``; measured from ``volume`` around the whole
-        mesh (``tasks.psf``) when omitted. Returned as the extra ``psf_sigma``.
+        The dataset's PSF sigma for ``adaptive-psf``; measured from ``volume`` around the
+        vertices ``tasks.psf.profile_picks`` picks (spread over the mesh; a third of its 40 mm
+        bands of z on a long colon) when omitted. Returned as the extra ``psf_sigma``.
 
     Returns
     -------

@@ -25,7 +25,8 @@ Gaussian-weighted quadratic fit of the estimator's own H over a pseudo-geodesic 
 **Estimating sigma** (:func:`edge_profile`, :func:`psf_sigma`): across the wall the CT is a
 blurred step, ``A + C Phi(-d / sigma)`` at signed distance d from the mid level the mesh
 lies on (its steepest slope ``C / (sigma sqrt(2 pi))`` is what sets sigma). The voxels near
-a few thousand vertices spread over the mesh are binned by their distance to the mesh's
+about 2000 vertices spread over the mesh (800-1000 in a third of the bands of a long colon:
+:func:`profile_picks`) are binned by their distance to the mesh's
 tangent plane (raw voxel values: no derivative filter or interpolation adds its own blur), and
 one step is fitted to the binned means of the whole dataset: sigma, the contrast, the plateau
 and a small offset of the level, robustly (soft L1).
@@ -389,15 +390,17 @@ def profile_vertices(verts: np.ndarray, faces: np.ndarray | None = None, n_sampl
     return np.sort(tied[pick][first])
 
 
-#: ``(band_mm, every)``: the edge profile is measured in every s-th band of ``band_mm`` of z
-#: that holds picks (the 2nd, 2 + s-th, ... from the lowest), s the largest stride up to
-#: ``every`` that keeps at least three bands (s = 1, every band, under six bands). Reading and
-#: cleansing the store again is most of the sigma task's cost; on six paper-scale synthetic
-#: colons (11 bands) a third of the bands gives sigma within 1.3 % of all of them, a spread set
-#: by how the wall varies along the colon, not by the number of picks (twice as many picks in
-#: the same bands do not come closer), at 0.6-0.9 CPU s instead of 1.7-2.1 s. One band of a
-#: short colon is not enough: on a three-band test-scale colon the middle band alone read 10 %
-#: below all three (docs/curvature.md, BENCHMARKS.md).
+#: ``(band_mm, every)``: of the n bands floor(z / band_mm) that hold picks, the edge profile is
+#: measured in the 2nd, 2 + s-th, 2 + 2s-th, ... from the lowest, with the stride
+#: s = min(every, n // 3) (at least 1): every band under six, every second for six to eight,
+#: every third from nine, so at least three bands stay. Reading and cleansing the store again
+#: is most of the sigma task's cost; on six paper-scale synthetic colons (11 bands) a third of
+#: the bands gives sigma within 1.2 % of all of them, a spread set by how the wall varies along
+#: the colon, not by the number of picks (twice as many picks in the same bands do not come
+#: closer), and the task 1.5 -> 0.6 CPU s. One band of a short colon is not enough: on a
+#: three-band test-scale colon the middle band alone read 10 % below all three
+#: (docs/curvature.md, BENCHMARKS.md). The bands are fixed in space (absolute z), so a shifted
+#: or z-flipped copy of a long scan may read sigma from other bands (within that 1.2 %).
 PROFILE_BANDS = (40.0, 3)
 
 

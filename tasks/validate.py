@@ -116,9 +116,14 @@ def faces3(faces, n_vertices: int | None = None, *, name: str = "faces") -> np.n
     return f
 
 
-def per_vertex(values, n_vertices: int, *, name: str, like: str = "verts") -> np.ndarray:
-    """A (V,) float64 array with one value per vertex of a mesh of ``n_vertices``."""
+def per_vertex(
+    values, n_vertices: int, *, name: str, like: str = "verts", nonnegative: bool = False
+) -> np.ndarray:
+    """A (V,) float64 array with one value per vertex of a mesh of ``n_vertices``
+    (``nonnegative``: every value also finite and >= 0, as areas are)."""
     a = np.asarray(values, dtype=np.float64)
     if a.shape != (n_vertices,):
         raise ValueError(f"{name} must have shape ({n_vertices},) to match {like}, got {a.shape}")
+    if nonnegative and not np.all(np.isfinite(a) & (a >= 0)):
+        raise ValueError(f"{name} must be finite and non-negative")
     return a

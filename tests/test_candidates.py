@@ -96,7 +96,11 @@ def test_given_vertex_areas_are_used_and_checked():
         np.testing.assert_array_equal(np.asarray(given[col]), np.asarray(plain[col]))
     doubled = find_candidates(verts, faces, H, k1, k2, areas=2.0 * vertex_areas(verts, faces))
     np.testing.assert_allclose(doubled["area_mm2"], 2.0 * np.asarray(plain["area_mm2"]))
-    np.testing.assert_array_equal(doubled["labels"], plain["labels"])
+    np.testing.assert_allclose(
+        doubled["equivalent_diameter_mm"], np.sqrt(2.0) * plain["equivalent_diameter_mm"]
+    )
+    for col in ("z", "y", "x", "n_vertices", "mean_H", "mean_SI", "n_si_defined", "labels"):
+        np.testing.assert_array_equal(np.asarray(doubled[col]), np.asarray(plain[col]))
     cap = find_cap_candidates(
         verts, faces, H, k1, k2, min_area_mm2=0.0, areas=2.0 * vertex_areas(verts, faces)
     )
@@ -106,6 +110,14 @@ def test_given_vertex_areas_are_used_and_checked():
     )
     with pytest.raises(ValueError, match="areas must have shape"):
         find_candidates(verts, faces, H, k1, k2, areas=np.ones(3))
+    nothing = np.full_like(H, np.nan)  # no passing vertex: the areas are still checked
+    with pytest.raises(ValueError, match="areas must have shape"):
+        find_candidates(verts, faces, nothing, k1, k2, areas=np.ones(3))
+    for bad in (np.nan, -1.0):
+        wrong = vertex_areas(verts, faces)
+        wrong[0] = bad
+        with pytest.raises(ValueError, match="areas must be finite and non-negative"):
+            find_candidates(verts, faces, H, k1, k2, areas=wrong)
 
 
 def test_strip_clusters_exact():

@@ -78,7 +78,7 @@ def test_balanced_split_owns_every_vertex_once_with_complete_halos(mesh, n_chunk
         # halo_mm may fall on either side of the box's rounded bounds, min - halo_mm and
         # max + halo_mm: the workflow's halo has a 1 mm margin beyond any radius)
         d = np.linalg.norm(verts[:, None, :] - verts[None, p["own_ids"], :], axis=2).min(axis=1)
-        near = np.flatnonzero(d <= halo_mm - 1e-9)
+        near = np.flatnonzero((d <= halo_mm - 1e-9) | (d == 0.0))
         assert np.isin(near, p["vertex_ids"]).all()
         # ... with its complete 1-ring: every face touching it, relabelled in global order
         touching = faces[np.isin(faces, near).any(axis=1)]

@@ -108,6 +108,25 @@ def test_ridge_is_elongated_and_as_high_as_its_radius():
     assert np.isnan(f["hu_mean"][0])  # no volume given
 
 
+def test_given_vertex_areas_give_the_same_features():
+    """``areas=`` (made once per dataset by the workflow) gives the features computed without
+    it, bit for bit; scaled areas move only the area-weighted ones; bad areas are refused even
+    when there is no candidate."""
+    from ctc_cad.tasks.candidates import vertex_areas
+
+    verts, faces, nrm, zz, xx = height_field(cap(4.0))
+    labels = np.where(np.hypot(zz, xx) < 3.0, 0, -1)
+    curv = flat_curvature(len(verts), H=-0.25, K=0.0625, k1=-0.25, k2=-0.25)
+    plain = candidate_features(verts, faces, nrm, labels, curv)
+    given = candidate_features(verts, faces, nrm, labels, curv, areas=vertex_areas(verts, faces))
+    for name, col in plain.items():
+        np.testing.assert_array_equal(given[name], col, err_msg=name)
+    with pytest.raises(ValueError, match="areas must have shape"):
+        candidate_features(verts, faces, nrm, np.full(len(verts), -1), curv, areas=np.ones(2))
+    with pytest.raises(ValueError, match="areas must be finite and non-negative"):
+        candidate_features(verts, faces, nrm, labels, curv, areas=-vertex_areas(verts, faces))
+
+
 def test_two_candidates_and_empty():
     verts, faces, nrm, zz, xx = height_field(cap(4.0))
     labels = np.full(len(verts), -1)

@@ -188,12 +188,20 @@ def test_profile_vertices_is_the_vertex_nearest_each_cells_centre():
 def test_profile_picks_sample_bands_of_a_long_colon_and_all_of_a_short_one():
     """The bands the sigma task reads: on a long surface (a tube over 11 bands of 40 mm) the
     picks of :func:`profile_vertices` in the 2nd, 5th, 8th and 11th band only; on a short one
-    (5 bands) every pick; 6 bands take every second (three bands). By position, whatever the
-    numbering."""
+    (5 bands) every pick; 6-8 bands every second, 9 every third (at least three bands). By
+    position, whatever the numbering."""
     rng = np.random.default_rng(5)
-    for length, want_bands in ((440.0, [1, 4, 7, 10]), (200.0, [0, 1, 2, 3, 4]), (240.0, [1, 3, 5])):
+    cases = (
+        (0.0, 440.0, [1, 4, 7, 10]),  # 11 bands: every third
+        (0.0, 200.0, [0, 1, 2, 3, 4]),  # 5: every band
+        (0.0, 240.0, [1, 3, 5]),  # 6: every second
+        (0.0, 320.0, [1, 3, 5, 7]),  # 8: every second
+        (0.0, 360.0, [1, 4, 7]),  # 9: every third
+        (-440.0, 0.0, [-10, -7, -4, -1]),  # bands below z = 0
+    )
+    for z0, z1, want_bands in cases:
         t = rng.uniform(0.0, 2 * np.pi, 20000)
-        pts = np.column_stack([rng.uniform(0.0, length, len(t)), 20 * np.cos(t), 20 * np.sin(t)])
+        pts = np.column_stack([rng.uniform(z0, z1, len(t)), 20 * np.cos(t), 20 * np.sin(t)])
         pick, band = profile_picks(pts, None, 2000)
         every = profile_vertices(pts, None, 2000)
         np.testing.assert_array_equal(band, np.floor(pts[pick, 0] / 40.0))
