@@ -39,6 +39,7 @@ from collections.abc import Callable
 import numpy as np
 from numba import njit
 
+from .candidates import vertex_areas
 from .patch import local_frames
 
 __all__ = [
@@ -362,11 +363,7 @@ def profile_vertices(verts: np.ndarray, faces: np.ndarray | None = None, n_sampl
     if len(verts) == 0:
         return np.zeros(0, np.int64)
     if faces is not None and len(faces):
-        e1 = verts[faces[:, 1]] - verts[faces[:, 0]]
-        e2 = verts[faces[:, 2]] - verts[faces[:, 0]]
-        cross = [e1[:, 1] * e2[:, 2] - e1[:, 2] * e2[:, 1], e1[:, 2] * e2[:, 0] - e1[:, 0] * e2[:, 2]]
-        cross.append(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-        area = 0.5 * float(np.sqrt(cross[0] ** 2 + cross[1] ** 2 + cross[2] ** 2).sum())
+        area = float(vertex_areas(verts, faces).sum())  # the mesh's surface area
     else:
         area = 0.5 * len(verts)  # about 0.5 mm^2 per vertex of a CT mesh
     L = max(0.25, 0.25 * round(4.0 * np.sqrt(area / max(n_sample, 1))))
@@ -438,8 +435,8 @@ def edge_profile(
     """Binned CT values against signed distance to the mesh, for :func:`psf_sigma`.
 
     Around vertices spread over the surface (:func:`profile_picks`: about ``n_sample`` over the
-    whole mesh, kept in a third of its 40 mm bands of z; by position, not numbering), every voxel centre within 1.5 mm of the vertex's normal line and
-    inside the window along it gets the distance ``(x - v) . n`` to the tangent plane of its
+    whole mesh, kept in a third of its 40 mm bands of z; by position, not numbering), every
+    voxel centre within 1.5 mm of the vertex's normal line and inside the window along it gets the distance ``(x - v) . n`` to the tangent plane of its
     nearest mesh vertex ``v`` (positive into the lumen) and enters a 0.05 mm bin. The voxels are
     point samples of the blurred scene, so no interpolation blurs the profile. A voxel counts
     once per picked vertex it is near, so the profiles of a partition of ``pick`` (each on its
