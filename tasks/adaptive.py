@@ -369,118 +369,154 @@ def _face_normal_sum(verts, faces, out):
             out[v, 2] += cx
 
 
-# one function on purpose: a single loop nest that numba JIT-compiles as one unit
 @njit(cache=True, nogil=True)
-def _cell_fit_kernel(pos, nrm, e1, e2, row, indptr, indices, cc, agg, cg, radius, sigma_frac, out):
-    """Coarse-level fit of seed i (position pos[i], normal nrm[i]) on the cells of
-    neighbourhood row[i]. (One compiled loop per seed, hence its length.)
+def _cell_moments(G, P, indptr, indices, j, o, lim2, cc, agg, cg):
+    """The cells of neighbourhood row ``j`` closer than sqrt(lim2) to the point ``o`` (and not
+    cancelled, N > 0), as rows of G (R, 22): their exact sums about ``o`` (N, N d, sum n,
+    Q + N d d^T (6), R + d (sum n)^T (9, row-major), d = centroid - o), and of P (R, 6):
+    centroid and unit CT normal. Returns R."""
+    R = 0
+    for k in range(indptr[j], indptr[j + 1]):
+        q = indices[k]
+        N = agg[q, 0]
+        dz = cc[q, 0] - o[0]
+        dy = cc[q, 1] - o[1]
+        dx = cc[q, 2] - o[2]
+        if N <= 0.0 or dz * dz + dy * dy + dx * dx >= lim2:
+            continue
+        d = (dz, dy, dx)
+        g = G[R]
+        g[0] = N
+        for a in range(3):
+            g[1 + a] = N * d[a]
+            g[4 + a] = agg[q, 1 + a]
+        t = 7
+        for a in range(3):
+            for b in range(a, 3):
+                g[t] = agg[q, t - 3] + N * d[a] * d[b]
+                t += 1
+        for a in range(3):
+            for b in range(3):
+                g[13 + 3 * a + b] = agg[q, 10 + 3 * a + b] + d[a] * agg[q, 1 + b]
+        for a in range(3):
+            P[R, a] = cc[q, a]
+            P[R, 3 + a] = cg[q, a]
+        R += 1
+    return R
+
+
+@njit(cache=True, nogil=True)
+def _shifted_solve(M, ez, ey, ex, f, g):
+    """(a, b, c) of the fit from the moments M (22,) about a point o, for a seed at
+    o + (ez, ey, ex) with tangent frame (f, g); NaN where the fit is ill-conditioned."""
+    sw = M[0]
+    # sum w N (c - s) with c - s = (c - o) - e
+    m1, m2, m3 = M[1] - sw * ez, M[2] - sw * ey, M[3] - sw * ex
+    # sum w [Q + N (c - s)(c - s)^T]
+    p00 = M[7] - 2.0 * M[1] * ez + sw * ez * ez
+    p01 = M[8] - M[1] * ey - ez * M[2] + sw * ez * ey
+    p02 = M[9] - M[1] * ex - ez * M[3] + sw * ez * ex
+    p11 = M[10] - 2.0 * M[2] * ey + sw * ey * ey
+    p12 = M[11] - M[2] * ex - ey * M[3] + sw * ey * ex
+    p22 = M[12] - 2.0 * M[3] * ex + sw * ex * ex
+    # sum w [R + (c - s) (sum n)^T]
+    n0, n1, n2 = M[4], M[5], M[6]
+    x00, x01, x02 = M[13] - ez * n0, M[14] - ez * n1, M[15] - ez * n2
+    x10, x11, x12 = M[16] - ey * n0, M[17] - ey * n1, M[18] - ey * n2
+    x20, x21, x22 = M[19] - ex * n0, M[20] - ex * n1, M[21] - ex * n2
+
+    def quad(a, b):  # a^T P b
+        return (
+            a[0] * (p00 * b[0] + p01 * b[1] + p02 * b[2])
+            + a[1] * (p01 * b[0] + p11 * b[1] + p12 * b[2])
+            + a[2] * (p02 * b[0] + p12 * b[1] + p22 * b[2])
+        )
+
+    def cross(a, b):  # a^T X b
+        return (
+            a[0] * (x00 * b[0] + x01 * b[1] + x02 * b[2])
+            + a[1] * (x10 * b[0] + x11 * b[1] + x12 * b[2])
+            + a[2] * (x20 * b[0] + x21 * b[1] + x22 * b[2])
+        )
+
+    su = m1 * f[0] + m2 * f[1] + m3 * f[2]
+    sv = m1 * g[0] + m2 * g[1] + m3 * g[2]
+    sa = n0 * f[0] + n1 * f[1] + n2 * f[2]
+    sb = n0 * g[0] + n1 * g[1] + n2 * g[2]
+    mu, mv = su / sw, sv / sw
+    cuu = quad(f, f) - sw * mu * mu
+    cuv = quad(f, g) - sw * mu * mv
+    cvv = quad(g, g) - sw * mv * mv
+    det = cuu * ((cuu + cvv) * cvv - cuv * cuv) - cuv * (cuv * cvv)
+    scale = (cuu + cvv) ** 3
+    if not (scale > 0.0 and det > 1e-6 * scale):
+        return np.nan, np.nan, np.nan
+    # sum u alpha, v alpha, u beta, v beta
+    sau, sav, sbu, sbv = cross(f, f), cross(g, f), cross(f, g), cross(g, g)
+    return _solve_s(cuu, cuv, cvv, sau - sa * mu, sav - sa * mv, sbu - sb * mu, sbv - sb * mv, det)
+
+
+@njit(cache=True, nogil=True)
+def _cell_fit_kernel(pos, nrm, e1, e2, row, own, indptr, indices, cc, agg, cg, radius, sigma_frac, out):
+    """Coarse-level fits of the seeds (position pos[i], normal nrm[i]) on the cells of
+    neighbourhood row[i] (seeds of one row contiguous; ``own[j]``: the cell whose search is
+    row j). out[i] = (a, b, c, n_cells).
 
     Each cell q holds exact sums over its vertices, relative to its centroid cc[q]:
     agg[q] = (N, sum n (3), sum (p-c)(p-c)^T (zz, zy, zx, yy, yx, xx), sum (p-c) n^T (3x3,
-    row-major)); with p - s = (p - c) + (c - s) these give the vertex-level sums of the fit
-    exactly, only the weight is taken at the centroid. A cell enters when its centroid is
-    closer than radius[i] and its CT normal cg[q] is within 90 degrees of the seed's (N = 0
-    marks a cell whose normals cancel: both sides of a thin fold). out[i] = (a, b, c, n_cells).
+    row-major)). A cell enters a seed's fit when its centroid is closer than radius[i] and its
+    CT normal cg[q] is within 90 degrees of the seed's (N = 0 marks a cell whose normals
+    cancel: both sides of a thin fold), with the Gaussian weight taken at the centroid. The
+    vertex-level sums of the fit are then linear in the cells' sums about any point: the
+    seeds of one row share their cells' sums about the row's own centroid, each seed's
+    weighted sums are one matrix product for the whole group (weights x sums), and each seed
+    shifts them to itself (:func:`_shifted_solve`). The same sums as one loop per seed and
+    cell, to rounding (1e-16), at half the cost.
     """
-    m = np.empty(26)
-    for i in range(pos.shape[0]):
-        r = radius[i]
-        r2 = r * r
-        inv2 = 1.0 / (2.0 * (sigma_frac * r) ** 2)
-        sz, sy, sx = pos[i, 0], pos[i, 1], pos[i, 2]
-        n0z, n0y, n0x = nrm[i, 0], nrm[i, 1], nrm[i, 2]
-        for t in range(26):
-            m[t] = 0.0
-        cnt = 0
-        j = row[i]
-        for k in range(indptr[j], indptr[j + 1]):
-            q = indices[k]
-            dz = cc[q, 0] - sz
-            dy = cc[q, 1] - sy
-            dx = cc[q, 2] - sx
-            d2 = dz * dz + dy * dy + dx * dx
-            if d2 >= r2:
-                continue  # (first: a third of the row lies beyond r)
-            N = agg[q, 0]
-            if N <= 0.0 or cg[q, 0] * n0z + cg[q, 1] * n0y + cg[q, 2] * n0x <= 0.0:
+    S = pos.shape[0]
+    G = np.empty((0, 22))
+    P = np.empty((0, 6))
+    o = np.empty(3)
+    i0 = 0
+    while i0 < S:
+        j = row[i0]
+        i1 = i0
+        while i1 < S and row[i1] == j:
+            i1 += 1
+        o[:] = cc[own[j]]
+        # cells no seed of the group can reach: farther from o than its largest radius
+        # plus its farthest seed
+        lim = 0.0
+        for i in range(i0, i1):
+            e = np.sqrt((pos[i, 0] - o[0]) ** 2 + (pos[i, 1] - o[1]) ** 2 + (pos[i, 2] - o[2]) ** 2)
+            lim = max(lim, radius[i] + e)
+        n_row = indptr[j + 1] - indptr[j]
+        if G.shape[0] < n_row:
+            G = np.empty((n_row, 22))
+            P = np.empty((n_row, 6))
+        R = _cell_moments(G, P, indptr, indices, j, o, lim * lim, cc, agg, cg)
+        W = np.zeros((i1 - i0, R))
+        for i in range(i0, i1):
+            r = radius[i]
+            inv2 = 1.0 / (2.0 * (sigma_frac * r) ** 2)
+            cnt = 0
+            for k in range(R):
+                dz, dy, dx = P[k, 0] - pos[i, 0], P[k, 1] - pos[i, 1], P[k, 2] - pos[i, 2]
+                d2 = dz * dz + dy * dy + dx * dx
+                if d2 < r * r and P[k, 3] * nrm[i, 0] + P[k, 4] * nrm[i, 1] + P[k, 5] * nrm[i, 2] > 0.0:
+                    W[i - i0, k] = np.exp(-d2 * inv2)
+                    cnt += 1
+            out[i, 3] = cnt
+        M = np.dot(W, np.ascontiguousarray(G[:R]))  # (seeds, 22): BLAS, the costly part
+        for i in range(i0, i1):
+            out[i, 0] = out[i, 1] = out[i, 2] = np.nan
+            if out[i, 3] < 4 or not (M[i - i0, 0] > 0.0):
                 continue
-            w = np.exp(-d2 * inv2)
-            wn = w * N
-            nz, ny, nx = agg[q, 1], agg[q, 2], agg[q, 3]
-            m[0] += wn
-            m[1] += wn * dz
-            m[2] += wn * dy
-            m[3] += wn * dx
-            m[4] += w * nz
-            m[5] += w * ny
-            m[6] += w * nx
-            # sum (p-s)(p-s)^T = Q + N d d^T
-            m[7] += w * agg[q, 4] + wn * dz * dz
-            m[8] += w * agg[q, 5] + wn * dz * dy
-            m[9] += w * agg[q, 6] + wn * dz * dx
-            m[10] += w * agg[q, 7] + wn * dy * dy
-            m[11] += w * agg[q, 8] + wn * dy * dx
-            m[12] += w * agg[q, 9] + wn * dx * dx
-            # sum (p-s) n^T = R + d (sum n)^T
-            m[13] += w * (agg[q, 10] + dz * nz)
-            m[14] += w * (agg[q, 11] + dz * ny)
-            m[15] += w * (agg[q, 12] + dz * nx)
-            m[16] += w * (agg[q, 13] + dy * nz)
-            m[17] += w * (agg[q, 14] + dy * ny)
-            m[18] += w * (agg[q, 15] + dy * nx)
-            m[19] += w * (agg[q, 16] + dx * nz)
-            m[20] += w * (agg[q, 17] + dx * ny)
-            m[21] += w * (agg[q, 18] + dx * nx)
-            cnt += 1
-        out[i, 0] = np.nan
-        out[i, 1] = np.nan
-        out[i, 2] = np.nan
-        out[i, 3] = cnt
-        sw = m[0]
-        if cnt < 4 or not (sw > 0.0):
-            continue
-        f = e1[i]
-        g = e2[i]
-        su = m[1] * f[0] + m[2] * f[1] + m[3] * f[2]
-        sv = m[1] * g[0] + m[2] * g[1] + m[3] * g[2]
-        sa = m[4] * f[0] + m[5] * f[1] + m[6] * f[2]
-        sb = m[4] * g[0] + m[5] * g[1] + m[6] * g[2]
-
-        def quad(a0, a1, a2, b0, b1, b2):
-            # a^T PP b with the symmetric PP in m[7:13]
-            return (
-                a0 * (m[7] * b0 + m[8] * b1 + m[9] * b2)
-                + a1 * (m[8] * b0 + m[10] * b1 + m[11] * b2)
-                + a2 * (m[9] * b0 + m[11] * b1 + m[12] * b2)
+            a, b, c = _shifted_solve(
+                M[i - i0], pos[i, 0] - o[0], pos[i, 1] - o[1], pos[i, 2] - o[2], e1[i], e2[i]
             )
-
-        def cross(a0, a1, a2, b0, b1, b2):
-            # a^T PN b with PN row-major in m[13:22]
-            return (
-                a0 * (m[13] * b0 + m[14] * b1 + m[15] * b2)
-                + a1 * (m[16] * b0 + m[17] * b1 + m[18] * b2)
-                + a2 * (m[19] * b0 + m[20] * b1 + m[21] * b2)
-            )
-
-        suu = quad(f[0], f[1], f[2], f[0], f[1], f[2])
-        suv = quad(f[0], f[1], f[2], g[0], g[1], g[2])
-        svv = quad(g[0], g[1], g[2], g[0], g[1], g[2])
-        sau = cross(f[0], f[1], f[2], f[0], f[1], f[2])  # sum u alpha
-        sav = cross(g[0], g[1], g[2], f[0], f[1], f[2])  # sum v alpha
-        sbu = cross(f[0], f[1], f[2], g[0], g[1], g[2])  # sum u beta
-        sbv = cross(g[0], g[1], g[2], g[0], g[1], g[2])  # sum v beta
-        mu = su / sw
-        mv = sv / sw
-        cuu = suu - sw * mu * mu
-        cuv = suv - sw * mu * mv
-        cvv = svv - sw * mv * mv
-        det = cuu * ((cuu + cvv) * cvv - cuv * cuv) - cuv * (cuv * cvv)
-        scale = (cuu + cvv) ** 3
-        if scale > 0.0 and det > 1e-6 * scale:
-            a, b, c = _solve_s(cuu, cuv, cvv, sau - sa * mu, sav - sa * mv, sbu - sb * mu, sbv - sb * mv, det)
-            out[i, 0] = a
-            out[i, 1] = b
-            out[i, 2] = c
+            out[i, 0], out[i, 1], out[i, 2] = a, b, c
+        i0 = i1
 
 
 def reach_mm(
@@ -886,6 +922,7 @@ def _coarse_fit(verts, normals, seeds, rows, radius, r_max, h, sigma_frac, Sop, 
         np.ascontiguousarray(e1),
         np.ascontiguousarray(e2),
         inv.ravel().astype(np.int64),
+        np.asarray(own, dtype=np.int64),
         nb.indptr,
         nb.indices,
         cp,

@@ -144,6 +144,59 @@ def test_adaptive_radius_and_coarse_cells():
     np.testing.assert_allclose(out["H"], -1.0 / R, rtol=0.05)
 
 
+def _coarse_reference(v, ct_n, mesh_n, seed, r, cells, h, r_max, sigma_frac):
+    """The coarse fit by its definition: a least-squares fit of the normal model on the
+    vertices of the reachable cells (centroid closer than r, CT normal within 90 degrees of
+    the seed's), every vertex weighted by its cell centroid's Gaussian weight."""
+    from ctc_cad.tasks.patch import local_frames
+
+    cell, cp, agg, cg, cptr, cidx = cells
+    nb = pseudo_geodesic_neighbourhood(cp, cptr, cidx, r_max + np.sqrt(3.0) * h, seeds=[cell[seed]])
+    n0 = ct_n[seed] / np.linalg.norm(ct_n[seed])
+    e1, e2 = (e[0] for e in local_frames(n0[None]))
+    rows, sw = [], []
+    for q in nb.indices:
+        d2 = np.sum((cp[q] - v[seed]) ** 2)
+        if d2 >= r * r or agg[q, 0] <= 0 or cg[q] @ n0 <= 0:
+            continue
+        w = np.exp(-d2 / (2 * (sigma_frac * r) ** 2))
+        for i in np.flatnonzero(cell == q):
+            u, t = (v[i] - v[seed]) @ e1, (v[i] - v[seed]) @ e2
+            al, be = mesh_n[i] @ e1, mesh_n[i] @ e2
+            # unknowns (alpha0, beta0, a, b, c): alpha = alpha0 - a u - b t, beta = beta0 - b u - c t
+            rows += [([1, 0, -u, -t, 0], al), ([0, 1, 0, -u, -t], be)]
+            sw += [np.sqrt(w)] * 2
+    A = np.array([r_[0] for r_ in rows]) * np.array(sw)[:, None]
+    y = np.array([r_[1] for r_ in rows]) * np.array(sw)
+    return np.linalg.lstsq(A, y, rcond=None)[0][2:]
+
+
+def test_coarse_fit_is_the_fit_on_the_vertices_of_its_cells(torus):
+    """The grouped cell-sum fit (one matrix product per cell's seeds, sums shifted to each
+    seed) equals the weighted least-squares fit on the vertices themselves."""
+    from ctc_cad.tasks.adaptive import _coarse_cells, _coarse_fit
+
+    v, f, n, _, _ = torus
+    ip, ix = mesh_adjacency(f, len(v))
+    mesh_n = oriented_mesh_normals(v, f, n)
+    h, r_max, sf = 1.9, 10.0, 0.75
+    cells = _coarse_cells(v, ip, ix, mesh_n, n, h)
+    rng = np.random.default_rng(3)
+    seeds = rng.choice(len(v), 60, replace=False)
+    radius = rng.uniform(5.5, r_max, len(seeds))
+    Sop, ns = np.full((len(seeds), 3), np.nan), np.zeros(len(seeds), np.int64)
+    _coarse_fit(v, n, seeds, np.arange(len(seeds)), radius, r_max, h, sf, Sop, ns, cells)
+    ref = np.array(
+        [
+            _coarse_reference(v, n, mesh_n, s, rr, cells, h, r_max, sf)
+            for s, rr in zip(seeds, radius, strict=True)
+        ]
+    )
+    assert np.all(ns >= 4) and np.all(np.isfinite(Sop))
+    np.testing.assert_allclose(Sop, ref, rtol=0, atol=1e-10)
+    assert np.ptp(Sop[:, 0] + Sop[:, 2]) > 0.02  # a torus: H varies between the seeds
+
+
 def test_oriented_mesh_normals_match_surface(ball):
     _, v, f, n = ball
     mn = oriented_mesh_normals(v, f, n)
