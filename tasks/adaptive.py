@@ -857,6 +857,19 @@ def _crest_patch(out, kmax, c, r, r_fine, crest):
     return along, stretch
 
 
+@njit(cache=True, nogil=True)
+def _disc_max(indptr, indices, distance, values, disc, rows):
+    """max(values) over the neighbours closer than ``disc`` of the seeds ``rows`` (0 if none)."""
+    out = np.zeros(rows.shape[0])
+    for i in range(rows.shape[0]):
+        m = 0.0
+        for k in range(indptr[rows[i]], indptr[rows[i] + 1]):
+            if distance[k] < disc and values[indices[k]] > m:
+                m = values[indices[k]]
+        out[i] = m
+    return out
+
+
 def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, thin, crest=None, keep=None):
     """One block of seeds: the first pass (radius from |k|max) and the vertex-level second
     pass; (S_op (B, 3) with NaN rows left for the coarse level, radius (B,), n_samples (B,))."""
@@ -869,10 +882,7 @@ def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, th
     # first pass on r0 neighbourhoods: a 3 mm search costs a quarter of a 5 mm one, and
     # most seeds (the weakly curved wall) never need more from the vertex level
     nb = pseudo_geodesic_neighbourhood(verts, None, None, r0, seeds=seeds, graph=graph)
-    # the mesh's own sampling near the seed (about 1.6 mm on 1.5 mm slices, 1 mm on 0.7 mm
-    # voxels): a maximum over a 2 mm disc barely depends on the triangulation
-    near = np.where(nb.distance < EDGE_DISC_MM, longest[nb.indices], 0.0)
-    edge = np.maximum.reduceat(near, nb.indptr[:-1]) if len(near) else np.zeros(B)
+    first = nb  # its 2 mm discs give the edge length of the seeds fitted below
     out, _ = _fit(verts, normals, None, nb, np.full(len(nb), float(r0)), r0, sf)
     # the radius comes from the CT normals alone: they do not depend on the triangulation,
     # so the radius (and the fine/coarse choice) is the same for any meshing of the volume
@@ -893,7 +903,10 @@ def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, th
             verts, normals, mesh_n, nb, np.where(take, r[sub], np.nan), r_fine, sf, along[sub], stretch[sub]
         )
         rows = sub[take]
-        Sop[rows] = _blended(out[take], r[rows], edge[rows], kmax[rows], blend, thin)
+        # the mesh's own sampling near the seed (about 1.6 mm on 1.5 mm slices, 1 mm on 0.7 mm
+        # voxels): a maximum over a 2 mm disc barely depends on the triangulation
+        edge = _disc_max(first.indptr, first.indices, first.distance, longest, EDGE_DISC_MM, rows)
+        Sop[rows] = _blended(out[take], r[rows], edge, kmax[rows], blend, thin)
         n_samples[rows] = out[take, 6].astype(np.int64)
         if keep is not None:  # for the PSF correction's Hessian fit (tasks.psf)
             keep.append((nb, np.flatnonzero(take)))
