@@ -489,9 +489,12 @@ def vertex_areas(verts, faces) -> np.ndarray:
     verts = np.asarray(verts, dtype=np.float64)
     _edges(faces, len(verts))  # validates faces
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    tri = 0.5 * np.linalg.norm(
-        np.cross(verts[f[:, 1]] - verts[f[:, 0]], verts[f[:, 2]] - verts[f[:, 0]]), axis=1
-    )
+    a, b = verts[f[:, 1]] - verts[f[:, 0]], verts[f[:, 2]] - verts[f[:, 0]]
+    # the cross product by components (np.cross, same arithmetic, is 3x slower here)
+    c0 = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    c1 = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    c2 = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    tri = 0.5 * np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
     return np.bincount(f.ravel(), weights=np.repeat(tri / 3.0, 3), minlength=len(verts))
 
 
