@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import resource
 import sys
 import tempfile
 import time
@@ -89,22 +90,32 @@ def main(argv=None):
     warm = np.arange(min(V, 3000))
     for fn in contenders.values():
         fn(warm)
-    cpu = {k: [] for k in contenders}
+    cpu: dict = {k: [] for k in contenders}
+    usr: dict = {k: [] for k in contenders}
     for _ in range(args.repeats):
         for name, fn in contenders.items():
-            c0 = time.process_time()
+            c0 = resource.getrusage(resource.RUSAGE_SELF)
             out = fn()
-            cpu[name].append(time.process_time() - c0)
+            c1 = resource.getrusage(resource.RUSAGE_SELF)
+            usr[name].append(c1.ru_utime - c0.ru_utime)
+            cpu[name].append(usr[name][-1] + c1.ru_stime - c0.ru_stime)
             if name == "adaptive":
                 coarse = float(np.mean(out["radius"] > adaptive.ADAPTIVE_DEFAULTS["r_fine"]))
-    print("| contender | CPU s per round | median CPU s | vertices/s per core |\n|---|---|---|---|")
+    # system time (page faults of fresh memory) moves by up to 0.6 s from round to round on
+    # these virtual machines, more than the code does: user time is printed beside it
+    print(
+        "| contender | CPU s per round | median CPU s | median user s | vertices/s per core (user) |"
+        "\n|---|---|---|---|---|"
+    )
     for name, t in cpu.items():
         runs = ", ".join(f"{x:.2f}" for x in t)
-        print(f"| {name} | {runs} | {np.median(t):.2f} | {V / np.median(t):,.0f} |")
-    ref = np.array(cpu["adaptive"])
+        u = np.median(usr[name])
+        print(f"| {name} | {runs} | {np.median(t):.2f} | {u:.2f} | {V / np.median(t):,.0f} ({V / u:,.0f}) |")
     for name in cpu:
         if name != "adaptive":
-            print(f"adaptive / {name}: {np.median(ref / np.array(cpu[name])):.2f} (median of the rounds)")
+            r_cpu = np.median(np.array(cpu["adaptive"]) / np.array(cpu[name]))
+            r_usr = np.median(np.array(usr["adaptive"]) / np.array(usr[name]))
+            print(f"adaptive / {name}: CPU {r_cpu:.2f}, user {r_usr:.2f} (medians of the rounds)")
     print(f"adaptive: {coarse:.1%} of the vertices on the coarse cells")
 
 
