@@ -10,8 +10,10 @@ user + system time (every thread: the zarr readers' too) before and after each t
 task's CPU is its own; "outside" is the rest of the process (start-up, graph building, the
 cohort report). The medians over the pairs are printed per task prefix. Whole-process CPU on
 this machine moves by several per cent from run to run, mostly in the mesh stage, which does
-not depend on the method; the method-dependent tasks (split, sigma, curvature, merge,
-candidates) compared side by side are the steadier measure (BENCHMARKS.md).
+not depend on the method; the tasks after it (every prefix but ``mesh``: split, psf (the
+sigma task), curvature, merge, candidates, finish, and the cohort's small match tasks)
+compared side by side are the steadier measure (BENCHMARKS.md). A run that fails stops the
+benchmark with its error output.
 """
 
 from __future__ import annotations
@@ -42,9 +44,11 @@ class Timer(Callback):
 from ctc_cad.workflows.cli import main
 with Timer():
     try:
-        main(sys.argv[2:])
-    except SystemExit:
-        pass
+        rc = main(sys.argv[2:])
+    except SystemExit as exc:
+        rc = exc.code
+if rc:
+    sys.exit(rc)  # a failed run is not timed
 acc["outside"] = cpu() - sum(acc.values())
 acc["total"] = cpu()
 json.dump(dict(acc), open(sys.argv[1], "w"))
@@ -56,7 +60,9 @@ def one_run(store: str, method: str) -> dict:
         out = os.path.join(tmp, "timing.json")
         cmd = [sys.executable, "-c", CHILD, out, "-q", "run", store, "--out", os.path.join(tmp, "res")]
         cmd += ["--methods", method, "--scheduler", "synchronous", "--model", "none"]
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        done = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        if done.returncode:
+            raise SystemExit(f"ctc-cad run --methods {method} failed ({done.returncode}):\n{done.stderr}")
         with open(out) as fh:
             return json.load(fh)
 
@@ -67,6 +73,8 @@ def main(argv=None):
     ap.add_argument("--methods", nargs=2, default=["kernel", "adaptive"])
     ap.add_argument("--pairs", type=int, default=5)
     args = ap.parse_args(argv)
+    if args.pairs < 1:
+        ap.error("--pairs must be at least 1")
     runs: dict = {m: [] for m in args.methods}
     for k in range(args.pairs + 1):
         for m in args.methods:
@@ -80,7 +88,7 @@ def main(argv=None):
     for key in keys:
         va, vb = (float(np.median([t.get(key, 0.0) for t in runs[m]])) for m in (a, b))
         print(f"{key:12s} {va:14.2f} {vb:14.2f}")
-    dep = [k for k in keys if k not in ("mesh", "outside", "total")]
+    dep = [k for k in keys if k not in ("mesh", "outside", "total")]  # the tasks after the mesh
     sa = [sum(t.get(k, 0.0) for k in dep) for t in runs[a]]
     sb = [sum(t.get(k, 0.0) for k in dep) for t in runs[b]]
     print(f"method-dependent tasks ({', '.join(dep)}): {np.median(sa):.2f} and {np.median(sb):.2f};")

@@ -471,7 +471,8 @@ def _cell_fit_kernel(pos, nrm, e1, e2, row, own, indptr, indices, cc, agg, cg, r
     seeds of one row share their cells' sums about the row's own centroid, each seed's
     weighted sums are one matrix product for the whole group (weights x sums), and each seed
     shifts them to itself (:func:`_shifted_solve`). The same sums as one loop per seed and
-    cell, to rounding (1e-16), at half the cost.
+    cell, to rounding (H within 3e-16 mm^-1 on a paper-scale colon), at 0.6 of the cost; a
+    seed's result depends on the other seeds of its group only through that rounding.
     """
     S = pos.shape[0]
     G = np.empty((0, 22))
@@ -489,7 +490,7 @@ def _cell_fit_kernel(pos, nrm, e1, e2, row, own, indptr, indices, cc, agg, cg, r
         lim = 0.0
         for i in range(i0, i1):
             e = np.sqrt((pos[i, 0] - o[0]) ** 2 + (pos[i, 1] - o[1]) ** 2 + (pos[i, 2] - o[2]) ** 2)
-            lim = max(lim, radius[i] + e)
+            lim = max(lim, (radius[i] + e) * (1.0 + 1e-12))  # (slack for rounding)
         n_row = indptr[j + 1] - indptr[j]
         if G.shape[0] < n_row:
             G = np.empty((n_row, 22))
@@ -536,7 +537,7 @@ def _coarse_cells(verts, indptr, indices, mesh_n, ct_n, h):
     """Cells of a global grid of spacing h holding mesh vertices, as a coarse graph.
 
     Returns (cell (V,) cell id per vertex, centroids (C, 3), aggregates (C, 19) as read by
-    ``_cell_fit_kernel`` (N = 0 where the mesh or CT normals of the cell cancel to less than
+    ``_cell_moments`` (N = 0 where the mesh or CT normals of the cell cancel to less than
     half: a cell holding both sides of a thin fold), unit CT normals (C, 3), indptr, indices).
     Cell ids are in lexicographic order of the grid index, so they do not depend on the
     vertex numbering; the grid is fixed in space, so a chunk with a wide enough halo has the
@@ -759,7 +760,8 @@ def _shape_operators(
 ):
     """Shape operators (a, b, c) of ``seeds`` in the frames ``local_frames(normals[seeds])``,
     (S, 3), with the second-pass radius (S,) and sample counts (S,): ``adaptive_curvature``
-    without the final eigenvalues. Each seed's result does not depend on the other seeds.
+    without the final eigenvalues. Each seed's result does not depend on the other seeds
+    (to float rounding: the coarse fit sums a cell's seeds in one matrix product).
     ``keep`` (a list): the r_fine neighbourhoods of the vertex-level seeds are appended to it.
     ``cache`` (a dict): what depends on the mesh alone (edge lengths, coarse cells), kept for
     the next call on the same mesh (the PSF correction calls twice)."""
@@ -882,7 +884,6 @@ def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, th
     # first pass on r0 neighbourhoods: a 3 mm search costs a quarter of a 5 mm one, and
     # most seeds (the weakly curved wall) never need more from the vertex level
     nb = pseudo_geodesic_neighbourhood(verts, None, None, r0, seeds=seeds, graph=graph)
-    first = nb  # its 2 mm discs give the edge length of the seeds fitted below
     out, _ = _fit(verts, normals, None, nb, np.full(len(nb), float(r0)), r0, sf)
     # the radius comes from the CT normals alone: they do not depend on the triangulation,
     # so the radius (and the fine/coarse choice) is the same for any meshing of the volume
@@ -892,6 +893,10 @@ def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, th
     along, stretch = _crest_patch(out, kmax, fit["c"], r, r_fine, crest)
     sub = np.flatnonzero((r <= r_fine) | retry)
     if len(sub):
+        # the mesh's own sampling near the seed (about 1.6 mm on 1.5 mm slices, 1 mm on 0.7 mm
+        # voxels): a maximum over a 2 mm disc barely depends on the triangulation; only the
+        # seeds that may be fitted on the vertices read it (the blend)
+        edge = _disc_max(nb.indptr, nb.indices, nb.distance, longest, EDGE_DISC_MM, sub)
         nb = pseudo_geodesic_neighbourhood(verts, None, None, r_fine, seeds=seeds[sub], graph=graph)
         again = retry[sub]
         if again.any():
@@ -903,10 +908,7 @@ def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, th
             verts, normals, mesh_n, nb, np.where(take, r[sub], np.nan), r_fine, sf, along[sub], stretch[sub]
         )
         rows = sub[take]
-        # the mesh's own sampling near the seed (about 1.6 mm on 1.5 mm slices, 1 mm on 0.7 mm
-        # voxels): a maximum over a 2 mm disc barely depends on the triangulation
-        edge = _disc_max(first.indptr, first.indices, first.distance, longest, EDGE_DISC_MM, rows)
-        Sop[rows] = _blended(out[take], r[rows], edge, kmax[rows], blend, thin)
+        Sop[rows] = _blended(out[take], r[rows], edge[take], kmax[rows], blend, thin)
         n_samples[rows] = out[take, 6].astype(np.int64)
         if keep is not None:  # for the PSF correction's Hessian fit (tasks.psf)
             keep.append((nb, np.flatnonzero(take)))
@@ -919,8 +921,8 @@ def _coarse_fit(verts, normals, seeds, rows, radius, r_max, h, sigma_frac, Sop, 
     from .neighbourhood import pseudo_geodesic_neighbourhood
 
     cell, cp, agg, cg, cptr, cidx = cells
-    # seeds grouped by cell: the seeds of one cell read the same row of cells one after the
-    # other, while it is in the cache (each seed's own sums are unchanged)
+    # seeds grouped by cell: the seeds of one cell share its row of cells and the cells' sums
+    # about its centroid (one matrix product for the group, _cell_fit_kernel)
     rows = rows[np.argsort(cell[seeds[rows]], kind="stable")]
     sv = seeds[rows]
     own, inv = np.unique(cell[sv], return_inverse=True)

@@ -182,19 +182,21 @@ def test_coarse_fit_is_the_fit_on_the_vertices_of_its_cells(torus):
     h, r_max, sf = 1.9, 10.0, 0.75
     cells = _coarse_cells(v, ip, ix, mesh_n, n, h)
     rng = np.random.default_rng(3)
-    seeds = rng.choice(len(v), 60, replace=False)
+    # every vertex of 10 cells (groups of seeds sharing one product) and 30 others
+    ten = rng.choice(np.unique(cells[0]), 10, replace=False)
+    seeds = np.concatenate([np.flatnonzero(np.isin(cells[0], ten)), rng.choice(len(v), 30, replace=False)])
     radius = rng.uniform(5.5, r_max, len(seeds))
+    radius[:3] = 1.0  # patches too small for 4 cells: no fit
     Sop, ns = np.full((len(seeds), 3), np.nan), np.zeros(len(seeds), np.int64)
     _coarse_fit(v, n, seeds, np.arange(len(seeds)), radius, r_max, h, sf, Sop, ns, cells)
-    ref = np.array(
-        [
-            _coarse_reference(v, n, mesh_n, s, rr, cells, h, r_max, sf)
-            for s, rr in zip(seeds, radius, strict=True)
-        ]
-    )
-    assert np.all(ns >= 4) and np.all(np.isfinite(Sop))
-    np.testing.assert_allclose(Sop, ref, rtol=0, atol=1e-10)
-    assert np.ptp(Sop[:, 0] + Sop[:, 2]) > 0.02  # a torus: H varies between the seeds
+    small = ns < 4
+    assert small[:3].all() and np.isnan(Sop[small]).all() and not small[3:].any()
+    ref = [
+        _coarse_reference(v, n, mesh_n, s, rr, cells, h, r_max, sf)
+        for s, rr in zip(seeds, radius, strict=True)
+    ]
+    np.testing.assert_allclose(Sop[3:], np.array(ref[3:]), rtol=0, atol=1e-10)
+    assert len(seeds) > 60 and np.ptp(Sop[3:, 0] + Sop[3:, 2]) > 0.02  # H varies on a torus
 
 
 def test_oriented_mesh_normals_match_surface(ball):
