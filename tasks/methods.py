@@ -19,9 +19,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 PATCH_MODELS = ("paraboloid", "quadratic", "spline")
-# the paper's kernel and two-stage beside the project's own estimator; adaptive-psf is not the
-# default while a whole CLI run with it is slower than with the kernel method (BENCHMARKS.md)
-DEFAULT_METHODS = "kernel,two-stage,adaptive"
+# the paper's kernel and two-stage beside the project's own estimator, adaptive with the
+# scanner's blur undone (the only one of ours within 8 % on a 2.5 mm polyp; docs/curvature.md);
+# plain adaptive stays available by name
+DEFAULT_METHODS = "kernel,two-stage,adaptive-psf"
 # The paper's five curves of Fig. 8.
 PAPER_METHODS = "kernel,two-stage@4/3,two-stage@5/3,two-stage@6/3,two-stage-spline@5/3"
 

@@ -21,6 +21,7 @@ An air-filled ball of radius 10 mm in soft tissue, seen from inside, has H = 1/R
 
 from __future__ import annotations
 
+import warnings
 from typing import overload
 
 import numpy as np
@@ -205,17 +206,17 @@ def estimate(
 
 def _psf_sigma(mesh, volume, spacing, origin, given):
     # adaptive-psf: the dataset's PSF sigma, given or measured once on the whole mesh
-    from .psf import edge_profile, psf_sigma
+    from .psf import applied_sigma, edge_profile, psf_sigma
 
     if given is not None:
         return float(given)
     if volume is None or spacing is None:
         raise ValueError("adaptive-psf needs psf_sigma_mm, or the volume and its spacing to measure it")
     prof = edge_profile(volume, mesh.verts, mesh.normals, spacing=spacing, origin=origin, faces=mesh.faces)
-    sigma = psf_sigma(prof)["sigma_mm"]
-    if not np.isfinite(sigma):
-        raise ValueError("adaptive-psf: the PSF sigma could not be measured from the volume")
-    return float(sigma)
+    sigma, note = applied_sigma(psf_sigma(prof)["sigma_mm"])
+    if note is not None:  # the uncorrected estimator, said once (the workflow records it)
+        warnings.warn(f"adaptive-psf: {note}", stacklevel=3)
+    return sigma
 
 
 def surface_curvature(hu, *, spacing, origin=(0.0, 0.0, 0.0), methods=DEFAULT_METHODS) -> dict:

@@ -45,8 +45,10 @@ from .patch import local_frames
 __all__ = [
     "PROFILE_BANDS",
     "PSF_DEFAULTS",
+    "SIGMA_RANGE_MM",
     "TISSUE_SIDE",
     "add_profiles",
+    "applied_sigma",
     "blur_weight",
     "edge_profile",
     "hessian_of_field",
@@ -572,6 +574,37 @@ def psf_sigma(profile: dict, *, min_count: int = 20, tissue=TISSUE_SIDE) -> dict
     if fit is not None:
         out.update(sigma_mm=float(fit[3]), contrast_hu=float(fit[1]), offset_mm=float(fit[2]), tissue_mm=side)
     return out
+
+
+#: A measured sigma outside this range (mm) is not a CT's blur but a failed measurement (a
+#: profile dominated by something that is not the wall's air-tissue step): CT point-spread
+#: sigmas run from about 0.3 mm in-plane on sharp kernels to about 2 mm along z on 5 mm
+#: slices.
+SIGMA_RANGE_MM = (0.2, 2.5)
+
+
+def applied_sigma(measured) -> tuple[float, str | None]:
+    """The sigma ``adaptive-psf`` corrects for, from a :func:`psf_sigma` measurement.
+
+    A finite sigma within :data:`SIGMA_RANGE_MM` is used as measured. Anything else (NaN: too
+    few voxels or a fit that failed; out of range) gives 0, which leaves the estimator
+    uncorrected (bitwise ``adaptive``), and the reason, so that one unmeasurable dataset is
+    reported rather than lost.
+
+    >>> applied_sigma(0.71)
+    (0.71, None)
+    >>> applied_sigma(float("nan"))[0]
+    0.0
+    >>> applied_sigma(4.0)[1]
+    'PSF sigma 4 mm outside 0.2-2.5 mm: left uncorrected'
+    """
+    lo, hi = SIGMA_RANGE_MM
+    s = float(measured) if measured is not None else float("nan")
+    if not np.isfinite(s):
+        return 0.0, "PSF sigma could not be measured from the CT: left uncorrected"
+    if not lo <= s <= hi:
+        return 0.0, f"PSF sigma {s:.3g} mm outside {lo:g}-{hi:g} mm: left uncorrected"
+    return s, None
 
 
 def _step_fit(mid, cnt, tot, min_count):

@@ -126,13 +126,13 @@ def test_demo_prints_its_closing_summary_and_shows_the_froc(tmp_path, capsys):
     assert 'alt="FROC: per-polyp sensitivity' in page and "bootstrap 95 % interval" in page
 
 
-def test_run_defaults_to_the_uncorrected_adaptive_estimator():
+def test_run_defaults_to_the_blur_corrected_adaptive_estimator():
     """``run`` without ``--methods``: the paper's kernel and two-stage and the project's
-    ``adaptive`` (docs/curvature.md); the blur-corrected ``adaptive-psf`` only when named."""
+    ``adaptive-psf`` (docs/curvature.md); the uncorrected ``adaptive`` only when named."""
     from ctc_cad.workflows.cli import build_parser
 
     args = build_parser().parse_args(["run", "S1.zarr", "--out", "out"])
-    assert [e.name for e in args.methods] == ["kernel", "two-stage", "adaptive"]
-    assert [e.psf for e in args.methods] == [False, False, False]
-    named = build_parser().parse_args(["run", "S1.zarr", "--out", "out", "--methods", "adaptive-psf"])
-    assert [(e.name, e.psf) for e in named.methods] == [("adaptive-psf", True)]
+    assert [e.name for e in args.methods] == ["kernel", "two-stage", "adaptive-psf"]
+    assert [e.psf for e in args.methods] == [False, False, True]
+    named = build_parser().parse_args(["run", "S1.zarr", "--out", "out", "--methods", "adaptive"])
+    assert [(e.name, e.psf) for e in named.methods] == [("adaptive", False)]

@@ -22,7 +22,8 @@ MESH_ESTIMATORS = (
     "two-stage@4/2",
     "normal-fit@3",
     "adaptive@6",
-    "adaptive-psf",  # the blur-corrected, opt-in form of the default adaptive
+    "adaptive",  # the default's uncorrected form
+    "adaptive-psf",
 )
 DEFAULTS = tuple(DEFAULT_METHODS.split(","))
 
@@ -67,13 +68,13 @@ def _check(a, b, name):
     assert rel.max() <= 1e-9, f"{name}: max relative change {rel.max():.3g}"
 
 
-def test_the_default_is_the_uncorrected_adaptive_estimator():
-    """The paper's kernel and two-stage beside the project's own estimator, without the PSF
-    correction (adaptive-psf stays opt-in: docs/curvature.md, "Undoing the scanner's blur")."""
-    assert DEFAULTS == ("kernel", "two-stage", "adaptive")
+def test_the_default_is_the_blur_corrected_adaptive_estimator():
+    """The paper's kernel and two-stage beside the project's own estimator with the PSF
+    correction (docs/curvature.md, "The default estimator"); plain adaptive by name."""
+    assert DEFAULTS == ("kernel", "two-stage", "adaptive-psf")
     est = parse_estimator(DEFAULTS[-1])
-    assert est.kind == "adaptive" and not est.psf
-    assert parse_estimator("adaptive-psf").psf
+    assert est.kind == "adaptive" and est.psf
+    assert not parse_estimator("adaptive").psf
 
 
 @pytest.mark.parametrize(
@@ -125,7 +126,7 @@ def test_default_agrees_on_an_axis_flipped_volume(ct_tube, axis):
     q = surf["verts"] - load_benchmark("phantom_accuracy").OFFSET
     wall = (np.abs(np.hypot(q[:, 0], q[:, 2]) - 6.0) < 1.0) & (np.abs(q[:, 1]) < 8.0)
     kw = {"spacing": ph.spacing, "origin": ph.origin}
-    for method in dict.fromkeys([*DEFAULTS, "adaptive-psf"]):
+    for method in dict.fromkeys([*DEFAULTS, "adaptive"]):
         est = parse_estimator(method)
         if est.kind == "kernel":
             continue

@@ -447,6 +447,58 @@ def test_workflow_measures_sigma_once_and_equals_the_unchunked_pipeline(tmp_path
     assert not np.allclose(got["H"].values, raw["H"].values)
 
 
+@pytest.mark.parametrize("measured", [float("nan"), 4.0])
+def test_unmeasurable_sigma_leaves_the_dataset_uncorrected_and_says_so(
+    tmp_path, monkeypatch, capsys, measured
+):
+    """A blur that cannot be measured (the fit fails: NaN) or is no CT's (4 mm) must not fail
+    the dataset now that adaptive-psf is the default: its values are adaptive's, bitwise, and
+    complete.json, summary.json and stderr say why."""
+    import xarray as xr
+
+    from ctc_cad.tasks import psf as psf_mod
+    from ctc_cad.workflows.cohort import run_cohort
+    from ctc_cad.workflows.synth import synth_cohort
+
+    real = psf_mod.psf_sigma
+    monkeypatch.setattr(psf_mod, "psf_sigma", lambda prof, **kw: {**real(prof, **kw), "sigma_mm": measured})
+    store = sorted(synth_cohort(tmp_path / "data", patients=1, seed=11, scale="test"))[0]
+    summary = run_cohort(
+        [store], tmp_path / "out", methods="adaptive,adaptive-psf", scheduler="synchronous", progress=False
+    )
+    assert summary["n_failed"] == 0
+    (did,) = summary["datasets"]
+    record = json.loads((tmp_path / "out" / did / "complete.json").read_text())
+    assert record["psf_sigma_mm"] is None and "left uncorrected" in record["psf_note"]
+    assert record["psf_measured_mm"] == (None if np.isnan(measured) else measured)
+    assert summary["datasets"][did]["psf_note"] == record["psf_note"]
+    assert f"dataset {did}: {record['psf_note']}" in capsys.readouterr().err
+    with xr.open_zarr(tmp_path / "out" / did / "curvature.zarr") as ds:
+        got, raw = ds.sel(estimator="adaptive-psf").load(), ds.sel(estimator="adaptive").load()
+    np.testing.assert_array_equal(got["H"].values, raw["H"].values)
+    assert np.all(got["psf_sigma"].values == 0.0)
+
+
+def test_unmeasurable_sigma_in_the_pipeline_warns_and_leaves_it_uncorrected(monkeypatch):
+    from ctc_cad.tasks import psf as psf_mod
+
+    ph = pa.make_phantom("sphere5", "aniso", pa.NOISE_HU)
+    surf = prepare_surface(ph.hu, spacing=ph.spacing, origin=ph.origin)
+    kw = {
+        "volume": surf["clean"],
+        "spacing": ph.spacing,
+        "origin": ph.origin,
+        "seeds": np.arange(0, len(surf["verts"]), 3),
+    }
+    measured = estimate(surf, "adaptive-psf", **kw)
+    assert 0.6 < measured["psf_sigma"][0] < 0.8  # made with 0.7 mm
+    monkeypatch.setattr(psf_mod, "psf_sigma", lambda prof, **k: {"sigma_mm": float("nan")})
+    with pytest.warns(UserWarning, match="could not be measured"):
+        off = estimate(surf, "adaptive-psf", **kw)
+    np.testing.assert_array_equal(off["H"], estimate(surf, "adaptive", **kw)["H"])
+    assert np.all(off["psf_sigma"] == 0.0) and not np.array_equal(off["H"], measured["H"])
+
+
 @pytest.mark.parametrize("axis", [0, 2])
 def test_agrees_on_an_axis_flipped_volume(axis):
     """The issue's flip protocol (tests/test_invariance.py): a CT-like tube (R = 6 mm,

@@ -424,13 +424,26 @@ def _collect_results(todo: list, results: list, status: dict, truth: dict) -> No
 
 def _print_failures_and_warnings(status: dict) -> None:
     """One stderr line per failed dataset, then the acquisition warnings (the first few)."""
-    warned = []
+    warned, uncorrected = [], []
     for dataset_id, st in sorted(status.items()):
         if st["status"] == "failed":
             label = f"{st['stage']} ({st['where']})" if st.get("where") else st["stage"]
             print(f"ctc-cad: dataset {dataset_id} failed at {label}: {st['error']}", file=sys.stderr)
-        elif st["status"] in ("complete", "skipped") and (st.get("record") or {}).get("warnings"):
-            warned.append((dataset_id, st["record"]["warnings"]))
+        elif st["status"] in ("complete", "skipped"):
+            rec = st.get("record") or {}
+            if rec.get("warnings"):
+                warned.append((dataset_id, rec["warnings"]))
+            if rec.get("psf_note"):
+                uncorrected.append((dataset_id, rec["psf_note"]))
+    # adaptive-psf without a measurable blur: its results are adaptive's, and say so
+    for dataset_id, note in uncorrected[:MAX_WARNED_SHOWN]:
+        print(f"ctc-cad: warning: dataset {dataset_id}: {note}", file=sys.stderr)
+    if len(uncorrected) > MAX_WARNED_SHOWN:
+        print(
+            f"ctc-cad: warning: {len(uncorrected) - MAX_WARNED_SHOWN} more dataset(s) without a measured "
+            "PSF sigma (summary.json, psf_note)",
+            file=sys.stderr,
+        )
     # outside CTC acquisition guidance: the results stand, but say so (a line a dataset, the
     # first few only: a cohort of short test segments would otherwise bury the rest)
     for dataset_id, ws in warned[:MAX_WARNED_SHOWN]:
@@ -550,6 +563,8 @@ def evaluate_results(out, status, estimators) -> dict:
                 continue
             entry["n_vertices"] = rec.get("n_vertices")
             entry["warnings"] = list(rec.get("warnings") or [])
+            if rec.get("psf_note"):
+                entry["psf_note"] = rec["psf_note"]
             entry["lumen"] = (rec.get("lumen") or {}).get("summary", "")
             entry["timing"] = rec.get("timing", {})
             for k, v in rec.get("timing", {}).items():

@@ -156,11 +156,12 @@ def _volume_region(store, pts_mm, colonic_runs):
 
 
 def _psf_sigma(store: str, surf: dict) -> dict:
-    """The dataset's PSF sigma for ``adaptive-psf`` (``sigma_mm``, and ``seconds``): the CT's
-    edge profile around the vertices ``tasks.psf.profile_picks`` picks, read one band of z at
-    a time, only the bands it samples (the unchunked ``tasks.pipeline`` measures the same
-    voxels at once)."""
-    from ctc_cad.tasks.psf import add_profiles, edge_profile, profile_picks, psf_sigma
+    """The dataset's PSF sigma for ``adaptive-psf``: the CT's edge profile around the vertices
+    ``tasks.psf.profile_picks`` picks, read one band of z at a time, only the bands it samples
+    (the unchunked ``tasks.pipeline`` measures the same voxels at once). ``sigma_mm`` is what
+    the chunks correct for (``tasks.psf.applied_sigma``: 0 when unmeasurable), ``measured_mm``
+    the fit (None when it failed), ``note`` why it was not applied (or None), ``seconds``."""
+    from ctc_cad.tasks.psf import add_profiles, applied_sigma, edge_profile, profile_picks, psf_sigma
 
     t0 = time.perf_counter()
     verts, normals = surf["verts"], surf["normals"]
@@ -175,10 +176,16 @@ def _psf_sigma(store: str, surf: dict) -> dict:
         lo = np.rint((np.asarray(origin) - org0) / sp0).astype(int)  # the region's first voxel
         p = edge_profile(clean, verts, normals, spacing=sp0, origin=org0, pick=group, index_offset=lo)
         prof = p if prof is None else add_profiles(prof, p)
-    sigma = psf_sigma(prof)["sigma_mm"] if prof is not None else float("nan")
-    if not np.isfinite(sigma):
-        raise ValueError("adaptive-psf: the PSF sigma could not be measured from the volume")
-    return {"sigma_mm": float(sigma), "seconds": time.perf_counter() - t0}
+    measured = psf_sigma(prof)["sigma_mm"] if prof is not None else float("nan")
+    # an unmeasurable blur leaves adaptive-psf uncorrected (sigma 0) and says so; the dataset
+    # goes on
+    sigma, note = applied_sigma(measured)
+    return {
+        "sigma_mm": sigma,
+        "measured_mm": float(measured) if np.isfinite(measured) else None,
+        "note": note,
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 def _merge_curvature(surf: dict, chunk_results: list) -> dict:
@@ -317,7 +324,10 @@ def _write_results(
     }
     if psf is not None:  # the blur measurement every adaptive-psf estimator of the run shares
         record["timing"]["psf"] = psf["seconds"]
-        record["psf_sigma_mm"] = psf["sigma_mm"]
+        record["psf_sigma_mm"] = psf["sigma_mm"] if psf.get("note") is None else None
+        if psf.get("note") is not None:
+            record["psf_measured_mm"] = psf.get("measured_mm")
+            record["psf_note"] = psf["note"]
     record["n_vertices"] = int(len(verts))
     record["n_faces"] = int(len(faces))
     record["n_near_boundary"] = int(np.count_nonzero(cands["near_boundary"]))
