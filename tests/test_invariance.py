@@ -70,7 +70,7 @@ def _check(a, b, name):
 
 def test_the_default_is_the_blur_corrected_adaptive_estimator():
     """The paper's kernel and two-stage beside the project's own estimator with the PSF
-    correction (docs/curvature.md, "The default estimator"); plain adaptive by name."""
+    correction (docs/curvature.md, "The default: adaptive-psf"); plain adaptive by name."""
     assert DEFAULTS == ("kernel", "two-stage", "adaptive-psf")
     est = parse_estimator(DEFAULTS[-1])
     assert est.kind == "adaptive" and est.psf
