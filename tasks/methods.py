@@ -5,11 +5,12 @@
 ``two-stage-spline`` (spline 5 mm, then spline 3 mm). A radius suffix selects the paper's
 variants: ``spline@3``, ``two-stage@4/3``, ``two-stage@6/3``, ``two-stage-spline@5/3``.
 
-``adaptive`` is the project's own estimator and the default (``tasks.adaptive``: a
-Gaussian-weighted fit of the normal field on a per-vertex radius clip(0.8/|k|max, 1, 10) mm,
-stretched along fold crests); ``adaptive@R`` caps the radius at R mm. ``adaptive-psf``
-(``adaptive-psf@R``) is the same estimator with the scanner's blur undone (``tasks.psf``: the PSF
-sigma measured from the CT's edge profile, once per dataset; opt-in, docs/curvature.md).
+``adaptive`` is the project's own estimator (``tasks.adaptive``: a Gaussian-weighted fit of the
+normal field on a per-vertex radius clip(0.8/|k|max, 1, 10) mm, stretched along fold crests);
+``adaptive@R`` caps the radius at R mm. ``adaptive-psf`` (``adaptive-psf@R``), the default, is
+the same estimator with the scanner's blur undone (``tasks.psf``: the PSF sigma measured from
+the CT's edge profile, once per dataset; left uncorrected where it cannot be measured,
+``tasks.psf.applied_sigma``; docs/curvature.md).
 ``normal-fit@R`` is the same fit at one fixed radius R (a candidate kept for the comparison in
 docs/curvature.md).
 """

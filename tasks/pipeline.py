@@ -137,7 +137,9 @@ def estimate(
     psf_sigma_mm : float, optional, keyword-only
         The dataset's PSF sigma for ``adaptive-psf``; measured from ``volume`` around the
         vertices ``tasks.psf.profile_picks`` picks (spread over the mesh; a third of its 40 mm
-        bands of z on a long colon) when omitted. Returned as the extra ``psf_sigma``.
+        bands of z on a long colon) when omitted; a measurement that fails or lies outside
+        ``tasks.psf.SIGMA_RANGE_MM`` is not applied (a UserWarning; the uncorrected values). A
+        given sigma is applied as given (0: uncorrected). Returned as the extra ``psf_sigma``.
 
     Returns
     -------

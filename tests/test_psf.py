@@ -447,17 +447,29 @@ def test_workflow_measures_sigma_once_and_equals_the_unchunked_pipeline(tmp_path
     assert not np.allclose(got["H"].values, raw["H"].values)
 
 
-@pytest.mark.parametrize("measured", [float("nan"), 4.0])
+def test_applied_sigma_range_is_inclusive():
+    from ctc_cad.tasks.psf import SIGMA_RANGE_MM, applied_sigma
+
+    lo, hi = SIGMA_RANGE_MM
+    assert applied_sigma(lo) == (lo, None) and applied_sigma(hi) == (hi, None)
+    for s in (lo * 0.99, hi * 1.01, float("inf"), None):
+        sigma, note = applied_sigma(s)
+        assert sigma == 0.0 and "left uncorrected" in note
+
+
+# the fit itself is bounded to 0.05-3 mm: 0.1 and 2.8 are values it can return
+@pytest.mark.parametrize("measured", [float("nan"), 0.1, 2.8])
 def test_unmeasurable_sigma_leaves_the_dataset_uncorrected_and_says_so(
     tmp_path, monkeypatch, capsys, measured
 ):
-    """A blur that cannot be measured (the fit fails: NaN) or is no CT's (4 mm) must not fail
-    the dataset now that adaptive-psf is the default: its values are adaptive's, bitwise, and
-    complete.json, summary.json and stderr say why."""
+    """A blur that cannot be measured (the fit fails: NaN) or is no CT's (0.1, 2.8 mm) must not
+    fail the dataset now that adaptive-psf is the default: its values are adaptive's, bitwise,
+    and complete.json, summary.json, stderr and the dataset's report page say why."""
     import xarray as xr
 
     from ctc_cad.tasks import psf as psf_mod
     from ctc_cad.workflows.cohort import run_cohort
+    from ctc_cad.workflows.report import dataset_page_name
     from ctc_cad.workflows.synth import synth_cohort
 
     real = psf_mod.psf_sigma
@@ -473,6 +485,8 @@ def test_unmeasurable_sigma_leaves_the_dataset_uncorrected_and_says_so(
     assert record["psf_measured_mm"] == (None if np.isnan(measured) else measured)
     assert summary["datasets"][did]["psf_note"] == record["psf_note"]
     assert f"dataset {did}: {record['psf_note']}" in capsys.readouterr().err
+    page = (tmp_path / "out" / "datasets" / dataset_page_name(did)).read_text()
+    assert "PSF correction" in page and "left uncorrected" in page
     with xr.open_zarr(tmp_path / "out" / did / "curvature.zarr") as ds:
         got, raw = ds.sel(estimator="adaptive-psf").load(), ds.sel(estimator="adaptive").load()
     np.testing.assert_array_equal(got["H"].values, raw["H"].values)

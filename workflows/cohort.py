@@ -45,7 +45,7 @@ from .schedulers import (
 )
 
 log = logging.getLogger("ctc_cad")
-MAX_WARNED_SHOWN = 3  # datasets whose acquisition warnings are printed; summary.json has all
+MAX_WARNED_SHOWN = 3  # datasets whose acquisition warnings (or psf notes) are printed; summary.json has all
 
 MAX_MESH_CHUNKS = 4096  # a paper-scale CT makes ~80 at the default 100 mm
 # peak memory of a dataset's mesh task per voxel of its volume: the blocked mesh stage measured
@@ -60,7 +60,7 @@ def run_parameters(estimators, chunk_mm=None, model=None) -> dict:
 
     from .classify import model_fingerprint
 
-    return {
+    params = {
         # (psf only when set: results of runs before adaptive-psf existed stay current)
         "estimators": [{k: v for k, v in e.__dict__.items() if k != "psf" or v} for e in estimators],
         "tau": getattr(patch, "TAU", None),
@@ -68,6 +68,12 @@ def run_parameters(estimators, chunk_mm=None, model=None) -> dict:
         "results_schema": rs.RESULTS_SCHEMA,
         "model": model_fingerprint(model),
     }
+    if any(getattr(e, "psf", False) for e in estimators):
+        # which measured sigmas are applied decides adaptive-psf's values
+        from ctc_cad.tasks.psf import SIGMA_RANGE_MM
+
+        params["psf_sigma_range_mm"] = list(SIGMA_RANGE_MM)
+    return params
 
 
 def _setting(value, key: str, default):

@@ -686,6 +686,11 @@ def _dataset_context(results_dir, dataset_id, entry, detect_n, *, gallery, min_n
         "vertices": entry.get("n_vertices", record.get("n_vertices", "")),
         "faces": record.get("n_faces", ""),
         "completed at": record.get("completed_at", ""),
+        # adaptive-psf: the blur it undid, or why it undid none
+        "PSF sigma (mm)": ""
+        if record.get("psf_sigma_mm") is None
+        else round(float(record["psf_sigma_mm"]), 3),
+        "PSF correction": record.get("psf_note", ""),
     }
     timing = entry.get("timing") or record.get("timing") or {}
     lumen = record.get("lumen")
