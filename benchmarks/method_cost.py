@@ -51,6 +51,18 @@ def task_seconds(store: str, surf: dict, method: str) -> dict:
     return t
 
 
+def in_turn(methods, rounds: int, run) -> dict:
+    """``run(method)`` for each method in turn, ``rounds`` times after one warm-up round (it
+    fills numba's cache and the page cache): the results per method, in order."""
+    out: dict = {m: [] for m in methods}
+    for k in range(rounds + 1):
+        for m in methods:
+            t = run(m)
+            if k:
+                out[m].append(t)
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("store")
@@ -58,12 +70,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
     surf = wd._mesh_surface(args.store)
-    rows: dict = {m: [] for m in args.methods}
-    for rep in range(args.repeats + 1):
-        for m in args.methods:
-            t = task_seconds(args.store, surf, m)
-            if rep:  # the first round warms numba's cache and the page cache
-                rows[m].append(t)
+    rows = in_turn(args.methods, args.repeats, lambda m: task_seconds(args.store, surf, m))
     print(f"{len(surf['verts'])} vertices, {wd.chunks_for(args.store)} chunks")
     for m, runs in rows.items():
         med = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}

@@ -27,6 +27,9 @@ import tempfile
 
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from method_cost import in_turn  # noqa: E402
+
 CHILD = r"""
 import json, resource, sys
 from collections import defaultdict
@@ -75,12 +78,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.pairs < 1:
         ap.error("--pairs must be at least 1")
-    runs: dict = {m: [] for m in args.methods}
-    for k in range(args.pairs + 1):
-        for m in args.methods:
-            t = one_run(args.store, m)
-            if k:  # the first pair warms the page cache and numba's cache
-                runs[m].append(t)
+    runs = in_turn(args.methods, args.pairs, lambda m: one_run(args.store, m))
     keys = sorted({k for r in runs.values() for t in r for k in t}, key=lambda k: (k == "total", k))
     a, b = args.methods
     print(f"CPU s, medians of {args.pairs} pairs (whole processes, {a} and {b} in turn)")

@@ -442,26 +442,24 @@ def _print_failures_and_warnings(status: dict) -> None:
             if rec.get("psf_note"):
                 uncorrected.append((dataset_id, rec["psf_note"]))
     # adaptive-psf without a measurable blur: its results are adaptive's, and say so
-    for dataset_id, note in uncorrected[:MAX_WARNED_SHOWN]:
-        print(f"ctc-cad: warning: dataset {dataset_id}: {note}", file=sys.stderr)
-    if len(uncorrected) > MAX_WARNED_SHOWN:
-        print(
-            f"ctc-cad: warning: {len(uncorrected) - MAX_WARNED_SHOWN} more dataset(s) without a measured "
-            "PSF sigma (summary.json, psf_note)",
-            file=sys.stderr,
-        )
+    _warn_first(
+        [f"dataset {d}: {note}" for d, note in uncorrected],
+        "without a measured PSF sigma (summary.json, psf_note)",
+    )
     # outside CTC acquisition guidance: the results stand, but say so (a line a dataset, the
     # first few only: a cohort of short test segments would otherwise bury the rest)
-    for dataset_id, ws in warned[:MAX_WARNED_SHOWN]:
-        print(
-            f"ctc-cad: warning: dataset {dataset_id} outside CTC guidance: {'; '.join(ws)}", file=sys.stderr
-        )
-    if len(warned) > MAX_WARNED_SHOWN:
-        print(
-            f"ctc-cad: warning: {len(warned) - MAX_WARNED_SHOWN} more dataset(s) outside CTC guidance "
-            "(summary.json, acquisition_warnings)",
-            file=sys.stderr,
-        )
+    _warn_first(
+        [f"dataset {d} outside CTC guidance: {'; '.join(ws)}" for d, ws in warned],
+        "outside CTC guidance (summary.json, acquisition_warnings)",
+    )
+
+
+def _warn_first(lines: list, more: str) -> None:
+    """The first MAX_WARNED_SHOWN warning lines on stderr, then how many more there are."""
+    for line in lines[:MAX_WARNED_SHOWN]:
+        print(f"ctc-cad: warning: {line}", file=sys.stderr)
+    if len(lines) > MAX_WARNED_SHOWN:
+        print(f"ctc-cad: warning: {len(lines) - MAX_WARNED_SHOWN} more dataset(s) {more}", file=sys.stderr)
 
 
 def _write_summary(out, status: dict, estimators, *, params, scheduler, t_start, stores) -> dict:

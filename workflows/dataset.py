@@ -324,10 +324,11 @@ def _write_results(
     }
     if psf is not None:  # the blur measurement every adaptive-psf estimator of the run shares
         record["timing"]["psf"] = psf["seconds"]
-        record["psf_sigma_mm"] = psf["sigma_mm"] if psf.get("note") is None else None
-        if psf.get("note") is not None:
+        note = psf.get("note")
+        record["psf_sigma_mm"] = None if note else psf["sigma_mm"]
+        if note:
             record["psf_measured_mm"] = psf.get("measured_mm")
-            record["psf_note"] = psf["note"]
+            record["psf_note"] = note
     record["n_vertices"] = int(len(verts))
     record["n_faces"] = int(len(faces))
     record["n_near_boundary"] = int(np.count_nonzero(cands["near_boundary"]))
