@@ -38,6 +38,7 @@ classifier sorts them (``docs/classifier.md``).
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from scipy import sparse
 from scipy.sparse import csgraph
 
@@ -53,6 +54,7 @@ __all__ = [
     "is_paper_rule",
     "select_min_vertices",
     "select_min_area",
+    "surface_area",
     "vertex_areas",
     "boundary_vertices",
     "near_boundary",
@@ -489,13 +491,41 @@ def vertex_areas(verts, faces) -> np.ndarray:
     verts = np.asarray(verts, dtype=np.float64)
     _edges(faces, len(verts))  # validates faces
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    a, b = verts[f[:, 1]] - verts[f[:, 0]], verts[f[:, 2]] - verts[f[:, 0]]
-    # the cross product by components (np.cross, same arithmetic, is 3x slower here)
-    c0 = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    c1 = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    c2 = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    tri = 0.5 * np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+    tri = _triangle_areas(verts, f)
     return np.bincount(f.ravel(), weights=np.repeat(tri / 3.0, 3), minlength=len(verts))
+
+
+def surface_area(verts, faces) -> float:
+    """The mesh's surface area (mm²): the sum of its triangles' areas, as ``vertex_areas(verts,
+    faces).sum()`` up to rounding, without the per-vertex sums (a tenth of the time).
+
+    >>> verts = np.array([[0.0, 0, 0], [0, 2, 0], [0, 0, 3]])
+    >>> surface_area(verts, [[0, 1, 2]])
+    3.0
+    """
+    verts = validate.points3(verts)
+    f = validate.faces3(faces, len(verts))
+    return float(_triangle_areas(verts, f).sum())
+
+
+def _triangle_areas(verts: np.ndarray, f: np.ndarray) -> np.ndarray:
+    out = np.empty(len(f))
+    _triangle_areas_kernel(np.ascontiguousarray(verts), np.ascontiguousarray(f), out)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _triangle_areas_kernel(verts, f, out):
+    # half the cross product's length, face by face (the vectorised gathers and temporaries
+    # were eight times slower on a paper-scale mesh)
+    for i in range(f.shape[0]):
+        p, q, r = f[i, 0], f[i, 1], f[i, 2]
+        a0, a1, a2 = verts[q, 0] - verts[p, 0], verts[q, 1] - verts[p, 1], verts[q, 2] - verts[p, 2]
+        b0, b1, b2 = verts[r, 0] - verts[p, 0], verts[r, 1] - verts[p, 1], verts[r, 2] - verts[p, 2]
+        c0 = a1 * b2 - a2 * b1
+        c1 = a2 * b0 - a0 * b2
+        c2 = a0 * b1 - a1 * b0
+        out[i] = 0.5 * np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
 
 
 def equivalent_diameter(area_mm2):

@@ -39,7 +39,7 @@ from collections.abc import Callable
 import numpy as np
 from numba import njit
 
-from .candidates import vertex_areas
+from .candidates import surface_area
 from .patch import local_frames
 
 __all__ = [
@@ -365,7 +365,7 @@ def profile_vertices(verts: np.ndarray, faces: np.ndarray | None = None, n_sampl
     if len(verts) == 0:
         return np.zeros(0, np.int64)
     if faces is not None and len(faces):
-        area = float(vertex_areas(verts, faces).sum())  # the mesh's surface area
+        area = surface_area(verts, faces)
     else:
         area = 0.5 * len(verts)  # about 0.5 mm^2 per vertex of a CT mesh
     L = max(0.25, 0.25 * round(4.0 * np.sqrt(area / max(n_sample, 1))))
@@ -481,22 +481,14 @@ def edge_profile(
     reach = max(-lo_w, hi_w)
     pick = profile_picks(verts, faces, int(n_sample))[0] if pick is None else np.asarray(pick, dtype=np.int64)
     # the voxels of a box around each picked vertex, kept within 1.5 mm of its normal line
-    half = np.ceil(reach / sp).astype(int)
-    box = np.stack(np.meshgrid(*[np.arange(-h, h + 1) for h in half], indexing="ij"), -1).reshape(-1, 3)
+    half = np.ceil(reach / sp).astype(np.int64)
     off = np.asarray(index_offset, dtype=np.int64)
     base = np.rint((verts[pick] - org) / sp).astype(np.int64)
-    vox = (base[:, None, :] + box[None]).reshape(-1, 3)
-    rel = (org + vox * sp) - np.repeat(verts[pick], len(box), axis=0)
-    vox = vox - off  # into the region
-    t = np.einsum("ij,ij->i", rel, np.repeat(normals[pick], len(box), axis=0))
-    lateral2 = np.einsum("ij,ij->i", rel, rel) - t * t
-    ok = (
-        (t >= lo_w)
-        & (t < hi_w)
-        & (lateral2 <= 1.5**2)
-        & np.all((vox >= 0) & (vox < np.array(vol.shape)), axis=1)
+    vox = np.empty((len(pick) * int(np.prod(2 * half + 1)), 3), np.int64)
+    n_vox = _profile_voxels(
+        base, verts[pick], normals[pick], org, sp, half, off, np.array(vol.shape, np.int64), lo_w, hi_w, vox
     )
-    vox = vox[ok]  # (a voxel near two picked vertices counts twice: additive over picks)
+    vox = vox[:n_vox]  # (a voxel near two picked vertices counts twice: additive over picks)
     pts = org + (vox + off) * sp
     # the tree over the vertices within reach of these voxels only (a picked subset of a large
     # mesh, as the chunked workflow profiles it, would otherwise index every vertex each call)
@@ -515,6 +507,37 @@ def edge_profile(
     return {"edges": edges, "count": count, "sum": total}
 
 
+@njit(cache=True, nogil=True)
+def _profile_voxels(base, pv, pn, org, sp, half, off, shape, lo_w, hi_w, out):
+    # region indices of the voxels of the box around each pick (in the box's (z, y, x) order)
+    # within the window along its normal and 1.5 mm of the normal line, inside the region;
+    # the arithmetic of the vectorised version, in its order, in one pass without the
+    # (picks x box) temporaries
+    n = 0
+    for i in range(base.shape[0]):
+        for dz in range(-half[0], half[0] + 1):
+            for dy in range(-half[1], half[1] + 1):
+                for dx in range(-half[2], half[2] + 1):
+                    z, y, x = base[i, 0] + dz, base[i, 1] + dy, base[i, 2] + dx
+                    r0 = (org[0] + z * sp[0]) - pv[i, 0]
+                    r1 = (org[1] + y * sp[1]) - pv[i, 1]
+                    r2 = (org[2] + x * sp[2]) - pv[i, 2]
+                    t = (r0 * pn[i, 0] + r1 * pn[i, 1]) + r2 * pn[i, 2]
+                    lateral2 = ((r0 * r0 + r1 * r1) + r2 * r2) - t * t
+                    z, y, x = z - off[0], y - off[1], x - off[2]
+                    if (
+                        t >= lo_w
+                        and t < hi_w
+                        and lateral2 <= 2.25
+                        and 0 <= z < shape[0]
+                        and 0 <= y < shape[1]
+                        and 0 <= x < shape[2]
+                    ):
+                        out[n, 0], out[n, 1], out[n, 2] = z, y, x
+                        n += 1
+    return n
+
+
 def _nearest_by_position(verts: np.ndarray, cand: np.ndarray, pts: np.ndarray, reach: float):
     """Distance to and index of the nearest of ``verts[cand]`` within ``reach`` of each point
     (inf, 0 when none). Voxel centres and marching-cubes vertices share a grid, so equal
@@ -522,8 +545,24 @@ def _nearest_by_position(verts: np.ndarray, cand: np.ndarray, pts: np.ndarray, r
     numbering or the set the tree was built on."""
     from scipy.spatial import cKDTree
 
+    tree = cKDTree(verts[cand])
+    # the two nearest first: a tie for the nearest (the second as near) is rare, and only the
+    # tied points are asked again for eight (a third of the query's time)
+    k = min(2, len(cand))
+    dist, hit = tree.query(pts, k=k, distance_upper_bound=reach)
+    dist, hit = dist.reshape(len(pts), k), hit.reshape(len(pts), k)
+    near = np.where(hit[:, 0] < len(cand), cand[np.minimum(hit[:, 0], len(cand) - 1)], 0)
+    if k == 2:
+        tied = np.flatnonzero((hit[:, 1] < len(cand)) & (dist[:, 1] == dist[:, 0]))
+        if len(tied):
+            near[tied] = _nearest_tied(verts, cand, tree, pts[tied], reach)[1]
+    return dist[:, 0], near
+
+
+def _nearest_tied(verts, cand, tree, pts, reach):
+    # of the (up to eight) nearest, the first in (z, y, x) order among the equally near
     k = min(8, len(cand))  # more ties than that at one voxel centre: not on a marching-cubes mesh
-    dist, hit = cKDTree(verts[cand]).query(pts, k=k, distance_upper_bound=reach)
+    dist, hit = tree.query(pts, k=k, distance_upper_bound=reach)
     dist, hit = dist.reshape(len(pts), k), hit.reshape(len(pts), k)
     found = hit < len(cand)  # (hit == len(cand): no vertex within reach, dist inf)
     pos = verts[cand[np.where(found, hit, 0)]]

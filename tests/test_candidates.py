@@ -342,6 +342,23 @@ def test_vertex_areas_sum_to_the_sphere_area_and_cap_diameter():
     assert equivalent_diameter(np.pi * 8.0**2 / 2) == pytest.approx(8.0)
 
 
+def test_surface_area_and_vertex_areas_match_the_vectorised_formula():
+    """The compiled triangle areas are bitwise numpy's half cross-product lengths;
+    surface_area is their sum (and the vertex areas' up to rounding), 4 pi R^2 on a sphere."""
+    from ctc_cad.tasks.candidates import surface_area, vertex_areas
+
+    R = 6.0
+    verts, faces, _ = _sphere_mesh(R)
+    a, b = verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]]
+    tri = 0.5 * np.linalg.norm(np.cross(a, b), axis=1)
+    want = np.bincount(faces.ravel(), weights=np.repeat(tri / 3.0, 3), minlength=len(verts))
+    np.testing.assert_allclose(vertex_areas(verts, faces), want, rtol=1e-14)
+    assert surface_area(verts, faces) == pytest.approx(vertex_areas(verts, faces).sum(), rel=1e-12)
+    assert surface_area(verts, faces) == pytest.approx(4 * np.pi * R**2, rel=0.02)
+    with pytest.raises(ValueError, match="faces"):
+        surface_area(verts, faces + len(verts))
+
+
 def test_select_min_area_and_min_area_filter_agree():
     from ctc_cad.tasks.candidates import select_min_area
 

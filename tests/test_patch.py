@@ -107,6 +107,32 @@ def test_local_frames_orthonormal_right_handed():
         local_frames(np.zeros((2, 3)))
 
 
+def test_local_frames_bitwise_the_cross_product_formula():
+    """The compiled frames are bitwise the documented formula's, written with numpy: e1 the
+    normalised cross of the least aligned axis (the first of equal components) with n, e2 = n
+    x e1; normals with tied and zero components, unnormalised, and non-finite ones."""
+    rng = np.random.default_rng(7)
+    n = np.concatenate(
+        [
+            rng.normal(size=(2000, 3)) * rng.uniform(1e-3, 1e3, size=(2000, 1)),
+            rng.integers(-2, 3, size=(2000, 3)).astype(float),  # many ties, many zeros
+        ]
+    )
+    n = n[np.any(n != 0, axis=1)]
+    unit = n / np.linalg.norm(n, axis=1, keepdims=True)
+    axis = np.zeros_like(unit)
+    axis[np.arange(len(unit)), np.argmin(np.abs(unit), axis=1)] = 1.0
+    want1 = _cross(axis, unit)
+    want1 /= np.linalg.norm(want1, axis=1, keepdims=True)
+    want2 = _cross(unit, want1)
+    e1, e2 = local_frames(n)
+    np.testing.assert_array_equal(e1, want1)
+    np.testing.assert_array_equal(e2, want2)
+    for bad in (np.nan, np.inf):
+        with pytest.raises(ValueError, match="non-finite"):
+            local_frames(np.array([[1.0, 0.0, 0.0], [bad, 1.0, 0.0]]))
+
+
 # ------------------------------------------------------------------ exact fits (e7)
 
 

@@ -21,6 +21,8 @@ from ctc_cad.tasks.methods import parse_estimator
 from ctc_cad.tasks.neighbourhood import mesh_adjacency, pseudo_geodesic_neighbourhood
 from ctc_cad.tasks.pipeline import estimate, prepare_surface
 from ctc_cad.tasks.psf import (
+    PROFILE_BIN_MM,
+    PROFILE_WINDOW_MM,
     add_profiles,
     blur_weight,
     edge_profile,
@@ -240,6 +242,67 @@ def test_edge_profile_independent_of_numbering_and_of_the_picked_subset():
     for other in (relabelled, summed):  # the same voxels in the same bins (summed in another order)
         np.testing.assert_array_equal(other["count"], whole["count"])
         np.testing.assert_allclose(other["sum"], whole["sum"], rtol=1e-12)
+
+
+def test_edge_profile_equals_a_brute_force_reference():
+    """Every voxel of the box around each picked vertex (ceil(window / spacing) voxels each
+    side of the voxel nearest it) within the window along its normal and 1.5 mm of the normal
+    line, binned by its distance to the tangent plane of its nearest vertex within reach (ties:
+    the first in (z, y, x) order), all found by brute force; the volume given as a region of a
+    larger one (index_offset) gives the same."""
+    rng = np.random.default_rng(11)
+    sp = np.array([1.2, 0.7, 0.6])
+    org = np.array([-3.0, 2.0, 1.5])
+    shape = (24, 40, 44)
+    hu = rng.normal(0.0, 300.0, size=shape)
+    u = rng.normal(size=(1500, 3))
+    v = (
+        org
+        + np.round((np.array([14.0, 14.0, 13.0]) + 6.0 * u / np.linalg.norm(u, axis=1, keepdims=True)) / 0.3)
+        * 0.3
+    )
+    v = np.unique(v, axis=0)  # a 0.3 mm lattice: voxels equally near two vertices are common
+    n = rng.normal(size=v.shape)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    pick = profile_vertices(v, None, 120)
+    lo_w, hi_w = PROFILE_WINDOW_MM
+    reach = max(-lo_w, hi_w)
+    half = np.ceil(reach / sp).astype(int)
+    edges = np.arange(lo_w, hi_w + 0.5 * PROFILE_BIN_MM, PROFILE_BIN_MM)
+    count, total = np.zeros(len(edges) - 1), np.zeros(len(edges) - 1)
+    for p in pick:
+        c = np.rint((v[p] - org) / sp).astype(int)
+        for dz in range(-half[0], half[0] + 1):
+            for dy in range(-half[1], half[1] + 1):
+                for dx in range(-half[2], half[2] + 1):
+                    idx = c + (dz, dy, dx)
+                    if np.any(idx < 0) or np.any(idx >= shape):
+                        continue
+                    x = org + idx * sp
+                    rel = x - v[p]
+                    t = rel @ n[p]
+                    if not (lo_w <= t < hi_w and rel @ rel - t * t <= 1.5**2):
+                        continue
+                    dist = np.sqrt(((x - v) ** 2).sum(axis=1))
+                    tied = np.flatnonzero(dist == dist.min())
+                    q = tied[np.lexsort(v[tied].T[::-1])[0]]
+                    if dist[q] >= reach:
+                        continue
+                    b = int(np.floor(((x - v[q]) @ n[q] - lo_w) / PROFILE_BIN_MM))
+                    if 0 <= b < len(count):
+                        count[b] += 1
+                        total[b] += hu[tuple(idx)]
+    assert count.sum() > 3000
+    got = edge_profile(hu, v, n, spacing=sp, origin=org, pick=pick)
+    lo = np.maximum(np.rint((v[pick] - org) / sp).astype(int).min(axis=0) - half, 0)  # all they reach
+    assert np.all(lo > 0)
+    part = edge_profile(
+        hu[lo[0] :, lo[1] :, lo[2] :], v, n, spacing=sp, origin=org, pick=pick, index_offset=lo
+    )
+    for g in (got, part):
+        np.testing.assert_array_equal(g["edges"], edges)
+        np.testing.assert_array_equal(g["count"], count)
+        np.testing.assert_allclose(g["sum"], total, rtol=1e-12, atol=1e-9)
 
 
 def _effective_sigma(psf_mm, spacing):
