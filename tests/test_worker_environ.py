@@ -1,6 +1,9 @@
-"""Worker processes of the local cluster keep glibc's adaptive mmap threshold."""
+"""Worker processes of the local cluster keep glibc's adaptive mmap threshold and run without
+numpy's transparent-huge-page advice, as the command line's own process does."""
 
 import os
+import subprocess
+import sys
 
 import dask
 import pytest
@@ -8,12 +11,48 @@ import pytest
 from ctc_cad.workflows.schedulers import _close_local, _local_client, worker_environ
 
 
-def test_worker_environ_drops_the_trim_threshold_and_keeps_the_rest():
+def test_worker_environ_drops_the_trim_threshold_and_keeps_the_rest(monkeypatch):
+    monkeypatch.delenv("NUMPY_MADVISE_HUGEPAGE", raising=False)
     cfg = {"distributed.nanny.pre-spawn-environ": {"MALLOC_TRIM_THRESHOLD_": 65536, "OMP_NUM_THREADS": 1}}
+    off = {"NUMPY_MADVISE_HUGEPAGE": "0"}
     with dask.config.set(cfg):
-        assert worker_environ() == {"OMP_NUM_THREADS": 1}
+        assert worker_environ() == {"OMP_NUM_THREADS": 1, **off}
         with dask.config.set({"ctc_cad.worker-malloc-trim-threshold": 131072}):
-            assert worker_environ() == {"OMP_NUM_THREADS": 1, "MALLOC_TRIM_THRESHOLD_": 131072}
+            assert worker_environ() == {"OMP_NUM_THREADS": 1, "MALLOC_TRIM_THRESHOLD_": 131072, **off}
+        # the user's own setting reaches the workers unchanged (they inherit it)
+        monkeypatch.setenv("NUMPY_MADVISE_HUGEPAGE", "1")
+        assert worker_environ() == {"OMP_NUM_THREADS": 1}
+
+
+_STATE = """
+import sys
+from ctc_cad.workflows.schedulers import no_numpy_hugepages
+import numpy as np
+off = no_numpy_hugepages()
+was = np._core.multiarray._set_madvise_hugepage(True)  # returns the state before
+print(off, was)
+"""
+
+
+@pytest.mark.parametrize(
+    ("setting", "want"), [(None, "True False"), ("1", "False True"), ("0", "True False")]
+)
+def test_no_numpy_hugepages_turns_the_advice_off_unless_the_user_chose(setting, want):
+    env = {k: v for k, v in os.environ.items() if k != "NUMPY_MADVISE_HUGEPAGE"}
+    if setting is not None:
+        env["NUMPY_MADVISE_HUGEPAGE"] = setting
+    out = subprocess.run([sys.executable, "-c", _STATE], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == want.split()
+
+
+def test_the_command_line_turns_the_advice_off_first(monkeypatch, tmp_path, capsys):
+    from ctc_cad.workflows import cli
+
+    calls = []
+    monkeypatch.setattr(cli, "no_numpy_hugepages", lambda: calls.append(1) or True)
+    assert cli.main(["run", str(tmp_path / "absent"), "--out", str(tmp_path / "out")]) == 2
+    assert calls == [1]
+    assert "ctc-cad: error:" in capsys.readouterr().err
 
 
 @pytest.mark.filterwarnings("ignore::ResourceWarning")
@@ -21,8 +60,11 @@ def test_local_cluster_workers_start_without_the_trim_threshold():
     client, cluster = _local_client("processes", workers=1, dashboard_address=None, memory_limit=None)
     try:
         env = client.run(
-            lambda: (os.environ.get("MALLOC_TRIM_THRESHOLD_"), os.environ.get("OMP_NUM_THREADS"))
+            lambda: tuple(
+                os.environ.get(k)
+                for k in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS", "NUMPY_MADVISE_HUGEPAGE")
+            )
         )
-        assert list(env.values()) == [(None, "1")]  # Dask's other settings still reach the worker
+        assert list(env.values()) == [(None, "1", "0")]  # Dask's other settings still reach the worker
     finally:
         _close_local(client, cluster)

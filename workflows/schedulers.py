@@ -348,9 +348,37 @@ def _local_client(scheduler, *, workers, dashboard_address, memory_limit):
     return Client(cluster), cluster
 
 
+#: numpy's switch for its transparent-huge-page advice (checked when numpy is imported).
+HUGEPAGE_ENV = "NUMPY_MADVISE_HUGEPAGE"
+
+
+def no_numpy_hugepages() -> bool:
+    """Stop numpy asking the kernel for transparent huge pages in this process, unless
+    ``NUMPY_MADVISE_HUGEPAGE`` is set (the user's choice stands); True when the advice is off.
+
+    numpy advises huge pages (``madvise``) for every array of 4 MB or more. The tasks allocate
+    and free slab- and volume-sized temporaries by the hundred, and each fresh 2 MB page is
+    zeroed (and, under the kernel's default ``defrag`` policy for advised memory, compacted)
+    in the page fault: on a paper-scale dataset that was 3 of the run's 5.8 s of system time
+    and made the whole run 1.2 times slower, for no gain in user time (BENCHMARKS.md, "Numpy's
+    huge pages"). Without the advice the same memory is touched in 4 kB pages.
+    """
+    import numpy as np
+
+    if os.environ.get(HUGEPAGE_ENV) is not None:
+        return os.environ[HUGEPAGE_ENV] == "0"
+    core = getattr(np, "_core", None) or np.core  # numpy 2 / numpy 1.26
+    toggle = getattr(core.multiarray, "_set_madvise_hugepage", None)
+    if toggle is None:  # pragma: no cover - a numpy without the switch
+        return False
+    toggle(False)
+    return True
+
+
 def worker_environ() -> dict:
     """The environment a local cluster's nanny gives its worker processes: Dask's, without
-    ``MALLOC_TRIM_THRESHOLD_``.
+    ``MALLOC_TRIM_THRESHOLD_``, and ``NUMPY_MADVISE_HUGEPAGE=0`` unless set already (as
+    :func:`no_numpy_hugepages` for this process).
 
     Dask sets that variable (65536) so workers hand freed memory back at once; setting it also
     turns off glibc's adaptive mmap threshold, so every array over 128 kB is a fresh mmap whose
@@ -364,6 +392,8 @@ def worker_environ() -> dict:
     keep = dask.config.get("ctc_cad.worker-malloc-trim-threshold", default=None)
     if keep is not None:
         env["MALLOC_TRIM_THRESHOLD_"] = keep
+    if HUGEPAGE_ENV not in env and os.environ.get(HUGEPAGE_ENV) is None:
+        env[HUGEPAGE_ENV] = "0"
     return env
 
 
