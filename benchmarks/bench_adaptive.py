@@ -16,6 +16,8 @@ psf_sigma=...)``), with the sigma measured once from the CT (``tasks.psf``; that
 timed on its own and printed with the sigma and, for a synthetic store, the PSF it was made
 with).
 Numba kernels are compiled (or loaded from the cache) by a warm-up first.
+Like ``ctc-cad`` itself, it runs without numpy's huge-page advice (set ``NUMPY_MADVISE_HUGEPAGE=1``
+to time with it; docs/workflow.md, "Memory pages").
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from ctc_cad.tasks import adaptive
 from ctc_cad.tasks.isosurface import kernel_curvature
 from ctc_cad.tasks.neighbourhood import mesh_adjacency
 from ctc_cad.tasks.pipeline import prepare_surface
+from ctc_cad.workflows.schedulers import no_numpy_hugepages
 
 
 def _load_baseline(path):
@@ -56,6 +59,7 @@ def main(argv=None):
     ap.add_argument("--baseline", help="an older tasks/adaptive.py to time beside this one")
     ap.add_argument("--psf", action="store_true", help="time adaptive-psf too")
     args = ap.parse_args(argv)
+    no_numpy_hugepages()  # as ctc-cad itself runs (workflows.schedulers)
     vol = open_volume(args.store)
     spacing, origin = tuple(vol.attrs["spacing"]), tuple(vol.attrs["origin"])
     surf = prepare_surface(vol.values, spacing=spacing, origin=origin)

@@ -12,6 +12,8 @@ merge (``_curvature_chunk``, ``_merge_curvature``) and the candidates (``_datase
 Medians of ``time.process_time`` (the zarr reader's threads included) are printed. A whole CLI
 run adds the same mesh stage, writing and report to either method, so the difference between
 the two totals is what separates their whole runs (BENCHMARKS.md).
+Like ``ctc-cad`` itself, it runs without numpy's huge-page advice
+(docs/workflow.md, "Memory pages").
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import numpy as np
 
 from ctc_cad.tasks.methods import parse_methods
 from ctc_cad.workflows import dataset as wd
+from ctc_cad.workflows.schedulers import no_numpy_hugepages
 
 
 def task_seconds(store: str, surf: dict, method: str) -> dict:
@@ -69,6 +72,7 @@ def main(argv=None):
     ap.add_argument("--methods", nargs=2, default=["kernel", "adaptive-psf"])
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args(argv)
+    no_numpy_hugepages()  # as ctc-cad itself runs (workflows.schedulers)
     surf = wd._mesh_surface(args.store)
     rows = in_turn(args.methods, args.repeats, lambda m: task_seconds(args.store, surf, m))
     print(f"{len(surf['verts'])} vertices, {wd.chunks_for(args.store)} chunks")

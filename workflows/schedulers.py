@@ -359,9 +359,10 @@ def no_numpy_hugepages() -> bool:
     numpy advises huge pages (``madvise``) for every array of 4 MB or more. The tasks allocate
     and free slab- and volume-sized temporaries by the hundred, and each fresh 2 MB page is
     zeroed (and, under the kernel's default ``defrag`` policy for advised memory, compacted)
-    in the page fault: on a paper-scale dataset that was 3 of the run's 5.8 s of system time
-    and made the whole run 1.2 times slower, for no gain in user time (BENCHMARKS.md, "Numpy's
-    huge pages"). Without the advice the same memory is touched in 4 kB pages.
+    in the page fault: on a paper-scale dataset that was 3.2 of a kernel run's 5.8 s of system
+    time, and the run took 1.2 times as long, with the same user time
+    (BENCHMARKS.md, "Numpy's huge pages"). Without the advice the same memory comes in 4 kB
+    pages; results do not change.
     """
     import numpy as np
 
