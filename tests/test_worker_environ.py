@@ -29,7 +29,8 @@ import sys
 from ctc_cad.workflows.schedulers import no_numpy_hugepages
 import numpy as np
 off = no_numpy_hugepages()
-was = np._core.multiarray._set_madvise_hugepage(True)  # returns the state before
+core = getattr(np, "_core", None) or np.core  # numpy 2 / numpy 1.26
+was = core.multiarray._set_madvise_hugepage(True)  # returns the state before
 print(off, was)
 """
 
