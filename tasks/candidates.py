@@ -497,7 +497,7 @@ def vertex_areas(verts, faces) -> np.ndarray:
 
 def surface_area(verts, faces) -> float:
     """The mesh's surface area (mm²): the sum of its triangles' areas, as ``vertex_areas(verts,
-    faces).sum()`` up to rounding, without the per-vertex sums (a tenth of the time).
+    faces).sum()`` up to rounding, without the per-vertex sums (a quarter of the time).
 
     >>> verts = np.array([[0.0, 0, 0], [0, 2, 0], [0, 0, 3]])
     >>> surface_area(verts, [[0, 1, 2]])

@@ -510,9 +510,11 @@ def edge_profile(
 @njit(cache=True, nogil=True)
 def _profile_voxels(base, pv, pn, org, sp, half, off, shape, lo_w, hi_w, out):
     # region indices of the voxels of the box around each pick (in the box's (z, y, x) order)
-    # within the window along its normal and 1.5 mm of the normal line, inside the region;
-    # the arithmetic of the vectorised version, in its order, in one pass without the
-    # (picks x box) temporaries
+    # within the window along its normal and 1.5 mm of the normal line, inside the region, in
+    # one pass without the (picks x box) temporaries. The dot products sum in (z, y, x) order:
+    # numpy's einsum, used before, sums in an order set by the CPU's vector width, so a voxel
+    # on the window's edge to the last bit could be decided either way; now it is the same on
+    # every machine
     n = 0
     for i in range(base.shape[0]):
         for dz in range(-half[0], half[0] + 1):

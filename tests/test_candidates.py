@@ -343,16 +343,22 @@ def test_vertex_areas_sum_to_the_sphere_area_and_cap_diameter():
 
 
 def test_surface_area_and_vertex_areas_match_the_vectorised_formula():
-    """The compiled triangle areas are bitwise numpy's half cross-product lengths;
-    surface_area is their sum (and the vertex areas' up to rounding), 4 pi R^2 on a sphere."""
+    """The compiled triangle areas are bitwise numpy's half cross-product lengths computed by
+    components (and numpy's cross and norm to rounding); surface_area is their sum (the vertex
+    areas' up to rounding), 4 pi R^2 on a sphere."""
     from ctc_cad.tasks.candidates import surface_area, vertex_areas
 
     R = 6.0
     verts, faces, _ = _sphere_mesh(R)
     a, b = verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]]
-    tri = 0.5 * np.linalg.norm(np.cross(a, b), axis=1)
+    c0 = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    c1 = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    c2 = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    tri = 0.5 * np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
     want = np.bincount(faces.ravel(), weights=np.repeat(tri / 3.0, 3), minlength=len(verts))
-    np.testing.assert_allclose(vertex_areas(verts, faces), want, rtol=1e-14)
+    np.testing.assert_array_equal(vertex_areas(verts, faces), want)
+    other = 0.5 * np.linalg.norm(np.cross(a, b), axis=1)
+    np.testing.assert_allclose(tri, other, rtol=1e-14)
     assert surface_area(verts, faces) == pytest.approx(vertex_areas(verts, faces).sum(), rel=1e-12)
     assert surface_area(verts, faces) == pytest.approx(4 * np.pi * R**2, rel=0.02)
     with pytest.raises(ValueError, match="faces"):

@@ -126,8 +126,9 @@ def test_local_frames_bitwise_the_cross_product_formula():
     want1 /= np.linalg.norm(want1, axis=1, keepdims=True)
     want2 = _cross(unit, want1)
     e1, e2 = local_frames(n)
-    np.testing.assert_array_equal(e1, want1)
-    np.testing.assert_array_equal(e2, want2)
+    # bit patterns, so that a zero's sign counts too
+    np.testing.assert_array_equal(e1.view(np.int64), want1.view(np.int64))
+    np.testing.assert_array_equal(e2.view(np.int64), want2.view(np.int64))
     for bad in (np.nan, np.inf):
         with pytest.raises(ValueError, match="non-finite"):
             local_frames(np.array([[1.0, 0.0, 0.0], [bad, 1.0, 0.0]]))

@@ -27,16 +27,19 @@ def test_worker_environ_drops_the_trim_threshold_and_keeps_the_rest(monkeypatch)
 _STATE = """
 import sys
 from ctc_cad.workflows.schedulers import no_numpy_hugepages
-import numpy as np
 off = no_numpy_hugepages()
-core = getattr(np, "_core", None) or np.core  # numpy 2 / numpy 1.26
-was = core.multiarray._set_madvise_hugepage(True)  # returns the state before
+try:
+    from numpy._core.multiarray import _set_madvise_hugepage
+except ImportError:  # numpy 1.26
+    from numpy.core.multiarray import _set_madvise_hugepage
+was = _set_madvise_hugepage(True)  # returns the state before
 print(off, was)
 """
 
 
 @pytest.mark.parametrize(
-    ("setting", "want"), [(None, "True False"), ("1", "False True"), ("0", "True False")]
+    ("setting", "want"),
+    [(None, "True False"), ("1", "False True"), ("0", "True False"), ("00", "True False")],
 )
 def test_no_numpy_hugepages_turns_the_advice_off_unless_the_user_chose(setting, want):
     env = {k: v for k, v in os.environ.items() if k != "NUMPY_MADVISE_HUGEPAGE"}
@@ -46,7 +49,7 @@ def test_no_numpy_hugepages_turns_the_advice_off_unless_the_user_chose(setting, 
     assert out.stdout.split() == want.split()
 
 
-def test_the_command_line_turns_the_advice_off_first(monkeypatch, tmp_path, capsys):
+def test_the_command_line_turns_the_advice_off(monkeypatch, tmp_path, capsys):
     from ctc_cad.workflows import cli
 
     calls = []
@@ -57,7 +60,8 @@ def test_the_command_line_turns_the_advice_off_first(monkeypatch, tmp_path, caps
 
 
 @pytest.mark.filterwarnings("ignore::ResourceWarning")
-def test_local_cluster_workers_start_without_the_trim_threshold():
+def test_local_cluster_workers_start_without_the_trim_threshold(monkeypatch):
+    monkeypatch.delenv("NUMPY_MADVISE_HUGEPAGE", raising=False)
     client, cluster = _local_client("processes", workers=1, dashboard_address=None, memory_limit=None)
     try:
         env = client.run(

@@ -364,16 +364,29 @@ def no_numpy_hugepages() -> bool:
     (BENCHMARKS.md, "Numpy's huge pages"). Without the advice the same memory comes in 4 kB
     pages; results do not change.
     """
-    import numpy as np
+    import importlib
 
-    if os.environ.get(HUGEPAGE_ENV) is not None:
-        return os.environ[HUGEPAGE_ENV] == "0"
-    core = getattr(np, "_core", None) or np.core  # numpy 2 / numpy 1.26
-    toggle = getattr(core.multiarray, "_set_madvise_hugepage", None)
-    if toggle is None:  # pragma: no cover - a numpy without the switch
+    # numpy 2's module, then numpy 1.26's (whose numpy._core, when present, is a stub)
+    for name in ("numpy._core.multiarray", "numpy.core.multiarray"):
+        try:
+            toggle = importlib.import_module(name)._set_madvise_hugepage
+            break
+        except (ImportError, AttributeError):
+            continue
+    else:  # pragma: no cover - a numpy without the switch
         return False
-    toggle(False)
-    return True
+    value = os.environ.get(HUGEPAGE_ENV)
+    if value is None:
+        toggle(False)
+        return True
+    try:
+        # applied, not only read: Dask's nanny also writes the workers' environment into this
+        # process's, so the variable may be set without numpy having seen it at import
+        on = int(value) != 0
+    except ValueError:
+        return False
+    toggle(on)
+    return not on
 
 
 def worker_environ() -> dict:
