@@ -126,12 +126,6 @@ def principal_curvatures_from_derivatives(fx, fy, fxx, fxy, fyy):
     return H + d, H - d, H, K
 
 
-def _cross(a, b):
-    # geometric cross product of vectors stored in (z, y, x) order: the index reversal has
-    # determinant -1, so numpy's cross of the stored components has the opposite sign
-    return -np.cross(a, b)
-
-
 def local_frames(normals):
     """Tangent frames ``(e1, e2)`` orthonormal to each normal (docs/methods.md §c1).
 
@@ -172,6 +166,7 @@ def _frames_kernel(n, e1, e2):
             k = 2
         a0, a1, a2 = (1.0 if k == 0 else 0.0), (1.0 if k == 1 else 0.0), (1.0 if k == 2 else 0.0)
         # -cross(a, n) and -cross(n, e1), each component as numpy's cross: p*q - r*s, negated
+        # (the geometric cross product: storing (z, y, x) reverses numpy's handedness)
         c0 = -(a1 * x - a2 * y)
         c1 = -(a2 * z - a0 * x)
         c2 = -(a0 * y - a1 * z)
