@@ -337,15 +337,27 @@ def oriented_mesh_normals(verts, faces, normals):
         raise ValueError(f"faces must have shape (F, 3), got {faces.shape}")
     if faces.size and (faces.min() < 0 or faces.max() >= len(verts)):
         raise ValueError("faces refer to vertices outside verts")
+    verts = np.ascontiguousarray(verts, dtype=np.float64)
     out = np.zeros_like(verts)
     _face_normal_sum(verts, np.ascontiguousarray(faces, dtype=np.int64), out)
-    norm = np.linalg.norm(out, axis=1)
-    ok = norm > 0
-    out[ok] /= norm[ok, None]
-    out[~ok] = normals[~ok]
-    flip = np.sum(out * normals, axis=1) < 0
-    out[flip] *= -1.0
+    _unit_oriented(out, np.ascontiguousarray(normals, dtype=np.float64))
     return out
+
+
+@njit(cache=True, nogil=True)
+def _unit_oriented(out, normals):
+    # each row divided by its norm (a zero row: ``normals``'s), then turned to agree with
+    # ``normals``: numpy's norm, division and three-term dot in their order, in one pass
+    for i in range(out.shape[0]):
+        z, y, x = out[i, 0], out[i, 1], out[i, 2]
+        norm = np.sqrt((z * z + y * y) + x * x)
+        if norm > 0:
+            z, y, x = z / norm, y / norm, x / norm
+        else:
+            z, y, x = normals[i, 0], normals[i, 1], normals[i, 2]
+        if (z * normals[i, 0] + y * normals[i, 1]) + x * normals[i, 2] < 0:
+            z, y, x = -z, -y, -x
+        out[i, 0], out[i, 1], out[i, 2] = z, y, x
 
 
 @njit(cache=True, nogil=True)
@@ -543,59 +555,114 @@ def _coarse_cells(verts, indptr, indices, mesh_n, ct_n, h):
     vertex numbering; the grid is fixed in space, so a chunk with a wide enough halo has the
     same cells around its own vertices.
     """
-    key3 = np.floor(verts / h).astype(np.int64)
-    key3 -= key3.min(axis=0) if len(key3) else 0
-    span = key3.max(axis=0) + 1 if len(key3) else np.ones(3, np.int64)
-    key = (key3[:, 0] * span[1] + key3[:, 1]) * span[2] + key3[:, 2]
-    _, cell = np.unique(key, return_inverse=True)
-    cell = cell.ravel()
+    verts, mesh_n, ct_n = (np.ascontiguousarray(a, dtype=np.float64) for a in (verts, mesh_n, ct_n))
+    _, cell = np.unique(_cell_keys(verts, float(h)), return_inverse=True)
+    cell = np.ascontiguousarray(cell.ravel(), dtype=np.int64)
     C = int(cell.max()) + 1 if len(cell) else 0
-
-    def total(x):
-        return np.bincount(cell, x, C)
-
-    cnt = np.bincount(cell, minlength=C).astype(np.float64)
-    cc = np.stack([total(verts[:, k]) for k in range(3)], axis=1) / cnt[:, None]
-    rel = verts - cc[cell]
-    sn = np.stack([total(mesh_n[:, k]) for k in range(3)], axis=1)
-    sg = np.stack([total(ct_n[:, k]) for k in range(3)], axis=1)
-    Q = [total(rel[:, a] * rel[:, b]) for a, b in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))]
-    R = [total(rel[:, a] * mesh_n[:, b]) for a in range(3) for b in range(3)]
+    cnt, cc, sn, sg, Q, R = _cell_sums(cell, C, verts, mesh_n, ct_n)
     ok = (np.linalg.norm(sn, axis=1) > 0.5 * cnt) & (np.linalg.norm(sg, axis=1) > 0.5 * cnt)
     agg = np.column_stack([np.where(ok, cnt, 0.0), sn, *Q, *R])
     cg = sg / np.maximum(np.linalg.norm(sg, axis=1), 1e-300)[:, None]
-    order = np.argsort(cell, kind="stable")
-    cptr, cidx = _cell_graph(cell, order, np.bincount(cell, minlength=C), indptr, indices, C)
+    cptr, cidx = _cell_graph(cell, C, indptr, indices)
     return cell, cc, agg, cg, cptr, cidx
 
 
 @njit(cache=True, nogil=True)
-def _cell_graph(cell, order, counts, indptr, indices, C):
-    """CSR of the cells joined by a mesh edge; rows sorted ascending, no duplicates."""
-    stamp = np.full(C, -1, np.int64)
+def _cell_keys(verts, h):
+    """One integer per grid cell floor(verts / h), ordered as the (z, y, x) cell indices."""
+    V = verts.shape[0]
+    k3 = np.empty((V, 3), np.int64)
+    lo = np.zeros(3, np.int64)
+    hi = np.zeros(3, np.int64)
+    for i in range(V):
+        for a in range(3):
+            k = np.int64(np.floor(verts[i, a] / h))
+            k3[i, a] = k
+            if i == 0 or k < lo[a]:
+                lo[a] = k
+            if i == 0 or k > hi[a]:
+                hi[a] = k
+    key = np.empty(V, np.int64)
+    s1, s2 = hi[1] - lo[1] + 1, hi[2] - lo[2] + 1
+    for i in range(V):
+        key[i] = ((k3[i, 0] - lo[0]) * s1 + (k3[i, 1] - lo[1])) * s2 + (k3[i, 2] - lo[2])
+    return key
+
+
+@njit(cache=True, nogil=True)
+def _cell_sums(cell, C, verts, mesh_n, ct_n):
+    """Per-cell count, centroid, normal sums and second moments (Q: rel rel, R: rel mesh_n,
+    rel = vertex - centroid), each summed vertex by vertex in index order, as np.bincount
+    sums (bitwise the same), in two passes instead of twenty-two."""
+    cnt = np.zeros(C)
+    sv, sn, sg = np.zeros((C, 3)), np.zeros((C, 3)), np.zeros((C, 3))
+    for i in range(cell.shape[0]):
+        k = cell[i]
+        cnt[k] += 1.0
+        for a in range(3):
+            sv[k, a] += verts[i, a]
+            sn[k, a] += mesh_n[i, a]
+            sg[k, a] += ct_n[i, a]
+    cc = np.empty((C, 3))
+    for k in range(C):
+        for a in range(3):
+            cc[k, a] = sv[k, a] / cnt[k]
+    Q, R = np.zeros((6, C)), np.zeros((9, C))
+    for i in range(cell.shape[0]):
+        k = cell[i]
+        r0, r1, r2 = verts[i, 0] - cc[k, 0], verts[i, 1] - cc[k, 1], verts[i, 2] - cc[k, 2]
+        Q[0, k] += r0 * r0
+        Q[1, k] += r0 * r1
+        Q[2, k] += r0 * r2
+        Q[3, k] += r1 * r1
+        Q[4, k] += r1 * r2
+        Q[5, k] += r2 * r2
+        for b in range(3):
+            R[b, k] += r0 * mesh_n[i, b]
+            R[3 + b, k] += r1 * mesh_n[i, b]
+            R[6 + b, k] += r2 * mesh_n[i, b]
+    return cnt, cc, sn, sg, Q, R
+
+
+@njit(cache=True, nogil=True)
+def _cell_graph(cell, C, indptr, indices):
+    """CSR of the cells joined by a mesh edge; rows sorted ascending, no duplicates.
+
+    The vertices are read in index order (a mesh's neighbours have nearby indices, so the
+    reads stay in cache; in cell order they did not): each cell's row is kept sorted as it
+    fills, in a slot sized by its edges that leave the cell (a few cells each)."""
     ptr = np.zeros(C + 1, np.int64)
-    cap = max(16, 8 * C)
-    out = np.empty(cap, np.int64)
-    pos = 0
-    k = 0
+    for v in range(cell.shape[0]):
+        c = cell[v]
+        for e in range(indptr[v], indptr[v + 1]):
+            if cell[indices[e]] != c:
+                ptr[c + 1] += 1
     for c in range(C):
-        start = pos
-        for _ in range(counts[c]):
-            v = order[k]
-            k += 1
-            for e in range(indptr[v], indptr[v + 1]):
-                d = cell[indices[e]]
-                if d != c and stamp[d] != c:
-                    stamp[d] = c
-                    if pos >= out.shape[0]:
-                        grown = np.empty(2 * out.shape[0], np.int64)
-                        grown[:pos] = out[:pos]
-                        out = grown
-                    out[pos] = d
-                    pos += 1
-        out[start:pos].sort()
-        ptr[c + 1] = pos
-    return ptr, out[:pos].copy()
+        ptr[c + 1] += ptr[c]
+    end = ptr[:-1].copy()
+    buf = np.empty(ptr[C], np.int64)
+    for v in range(cell.shape[0]):
+        c = cell[v]
+        for e in range(indptr[v], indptr[v + 1]):
+            d = cell[indices[e]]
+            if d == c:
+                continue
+            j = end[c]  # insertion point in the sorted row, unless d is in it already
+            while j > ptr[c] and buf[j - 1] > d:
+                j -= 1
+            if j > ptr[c] and buf[j - 1] == d:
+                continue
+            for m in range(end[c], j, -1):
+                buf[m] = buf[m - 1]
+            buf[j] = d
+            end[c] += 1
+    out_ptr = np.zeros(C + 1, np.int64)
+    for c in range(C):
+        out_ptr[c + 1] = out_ptr[c] + end[c] - ptr[c]
+    out = np.empty(out_ptr[C], np.int64)
+    for c in range(C):
+        out[out_ptr[c] : out_ptr[c + 1]] = buf[ptr[c] : end[c]]
+    return out_ptr, out
 
 
 # long only by its numpydoc docstring (under 70 lines of code)

@@ -208,6 +208,77 @@ def test_oriented_mesh_normals_match_surface(ball):
     assert np.all(np.sum(mn * n, axis=1) > 0.95)
 
 
+def _coarse_cells_reference(v, ip, ix, mesh_n, ct_n, h):
+    # the formula as numpy writes it: np.bincount sums vertex by vertex in index order, and
+    # the cell graph from the set of (cell, cell) pairs of the mesh's edges
+    key3 = np.floor(v / h).astype(np.int64)
+    key3 -= key3.min(axis=0)
+    span = key3.max(axis=0) + 1
+    _, cell = np.unique((key3[:, 0] * span[1] + key3[:, 1]) * span[2] + key3[:, 2], return_inverse=True)
+    C = int(cell.max()) + 1
+    cnt = np.bincount(cell, minlength=C).astype(np.float64)
+    cc = np.stack([np.bincount(cell, v[:, k], C) for k in range(3)], axis=1) / cnt[:, None]
+    rel = v - cc[cell]
+    sn = np.stack([np.bincount(cell, mesh_n[:, k], C) for k in range(3)], axis=1)
+    sg = np.stack([np.bincount(cell, ct_n[:, k], C) for k in range(3)], axis=1)
+    pairs = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+    Q = [np.bincount(cell, rel[:, a] * rel[:, b], C) for a, b in pairs]
+    R = [np.bincount(cell, rel[:, a] * mesh_n[:, b], C) for a in range(3) for b in range(3)]
+    ok = (np.linalg.norm(sn, axis=1) > 0.5 * cnt) & (np.linalg.norm(sg, axis=1) > 0.5 * cnt)
+    agg = np.column_stack([np.where(ok, cnt, 0.0), sn, *Q, *R])
+    cg = sg / np.maximum(np.linalg.norm(sg, axis=1), 1e-300)[:, None]
+    src = np.repeat(np.arange(len(v)), np.diff(ip))
+    cross = np.unique(np.stack([cell[src], cell[ix]], axis=1), axis=0)
+    cross = cross[cross[:, 0] != cross[:, 1]]  # sorted by row, then by neighbour
+    cptr = np.searchsorted(cross[:, 0], np.arange(C + 1))
+    return cell, cc, agg, cg, cptr, cross[:, 1]
+
+
+@pytest.mark.parametrize("numbering", ["marching cubes", "shuffled"])
+def test_coarse_cells_bitwise_the_bincount_formula(torus, numbering):
+    """The compiled cell sums and cell graph equal the numpy formula bit for bit, whatever
+    the numbering (the sums' order follows it in both)."""
+    from ctc_cad.tasks.adaptive import _coarse_cells
+
+    v, f, n, _, _ = torus
+    if numbering == "shuffled":
+        perm = np.random.default_rng(5).permutation(len(v))
+        inv = np.argsort(perm)
+        v, n, f = v[perm], n[perm], inv[f]
+    ip, ix = mesh_adjacency(f, len(v))
+    mesh_n = oriented_mesh_normals(v, f, n)
+    got = _coarse_cells(v, ip, ix, mesh_n, n, 1.9)
+    ref = _coarse_cells_reference(v, ip, ix, mesh_n, n, 1.9)
+    for name, a, b in zip(
+        ("cell", "centroid", "aggregates", "ct normal", "indptr", "indices"), got, ref, strict=True
+    ):
+        assert a.shape == b.shape and a.dtype == b.dtype, name
+        assert np.array_equal(*(np.ascontiguousarray(x).view(np.uint8) for x in (a, b))), name
+    assert len(got[4]) - 1 > 500 and (got[2][:, 0] > 0).mean() > 0.9  # many cells, nearly all kept
+
+
+def test_oriented_mesh_normals_bitwise_the_numpy_formula(ball):
+    """Area-weighted face normals summed face by face (np.add.at's order), divided by numpy's
+    norm and turned toward the given normals, bit for bit: with a vertex no face uses, a
+    degenerate face and given normals that point the other way on half the mesh."""
+    _, v, f, n = ball
+    v = np.vstack([v, [[30.0, 30.0, 30.0]]])  # a vertex without a face keeps its given normal
+    f = np.vstack([f, [[0, 0, 1]]])  # a degenerate face adds nothing
+    n = np.vstack([n, [[0.0, 0.6, 0.8]]])
+    n[: len(n) // 2] *= -1.0
+    u, w = v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]
+    ref = np.zeros_like(v)
+    np.add.at(ref, f.ravel(), np.repeat(np.cross(u, w), 3, axis=0))
+    norm = np.linalg.norm(ref, axis=1)
+    ok = norm > 0
+    ref[ok] /= norm[ok, None]
+    ref[~ok] = n[~ok]
+    ref[np.sum(ref * n, axis=1) < 0] *= -1.0
+    got = oriented_mesh_normals(v, f, n)
+    assert np.array_equal(got.view(np.uint8), ref.view(np.uint8))
+    assert np.array_equal(got[-1], n[-1]) and (np.sum(got * n, axis=1) > 0.9).all()
+
+
 def test_reach_and_bad_input(ball):
     _, v, f, n = ball
     assert reach_mm(10.0, 1.9) == pytest.approx(10.0 + 3 * np.sqrt(3) * 1.9)
