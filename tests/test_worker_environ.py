@@ -1,5 +1,6 @@
 """Worker processes of the local cluster keep glibc's adaptive mmap threshold and run without
-numpy's transparent-huge-page advice, as the command line's own process does."""
+numpy's transparent-huge-page advice, as the command line's own process does; that process
+runs its BLAS libraries on one thread each (the scheduler's threads are the parallelism)."""
 
 import os
 import subprocess
@@ -57,6 +58,43 @@ def test_the_command_line_turns_the_advice_off(monkeypatch, tmp_path, capsys):
     assert cli.main(["run", str(tmp_path / "absent"), "--out", str(tmp_path / "out")]) == 2
     assert calls == [1]
     assert "ctc-cad: error:" in capsys.readouterr().err
+
+
+_BLAS = """
+import json
+from ctc_cad.workflows.schedulers import single_threaded_blas
+applied = single_threaded_blas()
+import scipy.linalg
+from threadpoolctl import threadpool_info
+print(json.dumps([applied, sorted({i["filepath"] for i in threadpool_info() if i["user_api"] == "blas"}),
+                  [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]]))
+"""
+
+
+@pytest.mark.parametrize("setting", [None, ("OPENBLAS_NUM_THREADS", "2"), ("OMP_NUM_THREADS", "2")])
+def test_single_threaded_blas_unless_the_user_chose(setting):
+    import json
+
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    env = {k: v for k, v in env.items() if k not in ("MKL_NUM_THREADS", "BLIS_NUM_THREADS")}
+    if setting is not None:
+        env[setting[0]] = setting[1]
+    out = subprocess.run([sys.executable, "-c", _BLAS], env=env, capture_output=True, text=True, check=True)
+    applied, libraries, threads = json.loads(out.stdout)
+    assert len(libraries) >= 1  # with PyPI wheels numpy and scipy each bring their own OpenBLAS
+    if setting is None:
+        assert applied and threads == [1] * len(threads)
+    else:  # the user's variable stands: the libraries read it (2 threads), we leave them
+        assert not applied and threads == [2] * len(threads)
+
+
+def test_the_command_line_runs_blas_single_threaded(monkeypatch, tmp_path):
+    from ctc_cad.workflows import cli
+
+    calls = []
+    monkeypatch.setattr(cli, "single_threaded_blas", lambda: calls.append(1) or True)
+    assert cli.main(["run", str(tmp_path / "absent"), "--out", str(tmp_path / "out")]) == 2
+    assert calls == [1]
 
 
 @pytest.mark.filterwarnings("ignore::ResourceWarning")

@@ -13,7 +13,7 @@ from typing import NoReturn
 from ctc_cad.storage.location import is_url, location, remote_errors
 from ctc_cad.storage.results import ResultsBusyError
 from ctc_cad.tasks.methods import DEFAULT_METHODS, parse_methods
-from ctc_cad.workflows.schedulers import SchedulerError, no_numpy_hugepages
+from ctc_cad.workflows.schedulers import SchedulerError, no_numpy_hugepages, single_threaded_blas
 from ctc_cad.workflows.train import (
     DEFAULT_FP_CONFIDENCE,
     DEFAULT_TRAIN_KIND,
@@ -541,8 +541,10 @@ def _cmd_demo(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    # the tasks' large temporaries fault in faster in small pages (workflows.schedulers)
+    # the tasks' large temporaries fault in faster in small pages, and the scheduler's threads
+    # are the parallelism: no BLAS threads on top of them (workflows.schedulers)
     no_numpy_hugepages()
+    single_threaded_blas()
     logging.basicConfig(
         level=logging.INFO if args.verbose else (logging.ERROR if args.quiet else logging.WARNING),
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
