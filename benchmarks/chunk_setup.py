@@ -34,6 +34,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     no_numpy_hugepages()  # as ctc-cad itself runs (workflows.schedulers)
     (est,) = parse_methods(args.method)
+    cell_mm = ad.ADAPTIVE_DEFAULTS["cell_mm"]
     surf = wd._mesh_surface(args.store)
     halo = est.radius_mm + wd.HALO_MARGIN_MM
     parts = wd._split_surface(surf, wd.chunks_for(args.store), halo)
@@ -48,7 +49,7 @@ def main(argv=None):
             meshes[i].verts, meshes[i].faces, meshes[i].normals
         ),
         "coarse cells": lambda i: ad._coarse_cells(
-            meshes[i].verts, graphs[i].parts[1], graphs[i].parts[2], normals[i], meshes[i].normals, 1.9
+            meshes[i].verts, graphs[i].parts[1], graphs[i].parts[2], normals[i], meshes[i].normals, cell_mm
         ),
     }
     n_sub = sum(m.n_vertices for m in meshes)

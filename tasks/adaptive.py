@@ -328,10 +328,14 @@ def normal_fit_curvature(verts, normals, nbhd, *, radius_mm, r_cap=None, sigma_f
 
 
 def oriented_mesh_normals(verts, faces, normals):
-    """Area-weighted mesh vertex normals, each flipped to agree with ``normals`` (V, 3).
+    """Area-weighted mesh vertex normals, each flipped to agree with ``normals`` (V, 3), float64.
 
     Where a vertex has no face (or a zero one), ``normals`` is kept.
     """
+    verts = _as_points(verts, "verts")
+    normals = _as_points(normals, "normals")
+    if normals.shape != verts.shape:
+        raise ValueError(f"normals shape {normals.shape} does not match verts {verts.shape}")
     faces = np.asarray(faces)
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise ValueError(f"faces must have shape (F, 3), got {faces.shape}")

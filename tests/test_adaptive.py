@@ -262,10 +262,16 @@ def test_oriented_mesh_normals_bitwise_the_numpy_formula(ball):
     norm and turned toward the given normals, bit for bit: with a vertex no face uses, a
     degenerate face and given normals that point the other way on half the mesh."""
     _, v, f, n = ball
+    V = len(v)
     v = np.vstack([v, [[30.0, 30.0, 30.0]]])  # a vertex without a face keeps its given normal
     f = np.vstack([f, [[0, 0, 1]]])  # a degenerate face adds nothing
     n = np.vstack([n, [[0.0, 0.6, 0.8]]])
     n[: len(n) // 2] *= -1.0
+    # a flat triangle (face normal along z) whose given normals are exactly orthogonal to it
+    # (a dot of 0: not flipped) or NaN (a NaN dot: not flipped either)
+    v = np.vstack([v, [[40.0, 0.0, 0.0], [40.0, 1.0, 0.0], [40.0, 0.0, 1.0]]])
+    f = np.vstack([f, [[V + 1, V + 2, V + 3]]])
+    n = np.vstack([n, [[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [np.nan, 0.0, 0.0]]])
     u, w = v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]
     ref = np.zeros_like(v)
     np.add.at(ref, f.ravel(), np.repeat(np.cross(u, w), 3, axis=0))
@@ -276,7 +282,10 @@ def test_oriented_mesh_normals_bitwise_the_numpy_formula(ball):
     ref[np.sum(ref * n, axis=1) < 0] *= -1.0
     got = oriented_mesh_normals(v, f, n)
     assert np.array_equal(got.view(np.uint8), ref.view(np.uint8))
-    assert np.array_equal(got[-1], n[-1]) and (np.sum(got * n, axis=1) > 0.9).all()
+    assert np.array_equal(got[V], n[V]) and (np.sum(got[:V] * n[:V], axis=1) > 0.9).all()
+    assert np.abs(got[-3:, 0]).tolist() == [1.0, 1.0, 1.0] and got[-3, 0] == got[-1, 0]
+    with pytest.raises(ValueError, match="normals shape"):
+        oriented_mesh_normals(v, f, n[:10])
 
 
 def test_reach_and_bad_input(ball):

@@ -62,30 +62,39 @@ def test_the_command_line_turns_the_advice_off(monkeypatch, tmp_path, capsys):
 
 _BLAS = """
 import json
+import numpy
+from threadpoolctl import threadpool_info
+def threads():
+    return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+before = threads()  # numpy's BLAS only: scipy's is loaded by the call (or not at all)
 from ctc_cad.workflows.schedulers import single_threaded_blas
 applied = single_threaded_blas()
 import scipy.linalg
-from threadpoolctl import threadpool_info
-print(json.dumps([applied, sorted({i["filepath"] for i in threadpool_info() if i["user_api"] == "blas"}),
-                  [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]]))
+print(json.dumps([before, applied, threads()]))
 """
 
 
-@pytest.mark.parametrize("setting", [None, ("OPENBLAS_NUM_THREADS", "2"), ("OMP_NUM_THREADS", "2")])
+@pytest.mark.parametrize(
+    "setting", [None, ("OPENBLAS_NUM_THREADS", "2"), ("OMP_NUM_THREADS", "2"), ("OPENBLAS_NUM_THREADS", "")]
+)
 def test_single_threaded_blas_unless_the_user_chose(setting):
     import json
 
-    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
-    env = {k: v for k, v in env.items() if k not in ("MKL_NUM_THREADS", "BLIS_NUM_THREADS")}
+    from ctc_cad.workflows.schedulers import BLAS_THREAD_ENV
+
+    names = {v for vs in BLAS_THREAD_ENV.values() for v in vs}
+    env = {k: v for k, v in os.environ.items() if k not in names}
     if setting is not None:
         env[setting[0]] = setting[1]
     out = subprocess.run([sys.executable, "-c", _BLAS], env=env, capture_output=True, text=True, check=True)
-    applied, libraries, threads = json.loads(out.stdout)
-    assert len(libraries) >= 1  # with PyPI wheels numpy and scipy each bring their own OpenBLAS
-    if setting is None:
-        assert applied and threads == [1] * len(threads)
-    else:  # the user's variable stands: the libraries read it (2 threads), we leave them
-        assert not applied and threads == [2] * len(threads)
+    before, applied, after = json.loads(out.stdout)
+    assert len(before) >= 1 and len(after) >= len(before)  # PyPI wheels: numpy's and scipy's own
+    if setting is None or not setting[1]:  # unset, or set empty (no choice made): limited
+        assert applied and after == [1] * len(after)  # scipy's library too, loaded by the call
+        if len(os.sched_getaffinity(0)) > 1:
+            assert max(before) > 1  # so the limit changed something here
+    else:  # the user's variable stands: the libraries keep what they read from it
+        assert not applied and after == [min(2, len(os.sched_getaffinity(0)))] * len(after)
 
 
 def test_the_command_line_runs_blas_single_threaded(monkeypatch, tmp_path):

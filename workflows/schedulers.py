@@ -389,32 +389,42 @@ def no_numpy_hugepages() -> bool:
     return not on
 
 
-#: Variables that set a BLAS's (or OpenMP's) thread count; one the user set is a choice we keep.
-BLAS_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS")
+#: The variables each BLAS reads for its thread count (threadpoolctl's ``internal_api``); one
+#: the user set (non-empty) is a choice we keep for that library.
+BLAS_THREAD_ENV = {
+    "openblas": ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS"),
+    "mkl": ("MKL_NUM_THREADS", "OMP_NUM_THREADS"),
+    "blis": ("BLIS_NUM_THREADS", "OMP_NUM_THREADS"),
+}
 
 
 def single_threaded_blas() -> bool:
-    """One BLAS thread per calling thread in this process, unless one of
-    :data:`BLAS_THREAD_ENV` is set (the user's choice stands); True when the limit was applied.
+    """One thread for each BLAS library loaded in this process, except one whose thread
+    variable (:data:`BLAS_THREAD_ENV`) the user set; True when at least one was limited.
 
     The threaded scheduler already runs a task on every core, and OpenBLAS (numpy's and
-    scipy's, two libraries) starts a thread per core of its own, whose threads spin while they
-    wait for work: 1.3-1.4 % of a paper-scale run's CPU samples, for BLAS work that is small
-    matrices (BENCHMARKS.md, "BLAS threads"). On a machine of N cores the two together
-    would run up to N^2 threads. Dask gives its worker processes the same limit through the
-    environment (``distributed.nanny.pre-spawn-environ``); here the libraries are already
-    loaded, so the limit is set through threadpoolctl. scipy.linalg is imported first so that
-    scipy's own OpenBLAS is loaded, and limited, too. A BLAS may split a long dot product
-    between its threads, so a sum's last bit can depend on the thread count; on the paper-scale
-    benchmark dataset the curvature tables and candidates are byte-identical either way.
+    scipy's, two libraries) keeps a pool of a thread per core of its own, whose threads spin
+    while they wait for work: 1.3-1.4 % of a paper-scale run's CPU samples, for BLAS work that
+    is small matrices (BENCHMARKS.md, "BLAS threads"); on more cores, more threads than cores
+    compete. Dask gives its worker processes the same limit through the environment
+    (``distributed.nanny.pre-spawn-environ``); here the libraries are already loaded, so the
+    limit is set through threadpoolctl. scipy.linalg is imported first so that scipy's own
+    OpenBLAS is loaded, and limited, too. (An OpenBLAS built on OpenMP sets OpenMP's thread
+    count with its own, which would limit OpenMP code in this process as well; the PyPI wheels
+    use their own threads.) A BLAS may split a long dot product between its threads, so a sum's
+    last bit can depend on the thread count; on the paper-scale benchmark dataset the
+    curvature tables and candidates are byte-identical either way.
     """
-    if any(name in os.environ for name in BLAS_THREAD_ENV):
-        return False
     import scipy.linalg  # noqa: F401 - loads scipy's own OpenBLAS, so the limit reaches it
-    from threadpoolctl import threadpool_limits
+    from threadpoolctl import ThreadpoolController
 
-    threadpool_limits(1, user_api="blas")  # kept for the process's life (no context manager)
-    return True
+    limited = False
+    for lib in ThreadpoolController().select(user_api="blas").lib_controllers:
+        if any(os.environ.get(v) for v in BLAS_THREAD_ENV.get(lib.internal_api, ("OMP_NUM_THREADS",))):
+            continue  # the user's choice for this library stands
+        lib.set_num_threads(1)  # kept for the process's life
+        limited = True
+    return limited
 
 
 def worker_environ() -> dict:
