@@ -332,8 +332,9 @@ def oriented_mesh_normals(verts, faces, normals):
 
     Where a vertex has no face (or a zero one), ``normals`` is kept.
     """
-    verts = _as_points(verts, "verts")
-    normals = _as_points(normals, "normals")
+    # float64 and C-ordered: the compiled loops below read them unchecked
+    verts = np.ascontiguousarray(_as_points(verts, "verts"))
+    normals = np.ascontiguousarray(_as_points(normals, "normals"))
     if normals.shape != verts.shape:
         raise ValueError(f"normals shape {normals.shape} does not match verts {verts.shape}")
     faces = np.asarray(faces)
@@ -341,10 +342,9 @@ def oriented_mesh_normals(verts, faces, normals):
         raise ValueError(f"faces must have shape (F, 3), got {faces.shape}")
     if faces.size and (faces.min() < 0 or faces.max() >= len(verts)):
         raise ValueError("faces refer to vertices outside verts")
-    verts = np.ascontiguousarray(verts, dtype=np.float64)
     out = np.zeros_like(verts)
     _face_normal_sum(verts, np.ascontiguousarray(faces, dtype=np.int64), out)
-    _unit_oriented(out, np.ascontiguousarray(normals, dtype=np.float64))
+    _unit_oriented(out, normals)
     return out
 
 

@@ -50,11 +50,13 @@ def test_no_numpy_hugepages_turns_the_advice_off_unless_the_user_chose(setting, 
     assert out.stdout.split() == want.split()
 
 
-def test_the_command_line_turns_the_advice_off(monkeypatch, tmp_path, capsys):
+@pytest.mark.parametrize("switch", ["no_numpy_hugepages", "single_threaded_blas"])
+def test_the_command_line_sets_its_process_up_first(monkeypatch, tmp_path, capsys, switch):
+    """Both process switches run before any command, even one that then fails."""
     from ctc_cad.workflows import cli
 
     calls = []
-    monkeypatch.setattr(cli, "no_numpy_hugepages", lambda: calls.append(1) or True)
+    monkeypatch.setattr(cli, switch, lambda: calls.append(1) or True)
     assert cli.main(["run", str(tmp_path / "absent"), "--out", str(tmp_path / "out")]) == 2
     assert calls == [1]
     assert "ctc-cad: error:" in capsys.readouterr().err
@@ -95,15 +97,6 @@ def test_single_threaded_blas_unless_the_user_chose(setting):
             assert max(before) > 1  # so the limit changed something here
     else:  # the user's variable stands: the libraries keep what they read from it
         assert not applied and after == [min(2, len(os.sched_getaffinity(0)))] * len(after)
-
-
-def test_the_command_line_runs_blas_single_threaded(monkeypatch, tmp_path):
-    from ctc_cad.workflows import cli
-
-    calls = []
-    monkeypatch.setattr(cli, "single_threaded_blas", lambda: calls.append(1) or True)
-    assert cli.main(["run", str(tmp_path / "absent"), "--out", str(tmp_path / "out")]) == 2
-    assert calls == [1]
 
 
 @pytest.mark.filterwarnings("ignore::ResourceWarning")
