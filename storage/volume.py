@@ -81,6 +81,7 @@ __all__ = [
     "open_labels",
     "read_attrs",
     "read_region",
+    "RegionReader",
     "verify_store",
     "is_volume_store",
     "publish_store",
@@ -1013,10 +1014,7 @@ def read_attrs(path) -> dict:
         JSON values: ``spacing`` and ``origin`` are lists of 3 floats; plus
         ``shape`` (list of 3 ints) of the HU array.
     """
-    group, ctc = _open_group(path)
-    out = dict(ctc)
-    out["shape"] = list(group[_HU_ARRAY].shape)
-    return out
+    return RegionReader(path).attrs
 
 
 def read_region(path, lo=None, hi=None, *, labels=False):
@@ -1034,36 +1032,64 @@ def read_region(path, lo=None, hi=None, *, labels=False):
     Notes
     -----
     Tasks running on a Dask worker use this rather than ``open_volume(...).values``: a dask
-    compute inside a task would be scheduled on the same, busy cluster and wait for it.
+    compute inside a task would be scheduled on the same, busy cluster and wait for it. A task
+    that reads several boxes opens the store once with :class:`RegionReader`.
     """
-    path = location(path)
-    group, ctc = _open_group(path)
-    name = _label_array_name(path) if labels else _HU_ARRAY
-    if name is None:
-        return None
-    arr = group[name]
-    lo = [0, 0, 0] if lo is None else [int(v) for v in lo]
-    hi = list(arr.shape) if hi is None else [int(v) for v in hi]
-    integ = ctc.get("integrity")
-    keys: list[str] = []
-    if integ is not None:
-        # zarr reads an absent chunk as the fill value: check the ones this box needs exist
-        manifest = integ["chunks"][name]
-        keys = _chunks_in_box(manifest, arr.chunks, lo, hi)
-        for key in keys:
-            if not (path / name / key).is_file():
-                raise ValueError(f"{path}: chunk {name}/{key} is missing")
-    try:
-        return arr[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
-    except Exception as exc:
-        # zarr's checksum error does not say which chunk: find it
+    return RegionReader(path).read(lo, hi, labels=labels)
+
+
+class RegionReader:
+    """A committed store opened once (its metadata and integrity record checked), for a task
+    that reads several boxes of it: :meth:`read` is :func:`read_region` without checking the
+    metadata again (a few milliseconds per box), and ``attrs`` is :func:`read_attrs`.
+
+    The chunks each box needs are still checked for presence, and damaged ones named, on
+    every read.
+    """
+
+    def __init__(self, path):
+        self.path = location(path)
+        self._group, self._ctc = _open_group(self.path)
+        self._arrays: dict = {}
+        self.attrs = dict(self._ctc)
+        self.attrs["shape"] = list(self._array(_HU_ARRAY).shape)
+
+    def _array(self, name):
+        if name not in self._arrays:
+            self._arrays[name] = self._group[name]
+        return self._arrays[name]
+
+    def read(self, lo=None, hi=None, *, labels=False):
+        """The box [lo, hi) of the HU (or labels; None if the store has none), as read_region."""
+        path, ctc = self.path, self._ctc
+        name = _label_array_name(path) if labels else _HU_ARRAY
+        if name is None:
+            return None
+        arr = self._array(name)
+        lo = [0, 0, 0] if lo is None else [int(v) for v in lo]
+        hi = list(arr.shape) if hi is None else [int(v) for v in hi]
+        integ = ctc.get("integrity")
+        keys: list[str] = []
         if integ is not None:
+            # zarr reads an absent chunk as the fill value: check the ones this box needs exist
+            manifest = integ["chunks"][name]
+            keys = _chunks_in_box(manifest, arr.chunks, lo, hi)
             for key in keys:
-                if _chunk_hash(path / name / key) != manifest[key]:
-                    raise ValueError(f"{path}: chunk {name}/{key} is damaged (checksum mismatch)") from None
-        if "checksum" in str(exc).lower():
-            raise ValueError(f"{path}: a chunk of array {name} is damaged ({str(exc)[:80]})") from None
-        raise
+                if not (path / name / key).is_file():
+                    raise ValueError(f"{path}: chunk {name}/{key} is missing")
+        try:
+            return arr[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+        except Exception as exc:
+            # zarr's checksum error does not say which chunk: find it
+            if integ is not None:
+                for key in keys:
+                    if _chunk_hash(path / name / key) != manifest[key]:
+                        raise ValueError(
+                            f"{path}: chunk {name}/{key} is damaged (checksum mismatch)"
+                        ) from None
+            if "checksum" in str(exc).lower():
+                raise ValueError(f"{path}: a chunk of array {name} is damaged ({str(exc)[:80]})") from None
+            raise
 
 
 # ---------------------------------------------------------------- labels group and pyramid

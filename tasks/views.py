@@ -5,7 +5,9 @@ functions compute, and the tests check the geometry without a canvas.
 
 - :func:`oblique_view_angles`: matplotlib ``(elev, azim)`` of a camera on the lumen side of a
   surface point, tilted off its normal so that a bump reads as a bump.
-- :func:`faces_within`, :func:`mean_normal_near`: the mesh patch around a candidate.
+- :func:`faces_within`, :func:`mean_normal_near`: the mesh patch around a candidate;
+  :class:`MeshPatches` cuts the patches of many candidates out of one mesh without a pass over
+  the whole mesh for each.
 - :func:`box_around`, :func:`orthogonal_planes`, :func:`square_pixels`, :func:`ct_window`,
   :func:`ring`: axial, coronal and sagittal CT planes through a candidate's centroid, with square
   pixels in mm, a display window and an outline.
@@ -22,6 +24,7 @@ __all__ = [
     "oblique_view_angles",
     "faces_within",
     "mean_normal_near",
+    "MeshPatches",
     "box_around",
     "orthogonal_planes",
     "square_pixels",
@@ -123,6 +126,74 @@ def mean_normal_near(verts, normals, centre, radius_mm: float = 3.0) -> np.ndarr
     n = normals[near].mean(axis=0)
     norm = np.linalg.norm(n)
     return n / norm if norm > 0 and np.isfinite(norm) else None
+
+
+class MeshPatches:
+    """The parts of one mesh near many points: a report's candidates, each drawn from the mesh
+    around it.
+
+    :func:`faces_within` and :func:`mean_normal_near` test every vertex and face of the mesh, a
+    few tens of milliseconds per call on a colon of 300 000 vertices, several calls per
+    candidate. Here a kd-tree of the vertices and the faces of each vertex are built once
+    (about 0.15 s at that size); :meth:`around` then returns the submesh near a point. The two
+    functions and :func:`patch_projection` give on it what they give on the whole mesh, bit for
+    bit (the distances are recomputed exactly as they compute them, the vertices and faces kept
+    in their order).
+
+    Parameters
+    ----------
+    verts : (V, 3) array_like of float
+        Vertices in mm, (z, y, x).
+    faces : (F, 3) array_like of int
+    """
+
+    def __init__(self, verts, faces):
+        from scipy.spatial import cKDTree
+
+        self.verts = np.asarray(verts, dtype=np.float64)
+        self.faces = np.asarray(faces, dtype=np.int64)
+        if self.verts.ndim != 2 or self.verts.shape[1] != 3:
+            raise ValueError(f"verts must have shape (V, 3), got {self.verts.shape}")
+        if self.faces.ndim != 2 or self.faces.shape[1] != 3:
+            raise ValueError(f"faces must have shape (F, 3), got {self.faces.shape}")
+        if self.faces.size and (self.faces.min() < 0 or self.faces.max() >= len(self.verts)):
+            raise ValueError("faces index vertices outside verts")
+        if not np.all(np.isfinite(self.verts)):
+            raise ValueError("verts must be finite")
+        # a plain tree builds in half the time, and queries of a few thousand points are fast
+        self._tree = cKDTree(self.verts, balanced_tree=False, compact_nodes=False)
+        corner = self.faces.ravel()
+        order = np.argsort(corner, kind="stable")  # each vertex's faces, ascending
+        self._face_of = order // 3
+        self._first = np.searchsorted(corner[order], np.arange(len(self.verts) + 1))
+
+    def around(self, centre, radius_mm: float) -> dict:
+        """The vertices within ``radius_mm`` of ``centre`` and the faces among them.
+
+        Returns
+        -------
+        patch : dict
+            ``ids`` (M,) the vertices' indices in the whole mesh (ascending), ``verts`` (M, 3)
+            theirs, ``faces`` (F', 3) the faces with all three corners among them, in their
+            order in the whole mesh and numbered into ``verts``. Any call of
+            :func:`faces_within` or :func:`mean_normal_near` with a radius up to ``radius_mm``
+            gives the same faces (renumbered) and the same normal on it as on the whole mesh.
+        """
+        c = _vec3(centre, "centre")
+        if not radius_mm > 0:
+            raise ValueError(f"radius_mm must be positive, got {radius_mm}")
+        # the tree's ball, a little larger, then the exact test of faces_within
+        cand = np.asarray(self._tree.query_ball_point(c, radius_mm * (1 + 1e-9) + 1e-9), dtype=np.int64)
+        cand.sort()
+        ids = cand[np.linalg.norm(self.verts[cand] - c, axis=1) <= radius_mm]
+        lo, hi = self._first[ids], self._first[ids + 1]
+        n = hi - lo
+        pos = np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()))
+        face_ids = np.unique(self._face_of[pos])
+        sub = self.faces[face_ids]
+        local = np.searchsorted(ids, sub)
+        keep = np.all(ids[np.minimum(local, len(ids) - 1)] == sub, axis=1) if len(ids) else np.zeros(0, bool)
+        return {"ids": ids, "verts": self.verts[ids], "faces": local[keep]}
 
 
 def box_around(centre_mm, half_mm: float, *, spacing, origin, shape):

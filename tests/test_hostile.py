@@ -36,7 +36,7 @@ from hostile_helpers import (
 from ctc_cad.storage import results as rs
 from ctc_cad.storage.atomic import MARKER, atomic_directory
 from ctc_cad.storage.paths import RESERVED_RESULT_NAMES, check_dataset_id, inside
-from ctc_cad.storage.volume import open_volume, read_region, verify_store
+from ctc_cad.storage.volume import RegionReader, open_volume, read_attrs, read_region, verify_store
 from ctc_cad.workflows import cohort
 from ctc_cad.workflows.cli import main as cli_main
 from ctc_cad.workflows.cohort import run_cohort
@@ -373,6 +373,32 @@ def test_deleted_chunk_fails_that_dataset(work):
         read_region(data / "S0.zarr", (0, 0, 0), (40, 36, 36))
     # a box that needs only the other chunks still reads
     assert read_region(data / "S0.zarr", (0, 0, 0), (8, 36, 36)).shape == (8, 36, 36)
+
+
+def test_a_store_opened_once_still_checks_each_box_it_reads(work):
+    """RegionReader (a task reading several boxes) checks the metadata once, but every read
+    still finds a chunk deleted or damaged after the store was opened."""
+    tmp, data, out, victim = work
+    reader = RegionReader(data / "S0.zarr")
+    assert reader.attrs == read_attrs(data / "S0.zarr")
+    whole = read_region(data / "S0.zarr")
+    assert np.array_equal(reader.read(), whole)
+    assert np.array_equal(reader.read((3, 5, 7), (20, 30, 31)), whole[3:20, 5:30, 7:31])
+    chunks = chunk_files(data / "S0.zarr")
+    gone, bad = chunks[1], chunks[2]
+    gone_key = gone.relative_to(data / "S0.zarr").as_posix()
+    bad_key = bad.relative_to(data / "S0.zarr").as_posix()
+    gone.unlink()
+    raw = bytearray(bad.read_bytes())
+    raw[len(raw) // 2] ^= 0x5A
+    bad.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match=f"chunk {gone_key} is missing"):
+        reader.read()
+    idx = [int(v) for v in bad_key.split("/")[2:]]
+    lo = [i * c for i, c in zip(idx, open_volume(data / "S0.zarr").data.chunksize, strict=True)]
+    with pytest.raises(ValueError, match=f"chunk {bad_key} is damaged"):
+        reader.read(lo, [v + 1 for v in lo])
+    assert np.array_equal(reader.read((0, 0, 0), (8, 36, 36)), whole[:8, :36, :36])  # needs chunk 0 only
 
 
 def test_extra_chunk_or_swapped_chunks_are_caught(work):

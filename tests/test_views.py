@@ -121,3 +121,71 @@ def test_patch_projection_of_a_bump_puts_its_top_nearest():
     assert on_cap[-10:].all() and not on_cap[:10].any()
     with pytest.raises(ValueError, match="non-zero"):
         views.patch_projection(verts, faces, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 5.0)
+
+
+def _blob_mesh(seed=0):
+    """A marching-cubes ball with a bump, its vertices renumbered at random and faces shuffled."""
+    from skimage.measure import marching_cubes
+
+    z, y, x = np.mgrid[-12:13, -12:13, -12:13].astype(float)
+    field = 9.0 - np.sqrt(z**2 + y**2 + x**2) + 3.0 * np.exp(-((z - 7) ** 2 + y**2 + x**2) / 8.0)
+    verts, faces, normals, _ = marching_cubes(field, 0.0, spacing=(1.5, 0.7, 0.7))
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(len(verts))
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(len(perm))
+    faces = inv[faces][rng.permutation(len(faces))]
+    return verts[perm].astype(np.float64), faces.astype(np.int64), normals[perm].astype(np.float64)
+
+
+def test_mesh_patches_give_the_whole_mesh_answers_bit_for_bit():
+    """faces_within, mean_normal_near and patch_projection on MeshPatches.around's submesh are
+    the whole mesh's (the report draws candidates from the submesh)."""
+    verts, faces, normals = _blob_mesh()
+    index = views.MeshPatches(verts, faces)
+    rng = np.random.default_rng(3)
+    for k, i in enumerate(rng.integers(0, len(verts), 25)):
+        centre = verts[i] + rng.normal(scale=2.0, size=3)
+        radius = 6.0 if k % 2 else float(np.linalg.norm(verts[(i + 7) % len(verts)] - centre))
+        near = index.around(centre, radius)  # odd k: a vertex exactly on the sphere
+        ids = near["ids"]
+        assert np.all(np.diff(ids) > 0)
+        assert np.array_equal(ids, np.flatnonzero(np.linalg.norm(verts - centre, axis=1) <= radius))
+        whole = views.faces_within(verts, faces, centre, radius)
+        assert len(whole) > 0
+        assert np.array_equal(ids[near["faces"]], whole)
+        for r in (radius, 0.5 * radius):
+            assert np.array_equal(
+                ids[views.faces_within(near["verts"], near["faces"], centre, r)],
+                views.faces_within(verts, faces, centre, r),
+            )
+            a = views.mean_normal_near(verts, normals, centre, r)
+            b = views.mean_normal_near(near["verts"], normals[ids], centre, r)
+            assert (a is None and b is None) or a.tobytes() == b.tobytes()
+        n = normals[i]
+        pw = views.patch_projection(verts, faces, centre, n, radius)
+        pl = views.patch_projection(near["verts"], near["faces"], centre, n, radius)
+        assert np.array_equal(ids[pl["faces"]], pw["faces"])
+        for key in ("xy", "depth", "facing"):
+            assert pl[key].tobytes() == pw[key].tobytes()
+    far = index.around(verts.max(axis=0) + 50.0, 3.0)
+    assert len(far["ids"]) == 0 and far["faces"].shape == (0, 3)
+    with pytest.raises(ValueError, match="radius_mm"):
+        index.around(verts[0], 0.0)
+    with pytest.raises(ValueError, match="outside verts"):
+        views.MeshPatches(verts, faces + len(verts))
+
+
+def test_patch_picture_from_the_submesh_is_the_same_png():
+    from ctc_cad.workflows import figures as fg
+
+    verts, faces, normals = _blob_mesh(seed=1)
+    H = np.random.default_rng(2).normal(scale=0.1, size=len(verts))
+    H[::17] = np.nan
+    index = views.MeshPatches(verts, faces)
+    centre = verts[np.argmax(verts[:, 0])]
+    near = index.around(centre, 8.0)
+    ids = near["ids"]
+    whole = fg.patch_view_png(verts, faces, H, centre, normals[0] + 1.0, radius_mm=8.0)
+    local = fg.patch_view_png(near["verts"], near["faces"], H[ids], centre, normals[0] + 1.0, radius_mm=8.0)
+    assert whole == local

@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ctc_cad.storage import results as rs
-from ctc_cad.storage.volume import read_region
+from ctc_cad.storage.volume import RegionReader
 from ctc_cad.tasks.evaluation import jsonable
 
 __all__ = [
@@ -39,11 +39,12 @@ __all__ = [
 DEFAULT_MODEL = "default_classifier.json"
 
 
-def dataset_context(store: str, attrs: dict) -> dict:
-    """What the features need beyond the mesh: HU volume, gravity and air–fluid levels."""
+def dataset_context(store, attrs: dict) -> dict:
+    """What the features need beyond the mesh: HU volume, gravity and air–fluid levels
+    (``store``: a path or an open :class:`RegionReader`)."""
     from ctc_cad.tasks.features import air_fluid_levels, gravity_direction
 
-    hu = read_region(store)
+    hu = (store if isinstance(store, RegionReader) else RegionReader(store)).read()
     spacing = tuple(float(s) for s in attrs["spacing"])
     origin = tuple(float(o) for o in attrs["origin"])
     gravity = gravity_direction(

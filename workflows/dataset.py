@@ -18,7 +18,7 @@ from dask.base import tokenize
 from ctc_cad import __version__
 from ctc_cad.storage import results as rs
 from ctc_cad.storage.ingest import acquisition_warnings
-from ctc_cad.storage.volume import read_attrs, read_region
+from ctc_cad.storage.volume import RegionReader, read_attrs
 from ctc_cad.tasks import meshchunks
 from ctc_cad.tasks.methods import Estimator
 from ctc_cad.tasks.types import CurvatureTable, SurfaceMesh
@@ -66,11 +66,12 @@ def _mesh_surface(store: str, slab_slices: int | None = None) -> dict:
     from ctc_cad.tasks.blockmesh import blocked_surface
 
     t0 = time.perf_counter()
-    attrs = read_attrs(store)
+    reader = RegionReader(store)  # opened once for the slabs
+    attrs = reader.attrs
     spacing = tuple(float(s) for s in attrs["spacing"])
     origin = tuple(float(o) for o in attrs["origin"])
     surf = blocked_surface(
-        lambda lo, hi: read_region(store, lo, hi),
+        reader.read,
         attrs["shape"],
         spacing=spacing,
         origin=origin,
@@ -128,12 +129,14 @@ def _curvature_chunk(part: dict, estimator: Estimator, store: str, psf: dict | N
 
 
 def _volume_region(store, pts_mm, colonic_runs):
-    """The cleansed volume around some vertices, with the kernel filter's and cleansing's halo."""
+    """The cleansed volume around some vertices, with the kernel filter's and cleansing's halo
+    (``store``: a path, or a :class:`RegionReader` of a task reading several regions)."""
     from ctc_cad.tasks.deriche import filter_halo
     from ctc_cad.tasks.lumen import runs_to_mask
     from ctc_cad.tasks.surface import cleanse_halo, cleanse_tagged
 
-    attrs = read_attrs(store)
+    reader = store if isinstance(store, RegionReader) else RegionReader(store)
+    attrs = reader.attrs
     spacing = np.array(attrs["spacing"], dtype=np.float64)
     origin = np.array(attrs["origin"], dtype=np.float64)
     shape = np.array(attrs["shape"])
@@ -147,7 +150,7 @@ def _volume_region(store, pts_mm, colonic_runs):
     idx = (pts_mm - origin) / spacing
     lo = np.maximum(np.floor(idx.min(axis=0)).astype(int) - halo, 0)
     hi = np.minimum(np.ceil(idx.max(axis=0)).astype(int) + halo + 1, shape)
-    region = read_region(store, lo, hi)
+    region = reader.read(lo, hi)
     # cleansing near the region's faces may differ from the whole volume's; those voxels lie
     # in the halo, beyond what the filter reads for the owned vertices
     colonic = runs_to_mask(colonic_runs, lo, hi)  # the mesh task's global decision, this region
@@ -165,14 +168,15 @@ def _psf_sigma(store: str, surf: dict) -> dict:
 
     t0 = time.perf_counter()
     verts, normals = surf["verts"], surf["normals"]
-    attrs = read_attrs(store)
+    reader = RegionReader(store)  # opened once for every band
+    attrs = reader.attrs
     org0, sp0 = np.asarray(attrs["origin"], float), np.asarray(attrs["spacing"], float)
     pick, band = profile_picks(verts, surf["faces"])
     prof = None
     for b in np.unique(band):
         group = pick[band == b]
         pad = np.concatenate([verts[group] - 3.5, verts[group] + 3.5])  # the profile's reach
-        clean, _, origin = _volume_region(store, pad, surf["colonic_tagged"])
+        clean, _, origin = _volume_region(reader, pad, surf["colonic_tagged"])
         lo = np.rint((np.asarray(origin) - org0) / sp0).astype(int)  # the region's first voxel
         p = edge_profile(clean, verts, normals, spacing=sp0, origin=org0, pick=group, index_offset=lo)
         prof = p if prof is None else add_profiles(prof, p)
@@ -223,7 +227,8 @@ def _dataset_candidates(
     from .classify import centreline_of, dataset_context, feature_rows
 
     t0 = time.perf_counter()
-    attrs = read_attrs(store)
+    reader = RegionReader(store)  # opened once: attributes, the HU volume, the labels
+    attrs = reader.attrs
     gt = attrs.get("ground_truth") or {}
     polyps = gt.get("polyps", []) if isinstance(gt, dict) else []
     verts, faces = surf["verts"], surf["faces"]
@@ -233,7 +238,7 @@ def _dataset_candidates(
     rows = []
     vertex_labels = {}  # per estimator, the candidate row of each vertex (-1: none), for mesh.ply
     cap_labels = {}  # the same for the cap rule's candidates
-    context = dataset_context(store, attrs)  # the HU volume, gravity, air-fluid levels
+    context = dataset_context(reader, attrs)  # the HU volume, gravity, air-fluid levels
     for est in estimators:
         v = merged[est.name]["values"]
         # the paper's filter, then the project's cap rule (flat lesions, polyps on folds)
@@ -248,7 +253,7 @@ def _dataset_candidates(
             zyx = cand.centroids
             pid = match_candidates(zyx, polyps) if polyps else [""] * len(zyx)
             if labels is None and not all(pid):
-                labels = read_region(store, labels=True)
+                labels = reader.read(labels=True)
             src = fp_source_of(zyx, pid, labels, spacing=attrs["spacing"], origin=attrs["origin"])
             rows += candidate_rows(
                 cand,

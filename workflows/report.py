@@ -36,7 +36,7 @@ import jinja2
 import numpy as np
 
 from ctc_cad.storage import results as rs
-from ctc_cad.storage.volume import read_attrs, read_region
+from ctc_cad.storage.volume import RegionReader
 from ctc_cad.tasks import views
 from ctc_cad.tasks.candidates import classifier_verdict, is_paper_rule
 from ctc_cad.tasks.evaluation import (
@@ -301,18 +301,23 @@ def render_candidates_from_results(results_dir, summary, *, method=None, max_ima
     )
     chosen += _distinct(fps, key=lambda ds, r: None, limit=max_images - len(chosen))
     shown = []
-    cache: dict = {}
+    meshes: dict = {}
+    curvature: dict = {}
     for dataset_id, r in chosen:
         method = r["method"]
-        if (dataset_id, method) not in cache:
+        if dataset_id not in meshes:
             mesh = rs.load_mesh(results_dir / dataset_id)
-            H = _read_H(results_dir / dataset_id, method)
-            cache[dataset_id, method] = (mesh, H)
-        mesh, H = cache[dataset_id, method]
+            meshes[dataset_id] = (mesh, views.MeshPatches(mesh["verts"], mesh["faces"]))
+        if (dataset_id, method) not in curvature:
+            curvature[dataset_id, method] = _read_H(results_dir / dataset_id, method)
+        mesh, index = meshes[dataset_id]
         centre = _centroid(r)
+        # the mesh near the candidate only: the same picture, without passes over the whole mesh
+        near = index.around(centre, max(radius_mm, 3.0))
+        ids = near["ids"]
         normal = None
         if "normals" in mesh:
-            normal = views.mean_normal_near(mesh["verts"], mesh["normals"], centre, 3.0)
+            normal = views.mean_normal_near(near["verts"], mesh["normals"][ids], centre, 3.0)
         what = f"polyp {r['polyp_id']}" if r.get("polyp_id") else f"FP ({r.get('fp_source') or 'unlabelled'})"
         caption = (
             f"{dataset_id}, {method}: {what}, {r['n_vertices']} vertices, "
@@ -320,9 +325,9 @@ def render_candidates_from_results(results_dir, summary, *, method=None, max_ima
         )
         name = f"{dataset_id}_{method}_{len(shown)}".replace("/", "-").replace("@", "at")
         png = fg.render_candidate(
-            mesh["verts"],
-            mesh["faces"],
-            H,
+            near["verts"],
+            near["faces"],
+            curvature[dataset_id, method][ids],
             centre,
             results_dir / "snapshots" / f"{name}.png",
             radius_mm=radius_mm,
@@ -813,19 +818,30 @@ def _patcher(dataset_dir: Path, *, radius_mm: float = 15.0):
     except Exception:  # noqa: BLE001 - no mesh, no patch views; the CT planes stay
         return None
     cache: dict[str, np.ndarray] = {}
+    index: list = []  # the mesh's views.MeshPatches, built at the first patch drawn
 
     def patch(method, centre):
         if method not in cache:
             if method not in list(curvature["estimator"].values):
                 return None
             cache[method] = np.asarray(curvature["H"].sel(estimator=method).values, dtype=np.float64)
-        normal = (
-            views.mean_normal_near(mesh["verts"], mesh["normals"], centre, 3.0) if "normals" in mesh else None
-        )
-        if normal is None or not len(views.faces_within(mesh["verts"], mesh["faces"], centre, radius_mm)):
+        if "normals" not in mesh:
+            return None
+        if not index:
+            try:
+                index.append(views.MeshPatches(mesh["verts"], mesh["faces"]))
+            except ValueError:  # a malformed mesh (non-finite vertices): no patch views
+                index.append(None)
+        if index[0] is None:
+            return None
+        # the mesh near the candidate only: the same picture, without passes over the whole mesh
+        near = index[0].around(centre, max(radius_mm, 3.0))
+        ids = near["ids"]
+        normal = views.mean_normal_near(near["verts"], mesh["normals"][ids], centre, 3.0)
+        if normal is None or not len(views.faces_within(near["verts"], near["faces"], centre, radius_mm)):
             return None
         return fg.patch_view_png(
-            mesh["verts"], mesh["faces"], cache[method], centre, normal, radius_mm=radius_mm
+            near["verts"], near["faces"], cache[method][ids], centre, normal, radius_mm=radius_mm
         )
 
     return patch
@@ -836,7 +852,8 @@ def _thumbnailer(store, *, half_mm=30.0):
     if not store:
         return None
     try:
-        attrs = read_attrs(store)
+        reader = RegionReader(store)  # opened once for every thumbnail
+        attrs = reader.attrs
         spacing, origin, shape = attrs["spacing"], attrs["origin"], attrs["shape"]
     except Exception:  # noqa: BLE001 - moved or deleted input: the page says so
         return None
@@ -845,7 +862,7 @@ def _thumbnailer(store, *, half_mm=30.0):
         lo, hi, idx = views.box_around(centre, half_mm, spacing=spacing, origin=origin, shape=shape)
         if lo is None:
             return None
-        block = read_region(store, lo, hi)
+        block = reader.read(lo, hi)
         # about 160 pixels across each plane, whatever the voxel size
         return fg.ct_thumbnail(block, idx, spacing=spacing, pixel_mm=2 * half_mm / 160)
 
