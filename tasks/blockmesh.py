@@ -47,7 +47,18 @@ from .surface import (
     vertex_normals,
 )
 
-__all__ = ["SLAB_VOXELS", "slab_slices_for", "mesh_halo", "mesh_slab", "merge_slab_meshes", "blocked_surface"]
+__all__ = [
+    "SLAB_VOXELS",
+    "slab_slices_for",
+    "slab_plan",
+    "mesh_halo",
+    "slab_stats",
+    "segment",
+    "slab_mesh",
+    "mesh_slab",
+    "merge_slab_meshes",
+    "blocked_surface",
+]
 
 #: Voxels per slab by default (64 slices of 512 x 512): the slab, its halo and the working
 #: arrays of one step stay well under a gigabyte (BENCHMARKS.md, "Blocked mesh stage").
@@ -227,20 +238,15 @@ def blocked_surface(
         (a ValueError) when the volume has no colonic gas.
     """
     shape = tuple(int(s) for s in shape)
-    z_n = shape[0]
     sp = _check_triple(spacing, "spacing", positive=True)
-    ranges = lb.slab_ranges(z_n, slab_slices or slab_slices_for(shape))
-    stat_keys = ("air_hu", "body_hu", "tagged_hu", "max_content_hu", "metal_hu")
-    stat_kw = {k: options[k] for k in stat_keys if k in options}
-    slabs = [_statistics_of(read, shape, z0, z1, stat_kw) for z0, z1 in ranges]
-    seg_kw = {k: v for k, v in options.items() if k != "rim_mm"}
-    seg = lb.segment_slabs(slabs, read=read, shape=shape, spacing=sp, origin=origin, **seg_kw)
-    seg["outside_runs"] = np.concatenate([s["outside_runs"] for s in slabs])
+    ranges = slab_plan(shape, slab_slices)
+    slabs = [slab_stats(read, shape, z0, z1, **options) for z0, z1 in ranges]
+    seg = segment(slabs, read=read, shape=shape, spacing=sp, origin=origin, **options)
     del slabs
-    check_colonic_gas(seg["report"])
-    mesh_kw = {k: options[k] for k in ("rim_mm", *_CLEANSE_KEYS) if k in options}
-    mesh_kw["level"] = DEFAULT_LEVEL if level is None else level
-    blocks = [_mesh_of(read, shape, z0, z1, seg, sp, origin, mesh_kw) for z0, z1 in ranges]
+    blocks = [
+        slab_mesh(read, shape, z0, z1, seg, spacing=sp, origin=origin, level=level, **options)
+        for z0, z1 in ranges
+    ]
     verts, faces, normals = merge_slab_meshes(blocks, spacing=sp, origin=origin)
     return {
         "verts": verts,
@@ -251,14 +257,66 @@ def blocked_surface(
     }
 
 
-def _statistics_of(read, shape, z0, z1, kw):
-    """:func:`~ctc_cad.tasks.lumenblocks.slab_statistics` of one slab, read with its halo."""
+# The four steps of blocked_surface, each a pure function of what the steps before it return
+# (and of what it reads), so the workflow runs them as tasks (the slabs of steps 1 and 3 in
+# parallel) and gets the same mesh bit for bit.
+
+
+def slab_plan(shape, slab_slices: int | None = None) -> list[tuple[int, int]]:
+    """The slabs ``[z0, z1)`` of :func:`blocked_surface` (default :func:`slab_slices_for`)."""
+    shape = tuple(int(s) for s in shape)
+    return [(int(a), int(b)) for a, b in lb.slab_ranges(shape[0], slab_slices or slab_slices_for(shape))]
+
+
+_STAT_KEYS = ("air_hu", "body_hu", "tagged_hu", "max_content_hu", "metal_hu")
+
+
+def slab_stats(read: Callable, shape, z0: int, z1: int, **options) -> dict:
+    """Step 1 for one slab: :func:`~ctc_cad.tasks.lumenblocks.slab_statistics`, read with its
+    halo (``options``: those of :func:`blocked_surface`; the statistics take their HU levels)."""
+    shape = tuple(int(s) for s in shape)
+    kw = {k: options[k] for k in _STAT_KEYS if k in options}
     e0, e1 = max(z0 - lb.SLAB_HALO, 0), min(z1 + lb.SLAB_HALO, shape[0])
     return lb.slab_statistics(read((e0, 0, 0), (e1, shape[1], shape[2])), z0=z0, z1=z1, ext_z0=e0, **kw)
 
 
-def _mesh_of(read, shape, z0, z1, seg, sp, origin, kw):
-    """:func:`mesh_slab` of one slab, read with :func:`mesh_halo`."""
+def segment(slabs: list, *, read: Callable, shape, spacing, origin=(0.0, 0.0, 0.0), **options) -> dict:
+    """Step 2: the slabs' statistics (every slab, in z order) merged and the lumen rules applied
+    (:func:`~ctc_cad.tasks.lumenblocks.segment_slabs`): ``gas_runs``, ``colonic_runs``,
+    ``outside_runs`` (run-length code of the whole volume) and the lumen ``report``.
+
+    Raises
+    ------
+    ctc_cad.tasks.lumen.NoColonicGasError
+        The volume has no colonic gas.
+    """
+    seg_kw = {k: v for k, v in options.items() if k != "rim_mm"}
+    seg = lb.segment_slabs(
+        list(slabs), read=read, shape=tuple(shape), spacing=spacing, origin=origin, **seg_kw
+    )
+    seg["outside_runs"] = np.concatenate([s["outside_runs"] for s in slabs])
+    check_colonic_gas(seg["report"])
+    return seg
+
+
+def slab_mesh(
+    read: Callable,
+    shape,
+    z0: int,
+    z1: int,
+    seg: dict,
+    *,
+    spacing,
+    origin=(0.0, 0.0, 0.0),
+    level=None,
+    **options,
+):
+    """Step 3 for one slab: :func:`mesh_slab`, read with :func:`mesh_halo` (``seg``:
+    :func:`segment`'s result). Step 4 is :func:`merge_slab_meshes` of every slab's."""
+    shape = tuple(int(s) for s in shape)
+    sp = _check_triple(spacing, "spacing", positive=True)
+    kw = {k: options[k] for k in ("rim_mm", *_CLEANSE_KEYS) if k in options}
+    kw["level"] = DEFAULT_LEVEL if level is None else level
     halo = mesh_halo(sp)
     e0, e1 = max(z0 - halo, 0), min(z1 + 1 + halo, shape[0])
     hu = read((e0, 0, 0), (e1, shape[1], shape[2]))

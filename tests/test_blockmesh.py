@@ -216,3 +216,27 @@ def test_label_counts_from_runs_equal_bincount():
         assert np.array_equal(
             _run_counts(runs, values, n, lab.size), np.bincount(lab.ravel(), minlength=n + 1)
         )
+
+
+@pytest.mark.parametrize("scheduler", ["threads", "synchronous"])
+def test_the_graphs_slab_tasks_give_the_same_mesh(phantoms, tmp_path, monkeypatch, scheduler):
+    """The workflow runs the four steps as tasks (the slabs in parallel on two threads) and its
+    mesh task's surface is prepare_surface's, bit for bit, and the one-call _mesh_surface's."""
+    import dask
+
+    from ctc_cad.storage.volume import read_region, write_volume
+    from ctc_cad.workflows import dataset as ds
+
+    spec, hu, _ = phantoms[0]  # the prosthesis: the streak rule reads across slabs
+    store = write_volume(tmp_path / "m.zarr", hu, spacing=spec["spacing"], origin=spec["origin"])
+    monkeypatch.setattr(bm, "slab_slices_for", lambda shape, **kw: 9)
+    plan = bm.slab_plan(hu.shape)
+    assert len(plan) >= 3
+    ref = prepare_surface(read_region(store), spacing=spec["spacing"], origin=spec["origin"])
+    task = ds._mesh_tasks(str(store), hu.shape, "t", None)
+    (surf,) = dask.compute(task, scheduler=scheduler, num_workers=2)
+    one_call = ds._mesh_surface(str(store))
+    for out in (surf, one_call):
+        assert not isinstance(out, ds.Failure), out
+        _assert_same(ref, {**out, "lumen_report": out["lumen"]})
+        assert out["seconds"] > 0

@@ -36,6 +36,7 @@ def cohort(tmp_path_factory):
         "id": read_attrs(target)["dataset_id"],
         "other": read_attrs(paths[1])["dataset_id"],
         "origin": list(vol.attrs["origin"]),
+        "shape": read_attrs(target)["shape"],
         "nv": len(surf["verts"]),
         "verts": surf["verts"],
         "owner": owner,
@@ -51,16 +52,27 @@ def _boom(stage):
 def _inject(monkeypatch, stage, info):
     """Make one stage of the target dataset raise; return the expected (stage, where)."""
     nv = info["nv"]
-    if stage == "mesh":
-        real = blockmesh.blocked_surface  # what the mesh task runs
+    if stage == "mesh":  # the last slab's mesh task: the failure names that slab
+        real_slab = blockmesh.slab_mesh
 
-        def fake(read, shape, *, spacing, origin=(0.0, 0.0, 0.0), **kw):
+        def fake_slab(read, shape, z0, z1, seg, *, spacing, origin=(0.0, 0.0, 0.0), **kw):
+            if list(origin) == info["origin"] and z1 == shape[0]:
+                _boom(stage)
+            return real_slab(read, shape, z0, z1, seg, spacing=spacing, origin=origin, **kw)
+
+        monkeypatch.setattr(blockmesh, "slab_mesh", fake_slab)
+        n = len(blockmesh.slab_plan(info["shape"]))
+        return "mesh", f"slab {n} of {n}"
+    if stage == "mesh:lumen":  # the one task that merges the slabs' statistics
+        real_seg = blockmesh.segment
+
+        def fake_seg(slabs, *, read, shape, spacing, origin=(0.0, 0.0, 0.0), **kw):
             if list(origin) == info["origin"]:
                 _boom(stage)
-            return real(read, shape, spacing=spacing, origin=origin, **kw)
+            return real_seg(slabs, read=read, shape=shape, spacing=spacing, origin=origin, **kw)
 
-        monkeypatch.setattr(blockmesh, "blocked_surface", fake)
-        return "mesh", ""
+        monkeypatch.setattr(blockmesh, "segment", fake_seg)
+        return "mesh", "lumen"
     if stage == "split":
         real_owner = meshchunks.balanced_owner
 
@@ -117,7 +129,16 @@ def _inject(monkeypatch, stage, info):
     raise AssertionError(stage)
 
 
-STAGES = ["mesh", "split", "curvature:kernel:0", "curvature:two-stage:3", "merge", "candidates", "write"]
+STAGES = [
+    "mesh",
+    "mesh:lumen",
+    "split",
+    "curvature:kernel:0",
+    "curvature:two-stage:3",
+    "merge",
+    "candidates",
+    "write",
+]
 
 
 @pytest.mark.parametrize("stage", STAGES)
@@ -215,17 +236,17 @@ def test_hung_stage_fails_its_dataset_and_the_run_goes_on(cohort, tmp_path, monk
     import threading
 
     root, info = cohort
-    real = blockmesh.blocked_surface
+    real = blockmesh.segment
     gate = threading.Event()
     hung_calls = []
 
-    def hung(read, shape, *, spacing, origin=(0.0, 0.0, 0.0), **kw):
+    def hung(slabs, *, read, shape, spacing, origin=(0.0, 0.0, 0.0), **kw):
         if list(origin) == info["origin"]:
             hung_calls.append(1)
             gate.wait(300)  # a stage that never returns, as far as the run can tell
-        return real(read, shape, spacing=spacing, origin=origin, **kw)
+        return real(slabs, read=read, shape=shape, spacing=spacing, origin=origin, **kw)
 
-    monkeypatch.setattr(blockmesh, "blocked_surface", hung)
+    monkeypatch.setattr(blockmesh, "segment", hung)
     out = tmp_path / "out"
     try:
         rc = cli_main(
@@ -240,4 +261,4 @@ def test_hung_stage_fails_its_dataset_and_the_run_goes_on(cohort, tmp_path, monk
     bad = summary["datasets"][info["id"]]
     assert bad["stage"] == "mesh" and "did not finish within 10 s" in bad["error"]
     assert summary["datasets"][info["other"]]["status"] == "complete"
-    assert "failed at mesh: TimeoutError" in capsys.readouterr().err
+    assert "failed at mesh (lumen): TimeoutError" in capsys.readouterr().err

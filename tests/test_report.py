@@ -111,6 +111,17 @@ def test_timing_table_shares():
     )
     assert rows[0] == {"stage": "mesh", "total_s": 3.0, "n_datasets": 2, "mean_s": 1.5, "share_pct": 75.0}
     assert rows[-1]["stage"] == "total" and rows[-1]["total_s"] == 4.0
+    # the dataflow's order whatever the dict's (a run's own times, or its JSON's sorted keys)
+    times = {"candidates": 1.0, "curvature:two-stage": 1.0, "psf": 0.5, "curvature:kernel": 1.0, "mesh": 3.0}
+    for order in (times, dict(sorted(times.items())), dict(reversed(times.items()))):
+        assert [r["stage"] for r in timing_table(order)] == [
+            "mesh",
+            "psf",
+            "curvature:kernel",
+            "curvature:two-stage",
+            "candidates",
+            "total",
+        ]
 
 
 def test_render_candidate_sphere(tmp_path):

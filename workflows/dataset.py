@@ -19,7 +19,7 @@ from ctc_cad import __version__
 from ctc_cad.storage import results as rs
 from ctc_cad.storage.ingest import acquisition_warnings
 from ctc_cad.storage.volume import RegionReader, read_attrs
-from ctc_cad.tasks import meshchunks
+from ctc_cad.tasks import blockmesh, meshchunks
 from ctc_cad.tasks.methods import Estimator
 from ctc_cad.tasks.types import CurvatureTable, SurfaceMesh
 
@@ -57,35 +57,90 @@ _FRAME_ATTRS = (
 
 
 def _mesh_surface(store: str, slab_slices: int | None = None) -> dict:
-    """Cleanse, segment the lumen, mesh the wall and compute normals, slab by slab.
+    """Cleanse, segment the lumen, mesh the wall and compute normals, slab by slab, in one call.
 
-    The volume is read one z-slab (plus halo) at a time (tasks.blockmesh.blocked_surface), so
-    the task's memory is set by the slab, not the volume; the result equals the unblocked
-    ``tasks.pipeline.prepare_surface`` bitwise.
+    The graph runs the same four steps as tasks (:func:`_mesh_statistics` and
+    :func:`_mesh_slab` per slab, in parallel; :func:`_mesh_lumen` and :func:`_mesh_merge` once),
+    which is what this function calls in turn; the result equals the unblocked
+    ``tasks.pipeline.prepare_surface`` bitwise either way.
     """
-    from ctc_cad.tasks.blockmesh import blocked_surface
+    reader = RegionReader(store)
+    plan = blockmesh.slab_plan(reader.attrs["shape"], slab_slices)
+    stats = [_mesh_statistics(reader, z0, z1) for z0, z1 in plan]
+    seg = _mesh_lumen(reader, stats)
+    return _mesh_merge(reader, seg, [_mesh_slab(reader, seg, z0, z1) for z0, z1 in plan])
 
+
+# The mesh stage as tasks (tasks.blockmesh, steps 1-4): every task reads what it needs from the
+# store itself (``store``: a path, or a RegionReader when one call runs them all) and returns
+# its time, which the merge adds up as the dataset's mesh time.
+
+
+def _reader(store) -> RegionReader:
+    return store if isinstance(store, RegionReader) else RegionReader(store)
+
+
+def _mesh_statistics(store, z0: int, z1: int) -> dict:
+    """Step 1, one slab: the gas and tagged-content statistics of slices [z0, z1)."""
     t0 = time.perf_counter()
-    reader = RegionReader(store)  # opened once for the slabs
+    reader = _reader(store)
+    stats = blockmesh.slab_stats(reader.read, reader.attrs["shape"], z0, z1)
+    return {"stats": stats, "seconds": time.perf_counter() - t0}
+
+
+def _mesh_lumen(store, slabs: list) -> dict:
+    """Step 2: the slabs' statistics merged and the lumen rules applied (the lumen report, the
+    kept gas and colonic content as run-length code)."""
+    t0 = time.perf_counter()
+    reader = _reader(store)
     attrs = reader.attrs
-    spacing = tuple(float(s) for s in attrs["spacing"])
-    origin = tuple(float(o) for o in attrs["origin"])
-    surf = blocked_surface(
+    seg = blockmesh.segment(
+        [s["stats"] for s in slabs],
+        read=reader.read,
+        shape=attrs["shape"],
+        spacing=tuple(float(v) for v in attrs["spacing"]),
+        origin=tuple(float(v) for v in attrs["origin"]),
+    )
+    seg["seconds"] = float(sum(s["seconds"] for s in slabs)) + time.perf_counter() - t0
+    return seg
+
+
+def _mesh_slab(store, seg: dict, z0: int, z1: int) -> dict:
+    """Step 3, one slab: cleansing, the lumen, marching cubes and the gradient at the vertices."""
+    t0 = time.perf_counter()
+    reader = _reader(store)
+    attrs = reader.attrs
+    block = blockmesh.slab_mesh(
         reader.read,
         attrs["shape"],
-        spacing=spacing,
-        origin=origin,
-        slab_slices=slab_slices,
+        z0,
+        z1,
+        seg,
+        spacing=tuple(float(v) for v in attrs["spacing"]),
+        origin=tuple(float(v) for v in attrs["origin"]),
     )
-    if len(surf["verts"]) == 0:
+    return {"block": block, "seconds": time.perf_counter() - t0}
+
+
+def _mesh_merge(store, seg: dict, slabs: list) -> dict:
+    """Step 4: the slabs' meshes as one canonical mesh with its normals; ``seconds`` is the time
+    of every step of the stage, summed."""
+    t0 = time.perf_counter()
+    attrs = _reader(store).attrs
+    verts, faces, normals = blockmesh.merge_slab_meshes(
+        [s["block"] for s in slabs],
+        spacing=tuple(float(v) for v in attrs["spacing"]),
+        origin=tuple(float(v) for v in attrs["origin"]),
+    )
+    if len(verts) == 0:
         raise ValueError("no colon wall found (empty lumen mesh)")
     return {
-        "verts": surf["verts"],
-        "faces": surf["faces"],
-        "normals": surf["normals"],
-        "lumen": surf["lumen_report"],  # every gas component kept or dropped (JSON-able)
-        "colonic_tagged": surf["colonic_tagged"],  # run-length code, for the kernel regions
-        "seconds": time.perf_counter() - t0,
+        "verts": verts,
+        "faces": faces,
+        "normals": normals,
+        "lumen": seg["report"],  # every gas component kept or dropped (JSON-able)
+        "colonic_tagged": seg["colonic_runs"],  # run-length code, for the kernel regions
+        "seconds": seg["seconds"] + float(sum(s["seconds"] for s in slabs)) + time.perf_counter() - t0,
     }
 
 
@@ -373,6 +428,10 @@ def _viewer_inputs(names, merged: dict, cands: dict) -> dict:
 
 
 mesh_surface = Guarded(_mesh_surface, "mesh")
+mesh_statistics = Guarded(_mesh_statistics, "mesh")
+mesh_lumen = Guarded(_mesh_lumen, "mesh")
+mesh_slab = Guarded(_mesh_slab, "mesh")
+mesh_merge = Guarded(_mesh_merge, "mesh")
 split_surface = Guarded(_split_surface, "split")
 curvature_chunk = Guarded(_curvature_chunk, "curvature")
 psf_sigma_of = Guarded(_psf_sigma, "psf")
@@ -383,6 +442,11 @@ write_results = Guarded(_write_results, "write")
 
 
 # ---- graph construction ------------------------------------------------------------------
+
+
+def _at(task, where: str):
+    # the task labelled for its Failure (a test may put a plain function here)
+    return task.at(where) if isinstance(task, Guarded) else task
 
 
 def _bounded(task, timeout):
@@ -458,11 +522,12 @@ def dataset_graph(
     record["n_chunks"] = n
     # outside CTC acquisition guidance (thick slices, coarse pixels, short coverage): the run
     # goes on, but the dataset says so in complete.json, summary.json and the report
-    record["warnings"] = acquisition_warnings(read_attrs(store))
+    attrs = read_attrs(store)
+    record["warnings"] = acquisition_warnings(attrs)
     # explicit keys named as in docs/workflow.md, so the dashboard and the performance report
     # show the stages; the token keeps two runs on one shared cluster from sharing keys
     tag = f"{tag}-{tokenize(store, str(out_dir), [e.name for e in estimators], n, record)[:8]}"
-    surf = delayed(_bounded(mesh_surface, timeout), pure=True)(store, dask_key_name=f"mesh-{tag}")
+    surf = _mesh_tasks(store, attrs["shape"], tag, timeout)
     parts = delayed(_bounded(split_surface, timeout), pure=True)(surf, n, halo, dask_key_name=f"split-{tag}")
     selected = [delayed(_select, pure=True)(parts, i, dask_key_name=f"part-{tag}-{i}") for i in range(n)]
     merged = {}
@@ -504,6 +569,29 @@ def dataset_graph(
         "tag": tag,
     }
     return finish_graph(graph, partner=partner) if finish else graph
+
+
+def _mesh_tasks(store: str, shape, tag: str, timeout):
+    """The mesh stage's tasks (tasks.blockmesh's four steps); the last, ``mesh-<tag>``, gives
+    the surface the rest of the graph reads."""
+    plan = blockmesh.slab_plan(shape)
+    n = len(plan)
+    stats = [
+        delayed(_bounded(_at(mesh_statistics, f"statistics, slab {i + 1} of {n}"), timeout), pure=True)(
+            store, z0, z1, dask_key_name=f"mesh-stats-{tag}-{i}"
+        )
+        for i, (z0, z1) in enumerate(plan)
+    ]
+    seg = delayed(_bounded(_at(mesh_lumen, "lumen"), timeout), pure=True)(
+        store, stats, dask_key_name=f"mesh-lumen-{tag}"
+    )
+    slabs = [
+        delayed(_bounded(_at(mesh_slab, f"slab {i + 1} of {n}"), timeout), pure=True)(
+            store, seg, z0, z1, dask_key_name=f"mesh-slab-{tag}-{i}"
+        )
+        for i, (z0, z1) in enumerate(plan)
+    ]
+    return delayed(_bounded(mesh_merge, timeout), pure=True)(store, seg, slabs, dask_key_name=f"mesh-{tag}")
 
 
 def candidates_of(graph: dict):

@@ -199,8 +199,8 @@ def timing_table(timing_seconds, *, datasets=None):
             counts[stage] = counts.get(stage, 0) + 1
     total = float(sum(float(v) for v in timing_seconds.values()))
     rows = []
-    for stage, secs in timing_seconds.items():
-        secs = float(secs)
+    for stage in _in_dataflow_order(timing_seconds):
+        secs = float(timing_seconds[stage])
         n = counts.get(stage)
         rows.append(
             {
@@ -221,6 +221,14 @@ def timing_table(timing_seconds, *, datasets=None):
         }
     )
     return rows
+
+
+def _in_dataflow_order(timing: dict) -> list[str]:
+    """Stage names as the dataflow runs them (mesh, psf, curvature by name, candidates, then
+    any other by name): the same rows whether the times come from the run or from its JSON,
+    whose keys are sorted."""
+    rank = {"mesh": 0, "psf": 1, "candidates": 3}
+    return sorted(timing, key=lambda k: (2 if k.startswith("curvature:") else rank.get(k, 4), k))
 
 
 def write_timing_table(timing_seconds, path, *, datasets=None):
@@ -725,7 +733,9 @@ def _dataset_context(results_dir, dataset_id, entry, detect_n, *, gallery, min_n
     return {
         "dataset_id": dataset_id,
         "facts": _table([{"item": k, "value": v} for k, v in facts.items() if v not in ("", None)]),
-        "timing": _table([{"stage": k, "seconds": round(float(v), 3)} for k, v in timing.items()]),
+        "timing": _table(
+            [{"stage": k, "seconds": round(float(timing[k]), 3)} for k in _in_dataflow_order(timing)]
+        ),
         "lumen": _structured(lumen) if lumen is not None else None,
         "warnings": [_short(w) for w in warnings],
         "failure": failure,
