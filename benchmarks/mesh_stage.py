@@ -1,8 +1,10 @@
-"""The mesh stage on one store, blocked (the workflow's mesh task) or unblocked (prepare_surface).
+"""The mesh stage on one store, blocked (the workflow's steps in one call), as the graph's slab
+tasks on N threads (``--threads N``), or unblocked (prepare_surface).
 
 Run each under ``/usr/bin/time -v`` for its peak RSS (BENCHMARKS.md, "Blocked mesh stage")::
 
     /usr/bin/time -v python benchmarks/mesh_stage.py STORE --save blocked.npz
+    /usr/bin/time -v python benchmarks/mesh_stage.py STORE --threads 2 --save tasks.npz
     /usr/bin/time -v python benchmarks/mesh_stage.py STORE --unblocked --save unblocked.npz
     python benchmarks/mesh_stage.py --compare blocked.npz unblocked.npz
 
@@ -20,7 +22,19 @@ import time
 import numpy as np
 
 
-def run(store: str, *, unblocked: bool, slab_slices: int | None) -> dict:
+def run(store: str, *, unblocked: bool, slab_slices: int | None, threads: int | None = None) -> dict:
+    if threads:
+        import dask
+
+        from ctc_cad.storage.volume import read_attrs
+        from ctc_cad.tasks import blockmesh
+        from ctc_cad.workflows.dataset import _mesh_tasks
+
+        if slab_slices:
+            blockmesh.slab_slices_for = lambda shape, **kw: slab_slices  # the graph's plan
+        task = _mesh_tasks(store, read_attrs(store)["shape"], "bench", None)
+        (surf,) = dask.compute(task, scheduler="threads", num_workers=threads)
+        return surf
     if unblocked:
         from ctc_cad.storage.volume import read_attrs, read_region
         from ctc_cad.tasks.pipeline import prepare_surface
@@ -38,6 +52,7 @@ def main(argv=None) -> int:
     ap.add_argument("store", nargs="?")
     ap.add_argument("--unblocked", action="store_true", help="prepare_surface on the whole volume")
     ap.add_argument("--slab-slices", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=None, help="the graph's slab tasks on this many threads")
     ap.add_argument("--save", help="write the result to this .npz")
     ap.add_argument("--compare", nargs=2, metavar="NPZ", help="compare two saved results")
     args = ap.parse_args(argv)
@@ -50,12 +65,14 @@ def main(argv=None) -> int:
     if not args.store:
         ap.error("a store is needed (or --compare A B)")
     t0 = time.perf_counter()
-    surf = run(args.store, unblocked=args.unblocked, slab_slices=args.slab_slices)
+    surf = run(args.store, unblocked=args.unblocked, slab_slices=args.slab_slices, threads=args.threads)
     seconds = time.perf_counter() - t0
     if args.save:
         keys = ("verts", "faces", "normals", "colonic_tagged")
         np.savez(args.save, **{k: surf[k] for k in keys}, lumen_report=json.dumps(surf["lumen"]))
-    mode = "unblocked" if args.unblocked else "blocked"
+    mode = (
+        "unblocked" if args.unblocked else f"tasks on {args.threads} threads" if args.threads else "blocked"
+    )
     info = {"mode": mode, "vertices": len(surf["verts"]), "seconds": round(seconds, 1)}
     print(json.dumps({**info, "lumen": surf["lumen"]["summary"]}))
     return 0
