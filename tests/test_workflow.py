@@ -451,3 +451,30 @@ def test_local_cluster_run_shuts_down_without_a_traceback(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "Traceback" not in proc.stderr and " ERROR " not in proc.stderr, proc.stderr[-2000:]
     assert "2 datasets: 2 computed" in proc.stdout
+
+
+def test_mesh_stage_as_slab_tasks_or_one_task_gives_the_same_surface(cohort, tmp_path, monkeypatch):
+    """The threads scheduler gets the slab tasks, worker processes and clusters one mesh task
+    per dataset (cohort.slab_tasks); the mesh task's surface is the same either way."""
+    import dask
+
+    from ctc_cad.tasks import blockmesh
+    from ctc_cad.tasks.methods import parse_estimator
+    from ctc_cad.workflows import cohort as cohort_mod
+
+    root, stores = cohort
+    assert cohort_mod.slab_tasks("threads") and cohort_mod.slab_tasks("synchronous")
+    assert not cohort_mod.slab_tasks("processes") and not cohort_mod.slab_tasks("tcp://10.0.0.1:8786")
+    monkeypatch.setattr(blockmesh, "slab_slices_for", lambda shape, **kw: 12)  # several slabs
+    ests = [parse_estimator("kernel")]
+    surfs = []
+    for slabs in (True, False):
+        g = ds_graph.dataset_graph(stores[0], tmp_path / f"o{slabs}", ests, slab_tasks=slabs, finish=False)
+        keys = [str(k) for k in dict(g["surf"].__dask_graph__())]
+        assert any(k.startswith("mesh-slab-") for k in keys) == slabs
+        assert sum(k.startswith("mesh-slab-") for k in keys) in ((0,) if not slabs else range(3, 100))
+        (surf,) = dask.compute(g["surf"], scheduler="threads", num_workers=2)
+        surfs.append(surf)
+    for k in ("verts", "faces", "normals", "colonic_tagged"):
+        assert surfs[0][k].dtype == surfs[1][k].dtype and np.array_equal(surfs[0][k], surfs[1][k]), k
+    assert json.dumps(surfs[0]["lumen"]) == json.dumps(surfs[1]["lumen"])

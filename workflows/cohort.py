@@ -389,7 +389,18 @@ def _dataset_graph(
         model=model,
         task_timeout=task_timeout,
         finish=False,
+        slab_tasks=slab_tasks(scheduler),
     )
+
+
+def slab_tasks(scheduler: str) -> bool:
+    """Whether a run's mesh stage runs as parallel slab tasks: with the threads (and
+    synchronous) schedulers, where the tasks share one process. On worker processes and
+    clusters each dataset's mesh stage stays one task: cohorts keep the workers busy with
+    datasets there, and the slabs' intermediate results would travel between processes (the
+    58-dataset cohort on two worker processes took more system time with slab tasks;
+    BENCHMARKS.md, "The mesh stage as slab tasks")."""
+    return scheduler in ("threads", "synchronous")
 
 
 def _claim_dataset(dataset_id, store, rel, index, out, named, *, status, claimed, where) -> Path:

@@ -488,6 +488,7 @@ def dataset_graph(
     task_timeout=None,
     partner=None,
     finish=True,
+    slab_tasks=True,
 ):
     """Delayed object computing one dataset's results; it returns its completion record, or a
     :class:`Failure` (it never raises, so one bad dataset cannot stop the cohort).
@@ -507,6 +508,10 @@ def dataset_graph(
     The number of mesh chunks (``n_chunks``, default :func:`chunks_for` of ``chunk_mm``) is
     fixed here, before the mesh exists; the split task then cuts the mesh into that many
     chunks of equal vertex count. Results do not depend on it.
+
+    ``slab_tasks``: the mesh stage as parallel slab tasks (:func:`_mesh_tasks`), or as one task
+    (False: where the datasets themselves keep every worker busy and the slabs' intermediate
+    results would only travel between worker processes). The same surface either way.
     """
     store = str(store)
     timeout = None if task_timeout is None else float(task_timeout)
@@ -527,7 +532,10 @@ def dataset_graph(
     # explicit keys named as in docs/workflow.md, so the dashboard and the performance report
     # show the stages; the token keeps two runs on one shared cluster from sharing keys
     tag = f"{tag}-{tokenize(store, str(out_dir), [e.name for e in estimators], n, record)[:8]}"
-    surf = _mesh_tasks(store, attrs["shape"], tag, timeout)
+    if slab_tasks:
+        surf = _mesh_tasks(store, attrs["shape"], tag, timeout)
+    else:
+        surf = delayed(_bounded(mesh_surface, timeout), pure=True)(store, dask_key_name=f"mesh-{tag}")
     parts = delayed(_bounded(split_surface, timeout), pure=True)(surf, n, halo, dask_key_name=f"split-{tag}")
     selected = [delayed(_select, pure=True)(parts, i, dask_key_name=f"part-{tag}-{i}") for i in range(n)]
     merged = {}
