@@ -290,10 +290,9 @@ def segment(slabs: list, *, read: Callable, shape, spacing, origin=(0.0, 0.0, 0.
     ctc_cad.tasks.lumen.NoColonicGasError
         The volume has no colonic gas.
     """
+    slabs = list(slabs)
     seg_kw = {k: v for k, v in options.items() if k != "rim_mm"}
-    seg = lb.segment_slabs(
-        list(slabs), read=read, shape=tuple(shape), spacing=spacing, origin=origin, **seg_kw
-    )
+    seg = lb.segment_slabs(slabs, read=read, shape=tuple(shape), spacing=spacing, origin=origin, **seg_kw)
     seg["outside_runs"] = np.concatenate([s["outside_runs"] for s in slabs])
     check_colonic_gas(seg["report"])
     return seg

@@ -63,6 +63,18 @@ def _inject(monkeypatch, stage, info):
         monkeypatch.setattr(blockmesh, "slab_mesh", fake_slab)
         n = len(blockmesh.slab_plan(info["shape"]))
         return "mesh", f"slab {n} of {n}"
+    if stage == "mesh:stats":  # the last slab's statistics task
+        real_stats = blockmesh.slab_stats
+
+        def fake_stats(read, shape, z0, z1, **kw):
+            # read is the task's RegionReader.read: its store names the dataset
+            if z1 == shape[0] and read.__self__.attrs["dataset_id"] == info["id"]:
+                _boom(stage)
+            return real_stats(read, shape, z0, z1, **kw)
+
+        monkeypatch.setattr(blockmesh, "slab_stats", fake_stats)
+        n = len(blockmesh.slab_plan(info["shape"]))
+        return "mesh", f"statistics, slab {n} of {n}"
     if stage == "mesh:lumen":  # the one task that merges the slabs' statistics
         real_seg = blockmesh.segment
 
@@ -163,6 +175,24 @@ def test_failure_at_each_stage_is_reported_as_itself(cohort, tmp_path, monkeypat
     err = capsys.readouterr().err
     label = f"{want_stage} ({want_where})" if want_where else want_stage
     assert f"failed at {label}: RuntimeError: injected {stage} fault" in err
+
+
+def test_mesh_stage_in_one_task_fails_as_the_mesh_stage(cohort, monkeypatch):
+    """On worker processes and clusters the mesh stage is one task (workflows.dataset.mesh_surface):
+    a fault in any of its steps is a Failure of stage mesh with no step named."""
+    root, info = cohort
+    store = next(p for p in (root / "data").iterdir() if read_attrs(p)["dataset_id"] == info["id"])
+    real_slab = blockmesh.slab_mesh
+
+    def fake_slab(read, shape, z0, z1, seg, **kw):
+        if z1 == shape[0]:
+            _boom("mesh")
+        return real_slab(read, shape, z0, z1, seg, **kw)
+
+    monkeypatch.setattr(blockmesh, "slab_mesh", fake_slab)
+    f = ds_mod.mesh_surface(str(store))
+    assert isinstance(f, Failure) and (f.stage, f.where) == ("mesh", "")
+    assert f.error == "RuntimeError: injected mesh fault" and "in _boom" in f.detail
 
 
 def test_report_failure_is_in_summary_and_exit_status(cohort, tmp_path, monkeypatch, capsys):

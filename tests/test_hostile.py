@@ -605,12 +605,12 @@ def test_scheduler_without_workers_is_reported(work, capsys):
 
 
 _RELEASE = threading.Event()  # module level: the graph is pickled even for an in-process cluster
-_REAL_LUMEN = cohort.ds_graph.mesh_lumen
+_REAL_MESH = cohort.ds_graph.mesh_surface  # a cluster run's mesh stage is this one task (cohort.slab_tasks)
 
 
-def _slow_lumen(store, slabs):
+def _slow_mesh(store):
     _RELEASE.wait(30)
-    return _REAL_LUMEN(store, slabs)
+    return _REAL_MESH(store)
 
 
 @pytest.mark.parametrize("event", ["scheduler", "workers"])
@@ -620,7 +620,7 @@ def test_cluster_lost_during_the_run_ends_it(work, monkeypatch, event, capsys):
 
     tmp, data, out, victim = work
     _RELEASE.clear()
-    monkeypatch.setattr(cohort.ds_graph, "mesh_lumen", _slow_lumen)
+    monkeypatch.setattr(cohort.ds_graph, "mesh_surface", _slow_mesh)
     cluster = LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp://",
                            host="127.0.0.1", dashboard_address=":0")  # fmt: skip
     try:

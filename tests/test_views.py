@@ -147,7 +147,7 @@ def test_mesh_patches_give_the_whole_mesh_answers_bit_for_bit():
     for k, i in enumerate(rng.integers(0, len(verts), 25)):
         centre = verts[i] + rng.normal(scale=2.0, size=3)
         radius = 6.0 if k % 2 else float(np.linalg.norm(verts[(i + 7) % len(verts)] - centre))
-        near = index.around(centre, radius)  # odd k: a vertex exactly on the sphere
+        near = index.around(centre, radius)  # even k: a vertex exactly on the sphere
         ids = near["ids"]
         assert np.all(np.diff(ids) > 0)
         assert np.array_equal(ids, np.flatnonzero(np.linalg.norm(verts - centre, axis=1) <= radius))

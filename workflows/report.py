@@ -324,7 +324,7 @@ def render_candidates_from_results(results_dir, summary, *, method=None, max_ima
         near = index.around(centre, max(radius_mm, 3.0))
         ids = near["ids"]
         normal = None
-        if "normals" in mesh:
+        if "normals" in mesh and np.shape(mesh["normals"]) == np.shape(mesh["verts"]):
             normal = views.mean_normal_near(near["verts"], mesh["normals"][ids], centre, 3.0)
         what = f"polyp {r['polyp_id']}" if r.get("polyp_id") else f"FP ({r.get('fp_source') or 'unlabelled'})"
         caption = (
@@ -835,7 +835,7 @@ def _patcher(dataset_dir: Path, *, radius_mm: float = 15.0):
             if method not in list(curvature["estimator"].values):
                 return None
             cache[method] = np.asarray(curvature["H"].sel(estimator=method).values, dtype=np.float64)
-        if "normals" not in mesh:
+        if "normals" not in mesh or np.shape(mesh["normals"]) != np.shape(mesh["verts"]):
             return None
         if not index:
             try:
