@@ -190,7 +190,7 @@ def _volume_region(store, pts_mm, colonic_runs):
     from ctc_cad.tasks.lumen import runs_to_mask
     from ctc_cad.tasks.surface import cleanse_halo, cleanse_tagged
 
-    reader = store if isinstance(store, RegionReader) else RegionReader(store)
+    reader = _reader(store)
     attrs = reader.attrs
     spacing = np.array(attrs["spacing"], dtype=np.float64)
     origin = np.array(attrs["origin"], dtype=np.float64)
