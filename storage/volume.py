@@ -1054,6 +1054,12 @@ class RegionReader:
         self.attrs = dict(self._ctc)
         self.attrs["shape"] = list(self._array(_HU_ARRAY).shape)
 
+    @classmethod
+    def of(cls, store) -> RegionReader:
+        """``store`` itself if it is already a reader (one call running several tasks' steps),
+        else the store at that path opened."""
+        return store if isinstance(store, cls) else cls(store)
+
     def _array(self, name):
         if name not in self._arrays:
             self._arrays[name] = self._group[name]

@@ -44,7 +44,7 @@ def dataset_context(store, attrs: dict) -> dict:
     (``store``: a path or an open :class:`RegionReader`)."""
     from ctc_cad.tasks.features import air_fluid_levels, gravity_direction
 
-    hu = (store if isinstance(store, RegionReader) else RegionReader(store)).read()
+    hu = RegionReader.of(store).read()
     spacing = tuple(float(s) for s in attrs["spacing"])
     origin = tuple(float(o) for o in attrs["origin"])
     gravity = gravity_direction(

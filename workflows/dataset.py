@@ -76,14 +76,10 @@ def _mesh_surface(store: str, slab_slices: int | None = None) -> dict:
 # its time, which the merge adds up as the dataset's mesh time.
 
 
-def _reader(store) -> RegionReader:
-    return store if isinstance(store, RegionReader) else RegionReader(store)
-
-
 def _mesh_statistics(store, z0: int, z1: int) -> dict:
     """Step 1, one slab: the gas and tagged-content statistics of slices [z0, z1)."""
     t0 = time.perf_counter()
-    reader = _reader(store)
+    reader = RegionReader.of(store)
     stats = blockmesh.slab_stats(reader.read, reader.attrs["shape"], z0, z1)
     return {"stats": stats, "seconds": time.perf_counter() - t0}
 
@@ -92,7 +88,7 @@ def _mesh_lumen(store, slabs: list) -> dict:
     """Step 2: the slabs' statistics merged and the lumen rules applied (the lumen report, the
     kept gas and colonic content as run-length code)."""
     t0 = time.perf_counter()
-    reader = _reader(store)
+    reader = RegionReader.of(store)
     attrs = reader.attrs
     seg = blockmesh.segment(
         [s["stats"] for s in slabs],
@@ -108,7 +104,7 @@ def _mesh_lumen(store, slabs: list) -> dict:
 def _mesh_slab(store, seg: dict, z0: int, z1: int) -> dict:
     """Step 3, one slab: cleansing, the lumen, marching cubes and the gradient at the vertices."""
     t0 = time.perf_counter()
-    reader = _reader(store)
+    reader = RegionReader.of(store)
     attrs = reader.attrs
     block = blockmesh.slab_mesh(
         reader.read,
@@ -126,7 +122,7 @@ def _mesh_merge(store, seg: dict, slabs: list) -> dict:
     """Step 4: the slabs' meshes as one canonical mesh with its normals; ``seconds`` is the time
     of every step of the stage, summed."""
     t0 = time.perf_counter()
-    attrs = _reader(store).attrs
+    attrs = RegionReader.of(store).attrs
     verts, faces, normals = blockmesh.merge_slab_meshes(
         [s["block"] for s in slabs],
         spacing=tuple(float(v) for v in attrs["spacing"]),
@@ -190,7 +186,7 @@ def _volume_region(store, pts_mm, colonic_runs):
     from ctc_cad.tasks.lumen import runs_to_mask
     from ctc_cad.tasks.surface import cleanse_halo, cleanse_tagged
 
-    reader = _reader(store)
+    reader = RegionReader.of(store)
     attrs = reader.attrs
     spacing = np.array(attrs["spacing"], dtype=np.float64)
     origin = np.array(attrs["origin"], dtype=np.float64)

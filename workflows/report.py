@@ -320,12 +320,7 @@ def render_candidates_from_results(results_dir, summary, *, method=None, max_ima
             curvature[dataset_id, method] = _read_H(results_dir / dataset_id, method)
         mesh, index = meshes[dataset_id]
         centre = _centroid(r)
-        # the mesh near the candidate only: the same picture, without passes over the whole mesh
-        near = index.around(centre, max(radius_mm, 3.0))
-        ids = near["ids"]
-        normal = None
-        if "normals" in mesh and np.shape(mesh["normals"]) == np.shape(mesh["verts"]):
-            normal = views.mean_normal_near(near["verts"], mesh["normals"][ids], centre, 3.0)
+        near, normal = _near_candidate(index, mesh, centre, radius_mm)
         what = f"polyp {r['polyp_id']}" if r.get("polyp_id") else f"FP ({r.get('fp_source') or 'unlabelled'})"
         caption = (
             f"{dataset_id}, {method}: {what}, {r['n_vertices']} vertices, "
@@ -335,7 +330,7 @@ def render_candidates_from_results(results_dir, summary, *, method=None, max_ima
         png = fg.render_candidate(
             near["verts"],
             near["faces"],
-            curvature[dataset_id, method][ids],
+            curvature[dataset_id, method][near["ids"]],
             centre,
             results_dir / "snapshots" / f"{name}.png",
             radius_mm=radius_mm,
@@ -344,6 +339,17 @@ def render_candidates_from_results(results_dir, summary, *, method=None, max_ima
         )
         shown.append((caption, png))
     return shown
+
+
+def _near_candidate(index: views.MeshPatches, mesh: dict, centre, radius_mm: float):
+    """The mesh within ``radius_mm`` of a candidate (``index.around``) and the lumen normal
+    there (mean of the vertex normals within 3 mm; None without usable normals): the same
+    picture as from the whole mesh, without passes over all of it."""
+    near = index.around(centre, max(radius_mm, 3.0))
+    normals = mesh.get("normals")
+    if normals is None or np.shape(normals) != np.shape(mesh["verts"]):
+        return near, None
+    return near, views.mean_normal_near(near["verts"], normals[near["ids"]], centre, 3.0)
 
 
 def _read_H(dataset_dir: Path, method: str) -> np.ndarray:
@@ -835,8 +841,6 @@ def _patcher(dataset_dir: Path, *, radius_mm: float = 15.0):
             if method not in list(curvature["estimator"].values):
                 return None
             cache[method] = np.asarray(curvature["H"].sel(estimator=method).values, dtype=np.float64)
-        if "normals" not in mesh or np.shape(mesh["normals"]) != np.shape(mesh["verts"]):
-            return None
         if not index:
             try:
                 index.append(views.MeshPatches(mesh["verts"], mesh["faces"]))
@@ -844,14 +848,11 @@ def _patcher(dataset_dir: Path, *, radius_mm: float = 15.0):
                 index.append(None)
         if index[0] is None:
             return None
-        # the mesh near the candidate only: the same picture, without passes over the whole mesh
-        near = index[0].around(centre, max(radius_mm, 3.0))
-        ids = near["ids"]
-        normal = views.mean_normal_near(near["verts"], mesh["normals"][ids], centre, 3.0)
+        near, normal = _near_candidate(index[0], mesh, centre, radius_mm)
         if normal is None or not len(views.faces_within(near["verts"], near["faces"], centre, radius_mm)):
             return None
         return fg.patch_view_png(
-            near["verts"], near["faces"], cache[method][ids], centre, normal, radius_mm=radius_mm
+            near["verts"], near["faces"], cache[method][near["ids"]], centre, normal, radius_mm=radius_mm
         )
 
     return patch
