@@ -50,6 +50,7 @@ import numpy as np
 from .atomic import MARKER, atomic_directory, is_our_temporary, is_temporary_name
 from .location import RemotePath, Where, location, relpath, zarr_store
 from .paths import UnsafePathError, check_dataset_id, inside
+from .volume import store_fingerprint as store_fingerprint  # re-exported: results record it
 
 COMPLETE = "complete.json"
 CURVATURE = "curvature.zarr"
@@ -150,23 +151,6 @@ LOCK_STALE_SECONDS = 120.0
 
 class ResultsBusyError(RuntimeError):
     """Another ctc-cad run holds the results folder's lock."""
-
-
-def store_fingerprint(store: Where) -> str:
-    """Content hash of a dataset store: every file's relative path and bytes.
-
-    Chunks are compressed, so hashing them reads a fraction of the volume's size; any change to
-    the voxels or the metadata changes the fingerprint.
-    """
-    root = location(store)
-    h = hashlib.blake2b(digest_size=16)
-    for path in sorted(p for p in root.rglob("*") if p.is_file()):
-        h.update(relpath(path, root).encode())
-        h.update(b"\0")
-        with path.open("rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-    return h.hexdigest()
 
 
 def results_fingerprint(dataset_dir: Where) -> str:

@@ -82,6 +82,7 @@ __all__ = [
     "read_attrs",
     "read_region",
     "RegionReader",
+    "store_fingerprint",
     "verify_store",
     "is_volume_store",
     "publish_store",
@@ -811,7 +812,7 @@ def publish_store(local: str | Path, target: RemotePath | str, *, overwrite: boo
     return dest
 
 
-def verify_store(path, *, max_voxels: int | None = DEFAULT_MAX_VOXELS) -> dict:
+def verify_store(path, *, max_voxels: int | None = DEFAULT_MAX_VOXELS, fingerprint: bool = False) -> dict:
     """Check a store before it is used: declared size, metadata digest, every chunk present and intact.
 
     Parameters
@@ -821,12 +822,16 @@ def verify_store(path, *, max_voxels: int | None = DEFAULT_MAX_VOXELS) -> dict:
     max_voxels : int or None, keyword-only
         Refuse arrays declaring more voxels than this (checked from the metadata, before anything
         is allocated). None: no cap.
+    fingerprint : bool, keyword-only
+        Also give the store's :func:`store_fingerprint`, from the same read of the files (a
+        cohort run needs both: the chunks are then read and hashed once, not twice).
 
     Returns
     -------
     report : dict
-        ``{"verified": bool, "chunks": int}``; ``verified`` is False for a store written before
-        integrity records (only its size is checked).
+        ``{"verified": bool, "chunks": int}`` (and ``"fingerprint": str`` when asked);
+        ``verified`` is False for a store written before integrity records (only its size is
+        checked).
 
     Raises
     ------
@@ -855,10 +860,10 @@ def verify_store(path, *, max_voxels: int | None = DEFAULT_MAX_VOXELS) -> dict:
             raise ValueError(
                 f"{path}: array {name} has a grid of {n_chunks:.3g} chunks (at most {_MAX_CHUNKS:.0e})"
             )
-    if integ is None:
-        return {"verified": False, "chunks": 0}
-    n = 0
-    for name, manifest in sorted(integ["chunks"].items()):
+    arrays = [] if integ is None else sorted(integ["chunks"].items())
+    # what the listing alone shows first: no chunk file is read before the set is right, and a
+    # linked one (which could point anywhere) never is
+    for name, manifest in arrays:
         files = _chunk_files(path / name)
         missing = sorted(set(manifest) - set(files))
         if missing:
@@ -868,11 +873,70 @@ def verify_store(path, *, max_voxels: int | None = DEFAULT_MAX_VOXELS) -> dict:
         extra = sorted(set(files) - set(manifest))
         if extra:
             raise ValueError(f"{path}: unexpected file {name}/{extra[0]} (not written with the store)")
+        linked = sorted(key for key in manifest if files[key].is_symlink())
+        if linked:
+            raise ValueError(f"{path}: chunk {name}/{linked[0]} is damaged (checksum mismatch)")
+    wanted = {f"{name}/{key}" for name, manifest in arrays for key in manifest}
+    digest, hashes = _hash_store(path, wanted, fingerprint=fingerprint)
+    n = 0
+    for name, manifest in arrays:
         for key in sorted(manifest):
-            if files[key].is_symlink() or _chunk_hash(files[key]) != manifest[key]:
+            if hashes.get(f"{name}/{key}") != manifest[key]:
                 raise ValueError(f"{path}: chunk {name}/{key} is damaged (checksum mismatch)")
             n += 1
-    return {"verified": True, "chunks": n}
+    report: dict[str, Any] = {"verified": integ is not None, "chunks": n}
+    if fingerprint:
+        report["fingerprint"] = digest
+    return report
+
+
+def store_fingerprint(store) -> str:
+    """Content hash of a dataset store: every file's relative path and its bytes, or, for a
+    chunk file of the store's integrity manifest, the BLAKE2b-64 of its bytes (the hash
+    :func:`verify_store` takes anyway, so a cohort's planning hashes each chunk once). Either
+    way it is a hash of what the files hold, never of what the manifest says they should: any
+    change to the voxels or the metadata changes the fingerprint."""
+    root = location(store)
+    digest = _hash_store(root, _manifest_files(root), fingerprint=True)[0]
+    assert digest is not None  # (asked for)
+    return digest
+
+
+def _manifest_files(root) -> set[str]:
+    # the chunk files the integrity record lists (relative paths); none for an older store
+    try:
+        integ = _read_metadata(root / "zarr.json")["attributes"]["ctc_cad"]["integrity"]
+        return {f"{name}/{key}" for name, manifest in integ["chunks"].items() for key in manifest}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return set()
+
+
+def _hash_store(root, wanted: set, *, fingerprint: bool) -> tuple[str | None, dict[str, str]]:
+    """One read of a store's files: the :func:`store_fingerprint` (every file, in path order;
+    None unless ``fingerprint``) and the :func:`_chunk_hash` of each file in ``wanted``
+    (relative paths; only those are read when no fingerprint is asked for)."""
+    if fingerprint:
+        paths = sorted(p for p in root.rglob("*") if p.is_file())
+    else:
+        paths = [root / key for key in sorted(wanted)]
+    whole = hashlib.blake2b(digest_size=16)
+    hashes = {}
+    for path in paths:
+        rel = relpath(path, root)
+        own = hashlib.blake2b(digest_size=8) if rel in wanted else None
+        with path.open("rb") as f:
+            if fingerprint:
+                whole.update(rel.encode() + (b"\0h" if own is not None else b"\0b"))
+            for block in iter(lambda: f.read(1 << 20), b""):
+                if own is not None:
+                    own.update(block)
+                elif fingerprint:
+                    whole.update(block)
+        if own is not None:
+            hashes[rel] = own.hexdigest()
+            if fingerprint:
+                whole.update(hashes[rel].encode())
+    return (whole.hexdigest() if fingerprint else None), hashes
 
 
 def _chunks_in_box(manifest: Mapping, chunk_shape, lo, hi) -> list[str]:

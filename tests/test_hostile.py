@@ -703,3 +703,68 @@ def test_lock_of_a_killed_run_is_released(work):
         proc.kill()
         proc.wait(timeout=30)
     assert status(run(data, out)) == {"S0": "complete", "S1": "complete"}
+
+
+def _fingerprint_by_hand(root: Path) -> str:
+    # the fingerprint's definition, written out: every file's relative path and a NUL, then
+    # "h" and the BLAKE2b-64 of a chunk the integrity manifest lists, or "b" and the bytes
+    import hashlib
+
+    integ = json.loads((root / "zarr.json").read_text())["attributes"]["ctc_cad"]["integrity"]
+    listed = {f"{name}/{key}" for name, keys in integ["chunks"].items() for key in keys}
+    h = hashlib.blake2b(digest_size=16)
+    for p in sorted(q for q in root.rglob("*") if q.is_file()):
+        rel = p.relative_to(root).as_posix()
+        if rel in listed:
+            h.update(
+                rel.encode() + b"\0h" + hashlib.blake2b(p.read_bytes(), digest_size=8).hexdigest().encode()
+            )
+        else:
+            h.update(rel.encode() + b"\0b" + p.read_bytes())
+    return h.hexdigest()
+
+
+def test_check_and_fingerprint_read_each_chunk_once(tmp_path, monkeypatch):
+    """The cohort's planning checks a store and takes its fingerprint in one read of its files;
+    the fingerprint is the same as alone, and a damaged or linked chunk still fails the check
+    (the linked one is never opened)."""
+    store = sphere_store(tmp_path / "S0.zarr", 9.0)
+    chunks = chunk_files(store)
+    assert len(chunks) >= 3
+    opened: list[Path] = []
+    real_open = Path.open
+
+    def counting_open(self, mode="r", *args, **kwargs):
+        if "b" in mode:
+            opened.append(Path(self))
+        return real_open(self, mode, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "open", counting_open)
+    report = verify_store(store, fingerprint=True)
+    assert report["verified"] and report["chunks"] >= len(chunks)
+    for c in chunks:
+        assert opened.count(c) == 1, c
+    assert report["fingerprint"] == _fingerprint_by_hand(store) == rs.store_fingerprint(store)
+    assert "fingerprint" not in verify_store(store)
+    # any byte of a chunk or of the metadata changes it
+    before = report["fingerprint"]
+    meta = store / "0" / "zarr.json"
+    text = meta.read_text()
+    meta.write_text(text + " ")
+    assert rs.store_fingerprint(store) != before
+    meta.write_text(text)
+    assert rs.store_fingerprint(store) == before
+
+    chunks[1].write_bytes(chunks[1].read_bytes()[:-1] + b"\x00")
+    with pytest.raises(
+        ValueError, match=f"chunk 0/{chunks[1].relative_to(store / '0').as_posix()} is damaged"
+    ):
+        verify_store(store, fingerprint=True)
+    target = tmp_path / "elsewhere.bin"
+    target.write_bytes(chunks[2].read_bytes())
+    chunks[2].unlink()
+    chunks[2].symlink_to(target)
+    opened.clear()
+    with pytest.raises(ValueError, match="is damaged"):
+        verify_store(store, fingerprint=True)
+    assert chunks[2] not in opened and target not in opened

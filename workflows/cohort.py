@@ -331,8 +331,8 @@ def _plan_stores(
             ddir = _claim_dataset(
                 dataset_id, store, rel, index, out, named, status=status, claimed=claimed, where=where
             )
-            verify_store(store, max_voxels=max_voxels)
-            fingerprint = rs.store_fingerprint(store)
+            # one read of the store's files for both its check and its fingerprint
+            fingerprint = verify_store(store, max_voxels=max_voxels, fingerprint=True)["fingerprint"]
             done = None if force else rs.results_current(ddir, fingerprint=fingerprint, params_fp=pfp)
             if done is not None:
                 status[dataset_id] = {  # the id is claimed: no other entry can hold it
