@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 from . import validate
 
@@ -104,13 +105,87 @@ def balanced_owner(verts, n_chunks: int) -> np.ndarray:
         left = count // 2
         n_left = int(sizes[first : first + left].sum())
         if len(ids):
-            pts = verts[ids]
-            axis = int(np.argmax(pts.max(axis=0) - pts.min(axis=0)))
-            order = np.lexsort((ids, pts[:, axis]))  # by coordinate, ties by vertex id
-            ids = ids[order]
+            lo, hi = _bounds(verts, ids)
+            axis = int(np.argmax(hi - lo))
+            ids = _split_at(ids, verts[ids, axis], n_left)
         stack.append((ids[:n_left], first, left))
         stack.append((ids[n_left:], first + left, count - left))
     return owner
+
+
+@njit(cache=True, nogil=True)
+def _bounds(verts, ids):
+    """Per-axis min and max of verts[ids] (ids not empty): (3,), (3,)."""
+    lo, hi = verts[ids[0]].copy(), verts[ids[0]].copy()
+    for i in ids[1:]:
+        for a in range(3):
+            lo[a] = min(lo[a], verts[i, a])
+            hi[a] = max(hi[a], verts[i, a])
+    return lo, hi
+
+
+@njit(cache=True, nogil=True)
+def _halo_members(verts, faces, lo, hi):
+    """(C, V) and (C, F) masks: vertex i lies in chunk c's box [lo[c], hi[c]] or is a corner
+    of a face with a corner in it; face f has a corner in it (one chunk at a time, so each
+    chunk's rows stay in cache)."""
+    V, F, C = verts.shape[0], faces.shape[0], lo.shape[0]
+    member = np.zeros((C, V), np.bool_)
+    keep = np.zeros((C, F), np.bool_)
+    inside = np.zeros(V, np.bool_)
+    for c in range(C):
+        for i in range(V):
+            inside[i] = (
+                lo[c, 0] <= verts[i, 0] <= hi[c, 0]
+                and lo[c, 1] <= verts[i, 1] <= hi[c, 1]
+                and lo[c, 2] <= verts[i, 2] <= hi[c, 2]
+            )
+            member[c, i] = inside[i]
+        for f in range(F):
+            a, b, d = faces[f, 0], faces[f, 1], faces[f, 2]
+            if inside[a] or inside[b] or inside[d]:
+                keep[c, f] = True
+                member[c, a] = member[c, b] = member[c, d] = True
+    return member, keep
+
+
+@njit(cache=True, nogil=True)
+def _chunk_submesh(member, keep, faces, local):
+    """A chunk's vertex ids (ascending: ``member`` (V,)) and its faces (``keep`` (F,)) in
+    submesh indices (``local``: scratch, (V,) int64)."""
+    n = 0
+    for i in range(member.shape[0]):
+        n += member[i]
+    ids = np.empty(n, np.int64)
+    n = 0
+    for i in range(member.shape[0]):
+        if member[i]:
+            ids[n] = i
+            local[i] = n
+            n += 1
+    m = 0
+    for f in range(keep.shape[0]):
+        m += keep[f]
+    out = np.empty((m, 3), np.int64)
+    m = 0
+    for f in range(keep.shape[0]):
+        if keep[f]:
+            out[m, 0], out[m, 1], out[m, 2] = local[faces[f, 0]], local[faces[f, 1]], local[faces[f, 2]]
+            m += 1
+    return ids, out
+
+
+def _split_at(ids: np.ndarray, coord: np.ndarray, n: int) -> np.ndarray:
+    """``ids`` (ascending) reordered so that its first ``n`` are the ``n`` first in (coordinate,
+    vertex id) order, each part still ascending: the same two sets as a full sort gives, in
+    linear time. Of the ids tied at the cut, the first by position are the smallest."""
+    if n <= 0 or n >= len(ids):
+        return ids
+    cut = np.partition(coord, n - 1)[n - 1]  # the n-th smallest coordinate
+    below, tied = coord < cut, np.flatnonzero(coord == cut)
+    left = below.copy()
+    left[tied[: n - int(below.sum())]] = True
+    return np.concatenate([ids[left], ids[~left]])
 
 
 def grid_owner(verts, lo_mm, *, chunk_mm: float, counts) -> np.ndarray:
@@ -179,6 +254,19 @@ def split_mesh(verts, faces, owner, *, n_chunks: int, halo_mm: float) -> list[di
         raise ValueError(f"halo_mm must be non-negative, got {halo_mm}")
     order = np.argsort(owner, kind="stable")  # ids ascending within each chunk
     bounds = np.searchsorted(owner[order], np.arange(n_chunks + 1))
+    # the halo box of each chunk is taken around its owned vertices themselves (an empty
+    # chunk's box holds nothing)
+    lo = np.full((n_chunks, 3), np.inf)
+    hi = np.full((n_chunks, 3), -np.inf)
+    for c in range(n_chunks):
+        own = order[bounds[c] : bounds[c + 1]]
+        if len(own):
+            box = _bounds(verts, own)
+            lo[c], hi[c] = box[0] - halo_mm, box[1] + halo_mm
+    # each chunk's box vertices, the faces with a corner among them and every corner of
+    # those, for all chunks in one pass over the vertices and one over the faces
+    faces64 = faces.astype(np.int64, copy=False)
+    member, face_keep = _halo_members(verts, faces64, lo, hi)
     local = np.empty(len(verts), dtype=np.int64)  # global -> submesh index, reset per chunk
     chunks = []
     for c in range(n_chunks):
@@ -186,23 +274,11 @@ def split_mesh(verts, faces, owner, *, n_chunks: int, halo_mm: float) -> list[di
         if len(own_ids) == 0:
             chunks.append(_empty_chunk())
             continue
-        # the halo box is taken around the owned vertices themselves
-        vlo = verts[own_ids].min(axis=0) - halo_mm
-        vhi = verts[own_ids].max(axis=0) + halo_mm
-        inside = (verts[:, 0] >= vlo[0]) & (verts[:, 0] <= vhi[0])
-        for a in (1, 2):
-            inside &= (verts[:, a] >= vlo[a]) & (verts[:, a] <= vhi[a])
-        face_keep = inside[faces[:, 0]] | inside[faces[:, 1]] | inside[faces[:, 2]]
-        sub_faces_global = faces[face_keep]
-        # the box's vertices and every corner of its faces, in id order (a mark, not a sort)
-        member = inside.copy()
-        member[sub_faces_global.ravel()] = True
-        vertex_ids = np.flatnonzero(member)
-        local[vertex_ids] = np.arange(len(vertex_ids))
+        vertex_ids, sub_faces = _chunk_submesh(member[c], face_keep[c], faces64, local)
         chunks.append(
             {
                 "vertex_ids": vertex_ids,
-                "faces": local[sub_faces_global],
+                "faces": sub_faces,
                 "own": local[own_ids],
                 "own_ids": own_ids,
             }

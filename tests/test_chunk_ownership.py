@@ -157,3 +157,64 @@ def test_graph_has_a_bounded_fixed_number_of_tasks(tmp_path, chunk_mm, expect):
     for est in ("kernel", "two-stage"):
         per_est = [k for k in keys if k.startswith((f"curvature-{est}-", f"merge-{est}-"))]
         assert len(per_est) == expect + 1 <= 20
+
+
+def _reference_owner(verts, n_chunks):
+    # balanced_owner's definition with a full sort at every cut (by coordinate, ties by id)
+    nv = len(verts)
+    sizes = np.full(n_chunks, nv // n_chunks)
+    sizes[: nv % n_chunks] += 1
+    owner = np.empty(nv, np.int64)
+    stack = [(np.arange(nv), 0, n_chunks)]
+    while stack:
+        ids, first, count = stack.pop()
+        if count == 1:
+            owner[ids] = first
+            continue
+        left = count // 2
+        n_left = int(sizes[first : first + left].sum())
+        if len(ids):
+            pts = verts[ids]
+            axis = int(np.argmax(pts.max(axis=0) - pts.min(axis=0)))
+            ids = ids[np.lexsort((ids, pts[:, axis]))]
+        stack.append((ids[:n_left], first, left))
+        stack.append((ids[n_left:], first + left, count - left))
+    return owner
+
+
+def _reference_split(verts, faces, owner, n_chunks, halo_mm):
+    # split_mesh's definition with whole-mesh masks per chunk
+    out = []
+    for c in range(n_chunks):
+        own_ids = np.flatnonzero(owner == c)
+        if len(own_ids) == 0:
+            out.append(None)
+            continue
+        lo, hi = verts[own_ids].min(axis=0) - halo_mm, verts[own_ids].max(axis=0) + halo_mm
+        inside = np.all((verts >= lo) & (verts <= hi), axis=1)
+        keep = inside[faces].any(axis=1) if len(faces) else np.zeros(0, bool)
+        member = inside.copy()
+        member[faces[keep].ravel()] = True
+        ids = np.flatnonzero(member)
+        local = np.full(len(verts), -1)
+        local[ids] = np.arange(len(ids))
+        out.append((ids, local[faces[keep]].reshape(-1, 3), local[own_ids], own_ids))
+    return out
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(mesh=lattice_meshes(), n_chunks=st.integers(1, 20), halo_mm=st.floats(0.0, 30.0))
+def test_compiled_split_is_the_definition(mesh, n_chunks, halo_mm):
+    """The linear-time cut (a partition, only the tie at the cut sorted) and the compiled halo
+    pass give exactly the owners and chunks of the definition: on lattice meshes, with whole
+    planes of tied coordinates, empty chunks and halos from none to the whole mesh."""
+    verts, faces, *_ = mesh
+    owner = meshchunks.balanced_owner(verts, n_chunks)
+    assert np.array_equal(owner, _reference_owner(verts, n_chunks))
+    chunks = meshchunks.split_mesh(verts, faces, owner, n_chunks=n_chunks, halo_mm=halo_mm)
+    for got, want in zip(chunks, _reference_split(verts, faces, owner, n_chunks, halo_mm), strict=True):
+        if want is None:
+            assert len(got["own"]) == 0 and len(got["vertex_ids"]) == 0
+            continue
+        for key, value in zip(("vertex_ids", "faces", "own", "own_ids"), want, strict=True):
+            assert got[key].dtype == np.int64 and np.array_equal(got[key], value), key
