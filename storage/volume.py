@@ -836,10 +836,17 @@ def verify_store(path, *, max_voxels: int | None = DEFAULT_MAX_VOXELS, fingerpri
     Raises
     ------
     ValueError
-        One line naming the problem: too many voxels or chunks, changed metadata, a missing,
-        unexpected or damaged chunk (named by its array and key, e.g. ``0/c/1/0/0``).
+        One line naming the problem: a link in the store, too many voxels or chunks, changed
+        metadata, a missing, unexpected or damaged chunk (named by its array and key, e.g.
+        ``0/c/1/0/0``).
     """
     path = location(path)
+    # A store written by ctc-cad holds no links; one (a chunk, an array folder, any other file)
+    # could point anywhere (another store, a device, /proc), so none is followed, not even to
+    # read the metadata
+    linked = sorted(relpath(p, path) for p in path.rglob("*") if p.is_symlink())
+    if linked:
+        raise ValueError(f"{path}: {linked[0]} is a symbolic link (a store holds none)")
     group, ctc = _open_group(path)
     integ = ctc.get("integrity")
     for name in (_HU_ARRAY, _label_array_name(path)):
@@ -861,8 +868,7 @@ def verify_store(path, *, max_voxels: int | None = DEFAULT_MAX_VOXELS, fingerpri
                 f"{path}: array {name} has a grid of {n_chunks:.3g} chunks (at most {_MAX_CHUNKS:.0e})"
             )
     arrays = [] if integ is None else sorted(integ["chunks"].items())
-    # what the listing alone shows first: no chunk file is read before the set is right, and a
-    # linked one (which could point anywhere) never is
+    # what the listing alone shows first: no chunk is read before the set is right
     for name, manifest in arrays:
         files = _chunk_files(path / name)
         missing = sorted(set(manifest) - set(files))
@@ -873,9 +879,6 @@ def verify_store(path, *, max_voxels: int | None = DEFAULT_MAX_VOXELS, fingerpri
         extra = sorted(set(files) - set(manifest))
         if extra:
             raise ValueError(f"{path}: unexpected file {name}/{extra[0]} (not written with the store)")
-        linked = sorted(key for key in manifest if files[key].is_symlink())
-        if linked:
-            raise ValueError(f"{path}: chunk {name}/{linked[0]} is damaged (checksum mismatch)")
     wanted = {f"{name}/{key}" for name, manifest in arrays for key in manifest}
     digest, hashes = _hash_store(path, wanted, fingerprint=fingerprint)
     n = 0

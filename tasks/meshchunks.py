@@ -87,7 +87,7 @@ def balanced_owner(verts, n_chunks: int) -> np.ndarray:
         Values in 0..n_chunks-1; chunk c holds ``V // n_chunks`` or one more vertex (chunks are
         empty only when V < n_chunks).
     """
-    verts = validate.points3(verts, name="verts")
+    verts = validate.points3(verts, name="verts", finite=True)  # (the cuts compare coordinates)
     if int(n_chunks) != n_chunks or n_chunks < 1:
         raise ValueError(f"n_chunks must be a positive integer, got {n_chunks}")
     n_chunks = int(n_chunks)
@@ -125,52 +125,39 @@ def _bounds(verts, ids):
 
 
 @njit(cache=True, nogil=True)
-def _halo_members(verts, faces, lo, hi):
-    """(C, V) and (C, F) masks: vertex i lies in chunk c's box [lo[c], hi[c]] or is a corner
-    of a face with a corner in it; face f has a corner in it (one chunk at a time, so each
-    chunk's rows stay in cache)."""
-    V, F, C = verts.shape[0], faces.shape[0], lo.shape[0]
-    member = np.zeros((C, V), np.bool_)
-    keep = np.zeros((C, F), np.bool_)
-    inside = np.zeros(V, np.bool_)
-    for c in range(C):
-        for i in range(V):
-            inside[i] = (
-                lo[c, 0] <= verts[i, 0] <= hi[c, 0]
-                and lo[c, 1] <= verts[i, 1] <= hi[c, 1]
-                and lo[c, 2] <= verts[i, 2] <= hi[c, 2]
-            )
-            member[c, i] = inside[i]
-        for f in range(F):
-            a, b, d = faces[f, 0], faces[f, 1], faces[f, 2]
-            if inside[a] or inside[b] or inside[d]:
-                keep[c, f] = True
-                member[c, a] = member[c, b] = member[c, d] = True
-    return member, keep
-
-
-@njit(cache=True, nogil=True)
-def _chunk_submesh(member, keep, faces, local):
-    """A chunk's vertex ids (ascending: ``member`` (V,)) and its faces (``keep`` (F,)) in
-    submesh indices (``local``: scratch, (V,) int64)."""
+def _chunk_submesh(verts, faces, lo, hi, inside, member, local):
+    """One chunk's submesh: its vertex ids (ascending), the vertices in the box [lo, hi] and
+    every corner of a face with a corner there, and those faces in submesh indices. One pass
+    over the vertices and one over the faces to mark them, one of each to gather; ``inside``,
+    ``member`` (V,) bool and ``local`` (V,) int64 are scratch, reused by every chunk."""
+    V, F = verts.shape[0], faces.shape[0]
+    for i in range(V):
+        inside[i] = (
+            lo[0] <= verts[i, 0] <= hi[0] and lo[1] <= verts[i, 1] <= hi[1] and lo[2] <= verts[i, 2] <= hi[2]
+        )
+        member[i] = inside[i]
+    m = 0
+    for f in range(F):
+        a, b, d = faces[f, 0], faces[f, 1], faces[f, 2]
+        if inside[a] or inside[b] or inside[d]:
+            member[a] = member[b] = member[d] = True
+            m += 1
     n = 0
-    for i in range(member.shape[0]):
+    for i in range(V):
         n += member[i]
     ids = np.empty(n, np.int64)
     n = 0
-    for i in range(member.shape[0]):
+    for i in range(V):
         if member[i]:
             ids[n] = i
             local[i] = n
             n += 1
-    m = 0
-    for f in range(keep.shape[0]):
-        m += keep[f]
     out = np.empty((m, 3), np.int64)
     m = 0
-    for f in range(keep.shape[0]):
-        if keep[f]:
-            out[m, 0], out[m, 1], out[m, 2] = local[faces[f, 0]], local[faces[f, 1]], local[faces[f, 2]]
+    for f in range(F):
+        a, b, d = faces[f, 0], faces[f, 1], faces[f, 2]
+        if inside[a] or inside[b] or inside[d]:
+            out[m, 0], out[m, 1], out[m, 2] = local[a], local[b], local[d]
             m += 1
     return ids, out
 
@@ -243,7 +230,7 @@ def split_mesh(verts, faces, owner, *, n_chunks: int, halo_mm: float) -> list[di
     ``faces`` (Fc, 3) local faces, ``own`` (N,) local indices of the owned vertices,
     ``own_ids`` (N,) their global ids (sorted).
     """
-    verts = validate.points3(verts, name="verts")
+    verts = validate.points3(verts, name="verts", finite=True)  # (the halo boxes compare them)
     faces = validate.faces3(faces, len(verts))
     owner = np.asarray(owner)
     if owner.shape != (len(verts),) or (owner.size and not np.issubdtype(owner.dtype, np.integer)):
@@ -254,19 +241,8 @@ def split_mesh(verts, faces, owner, *, n_chunks: int, halo_mm: float) -> list[di
         raise ValueError(f"halo_mm must be non-negative, got {halo_mm}")
     order = np.argsort(owner, kind="stable")  # ids ascending within each chunk
     bounds = np.searchsorted(owner[order], np.arange(n_chunks + 1))
-    # the halo box of each chunk is taken around its owned vertices themselves (an empty
-    # chunk's box holds nothing)
-    lo = np.full((n_chunks, 3), np.inf)
-    hi = np.full((n_chunks, 3), -np.inf)
-    for c in range(n_chunks):
-        own = order[bounds[c] : bounds[c + 1]]
-        if len(own):
-            box = _bounds(verts, own)
-            lo[c], hi[c] = box[0] - halo_mm, box[1] + halo_mm
-    # each chunk's box vertices, the faces with a corner among them and every corner of
-    # those, for all chunks in one pass over the vertices and one over the faces
     faces64 = faces.astype(np.int64, copy=False)
-    member, face_keep = _halo_members(verts, faces64, lo, hi)
+    inside, member = np.empty(len(verts), bool), np.empty(len(verts), bool)
     local = np.empty(len(verts), dtype=np.int64)  # global -> submesh index, reset per chunk
     chunks = []
     for c in range(n_chunks):
@@ -274,7 +250,11 @@ def split_mesh(verts, faces, owner, *, n_chunks: int, halo_mm: float) -> list[di
         if len(own_ids) == 0:
             chunks.append(_empty_chunk())
             continue
-        vertex_ids, sub_faces = _chunk_submesh(member[c], face_keep[c], faces64, local)
+        # the halo box is taken around the owned vertices themselves
+        lo, hi = _bounds(verts, own_ids)
+        vertex_ids, sub_faces = _chunk_submesh(
+            verts, faces64, lo - halo_mm, hi + halo_mm, inside, member, local
+        )
         chunks.append(
             {
                 "vertex_ids": vertex_ids,

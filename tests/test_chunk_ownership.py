@@ -218,3 +218,14 @@ def test_compiled_split_is_the_definition(mesh, n_chunks, halo_mm):
             continue
         for key, value in zip(("vertex_ids", "faces", "own", "own_ids"), want, strict=True):
             assert got[key].dtype == np.int64 and np.array_equal(got[key], value), key
+
+
+def test_split_refuses_coordinates_that_cannot_be_compared():
+    verts = np.zeros((6, 3))
+    verts[3, 1] = np.nan
+    with pytest.raises(ValueError, match="verts"):
+        meshchunks.balanced_owner(verts, 2)
+    with pytest.raises(ValueError, match="verts"):
+        meshchunks.split_mesh(
+            verts, np.zeros((0, 3), np.int64), np.zeros(6, np.int64), n_chunks=1, halo_mm=1.0
+        )

@@ -726,8 +726,8 @@ def _fingerprint_by_hand(root: Path) -> str:
 
 def test_check_and_fingerprint_read_each_chunk_once(tmp_path, monkeypatch):
     """The cohort's planning checks a store and takes its fingerprint in one read of its files;
-    the fingerprint is the same as alone, and a damaged or linked chunk still fails the check
-    (the linked one is never opened)."""
+    the fingerprint is the same as alone and as its definition, changes with any byte of the
+    metadata or of a chunk, and a damaged chunk still fails the check by name."""
     store = sphere_store(tmp_path / "S0.zarr", 9.0)
     chunks = chunk_files(store)
     assert len(chunks) >= 3
@@ -755,16 +755,47 @@ def test_check_and_fingerprint_read_each_chunk_once(tmp_path, monkeypatch):
     meta.write_text(text)
     assert rs.store_fingerprint(store) == before
 
-    chunks[1].write_bytes(chunks[1].read_bytes()[:-1] + b"\x00")
-    with pytest.raises(
-        ValueError, match=f"chunk 0/{chunks[1].relative_to(store / '0').as_posix()} is damaged"
-    ):
+    key = chunks[0].relative_to(store / "0").as_posix()
+    good = chunks[0].read_bytes()
+    chunks[0].write_bytes(good[:-1] + bytes([good[-1] ^ 1]))
+    assert rs.store_fingerprint(store) != before  # a chunk's byte changes it too
+    with pytest.raises(ValueError, match=f"chunk 0/{key} is damaged"):
         verify_store(store, fingerprint=True)
-    target = tmp_path / "elsewhere.bin"
-    target.write_bytes(chunks[2].read_bytes())
-    chunks[2].unlink()
-    chunks[2].symlink_to(target)
-    opened.clear()
-    with pytest.raises(ValueError, match="is damaged"):
-        verify_store(store, fingerprint=True)
-    assert chunks[2] not in opened and target not in opened
+    chunks[0].write_bytes(good)
+    assert verify_store(store, fingerprint=True)["fingerprint"] == before
+
+
+@pytest.mark.parametrize("where", ["chunk", "array folder", "other file"])
+def test_a_link_anywhere_in_a_store_is_refused_unread(tmp_path, monkeypatch, where):
+    """A store written by ctc-cad holds no links: a linked chunk, array folder or any other
+    file (which could point at another store, a device or /proc) fails the check by name, and
+    no file is read before it does."""
+    store = sphere_store(tmp_path / "S0.zarr", 9.0)
+    elsewhere = tmp_path / "elsewhere"
+    if where == "chunk":
+        link = chunk_files(store)[1]
+        elsewhere.write_bytes(link.read_bytes())
+        link.unlink()
+        link.symlink_to(elsewhere)
+    elif where == "array folder":
+        link = store / "0"
+        shutil.move(link, elsewhere)
+        link.symlink_to(elsewhere, target_is_directory=True)
+    else:
+        link = store / "notes"
+        elsewhere.write_bytes(b"x" * 64)
+        link.symlink_to(elsewhere)
+    opened: list[Path] = []
+    real_open = Path.open
+
+    def counting_open(self, mode="r", *args, **kwargs):
+        if "b" in mode:
+            opened.append(Path(self))
+        return real_open(self, mode, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "open", counting_open)
+    rel = link.relative_to(store).as_posix()
+    for fingerprint in (False, True):
+        with pytest.raises(ValueError, match=f": {rel} is a symbolic link"):
+            verify_store(store, fingerprint=fingerprint)
+    assert opened == []
