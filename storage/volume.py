@@ -926,19 +926,15 @@ def _hash_store(root, wanted: set, *, fingerprint: bool) -> tuple[str | None, di
     hashes = {}
     for path in paths:
         rel = relpath(path, root)
-        own = hashlib.blake2b(digest_size=8) if rel in wanted else None
+        if rel in wanted:  # a listed chunk enters the fingerprint by its own hash
+            hashes[rel] = _chunk_hash(path)
+            if fingerprint:
+                whole.update(rel.encode() + b"\0h" + hashes[rel].encode())
+            continue
+        whole.update(rel.encode() + b"\0b")
         with path.open("rb") as f:
-            if fingerprint:
-                whole.update(rel.encode() + (b"\0h" if own is not None else b"\0b"))
             for block in iter(lambda: f.read(1 << 20), b""):
-                if own is not None:
-                    own.update(block)
-                elif fingerprint:
-                    whole.update(block)
-        if own is not None:
-            hashes[rel] = own.hexdigest()
-            if fingerprint:
-                whole.update(hashes[rel].encode())
+                whole.update(block)
     return (whole.hexdigest() if fingerprint else None), hashes
 
 

@@ -241,7 +241,6 @@ def split_mesh(verts, faces, owner, *, n_chunks: int, halo_mm: float) -> list[di
         raise ValueError(f"halo_mm must be non-negative, got {halo_mm}")
     order = np.argsort(owner, kind="stable")  # ids ascending within each chunk
     bounds = np.searchsorted(owner[order], np.arange(n_chunks + 1))
-    faces64 = faces.astype(np.int64, copy=False)
     inside, member = np.empty(len(verts), bool), np.empty(len(verts), bool)
     local = np.empty(len(verts), dtype=np.int64)  # global -> submesh index, reset per chunk
     chunks = []
@@ -253,7 +252,7 @@ def split_mesh(verts, faces, owner, *, n_chunks: int, halo_mm: float) -> list[di
         # the halo box is taken around the owned vertices themselves
         lo, hi = _bounds(verts, own_ids)
         vertex_ids, sub_faces = _chunk_submesh(
-            verts, faces64, lo - halo_mm, hi + halo_mm, inside, member, local
+            verts, faces, lo - halo_mm, hi + halo_mm, inside, member, local
         )
         chunks.append(
             {

@@ -724,22 +724,29 @@ def _fingerprint_by_hand(root: Path) -> str:
     return h.hexdigest()
 
 
-def test_check_and_fingerprint_read_each_chunk_once(tmp_path, monkeypatch):
+@pytest.fixture
+def opened(monkeypatch) -> list[Path]:
+    """The files opened for reading bytes from now on (Path.open in a binary mode), in order."""
+    seen: list[Path] = []
+    real_open = Path.open
+
+    def counting_open(self, mode="r", *args, **kwargs):
+        if "b" in mode:
+            seen.append(Path(self))
+        return real_open(self, mode, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "open", counting_open)
+    return seen
+
+
+def test_check_and_fingerprint_read_each_chunk_once(tmp_path, opened):
     """The cohort's planning checks a store and takes its fingerprint in one read of its files;
     the fingerprint is the same as alone and as its definition, changes with any byte of the
     metadata or of a chunk, and a damaged chunk still fails the check by name."""
     store = sphere_store(tmp_path / "S0.zarr", 9.0)
     chunks = chunk_files(store)
     assert len(chunks) >= 3
-    opened: list[Path] = []
-    real_open = Path.open
-
-    def counting_open(self, mode="r", *args, **kwargs):
-        if "b" in mode:
-            opened.append(Path(self))
-        return real_open(self, mode, *args, **kwargs)
-
-    monkeypatch.setattr(Path, "open", counting_open)
+    opened.clear()  # (what making the store opened)
     report = verify_store(store, fingerprint=True)
     assert report["verified"] and report["chunks"] >= len(chunks)
     for c in chunks:
@@ -766,7 +773,7 @@ def test_check_and_fingerprint_read_each_chunk_once(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("where", ["chunk", "array folder", "other file"])
-def test_a_link_anywhere_in_a_store_is_refused_unread(tmp_path, monkeypatch, where):
+def test_a_link_anywhere_in_a_store_is_refused_unread(tmp_path, opened, where):
     """A store written by ctc-cad holds no links: a linked chunk, array folder or any other
     file (which could point at another store, a device or /proc) fails the check by name, and
     no file is read before it does."""
@@ -785,16 +792,8 @@ def test_a_link_anywhere_in_a_store_is_refused_unread(tmp_path, monkeypatch, whe
         link = store / "notes"
         elsewhere.write_bytes(b"x" * 64)
         link.symlink_to(elsewhere)
-    opened: list[Path] = []
-    real_open = Path.open
-
-    def counting_open(self, mode="r", *args, **kwargs):
-        if "b" in mode:
-            opened.append(Path(self))
-        return real_open(self, mode, *args, **kwargs)
-
-    monkeypatch.setattr(Path, "open", counting_open)
     rel = link.relative_to(store).as_posix()
+    opened.clear()  # (what making the store and the link opened)
     for fingerprint in (False, True):
         with pytest.raises(ValueError, match=f": {rel} is a symbolic link"):
             verify_store(store, fingerprint=fingerprint)
