@@ -45,7 +45,7 @@ def main(argv=None):
     raw, psf = parse_estimator("adaptive"), parse_estimator("adaptive-psf")
     parts = wd._split_surface(surf, args.chunks, psf.radius_mm + wd.HALO_MARGIN_MM)
     passes: list = []
-    plain = psf_module.psf_corrected_shape
+    plain = psf_module.blur_terms
 
     def timed_correction(verts, normals, graph, seeds, shape_at, **kw):
         def timed_shape_at(ids):
@@ -59,7 +59,7 @@ def main(argv=None):
         passes.append(("total", time.process_time() - t))
         return out
 
-    psf_module.psf_corrected_shape = timed_correction  # adaptive_curvature imports it per call
+    psf_module.blur_terms = timed_correction  # adaptive_blur_terms imports it per call
     keys = ("split", "split_kernel", "sigma", "adaptive", "adaptive-psf", "own", "halo", "rest", "kernel")
     rows: dict[str, list] = {k: [] for k in keys}
     kernel = parse_estimator("kernel")

@@ -42,9 +42,8 @@ def task_seconds(store: str, surf: dict, method: str) -> dict:
     c = time.process_time()
     merged = {}
     for est in ests:
-        own_psf = psf if getattr(est, "psf", False) else None
-        chunks = [wd._curvature_chunk(p, est, store, own_psf) for p in parts]
-        merged[est.name] = wd._merge_curvature(surf, chunks)
+        chunks = [wd._curvature_chunk(p, est, store) for p in parts]
+        merged[est.name] = wd._merge_curvature(surf, chunks, est, psf if getattr(est, "psf", False) else None)
     t["curvature"] = time.process_time() - c
     c = time.process_time()
     bound = wd.candidate_boundary_mm(ests)

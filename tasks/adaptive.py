@@ -52,7 +52,9 @@ from .patch import _as_points, local_frames
 
 __all__ = [
     "ADAPTIVE_DEFAULTS",
+    "adaptive_blur_terms",
     "adaptive_curvature",
+    "corrected_curvature",
     "normal_fit_curvature",
     "oriented_mesh_normals",
     "reach_mm",
@@ -743,7 +745,7 @@ def adaptive_curvature(
         Seeds per block (bounds memory; the result does not depend on it).
     psf_sigma : float or None
         The scan's PSF sigma (mm, ``tasks.psf.psf_sigma``): undo the blur's shift of the
-        iso-surface (``tasks.psf.psf_corrected_shape``; the estimator ``adaptive-psf``). None
+        iso-surface (``tasks.psf.blur_terms``, ``tasks.psf.apply_blur``; the estimator ``adaptive-psf``). None
         or 0: the uncorrected estimator, bitwise. The correction reads the estimator's own H
         up to ``r_fine`` beyond each seed (a chunk needs that much more halo).
     psf_hess_mm : float, optional
@@ -756,18 +758,8 @@ def adaptive_curvature(
         ``k1, k2, H, K`` (mm^-1, lumen convention), ``radius`` (second-pass radius),
         ``n_samples`` (vertices, or cells on the coarse level), ``seeds``.
     """
-    from .neighbourhood import prepare_graph
-
-    _check_parameters(r0, c, r_min, r_max, r_fine, cell_mm, sigma_frac, blend, thin, block_size, crest)
-    verts = _as_points(verts, "verts")
-    normals = _as_points(normals, "normals")
-    if normals.shape != verts.shape:
-        raise ValueError(f"normals shape {normals.shape} does not match verts {verts.shape}")
     if psf_sigma is not None and not (np.isfinite(psf_sigma) and 0.0 <= psf_sigma <= 3.0):
         raise ValueError(f"psf_sigma must be None or a PSF sigma in 0..3 mm, got {psf_sigma!r}")
-    mesh_n = normals if faces is None else oriented_mesh_normals(verts, faces, normals)
-    seeds = np.arange(len(verts)) if seeds is None else np.asarray(seeds, dtype=np.int64).ravel()
-    graph = prepare_graph(verts, indptr, indices)  # once for all blocks
     params = {
         "r0": r0,
         "c": c,
@@ -782,30 +774,80 @@ def adaptive_curvature(
         "block_size": block_size,
     }
     if psf_sigma:  # None or 0: the uncorrected estimator, bitwise
-        from .psf import psf_corrected_shape
-
-        cache: dict = {}  # the mesh's edge lengths and coarse cells, made once for both calls
-
-        def shape_at(ids):
-            # the r_fine neighbourhoods the fine pass searched are kept for the Hessian fit
-            kept: list = []
-            out = _shape_operators(verts, normals, mesh_n, graph, ids, keep=kept, cache=cache, **params)
-            return (*out, kept)
-
-        Sop, radius, n_samples = psf_corrected_shape(
-            verts,
-            normals,
-            graph,
-            seeds,
-            shape_at,
-            sigma=float(psf_sigma),
-            fine_mm=r_fine,
-            hess_mm=psf_hess_mm,
+        terms = adaptive_blur_terms(
+            verts, normals, indptr, indices, seeds=seeds, faces=faces, psf_hess_mm=psf_hess_mm, **params
         )
-    else:
-        Sop, radius, n_samples = _shape_operators(verts, normals, mesh_n, graph, seeds, **params)
+        return corrected_curvature(terms, float(psf_sigma))
+    verts, normals, mesh_n, graph, seeds = _prepared(verts, normals, indptr, indices, seeds, faces, params)
+    Sop, radius, n_samples = _shape_operators(verts, normals, mesh_n, graph, seeds, **params)
     k1, k2, H, K = _principal(Sop[:, 0], Sop[:, 1], Sop[:, 2])
     return {"k1": k1, "k2": k2, "H": H, "K": K, "radius": radius, "n_samples": n_samples, "seeds": seeds}
+
+
+def adaptive_blur_terms(
+    verts, normals, indptr, indices, *, seeds=None, faces=None, psf_hess_mm=None, **params
+):
+    """``adaptive-psf`` before its PSF sigma is known (``tasks.psf.blur_terms``).
+
+    Takes :func:`adaptive_curvature`'s arguments but ``psf_sigma``; returns a dict of (S,)
+    arrays: the uncorrected shape operator ``sop_a, sop_b, sop_c``, the Hessian of H
+    ``hess_a, hess_b, hess_c`` (NaN where not fitted), ``radius``, ``n_samples`` and
+    ``seeds``, each row of one seed. :func:`corrected_curvature` of it with ``sigma`` is
+    ``adaptive_curvature(..., psf_sigma=sigma)`` bit for bit, so the distributed workflow
+    fits the chunks while the sigma task measures the blur.
+    """
+    from .psf import blur_terms
+
+    params = {**ADAPTIVE_DEFAULTS, "block_size": 16384, **params}
+    verts, normals, mesh_n, graph, seeds = _prepared(verts, normals, indptr, indices, seeds, faces, params)
+    cache: dict = {}  # the mesh's edge lengths and coarse cells, made once for both calls
+
+    def shape_at(ids):
+        # the r_fine neighbourhoods the fine pass searched are kept for the Hessian fit
+        kept: list = []
+        out = _shape_operators(verts, normals, mesh_n, graph, ids, keep=kept, cache=cache, **params)
+        return (*out, kept)
+
+    Sop, radius, n_samples, hess = blur_terms(
+        verts, normals, graph, seeds, shape_at, fine_mm=params["r_fine"], hess_mm=psf_hess_mm
+    )
+    out = {f"sop_{k}": Sop[:, j] for j, k in enumerate("abc")}
+    out.update({f"hess_{k}": hess[:, j] for j, k in enumerate("abc")})
+    return {**out, "radius": radius, "n_samples": n_samples, "seeds": seeds}
+
+
+def corrected_curvature(terms, sigma: float) -> dict:
+    """:func:`adaptive_curvature`'s result from :func:`adaptive_blur_terms` (or the same
+    columns merged from mesh chunks) and the scan's PSF sigma (mm; 0: the uncorrected
+    estimator, bit for bit)."""
+    from .psf import apply_blur
+
+    if not (np.isfinite(sigma) and 0.0 <= sigma <= 3.0):
+        raise ValueError(f"sigma must be a PSF sigma in 0..3 mm, got {sigma!r}")
+    Sop = np.column_stack([np.asarray(terms[f"sop_{k}"], dtype=np.float64) for k in "abc"])
+    if sigma:
+        hess = np.column_stack([np.asarray(terms[f"hess_{k}"], dtype=np.float64) for k in "abc"])
+        Sop = apply_blur(Sop, hess, float(sigma))
+    k1, k2, H, K = _principal(Sop[:, 0], Sop[:, 1], Sop[:, 2])
+    out = {"k1": k1, "k2": k2, "H": H, "K": K, "radius": terms["radius"], "n_samples": terms["n_samples"]}
+    if "seeds" in terms:
+        out["seeds"] = terms["seeds"]
+    return out
+
+
+def _prepared(verts, normals, indptr, indices, seeds, faces, params):
+    """Checked inputs, the mesh normals of the wide fits, the seeds and the search graph."""
+    from .neighbourhood import prepare_graph
+
+    _check_parameters(**params)
+    verts = _as_points(verts, "verts")
+    normals = _as_points(normals, "normals")
+    if normals.shape != verts.shape:
+        raise ValueError(f"normals shape {normals.shape} does not match verts {verts.shape}")
+    mesh_n = normals if faces is None else oriented_mesh_normals(verts, faces, normals)
+    seeds = np.arange(len(verts)) if seeds is None else np.asarray(seeds, dtype=np.int64).ravel()
+    graph = prepare_graph(verts, indptr, indices)  # once for all blocks
+    return verts, normals, mesh_n, graph, seeds
 
 
 def _shape_operators(

@@ -30,7 +30,7 @@ from . import validate
 from .methods import DEFAULT_METHODS, Estimator, parse_estimator, parse_methods
 from .types import CURVATURE_FIELDS, CurvatureTable, SurfaceMesh
 
-__all__ = ["prepare_surface", "estimate", "surface_curvature", "CURVATURE_FIELDS"]
+__all__ = ["prepare_surface", "estimate", "blur_terms", "with_sigma", "surface_curvature", "CURVATURE_FIELDS"]
 
 
 def prepare_surface(hu, *, spacing, origin=(0.0, 0.0, 0.0), level=None, block_shape=None) -> SurfaceMesh:
@@ -203,6 +203,37 @@ def estimate(
                 seeds=seeds,
                 **kw,
             )
+    return CurvatureTable(estimator.name, {k: np.asarray(v) for k, v in out.items()})
+
+
+def blur_terms(mesh: SurfaceMesh, estimator: Estimator | str, *, seeds=None) -> dict:
+    """An ``adaptive-psf`` estimator at ``seeds`` before the dataset's PSF sigma is known: the
+    (S,) columns of ``tasks.adaptive.adaptive_blur_terms`` (chunk-local ``seeds`` among them).
+    ``with_sigma(estimator, terms, sigma)`` is ``estimate(mesh, estimator, seeds=seeds,
+    psf_sigma_mm=sigma)`` bit for bit, also on the terms of mesh chunks merged per vertex: the
+    distributed workflow's chunks do not wait for the sigma task."""
+    from .adaptive import adaptive_blur_terms
+
+    if isinstance(estimator, str):
+        estimator = parse_estimator(estimator)
+    if not (estimator.kind == "adaptive" and estimator.psf):
+        raise ValueError(f"blur terms are adaptive-psf's, not {estimator.name!r}'s")
+    seeds = np.arange(len(mesh.verts)) if seeds is None else np.asarray(seeds, dtype=np.int64)
+    indptr, indices = mesh.adjacency
+    return adaptive_blur_terms(
+        mesh.verts, mesh.normals, indptr, indices, seeds=seeds, faces=mesh.faces, r_max=estimator.r1
+    )
+
+
+def with_sigma(estimator: Estimator | str, terms, sigma: float) -> CurvatureTable:
+    """The curvature table of :func:`blur_terms` (``terms``: its columns, or theirs merged
+    from chunks) corrected for the PSF sigma (mm; 0: the uncorrected estimator)."""
+    from .adaptive import corrected_curvature
+
+    if isinstance(estimator, str):
+        estimator = parse_estimator(estimator)
+    out = corrected_curvature(terms, float(sigma))
+    out["psf_sigma"] = np.full(len(out["H"]), float(sigma))
     return CurvatureTable(estimator.name, {k: np.asarray(v) for k, v in out.items()})
 
 

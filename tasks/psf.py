@@ -49,12 +49,13 @@ __all__ = [
     "TISSUE_SIDE",
     "add_profiles",
     "applied_sigma",
+    "apply_blur",
+    "blur_terms",
     "blur_weight",
     "edge_profile",
     "hessian_of_field",
     "profile_picks",
     "profile_vertices",
-    "psf_corrected_shape",
     "psf_sigma",
     "undo_blur",
 ]
@@ -282,30 +283,31 @@ def blur_weight(kmax: np.ndarray, sigma: float, gate: tuple[float, float] | None
     return np.clip((hi - x) / (hi - lo), 0.0, 1.0)
 
 
-def psf_corrected_shape(
+def blur_terms(
     verts: np.ndarray,
     normals: np.ndarray,
     graph,
     seeds: np.ndarray,
-    shape_at: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]],
+    shape_at: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray, list]],
     *,
-    sigma: float,
     fine_mm: float,
     hess_mm: float | None = None,
-    gate: tuple[float, float] | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Blur-corrected shape operators of ``seeds`` from an estimator's own (``shape_at``).
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What the blur correction of ``seeds`` needs of an estimator, before sigma is known.
 
     ``shape_at(ids)`` returns ``(Sop (n, 3), radius (n,), n_samples (n,), kept)`` (Sop in the
     frames ``local_frames(normals[ids])``, each row independent of the others; ``kept`` a list
     of ``(nbhd, rows)``: the ``fine_mm`` neighbourhoods it searched and the rows of them that
-    are its vertex-level seeds, reused here; or empty). The Hessian of H is
-    fitted for the seeds whose patch radius is at most ``fine_mm`` (the weakly curved wall,
-    patches beyond it, gets the parallel-surface term alone: its H varies too slowly for the
-    Hessian term to matter), on a disc of radius ``clip(radius, hess_mm, fine_mm)``, which
-    needs ``shape_at`` on every vertex of those discs (a chunk needs ``fine_mm`` more halo).
-    Returns the same three arrays for ``seeds``, Sop corrected by :func:`undo_blur` and
-    weighted by :func:`blur_weight`.
+    are its vertex-level seeds, reused here; or empty). The Hessian of H is fitted for the
+    seeds whose patch radius is at most ``fine_mm`` (the weakly curved wall, patches beyond
+    it, gets the parallel-surface term alone: its H varies too slowly for the Hessian term to
+    matter), on a disc of radius ``clip(radius, hess_mm, fine_mm)``, which needs ``shape_at``
+    on every vertex of those discs (a chunk needs ``fine_mm`` more halo).
+
+    Returns ``(Sop, radius, n_samples, hess)`` for ``seeds``: the estimator's own values and
+    the Hessian ``(A, B, C)`` in the same frames (NaN where not fitted). None of it depends on
+    sigma, so the distributed workflow computes it while sigma is being measured and
+    :func:`apply_blur` finishes it.
     """
     from .neighbourhood import pseudo_geodesic_neighbourhood
 
@@ -314,12 +316,11 @@ def psf_corrected_shape(
         raise ValueError(f"hess_mm must be in (0, {fine_mm}] mm, got {hess_mm}")
     seeds = np.asarray(seeds, dtype=np.int64)
     Sop, radius, n_samples, kept = shape_at(seeds)
-    a, b, c = Sop[:, 0], Sop[:, 1], Sop[:, 2]
-    H = 0.5 * (a + c)
-    kmax = np.abs(H) + np.sqrt(np.maximum(H * H - (a * c - b * b), 0.0))
-    w = blur_weight(kmax, sigma, gate)
+    H = 0.5 * (Sop[:, 0] + Sop[:, 2])
     hess = np.full((len(seeds), 3), np.nan)
-    fine = np.flatnonzero((radius <= fine_mm) & (w > 0))
+    # every fine seed, whatever its blur weight will be (a crest the weight leaves alone
+    # costs one fit more; sigma is not known yet)
+    fine = np.flatnonzero(radius <= fine_mm)
     if len(fine):
         cap = min(fine_mm, PSF_DEFAULTS["hess_cap_mm"])
         blocks = _kept_rows(kept, seeds[fine]) if cap == fine_mm else None
@@ -339,8 +340,58 @@ def psf_corrected_shape(
         rho = np.clip(radius[fine], hess_mm, cap)
         for nb, rows, at in blocks:
             hess[fine[at]] = hessian_of_field(verts, normals, field, nb, rho[at], rows=rows)
-    out = Sop + w[:, None] * (undo_blur(Sop, hess, sigma) - Sop)
-    return out, radius, n_samples
+    return Sop, radius, n_samples, hess
+
+
+def apply_blur(
+    Sop: np.ndarray, hess: np.ndarray, sigma: float, gate: tuple[float, float] | None = None
+) -> np.ndarray:
+    """The blur-corrected shape operators from :func:`blur_terms`' ``Sop`` and ``hess``:
+    :func:`undo_blur`, weighted by :func:`blur_weight` (a seed of weight 0 keeps ``Sop`` bit
+    for bit, its Hessian unread). One compiled pass over the rows: on a whole paper-scale mesh
+    (the merge task) the numpy form's temporaries cost more than the arithmetic."""
+    lo, hi = PSF_DEFAULTS["gate"] if gate is None else gate
+    Sop = np.ascontiguousarray(Sop, dtype=np.float64)
+    hess = np.ascontiguousarray(hess, dtype=np.float64)
+    if Sop.ndim != 2 or Sop.shape[1] != 3 or hess.shape != Sop.shape:
+        raise ValueError(f"Sop and hess must be (S, 3) arrays, got {Sop.shape} and {hess.shape}")
+    out = np.empty_like(Sop)
+    _apply_blur_rows(Sop, hess, float(sigma), float(sigma) ** 2, float(lo), float(hi), out)
+    return out
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _apply_blur_rows(Sop, hess, sigma, s2, lo, hi, out):
+    # blur_weight and undo_blur row by row, in their operations' order (tests compare them)
+    big = 1.7976931348623157e308  # nan_to_num's image of an infinite Hessian
+    for i in range(Sop.shape[0]):
+        a, b, c = Sop[i, 0], Sop[i, 1], Sop[i, 2]
+        H = 0.5 * (a + c)
+        d = H * H - (a * c - b * b)
+        if d < 0.0:
+            d = 0.0
+        kmax = abs(H) + np.sqrt(d)
+        x = sigma * (np.inf if np.isnan(kmax) else kmax)
+        w = (hi - x) / (hi - lo)
+        if w < 0.0:
+            w = 0.0
+        elif w > 1.0:
+            w = 1.0
+        ma, mb, mc = 1.0 + s2 * H * a, s2 * H * b, 1.0 + s2 * H * c
+        det = ma * mc - mb * mb
+        if det > 0.05:
+            ia, ib, ic = mc / det, -mb / det, ma / det
+            ua, ub, uc = a * ia + b * ib, a * ib + b * ic, b * ib + c * ic
+        else:  # no parallel pre-image: the measurement as it is
+            ua, ub, uc = a, b, c
+        if w > 0.0:  # the Hessian of a seed the weight leaves alone is never read
+            h = (hess[i, 0], hess[i, 1], hess[i, 2])
+            ua -= s2 * (0.0 if np.isnan(h[0]) else max(-big, min(big, h[0])))
+            ub -= s2 * (0.0 if np.isnan(h[1]) else max(-big, min(big, h[1])))
+            uc -= s2 * (0.0 if np.isnan(h[2]) else max(-big, min(big, h[2])))
+        out[i, 0] = a + w * (ua - a)
+        out[i, 1] = b + w * (ub - b)
+        out[i, 2] = c + w * (uc - c)
 
 
 #: Signed-distance window (mm, along the normal into the lumen) and bin width of the edge

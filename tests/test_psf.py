@@ -16,14 +16,16 @@ from chunk_helpers import chunked_estimate
 from scipy import optimize, stats
 from skimage.measure import marching_cubes
 
+from ctc_cad.tasks import meshchunks
 from ctc_cad.tasks.adaptive import adaptive_curvature
-from ctc_cad.tasks.methods import parse_estimator
+from ctc_cad.tasks.methods import parse_estimator, parse_methods
 from ctc_cad.tasks.neighbourhood import mesh_adjacency, pseudo_geodesic_neighbourhood
-from ctc_cad.tasks.pipeline import estimate, prepare_surface
+from ctc_cad.tasks.pipeline import blur_terms, estimate, prepare_surface, with_sigma
 from ctc_cad.tasks.psf import (
     PROFILE_BIN_MM,
     PROFILE_WINDOW_MM,
     add_profiles,
+    apply_blur,
     blur_weight,
     edge_profile,
     hessian_of_field,
@@ -33,6 +35,8 @@ from ctc_cad.tasks.psf import (
     undo_blur,
 )
 from ctc_cad.tasks.surface import mesh_vertex_normals
+from ctc_cad.tasks.types import SurfaceMesh
+from ctc_cad.workflows.dataset import dataset_graph
 
 pa = load_benchmark("phantom_accuracy")
 
@@ -461,6 +465,25 @@ def test_chunked_equals_unchunked():
     for key in ("k1", "k2", "H", "K"):
         np.testing.assert_allclose(merged[key], whole[key], rtol=1e-10, atol=1e-12, equal_nan=True)
     assert not np.allclose(whole["H"], estimate(v, n, f, "adaptive")["H"])
+    # the workflow's form: the chunks' sigma-free terms merged, then corrected, is the chunks
+    # run with sigma known, bit for bit (and sigma 0 is the uncorrected estimator)
+    owner = meshchunks.balanced_owner(v, 5)
+    parts = meshchunks.split_mesh(v, f, owner, n_chunks=5, halo_mm=est.radius_mm + 1.0)
+    ids, terms = [], []
+    for p in (p for p in parts if len(p["own"])):
+        mesh = SurfaceMesh(verts=v[p["vertex_ids"]], faces=p["faces"], normals=n[p["vertex_ids"]])
+        ids.append(p["own_ids"])
+        terms.append({k: x for k, x in blur_terms(mesh, est, seeds=p["own"]).items() if k != "seeds"})
+    late = with_sigma(est, meshchunks.merge_chunk_values(len(v), ids, terms), 0.7)
+    for key in ("k1", "k2", "H", "K"):
+        np.testing.assert_array_equal(late[key], merged[key])
+    assert np.all(late["psf_sigma"] == 0.7)
+    off = with_sigma(est, meshchunks.merge_chunk_values(len(v), ids, terms), 0.0)
+    np.testing.assert_array_equal(
+        off["H"], chunked_estimate(v, n, f, parse_estimator("adaptive"), n_chunks=5)["H"]
+    )
+    with pytest.raises(ValueError, match="adaptive-psf's"):
+        blur_terms(SurfaceMesh(verts=v, faces=f, normals=n), "adaptive")
 
 
 def test_workflow_measures_sigma_once_and_equals_the_unchunked_pipeline(tmp_path):
@@ -475,6 +498,22 @@ def test_workflow_measures_sigma_once_and_equals_the_unchunked_pipeline(tmp_path
     from ctc_cad.workflows.synth import synth_cohort
 
     store = sorted(synth_cohort(tmp_path / "data", patients=1, seed=11, scale="test"))[0]
+    # the chunks do not wait for the sigma task: only the merge reads it
+    g = dataset_graph(store, tmp_path / "g", parse_methods("adaptive-psf"), finish=False)
+    merge = g["merged"]["adaptive-psf"]
+    deps = merge.__dask_graph__().get_all_dependencies()
+
+    def upstream(key):
+        seen, todo = set(), [key]
+        while todo:
+            for d in deps[todo.pop()] - seen:
+                seen.add(d)
+                todo.append(d)
+        return seen
+
+    chunks = [k for k in deps if str(k).startswith("curvature-adaptive-psf-")]
+    assert len(chunks) >= 2 and g["psf"].key in deps[merge.key]
+    assert not any(g["psf"].key in upstream(k) for k in chunks)
     summary = run_cohort(
         [store],
         tmp_path / "out",
@@ -601,3 +640,35 @@ def test_agrees_on_an_axis_flipped_volume(axis):
     assert ok.sum() > 500
     rel = np.abs(a["H"][match[ok]] - b["H"][ok]) / np.abs(a["H"][match[ok]])
     assert np.median(rel) <= 0.01
+
+
+def test_compiled_correction_is_the_weighted_undo_blur():
+    """``apply_blur`` (one compiled pass, the merge task's) is ``undo_blur`` weighted by
+    ``blur_weight`` bit for bit: random shape operators with failed rows (NaN), saddles too
+    sharp for the parallel term (det <= 0.05), weights 0, partial and 1, missing and infinite
+    Hessians; a seed of weight 0 keeps its measurement and never reads its Hessian."""
+    rng = np.random.default_rng(5)
+    n = 4000
+    Sop = rng.normal(0.0, 0.4, (n, 3)) * rng.choice([0.05, 0.5, 2.0], (n, 1))
+    Sop[:40] = np.nan
+    Sop[40:80] = [[3.0, 0.0, -3.0]]  # sharp saddle: det <= 0.05 at sigma 0.7
+    hess = rng.normal(0.0, 0.02, (n, 3))
+    hess[rng.random(n) < 0.2] = np.nan
+    hess[80:90, 1] = np.inf
+    for sigma in (0.35, 0.7, 1.4):
+        a, b, c = Sop.T
+        H = 0.5 * (a + c)
+        kmax = np.abs(H) + np.sqrt(np.maximum(H * H - (a * c - b * b), 0.0))
+        w = blur_weight(kmax, sigma)
+        assert (w == 0).any() and (w == 1).any() and ((w > 0) & (w < 1)).any()
+        with np.errstate(over="ignore"):  # sigma^2 times nan_to_num's image of inf
+            ref = Sop + w[:, None] * (undo_blur(Sop, np.where((w > 0)[:, None], hess, np.nan), sigma) - Sop)
+        got = apply_blur(Sop, hess, sigma)
+        np.testing.assert_array_equal(got, ref)
+        off = w == 0
+        np.testing.assert_array_equal(got[off], Sop[off])
+        poked = hess.copy()
+        poked[off] = 1e6  # never read where the weight is 0
+        np.testing.assert_array_equal(apply_blur(Sop, poked, sigma), got)
+    with pytest.raises(ValueError, match=r"\(S, 3\)"):
+        apply_blur(Sop[:, :2], hess[:, :2], 0.7)

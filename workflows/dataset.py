@@ -160,22 +160,24 @@ def _select(parts, i):
     return parts if isinstance(parts, Failure) else parts[i]
 
 
-def _curvature_chunk(part: dict, estimator: Estimator, store: str, psf: dict | None = None) -> dict:
-    """Curvature of one chunk's own vertices by one estimator (``psf``: the dataset's
-    :func:`_psf_sigma`, for ``adaptive-psf``)."""
-    from ctc_cad.tasks.pipeline import estimate
+def _curvature_chunk(part: dict, estimator: Estimator, store: str) -> dict:
+    """Curvature of one chunk's own vertices by one estimator; for ``adaptive-psf`` what it
+    computes before the dataset's PSF sigma is known (``tasks.pipeline.blur_terms``: the merge
+    task corrects the merged terms, so the chunks need not wait for the sigma task)."""
+    from ctc_cad.tasks.pipeline import blur_terms, estimate
 
     t0 = time.perf_counter()
-    psf_sigma_mm = None if psf is None else psf["sigma_mm"]
     if len(part["own"]) == 0:
         return {"own_ids": part["own_ids"], "values": {}, "seconds": 0.0}
     mesh = part["mesh"]
     if estimator.kind == "kernel":
         volume, spacing, origin = _volume_region(store, mesh.verts[part["own"]], mesh.colonic_tagged)
         vals = estimate(mesh, estimator, seeds=part["own"], volume=volume, spacing=spacing, origin=origin)
+    elif estimator.psf:
+        vals = blur_terms(mesh, estimator, seeds=part["own"])
     else:
-        vals = estimate(mesh, estimator, seeds=part["own"], psf_sigma_mm=psf_sigma_mm)
-    vals = vals.drop("seeds")  # chunk-local vertex indices: meaningless once merged
+        vals = estimate(mesh, estimator, seeds=part["own"])
+    vals = {k: v for k, v in vals.items() if k != "seeds"}  # chunk-local indices: meaningless once merged
     return {"own_ids": part["own_ids"], "values": vals, "seconds": time.perf_counter() - t0}
 
 
@@ -243,15 +245,24 @@ def _psf_sigma(store: str, surf: dict) -> dict:
     }
 
 
-def _merge_curvature(surf: dict, chunk_results: list) -> dict:
-    """One estimator's chunks as one :class:`CurvatureTable` over every vertex (``values``)."""
+def _merge_curvature(surf: dict, chunk_results: list, estimator: Estimator, psf: dict | None = None) -> dict:
+    """One estimator's chunks as one :class:`CurvatureTable` over every vertex (``values``);
+    an ``adaptive-psf`` estimator's merged terms corrected for the sigma task's ``psf``."""
+    from ctc_cad.tasks.pipeline import with_sigma
+
+    t0 = time.perf_counter()
     values = meshchunks.merge_chunk_values(
         len(surf["verts"]), [c["own_ids"] for c in chunk_results], [c["values"] for c in chunk_results]
     )
-    method = next(c["values"].method for c in chunk_results if isinstance(c["values"], CurvatureTable))
+    if estimator.psf:
+        if psf is None:
+            raise ValueError(f"{estimator.name} needs the dataset's PSF sigma task")
+        table = with_sigma(estimator, values, psf["sigma_mm"])
+    else:
+        table = CurvatureTable(estimator.name, values)
     return {
-        "values": CurvatureTable(method, values),
-        "seconds": float(sum(c["seconds"] for c in chunk_results)),
+        "values": table,
+        "seconds": float(sum(c["seconds"] for c in chunk_results)) + time.perf_counter() - t0,
     }
 
 
@@ -540,15 +551,16 @@ def dataset_graph(
     if any(getattr(e, "psf", False) for e in estimators):
         sigma = delayed(_bounded(psf_sigma_of, timeout), pure=True)(store, surf, dask_key_name=f"psf-{tag}")
     for est in estimators:
-        psf = sigma if getattr(est, "psf", False) else None
         chunk_tasks = [
             delayed(_bounded(curvature_chunk.at(f"{est.name}, chunk {i + 1} of {n}"), timeout), pure=True)(
-                selected[i], est, store, psf, dask_key_name=f"curvature-{est.name}-{tag}-{i}"
+                selected[i], est, store, dask_key_name=f"curvature-{est.name}-{tag}-{i}"
             )
             for i in range(n)
         ]
+        # the sigma goes to the merge: the chunks run while it is measured
+        psf = sigma if getattr(est, "psf", False) else None
         merged[est.name] = delayed(_bounded(merge_curvature.at(est.name), timeout), pure=True)(
-            surf, chunk_tasks, dask_key_name=f"merge-{est.name}-{tag}"
+            surf, chunk_tasks, est, psf, dask_key_name=f"merge-{est.name}-{tag}"
         )
     cands = delayed(_bounded(dataset_candidates, timeout), pure=True)(
         store,
