@@ -136,3 +136,38 @@ def test_run_defaults_to_the_blur_corrected_adaptive_estimator():
     assert [e.psf for e in args.methods] == [False, False, True]
     named = build_parser().parse_args(["run", "S1.zarr", "--out", "out", "--methods", "adaptive"])
     assert [(e.name, e.psf) for e in named.methods] == [("adaptive", False)]
+
+
+def test_a_process_imports_its_run_first_and_freezes_a_callers_does_not(monkeypatch, tmp_path):
+    """``ctc-cad`` as its own process imports a run's modules with the cyclic collector paused
+    and freezes them (workflows.schedulers.preload_run_modules); ``main`` called by a process
+    that goes on (this test) leaves its collector alone."""
+    import gc
+    import importlib
+
+    from ctc_cad.workflows import cli, schedulers
+
+    gc.collect()
+    frozen = gc.get_freeze_count()
+    missing = tmp_path / "missing.zarr"
+    assert cli.main(["-q", "run", str(missing), "--out", str(tmp_path / "o")]) == 2
+    assert gc.get_freeze_count() == frozen and gc.isenabled()
+    paused = []
+    real = importlib.import_module
+
+    def spy(name, *args):
+        if name in schedulers.RUN_MODULES:
+            paused.append(not gc.isenabled())
+        return real(name, *args)
+
+    monkeypatch.setattr(importlib, "import_module", spy)
+    try:
+        assert cli.main(["-q", "run", str(missing), "--out", str(tmp_path / "o")], own_process=True) == 2
+        assert len(paused) >= len(schedulers.RUN_MODULES) and all(paused)
+        assert gc.isenabled() and gc.get_freeze_count() > frozen
+        # a module that cannot be imported is its task's to report, not the preload's
+        schedulers.preload_run_modules(("json", "no_such_module_of_ctc_cad"))
+        assert gc.isenabled()
+    finally:
+        gc.unfreeze()
+    assert all(importlib.util.find_spec(name) for name in schedulers.RUN_MODULES)

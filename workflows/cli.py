@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import sys
@@ -13,7 +14,12 @@ from typing import NoReturn
 from ctc_cad.storage.location import is_url, location, remote_errors
 from ctc_cad.storage.results import ResultsBusyError
 from ctc_cad.tasks.methods import DEFAULT_METHODS, parse_methods
-from ctc_cad.workflows.schedulers import SchedulerError, no_numpy_hugepages, single_threaded_blas
+from ctc_cad.workflows.schedulers import (
+    SchedulerError,
+    no_numpy_hugepages,
+    preload_run_modules,
+    single_threaded_blas,
+)
 from ctc_cad.workflows.train import (
     DEFAULT_FP_CONFIDENCE,
     DEFAULT_TRAIN_KIND,
@@ -538,9 +544,29 @@ def _cmd_demo(args) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, *, own_process: bool = False) -> int:
+    """``ctc-cad`` with the arguments ``argv`` (default ``sys.argv[1:]``); the exit status.
+
+    ``own_process``: the call is the whole process (the ``ctc-cad`` command, :func:`command`):
+    a run's modules are imported first, out of the cyclic garbage collector's way, and what is
+    left when it ends is not walked again at exit (workflows.schedulers.preload_run_modules).
+    A caller that goes on living (a test, a notebook) keeps its collector as it is.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
+    try:
+        return _main(args, own_process)
+    finally:
+        if own_process:
+            gc.freeze()  # the interpreter's last full pass would walk every object for nothing
+
+
+def command() -> int:
+    """The ``ctc-cad`` console script: :func:`main` as the whole process."""
+    return main(own_process=True)
+
+
+def _main(args, own_process: bool) -> int:
     # the tasks' large temporaries fault in faster in small pages, and the scheduler's threads
     # are the parallelism: no BLAS threads on top of them (workflows.schedulers)
     no_numpy_hugepages()
@@ -549,6 +575,8 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.INFO if args.verbose else (logging.ERROR if args.quiet else logging.WARNING),
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
+    if own_process and args.command in ("run", "demo", "train"):
+        preload_run_modules()  # their modules at once, out of the collector's way (schedulers)
     handler = {
         "ingest": _cmd_ingest,
         "synth": _cmd_synth,
@@ -579,4 +607,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    sys.exit(command())

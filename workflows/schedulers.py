@@ -427,6 +427,58 @@ def single_threaded_blas() -> bool:
     return limited
 
 
+#: What a run imports beyond the command line's own modules: the tasks', the results' and the
+#: report's, with the libraries they load (1 300 modules: scipy, pandas through xarray,
+#: distributed, meshio, zarr, numba). A module not named here is imported by its task, as before.
+RUN_MODULES = (
+    "ctc_cad.workflows.cohort",
+    "ctc_cad.workflows.dataset",
+    "ctc_cad.workflows.classify",
+    "ctc_cad.workflows.report",
+    "ctc_cad.tasks.pipeline",
+    "ctc_cad.tasks.adaptive",
+    "ctc_cad.tasks.psf",
+    "ctc_cad.tasks.deriche",
+    "ctc_cad.tasks.patch",
+    "ctc_cad.tasks.features",
+    "ctc_cad.tasks.matching",
+    "ctc_cad.tasks.classifier",
+    "ctc_cad.storage.viewers",
+    "ctc_cad.storage.dicom_sr",
+    "scipy.optimize",
+    "scipy.spatial",
+    "xarray",
+    "distributed",
+)
+
+
+def preload_run_modules(modules=RUN_MODULES) -> None:
+    """For a command-line process, before its run: import ``modules`` with the cyclic garbage
+    collector paused, then move every object it tracks into its permanent generation
+    (``gc.freeze``), so that its full passes during the run walk only what the run makes.
+
+    Imported lazily by the tasks, these modules made about 200 000 of the objects every full
+    pass walked (0.1-0.3 s each, holding every scheduler thread), and a paper-scale run spent
+    about 1.2 s of its 26 s in the collector (BENCHMARKS.md, "The garbage collector"). Modules
+    live as long as the process, so nothing that could be freed is kept; the objects the run
+    makes are still collected. Not for a library caller's process (``run_cohort`` does not
+    call it): freezing is the process's choice.
+    """
+    import gc
+    import importlib
+
+    gc.disable()
+    try:
+        for name in modules:
+            try:
+                importlib.import_module(name)
+            except ImportError:  # (an optional one): its task imports it, and says what is wrong
+                continue
+    finally:
+        gc.freeze()
+        gc.enable()
+
+
 def worker_environ() -> dict:
     """The environment a local cluster's nanny gives its worker processes: Dask's, without
     ``MALLOC_TRIM_THRESHOLD_``, and ``NUMPY_MADVISE_HUGEPAGE=0`` unless set already (as
