@@ -457,9 +457,10 @@ def preload_run_modules(modules=RUN_MODULES) -> None:
     collector paused, then move every object it tracks into its permanent generation
     (``gc.freeze``), so that its full passes during the run walk only what the run makes.
 
-    Imported lazily by the tasks, these modules made about 200 000 of the objects every full
-    pass walked (0.1-0.3 s each, holding every scheduler thread), and a paper-scale run spent
-    about 1.2 s of its 26 s in the collector (BENCHMARKS.md, "The garbage collector"). Modules
+    Imported lazily by the tasks, these modules made most of the up to 280 000 objects every
+    full pass walked (0.03-0.3 s each, holding every scheduler thread): a paper-scale run spent
+    1.3 s in the collector and 0.3 s more at exit, 0.5 s with this (BENCHMARKS.md, "The garbage
+    collector"). Modules
     live as long as the process, so nothing that could be freed is kept; the objects the run
     makes are still collected. Not for a library caller's process (``run_cohort`` does not
     call it): freezing is the process's choice.
