@@ -14,7 +14,8 @@ STORE is a paper-scale dataset. The wall mesh is made once by the workflow's own
   the edge profiles, the fit);
 - every chunk's own vertices by ``adaptive`` and by ``adaptive-psf`` (with the sigma just
   measured), the second split into its two shape passes (the chunk's own vertices; the halo
-  vertices the Hessian discs reach) and the rest of the correction;
+  vertices the Hessian discs reach) and the rest of the correction (the Hessian fits and
+  applying sigma, which the workflow does in its merge task);
 - for comparison, every chunk by ``kernel`` as the workflow runs it (``_curvature_chunk``: each
   chunk's region of the store read and cleansed, then the filter), on the chunks of its own halo.
 

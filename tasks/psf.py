@@ -371,7 +371,8 @@ def _apply_blur_rows(Sop, hess, sigma, s2, lo, hi, out):
         if d < 0.0:
             d = 0.0
         kmax = abs(H) + np.sqrt(d)
-        x = sigma * (np.inf if np.isnan(kmax) else kmax)
+        # blur_weight's nan_to_num: NaN -> inf, inf -> the largest double
+        x = sigma * (np.inf if np.isnan(kmax) else (big if kmax == np.inf else kmax))
         w = (hi - x) / (hi - lo)
         if w < 0.0:
             w = 0.0

@@ -144,6 +144,7 @@ def test_a_process_imports_its_run_first_and_freezes_a_callers_does_not(monkeypa
     that goes on (this test) leaves its collector alone."""
     import gc
     import importlib
+    import sys
 
     from ctc_cad.workflows import cli, schedulers
 
@@ -164,10 +165,19 @@ def test_a_process_imports_its_run_first_and_freezes_a_callers_does_not(monkeypa
     try:
         assert cli.main(["-q", "run", str(missing), "--out", str(tmp_path / "o")], own_process=True) == 2
         assert len(paused) >= len(schedulers.RUN_MODULES) and all(paused)
+        assert all(name in sys.modules for name in schedulers.RUN_MODULES)
         assert gc.isenabled() and gc.get_freeze_count() > frozen
-        # a module that cannot be imported is its task's to report, not the preload's
-        schedulers.preload_run_modules(("json", "no_such_module_of_ctc_cad"))
-        assert gc.isenabled()
-    finally:
+        # another command: no preload, but the freeze before its end all the same
+        paused.clear()
         gc.unfreeze()
-    assert all(importlib.util.find_spec(name) for name in schedulers.RUN_MODULES)
+        bad = tmp_path / "not_a_dicom_dir"
+        assert cli.main(["-q", "ingest", str(bad), str(tmp_path / "i.zarr")], own_process=True) != 0
+        assert not paused and gc.get_freeze_count() > 0
+        # a module that fails to import is its task's to report, not the preload's; a collector
+        # the caller had turned off stays off
+        gc.disable()
+        schedulers.preload_run_modules(("json", "no_such_module_of_ctc_cad"))
+        assert not gc.isenabled()
+    finally:
+        gc.enable()
+        gc.unfreeze()

@@ -651,7 +651,7 @@ def test_compiled_correction_is_the_weighted_undo_blur():
     n = 4000
     Sop = rng.normal(0.0, 0.4, (n, 3)) * rng.choice([0.05, 0.5, 2.0], (n, 1))
     Sop[:40] = np.nan
-    Sop[40:80] = [[3.0, 0.0, -3.0]]  # sharp saddle: det <= 0.05 at sigma 0.7
+    Sop[40:80] = [[3.0, 0.0, -5.0]]  # no parallel pre-image (det <= 0.05) at sigma 0.7 and 1.4
     hess = rng.normal(0.0, 0.02, (n, 3))
     hess[rng.random(n) < 0.2] = np.nan
     hess[80:90, 1] = np.inf
@@ -664,11 +664,22 @@ def test_compiled_correction_is_the_weighted_undo_blur():
         with np.errstate(over="ignore"):  # sigma^2 times nan_to_num's image of inf
             ref = Sop + w[:, None] * (undo_blur(Sop, np.where((w > 0)[:, None], hess, np.nan), sigma) - Sop)
         got = apply_blur(Sop, hess, sigma)
-        np.testing.assert_array_equal(got, ref)
+        nan = np.isnan(ref)
+        np.testing.assert_array_equal(np.isnan(got), nan)  # bit for bit where not NaN (-0 != +0)
+        np.testing.assert_array_equal(got[~nan].view(np.uint64), ref[~nan].view(np.uint64))
         off = w == 0
         np.testing.assert_array_equal(got[off], Sop[off])
         poked = hess.copy()
         poked[off] = 1e6  # never read where the weight is 0
         np.testing.assert_array_equal(apply_blur(Sop, poked, sigma), got)
+    # sigma 0: blur_weight's image of an infinite |k|max is the largest double, not inf
+    inf_row = np.array([[np.inf, 0.0, 1.0]])
+    with np.errstate(invalid="ignore", over="ignore"):
+        a, b, c = inf_row.T
+        H = 0.5 * (a + c)
+        kmax = np.abs(H) + np.sqrt(np.maximum(H * H - (a * c - b * b), 0.0))
+        w = blur_weight(kmax, 0.0)
+        ref0 = inf_row + w[:, None] * (undo_blur(inf_row, np.full((1, 3), np.nan), 0.0) - inf_row)
+    np.testing.assert_array_equal(apply_blur(inf_row, np.zeros((1, 3)), 0.0), ref0)
     with pytest.raises(ValueError, match=r"\(S, 3\)"):
         apply_blur(Sop[:, :2], hess[:, :2], 0.7)

@@ -549,7 +549,9 @@ def main(argv: list[str] | None = None, *, own_process: bool = False) -> int:
 
     ``own_process``: the call is the whole process (the ``ctc-cad`` command, :func:`command`):
     a run's modules are imported first, out of the cyclic garbage collector's way, and what is
-    left when it ends is not walked again at exit (workflows.schedulers.preload_run_modules).
+    left when it ends is not walked again at exit (workflows.schedulers.preload_run_modules;
+    objects still in uncollected cycles then get no finalizer at exit, which the results, closed
+    and renamed explicitly, never rely on).
     A caller that goes on living (a test, a notebook) keeps its collector as it is.
     """
     parser = build_parser()
@@ -575,8 +577,6 @@ def _main(args, own_process: bool) -> int:
         level=logging.INFO if args.verbose else (logging.ERROR if args.quiet else logging.WARNING),
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
-    if own_process and args.command in ("run", "demo", "train"):
-        preload_run_modules()  # their modules at once, out of the collector's way (schedulers)
     handler = {
         "ingest": _cmd_ingest,
         "synth": _cmd_synth,
@@ -585,6 +585,8 @@ def _main(args, own_process: bool) -> int:
         "demo": _cmd_demo,
     }[args.command]
     try:
+        if own_process and args.command in ("run", "demo", "train"):
+            preload_run_modules()  # their modules at once, out of the collector's way (schedulers)
         # a remote store's back end error (unreachable endpoint, refused credentials): one line
         with remote_errors():
             return handler(args)

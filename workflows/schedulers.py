@@ -428,8 +428,8 @@ def single_threaded_blas() -> bool:
 
 
 #: What a run imports beyond the command line's own modules: the tasks', the results' and the
-#: report's, with the libraries they load (1 300 modules: scipy, pandas through xarray,
-#: distributed, meshio, zarr, numba). A module not named here is imported by its task, as before.
+#: report's, with the libraries they load (1 300-1 450 modules: scipy, pandas through
+#: xarray, distributed, meshio, zarr, numba). A module not named here is imported by its task, as before.
 RUN_MODULES = (
     "ctc_cad.workflows.cohort",
     "ctc_cad.workflows.dataset",
@@ -461,23 +461,27 @@ def preload_run_modules(modules=RUN_MODULES) -> None:
     full pass walked (0.03-0.3 s each, holding every scheduler thread): a paper-scale run spent
     1.3 s in the collector and 0.3 s more at exit, 0.5 s with this (BENCHMARKS.md, "The garbage
     collector"). Modules
-    live as long as the process, so nothing that could be freed is kept; the objects the run
-    makes are still collected. Not for a library caller's process (``run_cohort`` does not
+    live as long as the process, so little that could be freed is kept (the imports' own cyclic
+    garbage, about 1 700 objects; a collection first to free it would cost a full pass); the
+    objects the run makes are still collected. A module that fails to import is left to its
+    task, which imports it again and fails its dataset with the reason. Not for a library caller's process (``run_cohort`` does not
     call it): freezing is the process's choice.
     """
     import gc
     import importlib
 
+    enabled = gc.isenabled()
     gc.disable()
     try:
         for name in modules:
             try:
                 importlib.import_module(name)
-            except ImportError:  # (an optional one): its task imports it, and says what is wrong
-                continue
+            except Exception as exc:  # noqa: BLE001 - its task imports it again and says why
+                log.debug("preload of %s failed: %s", name, exc)
     finally:
         gc.freeze()
-        gc.enable()
+        if enabled:
+            gc.enable()
 
 
 def worker_environ() -> dict:
