@@ -18,6 +18,8 @@ advice (docs/workflow.md, "Memory pages").
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import tempfile
 import time
 
@@ -30,6 +32,9 @@ from dask.highlevelgraph import HighLevelGraph
 from ctc_cad.tasks.methods import parse_methods
 from ctc_cad.workflows import dataset as wd
 from ctc_cad.workflows.schedulers import no_numpy_hugepages
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from method_cost import in_turn  # noqa: E402
 
 
 def stage_graph(store: str, surf: dict, method: str, out: str):
@@ -60,20 +65,20 @@ def main(argv=None):
     args = ap.parse_args(argv)
     no_numpy_hugepages()
     surf = wd._mesh_surface(args.store)
-    times: dict = {m: [] for m in args.methods}
     with tempfile.TemporaryDirectory() as tmp:
         graphs = {m: stage_graph(args.store, surf, m, f"{tmp}/{i}") for i, m in enumerate(args.methods)}
-        for k in range(args.pairs + 1):
-            for m in args.methods:
-                dsk, keys = graphs[m]
-                t = time.perf_counter()
-                res = dask.threaded.get(dsk, keys, num_workers=args.threads)
-                dt = time.perf_counter() - t
-                bad = [r for r in res if not (isinstance(r, dict) and "values" in r)]
-                if bad:
-                    raise SystemExit(f"{m}: {bad[0]}")
-                if k:
-                    times[m].append(dt)
+
+        def run(m: str) -> float:
+            dsk, keys = graphs[m]
+            t = time.perf_counter()
+            res = dask.threaded.get(dsk, keys, num_workers=args.threads)
+            dt = time.perf_counter() - t
+            bad = [r for r in res if not (isinstance(r, dict) and "values" in r)]
+            if bad:
+                raise SystemExit(f"{m}: {bad[0]}")
+            return dt
+
+        times = in_turn(args.methods, args.pairs, run)
     a, b = (np.array(times[m]) for m in args.methods)
     print(f"{len(surf['verts'])} vertices, {wd.chunks_for(args.store)} chunks, {args.threads} threads")
     for m in args.methods:

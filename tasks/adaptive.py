@@ -64,6 +64,8 @@ __all__ = [
 #: they were chosen.
 EDGE_DISC_MM = 2.0  # radius of the disc whose longest mesh edge sets the normal blend's scale
 
+BLOCK_SIZE = 16384  # seeds per block of the fits (bounds memory; results do not depend on it)
+
 ADAPTIVE_DEFAULTS = {
     "r0": 3.0,
     "c": 0.8,
@@ -690,7 +692,7 @@ def adaptive_curvature(
     blend=ADAPTIVE_DEFAULTS["blend"],
     thin=ADAPTIVE_DEFAULTS["thin"],
     crest=ADAPTIVE_DEFAULTS["crest"],
-    block_size=16384,
+    block_size=BLOCK_SIZE,
     psf_sigma=None,
     psf_hess_mm=None,
 ):
@@ -798,7 +800,7 @@ def adaptive_blur_terms(
     """
     from .psf import blur_terms
 
-    params = {**ADAPTIVE_DEFAULTS, "block_size": 16384, **params}
+    params = {**ADAPTIVE_DEFAULTS, "block_size": BLOCK_SIZE, **params}
     verts, normals, mesh_n, graph, seeds = _prepared(verts, normals, indptr, indices, seeds, faces, params)
     cache: dict = {}  # the mesh's edge lengths and coarse cells, made once for both calls
 

@@ -218,7 +218,6 @@ def blur_terms(mesh: SurfaceMesh, estimator: Estimator | str, *, seeds=None) -> 
         estimator = parse_estimator(estimator)
     if not (estimator.kind == "adaptive" and estimator.psf):
         raise ValueError(f"blur terms are adaptive-psf's, not {estimator.name!r}'s")
-    seeds = np.arange(len(mesh.verts)) if seeds is None else np.asarray(seeds, dtype=np.int64)
     indptr, indices = mesh.adjacency
     return adaptive_blur_terms(
         mesh.verts, mesh.normals, indptr, indices, seeds=seeds, faces=mesh.faces, r_max=estimator.r1

@@ -212,7 +212,8 @@ def hessian_of_field(
 
 
 def undo_blur(Sop: np.ndarray, hess: np.ndarray | None, sigma: float) -> np.ndarray:
-    """The true surface's shape operator from the blurred level set's (module docstring).
+    """The true surface's shape operator from the blurred level set's (module docstring; the
+    definition, of which :func:`apply_blur` is the compiled, weighted form).
 
     Parameters
     ----------
@@ -271,7 +272,8 @@ def _kept_rows(kept: list, want: np.ndarray):
 
 
 def blur_weight(kmax: np.ndarray, sigma: float, gate: tuple[float, float] | None = None) -> np.ndarray:
-    """Weight (0..1) of the correction: 1 where ``sigma |k|max <= gate[0]``, 0 from ``gate[1]``.
+    """Weight (0..1) of the correction: 1 where ``sigma |k|max <= gate[0]``, 0 from ``gate[1]``
+    (the definition; :func:`apply_blur` computes it row by row, compiled).
 
     The correction is first order in ``(sigma k)^2``. Beyond ``sigma |k| = 0.5`` (a radius of
     curvature under two sigma: a thin fold's crest at sigma 0.6-0.7 mm, no polyp of the

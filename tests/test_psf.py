@@ -12,7 +12,7 @@ import json
 import numpy as np
 import pytest
 from bench_modules import load_benchmark
-from chunk_helpers import chunked_estimate
+from chunk_helpers import chunk_parts, chunked_estimate
 from scipy import optimize, stats
 from skimage.measure import marching_cubes
 
@@ -467,10 +467,8 @@ def test_chunked_equals_unchunked():
     assert not np.allclose(whole["H"], estimate(v, n, f, "adaptive")["H"])
     # the workflow's form: the chunks' sigma-free terms merged, then corrected, is the chunks
     # run with sigma known, bit for bit (and sigma 0 is the uncorrected estimator)
-    owner = meshchunks.balanced_owner(v, 5)
-    parts = meshchunks.split_mesh(v, f, owner, n_chunks=5, halo_mm=est.radius_mm + 1.0)
     ids, terms = [], []
-    for p in (p for p in parts if len(p["own"])):
+    for p in chunk_parts(v, f, est, n_chunks=5):
         mesh = SurfaceMesh(verts=v[p["vertex_ids"]], faces=p["faces"], normals=n[p["vertex_ids"]])
         ids.append(p["own_ids"])
         terms.append({k: x for k, x in blur_terms(mesh, est, seeds=p["own"]).items() if k != "seeds"})

@@ -429,7 +429,8 @@ def single_threaded_blas() -> bool:
 
 #: What a run imports beyond the command line's own modules: the tasks', the results' and the
 #: report's, with the libraries they load (1 300-1 450 modules: scipy, pandas through
-#: xarray, distributed, meshio, zarr, numba). A module not named here is imported by its task, as before.
+#: xarray, distributed, meshio, zarr, numba). A module not named here is imported by its
+#: task, as before.
 RUN_MODULES = (
     "ctc_cad.workflows.cohort",
     "ctc_cad.workflows.dataset",
@@ -460,12 +461,12 @@ def preload_run_modules(modules=RUN_MODULES) -> None:
     Imported lazily by the tasks, these modules made most of the up to 280 000 objects every
     full pass walked (0.03-0.3 s each, holding every scheduler thread): a paper-scale run spent
     1.3 s in the collector and 0.3 s more at exit, 0.5 s with this (BENCHMARKS.md, "The garbage
-    collector"). Modules
-    live as long as the process, so little that could be freed is kept (the imports' own cyclic
-    garbage, about 1 700 objects; a collection first to free it would cost a full pass); the
-    objects the run makes are still collected. A module that fails to import is left to its
-    task, which imports it again and fails its dataset with the reason. Not for a library caller's process (``run_cohort`` does not
-    call it): freezing is the process's choice.
+    collector"). Modules live as long as the process, so little that could be freed is kept
+    (the imports' own cyclic garbage, about 1 700 objects; a collection first to free it would
+    cost a full pass); the objects the run makes are still collected. A module that fails to
+    import is left to its task, which imports it again and fails its dataset with the reason.
+    Not for a library caller's process (``run_cohort`` does not call it): freezing is the
+    process's choice.
     """
     import gc
     import importlib
