@@ -66,6 +66,64 @@ EDGE_DISC_MM = 2.0  # radius of the disc whose longest mesh edge sets the normal
 
 BLOCK_SIZE = 16384  # seeds per block of the fits (bounds memory; results do not depend on it)
 
+#: e^(-1/2) / n!, n = 0..14: the Taylor coefficients of e^x about x = -1/2 (:func:`_exp_unit`).
+_EXP_TAYLOR = (
+    0.6065306597126334,
+    0.6065306597126334,
+    0.3032653298563167,
+    0.10108844328543891,
+    0.025272110821359727,
+    0.005054422164271945,
+    0.0008424036940453242,
+    0.00012034338486361774,
+    1.5042923107952217e-05,
+    1.6714359008835797e-06,
+    1.6714359008835798e-07,
+    1.5194871826214363e-08,
+    1.2662393188511967e-09,
+    9.740302452701514e-11,
+    6.957358894786796e-12,
+)
+_E0, _E1, _E2, _E3, _E4, _E5, _E6, _E7, _E8, _E9, _E10, _E11, _E12, _E13, _E14 = _EXP_TAYLOR
+
+
+@njit(inline="always")
+def _exp_unit(x):
+    """e^x for -1 <= x <= 0 within 1 ulp of the C library's (the fits' Gaussian weights).
+
+    A degree-14 Taylor polynomial about -1/2 (the remainder is under 4e-17 relative there) in
+    plain multiplies and adds: the same bits on every machine and C library, and a loop of it
+    compiles to vector instructions, which a call to ``exp`` never does (the calls were 13 %
+    of the estimator's time; the loop is 4.5x faster, BENCHMARKS.md)."""
+    t = x + 0.5
+    p = _E14 * t + _E13
+    p = p * t + _E12
+    p = p * t + _E11
+    p = p * t + _E10
+    p = p * t + _E9
+    p = p * t + _E8
+    p = p * t + _E7
+    p = p * t + _E6
+    p = p * t + _E5
+    p = p * t + _E4
+    p = p * t + _E3
+    p = p * t + _E2
+    p = p * t + _E1
+    return p * t + _E0
+
+
+@njit(inline="always")
+def _gaussian_weights(x, n, wide):
+    """x[:n] = e^x[:n] in place: :func:`_exp_unit` (one vector loop) unless ``wide`` (a
+    ``sigma_frac`` under 1/sqrt(2) puts the arguments below -1: the C library's ``exp``)."""
+    if wide:
+        for k in range(n):
+            x[k] = np.exp(x[k])
+    else:
+        for k in range(n):
+            x[k] = _exp_unit(x[k])
+
+
 ADAPTIVE_DEFAULTS = {
     "r0": 3.0,
     "c": 0.8,
@@ -116,8 +174,9 @@ def _normal_fit_kernel(
 ):
     """Per seed: weighted LS of the tangent normal components of two normal fields at once.
 
-    (Long because it is one compiled loop per seed: the sums of both fits share one pass
-    over the samples.)
+    (Long because it is one compiled loop per seed. A seed's samples are gathered first,
+    their Gaussian weights are then one vector loop (:func:`_gaussian_weights`), and the
+    sums of both fits follow in the samples' order.)
 
     out[i] = (a, b, c) from ``normals``, (a, b, c) from ``normals2``, n_used. radius[i] is the
     patch radius; where the 3x3 system is singular (or fewer than 4 samples) the radius grows
@@ -127,6 +186,13 @@ def _normal_fit_kernel(
     is an ellipse: its axis along the tangent direction along[i] = (p, q) (in the (e1, e2)
     frame) is stretch[i] times longer (a crest: docs/curvature.md).
     """
+    # the samples of one attempt, gathered first so that their weights are one vector loop
+    L = 0
+    for i in range(seeds.shape[0]):
+        L = max(L, indptr[i + 1] - indptr[i])
+    U, V, W = np.empty(L), np.empty(L), np.empty(L)
+    A1, B1, A2, B2 = np.empty(L), np.empty(L), np.empty(L), np.empty(L)
+    wide = 1.0 / (2.0 * sigma_frac * sigma_frac) > 1.0  # (the weights' arguments reach -1/(2 sf^2))
     for i in range(seeds.shape[0]):
         s = seeds[i]
         n0z, n0y, n0x = normals[s, 0], normals[s, 1], normals[s, 2]
@@ -145,10 +211,7 @@ def _normal_fit_kernel(
         while True:
             inv2 = 1.0 / (2.0 * (sigma_frac * r) ** 2)
             reach = r * st if st > 1.0 else r
-            sw = su = sv = suu = suv = svv = 0.0
-            sa = sb = sau = sav = sbu = sbv = 0.0
-            ta = tb = tau = tav = tbu = tbv = 0.0
-            cnt = 0
+            n = 0
             for k in range(indptr[i], indptr[i + 1]):
                 d = distance[k]
                 if d >= reach:
@@ -171,9 +234,23 @@ def _normal_fit_kernel(
                     d2 = max(dz * dz + dy * dy + dx * dx - shrink * t * t, 0.0)
                     if d2 >= r * r:
                         continue
-                    w = np.exp(-d2 * inv2)
+                    W[n] = -d2 * inv2
                 else:
-                    w = np.exp(-d * d * inv2)
+                    W[n] = -d * d * inv2
+                U[n], V[n] = u, v
+                A1[n] = nz * f1z + ny * f1y + nx * f1x
+                B1[n] = nz * f2z + ny * f2y + nx * f2x
+                if both:
+                    mz, my, mx = normals2[q, 0], normals2[q, 1], normals2[q, 2]
+                    A2[n] = mz * f1z + my * f1y + mx * f1x
+                    B2[n] = mz * f2z + my * f2y + mx * f2x
+                n += 1
+            _gaussian_weights(W, n, wide)
+            sw = su = sv = suu = suv = svv = 0.0
+            sa = sb = sau = sav = sbu = sbv = 0.0
+            ta = tb = tau = tav = tbu = tbv = 0.0
+            for k in range(n):  # the sums in the samples' order
+                w, u, v, al, be = W[k], U[k], V[k], A1[k], B1[k]
                 wu = w * u
                 wv = w * v
                 sw += w
@@ -182,28 +259,25 @@ def _normal_fit_kernel(
                 suu += wu * u
                 suv += wu * v
                 svv += wv * v
-                al = nz * f1z + ny * f1y + nx * f1x
-                be = nz * f2z + ny * f2y + nx * f2x
                 sa += w * al
                 sb += w * be
                 sau += wu * al
                 sav += wv * al
                 sbu += wu * be
                 sbv += wv * be
-                cnt += 1
-                if not both:
-                    continue
-                mz, my, mx = normals2[q, 0], normals2[q, 1], normals2[q, 2]
-                al = mz * f1z + my * f1y + mx * f1x
-                be = mz * f2z + my * f2y + mx * f2x
-                ta += w * al
-                tb += w * be
-                tau += wu * al
-                tav += wv * al
-                tbu += wu * be
-                tbv += wv * be
+            if both:
+                for k in range(n):
+                    w, al, be = W[k], A2[k], B2[k]
+                    wu = w * U[k]
+                    wv = w * V[k]
+                    ta += w * al
+                    tb += w * be
+                    tau += wu * al
+                    tav += wv * al
+                    tbu += wu * be
+                    tbv += wv * be
             ok = False
-            if cnt >= 4 and sw > 0.0:
+            if n >= 4 and sw > 0.0:
                 # the intercepts alpha0, beta0 eliminated by weighted centring
                 mu = su / sw
                 mv = sv / sw
@@ -225,7 +299,7 @@ def _normal_fit_kernel(
                     out[i, 3] = a
                     out[i, 4] = b
                     out[i, 5] = c
-                    out[i, 6] = cnt
+                    out[i, 6] = n
                     used[i] = r
                     ok = True
             if ok or r >= r_cap:
@@ -393,8 +467,9 @@ def _face_normal_sum(verts, faces, out):
 def _cell_moments(G, P, indptr, indices, j, o, lim2, cc, agg, cg):
     """The cells of neighbourhood row ``j`` closer than sqrt(lim2) to the point ``o`` (and not
     cancelled, N > 0), as rows of G (R, 22): their exact sums about ``o`` (N, N d, sum n,
-    Q + N d d^T (6), R + d (sum n)^T (9, row-major), d = centroid - o), and of P (R, 6):
-    centroid and unit CT normal. Returns R."""
+    Q + N d d^T (6), R + d (sum n)^T (9, row-major), d = centroid - o), and as columns of
+    P (6, R): centroid and unit CT normal (contiguous rows for the weights' vector loop).
+    Returns R."""
     R = 0
     for k in range(indptr[j], indptr[j + 1]):
         q = indices[k]
@@ -419,8 +494,8 @@ def _cell_moments(G, P, indptr, indices, j, o, lim2, cc, agg, cg):
             for b in range(3):
                 g[13 + 3 * a + b] = agg[q, 10 + 3 * a + b] + d[a] * agg[q, 1 + b]
         for a in range(3):
-            P[R, a] = cc[q, a]
-            P[R, 3 + a] = cg[q, a]
+            P[a, R] = cc[q, a]
+            P[3 + a, R] = cg[q, a]
         R += 1
     return R
 
@@ -496,7 +571,9 @@ def _cell_fit_kernel(pos, nrm, e1, e2, row, own, indptr, indices, cc, agg, cg, r
     """
     S = pos.shape[0]
     G = np.empty((0, 22))
-    P = np.empty((0, 6))
+    P = np.empty((6, 0))
+    take = np.empty(0)
+    wide = 1.0 / (2.0 * sigma_frac * sigma_frac) > 1.0  # (as in _normal_fit_kernel)
     o = np.empty(3)
     i0 = 0
     while i0 < S:
@@ -514,19 +591,29 @@ def _cell_fit_kernel(pos, nrm, e1, e2, row, own, indptr, indices, cc, agg, cg, r
         n_row = indptr[j + 1] - indptr[j]
         if G.shape[0] < n_row:
             G = np.empty((n_row, 22))
-            P = np.empty((n_row, 6))
+            P = np.empty((6, n_row))
+            take = np.empty(n_row)
         R = _cell_moments(G, P, indptr, indices, j, o, lim * lim, cc, agg, cg)
-        W = np.zeros((i1 - i0, R))
+        W = np.empty((i1 - i0, R))
         for i in range(i0, i1):
             r = radius[i]
             inv2 = 1.0 / (2.0 * (sigma_frac * r) ** 2)
+            pz, py, px = pos[i, 0], pos[i, 1], pos[i, 2]
+            nz, ny, nx = nrm[i, 0], nrm[i, 1], nrm[i, 2]
+            w = W[i - i0]
             cnt = 0
+            # without branches, so that the loops run on vector registers: the weight's
+            # argument (0 for a cell left out) and a 0/1 mask, then the weights masked
             for k in range(R):
-                dz, dy, dx = P[k, 0] - pos[i, 0], P[k, 1] - pos[i, 1], P[k, 2] - pos[i, 2]
+                dz, dy, dx = P[0, k] - pz, P[1, k] - py, P[2, k] - px
                 d2 = dz * dz + dy * dy + dx * dx
-                if d2 < r * r and P[k, 3] * nrm[i, 0] + P[k, 4] * nrm[i, 1] + P[k, 5] * nrm[i, 2] > 0.0:
-                    W[i - i0, k] = np.exp(-d2 * inv2)
-                    cnt += 1
+                ok = (d2 < r * r) & (P[3, k] * nz + P[4, k] * ny + P[5, k] * nx > 0.0)
+                w[k] = -d2 * inv2 if ok else 0.0
+                take[k] = 1.0 if ok else 0.0
+                cnt += 1 if ok else 0
+            _gaussian_weights(w, R, wide)
+            for k in range(R):
+                w[k] *= take[k]
             out[i, 3] = cnt
         M = np.dot(W, np.ascontiguousarray(G[:R]))  # (seeds, 22): BLAS, the costly part
         for i in range(i0, i1):

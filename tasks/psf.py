@@ -423,6 +423,56 @@ def profile_vertices(verts: np.ndarray, faces: np.ndarray | None = None, n_sampl
     else:
         area = 0.5 * len(verts)  # about 0.5 mm^2 per vertex of a CT mesh
     L = max(0.25, 0.25 * round(4.0 * np.sqrt(area / max(n_sample, 1))))
+    lo, span = _cell_box(verts, float(L))
+    if float(np.prod(span.astype(np.float64))) <= 4.0 * len(verts) + 1e6:  # a slot per cell of the box
+        return _cell_centre_picks(verts, float(L), lo, span)
+    return _cell_centre_picks_sorted(verts, L)
+
+
+@njit(cache=True, nogil=True)
+def _cell_box(verts, L):
+    """The lowest cell floor(verts / L) (float, (3,)) and the box's cell counts (int, (3,))."""
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for i in range(verts.shape[0]):
+        for a in range(3):
+            c = np.floor(verts[i, a] / L)
+            lo[a], hi[a] = min(lo[a], c), max(hi[a], c)
+    return lo, (hi - lo + 1).astype(np.int64)
+
+
+@njit(cache=True, nogil=True)
+def _cell_centre_picks(verts, L, lo, span):
+    # one pass in index order over a dense grid of cells (the bounding box's): a vertex
+    # replaces its cell's pick when nearer the centre, or as near and first in (z, y, x)
+    # order, so the picks are those of the sorting form below, bit for bit
+    best = np.full(span[0] * span[1] * span[2], -1, np.int64)
+    best_off = np.empty(best.shape[0])
+    for i in range(verts.shape[0]):
+        c0, c1, c2 = np.floor(verts[i, 0] / L), np.floor(verts[i, 1] / L), np.floor(verts[i, 2] / L)
+        d0 = verts[i, 0] - (c0 + 0.5) * L
+        d1 = verts[i, 1] - (c1 + 0.5) * L
+        d2 = verts[i, 2] - (c2 + 0.5) * L
+        off = np.sqrt((d0 * d0 + d1 * d1) + d2 * d2)
+        k = (np.int64(c0 - lo[0]) * span[1] + np.int64(c1 - lo[1])) * span[2] + np.int64(c2 - lo[2])
+        j = best[k]
+        if j < 0 or off < best_off[k]:
+            best[k], best_off[k] = i, off
+        elif off == best_off[k]:
+            for a in range(3):
+                if verts[i, a] != verts[j, a]:
+                    if verts[i, a] < verts[j, a]:
+                        best[k] = i
+                    break
+    n = 0
+    for k in range(best.shape[0]):
+        if best[k] >= 0:
+            best[n] = best[k]
+            n += 1
+    return np.sort(best[:n])
+
+
+def _cell_centre_picks_sorted(verts: np.ndarray, L: float) -> np.ndarray:
+    """:func:`_cell_centre_picks` by sorting the cells (a bounding box too sparse for a dense grid)."""
     cell = np.floor(verts / L)
     off = np.linalg.norm(verts - (cell + 0.5) * L, axis=1)
     # one integer per cell, ordered as (z, y, x) cells are: a sort of one key, not seven

@@ -71,6 +71,57 @@ def test_normal_fit_is_unbiased_on_a_sphere_at_any_radius(ball):
         assert np.all(out["k1"] >= out["k2"])
 
 
+def test_gaussian_weights_within_one_ulp_of_exp():
+    """The fits' weights: the vector polynomial on [-1, 0] is within 1 ulp of the C library's
+    exp (and exactly 1 at 0); the ``wide`` path (arguments below -1) is exp itself."""
+    from ctc_cad.tasks.adaptive import _gaussian_weights
+
+    x = np.concatenate([np.linspace(-1.0, 0.0, 200_001), -np.random.default_rng(1).random(200_000)])
+    w = x.copy()
+    _gaussian_weights(w, len(w), False)
+    ref = np.exp(x)
+    assert np.max(np.abs(w - ref) / np.spacing(ref)) <= 1.0
+    assert w[200_000] == 1.0 and np.mean(w == ref) > 0.5
+    wide = -3.0 * np.random.default_rng(2).random(1000)
+    w = wide.copy()
+    _gaussian_weights(w, 600, True)  # only the first n change
+    assert np.array_equal(w[:600], np.exp(wide[:600])) and np.array_equal(w[600:], wide[600:])
+
+
+def _normal_fit_reference(v, n, nb, i, r, sigma_frac):
+    """Seed i's fit by its definition: weighted least squares of the normal model on the
+    samples closer than r (pseudo-geodesic) whose normal is within 90 degrees of the seed's."""
+    from ctc_cad.tasks.patch import local_frames
+
+    row = slice(nb.indptr[i], nb.indptr[i + 1])
+    q, d = nb.indices[row], nb.distance[row]
+    s = nb.seeds[i]
+    e1, e2 = (e[0] for e in local_frames(n[s][None]))
+    keep = (d < r) & (n[q] @ n[s] > 0)
+    q, d = q[keep], d[keep]
+    u, t = (v[q] - v[s]) @ e1, (v[q] - v[s]) @ e2
+    sw = np.sqrt(np.exp(-(d**2) / (2 * (sigma_frac * r) ** 2)))
+    one, zero = np.ones(len(q)), np.zeros(len(q))
+    # unknowns (alpha0, beta0, a, b, c): alpha = alpha0 - a u - b t, beta = beta0 - b u - c t
+    A = np.concatenate([np.stack([one, zero, -u, -t, zero], 1), np.stack([zero, one, zero, -u, -t], 1)])
+    y = np.concatenate([n[q] @ e1, n[q] @ e2])
+    w = np.concatenate([sw, sw])
+    return np.linalg.lstsq(A * w[:, None], y * w, rcond=None)[0][2:]
+
+
+@pytest.mark.parametrize("sigma_frac", [0.75, 0.6])  # 0.6: weights below e^-1, the C library's exp
+def test_normal_fit_is_the_weighted_least_squares_fit(torus, sigma_frac):
+    v, f, n, _, _ = torus
+    ip, ix = mesh_adjacency(f, len(v))
+    seeds = np.random.default_rng(4).choice(len(v), 40, replace=False)
+    nb = pseudo_geodesic_neighbourhood(v, ip, ix, 4.0, seeds=seeds)
+    out = normal_fit_curvature(v, n, nb, radius_mm=3.0, sigma_frac=sigma_frac)
+    ref = np.array([_normal_fit_reference(v, n, nb, i, 3.0, sigma_frac) for i in range(len(seeds))])
+    np.testing.assert_allclose(out["H"], 0.5 * (ref[:, 0] + ref[:, 2]), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(out["K"], ref[:, 0] * ref[:, 2] - ref[:, 1] ** 2, rtol=0, atol=1e-10)
+    assert np.ptp(out["H"]) > 0.02  # H varies on a torus
+
+
 def test_adaptive_on_a_sphere(ball):
     R, v, f, n = ball
     for faces in (None, f):  # exact normals, then the mesh's own normals on large patches
@@ -171,7 +222,8 @@ def _coarse_reference(v, ct_n, mesh_n, seed, r, cells, h, r_max, sigma_frac):
     return np.linalg.lstsq(A, y, rcond=None)[0][2:]
 
 
-def test_coarse_fit_is_the_fit_on_the_vertices_of_its_cells(torus):
+@pytest.mark.parametrize("sf", [0.75, 0.6])  # 0.6: weights below e^-1, the C library's exp
+def test_coarse_fit_is_the_fit_on_the_vertices_of_its_cells(torus, sf):
     """The grouped cell-sum fit (one matrix product per cell's seeds, sums shifted to each
     seed) equals the weighted least-squares fit on the vertices themselves."""
     from ctc_cad.tasks.adaptive import _coarse_cells, _coarse_fit
@@ -179,7 +231,7 @@ def test_coarse_fit_is_the_fit_on_the_vertices_of_its_cells(torus):
     v, f, n, _, _ = torus
     ip, ix = mesh_adjacency(f, len(v))
     mesh_n = oriented_mesh_normals(v, f, n)
-    h, r_max, sf = 1.9, 10.0, 0.75
+    h, r_max = 1.9, 10.0
     cells = _coarse_cells(v, ip, ix, mesh_n, n, h)
     rng = np.random.default_rng(3)
     # every vertex of 10 cells (groups of seeds sharing one product) and 30 others

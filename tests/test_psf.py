@@ -173,10 +173,14 @@ def test_sigma_recovered_on_volumes_of_known_blur(sigma, grid):
 def test_profile_vertices_is_the_vertex_nearest_each_cells_centre():
     """Against a plain loop over the cells: per cell of the L grid, the vertex nearest the
     centre, a tie to the smallest z, then y, then x, whatever the numbering. Points on a
-    0.1 mm lattice make many exact ties."""
+    0.1 mm lattice make many exact ties. Both forms: the dense grid over the bounding box, and
+    the sort for a box too sparse for it (two clusters 10 m apart)."""
+    from ctc_cad.tasks.psf import _cell_centre_picks_sorted
+
     rng = np.random.default_rng(3)
-    pts = np.round(rng.normal(size=(4000, 3)) * 6.0, 1)
-    for n_sample in (30, 400):
+    dense = np.round(rng.normal(size=(4000, 3)) * 6.0, 1)
+    sparse = dense + np.where(np.arange(len(dense)) % 2 == 0, 0.0, 1e4)[:, None]
+    for pts, n_sample in ((dense, 30), (dense, 400), (sparse, 400)):
         got = profile_vertices(pts, None, n_sample)
         L = max(0.25, 0.25 * round(4.0 * np.sqrt(0.5 * len(pts) / n_sample)))
         best: dict = {}
@@ -187,6 +191,7 @@ def test_profile_vertices_is_the_vertex_nearest_each_cells_centre():
                 best[cell] = (key, i)
         want = {tuple(pts[i]) for _, i in best.values()}
         assert {tuple(p) for p in pts[got]} == want and len(got) == len(best)
+        np.testing.assert_array_equal(got, _cell_centre_picks_sorted(pts, L))
         perm = rng.permutation(len(pts))
         assert {tuple(p) for p in pts[perm][profile_vertices(pts[perm], None, n_sample)]} == want
 
