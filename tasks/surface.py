@@ -571,8 +571,20 @@ def _canonical_faces(faces):
         return faces.reshape(0, 3).astype(np.int64)
     k = np.argmin(faces, axis=1)
     idx = (k[:, None] + np.arange(3)[None, :]) % 3
-    faces = np.take_along_axis(faces, idx, axis=1)
-    return np.unique(faces, axis=0).astype(np.int64)
+    faces = np.take_along_axis(faces, idx, axis=1).astype(np.int64)
+    # the distinct rows in lexicographic order, as np.unique(faces, axis=0) gives them (its
+    # sort of the rows as records took half a second on a paper-scale mesh): one int64 key
+    # per row when every index fits in 21 bits, else a three-key sort
+    if int(faces.max()) < 1 << 21:
+        key = np.sort((faces[:, 0] << 42) | (faces[:, 1] << 21) | faces[:, 2])
+        key = key[np.r_[True, key[1:] != key[:-1]]]  # (np.unique's hash table: 10x slower)
+        mask = (1 << 21) - 1
+        return np.column_stack([key >> 42, (key >> 21) & mask, key & mask])
+    order = np.lexsort((faces[:, 2], faces[:, 1], faces[:, 0]))
+    faces = faces[order]
+    new = np.ones(len(faces), dtype=bool)
+    new[1:] = np.any(faces[1:] != faces[:-1], axis=1)
+    return faces[new]
 
 
 def remove_small_components(verts, faces, *, min_vertices=100):
@@ -712,15 +724,28 @@ def mesh_vertex_normals(verts, faces):
     verts, faces = _check_mesh(verts, faces)
     acc = np.zeros_like(verts)
     if len(faces):
-        v0, v1, v2 = (verts[faces[:, i]] for i in range(3))
-        fn = np.cross(v1 - v0, v2 - v0)  # length = 2 * area: area weighting for free
-        for i in range(3):
-            np.add.at(acc, faces[:, i], fn)
+        _add_face_normals(np.ascontiguousarray(verts), np.ascontiguousarray(faces, dtype=np.int64), acc)
     norm = np.linalg.norm(acc, axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         out = acc / norm[:, None]
     out[norm == 0] = np.nan
     return out
+
+
+@njit(cache=True, nogil=True)
+def _add_face_normals(verts, faces, acc):
+    # acc[v] += the cross product (v1 - v0) x (v2 - v0) of every face at v (twice its area:
+    # area weighting for free), bit for bit as np.cross and np.add.at over the faces' first,
+    # then second, then third corners would sum them (np.add.at took a tenth of the mesh merge)
+    for i in range(3):
+        for t in range(faces.shape[0]):
+            a, b, c = faces[t, 0], faces[t, 1], faces[t, 2]
+            u0, u1, u2 = verts[b, 0] - verts[a, 0], verts[b, 1] - verts[a, 1], verts[b, 2] - verts[a, 2]
+            w0, w1, w2 = verts[c, 0] - verts[a, 0], verts[c, 1] - verts[a, 1], verts[c, 2] - verts[a, 2]
+            v = faces[t, i]
+            acc[v, 0] += u1 * w2 - u2 * w1
+            acc[v, 1] += u2 * w0 - u0 * w2
+            acc[v, 2] += u0 * w1 - u1 * w0
 
 
 def vertex_normals(verts, faces, *, gradient=None, eps=NORMAL_EPS):

@@ -159,6 +159,39 @@ def test_merge_is_canonical_by_hand():
     assert np.array_equal(face_normals(v, f), orig)
 
 
+@pytest.mark.parametrize("n_verts", [400, 3_000_000])  # indices in 21 bits (one sort key), or not
+def test_canonical_faces_are_the_unique_rotated_rows(n_verts):
+    """The merge's faces: degenerate ones dropped, each rotated to start at its smallest index,
+    then the distinct rows in lexicographic order, as np.unique(axis=0) of the rotated rows."""
+    rng = np.random.default_rng(7)
+    f = rng.integers(0, n_verts, (20_000, 3))
+    f = np.concatenate([f, f[:5000][:, [1, 2, 0]], f[:2000][:, [2, 0, 1]], [[3, 3, 5], [1, 2, 1]]])
+    f = f[rng.permutation(len(f))]
+    keep = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+    rot = np.take_along_axis(keep, (np.argmin(keep, axis=1)[:, None] + np.arange(3)) % 3, axis=1)
+    got = S._canonical_faces(f)
+    assert got.dtype == np.int64 and np.array_equal(got, np.unique(rot, axis=0))
+    assert len(got) < len(keep)  # the rotated copies went
+
+
+def test_mesh_vertex_normals_bitwise_the_numpy_formula(ball):
+    """The compiled sum is np.cross of the edges, np.add.at over each corner in turn."""
+    verts, faces = S.wall_mesh(ball[0], spacing=SPACING, lumen=ball[0] < -700)
+    for v, f in ((verts, faces), (np.random.default_rng(8).normal(size=(300, 3)) * 50.0, None)):
+        if f is None:
+            f = np.random.default_rng(9).integers(0, len(v), (2000, 3))
+        acc = np.zeros_like(v)
+        fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        for i in range(3):
+            np.add.at(acc, f[:, i], fn)
+        norm = np.linalg.norm(acc, axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            want = acc / norm[:, None]
+        want[norm == 0] = np.nan
+        got = S.mesh_vertex_normals(v, f)
+        assert np.array_equal(got.view(np.int64), want.view(np.int64))
+
+
 def _torso(shape=(20, 60, 64), spacing=SPACING, noise=20.0, seed=0):
     """Body (ellipse in y, x) in outside air; colon tube along z; lung; small-bowel gas; a
     noise pocket."""
