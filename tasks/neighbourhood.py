@@ -230,12 +230,15 @@ def _pgd_kernel(
                 return s, start, 1
             e = lo
             while e < hi:
+                # d_j is computed afresh at each discovery; a rejected p_j
+                # stays out of Σ and may be accepted later via another p_i. The row is
+                # sorted by edge length: past the first too long, every edge is too long
+                dj = di + elen[e]
+                if dj >= radius:
+                    break
                 pj = np.uint64(indices[e])
                 old = stamp[pj]
-                # d_j is computed afresh at each discovery; a rejected p_j
-                # stays out of Σ and may be accepted later via another p_i
-                dj = di + elen[e]
-                acc = (old != mark) & (dj < radius)
+                acc = old != mark
                 # branch-free append: write always, advance only on accept
                 out_idx[pos] = pj
                 out_dist[pos] = dj

@@ -30,7 +30,15 @@ from . import validate
 from .methods import DEFAULT_METHODS, Estimator, parse_estimator, parse_methods
 from .types import CURVATURE_FIELDS, CurvatureTable, SurfaceMesh
 
-__all__ = ["prepare_surface", "estimate", "blur_terms", "with_sigma", "surface_curvature", "CURVATURE_FIELDS"]
+__all__ = [
+    "prepare_surface",
+    "estimate",
+    "blur_terms",
+    "with_sigma",
+    "surface_curvature",
+    "warm_up",
+    "CURVATURE_FIELDS",
+]
 
 
 def prepare_surface(hu, *, spacing, origin=(0.0, 0.0, 0.0), level=None, block_shape=None) -> SurfaceMesh:
@@ -273,3 +281,46 @@ def surface_curvature(hu, *, spacing, origin=(0.0, 0.0, 0.0), methods=DEFAULT_ME
     for est in estimators:
         out[est.name] = estimate(surf, est, volume=surf.clean, spacing=spacing, origin=origin)
     return out
+
+
+def warm_up(estimators, *, volume_dtype=np.float32) -> float:
+    """Run each estimator once on a small analytic surface (a tube of radius 4 mm with a 2.5 mm
+    bump, about 3 000 vertices), as the workflow's chunks, sigma task and merge call them:
+    the process then has loaded the compiled functions they call (numba's cache: about 0.2 s
+    of CPU for ``adaptive-psf``) before its first chunk starts. ``volume_dtype``: the cleansed
+    CT's (the compiled kernel method is specialised on it). Returns the seconds it took.
+
+    The workflow runs it as a task with no inputs, which a scheduler thread picks up while
+    the serial mesh steps leave it idle (docs/workflow.md); results do not depend on it.
+    """
+    import time
+
+    from scipy import ndimage
+    from skimage.measure import marching_cubes
+
+    from .psf import edge_profile, profile_picks
+
+    t0 = time.perf_counter()
+    sp = np.array([1.0, 0.7, 0.7])
+    z, y, x = np.meshgrid(*(np.arange(n) * d for n, d in zip((24, 32, 32), sp, strict=True)), indexing="ij")
+    r = np.hypot(y - 11.0, x - 11.0)
+    bump = np.sqrt((z - 12.0) ** 2 + (y - 11.0) ** 2 + (x - 15.5) ** 2)
+    air = (r < 4.0) & (bump > 2.5)
+    hu = ndimage.gaussian_filter(np.where(air, -1000.0, 40.0), 0.7 / sp).astype(volume_dtype)
+    v_idx, faces, _, _ = marching_cubes(hu, -480.0)
+    verts = np.ascontiguousarray(v_idx * sp, dtype=np.float64)
+    g = np.stack(np.gradient(hu.astype(np.float64), *sp), axis=-1)
+    normals = g[tuple(np.rint(v_idx).astype(int).T)]  # up the gradient: into the tissue ...
+    normals = -normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)  # ... so flip
+    mesh = SurfaceMesh(verts=verts, faces=faces.astype(np.int64), normals=normals)
+    seeds = np.arange(len(verts))
+    for est in estimators:
+        if est.kind == "kernel":
+            estimate(mesh, est, seeds=seeds, volume=hu, spacing=tuple(sp))
+        elif getattr(est, "psf", False):
+            with_sigma(est, blur_terms(mesh, est, seeds=seeds), 0.7)
+            pick = profile_picks(verts, mesh.faces)[0][:16]  # (the profile's compiled steps; no fit)
+            edge_profile(hu, verts, normals, spacing=tuple(sp), faces=mesh.faces, pick=pick)
+        else:
+            estimate(mesh, est, seeds=seeds)
+    return time.perf_counter() - t0

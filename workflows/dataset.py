@@ -140,10 +140,11 @@ def _mesh_merge(store, seg: dict, slabs: list) -> dict:
     }
 
 
-def _split_surface(surf: dict, n_chunks: int, halo_mm: float) -> list:
+def _split_surface(surf: dict, n_chunks: int, halo_mm: float, warm=None) -> list:
     """``n_chunks`` mesh chunks balanced by vertex count, with halos, each carrying its own
     :class:`SurfaceMesh` (``part["mesh"]``: its adjacency is built once and shared by every
-    estimator of the chunk that runs where the part is). Ownership is one chunk index per vertex."""
+    estimator of the chunk that runs where the part is). Ownership is one chunk index per vertex.
+    ``warm``: the :func:`_warm_up` task's result, unused (the chunks come after it)."""
     owner = meshchunks.balanced_owner(surf["verts"], n_chunks)
     parts = meshchunks.split_mesh(surf["verts"], surf["faces"], owner, n_chunks=n_chunks, halo_mm=halo_mm)
     for p in parts:
@@ -154,6 +155,19 @@ def _split_surface(surf: dict, n_chunks: int, halo_mm: float) -> list:
             colonic_tagged=surf["colonic_tagged"],
         )
     return parts
+
+
+def _warm_up(estimators) -> None:
+    """The run's warm-up task: ``tasks.pipeline.warm_up``, so that the chunks find their
+    compiled functions loaded. It has no inputs, so a scheduler thread runs it while the
+    serial mesh steps leave that thread idle, and it is shared by every dataset of a run (one
+    key). It never fails a dataset: whatever it raised, the chunks raise again and report."""
+    from ctc_cad.tasks.pipeline import warm_up
+
+    try:
+        warm_up(estimators)
+    except Exception:  # noqa: BLE001, S110 - only a speed-up; the chunks report any error
+        pass
 
 
 def _select(parts, i):
@@ -543,7 +557,12 @@ def dataset_graph(
         surf = _mesh_tasks(store, attrs["shape"], tag, timeout)
     else:
         surf = delayed(_bounded(mesh_surface, timeout), pure=True)(store, dask_key_name=f"mesh-{tag}")
-    parts = delayed(_bounded(split_surface, timeout), pure=True)(surf, n, halo, dask_key_name=f"split-{tag}")
+    # one warm-up per run and estimator set (its key does not name the dataset)
+    names = [e.name for e in estimators]
+    warm = delayed(_warm_up, pure=True)(estimators, dask_key_name=f"warm-{tokenize(names)[:8]}")
+    parts = delayed(_bounded(split_surface, timeout), pure=True)(
+        surf, n, halo, warm, dask_key_name=f"split-{tag}"
+    )
     selected = [delayed(_select, pure=True)(parts, i, dask_key_name=f"part-{tag}-{i}") for i in range(n)]
     merged = {}
     # adaptive-psf: one PSF sigma per dataset, measured once from the CT
