@@ -94,7 +94,7 @@ def _exp_unit(x):
     A degree-14 Taylor polynomial about -1/2 (the remainder is under 4e-17 relative there) in
     plain multiplies and adds: the same bits on every machine and C library, and a loop of it
     compiles to vector instructions, which a call to ``exp`` never does (the calls were 13 %
-    of the estimator's time; the loop is 4.5x faster, BENCHMARKS.md)."""
+    of the estimator's time; the loop is 4.4x faster, BENCHMARKS.md)."""
     t = x + 0.5
     p = _E14 * t + _E13
     p = p * t + _E12

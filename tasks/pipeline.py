@@ -286,9 +286,11 @@ def surface_curvature(hu, *, spacing, origin=(0.0, 0.0, 0.0), methods=DEFAULT_ME
 def warm_up(estimators, *, volume_dtype=np.float32) -> float:
     """Run each estimator once on a small analytic surface (a tube of radius 4 mm with a 2.5 mm
     bump, about 3 000 vertices), as the workflow's chunks, sigma task and merge call them:
-    the process then has loaded the compiled functions they call (numba's cache: about 0.2 s
-    of CPU for ``adaptive-psf``) before its first chunk starts. ``volume_dtype``: the cleansed
-    CT's (the compiled kernel method is specialised on it). Returns the seconds it took.
+    the process then has loaded the compiled functions they call (numba's cache) before its
+    first chunk starts. In a run, after the mesh stage has loaded its own, that took 0.16-0.24 s
+    for ``adaptive-psf`` and 1.0-1.1 s for ``kernel`` (BENCHMARKS.md); in a fresh process,
+    imports included, more. ``volume_dtype``: the cleansed CT's (the compiled kernel method
+    is specialised on it). Returns the seconds it took.
 
     The workflow runs it as a task with no inputs, which a scheduler thread picks up while
     the serial mesh steps leave it idle (docs/workflow.md); results do not depend on it.

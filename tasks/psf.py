@@ -418,26 +418,32 @@ def profile_vertices(verts: np.ndarray, faces: np.ndarray | None = None, n_sampl
     verts = np.asarray(verts, dtype=np.float64)
     if len(verts) == 0:
         return np.zeros(0, np.int64)
+    if verts.ndim != 2 or verts.shape[1] != 3 or not np.isfinite(verts).all():
+        raise ValueError(
+            f"verts must be finite (V, 3) positions, got shape {verts.shape} or a non-finite one"
+        )
     if faces is not None and len(faces):
         area = surface_area(verts, faces)
     else:
         area = 0.5 * len(verts)  # about 0.5 mm^2 per vertex of a CT mesh
     L = max(0.25, 0.25 * round(4.0 * np.sqrt(area / max(n_sample, 1))))
     lo, span = _cell_box(verts, float(L))
-    if float(np.prod(span.astype(np.float64))) <= 4.0 * len(verts) + 1e6:  # a slot per cell of the box
-        return _cell_centre_picks(verts, float(L), lo, span)
+    # a slot (16 bytes) per cell of the box, at most 4 per vertex (plus 16 MB): else the sort
+    if float(np.prod(span)) <= 4.0 * len(verts) + 1e6:
+        return _cell_centre_picks(verts, float(L), lo, span.astype(np.int64))
     return _cell_centre_picks_sorted(verts, L)
 
 
 @njit(cache=True, nogil=True)
 def _cell_box(verts, L):
-    """The lowest cell floor(verts / L) (float, (3,)) and the box's cell counts (int, (3,))."""
+    """The lowest cell floor(verts / L) and the box's cell counts, both float (3,) (counts
+    are cast once they are known to be small)."""
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
     for i in range(verts.shape[0]):
         for a in range(3):
             c = np.floor(verts[i, a] / L)
             lo[a], hi[a] = min(lo[a], c), max(hi[a], c)
-    return lo, (hi - lo + 1).astype(np.int64)
+    return lo, hi - lo + 1
 
 
 @njit(cache=True, nogil=True)

@@ -109,7 +109,7 @@ def _normal_fit_reference(v, n, nb, i, r, sigma_frac):
     return np.linalg.lstsq(A * w[:, None], y * w, rcond=None)[0][2:]
 
 
-@pytest.mark.parametrize("sigma_frac", [0.75, 0.6])  # 0.6: weights below e^-1, the C library's exp
+@pytest.mark.parametrize("sigma_frac", [0.75, 0.35])  # 0.35: weights down to e^-4, the C library's exp
 def test_normal_fit_is_the_weighted_least_squares_fit(torus, sigma_frac):
     v, f, n, _, _ = torus
     ip, ix = mesh_adjacency(f, len(v))
@@ -222,7 +222,7 @@ def _coarse_reference(v, ct_n, mesh_n, seed, r, cells, h, r_max, sigma_frac):
     return np.linalg.lstsq(A, y, rcond=None)[0][2:]
 
 
-@pytest.mark.parametrize("sf", [0.75, 0.6])  # 0.6: weights below e^-1, the C library's exp
+@pytest.mark.parametrize("sf", [0.75, 0.35])  # 0.35: weights down to e^-4, the C library's exp
 def test_coarse_fit_is_the_fit_on_the_vertices_of_its_cells(torus, sf):
     """The grouped cell-sum fit (one matrix product per cell's seeds, sums shifted to each
     seed) equals the weighted least-squares fit on the vertices themselves."""

@@ -180,7 +180,9 @@ def test_profile_vertices_is_the_vertex_nearest_each_cells_centre():
     rng = np.random.default_rng(3)
     dense = np.round(rng.normal(size=(4000, 3)) * 6.0, 1)
     sparse = dense + np.where(np.arange(len(dense)) % 2 == 0, 0.0, 1e4)[:, None]
-    for pts, n_sample in ((dense, 30), (dense, 400), (sparse, 400)):
+    cloud = rng.normal(size=(3000, 3)) * 9.0 - 250.0  # no ties, negative cells
+    cases = ((dense, 30), (dense, 400), (sparse, 400), (cloud, 300), (dense[:1], 10))
+    for pts, n_sample in cases:
         got = profile_vertices(pts, None, n_sample)
         L = max(0.25, 0.25 * round(4.0 * np.sqrt(0.5 * len(pts) / n_sample)))
         best: dict = {}
@@ -192,6 +194,10 @@ def test_profile_vertices_is_the_vertex_nearest_each_cells_centre():
         want = {tuple(pts[i]) for _, i in best.values()}
         assert {tuple(p) for p in pts[got]} == want and len(got) == len(best)
         np.testing.assert_array_equal(got, _cell_centre_picks_sorted(pts, L))
+    bad = dense.copy()
+    bad[3, 1] = np.inf
+    with pytest.raises(ValueError, match="finite"):
+        profile_vertices(bad, None, 400)
         perm = rng.permutation(len(pts))
         assert {tuple(p) for p in pts[perm][profile_vertices(pts[perm], None, n_sample)]} == want
 

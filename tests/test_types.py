@@ -196,7 +196,7 @@ def test_dataset_graph_builds_each_chunks_adjacency_once_for_all_estimators(tmp_
 
     store = sorted(synth_cohort(tmp_path / "data", patients=1, seed=5, scale="test"))[0]
     calls = _count_adjacency_calls(monkeypatch)
-    monkeypatch.setattr(ds_graph, "_warm_up", lambda estimators: None)  # (its own small surface's)
+    monkeypatch.setattr(ds_graph, "_warm_up", lambda *args: None)  # (its own small surface's)
     estimators = parse_methods("quadratic@3,two-stage,adaptive@6")
     graph = ds_graph.dataset_graph(store, tmp_path / "out" / "d", estimators, n_chunks=3)
     (record,) = dask.compute(graph, scheduler="synchronous")

@@ -8,6 +8,8 @@ travels through the scheduler.
 
 from __future__ import annotations
 
+import logging
+import threading
 import time
 from pathlib import Path
 
@@ -23,7 +25,9 @@ from ctc_cad.tasks import blockmesh, meshchunks
 from ctc_cad.tasks.methods import Estimator
 from ctc_cad.tasks.types import CurvatureTable, SurfaceMesh
 
-from .guard import Failure, Guarded, find_failure, guarded
+from .guard import Failure, Guarded, find_failure, guarded, one_line
+
+log = logging.getLogger("ctc_cad")
 
 __all__ = ["Failure", "guarded", "find_failure", "dataset_graph", "CODE_VERSION", "CANDIDATE_COLUMNS"]
 
@@ -157,17 +161,24 @@ def _split_surface(surf: dict, n_chunks: int, halo_mm: float, warm=None) -> list
     return parts
 
 
-def _warm_up(estimators) -> None:
+def _warm_up(estimators, timeout: float | None = None) -> None:
     """The run's warm-up task: ``tasks.pipeline.warm_up``, so that the chunks find their
-    compiled functions loaded. It has no inputs, so a scheduler thread runs it while the
-    serial mesh steps leave that thread idle, and it is shared by every dataset of a run (one
-    key). It never fails a dataset: whatever it raised, the chunks raise again and report."""
+    compiled functions loaded (in the process that runs it: one worker of a cluster). It has
+    no inputs, so a scheduler thread runs it while the serial mesh steps leave that thread
+    idle, and it is shared by every dataset of a run (one key). It never fails a dataset nor
+    holds one up past ``timeout`` (the run's task timeout): an error is logged and left to the
+    chunks, which meet it again and report it."""
     from ctc_cad.tasks.pipeline import warm_up
 
-    try:
-        warm_up(estimators)
-    except Exception:  # noqa: BLE001, S110 - only a speed-up; the chunks report any error
-        pass
+    def run():
+        try:
+            warm_up(estimators)
+        except Exception as exc:  # noqa: BLE001 - only a speed-up
+            log.debug("warm-up: %s", one_line(exc))
+
+    worker = threading.Thread(target=run, name="ctc-cad-warm-up", daemon=True)
+    worker.start()
+    worker.join(timeout)
 
 
 def _select(parts, i):
@@ -559,7 +570,9 @@ def dataset_graph(
         surf = delayed(_bounded(mesh_surface, timeout), pure=True)(store, dask_key_name=f"mesh-{tag}")
     # one warm-up per run and estimator set (its key does not name the dataset)
     names = [e.name for e in estimators]
-    warm = delayed(_warm_up, pure=True)(estimators, dask_key_name=f"warm-{tokenize(names)[:8]}")
+    warm = delayed(_warm_up, pure=True)(
+        estimators, timeout, dask_key_name=f"warm-{tokenize(names, timeout)[:8]}"
+    )
     parts = delayed(_bounded(split_surface, timeout), pure=True)(
         surf, n, halo, warm, dask_key_name=f"split-{tag}"
     )
