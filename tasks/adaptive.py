@@ -84,7 +84,6 @@ _EXP_TAYLOR = (
     9.740302452701514e-11,
     6.957358894786796e-12,
 )
-_E0, _E1, _E2, _E3, _E4, _E5, _E6, _E7, _E8, _E9, _E10, _E11, _E12, _E13, _E14 = _EXP_TAYLOR
 
 
 @njit(inline="always")
@@ -96,20 +95,10 @@ def _exp_unit(x):
     compiles to vector instructions, which a call to ``exp`` never does (the calls were 13 %
     of the estimator's time; the loop is 4.4x faster, BENCHMARKS.md)."""
     t = x + 0.5
-    p = _E14 * t + _E13
-    p = p * t + _E12
-    p = p * t + _E11
-    p = p * t + _E10
-    p = p * t + _E9
-    p = p * t + _E8
-    p = p * t + _E7
-    p = p * t + _E6
-    p = p * t + _E5
-    p = p * t + _E4
-    p = p * t + _E3
-    p = p * t + _E2
-    p = p * t + _E1
-    return p * t + _E0
+    p = _EXP_TAYLOR[14]
+    for k in range(13, -1, -1):  # (a loop over a constant tuple: unrolled by the compiler)
+        p = p * t + _EXP_TAYLOR[k]
+    return p
 
 
 @njit(inline="always")
@@ -149,6 +138,21 @@ def _solve_s(cuu, cuv, cvv, cau, cav, cbu, cbv, det):
     b = (cuu * (r2 * cvv - cuv * r3) - r1 * (cuv * cvv)) / det
     c = (cuu * ((cuu + cvv) * r3 - cuv * r2) - cuv * (cuv * r3) + r1 * (cuv * cuv)) / det
     return a, b, c
+
+
+@njit(inline="always")
+def _normal_sums(w, u, v, al, be, n):
+    """Sums over the first n samples of w al, w be, w u al, w v al, w u be, w v be."""
+    sa = sb = sau = sav = sbu = sbv = 0.0
+    for k in range(n):
+        wa, wb = w[k] * al[k], w[k] * be[k]
+        sa += wa
+        sb += wb
+        sau += (w[k] * u[k]) * al[k]
+        sav += (w[k] * v[k]) * al[k]
+        sbu += (w[k] * u[k]) * be[k]
+        sbv += (w[k] * v[k]) * be[k]
+    return sa, sb, sau, sav, sbu, sbv
 
 
 # one function on purpose: a single loop nest that numba JIT-compiles as one unit
@@ -247,35 +251,18 @@ def _normal_fit_kernel(
                 n += 1
             _gaussian_weights(W, n, wide)
             sw = su = sv = suu = suv = svv = 0.0
-            sa = sb = sau = sav = sbu = sbv = 0.0
-            ta = tb = tau = tav = tbu = tbv = 0.0
             for k in range(n):  # the sums in the samples' order
-                w, u, v, al, be = W[k], U[k], V[k], A1[k], B1[k]
-                wu = w * u
-                wv = w * v
+                w, u, v = W[k], U[k], V[k]
                 sw += w
-                su += wu
-                sv += wv
-                suu += wu * u
-                suv += wu * v
-                svv += wv * v
-                sa += w * al
-                sb += w * be
-                sau += wu * al
-                sav += wv * al
-                sbu += wu * be
-                sbv += wv * be
+                su += w * u
+                sv += w * v
+                suu += w * u * u
+                suv += w * u * v
+                svv += w * v * v
+            sa, sb, sau, sav, sbu, sbv = _normal_sums(W, U, V, A1, B1, n)
+            ta = tb = tau = tav = tbu = tbv = 0.0
             if both:
-                for k in range(n):
-                    w, al, be = W[k], A2[k], B2[k]
-                    wu = w * U[k]
-                    wv = w * V[k]
-                    ta += w * al
-                    tb += w * be
-                    tau += wu * al
-                    tav += wv * al
-                    tbu += wu * be
-                    tbv += wv * be
+                ta, tb, tau, tav, tbu, tbv = _normal_sums(W, U, V, A2, B2, n)
             ok = False
             if n >= 4 and sw > 0.0:
                 # the intercepts alpha0, beta0 eliminated by weighted centring

@@ -9,7 +9,6 @@ travels through the scheduler.
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from pathlib import Path
 
@@ -25,7 +24,7 @@ from ctc_cad.tasks import blockmesh, meshchunks
 from ctc_cad.tasks.methods import Estimator
 from ctc_cad.tasks.types import CurvatureTable, SurfaceMesh
 
-from .guard import Failure, Guarded, find_failure, guarded, one_line
+from .guard import Failure, Guarded, find_failure, guarded
 
 log = logging.getLogger("ctc_cad")
 
@@ -166,19 +165,13 @@ def _warm_up(estimators, timeout: float | None = None) -> None:
     compiled functions loaded (in the process that runs it: one worker of a cluster). It has
     no inputs, so a scheduler thread runs it while the serial mesh steps leave that thread
     idle, and it is shared by every dataset of a run (one key). It never fails a dataset nor
-    holds one up past ``timeout`` (the run's task timeout): an error is logged and left to the
-    chunks, which meet it again and report it."""
+    holds one up past ``timeout`` (the run's task timeout): its Failure is logged and dropped;
+    the chunks meet the same error and report it."""
     from ctc_cad.tasks.pipeline import warm_up
 
-    def run():
-        try:
-            warm_up(estimators)
-        except Exception as exc:  # noqa: BLE001 - only a speed-up
-            log.debug("warm-up: %s", one_line(exc))
-
-    worker = threading.Thread(target=run, name="ctc-cad-warm-up", daemon=True)
-    worker.start()
-    worker.join(timeout)
+    outcome = _bounded(Guarded(warm_up, "warm-up"), timeout)(estimators)
+    if isinstance(outcome, Failure):
+        log.debug("warm-up: %s", outcome.error)
 
 
 def _select(parts, i):
