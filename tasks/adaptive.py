@@ -52,12 +52,15 @@ from .patch import _as_points, local_frames
 
 __all__ = [
     "ADAPTIVE_DEFAULTS",
+    "CoarseCells",
     "adaptive_blur_terms",
     "adaptive_curvature",
     "corrected_curvature",
     "normal_fit_curvature",
     "oriented_mesh_normals",
+    "coarse_cells",
     "reach_mm",
+    "vertex_reach_mm",
 ]
 
 #: Defaults of :func:`adaptive_curvature` (mm, dimensionless c); docs/curvature.md says how
@@ -627,6 +630,77 @@ def reach_mm(
     return float(r_max + 3.0 * np.sqrt(3.0) * cell_mm)
 
 
+def vertex_reach_mm(r_fine: float = ADAPTIVE_DEFAULTS["r_fine"], *, psf: bool = False) -> float:
+    """How far (mm) from a seed :func:`adaptive_curvature` reads the mesh's vertices when its
+    coarse cells are given (:func:`coarse_cells` of the whole mesh): the halo a chunk needs then.
+
+    The vertex level searches at most ``r_fine`` around a seed (the first pass, its retry, the
+    edge disc and the fine fit); the PSF correction (``psf``) runs the estimator again on
+    every vertex of its Hessian discs, at most ``r_fine`` further. The coarse fit reads only
+    the cells.
+    """
+    return float(r_fine) * (2.0 if psf else 1.0)
+
+
+class CoarseCells:
+    """The coarse level of :func:`adaptive_curvature` on one mesh (:func:`coarse_cells`).
+
+    Made once on a whole mesh and handed to each mesh chunk (:meth:`of`, with the chunk's
+    global vertex ids), a chunk's halo need only cover :func:`vertex_reach_mm` instead of
+    :func:`reach_mm`: a chunk then neither holds nor sums the vertices of the cells its seeds
+    read beyond that, and its results are those of the whole mesh bit for bit (the cells
+    themselves are). Read-only.
+    """
+
+    __slots__ = ("cell_mm", "graph", "parts")
+
+    def __init__(self, cell_mm: float, parts: tuple, graph=None):
+        from .neighbourhood import prepare_graph
+
+        self.cell_mm = float(cell_mm)
+        # (cell (V,) per vertex, centroids, aggregates, unit CT normals, indptr, indices)
+        self.parts = parts
+        # the cell graph prepared for the searches once, not once per chunk and call
+        self.graph = prepare_graph(parts[1], parts[4], parts[5]) if graph is None else graph
+
+    @property
+    def n_vertices(self) -> int:
+        return len(self.parts[0])
+
+    def of(self, vertex_ids) -> CoarseCells:
+        """The same cells seen from a submesh whose vertex ``j`` is this mesh's ``vertex_ids[j]``."""
+        ids = np.asarray(vertex_ids, dtype=np.int64)
+        cell = self.parts[0]
+        if ids.ndim != 1 or (ids.size and (ids.min() < 0 or ids.max() >= len(cell))):
+            raise ValueError(f"vertex_ids must be ids of this mesh's {len(cell)} vertices")
+        return CoarseCells(self.cell_mm, (np.ascontiguousarray(cell[ids]), *self.parts[1:]), self.graph)
+
+    def __reduce__(self):  # (pickled to the workers of a cluster; __slots__ has no __dict__)
+        return (CoarseCells, (self.cell_mm, self.parts, self.graph))
+
+
+def coarse_cells(verts, normals, faces, *, cell_mm=ADAPTIVE_DEFAULTS["cell_mm"]) -> CoarseCells:
+    """The coarse cells :func:`adaptive_curvature` fits its wide patches on, for a whole mesh.
+
+    Takes :func:`adaptive_curvature`'s ``verts, normals, faces`` and ``cell_mm``; returns a
+    :class:`CoarseCells` to pass as its ``cells`` (or a chunk's :meth:`CoarseCells.of`), the
+    same cells it makes itself from the mesh's adjacency (cells are joined where a face's side
+    joins their vertices: the adjacency's edges). The distributed workflow makes it once per
+    dataset.
+    """
+    verts = _as_points(verts, "verts")
+    normals = _as_points(normals, "normals")
+    if normals.shape != verts.shape:
+        raise ValueError(f"normals shape {normals.shape} does not match verts {verts.shape}")
+    if not (np.isfinite(cell_mm) and cell_mm > 0):
+        raise ValueError(f"cell_mm must be a positive number, got {cell_mm!r}")
+    mesh_n = oriented_mesh_normals(verts, faces, normals)  # (checks the faces)
+    cell, C, cc, agg, cg = _cell_level(verts, mesh_n, normals, float(cell_mm))
+    # from the faces: the whole mesh's adjacency would be built for this alone
+    cptr, cidx = _cell_graph_of_faces(cell, C, np.ascontiguousarray(faces, dtype=np.int64))
+    return CoarseCells(cell_mm, (cell, cc, agg, cg, cptr, cidx))
+
+
 def _coarse_cells(verts, indptr, indices, mesh_n, ct_n, h):
     """Cells of a global grid of spacing h holding mesh vertices, as a coarse graph.
 
@@ -637,6 +711,13 @@ def _coarse_cells(verts, indptr, indices, mesh_n, ct_n, h):
     vertex numbering; the grid is fixed in space, so a chunk with a wide enough halo has the
     same cells around its own vertices.
     """
+    cell, C, cc, agg, cg = _cell_level(verts, mesh_n, ct_n, h)
+    cptr, cidx = _cell_graph(cell, C, indptr, indices)
+    return cell, cc, agg, cg, cptr, cidx
+
+
+def _cell_level(verts, mesh_n, ct_n, h):
+    """The cells without their graph: (cell, C, centroids, aggregates, unit CT normals)."""
     verts, mesh_n, ct_n = (np.ascontiguousarray(a, dtype=np.float64) for a in (verts, mesh_n, ct_n))
     _, cell = np.unique(_cell_keys(verts, float(h)), return_inverse=True)
     cell = np.ascontiguousarray(cell.ravel(), dtype=np.int64)
@@ -645,8 +726,7 @@ def _coarse_cells(verts, indptr, indices, mesh_n, ct_n, h):
     ok = (np.linalg.norm(sn, axis=1) > 0.5 * cnt) & (np.linalg.norm(sg, axis=1) > 0.5 * cnt)
     agg = np.column_stack([np.where(ok, cnt, 0.0), sn, *Q, *R])
     cg = sg / np.maximum(np.linalg.norm(sg, axis=1), 1e-300)[:, None]
-    cptr, cidx = _cell_graph(cell, C, indptr, indices)
-    return cell, cc, agg, cg, cptr, cidx
+    return cell, C, cc, agg, cg
 
 
 @njit(cache=True, nogil=True)
@@ -747,6 +827,45 @@ def _cell_graph(cell, C, indptr, indices):
     return out_ptr, out
 
 
+@njit(cache=True, nogil=True)
+def _cell_graph_of_faces(cell, C, faces):
+    """:func:`_cell_graph` from the faces' sides instead of the vertex adjacency: the same
+    CSR (rows sorted ascending, no duplicates), since the adjacency's edges are the sides."""
+    ptr = np.zeros(C + 1, np.int64)
+    for f in range(faces.shape[0]):
+        for j in range(3):
+            ca, cb = cell[faces[f, j]], cell[faces[f, (j + 1) % 3]]
+            if ca != cb:
+                ptr[ca + 1] += 1
+                ptr[cb + 1] += 1
+    for c in range(C):
+        ptr[c + 1] += ptr[c]
+    end = ptr[:-1].copy()
+    buf = np.empty(ptr[C], np.int64)
+    for f in range(faces.shape[0]):
+        for j in range(3):
+            ca, cb = cell[faces[f, j]], cell[faces[f, (j + 1) % 3]]
+            if ca == cb:
+                continue
+            for c, d in ((ca, cb), (cb, ca)):
+                k = end[c]  # insertion point in the sorted row, unless d is in it already
+                while k > ptr[c] and buf[k - 1] > d:
+                    k -= 1
+                if k > ptr[c] and buf[k - 1] == d:
+                    continue
+                for m in range(end[c], k, -1):
+                    buf[m] = buf[m - 1]
+                buf[k] = d
+                end[c] += 1
+    out_ptr = np.zeros(C + 1, np.int64)
+    for c in range(C):
+        out_ptr[c + 1] = out_ptr[c] + end[c] - ptr[c]
+    out = np.empty(out_ptr[C], np.int64)
+    for c in range(C):
+        out[out_ptr[c] : out_ptr[c + 1]] = buf[ptr[c] : end[c]]
+    return out_ptr, out
+
+
 # long only by its numpydoc docstring (under 70 lines of code)
 def adaptive_curvature(
     verts,
@@ -769,6 +888,7 @@ def adaptive_curvature(
     block_size=BLOCK_SIZE,
     psf_sigma=None,
     psf_hess_mm=None,
+    cells=None,
 ):
     """The ``adaptive`` estimator: normal-field fit, radius ``clip(c / |k|max, r_min, r_max)``.
 
@@ -797,8 +917,9 @@ def adaptive_curvature(
         Patches up to this radius are fitted on the mesh vertices (pseudo-geodesic
         neighbourhoods); larger ones on the cells of a ``cell_mm`` grid (centroids, mean mesh
         normals, vertex counts as weights), 3-4x fewer samples where the surface is nearly flat
-        and a vertex-level fit would be slow. The distributed workflow's halo must cover
-        :func:`reach_mm` (``Estimator.radius_mm``).
+        and a vertex-level fit would be slow. A mesh chunk's halo must cover
+        :func:`reach_mm` (``Estimator.radius_mm``), or :func:`vertex_reach_mm` when ``cells``
+        are given.
     cell_mm : float
         Cell size of the coarse level.
     sigma_frac : float
@@ -827,6 +948,10 @@ def adaptive_curvature(
     psf_hess_mm : float, optional
         Smallest disc radius of the correction's Hessian fit (default
         ``tasks.psf.PSF_DEFAULTS["hess_mm"]``).
+    cells : CoarseCells, optional
+        The coarse cells of the whole mesh these vertices belong to (:func:`coarse_cells`, seen
+        through :meth:`CoarseCells.of` from a chunk); default: made from ``verts`` (the same
+        cells where the halo covers :func:`reach_mm`).
 
     Returns
     -------
@@ -851,17 +976,26 @@ def adaptive_curvature(
     }
     if psf_sigma:  # None or 0: the uncorrected estimator, bitwise
         terms = adaptive_blur_terms(
-            verts, normals, indptr, indices, seeds=seeds, faces=faces, psf_hess_mm=psf_hess_mm, **params
+            verts,
+            normals,
+            indptr,
+            indices,
+            seeds=seeds,
+            faces=faces,
+            psf_hess_mm=psf_hess_mm,
+            cells=cells,
+            **params,
         )
         return corrected_curvature(terms, float(psf_sigma))
     verts, normals, mesh_n, graph, seeds = _prepared(verts, normals, indptr, indices, seeds, faces, params)
-    Sop, radius, n_samples = _shape_operators(verts, normals, mesh_n, graph, seeds, **params)
+    cache = _given_cells(cells, len(verts), params["cell_mm"])
+    Sop, radius, n_samples = _shape_operators(verts, normals, mesh_n, graph, seeds, cache=cache, **params)
     k1, k2, H, K = _principal(Sop[:, 0], Sop[:, 1], Sop[:, 2])
     return {"k1": k1, "k2": k2, "H": H, "K": K, "radius": radius, "n_samples": n_samples, "seeds": seeds}
 
 
 def adaptive_blur_terms(
-    verts, normals, indptr, indices, *, seeds=None, faces=None, psf_hess_mm=None, **params
+    verts, normals, indptr, indices, *, seeds=None, faces=None, psf_hess_mm=None, cells=None, **params
 ):
     """``adaptive-psf`` before its PSF sigma is known (``tasks.psf.blur_terms``).
 
@@ -876,7 +1010,7 @@ def adaptive_blur_terms(
 
     params = {**ADAPTIVE_DEFAULTS, "block_size": BLOCK_SIZE, **params}
     verts, normals, mesh_n, graph, seeds = _prepared(verts, normals, indptr, indices, seeds, faces, params)
-    cache: dict = {}  # the mesh's edge lengths and coarse cells, made once for both calls
+    cache = _given_cells(cells, len(verts), params["cell_mm"])  # (and the edge lengths, for both calls)
 
     def shape_at(ids):
         # the r_fine neighbourhoods the fine pass searched are kept for the Hessian fit
@@ -909,6 +1043,19 @@ def corrected_curvature(terms, sigma: float) -> dict:
     if "seeds" in terms:
         out["seeds"] = terms["seeds"]
     return out
+
+
+def _given_cells(cells, n_vertices: int, cell_mm: float) -> dict:
+    """The ``cache`` of :func:`_shape_operators` holding ``cells`` (checked), or empty."""
+    if cells is None:
+        return {}
+    if not isinstance(cells, CoarseCells):
+        raise TypeError(f"cells must be CoarseCells (adaptive.coarse_cells), got {type(cells).__name__}")
+    if cells.n_vertices != n_vertices:
+        raise ValueError(f"cells describe {cells.n_vertices} vertices, the mesh has {n_vertices}")
+    if cells.cell_mm != float(cell_mm):
+        raise ValueError(f"cells were made at cell_mm {cells.cell_mm}, the fit asks for {cell_mm}")
+    return {"cells": cells.parts, "cell_graph": cells.graph}
 
 
 def _prepared(verts, normals, indptr, indices, seeds, faces, params):
@@ -986,9 +1133,23 @@ def _shape_operators(
     coarse = np.flatnonzero(radius > r_fine)
     if len(coarse):
         if "cells" not in cache:
-            cache["cells"] = _coarse_cells(verts, graph.parts[1], graph.parts[2], mesh_n, normals, cell_mm)
+            from .neighbourhood import prepare_graph
+
+            cells = _coarse_cells(verts, graph.parts[1], graph.parts[2], mesh_n, normals, cell_mm)
+            cache["cells"], cache["cell_graph"] = cells, prepare_graph(cells[1], cells[4], cells[5])
         _coarse_fit(
-            verts, normals, seeds, coarse, radius, r_max, cell_mm, sigma_frac, Sop, n_samples, cache["cells"]
+            verts,
+            normals,
+            seeds,
+            coarse,
+            radius,
+            r_max,
+            cell_mm,
+            sigma_frac,
+            Sop,
+            n_samples,
+            cache["cells"],
+            cache["cell_graph"],
         )
     return Sop, radius, n_samples
 
@@ -1104,9 +1265,9 @@ def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, th
     return Sop, r, n_samples
 
 
-def _coarse_fit(verts, normals, seeds, rows, radius, r_max, h, sigma_frac, Sop, n_samples, cells):
+def _coarse_fit(verts, normals, seeds, rows, radius, r_max, h, sigma_frac, Sop, n_samples, cells, graph=None):
     """Fits of ``seeds[rows]`` on the coarse cells (``cells``: :func:`_coarse_cells` of the
-    mesh; see ``adaptive_curvature``), into Sop."""
+    mesh; see ``adaptive_curvature``; ``graph``: their graph prepared, or None), into Sop."""
     from .neighbourhood import pseudo_geodesic_neighbourhood
 
     cell, cp, agg, cg, cptr, cidx = cells
@@ -1116,7 +1277,7 @@ def _coarse_fit(verts, normals, seeds, rows, radius, r_max, h, sigma_frac, Sop, 
     sv = seeds[rows]
     own, inv = np.unique(cell[sv], return_inverse=True)
     # one search per cell (from its centroid), wide enough for every seed in the cell
-    nb = pseudo_geodesic_neighbourhood(cp, cptr, cidx, r_max + np.sqrt(3.0) * h, seeds=own)
+    nb = pseudo_geodesic_neighbourhood(cp, cptr, cidx, r_max + np.sqrt(3.0) * h, seeds=own, graph=graph)
     nn = normals[sv]
     e1, e2 = local_frames(nn)
     out = np.empty((len(sv), 4))

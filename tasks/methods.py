@@ -51,6 +51,17 @@ class Estimator:
             return reach_mm(self.r1) + extra
         return 0.0 if self.kind == "kernel" else max(self.r1, self.r2 if self.kind == "two-stage" else 0.0)
 
+    @property
+    def vertex_radius_mm(self) -> float:
+        """Largest distance this estimator reads mesh vertices at when ``adaptive`` is given
+        the whole mesh's coarse cells (``tasks.adaptive.coarse_cells``, as the distributed
+        workflow does); :attr:`radius_mm` for every other estimator."""
+        if self.kind == "adaptive":
+            from .adaptive import ADAPTIVE_DEFAULTS, vertex_reach_mm
+
+            return vertex_reach_mm(ADAPTIVE_DEFAULTS["r_fine"], psf=self.psf)
+        return self.radius_mm
+
 
 def _radius(text: str, name: str) -> float:
     try:

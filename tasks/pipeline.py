@@ -103,6 +103,7 @@ def estimate(
     origin=(0.0, 0.0, 0.0),
     tau=None,
     psf_sigma_mm=None,
+    cells=None,
 ) -> CurvatureTable: ...
 
 
@@ -120,11 +121,19 @@ def estimate(
     origin=(0.0, 0.0, 0.0),
     tau=None,
     psf_sigma_mm=None,
+    cells=None,
 ) -> CurvatureTable: ...
 
 
 def estimate(
-    *args, seeds=None, volume=None, spacing=None, origin=(0.0, 0.0, 0.0), tau=None, psf_sigma_mm=None
+    *args,
+    seeds=None,
+    volume=None,
+    spacing=None,
+    origin=(0.0, 0.0, 0.0),
+    tau=None,
+    psf_sigma_mm=None,
+    cells=None,
 ) -> CurvatureTable:
     """Curvature at ``seeds`` (default: every vertex) by one estimator.
 
@@ -148,6 +157,10 @@ def estimate(
         bands of z on a long colon) when omitted; a measurement that fails or lies outside
         ``tasks.psf.SIGMA_RANGE_MM`` is not applied (a UserWarning; the uncorrected values). A
         given sigma is applied as given (0: uncorrected). Returned as the extra ``psf_sigma``.
+    cells : tasks.adaptive.CoarseCells, optional, keyword-only
+        ``adaptive`` estimators only: the coarse cells of the whole mesh ``mesh`` is a chunk of
+        (``CoarseCells.of``), so that the chunk's halo need only cover
+        ``estimator.vertex_radius_mm``.
 
     Returns
     -------
@@ -164,6 +177,8 @@ def estimate(
         raise TypeError("estimate takes (mesh, estimator) or (verts, normals, faces, estimator)")
     if isinstance(estimator, str):
         estimator = parse_estimator(estimator)
+    if cells is not None and estimator.kind != "adaptive":
+        raise ValueError(f"coarse cells are for adaptive estimators, not {estimator.name!r}")
     verts, normals, faces = mesh.verts, mesh.normals, mesh.faces
     seeds = np.arange(len(verts)) if seeds is None else np.asarray(seeds, dtype=np.int64)
     if len(seeds) == 0:
@@ -184,7 +199,15 @@ def estimate(
 
             sigma = _psf_sigma(mesh, volume, spacing, origin, psf_sigma_mm) if estimator.psf else None
             out = adaptive_curvature(
-                verts, normals, indptr, indices, seeds=seeds, faces=faces, r_max=estimator.r1, psf_sigma=sigma
+                verts,
+                normals,
+                indptr,
+                indices,
+                seeds=seeds,
+                faces=faces,
+                r_max=estimator.r1,
+                psf_sigma=sigma,
+                cells=cells,
             )
             if sigma is not None:
                 out["psf_sigma"] = np.full(len(seeds), sigma)
@@ -214,12 +237,14 @@ def estimate(
     return CurvatureTable(estimator.name, {k: np.asarray(v) for k, v in out.items()})
 
 
-def blur_terms(mesh: SurfaceMesh, estimator: Estimator | str, *, seeds=None) -> dict:
+def blur_terms(mesh: SurfaceMesh, estimator: Estimator | str, *, seeds=None, cells=None) -> dict:
     """An ``adaptive-psf`` estimator at ``seeds`` before the dataset's PSF sigma is known: the
     (S,) columns of ``tasks.adaptive.adaptive_blur_terms`` (chunk-local ``seeds`` among them).
     ``with_sigma(estimator, terms, sigma)`` is ``estimate(mesh, estimator, seeds=seeds,
     psf_sigma_mm=sigma)`` bit for bit, also on the terms of mesh chunks merged per vertex: the
-    distributed workflow's chunks do not wait for the sigma task."""
+    distributed workflow's chunks do not wait for the sigma task. ``cells``: the coarse cells
+    of the whole mesh (``tasks.adaptive.CoarseCells``, seen from ``mesh``), so that a chunk's
+    halo need only cover ``estimator.vertex_radius_mm``."""
     from .adaptive import adaptive_blur_terms
 
     if isinstance(estimator, str):
@@ -228,7 +253,14 @@ def blur_terms(mesh: SurfaceMesh, estimator: Estimator | str, *, seeds=None) -> 
         raise ValueError(f"blur terms are adaptive-psf's, not {estimator.name!r}'s")
     indptr, indices = mesh.adjacency
     return adaptive_blur_terms(
-        mesh.verts, mesh.normals, indptr, indices, seeds=seeds, faces=mesh.faces, r_max=estimator.r1
+        mesh.verts,
+        mesh.normals,
+        indptr,
+        indices,
+        seeds=seeds,
+        faces=mesh.faces,
+        r_max=estimator.r1,
+        cells=cells,
     )
 
 
@@ -300,6 +332,7 @@ def warm_up(estimators, *, volume_dtype=np.float32) -> float:
     from scipy import ndimage
     from skimage.measure import marching_cubes
 
+    from .adaptive import coarse_cells
     from .psf import edge_profile, profile_picks
 
     t0 = time.perf_counter()
@@ -316,13 +349,17 @@ def warm_up(estimators, *, volume_dtype=np.float32) -> float:
     normals = -normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)  # ... so flip
     mesh = SurfaceMesh(verts=verts, faces=faces.astype(np.int64), normals=normals)
     seeds = np.arange(len(verts))
+    # the adaptive chunks get the whole mesh's coarse cells from their own task, as here
+    cells = (
+        coarse_cells(verts, normals, mesh.faces) if any(e.kind == "adaptive" for e in estimators) else None
+    )
     for est in estimators:
         if est.kind == "kernel":
             estimate(mesh, est, seeds=seeds, volume=hu, spacing=tuple(sp))
         elif getattr(est, "psf", False):
-            with_sigma(est, blur_terms(mesh, est, seeds=seeds), 0.7)
+            with_sigma(est, blur_terms(mesh, est, seeds=seeds, cells=cells), 0.7)
             pick = profile_picks(verts, mesh.faces)[0][:16]  # (the profile's compiled steps; no fit)
             edge_profile(hu, verts, normals, spacing=tuple(sp), faces=mesh.faces, pick=pick)
         else:
-            estimate(mesh, est, seeds=seeds)
+            estimate(mesh, est, seeds=seeds, cells=cells if est.kind == "adaptive" else None)
     return time.perf_counter() - t0

@@ -177,6 +177,41 @@ def test_failure_at_each_stage_is_reported_as_itself(cohort, tmp_path, monkeypat
     assert f"failed at {label}: RuntimeError: injected {stage} fault" in err
 
 
+def test_coarse_cells_failure_fails_the_adaptive_dataset_only(cohort, tmp_path, monkeypatch, capsys):
+    """The adaptive chunks' shared cells task (cells-<id>) failing names itself, and the other
+    dataset of the run completes."""
+    from ctc_cad.tasks import adaptive
+
+    root, info = cohort
+    real = adaptive.coarse_cells
+
+    def fake_cells(verts, normals, faces, **kw):
+        if len(verts) == info["nv"]:
+            _boom("cells")
+        return real(verts, normals, faces, **kw)
+
+    monkeypatch.setattr(adaptive, "coarse_cells", fake_cells)
+    out = tmp_path / "out"
+    args = [
+        "run",
+        str(root / "data"),
+        "--out",
+        str(out),
+        "--methods",
+        "adaptive",
+        "--chunk-mm",
+        str(CHUNK_MM),
+    ]
+    assert cli_main(args) == 1
+    summary = json.loads((out / "summary.json").read_text())
+    bad = summary["datasets"][info["id"]]
+    assert (bad["status"], bad["stage"], bad["where"]) == ("failed", "curvature", "coarse cells")
+    assert bad["error"] == "RuntimeError: injected cells fault"
+    assert not (out / info["id"]).exists()
+    assert summary["datasets"][info["other"]]["status"] == "complete"
+    assert "failed at curvature (coarse cells)" in capsys.readouterr().err
+
+
 def test_mesh_stage_in_one_task_fails_as_the_mesh_stage(cohort, monkeypatch):
     """On worker processes and clusters the mesh stage is one task (workflows.dataset.mesh_surface):
     a fault in any of its steps is a Failure of stage mesh with no step named."""

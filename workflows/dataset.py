@@ -178,23 +178,40 @@ def _select(parts, i):
     return parts if isinstance(parts, Failure) else parts[i]
 
 
-def _curvature_chunk(part: dict, estimator: Estimator, store: str) -> dict:
+def _coarse_cells(surf: dict):
+    """The whole mesh's coarse cells (``tasks.adaptive.coarse_cells``), made once per dataset
+    for every ``adaptive`` estimator's chunks: with them a chunk's halo covers only what the
+    vertex level reads (``Estimator.vertex_radius_mm``: 10 mm for ``adaptive-psf``, against
+    the cells' reach of 24.9 mm), and the chunks hold and set up about a third fewer vertices
+    (16 chunks of a paper-scale mesh: 1.63 instead of 2.56 times its vertex count).
+    Returns ``cells`` (a ``CoarseCells``) and ``seconds``."""
+    from ctc_cad.tasks.adaptive import ADAPTIVE_DEFAULTS, coarse_cells
+
+    t0 = time.perf_counter()
+    cells = coarse_cells(surf["verts"], surf["normals"], surf["faces"], cell_mm=ADAPTIVE_DEFAULTS["cell_mm"])
+    return {"cells": cells, "seconds": time.perf_counter() - t0}
+
+
+def _curvature_chunk(part: dict, estimator: Estimator, store: str, cells: dict | None = None) -> dict:
     """Curvature of one chunk's own vertices by one estimator; for ``adaptive-psf`` what it
     computes before the dataset's PSF sigma is known (``tasks.pipeline.blur_terms``: the merge
-    task corrects the merged terms, so the chunks need not wait for the sigma task)."""
+    task corrects the merged terms, so the chunks need not wait for the sigma task).
+    ``cells``: the :func:`_coarse_cells` task's result, for ``adaptive`` estimators."""
     from ctc_cad.tasks.pipeline import blur_terms, estimate
 
     t0 = time.perf_counter()
     if len(part["own"]) == 0:
         return {"own_ids": part["own_ids"], "values": {}, "seconds": 0.0}
     mesh = part["mesh"]
+    if cells is not None:
+        cells = cells["cells"].of(part["vertex_ids"])
     if estimator.kind == "kernel":
         volume, spacing, origin = _volume_region(store, mesh.verts[part["own"]], mesh.colonic_tagged)
         vals = estimate(mesh, estimator, seeds=part["own"], volume=volume, spacing=spacing, origin=origin)
     elif estimator.psf:
-        vals = blur_terms(mesh, estimator, seeds=part["own"])
+        vals = blur_terms(mesh, estimator, seeds=part["own"], cells=cells)
     else:
-        vals = estimate(mesh, estimator, seeds=part["own"])
+        vals = estimate(mesh, estimator, seeds=part["own"], cells=cells)
     vals = {k: v for k, v in vals.items() if k != "seeds"}  # chunk-local indices: meaningless once merged
     return {"own_ids": part["own_ids"], "values": vals, "seconds": time.perf_counter() - t0}
 
@@ -263,9 +280,12 @@ def _psf_sigma(store: str, surf: dict) -> dict:
     }
 
 
-def _merge_curvature(surf: dict, chunk_results: list, estimator: Estimator, psf: dict | None = None) -> dict:
+def _merge_curvature(
+    surf: dict, chunk_results: list, estimator: Estimator, psf: dict | None = None, cells: dict | None = None
+) -> dict:
     """One estimator's chunks as one :class:`CurvatureTable` over every vertex (``values``);
-    an ``adaptive-psf`` estimator's merged terms corrected for the sigma task's ``psf``."""
+    an ``adaptive-psf`` estimator's merged terms corrected for the sigma task's ``psf``.
+    ``cells``: the :func:`_coarse_cells` task's result, whose seconds this estimator's count."""
     from ctc_cad.tasks.pipeline import with_sigma
 
     t0 = time.perf_counter()
@@ -280,7 +300,10 @@ def _merge_curvature(surf: dict, chunk_results: list, estimator: Estimator, psf:
         table = CurvatureTable(estimator.name, values)
     return {
         "values": table,
-        "seconds": float(sum(c["seconds"] for c in chunk_results)) + time.perf_counter() - t0,
+        "seconds": float(sum(c["seconds"] for c in chunk_results))
+        + (cells["seconds"] if cells is not None else 0.0)
+        + time.perf_counter()
+        - t0,
     }
 
 
@@ -459,6 +482,7 @@ mesh_slab = Guarded(_mesh_slab, "mesh")
 mesh_merge = Guarded(_mesh_merge, "mesh")
 split_surface = Guarded(_split_surface, "split")
 curvature_chunk = Guarded(_curvature_chunk, "curvature")
+coarse_cells_of = Guarded(_coarse_cells, "curvature")
 psf_sigma_of = Guarded(_psf_sigma, "psf")
 merge_curvature = Guarded(_merge_curvature, "merge")
 dataset_candidates = Guarded(_dataset_candidates, "candidates")
@@ -544,7 +568,9 @@ def dataset_graph(
     n = chunks_for(store, chunk_mm=chunk_mm) if n_chunks is None else int(n_chunks)
     if n < 1:
         raise ValueError(f"n_chunks must be at least 1, got {n_chunks}")
-    radius = max([e.radius_mm for e in estimators] + [0.0])
+    # adaptive estimators read the whole mesh's coarse cells (one task below), so the halo
+    # covers only what each estimator reads of the vertices
+    radius = max([e.vertex_radius_mm for e in estimators] + [0.0])
     halo = radius + HALO_MARGIN_MM
     tag = Path(str(out_dir)).name  # the last component of a path or an fsspec URL
     dataset_id = str(record.get("dataset_id") or tag)
@@ -575,17 +601,26 @@ def dataset_graph(
     sigma = None
     if any(getattr(e, "psf", False) for e in estimators):
         sigma = delayed(_bounded(psf_sigma_of, timeout), pure=True)(store, surf, dask_key_name=f"psf-{tag}")
+    cells = None
+    first_adaptive = next((e for e in estimators if e.kind == "adaptive"), None)
+    if first_adaptive is not None:
+        cells = delayed(_bounded(coarse_cells_of.at("coarse cells"), timeout), pure=True)(
+            surf, dask_key_name=f"cells-{tag}"
+        )
     for est in estimators:
+        own_cells = cells if est.kind == "adaptive" else None
         chunk_tasks = [
             delayed(_bounded(curvature_chunk.at(f"{est.name}, chunk {i + 1} of {n}"), timeout), pure=True)(
-                selected[i], est, store, dask_key_name=f"curvature-{est.name}-{tag}-{i}"
+                selected[i], est, store, own_cells, dask_key_name=f"curvature-{est.name}-{tag}-{i}"
             )
             for i in range(n)
         ]
         # the sigma goes to the merge: the chunks run while it is measured
         psf = sigma if getattr(est, "psf", False) else None
+        # the shared cells' seconds go to the first adaptive estimator's stage (timing.csv)
+        timed = cells if est is first_adaptive else None
         merged[est.name] = delayed(_bounded(merge_curvature.at(est.name), timeout), pure=True)(
-            surf, chunk_tasks, est, psf, dask_key_name=f"merge-{est.name}-{tag}"
+            surf, chunk_tasks, est, psf, timed, dask_key_name=f"merge-{est.name}-{tag}"
         )
     cands = delayed(_bounded(dataset_candidates, timeout), pure=True)(
         store,
