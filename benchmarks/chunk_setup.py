@@ -3,8 +3,10 @@
     NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 \\
         python benchmarks/chunk_setup.py STORE.zarr [--method adaptive-psf] [--repeats 5]
 
-A chunk's submesh holds its own vertices and the halo the estimator reads (about 2.6 times the
-own vertices for ``adaptive-psf`` on a paper-scale colon, 16 chunks), and four steps run on the
+A chunk's submesh holds its own vertices and the halo the estimator reads when it makes its
+own coarse cells (``Estimator.radius_mm``: about 2.6 times the own vertices for
+``adaptive-psf`` on a paper-scale colon, 16 chunks; the workflow now shares the whole mesh's
+cells and needs 1.6 times, ``benchmarks/shared_cells.py``), and four steps run on the
 whole submesh before any seed is fitted: the vertex adjacency, the checked and ordered graph
 (``tasks.neighbourhood.prepare_graph``), the oriented mesh normals and the coarse cells
 (``tasks.adaptive._coarse_cells``). The mesh task runs once, untimed; then each step on every
