@@ -809,6 +809,8 @@ def _cell_graph(cell, C, indptr, indices):
             d = cell[indices[e]]
             if d == c:
                 continue
+            # (written out here and in _cell_graph_of_faces: as a shared function, even
+            # inlined, the insertion ran 1.6-1.8x slower)
             j = end[c]  # insertion point in the sorted row, unless d is in it already
             while j > ptr[c] and buf[j - 1] > d:
                 j -= 1
@@ -818,6 +820,12 @@ def _cell_graph(cell, C, indptr, indices):
                 buf[m] = buf[m - 1]
             buf[j] = d
             end[c] += 1
+    return _compact_rows(buf, ptr, end, C)
+
+
+@njit(cache=True, nogil=True)
+def _compact_rows(buf, ptr, end, C):
+    # the filled part of each row's slot, as one CSR
     out_ptr = np.zeros(C + 1, np.int64)
     for c in range(C):
         out_ptr[c + 1] = out_ptr[c] + end[c] - ptr[c]
@@ -857,13 +865,7 @@ def _cell_graph_of_faces(cell, C, faces):
                     buf[m] = buf[m - 1]
                 buf[k] = d
                 end[c] += 1
-    out_ptr = np.zeros(C + 1, np.int64)
-    for c in range(C):
-        out_ptr[c + 1] = out_ptr[c] + end[c] - ptr[c]
-    out = np.empty(out_ptr[C], np.int64)
-    for c in range(C):
-        out[out_ptr[c] : out_ptr[c + 1]] = buf[ptr[c] : end[c]]
-    return out_ptr, out
+    return _compact_rows(buf, ptr, end, C)
 
 
 # long only by its numpydoc docstring (under 70 lines of code)
