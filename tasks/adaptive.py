@@ -635,9 +635,10 @@ def vertex_reach_mm(r_fine: float = ADAPTIVE_DEFAULTS["r_fine"], *, psf: bool = 
     coarse cells are given (:func:`coarse_cells` of the whole mesh): the halo a chunk needs then.
 
     The vertex level searches at most ``r_fine`` around a seed (the first pass, its retry, the
-    edge disc and the fine fit); the PSF correction (``psf``) runs the estimator again on
-    every vertex of its Hessian discs, at most ``r_fine`` further. The coarse fit reads only
-    the cells.
+    edge disc, the crest ellipse and the fine fit; a pseudo-geodesic distance is never shorter
+    than the straight one); the PSF correction (``psf``) runs the estimator again on every
+    vertex of the seeds' kept ``r_fine`` neighbourhoods, which reads ``r_fine`` further. The
+    coarse fit reads only the seeds and the cells.
     """
     return float(r_fine) * (2.0 if psf else 1.0)
 
@@ -648,8 +649,9 @@ class CoarseCells:
     Made once on a whole mesh and handed to each mesh chunk (:meth:`of`, with the chunk's
     global vertex ids), a chunk's halo need only cover :func:`vertex_reach_mm` instead of
     :func:`reach_mm`: a chunk then neither holds nor sums the vertices of the cells its seeds
-    read beyond that, and its results are those of the whole mesh bit for bit (the cells
-    themselves are). Read-only.
+    read beyond that. Its results are bit for bit those of a chunk with the wider halo that
+    made its own cells (the cells are the same), and so the whole mesh's to float rounding
+    (the coarse fit sums the seeds a cell shares in one product). Read-only.
     """
 
     __slots__ = ("cell_mm", "graph", "parts")
@@ -684,9 +686,9 @@ def coarse_cells(verts, normals, faces, *, cell_mm=ADAPTIVE_DEFAULTS["cell_mm"])
 
     Takes :func:`adaptive_curvature`'s ``verts, normals, faces`` and ``cell_mm``; returns a
     :class:`CoarseCells` to pass as its ``cells`` (or a chunk's :meth:`CoarseCells.of`), the
-    same cells it makes itself from the mesh's adjacency (cells are joined where a face's side
-    joins their vertices: the adjacency's edges). The distributed workflow makes it once per
-    dataset.
+    same cells it makes itself from the mesh's adjacency when given the same ``faces`` (cells
+    are joined where a face's side joins their vertices: the adjacency's edges). The
+    distributed workflow makes it once per dataset.
     """
     verts = _as_points(verts, "verts")
     normals = _as_points(normals, "normals")
@@ -694,7 +696,10 @@ def coarse_cells(verts, normals, faces, *, cell_mm=ADAPTIVE_DEFAULTS["cell_mm"])
         raise ValueError(f"normals shape {normals.shape} does not match verts {verts.shape}")
     if not (np.isfinite(cell_mm) and cell_mm > 0):
         raise ValueError(f"cell_mm must be a positive number, got {cell_mm!r}")
-    mesh_n = oriented_mesh_normals(verts, faces, normals)  # (checks the faces)
+    faces = np.asarray(faces)
+    if faces.size and not np.issubdtype(faces.dtype, np.integer):
+        raise ValueError(f"faces must be integer vertex indices, got {faces.dtype}")
+    mesh_n = oriented_mesh_normals(verts, faces, normals)  # (checks the faces' shape and range)
     cell, C, cc, agg, cg = _cell_level(verts, mesh_n, normals, float(cell_mm))
     # from the faces: the whole mesh's adjacency would be built for this alone
     cptr, cidx = _cell_graph_of_faces(cell, C, np.ascontiguousarray(faces, dtype=np.int64))
@@ -920,8 +925,8 @@ def adaptive_curvature(
         neighbourhoods); larger ones on the cells of a ``cell_mm`` grid (centroids, mean mesh
         normals, vertex counts as weights), 3-4x fewer samples where the surface is nearly flat
         and a vertex-level fit would be slow. A mesh chunk's halo must cover
-        :func:`reach_mm` (``Estimator.radius_mm``), or :func:`vertex_reach_mm` when ``cells``
-        are given.
+        :func:`reach_mm` (``Estimator.radius_mm``; with ``psf_sigma``, r_fine more), or
+        :func:`vertex_reach_mm` (``psf=True`` with ``psf_sigma``) when ``cells`` are given.
     cell_mm : float
         Cell size of the coarse level.
     sigma_frac : float
@@ -951,9 +956,9 @@ def adaptive_curvature(
         Smallest disc radius of the correction's Hessian fit (default
         ``tasks.psf.PSF_DEFAULTS["hess_mm"]``).
     cells : CoarseCells, optional
-        The coarse cells of the whole mesh these vertices belong to (:func:`coarse_cells`, seen
-        through :meth:`CoarseCells.of` from a chunk); default: made from ``verts`` (the same
-        cells where the halo covers :func:`reach_mm`).
+        The coarse cells of the whole mesh these vertices belong to (:func:`coarse_cells` with
+        the same faces, seen through :meth:`CoarseCells.of` from a chunk); default: made from
+        ``verts`` (the same cells where the halo covers :func:`reach_mm`).
 
     Returns
     -------

@@ -86,7 +86,10 @@ def test_chunks_with_the_whole_meshs_cells_equal_the_whole_mesh(tube, method):
     assert len(parts) == 5 and max(len(p["vertex_ids"]) for p in parts) < 0.8 * len(v)
     assert est.vertex_radius_mm < 0.5 * est.radius_mm
     merged = chunked_estimate(v, n, f, est, n_chunks=5, shared_cells=True, **kw)
+    wide = chunked_estimate(v, n, f, est, n_chunks=5, **kw)  # each chunk its own cells
     for key in ("k1", "k2", "H", "K"):
+        np.testing.assert_array_equal(merged[key], wide[key])  # the same chunks' seeds: bit for bit
+        # (the whole mesh to rounding: the coarse fit sums the seeds a cell shares at once)
         np.testing.assert_allclose(merged[key], whole[key], rtol=1e-10, atol=1e-12, equal_nan=True)
     assert np.isfinite(whole["H"]).mean() > 0.99
 
@@ -107,6 +110,50 @@ def test_the_small_halo_needs_the_shared_cells(tube):
     assert np.mean(np.abs(own - whole) > 1e-9) > 0.01
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_cell_graph_of_odd_meshes(seed):
+    """Degenerate faces (a repeated corner), duplicated and non-manifold faces, boundary edges
+    and vertices no face uses: the faces' cell graph is still the adjacency's."""
+    rng = np.random.default_rng(seed)
+    V = 400
+    v = rng.uniform(0.0, 12.0, (V, 3))
+    n = rng.normal(size=(V, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    f = rng.integers(0, V - 40, (700, 3))  # the last 40 vertices in no face
+    f[:30, 2] = f[:30, 0]  # degenerate
+    f = np.concatenate([f, f[30:60], f[60:70, ::-1]])  # duplicated, and reversed
+    ip, ix = mesh_adjacency(f, V)
+    ref = _coarse_cells(v, ip, ix, oriented_mesh_normals(v, f, n), n, ADAPTIVE_DEFAULTS["cell_mm"])
+    got = coarse_cells(v, n, f)
+    for a, b in zip(got.parts[4:], ref[4:], strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert len(ref[5]) > 100
+
+
+def test_one_cells_task_per_dataset_shared_by_the_adaptive_chunks(tmp_path):
+    from ctc_cad.tasks.methods import parse_methods
+    from ctc_cad.workflows.dataset import dataset_graph
+    from ctc_cad.workflows.synth import synth_cohort
+
+    store = sorted(synth_cohort(tmp_path / "data", patients=1, seed=11, scale="test"))[0]
+
+    def keys(methods):
+        g = dataset_graph(store, tmp_path / "g", parse_methods(methods), finish=False, n_chunks=3)
+        deps: dict = {}
+        for m in g["merged"].values():
+            deps.update(m.__dask_graph__().get_all_dependencies())
+        return {str(k): {str(d) for d in ds} for k, ds in deps.items()}
+
+    deps = keys("kernel,adaptive,adaptive-psf@8")
+    cells = [k for k in deps if k.startswith("cells-") and not k.startswith("cells-seconds-")]
+    assert len(cells) == 1
+    assert any(d.startswith("warm-") for d in deps[cells[0]])  # after the warm-up, as the split
+    for name, uses in (("kernel", False), ("adaptive", True), ("adaptive-psf@8", True)):
+        chunks = [k for k in deps if k.startswith(f"curvature-{name}-g-")]
+        assert len(chunks) == 3 and all((cells[0] in deps[k]) == uses for k in chunks), name
+    assert not any(k.startswith("cells-") for k in keys("kernel,two-stage"))
+
+
 def test_cells_are_checked_and_travel(tube):
     v, f, n = tube
     cells = coarse_cells(v, n, f)
@@ -124,6 +171,8 @@ def test_cells_are_checked_and_travel(tube):
         cells.of([len(v)])
     with pytest.raises(ValueError, match="cell_mm"):
         coarse_cells(v, n, f, cell_mm=0.0)
+    with pytest.raises(ValueError, match="integer"):
+        coarse_cells(v, n, f.astype(float))
     with pytest.raises(ValueError, match="coarse cells are for adaptive"):
         estimate(v, n, f, "two-stage", cells=cells)
     # pickled to a cluster's workers and back: the same fit, bit for bit

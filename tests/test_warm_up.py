@@ -12,8 +12,8 @@ from ctc_cad.workflows.synth import synth_cohort
 METHODS = "kernel,adaptive-psf,two-stage"
 
 # in a fresh process (nothing compiled loaded yet): the workflow on one dataset, synchronous,
-# noting every compiled (numba) function that gains a signature while a curvature chunk or a
-# merge task runs
+# noting every compiled (numba) function that gains a signature while a curvature chunk, a
+# merge or the coarse cells task runs
 CHILD = textwrap.dedent(
     """
     import importlib, json, pkgutil, sys
@@ -38,7 +38,7 @@ CHILD = textwrap.dedent(
 
         def _posttask(self, key, result, dsk, state, worker_id):
             name = key if isinstance(key, str) else str(key)
-            if name.startswith(("curvature-", "merge-")):
+            if name.startswith(("curvature-", "merge-", "cells-")):
                 after = signatures()
                 loaded.extend(f"{name}: {k}" for k, n in after.items() if n > before[key].get(k, 0))
 
@@ -50,8 +50,9 @@ CHILD = textwrap.dedent(
 
 
 def test_the_chunks_find_their_compiled_functions_loaded(tmp_path):
-    """After the warm-up task, no curvature chunk or merge of any estimator loads (or compiles)
-    a compiled function: the warm-up's small surface calls each with the workflow's types."""
+    """After the warm-up task, no curvature chunk, merge or coarse cells task loads (or
+    compiles) a compiled function: the warm-up's small surface calls each with the workflow's
+    types."""
     store = sorted(synth_cohort(tmp_path / "data", patients=1, seed=11, scale="test"))[0]
     g = dataset_graph(store, tmp_path / "g", parse_methods(METHODS), finish=False)
     warm = [k for k in g["surf"].__dask_graph__() if str(k).startswith("warm-")]

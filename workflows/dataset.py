@@ -178,13 +178,15 @@ def _select(parts, i):
     return parts if isinstance(parts, Failure) else parts[i]
 
 
-def _coarse_cells(surf: dict):
+def _coarse_cells(surf: dict, warm=None):
     """The whole mesh's coarse cells (``tasks.adaptive.coarse_cells``), made once per dataset
     for every ``adaptive`` estimator's chunks: with them a chunk's halo covers only what the
     vertex level reads (``Estimator.vertex_radius_mm``: 10 mm for ``adaptive-psf``, against
     the cells' reach of 24.9 mm), and the chunks hold and set up about a third fewer vertices
     (16 chunks of a paper-scale mesh: 1.63 instead of 2.56 times its vertex count).
-    Returns ``cells`` (a ``CoarseCells``) and ``seconds``."""
+    Returns ``cells`` (a ``CoarseCells``) and ``seconds``. ``warm``: the :func:`_warm_up` task's
+    result, unused (this task comes after it, as the split does, and finds its compiled
+    functions loaded)."""
     from ctc_cad.tasks.adaptive import ADAPTIVE_DEFAULTS, coarse_cells
 
     t0 = time.perf_counter()
@@ -281,11 +283,11 @@ def _psf_sigma(store: str, surf: dict) -> dict:
 
 
 def _merge_curvature(
-    surf: dict, chunk_results: list, estimator: Estimator, psf: dict | None = None, cells: dict | None = None
+    surf: dict, chunk_results: list, estimator: Estimator, psf: dict | None = None, extra_seconds: float = 0.0
 ) -> dict:
     """One estimator's chunks as one :class:`CurvatureTable` over every vertex (``values``);
     an ``adaptive-psf`` estimator's merged terms corrected for the sigma task's ``psf``.
-    ``cells``: the :func:`_coarse_cells` task's result, whose seconds this estimator's count."""
+    ``extra_seconds``: shared work counted in this estimator's time (the coarse cells')."""
     from ctc_cad.tasks.pipeline import with_sigma
 
     t0 = time.perf_counter()
@@ -301,10 +303,16 @@ def _merge_curvature(
     return {
         "values": table,
         "seconds": float(sum(c["seconds"] for c in chunk_results))
-        + (cells["seconds"] if cells is not None else 0.0)
+        + float(extra_seconds)
         + time.perf_counter()
         - t0,
     }
+
+
+def _seconds_of(result: dict) -> float:
+    """A task result's ``seconds`` alone (what a merge needs of the cells task: the cells
+    stay on the workers that hold them)."""
+    return float(result["seconds"])
 
 
 def _dataset_candidates(
@@ -483,6 +491,7 @@ mesh_merge = Guarded(_mesh_merge, "mesh")
 split_surface = Guarded(_split_surface, "split")
 curvature_chunk = Guarded(_curvature_chunk, "curvature")
 coarse_cells_of = Guarded(_coarse_cells, "curvature")
+seconds_of = Guarded(_seconds_of, "curvature")
 psf_sigma_of = Guarded(_psf_sigma, "psf")
 merge_curvature = Guarded(_merge_curvature, "merge")
 dataset_candidates = Guarded(_dataset_candidates, "candidates")
@@ -601,11 +610,15 @@ def dataset_graph(
     sigma = None
     if any(getattr(e, "psf", False) for e in estimators):
         sigma = delayed(_bounded(psf_sigma_of, timeout), pure=True)(store, surf, dask_key_name=f"psf-{tag}")
-    cells = None
+    # adaptive estimators: the whole mesh's coarse cells, one task for all their chunks
+    cells, cells_seconds = None, None
     first_adaptive = next((e for e in estimators if e.kind == "adaptive"), None)
     if first_adaptive is not None:
         cells = delayed(_bounded(coarse_cells_of.at("coarse cells"), timeout), pure=True)(
-            surf, dask_key_name=f"cells-{tag}"
+            surf, warm, dask_key_name=f"cells-{tag}"
+        )
+        cells_seconds = delayed(seconds_of.at("coarse cells"), pure=True)(
+            cells, dask_key_name=f"cells-seconds-{tag}"
         )
     for est in estimators:
         own_cells = cells if est.kind == "adaptive" else None
@@ -618,9 +631,9 @@ def dataset_graph(
         # the sigma goes to the merge: the chunks run while it is measured
         psf = sigma if getattr(est, "psf", False) else None
         # the shared cells' seconds go to the first adaptive estimator's stage (timing.csv)
-        timed = cells if est is first_adaptive else None
+        extra = cells_seconds if est is first_adaptive else 0.0
         merged[est.name] = delayed(_bounded(merge_curvature.at(est.name), timeout), pure=True)(
-            surf, chunk_tasks, est, psf, timed, dask_key_name=f"merge-{est.name}-{tag}"
+            surf, chunk_tasks, est, psf, extra, dask_key_name=f"merge-{est.name}-{tag}"
         )
     cands = delayed(_bounded(dataset_candidates, timeout), pure=True)(
         store,
