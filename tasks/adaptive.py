@@ -1062,7 +1062,7 @@ def _given_cells(cells, n_vertices: int, cell_mm: float) -> dict:
         raise ValueError(f"cells describe {cells.n_vertices} vertices, the mesh has {n_vertices}")
     if cells.cell_mm != float(cell_mm):
         raise ValueError(f"cells were made at cell_mm {cells.cell_mm}, the fit asks for {cell_mm}")
-    return {"cells": cells.parts, "cell_graph": cells.graph}
+    return {"cells": cells}
 
 
 def _prepared(verts, normals, indptr, indices, seeds, faces, params):
@@ -1139,11 +1139,9 @@ def _shape_operators(
         )
     coarse = np.flatnonzero(radius > r_fine)
     if len(coarse):
-        if "cells" not in cache:
-            from .neighbourhood import prepare_graph
-
-            cells = _coarse_cells(verts, graph.parts[1], graph.parts[2], mesh_n, normals, cell_mm)
-            cache["cells"], cache["cell_graph"] = cells, prepare_graph(cells[1], cells[4], cells[5])
+        if "cells" not in cache:  # (none given: this mesh's own, made once for both PSF calls)
+            parts = _coarse_cells(verts, graph.parts[1], graph.parts[2], mesh_n, normals, cell_mm)
+            cache["cells"] = CoarseCells(cell_mm, parts)
         _coarse_fit(
             verts,
             normals,
@@ -1155,8 +1153,8 @@ def _shape_operators(
             sigma_frac,
             Sop,
             n_samples,
-            cache["cells"],
-            cache["cell_graph"],
+            cache["cells"].parts,
+            cache["cells"].graph,
         )
     return Sop, radius, n_samples
 

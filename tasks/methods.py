@@ -57,9 +57,9 @@ class Estimator:
         the whole mesh's coarse cells (``tasks.adaptive.coarse_cells``, as the distributed
         workflow does); :attr:`radius_mm` for every other estimator."""
         if self.kind == "adaptive":
-            from .adaptive import ADAPTIVE_DEFAULTS, vertex_reach_mm
+            from .adaptive import vertex_reach_mm
 
-            return vertex_reach_mm(ADAPTIVE_DEFAULTS["r_fine"], psf=self.psf)
+            return vertex_reach_mm(psf=self.psf)
         return self.radius_mm
 
 

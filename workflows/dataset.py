@@ -187,10 +187,10 @@ def _coarse_cells(surf: dict, warm=None):
     Returns ``cells`` (a ``CoarseCells``) and ``seconds``. ``warm``: the :func:`_warm_up` task's
     result, unused (this task comes after it, as the split does, and finds its compiled
     functions loaded)."""
-    from ctc_cad.tasks.adaptive import ADAPTIVE_DEFAULTS, coarse_cells
+    from ctc_cad.tasks.adaptive import coarse_cells
 
     t0 = time.perf_counter()
-    cells = coarse_cells(surf["verts"], surf["normals"], surf["faces"], cell_mm=ADAPTIVE_DEFAULTS["cell_mm"])
+    cells = coarse_cells(surf["verts"], surf["normals"], surf["faces"])  # (the estimator's cell size)
     return {"cells": cells, "seconds": time.perf_counter() - t0}
 
 
