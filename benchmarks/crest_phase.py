@@ -2,9 +2,10 @@
 
 ``phantom_accuracy.py`` puts the fold's mid-plane 0.31 mm from a slice. Here the fold is moved
 along z in steps of ``--step`` mm over one slice period, and each position is scored as in
-``phantom_accuracy.py`` (median |dH| over the crest vertices, mm^-1) for ``adaptive`` with the
-crest patch, ``adaptive`` with round patches (``crest=None``) and trimesh's ball measure at
-1.5 mm (``peers.py``; its best ball on these crests). Positions with fewer than 20 crest
+``phantom_accuracy.py`` (median |dH| over the crest vertices, mm^-1) for ``adaptive`` as it
+runs (the crest ball on the coarsely sampled crests), with the crest patch alone
+(``crest_ball=None``), with round patches (``crest=None, crest_ball=None``) and trimesh's ball
+measure at 1.5 mm (``peers.py``; its best ball on these crests). Positions with fewer than 20 crest
 vertices within 1 mm of the true crest are skipped (the 2 mm fold at 0.81 mm).
 
     python benchmarks/crest_phase.py [--phantoms fold,fold2] [--step 0.25]
@@ -32,7 +33,7 @@ SLICE_MM = pa.GRIDS["aniso"][0]
 
 
 def one_position(name: str, noise: float, shift_mm: float) -> dict | None:
-    """Median |dH| of the three contenders with the fold moved by ``shift_mm`` along z."""
+    """Median |dH| of the four contenders with the fold moved by ``shift_mm`` along z."""
     base = pa.OFFSET.copy()
     try:
         pa.OFFSET = base + np.array([shift_mm, 0.0, 0.0])  # read by the phantom and its truth
@@ -45,7 +46,11 @@ def one_position(name: str, noise: float, shift_mm: float) -> dict | None:
     v, n, f = surf["verts"], surf["normals"], surf["faces"]
     ip, ix = mesh_adjacency(f, len(v))
     out = {}
-    for label, kw in (("crest patch", {}), ("round patch", {"crest": None})):
+    for label, kw in (
+        ("default", {}),
+        ("crest patch", {"crest_ball": None}),
+        ("round patch", {"crest": None, "crest_ball": None}),
+    ):
         est = adaptive_curvature(v, n, ip, ix, seeds=seeds, faces=f, **kw)
         out[label] = float(np.median(np.abs(est["H"] - truth["H"])))
     sign = np.sign(np.sum(mesh_vertex_normals(v, f) * n, axis=1))
@@ -63,8 +68,8 @@ def main(argv=None):
         raise SystemExit(f"--step must be in (0, {SLICE_MM}] mm")
     shifts = np.arange(0.0, SLICE_MM - 1e-9, args.step)
     lines = [
-        "| | round patch | crest patch | trimesh 1.5 mm | crest patch ≤ trimesh |",
-        "|---|---|---|---|---|",
+        "| | round patch | crest patch | default (crest ball) | trimesh 1.5 mm | default ≤ trimesh |",
+        "|---|---|---|---|---|---|",
     ]
     for name in args.phantoms.split(","):
         for noise in (pa.NOISE_HU, 0.0):
@@ -82,9 +87,9 @@ def main(argv=None):
                 x = [r[key] for r in rows]
                 return f"{np.median(x):.3f} ({min(x):.3f}–{max(x):.3f})"
 
-            won = sum(r["crest patch"] <= r["trimesh 1.5 mm"] for r in rows)
+            won = sum(r["default"] <= r["trimesh 1.5 mm"] for r in rows)
             lines.append(
-                f"| {name}, {noise:g} HU | {cell('round patch')} | {cell('crest patch')} "
+                f"| {name}, {noise:g} HU | {cell('round patch')} | {cell('crest patch')} | {cell('default')} "
                 f"| {cell('trimesh 1.5 mm')} | {won} of {len(rows)} |"
             )
     print("\n" + "\n".join(lines))

@@ -29,7 +29,13 @@ except on a crest sharper than 0.7 mm^-1 sampled by edges of at most 1.05 mm (a 
 fine mesh), where the CT normals are smoothed across the fold and the mesh normals are used.
 On a ridge (a fold crest: |k|max >= 0.5 mm^-1, |k|min <= 0.25 |k|max) the patch is an
 ellipse stretched along the crest, where the curvature hardly varies: c radians of arc in
-both principal directions, up to r_fine.
+both principal directions, up to r_fine. Where that patch is narrower than 1.3 times the
+mesh's own sampling and that sampling is coarse (longest edges over 1.1 mm: a crest of radius
+under about 2 mm across slices of 1-2 mm, which a patch that small sees as one or two rows of
+vertices), neither normal field can be fitted across the crest; there the shape operator is the normal-cycle curvature measure of the mesh
+in a 1.5 mm ball (Cohen-Steiner & Morvan): the turning of the faces across the edges in the
+ball over the faces' area, an integral of the crest's total turning that no row sampling
+biases.
 
 Patches up to ``r_fine`` = 5 mm are fitted on the vertices; larger ones on the cells of a fixed
 1.9 mm grid that keep the exact vertex sums of the fit (only the weight is taken at the cell
@@ -127,6 +133,7 @@ ADAPTIVE_DEFAULTS = {
     "blend": (0.8, 1.4),
     "thin": (0.7, 1.05),
     "crest": (0.5, 0.25),
+    "crest_ball": (1.3, 1.1, 1.5),
 }
 
 
@@ -892,6 +899,7 @@ def adaptive_curvature(
     blend=ADAPTIVE_DEFAULTS["blend"],
     thin=ADAPTIVE_DEFAULTS["thin"],
     crest=ADAPTIVE_DEFAULTS["crest"],
+    crest_ball=ADAPTIVE_DEFAULTS["crest_ball"],
     block_size=BLOCK_SIZE,
     psf_sigma=None,
     psf_hess_mm=None,
@@ -945,6 +953,13 @@ def adaptive_curvature(
         and ``|k|min <= ratio |k|max``: a fold crest, never a polyp's elliptic cap), the
         second-pass patch is an ellipse whose axis along the least curved direction spans
         ``c / |k|min`` (c radians of arc), up to r_fine. None: round patches.
+    crest_ball : (float, float, float) or None
+        ``(ratio, edge_mm, ball_mm)``: on a ridge (``crest``) whose second-pass radius is
+        under ``ratio`` times the longest mesh edge within 2 mm of the seed, where that edge
+        exceeds ``edge_mm`` (a coarsely sampled crest), the shape operator is the mesh's
+        normal-cycle curvature measure in a ball of ``ball_mm`` (needs ``faces``; the PSF
+        correction leaves those seeds as measured). None (or ``crest=None``): the fit
+        everywhere.
     block_size : int
         Seeds per block (bounds memory; the result does not depend on it).
     psf_sigma : float or None
@@ -979,6 +994,7 @@ def adaptive_curvature(
         "blend": blend,
         "thin": thin,
         "crest": crest,
+        "crest_ball": crest_ball,
         "block_size": block_size,
     }
     if psf_sigma:  # None or 0: the uncorrected estimator, bitwise
@@ -996,7 +1012,9 @@ def adaptive_curvature(
         return corrected_curvature(terms, float(psf_sigma))
     verts, normals, mesh_n, graph, seeds = _prepared(verts, normals, indptr, indices, seeds, faces, params)
     cache = _given_cells(cells, len(verts), params["cell_mm"])
-    Sop, radius, n_samples = _shape_operators(verts, normals, mesh_n, graph, seeds, cache=cache, **params)
+    Sop, radius, n_samples, _ = _shape_operators(
+        verts, normals, mesh_n, graph, seeds, faces=faces, cache=cache, **params
+    )
     k1, k2, H, K = _principal(Sop[:, 0], Sop[:, 1], Sop[:, 2])
     return {"k1": k1, "k2": k2, "H": H, "K": K, "radius": radius, "n_samples": n_samples, "seeds": seeds}
 
@@ -1008,7 +1026,8 @@ def adaptive_blur_terms(
 
     Takes :func:`adaptive_curvature`'s arguments but ``psf_sigma``; returns a dict of (S,)
     arrays: the uncorrected shape operator ``sop_a, sop_b, sop_c``, the Hessian of H
-    ``hess_a, hess_b, hess_c`` (NaN where not fitted), ``radius``, ``n_samples`` and
+    ``hess_a, hess_b, hess_c`` (NaN where not fitted), ``as_measured`` (1 where the
+    correction leaves the seed as measured: the crest ball's), ``radius``, ``n_samples`` and
     ``seeds``, each row of one seed. :func:`corrected_curvature` of it with ``sigma`` is
     ``adaptive_curvature(..., psf_sigma=sigma)`` bit for bit, so the distributed workflow
     fits the chunks while the sigma task measures the blur.
@@ -1019,10 +1038,16 @@ def adaptive_blur_terms(
     verts, normals, mesh_n, graph, seeds = _prepared(verts, normals, indptr, indices, seeds, faces, params)
     cache = _given_cells(cells, len(verts), params["cell_mm"])  # (and the edge lengths, for both calls)
 
+    by_ball = {}
+
     def shape_at(ids):
         # the r_fine neighbourhoods the fine pass searched are kept for the Hessian fit
         kept: list = []
-        out = _shape_operators(verts, normals, mesh_n, graph, ids, keep=kept, cache=cache, **params)
+        *out, ball = _shape_operators(
+            verts, normals, mesh_n, graph, ids, faces=faces, keep=kept, cache=cache, **params
+        )
+        if ids is seeds:  # (blur_terms asks for the seeds first, then for their discs' vertices)
+            by_ball["seeds"] = ball
         return (*out, kept)
 
     Sop, radius, n_samples, hess = blur_terms(
@@ -1030,6 +1055,9 @@ def adaptive_blur_terms(
     )
     out = {f"sop_{k}": Sop[:, j] for j, k in enumerate("abc")}
     out.update({f"hess_{k}": hess[:, j] for j, k in enumerate("abc")})
+    # the crest ball's seeds are left as measured: the measure integrates the crest's whole
+    # turning, which the blur redistributes along the crest but does not change
+    out["as_measured"] = by_ball["seeds"].astype(np.uint8)
     return {**out, "radius": radius, "n_samples": n_samples, "seeds": seeds}
 
 
@@ -1044,7 +1072,8 @@ def corrected_curvature(terms, sigma: float) -> dict:
     Sop = np.column_stack([np.asarray(terms[f"sop_{k}"], dtype=np.float64) for k in "abc"])
     if sigma:
         hess = np.column_stack([np.asarray(terms[f"hess_{k}"], dtype=np.float64) for k in "abc"])
-        Sop = apply_blur(Sop, hess, float(sigma))
+        kept = terms.get("as_measured")
+        Sop = apply_blur(Sop, hess, float(sigma), keep=None if kept is None else np.asarray(kept) > 0)
     k1, k2, H, K = _principal(Sop[:, 0], Sop[:, 1], Sop[:, 2])
     out = {"k1": k1, "k2": k2, "H": H, "K": K, "radius": terms["radius"], "n_samples": terms["n_samples"]}
     if "seeds" in terms:
@@ -1098,12 +1127,14 @@ def _shape_operators(
     thin,
     block_size,
     crest=None,
+    crest_ball=None,
+    faces=None,
     keep=None,
     cache=None,
 ):
     """Shape operators (a, b, c) of ``seeds`` in the frames ``local_frames(normals[seeds])``,
-    (S, 3), with the second-pass radius (S,) and sample counts (S,): ``adaptive_curvature``
-    without the final eigenvalues. Each seed's result does not depend on the other seeds
+    (S, 3), with the second-pass radius (S,), sample counts (S,) and the rows the crest ball
+    measured (S,) bool: ``adaptive_curvature`` without the final eigenvalues. Each seed's result does not depend on the other seeds
     (to float rounding: the coarse fit sums a cell's seeds in one matrix product).
     ``keep`` (a list): the r_fine neighbourhoods of the vertex-level seeds are appended to it.
     ``cache`` (a dict): what depends on the mesh alone (edge lengths, coarse cells), kept for
@@ -1112,7 +1143,18 @@ def _shape_operators(
     Sop = np.full((S, 3), np.nan)
     radius = np.empty(S)
     n_samples = np.zeros(S, np.int64)
+    by_ball = np.zeros(S, bool)
     cache = {} if cache is None else cache
+    ball = None
+    if crest_ball is not None and crest is not None and faces is not None:
+        faces = np.ascontiguousarray(faces, dtype=np.int64)
+
+        def vertex_faces():  # (made on the first crest that needs it, once per mesh)
+            if "vertex_faces" not in cache:
+                cache["vertex_faces"] = _vertex_faces(faces, len(verts))
+            return cache["vertex_faces"]
+
+        ball = (float(crest_ball[0]), float(crest_ball[1]), float(crest_ball[2]), faces, vertex_faces)
     if "longest" not in cache:
         # longest edge at each vertex: the mesh's own sampling there (1.5 mm slices: ~1.6 mm)
         gptr, elen = graph.parts[1], graph.parts[3]
@@ -1124,7 +1166,7 @@ def _shape_operators(
     fit = {"r0": r0, "c": c, "r_min": r_min, "r_max": r_max, "r_fine": r_fine, "sigma_frac": sigma_frac}
     for k in range(0, S, int(block_size)):
         sl = slice(k, min(S, k + int(block_size)))
-        Sop[sl], radius[sl], n_samples[sl] = _fine_block(
+        Sop[sl], radius[sl], n_samples[sl], by_ball[sl] = _fine_block(
             verts,
             normals,
             mesh_n,
@@ -1136,6 +1178,7 @@ def _shape_operators(
             thin=thin,
             crest=crest,
             keep=keep,
+            ball=ball,
         )
     coarse = np.flatnonzero(radius > r_fine)
     if len(coarse):
@@ -1156,10 +1199,12 @@ def _shape_operators(
             cache["cells"].parts,
             cache["cells"].graph,
         )
-    return Sop, radius, n_samples
+    return Sop, radius, n_samples, by_ball
 
 
-def _check_parameters(r0, c, r_min, r_max, r_fine, cell_mm, sigma_frac, blend, thin, block_size, crest=None):
+def _check_parameters(
+    r0, c, r_min, r_max, r_fine, cell_mm, sigma_frac, blend, thin, block_size, crest=None, crest_ball=None
+):
     if not (0 < r_min <= r0 <= r_fine <= r_max):
         raise ValueError(
             f"radii must satisfy 0 < r_min <= r0 <= r_fine <= r_max, got {r_min}, {r0}, {r_fine}, {r_max}"
@@ -1172,6 +1217,12 @@ def _check_parameters(r0, c, r_min, r_max, r_fine, cell_mm, sigma_frac, blend, t
         raise ValueError(f"thin must be None or (k_thin > 0, edge_mm > 0), got {thin}")
     if crest is not None and not (len(crest) == 2 and crest[0] > 0 and 0 <= crest[1] < 1):
         raise ValueError(f"crest must be None or (k_crest > 0, ratio in [0, 1)), got {crest}")
+    if crest_ball is not None and not (
+        len(crest_ball) == 3 and crest_ball[0] > 0 and crest_ball[1] >= 0 and 0 < crest_ball[2] <= r_fine
+    ):
+        raise ValueError(
+            f"crest_ball must be None or (ratio > 0, edge_mm >= 0, ball_mm in (0, r_fine]), got {crest_ball}"
+        )
     if int(block_size) < 1:
         raise ValueError(f"block_size must be >= 1, got {block_size}")
 
@@ -1195,11 +1246,11 @@ def _crest_patch(out, kmax, c, r, r_fine, crest):
     patch: where the first pass reads a ridge (|k|max >= crest[0], |k|min <= crest[1] |k|max),
     the patch spans c radians of arc along its least curved direction too, up to r_fine (the
     neighbourhood searched). A fold crest's curvature is nearly constant along it, so the
-    longer axis averages the noise without adding bias."""
+    longer axis averages the noise without adding bias. Also returns the ridge mask."""
     B = len(r)
     along, stretch = np.zeros((B, 2)), np.ones(B)
     if crest is None or B == 0:
-        return along, stretch
+        return along, stretch, np.zeros(B, bool)
     a, b, cc = out[:, 0], out[:, 1], out[:, 2]
     k1, k2, _, _ = _principal(a, b, cc)
     lo = np.minimum(np.abs(k1), np.abs(k2))
@@ -1211,7 +1262,7 @@ def _crest_patch(out, kmax, c, r, r_fine, crest):
         length = np.minimum(c / lo, r_fine)
     stretch = np.where(ridge & (length > r), length / r, 1.0)
     along[stretch <= 1.0] = 0.0
-    return along, stretch
+    return along, stretch, ridge
 
 
 @njit(cache=True, nogil=True)
@@ -1227,15 +1278,212 @@ def _disc_max(indptr, indices, distance, values, disc, rows):
     return out
 
 
-def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, thin, crest=None, keep=None):
+@njit(cache=True, nogil=True)
+def _vertex_faces(faces, n_vertices):
+    """Vertex-to-face incidence in CSR form (a counting sort: each vertex's faces in face order)."""
+    ptr = np.zeros(n_vertices + 1, np.int64)
+    for f in range(faces.shape[0]):
+        for j in range(3):
+            ptr[faces[f, j] + 1] += 1
+    for v in range(n_vertices):
+        ptr[v + 1] += ptr[v]
+    fill = ptr[:-1].copy()
+    idx = np.empty(ptr[-1], np.int64)
+    for f in range(faces.shape[0]):
+        for j in range(3):
+            v = faces[f, j]
+            idx[fill[v]] = f
+            fill[v] += 1
+    return ptr, idx
+
+
+@njit(cache=True, nogil=True)
+def _face_normal(verts, normals, faces, f):
+    # unit normal of face f turned to the side of its corners' CT normals (into the lumen)
+    a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+    ux, uy, uz = verts[b, 0] - verts[a, 0], verts[b, 1] - verts[a, 1], verts[b, 2] - verts[a, 2]
+    wx, wy, wz = verts[c, 0] - verts[a, 0], verts[c, 1] - verts[a, 1], verts[c, 2] - verts[a, 2]
+    nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
+    length = np.sqrt(nx * nx + ny * ny + nz * nz)
+    if length == 0.0:
+        return 0.0, 0.0, 0.0, 0.0
+    side = 0.0
+    for k in range(3):
+        v = faces[f, k]
+        side += nx * normals[v, 0] + ny * normals[v, 1] + nz * normals[v, 2]
+    s = 1.0 if side >= 0.0 else -1.0
+    return s * nx / length, s * ny / length, s * nz / length, 0.5 * length
+
+
+@njit(cache=True, nogil=True)
+def _crest_ball_kernel(
+    verts, normals, faces, vf_ptr, vf_idx, gptr, gidx, nptr, nidx, rows, centre, e1, e2, ball, out
+):
+    """Normal-cycle curvature measure (Cohen-Steiner & Morvan) in a ball of radius ``ball``
+    around vertex ``centre[i]``: over the edges, the signed dihedral angle times the length of
+    the edge inside the ball, over the area of the faces whose centroid lies inside; out[i] =
+    the shape operator (a, b, c) in the frame (e1[i], e2[i]), NaN where the ball holds no face.
+
+    The candidates are the vertices of neighbourhood row ``rows[i]`` (pseudo-geodesic, so never
+    the far wall across a narrow lumen); each face and edge counts once, whatever the numbering.
+    H is the measure's trace over the area; the anisotropy (the principal directions and the
+    difference of the principal values) is its tensor's tangent part, which keeps the edge
+    directions: an edge turning the surface by beta bends it across itself.
+    """
+    V = verts.shape[0]
+    mark = np.full(V, -1, np.int64)
+    r2 = ball * ball
+    for i in range(rows.shape[0]):
+        r = rows[i]
+        p = centre[i]
+        px, py, pz = verts[p, 0], verts[p, 1], verts[p, 2]
+        for k in range(nptr[r], nptr[r + 1]):
+            mark[nidx[k]] = i
+        area = 0.0
+        turn = 0.0
+        t11 = 0.0
+        t12 = 0.0
+        t22 = 0.0
+        for k in range(nptr[r], nptr[r + 1]):
+            j = nidx[k]
+            # the faces whose first marked corner (in vertex order) is j
+            for q in range(vf_ptr[j], vf_ptr[j + 1]):
+                f = vf_idx[q]
+                first = True
+                for m in range(3):
+                    w = faces[f, m]
+                    if w < j and mark[w] == i:
+                        first = False
+                if not first:
+                    continue
+                cx = (verts[faces[f, 0], 0] + verts[faces[f, 1], 0] + verts[faces[f, 2], 0]) / 3.0 - px
+                cy = (verts[faces[f, 0], 1] + verts[faces[f, 1], 1] + verts[faces[f, 2], 1]) / 3.0 - py
+                cz = (verts[faces[f, 0], 2] + verts[faces[f, 1], 2] + verts[faces[f, 2], 2]) / 3.0 - pz
+                if cx * cx + cy * cy + cz * cz <= r2:
+                    area += _face_normal(verts, normals, faces, f)[3]
+            # the edges (j, l), each once: from the smaller end when both are marked
+            for q in range(gptr[j], gptr[j + 1]):
+                l = gidx[q]
+                if l < j and mark[l] == i:
+                    continue
+                ox, oy, oz = verts[j, 0] - px, verts[j, 1] - py, verts[j, 2] - pz
+                lx, ly, lz = verts[l, 0] - verts[j, 0], verts[l, 1] - verts[j, 1], verts[l, 2] - verts[j, 2]
+                ll = lx * lx + ly * ly + lz * lz
+                lo = lx * ox + ly * oy + lz * oz
+                disc = lo * lo - ll * (ox * ox + oy * oy + oz * oz - r2)
+                if disc <= 0.0 or ll == 0.0:
+                    continue
+                root = np.sqrt(disc)
+                d1 = min(max((-lo - root) / ll, 0.0), 1.0)
+                d2 = min(max((-lo + root) / ll, 0.0), 1.0)
+                inside = (d2 - d1) * np.sqrt(ll)
+                if inside <= 0.0:
+                    continue
+                # the edge's two faces (a boundary or non-manifold edge does not turn)
+                fa = -1
+                fb = -1
+                n_shared = 0
+                for q2 in range(vf_ptr[j], vf_ptr[j + 1]):
+                    f = vf_idx[q2]
+                    if faces[f, 0] == l or faces[f, 1] == l or faces[f, 2] == l:
+                        n_shared += 1
+                        if fa < 0:
+                            fa = f
+                        else:
+                            fb = f
+                if n_shared != 2:
+                    continue
+                ax, ay, az, _ = _face_normal(verts, normals, faces, fa)
+                bx, by, bz, _ = _face_normal(verts, normals, faces, fb)
+                # atan2, not arccos: a nearly flat edge's angle keeps its digits (numbering changes
+                # the last bit of the normals, which arccos near 1 would make 1e-8 of the angle)
+                sx, sy, sz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+                beta = np.arctan2(np.sqrt(sx * sx + sy * sy + sz * sz), ax * bx + ay * by + az * bz)
+                opp = faces[fb, 0] + faces[fb, 1] + faces[fb, 2] - j - l
+                # fb's far corner below fa's plane: the surface bends away from the lumen there
+                below = (
+                    (verts[opp, 0] - verts[j, 0]) * ax
+                    + (verts[opp, 1] - verts[j, 1]) * ay
+                    + (verts[opp, 2] - verts[j, 2]) * az
+                ) < 0.0
+                wgt = (-beta if below else beta) * inside
+                turn += wgt
+                inv = 1.0 / np.sqrt(ll)
+                u1 = (lx * e1[i, 0] + ly * e1[i, 1] + lz * e1[i, 2]) * inv
+                u2 = (lx * e2[i, 0] + ly * e2[i, 1] + lz * e2[i, 2]) * inv
+                t11 += wgt * u1 * u1
+                t12 += wgt * u1 * u2
+                t22 += wgt * u2 * u2
+        if area > 0.0:
+            H = 0.5 * turn / area
+            # the shape operator bends across each edge: the tensor turned by 90 degrees
+            shift = H - 0.5 * (t11 + t22) / area
+            out[i, 0] = t22 / area + shift
+            out[i, 1] = -t12 / area
+            out[i, 2] = t11 / area + shift
+        else:
+            out[i, 0] = np.nan
+            out[i, 1] = np.nan
+            out[i, 2] = np.nan
+    return out
+
+
+def _crest_ball(verts, normals, faces, vf, graph, nb, rows, ball):
+    """:func:`_crest_ball_kernel` for neighbourhood rows ``rows`` of ``nb`` (their seeds'
+    frames ``local_frames(normals[seed])``): (len(rows), 3) shape operators."""
+    centre = np.asarray(nb.seeds, dtype=np.int64)[rows]
+    nn = normals[centre]
+    e1, e2 = local_frames(nn / np.linalg.norm(nn, axis=1, keepdims=True))
+    out = np.empty((len(rows), 3))
+    _crest_ball_kernel(
+        verts,
+        normals,
+        faces,
+        vf[0],
+        vf[1],
+        graph.parts[1],
+        graph.parts[2],
+        np.asarray(nb.indptr, dtype=np.int64),
+        np.asarray(nb.indices, dtype=np.int64),
+        np.asarray(rows, dtype=np.int64),
+        centre,
+        np.ascontiguousarray(e1),
+        np.ascontiguousarray(e2),
+        float(ball),
+        out,
+    )
+    return out
+
+
+def warm_crest_ball(verts, normals, faces, indptr, indices) -> None:
+    """Run the crest ball's compiled steps once on a few vertices (``tasks.pipeline.warm_up``:
+    its small surface has no crest the ball would measure)."""
+    from .neighbourhood import prepare_graph, pseudo_geodesic_neighbourhood
+
+    faces = np.ascontiguousarray(faces, dtype=np.int64)
+    graph = prepare_graph(verts, indptr, indices)
+    nb = pseudo_geodesic_neighbourhood(
+        verts, None, None, 2.0, seeds=np.arange(min(4, len(verts))), graph=graph
+    )
+    _crest_ball(
+        verts, normals, faces, _vertex_faces(faces, len(verts)), graph, nb, np.arange(len(nb.seeds)), 1.5
+    )
+
+
+def _fine_block(
+    verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, thin, crest=None, keep=None, ball=None
+):
     """One block of seeds: the first pass (radius from |k|max) and the vertex-level second
-    pass; (S_op (B, 3) with NaN rows left for the coarse level, radius (B,), n_samples (B,))."""
+    pass; (S_op (B, 3) with NaN rows left for the coarse level, radius (B,), n_samples (B,),
+    by_ball (B,): the rows the crest ball measured). ``ball``: ``(ratio, edge_mm, ball_mm,
+    faces, vertex_faces)`` of the crest ball (:func:`_shape_operators`), or None."""
     from .neighbourhood import pseudo_geodesic_neighbourhood
 
     r0, r_fine, sf = fit["r0"], fit["r_fine"], fit["sigma_frac"]
     B = len(seeds)
     Sop = np.full((B, 3), np.nan)
     n_samples = np.zeros(B, np.int64)
+    by_ball = np.zeros(B, bool)
     # first pass on r0 neighbourhoods: a 3 mm search costs a quarter of a 5 mm one, and
     # most seeds (the weakly curved wall) never need more from the vertex level
     nb = pseudo_geodesic_neighbourhood(verts, None, None, r0, seeds=seeds, graph=graph)
@@ -1245,7 +1493,7 @@ def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, th
     kmax = _kmax(out)
     retry = ~np.isfinite(kmax)  # too few samples within r0: retried on r_fine below
     r = _radius(kmax, fit["c"], fit["r_min"], fit["r_max"])
-    along, stretch = _crest_patch(out, kmax, fit["c"], r, r_fine, crest)
+    along, stretch, ridge = _crest_patch(out, kmax, fit["c"], r, r_fine, crest)
     sub = np.flatnonzero((r <= r_fine) | retry)
     if len(sub):
         # the mesh's own sampling near the seed (about 1.6 mm on 1.5 mm slices, 1 mm on 0.7 mm
@@ -1265,9 +1513,18 @@ def _fine_block(verts, normals, mesh_n, graph, seeds, longest, *, fit, blend, th
         rows = sub[take]
         Sop[rows] = _blended(out[take], r[rows], edge[take], kmax[rows], blend, thin)
         n_samples[rows] = out[take, 6].astype(np.int64)
+        if ball is not None:
+            # a crest patch narrower than the mesh's sampling across it: the ball measure
+            ratio, edge_mm, ball_mm, faces, vertex_faces = ball
+            narrow = np.flatnonzero(take & ridge[sub] & (r[sub] < ratio * edge) & (edge > edge_mm))
+            if len(narrow):
+                S_ball = _crest_ball(verts, normals, faces, vertex_faces(), graph, nb, narrow, ball_mm)
+                ok = np.isfinite(S_ball).all(axis=1)
+                Sop[sub[narrow[ok]]] = S_ball[ok]
+                by_ball[sub[narrow[ok]]] = True
         if keep is not None:  # for the PSF correction's Hessian fit (tasks.psf)
             keep.append((nb, np.flatnonzero(take)))
-    return Sop, r, n_samples
+    return Sop, r, n_samples, by_ball
 
 
 def _coarse_fit(verts, normals, seeds, rows, radius, r_max, h, sigma_frac, Sop, n_samples, cells, graph=None):

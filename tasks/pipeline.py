@@ -362,4 +362,8 @@ def warm_up(estimators, *, volume_dtype=np.float32) -> float:
             edge_profile(hu, verts, normals, spacing=tuple(sp), faces=mesh.faces, pick=pick)
         else:
             estimate(mesh, est, seeds=seeds, cells=cells if est.kind == "adaptive" else None)
+    if cells is not None:  # (this surface has no crest the adaptive estimators' crest ball measures)
+        from .adaptive import warm_crest_ball
+
+        warm_crest_ball(verts, normals, mesh.faces, *mesh.adjacency)
     return time.perf_counter() - t0

@@ -346,28 +346,38 @@ def blur_terms(
 
 
 def apply_blur(
-    Sop: np.ndarray, hess: np.ndarray, sigma: float, gate: tuple[float, float] | None = None
+    Sop: np.ndarray,
+    hess: np.ndarray,
+    sigma: float,
+    gate: tuple[float, float] | None = None,
+    keep: np.ndarray | None = None,
 ) -> np.ndarray:
     """The blur-corrected shape operators from :func:`blur_terms`' ``Sop`` and ``hess``:
-    :func:`undo_blur`, weighted by :func:`blur_weight` (a seed of weight 0 keeps ``Sop`` bit
-    for bit, its Hessian unread). One compiled pass over the rows: on a whole paper-scale mesh
+    :func:`undo_blur`, weighted by :func:`blur_weight` (a seed of weight 0, or marked in the
+    (S,) bool ``keep``, keeps ``Sop`` bit for bit, its Hessian unread). One compiled pass over the rows: on a whole paper-scale mesh
     (the merge task) the numpy form's temporaries cost more than the arithmetic."""
     lo, hi = PSF_DEFAULTS["gate"] if gate is None else gate
     Sop = np.ascontiguousarray(Sop, dtype=np.float64)
     hess = np.ascontiguousarray(hess, dtype=np.float64)
     if Sop.ndim != 2 or Sop.shape[1] != 3 or hess.shape != Sop.shape:
         raise ValueError(f"Sop and hess must be (S, 3) arrays, got {Sop.shape} and {hess.shape}")
+    keep = np.zeros(len(Sop), bool) if keep is None else np.asarray(keep, dtype=bool)
+    if keep.shape != (len(Sop),):
+        raise ValueError(f"keep must be ({len(Sop)},) bool, got shape {keep.shape}")
     out = np.empty_like(Sop)
-    _apply_blur_rows(Sop, hess, float(sigma), float(sigma) ** 2, float(lo), float(hi), out)
+    _apply_blur_rows(Sop, hess, float(sigma), float(sigma) ** 2, float(lo), float(hi), keep, out)
     return out
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _apply_blur_rows(Sop, hess, sigma, s2, lo, hi, out):
+def _apply_blur_rows(Sop, hess, sigma, s2, lo, hi, keep, out):
     # blur_weight and undo_blur row by row, in their operations' order (tests compare them)
     big = 1.7976931348623157e308  # nan_to_num's image of an infinite Hessian
     for i in range(Sop.shape[0]):
         a, b, c = Sop[i, 0], Sop[i, 1], Sop[i, 2]
+        if keep[i]:
+            out[i, 0], out[i, 1], out[i, 2] = a, b, c
+            continue
         H = 0.5 * (a + c)
         d = H * H - (a * c - b * b)
         if d < 0.0:

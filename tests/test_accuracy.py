@@ -238,15 +238,19 @@ def test_thin_fold_crest_uses_the_mesh_normals_on_a_fine_grid():
 def test_crest_patch_on_the_fold_across_1_5_mm_slices(fold):
     """The 2.5 mm fold on 1.5 mm slices, 20 HU: the crest patch (an ellipse stretched along the
     ridge) averages the noise along the crest (docs/curvature.md, "Fold crests on 1.5 mm
-    slices": 0.0078 mm^-1 against 0.0127 with round patches; trimesh's best 0.0122)."""
+    slices": 0.0078 mm^-1 against 0.0127 with round patches; trimesh's best 0.0122). The
+    default measures most of this crest with the crest ball instead (tests/test_crest_ball.py);
+    the patch is what it falls back on."""
     from ctc_cad.tasks.adaptive import adaptive_curvature
     from ctc_cad.tasks.neighbourhood import mesh_adjacency
 
     surf, seeds, truth, out = fold
     v, n, f = surf["verts"], surf["normals"], surf["faces"]
     ip, ix = mesh_adjacency(f, len(v))
-    patch = out["adaptive"][1]
-    round_ = pa.score(adaptive_curvature(v, n, ip, ix, seeds=seeds, faces=f, crest=None), truth)
+    patch = pa.score(adaptive_curvature(v, n, ip, ix, seeds=seeds, faces=f, crest_ball=None), truth)
+    round_ = pa.score(
+        adaptive_curvature(v, n, ip, ix, seeds=seeds, faces=f, crest=None, crest_ball=None), truth
+    )
     assert patch["med_dH"] < 0.010
     assert round_["med_dH"] > 1.3 * patch["med_dH"]
     assert patch["nan_frac"] == 0 and patch["polyp_like"] == 0
