@@ -127,7 +127,7 @@ def table(rows: list[dict]) -> str:
                 peer = {b: med([r for r in sel if r["who"] == f"trimesh {b:g}"]) for b in BALLS}
                 best = min(peer, key=lambda b: peer[b]) if any(np.isfinite(list(peer.values()))) else None
                 tm = f"{peer[best]:.3f} ({best:g} mm)" if best is not None else "–"
-                ok = "" if best is None else ("yes" if d <= peer[best] + 1e-12 else "**no**")
+                ok = "" if best is None else ("yes" if peers._no_worse(d, peer[best]) else "**no**")
                 won += ok == "yes"
                 total += best is not None
                 thick = {"fold2": "2", "fold": "2.5", "fold3": "3", "fold4": "4"}[name]

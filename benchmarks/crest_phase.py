@@ -87,7 +87,7 @@ def main(argv=None):
                 x = [r[key] for r in rows]
                 return f"{np.median(x):.3f} ({min(x):.3f}–{max(x):.3f})"
 
-            won = sum(r["default"] <= r["trimesh 1.5 mm"] for r in rows)
+            won = sum(peers._no_worse(r["default"], r["trimesh 1.5 mm"]) for r in rows)
             lines.append(
                 f"| {name}, {noise:g} HU | {cell('round patch')} | {cell('crest patch')} | {cell('default')} "
                 f"| {cell('trimesh 1.5 mm')} | {won} of {len(rows)} |"

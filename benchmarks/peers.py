@@ -312,6 +312,15 @@ def read_csv(path):
     return rows
 
 
+def _no_worse(ours: float, peer: float) -> bool:
+    """ours <= peer, a relative difference under 1e-6 counting as equal: on the coarsely
+    sampled fold crests ctc-cad's crest ball is the normal-cycle measure trimesh's ball
+    computes, in another order and with the dihedral angles by atan2 where trimesh takes
+    arccos (which loses ~1e-8 rad on a nearly flat edge); they differ by 1e-14 to 1e-8 mm^-1,
+    which the CSV's five digits cannot show."""
+    return ours <= peer * (1.0 + 1e-6)
+
+
 def best_peer_table(rows):
     """Per phantom/grid/noise: ours (two-stage, kernel, adaptive, adaptive-psf where the CSV has
     it), each peer at its best parameter; verdicts (adaptive, adaptive-psf) per case."""
@@ -336,9 +345,9 @@ def best_peer_table(rows):
             if cand:
                 best[lib] = min(cand, key=lambda r: r["med_dH"])
         top = min(best.values(), key=lambda r: r["med_dH"])
-        ok = ours["adaptive"]["med_dH"] <= top["med_dH"]
+        ok = _no_worse(ours["adaptive"]["med_dH"], top["med_dH"])
         psf = ours.get("adaptive-psf")
-        ok_psf = psf is not None and psf["med_dH"] <= top["med_dH"]
+        ok_psf = psf is not None and _no_worse(psf["med_dH"], top["med_dH"])
         verdicts.append((ok, ok_psf))
 
         def cell(r, param=False):
