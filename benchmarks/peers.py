@@ -313,12 +313,13 @@ def read_csv(path):
 
 
 def _no_worse(ours: float, peer: float) -> bool:
-    """ours <= peer, a relative difference under 1e-6 counting as equal: on the coarsely
+    """ours <= peer, a relative difference under 1e-4 counting as equal: on the coarsely
     sampled fold crests ctc-cad's crest ball is the normal-cycle measure trimesh's ball
     computes, in another order and with the dihedral angles by atan2 where trimesh takes
-    arccos (which loses ~1e-8 rad on a nearly flat edge); they differ by 1e-14 to 1e-8 mm^-1,
-    which the CSV's five digits cannot show."""
-    return ours <= peer * (1.0 + 1e-6)
+    arccos (which loses ~1e-8 rad on a nearly flat edge); they differ by 1e-14 to 1e-8 mm^-1.
+    The peers' rows of an ``--ours-only`` run are read back from the CSV's five significant
+    digits, so no comparison can be finer than that."""
+    return ours <= peer * (1.0 + 1e-4)
 
 
 def best_peer_table(rows):

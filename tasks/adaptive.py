@@ -1046,7 +1046,7 @@ def adaptive_blur_terms(
         *out, ball = _shape_operators(
             verts, normals, mesh_n, graph, ids, faces=faces, keep=kept, cache=cache, **params
         )
-        if ids is seeds:  # (blur_terms asks for the seeds first, then for their discs' vertices)
+        if "seeds" not in by_ball:  # (blur_terms asks for the seeds first, then for their discs' vertices)
             by_ball["seeds"] = ball
         return (*out, kept)
 
@@ -1218,10 +1218,15 @@ def _check_parameters(
     if crest is not None and not (len(crest) == 2 and crest[0] > 0 and 0 <= crest[1] < 1):
         raise ValueError(f"crest must be None or (k_crest > 0, ratio in [0, 1)), got {crest}")
     if crest_ball is not None and not (
-        len(crest_ball) == 3 and crest_ball[0] > 0 and crest_ball[1] >= 0 and 0 < crest_ball[2] <= r_fine
+        len(crest_ball) == 3
+        and crest_ball[0] > 0
+        and crest_ball[1] >= 0
+        and 0 < crest_ball[2] <= 0.5 * r_fine
     ):
+        # (the ball's faces and edges must lie within the r_fine neighbourhood its candidates
+        # come from: a corner can be an edge length beyond the ball)
         raise ValueError(
-            f"crest_ball must be None or (ratio > 0, edge_mm >= 0, ball_mm in (0, r_fine]), got {crest_ball}"
+            f"crest_ball must be None or (ratio > 0, edge_mm >= 0, ball_mm in (0, r_fine / 2]), got {crest_ball}"
         )
     if int(block_size) < 1:
         raise ValueError(f"block_size must be >= 1, got {block_size}")
@@ -1298,21 +1303,35 @@ def _vertex_faces(faces, n_vertices):
 
 
 @njit(cache=True, nogil=True)
-def _face_normal(verts, normals, faces, f):
-    # unit normal of face f turned to the side of its corners' CT normals (into the lumen)
+def _face_normal(verts, normals, faces, f, vote):
+    """Unit normal of face f (by its winding), its area, and its side: +1 toward the lumen.
+
+    The side is that of its corners' CT normals where they are decisive (within 60 degrees of
+    the face's normal, summed); elsewhere (where the CT normals lie nearly in the surface: a
+    fold thinner than the slices) the sign of ``vote``, the winding's agreement with the CT
+    normals summed over the seed's neighbourhood. A consistently wound mesh then gets one side
+    per ball whatever its CT normals do, and an inconsistently wound one still has each
+    decisive face turned its own way."""
     a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
     ux, uy, uz = verts[b, 0] - verts[a, 0], verts[b, 1] - verts[a, 1], verts[b, 2] - verts[a, 2]
     wx, wy, wz = verts[c, 0] - verts[a, 0], verts[c, 1] - verts[a, 1], verts[c, 2] - verts[a, 2]
     nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
     length = np.sqrt(nx * nx + ny * ny + nz * nz)
     if length == 0.0:
-        return 0.0, 0.0, 0.0, 0.0
-    side = 0.0
+        return 0.0, 0.0, 0.0, 0.0, 0.0
+    nx, ny, nz = nx / length, ny / length, nz / length
+    sx, sy, sz = 0.0, 0.0, 0.0
     for k in range(3):
         v = faces[f, k]
-        side += nx * normals[v, 0] + ny * normals[v, 1] + nz * normals[v, 2]
-    s = 1.0 if side >= 0.0 else -1.0
-    return s * nx / length, s * ny / length, s * nz / length, 0.5 * length
+        sx += normals[v, 0]
+        sy += normals[v, 1]
+        sz += normals[v, 2]
+    side = nx * sx + ny * sy + nz * sz
+    if abs(side) >= 0.5 * np.sqrt(sx * sx + sy * sy + sz * sz):
+        s = 1.0 if side >= 0.0 else -1.0
+    else:
+        s = 1.0 if vote >= 0.0 else -1.0
+    return nx, ny, nz, 0.5 * length, s
 
 
 @njit(cache=True, nogil=True)
@@ -1324,8 +1343,10 @@ def _crest_ball_kernel(
     the edge inside the ball, over the area of the faces whose centroid lies inside; out[i] =
     the shape operator (a, b, c) in the frame (e1[i], e2[i]), NaN where the ball holds no face.
 
-    The candidates are the vertices of neighbourhood row ``rows[i]`` (pseudo-geodesic, so never
-    the far wall across a narrow lumen); each face and edge counts once, whatever the numbering.
+    The candidates are the vertices of neighbourhood row ``rows[i]`` (pseudo-geodesic: the far
+    wall across a narrow lumen only where it is within r_fine along the surface); each face and
+    edge counts once, whatever the numbering. An edge with other than two faces does not turn
+    (a duplicated face's area counts twice: meshes from marching cubes have neither).
     H is the measure's trace over the area; the anisotropy (the principal directions and the
     difference of the principal values) is its tensor's tangent part, which keeps the edge
     directions: an edge turning the surface by beta bends it across itself.
@@ -1340,13 +1361,15 @@ def _crest_ball_kernel(
         for k in range(nptr[r], nptr[r + 1]):
             mark[nidx[k]] = i
         area = 0.0
+        vote = 0.0
         turn = 0.0
         t11 = 0.0
         t12 = 0.0
         t22 = 0.0
         for k in range(nptr[r], nptr[r + 1]):
             j = nidx[k]
-            # the faces whose first marked corner (in vertex order) is j
+            # the faces whose first marked corner (in vertex order) is j: the area in the ball,
+            # and the winding's agreement with the CT normals over the whole neighbourhood
             for q in range(vf_ptr[j], vf_ptr[j + 1]):
                 f = vf_idx[q]
                 first = True
@@ -1356,11 +1379,17 @@ def _crest_ball_kernel(
                         first = False
                 if not first:
                     continue
+                fx, fy, fz, fa_area, _ = _face_normal(verts, normals, faces, f, 0.0)
+                for m in range(3):
+                    w = faces[f, m]
+                    vote += fa_area * (fx * normals[w, 0] + fy * normals[w, 1] + fz * normals[w, 2])
                 cx = (verts[faces[f, 0], 0] + verts[faces[f, 1], 0] + verts[faces[f, 2], 0]) / 3.0 - px
                 cy = (verts[faces[f, 0], 1] + verts[faces[f, 1], 1] + verts[faces[f, 2], 1]) / 3.0 - py
                 cz = (verts[faces[f, 0], 2] + verts[faces[f, 1], 2] + verts[faces[f, 2], 2]) / 3.0 - pz
                 if cx * cx + cy * cy + cz * cz <= r2:
-                    area += _face_normal(verts, normals, faces, f)[3]
+                    area += fa_area
+        for k in range(nptr[r], nptr[r + 1]):
+            j = nidx[k]
             # the edges (j, l), each once: from the smaller end when both are marked
             for q in range(gptr[j], gptr[j + 1]):
                 l = gidx[q]
@@ -1393,8 +1422,9 @@ def _crest_ball_kernel(
                             fb = f
                 if n_shared != 2:
                     continue
-                ax, ay, az, _ = _face_normal(verts, normals, faces, fa)
-                bx, by, bz, _ = _face_normal(verts, normals, faces, fb)
+                ax, ay, az, _, sa = _face_normal(verts, normals, faces, fa, vote)
+                bx, by, bz, _, sb = _face_normal(verts, normals, faces, fb, vote)
+                ax, ay, az, bx, by, bz = sa * ax, sa * ay, sa * az, sb * bx, sb * by, sb * bz
                 # atan2, not arccos: a nearly flat edge's angle keeps its digits (numbering changes
                 # the last bit of the normals, which arccos near 1 would make 1e-8 of the angle)
                 sx, sy, sz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx

@@ -93,6 +93,26 @@ def test_kernel_equals_the_numpy_measure(fold2_thick):
     assert np.all(k2 < -0.7) and np.all(np.abs(k1) < 0.25)
 
 
+def test_faces_take_their_side_from_the_winding_where_the_ct_normals_lie_in_the_surface():
+    """A 1.5 mm fold on 2 mm slices: the CT normals of 592 faces lie nearly in the surface, on
+    its wrong side (the derivative filter sees both sides of the fold). Those faces take their
+    side from the winding, so the crest reads as a crest (H < 0); turned by their CT normals
+    alone, its ball rows read a median H of +0.24 mm^-1."""
+    _, surf, _, _ = _case("fold1.5", (2.0, 0.85, 0.85))
+    v, n, f = surf["verts"], surf["normals"], surf["faces"]
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    assert np.sum(np.einsum("ij,ij->i", fn, n[f].sum(axis=1)) < 0) > 100  # the case is what it says
+    ip, ix = mesh_adjacency(f, len(v))
+    terms = A.adaptive_blur_terms(v, n, ip, ix, faces=f)
+    ball = terms["as_measured"] > 0
+    assert ball.sum() > 50
+    assert np.median(0.5 * (terms["sop_a"] + terms["sop_c"])[ball]) < 0
+    # every CT normal reversed: the other side is the lumen, H changes sign exactly
+    flipped = A.adaptive_blur_terms(v, -n, ip, ix, faces=f)
+    np.testing.assert_array_equal(flipped["as_measured"], terms["as_measured"])
+    np.testing.assert_allclose(flipped["sop_a"][ball], -terms["sop_a"][ball], rtol=1e-12, atol=1e-14)
+
+
 def test_thin_fold_on_thick_slices_reads_its_crest(fold2_thick):
     """The 2 mm fold (crest radius 1 mm, H = -0.5 mm^-1) on 1.5 x 0.85 x 0.85 mm: one row of
     vertices on the crest, which the normal fits read 40 % flat; the ball within 6 %."""
@@ -173,6 +193,6 @@ def test_psf_correction_leaves_the_crest_ball_as_measured(fold2_thick):
 
 def test_crest_ball_parameters_are_checked(fold2_thick):
     _, surf, seeds, _ = fold2_thick
-    for bad in ((1.3, 1.1), (0.0, 1.1, 1.5), (1.3, 1.1, 6.0), (1.3, -1.0, 1.5)):
+    for bad in ((1.3, 1.1), (0.0, 1.1, 1.5), (1.3, 1.1, 3.0), (1.3, -1.0, 1.5)):
         with pytest.raises(ValueError, match="crest_ball"):
             _adaptive(surf, seeds[:3], crest_ball=bad)
