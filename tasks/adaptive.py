@@ -1336,7 +1336,7 @@ def _face_normal(verts, normals, faces, f, vote):
 
 @njit(cache=True, nogil=True)
 def _crest_ball_kernel(
-    verts, normals, faces, vf_ptr, vf_idx, gptr, gidx, nptr, nidx, rows, centre, e1, e2, ball, out
+    verts, normals, faces, vf_ptr, vf_idx, gptr, gidx, nptr, nidx, rows, centre, e1, e2, ball, longest, out
 ):
     """Normal-cycle curvature measure (Cohen-Steiner & Morvan) in a ball of radius ``ball``
     around vertex ``centre[i]``: over the edges, the signed dihedral angle times the length of
@@ -1358,8 +1358,14 @@ def _crest_ball_kernel(
         r = rows[i]
         p = centre[i]
         px, py, pz = verts[p, 0], verts[p, 1], verts[p, 2]
+        # only the vertices within ball + the longest edge: a face with a corner beyond has its
+        # centroid outside the ball, an edge with an end beyond never enters it
+        reach2 = (ball + longest) * (ball + longest)
         for k in range(nptr[r], nptr[r + 1]):
-            mark[nidx[k]] = i
+            j = nidx[k]
+            dx, dy, dz = verts[j, 0] - px, verts[j, 1] - py, verts[j, 2] - pz
+            if dx * dx + dy * dy + dz * dz <= reach2:
+                mark[j] = i
         area = 0.0
         vote = 0.0
         turn = 0.0
@@ -1368,8 +1374,10 @@ def _crest_ball_kernel(
         t22 = 0.0
         for k in range(nptr[r], nptr[r + 1]):
             j = nidx[k]
+            if mark[j] != i:
+                continue
             # the faces whose first marked corner (in vertex order) is j: the area in the ball,
-            # and the winding's agreement with the CT normals over the whole neighbourhood
+            # and the winding's agreement with the CT normals around it
             for q in range(vf_ptr[j], vf_ptr[j + 1]):
                 f = vf_idx[q]
                 first = True
@@ -1390,6 +1398,8 @@ def _crest_ball_kernel(
                     area += fa_area
         for k in range(nptr[r], nptr[r + 1]):
             j = nidx[k]
+            if mark[j] != i:
+                continue
             # the edges (j, l), each once: from the smaller end when both are marked
             for q in range(gptr[j], gptr[j + 1]):
                 l = gidx[q]
@@ -1480,6 +1490,7 @@ def _crest_ball(verts, normals, faces, vf, graph, nb, rows, ball):
         np.ascontiguousarray(e1),
         np.ascontiguousarray(e2),
         float(ball),
+        float(graph.parts[3].max()) if graph.parts[3].size else 0.0,  # the longest edge
         out,
     )
     return out
