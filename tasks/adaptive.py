@@ -1157,11 +1157,7 @@ def _shape_operators(
         ball = (float(crest_ball[0]), float(crest_ball[1]), float(crest_ball[2]), faces, vertex_faces)
     if "longest" not in cache:
         # longest edge at each vertex: the mesh's own sampling there (1.5 mm slices: ~1.6 mm)
-        gptr, elen = graph.parts[1], graph.parts[3]
-        cache["longest"] = np.zeros(len(verts))
-        has = np.diff(gptr) > 0
-        if elen.size:
-            cache["longest"][has] = np.maximum.reduceat(elen, gptr[:-1][has])
+        cache["longest"] = _longest_edges(graph, len(verts))
     longest = cache["longest"]
     fit = {"r0": r0, "c": c, "r_min": r_min, "r_max": r_max, "r_fine": r_fine, "sigma_frac": sigma_frac}
     for k in range(0, S, int(block_size)):
@@ -1358,13 +1354,14 @@ def _crest_ball_kernel(
         r = rows[i]
         p = centre[i]
         px, py, pz = verts[p, 0], verts[p, 1], verts[p, 2]
-        # only the vertices within ball + the longest edge: a face with a corner beyond has its
-        # centroid outside the ball, an edge with an end beyond never enters it
-        reach2 = (ball + longest) * (ball + longest)
+        # only the vertices within ball + their own longest edge: a face's centroid is within
+        # two thirds of a median, at most its longest side at that corner, of each corner, and
+        # an edge that enters the ball has both ends within its length of it
         for k in range(nptr[r], nptr[r + 1]):
             j = nidx[k]
             dx, dy, dz = verts[j, 0] - px, verts[j, 1] - py, verts[j, 2] - pz
-            if dx * dx + dy * dy + dz * dz <= reach2:
+            reach = ball + longest[j]
+            if dx * dx + dy * dy + dz * dz <= reach * reach:
                 mark[j] = i
         area = 0.0
         vote = 0.0
@@ -1468,9 +1465,12 @@ def _crest_ball_kernel(
     return out
 
 
-def _crest_ball(verts, normals, faces, vf, graph, nb, rows, ball):
+def _crest_ball(verts, normals, faces, vf, graph, nb, rows, ball, longest=None):
     """:func:`_crest_ball_kernel` for neighbourhood rows ``rows`` of ``nb`` (their seeds'
-    frames ``local_frames(normals[seed])``): (len(rows), 3) shape operators."""
+    frames ``local_frames(normals[seed])``): (len(rows), 3) shape operators. ``longest``: each
+    vertex's longest edge (from the graph when None)."""
+    if longest is None:
+        longest = _longest_edges(graph, len(verts))
     centre = np.asarray(nb.seeds, dtype=np.int64)[rows]
     nn = normals[centre]
     e1, e2 = local_frames(nn / np.linalg.norm(nn, axis=1, keepdims=True))
@@ -1490,9 +1490,19 @@ def _crest_ball(verts, normals, faces, vf, graph, nb, rows, ball):
         np.ascontiguousarray(e1),
         np.ascontiguousarray(e2),
         float(ball),
-        float(graph.parts[3].max()) if graph.parts[3].size else 0.0,  # the longest edge
+        longest,
         out,
     )
+    return out
+
+
+def _longest_edges(graph, n_vertices: int) -> np.ndarray:
+    """The longest edge at each vertex of a prepared graph (0 where none)."""
+    gptr, elen = graph.parts[1], graph.parts[3]
+    out = np.zeros(n_vertices)
+    has = np.diff(gptr) > 0
+    if elen.size:
+        out[has] = np.maximum.reduceat(elen, gptr[:-1][has])
     return out
 
 
@@ -1559,7 +1569,9 @@ def _fine_block(
             ratio, edge_mm, ball_mm, faces, vertex_faces = ball
             narrow = np.flatnonzero(take & ridge[sub] & (r[sub] < ratio * edge) & (edge > edge_mm))
             if len(narrow):
-                S_ball = _crest_ball(verts, normals, faces, vertex_faces(), graph, nb, narrow, ball_mm)
+                S_ball = _crest_ball(
+                    verts, normals, faces, vertex_faces(), graph, nb, narrow, ball_mm, longest
+                )
                 ok = np.isfinite(S_ball).all(axis=1)
                 Sop[sub[narrow[ok]]] = S_ball[ok]
                 by_ball[sub[narrow[ok]]] = True
