@@ -92,8 +92,10 @@ def main(argv=None):
         )
     others = changed & ~by_ball
     if others.any():
+        rel = d[others] / np.abs(H["fit only"][others])
         print(
-            f"  elsewhere (PSF Hessian discs reaching a ball vertex): {int(others.sum())}, max |dH| {d[others].max():.2e}"
+            f"  elsewhere (PSF Hessian discs reaching a ball vertex): {int(others.sum())}, median |dH| "
+            f"{np.median(d[others]):.2e} mm^-1 ({100 * np.median(rel):.2f} % of H), max {d[others].max():.2e}"
         )
 
 

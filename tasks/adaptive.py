@@ -1012,7 +1012,7 @@ def adaptive_curvature(
         return corrected_curvature(terms, float(psf_sigma))
     verts, normals, mesh_n, graph, seeds = _prepared(verts, normals, indptr, indices, seeds, faces, params)
     cache = _given_cells(cells, len(verts), params["cell_mm"])
-    Sop, radius, n_samples, _ = _shape_operators(
+    Sop, radius, n_samples, _, _ = _shape_operators(
         verts, normals, mesh_n, graph, seeds, faces=faces, cache=cache, **params
     )
     k1, k2, H, K = _principal(Sop[:, 0], Sop[:, 1], Sop[:, 2])
@@ -1043,12 +1043,13 @@ def adaptive_blur_terms(
     def shape_at(ids):
         # the r_fine neighbourhoods the fine pass searched are kept for the Hessian fit
         kept: list = []
-        *out, ball = _shape_operators(
+        Sop, radius, n_samples, ball, fits = _shape_operators(
             verts, normals, mesh_n, graph, ids, faces=faces, keep=kept, cache=cache, **params
         )
         if "seeds" not in by_ball:  # (blur_terms asks for the seeds first, then for their discs' vertices)
             by_ball["seeds"] = ball
-        return (*out, kept)
+        # the Hessian of H is fitted on the fits' H: the crest ball changes no other vertex
+        return Sop, radius, n_samples, kept, fits
 
     Sop, radius, n_samples, hess = blur_terms(
         verts, normals, graph, seeds, shape_at, fine_mm=params["r_fine"], hess_mm=psf_hess_mm
@@ -1133,8 +1134,9 @@ def _shape_operators(
     cache=None,
 ):
     """Shape operators (a, b, c) of ``seeds`` in the frames ``local_frames(normals[seeds])``,
-    (S, 3), with the second-pass radius (S,), sample counts (S,) and the rows the crest ball
-    measured (S,) bool: ``adaptive_curvature`` without the final eigenvalues. Each seed's result does not depend on the other seeds
+    (S, 3), with the second-pass radius (S,), sample counts (S,), the rows the crest ball
+    measured (S,) bool and the shape operators with the fits in those rows (S, 3; Sop itself
+    when there are none): ``adaptive_curvature`` without the final eigenvalues. Each seed's result does not depend on the other seeds
     (to float rounding: the coarse fit sums a cell's seeds in one matrix product).
     ``keep`` (a list): the r_fine neighbourhoods of the vertex-level seeds are appended to it.
     ``cache`` (a dict): what depends on the mesh alone (edge lengths, coarse cells), kept for
@@ -1144,6 +1146,7 @@ def _shape_operators(
     radius = np.empty(S)
     n_samples = np.zeros(S, np.int64)
     by_ball = np.zeros(S, bool)
+    fit_sop = None  # Sop with the fits where the crest ball replaced them (made when it does)
     cache = {} if cache is None else cache
     ball = None
     if crest_ball is not None and crest is not None and faces is not None:
@@ -1162,7 +1165,7 @@ def _shape_operators(
     fit = {"r0": r0, "c": c, "r_min": r_min, "r_max": r_max, "r_fine": r_fine, "sigma_frac": sigma_frac}
     for k in range(0, S, int(block_size)):
         sl = slice(k, min(S, k + int(block_size)))
-        Sop[sl], radius[sl], n_samples[sl], by_ball[sl] = _fine_block(
+        Sop[sl], radius[sl], n_samples[sl], by_ball[sl], fitted = _fine_block(
             verts,
             normals,
             mesh_n,
@@ -1176,6 +1179,13 @@ def _shape_operators(
             keep=keep,
             ball=ball,
         )
+        if fitted is not None:
+            if fit_sop is None:
+                fit_sop = Sop.copy()  # (the blocks so far hold no ball row; later ones are copied below)
+            fit_sop[sl] = Sop[sl]
+            fit_sop[sl][fitted[0]] = fitted[1]
+        elif fit_sop is not None:
+            fit_sop[sl] = Sop[sl]
     coarse = np.flatnonzero(radius > r_fine)
     if len(coarse):
         if "cells" not in cache:  # (none given: this mesh's own, made once for both PSF calls)
@@ -1195,7 +1205,9 @@ def _shape_operators(
             cache["cells"].parts,
             cache["cells"].graph,
         )
-    return Sop, radius, n_samples, by_ball
+    if fit_sop is not None and len(coarse):
+        fit_sop[coarse] = Sop[coarse]
+    return Sop, radius, n_samples, by_ball, Sop if fit_sop is None else fit_sop
 
 
 def _check_parameters(
@@ -1526,8 +1538,9 @@ def _fine_block(
 ):
     """One block of seeds: the first pass (radius from |k|max) and the vertex-level second
     pass; (S_op (B, 3) with NaN rows left for the coarse level, radius (B,), n_samples (B,),
-    by_ball (B,): the rows the crest ball measured). ``ball``: ``(ratio, edge_mm, ball_mm,
-    faces, vertex_faces)`` of the crest ball (:func:`_shape_operators`), or None."""
+    by_ball (B,): the rows the crest ball measured, fitted: None or (rows, (n, 3)) the fits it
+    replaced there). ``ball``: ``(ratio, edge_mm, ball_mm, faces, vertex_faces)`` of the crest
+    ball (:func:`_shape_operators`), or None."""
     from .neighbourhood import pseudo_geodesic_neighbourhood
 
     r0, r_fine, sf = fit["r0"], fit["r_fine"], fit["sigma_frac"]
@@ -1535,6 +1548,7 @@ def _fine_block(
     Sop = np.full((B, 3), np.nan)
     n_samples = np.zeros(B, np.int64)
     by_ball = np.zeros(B, bool)
+    fitted = None  # the fits the crest ball replaced: (rows, their shape operators)
     # first pass on r0 neighbourhoods: a 3 mm search costs a quarter of a 5 mm one, and
     # most seeds (the weakly curved wall) never need more from the vertex level
     nb = pseudo_geodesic_neighbourhood(verts, None, None, r0, seeds=seeds, graph=graph)
@@ -1573,11 +1587,12 @@ def _fine_block(
                     verts, normals, faces, vertex_faces(), graph, nb, narrow, ball_mm, longest
                 )
                 ok = np.isfinite(S_ball).all(axis=1)
+                fitted = (sub[narrow[ok]], Sop[sub[narrow[ok]]].copy())
                 Sop[sub[narrow[ok]]] = S_ball[ok]
                 by_ball[sub[narrow[ok]]] = True
         if keep is not None:  # for the PSF correction's Hessian fit (tasks.psf)
             keep.append((nb, np.flatnonzero(take)))
-    return Sop, r, n_samples, by_ball
+    return Sop, r, n_samples, by_ball, fitted
 
 
 def _coarse_fit(verts, normals, seeds, rows, radius, r_max, h, sigma_frac, Sop, n_samples, cells, graph=None):

@@ -191,6 +191,22 @@ def test_psf_correction_leaves_the_crest_ball_as_measured(fold2_thick):
     assert not np.array_equal(A.corrected_curvature(t2, 0.7)["H"], A.corrected_curvature(t2, 0.0)["H"])
 
 
+def test_crest_ball_changes_no_other_vertex(fold2_thick):
+    """adaptive-psf's correction fits the Hessian of the fits' H, so outside the ball's own
+    vertices every value is the fits-only estimator's, bit for bit."""
+    _, surf, _, _ = fold2_thick
+    v, n, f = surf["verts"], surf["normals"], surf["faces"]
+    ip, ix = mesh_adjacency(f, len(v))
+    with_ball = A.adaptive_blur_terms(v, n, ip, ix, faces=f)
+    fits = A.adaptive_blur_terms(v, n, ip, ix, faces=f, crest_ball=None)
+    ball = with_ball["as_measured"] > 0
+    assert 50 < ball.sum() < 0.2 * len(v)
+    a, b = A.corrected_curvature(with_ball, 0.7), A.corrected_curvature(fits, 0.7)
+    for k in ("H", "k1", "k2"):
+        np.testing.assert_array_equal(a[k][~ball], b[k][~ball])
+    assert not np.allclose(a["H"][ball], b["H"][ball])
+
+
 def test_crest_ball_parameters_are_checked(fold2_thick):
     _, surf, seeds, _ = fold2_thick
     for bad in ((1.3, 1.1), (0.0, 1.1, 1.5), (1.3, 1.1, 3.0), (1.3, -1.0, 1.5)):
