@@ -133,7 +133,7 @@ ADAPTIVE_DEFAULTS = {
     "blend": (0.8, 1.4),
     "thin": (0.7, 1.05),
     "crest": (0.5, 0.25),
-    "crest_ball": (1.3, 1.1, 1.5),
+    "crest_ball": (1.3, 1.1, 1.5, 2.0),
 }
 
 
@@ -953,13 +953,14 @@ def adaptive_curvature(
         and ``|k|min <= ratio |k|max``: a fold crest, never a polyp's elliptic cap), the
         second-pass patch is an ellipse whose axis along the least curved direction spans
         ``c / |k|min`` (c radians of arc), up to r_fine. None: round patches.
-    crest_ball : (float, float, float) or None
-        ``(ratio, edge_mm, ball_mm)``: on a ridge (``crest``) whose second-pass radius is
-        under ``ratio`` times the longest mesh edge within 2 mm of the seed, where that edge
-        exceeds ``edge_mm`` (a coarsely sampled crest), the shape operator is the mesh's
-        normal-cycle curvature measure in a ball of ``ball_mm`` (needs ``faces``; the PSF
-        correction leaves those seeds as measured). None (or ``crest=None``): the fit
-        everywhere.
+    crest_ball : (float, float, float, float) or None
+        ``(ratio, edge_mm, ball_mm, wide_mm)``: on a ridge (``crest``) whose second-pass
+        radius is under ``ratio`` times the longest mesh edge within 2 mm of the seed, where
+        that edge exceeds ``edge_mm`` (a coarsely sampled crest), the shape operator is the
+        mesh's normal-cycle curvature measure in a ball of ``ball_mm`` (needs ``faces``; the
+        PSF correction leaves those seeds as measured), unless the measure reads a crest wider
+        than ``wide_mm`` (|H| < 1 / (2 wide_mm)), which the fit keeps. None (or
+        ``crest=None``): the fit everywhere.
     block_size : int
         Seeds per block (bounds memory; the result does not depend on it).
     psf_sigma : float or None
@@ -1157,7 +1158,7 @@ def _shape_operators(
                 cache["vertex_faces"] = _vertex_faces(faces, len(verts))
             return cache["vertex_faces"]
 
-        ball = (float(crest_ball[0]), float(crest_ball[1]), float(crest_ball[2]), faces, vertex_faces)
+        ball = (*(float(x) for x in crest_ball), faces, vertex_faces)
     if "longest" not in cache:
         # longest edge at each vertex: the mesh's own sampling there (1.5 mm slices: ~1.6 mm)
         cache["longest"] = _longest_edges(graph, len(verts))
@@ -1226,15 +1227,17 @@ def _check_parameters(
     if crest is not None and not (len(crest) == 2 and crest[0] > 0 and 0 <= crest[1] < 1):
         raise ValueError(f"crest must be None or (k_crest > 0, ratio in [0, 1)), got {crest}")
     if crest_ball is not None and not (
-        len(crest_ball) == 3
+        len(crest_ball) == 4
         and crest_ball[0] > 0
         and crest_ball[1] >= 0
         and 0 < crest_ball[2] <= 0.5 * r_fine
+        and crest_ball[3] > 0
     ):
         # (the ball's faces and edges must lie within the r_fine neighbourhood its candidates
         # come from: a corner can be an edge length beyond the ball)
         raise ValueError(
-            f"crest_ball must be None or (ratio > 0, edge_mm >= 0, ball_mm in (0, r_fine / 2]), got {crest_ball}"
+            "crest_ball must be None or (ratio > 0, edge_mm >= 0, ball_mm in (0, r_fine / 2], wide_mm > 0), "
+            f"got {crest_ball}"
         )
     if int(block_size) < 1:
         raise ValueError(f"block_size must be >= 1, got {block_size}")
@@ -1539,8 +1542,8 @@ def _fine_block(
     """One block of seeds: the first pass (radius from |k|max) and the vertex-level second
     pass; (S_op (B, 3) with NaN rows left for the coarse level, radius (B,), n_samples (B,),
     by_ball (B,): the rows the crest ball measured, fitted: None or (rows, (n, 3)) the fits it
-    replaced there). ``ball``: ``(ratio, edge_mm, ball_mm, faces, vertex_faces)`` of the crest
-    ball (:func:`_shape_operators`), or None."""
+    replaced there). ``ball``: ``(ratio, edge_mm, ball_mm, wide_mm, faces, vertex_faces)`` of
+    the crest ball (:func:`_shape_operators`), or None."""
     from .neighbourhood import pseudo_geodesic_neighbourhood
 
     r0, r_fine, sf = fit["r0"], fit["r_fine"], fit["sigma_frac"]
@@ -1580,13 +1583,17 @@ def _fine_block(
         n_samples[rows] = out[take, 6].astype(np.int64)
         if ball is not None:
             # a crest patch narrower than the mesh's sampling across it: the ball measure
-            ratio, edge_mm, ball_mm, faces, vertex_faces = ball
+            ratio, edge_mm, ball_mm, wide_mm, faces, vertex_faces = ball
             narrow = np.flatnonzero(take & ridge[sub] & (r[sub] < ratio * edge) & (edge > edge_mm))
             if len(narrow):
                 S_ball = _crest_ball(
                     verts, normals, faces, vertex_faces(), graph, nb, narrow, ball_mm, longest
                 )
-                ok = np.isfinite(S_ball).all(axis=1)
+                # a crest the ball itself reads wider than wide_mm (|H| < 1 / (2 wide_mm)) stays
+                # with the fit: the ball's fixed size suits crests of 1-2 mm, and the fits read
+                # wider ones well
+                H_ball = 0.5 * (S_ball[:, 0] + S_ball[:, 2])
+                ok = np.isfinite(S_ball).all(axis=1) & (np.abs(H_ball) >= 0.5 / wide_mm)
                 fitted = (sub[narrow[ok]], Sop[sub[narrow[ok]]].copy())
                 Sop[sub[narrow[ok]]] = S_ball[ok]
                 by_ball[sub[narrow[ok]]] = True

@@ -103,12 +103,14 @@ def test_faces_take_their_side_from_the_winding_where_the_ct_normals_lie_in_the_
     fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     assert np.sum(np.einsum("ij,ij->i", fn, n[f].sum(axis=1)) < 0) > 100  # the case is what it says
     ip, ix = mesh_adjacency(f, len(v))
-    terms = A.adaptive_blur_terms(v, n, ip, ix, faces=f)
+    # (no floor on the crest width: every reading of the ball is kept, whatever its H)
+    every = (1.3, 1.1, 1.5, 1e3)
+    terms = A.adaptive_blur_terms(v, n, ip, ix, faces=f, crest_ball=every)
     ball = terms["as_measured"] > 0
     assert ball.sum() > 50
     assert np.median(0.5 * (terms["sop_a"] + terms["sop_c"])[ball]) < 0
     # every CT normal reversed: the other side is the lumen, H changes sign exactly
-    flipped = A.adaptive_blur_terms(v, -n, ip, ix, faces=f)
+    flipped = A.adaptive_blur_terms(v, -n, ip, ix, faces=f, crest_ball=every)
     np.testing.assert_array_equal(flipped["as_measured"], terms["as_measured"])
     np.testing.assert_allclose(flipped["sop_a"][ball], -terms["sop_a"][ball], rtol=1e-12, atol=1e-14)
 
