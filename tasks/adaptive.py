@@ -32,10 +32,11 @@ ellipse stretched along the crest, where the curvature hardly varies: c radians 
 both principal directions, up to r_fine. Where that patch is narrower than 1.3 times the
 mesh's own sampling and that sampling is coarse (longest edges over 1.1 mm: a crest of radius
 under about 2 mm across slices of 1-2 mm, which a patch that small sees as one or two rows of
-vertices), neither normal field can be fitted across the crest; there the shape operator is the normal-cycle curvature measure of the mesh
-in a 1.5 mm ball (Cohen-Steiner & Morvan): the turning of the faces across the edges in the
-ball over the faces' area, an integral of the crest's total turning that no row sampling
-biases.
+vertices), neither normal field can be fitted across the crest; there the shape operator is
+the normal-cycle curvature measure of the mesh in a 1.5 mm ball (Cohen-Steiner & Morvan): the
+turning of the faces across the edges in the ball over the faces' area, an integral of the
+crest's total turning that no row sampling biases (unless the ball reads the crest wider than
+2 mm, which the fits read well).
 
 Patches up to ``r_fine`` = 5 mm are fitted on the vertices; larger ones on the cells of a fixed
 1.9 mm grid that keep the exact vertex sums of the fit (only the weight is taken at the cell
@@ -1137,7 +1138,8 @@ def _shape_operators(
     """Shape operators (a, b, c) of ``seeds`` in the frames ``local_frames(normals[seeds])``,
     (S, 3), with the second-pass radius (S,), sample counts (S,), the rows the crest ball
     measured (S,) bool and the shape operators with the fits in those rows (S, 3; Sop itself
-    when there are none): ``adaptive_curvature`` without the final eigenvalues. Each seed's result does not depend on the other seeds
+    when there are none): ``adaptive_curvature`` without the final eigenvalues. Each seed's
+    result does not depend on the other seeds
     (to float rounding: the coarse fit sums a cell's seeds in one matrix product).
     ``keep`` (a list): the r_fine neighbourhoods of the vertex-level seeds are appended to it.
     ``cache`` (a dict): what depends on the mesh alone (edge lengths, coarse cells), kept for
