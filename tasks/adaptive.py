@@ -1149,7 +1149,7 @@ def _shape_operators(
     radius = np.empty(S)
     n_samples = np.zeros(S, np.int64)
     by_ball = np.zeros(S, bool)
-    fit_sop = None  # Sop with the fits where the crest ball replaced them (made when it does)
+    replaced = []  # (rows, the fits) where the crest ball replaced them
     cache = {} if cache is None else cache
     ball = None
     if crest_ball is not None and crest is not None and faces is not None:
@@ -1183,12 +1183,7 @@ def _shape_operators(
             ball=ball,
         )
         if fitted is not None:
-            if fit_sop is None:
-                fit_sop = Sop.copy()  # (the blocks so far hold no ball row; later ones are copied below)
-            fit_sop[sl] = Sop[sl]
-            fit_sop[sl][fitted[0]] = fitted[1]
-        elif fit_sop is not None:
-            fit_sop[sl] = Sop[sl]
+            replaced.append((k + fitted[0], fitted[1]))
     coarse = np.flatnonzero(radius > r_fine)
     if len(coarse):
         if "cells" not in cache:  # (none given: this mesh's own, made once for both PSF calls)
@@ -1208,9 +1203,10 @@ def _shape_operators(
             cache["cells"].parts,
             cache["cells"].graph,
         )
-    if fit_sop is not None and len(coarse):
-        fit_sop[coarse] = Sop[coarse]
-    return Sop, radius, n_samples, by_ball, Sop if fit_sop is None else fit_sop
+    fit_sop = Sop.copy() if replaced else Sop
+    for rows, fits in replaced:
+        fit_sop[rows] = fits
+    return Sop, radius, n_samples, by_ball, fit_sop
 
 
 def _check_parameters(
