@@ -5,7 +5,7 @@ store's files (this code) or as two calls (``--two-reads``: ``verify_store`` and
     python benchmarks/plan_check.py DATA_FOLDER [--two-reads]
 
 Whole processes are timed from outside (BENCHMARKS.md, "Planning and the split"):
-``farm-bench --vs 'OLD_VENV/bin/python benchmarks/plan_check.py DATA --two-reads' --
+``python benchmarks/pairs.py --vs 'OLD_VENV/bin/python benchmarks/plan_check.py DATA --two-reads' --
 python benchmarks/plan_check.py DATA``.
 """
 

@@ -1,0 +1,71 @@
+"""benchmarks/pairs.py, the whole-process A/B timer BENCHMARKS.md's before/after rows use."""
+
+import sys
+
+import pytest
+from bench_modules import load_benchmark
+
+pairs = load_benchmark("pairs")
+
+
+def _run(cpu, wall, peak=100.0):
+    return {
+        "user s": cpu * 0.75,
+        "sys s": cpu * 0.25,
+        "cpu s": cpu,
+        "wall s": wall,
+        "peak MiB": peak,
+        "rc": 0,
+    }
+
+
+def test_summary_takes_medians_and_pairwise_ratios():
+    a = [_run(2.0, 4.0), _run(3.0, 9.0), _run(10.0, 5.0)]
+    b = [_run(1.0, 2.0), _run(3.0, 3.0), _run(5.0, 10.0)]
+    rows = {label: (lo, med, hi) for label, lo, med, hi in pairs.summary(a, b)}
+    assert rows["A cpu s"] == (2.0, 3.0, 10.0)
+    assert rows["B wall s"] == (2.0, 3.0, 10.0)
+    # pair by pair (2, 3, 0.5), not the ratio of the medians (5 / 3)
+    assert rows["A/B wall"] == (0.5, 2.0, 3.0)
+    assert rows["A/B cpu"] == (1.0, 2.0, 2.0)
+    assert "A/B peak" not in rows
+
+
+def test_summary_without_b_has_no_ratios():
+    labels = [r[0] for r in pairs.summary([_run(1.0, 1.0)])]
+    assert labels == [f"A {f}" for f in pairs.FIGURES]
+
+
+def test_a_slower_command_has_the_larger_wall(capsys):
+    slow = [sys.executable, "-c", "import time; time.sleep(0.6)"]
+    rc = pairs.main(["-n", "2", "--warmup", "0", "--vs", f"{sys.executable} -c pass", "--", *slow])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "A: 2 runs counted, exit codes [0]" in out
+    ratio = [line for line in out.splitlines() if line.startswith("A/B wall")][0].split()
+    assert float(ratio[2]) > 1.0  # min: 0.6 s of sleep against an empty interpreter
+
+
+def test_the_time_bound_stops_the_call(capsys):
+    rc = pairs.main(
+        [
+            "-n",
+            "3",
+            "--warmup",
+            "0",
+            "--timeout",
+            "0.5",
+            "--",
+            sys.executable,
+            "-c",
+            "import time; time.sleep(5)",
+        ]
+    )
+    out = capsys.readouterr().out
+    assert rc == 3
+    assert "A: 0 runs counted" in out and "stopped at the time bound" in out
+
+
+@pytest.mark.parametrize("argv", [["-n", "2"], ["-n", "0", "--", "true"]])
+def test_unusable_arguments(argv):
+    assert pairs.main(argv) == 2
