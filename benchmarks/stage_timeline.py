@@ -15,8 +15,10 @@ that add up to it:
 - ``candidates``, ``finish`` (the dataset's results folder), and the small gaps between tasks;
 - ``tail``: after the last task (summary.json, the cohort figures and report.html).
 
-The medians over the pairs are printed per segment with their difference, and the thread
-time of the method-dependent task kinds (the sum of their durations on both threads). The
+The medians over the pairs are printed per segment with their difference; the process's CPU
+seconds (every thread's, read at the task events that bound each segment) per segment; and
+the thread time of the method-dependent task kinds (the sum of their durations on both
+threads). The
 pairs' wall times spread by 10-20 % on this machine: compare the segments, not one run.
 """
 
@@ -32,16 +34,20 @@ import tempfile
 import numpy as np
 
 CHILD = r"""
-import json, sys, time
+import json, resource, sys, time
 T0 = time.perf_counter()
+def cpu():
+    r = resource.getrusage(resource.RUSAGE_SELF)  # every thread of the process
+    return r.ru_utime + r.ru_stime
 from dask.callbacks import Callback
 recs, start = [], {}
 class Timer(Callback):
     def _pretask(self, key, dsk, state):
-        start[key] = time.perf_counter() - T0
+        start[key] = (time.perf_counter() - T0, cpu())
     def _posttask(self, key, result, dsk, state, id):
         name = str(key[0] if isinstance(key, tuple) else key)
-        recs.append((name.split("-")[0], start.pop(key), time.perf_counter() - T0))
+        t, c = start.pop(key)
+        recs.append((name.split("-")[0], t, time.perf_counter() - T0, c, cpu()))
 from ctc_cad.workflows.cli import main
 with Timer():
     try:
@@ -50,7 +56,7 @@ with Timer():
         rc = exc.code
 if rc:
     sys.exit(rc)  # a failed run is not timed
-json.dump({"end": time.perf_counter() - T0, "recs": recs}, open(sys.argv[1], "w"))
+json.dump({"end": time.perf_counter() - T0, "cpu": cpu(), "recs": recs}, open(sys.argv[1], "w"))
 """
 
 KINDS = ("warm", "split", "cells", "psf", "curvature", "merge", "candidates", "finish")
@@ -64,6 +70,12 @@ def segments(run: dict) -> dict:
     def span(kind):
         rows = [r for r in recs if r[0] == kind]
         return (min(r[1] for r in rows), max(r[2] for r in rows)) if rows else (np.nan, np.nan)
+
+    def cpu_at(t):
+        # the process's CPU when the task event nearest before wall time t was recorded
+        events = [(r[1], r[3]) for r in recs] + [(r[2], r[4]) for r in recs]
+        before = [c for w, c in events if w <= t + 1e-9]
+        return max(before) if before else 0.0
 
     m0, m1 = span("mesh")
     c0, c1 = span("candidates")
@@ -79,6 +91,16 @@ def segments(run: dict) -> dict:
     seg["gaps"] = (last - m0) - sum(v for k, v in seg.items() if k != "start")
     seg["tail"] = run["end"] - last
     seg["wall"] = run["end"]
+    if "cpu" in run:  # CPU s of every thread of the process in each segment
+        marks = [m0, m1, m1 + seg["post-mesh"], c1, last]
+        cpus = [cpu_at(t) for t in marks]
+        seg["cpu s: start"] = cpus[0]
+        seg["cpu s: mesh"] = cpus[1] - cpus[0]
+        seg["cpu s: post-mesh"] = cpus[2] - cpus[1]
+        seg["cpu s: candidates"] = cpus[3] - cpus[2]
+        seg["cpu s: finish"] = cpus[4] - cpus[3]
+        seg["cpu s: tail"] = run["cpu"] - cpus[4]
+        seg["cpu s: all"] = run["cpu"]
     for k in KINDS:
         seg[f"thread s: {k}"] = sum(r[2] - r[1] for r in recs if r[0] == k)
     return seg
