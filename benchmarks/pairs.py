@@ -14,10 +14,11 @@ taken pair by pair, so that a machine whose speed drifts during the call still g
 meaningful ratio (BENCHMARKS.md: this machine drifts by 20 % within a session).
 
 Without ``--vs`` only A is timed. The commands get an empty standard input and their output
-is discarded. ``--timeout`` bounds the whole call: at the bound the running command's
-process group is killed and the finished runs are printed. Exit status 0 when every run was
-reaped (the commands' own exit codes are printed, not acted on), 3 when the bound or a
-signal ended the call early, 2 for unusable arguments.
+is discarded. ``--timeout`` bounds the whole call: at the bound, or at Ctrl-C or SIGTERM, the
+running command's process group is killed and the finished runs are printed. Exit status 0
+when every run was reaped with exit code 0; 1 when a counted run exited non-zero (its times
+are printed, but they do not measure the command's work); 2 for unusable arguments or a
+command that cannot be started; 3 when the bound or a signal ended the call early.
 """
 
 from __future__ import annotations
@@ -36,26 +37,46 @@ import numpy as np
 FIGURES = ("user s", "sys s", "cpu s", "wall s", "peak MiB")
 
 
+class CannotStart(Exception):
+    """A command that cannot be started (no such program, not executable)."""
+
+
+_running: list = []  # the command running now, for the signal handler to stop
+
+
+def _stop(signum, frame):
+    raise KeyboardInterrupt  # SIGTERM as Ctrl-C: the running group is killed below
+
+
 def run_once(cmd: list[str], deadline: float) -> dict | None:
     """One run of ``cmd`` in its own process group; None when ``deadline`` (monotonic) passed
-    first (the group is then killed)."""
+    first or the call was interrupted (the group is then killed)."""
     t0 = time.monotonic()
-    proc = subprocess.Popen(
-        cmd,
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
-    while True:
-        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-        if pid:
-            break
-        if time.monotonic() > deadline:
-            os.killpg(proc.pid, signal.SIGKILL)
-            os.wait4(proc.pid, 0)
-            return None
-        time.sleep(0.01)
+    try:
+        proc = subprocess.Popen(
+            cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+    except OSError as exc:
+        raise CannotStart(f"cannot start {shlex.join(cmd)}: {exc.strerror or exc}") from None
+    _running[:] = [proc]
+    try:
+        while True:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                break
+            if time.monotonic() > deadline:
+                _kill(proc)
+                return None
+            time.sleep(0.002)
+    except KeyboardInterrupt:
+        _kill(proc)
+        raise
+    finally:
+        _running.clear()
     wall = time.monotonic() - t0
     proc.returncode = os.waitstatus_to_exitcode(status)
     try:  # whatever the command left running in its group is not timed: stop it
@@ -70,6 +91,15 @@ def run_once(cmd: list[str], deadline: float) -> dict | None:
         "peak MiB": usage.ru_maxrss / 1024.0,  # kB on Linux
         "rc": proc.returncode,
     }
+
+
+def _kill(proc) -> None:
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    _, status, _ = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
 
 
 def summary(runs_a: list[dict], runs_b: list[dict] | None = None) -> list[tuple[str, float, float, float]]:
@@ -110,16 +140,25 @@ def main(argv=None) -> int:
     cmds = [("A", cmd_a)] + ([("B", cmd_b)] if cmd_b else [])
     runs: dict[str, list[dict]] = {"A": [], "B": []}
     early = False
-    for k in range(args.warmup + args.n):
-        for name, cmd in cmds:
-            r = run_once(cmd, deadline)
-            if r is None:
-                early = True
+    previous = signal.signal(signal.SIGTERM, _stop)
+    try:
+        for k in range(args.warmup + args.n):
+            for name, cmd in cmds:
+                r = run_once(cmd, deadline)
+                if r is None:
+                    early = True
+                    break
+                if k >= args.warmup:
+                    runs[name].append(r)
+            if early:
                 break
-            if k >= args.warmup:
-                runs[name].append(r)
-        if early:
-            break
+    except CannotStart as exc:
+        print(f"pairs.py: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        early = True
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     print("A = " + shlex.join(cmd_a))
     if cmd_b:
         print("B = " + shlex.join(cmd_b))
@@ -132,9 +171,13 @@ def main(argv=None) -> int:
     for label, lo, med, hi in summary(runs["A"], runs["B"] if cmd_b else None):
         digits = 4 if label.startswith("A/B") else 3
         print(f"{label:16s}{lo:12.{digits}f}{med:12.{digits}f}{hi:12.{digits}f}")
+    failed = any(r["rc"] != 0 for name, _ in cmds for r in runs[name])
+    if failed:
+        print("a command exited non-zero: its times do not measure its work")
     if early:
-        print("stopped at the time bound: the runs above are those that finished")
-    return 3 if early else 0
+        print("stopped at the time bound or by a signal: the runs above are those that finished")
+        return 3
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

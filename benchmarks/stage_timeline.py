@@ -8,14 +8,18 @@ pair. Inside the child a dask callback records every task's start and end on one
 clock (from just before the CLI is imported), so the run's wall time splits into segments
 that add up to it:
 
-- ``start``: imports, store checks and graph building, until the first task starts;
+- ``start``: imports, store checks and graph building, until the first mesh task starts
+  (its CPU row also counts the interpreter's own start-up, which the wall clock, started by
+  the child's first line, does not);
 - ``mesh``: the mesh stage (statistics, lumen, slabs, merge; the warm-up task runs beside it);
 - ``post-mesh``: from the mesh's end to the last ``merge`` task's end (the split, the chunks,
   and for ``adaptive-psf`` the cells and sigma tasks beside them);
 - ``candidates``, ``finish`` (the dataset's results folder), and the small gaps between tasks;
 - ``tail``: after the last task (summary.json, the cohort figures and report.html).
 
-The medians over the pairs are printed per segment with their difference; the process's CPU
+The medians over the pairs are printed per segment, with the median of the pairs'
+differences (medians do not add: the segments' differences need not sum to the whole
+run's); the process's CPU
 seconds (every thread's, read at the task events that bound each segment) per segment; and
 the thread time of the method-dependent task kinds (the sum of their durations on both
 threads). The
@@ -51,7 +55,7 @@ class Timer(Callback):
 from ctc_cad.workflows.cli import main
 with Timer():
     try:
-        rc = main(sys.argv[2:])
+        rc = main(sys.argv[2:], own_process=True)  # as the ctc-cad command runs (its imports first)
     except SystemExit as exc:
         rc = exc.code
 if rc:
@@ -137,6 +141,8 @@ def main(argv=None):
     ap.add_argument("--methods", nargs=2, default=["kernel", "adaptive-psf"])
     ap.add_argument("--pairs", type=int, default=6)
     args = ap.parse_args(argv)
+    if args.pairs < 1:
+        ap.error("--pairs must be at least 1")
     rows: dict[str, list[dict]] = {m: [] for m in args.methods}
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(args.pairs + 1):  # the first pair warms the caches, not counted
@@ -145,12 +151,13 @@ def main(argv=None):
                 if k:
                     rows[m].append(seg)
     a, b = args.methods
-    print(f"medians of {args.pairs} pairs, s | {a} | {b} | {b} - {a} |")
+    print(f"| medians of {args.pairs} pairs, s | {a} | {b} | {b} - {a}, pair by pair |")
     print("|---|---|---|---|")
     for key in rows[a][0]:
         ma = float(np.median([r[key] for r in rows[a]]))
         mb = float(np.median([r[key] for r in rows[b]]))
-        print(f"| {key} | {ma:.3f} | {mb:.3f} | {mb - ma:+.3f} |")
+        diff = float(np.median([rb[key] - ra[key] for ra, rb in zip(rows[a], rows[b], strict=True)]))
+        print(f"| {key} | {ma:.3f} | {mb:.3f} | {diff:+.3f} |")
     ratio = np.median([rb["wall"] / ra["wall"] for ra, rb in zip(rows[a], rows[b], strict=True)])
     print(f"\nwall {b}/{a}, median of the pairs' ratios: {ratio:.3f}")
 

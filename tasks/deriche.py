@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 from numba import njit
-from scipy import ndimage, signal
+from scipy import ndimage
 
 from . import validate
 
@@ -149,6 +149,10 @@ def _iir_coefficients(alpha, order):
 
 def _lfilter_steady(b, a, x, axis):
     """lfilter along ``axis`` started in the steady state of the first sample (edge extension)."""
+    # imported here: scipy.signal takes about 0.6 s to import, and only this reference form
+    # needs it; the mesh stage's gradient imports this module on its first slab
+    from scipy import signal
+
     zi = signal.lfilter_zi(b, a)
     first = np.take(x, [0], axis=axis)
     shape = [1] * x.ndim

@@ -341,3 +341,17 @@ def test_bad_input_raises(noisy):
         derivatives_at(noisy, [0.0, 1.0, 1.0], spacing=SPACING)
     with pytest.raises(ValueError, match="interpolation"):
         derivatives_at(noisy, [[1.0, 1.0, 1.0]], spacing=SPACING, interpolation="cubic")
+
+
+def test_the_run_modules_do_not_import_scipy_signal():
+    # scipy.signal takes about 0.6 s to import and only the reference iir_deriche needs it:
+    # the command's preloaded modules (and the mesh stage's gradient) must not pull it in
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from ctc_cad.workflows.schedulers import preload_run_modules; "
+        "preload_run_modules(); import ctc_cad.tasks.deriche; print('scipy.signal' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
