@@ -41,16 +41,13 @@ class CannotStart(Exception):
     """A command that cannot be started (no such program, not executable)."""
 
 
-_running: list = []  # the command running now, for the signal handler to stop
-
-
 def _stop(signum, frame):
     raise KeyboardInterrupt  # SIGTERM as Ctrl-C: the running group is killed below
 
 
 def run_once(cmd: list[str], deadline: float) -> dict | None:
     """One run of ``cmd`` in its own process group; None when ``deadline`` (monotonic) passed
-    first or the call was interrupted (the group is then killed)."""
+    first. At the deadline or an interrupt (KeyboardInterrupt, re-raised) the group is killed."""
     t0 = time.monotonic()
     try:
         proc = subprocess.Popen(
@@ -62,7 +59,6 @@ def run_once(cmd: list[str], deadline: float) -> dict | None:
         )
     except OSError as exc:
         raise CannotStart(f"cannot start {shlex.join(cmd)}: {exc.strerror or exc}") from None
-    _running[:] = [proc]
     try:
         while True:
             pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
@@ -72,11 +68,9 @@ def run_once(cmd: list[str], deadline: float) -> dict | None:
                 _kill(proc)
                 return None
             time.sleep(0.002)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # (SIGTERM too: _stop raises it)
         _kill(proc)
         raise
-    finally:
-        _running.clear()
     wall = time.monotonic() - t0
     proc.returncode = os.waitstatus_to_exitcode(status)
     try:  # whatever the command left running in its group is not timed: stop it

@@ -297,13 +297,13 @@ def blur_terms(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """What the blur correction of ``seeds`` needs of an estimator, before sigma is known.
 
-    ``shape_at(ids)`` returns ``(Sop (n, 3), radius (n,), n_samples (n,), kept)`` (Sop in the
-    frames ``local_frames(normals[ids])``, each row independent of the others; ``kept`` a list
-    of ``(nbhd, rows)``: the ``fine_mm`` neighbourhoods it searched and the rows of them that
-    are its vertex-level seeds, reused here; or empty), optionally with a fifth element, the
-    shape operators whose H the Hessian fit reads instead of Sop's (the adaptive estimators'
-    fits where their crest ball replaced them, so that the ball changes no other vertex). The Hessian of H is fitted for the
-    seeds whose patch radius is at most ``fine_mm`` (the weakly curved wall, patches beyond
+    ``shape_at(ids)`` returns ``(Sop (n, 3), radius (n,), n_samples (n,), kept, field_Sop)``
+    (Sop in the frames ``local_frames(normals[ids])``, each row independent of the others;
+    ``kept`` a list of ``(nbhd, rows)``: the ``fine_mm`` neighbourhoods it searched and the rows
+    of them that are its vertex-level seeds, reused here, or empty; ``field_Sop`` the shape
+    operators whose H the Hessian fit reads, Sop itself or, for the adaptive estimators, their
+    fits where the crest ball replaced them, so that the ball changes no other vertex). The
+    Hessian of H is fitted for the seeds whose patch radius is at most ``fine_mm`` (the weakly curved wall, patches beyond
     it, gets the parallel-surface term alone: its H varies too slowly for the Hessian term to
     matter), on a disc of radius ``clip(radius, hess_mm, fine_mm)``, which needs ``shape_at``
     on every vertex of those discs (a chunk needs ``fine_mm`` more halo).
@@ -319,9 +319,7 @@ def blur_terms(
     if not (0.0 < hess_mm <= fine_mm):
         raise ValueError(f"hess_mm must be in (0, {fine_mm}] mm, got {hess_mm}")
     seeds = np.asarray(seeds, dtype=np.int64)
-    first = shape_at(seeds)
-    Sop, radius, n_samples, kept = first[:4]
-    field_S = first[4] if len(first) > 4 else Sop  # (an estimator's own field for the Hessian)
+    Sop, radius, n_samples, kept, field_S = shape_at(seeds)
     H = 0.5 * (field_S[:, 0] + field_S[:, 2])
     hess = np.full((len(seeds), 3), np.nan)
     # every fine seed, whatever its blur weight will be (a crest the weight leaves alone
@@ -341,8 +339,7 @@ def blur_terms(
             reached[nb.indices] = True
         extra = np.flatnonzero(reached & np.isnan(field))
         if len(extra):
-            more = shape_at(extra)
-            Se = more[4] if len(more) > 4 else more[0]
+            Se = shape_at(extra)[4]
             field[extra] = 0.5 * (Se[:, 0] + Se[:, 2])
         rho = np.clip(radius[fine], hess_mm, cap)
         for nb, rows, at in blocks:
