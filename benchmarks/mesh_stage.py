@@ -32,7 +32,7 @@ def run(store: str, *, unblocked: bool, slab_slices: int | None, threads: int | 
 
         if slab_slices:
             blockmesh.slab_slices_for = lambda shape, **kw: slab_slices  # the graph's plan
-        task = _mesh_tasks(store, read_attrs(store)["shape"], "bench", None)
+        task = _mesh_tasks(store, read_attrs(store)["shape"], "bench", None)[0]
         (surf,) = dask.compute(task, scheduler="threads", num_workers=threads)
         return surf
     if unblocked:

@@ -39,6 +39,7 @@ from .surface import (
     NORMAL_EPS,
     _check_triple,
     _check_volume,
+    canonical_face_normals,
     cleanse_halo,
     cleanse_tagged,
     large_component_vertices,
@@ -57,6 +58,7 @@ __all__ = [
     "slab_mesh",
     "mesh_slab",
     "merge_slab_meshes",
+    "slab_surface_points",
     "blocked_surface",
 ]
 
@@ -197,6 +199,87 @@ def merge_slab_meshes(blocks, *, spacing, origin=(0.0, 0.0, 0.0), min_component_
     if len(verts) == 0:
         return verts, faces, np.zeros((0, 3), np.float64)
     return verts, faces, vertex_normals(verts, faces, gradient=grad, eps=eps)
+
+
+def slab_surface_points(
+    blocks, plan, *, spacing, origin=(0.0, 0.0, 0.0), min_component_vertices=100, eps=NORMAL_EPS
+):
+    """:func:`merge_slab_meshes`' vertices (mm), faces and normals without its canonical
+    numbering, for what reads the mesh by position only (the PSF sigma's edge profile), so
+    that it can run beside the merge instead of after it.
+
+    The same vertices bit for bit (positions and normals), the same triangles and the same
+    small components removed, in another numbering: the slabs' vertices in slab order, one
+    copy of each vertex two slabs share. Cheaper than the merge: only the vertices on the
+    plane between two slabs can have a copy (each slab's own are distinct: marching cubes
+    never puts a vertex on a voxel corner, ``tasks.surface._conditioned``), so only those are
+    matched, and no canonical order is sorted.
+
+    Parameters
+    ----------
+    blocks : list of (verts_idx, faces, gradient)
+        :func:`mesh_slab` results in ``plan``'s order.
+    plan : list of (z0, z1)
+        The slabs (:func:`slab_plan`).
+
+    Returns
+    -------
+    verts : (V, 3) float64
+    faces : (F, 3) int64
+    normals : (V, 3) float64
+    """
+    sp = _check_triple(spacing, "spacing", positive=True)
+    org = _check_triple(origin, "origin")
+    blocks, plan = list(blocks), [(int(a), int(b)) for a, b in plan]
+    if len(blocks) != len(plan):
+        raise ValueError(f"{len(blocks)} slab meshes for a plan of {len(plan)} slabs")
+    empty = np.zeros((0, 3), np.float64), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.float64)
+    sizes = [len(v) for v, _, _ in blocks]
+    n = int(sum(sizes))
+    if n == 0:
+        return empty
+    start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    verts_idx = np.concatenate([np.asarray(v, np.float64).reshape(-1, 3) for v, _, _ in blocks])
+    grad = np.concatenate([np.asarray(g, np.float64).reshape(-1, 3) for _, _, g in blocks])
+    faces = np.concatenate(
+        [np.asarray(f, np.int64).reshape(-1, 3) + start[i] for i, (_, f, _) in enumerate(blocks)]
+    )
+    remap = np.arange(n, dtype=np.int64)
+    for i in range(len(plan) - 1):
+        z = float(plan[i][1])  # the plane slab i's last cubes share with slab i + 1's first
+        a = start[i] + np.flatnonzero(verts_idx[start[i] : start[i + 1], 0] == z)
+        b = start[i + 1] + np.flatnonzero(verts_idx[start[i + 1] : start[i + 2], 0] == z)
+        if len(a) == 0 or len(b) == 0:
+            continue
+        both = np.concatenate([a, b])
+        order = np.lexsort((verts_idx[both, 2], verts_idx[both, 1]))
+        s = both[order]
+        same = np.flatnonzero(np.all(verts_idx[s[1:], 1:] == verts_idx[s[:-1], 1:], axis=1))
+        # a pair is one row of each slab (a slab's own vertices are distinct): the later
+        # slab's copy points to the earlier's
+        first, second = np.minimum(s[same], s[same + 1]), np.maximum(s[same], s[same + 1])
+        remap[second] = first
+    faces = remap[faces]  # the copies are no face's corner now: unused, so dropped below
+    if min_component_vertices > 0:
+        keep = large_component_vertices(verts_idx, faces, min_vertices=min_component_vertices)
+    else:
+        keep = np.zeros(n, dtype=bool)
+        keep[faces.ravel()] = True
+    new_index = np.cumsum(keep) - 1
+    faces = new_index[faces[keep[faces[:, 0]]]]
+    verts = org + verts_idx[keep] * sp
+    grad = grad[keep]
+    if len(verts) == 0:
+        return empty
+    # the normals of tasks.surface.vertex_normals: the gradient's, and where it is too weak
+    # the faces' as the canonical mesh sums them
+    gn = np.linalg.norm(grad, axis=1)
+    ok = np.isfinite(gn) & (gn > eps)
+    normals = np.empty_like(verts)
+    normals[ok] = -grad[ok] / gn[ok, None]
+    weak = np.flatnonzero(~ok)
+    normals[weak] = canonical_face_normals(verts, faces, weak)
+    return verts, faces, normals
 
 
 def blocked_surface(

@@ -529,10 +529,13 @@ def profile_picks(
     verts: np.ndarray, faces: np.ndarray | None = None, n_sample: int = 2000, bands=PROFILE_BANDS
 ) -> tuple[np.ndarray, np.ndarray]:
     """The vertices the edge profile is measured around: :func:`profile_vertices` in the bands
-    of :data:`PROFILE_BANDS` (by position only), and the band (an integer, floor(z / band_mm))
-    of each, for a reader that takes the volume a band at a time."""
+    of :data:`PROFILE_BANDS` (by position only), in (z, y, x) order, and the band (an integer,
+    floor(z / band_mm)) of each, for a reader that takes the volume a band at a time."""
     verts = np.asarray(verts, dtype=np.float64)
     pick = profile_vertices(verts, faces, n_sample)
+    # in (z, y, x) order (index order on a canonical mesh): the profile's sums then add the
+    # same voxels in the same order on any numbering of the mesh
+    pick = pick[np.lexsort((verts[pick, 2], verts[pick, 1], verts[pick, 0]))]
     band_mm, every = float(bands[0]), int(bands[1])
     band = np.floor(verts[pick, 0] / band_mm).astype(np.int64)
     held = np.unique(band)

@@ -53,6 +53,7 @@ __all__ = [
     "large_component_vertices",
     "wall_mesh",
     "mesh_vertex_normals",
+    "canonical_face_normals",
     "vertex_normals",
     "surface_normals",
 ]
@@ -746,6 +747,52 @@ def _add_face_normals(verts, faces, acc):
             acc[v, 0] += u1 * w2 - u2 * w1
             acc[v, 1] += u2 * w0 - u0 * w2
             acc[v, 2] += u0 * w1 - u1 * w0
+
+
+def canonical_face_normals(verts, faces, rows):
+    """:func:`mesh_vertex_normals` at the vertices ``rows`` as it reads on the mesh's canonical
+    numbering (:func:`merged_blocks`: vertices in (z, y, x) order, each face rotated to its
+    first corner and the faces in lexicographic order), bit for bit, whatever the numbering of
+    ``verts`` and ``faces``: a vertex's face normals are summed in an order set by position
+    only. A mesh that is canonical already gets exactly its :func:`mesh_vertex_normals` rows.
+
+    Parameters
+    ----------
+    verts : (V, 3) float
+        Distinct vertex positions.
+    faces : (F, 3) int
+    rows : (R,) int
+        The vertices wanted.
+
+    Returns
+    -------
+    normals : (R, 3) float64
+        NaN where a vertex has no face (or zero total area).
+    """
+    verts, faces = _check_mesh(verts, faces)
+    rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+    if len(rows) == 0:
+        return np.zeros((0, 3), np.float64)
+    wanted = np.zeros(len(verts), dtype=bool)
+    wanted[rows] = True
+    sub = faces[wanted[faces].any(axis=1)]
+    # the corners' order by position is the canonical numbering's order among them
+    ids = np.unique(sub)
+    rank = np.empty(len(verts), np.int64)
+    rank[ids[np.lexsort((verts[ids, 2], verts[ids, 1], verts[ids, 0]))]] = np.arange(len(ids))
+    r = rank[sub]
+    k = np.argmin(r, axis=1)
+    turn = (k[:, None] + np.arange(3)[None, :]) % 3
+    sub, r = np.take_along_axis(sub, turn, axis=1), np.take_along_axis(r, turn, axis=1)
+    sub = np.ascontiguousarray(sub[np.lexsort((r[:, 2], r[:, 1], r[:, 0]))])
+    acc = np.zeros_like(verts)
+    _add_face_normals(np.ascontiguousarray(verts), sub, acc)
+    acc = acc[rows]
+    norm = np.linalg.norm(acc, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = acc / norm[:, None]
+    out[norm == 0] = np.nan
+    return out
 
 
 def vertex_normals(verts, faces, *, gradient=None, eps=NORMAL_EPS):

@@ -78,6 +78,90 @@ def test_blocked_surface_is_bitwise_prepare_surface_on_phantoms(phantoms, slab):
     assert len(phantoms[1][2]["colonic_tagged"]) > 0  # the tagged one has colonic content
 
 
+def _by_position(verts, faces, normals):
+    """A mesh renumbered canonically (vertices in (z, y, x) order, faces rotated and sorted)."""
+    o = np.lexsort((verts[:, 2], verts[:, 1], verts[:, 0]))
+    inv = np.empty(len(o), np.int64)
+    inv[o] = np.arange(len(o))
+    f = inv[faces]
+    f = np.take_along_axis(f, (np.argmin(f, axis=1)[:, None] + np.arange(3)) % 3, axis=1)
+    return verts[o], f[np.lexsort((f[:, 2], f[:, 1], f[:, 0]))], normals[o]
+
+
+@pytest.mark.parametrize("slab", [1, 5, 17])
+def test_slab_surface_points_are_the_merge_renumbered(torso, phantoms, slab):
+    """The sigma task's mesh from the slabs (no canonical sort) is the merged mesh's vertices,
+    triangles and normals bit for bit in another numbering; with a gradient floor that leaves
+    a third of the normals to the faces too (the default leaves none on these volumes)."""
+    cases = [(SP, (0.0, 0.0, 0.0), torso[0])] + [(s["spacing"], s["origin"], hu) for s, hu, _ in phantoms]
+    for sp, org, hu in cases:
+        plan = bm.slab_plan(hu.shape, slab)
+        seg = bm.segment(
+            [bm.slab_stats(_reader(hu), hu.shape, z0, z1) for z0, z1 in plan],
+            read=_reader(hu),
+            shape=hu.shape,
+            spacing=sp,
+            origin=org,
+        )
+        blocks = [bm.slab_mesh(_reader(hu), hu.shape, z0, z1, seg, spacing=sp, origin=org) for z0, z1 in plan]
+        g = np.linalg.norm(np.concatenate([g for _, _, g in blocks]), axis=1)
+        for eps in (None, float(np.quantile(g, 0.3))):
+            kw = {} if eps is None else {"eps": eps}
+            ref = bm.merge_slab_meshes(blocks, spacing=sp, origin=org, **kw)
+            got = bm.slab_surface_points(blocks, plan, spacing=sp, origin=org, **kw)
+            assert len(got[0]) == len(ref[0]) > 3000 and len(got[1]) == len(ref[1])
+            if slab > 1:  # (one-slice slabs: every vertex is its slab's first; no numbering to change)
+                assert not np.array_equal(got[0], ref[0])
+            for a, b in zip(_by_position(*got), ref, strict=True):
+                assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True)
+    with pytest.raises(ValueError, match="plan"):
+        bm.slab_surface_points(blocks, plan[:-1], spacing=sp, origin=org)
+
+
+def test_slab_surface_points_needs_the_copies_matched(torso):
+    # negative control: told the wrong planes, the copies two slabs share stay two vertices
+    # (each slab's faces hold their own): more vertices than the merge's
+    hu = torso[0]
+    plan = bm.slab_plan(hu.shape, 7)
+    read = _reader(hu)
+    seg = bm.segment(
+        [bm.slab_stats(read, hu.shape, z0, z1) for z0, z1 in plan], read=read, shape=hu.shape, spacing=SP
+    )
+    blocks = [bm.slab_mesh(read, hu.shape, z0, z1, seg, spacing=SP) for z0, z1 in plan]
+    ref = bm.merge_slab_meshes(blocks, spacing=SP)
+    assert len(bm.slab_surface_points(blocks, plan, spacing=SP)[0]) == len(ref[0])
+    wrong = [(z0, z1 + 1000) for z0, z1 in plan]
+    assert len(bm.slab_surface_points(blocks, wrong, spacing=SP)[0]) > len(ref[0])
+
+
+def test_canonical_face_normals_ignore_the_numbering():
+    from ctc_cad.tasks.surface import canonical_face_normals, merged_blocks, mesh_vertex_normals
+
+    rng = np.random.default_rng(5)
+    # a bumpy closed surface's marching-cubes mesh, canonical (merged_blocks' numbering)
+    z, y, x = np.indices((24, 24, 24)) - 11.5
+    field = np.sqrt(z**2 + y**2 + x**2) - 8.0 + 0.8 * rng.standard_normal((24, 24, 24))
+    from ctc_cad.tasks.surface import marching_cubes_block
+
+    v, f = marching_cubes_block(field.astype(np.float32) * 100.0, level=0.0)
+    v, f, _ = merged_blocks([(v, f)])
+    rows = rng.choice(len(v), 400, replace=False)
+    ref = mesh_vertex_normals(v, f)[rows]
+    assert np.array_equal(canonical_face_normals(v, f, rows), ref)
+    # renumbered, the faces shuffled and rotated: the same bits (the plain sum's order
+    # follows the numbering, so it differs in the last bit somewhere)
+    perm = rng.permutation(len(v))
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(len(v))
+    f2 = inv[f][rng.permutation(len(f))]
+    f2 = np.take_along_axis(f2, (rng.integers(0, 3, len(f2))[:, None] + np.arange(3)) % 3, axis=1)
+    v2 = v[perm]
+    assert np.array_equal(canonical_face_normals(v2, f2, inv[rows]), ref)
+    plain = mesh_vertex_normals(v2, f2)[inv[rows]]
+    np.testing.assert_allclose(plain, ref, atol=1e-12)
+    assert not np.array_equal(plain, ref)
+
+
 def test_without_the_face_merge_the_lumen_is_wrong(torso, monkeypatch):
     # negative control: labels not joined across slab faces split the colon into pieces
     hu, ref = torso
@@ -233,7 +317,7 @@ def test_the_graphs_slab_tasks_give_the_same_mesh(phantoms, tmp_path, monkeypatc
     plan = bm.slab_plan(hu.shape)
     assert len(plan) >= 3
     ref = prepare_surface(read_region(store), spacing=spec["spacing"], origin=spec["origin"])
-    task = ds._mesh_tasks(str(store), hu.shape, "t", None)
+    task = ds._mesh_tasks(str(store), hu.shape, "t", None)[0]
     (surf,) = dask.compute(task, scheduler=scheduler, num_workers=2)
     one_call = ds._mesh_surface(str(store))
     for out in (surf, one_call):

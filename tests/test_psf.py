@@ -224,10 +224,14 @@ def test_profile_picks_sample_bands_of_a_long_colon_and_all_of_a_short_one():
         np.testing.assert_array_equal(band, np.floor(pts[pick, 0] / 40.0))
         assert sorted(set(band.tolist())) == want_bands
         # exactly the full pick set's members in those bands
-        np.testing.assert_array_equal(pick, every[np.isin(np.floor(pts[every, 0] / 40.0), want_bands)])
+        np.testing.assert_array_equal(
+            np.sort(pick), every[np.isin(np.floor(pts[every, 0] / 40.0), want_bands)]
+        )
+        # in (z, y, x) order: the same positions in the same order on any numbering
+        assert np.array_equal(pick[np.lexsort(pts[pick].T[::-1])], pick)
         perm = rng.permutation(len(pts))
         moved = profile_picks(pts[perm], None, 2000)[0]
-        assert {tuple(p) for p in pts[perm][moved]} == {tuple(p) for p in pts[pick]}
+        assert np.array_equal(pts[perm][moved], pts[pick])
 
 
 def test_edge_profile_independent_of_numbering_and_of_the_picked_subset():

@@ -466,15 +466,24 @@ def test_mesh_stage_as_slab_tasks_or_one_task_gives_the_same_surface(cohort, tmp
     assert cohort_mod.slab_tasks("threads") and cohort_mod.slab_tasks("synchronous")
     assert not cohort_mod.slab_tasks("processes") and not cohort_mod.slab_tasks("tcp://10.0.0.1:8786")
     monkeypatch.setattr(blockmesh, "slab_slices_for", lambda shape, **kw: 12)  # several slabs
-    ests = [parse_estimator("kernel")]
-    surfs = []
+    ests = [parse_estimator("adaptive-psf")]
+    surfs, sigmas = [], []
     for slabs in (True, False):
         g = ds_graph.dataset_graph(stores[0], tmp_path / f"o{slabs}", ests, slab_tasks=slabs, finish=False)
         keys = [str(k) for k in dict(g["surf"].__dask_graph__())]
         assert any(k.startswith("mesh-slab-") for k in keys) == slabs
         assert sum(k.startswith("mesh-slab-") for k in keys) in ((0,) if not slabs else range(3, 100))
-        (surf,) = dask.compute(g["surf"], scheduler="threads", num_workers=2)
+        # with slab tasks the sigma task reads the slabs' meshes, not the merged mesh: it runs
+        # beside the merge
+        psf_deps = {str(k) for k in dict(g["psf"].__dask_graph__())}
+        assert (g["surf"].key in psf_deps) != slabs
+        surf, psf = dask.compute(g["surf"], g["psf"], scheduler="threads", num_workers=2)
         surfs.append(surf)
+        sigmas.append(psf)
     for k in ("verts", "faces", "normals", "colonic_tagged"):
         assert surfs[0][k].dtype == surfs[1][k].dtype and np.array_equal(surfs[0][k], surfs[1][k]), k
     assert json.dumps(surfs[0]["lumen"]) == json.dumps(surfs[1]["lumen"])
+    # the same sigma to the last bit either way (and a measured one: the comparison means something)
+    assert sigmas[0]["measured_mm"] is not None and sigmas[0]["note"] is None
+    for k in ("sigma_mm", "measured_mm", "note"):
+        assert sigmas[0][k] == sigmas[1][k], k

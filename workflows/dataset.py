@@ -254,19 +254,39 @@ def _psf_sigma(store: str, surf: dict) -> dict:
     (the unchunked ``tasks.pipeline`` measures the same voxels at once). ``sigma_mm`` is what
     the chunks correct for (``tasks.psf.applied_sigma``: 0 when unmeasurable), ``measured_mm``
     the fit (None when it failed), ``note`` why it was not applied (or None), ``seconds``."""
+    t0 = time.perf_counter()
+    return _sigma_of(store, surf["verts"], surf["faces"], surf["normals"], surf["colonic_tagged"], t0)
+
+
+def _psf_sigma_slabs(store: str, seg: dict, slabs: list) -> dict:
+    """:func:`_psf_sigma` from the mesh stage's slab meshes (``tasks.blockmesh.
+    slab_surface_points``: the merged mesh's vertices and normals in another numbering, which
+    the measurement, by position only, does not see), so that it runs beside the merge task on
+    the thread the merge leaves idle instead of after it: the same result bit for bit."""
+    t0 = time.perf_counter()
+    reader = RegionReader.of(store)
+    attrs = reader.attrs
+    verts, faces, normals = blockmesh.slab_surface_points(
+        [s["block"] for s in slabs],
+        blockmesh.slab_plan(attrs["shape"]),
+        spacing=tuple(float(v) for v in attrs["spacing"]),
+        origin=tuple(float(v) for v in attrs["origin"]),
+    )
+    return _sigma_of(reader, verts, faces, normals, seg["colonic_runs"], t0)
+
+
+def _sigma_of(store, verts, faces, normals, colonic_runs, t0: float) -> dict:
     from ctc_cad.tasks.psf import add_profiles, applied_sigma, edge_profile, profile_picks, psf_sigma
 
-    t0 = time.perf_counter()
-    verts, normals = surf["verts"], surf["normals"]
-    reader = RegionReader(store)  # opened once for every band
+    reader = RegionReader.of(store)  # opened once for every band
     attrs = reader.attrs
     org0, sp0 = np.asarray(attrs["origin"], float), np.asarray(attrs["spacing"], float)
-    pick, band = profile_picks(verts, surf["faces"])
+    pick, band = profile_picks(verts, faces)
     prof = None
     for b in np.unique(band):
         group = pick[band == b]
         pad = np.concatenate([verts[group] - 3.5, verts[group] + 3.5])  # the profile's reach
-        clean, _, origin = _volume_region(reader, pad, surf["colonic_tagged"])
+        clean, _, origin = _volume_region(reader, pad, colonic_runs)
         lo = np.rint((np.asarray(origin) - org0) / sp0).astype(int)  # the region's first voxel
         p = edge_profile(clean, verts, normals, spacing=sp0, origin=org0, pick=group, index_offset=lo)
         prof = p if prof is None else add_profiles(prof, p)
@@ -493,6 +513,7 @@ curvature_chunk = Guarded(_curvature_chunk, "curvature")
 coarse_cells_of = Guarded(_coarse_cells, "curvature")
 seconds_of = Guarded(_seconds_of, "curvature")
 psf_sigma_of = Guarded(_psf_sigma, "psf")
+psf_sigma_slabs_of = Guarded(_psf_sigma_slabs, "psf")
 merge_curvature = Guarded(_merge_curvature, "merge")
 dataset_candidates = Guarded(_dataset_candidates, "candidates")
 match_candidates = Guarded(_match_candidates, "match")
@@ -592,8 +613,9 @@ def dataset_graph(
     # explicit keys named as in docs/workflow.md, so the dashboard and the performance report
     # show the stages; the token keeps two runs on one shared cluster from sharing keys
     tag = f"{tag}-{tokenize(store, str(out_dir), [e.name for e in estimators], n, record)[:8]}"
+    seg = slabs = None
     if slab_tasks:
-        surf = _mesh_tasks(store, attrs["shape"], tag, timeout)
+        surf, seg, slabs = _mesh_tasks(store, attrs["shape"], tag, timeout)
     else:
         surf = delayed(_bounded(mesh_surface, timeout), pure=True)(store, dask_key_name=f"mesh-{tag}")
     # one warm-up per run and estimator set (its key does not name the dataset)
@@ -606,10 +628,18 @@ def dataset_graph(
     )
     selected = [delayed(_select, pure=True)(parts, i, dask_key_name=f"part-{tag}-{i}") for i in range(n)]
     merged = {}
-    # adaptive-psf: one PSF sigma per dataset, measured once from the CT
+    # adaptive-psf: one PSF sigma per dataset, measured once from the CT; from the slab meshes
+    # where there are slab tasks, so that it runs beside the serial mesh merge, not after it
     sigma = None
     if any(getattr(e, "psf", False) for e in estimators):
-        sigma = delayed(_bounded(psf_sigma_of, timeout), pure=True)(store, surf, dask_key_name=f"psf-{tag}")
+        if slabs is not None:
+            sigma = delayed(_bounded(psf_sigma_slabs_of, timeout), pure=True)(
+                store, seg, slabs, dask_key_name=f"psf-{tag}"
+            )
+        else:
+            sigma = delayed(_bounded(psf_sigma_of, timeout), pure=True)(
+                store, surf, dask_key_name=f"psf-{tag}"
+            )
     # adaptive estimators: the whole mesh's coarse cells, one task for all their chunks
     cells, cells_seconds = None, None
     first_adaptive = next((e for e in estimators if e.kind == "adaptive"), None)
@@ -661,8 +691,9 @@ def dataset_graph(
 
 
 def _mesh_tasks(store: str, shape, tag: str, timeout):
-    """The mesh stage's tasks (tasks.blockmesh's four steps); the last, ``mesh-<tag>``, gives
-    the surface the rest of the graph reads."""
+    """The mesh stage's tasks (tasks.blockmesh's four steps): the last, ``mesh-<tag>``, gives
+    the surface the rest of the graph reads; with the lumen task and the slab tasks (for what
+    runs beside the merge)."""
     plan = blockmesh.slab_plan(shape)
     n = len(plan)
     stats = [
@@ -680,7 +711,8 @@ def _mesh_tasks(store: str, shape, tag: str, timeout):
         )
         for i, (z0, z1) in enumerate(plan)
     ]
-    return delayed(_bounded(mesh_merge, timeout), pure=True)(store, seg, slabs, dask_key_name=f"mesh-{tag}")
+    surf = delayed(_bounded(mesh_merge, timeout), pure=True)(store, seg, slabs, dask_key_name=f"mesh-{tag}")
+    return surf, seg, slabs
 
 
 def candidates_of(graph: dict):
