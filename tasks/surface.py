@@ -35,8 +35,7 @@ import functools
 
 import numpy as np
 from numba import njit
-from scipy import ndimage, sparse
-from scipy.sparse import csgraph
+from scipy import ndimage
 
 from .morphology import bounding_box, box_max
 
@@ -615,14 +614,35 @@ def large_component_vertices(verts, faces, *, min_vertices=100):
     nv = len(verts)
     if len(faces) == 0:
         return np.zeros(nv, dtype=bool)
-    rows = np.concatenate([faces[:, 0], faces[:, 1]])
-    cols = np.concatenate([faces[:, 1], faces[:, 2]])
-    g = sparse.coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(nv, nv))
-    _, comp = csgraph.connected_components(g, directed=False)
+    # the faces' components by union-find (a compiled pass without the GIL: scipy's sparse
+    # graph and connected_components took a quarter of the mesh merge, holding it)
+    comp = _face_components(np.ascontiguousarray(faces, dtype=np.int64), nv)
     used = np.zeros(nv, dtype=bool)
     used[faces.ravel()] = True
-    size = np.bincount(comp[used], minlength=comp.max() + 1)
+    size = np.bincount(comp[used], minlength=nv)
     return used & (size[comp] >= min_vertices)
+
+
+@njit(cache=True, nogil=True)
+def _face_components(faces, nv):
+    """(V,) the smallest vertex index of each vertex's component (faces joining their corners)."""
+    parent = np.arange(nv)
+    for t in range(faces.shape[0]):
+        for k in range(2):  # sides (0, 1) and (1, 2) join all three corners
+            a, b = faces[t, k], faces[t, k + 1]
+            while parent[a] != a:  # path halving
+                parent[a] = parent[parent[a]]
+                a = parent[a]
+            while parent[b] != b:
+                parent[b] = parent[parent[b]]
+                b = parent[b]
+            if a < b:
+                parent[b] = a
+            elif b < a:
+                parent[a] = b
+    for i in range(nv):  # roots are smaller than their members: one pass in order
+        parent[i] = parent[parent[i]]
+    return parent
 
 
 def _block_starts(n_cubes, size):

@@ -348,6 +348,30 @@ def test_remove_small_components():
     assert f.max() == len(v) - 1
 
 
+def test_large_component_vertices_equal_scipys_connected_components():
+    # the compiled union-find against scipy's sparse-graph components (the reference), on
+    # random triangle soups from many small pieces to one, and unreferenced vertices
+    from scipy import sparse
+    from scipy.sparse import csgraph
+
+    rng = np.random.default_rng(0)
+    mixed = 0
+    for nv, nf in [(10, 3), (1000, 300), (1000, 1000), (20000, 6000), (20000, 20000)]:
+        faces = rng.integers(0, nv, (nf, 3))
+        rows, cols = np.r_[faces[:, 0], faces[:, 1]], np.r_[faces[:, 1], faces[:, 2]]
+        g = sparse.coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(nv, nv))
+        _, comp = csgraph.connected_components(g, directed=False)
+        used = np.zeros(nv, bool)
+        used[faces.ravel()] = True
+        size = np.bincount(comp[used], minlength=nv)
+        for m in (1, 2, 7, 60):
+            want = used & (size[comp] >= m)
+            got = S.large_component_vertices(np.zeros((nv, 3)), faces, min_vertices=m)
+            assert np.array_equal(got, want), (nv, nf, m)
+            mixed += 0 < want.sum() < used.sum()  # some pieces dropped, some kept
+    assert mixed >= 5
+
+
 def test_empty_and_bad_input():
     hu = np.full((6, 6, 6), AIR)
     v, f = S.wall_mesh(hu, spacing=SPACING, lumen=np.ones(hu.shape, bool))
