@@ -10,6 +10,12 @@ meshes (``_psf_sigma_slabs``) and each of its parts: the slab meshes joined
 (``_volume_region``, as the task reads them), and the edge profile and fit on regions read
 before. Wall seconds of each, alone and together, are printed per repeat; compare within a
 row (the machine's speed drifts between rows).
+
+Then two checks of the machine and the merge's parts: the mesh's small components
+(``tasks.surface.large_component_vertices``, a compiled union-find) against scipy's sparse
+graph and ``connected_components`` (what it replaced) on the merged mesh, the same mask; and
+two compiled loops (no GIL), compute-bound and memory-bound, alone and on two threads at
+once (separate cores slow neither of the first; a shared memory path slows the second).
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ import time
 import numpy as np
 
 from ctc_cad.storage.volume import RegionReader
-from ctc_cad.tasks import blockmesh
+from ctc_cad.tasks import blockmesh, surface
 from ctc_cad.tasks.methods import parse_estimator
 from ctc_cad.tasks.pipeline import warm_up
 from ctc_cad.tasks.psf import add_profiles, edge_profile, profile_picks, psf_sigma
@@ -98,6 +104,76 @@ def main(argv=None):
             for t in threads:
                 t.join()
             print(f"| {name} | {alone['m']:.3f} | {alone['x']:.3f} | {both['m']:.3f} | {both['x']:.3f} |")
+    _components(merge())
+    _two_loops()
+
+
+def _scipy_components(faces, nv, min_vertices=100):
+    from scipy import sparse
+    from scipy.sparse import csgraph
+
+    rows, cols = np.r_[faces[:, 0], faces[:, 1]], np.r_[faces[:, 1], faces[:, 2]]
+    g = sparse.coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(nv, nv))
+    _, comp = csgraph.connected_components(g, directed=False)
+    used = np.zeros(nv, dtype=bool)
+    used[faces.ravel()] = True
+    return used & (np.bincount(comp[used], minlength=nv)[comp] >= min_vertices)
+
+
+def _components(surf):
+    verts, faces = surf["verts"], surf["faces"]
+    got = surface.large_component_vertices(verts, faces)
+    want = _scipy_components(faces, len(verts))
+    t = {}
+    for name, fn in (
+        ("union-find", lambda: surface.large_component_vertices(verts, faces)),
+        ("scipy", lambda: _scipy_components(faces, len(verts))),
+    ):
+        runs = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            fn()
+            runs.append(time.perf_counter() - t0)
+        t[name] = float(np.median(runs))
+    print(
+        f"small components of the merged mesh: union-find {t['union-find']:.4f} s, scipy {t['scipy']:.4f} s "
+        f"(median of 5), the same mask: {bool(np.array_equal(got, want))}"
+    )
+
+
+def _two_loops():
+    from numba import njit
+
+    @njit(nogil=True)
+    def compute(n):
+        s = 0.0
+        for i in range(n):
+            s += (i % 7) * 0.5 / (1.0 + (i % 13))
+        return s
+
+    @njit(nogil=True)
+    def memory(a, reps):
+        s = 0.0
+        for _ in range(reps):
+            for i in range(0, a.shape[0], 8):
+                s += a[i]
+        return s
+
+    a = np.random.default_rng(0).random(8_000_000)
+    compute(10)
+    memory(a[:80], 1)
+    for name, fn in (
+        ("compute-bound", lambda: compute(200_000_000)),
+        ("memory-bound", lambda: memory(a, 60)),
+    ):
+        one, two = {}, {}
+        _timed(fn, one, 0)
+        threads = [threading.Thread(target=_timed, args=(fn, two, k)) for k in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        print(f"{name} loop: one thread {one[0]:.3f} s, two at once {two[0]:.3f} and {two[1]:.3f} s")
 
 
 if __name__ == "__main__":

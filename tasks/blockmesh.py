@@ -212,15 +212,17 @@ def slab_surface_points(
     small components removed, in another numbering: the slabs' vertices in slab order, one
     copy of each vertex two slabs share. Cheaper than the merge: only the vertices on the
     plane between two slabs can have a copy (each slab's own are distinct: marching cubes
-    never puts a vertex on a voxel corner, ``tasks.surface._conditioned``), so only those are
-    matched, and no canonical order is sorted.
+    gives one vertex per cube edge, and never puts one on a voxel corner,
+    ``tasks.surface._conditioned``), so only those are matched, and no canonical order is
+    sorted.
 
     Parameters
     ----------
     blocks : list of (verts_idx, faces, gradient)
         :func:`mesh_slab` results in ``plan``'s order.
     plan : list of (z0, z1)
-        The slabs (:func:`slab_plan`).
+        The slabs they were made for (:func:`slab_plan`); a vertex outside its slab's
+        ``[z0, z1]`` is an error.
 
     Returns
     -------
@@ -239,6 +241,10 @@ def slab_surface_points(
     if n == 0:
         return empty
     start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    for (v, _, _), (z0, z1) in zip(blocks, plan, strict=True):
+        v = np.asarray(v, np.float64).reshape(-1, 3)
+        if len(v) and (v[:, 0].min() < z0 or v[:, 0].max() > z1):
+            raise ValueError(f"a slab mesh's vertices lie outside its slab [{z0}, {z1}] of the plan")
     verts_idx = np.concatenate([np.asarray(v, np.float64).reshape(-1, 3) for v, _, _ in blocks])
     grad = np.concatenate([np.asarray(g, np.float64).reshape(-1, 3) for _, _, g in blocks])
     faces = np.concatenate(
@@ -256,15 +262,17 @@ def slab_surface_points(
         s = both[order]
         same = np.flatnonzero(np.all(verts_idx[s[1:], 1:] == verts_idx[s[:-1], 1:], axis=1))
         # a pair is one row of each slab (a slab's own vertices are distinct): the later
-        # slab's copy points to the earlier's
+        # slab's copy points to the earlier's (itself final: the slabs go in order)
         first, second = np.minimum(s[same], s[same + 1]), np.maximum(s[same], s[same + 1])
-        remap[second] = first
+        remap[second] = remap[first]
     faces = remap[faces]  # the copies are no face's corner now: unused, so dropped below
+    # the faces merged_blocks drops: a corner twice (none on these meshes; duplicate faces
+    # cannot occur, every cube being one slab's)
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])]
     if min_component_vertices > 0:
         keep = large_component_vertices(verts_idx, faces, min_vertices=min_component_vertices)
-    else:
-        keep = np.zeros(n, dtype=bool)
-        keep[faces.ravel()] = True
+    else:  # every vertex but the copies, as the merge keeps them
+        keep = remap == np.arange(n)
     new_index = np.cumsum(keep) - 1
     faces = new_index[faces[keep[faces[:, 0]]]]
     verts = org + verts_idx[keep] * sp

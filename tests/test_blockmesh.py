@@ -105,17 +105,18 @@ def test_slab_surface_points_are_the_merge_renumbered(torso, phantoms, slab):
         )
         blocks = [bm.slab_mesh(_reader(hu), hu.shape, z0, z1, seg, spacing=sp, origin=org) for z0, z1 in plan]
         g = np.linalg.norm(np.concatenate([g for _, _, g in blocks]), axis=1)
-        for eps in (None, float(np.quantile(g, 0.3))):
-            kw = {} if eps is None else {"eps": eps}
+        # the default; a third of the normals from the faces; the small components kept
+        for kw in ({}, {"eps": float(np.quantile(g, 0.3))}, {"min_component_vertices": 0}):
             ref = bm.merge_slab_meshes(blocks, spacing=sp, origin=org, **kw)
             got = bm.slab_surface_points(blocks, plan, spacing=sp, origin=org, **kw)
             assert len(got[0]) == len(ref[0]) > 3000 and len(got[1]) == len(ref[1])
-            if slab > 1:  # (one-slice slabs: every vertex is its slab's first; no numbering to change)
-                assert not np.array_equal(got[0], ref[0])
+            assert not np.array_equal(got[0], ref[0])  # another numbering
             for a, b in zip(_by_position(*got), ref, strict=True):
                 assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True)
     with pytest.raises(ValueError, match="plan"):
         bm.slab_surface_points(blocks, plan[:-1], spacing=sp, origin=org)
+    with pytest.raises(ValueError, match="outside its slab"):
+        bm.slab_surface_points(blocks, plan[::-1], spacing=sp, origin=org)
 
 
 def test_slab_surface_points_needs_the_copies_matched(torso):

@@ -212,6 +212,45 @@ def test_coarse_cells_failure_fails_the_adaptive_dataset_only(cohort, tmp_path, 
     assert "failed at curvature (coarse cells)" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("stage", ["mesh", "psf"])
+def test_adaptive_psf_failures_name_their_stage(cohort, tmp_path, monkeypatch, capsys, stage):
+    """With slab tasks the sigma task reads the slab meshes, beside the merge: a failed slab
+    still fails the dataset as the mesh stage (the sigma task passes that Failure on), a
+    failed sigma task as itself; the other dataset completes."""
+    root, info = cohort
+    if stage == "mesh":
+        want = _inject(monkeypatch, "mesh", info)
+    else:
+        real = blockmesh.slab_surface_points
+
+        def fake_points(blocks, plan, *, spacing, origin=(0.0, 0.0, 0.0), **kw):
+            if list(origin) == info["origin"]:
+                _boom(stage)
+            return real(blocks, plan, spacing=spacing, origin=origin, **kw)
+
+        monkeypatch.setattr(blockmesh, "slab_surface_points", fake_points)
+        want = ("psf", "")
+    out = tmp_path / "out"
+    args = [
+        "run",
+        str(root / "data"),
+        "--out",
+        str(out),
+        "--methods",
+        "adaptive-psf",
+        "--chunk-mm",
+        str(CHUNK_MM),
+    ]
+    assert cli_main(args) == 1
+    summary = json.loads((out / "summary.json").read_text())
+    bad = summary["datasets"][info["id"]]
+    assert (bad["status"], bad["stage"], bad["where"]) == ("failed", *want)
+    assert bad["error"] == f"RuntimeError: injected {stage} fault"
+    assert not (out / info["id"]).exists()
+    assert summary["datasets"][info["other"]]["status"] == "complete"
+    assert f"failed at {want[0]}" in capsys.readouterr().err
+
+
 def test_mesh_stage_in_one_task_fails_as_the_mesh_stage(cohort, monkeypatch):
     """On worker processes and clusters the mesh stage is one task (workflows.dataset.mesh_surface):
     a fault in any of its steps is a Failure of stage mesh with no step named."""

@@ -118,7 +118,7 @@ def _mesh_slab(store, seg: dict, z0: int, z1: int) -> dict:
         spacing=tuple(float(v) for v in attrs["spacing"]),
         origin=tuple(float(v) for v in attrs["origin"]),
     )
-    return {"block": block, "seconds": time.perf_counter() - t0}
+    return {"block": block, "slab": (int(z0), int(z1)), "seconds": time.perf_counter() - t0}
 
 
 def _mesh_merge(store, seg: dict, slabs: list) -> dict:
@@ -268,7 +268,7 @@ def _psf_sigma_slabs(store: str, seg: dict, slabs: list) -> dict:
     attrs = reader.attrs
     verts, faces, normals = blockmesh.slab_surface_points(
         [s["block"] for s in slabs],
-        blockmesh.slab_plan(attrs["shape"]),
+        [s["slab"] for s in slabs],  # the slabs the mesh tasks made
         spacing=tuple(float(v) for v in attrs["spacing"]),
         origin=tuple(float(v) for v in attrs["origin"]),
     )
