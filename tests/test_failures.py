@@ -191,25 +191,21 @@ def test_coarse_cells_failure_fails_the_adaptive_dataset_only(cohort, tmp_path, 
         return real(verts, normals, faces, **kw)
 
     monkeypatch.setattr(adaptive, "coarse_cells", fake_cells)
-    out = tmp_path / "out"
-    args = [
-        "run",
-        str(root / "data"),
-        "--out",
-        str(out),
-        "--methods",
-        "adaptive",
-        "--chunk-mm",
-        str(CHUNK_MM),
-    ]
+    _assert_one_failed(root, tmp_path / "out", "adaptive", info, ("curvature", "coarse cells"), "cells")
+    assert "failed at curvature (coarse cells)" in capsys.readouterr().err
+
+
+def _assert_one_failed(root, out, methods, info, want, stage):
+    """A run of both datasets with ``methods``: the target failed at ``want`` (stage, where)
+    with the injected error and left no results folder; the other completed."""
+    args = ["run", str(root / "data"), "--out", str(out), "--methods", methods, "--chunk-mm", str(CHUNK_MM)]
     assert cli_main(args) == 1
     summary = json.loads((out / "summary.json").read_text())
     bad = summary["datasets"][info["id"]]
-    assert (bad["status"], bad["stage"], bad["where"]) == ("failed", "curvature", "coarse cells")
-    assert bad["error"] == "RuntimeError: injected cells fault"
+    assert (bad["status"], bad["stage"], bad["where"]) == ("failed", *want)
+    assert bad["error"] == f"RuntimeError: injected {stage} fault"
     assert not (out / info["id"]).exists()
     assert summary["datasets"][info["other"]]["status"] == "complete"
-    assert "failed at curvature (coarse cells)" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("stage", ["mesh", "psf"])
@@ -230,24 +226,7 @@ def test_adaptive_psf_failures_name_their_stage(cohort, tmp_path, monkeypatch, c
 
         monkeypatch.setattr(blockmesh, "slab_surface_points", fake_points)
         want = ("psf", "")
-    out = tmp_path / "out"
-    args = [
-        "run",
-        str(root / "data"),
-        "--out",
-        str(out),
-        "--methods",
-        "adaptive-psf",
-        "--chunk-mm",
-        str(CHUNK_MM),
-    ]
-    assert cli_main(args) == 1
-    summary = json.loads((out / "summary.json").read_text())
-    bad = summary["datasets"][info["id"]]
-    assert (bad["status"], bad["stage"], bad["where"]) == ("failed", *want)
-    assert bad["error"] == f"RuntimeError: injected {stage} fault"
-    assert not (out / info["id"]).exists()
-    assert summary["datasets"][info["other"]]["status"] == "complete"
+    _assert_one_failed(root, tmp_path / "out", "adaptive-psf", info, want, stage)
     assert f"failed at {want[0]}" in capsys.readouterr().err
 
 
