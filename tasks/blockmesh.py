@@ -39,7 +39,6 @@ from .surface import (
     NORMAL_EPS,
     _check_triple,
     _check_volume,
-    canonical_face_normals,
     cleanse_halo,
     cleanse_tagged,
     large_component_vertices,
@@ -279,15 +278,8 @@ def slab_surface_points(
     grad = grad[keep]
     if len(verts) == 0:
         return empty
-    # the normals of tasks.surface.vertex_normals: the gradient's, and where it is too weak
-    # the faces' as the canonical mesh sums them
-    gn = np.linalg.norm(grad, axis=1)
-    ok = np.isfinite(gn) & (gn > eps)
-    normals = np.empty_like(verts)
-    normals[ok] = -grad[ok] / gn[ok, None]
-    weak = np.flatnonzero(~ok)
-    normals[weak] = canonical_face_normals(verts, faces, weak)
-    return verts, faces, normals
+    # (vertex_normals' weak-gradient rows do not depend on the numbering)
+    return verts, faces, vertex_normals(verts, faces, gradient=grad, eps=eps)
 
 
 def blocked_surface(

@@ -821,7 +821,8 @@ def vertex_normals(verts, faces, *, gradient=None, eps=NORMAL_EPS):
     Where the volume gradient at the vertex has ``|g| > eps``, ``n = -g / |g|`` (toward lower
     HU, the lumen). Elsewhere, and everywhere when ``gradient`` is None, the normal is the
     area-weighted average of the 1-ring's face normals (:func:`mesh_vertex_normals`), which the
-    mesh winding orients into the lumen.
+    mesh winding orients into the lumen; with a gradient, those few are summed in the
+    canonical mesh's order whatever the numbering (:func:`canonical_face_normals`).
 
     Parameters
     ----------
@@ -838,9 +839,8 @@ def vertex_normals(verts, faces, *, gradient=None, eps=NORMAL_EPS):
     normals : (V, 3) float64
     """
     verts, faces = _check_mesh(verts, faces)
-    mesh_n = mesh_vertex_normals(verts, faces)
     if gradient is None:
-        return mesh_n
+        return mesh_vertex_normals(verts, faces)
     g = np.asarray(gradient, dtype=np.float64)
     if g.shape != verts.shape:
         raise ValueError(f"gradient must have shape {verts.shape}, got {g.shape}")
@@ -848,8 +848,12 @@ def vertex_normals(verts, faces, *, gradient=None, eps=NORMAL_EPS):
         raise ValueError(f"eps must be a non-negative number, got {eps!r}")
     gn = np.linalg.norm(g, axis=1)
     ok = np.isfinite(gn) & (gn > eps)
-    out = mesh_n.copy()
+    out = np.empty_like(verts)
     out[ok] = -g[ok] / gn[ok, None]
+    # the few weak ones from the faces, summed in the canonical order: on a canonical mesh
+    # mesh_vertex_normals' rows, on any other numbering the same bits
+    weak = np.flatnonzero(~ok)
+    out[weak] = canonical_face_normals(verts, faces, weak)
     return out
 
 

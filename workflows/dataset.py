@@ -276,6 +276,7 @@ def _psf_sigma_slabs(store: str, seg: dict, slabs: list) -> dict:
 
 
 def _sigma_of(store, verts, faces, normals, colonic_runs, t0: float) -> dict:
+    """The sigma tasks' measurement on a mesh (any numbering), ``seconds`` counted from ``t0``."""
     from ctc_cad.tasks.psf import add_profiles, applied_sigma, edge_profile, profile_picks, psf_sigma
 
     reader = RegionReader.of(store)  # opened once for every band
